@@ -1,0 +1,38 @@
+# The two commands a new user needs (see README.md):
+#   make run   - install everything, then run the default pipeline (dvc repro) on the built-in data
+#   make test  - install everything, then run the test suite
+# Installation is idempotent: a stamp file records that .venv matches pyproject.toml.
+
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.croptrail-installed
+SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+export DVC_NO_ANALYTICS := 1
+
+.PHONY: install run test bench clean-venv
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { \
+	  echo "installing Debian libusb-1.0-0 (needed by open3d)"; \
+	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; }
+	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first and pinned: otherwise pip resolves a multi-GB CUDA build (stack-notes.md)
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+run: install
+	$(BIN)/dvc repro
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean-venv:
+	rm -rf $(VENV)

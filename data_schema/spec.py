@@ -1,0 +1,156 @@
+"""The data contract: which arrays each store kind holds, with dimension names, dtypes and units.
+
+The specs are plain data so that validation, creation and description all read the same table, and
+so that the README's store tables can be checked against them by a test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: Version of each store layout. Bump it when a layout changes incompatibly; readers refuse others.
+SCHEMA_VERSIONS: dict[str, int] = {"raw": 1, "poses": 1, "sequences": 1, "registration": 1}
+
+#: Stage that writes each kind, named in errors so the user knows what to re-run.
+WRITER_STAGE: dict[str, str] = {
+    "raw": "croptrail extract",
+    "poses": "croptrail refine",
+    "sequences": "croptrail sequences",
+    "registration": "croptrail register",
+}
+
+#: Dimensions that are image axes: arrays with both are chunked one frame per chunk and sharded.
+IMAGE_DIMS = ("y", "x")
+
+#: Label value of a pixel that carries no annotation.
+UNLABELED = 255
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One array of a group: its path inside the group, dims, dtype, units and whether it must exist.
+
+    A dimension given as a digit string (``"4"``) has that fixed size; any other name is a free size
+    that must agree across every array of the group that uses it.
+    """
+
+    path: str
+    dims: tuple[str, ...]
+    dtype: str
+    units: str | None = None
+    required: bool = True
+    description: str = ""
+
+    @property
+    def is_image(self) -> bool:
+        return all(d in self.dims for d in IMAGE_DIMS)
+
+
+@dataclass(frozen=True)
+class StoreSpec:
+    """A store kind: the group levels below the root and the arrays and attrs of each leaf group."""
+
+    kind: str
+    #: Names of the group levels from the root to a leaf, e.g. ``("recording",)``.
+    levels: tuple[str, ...]
+    arrays: tuple[ArraySpec, ...]
+    group_attrs: tuple[str, ...] = ()
+    root_attrs: tuple[str, ...] = ()
+    description: str = ""
+    extra: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def version(self) -> int:
+        return SCHEMA_VERSIONS[self.kind]
+
+    def array(self, path: str) -> ArraySpec:
+        for spec in self.arrays:
+            if spec.path == path:
+                return spec
+        known = ", ".join(a.path for a in self.arrays)
+        raise KeyError(f"store kind {self.kind!r} defines no array {path!r} (it has: {known})")
+
+
+POSE = ("4", "4")
+
+RAW = StoreSpec(
+    kind="raw",
+    levels=("recording",),
+    description="Time-synchronised RGB-D frames, poses at camera stamps and native-rate streams, one group per bag.",
+    arrays=(
+        ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera (colour) stamp, ns since the epoch"),
+        ArraySpec("rgb", ("frame", "y", "x", "channel"), "uint8", None, description="colour image, RGB order"),
+        ArraySpec("depth", ("frame", "y", "x"), "uint16", "mm", description="depth aligned to colour, 0 = no reading"),
+        ArraySpec("label", ("frame", "y", "x"), "uint8", None, description="class ids, 255 = not annotated"),
+        ArraySpec("labeled", ("frame",), "bool", None, description="whether the frame carries an annotation"),
+        ArraySpec("wheel_pose", ("frame", *POSE), "float64", "m", description="T_odom_base at each camera stamp"),
+        ArraySpec("gt_pose", ("frame", *POSE), "float64", "m", required=False,
+                  description="ground-truth T_world_base at each camera stamp, when the source has one"),
+        ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
+        ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
+        ArraySpec("wheel/twist", ("wheel_sample", "6"), "float64", "m/s, rad/s", required=False,
+                  description="body twist (vx, vy, vz, wx, wy, wz) in base_link"),
+        ArraySpec("imu/stamp_ns", ("imu_sample",), "int64", "ns", required=False, description="IMU stamps"),
+        ArraySpec("imu/angular_velocity", ("imu_sample", "3"), "float64", "rad/s", required=False,
+                  description="gyro, in the IMU frame"),
+        ArraySpec("imu/linear_acceleration", ("imu_sample", "3"), "float64", "m/s^2", required=False,
+                  description="accelerometer, in the IMU frame"),
+    ),
+    group_attrs=("K", "distortion", "image_size", "T_base_camera", "class_names", "frame_ids", "topics"),
+)
+
+POSES = StoreSpec(
+    kind="poses",
+    levels=("recording",),
+    description="Camera-rate trajectories per pose source and the quality of every refined frame pair.",
+    arrays=(
+        ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera stamps, as in raw.zarr"),
+        ArraySpec("wheel", ("frame", *POSE), "float64", "m", description="T_odom_base from wheel odometry"),
+        ArraySpec("refined", ("frame", *POSE), "float64", "m", description="T_odom_base refined by RGB-D odometry"),
+        ArraySpec("kiss_icp", ("frame", *POSE), "float64", "m", required=False, description="kiss-icp cross-check"),
+        ArraySpec("gt", ("frame", *POSE), "float64", "m", required=False, description="ground truth, when known"),
+        ArraySpec("pair/source", ("pair",), "int32", None, description="source frame index i of each pair"),
+        ArraySpec("pair/target", ("pair",), "int32", None, description="target frame index j of each pair"),
+        ArraySpec("pair/fitness", ("pair",), "float32", None, description="inlier fraction of the estimate"),
+        ArraySpec("pair/rmse", ("pair",), "float32", "m", description="inlier RMSE of the estimate"),
+        ArraySpec("pair/status", ("pair",), "uint8", None, description="0 = refined, 1 = fallback to wheel"),
+    ),
+    group_attrs=("T_base_camera",),
+)
+
+SEQUENCES = StoreSpec(
+    kind="sequences",
+    levels=("spacing",),
+    description="N-frame sample sequences ending on a labelled frame, per spacing mode.",
+    arrays=(
+        ArraySpec("recording", ("sample",), "int32", None, description="index into attrs['recordings']"),
+        ArraySpec("frames", ("sample", "position"), "int32", None, description="frame indices, oldest first"),
+        ArraySpec("split", ("sample",), "uint8", None, description="index into attrs['splits']"),
+        ArraySpec("variant", ("sample",), "int32", None, description="seeded draw number for this labelled frame"),
+    ),
+    group_attrs=("delta_max", "seed", "length"),
+    root_attrs=("recordings", "splits"),
+)
+
+REGISTRATION = StoreSpec(
+    kind="registration",
+    levels=("source", "spacing"),
+    description="Cached shift matrices (paper's Delta) and target depth for every consecutive pair of every sample.",
+    arrays=(
+        ArraySpec("shift", ("sample", "pair", "y", "x", "uv"), "float16", "px",
+                  description="(du, dv) from each source pixel to its target pixel; NaN = invalid"),
+        ArraySpec("target_depth", ("sample", "pair", "y", "x"), "float16", "m",
+                  description="depth of each source pixel in the target camera; 0 = invalid"),
+    ),
+    group_attrs=("pose_source", "spacing"),
+)
+
+SPECS: dict[str, StoreSpec] = {spec.kind: spec for spec in (RAW, POSES, SEQUENCES, REGISTRATION)}
+
+
+def spec_for(kind: str) -> StoreSpec:
+    """The spec of a store kind; a clear error for an unknown one."""
+    try:
+        return SPECS[kind]
+    except KeyError:
+        raise KeyError(f"unknown store kind {kind!r}; croptrail stores are: {', '.join(SPECS)}") from None

@@ -1,0 +1,375 @@
+"""Create, open and describe croptrail stores: the data contract of ``spec.py`` applied to zarr v3.
+
+Stores are written atomically: everything goes to a temporary sibling directory, which is validated
+against the spec and only then renamed over the destination, so a killed or failed run leaves the
+previous output intact. Readers validate kind, version and array layout before handing out data.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+import uuid
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+
+from data_schema.errors import StoreError
+from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, spec_for
+
+#: Frames per shard file for image-like arrays (one frame per chunk). ~30 keeps DVC's file count low
+#: while a writer still holds whole shards in memory (a 640x480 RGB shard is ~28 MB).
+DEFAULT_SHARD_FRAMES = 32
+ATTR_KEY = "croptrail"
+
+
+def software_version() -> str:
+    try:
+        return metadata.version("croptrail")
+    except metadata.PackageNotFoundError:  # running from a source tree without installing
+        return "0+unknown"
+
+
+@dataclass
+class Store:
+    """A validated, read-only croptrail store."""
+
+    path: str
+    root: zarr.Group
+    spec: StoreSpec
+    groups: dict[str, zarr.Group]
+
+    @property
+    def kind(self) -> str:
+        return self.spec.kind
+
+    @property
+    def version(self) -> int:
+        return int(self.root.attrs[ATTR_KEY]["version"])
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return dict(self.root.attrs[ATTR_KEY])
+
+    def group(self, name: str) -> zarr.Group:
+        try:
+            return self.groups[name]
+        except KeyError:
+            raise StoreError(
+                f"{self.path} has no {'/'.join(self.spec.levels)} group {name!r}; "
+                f"it has: {', '.join(self.groups) or 'none'}."
+            ) from None
+
+
+# --------------------------------------------------------------------------------------------- writing
+
+
+class StoreWriter:
+    """Builds a store in a temporary directory; arrays get their dims, dtype and units from the spec."""
+
+    def __init__(self, tmp_path: Path, spec: StoreSpec, provenance: Mapping[str, Any], root_attrs: Mapping[str, Any]):
+        self.spec = spec
+        self.tmp_path = tmp_path
+        self.root = zarr.open_group(str(tmp_path), mode="w", zarr_format=3)
+        meta = {
+            "schema": spec.kind,
+            "version": spec.version,
+            "software": software_version(),
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            **dict(provenance),
+        }
+        self.root.attrs.update({ATTR_KEY: _jsonable(meta), **_jsonable(dict(root_attrs))})
+
+    def group(self, name: str, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
+        """Create (or reopen) a leaf group; ``name`` has one part per spec level, joined by '/'."""
+        parts = name.split("/")
+        if len(parts) != len(self.spec.levels) or not all(parts):
+            raise StoreError(
+                f"group name {name!r} does not fit a {self.spec.kind} store, whose groups are "
+                f"{'/'.join(self.spec.levels)}"
+            )
+        group = self.root
+        for part in parts:
+            group = group.require_group(part)
+        if attrs:
+            group.attrs.update(_jsonable(dict(attrs)))
+        return group
+
+    def create_array(
+        self,
+        group: zarr.Group,
+        path: str,
+        shape: tuple[int, ...],
+        *,
+        shard_frames: int = DEFAULT_SHARD_FRAMES,
+        fill_value: Any = None,
+    ) -> zarr.Array:
+        """An empty array laid out per the contract: image-like arrays one frame per chunk, sharded."""
+        spec = self.spec.array(path)
+        if len(shape) != len(spec.dims):
+            raise StoreError(f"array {path!r} needs {len(spec.dims)} dims {spec.dims}, got shape {shape}")
+        chunks, shards = layout_for(spec, shape, shard_frames)
+        parent, _, leaf = path.rpartition("/")
+        target = group.require_group(parent) if parent else group
+        array = target.create_array(
+            leaf,
+            shape=shape,
+            chunks=chunks,
+            shards=shards,
+            dtype=spec.dtype,
+            compressors=ZstdCodec(level=3),
+            dimension_names=list(spec.dims),
+            fill_value=fill_value,
+        )
+        if spec.units is not None:
+            array.attrs["units"] = spec.units
+        if spec.description:
+            array.attrs["description"] = spec.description
+        return array
+
+    def write_array(self, group: zarr.Group, path: str, data: np.ndarray, **kwargs: Any) -> zarr.Array:
+        data = np.asarray(data)
+        array = self.create_array(group, path, tuple(data.shape), **kwargs)
+        if data.size:
+            array[...] = data.astype(self.spec.array(path).dtype, copy=False)
+        return array
+
+
+def layout_for(spec: ArraySpec, shape: tuple[int, ...], shard_frames: int) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
+    """Chunk and shard shapes: per-frame chunks in multi-frame shards for images, one chunk otherwise."""
+    if not spec.is_image:
+        return tuple(max(1, n) for n in shape), None
+    first_image_axis = spec.dims.index("y")
+    chunks = tuple(1 if axis < first_image_axis else max(1, n) for axis, n in enumerate(shape))
+    shards = list(chunks)
+    shards[0] = max(1, min(shard_frames, shape[0]))
+    shards[1:first_image_axis] = [max(1, n) for n in shape[1:first_image_axis]]
+    return chunks, tuple(shards)
+
+
+@contextmanager
+def create_store(
+    path: str | os.PathLike[str],
+    kind: str,
+    *,
+    provenance: Mapping[str, Any] | None = None,
+    root_attrs: Mapping[str, Any] | None = None,
+) -> Iterator[StoreWriter]:
+    """Write a store atomically: build it under a temporary name, validate it, then rename it into place.
+
+    An existing *croptrail* store at ``path`` is replaced only after the new one validated; any other
+    existing path is refused, so that a typo cannot delete a user's directory.
+    """
+    spec = spec_for(kind)
+    dest = Path(path)
+    if dest.exists() and not _is_croptrail_store(dest):
+        raise StoreError(
+            f"refusing to write a {kind} store to {dest}: the path exists and is not a croptrail store. "
+            "Choose another output path or remove it yourself."
+        )
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        writer = StoreWriter(tmp, spec, provenance or {}, root_attrs or {})
+        yield writer
+        _validate_root(zarr.open_group(str(tmp), mode="r"), spec, where=f"{dest} (being written)")
+        _replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _replace(tmp: Path, dest: Path) -> None:
+    old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+    if dest.exists():
+        os.replace(dest, old)
+    os.replace(tmp, dest)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _is_croptrail_store(path: Path) -> bool:
+    try:
+        return ATTR_KEY in zarr.open_group(str(path), mode="r").attrs
+    except Exception:
+        return False
+
+
+# --------------------------------------------------------------------------------------------- reading
+
+
+def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
+    """Open a store read-only and validate it; ``kind`` (when given) is the kind the caller needs."""
+    where = str(path)
+    local = "://" not in where
+    if local and not Path(where).exists():
+        hint = f" Run `{WRITER_STAGE[kind]}` to create it, or" if kind in WRITER_STAGE else ""
+        raise StoreError(f"no store at {where}: the path does not exist.{hint} check the path.")
+    try:
+        root = zarr.open_group(where, mode="r", zarr_format=3)
+    except Exception as exc:  # zarr raises several types for "not a group here"
+        raise StoreError(
+            f"{where} is not a zarr v3 store ({type(exc).__name__}: {exc}). croptrail stores are zarr v3 "
+            "directories written by its stages; point at one of those (e.g. data/raw.zarr)."
+        ) from None
+    meta = root.attrs.get(ATTR_KEY)
+    if not isinstance(meta, Mapping) or "schema" not in meta or "version" not in meta:
+        raise StoreError(
+            f"{where} is a zarr store but not a croptrail store: its root has no '{ATTR_KEY}' attribute "
+            "with 'schema' and 'version'. It may have been written by another tool."
+        )
+    found_kind = str(meta["schema"])
+    if found_kind not in SPECS:
+        raise StoreError(f"{where} declares an unknown croptrail store kind {found_kind!r}; known: {', '.join(SPECS)}.")
+    if kind is not None and found_kind != kind:
+        raise StoreError(
+            f"{where} is a croptrail {found_kind!r} store, but a {kind!r} store is needed here. "
+            f"Pass the output of `{WRITER_STAGE[kind]}` instead."
+        )
+    spec = spec_for(found_kind)
+    groups = _validate_root(root, spec, where)
+    return Store(path=where, root=root, spec=spec, groups=groups)
+
+
+def _validate_root(root: zarr.Group, spec: StoreSpec, where: str) -> dict[str, zarr.Group]:
+    meta = root.attrs.get(ATTR_KEY, {})
+    version = meta.get("version")
+    if not isinstance(version, int):
+        raise StoreError(f"{where}: the schema version {version!r} is not an integer; the store is damaged.")
+    if version > spec.version:
+        raise StoreError(
+            f"{where} is a {spec.kind} store of schema version {version}, newer than the version {spec.version} "
+            "this croptrail reads. Upgrade croptrail to read it."
+        )
+    if version < spec.version:
+        raise StoreError(
+            f"{where} is a {spec.kind} store of old schema version {version}; this croptrail reads version "
+            f"{spec.version}. Re-run `{WRITER_STAGE[spec.kind]}` to rebuild it."
+        )
+    missing_root = [a for a in spec.root_attrs if a not in root.attrs]
+    if missing_root:
+        raise StoreError(f"{where}: the root lacks the required attrs {missing_root}; the store is incomplete.")
+    groups = _leaf_groups(root, len(spec.levels))
+    if not groups:
+        raise StoreError(f"{where}: the {spec.kind} store has no {'/'.join(spec.levels)} groups; it holds no data.")
+    for name, group in groups.items():
+        _validate_group(group, spec, f"{where}/{name}")
+    return groups
+
+
+def _leaf_groups(root: zarr.Group, depth: int) -> dict[str, zarr.Group]:
+    level: dict[str, zarr.Group] = {"": root}
+    for _ in range(depth):
+        level = {f"{prefix}/{n}".lstrip("/"): g for prefix, parent in level.items() for n, g in sorted(parent.groups())}
+    return level
+
+
+def _validate_group(group: zarr.Group, spec: StoreSpec, where: str) -> None:
+    missing_attrs = [a for a in spec.group_attrs if a not in group.attrs]
+    if missing_attrs:
+        raise StoreError(f"{where}: required attrs {missing_attrs} are missing; re-run `{WRITER_STAGE[spec.kind]}`.")
+    sizes: dict[str, tuple[int, str]] = {}
+    for array_spec in spec.arrays:
+        try:
+            array = group[array_spec.path]
+        except KeyError:
+            if array_spec.required:
+                raise StoreError(
+                    f"{where}: the required array {array_spec.path!r} is missing; the store is incomplete. "
+                    f"Re-run `{WRITER_STAGE[spec.kind]}`."
+                ) from None
+            continue
+        if not isinstance(array, zarr.Array):
+            raise StoreError(f"{where}/{array_spec.path} should be an array but is a group.")
+        _check_array(array, array_spec, f"{where}/{array_spec.path}", sizes)
+
+
+def _check_array(array: zarr.Array, spec: ArraySpec, where: str, sizes: dict[str, tuple[int, str]]) -> None:
+    if np.dtype(array.dtype) != np.dtype(spec.dtype):
+        raise StoreError(f"{where} has dtype {array.dtype}, the contract says {spec.dtype}.")
+    if len(array.shape) != len(spec.dims):
+        raise StoreError(f"{where} has {len(array.shape)} dims {array.shape}, the contract says {spec.dims}.")
+    names = tuple(array.metadata.dimension_names or ())
+    if names != spec.dims:
+        raise StoreError(f"{where} has dimension names {names}, the contract says {spec.dims}.")
+    if spec.units is not None and array.attrs.get("units") != spec.units:
+        raise StoreError(f"{where} has units {array.attrs.get('units')!r}, the contract says {spec.units!r}.")
+    for dim, n in zip(spec.dims, array.shape, strict=True):
+        if dim.isdigit():
+            if n != int(dim):
+                raise StoreError(f"{where} has size {n} along a dimension that must be {dim}.")
+            continue
+        seen = sizes.setdefault(dim, (n, spec.path))
+        if seen[0] != n:
+            raise StoreError(
+                f"{where} has {n} along '{dim}' but {seen[1]!r} has {seen[0]}: the arrays of this group disagree "
+                f"(a half-written or hand-edited store). Re-run the stage that wrote it."
+            )
+
+
+# ------------------------------------------------------------------------------------------ describing
+
+
+def describe(store: Store) -> dict[str, Any]:
+    """What ``croptrail info`` prints: kind, version, groups with sizes, arrays with layout, bytes on disk."""
+    groups: dict[str, Any] = {}
+    for name, group in store.groups.items():
+        arrays = {}
+        for array_spec in store.spec.arrays:
+            if array_spec.path not in group:
+                continue
+            array = group[array_spec.path]
+            arrays[array_spec.path] = {
+                "dims": list(array.metadata.dimension_names or ()),
+                "shape": list(array.shape),
+                "dtype": str(array.dtype),
+                "chunks": list(array.chunks),
+                "shards": list(array.shards) if array.shards else None,
+                "units": array.attrs.get("units"),
+            }
+        first = next(iter(arrays.values()), None)
+        leading = store.spec.arrays[0].dims[0]
+        groups[name] = {"attrs": {k: group.attrs[k] for k in group.attrs if k in _SUMMARY_ATTRS},
+                        leading + "s": first["shape"][0] if first else 0, "arrays": arrays}
+    meta = store.provenance
+    return {
+        "path": store.path,
+        "kind": store.kind,
+        "version": store.version,
+        "software": meta.get("software"),
+        "created": meta.get("created"),
+        "levels": list(store.spec.levels),
+        "groups": groups,
+        "size_bytes": size_on_disk(store.path),
+    }
+
+
+_SUMMARY_ATTRS = {"image_size", "class_names", "pose_source", "spacing", "delta_max", "seed", "length"}
+
+
+def size_on_disk(path: str) -> int | None:
+    if "://" in path:
+        return None
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def _jsonable(value: Any) -> Any:
+    """Attributes are JSON: turn numpy values and paths into plain Python."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return value

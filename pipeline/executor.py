@@ -1,0 +1,56 @@
+"""The executor stages run their per-recording and per-pair work on.
+
+Local by default: a process pool over the machine's cores (forkserver, so Open3D/torch threads in the
+parent are never forked). With ``scheduler`` naming a dask.distributed scheduler (``tcp://host:8786``)
+the same work goes to that cluster through ``Client.get_executor()``, which is a
+``concurrent.futures.Executor``, so stage code does not change.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Iterator
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import contextmanager
+
+from data_schema.errors import CroptrailError
+from stages.runtime import InlineExecutor
+
+
+class ExecutorError(CroptrailError):
+    pass
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+@contextmanager
+def make_executor(scheduler: str | None = None, workers: int | None = None) -> Iterator[Executor]:
+    """An executor for a stage: ``workers=1`` runs inline, ``scheduler`` connects to a dask cluster."""
+    if scheduler:
+        try:
+            from distributed import Client
+        except ImportError as exc:  # pragma: no cover - dask[distributed] is a dependency
+            raise ExecutorError(f"--scheduler needs dask.distributed, which does not import: {exc}") from None
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise ExecutorError(
+                f"cannot reach the dask scheduler at {scheduler}: {exc}. Start one (`dask scheduler`) and "
+                "workers that can import croptrail, or leave out --scheduler to run locally."
+            ) from None
+        try:
+            yield client.get_executor()
+        finally:
+            client.close()
+        return
+    n = workers or default_workers()
+    if n < 1:
+        raise ExecutorError(f"workers must be at least 1, got {n}.")
+    if n == 1:
+        yield InlineExecutor()
+        return
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("forkserver")) as pool:
+        yield pool

@@ -1,0 +1,85 @@
+"""params.yaml -> typed stage configs, with command-line flags on top.
+
+One section per stage, each mapping one to one onto the stage's pydantic ``Config`` (unknown keys and
+wrong types are errors that name the key and the file). DVC reads the same file for its ``params``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from data_schema.errors import CroptrailError
+
+DEFAULT_PARAMS = Path("params.yaml")
+
+#: Section name -> "module:Config" of the stage it configures (imported only when used).
+SECTIONS: dict[str, str] = {}
+
+C = TypeVar("C", bound=BaseModel)
+
+
+class ParamsError(CroptrailError):
+    pass
+
+
+def read_params(path: Path | None) -> tuple[dict[str, Any], Path]:
+    """The parsed params file; the default ``params.yaml`` may be absent (then every default applies)."""
+    explicit = path is not None
+    path = path or DEFAULT_PARAMS
+    if not path.exists():
+        if explicit:
+            raise ParamsError(f"params file {path} does not exist; pass an existing file to --params.")
+        return {}, path
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ParamsError(f"{path} is not valid YAML: {exc}") from None
+    if not isinstance(data, Mapping):
+        raise ParamsError(f"{path} must be a mapping of stage sections (simulate:, extract:, ...), not {type(data).__name__}.")
+    unknown = [str(k) for k in data if k not in SECTIONS]
+    if unknown:
+        raise ParamsError(
+            f"{path}: unknown section(s) {', '.join(unknown)}; known sections are {', '.join(SECTIONS) or 'none'}."
+        )
+    return dict(data), path
+
+
+def stage_config(
+    section: str,
+    model: type[C],
+    params_path: Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> C:
+    """The config of one stage: defaults <- params file section <- flags that were given (not None)."""
+    params, path = read_params(params_path)
+    values = params.get(section) or {}
+    if not isinstance(values, Mapping):
+        raise ParamsError(f"{path}: section '{section}' must be a mapping of keys, not {type(values).__name__}.")
+    merged = {**values, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+    try:
+        return model.model_validate(merged)
+    except ValidationError as exc:
+        raise ParamsError(_explain(exc, section, path, set(values))) from None
+
+
+def section_model(section: str) -> type[BaseModel]:
+    module, _, name = SECTIONS[section].partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _explain(exc: ValidationError, section: str, path: Path, from_file: set[str]) -> str:
+    problems = []
+    for error in exc.errors():
+        key = ".".join(str(p) for p in error["loc"])
+        origin = str(path) if str(error["loc"][0]) in from_file else "the command line"
+        if error["type"] == "extra_forbidden":
+            problems.append(f"unknown key '{section}.{key}' in {origin}")
+        else:
+            problems.append(f"'{section}.{key}' in {origin}: {error['msg']} (got {error.get('input')!r})")
+    return "invalid parameters: " + "; ".join(problems) + ". Fix the value or remove the key."

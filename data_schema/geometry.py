@@ -8,6 +8,7 @@ interpolation go through scipy so that quaternion conventions are never hand-rol
 from __future__ import annotations
 
 import os
+from decimal import Decimal
 from typing import Literal
 
 import numpy as np
@@ -47,10 +48,12 @@ def compose(*poses: ArrayLike) -> NDArray[np.float64]:
 
 
 def transform_points(pose: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
-    """Apply ``pose`` to points ``[..., 3]``."""
+    """Apply ``pose`` (``[4, 4]``, or a batch ``[..., 4, 4]`` broadcast against the points' batch) to points ``[..., 3]``."""
     T = np.asarray(pose, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
+    if T.ndim == 2:
+        return p @ T[:3, :3].T + T[:3, 3]
+    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
 
 
 def relative_camera_motion(
@@ -171,12 +174,24 @@ def from_tum(rows: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
 
 
 def write_tum(path: str | os.PathLike[str], stamps_ns: ArrayLike, poses: ArrayLike) -> None:
-    np.savetxt(path, to_tum(stamps_ns, poses), fmt="%.9f", header="timestamp tx ty tz qx qy qz qw")
+    """A TUM file; stamps are written exactly (``seconds.nanoseconds`` from the integer ns, not via float64,
+    which holds epoch seconds only to ~0.2 us), so :func:`read_tum` gives the very same stamps back."""
+    rows = to_tum(stamps_ns, poses)
+    ns = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    with open(path, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for stamp, row in zip(ns.tolist(), rows, strict=True):
+            sign, (sec, frac) = "-" if stamp < 0 else "", divmod(abs(stamp), 1_000_000_000)
+            f.write(f"{sign}{sec}.{frac:09d} " + " ".join(f"{v:.9f}" for v in row[1:]) + "\n")
 
 
 def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Stamps (ns, parsed exactly from the decimal text) and poses of a TUM trajectory file."""
     try:
-        rows = np.loadtxt(path, comments="#", ndmin=2)
-    except (OSError, ValueError) as exc:
+        text = np.loadtxt(path, comments="#", ndmin=2, dtype=str)
+        rows = text.astype(np.float64)
+        stamps = np.array([int((Decimal(s) * 1_000_000_000).to_integral_value()) for s in text[:, 0]], dtype=np.int64)
+    except (OSError, ValueError, ArithmeticError, IndexError) as exc:
         raise GeometryError(f"cannot read TUM trajectory {path}: {exc}. Each line must be 't tx ty tz qx qy qz qw'.") from None
-    return from_tum(rows)
+    _, poses = from_tum(rows)
+    return stamps, poses

@@ -88,6 +88,18 @@ class StoreWriter:
         }
         self.root.attrs.update({ATTR_KEY: _jsonable(meta), **_jsonable(dict(root_attrs))})
 
+    @classmethod
+    def attach(cls, tmp_path: str | os.PathLike[str], kind: str) -> StoreWriter:
+        """Reopen a store that is being written, from another process, to add groups in parallel.
+
+        Workers each write their own groups (whole shards), so no two processes touch one file.
+        """
+        writer = cls.__new__(cls)
+        writer.spec = spec_for(kind)
+        writer.tmp_path = Path(tmp_path)
+        writer.root = zarr.open_group(str(tmp_path), mode="r+", zarr_format=3)
+        return writer
+
     def group(self, name: str, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
         """Create (or reopen) a leaf group; ``name`` has one part per spec level, joined by '/'."""
         parts = name.split("/")
@@ -170,10 +182,16 @@ def create_store(
     """
     spec = spec_for(kind)
     dest = Path(path)
-    if dest.exists() and not _is_croptrail_store(dest):
+    existing = _existing_kind(dest)
+    if dest.exists() and existing is None:
         raise StoreError(
             f"refusing to write a {kind} store to {dest}: the path exists and is not a croptrail store. "
             "Choose another output path or remove it yourself."
+        )
+    if existing is not None and existing != kind:
+        raise StoreError(
+            f"refusing to write a {kind} store to {dest}: it holds a croptrail {existing!r} store, the output of "
+            f"`{WRITER_STAGE.get(existing, existing)}`. Choose another output path."
         )
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
@@ -195,11 +213,15 @@ def _replace(tmp: Path, dest: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _is_croptrail_store(path: Path) -> bool:
+def _existing_kind(path: Path) -> str | None:
+    """The kind of the croptrail store at ``path``, or None when there is none (or something else)."""
+    if not path.exists():
+        return None
     try:
-        return ATTR_KEY in zarr.open_group(str(path), mode="r").attrs
-    except Exception:
-        return False
+        meta = zarr.open_group(str(path), mode="r").attrs.get(ATTR_KEY)
+    except Exception:  # not a zarr group at all
+        return None
+    return str(meta.get("schema")) if isinstance(meta, Mapping) else None
 
 
 # --------------------------------------------------------------------------------------------- reading
@@ -207,11 +229,13 @@ def _is_croptrail_store(path: Path) -> bool:
 
 def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
     """Open a store read-only and validate it; ``kind`` (when given) is the kind the caller needs."""
+    if kind is not None:
+        spec_for(kind)  # a clear error for a caller asking for a kind that does not exist
     where = str(path)
     local = "://" not in where
     if local and not Path(where).exists():
-        hint = f" Run `{WRITER_STAGE[kind]}` to create it, or" if kind in WRITER_STAGE else ""
-        raise StoreError(f"no store at {where}: the path does not exist.{hint} check the path.")
+        hint = f" Run `{WRITER_STAGE[kind]}` to create it, or check the path." if kind in WRITER_STAGE else " Check the path."
+        raise StoreError(f"no store at {where}: the path does not exist.{hint}")
     try:
         root = zarr.open_group(where, mode="r", zarr_format=3)
     except Exception as exc:  # zarr raises several types for "not a group here"
@@ -256,7 +280,13 @@ def _validate_root(root: zarr.Group, spec: StoreSpec, where: str) -> dict[str, z
     missing_root = [a for a in spec.root_attrs if a not in root.attrs]
     if missing_root:
         raise StoreError(f"{where}: the root lacks the required attrs {missing_root}; the store is incomplete.")
-    groups = _leaf_groups(root, len(spec.levels))
+    try:
+        groups = _leaf_groups(root, len(spec.levels))
+    except Exception as exc:  # damaged group metadata: zarr raises JSON/KeyError/ValueError from deep inside
+        raise StoreError(
+            f"{where}: cannot list the {'/'.join(spec.levels)} groups ({type(exc).__name__}: {exc}); "
+            f"the store is damaged. Re-run `{WRITER_STAGE[spec.kind]}`."
+        ) from None
     if not groups:
         raise StoreError(f"{where}: the {spec.kind} store has no {'/'.join(spec.levels)} groups; it holds no data.")
     for name, group in groups.items():
@@ -286,6 +316,11 @@ def _validate_group(group: zarr.Group, spec: StoreSpec, where: str) -> None:
                     f"Re-run `{WRITER_STAGE[spec.kind]}`."
                 ) from None
             continue
+        except Exception as exc:  # damaged array metadata (zarr.json): never a traceback from inside zarr
+            raise StoreError(
+                f"{where}: cannot read the array {array_spec.path!r} ({type(exc).__name__}: {exc}); the store is "
+                f"damaged. Re-run `{WRITER_STAGE[spec.kind]}`."
+            ) from None
         if not isinstance(array, zarr.Array):
             raise StoreError(f"{where}/{array_spec.path} should be an array but is a group.")
         _check_array(array, array_spec, f"{where}/{array_spec.path}", sizes)

@@ -27,16 +27,22 @@ def default_workers() -> int:
 
 
 @contextmanager
-def make_executor(scheduler: str | None = None, workers: int | None = None) -> Iterator[Executor]:
-    """An executor for a stage: ``workers=1`` runs inline, ``scheduler`` connects to a dask cluster."""
+def make_executor(
+    scheduler: str | None = None, workers: int | None = None, *, connect_timeout: float = 5.0
+) -> Iterator[Executor]:
+    """An executor for a stage: ``workers=1`` runs inline, ``scheduler`` connects to a dask cluster.
+
+    ``connect_timeout`` (seconds) bounds the wait for an unreachable scheduler: dask retries refused
+    connections until then, so a typo in ``--scheduler`` should not hang the command for long.
+    """
     if scheduler:
         try:
             from distributed import Client
         except ImportError as exc:  # pragma: no cover - dask[distributed] is a dependency
             raise ExecutorError(f"--scheduler needs dask.distributed, which does not import: {exc}") from None
         try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as exc:
+            client = Client(scheduler, timeout=f"{connect_timeout}s")
+        except (OSError, TimeoutError, ValueError) as exc:  # ValueError: a malformed address
             raise ExecutorError(
                 f"cannot reach the dask scheduler at {scheduler}: {exc}. Start one (`dask scheduler`) and "
                 "workers that can import croptrail, or leave out --scheduler to run locally."

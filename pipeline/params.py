@@ -19,7 +19,10 @@ from data_schema.errors import CroptrailError
 DEFAULT_PARAMS = Path("params.yaml")
 
 #: Section name -> "module:Config" of the stage it configures (imported only when used).
-SECTIONS: dict[str, str] = {}
+SECTIONS: dict[str, str] = {
+    "simulate": "stages.simulate.config:SimulateConfig",
+    "extract": "stages.extract.config:ExtractConfig",
+}
 
 C = TypeVar("C", bound=BaseModel)
 
@@ -61,11 +64,12 @@ def stage_config(
     values = params.get(section) or {}
     if not isinstance(values, Mapping):
         raise ParamsError(f"{path}: section '{section}' must be a mapping of keys, not {type(values).__name__}.")
-    merged = {**values, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    merged = {**values, **given}
     try:
         return model.model_validate(merged)
     except ValidationError as exc:
-        raise ParamsError(_explain(exc, section, path, set(values))) from None
+        raise ParamsError(_explain(exc, section, path, set(values) - set(given), set(given))) from None
 
 
 def section_model(section: str) -> type[BaseModel]:
@@ -73,11 +77,17 @@ def section_model(section: str) -> type[BaseModel]:
     return getattr(importlib.import_module(module), name)
 
 
-def _explain(exc: ValidationError, section: str, path: Path, from_file: set[str]) -> str:
+def _explain(exc: ValidationError, section: str, path: Path, from_file: set[str], from_cli: set[str]) -> str:
     problems = []
     for error in exc.errors():
         key = ".".join(str(p) for p in error["loc"])
-        origin = str(path) if str(error["loc"][0]) in from_file else "the command line"
+        if not error["loc"]:  # a model-level validator: it concerns the section as a whole, no single key
+            origin = " and ".join(([str(path)] if from_file else []) + (["the command line"] if from_cli else []))
+            origin = origin or "the defaults"
+            problems.append(f"section '{section}' (from {origin}): {error['msg']}")
+            continue
+        top = str(error["loc"][0])
+        origin = str(path) if top in from_file else "the command line" if top in from_cli else f"{path} (not set)"
         if error["type"] == "extra_forbidden":
             problems.append(f"unknown key '{section}.{key}' in {origin}")
         else:

@@ -74,6 +74,17 @@ def map_ordered(
     """
     work: Sequence[T] = list(items)
     task = progress.task(description, total=len(work))
+    if isinstance(executor, InlineExecutor):
+        # Submitting everything first would run every task before the first result is looked at: no
+        # progress until the end, and a failure would not stop the tasks after it. Run them in turn.
+        try:
+            done: list[R] = []
+            for item in work:
+                done.append(fn(item))
+                task.advance()
+            return done
+        finally:
+            task.close()
     futures: dict[Future[R], int] = {executor.submit(fn, item): k for k, item in enumerate(work)}
     results: list[R | None] = [None] * len(work)
     try:

@@ -1,0 +1,105 @@
+"""Finding and opening bags with rosbags, with errors that name the file and say what to do."""
+
+from __future__ import annotations
+
+import glob
+import struct
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from stages.extract.errors import ExtractError
+
+BAG_SUFFIXES = (".bag", ".mcap")
+
+
+def is_ros2_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "metadata.yaml").exists()
+
+
+def find_bags(inputs: Sequence[str]) -> list[Path]:
+    """Expand files, ROS2 bag folders, folders of bags and globs into a sorted list of bags."""
+    found: list[Path] = []
+    for item in inputs:
+        matches = [Path(p) for p in sorted(glob.glob(item))] or [Path(item)]
+        for path in matches:
+            if not path.exists():
+                raise ExtractError(f"input {item} does not exist; give bag files, ROS2 bag folders or folders of bags.")
+            if path.is_file() or is_ros2_folder(path):
+                found.append(path)
+                continue
+            inner = sorted(
+                p for p in path.rglob("*")
+                if (p.is_file() and p.suffix in BAG_SUFFIXES and not is_ros2_folder(p.parent)) or is_ros2_folder(p)
+            )
+            if not inner:
+                raise ExtractError(f"folder {path} holds no bags (*.bag, *.mcap or ROS2 folders with metadata.yaml).")
+            found.extend(inner)
+    unique = sorted(dict.fromkeys(p.resolve() for p in found))
+    names = [recording_name(p) for p in unique]
+    duplicates = {n for n in names if names.count(n) > 1}
+    if duplicates:
+        raise ExtractError(f"several inputs would become the same recording name {sorted(duplicates)}; rename the bags.")
+    return unique
+
+
+def bag_size(path: Path) -> int:
+    """Bytes of a bag file or ROS2 bag folder (provenance: what a store was made from)."""
+    return path.stat().st_size if path.is_file() else sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def recording_name(path: Path) -> str:
+    """The raw.zarr group of a bag: its file or folder name without suffix."""
+    return path.name.removesuffix(".bag").removesuffix(".mcap")
+
+
+@contextmanager
+def open_bag(path: Path) -> Iterator[AnyReader]:
+    """AnyReader over one bag; a ROS2 typestore fills in types whose definitions the bag lacks."""
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as exc:  # rosbags raises several reader errors, all meaning "cannot read this"
+        raise ExtractError(
+            f"{path} cannot be opened as a ROS bag ({type(exc).__name__}: {exc}). croptrail reads ROS1 .bag files, "
+            "ROS2 bag folders (sqlite3 or MCAP) and .mcap files; check that the file is complete (a recording that "
+            "was killed may lack its index: `rosbag reindex` repairs ROS1 bags)."
+        ) from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def is_bz2_compressed(reader: AnyReader) -> bool:
+    """ROS1 bags compressed with bz2 decompress ~100x slower than lz4 or none: worth a warning."""
+    for bag in getattr(reader, "readers", []):
+        for chunk in getattr(bag, "chunks", {}).values():
+            if getattr(chunk.decompressor, "__module__", "") == "bz2":
+                return True
+    return False
+
+
+def is_ros1(reader: AnyReader) -> bool:
+    return bool(getattr(reader, "is2", None) is False)
+
+
+def header_stamp_ns(raw: bytes | memoryview, ros1: bool, deserialize: Any) -> int:
+    """The header stamp of a message that starts with std_msgs/Header, without decoding its payload.
+
+    ROS1 serialises ``seq, sec, nsec`` little-endian at offset 0; CDR puts a 4-byte encapsulation header
+    before ``sec, nanosec``. Reading these 8 bytes lets the index pass skip megabytes of pixels. Big-endian
+    CDR (never seen from ROS 2 on x86/ARM) falls back to full deserialisation.
+    """
+    if ros1:
+        sec, nsec = struct.unpack_from("<II", raw, 4)
+    elif bytes(raw[:2]) == b"\x00\x01":
+        sec, nsec = struct.unpack_from("<iI", raw, 4)
+    else:
+        msg = deserialize(raw)
+        sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
+    return int(sec) * 1_000_000_000 + int(nsec)

@@ -1,0 +1,56 @@
+"""Parameters of ``croptrail extract``: where the bags are, which topics play which role, how to sync."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+ROLES = ("color", "depth", "camera_info", "odom", "imu", "labels", "ground_truth", "tf", "tf_static")
+
+
+class TopicOverrides(BaseModel):
+    """Topic per role; ``None`` lets discovery choose by message type and name."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    color: str | None = None
+    depth: str | None = None
+    camera_info: str | None = None
+    odom: str | None = None
+    imu: str | None = None
+    labels: str | None = None
+    ground_truth: str | None = None
+
+
+class ExtractConfig(BaseModel):
+    """``croptrail extract``: robot bags -> raw.zarr."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    inputs: list[str] = Field(["data/bags"], description="bag files, ROS2 bag folders, .mcap files, folders of those, globs")
+    out: str = "data/raw.zarr"
+    topics: TopicOverrides = TopicOverrides()
+    stamps: Literal["header", "receive"] = Field("header", description="header stamps, or the bag's receive time")
+    sync_tolerance_ms: float | None = Field(None, gt=0, description="colour/depth match window (default: half a frame period)")
+    odom_gap_s: float = Field(0.25, gt=0, description="frames inside a longer odometry gap are dropped, not interpolated")
+    depth_scale: float | None = Field(None, gt=0, description="16-bit depth units per metre (default 1000 = mm; TUM: 5000)")
+    base_frame: str = Field("base_link", description="robot body frame of the odometry and extrinsics")
+    T_base_camera: list[list[float]] | None = Field(None, description="4x4 extrinsics; overrides /tf_static")
+    K: list[list[float]] | None = Field(None, description="3x3 intrinsics; used only when the bag has no CameraInfo")
+    class_names: list[str] | None = Field(None, description="label class names (default: from the simulator's manifest)")
+    gt_tum: str | None = Field(None, description="ground-truth trajectory (TUM format) when the bag has none")
+
+    @field_validator("T_base_camera")
+    @classmethod
+    def _pose_shape(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is not None and (len(value) != 4 or any(len(row) != 4 for row in value)):
+            raise ValueError("T_base_camera must be a 4x4 matrix (list of 4 rows of 4 numbers)")
+        return value
+
+    @field_validator("K")
+    @classmethod
+    def _k_shape(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is not None and (len(value) != 3 or any(len(row) != 3 for row in value)):
+            raise ValueError("K must be a 3x3 matrix (list of 3 rows of 3 numbers)")
+        return value

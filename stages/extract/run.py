@@ -1,0 +1,54 @@
+"""The extract stage: every bag through the executor into one raw.zarr, written atomically."""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import Executor
+from pathlib import Path
+
+from data_schema.store import create_store
+from stages.extract.bagio import bag_size, find_bags, open_bag, recording_name
+from stages.extract.config import ExtractConfig
+from stages.extract.discovery import TopicInfo, assign_roles, describe_topics
+from stages.extract.recording import ExtractJob, RecordingSummary, extract_recording
+from stages.runtime import Progress, map_ordered
+
+#: Class names of the simulator's presets, read from its manifest when params give none.
+SIMULATOR_MANIFEST = "simulation.json"
+PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
+
+
+def run(config: ExtractConfig, executor: Executor, progress: Progress) -> list[RecordingSummary]:
+    bags = find_bags(config.inputs)
+    class_names = config.class_names or _classes_from_manifest(bags)
+    provenance = {
+        "config": config.model_dump(mode="json"),
+        "inputs": [{"path": str(b), "size_bytes": bag_size(b)} for b in bags],
+    }
+    with create_store(config.out, "raw", provenance=provenance) as writer:
+        jobs = [ExtractJob(str(b), recording_name(b), config, str(writer.tmp_path), class_names) for b in bags]
+        summaries = map_ordered(executor, extract_recording, jobs, progress=progress, description=f"extract {len(bags)} bag(s)")
+        writer.root.attrs["croptrail"] = {**writer.root.attrs["croptrail"], "recordings": [s.name for s in summaries]}
+    return summaries
+
+
+def list_topics(bag: str, config: ExtractConfig) -> list[TopicInfo]:
+    """Every topic of one bag with type, count, rate and the role extract would give it."""
+    path = Path(bag)
+    with open_bag(path) as reader:
+        msgtypes = {c.topic: c.msgtype for c in reader.connections}
+        counts: dict[str, int] = {}
+        for c in reader.connections:
+            counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+        roles = assign_roles(msgtypes, config.topics.model_dump())
+        return describe_topics(msgtypes, counts, reader.duration / 1e9, roles)
+
+
+def _classes_from_manifest(bags: list[Path]) -> list[str] | None:
+    for folder in dict.fromkeys(b.parent for b in bags):
+        manifest = folder / SIMULATOR_MANIFEST
+        if manifest.exists():
+            preset = json.loads(manifest.read_text()).get("config", {}).get("preset")
+            if preset in PRESET_CLASSES:
+                return PRESET_CLASSES[preset]
+    return None

@@ -1,0 +1,53 @@
+"""Static transform chains from /tf_static (and /tf) messages, e.g. base_link -> camera optical frame."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from data_schema.geometry import invert, make_pose
+
+
+def transform_to_matrix(transform: Any) -> NDArray[np.float64]:
+    """geometry_msgs/Transform -> 4x4 T_parent_child."""
+    t, q = transform.translation, transform.rotation
+    return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [t.x, t.y, t.z])
+
+
+class TransformTree:
+    """Edges parent -> child with T_parent_child; lookups walk the tree in either direction."""
+
+    def __init__(self) -> None:
+        self.edges: dict[tuple[str, str], NDArray[np.float64]] = {}
+
+    def add(self, stamped: Any) -> None:
+        parent = stamped.header.frame_id.lstrip("/")
+        child = stamped.child_frame_id.lstrip("/")
+        self.edges[(parent, child)] = transform_to_matrix(stamped.transform)
+
+    @property
+    def frames(self) -> set[str]:
+        return {f for edge in self.edges for f in edge}
+
+    def lookup(self, target: str, source: str) -> NDArray[np.float64] | None:
+        """T_target_source, or None when the two frames are not connected."""
+        target, source = target.lstrip("/"), source.lstrip("/")
+        neighbours: dict[str, list[tuple[str, NDArray[np.float64]]]] = {}
+        for (parent, child), T in self.edges.items():
+            neighbours.setdefault(parent, []).append((child, T))
+            neighbours.setdefault(child, []).append((parent, invert(T)))
+        best: dict[str, NDArray[np.float64]] = {target: np.eye(4)}
+        queue = deque([target])
+        while queue:
+            frame = queue.popleft()
+            if frame == source:
+                return best[frame]
+            for other, T_frame_other in neighbours.get(frame, []):
+                if other not in best:
+                    best[other] = best[frame] @ T_frame_other
+                    queue.append(other)
+        return None

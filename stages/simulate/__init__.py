@@ -1,0 +1,8 @@
+"""``croptrail simulate``: synthetic robot recordings written as real bags (the built-in default data)."""
+
+from stages.simulate.config import SimulateConfig
+from stages.simulate.run import SimulateError, SimulationSummary, run
+
+Config = SimulateConfig
+
+__all__ = ["Config", "SimulateConfig", "SimulateError", "SimulationSummary", "run"]

@@ -1,0 +1,226 @@
+"""One simulated recording, end to end: motion -> scene -> per-frame rendering and sensors -> one bag.
+
+Runs inside an executor worker: it receives only a picklable :class:`RecordingJob` and rebuilds its
+scene from the seed, so recordings are independent and reproducible however they are scheduled.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from data_schema.geometry import compose, invert, project, transform_points
+from stages.simulate.bagwriter import BagWriter, RosMessages, bag_path
+from stages.simulate.config import SimulateConfig
+from stages.simulate.motion import (
+    GroundTruth,
+    camera_extrinsics,
+    camera_stamps,
+    intrinsics,
+    simulate_imu,
+    simulate_wheel_odometry,
+)
+from stages.simulate.render import render, shade
+from stages.simulate.scene import build_scene
+from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor
+
+TOPICS = {
+    "color": "/camera/color/image_raw",
+    "color_compressed": "/camera/color/image_raw/compressed",
+    "depth": "/camera/aligned_depth_to_color/image_raw",
+    "camera_info": "/camera/color/camera_info",
+    "tf_static": "/tf_static",
+    "odom": "/odom",
+    "imu": "/imu/data",
+    "ground_truth": "/ground_truth/odom",
+    "labels": "/camera/labels",
+}
+FRAMES = {
+    "world": "world",
+    "odom": "odom",
+    "base": "base_link",
+    "camera_link": "camera_link",
+    "optical": "camera_color_optical_frame",
+    "imu": "imu_link",
+}
+#: Recordings start at a fixed epoch (2022-04-22, the SB20 season) so equal seeds give equal bags.
+EPOCH_NS = 1_650_600_000 * 1_000_000_000
+#: Transport latency between a message's stamp and its arrival in the bag (receive time).
+LATENCY_NS = {"image": 30_000_000, "odom": 2_000_000, "imu": 1_000_000}
+
+
+@dataclass(frozen=True)
+class RecordingJob:
+    config: SimulateConfig
+    index: int
+    out_dir: str
+    keep_preview_frames: int = 0
+
+
+@dataclass
+class RecordingResult:
+    name: str
+    path: str
+    frames: int
+    labelled: int
+    duration_s: float
+    slip_fraction: float
+    wheel_drift_m: float
+    preview: list[dict[str, NDArray[Any]]]
+
+
+def recording_name(config: SimulateConfig, index: int) -> str:
+    return f"{config.preset}_{config.seed:04d}_{index:03d}"
+
+
+def simulate_recording(job: RecordingJob) -> RecordingResult:
+    config = job.config
+    seeds = np.random.SeedSequence([config.seed, job.index, 0 if config.preset == "field" else 1]).spawn(4)
+    motion_rng, scene_rng, sensor_rng, timing_rng = (np.random.default_rng(s) for s in seeds)
+    speed = config.preset_value("speed")
+    gt = GroundTruth.draw(config.preset, speed, motion_rng)
+    wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
+    imu = simulate_imu(gt, config, config.duration, motion_rng)
+    stamps = camera_stamps(config, config.duration, timing_rng)
+    scene = build_scene(config.preset, config.scene, speed * config.duration + 0.5, scene_rng)
+    K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
+    tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
+    t0 = EPOCH_NS + job.index * 3_600 * 1_000_000_000
+
+    name = recording_name(config, job.index)
+    path = bag_path(Path(job.out_dir), name, config.format)
+    messages = RosMessages(config.format)
+    preview_at = set(np.linspace(0, len(stamps) - 1, job.keep_preview_frames).astype(int)) if job.keep_preview_frames else set()
+    preview: list[dict[str, NDArray[Any]]] = []
+    labelled = 0
+    with BagWriter(path, config.format, messages) as bag:
+        _add_topics(bag, config)
+        _write_static(bag, messages, tf, t0)
+        small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"])
+        light = _light_direction(config.preset, scene_rng)
+        colour_state = ColourState.initial() if hasattr(ColourState, "initial") else ColourState()
+        previous_t = 0.0
+        for k, t in enumerate(stamps):
+            stamp_ns = t0 + int(round(t * 1e9))
+            receive_ns = stamp_ns + LATENCY_NS["image"]
+            for topic, rx, msg in _pop_until(small, receive_ns):
+                bag.write(topic, rx, msg)
+            T_world_camera = compose(gt.pose(np.array([t]))[0], tf["T_base_camera"])
+            frame = render(scene, T_world_camera, K, config.width, config.height)
+            colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
+            previous_t = t
+            blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
+            rgb = colour_sensor(shade(frame, light, rng=sensor_rng), colour_state, config.colour, blur, sensor_rng)
+            depth_mm = depth_sensor(frame.depth, frame.albedo, config.depth, sensor_rng)
+            is_labelled = k % config.label_every == 0
+            _write_frame(bag, messages, config, K, stamp_ns, receive_ns, rgb, depth_mm, frame.label if is_labelled else None, sensor_rng)
+            labelled += int(is_labelled)
+            if k in preview_at:
+                preview.append({"rgb": rgb, "depth": depth_mm, "label": frame.label})
+        for topic, rx, msg in _pop_until(small, None):
+            bag.write(topic, rx, msg)
+
+    true_end = compose(invert(gt.pose(np.array([0.0]))[0]), gt.pose(np.array([wheel.t[-1]]))[0])
+    drift = float(np.linalg.norm(wheel.pose[-1][:3, 3] - true_end[:3, 3]))
+    return RecordingResult(
+        name=name, path=str(path), frames=len(stamps), labelled=labelled, duration_s=config.duration,
+        slip_fraction=float(wheel.slipping.mean()), wheel_drift_m=drift, preview=preview,
+    )
+
+
+def _add_topics(bag: BagWriter, config: SimulateConfig) -> None:
+    if config.colour.jpeg:
+        bag.add_topic(TOPICS["color_compressed"], "sensor_msgs/msg/CompressedImage")
+    else:
+        bag.add_topic(TOPICS["color"], "sensor_msgs/msg/Image")
+    bag.add_topic(TOPICS["depth"], "sensor_msgs/msg/Image")
+    bag.add_topic(TOPICS["camera_info"], "sensor_msgs/msg/CameraInfo")
+    bag.add_topic(TOPICS["labels"], "sensor_msgs/msg/Image")
+    bag.add_topic(TOPICS["tf_static"], "tf2_msgs/msg/TFMessage", latched=True)
+    bag.add_topic(TOPICS["odom"], "nav_msgs/msg/Odometry")
+    bag.add_topic(TOPICS["imu"], "sensor_msgs/msg/Imu")
+    bag.add_topic(TOPICS["ground_truth"], "nav_msgs/msg/Odometry")
+
+
+def _write_static(bag: BagWriter, m: RosMessages, tf: dict[str, NDArray[np.float64]], t0: int) -> None:
+    transforms = [
+        m.transform_stamped(t0, FRAMES["base"], FRAMES["camera_link"], tf["T_base_link_camera_link"]),
+        m.transform_stamped(t0, FRAMES["camera_link"], FRAMES["optical"], tf["T_camera_link_optical"]),
+        m.transform_stamped(t0, FRAMES["base"], FRAMES["imu"], tf["T_base_imu"]),
+    ]
+    bag.write(TOPICS["tf_static"], t0, m.tf_message(transforms))
+
+
+def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu) -> list[tuple[int, int, str, Any]]:  # noqa: ANN001
+    """Odometry, ground truth and IMU as a receive-time heap, merged into the image stream as it is written."""
+    items: list[tuple[int, int, str, Any]] = []
+    pose_cov = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-3])  # planar odometry: z, roll, pitch unknown
+    twist_cov = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4])
+    gt_start = invert(gt.pose(np.array([0.0]))[0])
+    gt_poses = gt.pose(wheel.t)
+    gt_twist = gt.body_twist(wheel.t)
+    for k, t in enumerate(wheel.t):
+        stamp = t0 + int(round(t * 1e9))
+        odom = m.odometry(stamp, FRAMES["odom"], FRAMES["base"], wheel.pose[k], wheel.twist[k], pose_cov, twist_cov)
+        items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["odom"], odom))
+        # Ground truth as a motion-capture/RTK system would give it, in a world frame fixed at the start.
+        truth = m.odometry(stamp, FRAMES["world"], FRAMES["base"], gt_start @ gt_poses[k], gt_twist[k], np.zeros((6, 6)), np.zeros((6, 6)))
+        items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["ground_truth"], truth))
+    gyro_var, accel_var = config.imu.gyro_noise**2, config.imu.accel_noise**2
+    R_imu = T_base_imu[:3, :3].T
+    for k, t in enumerate(imu.t):
+        stamp = t0 + int(round(t * 1e9))
+        msg = m.imu(stamp, FRAMES["imu"], R_imu @ imu.angular_velocity[k], R_imu @ imu.linear_acceleration[k], gyro_var, accel_var)
+        items.append((stamp + LATENCY_NS["imu"], len(items), TOPICS["imu"], msg))
+    heapq.heapify(items)
+    return items
+
+
+def _pop_until(heap: list[tuple[int, int, str, Any]], receive_ns: int | None) -> Iterator[tuple[str, int, Any]]:
+    while heap and (receive_ns is None or heap[0][0] <= receive_ns):
+        rx, _, topic, msg = heapq.heappop(heap)
+        yield topic, rx, msg
+
+
+def _write_frame(bag, m, config, K, stamp_ns, receive_ns, rgb, depth_mm, label, rng) -> None:  # noqa: ANN001
+    optical = FRAMES["optical"]
+    bag.write(TOPICS["camera_info"], receive_ns, m.camera_info(stamp_ns, optical, K, config.width, config.height))
+    if config.colour.jpeg:
+        ok, payload = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, config.colour.jpeg_quality])
+        assert ok
+        bag.write(TOPICS["color_compressed"], receive_ns, m.compressed_image(stamp_ns, optical, payload.tobytes(), "rgb8; jpeg compressed bgr8"))
+    else:
+        bag.write(TOPICS["color"], receive_ns, m.image(stamp_ns, optical, rgb, "rgb8"))
+    # Depth and colour are hardware-synchronised but stamped separately: up to ~1 ms apart.
+    depth_stamp = stamp_ns + int(rng.integers(0, 1_000_000))
+    bag.write(TOPICS["depth"], receive_ns + 2_000_000, m.image(depth_stamp, optical, depth_mm, "16UC1"))
+    if label is not None:
+        bag.write(TOPICS["labels"], receive_ns + 3_000_000, m.image(stamp_ns, optical, label, "mono8"))
+
+
+def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Unit vector towards the light: the sun at 35-65 deg elevation in the field, roof lamps in the glasshouse."""
+    if preset == "field":
+        elevation, azimuth = np.radians(rng.uniform(35, 65)), rng.uniform(0, 2 * np.pi)
+    else:
+        elevation, azimuth = np.radians(rng.uniform(60, 80)), rng.uniform(0, 2 * np.pi)
+    return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+
+
+def _blur_vector(gt: GroundTruth, T_base_camera, K, t: float, exposure_s: float, depth: NDArray[np.float32]) -> tuple[float, float]:  # noqa: ANN001
+    """Image motion during the exposure of the scene point on the optical axis (at the median depth)."""
+    valid = depth[depth > 0]
+    if exposure_s <= 0 or valid.size == 0:
+        return (0.0, 0.0)
+    point_cam = np.array([0.0, 0.0, float(np.median(valid))])
+    start, end = (compose(gt.pose(np.array([s]))[0], T_base_camera) for s in (t, t + exposure_s))
+    moved = transform_points(compose(invert(end), start), point_cam[None])[0]
+    uv, _ = project(moved[None], K)
+    return (float(uv[0, 0] - K[0, 2]), float(uv[0, 1] - K[1, 2]))

@@ -188,10 +188,17 @@ def write_tum(path: str | os.PathLike[str], stamps_ns: ArrayLike, poses: ArrayLi
 def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Stamps (ns, parsed exactly from the decimal text) and poses of a TUM trajectory file."""
     try:
-        text = np.loadtxt(path, comments="#", ndmin=2, dtype=str)
-        rows = text.astype(np.float64)
-        stamps = np.array([int((Decimal(s) * 1_000_000_000).to_integral_value()) for s in text[:, 0]], dtype=np.int64)
-    except (OSError, ValueError, ArithmeticError, IndexError) as exc:
+        with open(path) as f:
+            lines = [(n, line.split()) for n, line in enumerate(f, 1) if line.strip() and not line.lstrip().startswith("#")]
+        if not lines:
+            raise ValueError("the file holds no poses")
+        for n, cols in lines:
+            if len(cols) != 8:
+                raise ValueError(f"line {n} has {len(cols)} columns, not 8")
+        fields = [cols for _, cols in lines]
+        rows = np.array(fields, dtype=np.float64)  # non-numeric fields: ValueError
+        stamps = np.array([int((Decimal(r[0]) * 1_000_000_000).to_integral_value()) for r in fields], dtype=np.int64)
+    except (OSError, ValueError, ArithmeticError) as exc:
         raise GeometryError(f"cannot read TUM trajectory {path}: {exc}. Each line must be 't tx ty tz qx qy qz qw'.") from None
     _, poses = from_tum(rows)
     return stamps, poses

@@ -22,7 +22,7 @@ from data_schema.spec import UNLABELED
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
 from stages.extract.bagio import bag_size, header_stamp_ns, is_bz2_compressed, is_ros1, open_bag
 from stages.extract.config import ExtractConfig
-from stages.extract.decode import decode_any, depth_to_mm
+from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
 from stages.extract.discovery import assign_roles
 from stages.extract.errors import ExtractError
 from stages.extract.sync import CleanStamps, FramePlan, clean_stamps, plan_frames
@@ -84,24 +84,16 @@ class BagIndex:
 # ---------------------------------------------------------------------------------------------- pass 1
 
 
-def index_bag(reader: AnyReader, path: Path, config: ExtractConfig) -> BagIndex:
+def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd: bool = True) -> BagIndex:
+    """Pass 1. ``require_rgbd=False`` reads the pose/IMU/tf streams of any bag (e.g. a LiDAR robot's)."""
     msgtypes = {c.topic: c.msgtype for c in reader.connections}
     roles = assign_roles(msgtypes, config.topics.model_dump())
     notes: list[str] = []
     for role, topic in roles.items():
         if topic not in msgtypes:
             raise ExtractError(f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}.")
-    if "color" not in roles:
-        image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
-        raise ExtractError(
-            f"{path} has no colour image topic (sensor_msgs/Image or CompressedImage); its topics are "
-            f"{sorted(msgtypes)}{' (image-like: ' + str(image_like) + ')' if image_like else ''}. "
-            "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
-        )
-    if "depth" not in roles:
-        raise ExtractError(f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth.")
-    if "odom" not in roles and "tf" not in roles:
-        raise ExtractError(f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); set extract.topics.odom.")
+    if require_rgbd:
+        _require_rgbd(roles, msgtypes, path, config)
     if is_bz2_compressed(reader):
         notes.append(f"{path.name} is bz2-compressed: reading is ~100x slower than lz4 (`rosbag compress --lz4` first)")
         warnings.warn(notes[-1], stacklevel=1)
@@ -158,9 +150,11 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig) -> BagIndex:
 
     if "odom" in roles:
         odom_stamps, odom_poses, odom_twist = _columns(odom, path, "odometry")
-    else:
+    elif odom_tf or require_rgbd:
         odom_stamps, odom_poses, _ = _columns([(s, T, np.zeros(6)) for s, T in odom_tf], path, f"/tf {odom_frame} -> {config.base_frame}")
         odom_twist = None
+    else:  # a stream-only read of a bag without odometry
+        odom_stamps, odom_poses, odom_twist = np.zeros(0, np.int64), np.zeros((0, 4, 4)), None
     gt_stamps = gt_poses = None
     if gt:
         gt_stamps, gt_poses, _ = _columns([(s, T, np.zeros(6)) for s, T in gt], path, "ground truth")
@@ -182,6 +176,21 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig) -> BagIndex:
         odom_stamps=odom_stamps, odom_poses=odom_poses, odom_twist=odom_twist, gt_stamps=gt_stamps, gt_poses=gt_poses,
         imu=imu_arrays, imu_frame=imu_frame, odom_frame=odom_frame, warnings=notes,
     )
+
+
+def _require_rgbd(roles: dict[str, str], msgtypes: dict[str, str], path: Path, config: ExtractConfig) -> None:
+    """Fail before any work when the bag cannot give RGB-D frames with odometry."""
+    if "color" not in roles:
+        image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
+        raise ExtractError(
+            f"{path} has no colour image topic (sensor_msgs/Image or CompressedImage); its topics are "
+            f"{sorted(msgtypes)}{' (image-like: ' + str(image_like) + ')' if image_like else ''}. "
+            "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
+        )
+    if "depth" not in roles:
+        raise ExtractError(f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth.")
+    if "odom" not in roles and "tf" not in roles:
+        raise ExtractError(f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); set extract.topics.odom.")
 
 
 def _stamp(stamp: Any) -> int:
@@ -389,14 +398,14 @@ def _flush(arrays, pending, s: int, shard: int, n: int, plan: FramePlan) -> int:
 
 
 def _decode(role: str, msg: Any, msgtype: str, config: ExtractConfig, path: Path, k: int) -> NDArray[Any]:
+    if role == "depth" and "compresseddepth" in str(getattr(msg, "format", "")).lower():
+        return decode_compressed_depth(msg, depth_scale=config.depth_scale)  # already millimetres
     image = decode_any(msg, msgtype)
     if role == "color":
         if image.ndim == 2:  # a mono camera: replicate so every consumer sees RGB
             image = np.repeat(image[..., None], 3, axis=2)
         return image
     if role == "depth":
-        if "compresseddepth" in str(getattr(msg, "format", "")).lower():
-            return image if config.depth_scale is None else depth_to_mm(image, "16UC1", config.depth_scale * 1.0)
         encoding = getattr(msg, "encoding", "16UC1") or "16UC1"
         return depth_to_mm(image, "16UC1" if image.dtype == np.uint16 else encoding, config.depth_scale)
     if image.ndim != 2 or image.dtype != np.uint8:

@@ -1,0 +1,188 @@
+"""Executors: inline, local process pool and dask.distributed, all driven through ``map_ordered``."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from pipeline.executor import ExecutorError, default_workers, make_executor
+from stages.runtime import InlineExecutor, NullProgress, map_ordered
+
+ITEMS = list(range(6))
+
+
+class StageFailure(Exception):
+    """A stage's own error type: it must reach the caller as itself, not wrapped."""
+
+
+def square_slowly(x: int) -> tuple[int, int]:
+    """Later items finish first, so results in input order prove the reordering."""
+    time.sleep(0.02 * (len(ITEMS) - x))
+    return x * x, os.getpid()
+
+
+def fail_on_three(x: int) -> int:
+    if x == 3:
+        raise StageFailure(f"frame {x} of rec0 has no depth; re-record it")
+    return x
+
+
+CALLS: list[int] = []
+
+
+def record_and_fail_on_one(x: int) -> int:
+    CALLS.append(x)
+    if x == 1:
+        raise ValueError("item 1 is bad")
+    return x
+
+
+class RecordingProgress:
+    def __init__(self) -> None:
+        self.tasks: list[dict] = []
+        self.messages: list[str] = []
+
+    def task(self, description: str, total: int | None = None):
+        record = {"description": description, "total": total, "advanced": 0, "closed": False}
+        self.tasks.append(record)
+
+        class Task:
+            def advance(self, amount: int = 1) -> None:
+                record["advanced"] += amount
+
+            def close(self) -> None:
+                record["closed"] = True
+
+        return Task()
+
+    def log(self, message: str) -> None:
+        self.messages.append(message)
+
+
+def run_squares(executor) -> list[tuple[int, int]]:
+    return map_ordered(executor, square_slowly, ITEMS, progress=NullProgress(), description="squares")
+
+
+# -------------------------------------------------------------------------------------------- inline
+
+
+def test_one_worker_runs_inline_in_order():
+    with make_executor(workers=1) as executor:
+        assert isinstance(executor, InlineExecutor)
+        results = run_squares(executor)
+    assert [r for r, _ in results] == [x * x for x in ITEMS]
+    assert {pid for _, pid in results} == {os.getpid()}
+
+
+def test_inline_error_reaches_the_caller_unchanged_and_stops_the_rest():
+    CALLS.clear()
+    progress = RecordingProgress()
+    with make_executor(workers=1) as executor, pytest.raises(ValueError, match="^item 1 is bad$"):
+        map_ordered(executor, record_and_fail_on_one, [0, 1, 2, 3], progress=progress, description="bad")
+    assert CALLS == [0, 1]  # nothing after the failure ran
+    assert progress.tasks == [{"description": "bad", "total": 4, "advanced": 1, "closed": True}]
+
+
+def test_inline_error_type_and_message():
+    with make_executor(workers=1) as executor, pytest.raises(StageFailure) as info:
+        map_ordered(executor, fail_on_three, ITEMS, progress=NullProgress(), description="x")
+    assert type(info.value) is StageFailure
+    assert str(info.value) == "frame 3 of rec0 has no depth; re-record it"
+
+
+def test_progress_counts_every_item():
+    progress = RecordingProgress()
+    with make_executor(workers=1) as executor:
+        out = map_ordered(executor, fail_on_three, [0, 1, 2], progress=progress, description="count")
+    assert out == [0, 1, 2]
+    assert progress.tasks == [{"description": "count", "total": 3, "advanced": 3, "closed": True}]
+
+
+def test_empty_work_list():
+    with make_executor(workers=2) as executor:
+        assert map_ordered(executor, fail_on_three, [], progress=NullProgress(), description="none") == []
+
+
+# -------------------------------------------------------------------------------------- process pool
+
+
+def test_two_workers_use_a_process_pool_in_order():
+    progress = RecordingProgress()
+    with make_executor(workers=2) as executor:
+        assert isinstance(executor, ProcessPoolExecutor)
+        results = map_ordered(executor, square_slowly, ITEMS, progress=progress, description="squares")
+    assert [r for r, _ in results] == [x * x for x in ITEMS]
+    pids = {pid for _, pid in results}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2
+    assert progress.tasks[0]["advanced"] == len(ITEMS) and progress.tasks[0]["closed"]
+
+
+def test_process_pool_error_reaches_the_caller_unchanged():
+    with make_executor(workers=2) as executor, pytest.raises(StageFailure) as info:
+        map_ordered(executor, fail_on_three, ITEMS, progress=NullProgress(), description="x")
+    assert type(info.value) is StageFailure
+    assert str(info.value) == "frame 3 of rec0 has no depth; re-record it"
+
+
+def test_invalid_worker_count():
+    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"):
+        with make_executor(workers=-2):
+            pass
+
+
+def test_default_workers_is_positive():
+    assert default_workers() >= 1
+
+
+# ---------------------------------------------------------------------------------------------- dask
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    import distributed  # a dependency (dask[distributed]): no skip if it is missing
+
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as local:
+        yield local
+
+
+def test_dask_cluster_gives_the_same_results(cluster):
+    with make_executor(scheduler=cluster.scheduler_address) as executor:
+        results = run_squares(executor)
+    assert [r for r, _ in results] == [x * x for x in ITEMS]
+
+
+def test_dask_error_reaches_the_caller_unchanged(cluster):
+    with make_executor(scheduler=cluster.scheduler_address) as executor, pytest.raises(StageFailure) as info:
+        map_ordered(executor, fail_on_three, ITEMS, progress=NullProgress(), description="x")
+    assert type(info.value) is StageFailure
+    assert str(info.value) == "frame 3 of rec0 has no depth; re-record it"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_scheduler_is_a_clear_error_quickly():
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    start = time.monotonic()
+    with pytest.raises(ExecutorError) as info:
+        with make_executor(scheduler=address, connect_timeout=1.0):
+            pytest.fail("must not get an executor")
+    assert time.monotonic() - start < 5
+    message = str(info.value)
+    assert f"cannot reach the dask scheduler at {address}" in message
+    assert "leave out --scheduler" in message
+
+
+def test_malformed_scheduler_address_is_a_clear_error():
+    with pytest.raises(ExecutorError, match="cannot reach the dask scheduler at not-an-address"):
+        with make_executor(scheduler="not-an-address", connect_timeout=1.0):
+            pass

@@ -1,0 +1,194 @@
+"""params.yaml -> typed stage configs: defaults <- file section <- command-line flags, with clear errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel, ConfigDict, model_validator
+
+from pipeline import params
+from pipeline.params import ParamsError, read_params, section_model, stage_config
+
+
+class Toy(BaseModel):
+    """A small stage config, registered as section ``toy`` for these tests."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    count: int = 3
+    name: str = "plain"
+    rate: float = 1.5
+
+    @model_validator(mode="after")
+    def _check(self) -> Toy:
+        if self.name == "forbidden":
+            raise ValueError("name may not be 'forbidden'")
+        return self
+
+
+@pytest.fixture
+def sections(monkeypatch, tmp_path):
+    """Register the toy section (and simulate) and run in an empty folder, so ./params.yaml is ours."""
+    monkeypatch.setitem(params.SECTIONS, "toy", f"{__name__}:Toy")
+    monkeypatch.setitem(params.SECTIONS, "simulate", "stages.simulate.config:SimulateConfig")
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+@pytest.fixture
+def SimulateConfig():  # noqa: N802 - the class itself
+    """The real simulate config, imported per test so that the rest of this file runs while that stage is in flux."""
+    from stages.simulate.config import SimulateConfig
+
+    return SimulateConfig
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_defaults_when_params_yaml_is_absent(sections):
+    assert not Path("params.yaml").exists()
+    config = stage_config("toy", Toy)
+    assert config == Toy()
+    assert (config.count, config.name, config.rate) == (3, "plain", 1.5)
+
+
+def test_empty_file_and_empty_section_give_defaults(sections):
+    write(sections / "params.yaml", "")
+    assert stage_config("toy", Toy) == Toy()
+    write(sections / "params.yaml", "toy:\n")
+    assert stage_config("toy", Toy) == Toy()
+
+
+def test_section_values_override_defaults(sections):
+    write(sections / "params.yaml", "toy:\n  count: 7\n  name: file\n")
+    config = stage_config("toy", Toy)
+    assert (config.count, config.name, config.rate) == (7, "file", 1.5)
+
+
+def test_other_sections_are_ignored(sections):
+    write(sections / "params.yaml", "simulate:\n  fps: 10.0\ntoy:\n  count: 2\n")
+    assert stage_config("toy", Toy).count == 2
+
+
+def test_explicit_params_path(sections, tmp_path):
+    other = write(tmp_path / "custom.yaml", "toy:\n  rate: 0.25\n")
+    write(sections / "params.yaml", "toy:\n  rate: 9.0\n")
+    assert stage_config("toy", Toy, other).rate == 0.25
+
+
+def test_cli_overrides_beat_the_file_and_none_means_not_given(sections):
+    write(sections / "params.yaml", "toy:\n  count: 7\n  name: file\n")
+    config = stage_config("toy", Toy, overrides={"count": 11, "name": None, "rate": None})
+    assert (config.count, config.name, config.rate) == (11, "file", 1.5)
+    assert stage_config("toy", Toy, overrides={"rate": 0.0}).rate == 0.0  # falsy but given
+
+
+def test_unknown_key_names_the_key_and_the_file(sections):
+    path = write(sections / "params.yaml", "toy:\n  count: 2\n  colour: red\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("toy", Toy)
+    message = str(info.value)
+    assert "unknown key 'toy.colour'" in message
+    assert f"in {path.name}" in message or str(path) in message
+    assert "count" not in message
+
+
+def test_wrong_type_names_the_key_and_the_file(sections):
+    write(sections / "params.yaml", "toy:\n  count: many\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("toy", Toy)
+    message = str(info.value)
+    assert "'toy.count' in params.yaml" in message
+    assert "'many'" in message
+    assert "valid integer" in message
+
+
+def test_wrong_type_from_the_command_line_says_so(sections):
+    write(sections / "params.yaml", "toy:\n  count: 2\n")
+    with pytest.raises(ParamsError, match=r"'toy.count' in the command line: .*\(got 'lots'\)"):
+        stage_config("toy", Toy, overrides={"count": "lots"})
+
+
+def test_model_level_error_is_explained_not_a_crash(sections):
+    write(sections / "params.yaml", "toy:\n  name: forbidden\n")
+    with pytest.raises(ParamsError, match=r"section 'toy' \(from params.yaml\): Value error, name may not be 'forbidden'"):
+        stage_config("toy", Toy)
+
+
+def test_unknown_section_is_an_error(sections):
+    write(sections / "params.yaml", "toy: {}\nregistr:\n  sources: [wheel]\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("toy", Toy)
+    message = str(info.value)
+    assert "params.yaml: unknown section(s) registr" in message
+    assert "known sections are" in message and "toy" in message
+
+
+def test_explicit_params_path_missing(sections, tmp_path):
+    missing = tmp_path / "nope.yaml"
+    with pytest.raises(ParamsError, match=r"params file .*nope.yaml does not exist; pass an existing file to --params"):
+        stage_config("toy", Toy, missing)
+
+
+@pytest.mark.parametrize(("text", "kind"), [("- toy\n- simulate\n", "list"), ("just a string\n", "str"), ("42\n", "int")])
+def test_non_mapping_yaml_is_an_error(sections, text, kind):
+    write(sections / "params.yaml", text)
+    with pytest.raises(ParamsError, match=rf"params.yaml must be a mapping of stage sections .*not {kind}"):
+        read_params(None)
+
+
+def test_non_mapping_section_is_an_error(sections):
+    write(sections / "params.yaml", "toy: 5\n")
+    with pytest.raises(ParamsError, match=r"params.yaml: section 'toy' must be a mapping of keys, not int"):
+        stage_config("toy", Toy)
+
+
+def test_invalid_yaml_is_an_error(sections):
+    write(sections / "params.yaml", "toy: [unclosed\n")
+    with pytest.raises(ParamsError, match=r"params.yaml is not valid YAML"):
+        stage_config("toy", Toy)
+
+
+def test_section_model_resolves_lazily(sections, SimulateConfig):
+    assert section_model("toy") is Toy
+    assert section_model("simulate") is SimulateConfig
+
+
+# -------------------------------------------------------------------------- the real simulate config
+
+
+def test_simulate_defaults_and_nested_values(sections, SimulateConfig):
+    write(sections / "params.yaml", "simulate:\n  fps: 30\n  colour:\n    jpeg: true\n")
+    config = stage_config("simulate", SimulateConfig)
+    assert config.fps == 30.0
+    assert config.colour.jpeg is True
+    assert config.colour.jpeg_quality == 90  # nested defaults survive a partial nested section
+    assert config.width == SimulateConfig().width
+
+
+def test_simulate_wrong_type(sections, SimulateConfig):
+    write(sections / "params.yaml", "simulate:\n  fps: fast\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("simulate", SimulateConfig)
+    message = str(info.value)
+    assert "'simulate.fps' in params.yaml" in message
+    assert "'fast'" in message
+
+
+def test_simulate_nested_unknown_key(sections, SimulateConfig):
+    write(sections / "params.yaml", "simulate:\n  colour:\n    foo: 1\n")
+    with pytest.raises(ParamsError, match=r"unknown key 'simulate.colour.foo' in params.yaml"):
+        stage_config("simulate", SimulateConfig)
+
+
+def test_simulate_cross_field_check_is_explained(sections, SimulateConfig):
+    write(sections / "params.yaml", "simulate:\n  fps: 500\n")
+    with pytest.raises(ParamsError, match=r"section 'simulate' \(from params.yaml\): .*fps must be in \(0, 120\], got 500"):
+        stage_config("simulate", SimulateConfig)
+    write(sections / "params.yaml", "simulate:\n  fps: 30\n")
+    with pytest.raises(ParamsError, match=r"section 'simulate' \(from params.yaml and the command line\): .*width 100 is not supported"):
+        stage_config("simulate", SimulateConfig, overrides={"width": 100})

@@ -6,61 +6,21 @@ exit code; tracebacks are for bugs only.
 
 from __future__ import annotations
 
-import functools
+import importlib
 import json
 from pathlib import Path
-from collections.abc import Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from data_schema import CroptrailError, describe, open_store
-from data_schema.store import software_version
+from data_schema import describe, open_store
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, app, friendly_errors
 from pipeline.executor import make_executor
 from pipeline.params import stage_config
 from pipeline.progress import RichProgress, stderr_console
-
-app = typer.Typer(
-    name="croptrail",
-    help="Turn agricultural robot recordings into registered spatial-temporal training data.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
-)
-
-F = TypeVar("F", bound=Callable[..., Any])
-EXIT_USER_ERROR = 2
-
-
-def friendly_errors(command: F) -> F:
-    """Turn croptrail's own errors into a clean message and exit code 2."""
-
-    @functools.wraps(command)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return command(*args, **kwargs)
-        except CroptrailError as exc:
-            # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
-            stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(EXIT_USER_ERROR) from None
-
-    return wrapper  # type: ignore[return-value]
-
-
-def _version(value: bool) -> None:
-    if value:
-        typer.echo(f"croptrail {software_version()}")
-        raise typer.Exit()
-
-
-@app.callback()
-def main(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
-) -> None:
-    """croptrail: bags -> raw.zarr -> poses -> sequences -> registration -> models."""
 
 
 @app.command()
@@ -75,13 +35,6 @@ def info(
         typer.echo(json.dumps(summary, indent=2))
         return
     _print_summary(summary, Console())
-
-
-ParamsOption = Annotated[Path | None, typer.Option("--params", help="Params file (default: ./params.yaml if present).")]
-WorkersOption = Annotated[int | None, typer.Option("--workers", help="Local worker processes (default: all cores).")]
-SchedulerOption = Annotated[
-    str | None, typer.Option("--scheduler", help="dask.distributed scheduler address (tcp://host:8786) to scale out.")
-]
 
 
 @app.command()
@@ -187,3 +140,10 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
         console.print(table)
         if group["attrs"]:
             console.print("  " + escape("; ".join(f"{k}: {v}" for k, v in group["attrs"].items())), highlight=False)
+
+
+#: Command modules of later stages; each registers its command on ``app`` when imported.
+COMMAND_MODULES: list[str] = []
+
+for _module in COMMAND_MODULES:
+    importlib.import_module(_module)

@@ -1,0 +1,65 @@
+"""The typer application every command module registers on, and what all commands share.
+
+Each stage's command lives in its own module (``pipeline/cli.py`` for the first ones,
+``pipeline/cli_<stage>.py`` for later stages) so that stages can be added without touching the others.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.markup import escape
+
+from data_schema import CroptrailError
+from data_schema.store import software_version
+from pipeline.progress import stderr_console
+
+app = typer.Typer(
+    name="croptrail",
+    help="Turn agricultural robot recordings into registered spatial-temporal training data.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+EXIT_USER_ERROR = 2
+
+
+def friendly_errors(command: F) -> F:
+    """Turn croptrail's own errors into a clean message and exit code 2."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except CroptrailError as exc:
+            # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
+            stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(EXIT_USER_ERROR) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"croptrail {software_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
+) -> None:
+    """croptrail: bags -> raw.zarr -> poses -> sequences -> registration -> models."""
+
+
+ParamsOption = Annotated[Path | None, typer.Option("--params", help="Params file (default: ./params.yaml if present).")]
+WorkersOption = Annotated[int | None, typer.Option("--workers", help="Local worker processes (default: all cores).")]
+SchedulerOption = Annotated[
+    str | None, typer.Option("--scheduler", help="dask.distributed scheduler address (tcp://host:8786) to scale out.")
+]

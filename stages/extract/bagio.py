@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import glob
+import sqlite3
 import struct
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
+from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -64,6 +66,14 @@ def open_bag(path: Path) -> Iterator[AnyReader]:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as exc:  # rosbags raises several reader errors, all meaning "cannot read this"
+        undefined = types_without_definition(path)
+        if undefined:  # rosbag2 (Iron and later) stores an empty definition for a type it could not find
+            raise ExtractError(
+                f"{path} stores no message definition for {', '.join(undefined)} (rosbag2 leaves it empty when the "
+                "recording machine lacked the message package), and rosbags cannot open a ROS2 bag like that "
+                f"({type(exc).__name__}: {exc}). Copy the bag without those topics (`ros2 bag convert` with an output "
+                "`topics:` list) or re-record with the message package installed."
+            ) from None
         raise ExtractError(
             f"{path} cannot be opened as a ROS bag ({type(exc).__name__}: {exc}). croptrail reads ROS1 .bag files, "
             "ROS2 bag folders (sqlite3 or MCAP) and .mcap files; check that the file is complete (a recording that "
@@ -73,6 +83,25 @@ def open_bag(path: Path) -> Iterator[AnyReader]:
         yield reader
     finally:
         reader.close()
+
+
+def types_without_definition(path: Path) -> list[str]:
+    """Message types that a ROS2 bag stores with an empty definition; best effort, [] when unsure."""
+    found: set[str] = set()
+    for file in sorted(path.iterdir()) if path.is_dir() else [path]:
+        try:
+            if file.suffix == ".db3":
+                with closing(sqlite3.connect(f"file:{file}?mode=ro", uri=True)) as db:
+                    rows = db.execute("SELECT topic_type FROM message_definitions WHERE encoded_message_definition = ''")
+                    found.update(str(row[0]) for row in rows)
+            elif file.suffix == ".mcap":
+                with file.open("rb") as stream:
+                    summary = make_reader(stream).get_summary()
+                # encoding '' with no data is "no schema", which rosbags reads; anything else empty it cannot
+                found.update(s.name for s in (summary.schemas.values() if summary else ()) if not s.data and s.encoding)
+        except Exception:  # no such table, not an MCAP, unreadable: nothing to say about definitions
+            continue
+    return sorted(found)
 
 
 def is_bz2_compressed(reader: AnyReader) -> bool:

@@ -79,6 +79,7 @@ class BagIndex:
     imu_frame: str | None
     odom_frame: str
     warnings: list[str]
+    color_frame: str = ""  # header frame of the colour images: the camera frame when there is no CameraInfo
 
 
 # ---------------------------------------------------------------------------------------------- pass 1
@@ -92,6 +93,14 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
     for role, topic in roles.items():
         if topic not in msgtypes:
             raise ExtractError(f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}.")
+    known_types = getattr(getattr(reader, "typestore", None), "fielddefs", None)
+    for role, topic in roles.items():
+        if known_types is not None and msgtypes[topic] not in known_types:
+            raise ExtractError(
+                f"{path}: topic {topic!r} (role '{role}') has message type {msgtypes[topic]}, whose definition is neither "
+                "in the bag nor among the standard ROS 2 types croptrail knows, so it cannot be read. Choose another "
+                f"topic for extract.topics.{role}."
+            )
     if require_rgbd:
         _require_rgbd(roles, msgtypes, path, config)
     if is_bz2_compressed(reader):
@@ -108,7 +117,7 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
     odom_tf: list[tuple[int, NDArray[np.float64]]] = []
     gt: list[tuple[int, NDArray[np.float64]]] = []
     imu: list[tuple[int, tuple[float, ...], tuple[float, ...]]] = []
-    odom_frame, imu_frame = "odom", None
+    odom_frame, imu_frame, color_frame = "odom", None, None
     wanted = {roles[r] for r in roles}
     connections = [c for c in reader.connections if c.topic in wanted]
     try:
@@ -117,6 +126,8 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
             if topic in by_topic:
                 stamp = receive_ns if config.stamps == "receive" else header_stamp_ns(raw, ros1, lambda r: reader.deserialize(r, conn.msgtype))
                 images[by_topic[topic]].stamps.append(int(stamp))
+                if color_frame is None and by_topic[topic] == "color":  # one full read: its frame_id
+                    color_frame = str(reader.deserialize(raw, conn.msgtype).header.frame_id).lstrip("/")
                 continue
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = receive_ns if config.stamps == "receive" or not hasattr(msg, "header") else _stamp(msg.header.stamp)
@@ -174,7 +185,7 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
     return BagIndex(
         roles=roles, msgtypes=msgtypes, images=images, camera_info=camera_info, static_tf=tree,
         odom_stamps=odom_stamps, odom_poses=odom_poses, odom_twist=odom_twist, gt_stamps=gt_stamps, gt_poses=gt_poses,
-        imu=imu_arrays, imu_frame=imu_frame, odom_frame=odom_frame, warnings=notes,
+        imu=imu_arrays, imu_frame=imu_frame, odom_frame=odom_frame, warnings=notes, color_frame=color_frame or "",
     )
 
 
@@ -251,7 +262,7 @@ def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibrati
         distortion = np.asarray(getattr(info, "d", getattr(info, "D", [])), dtype=np.float64)
         width, height, frame = int(info.width), int(info.height), info.header.frame_id.lstrip("/")
     else:
-        K, distortion, width, height, frame = np.asarray(config.K), np.zeros(5), 0, 0, ""
+        K, distortion, width, height, frame = np.asarray(config.K), np.zeros(5), 0, 0, index.color_frame
     if config.T_base_camera is not None:
         T_base_camera = np.asarray(config.T_base_camera, dtype=np.float64)
     else:
@@ -277,6 +288,10 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
         index = index_bag(reader, path, config)
         calib = calibration(index, path, config)
         color = clean_stamps(np.asarray(index.images["color"].stamps, dtype=np.int64))
+        if color.reordered or color.duplicates:
+            found = (["out of order (sorted)"] if color.reordered else []) + (
+                [f"{color.duplicates} duplicate stamp(s) (later messages dropped)"] if color.duplicates else [])
+            warnings.warn(f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}", stacklevel=1)
         if len(color.stamps) < 2:
             raise ExtractError(f"{path}: the colour topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2.")
         period = float(np.median(np.diff(color.stamps)))

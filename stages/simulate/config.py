@@ -39,7 +39,12 @@ class DepthNoise(_Strict):
     min_range: float = Field(0.28, gt=0, description="closer readings are lost (D435i min-Z at 848x480 ~0.28 m)")
     max_range: float = Field(3.0, gt=0, description="farther readings are lost")
     edge_holes: float = Field(0.6, ge=0, le=1, description="chance a pixel at a depth edge (> 3 cm jump) is lost")
-    dark_dropout: float = Field(0.25, ge=0, le=1, description="chance a pixel on a dark surface (albedo < 0.12) is lost")
+    dark_dropout: float = Field(0.25, ge=0, le=1, description="chance a pixel on a dark surface is lost")
+    dark_albedo: float = Field(
+        0.05, ge=0, le=1,
+        description="visible albedo below which a surface counts as dark. Low, because the IR projector sees "
+        "foliage bright (NIR reflectance ~0.5) even where it is dark green: only wet soil or black plastic drop out",
+    )
     random_dropout: float = Field(0.002, ge=0, le=1, description="isolated missing pixels")
 
 

@@ -28,7 +28,7 @@ from stages.simulate.motion import (
     simulate_wheel_odometry,
 )
 from stages.simulate.render import render, shade
-from stages.simulate.scene import build_scene
+from stages.simulate.scene import Scene, build_scene
 from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor
 
 TOPICS = {
@@ -62,6 +62,8 @@ class RecordingJob:
     index: int
     out_dir: str
     keep_preview_frames: int = 0
+    #: Embree threads per render: 0 = all cores (one recording at a time), 1 inside a pool of workers.
+    render_threads: int = 0
 
 
 @dataclass
@@ -80,10 +82,26 @@ def recording_name(config: SimulateConfig, index: int) -> str:
     return f"{config.preset}_{config.seed:04d}_{index:03d}"
 
 
+def _random_streams(config: SimulateConfig, index: int) -> list[np.random.Generator]:
+    """Independent generators for motion, scene, sensors and timing: changing one nuisance parameter
+    never reshuffles the scene, and each recording of a seed differs from the others."""
+    seeds = np.random.SeedSequence([config.seed, index, 0 if config.preset == "field" else 1]).spawn(4)
+    return [np.random.default_rng(s) for s in seeds]
+
+
+def recording_scene(config: SimulateConfig, index: int) -> Scene:
+    """The scene of one recording, exactly as the simulator builds it (tests re-project into it)."""
+    scene_rng = _random_streams(config, index)[1]
+    return build_scene(config.preset, config.scene, config.preset_value("speed") * config.duration + 0.5, scene_rng)
+
+
+def recording_ground_truth(config: SimulateConfig, index: int) -> GroundTruth:
+    return GroundTruth.draw(config.preset, config.preset_value("speed"), _random_streams(config, index)[0])
+
+
 def simulate_recording(job: RecordingJob) -> RecordingResult:
     config = job.config
-    seeds = np.random.SeedSequence([config.seed, job.index, 0 if config.preset == "field" else 1]).spawn(4)
-    motion_rng, scene_rng, sensor_rng, timing_rng = (np.random.default_rng(s) for s in seeds)
+    motion_rng, scene_rng, sensor_rng, timing_rng = _random_streams(config, job.index)
     speed = config.preset_value("speed")
     gt = GroundTruth.draw(config.preset, speed, motion_rng)
     wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
@@ -105,7 +123,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
         _write_static(bag, messages, tf, t0)
         small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"])
         light = _light_direction(config.preset, scene_rng)
-        colour_state = ColourState.initial() if hasattr(ColourState, "initial") else ColourState()
+        colour_state = ColourState.initial(config.colour, sensor_rng)
         previous_t = 0.0
         for k, t in enumerate(stamps):
             stamp_ns = t0 + int(round(t * 1e9))
@@ -113,7 +131,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             for topic, rx, msg in _pop_until(small, receive_ns):
                 bag.write(topic, rx, msg)
             T_world_camera = compose(gt.pose(np.array([t]))[0], tf["T_base_camera"])
-            frame = render(scene, T_world_camera, K, config.width, config.height)
+            frame = render(scene, T_world_camera, K, config.width, config.height, nthreads=job.render_threads)
             colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
             previous_t = t
             blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
@@ -163,15 +181,14 @@ def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu) -> list[tuple[int
     items: list[tuple[int, int, str, Any]] = []
     pose_cov = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-3])  # planar odometry: z, roll, pitch unknown
     twist_cov = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4])
-    gt_start = invert(gt.pose(np.array([0.0]))[0])
     gt_poses = gt.pose(wheel.t)
     gt_twist = gt.body_twist(wheel.t)
     for k, t in enumerate(wheel.t):
         stamp = t0 + int(round(t * 1e9))
         odom = m.odometry(stamp, FRAMES["odom"], FRAMES["base"], wheel.pose[k], wheel.twist[k], pose_cov, twist_cov)
         items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["odom"], odom))
-        # Ground truth as a motion-capture/RTK system would give it, in a world frame fixed at the start.
-        truth = m.odometry(stamp, FRAMES["world"], FRAMES["base"], gt_start @ gt_poses[k], gt_twist[k], np.zeros((6, 6)), np.zeros((6, 6)))
+        # Ground truth as an RTK/motion-capture system would give it: T_world_base in the scene's world frame.
+        truth = m.odometry(stamp, FRAMES["world"], FRAMES["base"], gt_poses[k], gt_twist[k], np.zeros((6, 6)), np.zeros((6, 6)))
         items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["ground_truth"], truth))
     gyro_var, accel_var = config.imu.gyro_noise**2, config.imu.accel_noise**2
     R_imu = T_base_imu[:3, :3].T

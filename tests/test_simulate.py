@@ -1,0 +1,212 @@
+"""The simulator's bags: readable by standard tools, as configured, consistent with their own ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+from data_schema.geometry import interpolate_poses, invert, make_pose, project, transform_points
+from pipeline.cli import app
+from stages.runtime import InlineExecutor, NullProgress
+from stages.simulate import SimulateConfig, run
+from stages.simulate.config import OdometryNoise
+from stages.simulate.motion import GroundTruth, camera_extrinsics, intrinsics, simulate_wheel_odometry
+from stages.simulate.recording import TOPICS, recording_scene
+
+TINY = {"recordings": 1, "duration": 1.0, "width": 128, "height": 96, "fps": 15.0}
+
+
+def _messages(bag: Path) -> dict[str, list[tuple[int, object]]]:
+    out: dict[str, list[tuple[int, object]]] = {}
+    with AnyReader([bag]) as reader:
+        for conn, t, raw in reader.messages():
+            out.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+def _pose(msg: object) -> np.ndarray:
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation  # type: ignore[attr-defined]
+    return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [p.x, p.y, p.z])
+
+
+def _stamp(msg: object) -> int:
+    s = msg.header.stamp  # type: ignore[attr-defined]
+    return s.sec * 1_000_000_000 + s.nanosec
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, fmt: str) -> None:
+    bag = simulated_bag(fmt)
+    with AnyReader([bag]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert types == {
+        TOPICS["color"]: "sensor_msgs/msg/Image", TOPICS["depth"]: "sensor_msgs/msg/Image",
+        TOPICS["camera_info"]: "sensor_msgs/msg/CameraInfo", TOPICS["labels"]: "sensor_msgs/msg/Image",
+        TOPICS["tf_static"]: "tf2_msgs/msg/TFMessage", TOPICS["odom"]: "nav_msgs/msg/Odometry",
+        TOPICS["imu"]: "sensor_msgs/msg/Imu", TOPICS["ground_truth"]: "nav_msgs/msg/Odometry",
+    }
+    frames = int(TINY["duration"] * TINY["fps"])
+    assert counts[TOPICS["color"]] == counts[TOPICS["depth"]] == counts[TOPICS["camera_info"]] == frames
+    assert counts[TOPICS["labels"]] == len(range(0, frames, SimulateConfig().label_every))
+    assert counts[TOPICS["odom"]] == counts[TOPICS["ground_truth"]] == 51  # 50 Hz over [0, 1] s
+    assert counts[TOPICS["imu"]] == 200
+    assert counts[TOPICS["tf_static"]] == 1
+    msgs = _messages(bag)
+    colour = msgs[TOPICS["color"]]
+    stamps = np.array([_stamp(m) for _, m in colour])
+    assert np.all(np.diff(stamps) > 0)
+    assert abs(np.median(np.diff(stamps)) / 1e9 - 1 / TINY["fps"]) < 2e-3
+    image = colour[0][1]
+    assert (image.width, image.height, image.encoding) == (128, 96, "rgb8")
+    assert image.header.frame_id == "camera_color_optical_frame"
+    assert msgs[TOPICS["depth"]][0][1].encoding == "16UC1"
+    assert msgs[TOPICS["odom"]][0][1].header.frame_id == "odom"
+    assert msgs[TOPICS["odom"]][0][1].child_frame_id == "base_link"
+    chain = {(t.header.frame_id, t.child_frame_id) for t in msgs[TOPICS["tf_static"]][0][1].transforms}
+    assert ("base_link", "camera_link") in chain and ("camera_link", "camera_color_optical_frame") in chain
+    # receive times never run backwards: a recorder writes in arrival order
+    with AnyReader([bag]) as reader:
+        receive = [t for _, t, _ in reader.messages()]
+    assert receive == sorted(receive)
+
+
+def test_mcap_bag_reads_with_the_mcap_library(simulated_bag) -> None:
+    bag = simulated_bag("mcap")
+    counts: dict[str, int] = {}
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, _message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        summary_schemas = {s.name for s in reader.get_summary().schemas.values()}
+    assert counts[TOPICS["color"]] == 15 and counts[TOPICS["imu"]] == 200
+    assert "sensor_msgs/msg/Image" in summary_schemas
+
+
+def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path) -> None:
+    """GT is self-consistent: the bag's own GT poses, tf_static and CameraInfo re-render its label images
+    exactly, plant points project onto pixels of their class, and depth matches within the noise model."""
+    from stages.simulate.render import render
+
+    config = SimulateConfig(out=str(tmp_path / "bags"), label_every=1, **{**TINY, "width": 160, "height": 128})
+    summary = run(config, InlineExecutor(), NullProgress())
+    msgs = _messages(Path(summary.recordings[0].path))
+    scene = recording_scene(config, 0)
+    info = msgs[TOPICS["camera_info"]][0][1]
+    K = np.asarray(info.K).reshape(3, 3)
+    tf = {t.child_frame_id: t.transform for t in msgs[TOPICS["tf_static"]][0][1].transforms}
+
+    def matrix(transform: object) -> np.ndarray:
+        t, q = transform.translation, transform.rotation  # type: ignore[attr-defined]
+        return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [t.x, t.y, t.z])
+
+    T_base_camera = matrix(tf["camera_link"]) @ matrix(tf["camera_color_optical_frame"])
+    gt_stamps = np.array([_stamp(m) for _, m in msgs[TOPICS["ground_truth"]]])
+    gt_poses = np.stack([_pose(m) for _, m in msgs[TOPICS["ground_truth"]]])
+    centroids = scene.vertices[scene.triangles].mean(axis=1)
+    plant = np.flatnonzero(scene.triangle_class > 0)
+    same = total = checked = agree = depth_ok = 0
+    for (_, label_msg), (_, depth_msg) in zip(msgs[TOPICS["labels"]][::3], msgs[TOPICS["depth"]][::3], strict=True):
+        labels = label_msg.data.reshape(label_msg.height, label_msg.width)
+        depth = depth_msg.data.view(np.uint16).reshape(depth_msg.height, depth_msg.width) / 1000.0
+        T_world_base, _ = interpolate_poses(gt_stamps, gt_poses, [_stamp(label_msg)])
+        T_world_camera = T_world_base[0] @ T_base_camera
+        again = render(scene, T_world_camera, K, info.width, info.height)
+        same += int((again.label == labels).sum())
+        total += labels.size
+        # plant points: project, keep those whose pixel-centre ray hits the same plant (thin blades can
+        # fall between pixel centres), and compare class and depth at that pixel
+        uv, z = project(transform_points(invert(T_world_camera), centroids[plant]), K)
+        u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
+        inside = np.flatnonzero((z > 0) & (u >= 0) & (u < info.width) & (v >= 0) & (v < info.height))
+        uu, vv = u[inside].astype(int), v[inside].astype(int)
+        hit_plant = again.instance[vv, uu] == scene.triangle_instance[plant][inside]
+        uu, vv, zz, tri = uu[hit_plant], vv[hit_plant], z[inside][hit_plant], plant[inside][hit_plant]
+        checked += len(tri)
+        agree += int((labels[vv, uu] == scene.triangle_class[tri]).sum())
+        # the depth sensor's reading at that pixel vs the exact range at the pixel centre (the centroid
+        # itself lies up to half a pixel away, on a possibly steep leaf)
+        measured, exact = depth[vv, uu], again.depth[vv, uu]
+        has = measured > 0
+        tolerance = 4 * config.depth.sigma_at_1m * exact**2 + 0.001  # 4 sigma of the noise model + quantisation
+        depth_ok += int((np.abs(measured - exact)[has] < tolerance[has]).sum()) + int((~has).sum())
+        assert np.median(np.abs(exact - zz)) < 0.005  # the pixel shows the centroid's surface
+    assert same / total > 0.999, f"re-rendered labels differ at {total - same} of {total} pixels"
+    assert checked > 500
+    assert agree / checked > 0.99, f"only {agree}/{checked} plant points land on their class"
+    assert depth_ok / checked > 0.97, f"only {depth_ok}/{checked} depths within the noise model"
+
+
+def test_wheel_odometry_drift_matches_the_configured_scale_error_and_slip() -> None:
+    rng = np.random.default_rng(3)
+    gt = GroundTruth.draw("field", 0.4, rng)
+    distance_gt = 0.4 * 20.0
+    base = SimulateConfig(odometry=OdometryNoise(scale_error=0.03, slip_rate=0.0, slip_magnitude=0.0, speed_noise=0.0))
+    clean = simulate_wheel_odometry(gt, base, 20.0, np.random.default_rng(1))
+    ratio = np.linalg.norm(np.diff(clean.pose[:, :3, 3], axis=0), axis=1).sum() / distance_gt
+    assert abs(abs(ratio - 1.0) - 0.03) < 0.002  # the scale error, nothing else
+    assert not clean.slipping.any()
+    slippy = SimulateConfig(odometry=OdometryNoise(scale_error=0.0, slip_rate=1.0, slip_magnitude=0.3, speed_noise=0.0))
+    slipped = simulate_wheel_odometry(gt, slippy, 20.0, np.random.default_rng(1))
+    travelled = np.linalg.norm(np.diff(slipped.pose[:, :3, 3], axis=0), axis=1).sum()
+    fraction = slipped.slipping.mean()
+    assert 0.2 < fraction < 0.7  # ~1 event/s of ~0.6 s
+    # wheels spin faster than the ground moves during slip: distance is over-estimated accordingly
+    assert 1.02 < travelled / distance_gt < 1.0 + 0.3 * 1.5 * fraction + 0.01
+
+
+def test_same_seed_same_bags_and_other_seed_differs(tmp_path: Path) -> None:
+    def payloads(seed: int, name: str) -> list[bytes]:
+        summary = run(SimulateConfig(out=str(tmp_path / name), seed=seed, **TINY), InlineExecutor(), NullProgress())
+        with AnyReader([Path(summary.recordings[0].path)]) as reader:
+            return [bytes(raw) for _, _, raw in reader.messages()]
+
+    first, again, other = payloads(7, "a"), payloads(7, "b"), payloads(8, "c")
+    assert first == again
+    assert first != other and len(first) == len(other)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--speed", "-0.4"], "speed must be positive"),
+        (["--preset", "orchard"], "preset"),
+        (["--fps", "0"], "fps must be in"),
+        (["--width", "100"], "width 100 is not supported"),
+    ],
+)
+def test_bad_parameters_give_clear_errors_and_write_nothing(tmp_path: Path, flags: list[str], message: str) -> None:
+    out = tmp_path / "bags"
+    result = CliRunner().invoke(app, ["simulate", "--out", str(out), "--duration", "1", *flags])
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert "Traceback" not in result.output
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_refuses_to_overwrite_a_folder_that_is_not_a_simulation(tmp_path: Path) -> None:
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    result = CliRunner().invoke(app, ["simulate", "--out", str(out), "--duration", "0.5", "--width", "64", "--height", "64"])
+    assert result.exit_code == 2
+    assert "not an earlier croptrail simulation" in result.output
+    assert (out / "thesis.tex").read_text() == "precious"
+
+
+def test_cli_writes_bags_manifest_and_a_preview(tmp_path: Path) -> None:
+    out, preview = tmp_path / "bags", tmp_path / "preview.png"
+    result = CliRunner().invoke(
+        app, ["simulate", "--preset", "glasshouse", "--out", str(out), "--duration", "0.7", "--width", "96",
+              "--height", "64", "--recordings", "2", "--workers", "1", "--format", "mcap", "--preview", str(preview)],
+    )
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.iterdir()) == ["glasshouse_0000_000", "glasshouse_0000_001", "simulation.json"]
+    assert preview.stat().st_size > 10_000
+    assert "glasshouse_0000_001" in result.output

@@ -1,0 +1,331 @@
+"""The simulator's rendering core: procedural scenes, ray-cast ground truth, and sensor models."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from stages.simulate.config import ColourNoise, DepthNoise, SceneParams
+from stages.simulate.motion import intrinsics
+from stages.simulate.render import RenderedFrame, look_at, render, shade
+from stages.simulate.scene import CLASS_NAMES, Scene, build_scene
+from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor
+
+W, H = 128, 96
+K = intrinsics(W, H, 69.0)
+NADIR = look_at([1.0, 0.0, 0.9], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+SIDE = look_at([1.0, 0.115, 0.8], [1.0, 1.0, 0.8], [0.0, 0.0, 1.0])
+QUIET_DEPTH = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0)
+QUIET_COLOUR = ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0, glare_probability=0.0)
+
+
+@pytest.fixture(scope="module")
+def field_scene() -> Scene:
+    return build_scene("field", SceneParams(), 2.0, np.random.default_rng(7))
+
+
+@pytest.fixture(scope="module")
+def glasshouse_scene() -> Scene:
+    return build_scene("glasshouse", SceneParams(), 2.0, np.random.default_rng(7))
+
+
+# ----------------------------------------------------------------------------------------------
+# Scenes
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("preset", ["field", "glasshouse"])
+def test_scene_is_deterministic_given_the_seed(preset: str) -> None:
+    a, b = (build_scene(preset, SceneParams(), 1.5, np.random.default_rng(3)) for _ in range(2))
+    c = build_scene(preset, SceneParams(), 1.5, np.random.default_rng(4))
+    for name in ("vertices", "triangles", "triangle_class", "triangle_albedo", "triangle_instance", "triangle_gloss"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
+
+
+@pytest.mark.parametrize("preset", ["field", "glasshouse"])
+def test_scene_contains_every_class_with_valid_arrays(preset: str, request: pytest.FixtureRequest) -> None:
+    scene: Scene = request.getfixturevalue(f"{preset}_scene")
+    assert scene.class_names == CLASS_NAMES[preset]
+    assert set(np.unique(scene.triangle_class)) == set(range(len(scene.class_names)))
+    assert scene.vertices.dtype == np.float32 and scene.triangles.dtype == np.int32
+    assert scene.triangle_class.dtype == np.uint8 and scene.triangle_instance.dtype == np.int32
+    assert scene.triangles.min() >= 0 and scene.triangles.max() < len(scene.vertices)
+    assert np.isfinite(scene.vertices).all()
+    assert 0.0 <= scene.triangle_albedo.min() and scene.triangle_albedo.max() <= 1.0
+    # objects of the foreground classes carry an instance id; soil/background mostly does not
+    assert (scene.triangle_instance[scene.triangle_class > 0] >= 0).all()
+
+
+def test_field_layout_follows_the_world_frame(field_scene: Scene) -> None:
+    crop = field_scene.vertices[field_scene.triangles[field_scene.triangle_class == 1, 0]]
+    # rows along x at multiples of the row spacing, within the soil strip, on the ground
+    offsets = crop[:, 1] / SceneParams().row_spacing
+    assert np.abs(offsets - np.round(offsets)).max() * SceneParams().row_spacing < 0.25
+    assert crop[:, 0].min() > -1.2 and crop[:, 0].max() < 3.2  # plants cover x in [-1, length + 1]
+    assert crop[:, 2].max() < 0.3
+
+
+def test_scene_pickles_without_its_raycaster(glasshouse_scene: Scene) -> None:
+    before = render(glasshouse_scene, SIDE, K, W, H)  # builds and caches the Embree scene
+    copy = pickle.loads(pickle.dumps(glasshouse_scene))
+    after = render(copy, SIDE, K, W, H)
+    assert np.array_equal(before.depth, after.depth) and np.array_equal(before.label, after.label)
+
+
+def test_long_scene_stays_within_the_triangle_budget() -> None:
+    for preset in ("field", "glasshouse"):
+        scene = build_scene(preset, SceneParams(), 10.0, np.random.default_rng(0))
+        assert scene.num_triangles < 1_500_000, preset
+
+
+def test_unknown_preset_is_rejected() -> None:
+    with pytest.raises(ValueError, match="preset"):
+        build_scene("orchard", SceneParams(), 2.0, np.random.default_rng(0))
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering
+# ----------------------------------------------------------------------------------------------
+
+
+def test_nadir_field_render_sees_soil_crop_and_weeds(field_scene: Scene) -> None:
+    frame = render(field_scene, NADIR, K, W, H)
+    assert frame.depth.shape == (H, W) and frame.depth.dtype == np.float32
+    assert frame.label.dtype == np.uint8 and frame.instance.dtype == np.int32
+    in_range = (frame.depth > 0.6) & (frame.depth < 1.0)
+    assert in_range.mean() > 0.95
+    counts = np.bincount(frame.label.ravel(), minlength=3)
+    assert counts[1] > 0.02 * frame.label.size and counts[2] > 0
+    assert (frame.instance[frame.label > 0] >= 0).all()
+
+
+def _visible_centroid_checks(scene: Scene, T_world_camera: np.ndarray, width: int, height: int
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Triangles whose centroid is visible and whose nearest pixel centre lies well inside them.
+
+    Visibility comes from an independent ray cast from the camera centre *to the centroid*; the
+    expected depth is where the pixel's own pinhole ray meets the triangle's plane, computed here
+    with plain numpy. Returns (v, u, expected z, expected class) of the checked pixels.
+    """
+    Kc = intrinsics(width, height, 69.0)
+    T_cw = np.linalg.inv(T_world_camera)
+    tri_w = scene.vertices[scene.triangles].astype(np.float64)
+    tri_c = tri_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+    cen = tri_c.mean(1)
+    z = cen[:, 2]
+    front = (tri_c[..., 2] > 0.05).all(1)
+    uv = (tri_c[..., :2] / tri_c[..., 2:3]) * [Kc[0, 0], Kc[1, 1]] + [Kc[0, 2], Kc[1, 2]]
+    cuv = cen[:, :2] / np.maximum(z[:, None], 1e-9) * [Kc[0, 0], Kc[1, 1]] + [Kc[0, 2], Kc[1, 2]]
+    pix = np.rint(cuv)
+    inside = front & (pix[:, 0] >= 0) & (pix[:, 0] < width) & (pix[:, 1] >= 0) & (pix[:, 1] < height)
+    # barycentric coordinates of the pixel centre in the projected triangle: all > 0.1 = well inside
+    a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
+    den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    ok_den = np.abs(den) > 4.0  # projected area > 2 px^2
+    den = np.where(ok_den, den, 1.0)
+    l1 = ((b[:, 1] - c[:, 1]) * (pix[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (pix[:, 1] - c[:, 1])) / den
+    l2 = ((c[:, 1] - a[:, 1]) * (pix[:, 0] - c[:, 0]) + (a[:, 0] - c[:, 0]) * (pix[:, 1] - c[:, 1])) / den
+    l3 = 1 - l1 - l2
+    candidate = np.flatnonzero(inside & ok_den & (np.minimum(np.minimum(l1, l2), l3) > 0.1))
+
+    import open3d as o3d
+
+    origin = T_world_camera[:3, 3]
+    cen_w = tri_w[candidate].mean(1)
+    rays = np.hstack([np.tile(origin, (len(candidate), 1)), cen_w - origin]).astype(np.float32)
+    hit = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
+    visible = (np.abs(hit["t_hit"].numpy() - 1.0) < 1e-4) & (hit["primitive_ids"].numpy() == candidate)
+    chosen = candidate[visible]
+
+    p = tri_c[chosen]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    d = np.column_stack([(pix[chosen] - [Kc[0, 2], Kc[1, 2]]) / [Kc[0, 0], Kc[1, 1]], np.ones(len(chosen))])
+    z_plane = (normal * p[:, 0]).sum(1) / (normal * d).sum(1)
+    # The point seen at that pixel centre must itself be unoccluded (a thin string may cross the
+    # pixel but miss the centroid): cast camera -> point, again independently of the renderer.
+    point_w = (z_plane[:, None] * d) @ T_world_camera[:3, :3].T + origin
+    rays = np.hstack([np.tile(origin, (len(chosen), 1)), point_w - origin]).astype(np.float32)
+    hit = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
+    seen = (np.abs(hit["t_hit"].numpy() - 1.0) < 1e-4) & (hit["primitive_ids"].numpy() == chosen)
+    chosen, z_plane = chosen[seen], z_plane[seen]
+    px = pix[chosen].astype(int)
+    return px[:, 1], px[:, 0], z_plane, scene.triangle_class[chosen]
+
+
+@pytest.mark.parametrize("preset", ["field", "glasshouse"])
+def test_depth_and_labels_agree_with_pinhole_projection(preset: str, request: pytest.FixtureRequest) -> None:
+    scene: Scene = request.getfixturevalue(f"{preset}_scene")
+    pose = NADIR if preset == "field" else SIDE
+    w, h = 640, 480  # full size: scene triangles must span several pixels for the check to bite
+    frame = render(scene, pose, intrinsics(w, h, 69.0), w, h)
+    v, u, z, cls = _visible_centroid_checks(scene, pose, w, h)
+    assert len(z) > 150 and (cls > 0).sum() > 20
+    depth_ok = np.abs(frame.depth[v, u] - z) < 1e-3
+    label_ok = frame.label[v, u] == cls
+    assert depth_ok.mean() > 0.995, f"{(~depth_ok).sum()} of {len(z)} depths off"
+    assert label_ok.mean() > 0.995, f"{(~label_ok).sum()} of {len(z)} labels off"
+    # float32 rays and hits: typically far below the 1 mm tolerance
+    assert np.median(np.abs(frame.depth[v, u] - z)) < 1e-4
+
+
+def test_normals_are_unit_and_face_the_camera(glasshouse_scene: Scene) -> None:
+    frame = render(glasshouse_scene, SIDE, K, W, H)
+    valid = frame.depth > 0
+    n = frame.normal[valid]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-3)
+    assert np.all((n * frame.view_dir[valid]).sum(1) < 0.05)
+    assert np.all(frame.normal[~valid] == 0)
+
+
+def test_rays_that_miss_everything_read_as_empty(field_scene: Scene) -> None:
+    sky = look_at([1.0, 0.0, 0.9], [1.0, 0.0, 5.0], [1.0, 0.0, 0.0])
+    frame = render(field_scene, sky, K, W, H)
+    assert (frame.depth == 0).all() and (frame.label == 0).all() and (frame.instance == -1).all()
+    assert (frame.albedo == 0).all()
+
+
+def _flat_frame(normal: tuple[float, float, float], albedo: float = 0.5, gloss: float = 0.0) -> RenderedFrame:
+    n = np.broadcast_to(np.asarray(normal, np.float32), (H, W, 3)).copy()
+    return RenderedFrame(
+        depth=np.ones((H, W), np.float32), label=np.zeros((H, W), np.uint8),
+        albedo=np.full((H, W, 3), albedo, np.float32), normal=n, instance=np.full((H, W), -1, np.int32),
+        gloss=np.full((H, W), gloss, np.float32),
+        view_dir=np.broadcast_to(np.float32([0, 0, -1]), (H, W, 3)).copy(),
+    )
+
+
+def test_shade_follows_lambert_and_adds_glints_only_on_glossy_surfaces() -> None:
+    up = _flat_frame((0, 0, 1))
+    lit = shade(up, np.array([0.0, 0.0, 1.0]), ambient=0.3, diffuse=0.7, specular=0.0)
+    grazing = shade(up, np.array([1.0, 0.0, 0.2]), ambient=0.3, diffuse=0.7, specular=0.0)
+    below = shade(up, np.array([0.0, 0.0, -1.0]), ambient=0.3, diffuse=0.7, specular=0.0)
+    assert np.allclose(lit, 0.5 * 1.0, atol=1e-5)
+    assert np.allclose(below, 0.5 * 0.3, atol=1e-5)
+    assert below.mean() < grazing.mean() < lit.mean()
+    matte = shade(up, np.array([0.0, 0.0, 1.0]), specular=0.5)
+    glossy = shade(_flat_frame((0, 0, 1), gloss=1.0), np.array([0.0, 0.0, 1.0]), specular=0.5)
+    assert glossy.mean() > matte.mean() + 0.4
+
+
+# ----------------------------------------------------------------------------------------------
+# Depth sensor
+# ----------------------------------------------------------------------------------------------
+
+
+def test_depth_sensor_quantises_to_millimetres_and_clips_the_range() -> None:
+    depth = np.array([[0.0, 0.2, 0.5, 1.2344, 1.2346, 2.9, 3.5]], np.float32).repeat(4, 0)
+    out = depth_sensor(depth, np.full(depth.shape + (3,), 0.5, np.float32), QUIET_DEPTH, np.random.default_rng(0))
+    assert out.dtype == np.uint16
+    assert out[0].tolist() == [0, 0, 500, 1234, 1235, 2900, 0]
+
+
+@pytest.mark.parametrize("z", [1.0, 2.0])
+def test_depth_noise_std_grows_with_range_squared(z: float) -> None:
+    cfg = DepthNoise(sigma_at_1m=0.002, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0)
+    depth = np.full((192, 256), z, np.float32)
+    out = depth_sensor(depth, np.full((192, 256, 3), 0.5, np.float32), cfg, np.random.default_rng(1))
+    err_mm = out.astype(np.float64) - z * 1000
+    expected = np.hypot(2.0 * z * z, np.sqrt(1 / 12))  # noise plus the 1 mm quantisation
+    assert abs(err_mm.mean()) < 0.1 * expected
+    assert abs(err_mm.std() - expected) < 0.1 * expected
+    # slightly spatially correlated, as stereo matching makes it
+    corr = np.corrcoef(err_mm[:, :-1].ravel(), err_mm[:, 1:].ravel())[0, 1]
+    assert 0.1 < corr < 0.8
+
+
+def test_depth_sensor_loses_edges_and_dark_surfaces_only() -> None:
+    depth = np.full((64, 64), 1.0, np.float32)
+    depth[:, 32:] = 0.8  # a 20 cm step
+    bright = np.full((64, 64, 3), 0.5, np.float32)
+    edges = DepthNoise(sigma_at_1m=0.0, edge_holes=1.0, dark_dropout=0.0, random_dropout=0.0)
+    out = depth_sensor(depth, bright, edges, np.random.default_rng(0))
+    assert (out[:, 30:33] == 0).all()  # the jump plus its leftward stereo shadow
+    assert (out[:, :27] > 0).all() and (out[:, 35:] > 0).all()
+
+    dark = bright.copy()
+    dark[:16] = 0.03  # below DepthNoise.dark_albedo (0.05)
+    darkcfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=1.0, random_dropout=0.0)
+    out = depth_sensor(np.full((64, 64), 1.0, np.float32), dark, darkcfg, np.random.default_rng(0))
+    assert (out[:16] == 0).all() and (out[16:] == 1000).all()
+
+
+def test_depth_sensor_is_deterministic_given_the_rng() -> None:
+    depth = np.random.default_rng(5).uniform(0.3, 2.5, (48, 64)).astype(np.float32)
+    albedo = np.random.default_rng(6).uniform(0, 0.5, (48, 64, 3)).astype(np.float32)
+    a, b = (depth_sensor(depth, albedo, DepthNoise(), np.random.default_rng(9)) for _ in range(2))
+    c = depth_sensor(depth, albedo, DepthNoise(), np.random.default_rng(10))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert 0 < (a == 0).mean() < 0.8
+
+
+# ----------------------------------------------------------------------------------------------
+# Colour sensor
+# ----------------------------------------------------------------------------------------------
+
+
+def _stripes(vertical: bool) -> np.ndarray:
+    """Radiance with 4 px stripes: vertical stripes vary along u, horizontal ones along v."""
+    idx = np.arange(W)[None, :] if vertical else np.arange(H)[:, None]
+    img = np.where((idx // 4) % 2 == 0, 0.05, 0.4).astype(np.float32)
+    return np.repeat(np.broadcast_to(img, (H, W))[..., None], 3, axis=2).copy()
+
+
+def test_colour_sensor_is_deterministic_uint8_rgb() -> None:
+    rad = np.random.default_rng(0).uniform(0, 0.5, (H, W, 3)).astype(np.float32)
+    state = ColourState()
+    a, b = (colour_sensor(rad, state, ColourNoise(), (2.0, 1.0), np.random.default_rng(1)) for _ in range(2))
+    c = colour_sensor(rad, state, ColourNoise(), (2.0, 1.0), np.random.default_rng(2))
+    assert a.dtype == np.uint8 and a.shape == (H, W, 3)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_motion_blur_acts_only_when_large_and_along_the_motion() -> None:
+    vertical = _stripes(vertical=True)
+    state = ColourState()
+
+    def shot(img: np.ndarray, blur: tuple[float, float]) -> np.ndarray:
+        return colour_sensor(img, state, QUIET_COLOUR, blur, np.random.default_rng(0)).astype(np.float64)
+
+    still = shot(vertical, (0.0, 0.0))
+    assert np.array_equal(still, shot(vertical, (0.3, 0.2)))  # below half a pixel: untouched
+    assert np.abs(shot(vertical, (8.0, 0.0)) - still).mean() > 20  # across the stripes: smeared
+    assert np.abs(shot(vertical, (0.0, 8.0)) - still).mean() < 1  # along them: nothing to smear
+    horizontal = _stripes(vertical=False)
+    assert np.abs(shot(horizontal, (0.0, 8.0)) - shot(horizontal, (0.0, 0.0))).mean() > 20
+
+
+def test_exposure_noise_vignetting_and_glare_move_the_image_as_expected() -> None:
+    flat = np.full((H, W, 3), 0.1, np.float32)
+    base = colour_sensor(flat, ColourState(), QUIET_COLOUR, (0, 0), np.random.default_rng(0)).astype(float)
+    brighter = colour_sensor(flat, ColourState(exposure=0.3), QUIET_COLOUR, (0, 0), np.random.default_rng(0))
+    assert brighter.astype(float).mean() > base.mean() + 5
+    assert base.std() == 0  # no noise, no vignetting: perfectly flat
+    noisy = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.0, glare_probability=0.0), (0, 0),
+                          np.random.default_rng(0)).astype(float)
+    assert 0.5 < noisy.std() < 10 and abs(noisy.mean() - base.mean()) < 1
+    vign = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.4, read_noise=0.0, shot_noise=0.0,
+                                                          glare_probability=0.0), (0, 0), np.random.default_rng(0))
+    assert vign[0, 0].mean() < vign[H // 2, W // 2].mean() - 10
+    glare = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0,
+                                                           glare_probability=1.0), (0, 0), np.random.default_rng(0))
+    assert glare.astype(float).mean() > base.mean() + 10
+
+
+def test_colour_state_random_walk() -> None:
+    cfg = ColourNoise()
+    still = advance_colour_state(ColourState(), ColourNoise(exposure_drift=0, white_balance_drift=0), 0.1,
+                                 np.random.default_rng(0))
+    assert still == ColourState()
+    finals = []
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        s = ColourState()
+        for _ in range(15):  # one second at 15 fps
+            s = advance_colour_state(s, cfg, 1 / 15, rng)
+        finals.append(s.exposure)
+    assert abs(np.std(finals) - cfg.exposure_drift) < 0.3 * cfg.exposure_drift
+    a = advance_colour_state(ColourState(), cfg, 0.1, np.random.default_rng(3))
+    assert a == advance_colour_state(ColourState(), cfg, 0.1, np.random.default_rng(3))

@@ -86,6 +86,8 @@ RAW = StoreSpec(
         ArraySpec("wheel_pose", ("frame", *POSE), "float64", "m", description="T_odom_base at each camera stamp"),
         ArraySpec("gt_pose", ("frame", *POSE), "float64", "m", required=False,
                   description="ground-truth T_world_base at each camera stamp, when the source has one"),
+        ArraySpec("rgbd_odom_pose", ("frame", *POSE), "float64", "m", required=False,
+                  description="T_odom_base from the data set's own RGB-D odometry (published BUP20/SB20 layout)"),
         ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
         ArraySpec("wheel/twist", ("wheel_sample", "6"), "float64", "m/s, rad/s", required=False,
@@ -121,28 +123,49 @@ POSES = StoreSpec(
 SEQUENCES = StoreSpec(
     kind="sequences",
     levels=("spacing",),
-    description="N-frame sample sequences ending on a labelled frame, per spacing mode.",
+    description="N-frame sample sequences ending on a labelled frame, per spacing mode (paper Eq. 8).",
     arrays=(
         ArraySpec("recording", ("sample",), "int32", None, description="index into attrs['recordings']"),
-        ArraySpec("frames", ("sample", "position"), "int32", None, description="frame indices, oldest first"),
+        ArraySpec("frames", ("sample", "position"), "int32", None,
+                  description="frame indices into the raw recording, oldest first; the last one is labelled"),
         ArraySpec("split", ("sample",), "uint8", None, description="index into attrs['splits']"),
         ArraySpec("variant", ("sample",), "int32", None, description="seeded draw number for this labelled frame"),
+        ArraySpec("clamped", ("sample",), "uint8", None, required=False,
+                  description="leading positions clamped to frame 0 at the recording start (0 = full history)"),
     ),
     group_attrs=("delta_max", "seed", "length"),
     root_attrs=("recordings", "splits"),
+    extra={"group attrs also written": "variants, start_policy (clamp | drop)",
+           "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)"},
 )
+
+#: Stored value of an invalid (du, dv) in ``registration/shift``: int16's minimum, never a valid code.
+SHIFT_INVALID = -32768
 
 REGISTRATION = StoreSpec(
     kind="registration",
     levels=("source", "spacing"),
-    description="Cached shift matrices (paper's Delta) and target depth for every consecutive pair of every sample.",
+    description=(
+        "Cached shift matrices (paper's Delta) and target depth for every consecutive pair of every sample; "
+        "sample k is sample k of sequences.zarr/<spacing>, pair p maps frames[p] to frames[p + 1]."
+    ),
     arrays=(
-        ArraySpec("shift", ("sample", "pair", "y", "x", "uv"), "float16", "px",
-                  description="(du, dv) from each source pixel to its target pixel; NaN = invalid"),
-        ArraySpec("target_depth", ("sample", "pair", "y", "x"), "float16", "m",
-                  description="depth of each source pixel in the target camera; 0 = invalid"),
+        ArraySpec("shift", ("sample", "pair", "y", "x", "uv"), "int16", "px",
+                  description="(du, dv) from each source pixel to its target pixel, fixed point: value x "
+                              "attrs['scale_factor'] px; -32768 = invalid"),
+        ArraySpec("target_depth", ("sample", "pair", "y", "x"), "uint16", "mm",
+                  description="depth of each source pixel in the target camera; 0 = invalid or unknown"),
+        ArraySpec("valid_fraction", ("sample", "pair"), "float32", None,
+                  description="share of source pixels with a valid shift"),
+        ArraySpec("recording", ("sample",), "int32", None, description="as sequences.zarr: index into its recordings"),
+        ArraySpec("frames", ("sample", "position"), "int32", None, description="as sequences.zarr: the sample's frames"),
     ),
     group_attrs=("pose_source", "spacing"),
+    root_attrs=("recordings",),
+    extra={"shift encoding": "int16 fixed point (CF-style scale_factor, a power of two chosen per image size so that "
+                             "every in-image shift fits; 1/32 px at 640x480), not float16: float16 rounds shifts of "
+                             "128-256 px by up to 0.0625 px",
+           "provenance": "attrs['croptrail']['extract_run'] and the fingerprints of the poses and sequences used"},
 )
 
 SPECS: dict[str, StoreSpec] = {spec.kind: spec for spec in (RAW, POSES, SEQUENCES, REGISTRATION)}

@@ -10,6 +10,8 @@ from data_schema.store import create_store
 from stages.extract.bagio import bag_size, find_bags, open_bag, recording_name
 from stages.extract.config import ExtractConfig
 from stages.extract.discovery import TopicInfo, assign_roles, describe_topics
+from stages.extract.errors import ExtractError
+from stages.extract.layout import LayoutJob, describe_inputs, import_layout_recording, layout_jobs
 from stages.extract.recording import ExtractJob, RecordingSummary, extract_recording
 from stages.runtime import Progress, map_ordered
 
@@ -19,17 +21,30 @@ PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["backg
 
 
 def run(config: ExtractConfig, executor: Executor, progress: Progress) -> list[RecordingSummary]:
-    bags = find_bags(config.inputs)
+    """Bags and published-layout data sets alike become one group per recording of one raw.zarr."""
+    roots, others = describe_inputs(config.inputs)
+    bags = find_bags([str(p) for p in others]) if others else []
     class_names = config.class_names or _classes_from_manifest(bags)
     provenance = {
         "config": config.model_dump(mode="json"),
-        "inputs": [{"path": str(b), "size_bytes": bag_size(b)} for b in bags],
+        "inputs": [{"path": str(b), "size_bytes": bag_size(b)} for b in [*bags, *roots]],
     }
     with create_store(config.out, "raw", provenance=provenance) as writer:
-        jobs = [ExtractJob(str(b), recording_name(b), config, str(writer.tmp_path), class_names) for b in bags]
-        summaries = map_ordered(executor, extract_recording, jobs, progress=progress, description=f"extract {len(bags)} bag(s)")
+        jobs: list[ExtractJob | LayoutJob] = [
+            ExtractJob(str(b), recording_name(b), config, str(writer.tmp_path), class_names) for b in bags
+        ]
+        for root in roots:
+            jobs.extend(layout_jobs(root, config, str(writer.tmp_path))[0])
+        names = [job.name for job in jobs]
+        if len(set(names)) != len(names):
+            raise ExtractError(f"several inputs would become the same recording {sorted({n for n in names if names.count(n) > 1})}.")
+        summaries = map_ordered(executor, _extract_one, jobs, progress=progress, description=f"extract {len(jobs)} recording(s)")
         writer.root.attrs["croptrail"] = {**writer.root.attrs["croptrail"], "recordings": [s.name for s in summaries]}
     return summaries
+
+
+def _extract_one(job: ExtractJob | LayoutJob) -> RecordingSummary:
+    return import_layout_recording(job) if isinstance(job, LayoutJob) else extract_recording(job)
 
 
 def list_topics(bag: str, config: ExtractConfig) -> list[TopicInfo]:

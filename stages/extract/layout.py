@@ -1,0 +1,272 @@
+"""Import of the authors' published data set layout (BUP20 / SB20) into the same raw.zarr as bags.
+
+Layout (reference-notes.md): ``<root>/<NAME>/<NAME>.yaml`` (image sets train/valid/eval as COCO image
+ids) and ``<NAME>.json`` (COCO instance polygons); one folder per recording with RGB images named by
+timestamp, ``depth/`` with the same names (uint16 mm), ``params.yaml`` (``intrinsics`` 3x3,
+``extrinsics`` 4x4 = camera in the robot frame), ``odometry.csv`` or ``poseDict.csv`` (wheel) and
+``rgbd_odom.csv`` (the authors' refined odometry, kept as a pose source of its own). CSV rows are
+``ts, tx, ty, tz, qx, qy, qz, qw`` with ``ts`` the image file stem.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from data_schema.geometry import interpolate_poses, make_pose
+from data_schema.spec import UNLABELED
+from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
+from stages.extract.config import ExtractConfig
+from stages.extract.decode import depth_to_mm
+from stages.extract.errors import ExtractError
+from stages.extract.recording import RecordingSummary
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+WHEEL_CSVS = ("odometry.csv", "poseDict.csv")
+RGBD_CSV = "rgbd_odom.csv"
+
+
+def is_published_dataset(path: Path) -> bool:
+    return path.is_dir() and (path / f"{path.name}.json").exists() and (path / f"{path.name}.yaml").exists()
+
+
+def recording_folders(root: Path) -> list[Path]:
+    return sorted(p for p in root.iterdir() if p.is_dir() and (p / "params.yaml").exists() and (p / "depth").is_dir())
+
+
+def stamp_from_stem(stem: str) -> int:
+    """Nanoseconds from a file stem: float seconds ('1587473227.5'), or an integer in s/ms/us/ns."""
+    try:
+        if "." in stem:
+            whole, _, frac = stem.partition(".")
+            return int(whole) * 1_000_000_000 + int((frac + "000000000")[:9])
+        value = int(stem)
+    except ValueError:
+        raise ExtractError(f"image name {stem!r} is not a timestamp; the published layout names images by time stamp.") from None
+    digits = len(str(abs(value)))
+    scale = 1 if digits >= 18 else 1_000 if digits >= 15 else 1_000_000 if digits >= 12 else 1_000_000_000
+    return value * scale
+
+
+@dataclass
+class CocoIndex:
+    """Per image file name: its COCO id, and its polygons as (class id, [N,2] points)."""
+
+    class_names: list[str]
+    image_ids: dict[str, int]
+    polygons: dict[str, list[tuple[int, list[NDArray[np.float64]]]]] = field(default_factory=dict)
+    image_sets: dict[str, set[int]] = field(default_factory=dict)
+
+
+def read_coco(root: Path, class_names: Sequence[str] | None) -> CocoIndex:
+    """Classes are the categories' supercategories (SB20: crop/weed; BUP20: pepper), background first."""
+    coco_path, sets_path = root / f"{root.name}.json", root / f"{root.name}.yaml"
+    try:
+        coco = json.loads(coco_path.read_text())
+        sets = yaml.safe_load(sets_path.read_text()) or {}
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise ExtractError(f"cannot read the annotations of {root}: {exc}") from None
+    for key in ("images", "annotations", "categories"):
+        if key not in coco:
+            raise ExtractError(f"{coco_path} is not COCO json: it has no '{key}' list.")
+    supers = [c.get("supercategory") or c["name"] for c in sorted(coco["categories"], key=lambda c: c["id"])]
+    names = list(class_names) if class_names else ["background", *dict.fromkeys(supers)]
+    category_class: dict[int, int] = {}
+    for category in coco["categories"]:
+        name = category.get("supercategory") or category["name"]
+        if name not in names:
+            raise ExtractError(f"{coco_path}: category {category['name']!r} ({name!r}) is not in extract.class_names {names}.")
+        category_class[category["id"]] = names.index(name)
+    by_id = {img["id"]: img["file_name"] for img in coco["images"]}
+    index = CocoIndex(class_names=names, image_ids={v: k for k, v in by_id.items()})
+    for ann in coco["annotations"]:
+        file_name = by_id.get(ann["image_id"])
+        segmentation = ann.get("segmentation")
+        if file_name is None or not isinstance(segmentation, list):
+            continue  # RLE (crowd) regions are not used by BUP20/SB20
+        rings = [np.asarray(ring, dtype=np.float64).reshape(-1, 2) for ring in segmentation if len(ring) >= 6]
+        index.polygons.setdefault(file_name, []).append((category_class[ann["category_id"]], rings))
+    image_sets = sets.get("image_sets", sets)
+    index.image_sets = {str(k): set(v or []) for k, v in image_sets.items() if isinstance(v, list)}
+    return index
+
+
+@dataclass(frozen=True)
+class LayoutJob:
+    folder: str
+    name: str
+    config: ExtractConfig
+    store_path: str
+    class_names: list[str]
+    image_ids: dict[str, int]
+    polygons: dict[str, list[tuple[int, list[NDArray[np.float64]]]]]
+    image_sets: dict[str, list[int]]
+
+
+def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[list[LayoutJob], list[str]]:
+    coco = read_coco(root, config.class_names)
+    folders = recording_folders(root)
+    if not folders:
+        raise ExtractError(f"{root} looks like a published data set but holds no recording folder (with params.yaml and depth/).")
+    jobs = []
+    for folder in folders:
+        def local(name: str, folder: Path = folder) -> str | None:
+            for candidate in (name, f"{folder.name}/{name}"):
+                if candidate in coco.image_ids or candidate in coco.polygons:
+                    return candidate
+            return None
+
+        images = _images(folder)
+        keys = {p.name: local(p.name) for p in images}
+        jobs.append(LayoutJob(
+            folder=str(folder), name=f"{root.name}_{folder.name}", config=config, store_path=store_path,
+            class_names=coco.class_names,
+            image_ids={n: coco.image_ids[k] for n, k in keys.items() if k in coco.image_ids},
+            polygons={n: coco.polygons[k] for n, k in keys.items() if k and k in coco.polygons},
+            image_sets={s: sorted(ids) for s, ids in coco.image_sets.items()},
+        ))
+    return jobs, coco.class_names
+
+
+def _images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _read_csv_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        parts = [p.strip() for p in line.replace(";", ",").split(",") if p.strip()]
+        if not parts or not _is_number(parts[1] if len(parts) > 1 else "x"):
+            continue  # header or blank line
+        if len(parts) != 8:
+            raise ExtractError(f"{path}:{number}: expected 8 columns 'ts, tx, ty, tz, qx, qy, qz, qw', got {len(parts)}.")
+        rows.append((stamp_from_stem(parts[0]), [float(x) for x in parts[1:]]))
+    if not rows:
+        raise ExtractError(f"{path} holds no pose rows.")
+    rows.sort(key=lambda r: r[0])
+    stamps = np.array([r[0] for r in rows], dtype=np.int64)
+    values = np.array([r[1] for r in rows])
+    return stamps, make_pose(Rotation.from_quat(values[:, 3:7]).as_matrix(), values[:, :3])
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def import_layout_recording(job: LayoutJob) -> RecordingSummary:
+    folder, config = Path(job.folder), job.config
+    params = yaml.safe_load((folder / "params.yaml").read_text()) or {}
+    try:
+        K = np.asarray(params["intrinsics"], dtype=np.float64).reshape(3, 3)
+        T_base_camera = np.asarray(params["extrinsics"], dtype=np.float64).reshape(4, 4)
+    except (KeyError, ValueError) as exc:
+        raise ExtractError(f"{folder}/params.yaml needs 'intrinsics' (3x3) and 'extrinsics' (4x4): {exc}") from None
+    wheel_csv = next((folder / n for n in WHEEL_CSVS if (folder / n).exists()), None)
+    if wheel_csv is None:
+        raise ExtractError(f"{folder} has no wheel odometry ({' or '.join(WHEEL_CSVS)}).")
+    images = _images(folder)
+    if len(images) < 2:
+        raise ExtractError(f"{folder} holds {len(images)} images; need at least 2.")
+    stamps = np.array([stamp_from_stem(p.stem) for p in images], dtype=np.int64)
+    order = np.argsort(stamps, kind="stable")
+    images, stamps = [images[i] for i in order], stamps[order]
+    wheel_stamps, wheel_poses = _read_csv_poses(wheel_csv)
+    wheel_at, inside = interpolate_poses(wheel_stamps, wheel_poses, stamps, outside="drop")
+    missing_depth = np.array([not (folder / "depth" / p.name).exists() for p in images])
+    keep = inside & ~missing_depth
+    dropped = {k: int(v) for k, v in {"no depth image": missing_depth.sum(), "outside odometry coverage": (~inside & ~missing_depth).sum()}.items() if v}
+    images, stamps, wheel_at = [p for p, k in zip(images, keep, strict=True) if k], stamps[keep], wheel_at[keep]
+    if not images:
+        raise ExtractError(f"{folder}: no image is left ({dropped}).")
+    writer = StoreWriter.attach(job.store_path, "raw")
+    group = writer.group(job.name)
+    first = _read_rgb(images[0])
+    h, w = first.shape[:2]
+    n = len(images)
+    rgb = writer.create_array(group, "rgb", (n, h, w, 3))
+    depth = writer.create_array(group, "depth", (n, h, w))
+    label = writer.create_array(group, "label", (n, h, w), fill_value=UNLABELED)
+    # an image listed in the COCO file without polygons is annotated as all background
+    labeled = np.array([p.name in job.image_ids or p.name in job.polygons for p in images])
+    for lo in range(0, n, DEFAULT_SHARD_FRAMES):
+        batch = images[lo : lo + DEFAULT_SHARD_FRAMES]
+        rgb[lo : lo + len(batch)] = np.stack([_read_rgb(p, (h, w)) for p in batch])
+        depth[lo : lo + len(batch)] = np.stack([_read_depth(folder / "depth" / p.name, (h, w), config) for p in batch])
+        if labeled[lo : lo + len(batch)].any():
+            label[lo : lo + len(batch)] = np.stack([
+                _rasterise(job.polygons.get(p.name, []), (h, w)) if labeled[lo + k] else np.full((h, w), UNLABELED, np.uint8)
+                for k, p in enumerate(batch)
+            ])
+    writer.write_array(group, "stamp_ns", stamps)
+    writer.write_array(group, "labeled", labeled)
+    writer.write_array(group, "wheel_pose", wheel_at)
+    writer.write_array(group, "wheel/stamp_ns", wheel_stamps)
+    writer.write_array(group, "wheel/pose", wheel_poses)
+    if (folder / RGBD_CSV).exists():
+        rgbd_stamps, rgbd_poses = _read_csv_poses(folder / RGBD_CSV)
+        writer.write_array(group, "rgbd_odom_pose", interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")[0])
+    frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
+    period = float(np.median(np.diff(stamps))) if n > 1 else 0.0
+    summary = RecordingSummary(
+        name=job.name, bag=str(folder), frames=n, labelled=int(labeled.sum()), colour_messages=len(order), dropped=dropped,
+        colour_rate_hz=1e9 / period if period else 0.0, stamp_jitter_ms=float(np.std(np.diff(stamps)) / 1e6) if n > 2 else 0.0,
+        odometry_coverage=float(inside.mean()), imu_samples=0, has_ground_truth=False,
+        warnings=["published layout: no IMU stream"],
+    )
+    group.attrs.update({
+        "K": K.tolist(), "distortion": [0.0] * 5, "image_size": [w, h], "T_base_camera": T_base_camera.tolist(),
+        "class_names": job.class_names, "frame_ids": {"odom": "odom", "base": "base_link", "camera": "camera"},
+        "topics": {"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
+        "image_sets": {s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()},
+        "depth_units": "mm", "source": {"folder": str(folder)},
+        "summary": {k: v for k, v in summary.__dict__.items() if k not in ("name", "bag")},
+    })
+    return summary
+
+
+def _read_rgb(path: Path, size: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ExtractError(f"{path} cannot be decoded as an image.")
+    if size and image.shape[:2] != size:
+        raise ExtractError(f"{path} is {image.shape[1]}x{image.shape[0]}, the recording's first image is {size[1]}x{size[0]}.")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDArray[np.uint16]:
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
+        raise ExtractError(f"{path} is not a single-channel uint16 depth PNG.")
+    if depth.shape != size:
+        raise ExtractError(f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: depth must be aligned to colour.")
+    return depth_to_mm(depth, "16UC1", config.depth_scale)
+
+
+def _rasterise(polygons: list[tuple[int, list[NDArray[np.float64]]]], size: tuple[int, int]) -> NDArray[np.uint8]:
+    """Background 0, then instances painted in annotation order (later ones on top, as COCO viewers do)."""
+    mask = np.zeros(size, dtype=np.uint8)
+    for class_id, rings in polygons:
+        cv2.fillPoly(mask, [np.round(r).astype(np.int32) for r in rings], int(class_id))
+    return mask
+
+
+def describe_inputs(inputs: Sequence[str]) -> tuple[list[Path], list[Path]]:
+    """Split the inputs into published data set roots and everything else (bags)."""
+    roots, rest = [], []
+    for item in inputs:
+        path = Path(item)
+        (roots if is_published_dataset(path) else rest).append(path)
+    return roots, rest
+

@@ -40,6 +40,9 @@ class ArraySpec:
     units: str | None = None
     required: bool = True
     description: str = ""
+    #: zstd level: 3 by default; 1 for camera RGB, whose sensor noise compresses only ~1.16x at any
+    #: level, so the cheaper level halves write time for the same size.
+    zstd_level: int = 3
 
     @property
     def is_image(self) -> bool:
@@ -79,7 +82,7 @@ RAW = StoreSpec(
     description="Time-synchronised RGB-D frames, poses at camera stamps and native-rate streams, one group per bag.",
     arrays=(
         ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera (colour) stamp, ns since the epoch"),
-        ArraySpec("rgb", ("frame", "y", "x", "channel"), "uint8", None, description="colour image, RGB order"),
+        ArraySpec("rgb", ("frame", "y", "x", "channel"), "uint8", None, description="colour image, RGB order", zstd_level=1),
         ArraySpec("depth", ("frame", "y", "x"), "uint16", "mm", description="depth aligned to colour, 0 = no reading"),
         ArraySpec("label", ("frame", "y", "x"), "uint8", None, description="class ids, 255 = not annotated"),
         ArraySpec("labeled", ("frame",), "bool", None, description="whether the frame carries an annotation"),
@@ -104,18 +107,44 @@ RAW = StoreSpec(
 POSES = StoreSpec(
     kind="poses",
     levels=("recording",),
-    description="Camera-rate trajectories per pose source and the quality of every refined frame pair.",
+    description=(
+        "Camera-rate trajectories per pose source (all T_odom_base, so that Eq. 1 gives the camera motion from "
+        "any of them alike) and the quality of every refined frame pair: the consecutive pairs and the gap pairs "
+        "(i, i+k), k <= delta_max, of the pose graph. Group attrs `status_names` and `flag_names` spell out the codes."
+    ),
     arrays=(
         ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera stamps, as in raw.zarr"),
-        ArraySpec("wheel", ("frame", *POSE), "float64", "m", description="T_odom_base from wheel odometry"),
-        ArraySpec("refined", ("frame", *POSE), "float64", "m", description="T_odom_base refined by RGB-D odometry"),
-        ArraySpec("kiss_icp", ("frame", *POSE), "float64", "m", required=False, description="kiss-icp cross-check"),
-        ArraySpec("gt", ("frame", *POSE), "float64", "m", required=False, description="ground truth, when known"),
+        ArraySpec("wheel", ("frame", *POSE), "float64", "m",
+                  description="T_odom_base from wheel odometry, as in raw.zarr (NaN where it had none)"),
+        ArraySpec("refined", ("frame", *POSE), "float64", "m",
+                  description="T_odom_base refined by RGB-D odometry, starting at the first wheel pose"),
+        ArraySpec("kiss_icp", ("frame", *POSE), "float64", "m", required=False,
+                  description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it aborted"),
+        ArraySpec("gt", ("frame", *POSE), "float64", "m", required=False,
+                  description="ground truth T_world_base, when the raw store has it"),
         ArraySpec("pair/source", ("pair",), "int32", None, description="source frame index i of each pair"),
         ArraySpec("pair/target", ("pair",), "int32", None, description="target frame index j of each pair"),
-        ArraySpec("pair/fitness", ("pair",), "float32", None, description="inlier fraction of the estimate"),
-        ArraySpec("pair/rmse", ("pair",), "float32", "m", description="inlier RMSE of the estimate"),
-        ArraySpec("pair/status", ("pair",), "uint8", None, description="0 = refined, 1 = fallback to wheel"),
+        ArraySpec("pair/fitness", ("pair",), "float32", None,
+                  description="fraction of source depth samples landing on matching target depth (0 = no estimate)"),
+        ArraySpec("pair/rmse", ("pair",), "float32", "m", description="RMS depth residual of those inliers; NaN = no estimate"),
+        ArraySpec("pair/status", ("pair",), "uint8", None,
+                  description="0 = refined, 1 = fallback: worse than the prior, 2 = fallback: jump beyond the prior, "
+                              "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = pruned by the pose graph"),
+        ArraySpec("pair/flags", ("pair",), "uint8", None, required=False,
+                  description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior"),
+        ArraySpec("pair/motion", ("pair", *POSE), "float64", "m", required=False,
+                  description="T_cj_ci the trajectory was built from: the accepted estimate, else the prior"),
+        ArraySpec("pair/prior", ("pair", *POSE), "float64", "m", required=False,
+                  description="T_cj_ci of the prior (wheel, paper Eq. 1; rotation from the gyro when used)"),
+        ArraySpec("pair/photometric", ("pair",), "float32", None, required=False,
+                  description="RMS grey residual (0..1) of the estimate's inliers after a brightness fit"),
+        ArraySpec("pair/cost", ("pair",), "float32", None, required=False,
+                  description="gate cost of the estimate (truncated depth + grey residuals; lower is better)"),
+        ArraySpec("pair/prior_cost", ("pair",), "float32", None, required=False, description="gate cost of the prior"),
+        ArraySpec("pair/prior_deviation", ("pair",), "float32", "m", required=False,
+                  description="translation between estimate and prior"),
+        ArraySpec("pair/prior_deviation_deg", ("pair",), "float32", "deg", required=False,
+                  description="rotation between estimate and prior"),
     ),
     group_attrs=("T_base_camera",),
 )

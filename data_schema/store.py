@@ -137,7 +137,7 @@ class StoreWriter:
             chunks=chunks,
             shards=shards,
             dtype=spec.dtype,
-            compressors=ZstdCodec(level=3),
+            compressors=ZstdCodec(level=spec.zstd_level),
             dimension_names=list(spec.dims),
             fill_value=fill_value,
         )

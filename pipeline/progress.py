@@ -42,6 +42,8 @@ class RichProgress:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        if exc is not None:  # a failed run: the error paragraph alone, without a half-full bar above it
+            self._progress.live.transient = True
         self._progress.stop()
 
     def task(self, description: str, total: int | None = None) -> _RichTask:

@@ -485,8 +485,8 @@ def test_cli_bad_bag_is_one_paragraph_exit_2(cli, tmp_path):
     result = cli.invoke(app, ["extract", str(bad), "--out", str(out), "--workers", "1"])
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()
-    # the progress line (the run had started), then the error as one paragraph: one line, no traceback
-    assert len(lines) <= 2 and "extract 1 bag(s)" in lines[0], lines
+    # the error as one paragraph: one line, no traceback, and no half-full progress bar above it
+    assert len(lines) == 1, lines
     err = lines[-1]
     assert err.startswith("error: "), lines
     assert str(bad) in err and "cannot be opened as a ROS bag" in err

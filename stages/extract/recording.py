@@ -8,6 +8,7 @@ Pass 2 decodes exactly the frames the plan keeps and writes them shard by shard.
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -349,6 +350,10 @@ def _write_frames(reader, index, plan: FramePlan, calib: Calibration, writer: St
     ordinal = {r: 0 for r in role_of.values()}
     arrays: dict[str, Any] = {}
     pending: dict[int, dict[str, NDArray[Any]]] = {}
+    # Writer threads: compressing shard k (zstd releases the GIL) overlaps reading shard k+1, and the
+    # colour and depth arrays of a shard compress on separate cores.
+    writes = ThreadPoolExecutor(max_workers=2)
+    in_flight: list[list[Future[None]]] = []
     shard = DEFAULT_SHARD_FRAMES
     next_shard = 0
     labelled = 0
@@ -380,8 +385,15 @@ def _write_frames(reader, index, plan: FramePlan, calib: Calibration, writer: St
         for f in frames:
             pending.setdefault(f, {})[role] = image
         while next_shard * shard < n and _shard_ready(pending, next_shard, shard, n, plan):
-            labelled += _flush(arrays, pending, next_shard, shard, n, plan)
+            frames_of_shard = _take_shard(pending, next_shard, shard, n)
+            if len(in_flight) >= 2:  # bound memory: at most two shards waiting for the writers
+                _wait(in_flight.pop(0))
+            labelled += sum("labels" in f for f in frames_of_shard)
+            in_flight.append(_flush(writes, arrays, frames_of_shard, next_shard * shard))
             next_shard += 1
+    for futures in in_flight:
+        _wait(futures)
+    writes.shutdown()
     if next_shard * shard < n:
         missing = [f for f in range(next_shard * shard, n) if "color" not in pending.get(f, {}) or "depth" not in pending.get(f, {})]
         raise ExtractError(f"{path}: {len(missing)} planned frames were not found on the second pass; the bag changed while reading?")
@@ -401,15 +413,29 @@ def _shard_ready(pending, s: int, shard: int, n: int, plan: FramePlan) -> bool: 
     return True
 
 
-def _flush(arrays, pending, s: int, shard: int, n: int, plan: FramePlan) -> int:  # noqa: ANN001
-    lo, hi = s * shard, min(n, (s + 1) * shard)
-    frames = [pending.pop(f) for f in range(lo, hi)]
-    arrays["rgb"][lo:hi] = np.stack([f["color"] for f in frames])
-    arrays["depth"][lo:hi] = np.stack([f["depth"] for f in frames])
+def _take_shard(pending: dict[int, dict[str, NDArray[Any]]], s: int, shard: int, n: int) -> list[dict[str, NDArray[Any]]]:
+    return [pending.pop(f) for f in range(s * shard, min(n, (s + 1) * shard))]
+
+
+def _flush(pool: ThreadPoolExecutor, arrays: dict[str, Any], frames: list[dict[str, NDArray[Any]]], lo: int) -> list[Future[None]]:
+    """Write one whole shard of each array (never a read-modify-write of a shard)."""
+    hi = lo + len(frames)
+
+    def put(name: str, data: NDArray[Any]) -> None:
+        arrays[name][lo:hi] = data
+
+    futures = [pool.submit(put, "rgb", np.stack([f["color"] for f in frames])),
+               pool.submit(put, "depth", np.stack([f["depth"] for f in frames]))]
     if any("labels" in f for f in frames):
         h, w = frames[0]["depth"].shape
-        arrays["label"][lo:hi] = np.stack([f.get("labels", np.full((h, w), UNLABELED, np.uint8)) for f in frames])
-    return sum("labels" in f for f in frames)
+        labels = np.stack([f.get("labels", np.full((h, w), UNLABELED, np.uint8)) for f in frames])
+        futures.append(pool.submit(put, "label", labels))
+    return futures
+
+
+def _wait(futures: list[Future[None]]) -> None:
+    for future in futures:
+        future.result()  # re-raises a write error here, in the stage's thread
 
 
 def _decode(role: str, msg: Any, msgtype: str, config: ExtractConfig, path: Path, k: int) -> NDArray[Any]:

@@ -199,13 +199,15 @@ def create_store(
         writer = StoreWriter(tmp, spec, provenance or {}, root_attrs or {})
         yield writer
         _validate_root(zarr.open_group(str(tmp), mode="r"), spec, where=f"{dest} (being written)")
-        _replace(tmp, dest)
+        replace_directory(tmp, dest)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _replace(tmp: Path, dest: Path) -> None:
+def replace_directory(tmp: Path, dest: Path) -> None:
+    """Move a finished directory over ``dest``: the old one is renamed aside first and deleted last, so
+    at every instant ``dest`` is either the complete old output or the complete new one."""
     old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
     if dest.exists():
         os.replace(dest, old)

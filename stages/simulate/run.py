@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import uuid
 from concurrent.futures import Executor
@@ -13,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from data_schema.errors import CroptrailError
-from data_schema.store import software_version
+from data_schema.store import replace_directory, software_version
 from stages.runtime import Progress, map_ordered
 from stages.simulate.config import SimulateConfig
 from stages.simulate.recording import RecordingJob, RecordingResult, simulate_recording
@@ -50,7 +49,7 @@ def run(config: SimulateConfig, executor: Executor, progress: Progress) -> Simul
         ]
         results = map_ordered(executor, simulate_recording, jobs, progress=progress, description=f"simulate {config.preset}")
         _write_manifest(tmp / MANIFEST, config, results)
-        _replace_dir(tmp, out)
+        replace_directory(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -71,14 +70,6 @@ def _check_destination(out: Path) -> None:
             f"refusing to write bags to {out}: it exists and is not an earlier croptrail simulation "
             f"(no {MANIFEST} inside). Choose another --out or remove it yourself."
         )
-
-
-def _replace_dir(tmp: Path, out: Path) -> None:
-    old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _moved(result: RecordingResult, tmp: Path, out: Path) -> RecordingResult:

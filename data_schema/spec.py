@@ -147,6 +147,9 @@ POSES = StoreSpec(
                   description="rotation between estimate and prior"),
     ),
     group_attrs=("T_base_camera",),
+    extra={"group attrs also written": "K, status_names, flag_names, method, prior, delta_max, kiss_icp (status, "
+                                       "message), reference, warnings",
+           "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)"},
 )
 
 SEQUENCES = StoreSpec(

@@ -81,10 +81,14 @@ def write_sequences(path: Path) -> Path:
 
 
 def write_registration(path: Path) -> Path:
-    with create_store(path, "registration") as writer:
+    with create_store(path, "registration", root_attrs={"recordings": ["rec0"]}) as writer:
         group = writer.group("wheel/regular", attrs={"pose_source": "wheel", "spacing": "regular"})
-        writer.write_array(group, "shift", np.full((SAMPLES, PAIRS, HEIGHT, WIDTH, 2), 0.5, np.float16))
-        writer.write_array(group, "target_depth", np.ones((SAMPLES, PAIRS, HEIGHT, WIDTH), np.float16))
+        shift = writer.write_array(group, "shift", np.full((SAMPLES, PAIRS, HEIGHT, WIDTH, 2), 16, np.int16))
+        shift.attrs["scale_factor"] = 1 / 32  # fixed point: 16 / 32 = 0.5 px
+        writer.write_array(group, "target_depth", np.full((SAMPLES, PAIRS, HEIGHT, WIDTH), 1000, np.uint16))
+        writer.write_array(group, "valid_fraction", np.ones((SAMPLES, PAIRS), np.float32))
+        writer.write_array(group, "recording", np.zeros(SAMPLES))
+        writer.write_array(group, "frames", np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]]))
     return path
 
 
@@ -246,3 +250,27 @@ def no_store_left(out: Path) -> None:
     assert not out.exists(), f"{out} was written although the run failed"
     leftovers = sorted(p.name for p in out.parent.glob(f".{out.name}.*"))
     assert leftovers == [], f"temporary directories left behind: {leftovers}"
+
+
+# ------------------------------------------------------------------------------------------------------
+# croptrail sequences / register: one small simulated field recording with labels every 5 frames
+# ------------------------------------------------------------------------------------------------------
+
+#: 15 frames of 320x240 in one second, labelled on frames 0, 5 and 10 (the registration tests).
+REG_SIM_SIZE = {"recordings": 1, "duration": 1.0, "width": 320, "height": 240, "fps": 15.0, "label_every": 5}
+
+
+@pytest.fixture(scope="session")
+def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """raw.zarr of one simulated field recording (seed 0, default sensor noise), extracted once per session."""
+    from stages.extract import ExtractConfig
+    from stages.extract import run as extract
+    from stages.runtime import InlineExecutor, NullProgress
+    from stages.simulate import SimulateConfig
+    from stages.simulate import run as simulate
+
+    base = tmp_path_factory.mktemp("registration-sim")
+    simulate(SimulateConfig(out=str(base / "bags"), **REG_SIM_SIZE), InlineExecutor(), NullProgress())
+    out = base / "raw.zarr"
+    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)), InlineExecutor(), NullProgress())
+    return out

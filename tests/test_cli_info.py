@@ -111,7 +111,7 @@ def test_info_json_registration(runner, make_store):
     summary = json.loads(result.stdout)
     assert list(summary["groups"]) == ["wheel/regular"]
     assert summary["levels"] == ["source", "spacing"]
-    assert summary["groups"]["wheel/regular"]["arrays"]["shift"]["dtype"] == "float16"
+    assert summary["groups"]["wheel/regular"]["arrays"]["shift"]["dtype"] == "int16"  # fixed point, see spec.py
 
 
 # ------------------------------------------------------------------------------------------- errors

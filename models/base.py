@@ -1,0 +1,42 @@
+"""What every segmentation backbone of croptrail offers, so that one recurrent wrapper fits them all.
+
+A backbone is an ``nn.Module`` mapping RGB ``[B, 3, H, W]`` in ``[0, 1]`` to logits ``[B, K, H, W]``. It
+names the decoder features where a recurrent wrapper may fuse temporal information (its *fusion levels*,
+``level_channels``: name -> channels) and, during ``forward(x, hook)``, passes each of them, in decoder
+order, through ``hook(name, feature) -> feature``: whatever the hook returns replaces the feature. The
+still-image model is ``forward(x)`` (no hook). ``level_strides`` gives each level's downsampling factor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import nn
+
+#: ``hook(level_name, feature [B, C, h, w]) -> feature [B, C, h, w]``, called once per fusion level.
+FusionHook = Callable[[str, torch.Tensor], torch.Tensor]
+
+
+@runtime_checkable
+class SegmentationBackbone(Protocol):
+    num_classes: int
+    level_channels: Mapping[str, int]
+    level_strides: Mapping[str, int]
+
+    def __call__(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor: ...
+
+    def check_input_size(self, height: int, width: int) -> None: ...
+
+
+def scaled(channels: int, width: float) -> int:
+    """``channels`` at width multiplier ``width`` (at least 1)."""
+    if width <= 0:
+        raise ValueError(f"width multiplier must be > 0, got {width}")
+    return max(1, int(round(channels * width)))
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameters (works on meta-device modules too)."""
+    return sum(p.numel() for p in module.parameters())

@@ -1,0 +1,160 @@
+"""DeepLabV3 (Chen et al. 2017, "Rethinking atrous convolution") on a ResNet-50, trained from scratch.
+
+The paper's second still-image baseline (Smitt et al. 2022, §IV-E). torchvision cannot be installed beside
+the CPU torch used here (stack-notes.md) and no pretrained weights can be downloaded, so the network is
+written out compactly; at width 1.0 it matches torchvision's ``deeplabv3_resnet50`` without the auxiliary
+head (~39.6 M parameters). Architecture, with ``w`` the width multiplier:
+
+- **ResNet-50**: stem ``conv7x7/2 (64w) -> BN -> ReLU -> maxpool3x3/2``; four stages of bottleneck blocks
+  ``[3, 4, 6, 3]`` with widths ``64w, 128w, 256w, 512w`` (expansion 4, so 256w..2048w out). Stage 2 has
+  stride 2. For output stride 16 the last stage replaces its stride by dilation 2; for output stride 8
+  stages 3 and 4 use dilation 2 and 4 (the first block of a dilated stage keeps the previous dilation,
+  as in torchvision). The last BN of every residual branch starts at zero (Goyal et al. 2017), which
+  helps training from scratch.
+- **ASPP** (256w channels): a 1x1 branch, three 3x3 atrous branches with rates (6, 12, 18) at output
+  stride 16 or (12, 24, 36) at 8, and an image-pooling branch (global average -> 1x1 conv -> ReLU, no BN:
+  BN on a 1x1 map fails for batch 1); concat -> 1x1 conv -> BN -> ReLU -> dropout (0.1).
+- **Head**: conv3x3 -> BN -> ReLU -> conv1x1 to K logits, bilinear upsampling to the input size.
+
+Fusion level for recurrent wrappers: ``"aspp"``, the ASPP output (256w channels at H/output_stride).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.base import FusionHook, scaled
+from models.errors import ModelError
+
+BLOCKS = (3, 4, 6, 3)
+ATROUS_RATES = {16: (6, 12, 18), 8: (12, 24, 36)}
+
+
+def conv_bn_relu(in_channels: int, out_channels: int, kernel: int, dilation: int = 1) -> nn.Sequential:
+    padding = dilation * (kernel // 2)
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel, padding=padding, dilation=dilation, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
+    )
+
+
+class Bottleneck(nn.Module):
+    """ResNet v1.5 bottleneck (stride on the 3x3 conv): 1x1 -> 3x3 (stride, dilation) -> 1x1 (x4), + shortcut."""
+
+    expansion = 4
+
+    def __init__(self, in_channels: int, planes: int, stride: int = 1, dilation: int = 1) -> None:
+        super().__init__()
+        out_channels = planes * self.expansion
+        self.conv1 = nn.Conv2d(in_channels, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride, padding=dilation, dilation=dilation, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, out_channels, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(out_channels)
+        nn.init.zeros_(self.bn3.weight)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != out_channels:
+            self.shortcut = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        y = F.relu(self.bn2(self.conv2(y)), inplace=True)
+        y = self.bn3(self.conv3(y))
+        return F.relu(y + self.shortcut(x), inplace=True)
+
+
+class ResNet50(nn.Module):
+    """The ResNet-50 feature extractor (no pooling, no classifier) at output stride 8 or 16."""
+
+    def __init__(self, width: float = 1.0, output_stride: int = 16, in_channels: int = 3) -> None:
+        super().__init__()
+        base = scaled(64, width)
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, base, 7, stride=2, padding=3, bias=False),
+            nn.BatchNorm2d(base),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, stride=2, padding=1),
+        )
+        # stride or dilation of stages 1..4
+        dilate = {16: (False, False, False, True), 8: (False, False, True, True)}[output_stride]
+        stages, channels, dilation = [], base, 1
+        for k, (blocks, dilated) in enumerate(zip(BLOCKS, dilate)):
+            planes = base * 2**k
+            stride = 1 if k == 0 else 2
+            previous = dilation
+            if dilated:
+                dilation, stride = dilation * stride, 1
+            layers = [Bottleneck(channels, planes, stride, previous)]
+            channels = planes * Bottleneck.expansion
+            layers += [Bottleneck(channels, planes, 1, dilation) for _ in range(blocks - 1)]
+            stages.append(nn.Sequential(*layers))
+        self.stages = nn.Sequential(*stages)
+        self.out_channels = channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.stages(self.stem(x))
+
+
+class ASPP(nn.Module):
+    """Atrous spatial pyramid pooling with image pooling (DeepLabV3 §3.3)."""
+
+    def __init__(self, in_channels: int, out_channels: int, rates: tuple[int, ...], dropout: float = 0.1) -> None:
+        super().__init__()
+        self.branches = nn.ModuleList(
+            [conv_bn_relu(in_channels, out_channels, 1)]
+            + [conv_bn_relu(in_channels, out_channels, 3, r) for r in rates]
+        )
+        self.image_pool = nn.Sequential(
+            nn.AdaptiveAvgPool2d(1), nn.Conv2d(in_channels, out_channels, 1), nn.ReLU(inplace=True)
+        )
+        self.project = nn.Sequential(
+            conv_bn_relu(out_channels * (len(rates) + 2), out_channels, 1), nn.Dropout(dropout)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pooled = self.image_pool(x).expand(-1, -1, x.shape[-2], x.shape[-1])
+        return self.project(torch.cat([branch(x) for branch in self.branches] + [pooled], dim=1))
+
+
+class DeepLabV3(nn.Module):
+    """DeepLabV3-ResNet-50 (see the module docstring); fusion level ``"aspp"``."""
+
+    def __init__(
+        self, num_classes: int, width: float = 1.0, output_stride: int = 16, dropout: float = 0.1, in_channels: int = 3
+    ) -> None:
+        super().__init__()
+        if output_stride not in ATROUS_RATES:
+            raise ModelError(f"DeepLabV3 output_stride must be 8 or 16, got {output_stride}")
+        if num_classes < 1:
+            raise ModelError(f"num_classes must be >= 1, got {num_classes}")
+        self.num_classes = num_classes
+        self.width = width
+        self.output_stride = output_stride
+        self.backbone = ResNet50(width, output_stride, in_channels)
+        channels = scaled(256, width)
+        self.aspp = ASPP(self.backbone.out_channels, channels, ATROUS_RATES[output_stride], dropout)
+        self.head = nn.Sequential(conv_bn_relu(channels, channels, 3), nn.Conv2d(channels, num_classes, 1))
+        self.level_channels = {"aspp": channels}
+        self.level_strides = {"aspp": output_stride}
+
+    def check_input_size(self, height: int, width: int) -> None:
+        s = self.output_stride
+        if height % s or width % s or height <= 0 or width <= 0:
+            raise ModelError(
+                f"DeepLabV3 at output stride {s} takes images whose sides are multiples of {s}; got {width}x{height}. "
+                f"Resize or crop to e.g. {width // s * s}x{height // s * s} (640x480 and 416x704 work)."
+            )
+
+    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+        self.check_input_size(x.shape[-2], x.shape[-1])
+        size = x.shape[-2:]
+        features = self.aspp(self.backbone(x))
+        if hook is not None:
+            features = hook("aspp", features)
+        return F.interpolate(self.head(features), size=size, mode="bilinear", align_corners=False)

@@ -1,0 +1,9 @@
+"""The error type of the models layer (a :class:`~data_schema.errors.CroptrailError`, so the CLI prints it cleanly)."""
+
+from __future__ import annotations
+
+from data_schema.errors import CroptrailError
+
+
+class ModelError(CroptrailError, ValueError):
+    """A model cannot take the request: an input size it cannot process, an unknown name, labels out of range."""

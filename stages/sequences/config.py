@@ -1,0 +1,108 @@
+"""Parameters of ``croptrail sequences`` (paper §IV "Frames Sequencing", Eq. 8).
+
+Defaults are the paper's: N = 5 frames per sample, regular spacing (δ = 1) and random spacing with
+δ ~ U{1..6}. The authors draw one random sequence per labelled frame; several seeded variants per
+labelled frame are offered because random spacing is a data augmentation.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class SpacingMode(_Strict):
+    """One spacing mode: frame gaps δ drawn uniformly from {1..delta_max} (delta_max 1 = regular spacing)."""
+
+    delta_max: int = Field(ge=1, le=1000, description="largest gap between consecutive frames (paper: 6 for random)")
+    variants: int = Field(1, ge=1, le=100, description="seeded draws per labelled frame (1 for regular spacing)")
+
+    @model_validator(mode="after")
+    def _check(self) -> SpacingMode:
+        if self.delta_max == 1 and self.variants > 1:
+            raise ValueError("delta_max 1 (regular spacing) has a single possible sequence; variants must be 1")
+        return self
+
+
+class SplitConfig(_Strict):
+    """How labelled frames are split into train / val / eval.
+
+    ``by: recording`` assigns whole recordings (no frame of one recording in two splits: no leakage
+    between neighbouring, nearly identical frames) with ``fractions`` of the recordings per split.
+    ``by: list`` takes the assignment from ``lists`` (e.g. the image sets a published data set ships):
+    each entry is a recording name (all its labelled frames), ``name#<frame index>`` or
+    ``name@<camera stamp in ns>`` (one labelled frame).
+    """
+
+    by: Literal["recording", "list"] = "recording"
+    fractions: dict[str, float] = Field(default_factory=lambda: {"train": 0.7, "val": 0.15, "eval": 0.15})
+    lists: dict[str, list[str]] | None = None
+    unlisted: Literal["error", "drop"] = Field("error", description="labelled frames no list names: an error, or left out")
+
+    @field_validator("fractions")
+    @classmethod
+    def _fractions(cls, value: dict[str, float]) -> dict[str, float]:
+        if not value:
+            raise ValueError("fractions needs at least one split")
+        for name, f in value.items():
+            if not _NAME.match(name):
+                raise ValueError(f"split name {name!r} must be letters, digits, '_', '-', '.'")
+            if not (0 <= f <= 1):
+                raise ValueError(f"fraction of split {name!r} must be in [0, 1], got {f}")
+        if not math.isclose(sum(value.values()), 1.0, abs_tol=1e-6):
+            raise ValueError(f"split fractions must sum to 1, got {sum(value.values())}")
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> SplitConfig:
+        if self.by == "list":
+            if not self.lists:
+                raise ValueError("splits.by 'list' needs splits.lists: {split: [recording, recording#frame, ...]}")
+            for name in self.lists:
+                if not _NAME.match(name):
+                    raise ValueError(f"split name {name!r} must be letters, digits, '_', '-', '.'")
+        elif self.lists is not None:
+            raise ValueError("splits.lists is only used with splits.by 'list'")
+        if len(self.names) > 255:
+            raise ValueError("at most 255 splits")
+        return self
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.lists) if self.by == "list" and self.lists else list(self.fractions)
+
+
+class SequencesConfig(_Strict):
+    """``croptrail sequences``: raw.zarr -> sequences.zarr."""
+
+    raw: str = "data/raw.zarr"
+    out: str = "data/sequences.zarr"
+    length: int = Field(5, ge=2, le=1000, description="frames per sample, N (paper: 5); the last one is labelled")
+    spacings: dict[str, SpacingMode] = Field(
+        default_factory=lambda: {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=3)},
+        description="spacing modes by name; each becomes one group of sequences.zarr",
+    )
+    seed: int = Field(0, ge=0, description="seed of every random draw (spacing gaps, split order)")
+    start: Literal["clamp", "drop"] = Field(
+        "clamp", description="samples reaching before the recording's first frame: clamp indices at 0, or drop them"
+    )
+    splits: SplitConfig = SplitConfig()
+
+    @field_validator("spacings")
+    @classmethod
+    def _spacings(cls, value: dict[str, SpacingMode]) -> dict[str, SpacingMode]:
+        if not value:
+            raise ValueError("at least one spacing mode is needed (e.g. regular: {delta_max: 1})")
+        for name in value:
+            if not _NAME.match(name):
+                raise ValueError(f"spacing name {name!r} must be letters, digits, '_', '-', '.' (it names a zarr group)")
+        return value

@@ -1,0 +1,207 @@
+"""``croptrail sequences``: paper Eq. 8 sampling, start-of-recording policy, seeding, splits, store, CLI, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from conftest import no_store_left, write_raw
+from typer.testing import CliRunner
+
+from data_schema import open_store
+from data_schema.provenance import raw_fingerprint
+from pipeline.cli import app
+from pipeline.params import ParamsError, stage_config
+from stages.runtime import NullProgress
+from stages.sequences import SequencesConfig, SequencesError, SpacingMode, SplitConfig, draw_frames
+from stages.sequences import run as sequences
+from stages.sequences.sampling import split_counts
+
+RECS = ("rec_a", "rec_b", "rec_c", "rec_d")
+
+
+@pytest.fixture
+def raw40(tmp_path: Path) -> Path:
+    """Four recordings of 40 frames, labelled on even frames (conftest's builder: labelled = frame % 2 == 0)."""
+    return write_raw(tmp_path / "raw.zarr", recordings=RECS, frames=40)
+
+
+def run(raw: Path, out: Path, **kwargs) -> object:
+    return sequences(SequencesConfig(raw=str(raw), out=str(out), **kwargs), None, NullProgress())
+
+
+def group(out: Path, spacing: str) -> dict[str, np.ndarray]:
+    g = open_store(out, kind="sequences").group(spacing)
+    return {name: np.asarray(g[name][:]) for name in ("recording", "frames", "split", "variant", "clamped")}
+
+
+# ---------------------------------------------------------------------------------------- sampling
+
+
+def test_regular_spacing_is_consecutive_frames_ending_on_each_labelled_frame(raw40, tmp_path):
+    run(raw40, tmp_path / "s.zarr")
+    g = group(tmp_path / "s.zarr", "regular")
+    assert len(g["frames"]) == 4 * 20  # every labelled frame of every recording, once
+    for frames, clamped in zip(g["frames"], g["clamped"], strict=True):
+        f = frames[-1]
+        assert f % 2 == 0  # ends on a labelled frame
+        np.testing.assert_array_equal(frames, np.maximum(np.arange(f - 4, f + 1), 0))
+        assert clamped == max(0, 4 - f)
+    assert (g["variant"] == 0).all()
+
+
+def test_random_spacing_follows_eq8(raw40, tmp_path):
+    run(raw40, tmp_path / "s.zarr", start="drop")
+    g = group(tmp_path / "s.zarr", "random")
+    gaps = np.diff(g["frames"], axis=1)
+    assert gaps.min() >= 1 and gaps.max() <= 6  # δ ~ U{1..6}, strictly increasing
+    assert g["frames"].shape[1] == 5
+    assert (g["frames"][:, -1] % 2 == 0).all()
+    # every labelled frame with room for the longest sample has its 3 variants
+    for r in range(4):
+        mine = g["recording"] == r
+        for f in range(24, 40, 2):
+            assert sorted(g["variant"][mine & (g["frames"][:, -1] == f)].tolist()) == [0, 1, 2]
+
+
+def test_gaps_are_uniform_over_1_to_delta_max():
+    draw = draw_frames(np.arange(100, 3100), length=5, delta_max=6, variants=1, seed=0, spacing="random", recording="r")
+    counts = np.bincount(np.diff(draw.frames, axis=1).ravel(), minlength=7)[1:]
+    expected = draw.frames.shape[0] * 4 / 6
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 20.5, counts  # chi-square, 5 degrees of freedom, p ~ 0.001
+
+
+def test_start_policy_clamp_repeats_frame_zero(raw40, tmp_path):
+    run(raw40, tmp_path / "s.zarr", start="clamp")
+    g = group(tmp_path / "s.zarr", "random")
+    starts = g["frames"][g["clamped"] > 0]
+    assert len(starts) > 0 and (starts[:, 0] == 0).all()
+    assert (np.diff(g["frames"], axis=1) >= 0).all()  # monotone; repeats only at the start
+    for frames, clamped in zip(g["frames"], g["clamped"], strict=True):
+        assert (frames[:clamped] == 0).all()  # the clamped positions repeat frame 0 ...
+        assert (np.diff(frames[clamped:]) >= 1).all()  # ... the rest is as drawn
+    # every labelled frame is the end of a sample, like a still-image model sees them
+    assert len(g["frames"]) == 4 * 20 * 3
+
+
+def test_start_policy_drop_keeps_full_histories_only(raw40, tmp_path):
+    summary = run(raw40, tmp_path / "s.zarr", start="drop")
+    g = group(tmp_path / "s.zarr", "regular")
+    assert (g["frames"] >= 0).all() and (g["clamped"] == 0).all()
+    assert g["frames"][:, -1].min() == 4  # frames 0 and 2 cannot have 4 frames before them
+    assert len(g["frames"]) == 4 * 18
+    assert summary.at_start["regular"] == 4 * 2
+    assert (np.diff(group(tmp_path / "s.zarr", "random")["frames"], axis=1) >= 1).all()
+    assert open_store(tmp_path / "s.zarr").group("random").attrs["start_policy"] == "drop"
+
+
+def test_seeded_reproducible_and_stable(raw40, tmp_path):
+    run(raw40, tmp_path / "a.zarr")
+    run(raw40, tmp_path / "b.zarr")
+    run(raw40, tmp_path / "c.zarr", seed=1)
+    a, b, c = (group(tmp_path / f"{n}.zarr", "random") for n in "abc")
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name])
+    assert not np.array_equal(a["frames"], c["frames"])
+    # a recording's samples do not change when other recordings come or go
+    fewer = write_raw(tmp_path / "raw2.zarr", recordings=("rec_c",), frames=40)
+    run(fewer, tmp_path / "d.zarr")
+    d = group(tmp_path / "d.zarr", "random")
+    np.testing.assert_array_equal(d["frames"], a["frames"][a["recording"] == 2])
+
+
+# ------------------------------------------------------------------------------------------- splits
+
+
+def test_split_counts():
+    assert split_counts(4, [0.7, 0.15, 0.15]) == [2, 1, 1]
+    assert split_counts(2, [0.7, 0.15, 0.15]) == [1, 1, 0]
+    assert split_counts(10, [0.7, 0.15, 0.15]) == [7, 2, 1]
+    assert split_counts(1, [0.7, 0.15, 0.15]) == [1, 0, 0]
+    assert split_counts(3, [1.0, 0.0, 0.0]) == [3, 0, 0]
+
+
+def test_split_by_recording_never_mixes_a_recording(raw40, tmp_path):
+    summary = run(raw40, tmp_path / "s.zarr")
+    store = open_store(tmp_path / "s.zarr")
+    assert store.root.attrs["splits"] == ["train", "val", "eval"]
+    assert sorted(len(v) for v in summary.split_of_recording.values()) == [1, 1, 2]
+    for spacing in ("regular", "random"):
+        g = group(tmp_path / "s.zarr", spacing)
+        for r in range(4):
+            assert len(np.unique(g["split"][g["recording"] == r])) == 1
+    assert summary.samples["regular"] == {"train": 40, "val": 20, "eval": 20}
+
+
+def test_split_by_list(raw40, tmp_path):
+    stamp_c10 = int(zarr.open_group(str(raw40), mode="r")["rec_c"]["stamp_ns"][10])
+    lists = {"train": ["rec_a", "rec_b"], "val": ["rec_c#0", "rec_c#2", f"rec_c@{stamp_c10}"], "eval": ["rec_d"]}
+    summary = run(raw40, tmp_path / "s.zarr", splits=SplitConfig(by="list", lists=lists, unlisted="drop"))
+    g = group(tmp_path / "s.zarr", "regular")
+    val = g["split"] == 1
+    assert sorted(g["frames"][val, -1].tolist()) == [0, 2, 10] and (g["recording"][val] == 2).all()
+    assert summary.samples["regular"] == {"train": 40, "val": 3, "eval": 20}
+
+
+@pytest.mark.parametrize(("lists", "unlisted", "message"), [
+    ({"train": ["rec_x"]}, "drop", r"names recording 'rec_x'.*its recordings are: rec_a, rec_b, rec_c, rec_d"),
+    ({"train": ["rec_a#3"]}, "drop", r"frame 3 of recording rec_a is not labelled"),
+    ({"train": ["rec_a#99"]}, "drop", r"recording rec_a has frames 0..39, not 99"),
+    ({"train": ["rec_a@12"]}, "drop", r"recording rec_a has no frame stamped 12 ns"),
+    ({"train": ["rec_a#x"]}, "drop", r"an integer is expected"),
+    ({"train": ["rec_a"], "val": ["rec_a#4"]}, "drop", r"frame 4 of recording rec_a is in split 'train' and in 'val'"),
+    ({"train": ["rec_a"]}, "error", r"leave 60 labelled frame\(s\) .* in no split \(rec_b#0, rec_b#2"),
+])
+def test_split_list_errors(raw40, tmp_path, lists, unlisted, message):
+    with pytest.raises(SequencesError, match=message):
+        run(raw40, tmp_path / "s.zarr", splits=SplitConfig(by="list", lists=lists, unlisted=unlisted))
+    no_store_left(tmp_path / "s.zarr")
+
+
+# --------------------------------------------------------------------------------- store, errors, CLI
+
+
+def test_store_layout_and_provenance(raw40, tmp_path):
+    run(raw40, tmp_path / "s.zarr")
+    store = open_store(tmp_path / "s.zarr", kind="sequences")
+    assert store.root.attrs["recordings"] == list(RECS)
+    assert store.provenance["extract_run"] == raw_fingerprint(open_store(raw40))
+    attrs = store.group("random").attrs
+    assert (attrs["delta_max"], attrs["variants"], attrs["length"], attrs["seed"]) == (6, 3, 5, 0)
+    assert store.group("regular")["frames"].dtype == np.int32
+
+
+def test_no_labelled_frame_is_an_error(tmp_path):
+    raw = write_raw(tmp_path / "raw.zarr", frames=3)
+    zarr.open_group(str(raw / "rec0"), mode="r+")["labeled"][:] = False
+    with pytest.raises(SequencesError, match=r"no sample could be drawn — no recording has a labelled frame"):
+        run(raw, tmp_path / "s.zarr")
+    no_store_left(tmp_path / "s.zarr")
+
+
+def test_bad_parameters(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("params.yaml").write_text("sequences:\n  spacings:\n    regular: {delta_max: 1, variants: 2}\n")
+    with pytest.raises(ParamsError, match=r"variants must be 1"):
+        stage_config("sequences", SequencesConfig)
+    Path("params.yaml").write_text("sequences:\n  splits:\n    fractions: {train: 0.5, val: 0.2}\n")
+    with pytest.raises(ParamsError, match=r"split fractions must sum to 1"):
+        stage_config("sequences", SequencesConfig)
+    Path("params.yaml").write_text("sequences:\n  length: 1\n")
+    with pytest.raises(ParamsError, match=r"'sequences.length'"):
+        stage_config("sequences", SequencesConfig)
+    with pytest.raises(ValueError, match=r"splits.by 'list' needs splits.lists"):
+        SplitConfig(by="list")
+    assert SpacingMode(delta_max=6, variants=3).variants == 3
+
+
+def test_cli(raw40, tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(app, ["sequences", "--raw", str(raw40), "--out", str(tmp_path / "s.zarr"), "--start", "drop"])
+    assert result.exit_code == 0, result.output
+    assert open_store(tmp_path / "s.zarr").group("regular").attrs["start_policy"] == "drop"
+    bad = runner.invoke(app, ["sequences", "--raw", str(tmp_path / "nothing.zarr"), "--out", str(tmp_path / "t.zarr")])
+    assert bad.exit_code == 2 and "no store at" in bad.output and "Traceback" not in bad.output

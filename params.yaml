@@ -19,3 +19,95 @@ extract:
   stamps: header          # header | receive
   odom_gap_s: 0.25        # frames inside a longer odometry gap are dropped, never interpolated
   base_frame: base_link
+
+refine:
+  # Wheel-initialised RGB-D odometry per frame pair (paper: Open3D), gated against the prior, fused by a pose
+  # graph over consecutive and delta_max-gap pairs. Defaults measured by benchmarks/bench_refine.py.
+  method: hybrid          # hybrid | intensity | point_to_plane (Open3D tensor RGB-D odometry) | icp_point_to_plane | colored_icp
+  polish: true            # point-to-plane ICP after the odometry: removes its ~0.5-1 mm per-pair bias
+  downscale: 4            # image downscale of the odometry stage (its basin; the ICP polish adds the precision)
+  delta_max: 6            # largest frame gap of the sequences (paper: random spacing U{1..6})
+  # depth_min: 0.1        # m; closer / farther depth is ignored
+  # depth_trunc: 3.0      # m (D435i: noisy beyond ~3 m)
+  # depth_edge: 0.01      # m; downscaled blocks spanning more are depth edges and left out (mixed pixels bias the motion)
+  # iterations: [10, 5]   # odometry iterations per pyramid level, coarse to fine
+  # chunk_frames: 24      # source frames per parallel job
+  # icp: {block: 4, source_step: 2, max_correspondence: 0.02, iterations: 15}   # source_step 3: ~25 % faster, less accurate on noisy depth
+  # gate:                 # accept an estimate, or fall back to the prior (wheel motion + gyro rotation)
+  #   min_fitness: 0.3            # least share of source depth samples landing on matching target depth
+  #   cost_tolerance: 0.02        # the estimate must explain the images at least as well as the prior (+2 %)
+  #   max_translation_dev: 0.01   # m, plus max_translation_dev_rel x |prior|: beyond, a "jump" the prior does not allow
+  #   max_translation_dev_rel: 0.6
+  #   max_rotation_dev_deg: 1.5
+  #   geometric_retry: true       # a rejected estimate gets a geometry-only second try (glare, exposure jumps)
+  # imu: {enabled: true, prior: true, max_disagreement_deg: 0.5}
+  # kiss_icp: {enabled: true, voxel_size: 0.03, max_range: 3.5, initial_threshold: 0.05, min_motion_th: 0.005, stride: 8}
+  # graph: {fusion: pose_graph, gaps: null, gap_stride: 2, prune_distance: 0.003}   # gaps null = [delta_max]; chain = no gap edges
+
+sequences:
+  # N-frame samples ending on every labelled frame (paper §IV "Frames Sequencing", Eq. 8).
+  length: 5               # N = 5 frames per sample (paper); loss only on the last, labelled one
+  seed: 0                 # seeds every random draw: spacing gaps and the order recordings are split in
+  start: clamp            # clamp (authors' code: indices < 0 -> 0, repeated first frame) | drop
+  spacings:               # one group of sequences.zarr per mode
+    regular:
+      delta_max: 1        # consecutive frames
+    random:
+      delta_max: 6        # gaps ~ U{1..6} (paper); the authors draw once per data set,
+      variants: 3         # here 3 seeded draws per labelled frame (augmentation)
+  splits:
+    by: recording         # recording (whole recordings, no leakage) | list (splits.lists: {train: [rec, rec#frame, rec@stamp_ns]})
+    fractions: {train: 0.7, val: 0.15, eval: 0.15}
+
+register:
+  # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
+  # data (4 recordings x 180 frames, 640x480): 288 samples x 4 pairs x 4 sources ~ 4600 pairs, ~2 GB per preset.
+  # sources: [wheel, refined, kiss_icp, gt]   # default: every source the poses store holds
+  device: cpu             # cpu | cuda | auto (cuda: run with --workers 1)
+  # batch_pairs: 1        # frame pairs per torch call; default 1 on the CPU (cache-friendly, ~2x batch 8), 16 on CUDA
+  shard_samples: 8        # samples per shard file and per parallel job
+
+train:
+  # CPU-sized default: all 24 trainings (12 experiments x 2 presets, see evaluate.experiments) in ~15 minutes
+  # on a 2-core machine (benchmarks/bench_train.py; README). The paper's configuration: params-paper.yaml (GPU).
+  # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --preset).
+  width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
+  size: [128, 96]         # network input W x H, multiples of 16 (4:3 like the 640x480 camera); paper 640x480
+  batch_size: 4           # paper: 6 (4 for the GRU models)
+  epochs: 4               # paper: up to 500
+  lr: 0.001               # Adam (paper)
+  step_size: 10           # StepLR: x gamma every 10 epochs (authors' code; the paper's text says 100)
+  gamma: 0.8
+  val_every: 1            # paper: 5
+  patience: 10            # early stopping: validations without a lower validation loss
+  monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
+  seed: 0
+  num_workers: 0          # 2 cores: the network uses both; the cache makes epochs after the first read-free
+  cache: true             # keep decoded, resized samples in memory (~150 MB for the ST models here)
+  accelerator: auto       # cpu here; a GPU when there is one
+  # strategy: ddp         # multi-GPU data parallel (devices: N, num_nodes: M)
+
+evaluate:
+  # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name> each.
+  # dvc.yaml's train stage iterates over this list (x preset), so the tables and the trainings always agree.
+  experiments:
+    - unet-random                 # Table I (all six models, random spacing; ST with refined odometry)
+    - deeplabv3-random
+    - t-gru-random
+    - st-gru-random-refined
+    - t-atte-random
+    - st-atte-random-refined
+    - t-gru-regular               # Table II (trained on regular, tested on regular and random)
+    - st-gru-regular-refined
+    - t-atte-regular
+    - st-atte-regular-refined
+    - st-gru-random-wheel         # Table III (wheel vs refined odometry)
+    - st-atte-random-wheel
+  split: eval
+  spacing: random                 # Tables I and III: trained and tested on random spacing
+  regular: regular                # Table II: trained on regular spacing
+  odometry: refined               # pose source of the ST models in Tables I and II
+  ablation_odometry: wheel        # compared against `odometry` in Table III
+  batch_size: 8
+  device: auto
+  panels: 3                       # eval samples in the qualitative figure (Fig. 5 style)

@@ -131,7 +131,8 @@ POSES = StoreSpec(
                   description="0 = refined, 1 = fallback: worse than the prior, 2 = fallback: jump beyond the prior, "
                               "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = pruned by the pose graph"),
         ArraySpec("pair/flags", ("pair",), "uint8", None, required=False,
-                  description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior"),
+                  description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior, "
+                              "8 = accepted on the geometry-only second try"),
         ArraySpec("pair/motion", ("pair", *POSE), "float64", "m", required=False,
                   description="T_cj_ci the trajectory was built from: the accepted estimate, else the prior"),
         ArraySpec("pair/prior", ("pair", *POSE), "float64", "m", required=False,

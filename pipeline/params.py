@@ -22,6 +22,11 @@ DEFAULT_PARAMS = Path("params.yaml")
 SECTIONS: dict[str, str] = {
     "simulate": "stages.simulate.config:SimulateConfig",
     "extract": "stages.extract.config:ExtractConfig",
+    "sequences": "stages.sequences.config:SequencesConfig",
+    "register": "stages.register.config:RegisterConfig",
+    "refine": "stages.refine.config:RefineConfig",
+    "train": "stages.train.config:TrainConfig",
+    "evaluate": "stages.evaluate.config:EvaluateConfig",
 }
 
 C = TypeVar("C", bound=BaseModel)

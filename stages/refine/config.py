@@ -1,0 +1,161 @@
+"""Parameters of ``croptrail refine``: one pydantic model per concern, each default next to its meaning.
+
+The defaults were measured on the simulator's presets (``benchmarks/bench_refine.py``); where a value
+comes from a sensor or from the paper, the comment says so.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+#: Per-pair estimators. The first three are Open3D's tensor ``rgbd_odometry_multi_scale`` losses, the
+#: last two Open3D's tensor ICP on clouds made from the depth images.
+Method = Literal["hybrid", "intensity", "point_to_plane", "icp_point_to_plane", "colored_icp"]
+ICP_METHODS = ("icp_point_to_plane", "colored_icp")
+#: Methods that use the colour image (a blank frame cannot be registered by them).
+PHOTOMETRIC_METHODS = ("hybrid", "intensity", "colored_icp")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class IcpConfig(_Strict):
+    """Point clouds for the ICP methods and for the ICP polish of the odometry methods."""
+
+    block: int = Field(4, ge=1, le=16, description=(
+        "clouds from depth block-averaged over block x block pixels (denoised; normals from grid neighbours); "
+        "4: ~19k points at 640x480"))
+    source_voxel: float = Field(0.0, ge=0, description=(
+        "ICP source: the cloud thinned to one point per voxel (m); 0 = use source_step"))
+    source_step: int = Field(2, ge=1, le=8, description=(
+        "the ICP source takes every k-th grid point per axis (cost ~ source points; 3: ~25 % faster, but 2 mm "
+        "instead of 0.4 mm on a real Kinect frame)"))
+    max_correspondence: float = Field(0.02, gt=0, description="ICP correspondence distance, m")
+    iterations: int = Field(15, ge=1, le=500)
+    relative_change: float = Field(1e-6, gt=0, description="ICP stops when fitness and RMSE change less than this")
+
+
+class GateConfig(_Strict):
+    """Accept an estimate or fall back to the prior (wheel motion, with the gyro's rotation when used)."""
+
+    min_fitness: float = Field(0.3, ge=0, le=1, description=(
+        "least fraction of the source's depth samples that must land on matching target depth"))
+    inlier_depth: float = Field(0.03, gt=0, description="|z_projected - z_target| below this counts as a match, m")
+    depth_sigma: float = Field(0.004, gt=0, description=(
+        "depth residual scale of the gate's cost, m (D435i noise ~2 mm at 1 m)"))
+    intensity_sigma: float = Field(0.03, gt=0, description="grey residual scale of the gate's cost (0..1 grey)")
+    cost_tolerance: float = Field(0.02, ge=-1, le=1, description=(
+        "accept only if cost(estimate) <= (1 + tolerance) cost(prior): a tie (prior already within ~0.5 mm) "
+        "goes to the estimate"))
+    max_translation_dev: float = Field(0.01, ge=0, description=(
+        "allowed |t_estimate - t_prior|, m, on top of the relative part"))
+    max_translation_dev_rel: float = Field(0.6, ge=0, description=(
+        "... plus this fraction of |t_prior| (the simulator's field slip events reach ~50 %)"))
+    max_rotation_dev_deg: float = Field(1.5, ge=0, description="allowed rotation between estimate and prior, deg")
+    stride: int = Field(4, ge=1, le=32, description="pixel stride of the gate's residuals (full resolution)")
+    geometric_retry: bool = Field(True, description=(
+        "a rejected estimate gets a second, geometry-only try (ICP from the prior): glare and exposure jumps "
+        "mislead the photometric term"))
+
+
+class InputChecks(_Strict):
+    """Per-frame checks before any estimation: frames that fail them fall back with status 'input'."""
+
+    min_valid_depth: float = Field(0.05, ge=0, le=1, description="least fraction of pixels with depth in range")
+    min_texture: float = Field(0.004, ge=0, description=(
+        "least mean |grey gradient| (0..1 per pixel) for the photometric methods"))
+
+
+class ImuConfig(_Strict):
+    """Gyro-integrated rotation per pair: a cross-check, and (``prior``) the rotation of the prior."""
+
+    enabled: bool = True
+    prior: bool = Field(True, description="use the gyro rotation with the wheel translation as prior and fallback")
+    max_disagreement_deg: float = Field(0.5, gt=0, description=(
+        "flag pairs whose refined rotation differs more from the gyro's"))
+
+
+class KissIcpConfig(_Strict):
+    """kiss-icp 1.3 cross-check, with the short-range settings RGB-D clouds need (stack-notes.md)."""
+
+    enabled: bool = True
+    voxel_size: float = Field(0.03, gt=0, description="m; KISSConfig leaves it None (TypeError)")
+    max_range: float = Field(3.5, gt=0, description="m; the LiDAR default 100 m aborts on RGB-D clouds")
+    min_range: float = Field(0.1, ge=0, description="m")
+    initial_threshold: float = Field(0.05, gt=0, description="m; the LiDAR default 2.0 aborts on RGB-D clouds")
+    min_motion_th: float = Field(0.005, gt=0, description="m")
+    deskew: bool = Field(False, description="RGB-D frames are global-shutter snapshots: nothing to deskew")
+    stride: int = Field(8, ge=1, le=32, description="pixel stride of the clouds handed to kiss-icp (8: ~4.8k points)")
+    timeout_s: float = Field(1800.0, gt=0, description="the subprocess is killed after this long")
+    disagreement: float = Field(0.03, gt=0, description=(
+        "flag pairs whose kiss-icp translation differs more, m (kiss-icp itself is off by ~1-15 mm per pair "
+        "on these RGB-D clouds)"))
+    disagreement_deg: float = Field(1.0, gt=0, description="flag pairs whose kiss-icp rotation differs more, deg")
+
+
+class GraphConfig(_Strict):
+    """How the frame pairs become a trajectory: a pose graph over consecutive and gap edges, or a chain."""
+
+    fusion: Literal["pose_graph", "chain"] = Field("pose_graph", description="chain = consecutive edges only")
+    gaps: list[int] | None = Field(None, description="frame gaps of the extra edges (default: [delta_max]); [] = none")
+    gap_stride: int = Field(2, ge=1, description=(
+        "a gap edge from every k-th frame (1: ~15 % slower, RPE over delta_max ~0.05 mm lower on the simulator)"))
+    sigma_translation: float = Field(0.0005, gt=0, description="expected error of an accepted estimate, m")
+    sigma_rotation_deg: float = Field(0.03, gt=0, description="expected error of an accepted estimate, deg")
+    fallback_sigma_translation: float = Field(0.004, gt=0, description="expected error of the prior per pair, m")
+    fallback_sigma_rotation_deg: float = Field(0.3, gt=0, description="expected error of the prior per pair, deg")
+    prune_distance: float = Field(0.003, gt=0, description="gap edges whose residual exceeds ~this (m) are pruned")
+
+
+class RefineConfig(_Strict):
+    """``croptrail refine``: raw.zarr -> poses.zarr (+ reports/refine)."""
+
+    raw: str = Field("data/raw.zarr", description="input raw store")
+    out: str = Field("data/poses.zarr", description="output poses store")
+    report: str | None = Field("reports/refine", description="report folder (JSON, TUM files, PNGs); null = none")
+    method: Method = Field("hybrid", description="per-pair estimator")
+    polish: bool = Field(True, description="refine odometry results by point-to-plane ICP on depth clouds")
+    downscale: int = Field(4, ge=1, le=8, description=(
+        "image downscale of the RGB-D odometry (1 = full resolution); the ICP polish brings back the precision"))
+    depth_min: float = Field(0.1, ge=0, description="closer depth is ignored, m")
+    depth_trunc: float = Field(3.0, gt=0, description="farther depth is ignored, m (D435i: noisy beyond ~3 m)")
+    depth_edge: float = Field(0.01, gt=0, description=(
+        "a downscaled block whose readings span more (m) is a depth edge and is left out: mixed leaf/soil "
+        "depth biases the motion along the rows"))
+    depth_noise: float = Field(0.002, ge=0, description=(
+        "depth noise std at 1 m, m, growing with z^2 (D435i ~2 mm); a block may span 3 sigma of it"))
+    iterations: list[int] = Field([10, 5], min_length=1, max_length=6,
+                                  description="odometry iterations per pyramid level, coarse to fine")
+    depth_outlier_trunc: float = Field(0.07, gt=0, description="Open3D odometry: depth association cut-off, m")
+    depth_huber_delta: float = Field(0.05, gt=0, description="Open3D odometry: Huber delta of the depth term, m")
+    intensity_huber_delta: float = Field(0.1, gt=0, description="Open3D odometry: Huber delta of the intensity term")
+    delta_max: int = Field(6, ge=1, le=30, description="largest frame gap the sequences use (paper: 6)")
+    chunk_frames: int = Field(24, ge=2, description="source frames per parallel job")
+    icp: IcpConfig = IcpConfig()
+    gate: GateConfig = GateConfig()
+    checks: InputChecks = InputChecks()
+    imu: ImuConfig = ImuConfig()
+    kiss_icp: KissIcpConfig = KissIcpConfig()
+    graph: GraphConfig = GraphConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> RefineConfig:
+        if self.depth_min >= self.depth_trunc:
+            raise ValueError(f"depth_min ({self.depth_min} m) must be below depth_trunc ({self.depth_trunc} m)")
+        if any(k < 1 for k in self.iterations):
+            raise ValueError("iterations must be positive per pyramid level")
+        for gap in self.gap_list:
+            if not 2 <= gap <= self.delta_max:
+                raise ValueError(f"graph.gaps holds {gap}; gap edges must lie in [2, delta_max={self.delta_max}]")
+        return self
+
+    @property
+    def gap_list(self) -> list[int]:
+        """Frame gaps of the extra edges (consecutive edges are always made)."""
+        if self.graph.fusion == "chain":
+            return []
+        gaps = [self.delta_max] if self.graph.gaps is None else self.graph.gaps
+        return sorted({g for g in gaps if g > 1})

@@ -1,0 +1,56 @@
+"""kiss-icp over one recording, run as ``python -m stages.refine.kiss_worker JOB.json OUT.npz``.
+
+It runs in a process of its own because kiss-icp's C++ core aborts the whole process (SOPHUS_ENSURE,
+exit 134) on inputs it dislikes, which Python cannot catch. It writes ``OUT.npz`` with the poses
+``T_c0_ck`` (camera 0 <- camera k) of every frame only when it finishes; progress goes to stderr as
+``frame <k>`` lines so that the parent can say how far it got before an abort.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+BLOCK = 32
+
+
+def main(job_path: str, out_path: str) -> int:
+    import zarr
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    job = json.loads(open(job_path).read())
+    K = np.asarray(job["K"], dtype=np.float64)
+    config = KISSConfig()
+    config.data.max_range = job["max_range"]
+    config.data.min_range = job["min_range"]
+    config.data.deskew = job["deskew"]
+    config.mapping.voxel_size = job["voxel_size"]
+    config.adaptive_threshold.initial_threshold = job["initial_threshold"]
+    config.adaptive_threshold.min_motion_th = job["min_motion_th"]
+    config.registration.max_num_threads = job.get("threads", 1)
+    odometry = KissICP(config)
+    depth = zarr.open_group(job["raw"], mode="r")[job["recording"]]["depth"]
+    s = job["stride"]
+    n = depth.shape[0]
+    v, u = np.mgrid[0 : depth.shape[1] : s, 0 : depth.shape[2] : s]
+    poses = np.empty((n, 4, 4))
+    for lo in range(0, n, BLOCK):
+        block = depth[lo : min(n, lo + BLOCK), ::s, ::s]
+        for k, d_mm in enumerate(block):
+            z = d_mm.astype(np.float64) * 1e-3
+            keep = (z >= job["depth_min"]) & (z <= job["depth_trunc"])
+            x = (u[keep] - K[0, 2]) / K[0, 0] * z[keep]
+            y = (v[keep] - K[1, 2]) / K[1, 1] * z[keep]
+            points = np.stack([x, y, z[keep]], axis=-1)
+            odometry.register_frame(np.ascontiguousarray(points), np.zeros(len(points)))
+            poses[lo + k] = odometry.last_pose
+            print(f"frame {lo + k}", file=sys.stderr, flush=True)
+    np.savez(out_path, poses=poses)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1], sys.argv[2]))

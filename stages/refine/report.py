@@ -1,0 +1,287 @@
+"""The refine report: metrics per recording and source, gate statistics, TUM files and PNG plots.
+
+Layout of ``<report>/``::
+
+    refine.json                          metrics of every recording (DVC metrics file)
+    tum/<recording>/<source>.tum         every trajectory (T_odom_base), for evo
+    plots/<recording>_trajectories.png   top-down (x-y) view of all sources
+    plots/<recording>_pair_errors.png    per-pair translation error vs frame index (1 and delta_max frames)
+
+The report folder is written beside its destination and renamed into place, like the stores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from data_schema.geometry import invert, write_tum
+from stages.refine.config import RefineConfig
+from stages.refine.errors import RefineError
+from stages.refine.metrics import ate, camera_motions, reprojection_px, rpe, stats
+from stages.refine.quality import FLAG_IMU, FLAG_KISS, FLAG_RETRY, PRUNED, REFINED, STATUS_NAMES
+
+if TYPE_CHECKING:
+    from stages.refine.run import RecordingOutput
+
+SOURCE_ORDER = ("wheel", "refined", "kiss_icp", "gt")
+COLOURS = {"wheel": "tab:orange", "refined": "tab:blue", "kiss_icp": "tab:green", "gt": "black"}
+
+
+# -------------------------------------------------------------------------------------------- measure
+
+
+def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
+    """RPE (1 and delta_max frames), ATE and reprojection error per source, plus gate statistics."""
+    E = out.camera.T_base_camera
+    ref_name = out.reference
+    reference = out.trajectories[ref_name]
+    gaps = sorted({1, config.delta_max})
+    sources: dict[str, Any] = {}
+    for name in SOURCE_ORDER:
+        if name not in out.trajectories or name == ref_name:
+            continue
+        traj = out.trajectories[name]
+        if not np.isfinite(traj).all(axis=(1, 2)).any():
+            sources[name] = {"available": False}
+            continue
+        entry: dict[str, Any] = {"rpe": {}, "ate_m": ate(traj, reference)}
+        for gap in gaps:
+            t_err, r_err = rpe(traj, reference, E, gap)
+            entry["rpe"][str(gap)] = {"translation_m": stats(t_err), "rotation_deg": stats(r_err)}
+        entry["reprojection_px"] = {str(config.delta_max): stats(_pixel_errors(out, traj, reference, config.delta_max))}
+        sources[name] = entry
+    return {
+        "frames": int(out.stamp_ns.size),
+        "pairs": int(len(out.edges)),
+        "reference": ref_name,
+        "prior": out.prior_kind,
+        "median_depth_m": _float(out.depth_median),
+        "sources": sources,
+        "gate": gate_statistics(out),
+        "cross_checks": _cross_checks(out),
+        "seconds_estimating": out.seconds,
+        "warnings": out.warnings,
+    }
+
+
+def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
+    """Counts per status for consecutive and gap pairs; with ground truth, how often the gate was wrong.
+
+    ``wrong_accept_rate``: accepted estimates whose camera-motion error (vs ground truth) exceeds the
+    prior's, over all accepted estimates. ``wrong_reject_rate``: rejected estimates (with an estimate)
+    that were in fact better than the prior, over those rejections.
+    """
+    gaps = out.edges[:, 1] - out.edges[:, 0]
+    result: dict[str, Any] = {}
+    for label, mask in (("consecutive", gaps == 1), ("gap", gaps > 1)):
+        counts = {name: int(((out.status == code) & mask).sum()) for code, name in enumerate(STATUS_NAMES)}
+        total = int(mask.sum())
+        result[label] = {"pairs": total, "status": counts,
+                         "accept_rate": _float(counts["refined"] / total) if total else None,
+                         "accepted_on_geometric_retry": int((((out.flags & FLAG_RETRY) > 0) & mask).sum())}
+    gt = out.trajectories.get("gt")
+    if gt is None or not len(out.edges):
+        result["wrong_accept_rate"] = None
+        return result
+    E = out.camera.T_base_camera
+    i, j = out.edges[:, 0], out.edges[:, 1]
+    truth = invert(E) @ invert(gt[j]) @ gt[i] @ E
+    ok = np.isfinite(truth).all(axis=(1, 2))
+    has_est = np.isfinite(out.estimate).all(axis=(1, 2)) & ok
+    err_est = np.full(len(out.edges), np.nan)
+    err_prior = np.full(len(out.edges), np.nan)
+    err_est[has_est] = np.linalg.norm((invert(truth[has_est]) @ out.estimate[has_est])[:, :3, 3], axis=1)
+    err_prior[ok] = np.linalg.norm((invert(truth[ok]) @ out.prior[ok])[:, :3, 3], axis=1)
+    accepted = ((out.status == REFINED) | (out.status == PRUNED)) & has_est
+    rejected = ~accepted & has_est
+    wrong = accepted & (err_est > err_prior)
+    missed = rejected & (err_est < err_prior)
+    result.update({
+        "accepted": int(accepted.sum()),
+        "wrong_accepts": int(wrong.sum()),
+        "wrong_accept_rate": _float(wrong.sum() / accepted.sum()) if accepted.any() else None,
+        "wrong_accepts_by_more_than_1mm": int((accepted & (err_est > err_prior + 1e-3)).sum()),
+        "rejected_with_estimate": int(rejected.sum()),
+        "wrong_reject_rate": _float(missed.sum() / rejected.sum()) if rejected.any() else None,
+        "accepted_error_m": stats(err_est[accepted]),
+        "accepted_prior_error_m": stats(err_prior[accepted]),
+    })
+    return result
+
+
+def _cross_checks(out: RecordingOutput) -> dict[str, Any]:
+    consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
+    kiss = {"status": "disabled", "message": "kiss-icp cross-check disabled"} if out.kiss is None else {
+        "status": out.kiss.status, "message": out.kiss.message, "frames": out.kiss.frames_done, "seconds": out.kiss.seconds}
+    if "kiss_icp" in out.trajectories:
+        flagged = np.flatnonzero((out.flags & FLAG_KISS).astype(bool) & consecutive)
+        kiss["disagreeing_consecutive_pairs"] = int(len(flagged))
+        kiss["disagreeing_frames"] = [int(out.edges[k, 0]) for k in flagged[:50]]
+    flagged = np.flatnonzero((out.flags & FLAG_IMU).astype(bool))
+    imu = {"flagged_pairs": int(len(flagged)), "flagged": [[int(out.edges[k, 0]), int(out.edges[k, 1])] for k in flagged[:50]]}
+    return {"kiss_icp": kiss, "imu": imu}
+
+
+def _pixel_errors(out: RecordingOutput, traj: np.ndarray, reference: np.ndarray, gap: int) -> np.ndarray:
+    """Mean reprojection error (px) of each frame's probe points over ``gap`` frames, estimate vs reference."""
+    E = out.camera.T_base_camera
+    est = camera_motions(traj, E, gap)
+    ref = camera_motions(reference, E, gap)
+    values = np.full(len(est), np.nan)
+    for i in range(len(est)):
+        if i in out.probes and np.isfinite(est[i]).all() and np.isfinite(ref[i]).all():
+            values[i] = reprojection_px(out.probes[i], out.camera.K, est[i], ref[i])
+    return values
+
+
+def _float(value: float) -> float | None:
+    return float(value) if value is not None and np.isfinite(value) else None
+
+
+# ---------------------------------------------------------------------------------------------- write
+
+
+def write_report(folder: str, config: RefineConfig, outputs: list[RecordingOutput]) -> Path:
+    dest = Path(folder)
+    if dest.exists() and not dest.is_dir():
+        raise RefineError(f"the report path {dest} exists and is not a folder; choose another --report.")
+    if dest.exists() and any(dest.iterdir()) and not (dest / "refine.json").exists():
+        raise RefineError(f"refusing to replace {dest}: it is not empty and holds no refine.json (not a refine report). "
+                          "Choose another --report folder.")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        tmp.mkdir()
+        summary = {
+            "method": config.method, "polish": config.polish, "downscale": config.downscale, "delta_max": config.delta_max,
+            "fusion": config.graph.fusion, "gaps": config.gap_list, "recordings": {o.name: o.metrics for o in outputs},
+            "overall": _overall(outputs, config),
+        }
+        (tmp / "refine.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+        for out in outputs:
+            folder_tum = tmp / "tum" / out.name
+            folder_tum.mkdir(parents=True)
+            for source, poses in out.trajectories.items():
+                ok = np.isfinite(poses).all(axis=(1, 2))
+                if ok.any():
+                    write_tum(folder_tum / f"{source}.tum", out.stamp_ns[ok], poses[ok])
+        (tmp / "plots").mkdir()
+        for out in outputs:
+            plot_trajectories(out, tmp / "plots" / f"{out.name}_trajectories.png")
+            plot_pair_errors(out, config, tmp / "plots" / f"{out.name}_pair_errors.png")
+        old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+        if dest.exists():
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+        shutil.rmtree(old, ignore_errors=True)
+    except OSError as exc:
+        raise RefineError(f"cannot write the report to {dest}: {exc}") from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return dest
+
+
+def _overall(outputs: list[RecordingOutput], config: RefineConfig) -> dict[str, Any]:
+    """Medians pooled over recordings: the figures the benchmark and DVC compare."""
+    gap = str(config.delta_max)
+    result: dict[str, Any] = {}
+    for source in ("wheel", "refined", "kiss_icp"):
+        values = [o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"] for o in outputs
+                  if source in o.metrics["sources"] and o.metrics["sources"][source].get("rpe")
+                  and o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"] is not None]
+        result[f"{source}_rpe{gap}_translation_median_m"] = float(np.median(values)) if values else None
+    w, r = result.get(f"wheel_rpe{gap}_translation_median_m"), result.get(f"refined_rpe{gap}_translation_median_m")
+    result["refined_over_wheel"] = r / w if w and r is not None else None
+    accepted = sum(o.metrics["gate"].get("accepted", 0) or 0 for o in outputs)
+    wrong = sum(o.metrics["gate"].get("wrong_accepts", 0) or 0 for o in outputs)
+    result["wrong_accept_rate"] = wrong / accepted if accepted else None
+    return result
+
+
+def plot_trajectories(out: RecordingOutput, path: Path) -> None:
+    """Left: top-down (x-y) view of every source, to scale. Right: each source's distance from the reference
+    position per frame (all start at the same pose), which shows the drift the to-scale view cannot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(13, 5.5), dpi=110, gridspec_kw={"width_ratios": [1.2, 1]})
+    reference = out.trajectories[out.reference]
+    for name in SOURCE_ORDER:
+        poses = out.trajectories.get(name)
+        if poses is None:
+            continue
+        ok = np.isfinite(poses).all(axis=(1, 2))
+        if not ok.any():
+            continue
+        xy = poses[ok, :2, 3]
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=COLOURS[name], lw=2.2 if name == "refined" else 1.4, label=name, alpha=0.85)
+        ax.plot(xy[:1, 0], xy[:1, 1], "o", color=COLOURS[name], ms=4)
+        if name != out.reference:
+            both = ok & np.isfinite(reference).all(axis=(1, 2))
+            dist = np.linalg.norm(poses[both, :3, 3] - reference[both, :3, 3], axis=1)
+            ax_err.plot(np.flatnonzero(both), 1000 * np.maximum(dist, 1e-6), "-", color=COLOURS[name], lw=1.4, label=name)
+    refined = out.trajectories["refined"]
+    fallback = np.flatnonzero((out.status != REFINED) & ((out.edges[:, 1] - out.edges[:, 0]) == 1) & (out.status != PRUNED))
+    if len(fallback):
+        p = refined[out.edges[fallback, 0], :2, 3]
+        ax.plot(p[:, 0], p[:, 1], "x", color="red", ms=6, label=f"fallback ({len(fallback)} pairs)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m] (odom)")
+    ax.set_ylabel("y [m] (odom)")
+    ax.set_title("top-down, to scale")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax_err.set_yscale("log")
+    ax_err.set_xlabel("frame index")
+    ax_err.set_ylabel(f"distance from {out.reference} position [mm]")
+    ax_err.set_title("drift (no alignment; refined and kiss-icp start at the first wheel pose)")
+    ax_err.grid(alpha=0.3, which="both")
+    if ax_err.lines:
+        ax_err.legend(loc="best", fontsize=8)
+    fig.suptitle(f"{out.name}: trajectories (T_odom_base)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_pair_errors(out: RecordingOutput, config: RefineConfig, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    reference = out.trajectories[out.reference]
+    E = out.camera.T_base_camera
+    gaps = sorted({1, config.delta_max})
+    fig, axes = plt.subplots(len(gaps), 1, figsize=(9, 3.2 * len(gaps)), dpi=110, sharex=True, squeeze=False)
+    for ax, gap in zip(axes[:, 0], gaps, strict=True):
+        for name in SOURCE_ORDER:
+            if name == out.reference or name not in out.trajectories:
+                continue
+            t_err, _ = rpe(out.trajectories[name], reference, E, gap)
+            if not np.isfinite(t_err).any():
+                continue
+            ax.plot(np.arange(len(t_err)), 1000 * np.maximum(t_err, 1e-6), "-", color=COLOURS[name], lw=1.2, label=name)
+        mask = (out.edges[:, 1] - out.edges[:, 0]) == gap
+        bad = out.edges[mask & (out.status != REFINED) & (out.status != PRUNED), 0]
+        for k in bad:
+            ax.axvspan(k - 0.5, k + 0.5, color="red", alpha=0.12, lw=0)
+        ax.set_ylabel(f"translation error [mm]\nover {gap} frame(s)")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("source frame index i (red: the pair fell back to the prior)")
+    fig.suptitle(f"{out.name}: relative camera motion error vs {out.reference}")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,455 @@
+"""The refine stage: raw.zarr -> poses.zarr and reports/refine, in named steps.
+
+    read recordings -> plan pairs and priors (wheel, Eq. 1; gyro rotation) -> estimate + gate per pair
+    (parallel, with the kiss-icp cross-checks) -> fuse into trajectories -> cross-check -> measure -> write
+
+A recording without wheel odometry (``wheel_pose`` not finite) is refined from the identity motion (with
+the gyro's rotation when there is an IMU), with a warning: the gate then has no prior to compare with and
+accepts on the estimate's own fitness, and a rejected pair keeps the identity motion.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from data_schema.errors import StoreError
+from data_schema.geometry import invert
+from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
+from data_schema.store import Store, create_store, open_store
+from stages.refine.config import RefineConfig
+from stages.refine.errors import RefineError
+from stages.refine.frames import Camera
+from stages.refine.graph import fuse
+from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
+from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
+from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
+from stages.refine.report import measure, write_report
+from stages.refine.quality import (
+    FALLBACK_INPUT,
+    FALLBACK_JUMP,
+    FLAG_IMU,
+    FLAG_KISS,
+    FLAG_NAMES,
+    FLAG_NO_WHEEL,
+    FLAG_RETRY,
+    PRUNED,
+    REFINED,
+    STATUS_NAMES,
+    deviation,
+)
+from stages.runtime import InlineExecutor, Progress, map_ordered
+
+#: How many frame numbers a warning lists before it says "and N more".
+LIST_AT_MOST = 8
+
+
+@dataclass
+class RecordingInput:
+    name: str
+    camera: Camera
+    stamp_ns: NDArray[np.int64]
+    wheel: NDArray[np.float64]
+    gt: NDArray[np.float64] | None
+    gyro: GyroTrack | None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.stamp_ns)
+
+
+@dataclass
+class Plan:
+    edges: NDArray[np.int32]
+    priors: NDArray[np.float64]
+    has_prior: NDArray[np.bool_]
+    gyro_rotation: NDArray[np.float64] | None   # [edges, 3, 3] camera rotation from the gyro (NaN where uncovered)
+    prior_kind: str
+
+
+@dataclass
+class RecordingOutput:
+    """Everything refine found for one recording: what goes into poses.zarr and the report."""
+
+    name: str
+    camera: Camera
+    stamp_ns: NDArray[np.int64]
+    trajectories: dict[str, NDArray[np.float64]]
+    edges: NDArray[np.int32]
+    status: NDArray[np.uint8]
+    flags: NDArray[np.uint8]
+    motion: NDArray[np.float64]
+    estimate: NDArray[np.float64]
+    prior: NDArray[np.float64]
+    fitness: NDArray[np.float32]
+    rmse: NDArray[np.float32]
+    photometric: NDArray[np.float32]
+    cost: NDArray[np.float32]
+    prior_cost: NDArray[np.float32]
+    deviation_t: NDArray[np.float32]
+    deviation_r: NDArray[np.float32]
+    probes: dict[int, NDArray[np.float32]]
+    depth_median: float
+    prior_kind: str
+    kiss: KissResult | None
+    seconds: float
+    warnings: list[str]
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def reference(self) -> str:
+        return "gt" if "gt" in self.trajectories else "refined"
+
+
+@dataclass
+class RefineSummary:
+    out: str
+    report: str | None
+    recordings: list[RecordingOutput]
+    seconds: float
+    consecutive_pairs: int
+    timings: dict[str, float] = field(default_factory=dict)
+    #: CPU seconds of the parallel work (pair jobs and kiss-icp subprocesses), wherever it ran.
+    worker_cpu_seconds: float = 0.0
+
+    @property
+    def pairs_per_second(self) -> float:
+        return self.consecutive_pairs / self.seconds if self.seconds > 0 else float("nan")
+
+
+def run(config: RefineConfig, executor: Executor, progress: Progress) -> RefineSummary:
+    clock = _Clock()
+    raw = _open_raw(config.raw)
+    inputs = [_read_recording(raw, name, config) for name in raw.groups]
+    plans = [_plan(rec, config) for rec in inputs]
+    clock.lap("read")
+    chunk_results, kiss_results = _estimate(config, inputs, plans, executor, progress)
+    clock.lap("estimate")
+    outputs = [
+        _assemble(rec, plan, chunk_results.get(rec.name, []), kiss_results.get(rec.name), config)
+        for rec, plan in zip(inputs, plans, strict=True)
+    ]
+    for out in outputs:
+        out.metrics = measure(out, config)
+    clock.lap("fuse")
+    _write_poses(config, raw, outputs)
+    clock.lap("write")
+    if config.report:
+        write_report(config.report, config, outputs)
+        clock.lap("report")
+    pairs = sum(max(0, out.stamp_ns.size - 1) for out in outputs)
+    cpu = sum(c.cpu_seconds for chunks in chunk_results.values() for c in chunks)
+    cpu += sum(k.cpu_seconds for k in kiss_results.values())
+    return RefineSummary(config.out, config.report, outputs, clock.total, pairs, clock.laps, cpu)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.start = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = now - self.last
+        self.last = now
+
+    @property
+    def total(self) -> float:
+        return time.perf_counter() - self.start
+
+
+# ---------------------------------------------------------------------------------------- read + plan
+
+
+def _open_raw(path: str) -> Store:
+    store = open_store(path, "raw")  # a StoreError names the file and what is wrong with it
+    return store
+
+
+def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInput:
+    group = raw.group(name)
+    where = f"{raw.path}/{name}"
+    try:
+        K = np.asarray(group.attrs["K"], dtype=np.float64)
+        E = np.asarray(group.attrs["T_base_camera"], dtype=np.float64)
+        width, height = (int(v) for v in group.attrs["image_size"])
+    except (TypeError, ValueError) as exc:
+        raise RefineError(f"{where}: unreadable calibration attrs ({exc}); re-run `croptrail extract`.") from None
+    if K.shape != (3, 3) or E.shape != (4, 4) or not np.isfinite(K).all() or not np.isfinite(E).all():
+        raise RefineError(f"{where}: K must be a finite 3x3 and T_base_camera a finite 4x4 matrix "
+                          f"(got {K.shape} and {E.shape}); fix the calibration and re-run `croptrail extract`.")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise RefineError(f"{where}: K has non-positive focal lengths {K[0, 0]}, {K[1, 1]}; the calibration is broken.")
+    stamps = np.asarray(group["stamp_ns"][:], dtype=np.int64)
+    wheel = np.asarray(group["wheel_pose"][:], dtype=np.float64)
+    warnings: list[str] = []
+    gt = None
+    if "gt_pose" in group:
+        gt = np.asarray(group["gt_pose"][:], dtype=np.float64)
+        if not np.isfinite(gt).all():
+            bad = int((~np.isfinite(gt).all(axis=(1, 2))).sum())
+            warnings.append(f"ground truth is missing for {bad} of {len(gt)} frames: metrics skip the pairs that "
+                            "touch them")
+    else:
+        warnings.append("no ground truth: RPE and ATE are measured against the refined trajectory")
+    have_wheel = np.isfinite(wheel).all(axis=(1, 2))
+    if not have_wheel.any():
+        warnings.append("no wheel odometry (wheel_pose is not finite): every pair was refined from the identity motion "
+                        "and the gate could not compare estimates with a prior; check the recording's odometry")
+    elif not have_wheel.all():
+        warnings.append(f"wheel odometry is missing for {int((~have_wheel).sum())} frames: their pairs start from "
+                        "the identity")
+    gyro = None
+    if config.imu.enabled:
+        if "imu/angular_velocity" in group and "imu/stamp_ns" in group:
+            T_base_imu = group.attrs.get("T_base_imu")
+            if T_base_imu is None:
+                warnings.append("the IMU has no extrinsics (T_base_imu); its axes are assumed to be base_link's")
+            gyro = integrate_gyro(group["imu/stamp_ns"][:], group["imu/angular_velocity"][:],
+                                  None if T_base_imu is None else np.asarray(T_base_imu, dtype=np.float64))
+            if gyro is None:
+                warnings.append("the IMU stream has fewer than two usable samples: no gyro cross-check")
+        else:
+            warnings.append("no IMU stream: no gyro cross-check, the prior's rotation is the wheel's")
+    if len(stamps) < 2:
+        warnings.append(f"only {len(stamps)} frame(s): nothing to refine, the refined trajectory is the wheel's")
+    return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings)
+
+
+def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:
+    """Every edge (consecutive, and the gap edges of the pose graph) with its prior camera motion."""
+    n = rec.n
+    edges = [(i, i + 1) for i in range(n - 1)]
+    for gap in config.gap_list:
+        edges += [(i, i + gap) for i in range(0, n - gap, config.graph.gap_stride)]
+    e = np.array(sorted(edges), dtype=np.int32).reshape(-1, 2)
+    E = rec.camera.T_base_camera
+    have = np.isfinite(rec.wheel).all(axis=(1, 2))
+    has_prior = have[e[:, 0]] & have[e[:, 1]] if len(e) else np.zeros(0, bool)
+    base = np.tile(np.eye(4), (len(e), 1, 1))
+    if has_prior.any():
+        w = rec.wheel
+        base[has_prior] = invert(w[e[has_prior, 0]]) @ w[e[has_prior, 1]]  # T_base_i_base_j
+    gyro_rotation = None
+    kind = "wheel" if have.all() else "wheel (identity where missing)" if have.any() else "identity"
+    if rec.gyro is not None and len(e):
+        covered = rec.gyro.covers(rec.stamp_ns[e[:, 0]]) & rec.gyro.covers(rec.stamp_ns[e[:, 1]])
+        R = np.full((len(e), 3, 3), np.nan)
+        if covered.any():
+            R_base = rec.gyro.relative(rec.stamp_ns[e[covered, 0]], rec.stamp_ns[e[covered, 1]])
+            R[covered] = camera_rotation(R_base, E)
+            if config.imu.prior:
+                base[covered, :3, :3] = R_base
+                kind += " translation + gyro rotation"
+        gyro_rotation = R
+    priors = invert(E) @ invert(base) @ E if len(e) else np.zeros((0, 4, 4))
+    return Plan(e, priors, has_prior, gyro_rotation, kind)
+
+
+# ------------------------------------------------------------------------------------------- estimate
+
+
+def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Plan], executor: Executor,
+              progress: Progress) -> tuple[dict[str, list[ChunkResult]], dict[str, KissResult]]:
+    threads = _threads_per_job(executor)
+    jobs: list[Any] = []
+    if config.kiss_icp.enabled:
+        jobs += [KissJob(config.raw, rec.name, config, rec.camera.K.tolist()) for rec in inputs if rec.n >= 2]
+    for rec, plan in zip(inputs, plans, strict=True):
+        step = config.chunk_frames
+        for lo in range(0, max(rec.n - 1, 0), step):
+            hi = min(rec.n - 1, lo + step)
+            mask = (plan.edges[:, 0] >= lo) & (plan.edges[:, 0] < hi)
+            if not mask.any():
+                continue
+            edges = plan.edges[mask]
+            jobs.append(ChunkJob(config.raw, rec.name, config, rec.camera, lo, int(edges[:, 1].max()), (lo, hi),
+                                 edges, plan.priors[mask], plan.has_prior[mask], threads))
+    n_pairs = sum(len(p.edges) for p in plans)
+    results = map_ordered(executor, _dispatch, jobs, progress=progress,
+                          description=f"refine {n_pairs} frame pairs of {len(inputs)} recording(s)")
+    chunks: dict[str, list[ChunkResult]] = {}
+    kiss: dict[str, KissResult] = {}
+    for result in results:
+        if isinstance(result, KissResult):
+            kiss[result.recording] = result
+        else:
+            chunks.setdefault(result.recording, []).append(result)
+    return chunks, kiss
+
+
+def _dispatch(job: ChunkJob | KissJob) -> ChunkResult | KissResult:
+    if isinstance(job, KissJob):
+        return run_kiss_icp(job)
+    return estimate_chunk(job)
+
+
+def _threads_per_job(executor: Executor) -> int:
+    """Open3D threads per worker: all cores inline, cores / workers in a local pool, 1 elsewhere."""
+    if isinstance(executor, InlineExecutor):
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = getattr(executor, "_max_workers", None)
+    return max(1, cores // workers) if isinstance(workers, int) and workers > 0 else 1
+
+
+# ------------------------------------------------------------------------------------------- assemble
+
+
+def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: KissResult | None,
+              config: RefineConfig) -> RecordingOutput:
+    n_edges = len(plan.edges)
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(plan.edges)}
+    status = np.zeros(n_edges, np.uint8)
+    estimate = np.full((n_edges, 4, 4), np.nan)
+    cols = {name: np.full(n_edges, np.nan, np.float32) for name in
+            ("fitness", "rmse", "photometric", "cost", "prior_cost", "deviation_t", "deviation_r")}
+    retried = np.zeros(n_edges, bool)
+    problems: dict[int, str] = {}
+    failures: dict[tuple[int, int], str] = {}
+    probes: dict[int, NDArray[np.float32]] = {}
+    medians: list[float] = []
+    seconds = 0.0
+    for chunk in chunks:
+        rows = np.array([index[(int(i), int(j))] for i, j in chunk.edges], dtype=np.intp)
+        status[rows] = chunk.status
+        estimate[rows] = chunk.estimate
+        for name in cols:
+            cols[name][rows] = getattr(chunk, name)
+        retried[rows] = chunk.retried
+        problems.update(chunk.problems)
+        failures.update({(int(chunk.edges[e, 0]), int(chunk.edges[e, 1])): msg for e, msg in chunk.failures.items()})
+        probes.update(chunk.probes)
+        medians += [m for m in chunk.depth_median.values() if np.isfinite(m)]
+        seconds += chunk.seconds
+    accepted = status == REFINED
+    motion = np.where(accepted[:, None, None], estimate, plan.priors)
+    E = rec.camera.T_base_camera
+    origin = rec.wheel[0] if rec.n and np.isfinite(rec.wheel[0]).all() else np.eye(4)
+    if rec.n >= 2:
+        poses_c0, pruned = fuse(rec.n, plan.edges, motion, accepted, config.graph, config.graph.fusion)
+        status[pruned] = PRUNED
+    else:
+        poses_c0 = np.tile(np.eye(4), (rec.n, 1, 1))
+    refined = origin @ E @ poses_c0 @ invert(E)
+    if rec.n == 1 and np.isfinite(rec.wheel[0]).all():
+        refined = rec.wheel.copy()
+    trajectories = {"wheel": rec.wheel, "refined": refined}
+    if kiss is not None and kiss.status == "ok" and kiss.poses is not None and len(kiss.poses) == rec.n:
+        trajectories["kiss_icp"] = origin @ E @ kiss.poses @ invert(E)
+    if rec.gt is not None:
+        trajectories["gt"] = rec.gt
+    flags = np.zeros(n_edges, np.uint8)
+    flags[~plan.has_prior] |= FLAG_NO_WHEEL
+    flags[retried] |= FLAG_RETRY
+    final = np.zeros((0, 4, 4))
+    if n_edges:
+        final = invert(E) @ invert(refined[plan.edges[:, 1]]) @ refined[plan.edges[:, 0]] @ E
+    if plan.gyro_rotation is not None:
+        for k in range(n_edges):
+            if np.isfinite(plan.gyro_rotation[k]).all():
+                T = np.eye(4)
+                T[:3, :3] = plan.gyro_rotation[k]
+                if deviation(final[k], T)[1] > config.imu.max_disagreement_deg:
+                    flags[k] |= FLAG_IMU
+    if "kiss_icp" in trajectories:
+        kt = trajectories["kiss_icp"]
+        kiss_motion = invert(E) @ invert(kt[plan.edges[:, 1]]) @ kt[plan.edges[:, 0]] @ E
+        for k in range(n_edges):
+            dt, dr = deviation(kiss_motion[k], final[k])
+            if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
+                flags[k] |= FLAG_KISS
+    warnings = rec.warnings + _warnings(plan, status, flags, problems, failures, cols, kiss, config)
+    return RecordingOutput(
+        name=rec.name, camera=rec.camera, stamp_ns=rec.stamp_ns, trajectories=trajectories, edges=plan.edges,
+        status=status, flags=flags, motion=motion, estimate=estimate, prior=plan.priors,
+        fitness=cols["fitness"], rmse=cols["rmse"], photometric=cols["photometric"], cost=cols["cost"],
+        prior_cost=cols["prior_cost"], deviation_t=cols["deviation_t"], deviation_r=cols["deviation_r"],
+        probes=probes, depth_median=float(np.median(medians)) if medians else float("nan"),
+        prior_kind=plan.prior_kind, kiss=kiss, seconds=seconds, warnings=warnings,
+    )
+
+
+def _warnings(plan: Plan, status: NDArray[np.uint8], flags: NDArray[np.uint8], problems: dict[int, str],
+              failures: dict[tuple[int, int], str], cols: dict[str, NDArray[np.float32]], kiss: KissResult | None,
+              config: RefineConfig) -> list[str]:
+    notes = []
+    if problems:
+        frames = sorted(problems)
+        pairs = int((status == FALLBACK_INPUT).sum())
+        notes.append(f"{len(frames)} frame(s) could not be registered, their {pairs} pair(s) kept the prior: "
+                     + "; ".join(problems[f] for f in frames[:LIST_AT_MOST]) + _more(frames))
+    jumps = np.flatnonzero(status == FALLBACK_JUMP)
+    if len(jumps):
+        shown = [f"{plan.edges[k, 0]}->{plan.edges[k, 1]} ({1000 * cols['deviation_t'][k]:.0f} mm, "
+                 f"{cols['deviation_r'][k]:.1f} deg from the prior of "
+                 f"{1000 * np.linalg.norm(plan.priors[k][:3, 3]):.0f} mm)" for k in jumps[:LIST_AT_MOST]]
+        gate = config.gate
+        notes.append(f"{len(jumps)} pair(s) show a jump larger than the prior allows (gate: "
+                     f"{1000 * gate.max_translation_dev:.0f} mm + {100 * gate.max_translation_dev_rel:.0f} % of the "
+                     f"prior, {gate.max_rotation_dev_deg} deg); "
+                     f"the prior was kept: " + ", ".join(shown) + _more(jumps)
+                     + ". Check for dropped frames, a stuck or spinning wheel, or wrong stamps there.")
+    if failures:
+        keys = sorted(failures)
+        notes.append(f"Open3D failed on {len(keys)} pair(s), which kept the prior: "
+                     + ", ".join(f"{i}->{j} ({failures[(i, j)]})" for i, j in keys[:LIST_AT_MOST]) + _more(keys))
+    imu = np.flatnonzero(flags & FLAG_IMU)
+    if len(imu):
+        notes.append(f"{len(imu)} pair(s) rotate more than {config.imu.max_disagreement_deg} deg away from the gyro: "
+                     + ", ".join(f"{plan.edges[k, 0]}->{plan.edges[k, 1]}" for k in imu[:LIST_AT_MOST]) + _more(imu))
+    if kiss is not None and kiss.status != "ok":
+        notes.append(kiss.message)
+    return notes
+
+
+def _more(items: Any) -> str:
+    return f" (and {len(items) - LIST_AT_MOST} more)" if len(items) > LIST_AT_MOST else ""
+
+
+# ---------------------------------------------------------------------------------------------- write
+
+
+def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput]) -> None:
+    provenance = {
+        "config": config.model_dump(mode="json"),
+        "inputs": provenance_inputs(raw=raw),
+        EXTRACT_RUN_KEY: raw_fingerprint(raw),
+        "recordings": [o.name for o in outputs],
+    }
+    try:
+        with create_store(config.out, "poses", provenance=provenance) as writer:
+            for out in outputs:
+                attrs = {
+                    "T_base_camera": out.camera.T_base_camera, "K": out.camera.K, "method": config.method,
+                    "polish": config.polish, "prior": out.prior_kind, "delta_max": config.delta_max,
+                    "status_names": list(STATUS_NAMES), "flag_names": {str(k): v for k, v in FLAG_NAMES.items()},
+                    "kiss_icp": None if out.kiss is None else {"status": out.kiss.status, "message": out.kiss.message,
+                                                              "frames": out.kiss.frames_done},
+                    "reference": out.reference, "warnings": out.warnings,
+                }
+                group = writer.group(out.name, attrs=attrs)
+                writer.write_array(group, "stamp_ns", out.stamp_ns)
+                for source, poses in out.trajectories.items():
+                    writer.write_array(group, source, poses)
+                writer.write_array(group, "pair/source", out.edges[:, 0])
+                writer.write_array(group, "pair/target", out.edges[:, 1])
+                writer.write_array(group, "pair/status", out.status)
+                writer.write_array(group, "pair/flags", out.flags)
+                writer.write_array(group, "pair/motion", out.motion)
+                writer.write_array(group, "pair/prior", out.prior)
+                for name in ("fitness", "rmse", "photometric", "cost", "prior_cost"):
+                    writer.write_array(group, f"pair/{name}", getattr(out, name))
+                writer.write_array(group, "pair/prior_deviation", out.deviation_t)
+                writer.write_array(group, "pair/prior_deviation_deg", out.deviation_r)
+    except StoreError:
+        raise
+    except OSError as exc:
+        raise RefineError(f"cannot write {config.out}: {exc}. Check the path and free space.") from None

@@ -1,0 +1,111 @@
+"""``croptrail train``: one model (UNet, DeepLabV3, T-/ST-GRU, T-/ST-Atte) trained from the cached stores."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from pipeline.app import ParamsOption, app, friendly_errors
+from pipeline.params import ParamsError, stage_config
+from pipeline.progress import stderr_console
+
+
+class ConsoleLog:
+    """Progress for the train stage: its messages on stderr (Lightning's rich bar shows the batches)."""
+
+    class _Task:
+        def advance(self, amount: int = 1) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    def task(self, description: str, total: int | None = None) -> ConsoleLog._Task:
+        stderr_console.print(escape(description), highlight=False)
+        return self._Task()
+
+    def log(self, message: str) -> None:
+        stderr_console.print(escape(message), highlight=False, soft_wrap=True)
+
+
+def parse_size(value: str | None) -> list[int] | None:
+    """``"128x96"`` -> [128, 96] (width x height)."""
+    if value is None:
+        return None
+    try:
+        width, height = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise ParamsError(f"--size {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16).") from None
+    return [width, height]
+
+
+def _devices(value: str | None) -> int | str | None:
+    if value is None or value == "auto":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise ParamsError(f"--devices {value!r}: give a number of devices or 'auto'.") from None
+
+
+@app.command()
+@friendly_errors
+def train(
+    experiment: Annotated[str | None, typer.Option(help="<model>-<spacing>[-<odometry>], e.g. st-atte-random-refined (sets the next three).")] = None,
+    model: Annotated[str | None, typer.Option(help="unet | deeplabv3 | t-gru | st-gru | t-atte | st-atte")] = None,
+    spacing: Annotated[str | None, typer.Option(help="Spacing mode of sequences.zarr: regular | random.")] = None,
+    odometry: Annotated[str | None, typer.Option(help="Pose source of Δ for ST models: wheel | refined | gt | kiss_icp.")] = None,
+    preset: Annotated[str | None, typer.Option(help="field (SB20-like, wIoU) | glasshouse (BUP20-like, mIoU): fusion levels, metric.")] = None,
+    raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
+    sequences: Annotated[str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")] = None,
+    registration: Annotated[str | None, typer.Option(help="registration.zarr, for ST models (default data/<preset>/registration.zarr).")] = None,
+    out: Annotated[str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>).")] = None,
+    width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
+    size: Annotated[str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (e.g. 128x96, 640x480).")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Maximum epochs.")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (paper 1e-3).")] = None,
+    val_every: Annotated[int | None, typer.Option(help="Validate every k epochs.")] = None,
+    patience: Annotated[int | None, typer.Option(help="Early stopping: validations without a lower validation loss.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of initialisation and shuffling.")] = None,
+    num_workers: Annotated[int | None, typer.Option("--num-workers", help="DataLoader worker processes.")] = None,
+    cache: Annotated[bool | None, typer.Option("--cache/--no-cache", help="Keep decoded samples in memory.")] = None,
+    accelerator: Annotated[str | None, typer.Option(help="auto | cpu | gpu | cuda | mps")] = None,
+    devices: Annotated[str | None, typer.Option(help="Devices per node, or auto.")] = None,
+    strategy: Annotated[str | None, typer.Option(help="auto | ddp | ddp_spawn (multi-GPU / multi-node).")] = None,
+    num_nodes: Annotated[int | None, typer.Option(help="Nodes for DDP.")] = None,
+    precision: Annotated[str | None, typer.Option(help="32-true | 16-mixed | bf16-mixed")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    resume: Annotated[bool | None, typer.Option("--resume/--no-resume", help="Continue from <out>/last.ckpt.")] = None,
+    max_train_batches: Annotated[int | None, typer.Option(help="At most this many batches per epoch (tiny runs).")] = None,
+    max_val_batches: Annotated[int | None, typer.Option(help="At most this many validation batches (tiny runs).")] = None,
+    progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
+    params: ParamsOption = None,
+) -> None:
+    """Train UNet, DeepLabV3, T-GRU, ST-GRU, T-Atte or ST-Atte on raw + sequences (+ registration) stores."""
+    from stages import train as stage
+
+    overrides: dict[str, Any] = {
+        "experiment": experiment, "model": model, "spacing": spacing, "odometry": odometry, "preset": preset, "raw": raw,
+        "sequences": sequences, "registration": registration, "out": out, "width": width, "size": parse_size(size),
+        "batch_size": batch_size, "epochs": epochs, "lr": lr, "val_every": val_every, "patience": patience, "seed": seed,
+        "num_workers": num_workers, "cache": cache, "accelerator": accelerator, "devices": _devices(devices),
+        "strategy": strategy, "num_nodes": num_nodes, "precision": precision, "threads": threads, "resume": resume,
+        "max_train_batches": max_train_batches, "max_val_batches": max_val_batches,
+    }
+    config = stage_config("train", stage.TrainConfig, params, overrides)
+    summary = stage.run(config, ConsoleLog(), progress_bar=progress_bar)
+    metric = summary.monitor
+    title = (f"trained {summary.experiment} ({summary.preset}) in {summary.seconds:.0f} s, {summary.epochs_run} epoch(s)"
+             f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}")
+    table = Table(title=escape(title), title_justify="left")
+    for column in ("best epoch", "val loss", "val mIoU [%]", "val wIoU [%]", *(k.split("/")[-1] for k in summary.best if "/iou/" in k)):
+        table.add_column(column)
+    best = summary.best
+    table.add_row(str(summary.best_epoch), f"{best.get('val/loss', float('nan')):.3f}", f"{100 * best.get('val/miou', float('nan')):.1f}",
+                  f"{100 * best.get('val/wiou', float('nan')):.1f}", *(f"{100 * v:.1f}" for k, v in best.items() if "/iou/" in k))
+    stderr_console.print(table)
+    stderr_console.print(f"  best checkpoint by {metric}: {summary.out}/best.ckpt; metrics in {summary.out}/dvclive", highlight=False)

@@ -1,0 +1,85 @@
+"""Parameters of ``croptrail evaluate``: which trained folders fill which cell of the paper's tables.
+
+``experiments`` is the experiment matrix: the folder names under ``checkpoints/<preset>/``, written
+``<model>-<spacing>[-<odometry>]`` (see ``stages.train.experiments``). dvc.yaml's ``train`` stage iterates over
+the same list (``${evaluate.experiments}``), so every folder evaluate reads is one a DVC stage trains. What a
+folder holds (model, training spacing, pose source) is read from its ``model.json``; the tables are then:
+
+- Table I: every model trained on ``spacing`` (random), ST models with ``odometry`` (refined); tested on ``spacing``;
+- Table II: T-/ST- models trained on ``regular`` spacing (ST with ``odometry``), tested on ``regular`` and ``spacing``;
+- Table III: ST models trained on ``spacing`` with ``ablation_odometry`` (wheel) vs ``odometry`` (refined).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+#: The paper's twelve trainings per data set (Tables I-III).
+PAPER_EXPERIMENTS = [
+    "unet-random", "deeplabv3-random", "t-gru-random", "st-gru-random-refined", "t-atte-random", "st-atte-random-refined",
+    "t-gru-regular", "st-gru-regular-refined", "t-atte-regular", "st-atte-regular-refined",
+    "st-gru-random-wheel", "st-atte-random-wheel",
+]
+
+
+class EvaluateConfig(BaseModel):
+    """``croptrail evaluate``: trained folders + raw/sequences/registration -> tables (md, JSON), PNGs, DVC metrics."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    preset: Literal["field", "glasshouse"] = "field"
+    experiments: list[str] = Field(default_factory=lambda: list(PAPER_EXPERIMENTS),
+                                   description="trained folders under checkpoints (the dvc train matrix)")
+    raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
+    sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
+    registration: str | None = Field(None, description="default data/<preset>/registration.zarr (ST models)")
+    checkpoints: str | None = Field(None, description="folder holding the trained folders (default checkpoints/<preset>)")
+    out: str | None = Field(None, description="report folder (default reports/evaluate/<preset>)")
+    metrics: str | None = Field(None, description="DVC metrics JSON (default metrics/evaluate/<preset>.json)")
+    split: str = Field("eval", description="split of sequences.zarr to evaluate on")
+    spacing: str = Field("random", description="spacing of Tables I and III (trained and tested on it)")
+    regular: str = Field("regular", description="training spacing of Table II")
+    odometry: str = Field("refined", description="pose source of the ST models in Tables I and II")
+    ablation_odometry: str = Field("wheel", description="pose source compared against `odometry` in Table III")
+    batch_size: int = Field(4, ge=1, le=256)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    num_workers: int = Field(0, ge=0, le=64)
+    threads: int | None = Field(None, ge=1, description="torch CPU threads")
+    panels: int = Field(3, ge=0, le=12, description="eval samples shown in the qualitative figure (evenly spaced)")
+
+    @field_validator("experiments")
+    @classmethod
+    def _experiments(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("experiments must name at least one trained folder")
+        duplicates = sorted({v for v in value if value.count(v) > 1})
+        if duplicates:
+            raise ValueError(f"experiments lists {duplicates} more than once")
+        return value
+
+    @property
+    def raw_path(self) -> str:
+        return self.raw or f"data/{self.preset}/raw.zarr"
+
+    @property
+    def sequences_path(self) -> str:
+        return self.sequences or f"data/{self.preset}/sequences.zarr"
+
+    @property
+    def registration_path(self) -> str:
+        return self.registration or f"data/{self.preset}/registration.zarr"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return Path(self.checkpoints or f"checkpoints/{self.preset}")
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out or f"reports/evaluate/{self.preset}")
+
+    @property
+    def metrics_path(self) -> Path:
+        return Path(self.metrics or f"metrics/evaluate/{self.preset}.json")

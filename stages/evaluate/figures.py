@@ -1,0 +1,127 @@
+"""PNG figures of the evaluation: qualitative panels in the style of the paper's Fig. 5, and Table I as bars.
+
+Qualitative panel, one row per eval sample: the (last, labelled) RGB frame, the ground truth (classes in
+colour, not-annotated pixels grey), then each model's prediction over the dimmed frame: correct pixels green and
+wrong ones red wherever the ground truth or the prediction is not background (correctly predicted background
+is left uncoloured, as are pixels without annotation). The title gives the image's score and its change
+against the baseline (UNet) on the same image.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from data_schema.spec import UNLABELED
+from stages.evaluate.tables import METRIC_LABEL, Tables
+from stages.train.experiments import DISPLAY
+
+#: Ground-truth colours per class id (0 = background: none).
+CLASS_COLOURS = [None, (0.0, 0.75, 1.0), (1.0, 0.45, 0.0), (1.0, 0.9, 0.0), (0.8, 0.3, 1.0), (0.3, 1.0, 0.8)]
+CORRECT = np.array([0.1, 0.85, 0.1])
+WRONG = np.array([0.95, 0.1, 0.1])
+DIM = 0.45
+ALPHA = 0.7
+
+
+def _plt():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def ground_truth_overlay(rgb: np.ndarray, label: np.ndarray) -> np.ndarray:
+    out = rgb * DIM + (1 - DIM) * rgb.mean(axis=-1, keepdims=True) * 0.5
+    for k, colour in enumerate(CLASS_COLOURS):
+        if colour is None:
+            continue
+        mask = label == k
+        out[mask] = (1 - ALPHA) * out[mask] + ALPHA * np.array(colour)
+    out[label == UNLABELED] = 0.5 * out[label == UNLABELED] + 0.25
+    return np.clip(out, 0, 1)
+
+
+def correctness_overlay(rgb: np.ndarray, label: np.ndarray, pred: np.ndarray, background: int = 0) -> np.ndarray:
+    """Correct (green) / wrong (red) where ground truth or prediction is a foreground class."""
+    out = rgb * DIM
+    annotated = label != UNLABELED
+    shown = annotated & ((label != background) | (pred != background))
+    correct = shown & (pred == label)
+    wrong = shown & (pred != label)
+    out[correct] = (1 - ALPHA) * out[correct] + ALPHA * CORRECT
+    out[wrong] = (1 - ALPHA) * out[wrong] + ALPHA * WRONG
+    return np.clip(out, 0, 1)
+
+
+def qualitative(path: Path, rgb: Sequence[np.ndarray], labels: Sequence[np.ndarray], captions: Sequence[str],
+                columns: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float]]], baseline: Sequence[float] | None,
+                classes: Sequence[str], metric: str) -> None:
+    """``columns``: (model, predictions per row, per-image score per row); ``baseline``: the UNet's scores."""
+    plt = _plt()
+    rows, cols = len(rgb), 2 + len(columns)
+    h, w = labels[0].shape
+    cell = 2.3
+    fig, axes = plt.subplots(rows, cols, figsize=(cell * cols, cell * h / w * rows + 0.9), squeeze=False)
+    name = METRIC_LABEL[metric].split()[0]
+    for r in range(rows):
+        axes[r, 0].imshow(rgb[r])
+        axes[r, 0].set_ylabel(captions[r], fontsize=7)
+        axes[r, 1].imshow(ground_truth_overlay(rgb[r], labels[r]))
+        for c, (model, preds, scores) in enumerate(columns):
+            axes[r, 2 + c].imshow(correctness_overlay(rgb[r], labels[r], preds[r]))
+            score = 100 * scores[r]
+            text = f"{name} {score:.1f}" if not math.isnan(score) else f"{name} –"
+            if baseline is not None and model != "unet" and not math.isnan(baseline[r]) and not math.isnan(score):
+                delta = score - 100 * baseline[r]
+                text += f" ({'+' if delta >= 0 else '−'}{abs(delta):.1f})"
+            axes[r, 2 + c].set_title(text, fontsize=7, pad=2)
+        for ax in axes[r]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0, 0].set_title("RGB (last frame)", fontsize=8, pad=12)
+    axes[0, 1].set_title("ground truth", fontsize=8, pad=12)
+    for c, (model, _, _) in enumerate(columns):
+        axes[0, 2 + c].text(0.5, 1.22, DISPLAY.get(model, model), transform=axes[0, 2 + c].transAxes, ha="center",
+                            fontsize=8, fontweight="bold")
+    legend = ", ".join(f"{n}: {_colour_name(k)}" for k, n in enumerate(classes) if k and k < len(CLASS_COLOURS))
+    fig.text(0.01, 0.005, f"ground truth: {legend}, grey = not annotated.  Models: green = correct, red = wrong "
+             f"(where ground truth or prediction is not {classes[0]}); per-image {name} (change against UNet).",
+             fontsize=7)
+    fig.tight_layout(rect=(0, 0.03, 1, 1), h_pad=0.6, w_pad=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _colour_name(k: int) -> str:
+    return {1: "blue", 2: "orange", 3: "yellow", 4: "violet", 5: "teal"}.get(k, "?")
+
+
+def table1_bars(path: Path, tables: Tables) -> None:
+    """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars."""
+    plt = _plt()
+    models = list(tables.table1)
+    if not models:
+        return
+    classes = tables.table1[models[0]].classes
+    groups = [*classes, "mIoU", "wIoU"]
+    values = np.array([[*tables.table1[m].iou, tables.table1[m].miou, tables.table1[m].wiou] for m in models]) * 100
+    fig, ax = plt.subplots(figsize=(1.3 + 1.1 * len(groups) * max(1, len(models)) / 4, 3.4))
+    width = 0.8 / len(models)
+    x = np.arange(len(groups))
+    for k, model in enumerate(models):
+        ax.bar(x + (k - (len(models) - 1) / 2) * width, np.nan_to_num(values[k]), width, label=DISPLAY[model])
+    ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
+    ax.set_ylabel("%")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

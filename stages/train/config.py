@@ -1,0 +1,150 @@
+"""Parameters of ``croptrail train``: what to train, on which stores, at which size, for how long, where.
+
+The defaults are the CPU-sized configuration of the default pipeline (width 1/16, 128x96 network input,
+a few epochs: every training of both presets within minutes on a 2-core machine); ``params-paper.yaml``
+holds the paper's (width 1.0, 640x480 / 704x416, 500 epochs, validation every 5, StepLR every 100).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from stages.train.errors import TrainError
+from stages.train.experiments import Experiment, is_registered, parse_experiment
+
+ModelName = Literal["unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte"]
+PoseSource = Literal["wheel", "refined", "kiss_icp", "gt"]
+Preset = Literal["field", "glasshouse"]
+#: Input sides must be multiples of this (UNet: 4 poolings; DeepLabV3: output stride 16).
+SIZE_DIVISOR = 16
+#: Checkpoint selection metric per preset (paper §IV-D: wIoU for SB20 (field), mIoU for BUP20 (glasshouse)).
+PRESET_METRIC = {"field": "wiou", "glasshouse": "miou"}
+
+
+class TrainConfig(BaseModel):
+    """``croptrail train``: raw + sequences (+ registration for ST models) -> a trained model folder."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    # ---- what
+    experiment: str | None = Field(
+        None, description="<model>-<spacing>[-<odometry>] (e.g. st-atte-random-refined): sets model, spacing, odometry")
+    model: ModelName = "st-atte"
+    spacing: str = Field("random", description="spacing mode of sequences.zarr to train on (regular | random)")
+    odometry: PoseSource = Field("refined", description="pose source of Δ (ST models only)")
+    preset: Preset = Field("field", description="data set kind: fusion levels (paper §IV-E) and selection metric")
+    # ---- inputs / output (None: data/<preset>/..., checkpoints/<preset>/<experiment>)
+    raw: str | None = None
+    sequences: str | None = None
+    registration: str | None = Field(None, description="registration.zarr; needed by ST models only")
+    out: str | None = Field(None, description="output folder (default checkpoints/<preset>/<experiment>)")
+    train_split: str = "train"
+    val_split: str = "val"
+    # ---- network
+    width: float = Field(0.0625, gt=0, le=4, description="channel width multiplier (1.0 = paper: UNet 64..1024)")
+    size: tuple[int, int] = Field((128, 96), description="network input (width, height), multiples of 16")
+    levels: list[str] | None = Field(None, description="fusion levels (default per preset, reference-notes.md)")
+    gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
+    rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
+    output_stride: Literal[8, 16] = Field(16, description="DeepLabV3 output stride")
+    # ---- optimisation (paper §IV-E)
+    batch_size: int = Field(4, ge=1, le=256)
+    epochs: int = Field(8, ge=1, le=100_000, description="maximum epochs")
+    lr: float = Field(1e-3, gt=0)
+    step_size: int = Field(10, ge=1, description="StepLR: epochs between learning-rate decays (paper 100, code 10)")
+    gamma: float = Field(0.8, gt=0, le=1, description="StepLR decay factor")
+    val_every: int = Field(1, ge=1, description="validate every k epochs (paper 5)")
+    patience: int = Field(10, ge=1, description="early stopping: validations without a lower validation loss")
+    monitor: Literal["auto", "wiou", "miou"] = Field("auto", description="best-checkpoint metric; auto: field wIoU, glasshouse mIoU")
+    seed: int = 0
+    # ---- engine
+    num_workers: int = Field(0, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
+    cache: bool = Field(False, description="keep decoded, resized samples in memory after their first read (small data sets)")
+    accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
+    devices: int | Literal["auto"] = Field("auto", description="devices per node (GPUs), or auto")
+    strategy: Literal["auto", "ddp", "ddp_spawn", "ddp_find_unused_parameters_true"] = Field(
+        "auto", description="ddp: multi-GPU / multi-node data parallel (BatchNorm synchronised)")
+    num_nodes: int = Field(1, ge=1)
+    precision: Literal["32-true", "16-mixed", "bf16-mixed"] = "32-true"
+    threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
+    deterministic: bool = Field(False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)")
+    resume: bool = Field(False, description="continue from <out>/last.ckpt when it exists")
+    max_train_batches: int | None = Field(None, ge=1, description="batches per training epoch at most (tiny CI runs)")
+    max_val_batches: int | None = Field(None, ge=1, description="batches per validation at most (tiny CI runs)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _experiment(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or data.get("experiment") is None:
+            return data
+        try:
+            exp = parse_experiment(str(data["experiment"]))
+        except TrainError as exc:
+            raise ValueError(str(exc)) from None
+        given = {"model": exp.model, "spacing": exp.spacing, "odometry": exp.odometry}
+        clash = [k for k, v in given.items() if v is not None and k in data and data[k] != v]
+        if clash:
+            raise ValueError(
+                f"experiment {data['experiment']!r} sets {', '.join(f'{k}={given[k]}' for k in clash)}, but "
+                f"{', '.join(f'{k}={data[k]}' for k in clash)} was given too: give one or the other"
+            )
+        return {**data, **{k: v for k, v in given.items() if v is not None}}
+
+    @field_validator("size", mode="before")
+    @classmethod
+    def _size_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value  # YAML gives lists
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, value: tuple[int, int]) -> tuple[int, int]:
+        w, h = value
+        if w <= 0 or h <= 0 or w % SIZE_DIVISOR or h % SIZE_DIVISOR:
+            raise ValueError(
+                f"network input {w}x{h} does not work: both sides must be positive multiples of {SIZE_DIVISOR} "
+                f"(UNet's 4 poolings, DeepLabV3's output stride), e.g. {max(16, w // 16 * 16)}x{max(16, h // 16 * 16)}; "
+                "128x96, 192x144 and 640x480 keep a 4:3 camera's aspect"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
+        if self.val_every > self.epochs:
+            raise ValueError(f"val_every={self.val_every} > epochs={self.epochs}: no validation would run, so no best checkpoint")
+        if self.train_split == self.val_split:
+            raise ValueError(f"train_split and val_split are both {self.train_split!r}: validate on held-out data")
+        return self
+
+    # ------------------------------------------------------------------------------------------- derived
+    @property
+    def exp(self) -> Experiment:
+        return Experiment(self.model, self.spacing, self.odometry if is_registered(self.model) else None)
+
+    @property
+    def registered(self) -> bool:
+        return is_registered(self.model)
+
+    @property
+    def metric(self) -> str:
+        return PRESET_METRIC[self.preset] if self.monitor == "auto" else self.monitor
+
+    @property
+    def raw_path(self) -> str:
+        return self.raw or f"data/{self.preset}/raw.zarr"
+
+    @property
+    def sequences_path(self) -> str:
+        return self.sequences or f"data/{self.preset}/sequences.zarr"
+
+    @property
+    def registration_path(self) -> str | None:
+        if self.registration is not None:
+            return self.registration
+        return f"data/{self.preset}/registration.zarr" if self.raw is None else None
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out or f"checkpoints/{self.preset}/{self.exp.name}")

@@ -1,0 +1,234 @@
+"""Training inputs: every check before the first batch, and the Lightning data module over ``SequenceDataset``.
+
+:func:`check_inputs` opens the stores and fails early, with one clear paragraph, on anything that would
+otherwise break mid-training: stores of another extract run, a registration computed for other samples or
+lacking the pose source, an empty split, labels outside the class list, no annotated pixel. It also counts
+the training split's labels for the class weights (paper Eq. 9).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from data_schema.dataset import SequenceDataset, SequenceSource, label_counts
+from data_schema.errors import StoreError
+from data_schema.provenance import provenance_inputs, require_same_extract_run, sequences_fingerprint
+from data_schema.store import Store, open_store
+from models.losses import class_frequencies, class_weights
+from models.registration import resize_shift
+from stages.train.config import TrainConfig
+from stages.train.errors import TrainError
+
+
+@dataclass
+class TrainingInputs:
+    raw: str
+    sequences: str
+    registration: str | None
+    class_names: list[str]
+    #: annotated pixels per class in the training split, their share f_c and the loss weights w_c
+    counts: list[int]
+    frequencies: list[float]
+    weights: list[float]
+    samples: dict[str, int]
+    provenance: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+
+def class_names_of(raw: Store, recordings: list[str]) -> list[str]:
+    """The one class list of the recordings used (raw.zarr group attrs ``class_names``)."""
+    lists = {}
+    for name in recordings:
+        names = raw.group(name).attrs.get("class_names")
+        if not names:
+            raise TrainError(
+                f"{raw.path}: recording {name!r} has no class_names attribute, so the classes of its labels are unknown. "
+                "Re-run `croptrail extract` with class_names set (params extract.class_names)."
+            )
+        lists[name] = [str(n) for n in names]
+    distinct = {tuple(v) for v in lists.values()}
+    if len(distinct) > 1:
+        raise TrainError(
+            f"{raw.path}: the recordings disagree on the class list ({'; '.join(f'{k}: {v}' for k, v in lists.items())}); "
+            "one model needs one class list: extract them with the same class_names."
+        )
+    names = next(iter(lists.values()))
+    if len(names) < 2:
+        raise TrainError(f"{raw.path}: class list {names} has fewer than 2 classes; segmentation needs at least two.")
+    return names
+
+
+def check_inputs(config: TrainConfig) -> TrainingInputs:
+    notes: list[str] = []
+    raw = open_store(config.raw_path, "raw")
+    sequences = open_store(config.sequences_path, "sequences")
+    stores = {"raw": raw, "sequences": sequences}
+    if config.spacing not in sequences.groups:
+        raise TrainError(
+            f"{sequences.path} has no spacing mode {config.spacing!r}; it has {', '.join(sorted(sequences.groups))}. "
+            "Choose one of those (--spacing), or add the mode to params sequences.spacings and re-run `croptrail sequences`."
+        )
+    splits = [str(s) for s in sequences.root.attrs["splits"]]
+    for split in (config.train_split, config.val_split):
+        if split not in splits:
+            raise TrainError(f"{sequences.path} has no split {split!r}; its splits are {', '.join(splits)}.")
+    registration_path = None
+    if config.registered:
+        registration_path = config.registration_path
+        if registration_path is None:
+            raise TrainError(
+                f"{config.model} is a spatial-temporal model: it needs the cached registration (Δ) of its frame pairs. "
+                "Pass --registration data/<preset>/registration.zarr (the output of `croptrail register`)."
+            )
+        registration = open_store(registration_path, "registration")
+        _check_registration(registration, sequences, config)
+        stores["registration"] = registration
+    elif config.registration is not None:
+        notes.append(f"{config.model} uses no registration: {config.registration} is not read")
+    require_same_extract_run(raw, *[s for k, s in stores.items() if k != "raw"])
+
+    samples = {}
+    sources = {}
+    for split in (config.train_split, config.val_split):
+        source = SequenceSource(raw.path, sequences.path, registration_path, config.spacing, split, config.odometry)
+        dataset = SequenceDataset(source)  # validates the registration against the samples
+        samples[split] = len(dataset)
+        sources[split] = source
+    empty = [s for s, n in samples.items() if n == 0]
+    if empty:
+        raise TrainError(
+            f"{sequences.path}/{config.spacing} has no samples in split(s) {', '.join(empty)} (samples per split: {samples}); "
+            "training needs both a training and a validation split. Give the splits more recordings (params sequences.splits) "
+            "or record more data."
+        )
+    recordings = [str(r) for r in sequences.root.attrs["recordings"]]
+    used = sorted({recordings[int(r)] for r in np.unique(sequences.group(config.spacing)["recording"][:])})
+    class_names = class_names_of(raw, used)
+    try:
+        counts = label_counts(sources[config.train_split], len(class_names))
+        label_counts(sources[config.val_split], len(class_names))  # the same range check, before training starts
+    except StoreError as exc:
+        raise TrainError(str(exc)) from None
+    if counts.sum() == 0:
+        raise TrainError(
+            f"the {config.train_split!r} split of {sequences.path}/{config.spacing} has no annotated pixel "
+            "(every label is 255): the class weights and the loss need labels."
+        )
+    absent = [class_names[k] for k in np.flatnonzero(counts == 0)]
+    if absent:
+        notes.append(f"class(es) {', '.join(absent)} never occur in the training labels")
+    frequencies = class_frequencies(torch.as_tensor(counts))
+    provenance = {"inputs": provenance_inputs(**stores), "sequences_fingerprint": sequences_fingerprint(sequences)}
+    return TrainingInputs(
+        raw=raw.path, sequences=sequences.path, registration=registration_path, class_names=class_names,
+        counts=[int(c) for c in counts], frequencies=[float(f) for f in frequencies],
+        weights=[float(w) for w in class_weights(frequencies)], samples=samples, provenance=provenance, warnings=notes,
+    )
+
+
+def _check_registration(registration: Store, sequences: Store, config: TrainConfig) -> None:
+    name = f"{config.odometry}/{config.spacing}"
+    if name not in registration.groups:
+        sources = sorted({g.split("/")[0] for g in registration.groups if g.endswith(f"/{config.spacing}")})
+        raise TrainError(
+            f"{registration.path} has no registration for pose source {config.odometry!r} and spacing {config.spacing!r}"
+            + (f" (pose sources there for {config.spacing}: {', '.join(sources)})" if sources else
+               f" (it holds {', '.join(sorted(registration.groups))})")
+            + f". Choose one of those (--odometry), or re-run `croptrail register` with the source "
+            f"{config.odometry!r} in its sources (it needs that trajectory in poses.zarr)."
+        )
+    theirs = [str(r) for r in registration.root.attrs.get("recordings", [])]
+    ours = [str(r) for r in sequences.root.attrs["recordings"]]
+    if theirs and theirs != ours:
+        raise TrainError(
+            f"{registration.path} was computed for recordings {theirs}, but {sequences.path} lists {ours}: they come from "
+            "different runs. Re-run `croptrail register` after `croptrail sequences`."
+        )
+
+
+# ------------------------------------------------------------------------------------------------- data
+
+
+class ToNetworkSize:
+    """Dataset transform: Δ and z_j resized to the network input (paper Eq. 4, invalid pixels kept out).
+
+    The RGB frames and labels are resized by the dataset; Δ comes at the camera resolution it was cached at.
+    Picklable, so it runs in DataLoader workers.
+    """
+
+    def __init__(self, size: tuple[int, int]):
+        self.size = (int(size[0]), int(size[1]))
+
+    def __call__(self, item: dict[str, Any]) -> dict[str, Any]:
+        if "shift" in item:
+            width, height = self.size
+            shift, depth = resize_shift(item["shift"], item["target_depth"], (height, width))
+            item["shift"], item["target_depth"] = shift.contiguous(), depth.contiguous()
+        return item
+
+
+class CachedDataset(Dataset[dict[str, Any]]):
+    """Keeps each item after its first read (per process: every DataLoader worker holds its own copy)."""
+
+    def __init__(self, dataset: Dataset[dict[str, Any]]):
+        self.dataset = dataset
+        self._items: dict[int, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if index not in self._items:
+            self._items[index] = self.dataset[index]
+        return self._items[index]
+
+
+def make_dataset(inputs: TrainingInputs, config: TrainConfig, split: str, spacing: str | None = None,
+                 odometry: str | None = None) -> SequenceDataset:
+    """The network-ready dataset of one split: resized frames, Δ only for ST models, the last frame only for still ones."""
+    registered = config.registered
+    source = SequenceSource(
+        inputs.raw, inputs.sequences, inputs.registration if registered else None, spacing or config.spacing, split,
+        odometry or config.odometry,
+    )
+    return SequenceDataset(source, tuple(config.size), last_only=config.exp.still, transform=ToNetworkSize(config.size))
+
+
+class SequenceDataModule(L.LightningDataModule):
+    def __init__(self, config: TrainConfig, inputs: TrainingInputs):
+        super().__init__()
+        self.config = config
+        self.inputs = inputs
+        self.train_set: Dataset[dict[str, Any]] | None = None
+        self.val_set: Dataset[dict[str, Any]] | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is None:
+            train = make_dataset(self.inputs, self.config, self.config.train_split)
+            val = make_dataset(self.inputs, self.config, self.config.val_split)
+            self.train_set = CachedDataset(train) if self.config.cache else train
+            self.val_set = CachedDataset(val) if self.config.cache else val
+
+    def _loader(self, dataset: Dataset[dict[str, Any]] | None, shuffle: bool) -> DataLoader[dict[str, Any]]:
+        assert dataset is not None, "setup() first"
+        workers = self.config.num_workers
+        return DataLoader(
+            dataset, batch_size=self.config.batch_size, shuffle=shuffle, num_workers=workers,
+            persistent_workers=workers > 0, pin_memory=torch.cuda.is_available() and self.config.accelerator != "cpu",
+        )
+
+    def train_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader(self.train_set, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader(self.val_set, shuffle=False)

@@ -1,0 +1,123 @@
+"""The LightningModule: one of the six models, the class-weighted loss on the labelled last frame, IoU metrics.
+
+Adam (lr 1e-3) with StepLR (x gamma every ``step_size`` epochs), paper §IV-E. Validation accumulates the
+data-set-level confusion matrix (a torchmetrics metric, summed across DDP processes) and logs ``val/loss``,
+``val/miou``, ``val/wiou`` and ``val/iou/<class>`` (fractions in [0, 1]). :class:`History` records every
+validation's metrics (kept in the checkpoints, so a resumed run knows its best epoch).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from models.losses import WeightedCrossEntropy
+from models.metrics import ConfusionMatrix
+from models.recurrent import build_model
+from stages.train.experiments import forward
+
+
+def build_network(hparams: dict[str, Any]) -> torch.nn.Module:
+    """The bare network described by a training's hyper-parameters (LightningModule hparams or model.json)."""
+    return build_model(
+        hparams["model_name"], int(hparams["num_classes"]), hparams["preset"], float(hparams["width"]),
+        levels=None if hparams.get("levels") is None else tuple(hparams["levels"]),
+        gate=hparams.get("gate", "sigmoid"), rounding=hparams.get("rounding", "round"),
+        output_stride=int(hparams.get("output_stride", 16)),
+    )
+
+
+class SegmentationTask(L.LightningModule):
+    def __init__(
+        self,
+        model_name: str,
+        num_classes: int,
+        preset: str,
+        width: float,
+        class_names: list[str],
+        class_weights: list[float],
+        class_frequencies: list[float],
+        lr: float = 1e-3,
+        step_size: int = 10,
+        gamma: float = 0.8,
+        levels: list[str] | None = None,
+        gate: str = "sigmoid",
+        rounding: str = "round",
+        output_stride: int = 16,
+        config: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.model_name = model_name
+        self.class_names = list(class_names)
+        self.model = build_network(dict(self.hparams))
+        self.criterion = WeightedCrossEntropy(class_weights, frequencies=class_frequencies)
+        self.val_matrix = ConfusionMatrix(num_classes, torch.tensor(class_weights, dtype=torch.float64))
+
+    def forward(self, frames: torch.Tensor, shift: torch.Tensor | None = None,
+                target_depth: torch.Tensor | None = None) -> torch.Tensor:
+        return forward(self.model, self.model_name, frames, shift, target_depth)
+
+    def _logits(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self(batch["frames"], batch.get("shift"), batch.get("target_depth"))
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        loss = self.criterion(self._logits(batch), batch["label"])
+        self.log("train/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(batch["label"]),
+                 sync_dist=True)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        logits = self._logits(batch)
+        loss = self.criterion(logits, batch["label"])
+        self.log("val/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(batch["label"]),
+                 sync_dist=True)
+        self.val_matrix.update(logits.argmax(1), batch["label"])
+
+    def on_validation_epoch_end(self) -> None:
+        result = self.val_matrix.compute()
+        self.log("val/miou", result["miou"].float(), prog_bar=True)
+        self.log("val/wiou", result["wiou"].float(), prog_bar=True)
+        for name, iou in zip(self.class_names, result["iou"].tolist()):
+            self.log(f"val/iou/{name}", float("nan") if math.isnan(iou) else float(iou))
+        self.val_matrix.reset()
+
+    def configure_optimizers(self) -> Any:
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams["lr"])
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.hparams["step_size"], gamma=self.hparams["gamma"])
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+
+class History(Callback):
+    """Every validation's metrics, in order; saved in (and restored from) the checkpoints."""
+
+    def __init__(self) -> None:
+        self.entries: list[dict[str, Any]] = []
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+        self.entries = [e for e in self.entries if e["epoch"] != trainer.current_epoch]
+        self.entries.append({"epoch": int(trainer.current_epoch), "step": int(trainer.global_step), "metrics": metrics})
+
+    def best(self, monitor: str) -> dict[str, Any] | None:
+        """The first entry with the highest ``monitor`` (ModelCheckpoint keeps the first of equal scores too)."""
+        best = None
+        for entry in self.entries:
+            value = entry["metrics"].get(monitor, float("nan"))
+            if math.isnan(value):
+                continue
+            if best is None or value > best["metrics"][monitor]:
+                best = entry
+        return best
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"entries": self.entries}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.entries = list(state_dict.get("entries", []))

@@ -1,0 +1,262 @@
+"""The train stage: check the inputs -> seed -> Lightning fit (best + last checkpoints, early stopping, dvclive)
+-> model.json and a curves plot. A killed run leaves last.ckpt; ``resume=True`` continues from it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import datetime as _dt
+import logging
+import math
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProgressBar
+
+from data_schema.store import software_version
+from models.base import count_parameters
+from models.recurrent import RecurrentSegmenter
+from stages.runtime import NullProgress, Progress
+from stages.train.artifacts import BEST, DVCLIVE, FORMAT, LAST, MODEL_JSON, prepare_out_dir, write_json
+from stages.train.config import TrainConfig
+from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs
+from stages.train.errors import TrainError
+from stages.train.module import History, SegmentationTask
+
+#: Config keys that must not change when a run is resumed (they define the network or its data).
+RESUME_KEYS = ("model", "spacing", "odometry", "preset", "width", "size", "levels", "gate", "rounding", "output_stride",
+               "train_split", "val_split")
+
+
+@dataclass
+class TrainSummary:
+    out: str
+    experiment: str
+    model: str
+    preset: str
+    monitor: str
+    best_epoch: int
+    best: dict[str, float]
+    epochs_run: int
+    stopped_early: bool
+    resumed: bool
+    samples: dict[str, int]
+    parameters: int
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: bool = False) -> TrainSummary:
+    """Train one model; ``progress_bar`` shows Lightning's rich progress bar on stderr (the CLI's choice)."""
+    progress = progress or NullProgress()
+    started = time.perf_counter()
+    inputs = check_inputs(config)
+    for note in inputs.warnings:
+        progress.log(f"warning: {note}")
+    out = config.out_dir
+    resume_from = prepare_out_dir(out, config.resume)
+    if resume_from is not None:
+        _check_resume(resume_from, config, inputs)
+        progress.log(f"resuming from {resume_from}")
+    elif config.resume:
+        progress.log(f"nothing to resume in {out} (no {LAST}): starting a fresh run")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if torch.cuda.is_available():
+        torch.set_float32_matmul_precision("high")
+
+    with _quiet_lightning():
+        L.seed_everything(config.seed, workers=True, verbose=False)
+        task = SegmentationTask(
+            model_name=config.model, num_classes=inputs.num_classes, preset=config.preset, width=config.width,
+            class_names=inputs.class_names, class_weights=inputs.weights, class_frequencies=inputs.frequencies,
+            lr=config.lr, step_size=config.step_size, gamma=config.gamma, levels=config.levels, gate=config.gate,
+            rounding=config.rounding, output_stride=config.output_stride, config=config.model_dump(mode="json"),
+        )
+        backbone = task.model.backbone if isinstance(task.model, RecurrentSegmenter) else task.model
+        backbone.check_input_size(config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
+        parameters = count_parameters(task.model)
+        progress.log(
+            f"training {config.exp.name} ({parameters / 1e6:.2f} M parameters) on {inputs.samples[config.train_split]} "
+            f"samples, validating on {inputs.samples[config.val_split]}; classes {inputs.class_names}, "
+            f"weights {[round(w, 3) for w in inputs.weights]}"
+        )
+        history = History()
+        monitor = f"val/{config.metric}"
+        checkpoint = ModelCheckpoint(
+            dirpath=out, filename=Path(BEST).stem, monitor=monitor, mode="max", save_top_k=1, save_last=True,
+            auto_insert_metric_name=False, enable_version_counter=False,
+        )
+        early = EarlyStopping(monitor="val/loss", mode="min", patience=config.patience, check_on_train_epoch_end=False)
+        callbacks: list[Any] = [history, checkpoint, early]
+        if progress_bar:
+            callbacks.append(RichProgressBar(leave=True, console_kwargs={"stderr": True}))
+        from dvclive.lightning import DVCLiveLogger  # imported late: it pulls in dvc's machinery
+
+        logger = DVCLiveLogger(dir=str(out / DVCLIVE), save_dvc_exp=False, dvcyaml=False, report=None,
+                               resume=resume_from is not None)
+        ddp = config.strategy.startswith("ddp")
+        trainer = L.Trainer(
+            default_root_dir=str(out), max_epochs=config.epochs, accelerator=config.accelerator, devices=config.devices,
+            strategy=config.strategy, num_nodes=config.num_nodes, precision=config.precision, sync_batchnorm=ddp,
+            check_val_every_n_epoch=config.val_every, num_sanity_val_steps=0, logger=logger, callbacks=callbacks,
+            limit_train_batches=config.max_train_batches or 1.0, limit_val_batches=config.max_val_batches or 1.0,
+            deterministic=config.deterministic, enable_progress_bar=progress_bar, enable_model_summary=False,
+            log_every_n_steps=1,
+        )
+        trainer.fit(task, datamodule=SequenceDataModule(config, inputs), ckpt_path=resume_from)
+
+    if not trainer.is_global_zero:
+        return _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
+    if not (out / BEST).exists():
+        raise TrainError(
+            f"training {config.exp.name} ended without a validation, so there is no {BEST} in {out}: "
+            f"run at least val_every={config.val_every} epoch(s)."
+        )
+    summary = _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
+    _finish_dvclive(logger, summary)
+    _plot_curves(out / DVCLIVE)
+    write_json(out / MODEL_JSON, _meta(config, inputs, task, summary, history))
+    return summary
+
+
+def _summary(config: TrainConfig, inputs: TrainingInputs, history: History, trainer: L.Trainer,
+             resume_from: Path | None, parameters: int, started: float, monitor: str, early: EarlyStopping) -> TrainSummary:
+    best = history.best(monitor)
+    return TrainSummary(
+        out=str(config.out_dir), experiment=config.exp.name, model=config.model, preset=config.preset, monitor=monitor,
+        best_epoch=-1 if best is None else int(best["epoch"]), best={} if best is None else dict(best["metrics"]),
+        epochs_run=int(trainer.current_epoch), stopped_early=early.stopped_epoch > 0, resumed=resume_from is not None,
+        samples=dict(inputs.samples), parameters=parameters, seconds=time.perf_counter() - started,
+        warnings=list(inputs.warnings),
+    )
+
+
+def _meta(config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, summary: TrainSummary,
+          history: History) -> dict[str, Any]:
+    hparams = {k: v for k, v in dict(task.hparams).items() if k != "config"}
+    return {
+        "format": FORMAT,
+        "name": config.out_dir.name,
+        "experiment": config.exp.name,
+        "model": config.model,
+        "preset": config.preset,
+        "classes": inputs.class_names,
+        "num_classes": inputs.num_classes,
+        "class_pixels": inputs.counts,
+        "class_frequencies": inputs.frequencies,
+        "class_weights": inputs.weights,
+        "width": config.width,
+        "size": list(config.size),
+        "spacing": config.spacing,
+        "odometry": config.odometry if config.registered else None,
+        "uses_registration": config.registered,
+        "monitor": summary.monitor,
+        "best": {"epoch": summary.best_epoch, "metrics": summary.best},
+        "epochs_run": summary.epochs_run,
+        "stopped_early": summary.stopped_early,
+        "history": history.entries,
+        "samples": summary.samples,
+        "parameters": summary.parameters,
+        "seconds": round(summary.seconds, 2),
+        "checkpoint": BEST,
+        "hparams": hparams,
+        "config": config.model_dump(mode="json"),
+        "provenance": inputs.provenance,
+        "software": software_version(),
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _check_resume(last: Path, config: TrainConfig, inputs: TrainingInputs) -> None:
+    try:
+        ckpt = torch.load(last, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for damaged files
+        raise TrainError(f"cannot resume from {last} ({type(exc).__name__}: {exc}); start afresh without --resume.") from None
+    hparams = ckpt.get("hyper_parameters", {})
+    before = hparams.get("config") or {}
+    now = config.model_dump(mode="json")
+    changed = [k for k in RESUME_KEYS if k in before and before[k] != now[k]]
+    if changed:
+        raise TrainError(
+            f"cannot resume {last}: it was trained with {', '.join(f'{k}={before[k]!r}' for k in changed)}, now "
+            f"{', '.join(f'{k}={now[k]!r}' for k in changed)}. Resume with the same settings, or start afresh without --resume."
+        )
+    weights = hparams.get("class_weights")
+    if weights is not None and not all(math.isclose(a, b, rel_tol=1e-9) for a, b in zip(weights, inputs.weights)):
+        raise TrainError(
+            f"cannot resume {last}: the training labels changed since it was written (other class frequencies). "
+            "Start afresh without --resume."
+        )
+
+
+def _finish_dvclive(logger: Any, summary: TrainSummary) -> None:
+    live = logger.experiment
+    live.summary["best"] = {"epoch": summary.best_epoch, **{k.replace("val/", ""): v for k, v in summary.best.items()}}
+    live.make_summary()
+
+
+def _plot_curves(dvclive: Path) -> None:
+    """``dvclive/plots/images/curves.png``: losses and IoUs over the training steps, from dvclive's own TSVs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series: dict[str, tuple[list[float], list[float]]] = {}
+    root = dvclive / "plots" / "metrics"
+    for tsv in sorted(root.rglob("*.tsv")):
+        name = str(tsv.relative_to(root).with_suffix(""))
+        with tsv.open() as handle:
+            rows = list(csv.DictReader(handle, delimiter="\t"))
+        key = tsv.stem
+        xs = [float(r["step"]) for r in rows if r.get(key) not in (None, "")]
+        ys = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+        if xs:
+            series[name] = (xs, ys)
+    if not series:
+        return
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, (xs, ys) in series.items():
+        if name.endswith("loss"):
+            left.plot(xs, ys, marker=".", label=name)
+        elif name.startswith("val/"):
+            right.plot(xs, [100 * y for y in ys], marker=".", label=name.replace("val/", ""))
+    left.set(xlabel="step", ylabel="weighted cross-entropy", title="loss")
+    right.set(xlabel="step", ylabel="IoU [%]", title="validation")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    images = dvclive / "plots" / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    fig.savefig(images / "curves.png", dpi=90)
+    plt.close(fig)
+
+
+@contextlib.contextmanager
+def _quiet_lightning() -> Iterator[None]:
+    """Lightning's info lines (GPU available, ...) and its hints for tiny data sets are noise here."""
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda",
+                                              "lightning.fabric.utilities.seed", "lightning.pytorch")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.WARNING)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
+        warnings.filterwarnings("ignore", message=r".*smaller than the logging interval.*")
+        warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not empty.*")
+        warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)` is deprecated.*")
+        try:
+            yield
+        finally:
+            for lg, level in zip(loggers, levels):
+                lg.setLevel(level)

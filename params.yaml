@@ -74,7 +74,7 @@ train:
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
   size: [128, 96]         # network input W x H, multiples of 16 (4:3 like the 640x480 camera); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  epochs: 4               # paper: up to 500
+  epochs: 3               # paper: up to 500
   lr: 0.001               # Adam (paper)
   step_size: 10           # StepLR: x gamma every 10 epochs (authors' code; the paper's text says 100)
   gamma: 0.8
@@ -82,8 +82,11 @@ train:
   patience: 10            # early stopping: validations without a lower validation loss
   monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
   seed: 0
-  num_workers: 0          # 2 cores: the network uses both; the cache makes epochs after the first read-free
-  cache: true             # keep decoded, resized samples in memory (~150 MB for the ST models here)
+  num_workers: 1          # one loader process beside the one torch thread (reads overlap compute in epoch 1)
+  cache: true             # keep decoded, resized samples in memory (~150 MB for the ST models here): epochs
+                          # after the first read nothing
+  threads: 1              # torch threads. 1, not 2: on a shared 2-core machine OpenMP's spinning threads made a
+                          # 2-thread step 3-8x slower whenever another process held a core (bench_train.py)
   accelerator: auto       # cpu here; a GPU when there is one
   # strategy: ddp         # multi-GPU data parallel (devices: N, num_nodes: M)
 
@@ -110,4 +113,5 @@ evaluate:
   ablation_odometry: wheel        # compared against `odometry` in Table III
   batch_size: 8
   device: auto
+  threads: 1                      # see train.threads
   panels: 3                       # eval samples in the qualitative figure (Fig. 5 style)

@@ -46,8 +46,7 @@ def evaluate(
         summary = stage.run(config, None, progress)
     tables = summary.tables
     name = "wIoU" if summary.metric == "wiou" else "mIoU"
-    table = Table(title=escape(f"Table I ({config.preset}, {name} [%], {config.spacing} spacing) -> {summary.out}"),
-                  title_justify="left")
+    table = Table(title=escape(f"Table I, {config.preset}: {name} [%]"), title_justify="left")
     for column in ("model", name, "Δ_BL"):
         table.add_column(column)
     base = tables.table1.get("unet")

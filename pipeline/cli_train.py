@@ -101,7 +101,8 @@ def train(
     metric = summary.monitor
     title = (f"trained {summary.experiment} ({summary.preset}) in {summary.seconds:.0f} s, {summary.epochs_run} epoch(s)"
              f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}")
-    table = Table(title=escape(title), title_justify="left")
+    stderr_console.print(escape(title), highlight=False, soft_wrap=True)
+    table = Table()
     for column in ("best epoch", "val loss", "val mIoU [%]", "val wIoU [%]", *(k.split("/")[-1] for k in summary.best if "/iou/" in k)):
         table.add_column(column)
     best = summary.best

@@ -161,3 +161,22 @@ def test_cli_evaluate(setup, tmp_path) -> None:
     assert result.exit_code == 0, result.output
     assert "Table I" in result.output and (tmp_path / "report" / "tables.md").exists()
     assert json.loads((tmp_path / "m.json").read_text())["table1"]["st-atte"]["wiou"] is not None
+
+
+def test_paper_params_validate_and_copy_the_other_sections() -> None:
+    from pipeline.params import SECTIONS, read_params, section_model
+
+    root = Path(__file__).resolve().parents[1]
+    paper, _ = read_params(root / "params-paper.yaml")
+    default, _ = read_params(root / "params.yaml")
+    assert set(paper) == set(default)
+    for section in paper:
+        assert section in SECTIONS
+        stage_config(section, section_model(section), root / "params-paper.yaml")  # every section validates
+    for section in set(paper) - {"simulate", "train", "evaluate"}:
+        assert paper[section] == default[section], (
+            f"params-paper.yaml's {section!r} section differs from params.yaml's: copy it over (only simulate, train "
+            "and evaluate are paper-specific)")
+    train = stage_config("train", section_model("train"), root / "params-paper.yaml")
+    assert (train.width, train.size, train.epochs, train.val_every) == (1.0, (640, 480), 500, 5)
+    assert paper["evaluate"]["experiments"] == default["evaluate"]["experiments"]

@@ -212,10 +212,11 @@ def test_bad_parameters_are_params_errors(overrides: dict[str, object], message:
 def test_cli_train_and_its_errors(stores: dict[str, Path], tmp_path: Path) -> None:
     runner = CliRunner()
     args = ["train", "--experiment", "unet-random", "--raw", str(stores["raw"]), "--sequences", str(stores["sequences"]),
-            "--out", str(tmp_path / "unet"), "--size", "64x48", "--width", "0.0625", "--epochs", "1",
-            "--max-train-batches", "1", "--threads", "1", "--no-progress"]
-    result = runner.invoke(app, args)
+            "--out", str(tmp_path / "unet"), "--width", "0.0625", "--epochs", "1", "--max-train-batches", "1",
+            "--threads", "1", "--no-progress"]
+    result = runner.invoke(app, [*args, "--size", "64x48"])
     assert result.exit_code == 0, result.output
     assert "trained unet-random" in result.output and (tmp_path / "unet" / "model.json").exists()
-    bad = runner.invoke(app, [*args[:-9], "--size", "100x96"])
-    assert bad.exit_code == 2 and "multiples of 16" in bad.output and "Traceback" not in bad.output
+    for size, message in (("100x96", "multiples of 16"), ("64-48", "write WIDTHxHEIGHT")):
+        bad = runner.invoke(app, [*args, "--size", size])
+        assert bad.exit_code == 2 and message in bad.output and "Traceback" not in bad.output, bad.output

@@ -47,6 +47,7 @@ class EvaluateConfig(BaseModel):
     batch_size: int = Field(4, ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     num_workers: int = Field(0, ge=0, le=64)
+    cache: bool = Field(True, description="keep decoded eval samples in memory between the models that read the same ones")
     threads: int | None = Field(None, ge=1, description="torch CPU threads")
     panels: int = Field(3, ge=0, le=12, description="eval samples shown in the qualitative figure (evenly spaced)")
 

@@ -180,7 +180,7 @@ def _dataset(cache: dict[tuple[Any, ...], Dataset[dict[str, Any]]], config: Eval
         source = SequenceSource(config.raw_path, config.sequences_path, config.registration_path if registered else None,
                                 spacing, config.split, meta["odometry"] or "refined")
         dataset = SequenceDataset(source, size, last_only=is_still(folder.model), transform=ToNetworkSize(size))  # type: ignore[arg-type]
-        cache[key] = CachedDataset(dataset)
+        cache[key] = CachedDataset(dataset) if config.cache else dataset
     return cache[key]
 
 

@@ -64,6 +64,7 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     resume_from = prepare_out_dir(out, config.resume)
     if resume_from is not None:
         _check_resume(resume_from, config, inputs)
+        (out / MODEL_JSON).unlink(missing_ok=True)  # "finished" again only when the resumed run finishes
         progress.log(f"resuming from {resume_from}")
     elif config.resume:
         progress.log(f"nothing to resume in {out} (no {LAST}): starting a fresh run")
@@ -100,8 +101,7 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
             callbacks.append(RichProgressBar(leave=True, console_kwargs={"stderr": True}))
         from dvclive.lightning import DVCLiveLogger  # imported late: it pulls in dvc's machinery
 
-        logger = DVCLiveLogger(dir=str(out / DVCLIVE), save_dvc_exp=False, dvcyaml=False, report=None,
-                               resume=resume_from is not None)
+        logger = DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None))
         ddp = config.strategy.startswith("ddp")
         trainer = L.Trainer(
             default_root_dir=str(out), max_epochs=config.epochs, accelerator=config.accelerator, devices=config.devices,
@@ -195,6 +195,24 @@ def _check_resume(last: Path, config: TrainConfig, inputs: TrainingInputs) -> No
             f"cannot resume {last}: the training labels changed since it was written (other class frequencies). "
             "Start afresh without --resume."
         )
+
+
+def _file_live(folder: Path, resume: bool) -> Any:
+    """A dvclive ``Live`` used as a plain file logger (metrics.json, plots/metrics/*.tsv, params.yaml).
+
+    Stock ``Live()`` looks for the DVC repository around the working directory: it runs ``dvc init`` in a git
+    repository that has none, fails in a git repository without commits (scmrepo "Empty git repo", dvclive 3.49),
+    and prepares DVC experiments. The train stage is a DVC stage itself (its outputs and metrics are declared
+    in dvc.yaml), so none of that is wanted: the repository hook is skipped.
+    """
+    from dvclive import Live
+
+    class FileLive(Live):  # type: ignore[misc]
+        def _init_dvc(self) -> None:
+            self._dvc_file = self._init_dvc_file()
+            self._save_dvc_exp = False
+
+    return FileLive(dir=str(folder), save_dvc_exp=False, dvcyaml=False, report=None, resume=resume)
 
 
 def _finish_dvclive(logger: Any, summary: TrainSummary) -> None:

@@ -1,0 +1,114 @@
+# Paper-scale parameters (Smitt et al. 2022, §IV-E) for a GPU machine. Use it for a single stage with
+# `croptrail <stage> --params params-paper.yaml`, or for the whole pipeline with
+# `cp params-paper.yaml params.yaml && dvc repro` (DVC reads params.yaml). Only simulate (more data), train
+# and evaluate differ from params.yaml; the other sections are copies of it (tests/test_evaluate.py checks).
+simulate:
+  # Paper-scale simulated data: per preset, 8 recordings of 20 s at 640x480 and 15 fps (2400 frames, 240 labelled).
+  format: ros1            # ros1 | mcap | sqlite3
+  recordings: 8           # the paper's data: BUP20 279, SB20 143 labelled frames
+  duration: 20.0          # seconds per recording
+  width: 640
+  height: 480
+  fps: 15.0               # RealSense D435i colour rate used for SB20/BUP20
+  seed: 0
+  label_every: 10         # sparse annotation: every 10th frame carries labels
+  drop_probability: 0.0
+  stamp_jitter_ms: 1.5
+
+extract:
+  stamps: header          # header | receive
+  odom_gap_s: 0.25        # frames inside a longer odometry gap are dropped, never interpolated
+  base_frame: base_link
+
+refine:
+  # Wheel-initialised RGB-D odometry per frame pair (paper: Open3D), gated against the prior, fused by a pose
+  # graph over consecutive and delta_max-gap pairs. Defaults measured by benchmarks/bench_refine.py.
+  method: hybrid          # hybrid | intensity | point_to_plane (Open3D tensor RGB-D odometry) | icp_point_to_plane | colored_icp
+  polish: true            # point-to-plane ICP after the odometry: removes its ~0.5-1 mm per-pair bias
+  downscale: 4            # image downscale of the odometry stage (its basin; the ICP polish adds the precision)
+  delta_max: 6            # largest frame gap of the sequences (paper: random spacing U{1..6})
+  # depth_min: 0.1        # m; closer / farther depth is ignored
+  # depth_trunc: 3.0      # m (D435i: noisy beyond ~3 m)
+  # depth_edge: 0.01      # m; downscaled blocks spanning more are depth edges and left out (mixed pixels bias the motion)
+  # iterations: [10, 5]   # odometry iterations per pyramid level, coarse to fine
+  # chunk_frames: 24      # source frames per parallel job
+  # icp: {block: 4, source_step: 2, max_correspondence: 0.02, iterations: 15}   # source_step 3: ~25 % faster, less accurate on noisy depth
+  # gate:                 # accept an estimate, or fall back to the prior (wheel motion + gyro rotation)
+  #   min_fitness: 0.3            # least share of source depth samples landing on matching target depth
+  #   cost_tolerance: 0.02        # the estimate must explain the images at least as well as the prior (+2 %)
+  #   max_translation_dev: 0.01   # m, plus max_translation_dev_rel x |prior|: beyond, a "jump" the prior does not allow
+  #   max_translation_dev_rel: 0.6
+  #   max_rotation_dev_deg: 1.5
+  #   geometric_retry: true       # a rejected estimate gets a geometry-only second try (glare, exposure jumps)
+  # imu: {enabled: true, prior: true, max_disagreement_deg: 0.5}
+  # kiss_icp: {enabled: true, voxel_size: 0.03, max_range: 3.5, initial_threshold: 0.05, min_motion_th: 0.005, stride: 8}
+  # graph: {fusion: pose_graph, gaps: null, gap_stride: 2, prune_distance: 0.003}   # gaps null = [delta_max]; chain = no gap edges
+
+sequences:
+  # N-frame samples ending on every labelled frame (paper §IV "Frames Sequencing", Eq. 8).
+  length: 5               # N = 5 frames per sample (paper); loss only on the last, labelled one
+  seed: 0                 # seeds every random draw: spacing gaps and the order recordings are split in
+  start: clamp            # clamp (authors' code: indices < 0 -> 0, repeated first frame) | drop
+  spacings:               # one group of sequences.zarr per mode
+    regular:
+      delta_max: 1        # consecutive frames
+    random:
+      delta_max: 6        # gaps ~ U{1..6} (paper); the authors draw once per data set,
+      variants: 3         # here 3 seeded draws per labelled frame (augmentation)
+  splits:
+    by: recording         # recording (whole recordings, no leakage) | list (splits.lists: {train: [rec, rec#frame, rec@stamp_ns]})
+    fractions: {train: 0.7, val: 0.15, eval: 0.15}
+
+register:
+  # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
+  # data (4 recordings x 180 frames, 640x480): 288 samples x 4 pairs x 4 sources ~ 4600 pairs, ~2 GB per preset.
+  # sources: [wheel, refined, kiss_icp, gt]   # default: every source the poses store holds
+  device: cpu             # cpu | cuda | auto (cuda: run with --workers 1)
+  # batch_pairs: 1        # frame pairs per torch call; default 1 on the CPU (cache-friendly, ~2x batch 8), 16 on CUDA
+  shard_samples: 8        # samples per shard file and per parallel job
+
+
+train:
+  # The paper's configuration: full-width networks at the camera resolution, 500 epochs validated every 5.
+  width: 1.0              # UNet 64..1024 channels: 34.5 M parameters (ST-Atte SB20: 42.3 M)
+  size: [640, 480]        # SB20's 640x480 (the simulated glasshouse is 640x480 too; BUP20 was 704x416)
+  batch_size: 4           # paper: 6, 4 for the GRU models (one value for all here); per GPU with ddp
+  epochs: 500
+  lr: 0.001               # Adam
+  step_size: 100          # StepLR x0.8 every 100 epochs (paper text; the authors' code: 10)
+  gamma: 0.8
+  val_every: 5
+  patience: 20            # early stopping after 20 validations (100 epochs) without a lower validation loss
+  monitor: auto           # wIoU (field) / mIoU (glasshouse)
+  seed: 0
+  num_workers: 8          # loader processes per GPU (Δ decoding and resizing happen there)
+  cache: false            # the data set does not fit in memory at this size
+  accelerator: auto       # gpu
+  devices: auto
+  strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU)
+  precision: 32-true      # the paper's; bf16-mixed is ~2x faster on recent GPUs
+
+evaluate:
+  experiments:
+    - unet-random
+    - deeplabv3-random
+    - t-gru-random
+    - st-gru-random-refined
+    - t-atte-random
+    - st-atte-random-refined
+    - t-gru-regular
+    - st-gru-regular-refined
+    - t-atte-regular
+    - st-atte-regular-refined
+    - st-gru-random-wheel
+    - st-atte-random-wheel
+  split: eval
+  spacing: random
+  regular: regular
+  odometry: refined
+  ablation_odometry: wheel
+  batch_size: 4
+  device: auto
+  num_workers: 4
+  cache: false
+  panels: 3

@@ -68,8 +68,9 @@ register:
   shard_samples: 8        # samples per shard file and per parallel job
 
 train:
-  # CPU-sized default: all 24 trainings (12 experiments x 2 presets, see evaluate.experiments) in ~15 minutes
-  # on a 2-core machine (benchmarks/bench_train.py; README). The paper's configuration: params-paper.yaml (GPU).
+  # CPU-sized default: the 24 trainings (12 experiments x 2 presets, see evaluate.experiments) took 15.3 min
+  # (+1.5 min for both evaluations) on the shared 2-core machine: ~55 s per ST/T model on random spacing, ~23 s
+  # on regular, ~12 s UNet/DeepLabV3. Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml (GPU).
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
   size: [128, 96]         # network input W x H, multiples of 16 (4:3 like the 640x480 camera); paper 640x480

@@ -3,8 +3,10 @@
 Each item is one sample of ``sequences.zarr/<spacing>`` of one split: the N RGB frames (oldest first),
 the labels of the last (annotated) frame, and — when a registration store is given — the cached shift
 matrices Δ and target depths of its N-1 consecutive pairs for one pose source. Images are resized to
-``size`` for the network; Δ stays at the camera resolution it was computed at, because the network
-resizes it per feature level (paper Eq. 4, ``models.registration.resize_shift``).
+``size`` for the network; Δ stays at the camera resolution it was computed at. Resizing Δ is not a
+plain image resize (invalid pixels must stay out, shifts scale with the size: paper Eq. 4), so it is
+left to ``models.registration.resize_shift`` — croptrail's recurrent models take Δ at their input
+size, and ``stages.train`` resizes it in a ``transform`` (in the workers).
 
 Stores are opened read-only, lazily, once per process: a DataLoader worker (fork or spawn) opens its
 own handles on first use instead of inheriting the parent's.

@@ -1,0 +1,63 @@
+"""The whole DVC pipeline at a tiny scale: every stage's wiring (cmd, deps, outs, params) works, and a
+second `dvc repro` does nothing. Runs the real `croptrail` commands through `dvc repro` in a scratch
+git + DVC repository holding this project's dvc.yaml and a shrunken params.yaml."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+TINY = {
+    "simulate": {"recordings": 3, "duration": 0.8, "width": 96, "height": 64, "label_every": 2},
+    "train": {"size": [64, 48], "epochs": 1, "batch_size": 2, "num_workers": 0, "cache": False},
+    "evaluate": {"experiments": ["unet-random", "st-gru-random-refined", "st-gru-random-wheel"], "panels": 1},
+}
+
+
+def _tiny_params() -> dict:
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for section, values in TINY.items():
+        params[section] = {**params.get(section, {}), **values}
+    return params
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1", "COLUMNS": "120",
+           "GIT_AUTHOR_NAME": "ci", "GIT_AUTHOR_EMAIL": "ci@example.org", "GIT_COMMITTER_NAME": "ci",
+           "GIT_COMMITTER_EMAIL": "ci@example.org"}
+    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for a DVC repository")
+def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) -> None:
+    repo = tmp_path / "project"
+    repo.mkdir()
+    shutil.copy(ROOT / "dvc.yaml", repo / "dvc.yaml")
+    (repo / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
+    (repo / ".gitignore").write_text("/data/\n/reports/\n/metrics/\n/checkpoints/\n")
+    for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"],
+                    ["git", "commit", "-qm", "tiny"]):
+        result = _run(command, repo)
+        assert result.returncode == 0, result.stderr
+    first = _run([str(BIN / "dvc"), "repro"], repo)
+    assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
+    for stage in ("simulate@field", "extract@glasshouse", "refine@field", "sequences@field", "register@glasshouse",
+                  "train@field-unet-random", "train@glasshouse-st-gru-random-wheel", "evaluate@field"):
+        assert f"Running stage '{stage}'" in first.stdout, stage
+    assert (repo / "data/field/registration.zarr").is_dir()
+    assert (repo / "checkpoints/glasshouse/st-gru-random-refined/model.json").exists()
+    assert (repo / "metrics/evaluate/field.json").exists()
+    second = _run([str(BIN / "dvc"), "repro"], repo)
+    assert second.returncode == 0, second.stderr
+    assert "Running stage" not in second.stdout, second.stdout
+    status = _run([str(BIN / "dvc"), "status"], repo)
+    assert "up to date" in status.stdout.lower(), status.stdout

@@ -30,7 +30,7 @@ UNLABELED = 255
 class ArraySpec:
     """One array of a group: its path inside the group, dims, dtype, units and whether it must exist.
 
-    A dimension given as a digit string (``"4"``) has that fixed size; any other name is a free size
+    A dimension given as a digit string (``"3"``) or listed in ``FIXED_DIMS`` has that fixed size; any other name is a free size
     that must agree across every array of the group that uses it.
     """
 
@@ -74,7 +74,17 @@ class StoreSpec:
         raise KeyError(f"store kind {self.kind!r} defines no array {path!r} (it has: {known})")
 
 
-POSE = ("4", "4")
+#: Dimensions of a 4x4 homogeneous transform. Distinct names, not ("4", "4"): xarray and most
+#: labelled-array tools refuse or mishandle a dimension name that appears twice in one array.
+POSE = ("pose_row", "pose_col")
+
+#: Dimensions whose size the contract fixes (besides digit names such as "3" or "6").
+FIXED_DIMS: dict[str, int] = {"pose_row": 4, "pose_col": 4}
+
+
+def fixed_size(dim: str) -> int | None:
+    """The size a dimension must have, or None for a free one."""
+    return int(dim) if dim.isdigit() else FIXED_DIMS.get(dim)
 
 RAW = StoreSpec(
     kind="raw",

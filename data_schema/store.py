@@ -23,7 +23,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from data_schema.errors import StoreError
-from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, spec_for
+from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
 
 #: Frames per shard file for image-like arrays (one frame per chunk). ~30 keeps DVC's file count low
 #: while a writer still holds whole shards in memory (a 640x480 RGB shard is ~28 MB).
@@ -339,9 +339,10 @@ def _check_array(array: zarr.Array, spec: ArraySpec, where: str, sizes: dict[str
     if spec.units is not None and array.attrs.get("units") != spec.units:
         raise StoreError(f"{where} has units {array.attrs.get('units')!r}, the contract says {spec.units!r}.")
     for dim, n in zip(spec.dims, array.shape, strict=True):
-        if dim.isdigit():
-            if n != int(dim):
-                raise StoreError(f"{where} has size {n} along a dimension that must be {dim}.")
+        fixed = fixed_size(dim)
+        if fixed is not None:
+            if n != fixed:
+                raise StoreError(f"{where} has size {n} along '{dim}', which must be {fixed}.")
             continue
         seen = sizes.setdefault(dim, (n, spec.path))
         if seen[0] != n:

@@ -101,7 +101,7 @@ def test_info_json(runner, make_store):
         "chunks": [1, HEIGHT, WIDTH, 3], "shards": [FRAMES, HEIGHT, WIDTH, 3], "units": None,
     }
     assert group["arrays"]["depth"]["units"] == "mm"
-    assert group["arrays"]["wheel/pose"]["dims"] == ["wheel_sample", "4", "4"]
+    assert group["arrays"]["wheel/pose"]["dims"] == ["wheel_sample", "pose_row", "pose_col"]
     assert group["arrays"]["stamp_ns"]["shards"] is None
     assert group["attrs"]["image_size"] == [WIDTH, HEIGHT]
 

@@ -24,3 +24,38 @@ def test_readme_store_tables_match_the_data_contract() -> None:
     start = README.index("<!-- contract:")
     body = README[README.index("\n", start) + 1 : README.index("<!-- /contract -->")].strip()
     assert body == all_specs_markdown().strip(), "README tables are stale: paste `python -m data_schema.docs`"
+
+
+def _example(name: str) -> str:
+    start = README.index(f"<!-- example: {name} -->")
+    body = README.index("```python", start) + len("```python")
+    return README[body : README.index("```", body)]
+
+
+def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_path, capsys) -> None:
+    """The README's xarray and torch snippets, run as written, with the paths pointed at tiny stores."""
+    from reg_helpers import write_poses_from_raw
+
+    from stages.register import RegisterConfig
+    from stages.register import run as register
+    from stages.runtime import InlineExecutor, NullProgress
+    from stages.sequences import SequencesConfig
+    from stages.sequences import run as sequences
+
+    raw = registration_sim
+    poses = write_poses_from_raw(raw, tmp_path / "poses.zarr")
+    seqs, reg = tmp_path / "sequences.zarr", tmp_path / "registration.zarr"
+    sequences(SequencesConfig(raw=str(raw), out=str(seqs)), None, NullProgress())
+    register(RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seqs), out=str(reg), sources=["refined"]),
+             InlineExecutor(), NullProgress())
+    paths = {"data/field/raw.zarr": str(raw), "data/field/sequences.zarr": str(seqs),
+             "data/field/registration.zarr": str(reg)}
+    for name in ("xarray", "torch"):
+        code = _example(name)
+        for old, new in paths.items():
+            assert old in code or name == "xarray" and old != "data/field/raw.zarr"
+            code = code.replace(old, new)
+        exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
+    printed = capsys.readouterr().out.splitlines()
+    assert "'frame': 15" in printed[0] and "mm" in printed[0] and "crop" in printed[0]
+    assert printed[1].startswith("torch.Size([2, 5, 3, 96, 128]) torch.Size([2, 96, 128]) torch.Size([2, 4, 240, 320, 2])")

@@ -331,8 +331,8 @@ def test_wrong_units(raw_store):
 
 
 def test_wrong_fixed_size(raw_store):
-    rewrite_array(raw_store, "rec0", "wheel_pose", np.zeros((FRAMES, 3, 4)), ("frame", "4", "4"), "m")
-    with pytest.raises(StoreError, match=r"rec0/wheel_pose has size 3 along a dimension that must be 4"):
+    rewrite_array(raw_store, "rec0", "wheel_pose", np.zeros((FRAMES, 3, 4)), ("frame", "pose_row", "pose_col"), "m")
+    with pytest.raises(StoreError, match=r"rec0/wheel_pose has size 3 along 'pose_row', which must be 4"):
         open_store(raw_store)
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 #: Version of each store layout. Bump it when a layout changes incompatibly; readers refuse others.
-SCHEMA_VERSIONS: dict[str, int] = {"raw": 1, "poses": 1, "sequences": 1, "registration": 1}
+#: raw and poses 2: the 4x4 pose dims were renamed ("4", "4") -> ("pose_row", "pose_col").
+SCHEMA_VERSIONS: dict[str, int] = {"raw": 2, "poses": 2, "sequences": 1, "registration": 1}
 
 #: Stage that writes each kind, named in errors so the user knows what to re-run.
 WRITER_STAGE: dict[str, str] = {

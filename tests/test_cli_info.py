@@ -76,7 +76,7 @@ def test_info_raw_mentions_recordings_and_arrays_at_80_columns(runner, make_stor
     result = runner.invoke(app, ["info", str(path)], env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
     out = result.stdout
-    assert "croptrail raw store, schema version 1" in " ".join(out.split())
+    assert "croptrail raw store, schema version 2" in " ".join(out.split())
     assert f"recording rec0 ({FRAMES} frames)" in out
     for name in ("stamp_ns", "rgb", "depth", "label", "labeled", "wheel_pose", "wheel/stamp_ns", "wheel/pose"):
         assert f" {name} " in out  # whole names, never cut to an ellipsis

@@ -270,13 +270,13 @@ def test_unknown_kind_declared(raw_store):
 
 def test_newer_schema_version(raw_store):
     set_root_meta(raw_store, version=SCHEMA_VERSIONS["raw"] + 1)
-    with pytest.raises(StoreError, match=r"schema version 2, newer than the version 1 this croptrail reads. Upgrade croptrail"):
+    with pytest.raises(StoreError, match=r"schema version 3, newer than the version 2 this croptrail reads. Upgrade croptrail"):
         open_store(raw_store)
 
 
 def test_older_schema_version(raw_store):
     set_root_meta(raw_store, version=SCHEMA_VERSIONS["raw"] - 1)
-    with pytest.raises(StoreError, match=r"old schema version 0; this croptrail reads version 1. Re-run `croptrail extract`"):
+    with pytest.raises(StoreError, match=r"old schema version 1; this croptrail reads version 2. Re-run `croptrail extract`"):
         open_store(raw_store)
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -181,7 +180,3 @@ def label_counts(source: SequenceSource, num_classes: int) -> np.ndarray:
             )
         counts += found
     return counts
-
-
-def default_path(path: str | Path) -> str:
-    return str(Path(path))

@@ -98,3 +98,8 @@ def map_ordered(
     finally:
         task.close()
     return results  # type: ignore[return-value]
+
+
+def preset_store(preset: str, store: str) -> str:
+    """Where the default pipeline (dvc.yaml) keeps a preset's store, e.g. ``data/field/raw.zarr``."""
+    return f"data/{preset}/{store}.zarr"

@@ -17,6 +17,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from stages.runtime import preset_store
+
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [
     "unet-random", "deeplabv3-random", "t-gru-random", "st-gru-random-refined", "t-atte-random", "st-atte-random-refined",
@@ -63,15 +65,15 @@ class EvaluateConfig(BaseModel):
 
     @property
     def raw_path(self) -> str:
-        return self.raw or f"data/{self.preset}/raw.zarr"
+        return self.raw or preset_store(self.preset, "raw")
 
     @property
     def sequences_path(self) -> str:
-        return self.sequences or f"data/{self.preset}/sequences.zarr"
+        return self.sequences or preset_store(self.preset, "sequences")
 
     @property
     def registration_path(self) -> str:
-        return self.registration or f"data/{self.preset}/registration.zarr"
+        return self.registration or preset_store(self.preset, "registration")
 
     @property
     def checkpoints_dir(self) -> Path:

@@ -12,6 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from stages.runtime import preset_store
 from stages.train.errors import TrainError
 from stages.train.experiments import Experiment, is_registered, parse_experiment
 
@@ -133,17 +134,17 @@ class TrainConfig(BaseModel):
 
     @property
     def raw_path(self) -> str:
-        return self.raw or f"data/{self.preset}/raw.zarr"
+        return self.raw or preset_store(self.preset, "raw")
 
     @property
     def sequences_path(self) -> str:
-        return self.sequences or f"data/{self.preset}/sequences.zarr"
+        return self.sequences or preset_store(self.preset, "sequences")
 
     @property
     def registration_path(self) -> str | None:
         if self.registration is not None:
             return self.registration
-        return f"data/{self.preset}/registration.zarr" if self.raw is None else None
+        return preset_store(self.preset, "registration") if self.raw is None else None
 
     @property
     def out_dir(self) -> Path:

@@ -39,6 +39,24 @@ def invert(pose: ArrayLike) -> NDArray[np.float64]:
     return make_pose(R_t, -np.einsum("...ij,...j->...i", R_t, T[..., :3, 3]))
 
 
+def nearest_rigid(pose: ArrayLike) -> tuple[NDArray[np.float64], float]:
+    """The nearest proper rigid transforms (rotation by SVD, Frobenius-nearest), batched, and the largest
+    ``|R R^T - I|`` entry found: real pose files (e.g. KinectFusion's printed 4x4s) carry rotations that
+    are a few 1e-4 off orthonormal, and chaining or inverting them as if rigid compounds that error."""
+    T = np.array(pose, dtype=np.float64)
+    R = T[..., :3, :3]
+    finite = np.isfinite(R).all(axis=(-2, -1))
+    if not finite.any():
+        return T, 0.0
+    Rf = R[finite]
+    error = float(np.abs(Rf @ np.swapaxes(Rf, -1, -2) - np.eye(3)).max())
+    U, _, Vt = np.linalg.svd(Rf)
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    T[finite, :3, :3] = (U * D[..., None, :]) @ Vt
+    return T, error
+
+
 def compose(*poses: ArrayLike) -> NDArray[np.float64]:
     """``compose(A, B, C) = A @ B @ C`` (broadcast over batches)."""
     result = np.asarray(poses[0], dtype=np.float64)

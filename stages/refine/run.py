@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.errors import StoreError
-from data_schema.geometry import invert
+from data_schema.geometry import invert, nearest_rigid
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
 from data_schema.store import Store, create_store, open_store
 from stages.refine.config import RefineConfig
@@ -188,11 +188,11 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RefineError(f"{where}: K has non-positive focal lengths {K[0, 0]}, {K[1, 1]}; the calibration is broken.")
     stamps = np.asarray(group["stamp_ns"][:], dtype=np.int64)
-    wheel = np.asarray(group["wheel_pose"][:], dtype=np.float64)
     warnings: list[str] = []
+    wheel = _rigid(np.asarray(group["wheel_pose"][:], dtype=np.float64), "wheel_pose", warnings)
     gt = None
     if "gt_pose" in group:
-        gt = np.asarray(group["gt_pose"][:], dtype=np.float64)
+        gt = _rigid(np.asarray(group["gt_pose"][:], dtype=np.float64), "gt_pose", warnings)
         if not np.isfinite(gt).all():
             bad = int((~np.isfinite(gt).all(axis=(1, 2))).sum())
             warnings.append(f"ground truth is missing for {bad} of {len(gt)} frames: metrics skip the pairs that "
@@ -221,6 +221,20 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
     if len(stamps) < 2:
         warnings.append(f"only {len(stamps)} frame(s): nothing to refine, the refined trajectory is the wheel's")
     return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings)
+
+
+#: Rotations further than this from orthonormal are reported when they are projected back onto SO(3).
+ORTHONORMAL_TOLERANCE = 1e-6
+
+
+def _rigid(poses: NDArray[np.float64], name: str, warnings: list[str]) -> NDArray[np.float64]:
+    """Poses projected onto SE(3): chaining and inverting slightly non-orthonormal rotations (printed pose
+    files) as if they were rigid compounds the error into the fused trajectory."""
+    projected, error = nearest_rigid(poses)
+    if error > ORTHONORMAL_TOLERANCE:
+        warnings.append(f"{name} rotations are up to {error:.1e} off orthonormal; they were projected onto the "
+                        "nearest rotations (check how the poses were written)")
+    return projected
 
 
 def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:

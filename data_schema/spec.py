@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 
 #: Version of each store layout. Bump it when a layout changes incompatibly; readers refuse others.
 #: raw and poses 2: the 4x4 pose dims were renamed ("4", "4") -> ("pose_row", "pose_col").
-SCHEMA_VERSIONS: dict[str, int] = {"raw": 2, "poses": 2, "sequences": 1, "registration": 1}
+#: poses 3: the factor graph: per-pair covariance sigmas, Mahalanobis distance from the prior, robust weight.
+SCHEMA_VERSIONS: dict[str, int] = {"raw": 2, "poses": 3, "sequences": 1, "registration": 1}
 
 #: Stage that writes each kind, named in errors so the user knows what to re-run.
 WRITER_STAGE: dict[str, str] = {
@@ -106,6 +107,8 @@ RAW = StoreSpec(
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
         ArraySpec("wheel/twist", ("wheel_sample", "6"), "float64", "m/s, rad/s", required=False,
                   description="body twist (vx, vy, vz, wx, wy, wz) in base_link"),
+        ArraySpec("wheel/twist_covariance", ("wheel_sample", "twist_row", "twist_col"), "float64", None, required=False,
+                  description="the message's twist covariance, row-major (vx..wz), as published (all zeros = unknown)"),
         ArraySpec("imu/stamp_ns", ("imu_sample",), "int64", "ns", required=False, description="IMU stamps"),
         ArraySpec("imu/angular_velocity", ("imu_sample", "3"), "float64", "rad/s", required=False,
                   description="gyro, in the IMU frame"),
@@ -128,7 +131,8 @@ POSES = StoreSpec(
         ArraySpec("wheel", ("frame", *POSE), "float64", "m",
                   description="T_odom_base from wheel odometry, as in raw.zarr (NaN where it had none)"),
         ArraySpec("refined", ("frame", *POSE), "float64", "m",
-                  description="T_odom_base refined by RGB-D odometry, starting at the first wheel pose"),
+                  description="T_odom_base from the factor graph (wheel, gyro and RGB-D odometry factors), anchored at the "
+                              "first wheel pose"),
         ArraySpec("kiss_icp", ("frame", *POSE), "float64", "m", required=False,
                   description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it aborted"),
         ArraySpec("gt", ("frame", *POSE), "float64", "m", required=False,
@@ -140,7 +144,8 @@ POSES = StoreSpec(
         ArraySpec("pair/rmse", ("pair",), "float32", "m", description="RMS depth residual of those inliers; NaN = no estimate"),
         ArraySpec("pair/status", ("pair",), "uint8", None,
                   description="0 = refined, 1 = fallback: worse than the prior, 2 = fallback: jump beyond the prior, "
-                              "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = pruned by the pose graph"),
+                              "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = down-weighted by the factor "
+                              "graph's robust kernel; only 0 enters the graph at full weight"),
         ArraySpec("pair/flags", ("pair",), "uint8", None, required=False,
                   description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior, "
                               "8 = accepted on the geometry-only second try"),
@@ -157,10 +162,20 @@ POSES = StoreSpec(
                   description="translation between estimate and prior"),
         ArraySpec("pair/prior_deviation_deg", ("pair",), "float32", "deg", required=False,
                   description="rotation between estimate and prior"),
+        ArraySpec("pair/prior_mahalanobis", ("pair",), "float32", None,
+                  description="distance of the estimate from the prior in sigmas of both noise models (the pre-filter's "
+                              "measure; NaN = no estimate or no wheel prior)"),
+        ArraySpec("pair/sigma_translation", ("pair",), "float32", "m",
+                  description="1-sigma translation uncertainty of the estimate from its information matrix (NaN = none)"),
+        ArraySpec("pair/sigma_rotation_deg", ("pair",), "float32", "deg",
+                  description="1-sigma rotation uncertainty of the estimate"),
+        ArraySpec("pair/weight", ("pair",), "float32", None,
+                  description="robust-kernel weight of the estimate in the optimised graph (1 = full; NaN = not in it)"),
     ),
     group_attrs=("T_base_camera",),
     extra={"group attrs also written": "K, status_names, flag_names, method, prior, delta_max, kiss_icp (status, "
-                                       "message), reference, warnings",
+                                       "message, tracking), fusion (method, converged, message, wheel_noise), "
+                                       "reference, warnings",
            "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)"},
 )
 

@@ -32,7 +32,7 @@ from data_schema import CroptrailError, StoreError, open_store
 from data_schema.geometry import invert, make_pose, read_tum, relative_camera_motion
 from data_schema.provenance import raw_fingerprint
 from stages.refine import RefineConfig, RefineError, run
-from stages.refine.graph import fuse
+from stages.refine.factor_graph import GraphInput, optimise
 from stages.refine.imu import camera_rotation, integrate_gyro
 from stages.refine.metrics import ate, rpe
 from stages.refine.quality import (
@@ -183,21 +183,24 @@ def test_a_jump_larger_than_the_prior_allows_is_rejected(tmp_path: Path, scene: 
     k = int(np.flatnonzero((out.edges[:, 0] == 3) & (out.edges[:, 1] == 4))[0])
     assert out.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)
     if out.status[k] == FALLBACK_JUMP:
-        assert any("jump larger than the prior allows" in w and "3->4" in w for w in out.warnings), out.warnings
+        assert any("further from the prior than its noise model allows" in w and "3->4" in w for w in out.warnings), out.warnings
     np.testing.assert_allclose(out.motion[k], out.prior[k])
 
 
 def test_gate_decisions() -> None:
     from stages.refine.config import GateConfig
+    from stages.refine.quality import prior_bound
 
     gate = GateConfig()
+    bound = prior_bound(gate.prior_tail)
+    assert 6.0 < bound < 7.0  # chi-square, 6 dof, tail 1e-6
     good, prior = Quality(0.9, 0.002, 0.02, 1.0), Quality(0.9, 0.004, 0.03, 2.0)
-    assert decide(good, prior, 0.003, 0.1, 0.02, gate) == REFINED
-    assert decide(good, prior, 0.05, 0.1, 0.02, gate) == FALLBACK_JUMP           # 50 mm away from a 20 mm prior
-    assert decide(good, prior, 0.003, 3.0, 0.02, gate) == FALLBACK_JUMP          # 3 deg of rotation the prior lacks
-    assert decide(prior, good, 0.003, 0.1, 0.02, gate) == FALLBACK_QUALITY       # explains the images worse
-    assert decide(Quality(0.1, 0.01, 0.1, 1.0), prior, 0.0, 0.0, 0.02, gate) == FALLBACK_QUALITY  # low fitness
-    assert decide(good, prior, 0.05, 3.0, 0.0, gate, use_prior=False) == REFINED  # no wheel: fitness alone
+    assert decide(good, prior, 1.0, gate) == REFINED
+    assert decide(good, prior, bound + 0.1, gate) == FALLBACK_JUMP             # beyond the prior's noise model
+    assert decide(good, prior, float("nan"), gate) == REFINED                   # no noise model to compare with
+    assert decide(prior, good, 1.0, gate) == FALLBACK_QUALITY                   # explains the images worse
+    assert decide(Quality(0.1, 0.01, 0.1, 1.0), prior, 0.0, gate) == FALLBACK_QUALITY  # low fitness
+    assert decide(good, prior, 100.0, gate, use_prior=False) == REFINED       # no wheel: fitness alone
     assert STATUS_NAMES[REFINED] == "refined"
 
 
@@ -343,27 +346,69 @@ def test_gyro_integration_matches_a_constant_rate() -> None:
     assert integrate_gyro(t[:1], w[:1], None) is None
 
 
-def test_pose_graph_gap_edges_beat_chaining() -> None:
+def _graph_case(n: int = 40, bias: float = 0.0008, outlier: bool = False):  # noqa: ANN202
+    """Base poses moving 2 cm per frame along x; consecutive RGB-D estimates biased by ``bias`` m, exact gap-6
+    estimates, a wheel 10 % long with a loose noise model; optionally one gap estimate 10 cm off."""
+    from stages.refine.config import WheelNoise
+    from stages.refine.noise import wheel_covariance
+
     rng = np.random.default_rng(0)
-    n, step = 40, make_pose(np.eye(3), [0.0, -0.02, 0.0])  # T_c(k+1)_ck
-    truth = np.stack([np.linalg.matrix_power(invert(step), k) for k in range(n)])  # T_c0_ck
-    edges, motions = [], []
+    truth = np.stack([make_pose(np.eye(3), [0.02 * k, 0.0, 0.0]) for k in range(n)])
+    wheel = np.stack([make_pose(np.eye(3), [0.022 * k, 0.0, 0.0]) for k in range(n)])
+    edges, measured, cov = [], [], []
+    tight = np.diag([np.radians(0.05) ** 2] * 3 + [0.0005**2] * 3)
     for i in range(n - 1):
         edges.append((i, i + 1))
-        motions.append(make_pose(np.eye(3), [0.0, -0.02 + 0.0008, rng.normal(0, 0.0003)]))  # biased by 0.8 mm
-    for i in range(n - 6):
+        measured.append(make_pose(np.eye(3), [0.02 + bias, 0.0, rng.normal(0, 0.0002)]))
+        cov.append(tight)
+    for i in range(0, n - 6, 2):
         edges.append((i, i + 6))
-        motions.append(make_pose(np.eye(3), [rng.normal(0, 0.0002), -0.12 + rng.normal(0, 0.0002), 0.0]))
-    edges_a, motions_a = np.array(edges, np.int32), np.stack(motions)
+        T = make_pose(np.eye(3), [0.12 + rng.normal(0, 0.0002), 0.0, 0.0])
+        if outlier and i == 10:
+            T = make_pose(np.eye(3), [0.12, 0.1, 0.0])
+        measured.append(T)
+        cov.append(tight)
+    wheel_cov = np.stack([wheel_covariance(invert(wheel[k]) @ wheel[k + 1], 1 / 15, WheelNoise()) for k in range(n - 1)])
+    data = GraphInput(n, wheel, wheel_cov, None, None, np.array(edges, np.int32), np.stack(measured), np.stack(cov),
+                      np.ones(len(edges), bool))
+    return data, truth
+
+
+def test_factor_graph_gap_factors_beat_chaining() -> None:
+    from stages.refine.config import GraphConfig
+    from stages.refine.factor_graph import chained_start
+
+    data, truth = _graph_case()
+    result = optimise(data, GraphConfig())
+    assert result.converged, result.message
+    E = np.eye(4)
+    err_chain, _ = rpe(chained_start(data), truth, E, 6)
+    err_graph, _ = rpe(result.poses, truth, E, 6)
+    err_wheel, _ = rpe(data.wheel, truth, E, 6)
+    assert np.median(err_graph) < 0.3 * np.median(err_chain) < np.median(err_wheel)
+    assert (result.weights > 0.5).all()
+
+
+def test_factor_graph_downweights_a_wrong_estimate() -> None:
     from stages.refine.config import GraphConfig
 
-    accepted = np.ones(len(edges), bool)
-    chained, _ = fuse(n, edges_a, motions_a, accepted, GraphConfig(), "chain")
-    graph, pruned = fuse(n, edges_a, motions_a, accepted, GraphConfig(), "pose_graph")
-    E = np.eye(4)
-    err_chain, _ = rpe(chained, truth, E, 6)
-    err_graph, _ = rpe(graph, truth, E, 6)
-    assert np.median(err_graph) < 0.3 * np.median(err_chain) and not pruned.any()
+    data, truth = _graph_case(bias=0.0, outlier=True)
+    result = optimise(data, GraphConfig())
+    bad = int(np.flatnonzero((data.edges[:, 0] == 10) & (data.edges[:, 1] == 16))[0])
+    assert result.weights[bad] < GraphConfig().downweighted
+    assert np.delete(result.weights, bad).min() > 0.5
+    err, _ = rpe(result.poses, truth, np.eye(4), 6)
+    assert np.max(err) < 0.002  # the 10 cm outlier did not bend the trajectory
+
+
+def test_factor_graph_that_does_not_converge_keeps_the_chain() -> None:
+    from stages.refine.config import GraphConfig
+    from stages.refine.factor_graph import chained_start
+
+    data, _ = _graph_case()
+    result = optimise(data, GraphConfig(max_iterations=1))
+    assert not result.converged and "did not converge" in result.message
+    np.testing.assert_allclose(result.poses, chained_start(data))
 
 
 def test_ate_and_rpe_of_a_shifted_trajectory() -> None:
@@ -428,16 +473,23 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(tmp_path: Path, recordi
     from stages.refine.open3d_backend import Estimator
     from stages.refine.quality import FLAG_RETRY
 
-    real = Estimator.estimate
+    real_coarse, real_fine = Estimator.coarse, Estimator.fine
 
-    def misled(self, source, target, init):  # noqa: ANN001, ANN202
-        T = real(self, source, target, init)
-        if source.index == 2:
-            T = T.copy()
-            T[0, 3] += 0.05
+    def off(T: np.ndarray) -> np.ndarray:
+        T = T.copy()
+        T[0, 3] += 0.05
         return T
 
-    monkeypatch.setattr(Estimator, "estimate", misled)
+    def misled_coarse(self, source, target, init):  # noqa: ANN001, ANN202
+        T = real_coarse(self, source, target, init)
+        return off(T) if source.index == 2 and target.index == 3 else T
+
+    def misled_fine(self, source, target, init):  # noqa: ANN001, ANN202
+        out = real_fine(self, source, target, init)
+        return [off(T) for T in out] if source.index == 2 and target.index == 3 else out
+
+    monkeypatch.setattr(Estimator, "coarse", misled_coarse)
+    monkeypatch.setattr(Estimator, "fine", misled_fine)
     raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
     k = int(np.flatnonzero((out.edges[:, 0] == 2) & (out.edges[:, 1] == 3))[0])

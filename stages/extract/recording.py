@@ -74,6 +74,7 @@ class BagIndex:
     odom_stamps: NDArray[np.int64]
     odom_poses: NDArray[np.float64]
     odom_twist: NDArray[np.float64] | None
+    odom_twist_covariance: NDArray[np.float64] | None   # [n, 6, 6] as published (ROS: all zeros = unknown)
     gt_stamps: NDArray[np.int64] | None
     gt_poses: NDArray[np.float64] | None
     imu: dict[str, NDArray[Any]] | None
@@ -145,7 +146,7 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
                     else:
                         dynamic.add(t)
             elif topic == roles.get("odom"):
-                odom.append((stamp, _pose_matrix(msg.pose.pose), _twist(msg.twist.twist)))
+                odom.append((stamp, _pose_matrix(msg.pose.pose), _twist_with_covariance(msg.twist)))
                 odom_frame = msg.header.frame_id.lstrip("/") or odom_frame
             elif topic == roles.get("ground_truth"):
                 gt.append((stamp, _pose_matrix(msg.pose.pose)))
@@ -160,8 +161,10 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
             "types without definitions; re-record or repair it (`rosbag reindex`), or restrict extract.topics."
         ) from None
 
+    odom_cov = None
     if "odom" in roles:
-        odom_stamps, odom_poses, odom_twist = _columns(odom, path, "odometry")
+        odom_stamps, odom_poses, twist_and_cov = _columns(odom, path, "odometry")
+        odom_twist, odom_cov = twist_and_cov[:, :6], twist_and_cov[:, 6:].reshape(-1, 6, 6)
     elif odom_tf or require_rgbd:
         odom_stamps, odom_poses, _ = _columns([(s, T, np.zeros(6)) for s, T in odom_tf], path, f"/tf {odom_frame} -> {config.base_frame}")
         odom_twist = None
@@ -185,7 +188,8 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
         notes.append(f"{path.name} has no IMU topic: imu/ is left out")
     return BagIndex(
         roles=roles, msgtypes=msgtypes, images=images, camera_info=camera_info, static_tf=tree,
-        odom_stamps=odom_stamps, odom_poses=odom_poses, odom_twist=odom_twist, gt_stamps=gt_stamps, gt_poses=gt_poses,
+        odom_stamps=odom_stamps, odom_poses=odom_poses, odom_twist=odom_twist,
+        odom_twist_covariance=odom_cov, gt_stamps=gt_stamps, gt_poses=gt_poses,
         imu=imu_arrays, imu_frame=imu_frame, odom_frame=odom_frame, warnings=notes, color_frame=color_frame or "",
     )
 
@@ -223,6 +227,14 @@ def _pose_matrix(pose: Any) -> NDArray[np.float64]:
 
 def _twist(twist: Any) -> NDArray[np.float64]:
     return np.array([*_xyz(twist.linear), *_xyz(twist.angular)])
+
+
+def _twist_with_covariance(twist: Any) -> NDArray[np.float64]:
+    """(vx, vy, vz, wx, wy, wz) then the 36 entries of the row-major twist covariance, as published."""
+    cov = np.asarray(twist.covariance, dtype=np.float64).reshape(-1)
+    if cov.size != 36:
+        cov = np.full(36, np.nan)
+    return np.concatenate([_twist(twist.twist), cov])
 
 
 def _columns(samples: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]], path: Path, what: str):  # noqa: ANN202
@@ -459,6 +471,8 @@ def _write_streams(writer: StoreWriter, group, index: BagIndex, plan: FramePlan)
     writer.write_array(group, "wheel/pose", index.odom_poses)
     if index.odom_twist is not None:
         writer.write_array(group, "wheel/twist", index.odom_twist)
+    if index.odom_twist_covariance is not None:
+        writer.write_array(group, "wheel/twist_covariance", index.odom_twist_covariance)
     if index.imu is not None:
         for name, values in index.imu.items():
             writer.write_array(group, f"imu/{name}", values)

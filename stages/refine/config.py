@@ -39,7 +39,8 @@ class IcpConfig(_Strict):
 
 
 class GateConfig(_Strict):
-    """Accept an estimate or fall back to the prior (wheel motion, with the gyro's rotation when used)."""
+    """Which estimates enter the factor graph. The graph's robust kernel handles moderate outliers; this
+    pre-filter only drops gross failures, with bounds taken from the prior's noise model, not fixed constants."""
 
     min_fitness: float = Field(0.3, ge=0, le=1, description=(
         "least fraction of the source's depth samples that must land on matching target depth"))
@@ -50,15 +51,37 @@ class GateConfig(_Strict):
     cost_tolerance: float = Field(0.02, ge=-1, le=1, description=(
         "accept only if cost(estimate) <= (1 + tolerance) cost(prior): a tie (prior already within ~0.5 mm) "
         "goes to the estimate"))
-    max_translation_dev: float = Field(0.01, ge=0, description=(
-        "allowed |t_estimate - t_prior|, m, on top of the relative part"))
-    max_translation_dev_rel: float = Field(0.6, ge=0, description=(
-        "... plus this fraction of |t_prior| (the simulator's field slip events reach ~50 %)"))
-    max_rotation_dev_deg: float = Field(1.5, ge=0, description="allowed rotation between estimate and prior, deg")
+    prior_tail: float = Field(1e-6, gt=0, lt=0.5, description=(
+        "an estimate further from the prior than the prior's noise model allows with this tail probability "
+        "(chi-square, 6 dof, on the Mahalanobis distance) is a gross failure (a jump) and is left out"))
     stride: int = Field(4, ge=1, le=32, description="pixel stride of the gate's residuals (full resolution)")
     geometric_retry: bool = Field(True, description=(
         "a rejected estimate gets a second, geometry-only try (ICP from the prior): glare and exposure jumps "
         "mislead the photometric term"))
+
+
+class WheelNoise(_Strict):
+    """The wheel odometry's noise per pair when its messages carry no meaningful covariance (1-sigma).
+
+    Defaults are deliberately generous (a skid-steer field robot on loose soil, or a handheld camera's
+    made-up prior): too tight a prior makes the gate reject good estimates; too loose only lets the
+    RGB-D factors decide, which is what they are for.
+    """
+
+    use_message_covariance: bool = Field(True, description=(
+        "use the odometry messages' twist covariance where it is meaningful (finite, not all zeros, PSD)"))
+    translation_floor: float = Field(0.002, ge=0, description="m per pair, whatever the motion")
+    translation_per_m: float = Field(0.08, ge=0, description="along-track error per metre travelled (scale, slip)")
+    translation_per_s: float = Field(0.01, ge=0, description="along-track error per second (creep, slip in turns), m/s")
+    lateral_ratio: float = Field(0.5, ge=0, description="lateral error as a fraction of the along-track error")
+    unobserved_translation_per_m: float = Field(0.1, ge=0, description=(
+        "height error per metre: planar odometry does not observe it (bumps, tilt)"))
+    rotation_floor_deg: float = Field(0.05, ge=0, description="deg per pair, whatever the motion")
+    rotation_fraction: float = Field(0.1, ge=0, description="yaw error as a fraction of the turned angle (scrub)")
+    rotation_per_m_deg: float = Field(2.0, ge=0, description="yaw error per metre travelled, deg")
+    rotation_per_s_deg: float = Field(0.5, ge=0, description="yaw error per second, deg/s")
+    unobserved_rotation_per_m_deg: float = Field(3.0, ge=0, description=(
+        "roll/pitch error per metre: planar odometry does not observe them, deg"))
 
 
 class InputChecks(_Strict):
@@ -70,10 +93,15 @@ class InputChecks(_Strict):
 
 
 class ImuConfig(_Strict):
-    """Gyro-integrated rotation per pair: a cross-check, and (``prior``) the rotation of the prior."""
+    """Gyro-integrated rotation per pair: a rotation factor of the graph, the prior's rotation, and a cross-check."""
 
     enabled: bool = True
     prior: bool = Field(True, description="use the gyro rotation with the wheel translation as prior and fallback")
+    factor: bool = Field(True, description="add the gyro rotation of every consecutive pair to the factor graph")
+    bias_deg_per_s: float = Field(0.15, ge=0, description=(
+        "uncompensated gyro bias, deg/s (BMI055: ~0.1-0.2 deg/s after start-up)"))
+    random_walk_deg_per_sqrt_s: float = Field(0.02, ge=0, description="angle random walk, deg/sqrt(s)")
+    sigma_floor_deg: float = Field(0.02, ge=0, description="rotation sigma floor per pair, deg")
     max_disagreement_deg: float = Field(0.5, gt=0, description=(
         "flag pairs whose refined rotation differs more from the gyro's"))
 
@@ -97,17 +125,26 @@ class KissIcpConfig(_Strict):
 
 
 class GraphConfig(_Strict):
-    """How the frame pairs become a trajectory: a pose graph over consecutive and gap edges, or a chain."""
+    """How the frame pairs become a trajectory: a GTSAM factor graph (wheel, gyro and RGB-D factors), or a chain."""
 
-    fusion: Literal["pose_graph", "chain"] = Field("pose_graph", description="chain = consecutive edges only")
+    fusion: Literal["factor_graph", "chain"] = Field("factor_graph", description=(
+        "factor_graph: wheel between-factors, gyro rotation factors and robust RGB-D factors over consecutive "
+        "and gap pairs, optimised by Levenberg-Marquardt; chain = accepted consecutive estimates composed, "
+        "the prior where none was accepted"))
     gaps: list[int] | None = Field(None, description="frame gaps of the extra edges (default: [delta_max]); [] = none")
-    gap_stride: int = Field(2, ge=1, description=(
-        "a gap edge from every k-th frame (1: ~15 % slower, RPE over delta_max ~0.05 mm lower on the simulator)"))
-    sigma_translation: float = Field(0.0005, gt=0, description="expected error of an accepted estimate, m")
-    sigma_rotation_deg: float = Field(0.03, gt=0, description="expected error of an accepted estimate, deg")
-    fallback_sigma_translation: float = Field(0.004, gt=0, description="expected error of the prior per pair, m")
-    fallback_sigma_rotation_deg: float = Field(0.3, gt=0, description="expected error of the prior per pair, deg")
-    prune_distance: float = Field(0.003, gt=0, description="gap edges whose residual exceeds ~this (m) are pruned")
+    gap_stride: int = Field(2, ge=1, description="a gap edge from every k-th frame")
+    robust: Literal["cauchy", "huber", "none"] = Field("cauchy", description=(
+        "robust kernel of the RGB-D factors: an estimate that disagrees with the rest is down-weighted"))
+    robust_k: float = Field(3.0, gt=0, description="kernel width in whitened units (sigmas)")
+    effective_samples: float = Field(100.0, gt=0, description=(
+        "the RGB-D information matrix is scaled as if the residuals were this many independent samples: real "
+        "depth noise is spatially correlated (blobs of a stereo window) and biased at edges, so the ~10^5 "
+        "pixels of a pair are worth far fewer independent measurements"))
+    min_sigma_translation: float = Field(0.0005, gt=0, description="an RGB-D factor is never trusted beyond this, m")
+    min_sigma_rotation_deg: float = Field(0.02, gt=0, description="an RGB-D factor is never trusted beyond this, deg")
+    downweighted: float = Field(0.1, gt=0, lt=1, description=(
+        "an RGB-D factor whose robust weight ends below this counts as rejected by the graph (status 'pruned')"))
+    max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations")
 
 
 class RefineConfig(_Strict):
@@ -125,10 +162,22 @@ class RefineConfig(_Strict):
     depth_edge: float = Field(0.01, gt=0, description=(
         "a downscaled block whose readings span more (m) is a depth edge and is left out: mixed leaf/soil "
         "depth biases the motion along the rows"))
+    flying_pixel_jump: float = Field(0.04, ge=0, description=(
+        "readings whose 3x3 neighbourhood spans more than this fraction of their range are mixed pixels at a "
+        "depth edge and are dropped (0 = keep all); real Kinect/RealSense borders are full of them"))
     depth_noise: float = Field(0.002, ge=0, description=(
         "depth noise std at 1 m, m, growing with z^2 (D435i ~2 mm); a block may span 3 sigma of it"))
     iterations: list[int] = Field([10, 5], min_length=1, max_length=6,
-                                  description="odometry iterations per pyramid level, coarse to fine")
+                                  description="coarse odometry (at 1/downscale) iterations per pyramid level, coarse to fine")
+    fine_iterations: list[int] = Field([6, 3], max_length=4, description=(
+        "full-resolution odometry after the coarse stage converged: iterations per level of a pyramid ending at "
+        "full resolution, coarse to fine ([] = none); wide baselines and real depth need the full-resolution "
+        "levels, the coarse stage gives them their basin"))
+    starts: list[Literal["prior", "constant_velocity", "identity", "chain"]] = Field(
+        ["prior", "constant_velocity", "identity", "chain"], min_length=1, description=(
+            "initial guesses of the coarse stage; the one whose result explains the images best (gate cost) "
+            "goes on to the fine stage. constant_velocity: the previous pair's estimate; chain (gap pairs): the "
+            "accepted consecutive estimates composed"))
     depth_outlier_trunc: float = Field(0.07, gt=0, description="Open3D odometry: depth association cut-off, m")
     depth_huber_delta: float = Field(0.05, gt=0, description="Open3D odometry: Huber delta of the depth term, m")
     intensity_huber_delta: float = Field(0.1, gt=0, description="Open3D odometry: Huber delta of the intensity term")
@@ -137,6 +186,7 @@ class RefineConfig(_Strict):
     icp: IcpConfig = IcpConfig()
     gate: GateConfig = GateConfig()
     checks: InputChecks = InputChecks()
+    wheel_noise: WheelNoise = WheelNoise()
     imu: ImuConfig = ImuConfig()
     kiss_icp: KissIcpConfig = KissIcpConfig()
     graph: GraphConfig = GraphConfig()
@@ -147,6 +197,13 @@ class RefineConfig(_Strict):
             raise ValueError(f"depth_min ({self.depth_min} m) must be below depth_trunc ({self.depth_trunc} m)")
         if any(k < 1 for k in self.iterations):
             raise ValueError("iterations must be positive per pyramid level")
+        if self.graph.fusion == "chain" and self.graph.gaps:
+            raise ValueError(f"graph.gaps {self.graph.gaps} needs graph.fusion: factor_graph (a chain uses consecutive "
+                             "pairs only); drop graph.gaps or use the factor graph")
+        if any(k < 1 for k in self.fine_iterations):
+            raise ValueError("fine_iterations must be positive per pyramid level")
+        if len(set(self.starts)) != len(self.starts):
+            raise ValueError(f"starts holds duplicates: {self.starts}")
         for gap in self.gap_list:
             if not 2 <= gap <= self.delta_max:
                 raise ValueError(f"graph.gaps holds {gap}; gap edges must lie in [2, delta_max={self.delta_max}]")

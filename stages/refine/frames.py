@@ -49,7 +49,9 @@ class Frame:
     valid_depth: float                 # fraction of pixels with depth in range
     texture: float                     # mean |grey gradient| per pixel
     problem: str | None = None         # why the frame cannot be registered, if it cannot
-    rgbd: object | None = None         # open3d.t.geometry.RGBDImage at the working resolution
+    rgbd: object | None = None         # open3d.t.geometry.RGBDImage at the coarse working resolution (1/downscale)
+    rgbd_full: object | None = None    # the same at full resolution (the fine stage), None when downscale is 1
+    depth_image: object | None = None  # open3d.t.geometry.Image of the full-resolution depth (information matrix)
     cloud: object | None = None        # open3d.t.geometry.PointCloud with normals and colours (as ICP target)
     source_cloud: object | None = None # the same, voxel-downsampled (as ICP source)
 
@@ -57,7 +59,30 @@ class Frame:
 def depth_metres(depth_mm: NDArray[np.uint16], config: RefineConfig) -> NDArray[np.float32]:
     d = depth_mm.astype(np.float32) * np.float32(1e-3)
     d[(d < config.depth_min) | (d > config.depth_trunc)] = 0.0
-    return d
+    return remove_flying_pixels(d, config.flying_pixel_jump)
+
+
+def remove_flying_pixels(depth: NDArray[np.float32], relative_jump: float) -> NDArray[np.float32]:
+    """Readings next to a depth discontinuity set to 0 (no reading).
+
+    Stereo and structured-light sensors return *mixed* ("flying") pixels on object borders, depths between
+    the foreground and the background that lie on neither surface; registered by a correct motion they
+    still miss the target and bias the odometry towards the edge. A pixel whose 3x3 neighbourhood spans
+    more than ``relative_jump`` of its own range is on such a border (a slanted surface at 1 px spacing
+    spans far less). ``relative_jump <= 0`` keeps every reading.
+    """
+    if relative_jump <= 0:
+        return depth
+    import cv2
+
+    kernel = np.ones((3, 3), np.uint8)
+    valid = depth > 0
+    high = cv2.dilate(depth, kernel, borderType=cv2.BORDER_REPLICATE)
+    low = cv2.erode(np.where(valid, depth, np.float32(1e9)).astype(np.float32), kernel, borderType=cv2.BORDER_REPLICATE)
+    edge = valid & ((high - low) > relative_jump * depth)
+    out = depth.copy()
+    out[edge] = 0.0
+    return out
 
 
 def to_grey(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
@@ -141,11 +166,14 @@ def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config:
     import open3d.core as o3c
 
     colour = rgb.astype(np.float32) * np.float32(1 / 255)
+    frame.depth_image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.depth[..., None])))
     if config.method not in ICP_METHODS:
         c, d = block_reduce(colour, frame.depth, config.downscale, config.depth_edge, config.depth_noise)
         image, depth_image = o3d.t.geometry.Image(o3c.Tensor(c)), o3d.t.geometry.Image(o3c.Tensor(d[..., None]))
         frame.rgbd = o3d.t.geometry.RGBDImage(image, depth_image)
-    if config.method in ICP_METHODS or config.polish:
+        if config.downscale > 1 and config.fine_iterations:
+            frame.rgbd_full = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(colour)), frame.depth_image)
+    if needs_clouds(config):
         points, normals, colours = grid_cloud(colour, frame.depth, camera, config.icp.block, config.depth_edge,
                                               config.depth_noise)
         ok = np.isfinite(normals).all(axis=-1) & (points[..., 2] > 0)
@@ -160,6 +188,11 @@ def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config:
             sub = ok[::step, ::step]
             frame.source_cloud = _cloud(o3d, o3c, points[::step, ::step][sub], normals[::step, ::step][sub],
                                         colours[::step, ::step][sub])
+
+
+def needs_clouds(config: RefineConfig) -> bool:
+    """Point clouds serve the ICP methods, the ICP polish and the geometric second try of the gate."""
+    return config.method in ICP_METHODS or config.polish or config.gate.geometric_retry
 
 
 def grid_cloud(colour: NDArray[np.float32], depth: NDArray[np.float32], camera: Camera, block: int,

@@ -4,10 +4,11 @@ Every estimator takes the source and target :class:`~stages.refine.frames.Frame`
 motion ``T_cj_ci`` (paper Eq. 1: maps source-camera points into the target camera) and returns the
 estimated ``T_cj_ci``. Failures inside Open3D (e.g. "no inlier") become :class:`EstimationFailed`.
 
-Measured on the simulator (benchmarks/bench_refine.py): the tensor odometry has a basin wide enough for
-the wheel's slip errors but a bias of ~0.5-1 mm per pair (more on the glasshouse's occluding leaves),
-which a point-to-plane ICP polish (clouds from 4x4 block-averaged depth, normals from grid neighbours)
-removes (~0.3-0.6 mm per pair); hence ``polish`` is on by default.
+Estimation runs in two stages (``stages.refine.pairs`` picks the starts and keeps the best candidate by
+the gate's image cost): ``coarse`` finds the basin at 1/downscale resolution from one start; ``fine``
+continues at full resolution (Open3D's own pyramid ending at full resolution) and with the point-to-plane
+ICP polish. On real Kinect frames the coarse levels alone leave several millimetres per pair and fail
+outright on wide baselines ("Singular 6x6 linear system"), hence the full-resolution levels.
 """
 
 from __future__ import annotations
@@ -35,61 +36,76 @@ class Estimator:
         self._method = {"hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity,
                         "point_to_plane": od.Method.PointToPlane}.get(config.method)
         self._criteria = [od.OdometryConvergenceCriteria(int(n)) for n in config.iterations]
+        self._fine_criteria = [od.OdometryConvergenceCriteria(int(n)) for n in config.fine_iterations]
         self._loss = od.OdometryLossParams(config.depth_outlier_trunc, config.depth_huber_delta,
                                            config.intensity_huber_delta)
         self._K = o3c.Tensor(camera.scaled(config.downscale))
+        self._K_full = o3c.Tensor(camera.K)
         reg = o3d.t.pipelines.registration
         change = config.icp.relative_change
         self._icp_criteria = reg.ICPConvergenceCriteria(change, change, config.icp.iterations)
         self._point_to_plane = reg.TransformationEstimationPointToPlane()
         self._coloured = reg.TransformationEstimationForColoredICP()
 
-    def estimate(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``T_cj_ci`` of the pair, started from ``init``."""
+    def coarse(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The basin-finding stage from one start: RGB-D odometry at 1/downscale (ICP methods: coarse-to-fine ICP)."""
         try:
             if self.config.method in ICP_METHODS:
                 T = self._multi_scale_icp(source, target, init)
             else:
-                T = self._odometry(source, target, init)
-                if self.config.polish:
-                    T = self._icp(source, target, T, self._point_to_plane, self.config.icp.max_correspondence)
-        except RuntimeError as exc:  # Open3D's LogError: e.g. "Invalid inlier_count value 0"
+                T = self._odometry(source.rgbd, target.rgbd, self._K, init, self._criteria)
+        except RuntimeError as exc:  # Open3D's LogError: e.g. "Singular 6x6 linear system detected"
             raise EstimationFailed(_first_line(exc)) from None
-        if not np.isfinite(T).all():
-            raise EstimationFailed("the estimate is not finite")
-        return T
+        return _finite(T)
 
-    def refine(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Only the final ICP stage, from an ``init`` already within ~a millimetre (e.g. a chain of accepted
-        consecutive estimates): how the gap edges skip the coarse stages. Odometry-only methods (``polish``
-        off) run in full."""
-        if self.config.method not in ICP_METHODS and not self.config.polish:
-            return self.estimate(source, target, init)
-        estimation = self._coloured if self.config.method == "colored_icp" else self._point_to_plane
-        try:
-            T = self._icp(source, target, init, estimation, self.config.icp.max_correspondence)
-        except RuntimeError as exc:
-            raise EstimationFailed(_first_line(exc)) from None
-        if not np.isfinite(T).all():
-            raise EstimationFailed("the estimate is not finite")
-        return T
+    def fine(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """The precision stages from the coarse result: full-resolution odometry, then the ICP polish. Returns
+        every candidate that came out (the caller keeps the one that explains the images best), so that a
+        stage that fails or wanders off never costs the result of the one before."""
+        out: list[NDArray[np.float64]] = []
+        T = init
+        if self.config.method not in ICP_METHODS and source.rgbd_full is not None and target.rgbd_full is not None:
+            try:
+                T = _finite(self._odometry(source.rgbd_full, target.rgbd_full, self._K_full, init, self._fine_criteria))
+                out.append(T)
+            except (RuntimeError, EstimationFailed):
+                T = init
+        if self.config.method not in ICP_METHODS and self.config.polish and source.source_cloud is not None:
+            try:
+                out.append(_finite(self._icp(source, target, T, self._point_to_plane, self.config.icp.max_correspondence)))
+            except (RuntimeError, EstimationFailed):
+                pass
+        return out
 
     def geometric(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
         """Coarse-to-fine point-to-plane ICP from ``init``, ignoring colour: the second try of the gate where a
         photometric estimate was rejected (glare, exposure jumps throw the intensity term into a wrong basin)."""
+        if source.source_cloud is None or target.cloud is None:
+            raise EstimationFailed("no point clouds for the geometric try")
         try:
             T = self._multi_scale_icp(source, target, init, self._point_to_plane)
         except RuntimeError as exc:
             raise EstimationFailed(_first_line(exc)) from None
-        if not np.isfinite(T).all():
-            raise EstimationFailed("the estimate is not finite")
-        return T
+        return _finite(T)
 
-    def _odometry(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
+    def information(self, source: Frame, target: Frame, T: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Open3D's information matrix of the depth term (``sum J^T J`` of the point-to-point residuals of every
+        full-resolution correspondence within the inlier distance), 6x6, ``[rotation, translation]``, for a
+        left perturbation of ``T_cj_ci`` in camera j. Zero when Open3D finds no correspondence."""
+        od = self._o3d.t.pipelines.odometry
+        try:
+            info = od.compute_odometry_information_matrix(
+                source.depth_image, target.depth_image, self._K_full, self._o3c.Tensor(T),
+                self.config.gate.inlier_depth, 1.0, self.config.depth_trunc).numpy().astype(np.float64)
+        except RuntimeError:
+            return np.zeros((6, 6))
+        return info if np.isfinite(info).all() else np.zeros((6, 6))
+
+    def _odometry(self, source, target, K, init: NDArray[np.float64], criteria) -> NDArray[np.float64]:  # noqa: ANN001
         od = self._o3d.t.pipelines.odometry
         result = od.rgbd_odometry_multi_scale(
-            source.rgbd, target.rgbd, self._K, self._o3c.Tensor(init), depth_scale=1.0,
-            depth_max=self.config.depth_trunc, criteria_list=self._criteria, method=self._method, params=self._loss,
+            source, target, K, self._o3c.Tensor(init), depth_scale=1.0,
+            depth_max=self.config.depth_trunc, criteria_list=criteria, method=self._method, params=self._loss,
         )
         return result.transformation.numpy().astype(np.float64)
 
@@ -106,6 +122,8 @@ class Estimator:
                          estimation=None) -> NDArray[np.float64]:  # noqa: ANN001
         """Coarse-to-fine ICP (correspondences within 4x, 2x, 1x the distance) so that the wheel's slip errors lie
         inside the basin."""
+        if source.source_cloud is None or target.cloud is None:
+            raise EstimationFailed("no point clouds for ICP")
         reg = self._o3d.t.pipelines.registration
         d = self.config.icp.max_correspondence
         if estimation is None:
@@ -118,6 +136,12 @@ class Estimator:
             if result.fitness > 0:
                 T = result.transformation.numpy().astype(np.float64)
         return self._icp(source, target, T, estimation, d)
+
+
+def _finite(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    if not np.isfinite(T).all():
+        raise EstimationFailed("the estimate is not finite")
+    return T
 
 
 def _first_line(exc: BaseException) -> str:

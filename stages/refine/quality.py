@@ -90,22 +90,30 @@ def deviation(T: NDArray[np.float64], T_prior: NDArray[np.float64]) -> tuple[flo
     return float(np.linalg.norm(D[:3, 3])), float(np.degrees(Rotation.from_matrix(D[:3, :3]).magnitude()))
 
 
-def decide(q_est: Quality, q_prior: Quality, dev_t: float, dev_r: float, prior_translation: float,
-           gate: GateConfig, use_prior: bool = True) -> int:
-    """The gate: REFINED, or the reason for falling back to the prior.
+def decide(q_est: Quality, q_prior: Quality, distance: float, gate: GateConfig, use_prior: bool = True) -> int:
+    """The pre-filter: REFINED, or the reason for leaving the estimate out of the graph.
 
-    ``use_prior=False`` (no wheel odometry for this pair) skips the comparisons with the prior: only the
-    estimate's own fitness decides.
+    ``distance`` is the Mahalanobis distance of the estimate from the prior under the prior's (and the
+    estimate's) noise model; beyond the chi-square bound of ``gate.prior_tail`` (6 dof) the estimate is a
+    gross failure. ``use_prior=False`` (no wheel odometry for this pair) skips the comparisons with the
+    prior: only the estimate's own fitness decides.
     """
     if not np.isfinite(q_est.cost) or q_est.fitness < gate.min_fitness:
         return FALLBACK_QUALITY
     if not use_prior:
         return REFINED
-    if dev_t > gate.max_translation_dev + gate.max_translation_dev_rel * prior_translation or dev_r > gate.max_rotation_dev_deg:
+    if np.isfinite(distance) and distance > prior_bound(gate.prior_tail):
         return FALLBACK_JUMP
     if np.isfinite(q_prior.cost) and q_est.cost > (1.0 + gate.cost_tolerance) * q_prior.cost:
         return FALLBACK_QUALITY
     return REFINED
+
+
+def prior_bound(tail: float) -> float:
+    """Mahalanobis distance (6 dof) exceeded with probability ``tail`` by an estimate the prior's noise model explains."""
+    from scipy.stats import chi2
+
+    return float(np.sqrt(chi2.isf(tail, 6)))
 
 
 def _brightness_fit(src: NDArray[np.float32], dst: NDArray[np.float32]) -> tuple[float, float]:

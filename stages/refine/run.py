@@ -26,7 +26,8 @@ from data_schema.store import Store, create_store, open_store
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
 from stages.refine.frames import Camera
-from stages.refine.graph import fuse
+from stages.refine.factor_graph import GraphInput, chained_start, optimise
+from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_base, to_camera, wheel_covariance
 from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
 from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
@@ -43,6 +44,7 @@ from stages.refine.quality import (
     REFINED,
     STATUS_NAMES,
     deviation,
+    prior_bound,
 )
 from stages.runtime import InlineExecutor, Progress, map_ordered
 
@@ -59,6 +61,8 @@ class RecordingInput:
     gt: NDArray[np.float64] | None
     gyro: GyroTrack | None
     warnings: list[str] = field(default_factory=list)
+    wheel_stamp_ns: NDArray[np.int64] | None = None          # native-rate odometry stamps
+    wheel_twist_cov: NDArray[np.float64] | None = None       # [samples, 6, 6] as published, when meaningful
 
     @property
     def n(self) -> int:
@@ -72,6 +76,11 @@ class Plan:
     has_prior: NDArray[np.bool_]
     gyro_rotation: NDArray[np.float64] | None   # [edges, 3, 3] camera rotation from the gyro (NaN where uncovered)
     prior_kind: str
+    prior_cov: NDArray[np.float64]              # [edges, 6, 6] camera-frame covariance of each prior (NaN: no prior)
+    wheel_cov: NDArray[np.float64]              # [n-1, 6, 6] base-frame covariance of each consecutive wheel step
+    gyro_base: NDArray[np.float64] | None       # [n-1, 3, 3] R_bi_bj of consecutive frames from the gyro (NaN: none)
+    gyro_sigma: NDArray[np.float64] | None      # [n-1] rad
+    noise_source: str                           # "message covariance" | "params"
 
 
 @dataclass
@@ -102,6 +111,13 @@ class RecordingOutput:
     seconds: float
     warnings: list[str]
     metrics: dict[str, Any] = field(default_factory=dict)
+    fusion_converged: bool = True
+    fusion_message: str = ""
+    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))   # from the prior
+    sigma_translation: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # of the estimate, m
+    sigma_rotation_deg: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
+    weight: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # robust weight in the graph
+    noise_source: str = "params"
 
     @property
     def reference(self) -> str:
@@ -220,7 +236,20 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
             warnings.append("no IMU stream: no gyro cross-check, the prior's rotation is the wheel's")
     if len(stamps) < 2:
         warnings.append(f"only {len(stamps)} frame(s): nothing to refine, the refined trajectory is the wheel's")
-    return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings)
+    elif len(stamps) <= config.delta_max:
+        warnings.append(f"only {len(stamps)} frames, not more than delta_max={config.delta_max}: no gap pairs, and "
+                        f"nothing is measured over {config.delta_max} frames")
+    wheel_stamps, twist_cov = None, None
+    if config.wheel_noise.use_message_covariance and "wheel/twist_covariance" in group and "wheel/stamp_ns" in group:
+        wheel_stamps = np.asarray(group["wheel/stamp_ns"][:], dtype=np.int64)
+        twist_cov = np.asarray(group["wheel/twist_covariance"][:], dtype=np.float64)
+        usable = [covariance_from_twist(c, 1.0, 1.0) is not None for c in twist_cov[:: max(1, len(twist_cov) // 50)]]
+        if not any(usable):
+            bad = "NaN" if not np.isfinite(twist_cov).all() else "all zeros or unknown (-1)"
+            warnings.append(f"the odometry messages' twist covariance is {bad}: the wheel noise model comes from "
+                            "params (refine.wheel_noise)")
+            wheel_stamps, twist_cov = None, None
+    return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
 
 
 #: Rotations further than this from orthonormal are reported when they are projected back onto SO(3).
@@ -231,14 +260,15 @@ def _rigid(poses: NDArray[np.float64], name: str, warnings: list[str]) -> NDArra
     """Poses projected onto SE(3): chaining and inverting slightly non-orthonormal rotations (printed pose
     files) as if they were rigid compounds the error into the fused trajectory."""
     projected, error = nearest_rigid(poses)
-    if error > ORTHONORMAL_TOLERANCE:
-        warnings.append(f"{name} rotations are up to {error:.1e} off orthonormal; they were projected onto the "
+    if error <= ORTHONORMAL_TOLERANCE:
+        return poses  # rigid to rounding: kept bit for bit
+    warnings.append(f"{name} rotations are up to {error:.1e} off orthonormal; they were projected onto the "
                         "nearest rotations (check how the poses were written)")
     return projected
 
 
 def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:
-    """Every edge (consecutive, and the gap edges of the pose graph) with its prior camera motion."""
+    """Every edge (consecutive, and the gap edges) with its prior camera motion and the prior's noise model."""
     n = rec.n
     edges = [(i, i + 1) for i in range(n - 1)]
     for gap in config.gap_list:
@@ -251,20 +281,68 @@ def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:
     if has_prior.any():
         w = rec.wheel
         base[has_prior] = invert(w[e[has_prior, 0]]) @ w[e[has_prior, 1]]  # T_base_i_base_j
-    gyro_rotation = None
+    seconds = (rec.stamp_ns[e[:, 1]] - rec.stamp_ns[e[:, 0]]) * 1e-9 if len(e) else np.zeros(0)
+    wheel_cov, noise_source = _wheel_covariances(rec, config)
+    cov_base = np.full((len(e), 6, 6), np.nan)
+    for k in np.flatnonzero(has_prior):
+        i, j = int(e[k, 0]), int(e[k, 1])
+        if noise_source == "params":
+            cov_base[k] = wheel_covariance(base[k], float(seconds[k]), config.wheel_noise)
+        else:  # white velocity noise: the steps' covariances add up
+            cov_base[k] = wheel_cov[i:j].sum(axis=0)
+    gyro_rotation = gyro_base = gyro_sigma = None
     kind = "wheel" if have.all() else "wheel (identity where missing)" if have.any() else "identity"
     if rec.gyro is not None and len(e):
         covered = rec.gyro.covers(rec.stamp_ns[e[:, 0]]) & rec.gyro.covers(rec.stamp_ns[e[:, 1]])
         R = np.full((len(e), 3, 3), np.nan)
+        R_base_all = np.full((len(e), 3, 3), np.nan)
         if covered.any():
             R_base = rec.gyro.relative(rec.stamp_ns[e[covered, 0]], rec.stamp_ns[e[covered, 1]])
+            R_base_all[covered] = R_base
             R[covered] = camera_rotation(R_base, E)
             if config.imu.prior:
                 base[covered, :3, :3] = R_base
                 kind += " translation + gyro rotation"
+                for k in np.flatnonzero(covered & has_prior):
+                    sigma = gyro_rotation_sigma(float(seconds[k]), config.imu)
+                    cov_base[k, :3, :] = 0.0
+                    cov_base[k, :, :3] = 0.0
+                    cov_base[k, :3, :3] = np.eye(3) * sigma**2
         gyro_rotation = R
+        if config.imu.factor:
+            consecutive = (e[:, 1] - e[:, 0]) == 1
+            gyro_base = np.full((max(n - 1, 0), 3, 3), np.nan)
+            gyro_base[e[consecutive, 0]] = R_base_all[consecutive]
+            gyro_sigma = np.array([gyro_rotation_sigma(float((rec.stamp_ns[k + 1] - rec.stamp_ns[k]) * 1e-9), config.imu)
+                                   for k in range(n - 1)])
     priors = invert(E) @ invert(base) @ E if len(e) else np.zeros((0, 4, 4))
-    return Plan(e, priors, has_prior, gyro_rotation, kind)
+    prior_cov = np.full((len(e), 6, 6), np.nan)
+    for k in np.flatnonzero(has_prior):
+        prior_cov[k] = to_camera(cov_base[k], E)
+    return Plan(e, priors, has_prior, gyro_rotation, kind, prior_cov, wheel_cov, gyro_base, gyro_sigma, noise_source)
+
+
+def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArray[np.float64], str]:
+    """Base-frame covariance of every consecutive wheel step: from the messages where meaningful, else params."""
+    n = rec.n
+    cov = np.zeros((max(n - 1, 0), 6, 6))
+    have = np.isfinite(rec.wheel).all(axis=(1, 2))
+    use_messages = rec.wheel_twist_cov is not None and rec.wheel_stamp_ns is not None and len(rec.wheel_stamp_ns) > 1
+    period = float(np.median(np.diff(rec.wheel_stamp_ns)) * 1e-9) if use_messages else 0.0  # type: ignore[arg-type]
+    source = "message covariance" if use_messages else "params"
+    for k in range(n - 1):
+        step = invert(rec.wheel[k]) @ rec.wheel[k + 1] if have[k] and have[k + 1] else np.eye(4)
+        dt = float((rec.stamp_ns[k + 1] - rec.stamp_ns[k]) * 1e-9)
+        floor = np.diag([np.radians(config.wheel_noise.rotation_floor_deg) ** 2] * 3
+                        + [config.wheel_noise.translation_floor**2] * 3)
+        cov[k] = wheel_covariance(step, dt, config.wheel_noise)
+        if use_messages:
+            mid = (rec.stamp_ns[k] + rec.stamp_ns[k + 1]) // 2
+            sample = int(np.clip(np.searchsorted(rec.wheel_stamp_ns, mid), 0, len(rec.wheel_stamp_ns) - 1))  # type: ignore[arg-type]
+            measured = covariance_from_twist(rec.wheel_twist_cov[sample], dt, period)  # type: ignore[index]
+            if measured is not None:  # the floor keeps an exactly-zero axis of a message from locking the graph
+                cov[k] = measured + floor
+    return cov, source
 
 
 # ------------------------------------------------------------------------------------------- estimate
@@ -285,7 +363,7 @@ def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Pl
                 continue
             edges = plan.edges[mask]
             jobs.append(ChunkJob(config.raw, rec.name, config, rec.camera, lo, int(edges[:, 1].max()), (lo, hi),
-                                 edges, plan.priors[mask], plan.has_prior[mask], threads))
+                                 edges, plan.priors[mask], plan.has_prior[mask], plan.prior_cov[mask], threads))
     n_pairs = sum(len(p.edges) for p in plans)
     results = map_ordered(executor, _dispatch, jobs, progress=progress,
                           description=f"refine {n_pairs} frame pairs of {len(inputs)} recording(s)")
@@ -324,7 +402,8 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
     status = np.zeros(n_edges, np.uint8)
     estimate = np.full((n_edges, 4, 4), np.nan)
     cols = {name: np.full(n_edges, np.nan, np.float32) for name in
-            ("fitness", "rmse", "photometric", "cost", "prior_cost", "deviation_t", "deviation_r")}
+            ("fitness", "rmse", "photometric", "cost", "prior_cost", "deviation_t", "deviation_r", "mahalanobis")}
+    covariance = np.full((n_edges, 6, 6), np.nan)
     retried = np.zeros(n_edges, bool)
     problems: dict[int, str] = {}
     failures: dict[tuple[int, int], str] = {}
@@ -338,21 +417,20 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
         for name in cols:
             cols[name][rows] = getattr(chunk, name)
         retried[rows] = chunk.retried
+        covariance[rows] = chunk.covariance
         problems.update(chunk.problems)
         failures.update({(int(chunk.edges[e, 0]), int(chunk.edges[e, 1])): msg for e, msg in chunk.failures.items()})
         probes.update(chunk.probes)
         medians += [m for m in chunk.depth_median.values() if np.isfinite(m)]
         seconds += chunk.seconds
     accepted = status == REFINED
-    motion = np.where(accepted[:, None, None], estimate, plan.priors)
     E = rec.camera.T_base_camera
     origin = rec.wheel[0] if rec.n and np.isfinite(rec.wheel[0]).all() else np.eye(4)
-    if rec.n >= 2:
-        poses_c0, pruned = fuse(rec.n, plan.edges, motion, accepted, config.graph, config.graph.fusion)
-        status[pruned] = PRUNED
-    else:
-        poses_c0 = np.tile(np.eye(4), (rec.n, 1, 1))
-    refined = origin @ E @ poses_c0 @ invert(E)
+    fusion = _fuse(rec, plan, estimate, covariance, accepted, config)
+    refined = fusion.poses
+    weights = fusion.weights
+    status[accepted & np.isfinite(weights) & (weights < config.graph.downweighted)] = PRUNED
+    motion = np.where(accepted[:, None, None], estimate, plan.priors)
     if rec.n == 1 and np.isfinite(rec.wheel[0]).all():
         refined = rec.wheel.copy()
     trajectories = {"wheel": rec.wheel, "refined": refined}
@@ -381,6 +459,10 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
             if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
                 flags[k] |= FLAG_KISS
     warnings = rec.warnings + _warnings(plan, status, flags, problems, failures, cols, kiss, config)
+    if not fusion.converged:
+        warnings.append(fusion.message)
+    sigma_t = np.sqrt(np.einsum("nii->ni", covariance)[:, 3:].sum(axis=1)).astype(np.float32)
+    sigma_r = np.degrees(np.sqrt(np.einsum("nii->ni", covariance)[:, :3].sum(axis=1))).astype(np.float32)
     return RecordingOutput(
         name=rec.name, camera=rec.camera, stamp_ns=rec.stamp_ns, trajectories=trajectories, edges=plan.edges,
         status=status, flags=flags, motion=motion, estimate=estimate, prior=plan.priors,
@@ -388,7 +470,42 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
         prior_cost=cols["prior_cost"], deviation_t=cols["deviation_t"], deviation_r=cols["deviation_r"],
         probes=probes, depth_median=float(np.median(medians)) if medians else float("nan"),
         prior_kind=plan.prior_kind, kiss=kiss, seconds=seconds, warnings=warnings,
+        fusion_converged=fusion.converged, fusion_message=fusion.message, mahalanobis=cols["mahalanobis"],
+        sigma_translation=sigma_t, sigma_rotation_deg=sigma_r, weight=weights.astype(np.float32),
+        noise_source=plan.noise_source,
     )
+
+
+@dataclass
+class Fusion:
+    poses: NDArray[np.float64]
+    weights: NDArray[np.float64]
+    mahalanobis: NDArray[np.float64]
+    converged: bool
+    message: str
+
+
+def _fuse(rec: RecordingInput, plan: Plan, estimate: NDArray[np.float64], covariance: NDArray[np.float64],
+          accepted: NDArray[np.bool_], config: RefineConfig) -> Fusion:
+    """The factor graph (or the chain) over the accepted estimates, in the base frame."""
+    E = rec.camera.T_base_camera
+    n_edges = len(plan.edges)
+    measured = np.full((n_edges, 4, 4), np.nan)
+    measured_cov = np.full((n_edges, 6, 6), np.nan)
+    use = accepted & np.isfinite(covariance).all(axis=(1, 2)) & np.isfinite(estimate).all(axis=(1, 2))
+    for k in np.flatnonzero(use):
+        measured[k] = E @ invert(estimate[k]) @ invert(E)   # T_bi_bj
+        measured_cov[k] = to_base(covariance[k], E)
+    data = GraphInput(rec.n, rec.wheel, plan.wheel_cov, plan.gyro_base, plan.gyro_sigma, plan.edges, measured,
+                      measured_cov, use)
+    if rec.n < 2:
+        poses = np.tile(np.eye(4), (rec.n, 1, 1))
+        return Fusion(poses, np.full(n_edges, np.nan), np.full(n_edges, np.nan), True, "nothing to fuse")
+    if config.graph.fusion == "chain":
+        return Fusion(chained_start(data), np.full(n_edges, np.nan), np.full(n_edges, np.nan), True,
+                      "chain of the accepted consecutive estimates")
+    result = optimise(data, config.graph)
+    return Fusion(result.poses, result.weights, result.mahalanobis, result.converged, result.message)
 
 
 def _warnings(plan: Plan, status: NDArray[np.uint8], flags: NDArray[np.uint8], problems: dict[int, str],
@@ -404,13 +521,13 @@ def _warnings(plan: Plan, status: NDArray[np.uint8], flags: NDArray[np.uint8], p
     if len(jumps):
         shown = [f"{plan.edges[k, 0]}->{plan.edges[k, 1]} ({1000 * cols['deviation_t'][k]:.0f} mm, "
                  f"{cols['deviation_r'][k]:.1f} deg from the prior of "
-                 f"{1000 * np.linalg.norm(plan.priors[k][:3, 3]):.0f} mm)" for k in jumps[:LIST_AT_MOST]]
-        gate = config.gate
-        notes.append(f"{len(jumps)} pair(s) show a jump larger than the prior allows (gate: "
-                     f"{1000 * gate.max_translation_dev:.0f} mm + {100 * gate.max_translation_dev_rel:.0f} % of the "
-                     f"prior, {gate.max_rotation_dev_deg} deg); "
-                     f"the prior was kept: " + ", ".join(shown) + _more(jumps)
-                     + ". Check for dropped frames, a stuck or spinning wheel, or wrong stamps there.")
+                 f"{1000 * np.linalg.norm(plan.priors[k][:3, 3]):.0f} mm: {cols['mahalanobis'][k]:.1f} sigma)"
+                 for k in jumps[:LIST_AT_MOST]]
+        notes.append(f"{len(jumps)} estimate(s) lie further from the prior than its noise model allows (beyond "
+                     f"{prior_bound(config.gate.prior_tail):.1f} sigma, tail {config.gate.prior_tail:g}) and were left out "
+                     "of the graph: " + ", ".join(shown) + _more(jumps)
+                     + ". Check for dropped frames, a stuck or spinning wheel or wrong stamps there, or loosen "
+                     "refine.wheel_noise if the odometry is rougher than its model.")
     if failures:
         keys = sorted(failures)
         notes.append(f"Open3D failed on {len(keys)} pair(s), which kept the prior: "
@@ -448,6 +565,8 @@ def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput
                     "kiss_icp": None if out.kiss is None else {"status": out.kiss.status, "message": out.kiss.message,
                                                               "frames": out.kiss.frames_done},
                     "reference": out.reference, "warnings": out.warnings,
+                    "fusion": {"method": config.graph.fusion, "converged": out.fusion_converged,
+                               "message": out.fusion_message, "wheel_noise": out.noise_source},
                 }
                 group = writer.group(out.name, attrs=attrs)
                 writer.write_array(group, "stamp_ns", out.stamp_ns)
@@ -463,6 +582,10 @@ def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput
                     writer.write_array(group, f"pair/{name}", getattr(out, name))
                 writer.write_array(group, "pair/prior_deviation", out.deviation_t)
                 writer.write_array(group, "pair/prior_deviation_deg", out.deviation_r)
+                writer.write_array(group, "pair/prior_mahalanobis", out.mahalanobis)
+                writer.write_array(group, "pair/sigma_translation", out.sigma_translation)
+                writer.write_array(group, "pair/sigma_rotation_deg", out.sigma_rotation_deg)
+                writer.write_array(group, "pair/weight", out.weight)
     except StoreError:
         raise
     except OSError as exc:

@@ -51,6 +51,13 @@ def _devices(value: str | None) -> int | str | None:
         raise ParamsError(f"--devices {value!r}: give a number of devices or 'auto'.") from None
 
 
+def _replace(model: Any, config: Any, **changes: Any) -> Any:
+    try:
+        return model.model_validate({**config.model_dump(mode="python"), **changes})
+    except ValueError as exc:
+        raise ParamsError(f"train parameters: {exc}") from None
+
+
 @app.command()
 @friendly_errors
 def train(
@@ -62,11 +69,14 @@ def train(
     raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
     sequences: Annotated[str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")] = None,
     registration: Annotated[str | None, typer.Option(help="registration.zarr, for ST models (default data/<preset>/registration.zarr).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>).")] = None,
+    out: Annotated[str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>/seed<seed>).")] = None,
     width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
     size: Annotated[str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (e.g. 128x96, 640x480).")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
-    epochs: Annotated[int | None, typer.Option(help="Maximum epochs.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Optimizer steps (the training budget; params train.steps).")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Epochs (without --steps), or a cap on epochs.")] = None,
+    decay_steps: Annotated[int | None, typer.Option(help="StepLR: optimizer steps between learning-rate decays.")] = None,
+    val_every_steps: Annotated[int | None, typer.Option(help="Validate every k optimizer steps (step budgets).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam learning rate (paper 1e-3).")] = None,
     val_every: Annotated[int | None, typer.Option(help="Validate every k epochs.")] = None,
     patience: Annotated[int | None, typer.Option(help="Early stopping: validations without a lower validation loss.")] = None,
@@ -91,15 +101,24 @@ def train(
     overrides: dict[str, Any] = {
         "experiment": experiment, "model": model, "spacing": spacing, "odometry": odometry, "preset": preset, "raw": raw,
         "sequences": sequences, "registration": registration, "out": out, "width": width, "size": parse_size(size),
-        "batch_size": batch_size, "epochs": epochs, "lr": lr, "val_every": val_every, "patience": patience, "seed": seed,
+        "batch_size": batch_size, "steps": steps, "epochs": epochs, "decay_steps": decay_steps,
+        "val_every_steps": val_every_steps, "lr": lr, "val_every": val_every, "patience": patience, "seed": seed,
         "num_workers": num_workers, "cache": cache, "accelerator": accelerator, "devices": _devices(devices),
         "strategy": strategy, "num_nodes": num_nodes, "precision": precision, "threads": threads, "resume": resume,
         "max_train_batches": max_train_batches, "max_val_batches": max_val_batches,
     }
     config = stage_config("train", stage.TrainConfig, params, overrides)
+    # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)
+    if epochs is not None and steps is None and config.steps is not None:
+        stderr_console.print(f"--epochs {epochs}: training for {epochs} epoch(s); params train.steps={config.steps} is "
+                             "not used", highlight=False)
+        config = _replace(stage.TrainConfig, config, steps=None, val_every_steps=None)
+    elif steps is not None and epochs is None and config.epochs is not None:
+        config = _replace(stage.TrainConfig, config, epochs=None)
     summary = stage.run(config, ConsoleLog(), progress_bar=progress_bar)
     metric = summary.monitor
-    title = (f"trained {summary.experiment} ({summary.preset}) in {summary.seconds:.0f} s, {summary.epochs_run} epoch(s)"
+    title = (f"trained {summary.experiment} ({summary.preset}, seed {config.seed}) in {summary.seconds:.0f} s, "
+             f"{summary.steps} steps, {summary.epochs_run} epoch(s)"
              f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}")
     stderr_console.print(escape(title), highlight=False, soft_wrap=True)
     table = Table()

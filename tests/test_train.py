@@ -89,6 +89,8 @@ def test_training_writes_checkpoints_model_json_and_dvclive(trained: tuple[Path,
     np.testing.assert_allclose(f, counts / counts.sum())
     assert meta["monitor"] == "val/wiou"  # field -> wIoU (paper)
     assert meta["epochs_run"] == 2 and len(meta["history"]) == 2
+    assert meta["steps"] == summary.steps == 2 * 2  # 2 epochs of max_train_batches=2
+    assert meta["seed"] == 0 and meta["name"] == "st-atte-random-refined"
     best = max(meta["history"], key=lambda e: e["metrics"]["val/wiou"])
     assert meta["best"]["epoch"] == best["epoch"] == summary.best_epoch
     metrics = json.loads((out / "dvclive/metrics.json").read_text())
@@ -200,12 +202,59 @@ def test_unknown_spacing_and_split(stores: dict[str, Path], tmp_path: Path) -> N
     ({"model": "resnet"}, "train.model"),
     ({"experiment": "unet-random", "model": "st-gru"}, "give one or the other"),
     ({"epochs": 2, "val_every": 3}, "no validation would run"),
+    ({"steps": 10, "val_every_steps": 11}, "no validation would run"),
+    ({"steps": 10, "val_every_steps": 4}, "not a multiple of val_every_steps=4"),
+    ({"epochs": 3, "val_every_steps": 2}, "val_every_steps=2 is for step budgets"),
+    ({"seeds": []}, "train.seeds is empty.*at least one seed"),
+    ({"seeds": [0, 1, 1, 2]}, r"lists seed\(s\) \[1\] more than once"),
     ({"batchsize": 3}, "unknown key 'train.batchsize'"),
 ])
-def test_bad_parameters_are_params_errors(overrides: dict[str, object], message: str) -> None:
+def test_bad_parameters_are_params_errors(overrides: dict[str, object], message: str, tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    params.write_text("train: {}\n")  # the stage's defaults, not this checkout's params.yaml
     with pytest.raises(ParamsError, match=message):
-        stage_config("train", TrainConfig, None, overrides)
+        stage_config("train", TrainConfig, params, overrides)
     assert issubclass(ParamsError, CroptrailError)
+
+
+# ------------------------------------------------------------------------------------------ step budgets
+def test_step_budget_runs_exactly_that_many_steps_with_a_per_step_schedule(stores: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "steps"
+    summary = run(tiny_config(stores, out, "unet-random", epochs=None, steps=6, val_every_steps=2, decay_steps=2,
+                              max_train_batches=None))
+    meta = json.loads((out / "model.json").read_text())
+    assert summary.steps == meta["steps"] == 6
+    assert meta["budget"]["steps"] == 6 and meta["budget"]["epochs"] is None and meta["budget"]["decay_steps"] == 2
+    assert [e["step"] for e in meta["history"]] == [2, 4, 6]  # every 2 steps, across epoch boundaries, and at the end
+    assert summary.epochs_run >= 1  # 6 training samples at batch 2: 3 batches per epoch
+    ckpt = torch.load(out / "best.ckpt", map_location="cpu", weights_only=False)
+    scheduler = ckpt["lr_schedulers"][0]
+    assert scheduler["step_size"] == 2 and scheduler["last_epoch"] == ckpt["global_step"]  # stepped per optimizer step
+    assert scheduler["_last_lr"][0] == pytest.approx(1e-3 * 0.8 ** (ckpt["global_step"] // 2))
+
+
+def test_epoch_runs_convert_step_size_to_steps(stores: dict[str, Path], tmp_path: Path) -> None:
+    config = tiny_config(stores, tmp_path / "x", "unet-random", epochs=2, step_size=3)
+    assert config.steps is None and config.schedule_steps(batches_per_epoch=2) == 6
+    assert tiny_config(stores, tmp_path / "x", steps=50, epochs=None).schedule_steps(2) == 10  # steps / 5
+    assert TrainConfig.model_validate({}).epochs == 8  # neither given: the default epochs
+
+
+def test_steps_and_epochs_that_conflict(stores: dict[str, Path], tmp_path: Path) -> None:
+    # 6 training samples (random spacing, 2 variants) at batch 2 = 3 batches per epoch: 2 epochs end after 6 steps
+    with pytest.raises(TrainError, match=r"train.steps=10 and train.epochs=2 conflict.*3 batch\(es\) per epoch.*"
+                                         r"set epochs to null.*Nothing was written"):
+        run(tiny_config(stores, tmp_path / "x", "unet-random", epochs=2, steps=10, val_every_steps=2,
+                        max_train_batches=None))
+    assert not (tmp_path / "x").exists()
+    summary = run(tiny_config(stores, tmp_path / "y", "unet-random", epochs=3, steps=5, val_every_steps=5,
+                              max_train_batches=None))  # 3 epochs hold 9 steps: no conflict, the steps decide
+    assert summary.steps == 5
+
+
+def test_default_output_folder_holds_the_seed(stores: dict[str, Path]) -> None:
+    config = TrainConfig.model_validate({"experiment": "t-atte-regular", "preset": "glasshouse", "seed": 2})
+    assert config.out_dir == Path("checkpoints/glasshouse/t-atte-regular/seed2")
 
 
 # --------------------------------------------------------------------------------------------------- CLI

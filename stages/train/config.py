@@ -23,6 +23,8 @@ Preset = Literal["field", "glasshouse"]
 SIZE_DIVISOR = 16
 #: Checkpoint selection metric per preset (paper §IV-D: wIoU for SB20 (field), mIoU for BUP20 (glasshouse)).
 PRESET_METRIC = {"field": "wiou", "glasshouse": "miou"}
+#: Training length when neither steps nor epochs is given.
+DEFAULT_EPOCHS = 8
 
 
 class TrainConfig(BaseModel):
@@ -53,14 +55,23 @@ class TrainConfig(BaseModel):
     output_stride: Literal[8, 16] = Field(16, description="DeepLabV3 output stride")
     # ---- optimisation (paper §IV-E)
     batch_size: int = Field(4, ge=1, le=256)
-    epochs: int = Field(8, ge=1, le=100_000, description="maximum epochs")
+    # Training length: optimizer steps (equal budgets across experiments whose data sets differ in size) or epochs.
+    # Neither given: DEFAULT_EPOCHS epochs. Both given: the epochs cap the run and must leave room for the steps.
+    steps: int | None = Field(None, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)")
+    epochs: int | None = Field(None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs")
     lr: float = Field(1e-3, gt=0)
-    step_size: int = Field(10, ge=1, description="StepLR: epochs between learning-rate decays (paper 100, code 10)")
+    step_size: int = Field(10, ge=1, description="StepLR: epochs between learning-rate decays, converted to steps "
+                           "(epoch runs; paper 100, code 10)")
+    decay_steps: int | None = Field(None, ge=1, description="StepLR: optimizer steps between decays (default: steps/5 "
+                                    "in step runs, step_size epochs in epoch runs)")
     gamma: float = Field(0.8, gt=0, le=1, description="StepLR decay factor")
-    val_every: int = Field(1, ge=1, description="validate every k epochs (paper 5)")
+    val_every: int = Field(1, ge=1, description="validate every k epochs (epoch runs; paper 5)")
+    val_every_steps: int | None = Field(None, ge=1, description="validate every k optimizer steps (step runs; default steps/5)")
     patience: int = Field(10, ge=1, description="early stopping: validations without a lower validation loss")
     monitor: Literal["auto", "wiou", "miou"] = Field("auto", description="best-checkpoint metric; auto: field wIoU, glasshouse mIoU")
-    seed: int = 0
+    seed: int = Field(0, ge=0, description="seed of this training (initialisation, shuffling)")
+    seeds: list[int] = Field(default_factory=lambda: [0], description="the seeds of the experiment matrix (dvc.yaml "
+                             "trains every experiment once per seed; evaluate aggregates over them)")
     # ---- engine
     num_workers: int = Field(0, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
     cache: bool = Field(False, description="keep decoded, resized samples in memory after their first read (small data sets)")
@@ -94,6 +105,18 @@ class TrainConfig(BaseModel):
             )
         return {**data, **{k: v for k, v in given.items() if v is not None}}
 
+    @model_validator(mode="before")
+    @classmethod
+    def _length(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("steps") is None and data.get("epochs") is None:
+            return {**data, "epochs": DEFAULT_EPOCHS}
+        return data
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, value: list[int]) -> list[int]:
+        return check_seeds(value, "train.seeds")
+
     @field_validator("size", mode="before")
     @classmethod
     def _size_list(cls, value: Any) -> Any:
@@ -113,13 +136,44 @@ class TrainConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainConfig:
-        if self.val_every > self.epochs:
-            raise ValueError(f"val_every={self.val_every} > epochs={self.epochs}: no validation would run, so no best checkpoint")
+        if self.steps is None:
+            assert self.epochs is not None
+            if self.val_every > self.epochs:
+                raise ValueError(f"val_every={self.val_every} > epochs={self.epochs}: no validation would run, so no best checkpoint")
+            if self.val_every_steps is not None:
+                raise ValueError(
+                    f"val_every_steps={self.val_every_steps} is for step budgets, but this run counts epochs "
+                    f"(epochs={self.epochs}, steps not set): use val_every (epochs), or set steps")
+        elif self.validation_steps > self.steps:
+            raise ValueError(f"val_every_steps={self.validation_steps} > steps={self.steps}: no validation would run, so no "
+                             "best checkpoint")
+        elif self.steps % self.validation_steps:
+            raise ValueError(
+                f"steps={self.steps} is not a multiple of val_every_steps={self.validation_steps}: the last "
+                f"{self.steps % self.validation_steps} steps would never be validated (the best checkpoint could not be "
+                "the end of training). Make steps a multiple of val_every_steps")
         if self.train_split == self.val_split:
             raise ValueError(f"train_split and val_split are both {self.train_split!r}: validate on held-out data")
         return self
 
     # ------------------------------------------------------------------------------------------- derived
+    @property
+    def validation_steps(self) -> int:
+        """Optimizer steps between validations of a step run."""
+        assert self.steps is not None
+        if self.val_every_steps is not None:
+            return self.val_every_steps
+        # default: about 5 validations, the last one at the end (the largest divisor of steps <= steps / 5)
+        return next(d for d in range(max(1, self.steps // 5), 0, -1) if self.steps % d == 0)
+
+    def schedule_steps(self, batches_per_epoch: int) -> int:
+        """Optimizer steps between learning-rate decays (the schedule is per step)."""
+        if self.decay_steps is not None:
+            return self.decay_steps
+        if self.steps is not None:
+            return max(1, self.steps // 5)
+        return max(1, self.step_size * batches_per_epoch)
+
     @property
     def exp(self) -> Experiment:
         return Experiment(self.model, self.spacing, self.odometry if is_registered(self.model) else None)
@@ -148,4 +202,30 @@ class TrainConfig(BaseModel):
 
     @property
     def out_dir(self) -> Path:
-        return Path(self.out or f"checkpoints/{self.preset}/{self.exp.name}")
+        return Path(self.out or default_out(self.preset, self.exp.name, self.seed))
+
+
+def default_out(preset: str, experiment: str, seed: int) -> str:
+    """Where the default pipeline keeps one training: ``checkpoints/<preset>/<experiment>/seed<seed>``."""
+    return f"checkpoints/{preset}/{experiment}/{seed_folder(seed)}"
+
+
+def seed_folder(seed: int) -> str:
+    return f"seed{seed}"
+
+
+def check_seeds(value: list[int], where: str) -> list[int]:
+    """A seed list: at least one seed, none twice, none negative (one error paragraph otherwise)."""
+    if not value:
+        raise ValueError(
+            f"{where} is empty: every experiment is trained once per seed, so at least one seed is needed "
+            "(e.g. [0, 1, 2]); nothing was written")
+    duplicates = sorted({v for v in value if value.count(v) > 1})
+    if duplicates:
+        raise ValueError(
+            f"{where} lists seed(s) {duplicates} more than once ({value}): each seed names one training folder "
+            "(seed<k>) and one member of the mean over seeds; list each seed once. Nothing was written")
+    negative = [v for v in value if v < 0]
+    if negative:
+        raise ValueError(f"{where} holds negative seed(s) {negative}: seeds are integers >= 0")
+    return value

@@ -1,6 +1,7 @@
 """The LightningModule: one of the six models, the class-weighted loss on the labelled last frame, IoU metrics.
 
-Adam (lr 1e-3) with StepLR (x gamma every ``step_size`` epochs), paper §IV-E. Validation accumulates the
+Adam (lr 1e-3) with StepLR (x gamma every ``decay_steps`` optimizer steps, or every ``step_size`` epochs' worth of
+steps in an epoch run), paper §IV-E; the schedule is stepped per optimizer step. Validation accumulates the
 data-set-level confusion matrix (a torchmetrics metric, summed across DDP processes) and logs ``val/loss``,
 ``val/miou``, ``val/wiou`` and ``val/iou/<class>`` (fractions in [0, 1]). :class:`History` records every
 validation's metrics (kept in the checkpoints, so a resumed run knows its best epoch).
@@ -44,6 +45,7 @@ class SegmentationTask(L.LightningModule):
         lr: float = 1e-3,
         step_size: int = 10,
         gamma: float = 0.8,
+        decay_steps: int | None = None,
         levels: list[str] | None = None,
         gate: str = "sigmoid",
         rounding: str = "round",
@@ -87,9 +89,18 @@ class SegmentationTask(L.LightningModule):
         self.val_matrix.reset()
 
     def configure_optimizers(self) -> Any:
+        """Adam + StepLR stepped per optimizer step: ``decay_steps`` steps between decays, or (not given: an epoch
+        run) ``step_size`` epochs' worth of steps, so that the schedule is a function of the steps taken."""
         optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams["lr"])
-        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=self.hparams["step_size"], gamma=self.hparams["gamma"])
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        period = self.hparams.get("decay_steps")
+        if period is None:
+            per_epoch = 1
+            trainer = getattr(self, "_trainer", None)
+            if trainer is not None and trainer.max_epochs and trainer.max_epochs > 0:
+                per_epoch = max(1, int(trainer.estimated_stepping_batches) // int(trainer.max_epochs))
+            period = int(self.hparams["step_size"]) * per_epoch
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=int(period), gamma=self.hparams["gamma"])
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
 
 class History(Callback):
@@ -102,7 +113,7 @@ class History(Callback):
         if trainer.sanity_checking:
             return
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
-        self.entries = [e for e in self.entries if e["epoch"] != trainer.current_epoch]
+        self.entries = [e for e in self.entries if e["step"] != trainer.global_step]  # a resumed run's repeat
         self.entries.append({"epoch": int(trainer.current_epoch), "step": int(trainer.global_step), "metrics": metrics})
 
     def best(self, monitor: str) -> dict[str, Any] | None:

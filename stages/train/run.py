@@ -45,6 +45,8 @@ class TrainSummary:
     best_epoch: int
     best: dict[str, float]
     epochs_run: int
+    #: optimizer steps taken
+    steps: int
     stopped_early: bool
     resumed: bool
     samples: dict[str, int]
@@ -58,6 +60,8 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     progress = progress or NullProgress()
     started = time.perf_counter()
     inputs = check_inputs(config)
+    batches = batches_per_epoch(config, inputs.samples[config.train_split])
+    check_budget(config, batches)
     for note in inputs.warnings:
         progress.log(f"warning: {note}")
     out = config.out_dir
@@ -78,16 +82,19 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
         task = SegmentationTask(
             model_name=config.model, num_classes=inputs.num_classes, preset=config.preset, width=config.width,
             class_names=inputs.class_names, class_weights=inputs.weights, class_frequencies=inputs.frequencies,
-            lr=config.lr, step_size=config.step_size, gamma=config.gamma, levels=config.levels, gate=config.gate,
+            lr=config.lr, step_size=config.step_size, gamma=config.gamma, decay_steps=config.schedule_steps(batches),
+            levels=config.levels, gate=config.gate,
             rounding=config.rounding, output_stride=config.output_stride, config=config.model_dump(mode="json"),
         )
         backbone = task.model.backbone if isinstance(task.model, RecurrentSegmenter) else task.model
         backbone.check_input_size(config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
         parameters = count_parameters(task.model)
+        budget = (f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)" if config.steps
+                  else f"{config.epochs} epochs of {batches} batches")
         progress.log(
-            f"training {config.exp.name} ({parameters / 1e6:.2f} M parameters) on {inputs.samples[config.train_split]} "
-            f"samples, validating on {inputs.samples[config.val_split]}; classes {inputs.class_names}, "
-            f"weights {[round(w, 3) for w in inputs.weights]}"
+            f"training {config.exp.name} seed {config.seed} ({parameters / 1e6:.2f} M parameters) for {budget} on "
+            f"{inputs.samples[config.train_split]} samples, validating on {inputs.samples[config.val_split]}; classes "
+            f"{inputs.class_names}, weights {[round(w, 3) for w in inputs.weights]}"
         )
         history = History()
         monitor = f"val/{config.metric}"
@@ -103,10 +110,15 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
 
         logger = DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None))
         ddp = config.strategy.startswith("ddp")
+        if config.steps is not None:  # a step budget: validation every k steps, across epoch boundaries
+            length: dict[str, Any] = {"max_steps": config.steps, "max_epochs": config.epochs or -1,
+                                      "check_val_every_n_epoch": None, "val_check_interval": config.validation_steps}
+        else:
+            length = {"max_epochs": config.epochs, "check_val_every_n_epoch": config.val_every}
         trainer = L.Trainer(
-            default_root_dir=str(out), max_epochs=config.epochs, accelerator=config.accelerator, devices=config.devices,
+            default_root_dir=str(out), accelerator=config.accelerator, devices=config.devices,
             strategy=config.strategy, num_nodes=config.num_nodes, precision=config.precision, sync_batchnorm=ddp,
-            check_val_every_n_epoch=config.val_every, num_sanity_val_steps=0, logger=logger, callbacks=callbacks,
+            num_sanity_val_steps=0, logger=logger, callbacks=callbacks, **length,
             limit_train_batches=config.max_train_batches or 1.0, limit_val_batches=config.max_val_batches or 1.0,
             deterministic=config.deterministic, enable_progress_bar=progress_bar, enable_model_summary=False,
             log_every_n_steps=1,
@@ -118,7 +130,8 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     if not (out / BEST).exists():
         raise TrainError(
             f"training {config.exp.name} ended without a validation, so there is no {BEST} in {out}: "
-            f"run at least val_every={config.val_every} epoch(s)."
+            + (f"give steps >= val_every_steps={config.validation_steps}." if config.steps else
+               f"run at least val_every={config.val_every} epoch(s).")
         )
     summary = _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
     _finish_dvclive(logger, summary)
@@ -127,13 +140,34 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     return summary
 
 
+def batches_per_epoch(config: TrainConfig, train_samples: int) -> int:
+    """Optimizer steps per epoch (one process; with DDP each device sees its share of them)."""
+    batches = max(1, math.ceil(train_samples / config.batch_size))
+    return min(batches, config.max_train_batches) if config.max_train_batches else batches
+
+
+def check_budget(config: TrainConfig, batches: int) -> None:
+    """Steps and epochs both given: the epoch cap must leave room for the step budget."""
+    if config.steps is not None and config.epochs is not None and config.epochs * batches < config.steps:
+        raise TrainError(
+            f"train.steps={config.steps} and train.epochs={config.epochs} conflict for {config.exp.name}: its training split "
+            f"gives {batches} batch(es) per epoch, so {config.epochs} epoch(s) stop after {config.epochs * batches} steps, "
+            f"before the step budget. The length of a run is one or the other: set epochs to null (params train.epochs) to "
+            f"train for {config.steps} steps, or leave steps out to train for {config.epochs} epochs. Nothing was written."
+        )
+
+
+def summary_batches(config: TrainConfig, summary: TrainSummary) -> int:
+    return batches_per_epoch(config, summary.samples[config.train_split])
+
+
 def _summary(config: TrainConfig, inputs: TrainingInputs, history: History, trainer: L.Trainer,
              resume_from: Path | None, parameters: int, started: float, monitor: str, early: EarlyStopping) -> TrainSummary:
     best = history.best(monitor)
     return TrainSummary(
         out=str(config.out_dir), experiment=config.exp.name, model=config.model, preset=config.preset, monitor=monitor,
         best_epoch=-1 if best is None else int(best["epoch"]), best={} if best is None else dict(best["metrics"]),
-        epochs_run=int(trainer.current_epoch), stopped_early=early.stopped_epoch > 0, resumed=resume_from is not None,
+        epochs_run=int(trainer.current_epoch), steps=int(trainer.global_step), stopped_early=early.stopped_epoch > 0, resumed=resume_from is not None,
         samples=dict(inputs.samples), parameters=parameters, seconds=time.perf_counter() - started,
         warnings=list(inputs.warnings),
     )
@@ -144,8 +178,9 @@ def _meta(config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, s
     hparams = {k: v for k, v in dict(task.hparams).items() if k != "config"}
     return {
         "format": FORMAT,
-        "name": config.out_dir.name,
+        "name": config.exp.name,
         "experiment": config.exp.name,
+        "seed": config.seed,
         "model": config.model,
         "preset": config.preset,
         "classes": inputs.class_names,
@@ -161,6 +196,9 @@ def _meta(config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, s
         "monitor": summary.monitor,
         "best": {"epoch": summary.best_epoch, "metrics": summary.best},
         "epochs_run": summary.epochs_run,
+        "steps": summary.steps,
+        "budget": {"steps": config.steps, "epochs": config.epochs, "batches_per_epoch": summary_batches(config, summary),
+                   "decay_steps": hparams.get("decay_steps"), "gamma": config.gamma},
         "stopped_early": summary.stopped_early,
         "history": history.entries,
         "samples": summary.samples,

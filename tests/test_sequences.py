@@ -136,6 +136,43 @@ def test_split_by_recording_never_mixes_a_recording(raw40, tmp_path):
     assert summary.samples["regular"] == {"train": 40, "val": 20, "eval": 20}
 
 
+def test_split_by_recording_counts(raw40, tmp_path):
+    summary = run(raw40, tmp_path / "s.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
+    assert {k: len(v) for k, v in summary.split_of_recording.items()} == {"train": 1, "val": 1, "eval": 2}
+    assert summary.samples["regular"] == {"train": 20, "val": 20, "eval": 40}
+    again = run(raw40, tmp_path / "t.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
+    assert again.split_of_recording == summary.split_of_recording  # seeded order
+    exact = run(raw40, tmp_path / "u.zarr", splits=SplitConfig(counts={"train": 2, "val": 1, "eval": 1}))
+    assert {k: len(v) for k, v in exact.split_of_recording.items()} == {"train": 2, "val": 1, "eval": 1}
+
+
+@pytest.mark.parametrize(("counts", "message"), [
+    ({"train": "rest", "val": 1, "eval": 4}, r"asks for 5 recording\(s\), but .* holds 4. Record or simulate more"),
+    ({"train": 1, "val": 1, "eval": 1}, r"asks for 3 recording\(s\), but .* holds 4. Give one split the rest"),
+])
+def test_split_counts_that_do_not_fit(raw40, tmp_path, counts, message):
+    with pytest.raises(SequencesError, match=message):
+        run(raw40, tmp_path / "s.zarr", splits=SplitConfig(counts=counts))
+    no_store_left(tmp_path / "s.zarr")
+
+
+def test_eval_split_without_labelled_frames_is_an_error(tmp_path):
+    raw = write_raw(tmp_path / "raw.zarr", recordings=RECS, frames=40)
+    order = sequences_order()
+    for name in order[-2:]:  # the recordings the seeded order puts last: the eval split's
+        zarr.open_group(str(raw / name), mode="r+")["labeled"][:] = False
+    with pytest.raises(SequencesError, match=r"split 'eval' of .* has no labelled frame \(recordings without labels: .*"
+                                             r"Give it recordings with labels.*Nothing was written"):
+        run(raw, tmp_path / "s.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
+    no_store_left(tmp_path / "s.zarr")
+
+
+def sequences_order() -> list[str]:
+    from stages.sequences.sampling import order_recordings
+
+    return order_recordings(list(RECS), 0)
+
+
 def test_split_by_list(raw40, tmp_path):
     stamp_c10 = int(zarr.open_group(str(raw40), mode="r")["rec_c"]["stamp_ns"][10])
     lists = {"train": ["rec_a", "rec_b"], "val": ["rec_c#0", "rec_c#2", f"rec_c@{stamp_c10}"], "eval": ["rec_d"]}
@@ -195,13 +232,24 @@ def test_bad_parameters(tmp_path, monkeypatch):
         stage_config("sequences", SequencesConfig)
     with pytest.raises(ValueError, match=r"splits.by 'list' needs splits.lists"):
         SplitConfig(by="list")
+    with pytest.raises(ValueError, match=r"only one split can take the rest"):
+        SplitConfig(counts={"train": "rest", "eval": "rest"})
+    with pytest.raises(ValueError, match=r"fractions and splits.counts both given"):
+        SplitConfig(counts={"train": "rest"}, fractions={"train": 1.0})
+    with pytest.raises(ValueError, match=r"counts\['eval'\] must be a number of recordings"):
+        SplitConfig(counts={"train": "rest", "eval": -1})
+    assert SplitConfig().fractions == {"train": 0.7, "val": 0.15, "eval": 0.15}
     assert SpacingMode(delta_max=6, variants=3).variants == 3
 
 
 def test_cli(raw40, tmp_path):
     runner = CliRunner()
-    result = runner.invoke(app, ["sequences", "--raw", str(raw40), "--out", str(tmp_path / "s.zarr"), "--start", "drop"])
+    params = tmp_path / "params.yaml"  # the default params.yaml asks for more recordings than raw40 has
+    params.write_text("sequences:\n  splits: {counts: {train: rest, val: 1, eval: 2}}\n")
+    result = runner.invoke(app, ["sequences", "--raw", str(raw40), "--out", str(tmp_path / "s.zarr"), "--start", "drop",
+                                 "--params", str(params)])
     assert result.exit_code == 0, result.output
     assert open_store(tmp_path / "s.zarr").group("regular").attrs["start_policy"] == "drop"
+    assert "eval: " in result.output
     bad = runner.invoke(app, ["sequences", "--raw", str(tmp_path / "nothing.zarr"), "--out", str(tmp_path / "t.zarr")])
     assert bad.exit_code == 2 and "no store at" in bad.output and "Traceback" not in bad.output

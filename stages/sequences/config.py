@@ -37,20 +37,27 @@ class SplitConfig(_Strict):
     """How labelled frames are split into train / val / eval.
 
     ``by: recording`` assigns whole recordings (no frame of one recording in two splits: no leakage
-    between neighbouring, nearly identical frames) with ``fractions`` of the recordings per split.
+    between neighbouring, nearly identical frames), in a seeded order: either ``fractions`` of the recordings
+    per split, or ``counts``, a number of recordings per split with at most one split taking the ``rest``
+    (e.g. ``{train: rest, val: 1, eval: 4}``: an eval split of four whole recordings however many there are).
     ``by: list`` takes the assignment from ``lists`` (e.g. the image sets a published data set ships):
     each entry is a recording name (all its labelled frames), ``name#<frame index>`` or
     ``name@<camera stamp in ns>`` (one labelled frame).
     """
 
     by: Literal["recording", "list"] = "recording"
-    fractions: dict[str, float] = Field(default_factory=lambda: {"train": 0.7, "val": 0.15, "eval": 0.15})
+    fractions: dict[str, float] | None = Field(None, description="share of the recordings per split (default "
+                                               "train 0.7, val 0.15, eval 0.15 unless counts are given)")
+    counts: dict[str, int | Literal["rest"]] | None = Field(
+        None, description="recordings per split, at most one 'rest' (instead of fractions)")
     lists: dict[str, list[str]] | None = None
     unlisted: Literal["error", "drop"] = Field("error", description="labelled frames no list names: an error, or left out")
 
     @field_validator("fractions")
     @classmethod
-    def _fractions(cls, value: dict[str, float]) -> dict[str, float]:
+    def _fractions(cls, value: dict[str, float] | None) -> dict[str, float] | None:
+        if value is None:
+            return value
         if not value:
             raise ValueError("fractions needs at least one split")
         for name, f in value.items():
@@ -62,8 +69,29 @@ class SplitConfig(_Strict):
             raise ValueError(f"split fractions must sum to 1, got {sum(value.values())}")
         return value
 
+    @field_validator("counts")
+    @classmethod
+    def _counts(cls, value: dict[str, int | str] | None) -> dict[str, int | str] | None:
+        if value is None:
+            return value
+        if not value:
+            raise ValueError("counts needs at least one split, e.g. {train: rest, val: 1, eval: 4}")
+        for name, n in value.items():
+            if not _NAME.match(name):
+                raise ValueError(f"split name {name!r} must be letters, digits, '_', '-', '.'")
+            if n != "rest" and (not isinstance(n, int) or n < 0):
+                raise ValueError(f"counts[{name!r}] must be a number of recordings >= 0 or 'rest', got {n!r}")
+        rest = [k for k, n in value.items() if n == "rest"]
+        if len(rest) > 1:
+            raise ValueError(f"counts: only one split can take the rest of the recordings, but {rest} all say 'rest'")
+        return value
+
     @model_validator(mode="after")
     def _check(self) -> SplitConfig:
+        if self.fractions is not None and self.counts is not None:
+            raise ValueError("splits.fractions and splits.counts both given: split the recordings by one or the other")
+        if self.by == "recording" and self.fractions is None and self.counts is None:
+            object.__setattr__(self, "fractions", {"train": 0.7, "val": 0.15, "eval": 0.15})
         if self.by == "list":
             if not self.lists:
                 raise ValueError("splits.by 'list' needs splits.lists: {split: [recording, recording#frame, ...]}")
@@ -78,7 +106,9 @@ class SplitConfig(_Strict):
 
     @property
     def names(self) -> list[str]:
-        return list(self.lists) if self.by == "list" and self.lists else list(self.fractions)
+        if self.by == "list" and self.lists:
+            return list(self.lists)
+        return list(self.counts) if self.counts is not None else list(self.fractions or {})
 
 
 class SequencesConfig(_Strict):

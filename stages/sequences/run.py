@@ -50,6 +50,7 @@ def run(config: SequencesConfig, executor: Executor | None, progress: Progress) 
         progress.log(f"warning: {note}")
     split_names = config.splits.names
     frame_split = _assign_splits(config.splits, recordings, config.seed, config.raw)
+    _check_labelled(config.splits, split_names, recordings, frame_split, config.raw)
     task = progress.task(f"sequences for {len(recordings)} recording(s)", total=len(config.spacings))
     groups: dict[str, dict[str, NDArray]] = {}
     at_start: dict[str, int] = {}
@@ -135,7 +136,11 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
     """Per recording: labelled frame -> split index (frames left out are absent)."""
     if cfg.by == "recording":
         names = [r.name for r in recordings]
-        counts = split_counts(len(names), list(cfg.fractions.values()))
+        if cfg.counts is not None:
+            counts = _fixed_counts(cfg.counts, recordings, where)
+        else:
+            assert cfg.fractions is not None
+            counts = split_counts(len(names), list(cfg.fractions.values()))
         order = order_recordings(names, seed)
         split_of: dict[str, int] = {}
         start = 0
@@ -145,6 +150,40 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
             start += n
         return [{int(f): split_of[r.name] for f in r.labelled} for r in recordings]
     return _splits_from_lists(cfg, recordings, where)
+
+
+def _fixed_counts(wanted: dict[str, int | str], recordings: list[_Recording], where: str) -> list[int]:
+    """Recordings per split from ``splits.counts`` (one split may take the rest)."""
+    fixed = sum(int(n) for n in wanted.values() if n != "rest")
+    n = len(recordings)
+    if fixed > n or (fixed < n and "rest" not in wanted.values()):
+        ask = ", ".join(f"{k}: {v}" for k, v in wanted.items())
+        raise SequencesError(
+            f"params sequences.splits.counts {{{ask}}} asks for {fixed} recording(s), but {where} holds {n}. "
+            + ("Record or simulate more recordings (params simulate.recordings), or ask for fewer." if fixed > n else
+               "Give one split the rest (e.g. train: rest), or list counts that add up to the recordings.")
+            + " Nothing was written."
+        )
+    return [n - fixed if v == "rest" else int(v) for v in wanted.values()]
+
+
+def _check_labelled(cfg: SplitConfig, names: list[str], recordings: list[_Recording], frame_split: list[dict[int, int]],
+                    where: str) -> None:
+    """A split given explicitly (counts or lists) must hold labelled frames: samples end on them."""
+    if cfg.counts is None and cfg.by != "list":
+        return
+    for k, name in enumerate(names):
+        if cfg.counts is not None and cfg.counts.get(name) in (0, "rest"):
+            continue
+        labelled = sum(1 for rec in recordings for s in frame_split[rec.index].values() if s == k)
+        if labelled == 0:
+            unlabelled = [r.name for r in recordings if not len(r.labelled)]
+            raise SequencesError(
+                f"split {name!r} of {where} has no labelled frame"
+                + (f" (recordings without labels: {', '.join(unlabelled)})" if unlabelled else "")
+                + ": it would hold no sample, so nothing could be trained or evaluated on it. Give it recordings "
+                "with labels (params sequences.splits), or check the label topic of the bags. Nothing was written."
+            )
 
 
 def _splits_from_lists(cfg: SplitConfig, recordings: list[_Recording], where: str) -> list[dict[int, int]]:

@@ -9,15 +9,16 @@ import pytest
 
 from stages.simulate.config import ColourNoise, DepthNoise, SceneParams
 from stages.simulate.motion import intrinsics
-from stages.simulate.render import RenderedFrame, look_at, render, shade
+from stages.simulate.render import RenderedFrame, look_at, render, reproject_depth, shade
 from stages.simulate.scene import CLASS_NAMES, Scene, build_scene
-from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor
+from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor, saturated_glare
 
 W, H = 128, 96
 K = intrinsics(W, H, 69.0)
 NADIR = look_at([1.0, 0.0, 0.9], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0])
 SIDE = look_at([1.0, 0.115, 0.8], [1.0, 1.0, 0.8], [0.0, 0.0, 1.0])
-QUIET_DEPTH = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0)
+QUIET_DEPTH = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0,
+                         flying_pixels=0.0)
 QUIET_COLOUR = ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0, glare_probability=0.0)
 
 
@@ -224,7 +225,7 @@ def test_depth_sensor_quantises_to_millimetres_and_clips_the_range() -> None:
 
 @pytest.mark.parametrize("z", [1.0, 2.0])
 def test_depth_noise_std_grows_with_range_squared(z: float) -> None:
-    cfg = DepthNoise(sigma_at_1m=0.002, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0)
+    cfg = DepthNoise(sigma_at_1m=0.002, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0)
     depth = np.full((192, 256), z, np.float32)
     out = depth_sensor(depth, np.full((192, 256, 3), 0.5, np.float32), cfg, np.random.default_rng(1))
     err_mm = out.astype(np.float64) - z * 1000
@@ -240,16 +241,89 @@ def test_depth_sensor_loses_edges_and_dark_surfaces_only() -> None:
     depth = np.full((64, 64), 1.0, np.float32)
     depth[:, 32:] = 0.8  # a 20 cm step
     bright = np.full((64, 64, 3), 0.5, np.float32)
-    edges = DepthNoise(sigma_at_1m=0.0, edge_holes=1.0, dark_dropout=0.0, random_dropout=0.0)
+    edges = DepthNoise(sigma_at_1m=0.0, edge_holes=1.0, dark_dropout=0.0, random_dropout=0.0, flying_pixels=0.0)
     out = depth_sensor(depth, bright, edges, np.random.default_rng(0))
     assert (out[:, 30:33] == 0).all()  # the jump plus its leftward stereo shadow
     assert (out[:, :27] > 0).all() and (out[:, 35:] > 0).all()
 
     dark = bright.copy()
     dark[:16] = 0.03  # below DepthNoise.dark_albedo (0.05)
-    darkcfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=1.0, random_dropout=0.0)
+    darkcfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=1.0, random_dropout=0.0, disparity_step_px=0.0)
     out = depth_sensor(np.full((64, 64), 1.0, np.float32), dark, darkcfg, np.random.default_rng(0))
     assert (out[:16] == 0).all() and (out[16:] == 1000).all()
+
+
+def test_depth_noise_is_correlated_over_the_configured_length_at_the_configured_share() -> None:
+    """At 640 px width the correlated share decays as exp(-r^2 / L^2): share / e at L pixels."""
+    cfg = DepthNoise(sigma_at_1m=0.004, correlation_px=5.0, correlated_share=0.7, edge_holes=0.0, dark_dropout=0.0,
+                     random_dropout=0.0, disparity_step_px=0.0)
+    depth = np.full((480, 640), 1.0, np.float32)
+    err = depth_sensor(depth, np.full((480, 640, 3), 0.5, np.float32), cfg, np.random.default_rng(2)).astype(np.float64)
+    err -= err.mean()
+    var = (err**2).mean()
+    assert np.sqrt(var) == pytest.approx(np.hypot(4.0, np.sqrt(1 / 12)), rel=0.1)
+    rho = {r: float((err[:, :-r] * err[:, r:]).mean() / var) for r in (1, 5, 15)}
+    noise_share = 16.0 / (16.0 + 1 / 12)  # the millimetre rounding is white
+    assert rho[1] == pytest.approx(0.7 * np.exp(-1 / 25) * noise_share, abs=0.05)
+    assert rho[5] == pytest.approx(0.7 * np.exp(-1) * noise_share, abs=0.05)
+    assert abs(rho[15]) < 0.05
+
+
+def test_depth_is_quantised_in_disparity_steps() -> None:
+    cfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, flying_pixels=0.0)
+    depth = np.linspace(0.5, 2.9, 4000, dtype=np.float32).reshape(40, 100)
+    out = depth_sensor(depth, np.full(depth.shape + (3,), 0.5, np.float32), cfg, np.random.default_rng(0)) / 1000.0
+    disparity = cfg.focal_baseline / out
+    steps = disparity / cfg.disparity_step_px
+    # every reading is f b / (k step) for an integer k, up to the millimetre rounding of the published depth
+    k = np.rint(steps)
+    assert (np.abs(out - cfg.focal_baseline / (k * cfg.disparity_step_px)) <= 0.0005 + 1e-6).all()
+    levels = np.unique(out.round(4))
+    assert len(levels) < 0.3 * depth.size  # coarse steps, growing with range: ~26 mm at 2.9 m
+    gaps = np.diff(levels)
+    assert gaps[levels[1:] > 2.5].min() > 0.015 and gaps[levels[1:] < 0.6].max() < 0.002
+
+
+def test_flying_pixels_blend_foreground_and_background_at_edges() -> None:
+    depth = np.full((64, 64), 1.0, np.float32)
+    depth[:, 32:] = 0.8
+    cfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0,
+                     flying_pixels=1.0)
+    out = depth_sensor(depth, np.full((64, 64, 3), 0.5, np.float32), cfg, np.random.default_rng(0)) / 1000.0
+    band = out[:, 30:33]
+    assert ((band >= 0.8) & (band <= 1.0)).all()
+    assert ((band > 0.805) & (band < 0.995)).mean() > 0.5  # mixed readings rather than either surface
+    assert (out[:, :29] == 1.0).all() and (out[:, 34:] == 0.8).all()  # away from the edge untouched
+    none = depth_sensor(depth, np.full((64, 64, 3), 0.5, np.float32), cfg.model_copy(update={"flying_pixels": 0.0}),
+                        np.random.default_rng(0)) / 1000.0
+    assert np.isin(none, [0.8, 1.0]).all()
+
+
+@pytest.mark.parametrize("preset", ["field", "glasshouse"])
+def test_reprojected_depth_matches_a_render_at_the_offset_pose(preset: str, request: pytest.FixtureRequest) -> None:
+    """The colour-depth time offset warps the rendered depth to the depth imager's pose instead of casting
+    again: it must agree with a real render there, except within a pixel or two of occlusion edges."""
+    scene: Scene = request.getfixturevalue(f"{preset}_scene")
+    pose = NADIR if preset == "field" else SIDE
+    w, h = 320, 240
+    Kw = intrinsics(w, h, 69.0)
+    moved = pose.copy()
+    moved[:3, 3] += [0.008, 0.003, 0.002]  # 20 ms at 0.4 m/s plus sway and bounce
+    before, after = render(scene, pose, Kw, w, h), render(scene, moved, Kw, w, h)
+    warped, albedo = reproject_depth(before.depth, before.albedo, Kw, np.linalg.inv(moved) @ pose)
+    import cv2
+
+    box = np.ones((5, 5), np.uint8)
+    edge = cv2.dilate(after.depth, box) - cv2.erode(after.depth, box) > 0.03  # within 2 px of a > 3 cm jump
+    both = (warped > 0) & (after.depth > 0)
+    err = np.abs(warped - after.depth)
+    stale = np.abs(before.depth - after.depth)
+    assert both.mean() > 0.9
+    assert np.median(err[both]) < 0.001
+    assert (err[both & ~edge] < 0.01).mean() > 0.98  # the glasshouse view is ~45 % edge pixels at 320x240
+    assert np.median(err[both]) < 0.5 * np.median(stale[both])  # much better than not warping
+    assert np.array_equal(reproject_depth(before.depth, before.albedo, Kw, np.eye(4))[0], before.depth)
+    assert albedo.shape == before.albedo.shape
 
 
 def test_depth_sensor_is_deterministic_given_the_rng() -> None:
@@ -312,6 +386,35 @@ def test_exposure_noise_vignetting_and_glare_move_the_image_as_expected() -> Non
     glare = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0,
                                                            glare_probability=1.0), (0, 0), np.random.default_rng(0))
     assert glare.astype(float).mean() > base.mean() + 10
+
+
+@pytest.mark.parametrize("preset", ["field", "glasshouse"])
+def test_ordinary_rendering_leaves_no_plant_pixel_saturated_in_all_channels(preset: str, request: pytest.FixtureRequest) -> None:
+    """The contract behind ColourNoise.labelled_glare: R == G == B == 255 marks a glare patch, because the
+    ordinary pipeline (glare_probability = 0) does not clip plants white, even a little over-exposed."""
+    scene: Scene = request.getfixturevalue(f"{preset}_scene")
+    pose = NADIR if preset == "field" else SIDE
+    w, h = 320, 240
+    frame = render(scene, pose, intrinsics(w, h, 69.0), w, h)
+    plant = frame.label > 0
+    for exposure in (0.0, 0.3):
+        for light in ([0.3, 0.2, 0.93], [0.0, 0.0, 1.0]):
+            rgb = colour_sensor(shade(frame, np.array(light)), ColourState(exposure=exposure),
+                                ColourNoise(glare_probability=0.0), (0, 0), np.random.default_rng(0))
+            assert ((rgb == 255).all(axis=-1) & plant).mean() < 1e-4 * plant.mean() + 1e-9
+
+
+def test_saturated_glare_patches_are_exactly_the_white_pixels(glasshouse_scene: Scene) -> None:
+    frame = render(glasshouse_scene, SIDE, K, W, H)
+    rgb = colour_sensor(shade(frame, np.array([0.3, 0.2, 0.93])), ColourState(), ColourNoise(glare_probability=0.0),
+                        (0, 0), np.random.default_rng(0))
+    for seed in range(5):
+        out, mask = saturated_glare(rgb, frame.label, (0.15, 0.30), np.random.default_rng(seed))
+        assert np.array_equal(mask, (out == 255).all(axis=-1))
+        assert 0.15 <= mask.mean() <= 0.30 + 1.0 / mask.size
+        assert (out.astype(int) >= rgb.astype(int)).all()
+    again, _ = saturated_glare(rgb, frame.label, (0.15, 0.30), np.random.default_rng(4))
+    assert np.array_equal(again, out)
 
 
 def test_colour_state_random_walk() -> None:

@@ -30,12 +30,91 @@ class ColourNoise(_Strict):
     glare_probability: float = Field(0.03, ge=0, le=1, description="chance per frame of a sun/lamp glare blob")
     jpeg: bool = Field(False, description="publish /camera/color/image_raw/compressed (jpeg) instead of raw rgb8")
     jpeg_quality: int = Field(90, ge=10, le=100)
+    labelled_glare: float = Field(
+        0.0, ge=0, le=1,
+        description="mechanism check (issue 12), off by default: chance that a LABELLED frame (every "
+        "label_every-th) gets large saturated glare patches over soil and plants alike, while its label image "
+        "keeps the true class underneath. Only labelled frames are ever affected, so a temporal model can recover "
+        "the class from the frames before. Contract: a patch pixel is exactly (255, 255, 255) in the published raw "
+        "rgb8 image (with jpeg on, compression blurs that), so 'affected pixel' = R == G == B == 255 from the image "
+        "alone; with glare_probability = 0 and labelled_glare = 0 the ordinary rendering leaves essentially no "
+        "plant pixel saturated in all three channels (tests/test_simulate_render.py measures it). Drawn from a "
+        "stream of its own: switching it on changes nothing but the patches",
+    )
+    labelled_glare_min_coverage: float = Field(
+        0.15, gt=0, lt=1, description="smallest fraction of the image a labelled frame's glare patches cover",
+    )
+    labelled_glare_max_coverage: float = Field(
+        0.30, gt=0, lt=1,
+        description="largest fraction; each affected frame draws its coverage uniformly between the two",
+    )
+
+    @model_validator(mode="after")
+    def _check_coverage(self) -> ColourNoise:
+        if self.labelled_glare_min_coverage > self.labelled_glare_max_coverage:
+            raise ValueError(
+                f"colour.labelled_glare_min_coverage ({self.labelled_glare_min_coverage}) must not exceed "
+                f"colour.labelled_glare_max_coverage ({self.labelled_glare_max_coverage})"
+            )
+        return self
 
 
 class DepthNoise(_Strict):
-    """Depth nuisances of an active-stereo sensor (D435i: error grows with the square of range)."""
+    """Depth nuisances of an active-stereo sensor (RealSense D435i, aligned to the colour image).
 
-    sigma_at_1m: float = Field(0.002, ge=0, description="depth noise std at 1 m, in metres; scales with z^2")
+    Stereo measures disparity d = f b / z, so every matching error is a disparity error: the depth error
+    grows with z^2 and is quantised in disparity steps, not in millimetres. Block matching aggregates
+    over a window of several pixels, so neighbouring errors are correlated ("blobs" a window wide).
+    The noise is therefore drawn in disparity space as a mix of a low-pass filtered Gaussian field
+    (correlated share) and white noise, then quantised to sub-pixel disparity steps, then rounded to the
+    published millimetres.
+
+    Where the defaults come from (``benchmarks/fit_depth_noise.py`` prints real vs simulated figures):
+    the correlation length and correlated share are fitted to the real Kinect v1 frames in
+    shared/data/real (tum_fr1_rpy, 7scenes_redkitchen, rtabmap_rgbd, tum_single_frame): the plane-fit
+    residuals on 15x15 px patches have a within-patch autocorrelation of 0.55-0.63 at 1 px, 0.36 at
+    2 px, 0.2 at 3 px, ~0 at 5 px, which the same estimator on the simulator's model reproduces best
+    with 85 % of the variance correlated over 5 px (grid search over 0.7-0.9 x 3-8 px). These transfer:
+    both are 640x480 block-matching sensors with 7-9 px windows. The growth with range is the physics'
+    z^2; the real residual std grows as z^1.4-1.8 by the same estimator (texture and geometry add a
+    floor at short range), the simulated one as z^2.0. The amplitude and the
+    disparity step do not transfer (a Kinect v1 has a 75 mm baseline, 580 px focal length, 1/8 px steps)
+    and come from the D435i: 50 mm baseline, ~430 px focal length at 848x480, ~0.08 px sub-pixel RMS
+    (Intel's depth-quality white paper) -> ~2.5 mm at 1 m in good texture.
+    """
+
+    sigma_at_1m: float = Field(
+        0.0025, ge=0,
+        description="depth noise std at 1 m, in metres; scales with z^2 (a disparity error). D435i: 0.08 px "
+        "sub-pixel RMS / (f b ~ 21 px m) at 848x480 is ~3.7 mm, ~2.5 mm at 1280x720; 2.5 mm chosen",
+    )
+    correlated_share: float = Field(
+        0.85, ge=0, le=1,
+        description="share of the noise variance that is spatially correlated (the rest is white, per pixel). "
+        "Fitted with correlation_px to the real Kinect v1 residuals' autocorrelation (benchmarks/fit_depth_noise.py)",
+    )
+    correlation_px: float = Field(
+        5.0, gt=0, le=50,
+        description="1/e length of the correlated noise's autocorrelation, in pixels of a 640-wide image "
+        "(scaled with the published width: a smaller image is a resampled sensor image). A stereo matching "
+        "window is 7-9 px; fitted with correlated_share to the real Kinect v1 residuals (best: 5 px)",
+    )
+    baseline_m: float = Field(0.050, gt=0, description="stereo baseline, m (D435i: 50 mm)")
+    stereo_focal_px: float = Field(
+        430.0, gt=0, description="focal length of the depth imagers in their native pixels (D435i at 848x480: ~430)",
+    )
+    disparity_step_px: float = Field(
+        1.0 / 16.0, ge=0,
+        description="sub-pixel disparity quantum (0 = none). With f b ~ 21.5 px m, 1/16 px is a depth step of "
+        "~2.9 mm at 1 m and ~26 mm at 3 m (the same steps as the real Kinect v1 data show, whose 1/8 px at "
+        "f b = 43.5 px m gives 2.9 mm at 1 m)",
+    )
+    flying_pixels: float = Field(
+        0.5, ge=0, le=1,
+        description="chance that a pixel at a depth edge which is not lost reads a mixed depth, a random blend of "
+        "the foreground and background depths around it (the matching window straddles both surfaces), as real "
+        "sensors do instead of a clean edge",
+    )
     min_range: float = Field(0.28, gt=0, description="closer readings are lost (D435i min-Z at 848x480 ~0.28 m)")
     max_range: float = Field(3.0, gt=0, description="farther readings are lost")
     edge_holes: float = Field(0.6, ge=0, le=1, description="chance a pixel at a depth edge (> 3 cm jump) is lost")
@@ -46,6 +125,59 @@ class DepthNoise(_Strict):
         "foliage bright (NIR reflectance ~0.5) even where it is dark green: only wet soil or black plastic drop out",
     )
     random_dropout: float = Field(0.002, ge=0, le=1, description="isolated missing pixels")
+
+    @property
+    def focal_baseline(self) -> float:
+        """f b in px m: disparity (px) = f b / z."""
+        return self.stereo_focal_px * self.baseline_m
+
+
+class SyncError(_Strict):
+    """Clock errors between the camera's streams and the robot's: never zero on a real robot.
+
+    The colour image's true capture time is the reference. Ground truth (``/ground_truth/odom``) is
+    published on the camera's clock, so interpolating it at a colour stamp gives the true pose of the
+    base at that colour frame's true time; wheel odometry and IMU keep the robot's clock.
+    """
+
+    colour_depth_offset_ms: float = Field(
+        8.0, ge=-100, le=100,
+        description="the depth image shows the scene this much later than the colour image it is published with "
+        "(negative: earlier); its stamp still matches the colour stamp within 1 ms, so the offset is invisible "
+        "in the bag. Unsynchronised D435i colour and depth imagers are up to half a frame apart (+-16 ms at "
+        "30 fps, mean |offset| ~8 ms); the real TUM fr1 Kinect pairs are 9-17 ms apart (median 14 ms)",
+    )
+    camera_odom_offset_ms: float = Field(
+        25.0, ge=0, le=200,
+        description="camera stamps (colour, depth, CameraInfo, labels) lag the robot's clock (odometry, IMU) by "
+        "this much: the driver stamps a frame when it arrives over USB after exposure and readout (tens of ms), "
+        "not at mid-exposure. Not negative in this model: a stamp is taken after the exposure",
+    )
+
+
+class CalibrationError(_Strict):
+    """Error of the published calibration: the renderer uses the true mount and intrinsics, the bag
+    publishes perturbed ones (tf_static, CameraInfo), as a real calibration is never exact.
+
+    Drawn once per recording from its own seeded stream, with exactly the configured magnitudes and
+    random directions (axis, translation direction, sign of the focal error, principal-point shift).
+    """
+
+    mount_rotation_deg: float = Field(
+        1.0, ge=0, le=20, description="angle of the rotation between published and true camera mount, degrees "
+        "(a hand-measured or CAD mount is good to ~1 deg)",
+    )
+    mount_translation_m: float = Field(
+        0.01, ge=0, le=0.5, description="distance between published and true camera optical centre, m (~1 cm by tape)",
+    )
+    focal_error: float = Field(
+        0.005, ge=0, lt=0.5, description="relative error of the published fx and fy (same sign for both); factory "
+        "RealSense calibrations are good to ~0.5 %",
+    )
+    principal_point_error: float = Field(
+        0.005, ge=0, lt=0.5, description="distance of the published principal point from the true one, as a "
+        "fraction of the image width (0.005 = 3.2 px at 640)",
+    )
 
 
 class OdometryNoise(_Strict):
@@ -110,6 +242,8 @@ class SimulateConfig(_Strict):
     preview: str | None = Field(None, description="write a contact sheet PNG of a few frames here")
     colour: ColourNoise = ColourNoise()
     depth: DepthNoise = DepthNoise()
+    sync: SyncError = SyncError()
+    calibration: CalibrationError = CalibrationError()
     odometry: OdometryNoise = OdometryNoise()
     imu: ImuNoise = ImuNoise()
     scene: SceneParams = SceneParams()

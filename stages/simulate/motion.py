@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import compose, invert, make_pose
-from stages.simulate.config import SimulateConfig
+from stages.simulate.config import CalibrationError, SimulateConfig
 
 GRAVITY = 9.80665
 
@@ -169,3 +169,46 @@ def intrinsics(width: int, height: int, horizontal_fov_deg: float) -> NDArray[np
     """Pinhole K with square pixels and the principal point at the image centre (pixel centres at integers)."""
     fx = (width / 2) / np.tan(np.radians(horizontal_fov_deg) / 2)
     return np.array([[fx, 0.0, (width - 1) / 2], [0.0, fx, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """True and published camera calibration of one recording.
+
+    The renderer uses ``K`` and ``tf`` (the true ones); the bag's CameraInfo and /tf_static carry
+    ``K_published`` and ``tf_published``, off by exactly the magnitudes of the config's
+    :class:`~stages.simulate.config.CalibrationError`, in seeded random directions.
+    """
+
+    K: NDArray[np.float64]
+    tf: dict[str, NDArray[np.float64]]
+    K_published: NDArray[np.float64]
+    tf_published: dict[str, NDArray[np.float64]]
+
+
+def perturbed_calibration(K: NDArray[np.float64], tf: dict[str, NDArray[np.float64]], cfg: CalibrationError,
+                          width: int, rng: np.random.Generator) -> Calibration:
+    """The calibration a user would publish: the mount error is a rotation of ``mount_rotation_deg``
+    about a random axis and a shift of ``mount_translation_m`` in a random direction, both in the
+    optical frame (``T_base_camera_published = T_base_camera @ error``), carried by the
+    base_link -> camera_link transform; fx and fy share a relative error of ``focal_error`` with a
+    random sign; the principal point moves ``principal_point_error * width`` pixels in a random
+    direction. Always draws 3 + 3 normals and 2 uniforms, in that order."""
+    axis, direction = rng.standard_normal(3), rng.standard_normal(3)
+    sign_draw, angle = rng.random(2)
+    axis /= max(float(np.linalg.norm(axis)), 1e-12)
+    direction /= max(float(np.linalg.norm(direction)), 1e-12)
+    error = make_pose(Rotation.from_rotvec(axis * np.radians(cfg.mount_rotation_deg)).as_matrix(),
+                      direction * cfg.mount_translation_m)
+    T_base_camera = compose(tf["T_base_camera"], error)
+    published = dict(tf)
+    published["T_base_camera"] = T_base_camera
+    published["T_base_link_camera_link"] = compose(T_base_camera, invert(tf["T_camera_link_optical"]))
+    K_pub = np.array(K, dtype=np.float64, copy=True)
+    sign = 1.0 if sign_draw < 0.5 else -1.0
+    K_pub[0, 0] *= 1.0 + sign * cfg.focal_error
+    K_pub[1, 1] *= 1.0 + sign * cfg.focal_error
+    shift = cfg.principal_point_error * width
+    K_pub[0, 2] += shift * np.cos(2 * np.pi * angle)
+    K_pub[1, 2] += shift * np.sin(2 * np.pi * angle)
+    return Calibration(K=np.asarray(K, np.float64), tf=tf, K_published=K_pub, tf_published=published)

@@ -20,16 +20,24 @@ from data_schema.geometry import compose, invert, project, transform_points
 from stages.simulate.bagwriter import BagWriter, RosMessages, bag_path
 from stages.simulate.config import SimulateConfig
 from stages.simulate.motion import (
+    Calibration,
     GroundTruth,
     camera_extrinsics,
     camera_stamps,
     intrinsics,
+    perturbed_calibration,
     simulate_imu,
     simulate_wheel_odometry,
 )
-from stages.simulate.render import render, shade
+from stages.simulate.render import render, reproject_depth, shade
 from stages.simulate.scene import Scene, build_scene
-from stages.simulate.sensors import ColourState, advance_colour_state, colour_sensor, depth_sensor
+from stages.simulate.sensors import (
+    ColourState,
+    advance_colour_state,
+    colour_sensor,
+    depth_sensor,
+    saturated_glare,
+)
 
 TOPICS = {
     "color": "/camera/color/image_raw",
@@ -76,6 +84,10 @@ class RecordingResult:
     slip_fraction: float
     wheel_drift_m: float
     preview: list[dict[str, NDArray[Any]]]
+    #: labelled frames that got saturated glare patches (``colour.labelled_glare``)
+    glare_frames: int = 0
+    #: what the bag does not say: the true K and T_base_camera and the time offsets (JSON-ready lists)
+    truth: dict[str, Any] | None = None
 
 
 def recording_name(config: SimulateConfig, index: int) -> str:
@@ -83,9 +95,11 @@ def recording_name(config: SimulateConfig, index: int) -> str:
 
 
 def _random_streams(config: SimulateConfig, index: int) -> list[np.random.Generator]:
-    """Independent generators for motion, scene, sensors and timing: changing one nuisance parameter
-    never reshuffles the scene, and each recording of a seed differs from the others."""
-    seeds = np.random.SeedSequence([config.seed, index, 0 if config.preset == "field" else 1]).spawn(4)
+    """Independent generators for motion, scene, sensors, timing, calibration error and the mechanism
+    check's glare: changing one nuisance parameter never reshuffles the scene, switching
+    ``colour.labelled_glare`` on changes nothing but the patches, and each recording of a seed differs
+    from the others. (``spawn(6)`` yields the same first four children as ``spawn(4)`` did.)"""
+    seeds = np.random.SeedSequence([config.seed, index, 0 if config.preset == "field" else 1]).spawn(6)
     return [np.random.default_rng(s) for s in seeds]
 
 
@@ -99,9 +113,16 @@ def recording_ground_truth(config: SimulateConfig, index: int) -> GroundTruth:
     return GroundTruth.draw(config.preset, config.preset_value("speed"), _random_streams(config, index)[0])
 
 
+def recording_calibration(config: SimulateConfig, index: int) -> Calibration:
+    """True and published calibration of one recording, exactly as the simulator draws them."""
+    K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
+    tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
+    return perturbed_calibration(K, tf, config.calibration, config.width, _random_streams(config, index)[4])
+
+
 def simulate_recording(job: RecordingJob) -> RecordingResult:
     config = job.config
-    motion_rng, scene_rng, sensor_rng, timing_rng = _random_streams(config, job.index)
+    motion_rng, scene_rng, sensor_rng, timing_rng, calibration_rng, glare_rng = _random_streams(config, job.index)
     speed = config.preset_value("speed")
     gt = GroundTruth.draw(config.preset, speed, motion_rng)
     wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
@@ -110,23 +131,28 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     scene = build_scene(config.preset, config.scene, speed * config.duration + 0.5, scene_rng)
     K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
     tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
+    calibration = perturbed_calibration(K, tf, config.calibration, config.width, calibration_rng)
     t0 = EPOCH_NS + job.index * 3_600 * 1_000_000_000
+    # The camera's clock runs late by the camera-odometry offset (ground truth is published on it too).
+    camera_offset_ns = int(round(config.sync.camera_odom_offset_ms * 1e6))
+    depth_offset_s = config.sync.colour_depth_offset_ms * 1e-3
+    glare_coverage = (config.colour.labelled_glare_min_coverage, config.colour.labelled_glare_max_coverage)
 
     name = recording_name(config, job.index)
     path = bag_path(Path(job.out_dir), name, config.format)
     messages = RosMessages(config.format)
     preview_at = set(np.linspace(0, len(stamps) - 1, job.keep_preview_frames).astype(int)) if job.keep_preview_frames else set()
     preview: list[dict[str, NDArray[Any]]] = []
-    labelled = 0
+    labelled = glare_frames = 0
     with BagWriter(path, config.format, messages) as bag:
         _add_topics(bag, config)
-        _write_static(bag, messages, tf, t0)
-        small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"])
+        _write_static(bag, messages, calibration.tf_published, t0)
+        small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
         light = _light_direction(config.preset, scene_rng)
         colour_state = ColourState.initial(config.colour, sensor_rng)
         previous_t = 0.0
-        for k, t in enumerate(stamps):
-            stamp_ns = t0 + int(round(t * 1e9))
+        for k, t in enumerate(stamps):  # t: the colour frame's true capture time on the robot's clock
+            stamp_ns = t0 + int(round(t * 1e9)) + camera_offset_ns
             receive_ns = stamp_ns + LATENCY_NS["image"]
             for topic, rx, msg in _pop_until(small, receive_ns):
                 bag.write(topic, rx, msg)
@@ -136,9 +162,17 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             previous_t = t
             blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
             rgb = colour_sensor(shade(frame, light, rng=sensor_rng), colour_state, config.colour, blur, sensor_rng)
-            depth_mm = depth_sensor(frame.depth, frame.albedo, config.depth, sensor_rng)
+            depth_view, albedo_view = frame.depth, frame.albedo
+            if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
+                T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
+                depth_view, albedo_view = reproject_depth(frame.depth, frame.albedo, K, compose(invert(T_world_depth), T_world_camera))
+            depth_mm = depth_sensor(depth_view, albedo_view, config.depth, sensor_rng)
             is_labelled = k % config.label_every == 0
-            _write_frame(bag, messages, config, K, stamp_ns, receive_ns, rgb, depth_mm, frame.label if is_labelled else None, sensor_rng)
+            if is_labelled and glare_rng.random() < config.colour.labelled_glare:
+                rgb, _ = saturated_glare(rgb, frame.label, glare_coverage, glare_rng)
+                glare_frames += 1
+            _write_frame(bag, messages, config, calibration.K_published, stamp_ns, receive_ns, rgb, depth_mm,
+                         frame.label if is_labelled else None, sensor_rng)
             labelled += int(is_labelled)
             if k in preview_at:
                 preview.append({"rgb": rgb, "depth": depth_mm, "label": frame.label})
@@ -149,7 +183,13 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     drift = float(np.linalg.norm(wheel.pose[-1][:3, 3] - true_end[:3, 3]))
     return RecordingResult(
         name=name, path=str(path), frames=len(stamps), labelled=labelled, duration_s=config.duration,
-        slip_fraction=float(wheel.slipping.mean()), wheel_drift_m=drift, preview=preview,
+        slip_fraction=float(wheel.slipping.mean()), wheel_drift_m=drift, preview=preview, glare_frames=glare_frames,
+        truth={
+            "K": calibration.K.tolist(), "T_base_camera": calibration.tf["T_base_camera"].tolist(),
+            "K_published": calibration.K_published.tolist(),
+            "T_base_camera_published": calibration.tf_published["T_base_camera"].tolist(),
+            "colour_depth_offset_s": depth_offset_s, "camera_odom_offset_s": camera_offset_ns * 1e-9,
+        },
     )
 
 
@@ -176,8 +216,12 @@ def _write_static(bag: BagWriter, m: RosMessages, tf: dict[str, NDArray[np.float
     bag.write(TOPICS["tf_static"], t0, m.tf_message(transforms))
 
 
-def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu) -> list[tuple[int, int, str, Any]]:  # noqa: ANN001
-    """Odometry, ground truth and IMU as a receive-time heap, merged into the image stream as it is written."""
+def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu, camera_offset_ns) -> list[tuple[int, int, str, Any]]:  # noqa: ANN001
+    """Odometry, ground truth and IMU as a receive-time heap, merged into the image stream as it is written.
+
+    Odometry and IMU are stamped on the robot's clock; ground truth on the camera's (``camera_offset_ns``
+    later), so that interpolating it at a colour stamp gives the base's true pose at that frame's true
+    capture time: the evaluation reference stays exact whatever the camera-odometry offset."""
     items: list[tuple[int, int, str, Any]] = []
     pose_cov = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-3])  # planar odometry: z, roll, pitch unknown
     twist_cov = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4])
@@ -188,8 +232,9 @@ def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu) -> list[tuple[int
         odom = m.odometry(stamp, FRAMES["odom"], FRAMES["base"], wheel.pose[k], wheel.twist[k], pose_cov, twist_cov)
         items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["odom"], odom))
         # Ground truth as an RTK/motion-capture system would give it: T_world_base in the scene's world frame.
-        truth = m.odometry(stamp, FRAMES["world"], FRAMES["base"], gt_poses[k], gt_twist[k], np.zeros((6, 6)), np.zeros((6, 6)))
-        items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["ground_truth"], truth))
+        truth = m.odometry(stamp + camera_offset_ns, FRAMES["world"], FRAMES["base"], gt_poses[k], gt_twist[k],
+                           np.zeros((6, 6)), np.zeros((6, 6)))
+        items.append((stamp + camera_offset_ns + LATENCY_NS["odom"], len(items), TOPICS["ground_truth"], truth))
     gyro_var, accel_var = config.imu.gyro_noise**2, config.imu.accel_noise**2
     R_imu = T_base_imu[:3, :3].T
     for k, t in enumerate(imu.t):
@@ -215,7 +260,8 @@ def _write_frame(bag, m, config, K, stamp_ns, receive_ns, rgb, depth_mm, label, 
         bag.write(TOPICS["color_compressed"], receive_ns, m.compressed_image(stamp_ns, optical, payload.tobytes(), "rgb8; jpeg compressed bgr8"))
     else:
         bag.write(TOPICS["color"], receive_ns, m.image(stamp_ns, optical, rgb, "rgb8"))
-    # Depth and colour are hardware-synchronised but stamped separately: up to ~1 ms apart.
+    # Depth is stamped with the colour frame it is paired with (up to ~1 ms apart), whatever
+    # SyncError.colour_depth_offset_ms shifted its content by: the bag cannot tell.
     depth_stamp = stamp_ns + int(rng.integers(0, 1_000_000))
     bag.write(TOPICS["depth"], receive_ns + 2_000_000, m.image(depth_stamp, optical, depth_mm, "16UC1"))
     if label is not None:

@@ -290,3 +290,47 @@ def _occlusion(depth: np.ndarray, amount: float) -> np.ndarray:
     behind = np.clip(depth - mean, 0.0, np.float32(0.1))  # saturate: a 1 m gap is not 20x darker
     behind *= np.float32(-amount / 0.05)
     return cv2.exp(behind)
+
+
+def reproject_depth(depth: np.ndarray, albedo: np.ndarray, K: np.ndarray, T_new_old: np.ndarray,
+                    iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and albedo of a rendered frame as a camera moved by ``T_new_old`` sees them.
+
+    What a depth image taken a few ms before or after the colour image shows (``SyncError``), without a
+    second ray cast (which would cost ~40 % of a frame): a backward warp. For each new pixel q the old
+    pixel it comes from is found by fixed-point iteration (start from the old depth at q itself, then
+    from the depth found there), which is exact for the millimetre, few-pixel motions of a sync
+    offset except within a pixel or two of occlusion edges. The value kept is the *exact* rendered
+    surface point of the nearest old pixel, re-expressed in the new frame (nearest-neighbour, so an
+    edge never blends foreground and background). Pixels that see nothing stay 0.
+    """
+    import cv2
+
+    h, w = depth.shape
+    K, T = _check_camera(K, T_new_old)
+    d_cam, _ = _camera_directions(K.tobytes(), int(w), int(h))
+    T_old_new = np.linalg.inv(T)
+    f32 = np.float32
+    fx, fy, cx, cy = f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2])
+    # p_old = z R d + t for a new-frame pixel ray d at new depth z: precompute R d once
+    rx, ry, rz = cv2.split(_rotate(T_old_new[:3, :3], d_cam).reshape(h, w, 3))
+    tx, ty, tz = (f32(v) for v in T_old_new[:3, 3])
+    r2, t2 = T[2, :3].astype(np.float32), f32(T[2, 3])
+    z_old = np.ascontiguousarray(depth, np.float32)
+    coarse = z_old[::8, ::8]
+    has = coarse[coarse > 0]
+    fallback = f32(np.median(has)) if has.size else f32(1.0)  # where to look from pixels that see nothing
+    guess = np.where(z_old > 0, z_old, fallback)
+    map_u = map_v = z_new = None
+    for _ in range(max(int(iterations), 1)):
+        inv_z = 1.0 / np.maximum(guess * rz + tz, f32(1e-6))
+        map_u = np.rint((guess * rx + tx) * inv_z * fx + cx)
+        map_v = np.rint((guess * ry + ty) * inv_z * fy + cy)
+        sampled = cv2.remap(z_old, map_u, map_v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # the sampled old pixel's exact surface point, s (x', y', 1), re-expressed in the new frame: its z
+        z_new = sampled * (r2[0] * (map_u - cx) / fx + r2[1] * (map_v - cy) / fy + r2[2]) + t2
+        z_new[sampled <= 0] = 0
+        guess = np.where(z_new > 0, z_new, fallback)
+    new_albedo = cv2.remap(np.ascontiguousarray(albedo, np.float32), map_u, map_v, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.maximum(z_new, f32(0)), new_albedo

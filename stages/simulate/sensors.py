@@ -180,17 +180,23 @@ def _tone_lut() -> np.ndarray:
 # Depth
 # ----------------------------------------------------------------------------------------------
 
-_NOISE_BLUR_SIGMA = 1.5  # px: stereo block matching correlates errors over a few pixels
-_NOISE_CORRELATED = 0.5  # share of the noise variance that is spatially correlated
+#: Image width the depth noise's correlation length refers to (DepthNoise.correlation_px).
+_NATIVE_WIDTH = 640
 
 
 def depth_sensor(depth_m: np.ndarray, albedo: np.ndarray, cfg: DepthNoise, rng: np.random.Generator) -> np.ndarray:
     """Exact z-depth [H, W] (0 = no surface) -> published uint16 millimetres, 0 = no reading.
 
-    Active-stereo error is a disparity error, so its std grows with z^2 (``sigma_at_1m`` at 1 m).
-    Readings are lost at depth edges (occlusion shadows, widened to the left like the D435's, whose
-    right imager sees around the left side of near objects), on dark surfaces, at random, and
-    outside the working range. Draws a seed for the normal field, then one uniform field, from ``rng``.
+    Active stereo measures disparity d = f b / z, so the model works in disparity: pixels on a depth
+    edge first become mixed ("flying") readings between foreground and background, then a noise field
+    (white plus low-pass filtered, the size of a matching window) is added to the disparity, which
+    makes the depth error grow with z^2 (``sigma_at_1m`` at 1 m); the disparity is quantised to
+    sub-pixel steps, and the depth rounded to millimetres. Readings are lost at depth edges
+    (occlusion shadows, widened to the left like the D435's, whose right imager sees around the left
+    side of near objects), on dark surfaces, at random, and outside the working range.
+
+    Draws from ``rng``, in this order: a seed for the white field, a seed for the correlated field, one
+    uniform field (which also picks the flying pixels), then one blend weight per flying pixel.
     """
     z = np.ascontiguousarray(depth_m, dtype=np.float32)
     if z.ndim != 2:
@@ -198,17 +204,37 @@ def depth_sensor(depth_m: np.ndarray, albedo: np.ndarray, cfg: DepthNoise, rng: 
     if albedo.shape[:2] != z.shape:
         raise ValueError(f"albedo {albedo.shape} does not match depth {z.shape}")
     valid = z > 0
-    noisy = z + np.float32(cfg.sigma_at_1m) * z * z * _correlated_noise(z.shape, rng)
+    noise = _correlated_noise(z.shape, cfg, rng)
+    uniform = rng.random(z.shape, dtype=np.float32)
 
+    shadow, near, far = _edge_shadow(z)
     p_keep = np.full(z.shape, 1.0 - cfg.random_dropout, np.float32)
     if cfg.edge_holes > 0:
-        p_keep *= np.where(_edge_shadow(z), np.float32(1.0 - cfg.edge_holes), np.float32(1.0))
+        p_keep *= np.where(shadow, np.float32(1.0 - cfg.edge_holes), np.float32(1.0))
     if cfg.dark_dropout > 0:
         dark = _mean_albedo(albedo) < cfg.dark_albedo
         p_keep *= np.where(dark, np.float32(1.0 - cfg.dark_dropout), np.float32(1.0))
-    kept = rng.random(z.shape, dtype=np.float32) < p_keep
+    kept = uniform < p_keep
 
-    ok = valid & kept & (noisy >= cfg.min_range) & (noisy <= cfg.max_range)
+    # Flying pixels: among the kept edge pixels, a share ``flying_pixels`` (u < p_keep * share, u being
+    # uniform on [0, p_keep) there) reads a blend of the nearest and farthest surface around it.
+    flying = shadow & kept & (near > 0) & (uniform < p_keep * np.float32(cfg.flying_pixels))
+    index = np.flatnonzero(flying)
+    blend = rng.random(index.size, dtype=np.float32)
+    if index.size:
+        z = z.copy()
+        z.ravel()[index] = near.ravel()[index] + blend * (far.ravel()[index] - near.ravel()[index])
+
+    fb = np.float32(cfg.focal_baseline)
+    disparity = fb / np.where(valid, z, np.float32(1.0))
+    disparity += np.float32(cfg.sigma_at_1m) * fb * noise  # sigma_z = z^2 sigma_d / (f b): sigma_at_1m at 1 m
+    if cfg.disparity_step_px > 0:
+        step = np.float32(cfg.disparity_step_px)
+        disparity = np.rint(disparity / step) * step
+    positive = disparity > 0
+    noisy = fb / np.where(positive, disparity, np.float32(1.0))
+
+    ok = valid & positive & kept & (noisy >= cfg.min_range) & (noisy <= cfg.max_range)
     mm = np.rint(noisy * np.float32(1000.0))
     return np.where(ok, np.clip(mm, 0, 65535), 0).astype(np.uint16)
 
@@ -220,29 +246,87 @@ def _mean_albedo(albedo: np.ndarray) -> np.ndarray:
     return cv2.transform(a, np.full((1, 3), 1.0 / 3.0, np.float32))
 
 
-def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
-    """Unit-variance noise: white plus a blurred copy of itself, normalised exactly.
+def _correlated_noise(shape: tuple[int, int], cfg: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance noise: ``correlated_share`` of the variance from a Gaussian-blurred white field
+    (autocorrelation exp(-r^2 / L^2), L = ``correlation_px`` scaled to the image width), the rest white.
 
-    Mixing one field with its own blur needs a single draw; the blur's centre weight gives the
-    covariance between the two terms, so the sum can be scaled back to unit variance.
+    A Gaussian blur of std s turns white noise into a field with Gaussian autocorrelation of std
+    s sqrt(2), i.e. 1/e at r = 2 s; dividing by the kernel's L2 norm restores unit variance. Two
+    independent draws (white, then correlated), so the two shares are exactly what the config says.
     """
     white = _normal(shape, rng)
-    k1 = cv2.getGaussianKernel(_kernel_size(), _NOISE_BLUR_SIGMA).ravel()
-    k2 = np.outer(k1, k1)
-    s = float(np.sqrt((k2**2).sum()))
-    blurred = cv2.sepFilter2D(white, -1, k1, k1, borderType=cv2.BORDER_REFLECT) / np.float32(s)
-    a, b = np.sqrt(1 - _NOISE_CORRELATED), np.sqrt(_NOISE_CORRELATED)
-    var = a * a + b * b + 2 * a * b * float(k2.max()) / s
-    return (np.float32(a) * white + np.float32(b) * blurred) / np.float32(np.sqrt(var))
+    source = _normal(shape, rng)
+    share = float(cfg.correlated_share)
+    length = cfg.correlation_px * shape[1] / _NATIVE_WIDTH
+    sigma = max(length / 2.0, 0.3)
+    k1 = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma)) + 1, sigma).ravel()
+    norm = float((k1**2).sum())  # the 2-D kernel's squared L2 norm is this squared
+    blurred = cv2.sepFilter2D(source, -1, k1, k1, borderType=cv2.BORDER_REFLECT)
+    blurred *= np.float32(np.sqrt(share) / norm)
+    white *= np.float32(np.sqrt(1.0 - share))
+    white += blurred
+    return white
 
 
-def _kernel_size() -> int:
-    return 2 * int(np.ceil(3 * _NOISE_BLUR_SIGMA)) + 1
-
-
-def _edge_shadow(z: np.ndarray) -> np.ndarray:
-    """Pixels within one pixel of a > 3 cm jump (or of a pixel without surface), widened 2 px leftwards."""
+def _edge_shadow(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels within one pixel of a > 3 cm jump (or of a pixel without surface), widened 2 px leftwards,
+    with the nearest and farthest depth of each pixel's 3x3 neighbourhood (the two surfaces a
+    matching window at an edge straddles)."""
     box = np.ones((3, 3), np.uint8)
-    jump = cv2.dilate(z, box) - cv2.erode(z, box) > _EDGE_JUMP_M
+    far, near = cv2.dilate(z, box), cv2.erode(z, box)
+    jump = far - near > _EDGE_JUMP_M
     left = np.ones((1, 3), np.uint8)
-    return cv2.dilate(jump.view(np.uint8), left, anchor=(0, 0)).astype(bool)
+    return cv2.dilate(jump.view(np.uint8), left, anchor=(0, 0)).astype(bool), near, far
+
+
+# ----------------------------------------------------------------------------------------------
+# Mechanism check: saturated glare on labelled frames (issue 12)
+# ----------------------------------------------------------------------------------------------
+
+SATURATED = 255  #: the value all three channels of a glare-patch pixel have
+
+
+def saturated_glare(rgb: np.ndarray, label: np.ndarray, coverage: tuple[float, float],
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Over-exposed patches on a published image: (new rgb, mask of the patch pixels).
+
+    Several large, randomly elongated blobs (half of them centred on plant pixels, so the plants are
+    hidden as often as the soil) are thresholded at the quantile that makes them cover a fraction
+    drawn from ``coverage``; inside, every channel is exactly 255 (a clipped sensor has no noise),
+    around it a soft bloom brightens the image without ever reaching 255 in all channels, so the
+    patch is exactly the set R == G == B == 255 that the image itself shows. Draws from ``rng``: the
+    coverage, the number of blobs, then six numbers per blob.
+    """
+    h, w = label.shape
+    target = float(rng.uniform(coverage[0], coverage[1]))
+    n_blobs = int(rng.integers(3, 7))
+    plant = np.flatnonzero(label.ravel() > 0)
+    sh, sw = max(h // 4, 8), max(w // 4, 8)  # the blobs are smooth: build them at quarter size
+    yy, xx = np.mgrid[0:sh, 0:sw].astype(np.float32)
+    field = np.zeros((sh, sw), np.float32)
+    diagonal = float(np.hypot(sw, sh))
+    for _ in range(n_blobs):
+        on_plant, pick, cu, cv = rng.random(4)
+        sigma = rng.uniform(0.06, 0.14) * diagonal
+        aspect, angle = rng.uniform(0.5, 2.0), rng.uniform(0.0, np.pi)
+        if on_plant < 0.5 and plant.size:
+            centre = plant[min(int(pick * plant.size), plant.size - 1)]
+            cy, cx = (centre // w) * sh / h, (centre % w) * sw / w
+        else:
+            cy, cx = cv * sh, cu * sw
+        c, s = np.cos(angle), np.sin(angle)
+        a = ((xx - cx) * c + (yy - cy) * s) / (sigma * np.sqrt(aspect))
+        b = (-(xx - cx) * s + (yy - cy) * c) * np.sqrt(aspect) / sigma
+        field += np.exp(-0.5 * (a * a + b * b)).astype(np.float32)
+    field = cv2.resize(field, (w, h), interpolation=cv2.INTER_LINEAR)
+    threshold = np.partition(field.ravel(), field.size - max(int(round(target * field.size)), 1))[
+        field.size - max(int(round(target * field.size)), 1)
+    ]
+    mask = field >= threshold
+    # bloom: up to 90 % of the way to white just outside the patch (floor keeps it below 255)
+    ramp = np.clip((field - 0.6 * threshold) / max(0.4 * float(threshold), 1e-6), 0.0, 1.0) * np.float32(0.9)
+    out = rgb.astype(np.float32)
+    out += (np.float32(SATURATED) - out) * ramp[..., None]
+    out = np.floor(out).astype(np.uint8)
+    out[mask] = SATURATED
+    return out, mask

@@ -116,6 +116,12 @@ class KissIcpConfig(_Strict):
     initial_threshold: float = Field(0.05, gt=0, description="m; the LiDAR default 2.0 aborts on RGB-D clouds")
     min_motion_th: float = Field(0.005, gt=0, description="m")
     deskew: bool = Field(False, description="RGB-D frames are global-shutter snapshots: nothing to deskew")
+    wheel_prediction: bool = Field(True, description=(
+        "predict each frame from the wheel prior instead of kiss-icp's constant velocity (its Python pipeline "
+        "predicts last_pose @ last_delta; croptrail sets last_delta to the wheel's camera motion)"))
+    tracking_ratio: float = Field(0.5, gt=0, description=(
+        "kiss-icp counts as not tracking when its median per-pair motion differs from the refined one by more "
+        "than this fraction of the median motion per pair; its disagreements then flag no pair"))
     stride: int = Field(8, ge=1, le=32, description="pixel stride of the clouds handed to kiss-icp (8: ~4.8k points)")
     timeout_s: float = Field(1800.0, gt=0, description="the subprocess is killed after this long")
     disagreement: float = Field(0.03, gt=0, description=(

@@ -29,6 +29,7 @@ class KissJob:
     recording: str
     config: RefineConfig
     K: list[list[float]]
+    prior_deltas: list[list[list[float]]] | None = None   # T_c(k)_c(k+1) of the wheel prior: kiss-icp's prediction
     command: tuple[str, ...] = field(default_factory=lambda: WORKER_COMMAND)  # read when the job is made
 
 
@@ -67,6 +68,7 @@ def _run_kiss_icp(job: KissJob) -> KissResult:
             "depth_min": job.config.depth_min, "depth_trunc": job.config.depth_trunc,
             "max_range": cfg.max_range, "min_range": cfg.min_range, "deskew": cfg.deskew, "voxel_size": cfg.voxel_size,
             "initial_threshold": cfg.initial_threshold, "min_motion_th": cfg.min_motion_th, "threads": 1,
+            "prior_deltas": job.prior_deltas if cfg.wheel_prediction else None,
         }))
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         root = str(Path(__file__).resolve().parents[2])

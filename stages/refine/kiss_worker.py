@@ -37,6 +37,9 @@ def main(job_path: str, out_path: str) -> int:
     n = depth.shape[0]
     v, u = np.mgrid[0 : depth.shape[1] : s, 0 : depth.shape[2] : s]
     poses = np.empty((n, 4, 4))
+    # kiss-icp predicts the next pose as last_pose @ last_delta (constant velocity); the wheel prior's camera
+    # motion is a far better prediction on a robot, so it replaces last_delta before each frame
+    deltas = np.asarray(job["prior_deltas"], dtype=np.float64) if job.get("prior_deltas") else None
     for lo in range(0, n, BLOCK):
         block = depth[lo : min(n, lo + BLOCK), ::s, ::s]
         for k, d_mm in enumerate(block):
@@ -45,6 +48,9 @@ def main(job_path: str, out_path: str) -> int:
             x = (u[keep] - K[0, 2]) / K[0, 0] * z[keep]
             y = (v[keep] - K[1, 2]) / K[1, 1] * z[keep]
             points = np.stack([x, y, z[keep]], axis=-1)
+            frame = lo + k
+            if deltas is not None and frame > 0 and np.isfinite(deltas[frame - 1]).all():
+                odometry.last_delta = deltas[frame - 1]
             odometry.register_frame(np.ascontiguousarray(points), np.zeros(len(points)))
             poses[lo + k] = odometry.last_pose
             print(f"frame {lo + k}", file=sys.stderr, flush=True)

@@ -6,6 +6,7 @@ Layout of ``<report>/``::
     tum/<recording>/<source>.tum         every trajectory (T_odom_base), for evo
     plots/<recording>_trajectories.png   top-down (x-y) view of all sources
     plots/<recording>_pair_errors.png    per-pair translation error vs frame index (1 and delta_max frames)
+    plots/<recording>_alignment.png      GT-free: median depth / grey residual per source after warping i -> i+gap
 
 The report folder is written beside its destination and renamed into place, like the stores.
 """
@@ -71,6 +72,47 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
     }
 
 
+#: Pairs per gap and recording whose alignment residual the report measures (evenly spread).
+ALIGNMENT_PAIRS = 24
+
+
+def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[str, Any]:
+    """GT-free alignment quality per source and gap (1 and delta_max): median depth (mm) and photometric
+    (grey x 1000) residuals after moving frame i into frame i+gap (``stages.refine.alignment``)."""
+    from stages.refine.alignment import pair_residual, pairs_to_measure
+    from stages.refine.frames import depth_metres, to_grey
+
+    gaps = sorted({1, config.delta_max})
+    plan = {gap: pairs_to_measure(len(out.stamp_ns), gap, ALIGNMENT_PAIRS) for gap in gaps}
+    needed = sorted({int(f) for gap, starts in plan.items() for i in starts for f in (i, i + gap)})
+    if not needed:
+        return {}
+    frames = {}
+    for f in needed:
+        frames[f] = (depth_metres(group["depth"][f], config), to_grey(group["rgb"][f]))
+    E = out.camera.T_base_camera
+    result: dict[str, Any] = {}
+    for name in SOURCE_ORDER:
+        poses = out.trajectories.get(name)
+        if poses is None:
+            continue
+        entry: dict[str, Any] = {}
+        for gap, starts in plan.items():
+            residuals = []
+            for i in starts:
+                j = int(i + gap)
+                T = invert(E) @ invert(poses[j]) @ poses[int(i)] @ E
+                residuals.append(pair_residual(frames[int(i)][0], frames[int(i)][1], frames[j][0], frames[j][1],
+                                               out.camera.K, T))
+            depth = [r.depth_m for r in residuals if np.isfinite(r.depth_m)]
+            photo = [r.photometric for r in residuals if np.isfinite(r.photometric)]
+            entry[str(gap)] = {"pairs": len(residuals),
+                               "depth_residual_mm": _float(1000 * np.median(depth)) if depth else None,
+                               "photometric_residual": _float(float(np.median(photo))) if photo else None}
+        result[name] = entry
+    return result
+
+
 def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
     """Counts per status for consecutive and gap pairs; with ground truth, how often the gate was wrong.
 
@@ -120,6 +162,7 @@ def _cross_checks(out: RecordingOutput) -> dict[str, Any]:
     consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
     kiss = {"status": "disabled", "message": "kiss-icp cross-check disabled"} if out.kiss is None else {
         "status": out.kiss.status, "message": out.kiss.message, "frames": out.kiss.frames_done, "seconds": out.kiss.seconds}
+    kiss.update(out.kiss_tracking)
     if "kiss_icp" in out.trajectories:
         flagged = np.flatnonzero((out.flags & FLAG_KISS).astype(bool) & consecutive)
         kiss["disagreeing_consecutive_pairs"] = int(len(flagged))
@@ -174,6 +217,7 @@ def write_report(folder: str, config: RefineConfig, outputs: list[RecordingOutpu
                     write_tum(folder_tum / f"{source}.tum", out.stamp_ns[ok], poses[ok])
         (tmp / "plots").mkdir()
         for out in outputs:
+            plot_alignment(out, tmp / "plots" / f"{out.name}_alignment.png")
             plot_trajectories(out, tmp / "plots" / f"{out.name}_trajectories.png")
             plot_pair_errors(out, config, tmp / "plots" / f"{out.name}_pair_errors.png")
         old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
@@ -203,6 +247,13 @@ def _overall(outputs: list[RecordingOutput], config: RefineConfig) -> dict[str, 
     accepted = sum(o.metrics["gate"].get("accepted", 0) or 0 for o in outputs)
     wrong = sum(o.metrics["gate"].get("wrong_accepts", 0) or 0 for o in outputs)
     result["wrong_accept_rate"] = wrong / accepted if accepted else None
+    for source in ("wheel", "refined", "kiss_icp", "gt"):
+        for g in sorted({1, config.delta_max}):
+            values = [o.metrics.get("alignment", {}).get(source, {}).get(str(g), {}).get("depth_residual_mm")
+                      for o in outputs]
+            values = [v for v in values if v is not None]
+            if values:
+                result[f"{source}_alignment{g}_depth_residual_median_mm"] = float(np.median(values))
     return result
 
 
@@ -249,6 +300,34 @@ def plot_trajectories(out: RecordingOutput, path: Path) -> None:
     if ax_err.lines:
         ax_err.legend(loc="best", fontsize=8)
     fig.suptitle(f"{out.name}: trajectories (T_odom_base)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_alignment(out: RecordingOutput, path: Path) -> None:
+    """Median depth and photometric residual per source and gap: the GT-free measure a user can read on any bag."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = out.metrics.get("alignment") or {}
+    sources = [s for s in SOURCE_ORDER if s in table]
+    gaps = sorted({g for s in sources for g in table[s]}, key=int)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    width = 0.8 / max(len(sources), 1)
+    for ax, key, label in ((axes[0], "depth_residual_mm", "median |depth residual| [mm]"),
+                           (axes[1], "photometric_residual", "median |grey residual| (0..1)")):
+        for s_i, source in enumerate(sources):
+            values = [table[source][g][key] for g in gaps]
+            x = np.arange(len(gaps)) + (s_i - (len(sources) - 1) / 2) * width
+            ax.bar(x, [np.nan if v is None else v for v in values], width, color=COLOURS[source], label=source)
+        ax.set_xticks(np.arange(len(gaps)), [f"gap {g}" for g in gaps])
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{out.name}: alignment after moving frame i into frame i+gap (lower is better; no ground truth needed)")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

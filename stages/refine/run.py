@@ -31,7 +31,7 @@ from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_b
 from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
 from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
-from stages.refine.report import measure, write_report
+from stages.refine.report import alignment, measure, write_report
 from stages.refine.quality import (
     FALLBACK_INPUT,
     FALLBACK_JUMP,
@@ -118,6 +118,7 @@ class RecordingOutput:
     sigma_rotation_deg: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
     weight: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # robust weight in the graph
     noise_source: str = "params"
+    kiss_tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
     def reference(self) -> str:
@@ -154,6 +155,7 @@ def run(config: RefineConfig, executor: Executor, progress: Progress) -> RefineS
     ]
     for out in outputs:
         out.metrics = measure(out, config)
+        out.metrics["alignment"] = alignment(out, raw.group(out.name), config)
     clock.lap("fuse")
     _write_poses(config, raw, outputs)
     clock.lap("write")
@@ -353,7 +355,8 @@ def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Pl
     threads = _threads_per_job(executor)
     jobs: list[Any] = []
     if config.kiss_icp.enabled:
-        jobs += [KissJob(config.raw, rec.name, config, rec.camera.K.tolist()) for rec in inputs if rec.n >= 2]
+        jobs += [KissJob(config.raw, rec.name, config, rec.camera.K.tolist(), _camera_deltas(rec)) for rec in inputs
+                 if rec.n >= 2]
     for rec, plan in zip(inputs, plans, strict=True):
         step = config.chunk_frames
         for lo in range(0, max(rec.n - 1, 0), step):
@@ -375,6 +378,14 @@ def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Pl
         else:
             chunks.setdefault(result.recording, []).append(result)
     return chunks, kiss
+
+
+def _camera_deltas(rec: RecordingInput) -> list[list[list[float]]]:
+    """``T_ck_c(k+1)`` (camera k+1 in camera k) of the wheel prior per consecutive pair: kiss-icp's prediction."""
+    E = rec.camera.T_base_camera
+    w = rec.wheel
+    deltas = invert(E) @ invert(w[:-1]) @ w[1:] @ E
+    return np.where(np.isfinite(deltas).all(axis=(1, 2))[:, None, None], deltas, np.nan).tolist()
 
 
 def _dispatch(job: ChunkJob | KissJob) -> ChunkResult | KissResult:
@@ -451,16 +462,21 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
                 T[:3, :3] = plan.gyro_rotation[k]
                 if deviation(final[k], T)[1] > config.imu.max_disagreement_deg:
                     flags[k] |= FLAG_IMU
+    kiss_tracking: dict[str, Any] = {"tracking": False, "reason": "kiss-icp did not run or produced no trajectory"}
     if "kiss_icp" in trajectories:
         kt = trajectories["kiss_icp"]
         kiss_motion = invert(E) @ invert(kt[plan.edges[:, 1]]) @ kt[plan.edges[:, 0]] @ E
-        for k in range(n_edges):
-            dt, dr = deviation(kiss_motion[k], final[k])
-            if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
-                flags[k] |= FLAG_KISS
+        kiss_tracking = _kiss_tracking(kiss_motion, final, plan.edges, config)
+        if kiss_tracking["tracking"]:
+            for k in range(n_edges):
+                dt, dr = deviation(kiss_motion[k], final[k])
+                if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
+                    flags[k] |= FLAG_KISS
     warnings = rec.warnings + _warnings(plan, status, flags, problems, failures, cols, kiss, config)
     if not fusion.converged:
         warnings.append(fusion.message)
+    if "kiss_icp" in trajectories and not kiss_tracking["tracking"]:
+        warnings.append(f"kiss-icp is not tracking: {kiss_tracking['reason']}; no pair is flagged from it")
     sigma_t = np.sqrt(np.einsum("nii->ni", covariance)[:, 3:].sum(axis=1)).astype(np.float32)
     sigma_r = np.degrees(np.sqrt(np.einsum("nii->ni", covariance)[:, :3].sum(axis=1))).astype(np.float32)
     return RecordingOutput(
@@ -472,8 +488,29 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
         prior_kind=plan.prior_kind, kiss=kiss, seconds=seconds, warnings=warnings,
         fusion_converged=fusion.converged, fusion_message=fusion.message, mahalanobis=cols["mahalanobis"],
         sigma_translation=sigma_t, sigma_rotation_deg=sigma_r, weight=weights.astype(np.float32),
-        noise_source=plan.noise_source,
+        noise_source=plan.noise_source, kiss_tracking=kiss_tracking,
     )
+
+
+def _kiss_tracking(kiss_motion: NDArray[np.float64], final: NDArray[np.float64], edges: NDArray[np.int32],
+                   config: RefineConfig) -> dict[str, Any]:
+    """Whether kiss-icp tracks: its consecutive motions must agree with the refined ones to within
+    ``tracking_ratio`` of the motion per pair (a cross-check that cannot follow the motion checks nothing)."""
+    consecutive = (edges[:, 1] - edges[:, 0]) == 1
+    if not consecutive.any():
+        return {"tracking": False, "reason": "no consecutive pairs"}
+    diff = np.array([deviation(kiss_motion[k], final[k])[0] for k in np.flatnonzero(consecutive)])
+    motion = np.linalg.norm(final[consecutive, :3, 3], axis=1)
+    median_diff, median_motion = float(np.nanmedian(diff)), float(np.nanmedian(motion))
+    tracking = bool(np.isfinite(median_diff) and median_diff <= config.kiss_icp.tracking_ratio * max(median_motion, 1e-4))
+    reason = (f"its median per-pair motion differs from the refined one by {1000 * median_diff:.1f} mm, "
+              f"{100 * median_diff / max(median_motion, 1e-9):.0f} % of the median motion per pair "
+              f"({1000 * median_motion:.1f} mm)")
+    if not tracking:
+        reason += ("; point-to-point ICP on these clouds is geometrically degenerate or under-constrained (e.g. a "
+                   "flat soil plane, or too few points at this stride)")
+    return {"tracking": tracking, "reason": reason, "median_disagreement_m": median_diff,
+            "median_motion_m": median_motion}
 
 
 @dataclass
@@ -563,7 +600,7 @@ def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput
                     "polish": config.polish, "prior": out.prior_kind, "delta_max": config.delta_max,
                     "status_names": list(STATUS_NAMES), "flag_names": {str(k): v for k, v in FLAG_NAMES.items()},
                     "kiss_icp": None if out.kiss is None else {"status": out.kiss.status, "message": out.kiss.message,
-                                                              "frames": out.kiss.frames_done},
+                                                              "frames": out.kiss.frames_done, **out.kiss_tracking},
                     "reference": out.reference, "warnings": out.warnings,
                     "fusion": {"method": config.graph.fusion, "converged": out.fusion_converged,
                                "message": out.fusion_message, "wheel_noise": out.noise_source},

@@ -1,0 +1,168 @@
+"""refine on what real sensors and real configs bring: noise models from message covariances (or not), short
+recordings, every valid config combination, flying pixels on real Kinect frames, the frame conversions of the
+noise models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydantic import ValidationError
+from refine_helpers import Scene, base_trajectory, render_recording, slipping_wheel, write_raw_store
+from scipy.spatial.transform import Rotation
+
+from data_schema.geometry import invert, make_pose
+from stages.refine import RefineConfig, run
+from stages.refine.noise import adjoint, covariance_from_twist, to_base, to_camera
+from stages.refine.quality import REFINED
+from stages.runtime import InlineExecutor, NullProgress
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+TINY = {"downscale": 2, "icp": {"block": 2}, "kiss_icp": {"enabled": False}, "report": None}
+
+
+@pytest.fixture(scope="module")
+def recording() -> dict[str, np.ndarray]:
+    gt = base_trajectory(8)
+    rgb, depth = render_recording(Scene(), gt)
+    return {"gt": gt, "rgb": rgb, "depth": depth, "wheel": slipping_wheel(gt, 1.1)}
+
+
+def _refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN202
+    config = RefineConfig(raw=str(raw), out=str(tmp_path / "poses.zarr"), **{**TINY, **overrides})
+    return run(config, InlineExecutor(), NullProgress()).recordings[0]
+
+
+def _with_twist_covariance(raw: Path, cov: np.ndarray) -> None:
+    """Add ``wheel/twist_covariance`` (as extract writes it from nav_msgs/Odometry) to a test raw store."""
+    wheel = zarr.open_group(str(raw), mode="r+")["rec0"]["wheel"]
+    n = wheel["stamp_ns"].shape[0]
+    wheel.create_array("twist_covariance", data=np.broadcast_to(cov, (n, 6, 6)).copy(),
+                       dimension_names=("wheel_sample", "twist_row", "twist_col"))
+
+
+@pytest.mark.parametrize("cov, word", [(np.zeros((6, 6)), "all zeros"), (np.full((6, 6), np.nan), "NaN")])
+def test_an_unusable_odometry_covariance_falls_back_to_the_params_model(tmp_path: Path, recording: dict,
+                                                                       cov: np.ndarray, word: str) -> None:
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    _with_twist_covariance(raw, cov)
+    out = _refine(tmp_path, raw)
+    assert out.noise_source == "params"
+    assert any("twist covariance is" in w and word in w and "refine.wheel_noise" in w for w in out.warnings), out.warnings
+
+
+def test_a_meaningful_odometry_covariance_is_used(tmp_path: Path, recording: dict) -> None:
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    _with_twist_covariance(raw, np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]))  # a Husky's diff-drive controller
+    out = _refine(tmp_path, raw)
+    assert out.noise_source == "message covariance"
+    assert not any("twist covariance" in w for w in out.warnings)
+    assert (out.status[(out.edges[:, 1] - out.edges[:, 0]) == 1] == REFINED).all()
+
+
+def test_a_recording_shorter_than_delta_max_is_refined_with_a_warning(tmp_path: Path, recording: dict) -> None:
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"][:4], recording["depth"][:4], recording["wheel"][:4],
+                          recording["gt"][:4])
+    out = _refine(tmp_path, raw)
+    assert ((out.edges[:, 1] - out.edges[:, 0]) == 1).all()  # no gap pairs
+    assert any("not more than delta_max=6" in w for w in out.warnings), out.warnings
+    assert np.isfinite(out.trajectories["refined"]).all()
+
+
+@pytest.mark.parametrize("overrides", [
+    {"polish": False, "downscale": 1},                                   # crashed before: no clouds for the retry
+    {"polish": False, "downscale": 1, "gate": {"geometric_retry": False}},
+    {"polish": False, "fine_iterations": []},
+    {"method": "icp_point_to_plane"},
+    {"graph": {"fusion": "chain"}},
+    {"starts": ["identity"]},
+])
+def test_every_valid_config_runs_with_gap_pairs(tmp_path: Path, recording: dict, overrides: dict) -> None:
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    out = _refine(tmp_path, raw, **{**overrides, "delta_max": 3})
+    if (overrides.get("graph") or {}).get("fusion") != "chain":
+        assert ((out.edges[:, 1] - out.edges[:, 0]) == 3).any()
+    assert np.isfinite(out.trajectories["refined"]).all()
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"graph": {"fusion": "chain", "gaps": [3]}}, "needs graph.fusion: factor_graph"),
+    ({"starts": ["prior", "prior"]}, "duplicates"),
+    ({"starts": []}, "at least 1"),
+    ({"fine_iterations": [0]}, "positive"),
+    ({"depth_min": 3.0, "depth_trunc": 2.0}, "must be below"),
+    ({"gate": {"prior_tail": 0.0}}, "greater than 0"),
+])
+def test_impossible_configs_are_refused_at_load(overrides: dict, message: str) -> None:
+    with pytest.raises(ValidationError, match=message):
+        RefineConfig(**overrides)
+
+
+def test_flying_pixels_on_real_frames_are_the_misaligned_ones() -> None:
+    """7-Scenes Kinect frames 600 -> 604 moved by their reference poses: the readings the filter drops miss the
+    target far more often than the ones it keeps (they lie between foreground and background)."""
+    folder = REAL / "7scenes_redkitchen" / "data"
+    if not folder.exists():
+        pytest.skip(f"real recordings not found at {folder}")
+    import cv2
+
+    from stages.refine.frames import remove_flying_pixels
+
+    depth = [cv2.imread(str(folder / f"frame-{k:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+             for k in (600, 604)]
+    depth = [np.where(d >= 65.535, 0, d) for d in depth]
+    poses = [np.loadtxt(folder / f"frame-{k:06d}.pose.txt") for k in (600, 604)]
+    T = invert(poses[1]) @ poses[0]
+    K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    kept = remove_flying_pixels(depth[0], 0.04)
+    dropped = (depth[0] > 0) & (kept == 0)
+    assert 0.001 < dropped.mean() < 0.1  # a thin rim, not the image
+
+    def miss_rate(mask: np.ndarray) -> float:
+        v, u = np.nonzero(mask)
+        z = depth[0][v, u]
+        p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1) @ T[:3, :3].T + T[:3, 3]
+        uu, vv = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+        ok = (uu >= 0) & (uu <= 639) & (vv >= 0) & (vv <= 479)
+        zt = depth[1][np.rint(vv[ok]).astype(int), np.rint(uu[ok]).astype(int)]
+        on = zt > 0
+        return float((np.abs(zt[on] - p[ok][on, 2]) > 0.05).mean())
+
+    assert miss_rate(dropped) > 3 * miss_rate(kept > 0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=6, max_size=6), st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6))
+def test_noise_models_move_between_frames_like_the_poses(extrinsic: list[float], x: list[float]) -> None:
+    """T_ci_cj = inv(E) T_bi_bj E: a right perturbation Exp(x) of the base motion is Exp(Ad_inv(E) x) of the camera's."""
+    E = make_pose(Rotation.from_rotvec(extrinsic[:3]).as_matrix(), extrinsic[3:])
+    xi = np.asarray(x) * 1e-4
+    T_b = make_pose(Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix(), [0.2, 0.1, -0.05])
+
+    def exp(v: np.ndarray) -> np.ndarray:
+        return make_pose(Rotation.from_rotvec(v[:3]).as_matrix(), v[3:])  # first order in v is all we compare
+
+    perturbed_camera = invert(E) @ (T_b @ exp(xi)) @ E
+    camera = invert(E) @ T_b @ E
+    expected = invert(camera) @ perturbed_camera
+    got = exp(adjoint(invert(E)) @ xi)
+    np.testing.assert_allclose(expected, got, atol=1e-7)
+    cov = np.diag(np.arange(1.0, 7.0))
+    np.testing.assert_allclose(to_base(to_camera(cov, E), E), cov, atol=1e-9)
+
+
+def test_twist_covariance_integrates_and_refuses_what_is_not_meaningful() -> None:
+    S = np.diag([1e-3, 2e-3, 3e-3, 4e-3, 5e-3, 6e-3])
+    cov = covariance_from_twist(S, 0.1, 0.02)
+    np.testing.assert_allclose(np.diag(cov), np.array([4e-3, 5e-3, 6e-3, 1e-3, 2e-3, 3e-3]) * 0.02 * 0.1)
+    assert covariance_from_twist(np.zeros((6, 6)), 0.1, 0.02) is None
+    assert covariance_from_twist(np.full((6, 6), np.nan), 0.1, 0.02) is None
+    unknown = S.copy()
+    unknown[0, 0] = -1
+    assert covariance_from_twist(unknown, 0.1, 0.02) is None
+    assert covariance_from_twist(-S, 0.1, 0.02) is None

@@ -66,30 +66,52 @@ stages:
       outs:
         - data/${item}/registration.zarr
   train:
-    # params evaluate.experiments x preset: the twelve trainings of Tables I-III per preset (train@field-unet-random, ...).
-    # UNet/DeepLabV3 and T- models read no registration but depend on the store like the ST ones (one matrix).
+    # params evaluate.experiments x train.seeds x preset: one training per experiment and seed per preset
+    # (train@field-unet-random-0, ...). UNet and T- models read no registration but depend on the store like the
+    # ST ones (one matrix). Every train key but `seeds` is a dependency: adding a seed trains only the new ones.
     matrix:
       preset: [field, glasshouse]
       experiment: ${evaluate.experiments}
+      seed: ${train.seeds}
     cmd: >-
-      croptrail train --preset ${item.preset} --experiment ${item.experiment}
+      croptrail train --preset ${item.preset} --experiment ${item.experiment} --seed ${item.seed}
       --raw data/${item.preset}/raw.zarr --sequences data/${item.preset}/sequences.zarr
-      --registration data/${item.preset}/registration.zarr --out checkpoints/${item.preset}/${item.experiment}
+      --registration data/${item.preset}/registration.zarr
+      --out checkpoints/${item.preset}/${item.experiment}/seed${item.seed}
     deps:
       - data/${item.preset}/raw.zarr
       - data/${item.preset}/sequences.zarr
       - data/${item.preset}/registration.zarr
     params:
-      - train
+      - train.width
+      - train.size
+      - train.batch_size
+      - train.steps
+      - train.epochs
+      - train.lr
+      - train.step_size
+      - train.decay_steps
+      - train.gamma
+      - train.val_every
+      - train.val_every_steps
+      - train.patience
+      - train.monitor
+      - train.num_workers
+      - train.cache
+      - train.threads
+      - train.accelerator
+      - train.devices
+      - train.strategy
+      - train.precision
     outs:
-      - checkpoints/${item.preset}/${item.experiment}/best.ckpt
-      - checkpoints/${item.preset}/${item.experiment}/last.ckpt
-      - checkpoints/${item.preset}/${item.experiment}/model.json
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/best.ckpt
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/last.ckpt
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/model.json
     metrics:
-      - checkpoints/${item.preset}/${item.experiment}/dvclive/metrics.json:
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/dvclive/metrics.json:
           cache: false
     plots:
-      - checkpoints/${item.preset}/${item.experiment}/dvclive/plots/metrics:
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/dvclive/plots/metrics:
           x: step
           cache: false
   evaluate:
@@ -103,6 +125,7 @@ stages:
         - checkpoints/${item}
       params:
         - evaluate
+        - train.seeds
       outs:
         - reports/evaluate/${item}:
             cache: false

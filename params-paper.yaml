@@ -1,9 +1,11 @@
 # Paper-scale parameters (Smitt et al. 2022, §IV-E) for a GPU machine. Use it for a single stage with
 # `croptrail <stage> --params params-paper.yaml`, or for the whole pipeline with
 # `cp params-paper.yaml params.yaml && dvc repro` (DVC reads params.yaml). Only simulate (more data), train
-# and evaluate differ from params.yaml; the other sections are copies of it (tests/test_evaluate.py checks).
+# and evaluate (the full matrix of 12 experiments) differ from params.yaml; the other sections are copies of it
+# (tests/test_evaluate.py checks).
 simulate:
-  # Paper-scale simulated data: per preset, 8 recordings of 20 s at 640x480 and 15 fps (2400 frames, 240 labelled).
+  # Paper-scale simulated data: per preset, 8 recordings of 20 s at 640x480 and 15 fps (2400 frames, 240 labelled):
+  # 3 train, 1 val, 4 eval recordings (sequences.splits.counts).
   format: ros1            # ros1 | mcap | sqlite3
   recordings: 8           # the paper's data: BUP20 279, SB20 143 labelled frames
   duration: 20.0          # seconds per recording
@@ -53,11 +55,13 @@ sequences:
     regular:
       delta_max: 1        # consecutive frames
     random:
-      delta_max: 6        # gaps ~ U{1..6} (paper); the authors draw once per data set,
-      variants: 3         # here 3 seeded draws per labelled frame (augmentation)
+      delta_max: 6        # gaps ~ U{1..6} (paper); one seeded draw per labelled frame, as the authors
+      variants: 1         # (more: extra draws per labelled frame, an augmentation; costs register time and memory)
   splits:
     by: recording         # recording (whole recordings, no leakage) | list (splits.lists: {train: [rec, rec#frame, rec@stamp_ns]})
-    fractions: {train: 0.7, val: 0.15, eval: 0.15}
+    # whole recordings per split, in a seeded order: 4 eval recordings (120 labelled frames per preset), 1 for
+    # validation, the rest for training (2 of the default 7). Or shares: fractions: {train: 0.7, val: 0.15, eval: 0.15}
+    counts: {train: rest, val: 1, eval: 4}
 
 register:
   # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
@@ -69,20 +73,26 @@ register:
 
 
 train:
-  # The paper's configuration: full-width networks at the camera resolution, 500 epochs validated every 5.
+  # The paper's configuration: full-width networks at the camera resolution, 500 epochs validated every 5, one
+  # sequence per labelled frame (sequences.spacings.random.variants 1, as the authors), so that regular- and
+  # random-spacing trainings see the same number of samples and steps per epoch (Table II on equal budgets).
   width: 1.0              # UNet 64..1024 channels: 34.5 M parameters (ST-Atte SB20: 42.3 M)
   size: [640, 480]        # SB20's 640x480 (the simulated glasshouse is 640x480 too; BUP20 was 704x416)
   batch_size: 4           # paper: 6, 4 for the GRU models (one value for all here); per GPU with ddp
+  steps: null             # the paper counts epochs
   epochs: 500
   lr: 0.001               # Adam
-  step_size: 100          # StepLR x0.8 every 100 epochs (paper text; the authors' code: 10)
+  step_size: 100          # StepLR x0.8 every 100 epochs (paper text; the authors' code: 10), stepped per step
+  decay_steps: null       # (step_size epochs converted to optimizer steps)
   gamma: 0.8
   val_every: 5
+  val_every_steps: null
   patience: 20            # early stopping after 20 validations (100 epochs) without a lower validation loss
   monitor: auto           # wIoU (field) / mIoU (glasshouse)
-  seed: 0
+  seeds: [0, 1, 2]        # every experiment once per seed (the paper reports one run)
   num_workers: 8          # loader processes per GPU (Δ decoding and resizing happen there)
   cache: false            # the data set does not fit in memory at this size
+  threads: null           # torch's choice
   accelerator: auto       # gpu
   devices: auto
   strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU)
@@ -103,6 +113,7 @@ evaluate:
     - st-gru-random-wheel
     - st-atte-random-wheel
   split: eval
+  bootstrap: 1000
   spacing: random
   regular: regular
   odometry: refined

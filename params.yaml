@@ -2,16 +2,17 @@
 # command-line flags override these values. DVC tracks the same keys (dvc.yaml `params:`).
 
 simulate:
-  # The built-in default data set: per preset, 4 recordings of 12 s at 640x480 and 15 fps (~720 frames),
-  # sized so that the default pipeline stays within ~30 minutes on a 2-core machine.
+  # The built-in default data set: per preset, 7 recordings of 12 s at 640x480 and 15 fps (~1260 frames, 210
+  # labelled): 2 train, 1 val and 4 eval recordings (sequences.splits), sized so that the default pipeline stays
+  # within ~30 minutes on a 2-core machine.
   format: ros1            # ros1 | mcap | sqlite3
-  recordings: 4
+  recordings: 7
   duration: 12.0          # seconds per recording
   width: 640
   height: 480
   fps: 15.0               # RealSense D435i colour rate used for SB20/BUP20
   seed: 0
-  label_every: 10         # sparse annotation: every 10th frame carries labels
+  label_every: 6          # sparse annotation: every 6th frame carries labels (30 per recording)
   drop_probability: 0.0
   stamp_jitter_ms: 1.5
 
@@ -53,11 +54,13 @@ sequences:
     regular:
       delta_max: 1        # consecutive frames
     random:
-      delta_max: 6        # gaps ~ U{1..6} (paper); the authors draw once per data set,
-      variants: 3         # here 3 seeded draws per labelled frame (augmentation)
+      delta_max: 6        # gaps ~ U{1..6} (paper); one seeded draw per labelled frame, as the authors
+      variants: 1         # (more: extra draws per labelled frame, an augmentation; costs register time and memory)
   splits:
     by: recording         # recording (whole recordings, no leakage) | list (splits.lists: {train: [rec, rec#frame, rec@stamp_ns]})
-    fractions: {train: 0.7, val: 0.15, eval: 0.15}
+    # whole recordings per split, in a seeded order: 4 eval recordings (120 labelled frames per preset), 1 for
+    # validation, the rest for training (2 of the default 7). Or shares: fractions: {train: 0.7, val: 0.15, eval: 0.15}
+    counts: {train: rest, val: 1, eval: 4}
 
 register:
   # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
@@ -68,51 +71,55 @@ register:
   shard_samples: 8        # samples per shard file and per parallel job
 
 train:
-  # CPU-sized default: the 24 trainings (12 experiments x 2 presets, see evaluate.experiments) took 15.3 min
-  # (+1.5 min for both evaluations) on the shared 2-core machine: ~55 s per ST/T model on random spacing, ~23 s
-  # on regular, ~12 s UNet/DeepLabV3. Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml (GPU).
-  # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --preset).
+  # CPU-sized default, equal budgets: every experiment trains for the same number of optimizer steps (the
+  # learning-rate schedule counts steps too), 3 seeds each (dvc.yaml's matrix: experiment x seed x preset).
+  # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
+  # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
-  size: [128, 96]         # network input W x H, multiples of 16 (4:3 like the 640x480 camera); paper 640x480
+  size: [96, 64]          # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  epochs: 3               # paper: up to 500
+  steps: 80               # optimizer steps per training (~5 epochs of the 60 training samples)
+  epochs: null            # or: a number of epochs (then leave steps null; both set: epochs cap the steps)
   lr: 0.001               # Adam (paper)
-  step_size: 10           # StepLR: x gamma every 10 epochs (authors' code; the paper's text says 100)
+  step_size: 10           # StepLR period in epochs (epoch runs only: converted to steps)
+  decay_steps: 40         # StepLR: x gamma every 40 steps
   gamma: 0.8
-  val_every: 1            # paper: 5
+  val_every: 1            # epochs between validations (epoch runs only)
+  val_every_steps: 20     # steps between validations (step runs)
   patience: 10            # early stopping: validations without a lower validation loss
   monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
-  seed: 0
+  seeds: [0, 1, 2]        # every experiment once per seed; evaluate: mean, spread and intervals over them
   num_workers: 1          # one loader process beside the one torch thread (reads overlap compute in epoch 1)
-  cache: true             # keep decoded, resized samples in memory (~150 MB for the ST models here): epochs
-                          # after the first read nothing
+  cache: true             # keep decoded, resized samples in memory: epochs after the first read nothing
   threads: 1              # torch threads. 1, not 2: on a shared 2-core machine OpenMP's spinning threads made a
                           # 2-thread step 3-8x slower whenever another process held a core (bench_train.py)
   accelerator: auto       # cpu here; a GPU when there is one
-  # strategy: ddp         # multi-GPU data parallel (devices: N, num_nodes: M)
+  devices: auto
+  strategy: auto          # ddp: multi-GPU data parallel (devices: N, num_nodes: M)
+  precision: 32-true
 
 evaluate:
-  # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name> each.
-  # dvc.yaml's train stage iterates over this list (x preset), so the tables and the trainings always agree.
+  # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>
+  # per seed (train.seeds). dvc.yaml's train stage iterates over this list (x seeds x preset), so the tables and
+  # the trainings always agree. The CPU default keeps the experiments of the paper's main claim, ST > T > UNet
+  # (Table I's UNet, T-Atte, ST-Atte and their paired ST - T difference), with 3 seeds each.
+  # The paper's full matrix (12 experiments, Tables I-III: + DeepLabV3, T-/ST-GRU, regular-spacing training, wheel
+  # odometry; ~4x the training time, ~40 min here) is one switch away:
+  #   dvc exp run -S 'evaluate.experiments=[unet-random,deeplabv3-random,t-gru-random,st-gru-random-refined,t-atte-random,st-atte-random-refined,t-gru-regular,st-gru-regular-refined,t-atte-regular,st-atte-regular-refined,st-gru-random-wheel,st-atte-random-wheel]'
+  # (or the list in params-paper.yaml). At 96x64 the wheel odometry's registration error (3.4 px at 640x480) is
+  # below a pixel, so Table III says little at this size; Table II adds t-atte-regular, st-atte-regular-refined.
   experiments:
-    - unet-random                 # Table I (all six models, random spacing; ST with refined odometry)
-    - deeplabv3-random
-    - t-gru-random
-    - st-gru-random-refined
+    - unet-random                 # Table I (random spacing; ST with refined odometry)
     - t-atte-random
     - st-atte-random-refined
-    - t-gru-regular               # Table II (trained on regular, tested on regular and random)
-    - st-gru-regular-refined
-    - t-atte-regular
-    - st-atte-regular-refined
-    - st-gru-random-wheel         # Table III (wheel vs refined odometry)
-    - st-atte-random-wheel
-  split: eval
+  split: eval                     # held out; train / val need in_sample: true (the titles then say so)
   spacing: random                 # Tables I and III: trained and tested on random spacing
   regular: regular                # Table II: trained on regular spacing
   odometry: refined               # pose source of the ST models in Tables I and II
   ablation_odometry: wheel        # compared against `odometry` in Table III
+  bootstrap: 1000                 # resamples of the eval images (95 % intervals, paired by image across models)
   batch_size: 8
   device: auto
   threads: 1                      # see train.threads
   panels: 3                       # eval samples in the qualitative figure (Fig. 5 style)
+

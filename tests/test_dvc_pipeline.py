@@ -4,6 +4,7 @@ git + DVC repository holding this project's dvc.yaml and a shrunken params.yaml.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -18,8 +19,10 @@ BIN = Path(sys.executable).parent
 
 TINY = {
     "simulate": {"recordings": 3, "duration": 0.8, "width": 96, "height": 64, "label_every": 2},
-    "train": {"size": [64, 48], "epochs": 1, "batch_size": 2, "num_workers": 0, "cache": False},
-    "evaluate": {"experiments": ["unet-random", "st-gru-random-refined", "st-gru-random-wheel"], "panels": 1},
+    "sequences": {"splits": {"by": "recording", "counts": {"train": "rest", "val": 1, "eval": 1}}},
+    "train": {"size": [64, 48], "steps": 2, "val_every_steps": 1, "decay_steps": 1, "batch_size": 2, "num_workers": 0,
+              "cache": False, "seeds": [0, 1]},
+    "evaluate": {"experiments": ["unet-random", "st-gru-random-refined"], "panels": 1, "bootstrap": 50},
 }
 
 
@@ -51,11 +54,14 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     first = _run([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for stage in ("simulate@field", "extract@glasshouse", "refine@field", "sequences@field", "register@glasshouse",
-                  "train@field-unet-random", "train@glasshouse-st-gru-random-wheel", "evaluate@field"):
+                  "train@field-unet-random-0", "train@glasshouse-st-gru-random-refined-1", "evaluate@field"):
         assert f"Running stage '{stage}'" in first.stdout, stage
     assert (repo / "data/field/registration.zarr").is_dir()
-    assert (repo / "checkpoints/glasshouse/st-gru-random-refined/model.json").exists()
-    assert (repo / "metrics/evaluate/field.json").exists()
+    meta = json.loads((repo / "checkpoints/glasshouse/st-gru-random-refined/seed1/model.json").read_text())
+    assert (meta["seed"], meta["steps"]) == (1, 2)
+    metrics = json.loads((repo / "metrics/evaluate/field.json").read_text())
+    assert metrics["table1"]["st-gru"]["seeds"] == 2 and "delta_bl" in metrics["table1"]["st-gru"]
+    assert (repo / "reports/evaluate/field/per_image.npz").exists()
     second = _run([str(BIN / "dvc"), "repro"], repo)
     assert second.returncode == 0, second.stderr
     assert "Running stage" not in second.stdout, second.stdout

@@ -3,8 +3,9 @@
 from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.run import EvaluateSummary, run
-from stages.evaluate.tables import Evaluation, Tables
+from stages.evaluate.tables import Bootstrap, Estimate, Evaluation, Tables, Unit
 
 Config = EvaluateConfig
 
-__all__ = ["PAPER_EXPERIMENTS", "Config", "EvaluateConfig", "EvaluateError", "EvaluateSummary", "Evaluation", "Tables", "run"]
+__all__ = ["PAPER_EXPERIMENTS", "Bootstrap", "Config", "Estimate", "EvaluateConfig", "EvaluateError", "EvaluateSummary",
+           "Evaluation", "Tables", "Unit", "run"]

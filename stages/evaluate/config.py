@@ -1,8 +1,9 @@
 """Parameters of ``croptrail evaluate``: which trained folders fill which cell of the paper's tables.
 
 ``experiments`` is the experiment matrix: the folder names under ``checkpoints/<preset>/``, written
-``<model>-<spacing>[-<odometry>]`` (see ``stages.train.experiments``). dvc.yaml's ``train`` stage iterates over
-the same list (``${evaluate.experiments}``), so every folder evaluate reads is one a DVC stage trains. What a
+``<model>-<spacing>[-<odometry>]`` (see ``stages.train.experiments``), each holding one folder per seed
+(``seed<k>``, ``seeds``). dvc.yaml's ``train`` stage iterates over the same lists (``${evaluate.experiments}`` x
+``${train.seeds}``), so every folder evaluate reads is one a DVC stage trains. What a
 folder holds (model, training spacing, pose source) is read from its ``model.json``; the tables are then:
 
 - Table I: every model trained on ``spacing`` (random), ST models with ``odometry`` (refined); tested on ``spacing``;
@@ -18,6 +19,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from stages.runtime import preset_store
+from stages.train.config import check_seeds
 
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [
@@ -41,7 +43,13 @@ class EvaluateConfig(BaseModel):
     checkpoints: str | None = Field(None, description="folder holding the trained folders (default checkpoints/<preset>)")
     out: str | None = Field(None, description="report folder (default reports/evaluate/<preset>)")
     metrics: str | None = Field(None, description="DVC metrics JSON (default metrics/evaluate/<preset>.json)")
+    seeds: list[int] = Field(default_factory=lambda: [0], description="seeds of every experiment: folders "
+                             "<checkpoints>/<experiment>/seed<k> (the CLI's default: params train.seeds)")
     split: str = Field("eval", description="split of sequences.zarr to evaluate on")
+    in_sample: bool = Field(False, description="allow a split the models were trained or validated on (titles say so)")
+    bootstrap: int = Field(1000, ge=10, le=100_000, description="bootstrap resamples of the eval images")
+    bootstrap_seed: int = Field(0, ge=0, description="seed of the resampled image index sets (shared by every model)")
+    confidence: float = Field(0.95, gt=0, lt=1, description="confidence of the bootstrap intervals")
     spacing: str = Field("random", description="spacing of Tables I and III (trained and tested on it)")
     regular: str = Field("regular", description="training spacing of Table II")
     odometry: str = Field("refined", description="pose source of the ST models in Tables I and II")
@@ -62,6 +70,11 @@ class EvaluateConfig(BaseModel):
         if duplicates:
             raise ValueError(f"experiments lists {duplicates} more than once")
         return value
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, value: list[int]) -> list[int]:
+        return check_seeds(value, "evaluate.seeds")
 
     @property
     def raw_path(self) -> str:

@@ -103,25 +103,45 @@ def _colour_name(k: int) -> str:
 
 
 def table1_bars(path: Path, tables: Tables) -> None:
-    """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars."""
+    """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars (means over seeds); the preset's metric
+    with its 95 % bootstrap interval as error bars, and in the legend each model's cell as mean ± interval and its
+    change against UNet (``*``: the paired interval excludes 0)."""
     plt = _plt()
     models = list(tables.table1)
     if not models:
         return
-    classes = tables.table1[models[0]].classes
+    units = tables.table1
+    classes = units[models[0]].classes
     groups = [*classes, "mIoU", "wIoU"]
-    values = np.array([[*tables.table1[m].iou, tables.table1[m].miou, tables.table1[m].wiou] for m in models]) * 100
-    fig, ax = plt.subplots(figsize=(1.3 + 1.1 * len(groups) * max(1, len(models)) / 4, 3.4))
+    values = np.array([[*units[m].iou, units[m].miou, units[m].wiou] for m in models]) * 100
+    metric_column = len(classes) + (1 if tables.metric == "wiou" else 0)
+    fig, ax = plt.subplots(figsize=(1.3 + 1.1 * len(groups) * max(1, len(models)) / 4, 3.8))
     width = 0.8 / len(models)
     x = np.arange(len(groups))
+    base = units.get("unet")
+    name = METRIC_LABEL[tables.metric].split()[0]
     for k, model in enumerate(models):
-        ax.bar(x + (k - (len(models) - 1) / 2) * width, np.nan_to_num(values[k]), width, label=DISPLAY[model])
+        est = tables.cell(units[model])
+        label = f"{DISPLAY[model]}: {100 * est.mean:.1f} ± {100 * est.half:.1f}"
+        if base is not None and model != "unet":
+            d = tables.diff(units[model], base)
+            label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.excludes_zero else ''})"
+        offsets = x + (k - (len(models) - 1) / 2) * width
+        ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
+        if not (math.isnan(est.lo) or math.isnan(est.hi)):
+            ax.errorbar(offsets[metric_column], 100 * est.mean,
+                        yerr=[[100 * (est.mean - est.lo)], [100 * (est.hi - est.mean)]], color="black", capsize=2, lw=1)
     ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)
-    ax.set_title(f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)", fontsize=9)
+    seeds = max(tables.cell(u).seeds for u in units.values())
+    title = (f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing; mean of {seeds} seed(s), "
+             f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split} images)")
+    if tables.in_sample:
+        title = f"IN-SAMPLE ({tables.split!r} split the models were trained/validated on): " + title
+    ax.set_title(title, fontsize=8)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=3)
+    ax.legend(fontsize=6, ncol=2, title=f"{name} (* Δ interval excludes 0)", title_fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

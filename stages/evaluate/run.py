@@ -1,10 +1,15 @@
 """The evaluate stage: trained folders -> eval-split confusion matrices -> Tables I-III (md + JSON), PNGs, DVC metrics.
 
-Every listed folder is tested on the spacing it was trained on; the Table II folders (trained on regular spacing)
-also on the Table I spacing (random). Metrics come from the data-set-level confusion matrix of each
-evaluation (``models.metrics``); per-image scores (for the qualitative panels) from each sample's own matrix.
-The report folder is written beside its destination and renamed into place, so a failed run leaves the
-previous report intact.
+Every listed experiment is evaluated once per seed (folder ``<checkpoints>/<experiment>/seed<k>``) on the spacing it
+was trained on; the Table II experiments (trained on regular spacing) also on the Table I spacing (random). Every
+sample's confusion matrix is kept (``per_image.npz``), so that the cells' bootstrap intervals over eval images
+(``stages.evaluate.tables``) can be recomputed by anyone.
+
+Guards, checked before anything is written: every model must have been trained on the very stores it is evaluated
+with (the sequences store's fingerprint, whose splits decide which recordings are held out, and the raw store's
+extract run); a split a model was trained or validated on is refused unless ``in_sample`` is set (the titles then
+say so); the split must hold labelled frames. The report folder is written beside its destination and renamed into
+place, so a failed run leaves the previous report intact.
 """
 
 from __future__ import annotations
@@ -24,21 +29,23 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from data_schema.dataset import SequenceDataset, SequenceSource
-from data_schema.provenance import require_same_extract_run, sequences_fingerprint
+from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
 from data_schema.store import open_store, replace_directory, software_version
-from models.metrics import confusion_matrix, iou_per_class, weighted_iou
+from models.metrics import confusion_matrix
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.figures import qualitative, table1_bars
-from stages.evaluate.tables import METRIC, TABLE1_MODELS, Evaluation, Tables, markdown, select
+from stages.evaluate.tables import METRIC, TABLE1_MODELS, Bootstrap, Evaluation, Tables, Unit, markdown, select
 from stages.runtime import NullProgress, Progress
 from stages.train.artifacts import load_trained, read_meta
+from stages.train.config import seed_folder
 from stages.train.data import CachedDataset, ToNetworkSize
 from stages.train.errors import TrainError
 from stages.train.experiments import forward, is_registered, is_still
 
 REPORT = "tables.md"
 RESULTS = "results.json"
+PER_IMAGE = "per_image.npz"
 QUALITATIVE = "qualitative.png"
 BARS = "table1.png"
 
@@ -49,6 +56,7 @@ class EvaluateSummary:
     metrics: str
     metric: str
     evaluations: dict[str, Evaluation]
+    units: dict[str, Unit]
     tables: Tables
     seconds: float
     warnings: list[str] = field(default_factory=list)
@@ -57,6 +65,7 @@ class EvaluateSummary:
 @dataclass
 class _Folder:
     name: str
+    seed: int
     path: Path
     meta: dict[str, Any]
 
@@ -66,18 +75,16 @@ class _Folder:
 
 
 def run(config: EvaluateConfig, executor: Executor | None = None, progress: Progress | None = None) -> EvaluateSummary:
-    """Evaluate every folder of ``config.experiments``; ``executor`` is unused (torch runs in this process)."""
+    """Evaluate every folder of ``config.experiments`` x ``config.seeds``; ``executor`` is unused (torch runs here)."""
     progress = progress or NullProgress()
     started = time.perf_counter()
     notes: list[str] = []
     metric = METRIC[config.preset]
-    if config.threads:
-        torch.set_num_threads(config.threads)
     device = _device(config.device)
 
     raw = open_store(config.raw_path, "raw")
     sequences = open_store(config.sequences_path, "sequences")
-    folders = [_folder(config, name) for name in config.experiments]
+    folders = [_folder(config, name, seed) for name in config.experiments for seed in config.seeds]
     needs_registration = any(f.meta["uses_registration"] for f in folders)
     stores = [sequences]
     if needs_registration:
@@ -86,47 +93,63 @@ def run(config: EvaluateConfig, executor: Executor | None = None, progress: Prog
     splits = [str(s) for s in sequences.root.attrs["splits"]]
     if config.split not in splits:
         raise EvaluateError(f"{sequences.path} has no split {config.split!r}; its splits are {', '.join(splits)}.")
-    fingerprint = sequences_fingerprint(sequences)
-    for f in folders:
-        _check_folder(f, config, raw, sequences.path, fingerprint, notes)
-
-    units = [(f, str(f.meta["spacing"])) for f in folders]
-    units += [(f, config.spacing) for f in folders
-              if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing]
-    for spacing in sorted({s for _, s in units}):
+    units_todo = [(f, str(f.meta["spacing"])) for f in folders]
+    units_todo += [(f, config.spacing) for f in folders
+                   if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing]
+    for spacing in sorted({s for _, s in units_todo}):
         if spacing not in sequences.groups:
             raise EvaluateError(
                 f"{sequences.path} has no spacing mode {spacing!r} (it has {', '.join(sorted(sequences.groups))}); "
                 "the evaluation needs it to test the models listed."
             )
+        _check_labelled(sequences, spacing, config.split, splits)
+    for f in folders:
+        _check_folder(f, config, raw)
+    _check_stores(folders, raw, sequences)
+    _check_split(folders, config)
+    if config.threads:
+        torch.set_num_threads(config.threads)
 
     datasets: dict[tuple[Any, ...], Dataset[dict[str, Any]]] = {}
+    targets = {s: _targets(sequences, s, config.split, splits) for s in {s for _, s in units_todo}}
     panel_spacing = config.spacing
     panels = _panel_positions(config, sequences, panel_spacing)
+    panel_seed = config.seeds[0]
     panel_preds: dict[str, list[np.ndarray]] = {}
     panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]] = {}
     evaluations: dict[str, Evaluation] = {}
-    for folder, spacing in units:
+    for folder, spacing in units_todo:
         dataset = _dataset(datasets, config, folder, spacing)
-        if len(dataset) == 0:  # type: ignore[arg-type]
-            raise EvaluateError(f"{sequences.path}/{spacing} has no samples in split {config.split!r}: nothing to evaluate.")
-        keep = panels if spacing == panel_spacing and folder.model in TABLE1_MODELS else []
-        ev, preds = _evaluate(folder, spacing, dataset, config, device, keep, panel_inputs, progress)
+        keep = panels if spacing == panel_spacing and folder.model in TABLE1_MODELS and folder.seed == panel_seed else []
+        ev, preds = _evaluate(folder, spacing, dataset, targets[spacing], config, device, keep, panel_inputs, progress)
         evaluations[ev.key] = ev
         if keep:
-            panel_preds[ev.key] = preds
+            panel_preds[ev.unit_key] = preds
 
-    tables = Tables(metric, config.preset, *select(evaluations, config.spacing, config.regular, config.odometry,
-                                                    config.ablation_odometry),
-                    config.spacing, config.regular, config.odometry, config.ablation_odometry)
+    grouped: dict[str, list[Evaluation]] = {}
+    for ev in evaluations.values():
+        grouped.setdefault(ev.unit_key, []).append(ev)
+    units = {key: Unit(evs) for key, evs in grouped.items()}
+    images = sorted({im for ev in evaluations.values() for im in ev.images})
+    for unit in units.values():
+        lacking = len(images) - len(set(unit.evaluations[0].images))
+        if lacking:
+            notes.append(f"{unit.key} was tested on {lacking} fewer image(s) than the others (start policy 'drop'?): "
+                         "its differences count those images as empty")
+    bootstrap = Bootstrap(images, config.bootstrap, config.bootstrap_seed, config.confidence, metric)
+    tables = Tables(metric, config.preset, *select(units, config.spacing, config.regular, config.odometry,
+                                                   config.ablation_odometry),
+                    config.spacing, config.regular, config.odometry, config.ablation_odometry, bootstrap,
+                    split=config.split, in_sample=config.in_sample)
     for label, table, wanted in (("Table I", tables.table1, TABLE1_MODELS),):
         missing = [m for m in wanted if m not in table]
         if missing:
-            notes.append(f"{label} lacks {', '.join(missing)}: no listed folder is such a model trained on "
+            notes.append(f"{label} lacks {', '.join(missing)}: no listed experiment is such a model trained on "
                          f"{config.spacing} spacing (ST models with {config.odometry} odometry)")
-    _write(config, tables, evaluations, panels, panel_inputs, panel_preds, notes)
+    _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes)
     return EvaluateSummary(out=str(config.out_dir), metrics=str(config.metrics_path), metric=metric,
-                           evaluations=evaluations, tables=tables, seconds=time.perf_counter() - started, warnings=notes)
+                           evaluations=evaluations, units=units, tables=tables, seconds=time.perf_counter() - started,
+                           warnings=notes)
 
 
 def _device(choice: str) -> torch.device:
@@ -135,23 +158,26 @@ def _device(choice: str) -> torch.device:
     return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
 
 
-def _folder(config: EvaluateConfig, name: str) -> _Folder:
-    path = config.checkpoints_dir / name
+def _folder(config: EvaluateConfig, name: str, seed: int) -> _Folder:
+    path = config.checkpoints_dir / name / seed_folder(seed)
     if not path.is_dir():
         raise EvaluateError(
-            f"no trained folder {path}: evaluate lists {name!r} in its experiments, but it was not trained. "
-            f"Train it (`croptrail train --preset {config.preset} --experiment {name} --out {path}` or `dvc repro`), "
-            "or remove it from params evaluate.experiments."
+            f"no trained folder {path}: evaluate lists {name!r} in its experiments and seed {seed} in its seeds "
+            f"({config.seeds}), but that training was not run. Train it (`croptrail train --preset {config.preset} "
+            f"--experiment {name} --seed {seed} --out {path}` or `dvc repro`), or remove it from params "
+            "evaluate.experiments / train.seeds."
         )
     try:
         meta = read_meta(path)
     except TrainError as exc:
         raise EvaluateError(str(exc)) from None
-    return _Folder(name, path, meta)
+    if int(meta.get("seed", seed)) != seed:
+        raise EvaluateError(f"{path} holds the training of seed {meta.get('seed')}, not {seed}: the folder was moved "
+                            f"or copied. Re-train it with --seed {seed}.")
+    return _Folder(name, seed, path, meta)
 
 
-def _check_folder(folder: _Folder, config: EvaluateConfig, raw: Any, sequences: str, fingerprint: str,
-                  notes: list[str]) -> None:
+def _check_folder(folder: _Folder, config: EvaluateConfig, raw: Any) -> None:
     meta = folder.meta
     if meta["preset"] != config.preset:
         raise EvaluateError(
@@ -164,10 +190,66 @@ def _check_folder(folder: _Folder, config: EvaluateConfig, raw: Any, sequences: 
             f"{folder.path} predicts classes {meta['classes']}, but {raw.path} labels {sorted(names)}: it was trained on "
             "another data set."
         )
-    trained_on = meta.get("provenance", {}).get("sequences_fingerprint")
-    if trained_on is not None and trained_on != fingerprint:
-        notes.append(f"{folder.name} was trained on other sequences than {sequences} (sequences fingerprint "
-                     f"{trained_on} vs {fingerprint}): its eval split may overlap its training data")
+
+
+def _check_stores(folders: list[_Folder], raw: Any, sequences: Any) -> None:
+    """Every model was trained on these very stores: its eval recordings were then held out of its training."""
+    fingerprint = sequences_fingerprint(sequences)
+    extract_run = raw_fingerprint(raw)
+    bad = []
+    for f in folders:
+        provenance = f.meta.get("provenance") or {}
+        seq = provenance.get("sequences_fingerprint")
+        run_of = ((provenance.get("inputs") or {}).get("raw") or {}).get("extract_run")
+        if seq is None:
+            bad.append(f"{f.path} (its model.json records no training stores)")
+        elif seq != fingerprint:
+            bad.append(f"{f.path} (sequences fingerprint {seq}, here {fingerprint})")
+        elif run_of is not None and run_of != extract_run:
+            bad.append(f"{f.path} (raw extract run {run_of}, here {extract_run})")
+    if bad:
+        raise EvaluateError(
+            f"refusing to evaluate {len(bad)} model(s) trained on other stores than {sequences.path} and {raw.path}: "
+            + "; ".join(bad[:6]) + (f"; and {len(bad) - 6} more" if len(bad) > 6 else "")
+            + ". Their training and validation recordings need not be the ones held out here, so the eval split may "
+            "hold their training data and the models' scores would not be comparable. Re-train them on these stores "
+            "(`dvc repro`, or `croptrail train --sequences "
+            f"{sequences.path} --raw {raw.path}`), or evaluate with the stores they were trained on. Nothing was written."
+        )
+
+
+def _check_split(folders: list[_Folder], config: EvaluateConfig) -> None:
+    seen = sorted({f.name for f in folders
+                   if config.split in {(f.meta.get("config") or {}).get("train_split", "train"),
+                                       (f.meta.get("config") or {}).get("val_split", "val")}})
+    if seen and not config.in_sample:
+        raise EvaluateError(
+            f"split {config.split!r} is one the models were trained or validated on ({', '.join(seen[:4])}"
+            f"{' ...' if len(seen) > 4 else ''}): its scores would be in-sample, not held out. Evaluate on the held-out "
+            "split (--split eval), or pass --in-sample (params evaluate.in_sample: true) to evaluate on it anyway; the "
+            "tables' titles then say so. Nothing was written."
+        )
+
+
+def _check_labelled(sequences: Any, spacing: str, split: str, splits: list[str]) -> None:
+    count = int((sequences.group(spacing)["split"][:] == splits.index(split)).sum())
+    if count == 0:
+        raise EvaluateError(
+            f"split {split!r} of {sequences.path} holds no labelled frame for spacing {spacing!r} (no sample ends in it): "
+            "there is nothing to evaluate. Give the split recordings with labels (params sequences.splits, e.g. counts: "
+            "{train: rest, val: 1, eval: 4}; params simulate.recordings for more data) and re-run `croptrail sequences` "
+            "and the stages after it. Nothing was written."
+        )
+
+
+def _targets(sequences: Any, spacing: str, split: str, splits: list[str]) -> list[tuple[str, int]]:
+    """(recording, labelled frame) of every sample of the split, in the dataset's order."""
+    group = sequences.group(spacing)
+    index = np.flatnonzero(group["split"][:] == splits.index(split))
+    names = [str(r) for r in sequences.root.attrs["recordings"]]
+    frames = group["frames"][:]
+    recs = group["recording"][:]
+    return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
 
 
 def _dataset(cache: dict[tuple[Any, ...], Dataset[dict[str, Any]]], config: EvaluateConfig, folder: _Folder,
@@ -194,8 +276,9 @@ def _panel_positions(config: EvaluateConfig, sequences: Any, spacing: str) -> li
     return sorted({int(round(v)) for v in np.linspace(0, count - 1, min(config.panels, count))})
 
 
-def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], config: EvaluateConfig,
-              device: torch.device, keep: list[int], panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
+def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], targets: list[tuple[str, int]],
+              config: EvaluateConfig, device: torch.device, keep: list[int],
+              panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
               progress: Progress) -> tuple[Evaluation, list[np.ndarray]]:
     try:
         network, meta = load_trained(folder.path, device)
@@ -203,12 +286,10 @@ def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], c
         raise EvaluateError(str(exc)) from None
     classes, weights = list(meta["classes"]), [float(w) for w in meta["class_weights"]]
     k = len(classes)
-    metric = METRIC[config.preset]
-    matrix = torch.zeros(k, k, dtype=torch.int64)
-    per_image: list[float] = []
+    matrices: list[np.ndarray] = []
     kept: dict[int, np.ndarray] = {}
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers)
-    task = progress.task(f"evaluate {folder.name} on {spacing}", total=len(loader))
+    task = progress.task(f"evaluate {folder.name} seed {folder.seed} on {spacing}", total=len(loader))
     position = 0
     try:
         with torch.inference_mode():
@@ -219,9 +300,7 @@ def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], c
                 preds = forward(network, meta["model"], frames, shift, depth).argmax(1).cpu()
                 labels = batch["label"]
                 for b in range(len(labels)):
-                    m = confusion_matrix(preds[b], labels[b], k)
-                    matrix += m
-                    per_image.append(_score(m, weights, metric))
+                    matrices.append(confusion_matrix(preds[b], labels[b], k).numpy())
                     if position in keep:
                         kept[position] = preds[b].numpy().astype(np.uint8)
                         if position not in panel_inputs:
@@ -231,45 +310,60 @@ def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], c
                 task.advance()
     finally:
         task.close()
+    if position != len(targets):
+        raise EvaluateError(f"{folder.path} on {spacing}: {position} predictions for {len(targets)} samples; the "
+                            "sequences store changed during the evaluation. Re-run it.")
     ev = Evaluation(
         name=folder.name, model=folder.model, train_spacing=str(meta["spacing"]), test_spacing=spacing,
         odometry=meta["odometry"] if is_registered(folder.model) else None, classes=classes, weights=weights,
-        matrix=matrix.numpy(), per_image=per_image, samples=position, best_epoch=int(meta["best"]["epoch"]),
+        sample_matrices=np.stack(matrices).astype(np.int64) if matrices else np.zeros((0, k, k), np.int64),
+        images=list(targets), seed=folder.seed, best_epoch=int(meta["best"]["epoch"]), steps=int(meta.get("steps", -1)),
     )
     return ev, [kept[p] for p in keep]
 
 
-def _score(matrix: torch.Tensor, weights: list[float], metric: str) -> float:
-    if metric == "wiou":
-        return float(weighted_iou(matrix, torch.tensor(weights, dtype=torch.float64)))
-    return float(torch.nanmean(iou_per_class(matrix)))
-
-
-def _write(config: EvaluateConfig, tables: Tables, evaluations: dict[str, Evaluation], panels: list[int],
-           panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]], panel_preds: dict[str, list[np.ndarray]],
-           notes: list[str]) -> None:
+def _write(config: EvaluateConfig, tables: Tables, evaluations: dict[str, Evaluation], units: dict[str, Unit],
+           panels: list[int], panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
+           panel_preds: dict[str, list[np.ndarray]], notes: list[str]) -> None:
     out = config.out_dir
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
+    metric = tables.metric
     try:
         metrics = tables.metrics_json()
-        (tmp / REPORT).write_text(markdown(tables, evaluations, notes))
+        (tmp / REPORT).write_text(markdown(tables, units, notes))
+        arrays = {f"m{k}": ev.sample_matrices for k, ev in enumerate(evaluations.values())}
+        image_list = tables.bootstrap.images
+        np.savez_compressed(tmp / PER_IMAGE, images_recording=np.array([r for r, _ in image_list], dtype=str),
+                            images_frame=np.array([f for _, f in image_list], dtype=np.int64), **arrays,
+                            **{f"i{k}": np.array([tables.bootstrap.index[im] for im in ev.images], dtype=np.int64)
+                               for k, ev in enumerate(evaluations.values())})
         results = {
-            "preset": config.preset, "metric": tables.metric, "split": config.split, "tables": metrics,
-            "evaluations": {key: ev.to_json() for key, ev in evaluations.items()}, "notes": notes,
-            "panels": panels, "config": config.model_dump(mode="json"), "software": software_version(),
+            "preset": config.preset, "metric": metric, "split": config.split, "in_sample": config.in_sample,
+            "seeds": config.seeds, "tables": metrics,
+            "evaluations": {key: ev.to_json(metric) for key, ev in evaluations.items()},
+            "per_image_counts": {
+                "file": PER_IMAGE,
+                "about": "per evaluation: m<k> [samples, K, K] confusion matrices M[gt, pred] of each eval sample, i<k> "
+                         "[samples] the index of its image in images_recording/images_frame (the bootstrap's unit)",
+                "arrays": {key: {"matrices": f"m{k}", "images": f"i{k}"} for k, key in enumerate(evaluations)},
+            },
+            "bootstrap": {"resamples": config.bootstrap, "seed": config.bootstrap_seed, "confidence": config.confidence,
+                          "images": len(image_list), "unit": "labelled eval image (recording, frame)"},
+            "notes": notes, "panels": panels, "config": config.model_dump(mode="json"), "software": software_version(),
         }
         (tmp / RESULTS).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
         table1_bars(tmp / BARS, tables)
-        columns = [(m, panel_preds[ev.key], [ev.per_image[p] for p in panels]) for m, ev in tables.table1.items()
-                   if ev.key in panel_preds]
+        first = {m: next(ev for ev in u.evaluations if ev.seed == u.seeds[0]) for m, u in tables.table1.items()}
+        columns = [(m, panel_preds[u.key], [first[m].per_image(metric)[p] for p in panels])
+                   for m, u in tables.table1.items() if u.key in panel_preds]
         if panels and columns:
-            base = tables.table1.get("unet")
+            base = first.get("unet")
             qualitative(tmp / QUALITATIVE, [panel_inputs[p][0] for p in panels], [panel_inputs[p][1] for p in panels],
                         [panel_inputs[p][2] for p in panels], columns,
-                        None if base is None else [base.per_image[p] for p in panels],
-                        next(iter(evaluations.values())).classes, tables.metric)
+                        None if base is None else [base.per_image(metric)[p] for p in panels],
+                        next(iter(evaluations.values())).classes, metric)
         replace_directory(tmp, out)
     finally:
         if tmp.exists():

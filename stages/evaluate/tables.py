@@ -1,14 +1,24 @@
-"""The paper's tables from evaluation results: which evaluation fills which cell, and their markdown.
+"""The paper's tables from evaluation results: which evaluation fills which cell, their statistics and markdown.
 
 Scores are percentages of the preset's metric (field: wIoU, SB20-like; glasshouse: mIoU, BUP20-like). The
 paper's own figures (Smitt et al. 2022, Tables I-III) are printed beside them for comparison: field against
 SB20, glasshouse against BUP20.
+
+One *evaluation* is one trained folder (one experiment, one seed) tested on one spacing mode; a *unit* is one
+experiment on one test spacing, over its seeds. A cell is the unit's mean over seeds of the data-set-level score,
+with the spread (standard deviation) over seeds and a 95 % percentile bootstrap interval over eval images: the
+labelled eval frames are resampled with replacement, the same resampled index sets for every model, and the
+data-set-level score recomputed from the resampled images' summed confusion matrices (then averaged over seeds).
+Differences (against UNet, ST minus T, random minus regular, refined minus wheel) use the same resamples, so
+they are paired by image; a difference whose interval excludes 0 is marked (bold). The interval covers the
+choice of eval images, not training randomness: that is what the seed spread shows.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -41,9 +51,10 @@ PAPER = {
 }
 
 
+
 @dataclass
 class Evaluation:
-    """One trained folder tested on one spacing mode of the eval split."""
+    """One trained folder (one experiment, one seed) tested on one spacing mode of the eval split."""
 
     name: str
     model: str
@@ -52,14 +63,28 @@ class Evaluation:
     odometry: str | None
     classes: list[str]
     weights: list[float]
-    matrix: np.ndarray
-    per_image: list[float] = field(default_factory=list)
-    samples: int = 0
+    #: per-sample confusion matrices M[gt, pred] [samples, K, K] and each sample's image (recording, labelled frame)
+    sample_matrices: np.ndarray
+    images: list[tuple[str, int]]
+    seed: int = 0
     best_epoch: int = -1
+    steps: int = -1
 
     @property
     def key(self) -> str:
+        return f"{self.name}/seed{self.seed}@{self.test_spacing}"
+
+    @property
+    def unit_key(self) -> str:
         return f"{self.name}@{self.test_spacing}"
+
+    @property
+    def samples(self) -> int:
+        return len(self.images)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return self.sample_matrices.sum(0)
 
     @property
     def iou(self) -> list[float]:
@@ -67,73 +92,254 @@ class Evaluation:
 
     @property
     def miou(self) -> float:
-        values = [v for v in self.iou if not math.isnan(v)]
-        return float(np.mean(values)) if values else float("nan")
+        return float(scores(self.matrix, self.weights, "miou"))
 
     @property
     def wiou(self) -> float:
-        return float(weighted_iou(torch.as_tensor(self.matrix), torch.as_tensor(self.weights)))
+        return float(scores(self.matrix, self.weights, "wiou"))
 
     def score(self, metric: str) -> float:
         return self.wiou if metric == "wiou" else self.miou
 
-    def to_json(self) -> dict[str, Any]:
+    def per_image(self, metric: str) -> list[float]:
+        """Each sample's own score (its own confusion matrix; NaN where it has no annotated pixel)."""
+        return [float(v) for v in scores(self.sample_matrices, self.weights, metric)]
+
+    def to_json(self, metric: str) -> dict[str, Any]:
         return {
-            "name": self.name, "model": self.model, "train_spacing": self.train_spacing, "test_spacing": self.test_spacing,
-            "odometry": self.odometry, "samples": self.samples, "best_epoch": self.best_epoch,
-            "classes": self.classes, "class_weights": self.weights, "confusion_matrix": self.matrix.tolist(),
-            "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou)}, "miou": _pct(self.miou), "wiou": _pct(self.wiou),
-            "per_image": [_pct(v) for v in self.per_image],
+            "name": self.name, "seed": self.seed, "model": self.model, "train_spacing": self.train_spacing,
+            "test_spacing": self.test_spacing, "odometry": self.odometry, "samples": self.samples,
+            "best_epoch": self.best_epoch, "steps": self.steps, "classes": self.classes, "class_weights": self.weights,
+            "confusion_matrix": self.matrix.tolist(), "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou)},
+            "miou": _pct(self.miou), "wiou": _pct(self.wiou),
+            "per_image": [_pct(v) for v in self.per_image(metric)],
         }
 
 
+def scores(matrices: np.ndarray, weights: list[float] | np.ndarray, metric: str) -> np.ndarray:
+    """mIoU or wIoU (fractions) of confusion matrices ``[..., K, K]`` (NaN where no class is defined)."""
+    m = np.asarray(matrices, dtype=np.float64)
+    tp = np.diagonal(m, axis1=-2, axis2=-1)
+    union = m.sum(-1) + m.sum(-2) - tp
+    defined = union > 0
+    iou = np.where(defined, tp / np.maximum(union, 1), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if metric == "wiou":
+            w = np.broadcast_to(np.asarray(weights, dtype=np.float64), iou.shape)
+            return (w * iou * defined).sum(-1) / (w * defined).sum(-1)
+        return (iou * defined).sum(-1) / defined.sum(-1)
+
+
+@dataclass
+class Unit:
+    """One experiment tested on one spacing mode: its evaluations, one per seed."""
+
+    evaluations: list[Evaluation]
+
+    def __post_init__(self) -> None:
+        assert self.evaluations
+        first = self.evaluations[0]
+        self.name, self.model, self.train_spacing = first.name, first.model, first.train_spacing
+        self.test_spacing, self.odometry, self.classes = first.test_spacing, first.odometry, first.classes
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}@{self.test_spacing}"
+
+    @property
+    def seeds(self) -> list[int]:
+        return [ev.seed for ev in self.evaluations]
+
+    def score(self, metric: str) -> float:
+        """Mean over seeds of the data-set-level score."""
+        return float(np.mean([ev.score(metric) for ev in self.evaluations]))
+
+    def spread(self, metric: str) -> float:
+        """Standard deviation over seeds (NaN with one seed)."""
+        values = [ev.score(metric) for ev in self.evaluations]
+        return float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
+
+    @property
+    def iou(self) -> list[float]:
+        """Per-class IoU, mean over the seeds where the class is defined (NaN where it never is)."""
+        values = np.array([ev.iou for ev in self.evaluations], dtype=np.float64)
+        defined = ~np.isnan(values)
+        sums = np.where(defined, values, 0.0).sum(0)
+        counts = defined.sum(0)
+        return [float(s / c) if c else float("nan") for s, c in zip(sums, counts)]
+
+    @property
+    def miou(self) -> float:
+        return self.score("miou")
+
+    @property
+    def wiou(self) -> float:
+        return self.score("wiou")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A cell: mean over seeds, its 95 % bootstrap interval over eval images, the spread over seeds (fractions)."""
+
+    mean: float
+    lo: float
+    hi: float
+    sd: float
+    seeds: int
+
+    @property
+    def half(self) -> float:
+        return (self.hi - self.lo) / 2
+
+    @property
+    def excludes_zero(self) -> bool:
+        return bool(self.lo > 0 or self.hi < 0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mean": _pct(self.mean), "lo": _pct(self.lo), "hi": _pct(self.hi), "sd_seeds": _pct(self.sd),
+                "seeds": self.seeds, "excludes_0": self.excludes_zero}
+
+
+class Bootstrap:
+    """Paired percentile bootstrap over eval images: one set of resampled image indices for every unit."""
+
+    def __init__(self, images: list[tuple[str, int]], resamples: int, seed: int, confidence: float, metric: str):
+        self.images = images
+        self.index = {im: k for k, im in enumerate(images)}
+        self.metric = metric
+        self.confidence = confidence
+        self.resamples = resamples
+        rng = np.random.default_rng(np.random.SeedSequence([seed, len(images)]))
+        n = len(images)
+        draws = rng.integers(0, n, size=(resamples, n)) if n else np.zeros((resamples, 0), np.int64)
+        #: [B, n]: how often each image is in each resample
+        self.weights = np.stack([np.bincount(d, minlength=n) for d in draws]).astype(np.float64) if n else draws
+        self._cache: dict[str, tuple[float, np.ndarray]] = {}
+
+    def image_matrices(self, ev: Evaluation) -> np.ndarray:
+        """[n images, K, K]: the samples of each image summed (random spacing may draw several per image)."""
+        k = ev.sample_matrices.shape[-1]
+        out = np.zeros((len(self.images), k, k), np.int64)
+        rows = np.array([self.index[im] for im in ev.images], dtype=np.int64)
+        np.add.at(out, rows, ev.sample_matrices)
+        return out
+
+    def distribution(self, unit: Unit) -> tuple[float, np.ndarray]:
+        """(point estimate, [B] resampled estimates) of the unit's mean over seeds."""
+        if unit.key not in self._cache:
+            point = unit.score(self.metric)
+            per_seed = []
+            for ev in unit.evaluations:
+                m = self.image_matrices(ev).astype(np.float64)
+                resampled = np.einsum("bn,nij->bij", self.weights, m)
+                per_seed.append(scores(resampled, ev.weights, self.metric))
+            with np.errstate(invalid="ignore"):
+                self._cache[unit.key] = (point, np.nanmean(np.stack(per_seed), 0) if per_seed else np.zeros(0))
+        return self._cache[unit.key]
+
+    def _interval(self, values: np.ndarray) -> tuple[float, float]:
+        values = values[~np.isnan(values)]
+        if not len(values):
+            return float("nan"), float("nan")
+        tail = 100 * (1 - self.confidence) / 2
+        lo, hi = np.percentile(values, [tail, 100 - tail])
+        return float(lo), float(hi)
+
+    def estimate(self, unit: Unit) -> Estimate:
+        point, dist = self.distribution(unit)
+        lo, hi = self._interval(dist)
+        return Estimate(point, lo, hi, unit.spread(self.metric), len(unit.evaluations))
+
+    def difference(self, a: Unit, b: Unit) -> Estimate:
+        """``a - b``, paired by image (the same resamples)."""
+        pa, da = self.distribution(a)
+        pb, db = self.distribution(b)
+        lo, hi = self._interval(da - db)
+        spread = float("nan")
+        if len(a.evaluations) > 1 and len(a.evaluations) == len(b.evaluations):
+            spread = float(np.std([x.score(self.metric) - y.score(self.metric)
+                                   for x, y in zip(a.evaluations, b.evaluations)], ddof=1))
+        return Estimate(pa - pb, lo, hi, spread, min(len(a.evaluations), len(b.evaluations)))
+
+
 def _pct(value: float) -> float | None:
-    return None if math.isnan(value) else round(100.0 * value, 2)
+    return None if value is None or math.isnan(value) else round(100.0 * value, 2)
+
+
+#: ST model -> its T twin (the paper's claim: registering the state helps).
+TWINS = {"st-gru": "t-gru", "st-atte": "t-atte"}
 
 
 @dataclass
 class Tables:
     metric: str
     preset: str
-    #: model -> Evaluation (Table I), model -> (reg, rnd) (Table II), model -> (ablation, reference) (Table III)
-    table1: dict[str, Evaluation]
-    table2: dict[str, tuple[Evaluation, Evaluation]]
-    table3: dict[str, tuple[Evaluation, Evaluation]]
+    #: model -> Unit (Table I), model -> (reg, rnd) (Table II), model -> (ablation, reference) (Table III)
+    table1: dict[str, Unit]
+    table2: dict[str, tuple[Unit, Unit]]
+    table3: dict[str, tuple[Unit, Unit]]
     spacing: str
     regular: str
     odometry: str
     ablation_odometry: str
+    bootstrap: Bootstrap
+    split: str = "eval"
+    in_sample: bool = False
+
+    def cell(self, unit: Unit) -> Estimate:
+        return self.bootstrap.estimate(unit)
+
+    def diff(self, a: Unit, b: Unit) -> Estimate:
+        return self.bootstrap.difference(a, b)
+
+    @cached_property
+    def st_minus_t(self) -> list[tuple[str, str, Estimate]]:
+        """(ST model, where: 'trained/tested' spacing, ST minus T paired difference) for every twin pair present."""
+        out = []
+        for st, t in TWINS.items():
+            if st in self.table1 and t in self.table1:
+                out.append((st, f"{self.spacing}/{self.spacing}", self.diff(self.table1[st], self.table1[t])))
+        for st, t in TWINS.items():
+            if st in self.table2 and t in self.table2:
+                for k, test in enumerate((self.regular, self.spacing)):
+                    out.append((st, f"{self.regular}/{test}", self.diff(self.table2[st][k], self.table2[t][k])))
+        return out
 
     def metrics_json(self) -> dict[str, Any]:
-        """The DVC metrics file: the three tables' scores (percent) and changes."""
-        m = self.metric
-        out: dict[str, Any] = {"metric": m, "table1": {}, "table2": {}, "table3": {}}
+        """The DVC metrics file: every cell and difference (percent) with its interval and seed spread."""
+        out: dict[str, Any] = {"metric": self.metric, "split": self.split, "in_sample": self.in_sample,
+                               "confidence": self.bootstrap.confidence, "resamples": self.bootstrap.resamples,
+                               "images": len(self.bootstrap.images), "table1": {}, "table2": {}, "table3": {},
+                               "st_minus_t": {}}
         base = self.table1.get("unet")
-        for model, ev in self.table1.items():
-            out["table1"][model] = {m: _pct(ev.score(m)), "delta_bl": None if base is None else _pct(ev.score(m) - base.score(m))}
+        for model, unit in self.table1.items():
+            out["table1"][model] = {**self.cell(unit).to_json(),
+                                    "delta_bl": None if base is None else self.diff(unit, base).to_json()}
         for model, (reg, rnd) in self.table2.items():
-            out["table2"][model] = {self.regular: _pct(reg.score(m)), self.spacing: _pct(rnd.score(m)),
-                                    "delta": _pct(rnd.score(m) - reg.score(m))}
+            out["table2"][model] = {self.regular: self.cell(reg).to_json(), self.spacing: self.cell(rnd).to_json(),
+                                    "delta": self.diff(rnd, reg).to_json()}
         for model, (abl, ref) in self.table3.items():
-            out["table3"][model] = {self.ablation_odometry: _pct(abl.score(m)), self.odometry: _pct(ref.score(m)),
-                                    "delta": _pct(ref.score(m) - abl.score(m))}
+            out["table3"][model] = {self.ablation_odometry: self.cell(abl).to_json(), self.odometry: self.cell(ref).to_json(),
+                                    "delta": self.diff(ref, abl).to_json()}
+        for model, where, est in self.st_minus_t:
+            out["st_minus_t"][f"{model}@{where}"] = est.to_json()
         return out
 
 
-def select(evaluations: dict[str, Evaluation], spacing: str, regular: str, odometry: str, ablation_odometry: str,
-           ) -> tuple[dict[str, Evaluation], dict[str, tuple[Evaluation, Evaluation]], dict[str, tuple[Evaluation, Evaluation]]]:
-    """Fill the tables' cells from the evaluations (the first matching folder wins)."""
+def select(units: dict[str, Unit], spacing: str, regular: str, odometry: str, ablation_odometry: str,
+           ) -> tuple[dict[str, Unit], dict[str, tuple[Unit, Unit]], dict[str, tuple[Unit, Unit]]]:
+    """Fill the tables' cells from the units (the first matching experiment wins)."""
 
-    def find(model: str, train: str, test: str, pose: str | None) -> Evaluation | None:
-        for ev in evaluations.values():
-            if (ev.model, ev.train_spacing, ev.test_spacing) == (model, train, test) and ev.odometry == pose:
-                return ev
+    def find(model: str, train: str, test: str, pose: str | None) -> Unit | None:
+        for unit in units.values():
+            if (unit.model, unit.train_spacing, unit.test_spacing) == (model, train, test) and unit.odometry == pose:
+                return unit
         return None
 
     def pose_for(model: str, pose: str) -> str | None:
         return pose if is_registered(model) else None
 
-    table1 = {m: ev for m in TABLE1_MODELS if (ev := find(m, spacing, spacing, pose_for(m, odometry))) is not None}
+    table1 = {m: u for m in TABLE1_MODELS if (u := find(m, spacing, spacing, pose_for(m, odometry))) is not None}
     table2 = {}
     for m in TABLE2_MODELS:
         reg, rnd = find(m, regular, regular, pose_for(m, odometry)), find(m, regular, spacing, pose_for(m, odometry))
@@ -157,33 +363,75 @@ def _delta(value: float | None) -> str:
     return f"↑ {value:.1f}" if value > 0 else f"↓ {-value:.1f}" if value < 0 else "0.0"
 
 
-def markdown(tables: Tables, evaluations: dict[str, Evaluation], notes: list[str]) -> str:
+def fmt_cell(est: Estimate) -> str:
+    """``45.3 ± 3.0`` (percent; ± half the 95 % interval)."""
+    if math.isnan(est.mean):
+        return "–"
+    return f"{100 * est.mean:.1f} ± {100 * est.half:.1f}" if not math.isnan(est.half) else f"{100 * est.mean:.1f}"
+
+
+def fmt_diff(est: Estimate) -> str:
+    """``**+2.1 ± 1.5**`` (bold where the interval excludes 0)."""
+    if math.isnan(est.mean):
+        return "–"
+    text = f"{100 * est.mean:+.1f} ± {100 * est.half:.1f}" if not math.isnan(est.half) else f"{100 * est.mean:+.1f}"
+    return f"**{text}**" if est.excludes_zero else text
+
+
+def fmt_sd(est: Estimate) -> str:
+    return "–" if math.isnan(est.sd) else f"{100 * est.sd:.1f}"
+
+
+def title(tables: Tables) -> str:
+    label, paper = METRIC_LABEL[tables.metric], PAPER_DATASET[tables.preset]
+    head = f"Evaluation: {tables.preset} preset ({label.split()[0]}; the paper's {paper} columns for comparison)"
+    if tables.in_sample:
+        head += f" — IN-SAMPLE: tested on the {tables.split!r} split the models were trained or validated on"
+    return head
+
+
+def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     m, preset = tables.metric, tables.preset
     label, paper = METRIC_LABEL[m], PAPER_DATASET[preset]
-    pct = lambda ev: 100.0 * ev.score(m)  # noqa: E731
-    lines = [f"# Evaluation: {preset} preset ({label.split()[0]}; the paper's {paper} columns for comparison)", ""]
-    lines += [f"Scores in percent of the data-set-level {label.split()[0]} on the eval split (class weights "
-              "w_c = 1/ln(1.02 + f_c) from each model's training labels); Δ_BL: change against the UNet baseline.", ""]
+    name = label.split()[0]
+    boot = tables.bootstrap
+    lines = [f"# {title(tables)}", ""]
+    where = (f"the {tables.split!r} split (IN-SAMPLE: the models saw these frames in training or validation, so the "
+             "scores are not held-out scores)" if tables.in_sample else f"the {tables.split!r} split")
+    lines += [f"Scores in percent of the data-set-level {name} on {where}: {len(boot.images)} labelled images (class "
+              "weights w_c = 1/ln(1.02 + f_c) from each model's training labels). Each cell: mean over seeds ± half of "
+              f"its {100 * boot.confidence:.0f} % bootstrap interval over eval images ({boot.resamples} resamples, paired "
+              "by image across models); sd: standard deviation over seeds. Differences are paired; **bold**: the "
+              "interval excludes 0. Δ_BL: change against the UNet baseline.", ""]
 
     lines += [f"## Table I: trained and tested on {tables.spacing} spacing", "",
-              f"| Model | {label} | Δ_BL | paper {paper} | paper Δ_BL |", "|---|---:|---:|---:|---:|"]
+              f"| Model | {label} | sd seeds | seeds | Δ_BL | paper {paper} | paper Δ_BL |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
     base = tables.table1.get("unet")
     paper1 = PAPER["table1"][preset]
-    for model, ev in tables.table1.items():
-        delta = None if base is None or model == "unet" else pct(ev) - pct(base)
-        pdelta = None if model == "unet" else paper1[model] - paper1["unet"]
-        lines.append(f"| {DISPLAY[model]} | {_fmt(pct(ev))} | {_delta(delta) if model != 'unet' else '-'} | "
-                     f"{_fmt(paper1[model])} | {_delta(pdelta) if model != 'unet' else '-'} |")
+    for model, unit in tables.table1.items():
+        est = tables.cell(unit)
+        delta = "-" if base is None or model == "unet" else fmt_diff(tables.diff(unit, base))
+        pdelta = "-" if model == "unet" else _delta(paper1[model] - paper1["unet"])
+        lines.append(f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {delta} | "
+                     f"{_fmt(paper1[model])} | {pdelta} |")
     if not tables.table1:
-        lines.append("| (no trained folder fits this table) | | | | |")
+        lines.append("| (no trained folder fits this table) | | | | | | |")
+
+    lines += ["", "## ST minus T (the registration's contribution), paired by image", "",
+              "| Model | trained / tested on | ST − T | sd seeds |", "|---|---|---:|---:|"]
+    for model, where_, est in tables.st_minus_t:
+        lines.append(f"| {DISPLAY[model]} − {DISPLAY[TWINS[model]]} | {where_} | {fmt_diff(est)} | {fmt_sd(est)} |")
+    if not tables.st_minus_t:
+        lines.append("| (no ST model with its T twin in the matrix) | | | |")
 
     lines += ["", f"## Table II: trained on {tables.regular} spacing, tested on {tables.regular} and {tables.spacing}", "",
               f"| Model | {tables.regular} | {tables.spacing} | Δ | paper reg | paper rnd | paper Δ |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for model, (reg, rnd) in tables.table2.items():
         p_reg, p_rnd = PAPER["table2"][preset][model]
-        lines.append(f"| {DISPLAY[model]} | {_fmt(pct(reg))} | {_fmt(pct(rnd))} | {_delta(pct(rnd) - pct(reg))} | "
-                     f"{_fmt(p_reg)} | {_fmt(p_rnd)} | {_delta(p_rnd - p_reg)} |")
+        lines.append(f"| {DISPLAY[model]} | {fmt_cell(tables.cell(reg))} | {fmt_cell(tables.cell(rnd))} | "
+                     f"{fmt_diff(tables.diff(rnd, reg))} | {_fmt(p_reg)} | {_fmt(p_rnd)} | {_delta(p_rnd - p_reg)} |")
     if not tables.table2:
         lines.append("| (no trained folder fits this table) | | | | | | |")
 
@@ -193,20 +441,23 @@ def markdown(tables: Tables, evaluations: dict[str, Evaluation], notes: list[str
               "|---|---:|---:|---:|---:|---:|---:|"]
     for model, (abl, ref) in tables.table3.items():
         p_w, p_r = PAPER["table3"][preset][model]
-        lines.append(f"| {DISPLAY[model]} | {_fmt(pct(abl))} | {_fmt(pct(ref))} | {_delta(pct(ref) - pct(abl))} | "
-                     f"{_fmt(p_w)} | {_fmt(p_r)} | {_delta(p_r - p_w)} |")
+        lines.append(f"| {DISPLAY[model]} | {fmt_cell(tables.cell(abl))} | {fmt_cell(tables.cell(ref))} | "
+                     f"{fmt_diff(tables.diff(ref, abl))} | {_fmt(p_w)} | {_fmt(p_r)} | {_delta(p_r - p_w)} |")
     if not tables.table3:
         lines.append("| (no trained folder fits this table) | | | | | | |")
 
-    classes = next(iter(evaluations.values())).classes if evaluations else []
-    lines += ["", "## Per-class IoU of every evaluation", "",
-              "| Trained folder | trained on | tested on | odometry | samples | best epoch | "
+    first = next(iter(units.values()), None)
+    classes = first.classes if first is not None else []
+    lines += ["", "## Per-class IoU of every experiment (mean over seeds)", "",
+              "| Experiment | trained on | tested on | odometry | seeds | images | steps | "
               + " | ".join(f"IoU {c}" for c in classes) + " | mIoU | wIoU |",
-              "|---|---|---|---|---:|---:|" + "---:|" * (len(classes) + 2)]
-    for ev in evaluations.values():
-        lines.append(f"| {ev.name} | {ev.train_spacing} | {ev.test_spacing} | {ev.odometry or '-'} | {ev.samples} | "
-                     f"{ev.best_epoch} | " + " | ".join(_fmt(100 * v) for v in ev.iou)
-                     + f" | {_fmt(100 * ev.miou)} | {_fmt(100 * ev.wiou)} |")
+              "|---|---|---|---|---:|---:|---:|" + "---:|" * (len(classes) + 2)]
+    for unit in units.values():
+        steps = sorted({ev.steps for ev in unit.evaluations})
+        lines.append(f"| {unit.name} | {unit.train_spacing} | {unit.test_spacing} | {unit.odometry or '-'} | "
+                     f"{','.join(str(s) for s in unit.seeds)} | {len(set(unit.evaluations[0].images))} | "
+                     f"{'/'.join(str(s) for s in steps)} | " + " | ".join(_fmt(100 * v) for v in unit.iou)
+                     + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |")
     if notes:
         lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines) + "\n"

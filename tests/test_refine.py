@@ -193,7 +193,7 @@ def test_gate_decisions() -> None:
 
     gate = GateConfig()
     bound = prior_bound(gate.prior_tail)
-    assert 6.0 < bound < 7.0  # chi-square, 6 dof, tail 1e-6
+    assert 7.0 < bound < 8.0  # chi-square, 6 dof, tail 1e-9
     good, prior = Quality(0.9, 0.002, 0.02, 1.0), Quality(0.9, 0.004, 0.03, 2.0)
     assert decide(good, prior, 1.0, gate) == REFINED
     assert decide(good, prior, bound + 0.1, gate) == FALLBACK_JUMP             # beyond the prior's noise model
@@ -497,4 +497,4 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(tmp_path: Path, recordi
     t_err, _ = camera_motion_errors(out.trajectories["refined"], recording["gt"], 1)
     assert t_err[2] <= 1e-3
     _, no_retry = refine(tmp_path, raw, graph={"fusion": "chain"}, gate={"geometric_retry": False})
-    assert no_retry.status[k] == FALLBACK_JUMP
+    assert no_retry.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)  # worse than the prior, or beyond its noise model

@@ -51,7 +51,7 @@ class GateConfig(_Strict):
     cost_tolerance: float = Field(0.02, ge=-1, le=1, description=(
         "accept only if cost(estimate) <= (1 + tolerance) cost(prior): a tie (prior already within ~0.5 mm) "
         "goes to the estimate"))
-    prior_tail: float = Field(1e-6, gt=0, lt=0.5, description=(
+    prior_tail: float = Field(1e-9, gt=0, lt=0.5, description=(
         "an estimate further from the prior than the prior's noise model allows with this tail probability "
         "(chi-square, 6 dof, on the Mahalanobis distance) is a gross failure (a jump) and is left out"))
     stride: int = Field(4, ge=1, le=32, description="pixel stride of the gate's residuals (full resolution)")
@@ -76,6 +76,9 @@ class WheelNoise(_Strict):
     lateral_ratio: float = Field(0.5, ge=0, description="lateral error as a fraction of the along-track error")
     unobserved_translation_per_m: float = Field(0.1, ge=0, description=(
         "height error per metre: planar odometry does not observe it (bumps, tilt)"))
+    sync_error_s: float = Field(0.03, ge=0, description=(
+        "camera-odometry time offset the stamps may carry, s (drivers stamp frames on arrival; tens of ms): "
+        "adds speed x offset along the track and turn rate x offset in yaw"))
     rotation_floor_deg: float = Field(0.05, ge=0, description="deg per pair, whatever the motion")
     rotation_fraction: float = Field(0.1, ge=0, description="yaw error as a fraction of the turned angle (scrub)")
     rotation_per_m_deg: float = Field(2.0, ge=0, description="yaw error per metre travelled, deg")

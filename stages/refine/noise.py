@@ -47,8 +47,8 @@ def to_base(cov_camera: NDArray[np.float64], T_base_camera: NDArray[np.float64])
 def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelNoise) -> NDArray[np.float64]:
     """Covariance of a wheel-odometry relative pose from the params noise model.
 
-    Along-track error grows with the distance (wheel-radius error, slip) and with time (slip while
-    turning, creep); lateral error is a fraction of it; yaw error grows with the turned angle
+    Along-track error grows with the distance (wheel-radius error, slip), with time (slip while
+    turning, creep) and with the speed times the camera-odometry stamp offset; lateral error is a fraction of it; yaw error grows with the turned angle
     (skid-steer scrub), the distance and the time. Planar wheel odometry does not observe height, roll
     or pitch: those get the loose ``unobserved_*`` sigmas per metre, floored, so the RGB-D and gyro
     factors decide them.
@@ -56,10 +56,12 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     d = float(np.linalg.norm(T_bi_bj[:3, 3]))
     dt = max(float(seconds), 0.0)
     angle = float(Rotation.from_matrix(T_bi_bj[:3, :3]).magnitude())
-    along = noise.translation_floor + noise.translation_per_m * d + noise.translation_per_s * dt
+    # a stamp offset between camera and odometry shifts the pair's motion by (rate x offset)
+    sync = noise.sync_error_s / dt if dt > 0 else 0.0
+    along = noise.translation_floor + noise.translation_per_m * d + noise.translation_per_s * dt + sync * d
     lateral = noise.translation_floor + noise.lateral_ratio * (along - noise.translation_floor)
     vertical = noise.translation_floor + noise.unobserved_translation_per_m * d
-    yaw = np.radians(noise.rotation_floor_deg) + noise.rotation_fraction * angle + \
+    yaw = np.radians(noise.rotation_floor_deg) + (noise.rotation_fraction + sync) * angle + \
         np.radians(noise.rotation_per_m_deg) * d + np.radians(noise.rotation_per_s_deg) * dt
     tilt = np.radians(noise.rotation_floor_deg) + np.radians(noise.unobserved_rotation_per_m_deg) * d + \
         noise.rotation_fraction * angle

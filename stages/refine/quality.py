@@ -93,12 +93,16 @@ def deviation(T: NDArray[np.float64], T_prior: NDArray[np.float64]) -> tuple[flo
 def decide(q_est: Quality, q_prior: Quality, distance: float, gate: GateConfig, use_prior: bool = True) -> int:
     """The pre-filter: REFINED, or the reason for leaving the estimate out of the graph.
 
-    ``distance`` is the Mahalanobis distance of the estimate from the prior under the prior's (and the
+    Low fitness (overlap) rejects only where the prior overlaps better: on a wide baseline the true motion may
+    leave little overlap. ``distance`` is the Mahalanobis distance of the estimate from the prior under the prior's (and the
     estimate's) noise model; beyond the chi-square bound of ``gate.prior_tail`` (6 dof) the estimate is a
     gross failure. ``use_prior=False`` (no wheel odometry for this pair) skips the comparisons with the
     prior: only the estimate's own fitness decides.
     """
-    if not np.isfinite(q_est.cost) or q_est.fitness < gate.min_fitness:
+    if not np.isfinite(q_est.cost):
+        return FALLBACK_QUALITY
+    # little overlap is no reason to reject on a wide baseline, as long as the estimate overlaps better than the prior
+    if q_est.fitness < gate.min_fitness and not (use_prior and q_est.fitness > q_prior.fitness):
         return FALLBACK_QUALITY
     if not use_prior:
         return REFINED

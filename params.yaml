@@ -72,23 +72,24 @@ register:
 
 train:
   # CPU-sized default, equal budgets: every experiment trains for the same number of optimizer steps (the
-  # learning-rate schedule counts steps too), 3 seeds each (dvc.yaml's matrix: experiment x seed x preset).
+  # learning-rate schedule counts steps too), 2 seeds each (dvc.yaml's matrix: experiment x seed x preset).
   # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
   size: [96, 64]          # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  steps: 80               # optimizer steps per training (~5 epochs of the 60 training samples)
+  steps: 120              # optimizer steps per training (8 epochs of the 60 training samples)
   epochs: null            # or: a number of epochs (then leave steps null; both set: epochs cap the steps)
   lr: 0.001               # Adam (paper)
   step_size: 10           # StepLR period in epochs (epoch runs only: converted to steps)
   decay_steps: 40         # StepLR: x gamma every 40 steps
   gamma: 0.8
   val_every: 1            # epochs between validations (epoch runs only)
-  val_every_steps: 20     # steps between validations (step runs)
+  val_every_steps: 40     # steps between validations (step runs)
   patience: 10            # early stopping: validations without a lower validation loss
   monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
-  seeds: [0, 1, 2]        # every experiment once per seed; evaluate: mean, spread and intervals over them
+  seeds: [0, 1]           # every experiment once per seed; evaluate: mean, spread and intervals over them
+                          # (a third seed adds ~4 min to the default run)
   num_workers: 1          # one loader process beside the one torch thread (reads overlap compute in epoch 1)
   cache: true             # keep decoded, resized samples in memory: epochs after the first read nothing
   threads: 1              # torch threads. 1, not 2: on a shared 2-core machine OpenMP's spinning threads made a
@@ -102,7 +103,7 @@ evaluate:
   # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>
   # per seed (train.seeds). dvc.yaml's train stage iterates over this list (x seeds x preset), so the tables and
   # the trainings always agree. The CPU default keeps the experiments of the paper's main claim, ST > T > UNet
-  # (Table I's UNet, T-Atte, ST-Atte and their paired ST - T difference), with 3 seeds each.
+  # (Table I's UNet, T-Atte, ST-Atte and their paired ST - T difference), with 2 seeds each.
   # The paper's full matrix (12 experiments, Tables I-III: + DeepLabV3, T-/ST-GRU, regular-spacing training, wheel
   # odometry; ~4x the training time, ~40 min here) is one switch away:
   #   dvc exp run -S 'evaluate.experiments=[unet-random,deeplabv3-random,t-gru-random,st-gru-random-refined,t-atte-random,st-atte-random-refined,t-gru-regular,st-gru-regular-refined,t-atte-regular,st-atte-regular-refined,st-gru-random-wheel,st-atte-random-wheel]'

@@ -115,7 +115,7 @@ def table1_bars(path: Path, tables: Tables) -> None:
     groups = [*classes, "mIoU", "wIoU"]
     values = np.array([[*units[m].iou, units[m].miou, units[m].wiou] for m in models]) * 100
     metric_column = len(classes) + (1 if tables.metric == "wiou" else 0)
-    fig, ax = plt.subplots(figsize=(1.3 + 1.1 * len(groups) * max(1, len(models)) / 4, 3.8))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 + 1.1 * len(groups) * max(1, len(models)) / 4), 4.6))
     width = 0.8 / len(models)
     x = np.arange(len(groups))
     base = units.get("unet")
@@ -135,13 +135,14 @@ def table1_bars(path: Path, tables: Tables) -> None:
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)
     seeds = max(tables.cell(u).seeds for u in units.values())
-    title = (f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing; mean of {seeds} seed(s), "
-             f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split} images)")
+    title = (f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
+             f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images")
     if tables.in_sample:
-        title = f"IN-SAMPLE ({tables.split!r} split the models were trained/validated on): " + title
+        title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
     ax.set_title(title, fontsize=8)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=6, ncol=2, title=f"{name} (* Δ interval excludes 0)", title_fontsize=6)
+    ax.legend(fontsize=6, ncol=2, title=f"{name} (* Δ interval excludes 0)", title_fontsize=6, loc="upper center",
+              bbox_to_anchor=(0.5, -0.1))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -458,6 +458,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
                      f"{','.join(str(s) for s in unit.seeds)} | {len(set(unit.evaluations[0].images))} | "
                      f"{'/'.join(str(s) for s in steps)} | " + " | ".join(_fmt(100 * v) for v in unit.iou)
                      + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |")
+    noisy = [f"{unit.name} (sd {100 * tables.cell(unit).sd:.1f} vs ± {100 * tables.cell(unit).half:.1f})"
+             for unit in units.values() if tables.cell(unit).sd > tables.cell(unit).half]
+    if noisy:
+        notes = [*notes, "the spread over seeds exceeds the interval over eval images for " + ", ".join(noisy)
+                 + ": training randomness, which the intervals do not cover, dominates; a difference marked bold is "
+                 "then established for these trainings, not for the training procedure (more seeds would tell)"]
     if notes:
         lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines) + "\n"

@@ -7,7 +7,7 @@ Simulates (once; cached in --work) and extracts the default ``field`` and ``glas
 
 - median translation RPE over delta_max frames of the relative camera motion (Eq. 1) against ground
   truth, pooled over every pair of every recording, for wheel, refined and kiss-icp; the ratio
-  refined / wheel (target: <= 0.25 on field, <= 1 on glasshouse);
+  refined / wheel (target: <= 0.3 on field with the realistic sensor nuisances, <= 1 on glasshouse);
 - the pixel error this induces in registration: the median reprojection error of each frame's depth
   samples over delta_max frames (refined vs ground-truth motion), and f * RPE / z at the median range;
 - the gate's wrong-accept rate: accepted estimates whose error exceeds the prior's (strict, and by > 1 mm);
@@ -106,7 +106,8 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     fallback = sum(int((o.status[(o.edges[:, 1] - o.edges[:, 0]) == 1] != 0).sum()) for o in summary.recordings)
     pairs = summary.consecutive_pairs
     frames = sum(o.stamp_ns.size for o in summary.recordings)
-    kiss = [o.kiss.status for o in summary.recordings if o.kiss]
+    kiss = [o.kiss.status if o.kiss.status != "ok" else ("tracking" if o.kiss_tracking.get("tracking") else "not tracking")
+            for o in summary.recordings if o.kiss]
     print(f"\n[{preset}] {len(summary.recordings)} recordings, {frames} frames, {pairs} consecutive pairs + "
           f"{edges - pairs} gap pairs (delta {config.gap_list}), method {config.method}, polish {config.polish}, "
           f"downscale {config.downscale}")
@@ -118,7 +119,7 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
         if rpe1.size:
             print(f"  RPE1 {source:>8}: median {1000 * np.median(rpe1):7.3f} mm")
     ratio = np.median(pooled["refined"]) / np.median(pooled["wheel"])
-    target = 0.25 if preset == "field" else 1.0
+    target = 0.3 if preset == "field" else 1.0  # issue 11: <= 0.3 x wheel on field with the realistic nuisances
     print(f"  refined / wheel = {ratio:.4f}  (target <= {target}: {'met' if ratio <= target else 'MISSED'})")
     print(f"  registration error over {gap} frames: median {px:.3f} px reprojection (refined vs gt), "
           f"f*RPE/z at the median range = {px_simple:.3f} px; wheel would give {_pixels(summary.recordings, gap, 'wheel')[0]:.3f} px")

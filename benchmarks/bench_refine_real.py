@@ -125,7 +125,9 @@ def _case(work: Path, seq: real_data.RealSequence, kind: str, overrides: dict, w
                 entry[f"rpe_mm_{gap}"] = 1000 * float(np.nanmedian(t_err))
                 entry[f"rpe_deg_{gap}"] = float(np.nanmedian(r_err))
         row[source] = entry
-    row["kiss_icp_status"] = out.metrics.get("cross_checks", {}).get("kiss_icp", {}).get("status")
+    kiss = out.metrics.get("cross_checks", {}).get("kiss_icp", {})
+    row["kiss_icp_status"] = kiss.get("status") if kiss.get("status") != "ok" else \
+        ("tracking" if kiss.get("tracking") else f"not tracking ({kiss.get('reason', '')[:70]})")
     return row, (len(seq.stamp_ns) - 1) / seconds
 
 

@@ -484,8 +484,8 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(tmp_path: Path, recordi
         T = real_coarse(self, source, target, init)
         return off(T) if source.index == 2 and target.index == 3 else T
 
-    def misled_fine(self, source, target, init):  # noqa: ANN001, ANN202
-        out = real_fine(self, source, target, init)
+    def misled_fine(self, source, target, init, full_resolution=True):  # noqa: ANN001, ANN202
+        out = real_fine(self, source, target, init, full_resolution)
         return [off(T) for T in out] if source.index == 2 and target.index == 3 else out
 
     monkeypatch.setattr(Estimator, "coarse", misled_coarse)

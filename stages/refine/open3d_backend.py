@@ -58,13 +58,15 @@ class Estimator:
             raise EstimationFailed(_first_line(exc)) from None
         return _finite(T)
 
-    def fine(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+    def fine(self, source: Frame, target: Frame, init: NDArray[np.float64],
+             full_resolution: bool = True) -> list[NDArray[np.float64]]:
         """The precision stages from the coarse result: full-resolution odometry, then the ICP polish. Returns
         every candidate that came out (the caller keeps the one that explains the images best), so that a
         stage that fails or wanders off never costs the result of the one before."""
         out: list[NDArray[np.float64]] = []
         T = init
-        if self.config.method not in ICP_METHODS and source.rgbd_full is not None and target.rgbd_full is not None:
+        if full_resolution and self.config.method not in ICP_METHODS and source.rgbd_full is not None \
+                and target.rgbd_full is not None:
             try:
                 T = _finite(self._odometry(source.rgbd_full, target.rgbd_full, self._K_full, init, self._fine_criteria))
                 out.append(T)

@@ -134,7 +134,10 @@ def _estimate_edge(job: ChunkJob, e: int, frames: dict[int, Frame], estimator, a
         if best is None or q.cost < best[0]:
             best = (q.cost, T, q)
     if best is not None:
-        for T in estimator.fine(src, dst, best[1]):
+        # the full-resolution levels continue where the coarse stage converged (explains the images better than
+        # the prior); elsewhere only the ICP polish gets a try
+        converged = not np.isfinite(q_prior.cost) or best[0] < q_prior.cost
+        for T in estimator.fine(src, dst, best[1], full_resolution=converged):
             q = quality(src, dst, T, K, gate)
             if q.cost <= best[0]:
                 best = (q.cost, T, q)

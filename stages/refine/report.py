@@ -72,8 +72,10 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
     }
 
 
-#: Pairs per gap and recording whose alignment residual the report measures (evenly spread).
-ALIGNMENT_PAIRS = 24
+#: Pairs per gap and recording whose alignment residual the report measures (evenly spread), and the pixel
+#: stride of the samples (4: ~19k per 640x480 pair; a median needs no more, and the main process does this serially).
+ALIGNMENT_PAIRS = 16
+ALIGNMENT_STRIDE = 4
 
 
 def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[str, Any]:
@@ -103,7 +105,7 @@ def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[st
                 j = int(i + gap)
                 T = invert(E) @ invert(poses[j]) @ poses[int(i)] @ E
                 residuals.append(pair_residual(frames[int(i)][0], frames[int(i)][1], frames[j][0], frames[j][1],
-                                               out.camera.K, T))
+                                               out.camera.K, T, stride=ALIGNMENT_STRIDE))
             depth = [r.depth_m for r in residuals if np.isfinite(r.depth_m)]
             photo = [r.photometric for r in residuals if np.isfinite(r.photometric)]
             entry[str(gap)] = {"pairs": len(residuals),

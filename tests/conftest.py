@@ -270,7 +270,12 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from stages.simulate import run as simulate
 
     base = tmp_path_factory.mktemp("registration-sim")
-    simulate(SimulateConfig(out=str(base / "bags"), **REG_SIM_SIZE), InlineExecutor(), NullProgress())
+    from stages.simulate.config import CalibrationError
+
+    # exact ground truth for the registration checks: the published calibration is the true one here
+    simulate(SimulateConfig(out=str(base / "bags"), calibration=CalibrationError(
+        mount_rotation_deg=0, mount_translation_m=0, focal_error=0, principal_point_error=0), **REG_SIM_SIZE),
+        InlineExecutor(), NullProgress())
     out = base / "raw.zarr"
     extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)), InlineExecutor(), NullProgress())
     return out

@@ -31,6 +31,7 @@ from stages.extract.recording import index_bag
 from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate.bagwriter import BagWriter, RosMessages
 from stages.simulate.config import PRESET_DEFAULTS, SimulateConfig
+from stages.simulate.recording import recording_calibration
 from stages.simulate.motion import camera_extrinsics, intrinsics
 from stages.simulate.recording import TOPICS
 
@@ -136,10 +137,14 @@ def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     info = msgs[TOPICS["camera_info"]][0][1]
     K = np.asarray(g.attrs["K"])
     np.testing.assert_array_equal(K, np.asarray(info.k if fmt != "ros1" else info.K).reshape(3, 3))
-    np.testing.assert_allclose(K, intrinsics(SIM_SIZE["width"], SIM_SIZE["height"], SimulateConfig().horizontal_fov_deg), atol=1e-12)
+    # the simulator publishes a calibration that is off the true one (simulate.calibration): extract must
+    # return exactly what was published
+    published = recording_calibration(SimulateConfig(format=fmt, **SIM_SIZE), 0)
+    np.testing.assert_allclose(K, published.K_published, atol=1e-12)
+    assert not np.allclose(K, intrinsics(SIM_SIZE["width"], SIM_SIZE["height"], SimulateConfig().horizontal_fov_deg))
     assert g.attrs["image_size"] == [SIM_SIZE["width"], SIM_SIZE["height"]]
     expected_T = camera_extrinsics("field", PRESET_DEFAULTS["field"]["camera_height"])
-    np.testing.assert_allclose(np.asarray(g.attrs["T_base_camera"]), expected_T["T_base_camera"], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(g.attrs["T_base_camera"]), published.tf_published["T_base_camera"], atol=1e-9)
     np.testing.assert_allclose(np.asarray(g.attrs["T_base_imu"]), expected_T["T_base_imu"], atol=1e-9)
     assert g.attrs["frame_ids"] == {"odom": "odom", "base": "base_link", "camera": "camera_color_optical_frame", "imu": "imu_link"}
     assert g.attrs["class_names"] == ["background", "crop", "weed"]  # from the simulator's manifest

@@ -166,3 +166,33 @@ def test_twist_covariance_integrates_and_refuses_what_is_not_meaningful() -> Non
     unknown[0, 0] = -1
     assert covariance_from_twist(unknown, 0.1, 0.02) is None
     assert covariance_from_twist(-S, 0.1, 0.02) is None
+
+
+def test_alignment_residual_prefers_the_true_motion_on_real_frames() -> None:
+    """The GT-free measure of the report: on real Kinect frames (7-Scenes 600 -> 606) the reference motion aligns
+    better than the same motion 1 cm or 1 deg off, and a frame aligns perfectly with itself."""
+    folder = REAL / "7scenes_redkitchen" / "data"
+    if not folder.exists():
+        pytest.skip(f"real recordings not found at {folder}")
+    import cv2
+
+    from stages.refine.alignment import pair_residual
+    from stages.refine.frames import to_grey
+
+    def load(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = cv2.imread(str(folder / f"frame-{k:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        rgb = cv2.cvtColor(cv2.imread(str(folder / f"frame-{k:06d}.color.jpg")), cv2.COLOR_BGR2RGB)
+        return np.where(d >= 65.535, 0, d), to_grey(rgb), np.loadtxt(folder / f"frame-{k:06d}.pose.txt")
+
+    (d0, g0, P0), (d1, g1, P1) = load(600), load(606)
+    K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    true = invert(P1) @ P0
+    best = pair_residual(d0, g0, d1, g1, K, true)
+    shifted = true.copy()
+    shifted[0, 3] += 0.01
+    turned = make_pose(Rotation.from_euler("y", 1.0, degrees=True).as_matrix(), [0, 0, 0]) @ true
+    for wrong in (shifted, turned):
+        r = pair_residual(d0, g0, d1, g1, K, wrong)
+        assert r.depth_m > 1.3 * best.depth_m
+    assert pair_residual(d0, g0, d0, g0, K, np.eye(4)).depth_m == 0.0
+    assert 0.5 < best.overlap <= 1.0

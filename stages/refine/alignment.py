@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from stages.refine.quality import bilinear, brightness_fit
+
 #: Samples whose depth residual exceeds this are occlusions / disocclusions, not misalignment (m): they are
 #: counted out of the photometric fit but kept in the depth median (which is robust to them).
 OCCLUSION_M = 0.1
@@ -64,32 +66,14 @@ def pair_residual(depth_i: NDArray[np.float32], grey_i: NDArray[np.float32], dep
     if on.sum() < 50:
         return Residual(float("nan"), float("nan"), overlap)
     dz = z_dst[on] - zp[on]
-    g_dst = _bilinear(grey_j, up[on], vp[on])
+    g_dst = bilinear(grey_j, up[on], vp[on])
     g_src = g_src[on]
     visible = np.abs(dz) < OCCLUSION_M
     photometric = float("nan")
     if visible.sum() >= 50:
-        a, b = _gain_offset(g_src[visible], g_dst[visible])
+        a, b = brightness_fit(g_src[visible], g_dst[visible])
         photometric = float(np.median(np.abs(g_dst[visible] - (a * g_src[visible] + b))))
     return Residual(float(np.median(np.abs(dz))), photometric, overlap)
-
-
-def _gain_offset(src: NDArray[np.float64], dst: NDArray[np.float64]) -> tuple[float, float]:
-    var = src.var()
-    if var < 1e-8:
-        return 1.0, float(dst.mean() - src.mean())
-    a = float(np.clip(np.mean((src - src.mean()) * (dst - dst.mean())) / var, 0.5, 2.0))
-    return a, float(dst.mean() - a * src.mean())
-
-
-def _bilinear(image: NDArray[np.float32], u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
-    h, w = image.shape
-    u0 = np.clip(np.floor(u).astype(np.intp), 0, w - 2)
-    v0 = np.clip(np.floor(v).astype(np.intp), 0, h - 2)
-    fu, fv = u - u0, v - v0
-    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
-    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
-    return top * (1 - fv) + bottom * fv
 
 
 def pairs_to_measure(n_frames: int, gap: int, at_most: int) -> NDArray[np.intp]:

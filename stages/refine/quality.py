@@ -67,12 +67,12 @@ def quality(source: Frame, target: Frame, T: NDArray[np.float64], K: NDArray[np.
         return Quality.invalid()
     u, v, z, z_dst, g_src = u[on_depth], v[on_depth], z[on_depth], z_dst[on_depth], g_src[on_depth]
     dz = z_dst - z
-    g_dst = _bilinear(target.grey, u, v)
+    g_dst = bilinear(target.grey, u, v)
     inlier = np.abs(dz) < gate.inlier_depth
     n_in = int(inlier.sum())
     if n_in < 10:
         return Quality(n_in / n, float("nan"), float("nan"), _TRUNCATE * 2)
-    a, b = _brightness_fit(g_src[inlier], g_dst[inlier])
+    a, b = brightness_fit(g_src[inlier], g_dst[inlier])
     dg = g_dst - (a * g_src + b)
     cost = np.minimum((dz / gate.depth_sigma) ** 2, _TRUNCATE) + np.minimum((dg / gate.intensity_sigma) ** 2, _TRUNCATE)
     cost[~inlier] = 2 * _TRUNCATE
@@ -120,7 +120,7 @@ def prior_bound(tail: float) -> float:
     return float(np.sqrt(chi2.isf(tail, 6)))
 
 
-def _brightness_fit(src: NDArray[np.float32], dst: NDArray[np.float32]) -> tuple[float, float]:
+def brightness_fit(src: NDArray[np.float32], dst: NDArray[np.float32]) -> tuple[float, float]:
     """Least-squares gain and offset ``dst ~ a src + b``; identity when the source has no contrast."""
     s = src.astype(np.float64)
     d = dst.astype(np.float64)
@@ -132,7 +132,7 @@ def _brightness_fit(src: NDArray[np.float32], dst: NDArray[np.float32]) -> tuple
     return a, float(d.mean() - a * s.mean())
 
 
-def _bilinear(image: NDArray[np.float32], u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+def bilinear(image: NDArray[np.float32], u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
     h, w = image.shape
     u0 = np.clip(np.floor(u).astype(np.intp), 0, w - 2)
     v0 = np.clip(np.floor(v).astype(np.intp), 0, h - 2)

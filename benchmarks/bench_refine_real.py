@@ -160,8 +160,13 @@ def _wide_pairs(work: Path, sequences: list[real_data.RealSequence], overrides: 
             true = invert(E) @ invert(ref[1]) @ ref[0] @ E
             entry = {"pair": pair.name, "baseline_m": float(np.linalg.norm((invert(ref[0]) @ ref[1])[:3, 3])),
                      "status": _status(out)}
-            for source, poses in (("wheel", wheel), ("refined", out.trajectories["refined"])):
+            depth = pair.depth_mm.astype(np.float32) * np.float32(1e-3)
+            grey = [to_grey(c) for c in pair.rgb]
+            for source, poses in (("wheel", wheel), ("refined", out.trajectories["refined"]), ("reference", ref)):
                 T = invert(E) @ invert(poses[1]) @ poses[0] @ E
+                entry[f"{source}_align_mm"] = 1000 * pair_residual(depth[0], grey[0], depth[1], grey[1], seq.K, T).depth_m
+                if source == "reference":
+                    continue
                 D = invert(true) @ T
                 entry[f"{source}_mm"] = 1000 * float(np.linalg.norm(D[:3, 3]))
                 entry[f"{source}_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))))
@@ -197,14 +202,19 @@ def _print(rows: list[dict], wide: list[dict], speed: list[float], load_before: 
     if within:
         print(f"rough priors, gap 6: refined / reference depth residual {', '.join(f'{v:.2f}' for v in within)} "
               f"(target <= 1.25; worst {max(within):.2f})")
-    print("\nwide-baseline pairs, bad prior (10 % scale, 3 deg yaw, 3 cm): relative-pose error")
+    print("\nwide-baseline pairs, bad prior (10 % scale, 3 deg yaw, 3 cm): relative-pose error vs the reference, and "
+          "alignment (median |depth residual| of frame i moved into j)")
     for e in wide:
         print(f"  {e['pair']:<28} {e['baseline_m']:.2f} m  wheel {e['wheel_mm']:6.1f} mm {e['wheel_deg']:5.2f} deg  "
-              f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  {e['status']}")
+              f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  | aligned: wheel {e['wheel_align_mm']:5.1f} "
+              f"refined {e['refined_align_mm']:5.1f} reference {e['reference_align_mm']:5.1f} mm  {e['status']}")
     if wide:
         ratio = np.median([e["refined_mm"] for e in wide]) / np.median([e["wheel_mm"] for e in wide])
-        print(f"  median refined / wheel translation error: {ratio:.2f} (target <= 0.6); "
-              f"worst pair ratio {max(e['refined_mm'] / e['wheel_mm'] for e in wide):.2f}")
+        align = np.median([e["refined_align_mm"] for e in wide]) / np.median([e["wheel_align_mm"] for e in wide])
+        better = sum(e["refined_align_mm"] <= e["reference_align_mm"] for e in wide)
+        print(f"  median refined / wheel: pose error {ratio:.2f} (target <= 0.6), alignment residual {align:.2f}; "
+              f"worst pose-error ratio {max(e['refined_mm'] / e['wheel_mm'] for e in wide):.2f}; refined aligns as well "
+              f"as or better than the reference poses in {better} of {len(wide)} pairs")
     print(f"\nspeed: {min(speed):.1f}-{max(speed):.1f} consecutive pairs/s per case at 640x480 (whole stage, small "
           f"recordings: start-up included); load average {load_before:.1f} before, {load_after:.1f} after")
 

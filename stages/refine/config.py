@@ -178,7 +178,7 @@ class RefineConfig(_Strict):
         "depth noise std at 1 m, m, growing with z^2 (D435i ~2 mm); a block may span 3 sigma of it"))
     iterations: list[int] = Field([10, 5], min_length=1, max_length=6,
                                   description="coarse odometry (at 1/downscale) iterations per pyramid level, coarse to fine")
-    fine_iterations: list[int] = Field([6, 3], max_length=4, description=(
+    fine_iterations: list[int] = Field([3, 2], max_length=4, description=(
         "full-resolution odometry after the coarse stage converged: iterations per level of a pyramid ending at "
         "full resolution, coarse to fine ([] = none); wide baselines and real depth need the full-resolution "
         "levels, the coarse stage gives them their basin"))

@@ -132,3 +132,30 @@ stages:
       metrics:
         - metrics/evaluate/${item}.json:
             cache: false
+  study:
+    # The registration mechanism check (croptrail study): its own small pipeline under data/study/<preset>. Params
+    # study.presets is empty by default, so `dvc repro` (make run) generates no study stage; run it with
+    # `dvc exp run -S 'study.presets=[field]'` (13.6 min measured on the shared 2-core machine at load 2-4).
+    foreach: ${study.presets}
+    do:
+      cmd: croptrail study --preset ${item}
+      params:
+        - study.odometry
+        - study.splits
+        - study.simulate
+        - study.refine
+        - study.sequences
+        - study.train
+        - study.bootstrap
+        - study.bootstrap_seed
+        - study.confidence
+        - study.target_gain
+      outs:
+        - data/study/${item}
+        - reports/study/${item}/mechanism.md:
+            cache: false
+        - reports/study/${item}/mechanism.png:
+            cache: false
+      metrics:
+        - reports/study/${item}/mechanism.json:
+            cache: false

@@ -144,7 +144,7 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
 
 #: Command modules of later stages; each registers its command on ``app`` when imported.
 COMMAND_MODULES: list[str] = ["pipeline.cli_sequences", "pipeline.cli_register", "pipeline.cli_refine", "pipeline.cli_train",
-                              "pipeline.cli_evaluate"]
+                              "pipeline.cli_evaluate", "pipeline.cli_study"]
 
 for _module in COMMAND_MODULES:
     importlib.import_module(_module)

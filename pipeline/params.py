@@ -27,6 +27,7 @@ SECTIONS: dict[str, str] = {
     "refine": "stages.refine.config:RefineConfig",
     "train": "stages.train.config:TrainConfig",
     "evaluate": "stages.evaluate.config:EvaluateConfig",
+    "study": "stages.study.config:StudyConfig",
 }
 
 C = TypeVar("C", bound=BaseModel)

@@ -23,28 +23,33 @@ extract:
   base_frame: base_link
 
 refine:
-  # Wheel-initialised RGB-D odometry per frame pair (paper: Open3D), gated against the prior, fused by a pose
-  # graph over consecutive and delta_max-gap pairs. Defaults measured by benchmarks/bench_refine.py.
+  # Wheel-initialised RGB-D odometry per frame pair (paper: Open3D): several starts at 1/downscale, the best by
+  # the image cost continued at full resolution and polished by ICP; fused with wheel odometry and the gyro in
+  # a GTSAM factor graph (robust RGB-D factors over consecutive and delta_max-gap pairs). Real-data figures:
+  # benchmarks/bench_refine_real.py; simulator: benchmarks/bench_refine.py.
   method: hybrid          # hybrid | intensity | point_to_plane (Open3D tensor RGB-D odometry) | icp_point_to_plane | colored_icp
-  polish: true            # point-to-plane ICP after the odometry: removes its ~0.5-1 mm per-pair bias
-  downscale: 4            # image downscale of the odometry stage (its basin; the ICP polish adds the precision)
+  polish: true            # point-to-plane ICP after the odometry (a candidate: kept only if it explains the images better)
+  downscale: 4            # image downscale of the coarse stage (its basin); fine_iterations add full-resolution levels
   delta_max: 6            # largest frame gap of the sequences (paper: random spacing U{1..6})
+  # fine_iterations: [3, 2]   # full-resolution pyramid (1/2, 1) after the coarse stage; [] = coarse only ([6, 3]: same RPE, -25 % speed)
+  # starts: [prior, constant_velocity, identity, chain]
+  # flying_pixel_jump: 0.04   # readings whose 3x3 neighbourhood spans > 4 % of their range are mixed edge pixels
   # depth_min: 0.1        # m; closer / farther depth is ignored
   # depth_trunc: 3.0      # m (D435i: noisy beyond ~3 m)
-  # depth_edge: 0.01      # m; downscaled blocks spanning more are depth edges and left out (mixed pixels bias the motion)
-  # iterations: [10, 5]   # odometry iterations per pyramid level, coarse to fine
+  # iterations: [10, 5]   # coarse odometry iterations per pyramid level, coarse to fine
   # chunk_frames: 24      # source frames per parallel job
-  # icp: {block: 4, source_step: 2, max_correspondence: 0.02, iterations: 15}   # source_step 3: ~25 % faster, less accurate on noisy depth
-  # gate:                 # accept an estimate, or fall back to the prior (wheel motion + gyro rotation)
+  # icp: {block: 4, source_step: 2, max_correspondence: 0.02, iterations: 15}
+  # gate:                 # pre-filter: which estimates enter the graph
   #   min_fitness: 0.3            # least share of source depth samples landing on matching target depth
   #   cost_tolerance: 0.02        # the estimate must explain the images at least as well as the prior (+2 %)
-  #   max_translation_dev: 0.01   # m, plus max_translation_dev_rel x |prior|: beyond, a "jump" the prior does not allow
-  #   max_translation_dev_rel: 0.6
-  #   max_rotation_dev_deg: 1.5
+  #   prior_tail: 1.0e-9          # beyond this tail of the prior's noise model (chi-square, 6 dof): a gross failure
   #   geometric_retry: true       # a rejected estimate gets a geometry-only second try (glare, exposure jumps)
-  # imu: {enabled: true, prior: true, max_disagreement_deg: 0.5}
-  # kiss_icp: {enabled: true, voxel_size: 0.03, max_range: 3.5, initial_threshold: 0.05, min_motion_th: 0.005, stride: 8}
-  # graph: {fusion: pose_graph, gaps: null, gap_stride: 2, prune_distance: 0.003}   # gaps null = [delta_max]; chain = no gap edges
+  # wheel_noise:          # used where the odometry messages carry no meaningful twist covariance
+  #   {translation_floor: 0.002, translation_per_m: 0.08, translation_per_s: 0.01, lateral_ratio: 0.5, sync_error_s: 0.03,
+  #    rotation_fraction: 0.1, rotation_per_m_deg: 2.0, rotation_per_s_deg: 0.5}
+  # imu: {enabled: true, prior: true, factor: true, bias_deg_per_s: 0.15, max_disagreement_deg: 0.5}
+  # kiss_icp: {enabled: true, voxel_size: 0.03, max_range: 3.5, wheel_prediction: true, tracking_ratio: 0.5, stride: 8}
+  # graph: {fusion: factor_graph, gaps: null, gap_stride: 2, robust: cauchy, robust_k: 3.0, effective_samples: 100}
 
 sequences:
   # N-frame samples ending on every labelled frame (paper §IV "Frames Sequencing", Eq. 8).
@@ -123,3 +128,25 @@ evaluate:
   num_workers: 4
   cache: false
   panels: 3
+
+study:
+  # The registration mechanism check (issue 12 part 5; `croptrail study`, stages/study): its own small pipeline under
+  # data/study/<preset>/ with glare patches on the labelled frames only (labels keep the true class underneath);
+  # UNet, T-Atte, ST-Atte and ST-Atte with Δ = I trained on the same samples, seed and budget; IoU on the affected
+  # pixels and overall with paired 95 % bootstrap intervals -> reports/study/<preset>/mechanism.{md,json,png}.
+  # The stage sections below override the study's defaults (stages/study/config.py) key by key: simulate 6 x 12 s
+  # at 256x192, label_every 3, colour.labelled_glare 1.0, glare_probability 0; refine without kiss-icp; random
+  # spacing, one draw per labelled frame; train width 1/16, 128x96, batch 4, 8 epochs (~340 steps), seed 0.
+  presets: []                     # not part of `dvc repro` by default; `dvc exp run -S 'study.presets=[field]'` runs it
+  odometry: refined               # pose source of the ST model's Δ
+  splits: {train: 3, val: 1, eval: 2}
+  simulate: {}                    # overrides of the study's simulate parameters
+  refine: {}
+  sequences: {}
+  train: {}                       # overrides of the study's train parameters (all four arms)
+  parallel_trainings: 2           # trainings run at once (one process each)
+  bootstrap: 2000                 # bootstrap resamples of the eval images
+  bootstrap_seed: 0
+  confidence: 0.95
+  target_gain: 5.0                # IoU points ST-Atte must gain over T-Atte on the affected pixels
+  batch_size: 8                   # evaluation batch size

@@ -196,3 +196,17 @@ def test_alignment_residual_prefers_the_true_motion_on_real_frames() -> None:
         assert r.depth_m > 1.3 * best.depth_m
     assert pair_residual(d0, g0, d0, g0, K, np.eye(4)).depth_m == 0.0
     assert 0.5 < best.overlap <= 1.0
+
+
+def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tmp_path: Path, recording: dict) -> None:
+    import json
+
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    out = _refine(tmp_path, raw, graph={"max_iterations": 1}, report=str(tmp_path / "report"))
+    assert not out.fusion_converged
+    assert any("did not converge within 1 iterations" in w and "chained estimates were kept" in w for w in out.warnings)
+    fusion = json.loads((tmp_path / "report" / "refine.json").read_text())["recordings"]["rec0"]["fusion"]
+    assert fusion["converged"] is False and "did not converge" in fusion["message"]
+    chained = _refine(tmp_path, raw, graph={"fusion": "chain"})
+    # the same consecutive estimates composed (Open3D threads may differ in the last bits: micrometres)
+    np.testing.assert_allclose(out.trajectories["refined"], chained.trajectories["refined"], atol=1e-6)

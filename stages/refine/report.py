@@ -67,6 +67,8 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
         "sources": sources,
         "gate": gate_statistics(out),
         "cross_checks": _cross_checks(out),
+        "fusion": {"method": config.graph.fusion, "converged": out.fusion_converged, "message": out.fusion_message,
+                   "wheel_noise": out.noise_source},
         "seconds_estimating": out.seconds,
         "warnings": out.warnings,
     }

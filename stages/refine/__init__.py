@@ -1,4 +1,5 @@
-"""croptrail refine: raw.zarr -> poses.zarr (wheel-initialised RGB-D odometry, gated) and reports/refine."""
+"""croptrail refine: raw.zarr -> poses.zarr (wheel-initialised RGB-D odometry fused with wheel odometry and the
+gyro in a GTSAM factor graph) and reports/refine."""
 
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError

@@ -1,11 +1,13 @@
 """The refine stage: raw.zarr -> poses.zarr and reports/refine, in named steps.
 
-    read recordings -> plan pairs and priors (wheel, Eq. 1; gyro rotation) -> estimate + gate per pair
-    (parallel, with the kiss-icp cross-checks) -> fuse into trajectories -> cross-check -> measure -> write
+    read recordings -> plan pairs, priors (wheel, Eq. 1; gyro rotation) and the priors' noise models ->
+    estimate + pre-filter per pair (parallel, with the kiss-icp cross-checks) -> fuse in the factor graph
+    (wheel, gyro and robust RGB-D factors) -> cross-check -> measure (RPE/ATE, GT-free alignment) -> write
 
 A recording without wheel odometry (``wheel_pose`` not finite) is refined from the identity motion (with
-the gyro's rotation when there is an IMU), with a warning: the gate then has no prior to compare with and
-accepts on the estimate's own fitness, and a rejected pair keeps the identity motion.
+the gyro's rotation when there is an IMU), with a warning: the pre-filter then has no prior to compare with
+and accepts on the estimate's own fitness, and the graph links frames without an estimate by a factor that
+carries no information.
 """
 
 from __future__ import annotations

@@ -468,7 +468,9 @@ def test_cli_list_topics(cli, simulated_bag):
         cells = [c.strip() for c in line.strip("│┃ ").split("│")]
         assert cells[0] == topic and cells[-1] == role, line
     (odom_line,) = [ln for ln in lines if f" {TOPICS['odom']} " in ln]
-    assert "nav_msgs/msg/Odometry" in odom_line and " 51 " in odom_line and "50." in odom_line
+    odom_cells = [c.strip() for c in odom_line.strip("│┃ ").split("│")]
+    # 50 Hz odometry; the simulator's camera-odometry offset (simulate.sync) stretches the bag's span a little
+    assert odom_cells[1] == "nav_msgs/msg/Odometry" and odom_cells[2] == "51" and abs(float(odom_cells[3]) - 50.0) < 1.0
     assert not (Path.cwd() / "data").exists()  # listing writes nothing
 
 

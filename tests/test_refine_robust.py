@@ -207,6 +207,10 @@ def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tm
     assert any("did not converge within 1 iterations" in w and "chained estimates were kept" in w for w in out.warnings)
     fusion = json.loads((tmp_path / "report" / "refine.json").read_text())["recordings"]["rec0"]["fusion"]
     assert fusion["converged"] is False and "did not converge" in fusion["message"]
-    chained = _refine(tmp_path, raw, graph={"fusion": "chain"})
-    # the same consecutive estimates composed (Open3D threads may differ in the last bits: micrometres)
-    np.testing.assert_allclose(out.trajectories["refined"], chained.trajectories["refined"], atol=1e-6)
+    # the chain of this run's consecutive motions (accepted estimate, else the prior), composed in the base frame
+    E = out.camera.T_base_camera
+    steps = {int(i): m for (i, j), m in zip(out.edges, out.motion, strict=True) if j == i + 1}
+    chained = [recording["wheel"][0]]
+    for k in range(len(steps)):
+        chained.append(chained[-1] @ E @ invert(steps[k]) @ invert(E))
+    np.testing.assert_allclose(out.trajectories["refined"], np.stack(chained), atol=1e-9)

@@ -48,8 +48,9 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     """Covariance of a wheel-odometry relative pose from the params noise model.
 
     Along-track error grows with the distance (wheel-radius error, slip), with time (slip while
-    turning, creep) and with the speed times the camera-odometry stamp offset; lateral error is a fraction of it; yaw error grows with the turned angle
-    (skid-steer scrub), the distance and the time. Planar wheel odometry does not observe height, roll
+    turning, creep) and with the speed times the camera-odometry stamp offset; lateral error is a
+    fraction of it; yaw error grows with the turned angle (skid-steer scrub, and the turn rate times
+    the stamp offset), the distance and the time. Planar wheel odometry does not observe height, roll
     or pitch: those get the loose ``unobserved_*`` sigmas per metre, floored, so the RGB-D and gyro
     factors decide them.
     """

@@ -116,18 +116,44 @@ class Evaluation:
         }
 
 
-def scores(matrices: np.ndarray, weights: list[float] | np.ndarray, metric: str) -> np.ndarray:
-    """mIoU or wIoU (fractions) of confusion matrices ``[..., K, K]`` (NaN where no class is defined)."""
+def class_iou(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(IoU per class, defined)`` of confusion matrices ``[..., K, K]`` (``M[gt, pred]``); a class with no
+    pixel in ground truth or prediction is undefined (IoU 0 there, masked by ``defined``)."""
     m = np.asarray(matrices, dtype=np.float64)
     tp = np.diagonal(m, axis1=-2, axis2=-1)
     union = m.sum(-1) + m.sum(-2) - tp
     defined = union > 0
-    iou = np.where(defined, tp / np.maximum(union, 1), 0.0)
+    return np.where(defined, tp / np.maximum(union, 1), 0.0), defined
+
+
+def scores(matrices: np.ndarray, weights: list[float] | np.ndarray, metric: str) -> np.ndarray:
+    """mIoU or wIoU (fractions) of confusion matrices ``[..., K, K]`` (NaN where no class is defined)."""
+    iou, defined = class_iou(matrices)
     with np.errstate(invalid="ignore", divide="ignore"):
         if metric == "wiou":
             w = np.broadcast_to(np.asarray(weights, dtype=np.float64), iou.shape)
             return (w * iou * defined).sum(-1) / (w * defined).sum(-1)
         return (iou * defined).sum(-1) / defined.sum(-1)
+
+
+def resample_counts(n: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """``[resamples, n]``: how often each of ``n`` images is drawn in each bootstrap resample. One such draw set
+    shared by every model makes the bootstrap paired by image."""
+    if n == 0:
+        return np.zeros((resamples, 0), np.float64)
+    draws = rng.integers(0, n, size=(resamples, n))
+    return np.stack([np.bincount(d, minlength=n) for d in draws]).astype(np.float64)
+
+
+def percentile_interval(values: np.ndarray, confidence: float) -> tuple[float, float]:
+    """Percentile interval of bootstrap values, NaNs left out (``(nan, nan)`` when none is left)."""
+    values = np.asarray(values, dtype=np.float64)
+    values = values[~np.isnan(values)]
+    if not len(values):
+        return float("nan"), float("nan")
+    tail = 100 * (1 - confidence) / 2
+    lo, hi = np.percentile(values, [tail, 100 - tail])
+    return float(lo), float(hi)
 
 
 @dataclass
@@ -210,10 +236,8 @@ class Bootstrap:
         self.confidence = confidence
         self.resamples = resamples
         rng = np.random.default_rng(np.random.SeedSequence([seed, len(images)]))
-        n = len(images)
-        draws = rng.integers(0, n, size=(resamples, n)) if n else np.zeros((resamples, 0), np.int64)
         #: [B, n]: how often each image is in each resample
-        self.weights = np.stack([np.bincount(d, minlength=n) for d in draws]).astype(np.float64) if n else draws
+        self.weights = resample_counts(len(images), resamples, rng)
         self._cache: dict[str, tuple[float, np.ndarray]] = {}
 
     def image_matrices(self, ev: Evaluation) -> np.ndarray:
@@ -238,12 +262,7 @@ class Bootstrap:
         return self._cache[unit.key]
 
     def _interval(self, values: np.ndarray) -> tuple[float, float]:
-        values = values[~np.isnan(values)]
-        if not len(values):
-            return float("nan"), float("nan")
-        tail = 100 * (1 - self.confidence) / 2
-        lo, hi = np.percentile(values, [tail, 100 - tail])
-        return float(lo), float(hi)
+        return percentile_interval(values, self.confidence)
 
     def estimate(self, unit: Unit) -> Estimate:
         point, dist = self.distribution(unit)

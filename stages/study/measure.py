@@ -23,6 +23,8 @@ from torch.utils.data import DataLoader
 from data_schema.dataset import SequenceDataset, SequenceSource, resize_nearest
 from data_schema.provenance import sequences_fingerprint
 from data_schema.store import open_store
+from stages.evaluate.tables import class_iou, percentile_interval, resample_counts
+from stages.evaluate.tables import scores as evaluate_scores
 from stages.runtime import Progress
 from stages.study.config import ARMS, SPACING, StudyConfig
 
@@ -56,32 +58,19 @@ def confusion(pred: np.ndarray, label: np.ndarray, k: int) -> np.ndarray:
 
 
 def scores(matrices: np.ndarray, weights: np.ndarray) -> dict[str, np.ndarray]:
-    """wIoU and mIoU of ``matrices [..., K, K]`` (NaN classes left out, as ``models.metrics``)."""
-    m = matrices.astype(np.float64)
-    tp = np.diagonal(m, axis1=-2, axis2=-1)
-    union = m.sum(-1) + m.sum(-2) - tp
-    with np.errstate(invalid="ignore", divide="ignore"):
-        iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
-    defined = ~np.isnan(iou)
-    w = np.broadcast_to(weights, iou.shape)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        wiou = np.where(defined, w * np.nan_to_num(iou), 0).sum(-1) / np.where(defined, w, 0).sum(-1)
-        miou = np.nanmean(np.where(defined, iou, np.nan), axis=-1) if iou.size else np.full(iou.shape[:-1], np.nan)
-    return {"wiou": wiou, "miou": miou, "iou": iou}
+    """wIoU, mIoU and per-class IoU (NaN where undefined) of ``matrices [..., K, K]``, as evaluate computes them."""
+    iou, defined = class_iou(matrices)
+    return {"wiou": evaluate_scores(matrices, weights, "wiou"), "miou": evaluate_scores(matrices, weights, "miou"),
+            "iou": np.where(defined, iou, np.nan)}
 
 
 def bootstrap_counts(n: int, resamples: int, seed: int) -> np.ndarray:
     """``[resamples, n]`` how often each image is drawn in each resample (one draw set shared by all models)."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(resamples, n))
-    counts = np.zeros((resamples, n), np.int64)
-    np.add.at(counts, (np.repeat(np.arange(resamples), n), idx.ravel()), 1)
-    return counts
+    return resample_counts(n, resamples, np.random.default_rng(seed))
 
 
 def interval(values: np.ndarray, confidence: float) -> list[float]:
-    lo, hi = np.nanpercentile(values, [50 * (1 - confidence), 50 * (1 + confidence)])
-    return [float(lo), float(hi)]
+    return list(percentile_interval(values, confidence))
 
 
 def _masks_and_motion(config: StudyConfig, dataset: SequenceDataset, size: tuple[int, int]) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 from data_schema.dataset import SequenceDataset, SequenceSource, resize_nearest
 from data_schema.provenance import sequences_fingerprint
 from data_schema.store import open_store
+from models.metrics import confusion_matrix
 from stages.evaluate.tables import class_iou, percentile_interval, resample_counts
 from stages.evaluate.tables import scores as evaluate_scores
 from stages.runtime import Progress
@@ -52,9 +53,9 @@ METRICS = ("wiou", "miou")
 
 
 def confusion(pred: np.ndarray, label: np.ndarray, k: int) -> np.ndarray:
-    """``M[gt, pred]`` over the pixels whose label is a class (255 and other out-of-range values are ignored)."""
-    keep = label < k
-    return np.bincount(label[keep].astype(np.int64) * k + pred[keep].astype(np.int64), minlength=k * k).reshape(k, k)
+    """``M[gt, pred]`` over the labelled pixels (255 = not annotated), by training's own ``models.metrics``."""
+    return confusion_matrix(torch.from_numpy(np.ascontiguousarray(pred)), torch.from_numpy(np.ascontiguousarray(label)),
+                            k).numpy()
 
 
 def scores(matrices: np.ndarray, weights: np.ndarray) -> dict[str, np.ndarray]:

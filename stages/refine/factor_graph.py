@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from data_schema.geometry import invert
 from stages.refine.config import GraphConfig
+from stages.refine.noise import mahalanobis
 
 #: Sigma of a factor that only keeps the graph connected (m, rad): no information.
 DISCONNECTED_SIGMA = 10.0
@@ -157,9 +158,7 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     for e in np.flatnonzero(data.use):
         i, j = int(data.edges[e, 0]), int(data.edges[e, 1])
         residual = invert(data.measured[e]) @ invert(poses[i]) @ poses[j]
-        delta = np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(residual)))
-        m2 = float(delta @ np.linalg.solve(data.measured_cov[e], delta))
-        whitened[e] = np.sqrt(max(m2, 0.0))
+        whitened[e] = mahalanobis(np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(residual))), data.measured_cov[e])
         weights[e] = _weight(whitened[e], config)
     return GraphResult(poses, start, True, f"converged in {iterations} iterations (error {initial_error:.4g} -> "
                        f"{final_error:.4g})", weights, whitened, iterations, initial_error, final_error)

@@ -10,7 +10,7 @@ itself (read-only), so only small arrays travel between processes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -68,8 +68,8 @@ class ChunkResult:
     failures: dict[int, str]                    # edge index (in this job) -> Open3D's message
     probes: dict[int, NDArray[np.float32]]      # source frame -> probe points (camera frame)
     depth_median: dict[int, float]
-    covariance: NDArray[np.float64] = None      # type: ignore[assignment]  # [n, 6, 6] camera frame; NaN = none
-    mahalanobis: NDArray[np.float32] = None     # type: ignore[assignment]  # [n] distance from the prior
+    covariance: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 6, 6)))  # [n, 6, 6] camera frame; NaN = none
+    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # [n] from the prior
     cpu_seconds: float = 0.0                    # CPU time of this job (all its threads)
 
 
@@ -188,9 +188,15 @@ def _starts(names: list[str], prior: NDArray[np.float64], accepted: dict[int, ND
             T = _chain(accepted, i, j)
         if T is None:
             continue
-        if all(max(deviation(T, S)[0] / 1e-3, deviation(T, S)[1] / 0.05) > 1 for S in starts):
+        if all(_distinct(T, S) for S in starts):
             starts.append(T)
     return starts
+
+
+def _distinct(T: NDArray[np.float64], S: NDArray[np.float64]) -> bool:
+    """Two starts closer than 1 mm and 0.05 deg lead to the same basin."""
+    dt, dr = deviation(T, S)
+    return dt > 1e-3 or dr > 0.05
 
 
 def _covariance(estimator, src: Frame, dst: Frame, T: NDArray[np.float64], q: Quality,  # noqa: ANN001

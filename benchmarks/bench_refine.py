@@ -51,7 +51,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--work", default="/tmp/croptrail-bench-refine")
     parser.add_argument("--compare-fusion", action=argparse.BooleanOptionalAction, default=True)
-    parser.add_argument("--config", default="{}", help='refine settings on top of the defaults, JSON: \'{"icp": {"source_step": 2}}\'')
+    parser.add_argument(
+        "--config", default="{}", help='refine settings on top of the defaults, JSON: \'{"icp": {"source_step": 2}}\''
+    )
     args = parser.parse_args()
     work = Path(args.work)
     rows = []
@@ -61,9 +63,11 @@ def main() -> None:
     print("\n== summary (median translation RPE over delta_max frames, vs ground truth) ==")
     for r in rows:
         target = "<= 0.25" if r["preset"] == "field" else "<= 1.00"
-        print(f"{r['preset']:>10}: wheel {r['wheel']:.2f} mm, refined {r['refined']:.3f} mm, kiss-icp {r['kiss']:.2f} mm, "
-              f"refined/wheel {r['ratio']:.3f} (target {target}), {r['px']:.3f} px, wrong accepts {100 * r['wrong']:.2f} %, "
-              f"{r['pps']:.1f} pairs/s measured at load {r['load']:.1f} (~{r['pps_idle']:.1f} on idle cores; target >= 8)")
+        print(
+            f"{r['preset']:>10}: wheel {r['wheel']:.2f} mm, refined {r['refined']:.3f} mm, kiss-icp {r['kiss']:.2f} mm, "
+            f"refined/wheel {r['ratio']:.3f} (target {target}), {r['px']:.3f} px, wrong accepts {100 * r['wrong']:.2f} %, "
+            f"{r['pps']:.1f} pairs/s measured at load {r['load']:.1f} (~{r['pps_idle']:.1f} on idle cores; target >= 8)"
+        )
 
 
 def _data(work: Path, preset: str, args: argparse.Namespace) -> Path:
@@ -73,9 +77,14 @@ def _data(work: Path, preset: str, args: argparse.Namespace) -> Path:
         if not raw.exists():
             if not bags.exists():
                 t = time.perf_counter()
-                simulate(SimulateConfig(preset=preset, out=str(bags), recordings=args.recordings, duration=args.duration),
-                         executor, NullProgress())
-                print(f"[{preset}] simulated {args.recordings} x {args.duration:g} s in {time.perf_counter() - t:.0f} s")
+                simulate(
+                    SimulateConfig(preset=preset, out=str(bags), recordings=args.recordings, duration=args.duration),
+                    executor,
+                    NullProgress(),
+                )
+                print(
+                    f"[{preset}] simulated {args.recordings} x {args.duration:g} s in {time.perf_counter() - t:.0f} s"
+                )
             t = time.perf_counter()
             extract(ExtractConfig(inputs=[str(bags)], out=str(raw)), executor, NullProgress())
             print(f"[{preset}] extracted in {time.perf_counter() - t:.0f} s")
@@ -83,8 +92,12 @@ def _data(work: Path, preset: str, args: argparse.Namespace) -> Path:
 
 
 def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict:
-    config = RefineConfig(raw=str(raw), out=str(work / f"{preset}_poses.zarr"), report=str(work / f"report_{preset}"),
-                          **json.loads(args.config))
+    config = RefineConfig(
+        raw=str(raw),
+        out=str(work / f"{preset}_poses.zarr"),
+        report=str(work / f"report_{preset}"),
+        **json.loads(args.config),
+    )
     load = os.getloadavg()[0]
     cpu0 = _cpu()
     t = time.perf_counter()
@@ -106,46 +119,77 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     fallback = sum(int((o.status[(o.edges[:, 1] - o.edges[:, 0]) == 1] != 0).sum()) for o in summary.recordings)
     pairs = summary.consecutive_pairs
     frames = sum(o.stamp_ns.size for o in summary.recordings)
-    kiss = [o.kiss.status if o.kiss.status != "ok" else ("tracking" if o.kiss_tracking.get("tracking") else "not tracking")
-            for o in summary.recordings if o.kiss]
-    print(f"\n[{preset}] {len(summary.recordings)} recordings, {frames} frames, {pairs} consecutive pairs + "
-          f"{edges - pairs} gap pairs (delta {config.gap_list}), method {config.method}, polish {config.polish}, "
-          f"downscale {config.downscale}")
+    kiss = [
+        o.kiss.status if o.kiss.status != "ok" else ("tracking" if o.kiss_tracking.get("tracking") else "not tracking")
+        for o in summary.recordings
+        if o.kiss
+    ]
+    print(
+        f"\n[{preset}] {len(summary.recordings)} recordings, {frames} frames, {pairs} consecutive pairs + "
+        f"{edges - pairs} gap pairs (delta {config.gap_list}), method {config.method}, polish {config.polish}, "
+        f"downscale {config.downscale}"
+    )
     for source, values in pooled.items():
         if values.size:
-            print(f"  RPE{gap} {source:>8}: median {1000 * np.median(values):7.3f} mm   mean {1000 * values.mean():7.3f} mm   "
-                  f"p95 {1000 * np.percentile(values, 95):7.3f} mm   (n={values.size})")
+            print(
+                f"  RPE{gap} {source:>8}: median {1000 * np.median(values):7.3f} mm   mean {1000 * values.mean():7.3f} mm   "
+                f"p95 {1000 * np.percentile(values, 95):7.3f} mm   (n={values.size})"
+            )
         rpe1 = _pooled(summary.recordings, source, 1)
         if rpe1.size:
             print(f"  RPE1 {source:>8}: median {1000 * np.median(rpe1):7.3f} mm")
     ratio = np.median(pooled["refined"]) / np.median(pooled["wheel"])
     target = 0.3 if preset == "field" else 1.0  # issue 11: <= 0.3 x wheel on field with the realistic nuisances
     print(f"  refined / wheel = {ratio:.4f}  (target <= {target}: {'met' if ratio <= target else 'MISSED'})")
-    print(f"  registration error over {gap} frames: median {px:.3f} px reprojection (refined vs gt), "
-          f"f*RPE/z at the median range = {px_simple:.3f} px; wheel would give {_pixels(summary.recordings, gap, 'wheel')[0]:.3f} px")
-    print(f"  gate: {accepted} accepted, {wrong} worse than the prior ({100 * wrong / max(accepted, 1):.2f} %), "
-          f"{wrong_1mm} worse by > 1 mm; {fallback} of {pairs} consecutive pairs fell back; kiss-icp: {kiss}")
-    print(f"  speed: {wall:.1f} s wall = {pairs / wall:.2f} pairs/s with {args.workers} workers "
-          f"(estimation {summary.timings.get('estimate', 0):.1f} s; load average {load:.1f} before, {load_after:.1f} after)")
+    print(
+        f"  registration error over {gap} frames: median {px:.3f} px reprojection (refined vs gt), "
+        f"f*RPE/z at the median range = {px_simple:.3f} px; wheel would give {_pixels(summary.recordings, gap, 'wheel')[0]:.3f} px"
+    )
+    print(
+        f"  gate: {accepted} accepted, {wrong} worse than the prior ({100 * wrong / max(accepted, 1):.2f} %), "
+        f"{wrong_1mm} worse by > 1 mm; {fallback} of {pairs} consecutive pairs fell back; kiss-icp: {kiss}"
+    )
+    print(
+        f"  speed: {wall:.1f} s wall = {pairs / wall:.2f} pairs/s with {args.workers} workers "
+        f"(estimation {summary.timings.get('estimate', 0):.1f} s; load average {load:.1f} before, {load_after:.1f} after)"
+    )
     kiss_cpu = sum(o.kiss.cpu_seconds for o in summary.recordings if o.kiss)
-    print(f"  CPU time: main process {cpu_main:.1f} s, workers {cpu_workers - kiss_cpu:.1f} s + kiss-icp {kiss_cpu:.1f} s = "
-          f"{1000 * (cpu_main + cpu_workers) / pairs:.0f} ms per pair; on {args.workers} otherwise idle cores that is "
-          f"~{pairs / idle_wall:.1f} pairs/s")
-    row = {"preset": preset, "wheel": 1000 * np.median(pooled["wheel"]), "refined": 1000 * np.median(pooled["refined"]),
-           "kiss": 1000 * np.median(pooled["kiss_icp"]) if pooled["kiss_icp"].size else float("nan"), "ratio": ratio,
-           "px": px, "wrong": wrong / max(accepted, 1), "pps": pairs / wall, "pps_idle": pairs / idle_wall, "load": load}
+    print(
+        f"  CPU time: main process {cpu_main:.1f} s, workers {cpu_workers - kiss_cpu:.1f} s + kiss-icp {kiss_cpu:.1f} s = "
+        f"{1000 * (cpu_main + cpu_workers) / pairs:.0f} ms per pair; on {args.workers} otherwise idle cores that is "
+        f"~{pairs / idle_wall:.1f} pairs/s"
+    )
+    row = {
+        "preset": preset,
+        "wheel": 1000 * np.median(pooled["wheel"]),
+        "refined": 1000 * np.median(pooled["refined"]),
+        "kiss": 1000 * np.median(pooled["kiss_icp"]) if pooled["kiss_icp"].size else float("nan"),
+        "ratio": ratio,
+        "px": px,
+        "wrong": wrong / max(accepted, 1),
+        "pps": pairs / wall,
+        "pps_idle": pairs / idle_wall,
+        "load": load,
+    }
     if args.compare_fusion:
-        chain = config.model_copy(update={"graph": config.graph.model_copy(update={"fusion": "chain"}),
-                                          "kiss_icp": config.kiss_icp.model_copy(update={"enabled": False}),
-                                          "report": None, "out": str(work / f"{preset}_poses_chain.zarr")})
+        chain = config.model_copy(
+            update={
+                "graph": config.graph.model_copy(update={"fusion": "chain"}),
+                "kiss_icp": config.kiss_icp.model_copy(update={"enabled": False}),
+                "report": None,
+                "out": str(work / f"{preset}_poses_chain.zarr"),
+            }
+        )
         with make_executor(None, args.workers) as executor:
             t = time.perf_counter()
             chained = refine(chain, executor, NullProgress())
             wall_chain = time.perf_counter() - t
         c = _pooled(chained.recordings, "refined", gap)
-        print(f"  fusion: chain of consecutive estimates only -> RPE{gap} median {1000 * np.median(c):.3f} mm, "
-              f"p95 {1000 * np.percentile(c, 95):.3f} mm ({chained.consecutive_pairs / wall_chain:.1f} pairs/s, no kiss-icp) "
-              f"vs pose graph {row['refined']:.3f} mm")
+        print(
+            f"  fusion: chain of consecutive estimates only -> RPE{gap} median {1000 * np.median(c):.3f} mm, "
+            f"p95 {1000 * np.percentile(c, 95):.3f} mm ({chained.consecutive_pairs / wall_chain:.1f} pairs/s, no kiss-icp) "
+            f"vs pose graph {row['refined']:.3f} mm"
+        )
     open_store(config.out, "poses")  # the written store validates
     return row
 
@@ -157,8 +201,11 @@ def _cpu() -> float:
 
 
 def _pooled(outputs: list, source: str, gap: int) -> np.ndarray:
-    values = [rpe(o.trajectories[source], o.trajectories["gt"], o.camera.T_base_camera, gap)[0]
-              for o in outputs if source in o.trajectories]
+    values = [
+        rpe(o.trajectories[source], o.trajectories["gt"], o.camera.T_base_camera, gap)[0]
+        for o in outputs
+        if source in o.trajectories
+    ]
     v = np.concatenate(values) if values else np.zeros(0)
     return v[np.isfinite(v)]
 

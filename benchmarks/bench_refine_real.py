@@ -59,8 +59,11 @@ def main() -> int:
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = parser.parse_args()
     if not real_data.available():
-        print(f"the real recordings are not there ({real_data.REAL}); this benchmark needs "
-              "../shared/data/real/tum_fr1_rpy and 7scenes_redkitchen", file=sys.stderr)
+        print(
+            f"the real recordings are not there ({real_data.REAL}); this benchmark needs "
+            "../shared/data/real/tum_fr1_rpy and 7scenes_redkitchen",
+            file=sys.stderr,
+        )
         return 2
     work = Path(args.work)
     shutil.rmtree(work, ignore_errors=True)
@@ -70,7 +73,7 @@ def main() -> int:
     load = os.getloadavg()[0]
     rows, speed = [], []
     for seq in sequences:
-        for every in ((4,) if args.quick else (1, 4)):
+        for every in (4,) if args.quick else (1, 4):
             sub = seq if every == 1 else seq.every(every)
             for kind in ("smooth", "rough"):
                 row, pairs_per_s = _case(work, sub, kind, overrides, args.workers)
@@ -116,8 +119,17 @@ def _case(work: Path, seq: real_data.RealSequence, kind: str, overrides: dict, w
         for gap in GAPS:
             if len(poses) <= gap:
                 continue
-            residuals = [pair_residual(depth[i], grey[i], depth[i + gap], grey[i + gap], seq.K,
-                                       invert(E) @ invert(poses[i + gap]) @ poses[i] @ E) for i in range(len(poses) - gap)]
+            residuals = [
+                pair_residual(
+                    depth[i],
+                    grey[i],
+                    depth[i + gap],
+                    grey[i + gap],
+                    seq.K,
+                    invert(E) @ invert(poses[i + gap]) @ poses[i] @ E,
+                )
+                for i in range(len(poses) - gap)
+            ]
             entry[f"depth_mm_{gap}"] = 1000 * float(np.nanmedian([r.depth_m for r in residuals]))
             entry[f"photo_{gap}"] = 1000 * float(np.nanmedian([r.photometric for r in residuals]))
             if source != "reference":
@@ -126,21 +138,28 @@ def _case(work: Path, seq: real_data.RealSequence, kind: str, overrides: dict, w
                 entry[f"rpe_deg_{gap}"] = float(np.nanmedian(r_err))
         row[source] = entry
     kiss = out.metrics.get("cross_checks", {}).get("kiss_icp", {})
-    row["kiss_icp_status"] = kiss.get("status") if kiss.get("status") != "ok" else \
-        ("tracking" if kiss.get("tracking") else f"not tracking ({kiss.get('reason', '')[:70]})")
+    row["kiss_icp_status"] = (
+        kiss.get("status")
+        if kiss.get("status") != "ok"
+        else ("tracking" if kiss.get("tracking") else f"not tracking ({kiss.get('reason', '')[:70]})")
+    )
     return row, (len(seq.stamp_ns) - 1) / seconds
 
 
 def _status(out) -> dict:  # noqa: ANN001
     from stages.refine.quality import STATUS_NAMES
 
-    return {name: int((out.status == code).sum()) for code, name in enumerate(STATUS_NAMES) if (out.status == code).any()}
+    return {
+        name: int((out.status == code).sum()) for code, name in enumerate(STATUS_NAMES) if (out.status == code).any()
+    }
 
 
 def _wide_pairs(work: Path, sequences: list[real_data.RealSequence], overrides: dict, workers: int) -> list[dict]:
     """Two-frame recordings far apart, with a bad prior on their motion."""
-    picks = {"tum_fr1_rpy": [(0, 11), (10, 21), (20, 31), (28, 39)],
-             "7scenes_redkitchen": [(0, 45), (20, 65), (40, 85), (60, 105)]}
+    picks = {
+        "tum_fr1_rpy": [(0, 11), (10, 21), (20, 31), (28, 39)],
+        "7scenes_redkitchen": [(0, 45), (20, 65), (40, 85), (60, 105)],
+    }
     rng = np.random.default_rng(7)
     rows = []
     E = real_data.T_BASE_CAMERA
@@ -151,20 +170,31 @@ def _wide_pairs(work: Path, sequences: list[real_data.RealSequence], overrides: 
             ref = seq.base_poses[[i, j]]
             T_bad = real_data.bad_pair_prior(invert(ref[0]) @ ref[1], rng)
             wheel = np.stack([ref[0], ref[0] @ T_bad])
-            pair = real_data.RealSequence(f"{seq.name}_{i}_{j}", seq.rgb[[i, j]], seq.depth_mm[[i, j]], seq.K,
-                                          seq.stamp_ns[[i, j]], seq.T_world_camera[[i, j]])
+            pair = real_data.RealSequence(
+                f"{seq.name}_{i}_{j}",
+                seq.rgb[[i, j]],
+                seq.depth_mm[[i, j]],
+                seq.K,
+                seq.stamp_ns[[i, j]],
+                seq.T_world_camera[[i, j]],
+            )
             raw = real_data.write_raw(work / f"{pair.name}.raw.zarr", pair, wheel, gt=ref)
             config = _config(raw, work / f"{pair.name}.poses.zarr", overrides)
             with make_executor(workers=workers) as executor:
                 out = refine(config, executor, NullProgress()).recordings[0]
             true = invert(E) @ invert(ref[1]) @ ref[0] @ E
-            entry = {"pair": pair.name, "baseline_m": float(np.linalg.norm((invert(ref[0]) @ ref[1])[:3, 3])),
-                     "status": _status(out)}
+            entry = {
+                "pair": pair.name,
+                "baseline_m": float(np.linalg.norm((invert(ref[0]) @ ref[1])[:3, 3])),
+                "status": _status(out),
+            }
             depth = pair.depth_mm.astype(np.float32) * np.float32(1e-3)
             grey = [to_grey(c) for c in pair.rgb]
             for source, poses in (("wheel", wheel), ("refined", out.trajectories["refined"]), ("reference", ref)):
                 T = invert(E) @ invert(poses[1]) @ poses[0] @ E
-                entry[f"{source}_align_mm"] = 1000 * pair_residual(depth[0], grey[0], depth[1], grey[1], seq.K, T).depth_m
+                entry[f"{source}_align_mm"] = (
+                    1000 * pair_residual(depth[0], grey[0], depth[1], grey[1], seq.K, T).depth_m
+                )
                 if source == "reference":
                     continue
                 D = invert(true) @ T
@@ -175,10 +205,14 @@ def _wide_pairs(work: Path, sequences: list[real_data.RealSequence], overrides: 
 
 
 def _print(rows: list[dict], wide: list[dict], speed: list[float], load_before: float, load_after: float) -> None:
-    print("\nalignment after moving frame i into i+gap (median |depth residual| mm / median |grey residual| x1000) "
-          "and RPE vs reference (mm)")
-    header = f"{'case':<34}{'gap':>4} | {'wheel':>17} | {'refined':>17} | {'reference':>11} | {'ref/refd':>8} | " \
-             f"{'RPE wheel':>9} {'RPE ref.':>9} | {'kiss RPE':>8}"
+    print(
+        "\nalignment after moving frame i into i+gap (median |depth residual| mm / median |grey residual| x1000) "
+        "and RPE vs reference (mm)"
+    )
+    header = (
+        f"{'case':<34}{'gap':>4} | {'wheel':>17} | {'refined':>17} | {'reference':>11} | {'ref/refd':>8} | "
+        f"{'RPE wheel':>9} {'RPE ref.':>9} | {'kiss RPE':>8}"
+    )
     print(header)
     print("-" * len(header))
     worse, within = [], []
@@ -190,33 +224,45 @@ def _print(rows: list[dict], wide: list[dict], speed: list[float], load_before: 
             w, r, g = row["wheel"], row["refined"], row["reference"]
             ratio = r[key] / g[key]
             kiss = row.get("kiss_icp", {}).get(f"rpe_mm_{gap}")
-            print(f"{row['case']:<34}{gap:>4} | {w[key]:7.2f} / {w[f'photo_{gap}']:6.1f} | {r[key]:7.2f} / "
-                  f"{r[f'photo_{gap}']:6.1f} | {g[key]:5.2f}/{g[f'photo_{gap}']:5.1f} | {ratio:8.2f} | "
-                  f"{w[f'rpe_mm_{gap}']:9.2f} {r[f'rpe_mm_{gap}']:9.2f} | "
-                  f"{'-' if kiss is None else f'{kiss:8.2f}':>8}")
+            print(
+                f"{row['case']:<34}{gap:>4} | {w[key]:7.2f} / {w[f'photo_{gap}']:6.1f} | {r[key]:7.2f} / "
+                f"{r[f'photo_{gap}']:6.1f} | {g[key]:5.2f}/{g[f'photo_{gap}']:5.1f} | {ratio:8.2f} | "
+                f"{w[f'rpe_mm_{gap}']:9.2f} {r[f'rpe_mm_{gap}']:9.2f} | "
+                f"{'-' if kiss is None else f'{kiss:8.2f}':>8}"
+            )
             worse.append(r[key] > w[key])
             if gap == 6 and row["case"].endswith("rough"):
                 within.append(ratio)
         print(f"{'':<34}     status {row['status']}, kiss-icp {row['kiss_icp_status']}, {row['seconds']:.1f} s")
     print(f"\nrefined aligns worse than wheel in {sum(worse)} of {len(worse)} (case, gap) cells (target 0)")
     if within:
-        print(f"rough priors, gap 6: refined / reference depth residual {', '.join(f'{v:.2f}' for v in within)} "
-              f"(target <= 1.25; worst {max(within):.2f})")
-    print("\nwide-baseline pairs, bad prior (10 % scale, 3 deg yaw, 3 cm): relative-pose error vs the reference, and "
-          "alignment (median |depth residual| of frame i moved into j)")
+        print(
+            f"rough priors, gap 6: refined / reference depth residual {', '.join(f'{v:.2f}' for v in within)} "
+            f"(target <= 1.25; worst {max(within):.2f})"
+        )
+    print(
+        "\nwide-baseline pairs, bad prior (10 % scale, 3 deg yaw, 3 cm): relative-pose error vs the reference, and "
+        "alignment (median |depth residual| of frame i moved into j)"
+    )
     for e in wide:
-        print(f"  {e['pair']:<28} {e['baseline_m']:.2f} m  wheel {e['wheel_mm']:6.1f} mm {e['wheel_deg']:5.2f} deg  "
-              f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  | aligned: wheel {e['wheel_align_mm']:5.1f} "
-              f"refined {e['refined_align_mm']:5.1f} reference {e['reference_align_mm']:5.1f} mm  {e['status']}")
+        print(
+            f"  {e['pair']:<28} {e['baseline_m']:.2f} m  wheel {e['wheel_mm']:6.1f} mm {e['wheel_deg']:5.2f} deg  "
+            f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  | aligned: wheel {e['wheel_align_mm']:5.1f} "
+            f"refined {e['refined_align_mm']:5.1f} reference {e['reference_align_mm']:5.1f} mm  {e['status']}"
+        )
     if wide:
         ratio = np.median([e["refined_mm"] for e in wide]) / np.median([e["wheel_mm"] for e in wide])
         align = np.median([e["refined_align_mm"] for e in wide]) / np.median([e["wheel_align_mm"] for e in wide])
         better = sum(e["refined_align_mm"] <= e["reference_align_mm"] for e in wide)
-        print(f"  median refined / wheel: pose error {ratio:.2f} (target <= 0.6), alignment residual {align:.2f}; "
-              f"worst pose-error ratio {max(e['refined_mm'] / e['wheel_mm'] for e in wide):.2f}; refined aligns as well "
-              f"as or better than the reference poses in {better} of {len(wide)} pairs")
-    print(f"\nspeed: {min(speed):.1f}-{max(speed):.1f} consecutive pairs/s per case at 640x480 (whole stage, small "
-          f"recordings: start-up included); load average {load_before:.1f} before, {load_after:.1f} after")
+        print(
+            f"  median refined / wheel: pose error {ratio:.2f} (target <= 0.6), alignment residual {align:.2f}; "
+            f"worst pose-error ratio {max(e['refined_mm'] / e['wheel_mm'] for e in wide):.2f}; refined aligns as well "
+            f"as or better than the reference poses in {better} of {len(wide)} pairs"
+        )
+    print(
+        f"\nspeed: {min(speed):.1f}-{max(speed):.1f} consecutive pairs/s per case at 640x480 (whole stage, small "
+        f"recordings: start-up included); load average {load_before:.1f} before, {load_after:.1f} after"
+    )
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import zarr
 from data_schema import create_store, open_store
 from data_schema.provenance import EXTRACT_RUN_KEY, raw_fingerprint
 from data_schema.registration import read_pairs
-from models.registration import compute_shift, relative_camera_motion, splat_index, warp, warp_with_index, resize_shift
+from models.registration import compute_shift, relative_camera_motion, resize_shift, splat_index, warp, warp_with_index
 from stages.extract import ExtractConfig
 from stages.extract import run as extract
 from stages.register import RegisterConfig
@@ -62,8 +62,13 @@ def write_poses(raw_path: Path, out: Path) -> None:
             writer.write_array(group, "wheel", g["wheel_pose"][:])
             writer.write_array(group, "refined", g["gt_pose"][:])
             writer.write_array(group, "gt", g["gt_pose"][:])
-            for k, v in {"source": np.arange(n - 1), "target": np.arange(1, n), "fitness": np.ones(n - 1),
-                         "rmse": np.zeros(n - 1), "status": np.zeros(n - 1)}.items():
+            for k, v in {
+                "source": np.arange(n - 1),
+                "target": np.arange(1, n),
+                "fitness": np.ones(n - 1),
+                "rmse": np.zeros(n - 1),
+                "status": np.zeros(n - 1),
+            }.items():
                 writer.write_array(group, f"pair/{k}", v)
 
 
@@ -77,17 +82,30 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
         t0 = time.perf_counter()
-        simulate(SimulateConfig(out=str(base / "bags"), recordings=1, duration=args.seconds), InlineExecutor(), NullProgress())
-        extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")), InlineExecutor(), NullProgress())
+        simulate(
+            SimulateConfig(out=str(base / "bags"), recordings=1, duration=args.seconds),
+            InlineExecutor(),
+            NullProgress(),
+        )
+        extract(
+            ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")), InlineExecutor(), NullProgress()
+        )
         write_poses(base / "raw.zarr", base / "poses.zarr")
-        draw_sequences(SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")), None, NullProgress())
-        print(f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted ({time.perf_counter() - t0:.0f} s)\n")
+        draw_sequences(
+            SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")), None, NullProgress()
+        )
+        print(
+            f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted ({time.perf_counter() - t0:.0f} s)\n"
+        )
         raw = zarr.open_group(str(base / "raw.zarr"), mode="r")
         name = next(iter(raw.group_keys()))
         g = raw[name]
         depth = torch.from_numpy(g["depth"][:9].astype(np.float32) / 1000)
         poses = torch.from_numpy(g["gt_pose"][:9])
-        E, K = torch.tensor(g.attrs["T_base_camera"], dtype=torch.float64), torch.tensor(g.attrs["K"], dtype=torch.float64)
+        E, K = (
+            torch.tensor(g.attrs["T_base_camera"], dtype=torch.float64),
+            torch.tensor(g.attrs["K"], dtype=torch.float64),
+        )
         T = relative_camera_motion(E, poses[:8], poses[1:9])
 
         print("== Δ (compute_shift), 640x480, real simulator depth, ground-truth motion")
@@ -95,7 +113,9 @@ def main() -> None:
             torch.set_num_threads(n_threads)
             for batch in (1, 8):
                 med, best = timed(lambda: compute_shift(depth[:batch], T[:batch], K), args.repeats)
-                print(f"  CPU {n_threads} thread(s), batch {batch}: {batch / med:7.1f} pairs/s  (best {batch / best:7.1f})")
+                print(
+                    f"  CPU {n_threads} thread(s), batch {batch}: {batch / med:7.1f} pairs/s  (best {batch / best:7.1f})"
+                )
         torch.set_num_threads(threads)
         if torch.cuda.is_available():
             dc, Tc, Kc = depth[:8].cuda(), T[:8].cuda(), K.cuda()
@@ -120,15 +140,21 @@ def main() -> None:
             fb_med, fb_best = timed(forward_backward, args.repeats)
             index = splat_index(*resize_shift(shift, z, (120, 160)))
             g_med, _ = timed(lambda: warp_with_index(features, *index), args.repeats)
-            print(f"  CPU {n_threads} thread(s): forward {1e3 * f_med:6.1f} ms, forward+backward {1e3 * fb_med:6.1f} ms "
-                  f"(best {1e3 * fb_best:.1f}); with the resize+z-buffer reused (ShiftField): forward {1e3 * g_med:.1f} ms")
+            print(
+                f"  CPU {n_threads} thread(s): forward {1e3 * f_med:6.1f} ms, forward+backward {1e3 * fb_med:6.1f} ms "
+                f"(best {1e3 * fb_best:.1f}); with the resize+z-buffer reused (ShiftField): forward {1e3 * g_med:.1f} ms"
+            )
         torch.set_num_threads(threads)
 
         print("\n== croptrail register end to end (read depth, Δ, fixed-point encode, zstd, sharded atomic write)")
         for workers in (1, 2):
-            cfg = RegisterConfig(raw=str(base / "raw.zarr"), poses=str(base / "poses.zarr"),
-                                 sequences=str(base / "sequences.zarr"), out=str(base / f"reg{workers}.zarr"),
-                                 sources=["wheel", "gt"])
+            cfg = RegisterConfig(
+                raw=str(base / "raw.zarr"),
+                poses=str(base / "poses.zarr"),
+                sequences=str(base / "sequences.zarr"),
+                out=str(base / f"reg{workers}.zarr"),
+                sources=["wheel", "gt"],
+            )
             start = time.perf_counter()
             if workers == 1:
                 summary = register(cfg, InlineExecutor(), NullProgress())
@@ -136,8 +162,10 @@ def main() -> None:
                 with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
                     summary = register(cfg, pool, NullProgress())
             wall = time.perf_counter() - start
-            print(f"  {workers} worker(s): {summary.pairs / wall:6.1f} pairs (registered frames)/s "
-                  f"({summary.pairs} pairs in {wall:.1f} s{', incl. worker start-up' if workers > 1 else ''})")
+            print(
+                f"  {workers} worker(s): {summary.pairs / wall:6.1f} pairs (registered frames)/s "
+                f"({summary.pairs} pairs in {wall:.1f} s{', incl. worker start-up' if workers > 1 else ''})"
+            )
         size = sum(f.stat().st_size for f in (base / "reg1.zarr").rglob("*") if f.is_file())
         print(f"  store: {size / 1e6:.0f} MB for {summary.pairs} pairs ({size / summary.pairs / 1e3:.0f} kB per pair)")
 
@@ -155,7 +183,7 @@ def main() -> None:
         def on_the_fly() -> None:
             f = seq_frames[int(next(picks))]
             frames = np.sort(np.unique(f))
-            block = g["depth"][int(frames[0]):int(frames[-1]) + 1]
+            block = g["depth"][int(frames[0]) : int(frames[-1]) + 1]
             d = torch.from_numpy(block[f[:-1] - frames[0]].astype(np.float32) / 1000)
             compute_shift(d, relative_camera_motion(E, gt[f[:-1]], gt[f[1:]]), K)
 

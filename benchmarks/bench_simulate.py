@@ -31,9 +31,13 @@ def main() -> None:
             summary = simulate(config, executor, NullProgress())
         elapsed = time.perf_counter() - start
     frames = sum(r.frames for r in summary.recordings)
-    print(f"{args.preset} 640x480: {frames} frames in {elapsed:.1f} s with {workers} worker(s) "
-          f"(incl. process start-up and scene building)")
-    print(f"simulate throughput: {frames / elapsed:.1f} frames/s  (target >= 10: {'met' if frames / elapsed >= 10 else 'NOT met'})")
+    print(
+        f"{args.preset} 640x480: {frames} frames in {elapsed:.1f} s with {workers} worker(s) "
+        f"(incl. process start-up and scene building)"
+    )
+    print(
+        f"simulate throughput: {frames / elapsed:.1f} frames/s  (target >= 10: {'met' if frames / elapsed >= 10 else 'NOT met'})"
+    )
 
 
 if __name__ == "__main__":

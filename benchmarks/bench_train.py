@@ -48,27 +48,54 @@ def build_stores(base: Path) -> Path:
     from stages.simulate import SimulateConfig
     from stages.simulate import run as simulate
 
-    print(f"building a small simulated field data set in {base} (simulate, extract, refine, sequences, register) ...",
-          flush=True)
+    print(
+        f"building a small simulated field data set in {base} (simulate, extract, refine, sequences, register) ...",
+        flush=True,
+    )
     simulate(SimulateConfig(out=str(base / "bags"), recordings=3, duration=4.0), InlineExecutor(), NullProgress())
     extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")), InlineExecutor(), NullProgress())
     with ProcessPoolExecutor(2) as pool:
-        refine(RefineConfig(raw=str(base / "raw.zarr"), out=str(base / "poses.zarr"), report=None), pool, NullProgress())
-    sequences(SequencesConfig.model_validate({
-        "raw": str(base / "raw.zarr"), "out": str(base / "sequences.zarr"),
-        "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
-    }), None, NullProgress())
+        refine(
+            RefineConfig(raw=str(base / "raw.zarr"), out=str(base / "poses.zarr"), report=None), pool, NullProgress()
+        )
+    sequences(
+        SequencesConfig.model_validate(
+            {
+                "raw": str(base / "raw.zarr"),
+                "out": str(base / "sequences.zarr"),
+                "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
+            }
+        ),
+        None,
+        NullProgress(),
+    )
     with ProcessPoolExecutor(2) as pool:
-        register(RegisterConfig(raw=str(base / "raw.zarr"), poses=str(base / "poses.zarr"),
-                                sequences=str(base / "sequences.zarr"), out=str(base / "registration.zarr"),
-                                sources=["refined"]), pool, NullProgress())
+        register(
+            RegisterConfig(
+                raw=str(base / "raw.zarr"),
+                poses=str(base / "poses.zarr"),
+                sequences=str(base / "sequences.zarr"),
+                out=str(base / "registration.zarr"),
+                sources=["refined"],
+            ),
+            pool,
+            NullProgress(),
+        )
     return base
 
 
 def config_for(stores: Path, model: str, args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(model=model, spacing="random", odometry="refined", raw=str(stores / "raw.zarr"),
-                       sequences=str(stores / "sequences.zarr"), registration=str(stores / "registration.zarr"),
-                       width=args.width, size=tuple(args.size), batch_size=args.batch)  # type: ignore[arg-type]
+    return TrainConfig(
+        model=model,
+        spacing="random",
+        odometry="refined",
+        raw=str(stores / "raw.zarr"),
+        sequences=str(stores / "sequences.zarr"),
+        registration=str(stores / "registration.zarr"),
+        width=args.width,
+        size=tuple(args.size),
+        batch_size=args.batch,
+    )  # type: ignore[arg-type]
 
 
 def step_times(stores: Path, args: argparse.Namespace) -> dict[str, list[float]]:
@@ -80,8 +107,9 @@ def step_times(stores: Path, args: argparse.Namespace) -> dict[str, list[float]]
         dataset = make_dataset(inputs, config, "train")
         batches = list(DataLoader(dataset, batch_size=args.batch, shuffle=False))[: args.steps]
         torch.manual_seed(0)
-        task = SegmentationTask(model, inputs.num_classes, "field", args.width, inputs.class_names, inputs.weights,
-                                inputs.frequencies).train()
+        task = SegmentationTask(
+            model, inputs.num_classes, "field", args.width, inputs.class_names, inputs.weights, inputs.frequencies
+        ).train()
         setups[model] = (task, torch.optim.Adam(task.parameters(), 1e-3), batches)
     times: dict[str, list[float]] = {m: [] for m in args.models}
     for _ in range(args.rounds):
@@ -124,8 +152,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
         stores = args.stores or build_stores(Path(tmp))
-        print(f"stores: {stores}; width {args.width:g}, input {args.size[0]}x{args.size[1]}, batch {args.batch}, "
-              f"N = 5, {args.threads} torch thread(s)")
+        print(
+            f"stores: {stores}; width {args.width:g}, input {args.size[0]}x{args.size[1]}, batch {args.batch}, "
+            f"N = 5, {args.threads} torch thread(s)"
+        )
         times = step_times(stores, args)
         base = statistics.median(times["unet"]) if "unet" in times else None
         print(f"\n{'model':10s} {'ms / batch (best)':>18s} {'samples/s':>10s} {'x UNet':>7s}")
@@ -141,7 +171,9 @@ def main() -> None:
             what = {"unet": "last frame only", "t-atte": "5 frames", "st-atte": "5 frames + Δ"}[model]
             for workers in (0, 2):
                 rate, n = loader_rate(stores, model, workers, args)
-                print(f"{model + ' (' + what + ')':32s} {workers:7d} {rate:10.1f}   ({n} samples{', registered' if is_registered(model) else ''})")
+                print(
+                    f"{model + ' (' + what + ')':32s} {workers:7d} {rate:10.1f}   ({n} samples{', registered' if is_registered(model) else ''})"
+                )
 
 
 if __name__ == "__main__":

@@ -142,7 +142,9 @@ _RESIDUAL = _design()
 def _patch_residuals(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
     h, w = depth.shape
     gh, gw = h // PATCH, w // PATCH
-    tiles = depth[: gh * PATCH, : gw * PATCH].reshape(gh, PATCH, gw, PATCH).transpose(0, 2, 1, 3).reshape(-1, PATCH * PATCH)
+    tiles = (
+        depth[: gh * PATCH, : gw * PATCH].reshape(gh, PATCH, gw, PATCH).transpose(0, 2, 1, 3).reshape(-1, PATCH * PATCH)
+    )
     tiles = tiles.astype(np.float64)
     valid = (tiles > 0).all(axis=1)
     res = tiles @ _RESIDUAL.T
@@ -206,8 +208,10 @@ def _plane_sweep(cfg: object, name: str, ranges: np.ndarray, seed: int = 0, exam
     shown = ranges[np.argmin(np.abs(ranges - example_at))]
     for z0 in ranges:
         z = (z0 / (1 + tilt * 0.5)).astype(np.float32)
-        fit.add(depth_sensor(z, np.full((480, 640, 3), 0.5, np.float32), cfg, rng).astype(np.float64) / 1000,
-                example=bool(z0 == shown))
+        fit.add(
+            depth_sensor(z, np.full((480, 640, 3), 0.5, np.float32), cfg, rng).astype(np.float64) / 1000,
+            example=bool(z0 == shown),
+        )
     return fit
 
 
@@ -220,7 +224,9 @@ def fit_correlation(real: list[Fit]) -> tuple[float, float, np.ndarray]:
     best = (np.inf, 0.0, 0.0)
     for share in (0.7, 0.8, 0.85, 0.9):
         for length in (3.0, 4.0, 5.0, 6.0, 8.0):
-            sweep = _plane_sweep(DepthNoise(correlated_share=share, correlation_px=length), "grid", np.arange(0.5, 3.01, 0.5))
+            sweep = _plane_sweep(
+                DepthNoise(correlated_share=share, correlation_px=length), "grid", np.arange(0.5, 3.01, 0.5)
+            )
             err = float(((sweep.acf().mean(axis=0) - target)[1:6] ** 2).sum())
             best = min(best, (err, share, length))
     return best[1], best[2], target
@@ -274,7 +280,9 @@ def table(fits: list[Fit]) -> str:
         rho1, length = f.correlation()
         z = f.all_z
         span = f"{np.percentile(z, 5):.1f}-{np.percentile(z, 95):.1f}" if len(z) else "-"
-        rows.append(f"{f.name:28s} {len(z):7d} {span:>9s} {a * 1000:11.2f} {p:6.2f} {rho1:6.2f} {length:6.1f} {f.step_at_1m_mm():10.2f}")
+        rows.append(
+            f"{f.name:28s} {len(z):7d} {span:>9s} {a * 1000:11.2f} {p:6.2f} {rho1:6.2f} {length:6.1f} {f.step_at_1m_mm():10.2f}"
+        )
     return "\n".join(rows)
 
 
@@ -349,7 +357,10 @@ def plot(real: list[Fit], sim: list[Fit], sweep: Fit, out: Path) -> None:
     ax.axhline(0, color="0.5", lw=0.8)
     ax.set_xlabel("lag, px (mean of rows and columns)")
     ax.set_ylabel("autocorrelation of the residual")
-    ax.set_title("spatial autocorrelation within 15x15 patches\n(the plane fit pulls every curve down at large lags)", fontsize=10)
+    ax.set_title(
+        "spatial autocorrelation within 15x15 patches\n(the plane fit pulls every curve down at large lags)",
+        fontsize=10,
+    )
     ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)
 
@@ -358,9 +369,21 @@ def plot(real: list[Fit], sim: list[Fit], sweep: Fit, out: Path) -> None:
 
     d = DepthNoise()
     zq = np.linspace(0.8, 1.5, 50)
-    ax.plot(zq, zq**2 * 1000 / (8 * 580 * 0.075), color="tab:blue", lw=4, alpha=0.3, label="Kinect v1: 1/8 px, f b = 43.5 px m")
-    ax.plot(zq, zq**2 * 1000 * d.disparity_step_px / d.focal_baseline, "k:", lw=1.5,
-            label=f"simulator: {d.disparity_step_px:.4f} px, f b = {d.focal_baseline:.1f} px m")
+    ax.plot(
+        zq,
+        zq**2 * 1000 / (8 * 580 * 0.075),
+        color="tab:blue",
+        lw=4,
+        alpha=0.3,
+        label="Kinect v1: 1/8 px, f b = 43.5 px m",
+    )
+    ax.plot(
+        zq,
+        zq**2 * 1000 * d.disparity_step_px / d.focal_baseline,
+        "k:",
+        lw=1.5,
+        label=f"simulator: {d.disparity_step_px:.4f} px, f b = {d.focal_baseline:.1f} px m",
+    )
     for f in real + noisy[:1] + [sweep]:
         pairs = np.concatenate(f.gaps) if f.gaps else np.zeros((0, 2))
         if len(pairs) == 0:
@@ -368,15 +391,23 @@ def plot(real: list[Fit], sim: list[Fit], sweep: Fit, out: Path) -> None:
         bins = np.arange(0.8, 1.51, 0.05)
         idx = np.digitize(pairs[:, 0], bins) - 1
         used = [b for b in range(len(bins) - 1) if (idx == b).sum() > 3]
-        ax.plot([0.5 * (bins[b] + bins[b + 1]) for b in used], [np.median(pairs[idx == b, 1]) * 1000 for b in used],
-                ms=4, label=f"{f.name} ({f.step_at_1m_mm():.2f} mm at 1 m)", **style(f))
+        ax.plot(
+            [0.5 * (bins[b] + bins[b + 1]) for b in used],
+            [np.median(pairs[idx == b, 1]) * 1000 for b in used],
+            ms=4,
+            label=f"{f.name} ({f.step_at_1m_mm():.2f} mm at 1 m)",
+            **style(f),
+        )
     ax.set_xlabel("range z, m")
     ax.set_ylabel("gap between neighbouring depth values, mm")
     ax.set_title("depth quantisation: disparity steps, z^2\n(data published in whole mm show 1 mm stairs)", fontsize=10)
     ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)
-    fig.suptitle("Depth noise: real Kinect v1 frames (shared/data/real) vs the simulator's D435i model, "
-                 "one estimator (benchmarks/fit_depth_noise.py)", fontsize=12)
+    fig.suptitle(
+        "Depth noise: real Kinect v1 frames (shared/data/real) vs the simulator's D435i model, "
+        "one estimator (benchmarks/fit_depth_noise.py)",
+        fontsize=12,
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     import io
 
@@ -397,8 +428,11 @@ def main() -> int:
     parser.add_argument("--no-grid", action="store_true", help="skip the grid search for the correlation defaults")
     args = parser.parse_args()
     if not args.real.is_dir():
-        print(f"fit_depth_noise: no real data at {args.real}: it holds the real RGB-D frames (shared/data/real "
-              "in the project's workspace). Pass --real DIR to point at them.", file=sys.stderr)
+        print(
+            f"fit_depth_noise: no real data at {args.real}: it holds the real RGB-D frames (shared/data/real "
+            "in the project's workspace). Pass --real DIR to point at them.",
+            file=sys.stderr,
+        )
         return 2
     real = load_real(args.real, args.frames)
     if not real:
@@ -409,19 +443,27 @@ def main() -> int:
     print(table(real + sim + [sweep]))
     offsets = colour_depth_offsets_ms(args.real)
     if len(offsets):
-        print(f"\ncolour-depth stamp offset, tum_fr1_rpy associations: median {np.median(offsets):.1f} ms, "
-              f"range {offsets.min():.1f}-{offsets.max():.1f} ms (Kinect v1, unsynchronised)")
+        print(
+            f"\ncolour-depth stamp offset, tum_fr1_rpy associations: median {np.median(offsets):.1f} ms, "
+            f"range {offsets.min():.1f}-{offsets.max():.1f} ms (Kinect v1, unsynchronised)"
+        )
     from stages.simulate.config import DepthNoise
 
     d = DepthNoise()
     if not args.no_grid:
         share, length, target = fit_correlation(real)
-        print(f"\nreal autocorrelation, mean of the data sets, lags 0-{LAGS - 1}: {np.array2string(target, precision=2)}")
-        print(f"best simulator match (grid over correlated_share x correlation_px): share {share}, {length} px "
-              f"(defaults: {d.correlated_share}, {d.correlation_px} px)")
-    print(f"\nsimulator defaults: sigma_at_1m {d.sigma_at_1m * 1000:.2f} mm, correlated_share {d.correlated_share}, "
-          f"correlation_px {d.correlation_px}, disparity step {d.disparity_step_px:.4f} px at f b = "
-          f"{d.focal_baseline:.1f} px m -> {d.disparity_step_px / d.focal_baseline * 1000:.2f} mm at 1 m")
+        print(
+            f"\nreal autocorrelation, mean of the data sets, lags 0-{LAGS - 1}: {np.array2string(target, precision=2)}"
+        )
+        print(
+            f"best simulator match (grid over correlated_share x correlation_px): share {share}, {length} px "
+            f"(defaults: {d.correlated_share}, {d.correlation_px} px)"
+        )
+    print(
+        f"\nsimulator defaults: sigma_at_1m {d.sigma_at_1m * 1000:.2f} mm, correlated_share {d.correlated_share}, "
+        f"correlation_px {d.correlation_px}, disparity step {d.disparity_step_px:.4f} px at f b = "
+        f"{d.focal_baseline:.1f} px m -> {d.disparity_step_px / d.focal_baseline * 1000:.2f} mm at 1 m"
+    )
     plot(real, sim, sweep, args.out)
     print(f"\nwrote {args.out}")
     return 0

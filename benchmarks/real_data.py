@@ -39,8 +39,8 @@ T_BASE_CAMERA = make_pose(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.
 @dataclass
 class RealSequence:
     name: str
-    rgb: NDArray[np.uint8]            # [n, h, w, 3]
-    depth_mm: NDArray[np.uint16]      # [n, h, w]
+    rgb: NDArray[np.uint8]  # [n, h, w, 3]
+    depth_mm: NDArray[np.uint16]  # [n, h, w]
     K: NDArray[np.float64]
     stamp_ns: NDArray[np.int64]
     T_world_camera: NDArray[np.float64]
@@ -52,8 +52,9 @@ class RealSequence:
 
     def every(self, k: int) -> RealSequence:
         s = slice(None, None, k)
-        return RealSequence(f"{self.name}_every{k}", self.rgb[s], self.depth_mm[s], self.K, self.stamp_ns[s],
-                            self.T_world_camera[s])
+        return RealSequence(
+            f"{self.name}_every{k}", self.rgb[s], self.depth_mm[s], self.K, self.stamp_ns[s], self.T_world_camera[s]
+        )
 
 
 def available() -> bool:
@@ -65,8 +66,12 @@ def load_tum_fr1_rpy() -> RealSequence:
     rows = [line.split() for line in (root / "associations.txt").read_text().splitlines() if line.strip()]
     rgb = np.stack([cv2.cvtColor(cv2.imread(str(root / r[1]), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for r in rows])
     # TUM depth: 5000 per metre -> millimetres
-    depth = np.stack([(cv2.imread(str(root / r[3]), cv2.IMREAD_UNCHANGED).astype(np.float64) / 5.0).round()
-                      .astype(np.uint16) for r in rows])
+    depth = np.stack(
+        [
+            (cv2.imread(str(root / r[3]), cv2.IMREAD_UNCHANGED).astype(np.float64) / 5.0).round().astype(np.uint16)
+            for r in rows
+        ]
+    )
     stamps = np.array([int(round(float(r[0]) * 1e9)) for r in rows], dtype=np.int64)
     gt_t, gt = read_tum(root / "groundtruth.txt")
     poses, _ = interpolate_poses(gt_t, gt, stamps, outside="clamp")
@@ -79,7 +84,11 @@ def load_7scenes_redkitchen() -> RealSequence:
     which a real pipeline drops: its KinectFusion pose moved on while the image did not)."""
     root = REAL / "7scenes_redkitchen"
     dup_file = root / "duplicates.txt"
-    duplicates = {int(line) for line in dup_file.read_text().split("\n") if line.strip().isdigit()} if dup_file.exists() else set()
+    duplicates = (
+        {int(line) for line in dup_file.read_text().split("\n") if line.strip().isdigit()}
+        if dup_file.exists()
+        else set()
+    )
     files = sorted((root / "data").glob("frame-*.color.jpg"))
     index = [int(f.name.split("-")[1].split(".")[0]) for f in files]
     keep = [(i, f) for i, f in zip(index, files, strict=True) if i not in duplicates]
@@ -105,8 +114,9 @@ def make_prior(reference: NDArray[np.float64], kind: str, seed: int = 0) -> NDAr
         rot = Rotation.from_matrix(step[:3, :3]).as_rotvec() * 1.02
         t = step[:3, 3] * scale
         if kind == "rough":
-            rot = (Rotation.from_rotvec([0, 0, np.radians(0.4) * rng.standard_normal()])
-                   * Rotation.from_rotvec(rot)).as_rotvec()
+            rot = (
+                Rotation.from_rotvec([0, 0, np.radians(0.4) * rng.standard_normal()]) * Rotation.from_rotvec(rot)
+            ).as_rotvec()
             t = t + 0.0015 * rng.standard_normal(3)
         elif kind != "smooth":
             raise ValueError(f"unknown prior kind {kind!r}")
@@ -123,15 +133,23 @@ def bad_pair_prior(T_bi_bj: NDArray[np.float64], rng: np.random.Generator) -> ND
     return make_pose(R, T_bi_bj[:3, 3] * 1.1 + 0.03 * direction)
 
 
-def write_raw(path: Path, sequence: RealSequence, wheel: NDArray[np.float64], *,
-              gt: NDArray[np.float64] | None = None) -> Path:
+def write_raw(
+    path: Path, sequence: RealSequence, wheel: NDArray[np.float64], *, gt: NDArray[np.float64] | None = None
+) -> Path:
     """A raw store with one recording: the real frames, ``wheel`` as its wheel odometry, ``gt`` as ground truth."""
     from data_schema.store import create_store
 
     n, h, w = sequence.depth_mm.shape
     with create_store(path, "raw", provenance={"inputs": [str(REAL / sequence.name)], "config": {}}) as writer:
-        attrs = {"K": sequence.K, "distortion": np.zeros(5), "image_size": [w, h], "T_base_camera": T_BASE_CAMERA,
-                 "class_names": ["background", "object"], "frame_ids": {"camera": "camera"}, "topics": {}}
+        attrs = {
+            "K": sequence.K,
+            "distortion": np.zeros(5),
+            "image_size": [w, h],
+            "T_base_camera": T_BASE_CAMERA,
+            "class_names": ["background", "object"],
+            "frame_ids": {"camera": "camera"},
+            "topics": {},
+        }
         group = writer.group(sequence.name, attrs=attrs)
         writer.write_array(group, "stamp_ns", sequence.stamp_ns)
         writer.write_array(group, "rgb", sequence.rgb)

@@ -91,7 +91,9 @@ class SequenceDataset(Dataset[dict[str, Any]]):
                 f"register the pose source {self.source.pose_source!r} for spacing {self.source.spacing!r}."
             )
         group = registration.groups[name]
-        if not np.array_equal(group["frames"][:], self.frames) or not np.array_equal(group["recording"][:], self.recording_of):
+        if not np.array_equal(group["frames"][:], self.frames) or not np.array_equal(
+            group["recording"][:], self.recording_of
+        ):
             raise StoreError(
                 f"{self.source.registration}/{name} was computed for other samples than {self.source.sequences}/"
                 f"{self.source.spacing}; re-run `croptrail register` after `croptrail sequences`."
@@ -145,7 +147,7 @@ def read_frames(array: Any, frames: np.ndarray) -> np.ndarray:
     frames = np.asarray(frames, dtype=np.int64)
     breaks = np.flatnonzero(np.diff(frames) != 1) + 1
     runs = np.split(frames, breaks)
-    return np.concatenate([array[int(run[0]):int(run[-1]) + 1] for run in runs if len(run)], axis=0)
+    return np.concatenate([array[int(run[0]) : int(run[-1]) + 1] for run in runs if len(run)], axis=0)
 
 
 def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

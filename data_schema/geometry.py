@@ -207,7 +207,9 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[n
     """Stamps (ns, parsed exactly from the decimal text) and poses of a TUM trajectory file."""
     try:
         with open(path) as f:
-            lines = [(n, line.split()) for n, line in enumerate(f, 1) if line.strip() and not line.lstrip().startswith("#")]
+            lines = [
+                (n, line.split()) for n, line in enumerate(f, 1) if line.strip() and not line.lstrip().startswith("#")
+            ]
         if not lines:
             raise ValueError("the file holds no poses")
         for n, cols in lines:
@@ -217,6 +219,8 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[n
         rows = np.array(fields, dtype=np.float64)  # non-numeric fields: ValueError
         stamps = np.array([int((Decimal(r[0]) * 1_000_000_000).to_integral_value()) for r in fields], dtype=np.int64)
     except (OSError, ValueError, ArithmeticError) as exc:
-        raise GeometryError(f"cannot read TUM trajectory {path}: {exc}. Each line must be 't tx ty tz qx qy qz qw'.") from None
+        raise GeometryError(
+            f"cannot read TUM trajectory {path}: {exc}. Each line must be 't tx ty tz qx qy qz qw'."
+        ) from None
     _, poses = from_tum(rows)
     return stamps, poses

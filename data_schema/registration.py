@@ -32,7 +32,7 @@ def shift_scale(width: int, height: int) -> float:
     """The fixed-point step (px per stored unit) for images of this size: a power of two."""
     largest = max(int(width), int(height)) - 0.5  # |Δ| of a valid pixel stays below this
     k = min(FINEST_SCALE_LOG2, math.floor(math.log2(_INT16_MAX / largest)))
-    return 2.0 ** -k
+    return 2.0**-k
 
 
 def encode_shift(shift: NDArray[np.floating[Any]], scale: float) -> NDArray[np.int16]:

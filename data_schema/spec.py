@@ -88,32 +88,71 @@ def fixed_size(dim: str) -> int | None:
     """The size a dimension must have, or None for a free one."""
     return int(dim) if dim.isdigit() else FIXED_DIMS.get(dim)
 
+
 RAW = StoreSpec(
     kind="raw",
     levels=("recording",),
     description="Time-synchronised RGB-D frames, poses at camera stamps and native-rate streams, one group per bag.",
     arrays=(
         ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera (colour) stamp, ns since the epoch"),
-        ArraySpec("rgb", ("frame", "y", "x", "channel"), "uint8", None, description="colour image, RGB order", zstd_level=1),
+        ArraySpec(
+            "rgb", ("frame", "y", "x", "channel"), "uint8", None, description="colour image, RGB order", zstd_level=1
+        ),
         ArraySpec("depth", ("frame", "y", "x"), "uint16", "mm", description="depth aligned to colour, 0 = no reading"),
         ArraySpec("label", ("frame", "y", "x"), "uint8", None, description="class ids, 255 = not annotated"),
         ArraySpec("labeled", ("frame",), "bool", None, description="whether the frame carries an annotation"),
         ArraySpec("wheel_pose", ("frame", *POSE), "float64", "m", description="T_odom_base at each camera stamp"),
-        ArraySpec("gt_pose", ("frame", *POSE), "float64", "m", required=False,
-                  description="ground-truth T_world_base at each camera stamp, when the source has one"),
-        ArraySpec("rgbd_odom_pose", ("frame", *POSE), "float64", "m", required=False,
-                  description="T_odom_base from the data set's own RGB-D odometry (published BUP20/SB20 layout)"),
+        ArraySpec(
+            "gt_pose",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="ground-truth T_world_base at each camera stamp, when the source has one",
+        ),
+        ArraySpec(
+            "rgbd_odom_pose",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_odom_base from the data set's own RGB-D odometry (published BUP20/SB20 layout)",
+        ),
         ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
-        ArraySpec("wheel/twist", ("wheel_sample", "6"), "float64", "m/s, rad/s", required=False,
-                  description="body twist (vx, vy, vz, wx, wy, wz) in base_link"),
-        ArraySpec("wheel/twist_covariance", ("wheel_sample", "twist_row", "twist_col"), "float64", None, required=False,
-                  description="the message's twist covariance, row-major (vx..wz), as published (all zeros = unknown)"),
+        ArraySpec(
+            "wheel/twist",
+            ("wheel_sample", "6"),
+            "float64",
+            "m/s, rad/s",
+            required=False,
+            description="body twist (vx, vy, vz, wx, wy, wz) in base_link",
+        ),
+        ArraySpec(
+            "wheel/twist_covariance",
+            ("wheel_sample", "twist_row", "twist_col"),
+            "float64",
+            None,
+            required=False,
+            description="the message's twist covariance, row-major (vx..wz), as published (all zeros = unknown)",
+        ),
         ArraySpec("imu/stamp_ns", ("imu_sample",), "int64", "ns", required=False, description="IMU stamps"),
-        ArraySpec("imu/angular_velocity", ("imu_sample", "3"), "float64", "rad/s", required=False,
-                  description="gyro, in the IMU frame"),
-        ArraySpec("imu/linear_acceleration", ("imu_sample", "3"), "float64", "m/s^2", required=False,
-                  description="accelerometer, in the IMU frame"),
+        ArraySpec(
+            "imu/angular_velocity",
+            ("imu_sample", "3"),
+            "float64",
+            "rad/s",
+            required=False,
+            description="gyro, in the IMU frame",
+        ),
+        ArraySpec(
+            "imu/linear_acceleration",
+            ("imu_sample", "3"),
+            "float64",
+            "m/s^2",
+            required=False,
+            description="accelerometer, in the IMU frame",
+        ),
     ),
     group_attrs=("K", "distortion", "image_size", "T_base_camera", "class_names", "frame_ids", "topics"),
 )
@@ -128,55 +167,157 @@ POSES = StoreSpec(
     ),
     arrays=(
         ArraySpec("stamp_ns", ("frame",), "int64", "ns", description="camera stamps, as in raw.zarr"),
-        ArraySpec("wheel", ("frame", *POSE), "float64", "m",
-                  description="T_odom_base from wheel odometry, as in raw.zarr (NaN where it had none)"),
-        ArraySpec("refined", ("frame", *POSE), "float64", "m",
-                  description="T_odom_base from the factor graph (wheel, gyro and RGB-D odometry factors), anchored at the "
-                              "first wheel pose"),
-        ArraySpec("kiss_icp", ("frame", *POSE), "float64", "m", required=False,
-                  description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it aborted"),
-        ArraySpec("gt", ("frame", *POSE), "float64", "m", required=False,
-                  description="ground truth T_world_base, when the raw store has it"),
+        ArraySpec(
+            "wheel",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            description="T_odom_base from wheel odometry, as in raw.zarr (NaN where it had none)",
+        ),
+        ArraySpec(
+            "refined",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            description="T_odom_base from the factor graph (wheel, gyro and RGB-D odometry factors), anchored at the "
+            "first wheel pose",
+        ),
+        ArraySpec(
+            "kiss_icp",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it aborted",
+        ),
+        ArraySpec(
+            "gt",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="ground truth T_world_base, when the raw store has it",
+        ),
         ArraySpec("pair/source", ("pair",), "int32", None, description="source frame index i of each pair"),
         ArraySpec("pair/target", ("pair",), "int32", None, description="target frame index j of each pair"),
-        ArraySpec("pair/fitness", ("pair",), "float32", None,
-                  description="fraction of source depth samples landing on matching target depth (0 = no estimate)"),
-        ArraySpec("pair/rmse", ("pair",), "float32", "m", description="RMS depth residual of those inliers; NaN = no estimate"),
-        ArraySpec("pair/status", ("pair",), "uint8", None,
-                  description="0 = refined, 1 = fallback: worse than the prior, 2 = fallback: jump beyond the prior, "
-                              "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = down-weighted by the factor "
-                              "graph's robust kernel; only 0 enters the graph at full weight"),
-        ArraySpec("pair/flags", ("pair",), "uint8", None, required=False,
-                  description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior, "
-                              "8 = accepted on the geometry-only second try"),
-        ArraySpec("pair/motion", ("pair", *POSE), "float64", "m", required=False,
-                  description="T_cj_ci the trajectory was built from: the accepted estimate, else the prior"),
-        ArraySpec("pair/prior", ("pair", *POSE), "float64", "m", required=False,
-                  description="T_cj_ci of the prior (wheel, paper Eq. 1; rotation from the gyro when used)"),
-        ArraySpec("pair/photometric", ("pair",), "float32", None, required=False,
-                  description="RMS grey residual (0..1) of the estimate's inliers after a brightness fit"),
-        ArraySpec("pair/cost", ("pair",), "float32", None, required=False,
-                  description="gate cost of the estimate (truncated depth + grey residuals; lower is better)"),
+        ArraySpec(
+            "pair/fitness",
+            ("pair",),
+            "float32",
+            None,
+            description="fraction of source depth samples landing on matching target depth (0 = no estimate)",
+        ),
+        ArraySpec(
+            "pair/rmse", ("pair",), "float32", "m", description="RMS depth residual of those inliers; NaN = no estimate"
+        ),
+        ArraySpec(
+            "pair/status",
+            ("pair",),
+            "uint8",
+            None,
+            description="0 = refined, 1 = fallback: worse than the prior, 2 = fallback: jump beyond the prior, "
+            "3 = fallback: unusable frame, 4 = fallback: estimator failed, 5 = down-weighted by the factor "
+            "graph's robust kernel; only 0 enters the graph at full weight",
+        ),
+        ArraySpec(
+            "pair/flags",
+            ("pair",),
+            "uint8",
+            None,
+            required=False,
+            description="bits: 1 = rotation contradicts the gyro, 2 = kiss-icp disagrees, 4 = no wheel prior, "
+            "8 = accepted on the geometry-only second try",
+        ),
+        ArraySpec(
+            "pair/motion",
+            ("pair", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_cj_ci the trajectory was built from: the accepted estimate, else the prior",
+        ),
+        ArraySpec(
+            "pair/prior",
+            ("pair", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_cj_ci of the prior (wheel, paper Eq. 1; rotation from the gyro when used)",
+        ),
+        ArraySpec(
+            "pair/photometric",
+            ("pair",),
+            "float32",
+            None,
+            required=False,
+            description="RMS grey residual (0..1) of the estimate's inliers after a brightness fit",
+        ),
+        ArraySpec(
+            "pair/cost",
+            ("pair",),
+            "float32",
+            None,
+            required=False,
+            description="gate cost of the estimate (truncated depth + grey residuals; lower is better)",
+        ),
         ArraySpec("pair/prior_cost", ("pair",), "float32", None, required=False, description="gate cost of the prior"),
-        ArraySpec("pair/prior_deviation", ("pair",), "float32", "m", required=False,
-                  description="translation between estimate and prior"),
-        ArraySpec("pair/prior_deviation_deg", ("pair",), "float32", "deg", required=False,
-                  description="rotation between estimate and prior"),
-        ArraySpec("pair/prior_mahalanobis", ("pair",), "float32", None, required=False,
-                  description="distance of the estimate from the prior in sigmas of both noise models (the pre-filter's "
-                              "measure; NaN = no estimate or no wheel prior)"),
-        ArraySpec("pair/sigma_translation", ("pair",), "float32", "m", required=False,
-                  description="1-sigma translation uncertainty of the estimate from its information matrix (NaN = none)"),
-        ArraySpec("pair/sigma_rotation_deg", ("pair",), "float32", "deg", required=False,
-                  description="1-sigma rotation uncertainty of the estimate"),
-        ArraySpec("pair/weight", ("pair",), "float32", None, required=False,
-                  description="robust-kernel weight of the estimate in the optimised graph (1 = full; NaN = not in it)"),
+        ArraySpec(
+            "pair/prior_deviation",
+            ("pair",),
+            "float32",
+            "m",
+            required=False,
+            description="translation between estimate and prior",
+        ),
+        ArraySpec(
+            "pair/prior_deviation_deg",
+            ("pair",),
+            "float32",
+            "deg",
+            required=False,
+            description="rotation between estimate and prior",
+        ),
+        ArraySpec(
+            "pair/prior_mahalanobis",
+            ("pair",),
+            "float32",
+            None,
+            required=False,
+            description="distance of the estimate from the prior in sigmas of both noise models (the pre-filter's "
+            "measure; NaN = no estimate or no wheel prior)",
+        ),
+        ArraySpec(
+            "pair/sigma_translation",
+            ("pair",),
+            "float32",
+            "m",
+            required=False,
+            description="1-sigma translation uncertainty of the estimate from its information matrix (NaN = none)",
+        ),
+        ArraySpec(
+            "pair/sigma_rotation_deg",
+            ("pair",),
+            "float32",
+            "deg",
+            required=False,
+            description="1-sigma rotation uncertainty of the estimate",
+        ),
+        ArraySpec(
+            "pair/weight",
+            ("pair",),
+            "float32",
+            None,
+            required=False,
+            description="robust-kernel weight of the estimate in the optimised graph (1 = full; NaN = not in it)",
+        ),
     ),
     group_attrs=("T_base_camera",),
-    extra={"group attrs also written": "K, status_names, flag_names, method, prior, delta_max, kiss_icp (status, "
-                                       "message, tracking), fusion (method, converged, message, wheel_noise), "
-                                       "reference, warnings",
-           "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)"},
+    extra={
+        "group attrs also written": "K, status_names, flag_names, method, prior, delta_max, kiss_icp (status, "
+        "message, tracking), fusion (method, converged, message, wheel_noise), "
+        "reference, warnings",
+        "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)",
+    },
 )
 
 SEQUENCES = StoreSpec(
@@ -185,17 +326,30 @@ SEQUENCES = StoreSpec(
     description="N-frame sample sequences ending on a labelled frame, per spacing mode (paper Eq. 8).",
     arrays=(
         ArraySpec("recording", ("sample",), "int32", None, description="index into attrs['recordings']"),
-        ArraySpec("frames", ("sample", "position"), "int32", None,
-                  description="frame indices into the raw recording, oldest first; the last one is labelled"),
+        ArraySpec(
+            "frames",
+            ("sample", "position"),
+            "int32",
+            None,
+            description="frame indices into the raw recording, oldest first; the last one is labelled",
+        ),
         ArraySpec("split", ("sample",), "uint8", None, description="index into attrs['splits']"),
         ArraySpec("variant", ("sample",), "int32", None, description="seeded draw number for this labelled frame"),
-        ArraySpec("clamped", ("sample",), "uint8", None, required=False,
-                  description="leading positions clamped to frame 0 at the recording start (0 = full history)"),
+        ArraySpec(
+            "clamped",
+            ("sample",),
+            "uint8",
+            None,
+            required=False,
+            description="leading positions clamped to frame 0 at the recording start (0 = full history)",
+        ),
     ),
     group_attrs=("delta_max", "seed", "length"),
     root_attrs=("recordings", "splits"),
-    extra={"group attrs also written": "variants, start_policy (clamp | drop)",
-           "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)"},
+    extra={
+        "group attrs also written": "variants, start_policy (clamp | drop)",
+        "provenance": "attrs['croptrail']['extract_run']: fingerprint of the raw store (data_schema.provenance)",
+    },
 )
 
 #: Stored value of an invalid (du, dv) in ``registration/shift``: int16's minimum, never a valid code.
@@ -209,22 +363,41 @@ REGISTRATION = StoreSpec(
         "sample k is sample k of sequences.zarr/<spacing>, pair p maps frames[p] to frames[p + 1]."
     ),
     arrays=(
-        ArraySpec("shift", ("sample", "pair", "y", "x", "uv"), "int16", "px",
-                  description="(du, dv) from each source pixel to its target pixel, fixed point: value x "
-                              "attrs['scale_factor'] px; -32768 = invalid"),
-        ArraySpec("target_depth", ("sample", "pair", "y", "x"), "uint16", "mm",
-                  description="depth of each source pixel in the target camera; 0 = invalid or unknown"),
-        ArraySpec("valid_fraction", ("sample", "pair"), "float32", None,
-                  description="share of source pixels with a valid shift"),
+        ArraySpec(
+            "shift",
+            ("sample", "pair", "y", "x", "uv"),
+            "int16",
+            "px",
+            description="(du, dv) from each source pixel to its target pixel, fixed point: value x "
+            "attrs['scale_factor'] px; -32768 = invalid",
+        ),
+        ArraySpec(
+            "target_depth",
+            ("sample", "pair", "y", "x"),
+            "uint16",
+            "mm",
+            description="depth of each source pixel in the target camera; 0 = invalid or unknown",
+        ),
+        ArraySpec(
+            "valid_fraction",
+            ("sample", "pair"),
+            "float32",
+            None,
+            description="share of source pixels with a valid shift",
+        ),
         ArraySpec("recording", ("sample",), "int32", None, description="as sequences.zarr: index into its recordings"),
-        ArraySpec("frames", ("sample", "position"), "int32", None, description="as sequences.zarr: the sample's frames"),
+        ArraySpec(
+            "frames", ("sample", "position"), "int32", None, description="as sequences.zarr: the sample's frames"
+        ),
     ),
     group_attrs=("pose_source", "spacing"),
     root_attrs=("recordings",),
-    extra={"shift encoding": "int16 fixed point (CF-style scale_factor, a power of two chosen per image size so that "
-                             "every in-image shift fits; 1/32 px at 640x480), not float16: float16 rounds shifts of "
-                             "128-256 px by up to 0.0625 px",
-           "provenance": "attrs['croptrail']['extract_run'] and the fingerprints of the poses and sequences used"},
+    extra={
+        "shift encoding": "int16 fixed point (CF-style scale_factor, a power of two chosen per image size so that "
+        "every in-image shift fits; 1/32 px at 640x480), not float16: float16 rounds shifts of "
+        "128-256 px by up to 0.0625 px",
+        "provenance": "attrs['croptrail']['extract_run'] and the fingerprints of the poses and sequences used",
+    },
 )
 
 SPECS: dict[str, StoreSpec] = {spec.kind: spec for spec in (RAW, POSES, SEQUENCES, REGISTRATION)}

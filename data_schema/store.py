@@ -155,7 +155,9 @@ class StoreWriter:
         return array
 
 
-def layout_for(spec: ArraySpec, shape: tuple[int, ...], shard_frames: int) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
+def layout_for(
+    spec: ArraySpec, shape: tuple[int, ...], shard_frames: int
+) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
     """Chunk and shard shapes: per-frame chunks in multi-frame shards for images, one chunk otherwise."""
     if not spec.is_image:
         return tuple(max(1, n) for n in shape), None
@@ -236,7 +238,11 @@ def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
     where = str(path)
     local = "://" not in where
     if local and not Path(where).exists():
-        hint = f" Run `{WRITER_STAGE[kind]}` to create it, or check the path." if kind in WRITER_STAGE else " Check the path."
+        hint = (
+            f" Run `{WRITER_STAGE[kind]}` to create it, or check the path."
+            if kind in WRITER_STAGE
+            else " Check the path."
+        )
         raise StoreError(f"no store at {where}: the path does not exist.{hint}")
     try:
         root = zarr.open_group(where, mode="r", zarr_format=3)
@@ -374,8 +380,11 @@ def describe(store: Store) -> dict[str, Any]:
             }
         first = next(iter(arrays.values()), None)
         leading = store.spec.arrays[0].dims[0]
-        groups[name] = {"attrs": {k: group.attrs[k] for k in group.attrs if k in _SUMMARY_ATTRS},
-                        leading + "s": first["shape"][0] if first else 0, "arrays": arrays}
+        groups[name] = {
+            "attrs": {k: group.attrs[k] for k in group.attrs if k in _SUMMARY_ATTRS},
+            leading + "s": first["shape"][0] if first else 0,
+            "arrays": arrays,
+        }
     meta = store.provenance
     return {
         "path": store.path,

@@ -73,8 +73,12 @@ class WeightedCrossEntropy(nn.Module):
     weight: torch.Tensor
     frequencies: torch.Tensor
 
-    def __init__(self, weight: torch.Tensor | Iterable[float], ignore_index: int = IGNORE_INDEX,
-                 frequencies: torch.Tensor | Iterable[float] | None = None) -> None:
+    def __init__(
+        self,
+        weight: torch.Tensor | Iterable[float],
+        ignore_index: int = IGNORE_INDEX,
+        frequencies: torch.Tensor | Iterable[float] | None = None,
+    ) -> None:
         super().__init__()
         w = torch.as_tensor(weight, dtype=torch.float32)
         self.register_buffer("weight", w.clone())
@@ -83,14 +87,20 @@ class WeightedCrossEntropy(nn.Module):
         self.ignore_index = ignore_index
 
     @classmethod
-    def from_frequencies(cls, frequencies: torch.Tensor | Iterable[float], epsilon: float = EPSILON,
-                         ignore_index: int = IGNORE_INDEX) -> WeightedCrossEntropy:
+    def from_frequencies(
+        cls, frequencies: torch.Tensor | Iterable[float], epsilon: float = EPSILON, ignore_index: int = IGNORE_INDEX
+    ) -> WeightedCrossEntropy:
         f = torch.as_tensor(frequencies, dtype=torch.float64)
         return cls(class_weights(f, epsilon), ignore_index=ignore_index, frequencies=f)
 
     @classmethod
-    def from_labels(cls, labels: torch.Tensor | Iterable[torch.Tensor], num_classes: int, epsilon: float = EPSILON,
-                    ignore_index: int = IGNORE_INDEX) -> WeightedCrossEntropy:
+    def from_labels(
+        cls,
+        labels: torch.Tensor | Iterable[torch.Tensor],
+        num_classes: int,
+        epsilon: float = EPSILON,
+        ignore_index: int = IGNORE_INDEX,
+    ) -> WeightedCrossEntropy:
         """Weights from the training labels' class frequencies."""
         counts = label_counts(labels, num_classes, ignore_index)
         return cls.from_frequencies(class_frequencies(counts), epsilon, ignore_index)

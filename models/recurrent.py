@@ -158,7 +158,8 @@ class RecurrentSegmenter(nn.Module):
         self.levels = tuple(levels)
         self.cells = nn.ModuleDict(
             {
-                level: ConvGRU(backbone.level_channels[level]) if fusion == "gru"
+                level: ConvGRU(backbone.level_channels[level])
+                if fusion == "gru"
                 else SSMA(backbone.level_channels[level], eta, gate)
                 for level in self.levels
             }
@@ -310,6 +311,12 @@ def build_model(
     if levels is None:
         levels = DEFAULT_LEVELS[(fusion, preset)] if backbone == "unet" else ("aspp",)
     return RecurrentSegmenter(
-        base, tuple(levels), fusion, registered,  # type: ignore[arg-type]
-        warp=warp, rounding=rounding, eta=eta, gate=gate,
+        base,
+        tuple(levels),
+        fusion,
+        registered,  # type: ignore[arg-type]
+        warp=warp,
+        rounding=rounding,
+        eta=eta,
+        gate=gate,
     )

@@ -124,7 +124,11 @@ def check_rigid(T: Tensor, what: str = "pose", tolerance: float = RIGID_TOLERANC
     R = flat[:, :3, :3]
     eye = torch.eye(3, dtype=flat.dtype, device=flat.device)
     orth = (R.transpose(1, 2) @ R - eye).abs().amax(dim=(1, 2))
-    det = torch.where(finite, torch.linalg.det(torch.where(finite[:, None, None], R, eye)), torch.zeros((), dtype=flat.dtype, device=flat.device))
+    det = torch.where(
+        finite,
+        torch.linalg.det(torch.where(finite[:, None, None], R, eye)),
+        torch.zeros((), dtype=flat.dtype, device=flat.device),
+    )
     bottom = (flat[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=flat.dtype, device=flat.device)).abs().amax(dim=1)
     ok = finite & (orth <= tolerance) & ((det - 1).abs() <= tolerance) & (bottom <= tolerance)
     if bool(ok.all()):
@@ -167,7 +171,9 @@ def compute_shift(
         raise RegistrationError(f"depth must be [B, H, W] (or [H, W]) in metres, got shape {tuple(depth.shape)}.")
     B, H, W = depth.shape
     if T_cj_ci.shape != (B, 4, 4) and T_cj_ci.shape != (1, 4, 4):
-        raise RegistrationError(f"T_cj_ci must be [{B}, 4, 4] for {B} depth image(s), got shape {tuple(T_cj_ci.shape)}.")
+        raise RegistrationError(
+            f"T_cj_ci must be [{B}, 4, 4] for {B} depth image(s), got shape {tuple(T_cj_ci.shape)}."
+        )
     if K.shape not in ((3, 3), (B, 3, 3), (1, 3, 3)):
         raise RegistrationError(f"K must be [3, 3] or [{B}, 3, 3], got shape {tuple(K.shape)}.")
     dtype = torch.promote_types(depth.dtype, torch.float32) if depth.is_floating_point() else torch.float32
@@ -381,7 +387,9 @@ class ShiftField:
 
     def warp(self, features: Tensor, fill: float = EMPTY_FILL) -> Tensor:
         if features.ndim != 4 or features.shape[0] != self.shift.shape[0]:
-            raise RegistrationError(f"features {tuple(features.shape)} do not fit a batch of {self.shift.shape[0]} shift matrices.")
+            raise RegistrationError(
+                f"features {tuple(features.shape)} do not fit a batch of {self.shift.shape[0]} shift matrices."
+            )
         return warp_with_index(features, *self.index(tuple(features.shape[-2:])), fill)
 
 

@@ -40,7 +40,9 @@ def info(
 @app.command()
 @friendly_errors
 def simulate(
-    preset: Annotated[str | None, typer.Option(help="Scene preset: field (SB20-like) or glasshouse (BUP20-like).")] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="Scene preset: field (SB20-like) or glasshouse (BUP20-like).")
+    ] = None,
     out: Annotated[str | None, typer.Option(help="Output folder of bags.")] = None,
     bag_format: Annotated[str | None, typer.Option("--format", help="ros1 | mcap | sqlite3")] = None,
     recordings: Annotated[int | None, typer.Option(help="Number of recordings (bags).")] = None,
@@ -59,18 +61,39 @@ def simulate(
     from stages import simulate as stage
 
     config = stage_config(
-        "simulate", stage.SimulateConfig, params,
-        {"preset": preset, "out": out, "format": bag_format, "recordings": recordings, "duration": duration,
-         "width": width, "height": height, "fps": fps, "seed": seed, "speed": speed, "preview": preview},
+        "simulate",
+        stage.SimulateConfig,
+        params,
+        {
+            "preset": preset,
+            "out": out,
+            "format": bag_format,
+            "recordings": recordings,
+            "duration": duration,
+            "width": width,
+            "height": height,
+            "fps": fps,
+            "seed": seed,
+            "speed": speed,
+            "preview": preview,
+        },
     )
     with make_executor(scheduler, workers) as executor, RichProgress() as progress:
         summary = stage.run(config, executor, progress)
-    table = Table(title=f"simulated {len(summary.recordings)} {config.preset} recording(s) -> {summary.out}", title_justify="left")
+    table = Table(
+        title=f"simulated {len(summary.recordings)} {config.preset} recording(s) -> {summary.out}", title_justify="left"
+    )
     for column in ("bag", "frames", "labelled", "seconds", "wheel slip", "wheel drift"):
         table.add_column(column)
     for r in summary.recordings:
-        table.add_row(Path(r.path).name, str(r.frames), str(r.labelled), f"{r.duration_s:.1f}",
-                      f"{100 * r.slip_fraction:.1f} %", f"{r.wheel_drift_m:.3f} m")
+        table.add_row(
+            Path(r.path).name,
+            str(r.frames),
+            str(r.labelled),
+            f"{r.duration_s:.1f}",
+            f"{100 * r.slip_fraction:.1f} %",
+            f"{r.wheel_drift_m:.3f} m",
+        )
     stderr_console.print(table)
     if summary.preview:
         stderr_console.print(f"preview: {summary.preview}")
@@ -79,11 +102,20 @@ def simulate(
 @app.command()
 @friendly_errors
 def extract(
-    inputs: Annotated[list[str] | None, typer.Argument(help="Bags, ROS2 bag folders, .mcap files, folders or globs.")] = None,
+    inputs: Annotated[
+        list[str] | None, typer.Argument(help="Bags, ROS2 bag folders, .mcap files, folders or globs.")
+    ] = None,
     out: Annotated[str | None, typer.Option(help="Output raw.zarr store.")] = None,
-    list_topics: Annotated[str | None, typer.Option("--list-topics", help="Print the topics of this bag and the role of each; extract nothing.")] = None,
-    stamps: Annotated[str | None, typer.Option(help="header (default) or receive: which time stamps to synchronise on.")] = None,
-    depth_scale: Annotated[float | None, typer.Option(help="16-bit depth units per metre (1000 = mm; TUM 5000).")] = None,
+    list_topics: Annotated[
+        str | None,
+        typer.Option("--list-topics", help="Print the topics of this bag and the role of each; extract nothing."),
+    ] = None,
+    stamps: Annotated[
+        str | None, typer.Option(help="header (default) or receive: which time stamps to synchronise on.")
+    ] = None,
+    depth_scale: Annotated[
+        float | None, typer.Option(help="16-bit depth units per metre (1000 = mm; TUM 5000).")
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -91,8 +123,12 @@ def extract(
     """Extract time-synchronised RGB-D frames, odometry, IMU, calibration and labels from bags into raw.zarr."""
     from stages import extract as stage
 
-    config = stage_config("extract", stage.ExtractConfig, params,
-                          {"inputs": inputs or None, "out": out, "stamps": stamps, "depth_scale": depth_scale})
+    config = stage_config(
+        "extract",
+        stage.ExtractConfig,
+        params,
+        {"inputs": inputs or None, "out": out, "stamps": stamps, "depth_scale": depth_scale},
+    )
     if list_topics:
         table = Table(title=f"topics of {list_topics}", title_justify="left")
         for column in ("topic", "type", "messages", "rate [Hz]", "role"):
@@ -104,12 +140,31 @@ def extract(
     with make_executor(scheduler, workers) as executor, RichProgress() as progress:
         summaries = stage.run(config, executor, progress)
     table = Table(title=f"extracted {len(summaries)} recording(s) -> {config.out}", title_justify="left")
-    for column in ("recording", "frames", "labelled", "dropped", "colour Hz", "jitter ms", "odom coverage", "IMU", "GT"):
+    for column in (
+        "recording",
+        "frames",
+        "labelled",
+        "dropped",
+        "colour Hz",
+        "jitter ms",
+        "odom coverage",
+        "IMU",
+        "GT",
+    ):
         table.add_column(column)
     for s in summaries:
         dropped = ", ".join(f"{v} {k}" for k, v in s.dropped.items()) or "0"
-        table.add_row(s.name, f"{s.frames}/{s.colour_messages}", str(s.labelled), dropped, f"{s.colour_rate_hz:.2f}",
-                      f"{s.stamp_jitter_ms:.2f}", f"{100 * s.odometry_coverage:.1f} %", str(s.imu_samples), "yes" if s.has_ground_truth else "no")
+        table.add_row(
+            s.name,
+            f"{s.frames}/{s.colour_messages}",
+            str(s.labelled),
+            dropped,
+            f"{s.colour_rate_hz:.2f}",
+            f"{s.stamp_jitter_ms:.2f}",
+            f"{100 * s.odometry_coverage:.1f} %",
+            str(s.imu_samples),
+            "yes" if s.has_ground_truth else "no",
+        )
     stderr_console.print(table)
     for s in summaries:
         for note in s.warnings:
@@ -134,8 +189,13 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
             table.add_column(column, overflow="fold")
         for path, a in group["arrays"].items():
             table.add_row(
-                path, ", ".join(a["dims"]), "x".join(map(str, a["shape"])), a["dtype"],
-                "x".join(map(str, a["chunks"])), "x".join(map(str, a["shards"])) if a["shards"] else "-", a["units"] or "-",
+                path,
+                ", ".join(a["dims"]),
+                "x".join(map(str, a["shape"])),
+                a["dtype"],
+                "x".join(map(str, a["chunks"])),
+                "x".join(map(str, a["shards"])) if a["shards"] else "-",
+                a["units"] or "-",
             )
         console.print(table)
         if group["attrs"]:
@@ -143,8 +203,14 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
 
 
 #: Command modules of later stages; each registers its command on ``app`` when imported.
-COMMAND_MODULES: list[str] = ["pipeline.cli_sequences", "pipeline.cli_register", "pipeline.cli_refine", "pipeline.cli_train",
-                              "pipeline.cli_evaluate", "pipeline.cli_study"]
+COMMAND_MODULES: list[str] = [
+    "pipeline.cli_sequences",
+    "pipeline.cli_register",
+    "pipeline.cli_refine",
+    "pipeline.cli_train",
+    "pipeline.cli_evaluate",
+    "pipeline.cli_study",
+]
 
 for _module in COMMAND_MODULES:
     importlib.import_module(_module)

@@ -35,17 +35,37 @@ def _seeds(value: str | None, params: object) -> list[int] | None:
 @friendly_errors
 def evaluate(
     preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
-    experiments: Annotated[str | None, typer.Option(help="Trained folders to evaluate, comma-separated (default: params evaluate.experiments).")] = None,
-    checkpoints: Annotated[str | None, typer.Option(help="Folder holding the trained folders (default checkpoints/<preset>).")] = None,
+    experiments: Annotated[
+        str | None,
+        typer.Option(help="Trained folders to evaluate, comma-separated (default: params evaluate.experiments)."),
+    ] = None,
+    checkpoints: Annotated[
+        str | None, typer.Option(help="Folder holding the trained folders (default checkpoints/<preset>).")
+    ] = None,
     raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
-    sequences: Annotated[str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")] = None,
-    registration: Annotated[str | None, typer.Option(help="registration.zarr (default data/<preset>/registration.zarr).")] = None,
+    sequences: Annotated[
+        str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
+    ] = None,
+    registration: Annotated[
+        str | None, typer.Option(help="registration.zarr (default data/<preset>/registration.zarr).")
+    ] = None,
     out: Annotated[str | None, typer.Option(help="Report folder (default reports/evaluate/<preset>).")] = None,
-    metrics: Annotated[str | None, typer.Option(help="DVC metrics JSON (default metrics/evaluate/<preset>.json).")] = None,
-    seeds: Annotated[str | None, typer.Option(help="Seeds of every experiment, comma-separated (default: params train.seeds).")] = None,
+    metrics: Annotated[
+        str | None, typer.Option(help="DVC metrics JSON (default metrics/evaluate/<preset>.json).")
+    ] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="Seeds of every experiment, comma-separated (default: params train.seeds).")
+    ] = None,
     split: Annotated[str | None, typer.Option(help="Split to evaluate on (default eval).")] = None,
-    in_sample: Annotated[bool | None, typer.Option("--in-sample/--held-out", help="Allow a split the models were trained or validated on (the titles say so).")] = None,
-    bootstrap: Annotated[int | None, typer.Option(help="Bootstrap resamples of the eval images (default 1000).")] = None,
+    in_sample: Annotated[
+        bool | None,
+        typer.Option(
+            "--in-sample/--held-out", help="Allow a split the models were trained or validated on (the titles say so)."
+        ),
+    ] = None,
+    bootstrap: Annotated[
+        int | None, typer.Option(help="Bootstrap resamples of the eval images (default 1000).")
+    ] = None,
     device: Annotated[str | None, typer.Option(help="auto | cpu | cuda")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch.")] = None,
     panels: Annotated[int | None, typer.Option(help="Eval samples in the qualitative figure.")] = None,
@@ -54,11 +74,28 @@ def evaluate(
     """Evaluate trained models on the eval split: Tables I-III (markdown, JSON, DVC metrics), per-class IoU, PNG panels."""
     from stages import evaluate as stage
 
-    config = stage_config("evaluate", stage.EvaluateConfig, params, {
-        "preset": preset, "experiments": _names(experiments), "checkpoints": checkpoints, "raw": raw,
-        "sequences": sequences, "registration": registration, "out": out, "metrics": metrics, "split": split,
-        "seeds": _seeds(seeds, params), "in_sample": in_sample, "bootstrap": bootstrap, "device": device, "batch_size": batch_size, "panels": panels,
-    })
+    config = stage_config(
+        "evaluate",
+        stage.EvaluateConfig,
+        params,
+        {
+            "preset": preset,
+            "experiments": _names(experiments),
+            "checkpoints": checkpoints,
+            "raw": raw,
+            "sequences": sequences,
+            "registration": registration,
+            "out": out,
+            "metrics": metrics,
+            "split": split,
+            "seeds": _seeds(seeds, params),
+            "in_sample": in_sample,
+            "bootstrap": bootstrap,
+            "device": device,
+            "batch_size": batch_size,
+            "panels": panels,
+        },
+    )
     with RichProgress() as progress:
         summary = stage.run(config, None, progress)
     tables = summary.tables
@@ -80,9 +117,15 @@ def evaluate(
         table.add_row(model, f"{100 * est.mean:.1f} ± {100 * est.half:.1f}", sd, delta)
     stderr_console.print(table)
     for model, where, est in tables.st_minus_t:
-        stderr_console.print(f"  {model} − its T twin ({where}): {100 * est.mean:+.1f} ± {100 * est.half:.1f}"
-                             f"{' (interval excludes 0)' if est.excludes_zero else ''}", highlight=False)
-    stderr_console.print(f"  {len(summary.evaluations)} evaluation(s) in {summary.seconds:.0f} s; tables: {summary.out}/tables.md, "
-                         f"metrics: {summary.metrics}", highlight=False)
+        stderr_console.print(
+            f"  {model} − its T twin ({where}): {100 * est.mean:+.1f} ± {100 * est.half:.1f}"
+            f"{' (interval excludes 0)' if est.excludes_zero else ''}",
+            highlight=False,
+        )
+    stderr_console.print(
+        f"  {len(summary.evaluations)} evaluation(s) in {summary.seconds:.0f} s; tables: {summary.out}/tables.md, "
+        f"metrics: {summary.metrics}",
+        highlight=False,
+    )
     for note in summary.warnings:
         stderr_console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)

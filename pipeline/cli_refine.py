@@ -20,12 +20,18 @@ def refine(
     raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
     out: Annotated[str | None, typer.Option(help="Output poses.zarr.")] = None,
     report: Annotated[str | None, typer.Option(help="Report folder: refine.json, TUM files, PNG plots.")] = None,
-    method: Annotated[str | None, typer.Option(
-        help="hybrid (default) | intensity | point_to_plane (Open3D RGB-D odometry) | icp_point_to_plane | "
-             "colored_icp.")] = None,
+    method: Annotated[
+        str | None,
+        typer.Option(
+            help="hybrid (default) | intensity | point_to_plane (Open3D RGB-D odometry) | icp_point_to_plane | "
+            "colored_icp."
+        ),
+    ] = None,
     delta_max: Annotated[int | None, typer.Option(help="Largest frame gap the sequences use (paper: 6).")] = None,
     downscale: Annotated[int | None, typer.Option(help="Image downscale of the RGB-D odometry stage.")] = None,
-    kiss_icp: Annotated[bool | None, typer.Option("--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.")] = None,
+    kiss_icp: Annotated[
+        bool | None, typer.Option("--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.")
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -33,31 +39,60 @@ def refine(
     """Refine the wheel odometry of every recording by RGB-D odometry into poses.zarr, with a report."""
     from stages import refine as stage
 
-    overrides = {"raw": raw, "out": out, "report": report, "method": method, "delta_max": delta_max, "downscale": downscale}
+    overrides = {
+        "raw": raw,
+        "out": out,
+        "report": report,
+        "method": method,
+        "delta_max": delta_max,
+        "downscale": downscale,
+    }
     config = stage_config("refine", stage.RefineConfig, params, overrides)
     if kiss_icp is not None:
         config = config.model_copy(update={"kiss_icp": config.kiss_icp.model_copy(update={"enabled": kiss_icp})})
     with make_executor(scheduler, workers) as executor, RichProgress() as progress:
         summary = stage.run(config, executor, progress)
     gap = config.delta_max
-    table = Table(title=f"refined {len(summary.recordings)} recording(s) -> {summary.out} "
-                        f"({summary.pairs_per_second:.1f} pairs/s)", title_justify="left")
-    for column in ("recording", "frames", "refined", "fallback", "kiss-icp", "vs", f"RPE{gap} wheel", f"RPE{gap} refined"):
+    table = Table(
+        title=f"refined {len(summary.recordings)} recording(s) -> {summary.out} "
+        f"({summary.pairs_per_second:.1f} pairs/s)",
+        title_justify="left",
+    )
+    for column in (
+        "recording",
+        "frames",
+        "refined",
+        "fallback",
+        "kiss-icp",
+        "vs",
+        f"RPE{gap} wheel",
+        f"RPE{gap} refined",
+    ):
         table.add_column(column)
     for rec in summary.recordings:
         m = rec.metrics
         gate = m["gate"]["consecutive"]
         fallback = sum(v for k, v in gate["status"].items() if k.startswith("fallback"))
-        table.add_row(rec.name, str(m["frames"]), f"{gate['status']['refined']}/{gate['pairs']}", str(fallback),
-                      m["cross_checks"]["kiss_icp"]["status"], m["reference"],
-                      _rpe(m, "wheel", gap), _rpe(m, "refined", gap))
+        table.add_row(
+            rec.name,
+            str(m["frames"]),
+            f"{gate['status']['refined']}/{gate['pairs']}",
+            str(fallback),
+            m["cross_checks"]["kiss_icp"]["status"],
+            m["reference"],
+            _rpe(m, "wheel", gap),
+            _rpe(m, "refined", gap),
+        )
     stderr_console.print(table)
     if summary.report:
-        stderr_console.print(f"report: {escape(summary.report)}/refine.json (TUM files in tum/, plots in plots/)",
-                             highlight=False)
+        stderr_console.print(
+            f"report: {escape(summary.report)}/refine.json (TUM files in tum/, plots in plots/)", highlight=False
+        )
     for rec in summary.recordings:
         for note in rec.warnings:
-            stderr_console.print(f"[yellow]warning:[/] {escape(rec.name)}: {escape(note)}", highlight=False, soft_wrap=True)
+            stderr_console.print(
+                f"[yellow]warning:[/] {escape(rec.name)}: {escape(note)}", highlight=False, soft_wrap=True
+            )
 
 
 def _rpe(metrics: dict, source: str, gap: int) -> str:

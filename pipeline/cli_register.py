@@ -24,8 +24,13 @@ def register(
     poses: Annotated[str | None, typer.Option(help="Input poses.zarr (croptrail refine).")] = None,
     sequences: Annotated[str | None, typer.Option(help="Input sequences.zarr (croptrail sequences).")] = None,
     out: Annotated[str | None, typer.Option(help="Output registration.zarr.")] = None,
-    sources: Annotated[str | None, typer.Option(help="Pose sources, comma-separated: wheel,refined,kiss_icp,gt (default: all present).")] = None,
-    spacings: Annotated[str | None, typer.Option(help="Spacing modes of sequences.zarr, comma-separated (default: all).")] = None,
+    sources: Annotated[
+        str | None,
+        typer.Option(help="Pose sources, comma-separated: wheel,refined,kiss_icp,gt (default: all present)."),
+    ] = None,
+    spacings: Annotated[
+        str | None, typer.Option(help="Spacing modes of sequences.zarr, comma-separated (default: all).")
+    ] = None,
     device: Annotated[str | None, typer.Option(help="cpu (default), cuda or auto. With cuda use --workers 1.")] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
@@ -34,14 +39,27 @@ def register(
     """Compute and cache the registration (Δ, z_j) of every consecutive frame pair of every sample, per pose source."""
     from stages import register as stage
 
-    config = stage_config("register", stage.RegisterConfig, params, {
-        "raw": raw, "poses": poses, "sequences": sequences, "out": out, "sources": _names(sources),
-        "spacings": _names(spacings), "device": device,
-    })
+    config = stage_config(
+        "register",
+        stage.RegisterConfig,
+        params,
+        {
+            "raw": raw,
+            "poses": poses,
+            "sequences": sequences,
+            "out": out,
+            "sources": _names(sources),
+            "spacings": _names(spacings),
+            "device": device,
+        },
+    )
     with make_executor(scheduler, workers) as executor, RichProgress() as progress:
         summary = stage.run(config, executor, progress)
-    table = Table(title=f"registered {summary.pairs} pair(s) in {summary.seconds:.1f} s ({summary.pairs_per_second:.1f} pairs/s "
-                        f"on {summary.device}) -> {summary.out}", title_justify="left")
+    table = Table(
+        title=f"registered {summary.pairs} pair(s) in {summary.seconds:.1f} s ({summary.pairs_per_second:.1f} pairs/s "
+        f"on {summary.device}) -> {summary.out}",
+        title_justify="left",
+    )
     for column in ("source", "spacing", "samples", "valid pixels"):
         table.add_column(column)
     for key, fraction in summary.valid_fraction.items():
@@ -49,6 +67,8 @@ def register(
         table.add_row(source, spacing, str(summary.samples[spacing]), f"{100 * fraction:.1f} %")
     stderr_console.print(table)
     if summary.static_pairs:
-        stderr_console.print(f"  {summary.static_pairs} static pair(s) (no camera motion: identity registration)", highlight=False)
+        stderr_console.print(
+            f"  {summary.static_pairs} static pair(s) (no camera motion: identity registration)", highlight=False
+        )
     for note in summary.warnings:
         stderr_console.print(f"[yellow]warning:[/] {note}", highlight=False)

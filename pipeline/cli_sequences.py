@@ -25,13 +25,19 @@ def sequences(
     """Draw sample sequences (regular and random spacing) ending on every labelled frame, with splits."""
     from stages import sequences as stage
 
-    config = stage_config("sequences", stage.SequencesConfig, params,
-                          {"raw": raw, "out": out, "length": length, "seed": seed, "start": start})
+    config = stage_config(
+        "sequences",
+        stage.SequencesConfig,
+        params,
+        {"raw": raw, "out": out, "length": length, "seed": seed, "start": start},
+    )
     with RichProgress() as progress:
         summary = stage.run(config, None, progress)
     splits = list(next(iter(summary.samples.values())))
-    table = Table(title=f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",
-                  title_justify="left")
+    table = Table(
+        title=f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",
+        title_justify="left",
+    )
     table.add_column("spacing")
     for name in splits:
         table.add_column(name)

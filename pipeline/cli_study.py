@@ -19,10 +19,20 @@ from pipeline.progress import RichProgress, stderr_console
 @friendly_errors
 def study(
     preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
-    data: Annotated[str | None, typer.Option(help="Folder of the study's stores and models (default data/study/<preset>).")] = None,
+    data: Annotated[
+        str | None, typer.Option(help="Folder of the study's stores and models (default data/study/<preset>).")
+    ] = None,
     report: Annotated[str | None, typer.Option(help="Report folder (default reports/study/<preset>).")] = None,
-    start_at: Annotated[str | None, typer.Option("--start-at", help="First step: simulate | extract | refine | sequences | register | train | evaluate (earlier outputs must exist).")] = None,
-    odometry: Annotated[str | None, typer.Option(help="Pose source of the ST model's Δ: refined | gt | wheel | kiss_icp.")] = None,
+    start_at: Annotated[
+        str | None,
+        typer.Option(
+            "--start-at",
+            help="First step: simulate | extract | refine | sequences | register | train | evaluate (earlier outputs must exist).",
+        ),
+    ] = None,
+    odometry: Annotated[
+        str | None, typer.Option(help="Pose source of the ST model's Δ: refined | gt | wheel | kiss_icp.")
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -30,16 +40,27 @@ def study(
     """Mechanism check: does the registration carry information? Glare on labelled frames, four models, paired intervals."""
     from stages import study as stage
 
-    config = stage_config("study", stage.StudyConfig, params, {
-        "preset": preset, "data": data, "report": report, "start_at": start_at, "odometry": odometry,
-    })
+    config = stage_config(
+        "study",
+        stage.StudyConfig,
+        params,
+        {
+            "preset": preset,
+            "data": data,
+            "report": report,
+            "start_at": start_at,
+            "odometry": odometry,
+        },
+    )
     with make_executor(scheduler, workers) as executor, RichProgress() as progress:
         summary = stage.run(config, executor, progress)
     results = summary.results
     metric = results["metric"]
     name = "wIoU" if metric == "wiou" else "mIoU"
-    table = Table(title=escape(f"mechanism check, {config.preset}: {name} [%], {results['eval_images']} eval images"),
-                  title_justify="left")
+    table = Table(
+        title=escape(f"mechanism check, {config.preset}: {name} [%], {results['eval_images']} eval images"),
+        title_justify="left",
+    )
     for column in ("model", "affected", "overall"):
         table.add_column(column)
     for row in results["rows"].values():
@@ -54,6 +75,7 @@ def study(
         f"  ST-Atte − T-Atte on the affected pixels: {100 * gain['difference']:+.1f} points "
         f"[{100 * gain['interval'][0]:+.1f}, {100 * gain['interval'][1]:+.1f}]; target met: "
         f"{'yes' if results['verdict']['target_met'] else 'no'}; {summary.seconds / 60:.1f} min; report: {summary.report}/mechanism.md",
-        highlight=False)
+        highlight=False,
+    )
     for note in summary.warnings:
         stderr_console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)

@@ -61,25 +61,48 @@ def _replace(model: Any, config: Any, **changes: Any) -> Any:
 @app.command()
 @friendly_errors
 def train(
-    experiment: Annotated[str | None, typer.Option(help="<model>-<spacing>[-<odometry>], e.g. st-atte-random-refined (sets the next three).")] = None,
+    experiment: Annotated[
+        str | None,
+        typer.Option(help="<model>-<spacing>[-<odometry>], e.g. st-atte-random-refined (sets the next three)."),
+    ] = None,
     model: Annotated[str | None, typer.Option(help="unet | deeplabv3 | t-gru | st-gru | t-atte | st-atte")] = None,
     spacing: Annotated[str | None, typer.Option(help="Spacing mode of sequences.zarr: regular | random.")] = None,
-    odometry: Annotated[str | None, typer.Option(help="Pose source of Δ for ST models: wheel | refined | gt | kiss_icp.")] = None,
-    preset: Annotated[str | None, typer.Option(help="field (SB20-like, wIoU) | glasshouse (BUP20-like, mIoU): fusion levels, metric.")] = None,
+    odometry: Annotated[
+        str | None, typer.Option(help="Pose source of Δ for ST models: wheel | refined | gt | kiss_icp.")
+    ] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="field (SB20-like, wIoU) | glasshouse (BUP20-like, mIoU): fusion levels, metric.")
+    ] = None,
     raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
-    sequences: Annotated[str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")] = None,
-    registration: Annotated[str | None, typer.Option(help="registration.zarr, for ST models (default data/<preset>/registration.zarr).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>/seed<seed>).")] = None,
+    sequences: Annotated[
+        str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
+    ] = None,
+    registration: Annotated[
+        str | None, typer.Option(help="registration.zarr, for ST models (default data/<preset>/registration.zarr).")
+    ] = None,
+    out: Annotated[
+        str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>/seed<seed>).")
+    ] = None,
     width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
-    size: Annotated[str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (e.g. 128x96, 640x480).")] = None,
+    size: Annotated[
+        str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (e.g. 128x96, 640x480).")
+    ] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
-    steps: Annotated[int | None, typer.Option(help="Optimizer steps (the training budget; params train.steps).")] = None,
+    steps: Annotated[
+        int | None, typer.Option(help="Optimizer steps (the training budget; params train.steps).")
+    ] = None,
     epochs: Annotated[int | None, typer.Option(help="Epochs (without --steps), or a cap on epochs.")] = None,
-    decay_steps: Annotated[int | None, typer.Option(help="StepLR: optimizer steps between learning-rate decays.")] = None,
-    val_every_steps: Annotated[int | None, typer.Option(help="Validate every k optimizer steps (step budgets).")] = None,
+    decay_steps: Annotated[
+        int | None, typer.Option(help="StepLR: optimizer steps between learning-rate decays.")
+    ] = None,
+    val_every_steps: Annotated[
+        int | None, typer.Option(help="Validate every k optimizer steps (step budgets).")
+    ] = None,
     lr: Annotated[float | None, typer.Option(help="Adam learning rate (paper 1e-3).")] = None,
     val_every: Annotated[int | None, typer.Option(help="Validate every k epochs.")] = None,
-    patience: Annotated[int | None, typer.Option(help="Early stopping: validations without a lower validation loss.")] = None,
+    patience: Annotated[
+        int | None, typer.Option(help="Early stopping: validations without a lower validation loss.")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of initialisation and shuffling.")] = None,
     num_workers: Annotated[int | None, typer.Option("--num-workers", help="DataLoader worker processes.")] = None,
     cache: Annotated[bool | None, typer.Option("--cache/--no-cache", help="Keep decoded samples in memory.")] = None,
@@ -90,8 +113,12 @@ def train(
     precision: Annotated[str | None, typer.Option(help="32-true | 16-mixed | bf16-mixed")] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
     resume: Annotated[bool | None, typer.Option("--resume/--no-resume", help="Continue from <out>/last.ckpt.")] = None,
-    max_train_batches: Annotated[int | None, typer.Option(help="At most this many batches per epoch (tiny runs).")] = None,
-    max_val_batches: Annotated[int | None, typer.Option(help="At most this many validation batches (tiny runs).")] = None,
+    max_train_batches: Annotated[
+        int | None, typer.Option(help="At most this many batches per epoch (tiny runs).")
+    ] = None,
+    max_val_batches: Annotated[
+        int | None, typer.Option(help="At most this many validation batches (tiny runs).")
+    ] = None,
     progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
     params: ParamsOption = None,
 ) -> None:
@@ -99,33 +126,74 @@ def train(
     from stages import train as stage
 
     overrides: dict[str, Any] = {
-        "experiment": experiment, "model": model, "spacing": spacing, "odometry": odometry, "preset": preset, "raw": raw,
-        "sequences": sequences, "registration": registration, "out": out, "width": width, "size": parse_size(size),
-        "batch_size": batch_size, "steps": steps, "epochs": epochs, "decay_steps": decay_steps,
-        "val_every_steps": val_every_steps, "lr": lr, "val_every": val_every, "patience": patience, "seed": seed,
-        "num_workers": num_workers, "cache": cache, "accelerator": accelerator, "devices": _devices(devices),
-        "strategy": strategy, "num_nodes": num_nodes, "precision": precision, "threads": threads, "resume": resume,
-        "max_train_batches": max_train_batches, "max_val_batches": max_val_batches,
+        "experiment": experiment,
+        "model": model,
+        "spacing": spacing,
+        "odometry": odometry,
+        "preset": preset,
+        "raw": raw,
+        "sequences": sequences,
+        "registration": registration,
+        "out": out,
+        "width": width,
+        "size": parse_size(size),
+        "batch_size": batch_size,
+        "steps": steps,
+        "epochs": epochs,
+        "decay_steps": decay_steps,
+        "val_every_steps": val_every_steps,
+        "lr": lr,
+        "val_every": val_every,
+        "patience": patience,
+        "seed": seed,
+        "num_workers": num_workers,
+        "cache": cache,
+        "accelerator": accelerator,
+        "devices": _devices(devices),
+        "strategy": strategy,
+        "num_nodes": num_nodes,
+        "precision": precision,
+        "threads": threads,
+        "resume": resume,
+        "max_train_batches": max_train_batches,
+        "max_val_batches": max_val_batches,
     }
     config = stage_config("train", stage.TrainConfig, params, overrides)
     # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)
     if epochs is not None and steps is None and config.steps is not None:
-        stderr_console.print(f"--epochs {epochs}: training for {epochs} epoch(s); params train.steps={config.steps} is "
-                             "not used", highlight=False)
+        stderr_console.print(
+            f"--epochs {epochs}: training for {epochs} epoch(s); params train.steps={config.steps} is not used",
+            highlight=False,
+        )
         config = _replace(stage.TrainConfig, config, steps=None, val_every_steps=None)
     elif steps is not None and epochs is None and config.epochs is not None:
         config = _replace(stage.TrainConfig, config, epochs=None)
     summary = stage.run(config, ConsoleLog(), progress_bar=progress_bar)
     metric = summary.monitor
-    title = (f"trained {summary.experiment} ({summary.preset}, seed {config.seed}) in {summary.seconds:.0f} s, "
-             f"{summary.steps} steps, {summary.epochs_run} epoch(s)"
-             f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}")
+    title = (
+        f"trained {summary.experiment} ({summary.preset}, seed {config.seed}) in {summary.seconds:.0f} s, "
+        f"{summary.steps} steps, {summary.epochs_run} epoch(s)"
+        f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}"
+    )
     stderr_console.print(escape(title), highlight=False, soft_wrap=True)
     table = Table()
-    for column in ("best epoch", "val loss", "val mIoU [%]", "val wIoU [%]", *(k.split("/")[-1] for k in summary.best if "/iou/" in k)):
+    for column in (
+        "best epoch",
+        "val loss",
+        "val mIoU [%]",
+        "val wIoU [%]",
+        *(k.split("/")[-1] for k in summary.best if "/iou/" in k),
+    ):
         table.add_column(column)
     best = summary.best
-    table.add_row(str(summary.best_epoch), f"{best.get('val/loss', float('nan')):.3f}", f"{100 * best.get('val/miou', float('nan')):.1f}",
-                  f"{100 * best.get('val/wiou', float('nan')):.1f}", *(f"{100 * v:.1f}" for k, v in best.items() if "/iou/" in k))
+    table.add_row(
+        str(summary.best_epoch),
+        f"{best.get('val/loss', float('nan')):.3f}",
+        f"{100 * best.get('val/miou', float('nan')):.1f}",
+        f"{100 * best.get('val/wiou', float('nan')):.1f}",
+        *(f"{100 * v:.1f}" for k, v in best.items() if "/iou/" in k),
+    )
     stderr_console.print(table)
-    stderr_console.print(f"  best checkpoint by {metric}: {summary.out}/best.ckpt; metrics in {summary.out}/dvclive", highlight=False)
+    stderr_console.print(
+        f"  best checkpoint by {metric}: {summary.out}/best.ckpt; metrics in {summary.out}/dvclive", highlight=False
+    )

@@ -50,7 +50,9 @@ def read_params(path: Path | None) -> tuple[dict[str, Any], Path]:
     except yaml.YAMLError as exc:
         raise ParamsError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(data, Mapping):
-        raise ParamsError(f"{path} must be a mapping of stage sections (simulate:, extract:, ...), not {type(data).__name__}.")
+        raise ParamsError(
+            f"{path} must be a mapping of stage sections (simulate:, extract:, ...), not {type(data).__name__}."
+        )
     unknown = [str(k) for k in data if k not in SECTIONS]
     if unknown:
         raise ParamsError(

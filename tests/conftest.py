@@ -18,9 +18,7 @@ SAMPLES, LENGTH = 3, 3
 PAIRS = LENGTH - 1
 
 K = np.array([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]])
-T_BASE_CAMERA = np.array(
-    [[0.0, 0.0, 1.0, 0.2], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.9], [0.0, 0.0, 0.0, 1.0]]
-)
+T_BASE_CAMERA = np.array([[0.0, 0.0, 1.0, 0.2], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.9], [0.0, 0.0, 0.0, 1.0]])
 
 
 def _poses(n: int, step: float = 0.1) -> np.ndarray:
@@ -33,21 +31,40 @@ def _stamps(n: int, period_ns: int = 66_666_667) -> np.ndarray:
     return 1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * period_ns
 
 
-def write_raw(path: Path, recordings: tuple[str, ...] = ("rec0",), frames: int = FRAMES, shard_frames: int = 32) -> Path:
+def write_raw(
+    path: Path, recordings: tuple[str, ...] = ("rec0",), frames: int = FRAMES, shard_frames: int = 32
+) -> Path:
     rng = np.random.default_rng(0)
     with create_store(path, "raw", provenance={"inputs": ["synthetic.bag"], "config": {"fps": 15}}) as writer:
         for name in recordings:
-            group = writer.group(name, attrs={
-                "K": K, "distortion": np.zeros(5), "image_size": [WIDTH, HEIGHT], "T_base_camera": T_BASE_CAMERA,
-                "class_names": ["soil", "crop", "weed"], "frame_ids": {"camera": "camera_color_optical_frame"},
-                "topics": {"rgb": "/camera/color/image_raw"},
-            })
+            group = writer.group(
+                name,
+                attrs={
+                    "K": K,
+                    "distortion": np.zeros(5),
+                    "image_size": [WIDTH, HEIGHT],
+                    "T_base_camera": T_BASE_CAMERA,
+                    "class_names": ["soil", "crop", "weed"],
+                    "frame_ids": {"camera": "camera_color_optical_frame"},
+                    "topics": {"rgb": "/camera/color/image_raw"},
+                },
+            )
             writer.write_array(group, "stamp_ns", _stamps(frames))
-            writer.write_array(group, "rgb", rng.integers(0, 256, (frames, HEIGHT, WIDTH, 3), dtype=np.uint8),
-                               shard_frames=shard_frames)
-            writer.write_array(group, "depth", rng.integers(0, 5000, (frames, HEIGHT, WIDTH), dtype=np.uint16),
-                               shard_frames=shard_frames)
-            writer.write_array(group, "label", np.full((frames, HEIGHT, WIDTH), 255, np.uint8), shard_frames=shard_frames)
+            writer.write_array(
+                group,
+                "rgb",
+                rng.integers(0, 256, (frames, HEIGHT, WIDTH, 3), dtype=np.uint8),
+                shard_frames=shard_frames,
+            )
+            writer.write_array(
+                group,
+                "depth",
+                rng.integers(0, 5000, (frames, HEIGHT, WIDTH), dtype=np.uint16),
+                shard_frames=shard_frames,
+            )
+            writer.write_array(
+                group, "label", np.full((frames, HEIGHT, WIDTH), 255, np.uint8), shard_frames=shard_frames
+            )
             writer.write_array(group, "labeled", np.arange(frames) % 2 == 0)
             writer.write_array(group, "wheel_pose", _poses(frames))
             writer.write_array(group, "wheel/stamp_ns", _stamps(WHEEL_SAMPLES, 50_000_000))
@@ -70,7 +87,9 @@ def write_poses(path: Path) -> Path:
 
 
 def write_sequences(path: Path) -> Path:
-    with create_store(path, "sequences", root_attrs={"recordings": ["rec0"], "splits": ["train", "val", "test"]}) as writer:
+    with create_store(
+        path, "sequences", root_attrs={"recordings": ["rec0"], "splits": ["train", "val", "test"]}
+    ) as writer:
         for spacing in ("regular", "random"):
             group = writer.group(spacing, attrs={"delta_max": 4, "seed": 0, "length": LENGTH})
             writer.write_array(group, "recording", np.zeros(SAMPLES))
@@ -131,7 +150,9 @@ def set_root_meta(path: Path, **changes: object) -> None:
     root.attrs["croptrail"] = meta
 
 
-def rewrite_array(path: Path, group: str, name: str, data: np.ndarray, dims: tuple[str, ...], units: str | None) -> None:
+def rewrite_array(
+    path: Path, group: str, name: str, data: np.ndarray, dims: tuple[str, ...], units: str | None
+) -> None:
     """Replace one array of a store behind croptrail's back (keeping dims and units unless told otherwise)."""
     target = zarr.open_group(str(path / group), mode="r+")
     array = target.create_array(name, shape=data.shape, dtype=data.dtype, dimension_names=list(dims), overwrite=True)
@@ -175,7 +196,9 @@ def simulated_bag(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Pat
 
 
 @pytest.fixture(scope="session")
-def extracted_sim(simulated_bag: Callable[..., Path], tmp_path_factory: pytest.TempPathFactory) -> Callable[..., tuple[Path, list]]:
+def extracted_sim(
+    simulated_bag: Callable[..., Path], tmp_path_factory: pytest.TempPathFactory
+) -> Callable[..., tuple[Path, list]]:
     """``extracted_sim(fmt="ros1", jpeg=False)``: (raw.zarr path, summaries) of the simulated bag, once per session."""
     from stages.extract import ExtractConfig
     from stages.extract import run as extract
@@ -187,7 +210,9 @@ def extracted_sim(simulated_bag: Callable[..., Path], tmp_path_factory: pytest.T
         key = (fmt, jpeg)
         if key not in cache:
             out = tmp_path_factory.mktemp(f"raw-{fmt}{'-jpeg' if jpeg else ''}") / "raw.zarr"
-            summaries = extract(ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out)), InlineExecutor(), NullProgress())
+            summaries = extract(
+                ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out)), InlineExecutor(), NullProgress()
+            )
             cache[key] = (out, summaries)
         return cache[key]
 
@@ -223,8 +248,12 @@ def rewrite_bag(
                 if conn.topic in drop or conn.topic in out:
                     continue
                 out[conn.topic] = writer.add_connection(
-                    conn.topic, conn.msgtype, msgdef=conn.msgdef.data, md5sum=conn.digest,
-                    callerid=getattr(conn.ext, "callerid", None), latching=getattr(conn.ext, "latching", None),
+                    conn.topic,
+                    conn.msgtype,
+                    msgdef=conn.msgdef.data,
+                    md5sum=conn.digest,
+                    callerid=getattr(conn.ext, "callerid", None),
+                    latching=getattr(conn.ext, "latching", None),
                 )
             counts: dict[str, int] = {}
             for conn, receive_ns, raw in reader.messages():
@@ -273,9 +302,17 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from stages.simulate.config import CalibrationError
 
     # exact ground truth for the registration checks: the published calibration is the true one here
-    simulate(SimulateConfig(out=str(base / "bags"), calibration=CalibrationError(
-        mount_rotation_deg=0, mount_translation_m=0, focal_error=0, principal_point_error=0), **REG_SIM_SIZE),
-        InlineExecutor(), NullProgress())
+    simulate(
+        SimulateConfig(
+            out=str(base / "bags"),
+            calibration=CalibrationError(
+                mount_rotation_deg=0, mount_translation_m=0, focal_error=0, principal_point_error=0
+            ),
+            **REG_SIM_SIZE,
+        ),
+        InlineExecutor(),
+        NullProgress(),
+    )
     out = base / "raw.zarr"
     extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)), InlineExecutor(), NullProgress())
     return out

@@ -97,8 +97,15 @@ def write_raw_store(
     n, h, w = depth.shape
     stamps = T0_NS + np.arange(n, dtype=np.int64) * PERIOD_NS
     with create_store(path, "raw", provenance={"inputs": ["synthetic"], "config": {}}) as writer:
-        attrs = {"K": K_matrix, "distortion": np.zeros(5), "image_size": [w, h], "T_base_camera": T_base_camera,
-                 "class_names": ["soil", "crop"], "frame_ids": {"camera": "camera"}, "topics": {}}
+        attrs = {
+            "K": K_matrix,
+            "distortion": np.zeros(5),
+            "image_size": [w, h],
+            "T_base_camera": T_base_camera,
+            "class_names": ["soil", "crop"],
+            "frame_ids": {"camera": "camera"},
+            "topics": {},
+        }
         if imu is not None:
             attrs["T_base_imu"] = np.eye(4)
         group = writer.group(name, attrs=attrs)
@@ -129,16 +136,18 @@ def slipping_wheel(gt: NDArray[np.float64], scale: float = 1.1) -> NDArray[np.fl
     return np.stack(wheel)
 
 
-def camera_motion_errors(trajectory: NDArray[np.float64], gt: NDArray[np.float64],
-                         gap: int = 1) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def camera_motion_errors(
+    trajectory: NDArray[np.float64], gt: NDArray[np.float64], gap: int = 1
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(translation m, rotation deg) errors of the Eq. 1 camera motion over ``gap`` frames."""
     from stages.refine.metrics import rpe
 
     return rpe(trajectory, gt, T_BASE_CAMERA, gap)
 
 
-def gyro_samples(gt: NDArray[np.float64], rate_hz: float = 200.0,
-                 bias: float = 0.0) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+def gyro_samples(
+    gt: NDArray[np.float64], rate_hz: float = 200.0, bias: float = 0.0
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Body-rate samples (rad/s, base frame) consistent with the ground-truth orientation, plus a bias."""
     n = len(gt)
     t_frames = np.arange(n) * PERIOD_NS * 1e-9

@@ -97,8 +97,12 @@ def test_info_json(runner, make_store):
     assert group["frames"] == FRAMES
     rgb = group["arrays"]["rgb"]
     assert rgb == {
-        "dims": ["frame", "y", "x", "channel"], "shape": [FRAMES, HEIGHT, WIDTH, 3], "dtype": "uint8",
-        "chunks": [1, HEIGHT, WIDTH, 3], "shards": [FRAMES, HEIGHT, WIDTH, 3], "units": None,
+        "dims": ["frame", "y", "x", "channel"],
+        "shape": [FRAMES, HEIGHT, WIDTH, 3],
+        "dtype": "uint8",
+        "chunks": [1, HEIGHT, WIDTH, 3],
+        "shards": [FRAMES, HEIGHT, WIDTH, 3],
+        "units": None,
     }
     assert group["arrays"]["depth"]["units"] == "mm"
     assert group["arrays"]["wheel/pose"]["dims"] == ["wheel_sample", "pose_row", "pose_col"]
@@ -118,8 +122,9 @@ def test_info_json_registration(runner, make_store):
 
 
 def test_info_missing_path(runner, tmp_path):
-    assert_clean_error(runner.invoke(app, ["info", str(tmp_path / "nothing.zarr")]),
-                       "nothing.zarr: the path does not exist")
+    assert_clean_error(
+        runner.invoke(app, ["info", str(tmp_path / "nothing.zarr")]), "nothing.zarr: the path does not exist"
+    )
 
 
 def test_info_plain_folder(runner, tmp_path):
@@ -139,8 +144,11 @@ def test_info_newer_version(runner, raw_store):
 
 def test_info_missing_array(runner, raw_store):
     shutil.rmtree(raw_store / "rec0" / "depth")
-    assert_clean_error(runner.invoke(app, ["info", "--json", str(raw_store)]),
-                       "the required array 'depth' is missing", "croptrail extract")
+    assert_clean_error(
+        runner.invoke(app, ["info", "--json", str(raw_store)]),
+        "the required array 'depth' is missing",
+        "croptrail extract",
+    )
 
 
 def test_info_damaged_metadata(runner, raw_store):
@@ -169,8 +177,9 @@ def test_installed_command(make_store, tmp_path):
     assert info.returncode == 0, info.stderr
     assert "poses store" in info.stdout and "rec0" in info.stdout and "pair/fitness" in info.stdout
 
-    broken = subprocess.run([str(CROPTRAIL), "info", str(tmp_path / "missing.zarr")],
-                            capture_output=True, text=True, env=env, timeout=60)
+    broken = subprocess.run(
+        [str(CROPTRAIL), "info", str(tmp_path / "missing.zarr")], capture_output=True, text=True, env=env, timeout=60
+    )
     assert broken.returncode == 2
     assert broken.stdout == ""
     assert broken.stderr.startswith("error: no store at") and "Traceback" not in broken.stderr

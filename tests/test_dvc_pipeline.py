@@ -20,8 +20,16 @@ BIN = Path(sys.executable).parent
 TINY = {
     "simulate": {"recordings": 3, "duration": 0.8, "width": 96, "height": 64, "label_every": 2},
     "sequences": {"splits": {"by": "recording", "counts": {"train": "rest", "val": 1, "eval": 1}}},
-    "train": {"size": [64, 48], "steps": 2, "val_every_steps": 1, "decay_steps": 1, "batch_size": 2, "num_workers": 0,
-              "cache": False, "seeds": [0, 1]},
+    "train": {
+        "size": [64, 48],
+        "steps": 2,
+        "val_every_steps": 1,
+        "decay_steps": 1,
+        "batch_size": 2,
+        "num_workers": 0,
+        "cache": False,
+        "seeds": [0, 1],
+    },
     "evaluate": {"experiments": ["unet-random", "st-gru-random-refined"], "panels": 1, "bootstrap": 50},
 }
 
@@ -34,9 +42,16 @@ def _tiny_params() -> dict:
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "DVC_NO_ANALYTICS": "1", "COLUMNS": "120",
-           "GIT_AUTHOR_NAME": "ci", "GIT_AUTHOR_EMAIL": "ci@example.org", "GIT_COMMITTER_NAME": "ci",
-           "GIT_COMMITTER_EMAIL": "ci@example.org"}
+    env = {
+        **os.environ,
+        "PATH": f"{BIN}:{os.environ['PATH']}",
+        "DVC_NO_ANALYTICS": "1",
+        "COLUMNS": "120",
+        "GIT_AUTHOR_NAME": "ci",
+        "GIT_AUTHOR_EMAIL": "ci@example.org",
+        "GIT_COMMITTER_NAME": "ci",
+        "GIT_COMMITTER_EMAIL": "ci@example.org",
+    }
     return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
 
 
@@ -47,14 +62,26 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     shutil.copy(ROOT / "dvc.yaml", repo / "dvc.yaml")
     (repo / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
     (repo / ".gitignore").write_text("/data/\n/reports/\n/metrics/\n/checkpoints/\n")
-    for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"],
-                    ["git", "commit", "-qm", "tiny"]):
+    for command in (
+        ["git", "init", "-q"],
+        [str(BIN / "dvc"), "init", "-q"],
+        ["git", "add", "-A"],
+        ["git", "commit", "-qm", "tiny"],
+    ):
         result = _run(command, repo)
         assert result.returncode == 0, result.stderr
     first = _run([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
-    for stage in ("simulate@field", "extract@glasshouse", "refine@field", "sequences@field", "register@glasshouse",
-                  "train@field-unet-random-0", "train@glasshouse-st-gru-random-refined-1", "evaluate@field"):
+    for stage in (
+        "simulate@field",
+        "extract@glasshouse",
+        "refine@field",
+        "sequences@field",
+        "register@glasshouse",
+        "train@field-unet-random-0",
+        "train@glasshouse-st-gru-random-refined-1",
+        "evaluate@field",
+    ):
         assert f"Running stage '{stage}'" in first.stdout, stage
     assert (repo / "data/field/registration.zarr").is_dir()
     meta = json.loads((repo / "checkpoints/glasshouse/st-gru-random-refined/seed1/model.json").read_text())

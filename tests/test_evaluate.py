@@ -26,8 +26,14 @@ from stages.train.data import check_inputs, make_dataset
 from stages.train.experiments import forward
 
 #: Enough folders for a row of every table: Table I (UNet, T-Atte, ST-Atte), II (T-/ST-Atte), III (ST-Atte).
-EXPERIMENTS = ["unet-random", "t-atte-random", "st-atte-random-refined", "t-atte-regular", "st-atte-regular-refined",
-               "st-atte-random-wheel"]
+EXPERIMENTS = [
+    "unet-random",
+    "t-atte-random",
+    "st-atte-random-refined",
+    "t-atte-regular",
+    "st-atte-regular-refined",
+    "st-atte-random-wheel",
+]
 #: Trained with a second seed too (seeds [0, 1]).
 SEEDED = ["unet-random", "t-atte-random", "st-atte-random-refined"]
 
@@ -46,16 +52,26 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     stores = build_stores(base / "stores")
     for name in EXPERIMENTS:
         for seed in (0, 1) if name in SEEDED else (0,):
-            train(tiny_config(stores, base / "checkpoints" / name / f"seed{seed}", name, epochs=1, max_train_batches=1,
-                              seed=seed))
+            train(
+                tiny_config(
+                    stores, base / "checkpoints" / name / f"seed{seed}", name, epochs=1, max_train_batches=1, seed=seed
+                )
+            )
     return {**stores, "checkpoints": base / "checkpoints", "base": base}
 
 
 def config(setup: dict[str, Path], **kwargs: object) -> EvaluateConfig:
-    values = {"experiments": EXPERIMENTS, "raw": str(setup["raw"]), "sequences": str(setup["sequences"]),
-              "registration": str(setup["registration"]), "checkpoints": str(setup["checkpoints"]),
-              "out": str(setup["base"] / "report"), "metrics": str(setup["base"] / "metrics" / "field.json"),
-              "panels": 2, "device": "cpu"}
+    values = {
+        "experiments": EXPERIMENTS,
+        "raw": str(setup["raw"]),
+        "sequences": str(setup["sequences"]),
+        "registration": str(setup["registration"]),
+        "checkpoints": str(setup["checkpoints"]),
+        "out": str(setup["base"] / "report"),
+        "metrics": str(setup["base"] / "metrics" / "field.json"),
+        "panels": 2,
+        "device": "cpu",
+    }
     values.update(kwargs)
     return EvaluateConfig.model_validate(values)
 
@@ -67,8 +83,15 @@ def evaluated(setup: dict[str, Path]):
 
 @pytest.fixture(scope="module")
 def seeded(setup: dict[str, Path]):
-    return run(config(setup, experiments=SEEDED, seeds=[0, 1], out=str(setup["base"] / "report2"),
-                      metrics=str(setup["base"] / "metrics" / "seeded.json")))
+    return run(
+        config(
+            setup,
+            experiments=SEEDED,
+            seeds=[0, 1],
+            out=str(setup["base"] / "report2"),
+            metrics=str(setup["base"] / "metrics" / "seeded.json"),
+        )
+    )
 
 
 def hand_confusion(setup: dict[str, Path], name: str, spacing: str, seed: int = 0) -> np.ndarray:
@@ -80,7 +103,9 @@ def hand_confusion(setup: dict[str, Path], name: str, spacing: str, seed: int = 
     matrix = np.zeros((k, k), np.int64)
     with torch.inference_mode():
         for batch in DataLoader(dataset, batch_size=2):
-            pred = forward(network, meta["model"], batch["frames"], batch.get("shift"), batch.get("target_depth")).argmax(1)
+            pred = forward(
+                network, meta["model"], batch["frames"], batch.get("shift"), batch.get("target_depth")
+            ).argmax(1)
             gt, pr = batch["label"].numpy().ravel(), pred.numpy().ravel()
             keep = gt != 255
             np.add.at(matrix, (gt[keep], pr[keep]), 1)
@@ -176,28 +201,72 @@ def test_params_experiments_match_the_dvc_train_matrix() -> None:
     tracked = {p.removeprefix("train.") for p in dvc["stages"]["train"]["params"]}
     assert tracked == set(params["train"]) - {"seeds"}, "dvc.yaml train params must list every train key but seeds"
     paper = yaml.safe_load((root / "params-paper.yaml").read_text())
-    assert set(paper["train"]) == set(params["train"]), "params-paper.yaml's train keys must be params.yaml's (DVC tracks them)"
+    assert set(paper["train"]) == set(params["train"]), (
+        "params-paper.yaml's train keys must be params.yaml's (DVC tracks them)"
+    )
 
 
 def test_cli_evaluate(setup, tmp_path) -> None:
-    result = CliRunner().invoke(app, [
-        "evaluate", "--experiments", "unet-random,st-atte-random-refined", "--raw", str(setup["raw"]),
-        "--sequences", str(setup["sequences"]), "--registration", str(setup["registration"]),
-        "--checkpoints", str(setup["checkpoints"]), "--out", str(tmp_path / "report"),
-        "--metrics", str(tmp_path / "m.json"), "--device", "cpu", "--panels", "1", "--seeds", "0,1",
-    ])
+    result = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            "--experiments",
+            "unet-random,st-atte-random-refined",
+            "--raw",
+            str(setup["raw"]),
+            "--sequences",
+            str(setup["sequences"]),
+            "--registration",
+            str(setup["registration"]),
+            "--checkpoints",
+            str(setup["checkpoints"]),
+            "--out",
+            str(tmp_path / "report"),
+            "--metrics",
+            str(tmp_path / "m.json"),
+            "--device",
+            "cpu",
+            "--panels",
+            "1",
+            "--seeds",
+            "0,1",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "Table I" in result.output and (tmp_path / "report" / "tables.md").exists()
     assert json.loads((tmp_path / "m.json").read_text())["table1"]["st-atte"]["seeds"] == 2
     # without --seeds: the params file's train.seeds (the DVC matrix's)
     params = tmp_path / "params.yaml"
     params.write_text("train:\n  seeds: [1]\n")
-    result = CliRunner().invoke(app, [
-        "evaluate", "--experiments", "unet-random", "--raw", str(setup["raw"]), "--sequences", str(setup["sequences"]),
-        "--checkpoints", str(setup["checkpoints"]), "--out", str(tmp_path / "report"), "--metrics", str(tmp_path / "m.json"),
-        "--device", "cpu", "--panels", "0", "--params", str(params)])
+    result = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            "--experiments",
+            "unet-random",
+            "--raw",
+            str(setup["raw"]),
+            "--sequences",
+            str(setup["sequences"]),
+            "--checkpoints",
+            str(setup["checkpoints"]),
+            "--out",
+            str(tmp_path / "report"),
+            "--metrics",
+            str(tmp_path / "m.json"),
+            "--device",
+            "cpu",
+            "--panels",
+            "0",
+            "--params",
+            str(params),
+        ],
+    )
     assert result.exit_code == 0, result.output
-    assert list(json.loads((tmp_path / "report" / "results.json").read_text())["evaluations"]) == ["unet-random/seed1@random"]
+    assert list(json.loads((tmp_path / "report" / "results.json").read_text())["evaluations"]) == [
+        "unet-random/seed1@random"
+    ]
     assert json.loads((tmp_path / "m.json").read_text())["table1"]["unet"]["mean"] is not None
 
 
@@ -214,10 +283,13 @@ def test_paper_params_validate_and_copy_the_other_sections() -> None:
     for section in set(paper) - {"simulate", "train", "evaluate"}:
         assert paper[section] == default[section], (
             f"params-paper.yaml's {section!r} section differs from params.yaml's: copy it over (only simulate, train "
-            "and evaluate are paper-specific)")
+            "and evaluate are paper-specific)"
+        )
     train = stage_config("train", section_model("train"), root / "params-paper.yaml")
     assert (train.width, train.size, train.epochs, train.val_every, train.steps) == (1.0, (640, 480), 500, 5, None)
-    assert paper["sequences"]["spacings"]["random"].get("variants", 1) == 1  # the paper: one sequence per labelled frame
+    assert (
+        paper["sequences"]["spacings"]["random"].get("variants", 1) == 1
+    )  # the paper: one sequence per labelled frame
     from stages.evaluate.config import PAPER_EXPERIMENTS
 
     assert paper["evaluate"]["experiments"] == PAPER_EXPERIMENTS
@@ -278,12 +350,29 @@ def test_marks_only_differences_whose_interval_excludes_zero() -> None:
 
 # --------------------------------------------------------------------------------------------- guards
 def test_training_split_needs_the_in_sample_flag_and_the_titles_say_so(setup, tmp_path) -> None:
-    with pytest.raises(EvaluateError, match=r"split 'train' is one the models were trained or validated on.*--in-sample"):
-        run(config(setup, experiments=["unet-random"], split="train", out=str(tmp_path / "r"),
-                   metrics=str(tmp_path / "m.json")))
+    with pytest.raises(
+        EvaluateError, match=r"split 'train' is one the models were trained or validated on.*--in-sample"
+    ):
+        run(
+            config(
+                setup,
+                experiments=["unet-random"],
+                split="train",
+                out=str(tmp_path / "r"),
+                metrics=str(tmp_path / "m.json"),
+            )
+        )
     assert not (tmp_path / "r").exists() and not (tmp_path / "m.json").exists()
-    summary = run(config(setup, experiments=["unet-random"], split="val", in_sample=True, out=str(tmp_path / "r"),
-                         metrics=str(tmp_path / "m.json")))
+    summary = run(
+        config(
+            setup,
+            experiments=["unet-random"],
+            split="val",
+            in_sample=True,
+            out=str(tmp_path / "r"),
+            metrics=str(tmp_path / "m.json"),
+        )
+    )
     text = (tmp_path / "r" / "tables.md").read_text()
     assert text.splitlines()[0].startswith("# ") and "IN-SAMPLE" in text.splitlines()[0] and "'val'" in text
     assert json.loads((tmp_path / "m.json").read_text())["in_sample"] is True and summary.tables.in_sample
@@ -297,10 +386,20 @@ def test_models_from_other_stores_are_refused(setup, tmp_path) -> None:
     meta = json.loads(path.read_text())
     meta["provenance"]["sequences_fingerprint"] = "0123456789abcdef"
     path.write_text(json.dumps(meta))
-    with pytest.raises(EvaluateError, match=r"refusing to evaluate 1 model\(s\) trained on other stores.*t-atte-random"
-                                            r".*0123456789abcdef.*Re-train") as info:
-        run(config(setup, experiments=["unet-random", "t-atte-random"], checkpoints=str(moved), out=str(tmp_path / "r"),
-                   metrics=str(tmp_path / "m.json")))
+    with pytest.raises(
+        EvaluateError,
+        match=r"refusing to evaluate 1 model\(s\) trained on other stores.*t-atte-random"
+        r".*0123456789abcdef.*Re-train",
+    ) as info:
+        run(
+            config(
+                setup,
+                experiments=["unet-random", "t-atte-random"],
+                checkpoints=str(moved),
+                out=str(tmp_path / "r"),
+                metrics=str(tmp_path / "m.json"),
+            )
+        )
     assert "unet-random" not in str(info.value)
     assert not (tmp_path / "r").exists() and not (tmp_path / "m.json").exists()
 
@@ -311,18 +410,34 @@ def test_eval_split_without_labelled_frames(setup, tmp_path) -> None:
     from stages.sequences import run as sequences
 
     empty = tmp_path / "sequences.zarr"
-    sequences(SequencesConfig.model_validate({
-        "raw": str(setup["raw"]), "out": str(empty),
-        "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
-        "splits": {"by": "recording", "fractions": {"train": 0.5, "val": 0.5, "eval": 0.0}},
-    }), None, NullProgress())
+    sequences(
+        SequencesConfig.model_validate(
+            {
+                "raw": str(setup["raw"]),
+                "out": str(empty),
+                "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
+                "splits": {"by": "recording", "fractions": {"train": 0.5, "val": 0.5, "eval": 0.0}},
+            }
+        ),
+        None,
+        NullProgress(),
+    )
     with pytest.raises(EvaluateError, match=r"split 'eval' of .*holds no labelled frame.*splits.*Nothing was written"):
-        run(config(setup, experiments=["unet-random"], sequences=str(empty), out=str(tmp_path / "r"),
-                   metrics=str(tmp_path / "m.json")))
+        run(
+            config(
+                setup,
+                experiments=["unet-random"],
+                sequences=str(empty),
+                out=str(tmp_path / "r"),
+                metrics=str(tmp_path / "m.json"),
+            )
+        )
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize(("seeds", "message"), [([], "evaluate.seeds is empty"), ([0, 1, 0], r"seed\(s\) \[0\] more than once")])
+@pytest.mark.parametrize(
+    ("seeds", "message"), [([], "evaluate.seeds is empty"), ([0, 1, 0], r"seed\(s\) \[0\] more than once")]
+)
 def test_bad_seed_lists(seeds, message) -> None:
     from pipeline.params import ParamsError
 

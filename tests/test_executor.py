@@ -129,9 +129,8 @@ def test_process_pool_error_reaches_the_caller_unchanged():
 
 
 def test_invalid_worker_count():
-    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"):
-        with make_executor(workers=-2):
-            pass
+    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"), make_executor(workers=-2):
+        pass
 
 
 def test_default_workers_is_positive():
@@ -145,9 +144,7 @@ def test_default_workers_is_positive():
 def cluster():
     import distributed  # a dependency (dask[distributed]): no skip if it is missing
 
-    with distributed.LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
-    ) as local:
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as local:
         yield local
 
 
@@ -173,9 +170,8 @@ def _free_port() -> int:
 def test_unreachable_scheduler_is_a_clear_error_quickly():
     address = f"tcp://127.0.0.1:{_free_port()}"
     start = time.monotonic()
-    with pytest.raises(ExecutorError) as info:
-        with make_executor(scheduler=address, connect_timeout=1.0):
-            pytest.fail("must not get an executor")
+    with pytest.raises(ExecutorError) as info, make_executor(scheduler=address, connect_timeout=1.0):
+        pytest.fail("must not get an executor")
     assert time.monotonic() - start < 5
     message = str(info.value)
     assert f"cannot reach the dask scheduler at {address}" in message

@@ -31,9 +31,8 @@ from stages.extract.recording import index_bag
 from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate.bagwriter import BagWriter, RosMessages
 from stages.simulate.config import PRESET_DEFAULTS, SimulateConfig
-from stages.simulate.recording import recording_calibration
 from stages.simulate.motion import camera_extrinsics, intrinsics
-from stages.simulate.recording import TOPICS
+from stages.simulate.recording import TOPICS, recording_calibration
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(
@@ -76,8 +75,19 @@ def pose_of(pose) -> np.ndarray:  # noqa: ANN001
 def odometry(messages) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: ANN001
     stamps = np.array([stamp(m) for _, m in messages], dtype=np.int64)
     poses = np.stack([pose_of(m.pose.pose) for _, m in messages])
-    twist = np.array([[m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z,
-                       m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z] for _, m in messages])
+    twist = np.array(
+        [
+            [
+                m.twist.twist.linear.x,
+                m.twist.twist.linear.y,
+                m.twist.twist.linear.z,
+                m.twist.twist.angular.x,
+                m.twist.twist.angular.y,
+                m.twist.twist.angular.z,
+            ]
+            for _, m in messages
+        ]
+    )
     return stamps, poses, twist
 
 
@@ -146,10 +156,17 @@ def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     expected_T = camera_extrinsics("field", PRESET_DEFAULTS["field"]["camera_height"])
     np.testing.assert_allclose(np.asarray(g.attrs["T_base_camera"]), published.tf_published["T_base_camera"], atol=1e-9)
     np.testing.assert_allclose(np.asarray(g.attrs["T_base_imu"]), expected_T["T_base_imu"], atol=1e-9)
-    assert g.attrs["frame_ids"] == {"odom": "odom", "base": "base_link", "camera": "camera_color_optical_frame", "imu": "imu_link"}
+    assert g.attrs["frame_ids"] == {
+        "odom": "odom",
+        "base": "base_link",
+        "camera": "camera_color_optical_frame",
+        "imu": "imu_link",
+    }
     assert g.attrs["class_names"] == ["background", "crop", "weed"]  # from the simulator's manifest
     assert g.attrs["depth_units"] == "mm"
-    assert g.attrs["topics"] == {r: TOPICS[r] for r in ("color", "depth", "labels", "camera_info", "odom", "ground_truth", "imu", "tf_static")}
+    assert g.attrs["topics"] == {
+        r: TOPICS[r] for r in ("color", "depth", "labels", "camera_info", "odom", "ground_truth", "imu", "tf_static")
+    }
 
     # native-rate odometry untouched, and SE(3)-interpolated at every camera stamp
     odom_t, odom_T, odom_twist = odometry(msgs[TOPICS["odom"]])
@@ -166,8 +183,16 @@ def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     # IMU at its native rate
     imu = msgs[TOPICS["imu"]]
     np.testing.assert_array_equal(g["imu/stamp_ns"][:], [stamp(m) for _, m in imu])
-    np.testing.assert_allclose(g["imu/angular_velocity"][:], [[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for _, m in imu], atol=0)
-    np.testing.assert_allclose(g["imu/linear_acceleration"][:], [[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for _, m in imu], atol=0)
+    np.testing.assert_allclose(
+        g["imu/angular_velocity"][:],
+        [[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for _, m in imu],
+        atol=0,
+    )
+    np.testing.assert_allclose(
+        g["imu/linear_acceleration"][:],
+        [[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for _, m in imu],
+        atol=0,
+    )
 
     result = CliRunner().invoke(app, ["info", str(out)])
     assert result.exit_code == 0, result.output
@@ -179,7 +204,9 @@ def test_provenance_and_layout(simulated_bag, extracted_sim):
     store = open_store(out, "raw")
     meta = store.provenance
     assert meta["recordings"] == ["field_0000_000"]
-    assert meta["inputs"] == [{"path": str(simulated_bag("ros1").resolve()), "size_bytes": simulated_bag("ros1").stat().st_size}]
+    assert meta["inputs"] == [
+        {"path": str(simulated_bag("ros1").resolve()), "size_bytes": simulated_bag("ros1").stat().st_size}
+    ]
     assert meta["config"]["inputs"] == [str(simulated_bag("ros1"))]
     g = the_group(out)
     assert g["rgb"].chunks == (1, SIM_SIZE["height"], SIM_SIZE["width"], 3)  # one frame per chunk, sharded
@@ -224,7 +251,9 @@ def test_several_bags_become_several_recordings(simulated_bag, tmp_path):
     out = tmp_path / "raw.zarr"
     second = tmp_path / "in" / "second"
     shutil.copytree(simulated_bag("sqlite3"), second)
-    summaries = extract(ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out)), InlineExecutor(), NullProgress())
+    summaries = extract(
+        ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out)), InlineExecutor(), NullProgress()
+    )
     assert [s.name for s in summaries] == ["field_0000_000", "second"]
     store = open_store(out, "raw")
     assert sorted(store.groups) == ["field_0000_000", "second"]
@@ -323,7 +352,12 @@ def test_ros2_sqlite3_bag_odometry_from_tf():
 def test_ros2_mcap_bag_odometry_and_static_tree():
     bag = REAL / "ros2" / "nav2_turtlebot.mcap"
     topics = {t.topic: t for t in list_topics(str(bag), ExtractConfig())}
-    assert {k: t.role for k, t in topics.items()} == {"/odom": "odom", "/tf": "tf", "/tf_static": "tf_static", "/amcl_pose": None}
+    assert {k: t.role for k, t in topics.items()} == {
+        "/odom": "odom",
+        "/tf": "tf",
+        "/tf_static": "tf_static",
+        "/amcl_pose": None,
+    }
     assert topics["/odom"].count == 2639 and topics["/odom"].msgtype == "nav_msgs/msg/Odometry"
     assert topics["/odom"].rate_hz == pytest.approx(27.1, abs=0.5)
 
@@ -358,7 +392,9 @@ def test_ros2_mcap_bag_odometry_and_static_tree():
     np.testing.assert_allclose(T @ inverse, np.eye(4), atol=1e-12)
 
 
-def write_rgbd_bag(path: Path, frames: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, T_base_link_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def write_rgbd_bag(
+    path: Path, frames: list[tuple[np.ndarray, np.ndarray]], K: np.ndarray, T_base_link_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """A ROS1 bag of real frames: rgb8 colour, 16UC1 depth, CameraInfo, tf_static, /odom at 50 Hz.
 
     Returns the colour stamps and T_base_camera (base_link -> camera_link -> optical) that was written.
@@ -375,10 +411,16 @@ def write_rgbd_bag(path: Path, frames: list[tuple[np.ndarray, np.ndarray]], K: n
         bag.add_topic("/camera/color/image_raw", "sensor_msgs/msg/Image")
         bag.add_topic("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo")
         bag.add_topic("/camera/depth/image_raw", "sensor_msgs/msg/Image")
-        bag.write("/tf_static", t0, m.tf_message([
-            m.transform_stamped(t0, "base_link", "camera_link", T_base_link_camera),
-            m.transform_stamped(t0, "camera_link", "camera_optical", link_to_optical),
-        ]))
+        bag.write(
+            "/tf_static",
+            t0,
+            m.tf_message(
+                [
+                    m.transform_stamped(t0, "base_link", "camera_link", T_base_link_camera),
+                    m.transform_stamped(t0, "camera_link", "camera_optical", link_to_optical),
+                ]
+            ),
+        )
         odom_t = np.arange(t0, stamps[-1] + 2 * period, 20_000_000)
         events = [(int(t), 0, k) for k, t in enumerate(odom_t)] + [(int(t), 1, k) for k, t in enumerate(stamps)]
         for t, kind, k in sorted(events):
@@ -400,7 +442,10 @@ def test_real_rgbd_frames_written_into_a_bag_extract_exactly(source, tmp_path):
     if source == "rtabmap":
         folder = REAL / "rtabmap_rgbd"
         names = ["17", "154", "17", "154"]
-        rgb = {n: cv2.cvtColor(cv2.imread(str(folder / "rgb" / f"{n}.jpg"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for n in set(names)}
+        rgb = {
+            n: cv2.cvtColor(cv2.imread(str(folder / "rgb" / f"{n}.jpg"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            for n in set(names)
+        }
         depth = {n: cv2.imread(str(folder / "depth" / f"{n}.png"), cv2.IMREAD_UNCHANGED) for n in set(names)}
         K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
         calib = yaml.safe_load((folder / "calib" / "17.yaml").read_text().split("\n", 1)[1])  # after "%YAML:1.0"
@@ -460,8 +505,14 @@ def test_cli_list_topics(cli, simulated_bag):
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
     expected = {
-        TOPICS["color"]: "color", TOPICS["depth"]: "depth", TOPICS["camera_info"]: "camera_info", TOPICS["odom"]: "odom",
-        TOPICS["imu"]: "imu", TOPICS["labels"]: "labels", TOPICS["ground_truth"]: "ground_truth", TOPICS["tf_static"]: "tf_static",
+        TOPICS["color"]: "color",
+        TOPICS["depth"]: "depth",
+        TOPICS["camera_info"]: "camera_info",
+        TOPICS["odom"]: "odom",
+        TOPICS["imu"]: "imu",
+        TOPICS["labels"]: "labels",
+        TOPICS["ground_truth"]: "ground_truth",
+        TOPICS["tf_static"]: "tf_static",
     }
     for topic, role in expected.items():
         (line,) = [ln for ln in lines if f" {topic} " in ln]
@@ -501,4 +552,6 @@ def test_cli_bad_bag_is_one_paragraph_exit_2(cli, tmp_path):
     no_store_left(out)
 
     result = cli.invoke(app, ["extract", "--list-topics", str(bad)])
-    assert result.exit_code == 2 and "cannot be opened as a ROS bag" in result.stderr and "Traceback" not in result.output
+    assert (
+        result.exit_code == 2 and "cannot be opened as a ROS bag" in result.stderr and "Traceback" not in result.output
+    )

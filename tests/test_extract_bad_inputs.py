@@ -60,13 +60,18 @@ def set_stamp(msg, stamp_ns: int):  # noqa: ANN001, ANN201
 def stamps_of(bag: Path, topic: str) -> np.ndarray:
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
-        return np.array([header_stamp(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages(connections=conns)], np.int64)
+        return np.array(
+            [header_stamp(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages(connections=conns)],
+            np.int64,
+        )
 
 
 # ------------------------------------------------------------------------------------ unreadable input
 
 
-@pytest.mark.parametrize(("name", "why"), [("notes.bag", "File magic is invalid"), ("notes.txt", "Unrecognized storage format '.txt'")])
+@pytest.mark.parametrize(
+    ("name", "why"), [("notes.bag", "File magic is invalid"), ("notes.txt", "Unrecognized storage format '.txt'")]
+)
 def test_not_a_bag(tmp_path, name, why):
     bad = tmp_path / name
     bad.write_text("this is a text file, not a recording\n" * 20)
@@ -94,7 +99,11 @@ def test_two_bags_with_one_name(simulated_bag, tmp_path):
     shutil.copy(simulated_bag("ros1"), tmp_path / "a" / "run.bag")
     shutil.copy(simulated_bag("ros1"), tmp_path / "b" / "run.bag")
     with pytest.raises(ExtractError, match=r"same recording name \['run'\]"):
-        extract(ExtractConfig(inputs=[str(tmp_path / "a"), str(tmp_path / "b")], out=str(tmp_path / "raw.zarr")), InlineExecutor(), NullProgress())
+        extract(
+            ExtractConfig(inputs=[str(tmp_path / "a"), str(tmp_path / "b")], out=str(tmp_path / "raw.zarr")),
+            InlineExecutor(),
+            NullProgress(),
+        )
     no_store_left(tmp_path / "raw.zarr")
 
 
@@ -102,7 +111,9 @@ def test_two_bags_with_one_name(simulated_bag, tmp_path):
 
 
 def test_bag_with_no_image_topics(simulated_bag, tmp_path):
-    bag = rewrite_bag(simulated_bag("ros1"), tmp_path / "noimages.bag", drop=(TOPICS["color"], TOPICS["depth"], TOPICS["labels"]))
+    bag = rewrite_bag(
+        simulated_bag("ros1"), tmp_path / "noimages.bag", drop=(TOPICS["color"], TOPICS["depth"], TOPICS["labels"])
+    )
     refused(bag, tmp_path / "raw.zarr", str(bag), "has no colour image topic", TOPICS["odom"], "extract.topics.color")
 
 
@@ -117,8 +128,12 @@ def test_bag_without_odometry(simulated_bag, tmp_path):
 
 
 def test_role_override_naming_a_missing_topic(simulated_bag, tmp_path):
-    refused(simulated_bag("ros1"), tmp_path / "raw.zarr", "'/wheels/odom' given for role 'odom' is not in the bag",
-            topics={"odom": "/wheels/odom"})
+    refused(
+        simulated_bag("ros1"),
+        tmp_path / "raw.zarr",
+        "'/wheels/odom' given for role 'odom' is not in the bag",
+        topics={"odom": "/wheels/odom"},
+    )
 
 
 def test_missing_camera_info(simulated_bag, tmp_path):
@@ -142,8 +157,13 @@ def test_missing_camera_info_with_intrinsics_from_params(simulated_bag, extracte
 
 def test_no_extrinsics(simulated_bag, tmp_path):
     bag = rewrite_bag(simulated_bag("ros1"), tmp_path / "notf.bag", drop=(TOPICS["tf_static"],))
-    refused(bag, tmp_path / "raw.zarr", str(bag), "no /tf_static chain from 'base_link' to the camera frame 'camera_color_optical_frame'",
-            "extract.T_base_camera")
+    refused(
+        bag,
+        tmp_path / "raw.zarr",
+        str(bag),
+        "no /tf_static chain from 'base_link' to the camera frame 'camera_color_optical_frame'",
+        "extract.T_base_camera",
+    )
     (summary,) = run_extract(bag, tmp_path / "given.zarr", T_base_camera=np.eye(4).tolist())
     assert summary.frames == 15
     np.testing.assert_array_equal(open_store(tmp_path / "given.zarr").group("notf").attrs["T_base_camera"], np.eye(4))
@@ -230,7 +250,9 @@ def test_empty_time_range(simulated_bag, tmp_path):
         return set_stamp(msg, header_stamp(msg) + 1000 * SEC)
 
     bag = rewrite_bag(simulated_bag("ros1"), tmp_path / "shifted.bag", edit={TOPICS["odom"]: later})
-    refused(bag, tmp_path / "raw.zarr", str(bag), "no frame is left", "'outside odometry coverage': 15", "do not overlap")
+    refused(
+        bag, tmp_path / "raw.zarr", str(bag), "no frame is left", "'outside odometry coverage': 15", "do not overlap"
+    )
 
 
 # ------------------------------------------------------------------------- ROS2 types without definitions
@@ -267,7 +289,10 @@ def test_sqlite3_bag_with_a_custom_type(simulated_bag, tmp_path, style):
         db.execute("DELETE FROM message_definitions")
     elif style in ("jazzy", "iron"):
         encoding = "" if style == "jazzy" else "unknown"
-        db.execute("UPDATE message_definitions SET encoding = ?, encoded_message_definition = '' WHERE topic_type = ?", (encoding, CUSTOM))
+        db.execute(
+            "UPDATE message_definitions SET encoding = ?, encoded_message_definition = '' WHERE topic_type = ?",
+            (encoding, CUSTOM),
+        )
     db.commit()
     db.close()
     out = tmp_path / "raw.zarr"
@@ -290,8 +315,13 @@ def test_mcap_bag_with_a_custom_type(simulated_bag, tmp_path, encoding):
         writer.start(profile="ros2", library="rosbag2")
         summary = reader.get_summary()
         schemas = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channels = {cid: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata) for cid, c in summary.channels.items()}
-        custom = writer.register_channel("/wheel_ticks", "cdr", writer.register_schema(CUSTOM, encoding, b""), {"offered_qos_profiles": ""})
+        channels = {
+            cid: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+            for cid, c in summary.channels.items()
+        }
+        custom = writer.register_channel(
+            "/wheel_ticks", "cdr", writer.register_schema(CUSTOM, encoding, b""), {"offered_qos_profiles": ""}
+        )
         for k, (_, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
             if k % 10 == 0:
                 writer.add_message(custom, message.log_time, b"\x00\x01\x00\x00" + bytes(8), message.log_time)
@@ -306,7 +336,15 @@ def test_mcap_bag_with_a_custom_type(simulated_bag, tmp_path, encoding):
     (summary,) = run_extract(bag, tmp_path / "raw.zarr")
     assert summary.name == "custom" and summary.frames == 15
     # asking for the custom topic in a role it cannot play is a clear error, not a traceback
-    refused(bag, tmp_path / "bad.zarr", str(bag), "'/wheel_ticks' (role 'imu')", CUSTOM, "extract.topics.imu", topics={"imu": "/wheel_ticks"})
+    refused(
+        bag,
+        tmp_path / "bad.zarr",
+        str(bag),
+        "'/wheel_ticks' (role 'imu')",
+        CUSTOM,
+        "extract.topics.imu",
+        topics={"imu": "/wheel_ticks"},
+    )
 
 
 # ---------------------------------------------------------------------------------------- output path

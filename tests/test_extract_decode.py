@@ -73,8 +73,13 @@ def raw_msg(wire: np.ndarray, encoding: str, *, big_endian: bool = False, pad: i
     rows = np.ascontiguousarray(ordered).view(np.uint8).reshape(height, -1)
     rows = np.hstack([rows, np.full((height, pad), 0xA5, np.uint8)])
     return ts.types[IMAGE](
-        header=header(ts), height=height, width=width, encoding=encoding, is_bigendian=int(big_endian),
-        step=rows.shape[1], data=rows.reshape(-1).copy(),
+        header=header(ts),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=int(big_endian),
+        step=rows.shape[1],
+        data=rows.reshape(-1).copy(),
     )
 
 
@@ -181,8 +186,9 @@ def inverse_depth_payload(metres: np.ndarray, codec: str, depth_max: float = 10.
     big_endian=st.booleans(),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_raw_round_trip_every_encoding(encoding: str, height: int, width: int, pad: int, big_endian: bool,
-                                       seed: int) -> None:
+def test_raw_round_trip_every_encoding(
+    encoding: str, height: int, width: int, pad: int, big_endian: bool, seed: int
+) -> None:
     truth, wire = truth_and_wire(encoding, height, width, np.random.default_rng(seed))
     out = decode_image(raw_msg(wire, encoding, big_endian=big_endian, pad=pad))
     assert out.dtype == truth.dtype.newbyteorder("=") and out.dtype.isnative
@@ -203,8 +209,14 @@ def test_raw_after_cdr_and_ros1_serialisation(encoding: str) -> None:
 
 def test_raw_output_shapes_and_dtypes() -> None:
     rng = np.random.default_rng(2)
-    expected = {"rgb8": ((4, 6, 3), np.uint8), "bgra8": ((4, 6, 3), np.uint8), "mono8": ((4, 6), np.uint8),
-                "16UC1": ((4, 6), np.uint16), "mono16": ((4, 6), np.uint16), "32FC1": ((4, 6), np.float32)}
+    expected = {
+        "rgb8": ((4, 6, 3), np.uint8),
+        "bgra8": ((4, 6, 3), np.uint8),
+        "mono8": ((4, 6), np.uint8),
+        "16UC1": ((4, 6), np.uint16),
+        "mono16": ((4, 6), np.uint16),
+        "32FC1": ((4, 6), np.float32),
+    }
     for encoding, (shape, dtype) in expected.items():
         out = decode_image(raw_msg(truth_and_wire(encoding, 4, 6, rng)[1], encoding))
         assert (out.shape, out.dtype) == (shape, np.dtype(dtype)), encoding
@@ -274,8 +286,9 @@ def test_png_grey_16bit_alpha_and_rgb_payload() -> None:
     np.testing.assert_array_equal(out16, grey16)
     rgba = rng.integers(0, 256, (9, 11, 4), dtype=np.uint8)
     bgra = rgba[..., [2, 1, 0, 3]]
-    np.testing.assert_array_equal(decode_compressed(compressed_msg(png_bytes(bgra), "bgra8; png compressed")),
-                                  rgba[..., :3])
+    np.testing.assert_array_equal(
+        decode_compressed(compressed_msg(png_bytes(bgra), "bgra8; png compressed")), rgba[..., :3]
+    )
     rgb16 = rng.integers(0, 65536, (9, 11, 3), dtype=np.uint16)
     np.testing.assert_array_equal(decode_compressed(compressed_msg(png_bytes(rgb16[..., ::-1]), "png")), rgb16)
     # compressed_image_transport's "compressed rgb8": the file's channels are RGB already, not swapped
@@ -307,8 +320,9 @@ def test_compressed_garbage_empty_and_truncated_are_refused() -> None:
     with pytest.raises(DecodeError):
         decode_compressed(compressed_msg(jpg.tobytes()[: jpg.size // 2], "jpeg"))
     with pytest.raises(DecodeError, match="decode_compressed_depth"):
-        decode_compressed(compressed_msg(encode_compressed_depth_png(np.ones((2, 2), np.uint16)),
-                                         COMPRESSED_DEPTH_PNG_FORMAT))
+        decode_compressed(
+            compressed_msg(encode_compressed_depth_png(np.ones((2, 2), np.uint16)), COMPRESSED_DEPTH_PNG_FORMAT)
+        )
 
 
 # ---------------------------------------------------------------------------------------------- RVL
@@ -317,7 +331,7 @@ def test_compressed_garbage_empty_and_truncated_are_refused() -> None:
 def test_rvl_golden_payload() -> None:
     # [[0, 0, 5]]: cols 3, rows 1; values 2 (zeros), 1 (non-zeros), zig-zag(5) = 10 = 0b001_010
     # -> nibbles 2, 1, 0xA (010 + "more"), 1, padding 0000 -> word 0x21A10000, stored little-endian.
-    expected = bytes.fromhex("03000000" "01000000" "0000a121")
+    expected = bytes.fromhex("03000000010000000000a121")
     depth = np.array([[0, 0, 5]], np.uint16)
     assert encode_rvl(depth) == expected
     np.testing.assert_array_equal(decode_rvl(expected), depth)
@@ -331,8 +345,9 @@ def test_rvl_golden_payload() -> None:
     max_value=st.sampled_from([1, 7, 300, 5000, 65535]),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_rvl_matches_reference_and_round_trips(height: int, width: int, zero_fraction: float, max_value: int,
-                                               seed: int) -> None:
+def test_rvl_matches_reference_and_round_trips(
+    height: int, width: int, zero_fraction: float, max_value: int, seed: int
+) -> None:
     depth = sparse_depth(np.random.default_rng(seed), height, width, zero_fraction, max_value)
     block = encode_rvl(depth)
     assert block[8:] == reference_rvl(depth.reshape(-1).tolist())
@@ -351,8 +366,9 @@ def test_rvl_matches_reference_and_round_trips(height: int, width: int, zero_fra
     codec=st.sampled_from(["png", "rvl"]),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_compressed_depth_round_trip_is_exact(height: int, width: int, zero_fraction: float, max_value: int,
-                                              codec: str, seed: int) -> None:
+def test_compressed_depth_round_trip_is_exact(
+    height: int, width: int, zero_fraction: float, max_value: int, codec: str, seed: int
+) -> None:
     depth = sparse_depth(np.random.default_rng(seed), height, width, zero_fraction, max_value)
     if codec == "png":
         msg = compressed_msg(encode_compressed_depth_png(depth), COMPRESSED_DEPTH_PNG_FORMAT)

@@ -45,8 +45,10 @@ def sb20(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
     _csv(rec / "rgbd_odom.csv", STAMPS, 0.025)
     coco = {
         "images": [{"id": 11, "file_name": f"{STAMPS[1]}.png"}, {"id": 12, "file_name": f"row01/{STAMPS[3]}.png"}],
-        "categories": [{"id": 1, "name": "beta_vulgaris", "supercategory": "crop"},
-                       {"id": 2, "name": "chenopodium", "supercategory": "weed"}],
+        "categories": [
+            {"id": 1, "name": "beta_vulgaris", "supercategory": "crop"},
+            {"id": 2, "name": "chenopodium", "supercategory": "weed"},
+        ],
         "annotations": [
             {"id": 1, "image_id": 11, "category_id": 1, "segmentation": [[10, 10, 30, 10, 30, 30, 10, 30]]},
             {"id": 2, "image_id": 12, "category_id": 2, "segmentation": [[40, 5, 60, 5, 50, 25]]},

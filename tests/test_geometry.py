@@ -304,21 +304,26 @@ def test_write_tum_read_tum_round_trip_through_a_file(tmp_path_factory, data):
 
 def test_read_tum_of_a_foreign_file(tmp_path: Path):
     path = tmp_path / "groundtruth.txt"
-    path.write_text("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n"
-                    "1305031098.6659 1.3563 0.6305 1.6380 0.6132 0.5962 -0.3311 -0.3986\n")
+    path.write_text(
+        "# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n"
+        "1305031098.6659 1.3563 0.6305 1.6380 0.6132 0.5962 -0.3311 -0.3986\n"
+    )
     stamps, T = read_tum(path)
     assert stamps.tolist() == [1_305_031_098_665_900_000]
     np.testing.assert_allclose(T[0, :3, 3], [1.3563, 0.6305, 1.6380])
     np.testing.assert_allclose(T[0, :3, :3] @ T[0, :3, :3].T, np.eye(3), atol=1e-12)
 
 
-@pytest.mark.parametrize(("content", "reason"), [
-    ("", "holds no poses"),
-    ("# header only\n", "holds no poses"),
-    ("# t x y z qx qy qz qw\n1 2 3\n", "line 2 has 3 columns, not 8"),
-    ("1 0 0 0 0 0 0 1\n2 0 0\n", "line 2 has 3 columns, not 8"),
-    ("1 2 3 x 1 2 3 4\n", "could not convert string to float"),
-])
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        ("", "holds no poses"),
+        ("# header only\n", "holds no poses"),
+        ("# t x y z qx qy qz qw\n1 2 3\n", "line 2 has 3 columns, not 8"),
+        ("1 0 0 0 0 0 0 1\n2 0 0\n", "line 2 has 3 columns, not 8"),
+        ("1 2 3 x 1 2 3 4\n", "could not convert string to float"),
+    ],
+)
 def test_read_tum_bad_file_names_the_file_and_the_problem(tmp_path: Path, content: str, reason: str):
     path = tmp_path / "bad.txt"
     path.write_text(content)

@@ -12,8 +12,12 @@ from models.losses import WeightedCrossEntropy, class_frequencies, class_weights
 from models.metrics import ConfusionMatrix, confusion_matrix, iou_per_class, mean_iou, weighted_iou
 
 #: The authors' hard-coded weights (reference-notes.md): 1/ln(1.02 + f) with f_bg taken as 1.0.
-REFERENCE = {"bg": 1.4222778260019158, "pepper": 8.192990066269548,
-             "crop": 18.099156678443368, "weed": 9.652930311746358}
+REFERENCE = {
+    "bg": 1.4222778260019158,
+    "pepper": 8.192990066269548,
+    "crop": 18.099156678443368,
+    "weed": 9.652930311746358,
+}
 
 # gt rows x pred columns of this batch, by hand: (0,0) (0,1) (1,1) (1,2) (2,2); the 255 pixel is ignored
 TARGET = torch.tensor([[[0, 0, 1], [1, 2, 255]]])

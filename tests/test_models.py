@@ -44,8 +44,9 @@ def translate_warp(features: torch.Tensor, shift: torch.Tensor, target_depth: to
         dv = int(round(float(shift[b, 0, 0, 1]) * h / shift.shape[1]))
         if abs(du) >= w or abs(dv) >= h:
             continue
-        out[b, :, max(dv, 0):h + min(dv, 0), max(du, 0):w + min(du, 0)] = \
-            features[b, :, max(-dv, 0):h - max(dv, 0), max(-du, 0):w - max(du, 0)]
+        out[b, :, max(dv, 0) : h + min(dv, 0), max(du, 0) : w + min(du, 0)] = features[
+            b, :, max(-dv, 0) : h - max(dv, 0), max(-du, 0) : w - max(du, 0)
+        ]
     return out
 
 
@@ -65,8 +66,9 @@ def sequence(seed: int = 0, shift_px: float = 0.0, n: int = N) -> tuple[torch.Te
     return frames, shifts, depths
 
 
-def run(model: torch.nn.Module, name: str, frames: torch.Tensor, shifts: torch.Tensor, depths: torch.Tensor
-        ) -> torch.Tensor:
+def run(
+    model: torch.nn.Module, name: str, frames: torch.Tensor, shifts: torch.Tensor, depths: torch.Tensor
+) -> torch.Tensor:
     return model(frames[:, -1]) if name in ("unet", "deeplabv3") else model(frames, shifts, depths)
 
 
@@ -86,8 +88,12 @@ def test_unet_exposes_the_named_fusion_levels() -> None:
     seen: dict[str, tuple[int, ...]] = {}
     model(torch.rand(1, 3, H, W), hook=lambda level, f: seen.setdefault(level, tuple(f.shape)) and f)
     c = 4  # 64 / 16
-    assert seen == {"F3": (1, 8 * c, H // 4, W // 4), "F2": (1, 4 * c, H // 2, W // 2),
-                    "F1": (1, 2 * c, H, W), "F0": (1, c, H, W)}
+    assert seen == {
+        "F3": (1, 8 * c, H // 4, W // 4),
+        "F2": (1, 4 * c, H // 2, W // 2),
+        "F1": (1, 2 * c, H, W),
+        "F0": (1, c, H, W),
+    }
     assert list(seen) == ["F3", "F2", "F1", "F0"]  # decoder order
 
 

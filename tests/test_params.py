@@ -115,7 +115,9 @@ def test_wrong_type_from_the_command_line_says_so(sections):
 
 def test_model_level_error_is_explained_not_a_crash(sections):
     write(sections / "params.yaml", "toy:\n  name: forbidden\n")
-    with pytest.raises(ParamsError, match=r"section 'toy' \(from params.yaml\): Value error, name may not be 'forbidden'"):
+    with pytest.raises(
+        ParamsError, match=r"section 'toy' \(from params.yaml\): Value error, name may not be 'forbidden'"
+    ):
         stage_config("toy", Toy)
 
 
@@ -134,7 +136,9 @@ def test_explicit_params_path_missing(sections, tmp_path):
         stage_config("toy", Toy, missing)
 
 
-@pytest.mark.parametrize(("text", "kind"), [("- toy\n- simulate\n", "list"), ("just a string\n", "str"), ("42\n", "int")])
+@pytest.mark.parametrize(
+    ("text", "kind"), [("- toy\n- simulate\n", "list"), ("just a string\n", "str"), ("42\n", "int")]
+)
 def test_non_mapping_yaml_is_an_error(sections, text, kind):
     write(sections / "params.yaml", text)
     with pytest.raises(ParamsError, match=rf"params.yaml must be a mapping of stage sections .*not {kind}"):
@@ -187,8 +191,12 @@ def test_simulate_nested_unknown_key(sections, SimulateConfig):
 
 def test_simulate_cross_field_check_is_explained(sections, SimulateConfig):
     write(sections / "params.yaml", "simulate:\n  fps: 500\n")
-    with pytest.raises(ParamsError, match=r"section 'simulate' \(from params.yaml\): .*fps must be in \(0, 120\], got 500"):
+    with pytest.raises(
+        ParamsError, match=r"section 'simulate' \(from params.yaml\): .*fps must be in \(0, 120\], got 500"
+    ):
         stage_config("simulate", SimulateConfig)
     write(sections / "params.yaml", "simulate:\n  fps: 30\n")
-    with pytest.raises(ParamsError, match=r"section 'simulate' \(from params.yaml and the command line\): .*width 100 is not supported"):
+    with pytest.raises(
+        ParamsError, match=r"section 'simulate' \(from params.yaml and the command line\): .*width 100 is not supported"
+    ):
         stage_config("simulate", SimulateConfig, overrides={"width": 100})

@@ -16,7 +16,11 @@ def test_first_lines_give_the_two_commands() -> None:
 
 
 def test_ci_runs_the_readme_test_command_and_nothing_else() -> None:
-    commands = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if line and not line.startswith(("#", "set ", "cd "))]
+    commands = [
+        line
+        for line in (ROOT / ".ci" / "run").read_text().splitlines()
+        if line and not line.startswith(("#", "set ", "cd "))
+    ]
     assert commands == ["make test"]
 
 
@@ -46,10 +50,16 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
     poses = write_poses_from_raw(raw, tmp_path / "poses.zarr")
     seqs, reg = tmp_path / "sequences.zarr", tmp_path / "registration.zarr"
     sequences(SequencesConfig(raw=str(raw), out=str(seqs)), None, NullProgress())
-    register(RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seqs), out=str(reg), sources=["refined"]),
-             InlineExecutor(), NullProgress())
-    paths = {"data/field/raw.zarr": str(raw), "data/field/sequences.zarr": str(seqs),
-             "data/field/registration.zarr": str(reg)}
+    register(
+        RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seqs), out=str(reg), sources=["refined"]),
+        InlineExecutor(),
+        NullProgress(),
+    )
+    paths = {
+        "data/field/raw.zarr": str(raw),
+        "data/field/sequences.zarr": str(seqs),
+        "data/field/registration.zarr": str(reg),
+    }
     for name in ("xarray", "torch"):
         code = _example(name)
         for old, new in paths.items():
@@ -58,4 +68,6 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
         exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
     printed = capsys.readouterr().out.splitlines()
     assert "'frame': 15" in printed[0] and "mm" in printed[0] and "crop" in printed[0]
-    assert printed[1].startswith("torch.Size([2, 5, 3, 96, 128]) torch.Size([2, 96, 128]) torch.Size([2, 4, 240, 320, 2])")
+    assert printed[1].startswith(
+        "torch.Size([2, 5, 3, 96, 128]) torch.Size([2, 96, 128]) torch.Size([2, 4, 240, 320, 2])"
+    )

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import zarr
 from refine_helpers import (
-    K,
     T_BASE_CAMERA,
+    K,
     Scene,
     base_trajectory,
     camera_motion_errors,
@@ -83,8 +83,14 @@ def consecutive(out) -> np.ndarray:  # noqa: ANN001
 
 
 def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"],
-                          imu=gyro_samples(recording["gt"]))
+    raw = write_raw_store(
+        tmp_path / "raw.zarr",
+        recording["rgb"],
+        recording["depth"],
+        recording["wheel"],
+        recording["gt"],
+        imu=gyro_samples(recording["gt"]),
+    )
     summary, out = refine(tmp_path, raw)
     assert (out.status == REFINED).all(), out.warnings
     refined = out.trajectories["refined"]
@@ -101,7 +107,9 @@ def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recordi
 
 @pytest.mark.parametrize("method", ["point_to_plane", "icp_point_to_plane", "colored_icp"])
 def test_other_methods_recover_the_motion(tmp_path: Path, recording: dict, method: str) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     _, out = refine(tmp_path, raw, method=method, graph={"fusion": "chain"})
     t_err, r_err = camera_motion_errors(out.trajectories["refined"], recording["gt"], 1)
     assert (out.status == REFINED).mean() >= 0.8
@@ -124,7 +132,9 @@ def test_real_frame_moved_by_a_known_transform_is_recovered(tmp_path: Path) -> N
     E = np.eye(4)
     gt = np.stack([np.eye(4), invert(T)])  # T_odom_base with base = camera: Eq. 1 gives back T
     wheel = np.stack([np.eye(4), invert(make_pose(_rotation_deg([0.3, -0.4, 0.2]), [0.026, -0.006, 0.012]))])
-    raw = write_raw_store(tmp_path / "raw.zarr", np.stack([rgb, rgb1]), depth_mm, wheel, gt, K_matrix=Kt, T_base_camera=E)
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", np.stack([rgb, rgb1]), depth_mm, wheel, gt, K_matrix=Kt, T_base_camera=E
+    )
     _, out = refine(tmp_path, raw, downscale=4, icp={"block": 4})  # 640x480: the stage's defaults
     assert out.status[0] == REFINED, out.warnings
     est = relative_camera_motion(E, out.trajectories["refined"][0], out.trajectories["refined"][1])
@@ -183,7 +193,9 @@ def test_a_jump_larger_than_the_prior_allows_is_rejected(tmp_path: Path, scene: 
     k = int(np.flatnonzero((out.edges[:, 0] == 3) & (out.edges[:, 1] == 4))[0])
     assert out.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)
     if out.status[k] == FALLBACK_JUMP:
-        assert any("further from the prior than its noise model allows" in w and "3->4" in w for w in out.warnings), out.warnings
+        assert any("further from the prior than its noise model allows" in w and "3->4" in w for w in out.warnings), (
+            out.warnings
+        )
     np.testing.assert_allclose(out.motion[k], out.prior[k])
 
 
@@ -196,11 +208,11 @@ def test_gate_decisions() -> None:
     assert 7.0 < bound < 8.0  # chi-square, 6 dof, tail 1e-9
     good, prior = Quality(0.9, 0.002, 0.02, 1.0), Quality(0.9, 0.004, 0.03, 2.0)
     assert decide(good, prior, 1.0, gate) == REFINED
-    assert decide(good, prior, bound + 0.1, gate) == FALLBACK_JUMP             # beyond the prior's noise model
-    assert decide(good, prior, float("nan"), gate) == REFINED                   # no noise model to compare with
-    assert decide(prior, good, 1.0, gate) == FALLBACK_QUALITY                   # explains the images worse
+    assert decide(good, prior, bound + 0.1, gate) == FALLBACK_JUMP  # beyond the prior's noise model
+    assert decide(good, prior, float("nan"), gate) == REFINED  # no noise model to compare with
+    assert decide(prior, good, 1.0, gate) == FALLBACK_QUALITY  # explains the images worse
     assert decide(Quality(0.1, 0.01, 0.1, 1.0), prior, 0.0, gate) == FALLBACK_QUALITY  # low fitness
-    assert decide(good, prior, 100.0, gate, use_prior=False) == REFINED       # no wheel: fitness alone
+    assert decide(good, prior, 100.0, gate, use_prior=False) == REFINED  # no wheel: fitness alone
     assert STATUS_NAMES[REFINED] == "refined"
 
 
@@ -221,8 +233,14 @@ def test_a_recording_without_wheel_odometry_is_refined_from_identity(tmp_path: P
 
 def test_imu_disagreement_is_flagged(tmp_path: Path, recording: dict) -> None:
     stamps, rates = gyro_samples(recording["gt"], bias=np.radians(20.0))  # a gyro off by 20 deg/s
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"],
-                          imu=(stamps, rates))
+    raw = write_raw_store(
+        tmp_path / "raw.zarr",
+        recording["rgb"],
+        recording["depth"],
+        recording["wheel"],
+        recording["gt"],
+        imu=(stamps, rates),
+    )
     _, out = refine(tmp_path, raw, imu={"prior": False})
     assert (out.flags[consecutive(out)] & FLAG_IMU).all()
     assert any("away from the gyro" in w for w in out.warnings)
@@ -230,7 +248,9 @@ def test_imu_disagreement_is_flagged(tmp_path: Path, recording: dict) -> None:
 
 
 def test_a_raw_store_that_fails_validation_is_refused_clearly(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     shutil.rmtree(raw / "rec0" / "depth")
     with pytest.raises(StoreError, match=r"raw.zarr/rec0: the required array 'depth' is missing"):
         refine(tmp_path, raw)
@@ -240,8 +260,14 @@ def test_a_raw_store_that_fails_validation_is_refused_clearly(tmp_path: Path, re
 
 
 def test_broken_calibration_is_refused(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"],
-                          K_matrix=np.zeros((3, 3)))
+    raw = write_raw_store(
+        tmp_path / "raw.zarr",
+        recording["rgb"],
+        recording["depth"],
+        recording["wheel"],
+        recording["gt"],
+        K_matrix=np.zeros((3, 3)),
+    )
     with pytest.raises(RefineError, match="non-positive focal lengths"):
         refine(tmp_path, raw)
 
@@ -249,12 +275,16 @@ def test_broken_calibration_is_refused(tmp_path: Path, recording: dict) -> None:
 # ----------------------------------------------------------------------------------- kiss-icp guard
 
 
-def test_kiss_icp_abort_is_survived_and_reported(tmp_path: Path, recording: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_kiss_icp_abort_is_survived_and_reported(
+    tmp_path: Path, recording: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import stages.refine.kiss
 
     aborting = (sys.executable, "-c", "import os, sys; print('frame 0', file=sys.stderr); os.abort()")
     monkeypatch.setattr(stages.refine.kiss, "WORKER_COMMAND", aborting)  # a C++ abort, as kiss-icp's SOPHUS_ENSURE
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     report = tmp_path / "report"
     _, out = refine(tmp_path, raw, kiss_icp={"enabled": True}, report=str(report))
     assert out.kiss is not None and out.kiss.status == "aborted" and out.kiss.frames_done == 1
@@ -270,8 +300,14 @@ def test_kiss_icp_abort_is_survived_and_reported(tmp_path: Path, recording: dict
 
 
 def test_poses_store_report_and_tum_round_trip(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"],
-                          imu=gyro_samples(recording["gt"]))
+    raw = write_raw_store(
+        tmp_path / "raw.zarr",
+        recording["rgb"],
+        recording["depth"],
+        recording["wheel"],
+        recording["gt"],
+        imu=gyro_samples(recording["gt"]),
+    )
     report = tmp_path / "report"
     _, out = refine(tmp_path, raw, report=str(report), kiss_icp={"enabled": True, "stride": 2})
     store = open_store(tmp_path / "poses.zarr", "poses")  # validates against the contract
@@ -303,7 +339,9 @@ def test_poses_store_report_and_tum_round_trip(tmp_path: Path, recording: dict) 
 
 
 def test_report_refuses_to_replace_a_foreign_folder(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "thesis.tex").write_text("precious")
     with pytest.raises(RefineError, match="not a refine report"):
@@ -314,19 +352,50 @@ def test_report_refuses_to_replace_a_foreign_folder(tmp_path: Path, recording: d
 def test_cli_refine(tmp_path: Path, recording: dict) -> None:
     from pipeline.cli import app
 
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     params = tmp_path / "params.yaml"
     params.write_text("refine:\n  downscale: 2\n  icp: {block: 2}\n")
     runner = CliRunner()
-    result = runner.invoke(app, ["refine", "--raw", str(raw), "--out", str(tmp_path / "p.zarr"), "--report",
-                                 str(tmp_path / "r"), "--params", str(params), "--workers", "1", "--no-kiss-icp"])
+    result = runner.invoke(
+        app,
+        [
+            "refine",
+            "--raw",
+            str(raw),
+            "--out",
+            str(tmp_path / "p.zarr"),
+            "--report",
+            str(tmp_path / "r"),
+            "--params",
+            str(params),
+            "--workers",
+            "1",
+            "--no-kiss-icp",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "refined 1 recording(s)" in result.output and "RPE6" in result.output
     open_store(tmp_path / "p.zarr", "poses")
-    bad = runner.invoke(app, ["refine", "--raw", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "q.zarr"),
-                              "--params", str(params), "--workers", "1"])
+    bad = runner.invoke(
+        app,
+        [
+            "refine",
+            "--raw",
+            str(tmp_path / "missing.zarr"),
+            "--out",
+            str(tmp_path / "q.zarr"),
+            "--params",
+            str(params),
+            "--workers",
+            "1",
+        ],
+    )
     assert bad.exit_code == 2 and "no store at" in bad.output and "Traceback" not in bad.output
-    wrong = runner.invoke(app, ["refine", "--raw", str(raw), "--method", "sift", "--params", str(params), "--workers", "1"])
+    wrong = runner.invoke(
+        app, ["refine", "--raw", str(raw), "--method", "sift", "--params", str(params), "--workers", "1"]
+    )
     assert wrong.exit_code == 2 and "refine.method" in wrong.output
 
 
@@ -368,9 +437,20 @@ def _graph_case(n: int = 40, bias: float = 0.0008, outlier: bool = False):  # no
             T = make_pose(np.eye(3), [0.12, 0.1, 0.0])
         measured.append(T)
         cov.append(tight)
-    wheel_cov = np.stack([wheel_covariance(invert(wheel[k]) @ wheel[k + 1], 1 / 15, WheelNoise()) for k in range(n - 1)])
-    data = GraphInput(n, wheel, wheel_cov, None, None, np.array(edges, np.int32), np.stack(measured), np.stack(cov),
-                      np.ones(len(edges), bool))
+    wheel_cov = np.stack(
+        [wheel_covariance(invert(wheel[k]) @ wheel[k + 1], 1 / 15, WheelNoise()) for k in range(n - 1)]
+    )
+    data = GraphInput(
+        n,
+        wheel,
+        wheel_cov,
+        None,
+        None,
+        np.array(edges, np.int32),
+        np.stack(measured),
+        np.stack(cov),
+        np.ones(len(edges), bool),
+    )
     return data, truth
 
 
@@ -466,8 +546,9 @@ def _splat(rgb: np.ndarray, depth: np.ndarray, K_: np.ndarray, T: np.ndarray) ->
     return out_c, out_d
 
 
-def test_a_rejected_estimate_gets_a_geometric_second_try(tmp_path: Path, recording: dict,
-                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_rejected_estimate_gets_a_geometric_second_try(
+    tmp_path: Path, recording: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Glare throws the photometric estimate into a wrong basin (here: forced 5 cm off); ICP from the prior
     saves the pair."""
     from stages.refine.open3d_backend import Estimator
@@ -490,7 +571,9 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(tmp_path: Path, recordi
 
     monkeypatch.setattr(Estimator, "coarse", misled_coarse)
     monkeypatch.setattr(Estimator, "fine", misled_fine)
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
     k = int(np.flatnonzero((out.edges[:, 0] == 2) & (out.edges[:, 1] == 3))[0])
     assert out.status[k] == REFINED and out.flags[k] & FLAG_RETRY

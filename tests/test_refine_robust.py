@@ -42,22 +42,32 @@ def _with_twist_covariance(raw: Path, cov: np.ndarray) -> None:
     """Add ``wheel/twist_covariance`` (as extract writes it from nav_msgs/Odometry) to a test raw store."""
     wheel = zarr.open_group(str(raw), mode="r+")["rec0"]["wheel"]
     n = wheel["stamp_ns"].shape[0]
-    wheel.create_array("twist_covariance", data=np.broadcast_to(cov, (n, 6, 6)).copy(),
-                       dimension_names=("wheel_sample", "twist_row", "twist_col"))
+    wheel.create_array(
+        "twist_covariance",
+        data=np.broadcast_to(cov, (n, 6, 6)).copy(),
+        dimension_names=("wheel_sample", "twist_row", "twist_col"),
+    )
 
 
 @pytest.mark.parametrize("cov, word", [(np.zeros((6, 6)), "all zeros"), (np.full((6, 6), np.nan), "NaN")])
-def test_an_unusable_odometry_covariance_falls_back_to_the_params_model(tmp_path: Path, recording: dict,
-                                                                       cov: np.ndarray, word: str) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+def test_an_unusable_odometry_covariance_falls_back_to_the_params_model(
+    tmp_path: Path, recording: dict, cov: np.ndarray, word: str
+) -> None:
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     _with_twist_covariance(raw, cov)
     out = _refine(tmp_path, raw)
     assert out.noise_source == "params"
-    assert any("twist covariance is" in w and word in w and "refine.wheel_noise" in w for w in out.warnings), out.warnings
+    assert any("twist covariance is" in w and word in w and "refine.wheel_noise" in w for w in out.warnings), (
+        out.warnings
+    )
 
 
 def test_a_meaningful_odometry_covariance_is_used(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     _with_twist_covariance(raw, np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]))  # a Husky's diff-drive controller
     out = _refine(tmp_path, raw)
     assert out.noise_source == "message covariance"
@@ -66,38 +76,47 @@ def test_a_meaningful_odometry_covariance_is_used(tmp_path: Path, recording: dic
 
 
 def test_a_recording_shorter_than_delta_max_is_refined_with_a_warning(tmp_path: Path, recording: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"][:4], recording["depth"][:4], recording["wheel"][:4],
-                          recording["gt"][:4])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"][:4], recording["depth"][:4], recording["wheel"][:4], recording["gt"][:4]
+    )
     out = _refine(tmp_path, raw)
     assert ((out.edges[:, 1] - out.edges[:, 0]) == 1).all()  # no gap pairs
     assert any("not more than delta_max=6" in w for w in out.warnings), out.warnings
     assert np.isfinite(out.trajectories["refined"]).all()
 
 
-@pytest.mark.parametrize("overrides", [
-    {"polish": False, "downscale": 1},                                   # crashed before: no clouds for the retry
-    {"polish": False, "downscale": 1, "gate": {"geometric_retry": False}},
-    {"polish": False, "fine_iterations": []},
-    {"method": "icp_point_to_plane"},
-    {"graph": {"fusion": "chain"}},
-    {"starts": ["identity"]},
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"polish": False, "downscale": 1},  # crashed before: no clouds for the retry
+        {"polish": False, "downscale": 1, "gate": {"geometric_retry": False}},
+        {"polish": False, "fine_iterations": []},
+        {"method": "icp_point_to_plane"},
+        {"graph": {"fusion": "chain"}},
+        {"starts": ["identity"]},
+    ],
+)
 def test_every_valid_config_runs_with_gap_pairs(tmp_path: Path, recording: dict, overrides: dict) -> None:
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     out = _refine(tmp_path, raw, **{**overrides, "delta_max": 3})
     if (overrides.get("graph") or {}).get("fusion") != "chain":
         assert ((out.edges[:, 1] - out.edges[:, 0]) == 3).any()
     assert np.isfinite(out.trajectories["refined"]).all()
 
 
-@pytest.mark.parametrize("overrides, message", [
-    ({"graph": {"fusion": "chain", "gaps": [3]}}, "needs graph.fusion: factor_graph"),
-    ({"starts": ["prior", "prior"]}, "duplicates"),
-    ({"starts": []}, "at least 1"),
-    ({"fine_iterations": [0]}, "positive"),
-    ({"depth_min": 3.0, "depth_trunc": 2.0}, "must be below"),
-    ({"gate": {"prior_tail": 0.0}}, "greater than 0"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"graph": {"fusion": "chain", "gaps": [3]}}, "needs graph.fusion: factor_graph"),
+        ({"starts": ["prior", "prior"]}, "duplicates"),
+        ({"starts": []}, "at least 1"),
+        ({"fine_iterations": [0]}, "positive"),
+        ({"depth_min": 3.0, "depth_trunc": 2.0}, "must be below"),
+        ({"gate": {"prior_tail": 0.0}}, "greater than 0"),
+    ],
+)
 def test_impossible_configs_are_refused_at_load(overrides: dict, message: str) -> None:
     with pytest.raises(ValidationError, match=message):
         RefineConfig(**overrides)
@@ -113,8 +132,10 @@ def test_flying_pixels_on_real_frames_are_the_misaligned_ones() -> None:
 
     from stages.refine.frames import remove_flying_pixels
 
-    depth = [cv2.imread(str(folder / f"frame-{k:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-             for k in (600, 604)]
+    depth = [
+        cv2.imread(str(folder / f"frame-{k:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        for k in (600, 604)
+    ]
     depth = [np.where(d >= 65.535, 0, d) for d in depth]
     poses = [np.loadtxt(folder / f"frame-{k:06d}.pose.txt") for k in (600, 604)]
     T = invert(poses[1]) @ poses[0]
@@ -201,7 +222,9 @@ def test_alignment_residual_prefers_the_true_motion_on_real_frames() -> None:
 def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tmp_path: Path, recording: dict) -> None:
     import json
 
-    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"])
+    raw = write_raw_store(
+        tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
+    )
     out = _refine(tmp_path, raw, graph={"max_iterations": 1}, report=str(tmp_path / "report"))
     assert not out.fusion_converged
     assert any("did not converge within 1 iterations" in w and "chained estimates were kept" in w for w in out.warnings)

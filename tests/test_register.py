@@ -46,8 +46,9 @@ def inputs(registration_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 
 
 def config(inputs: dict[str, Path], out: Path, **kwargs) -> RegisterConfig:
-    return RegisterConfig(raw=str(inputs["raw"]), poses=str(inputs["poses"]), sequences=str(inputs["sequences"]),
-                          out=str(out), **kwargs)
+    return RegisterConfig(
+        raw=str(inputs["raw"]), poses=str(inputs["poses"]), sequences=str(inputs["sequences"]), out=str(out), **kwargs
+    )
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +60,13 @@ def registered(inputs: dict[str, Path]) -> tuple[Path, object]:
 
 def frames_of(raw: Path) -> dict[str, np.ndarray]:
     g = zarr.open_group(str(raw), mode="r")[REC]
-    return {"depth": g["depth"][:].astype(np.float32) / 1000, "gt": g["gt_pose"][:], "wheel": g["wheel_pose"][:],
-            "E": np.asarray(g.attrs["T_base_camera"]), "K": np.asarray(g.attrs["K"])}
+    return {
+        "depth": g["depth"][:].astype(np.float32) / 1000,
+        "gt": g["gt_pose"][:],
+        "wheel": g["wheel_pose"][:],
+        "E": np.asarray(g.attrs["T_base_camera"]),
+        "K": np.asarray(g.attrs["K"]),
+    }
 
 
 # ---------------------------------------------------------------------------------- layout, round trip
@@ -175,16 +181,30 @@ def test_all_zero_depth_frame(inputs, tmp_path):
     depth = zarr.open_group(str(raw / REC), mode="r+")["depth"]
     depth[3] = np.zeros(depth.shape[1:], np.uint16)
     cfg = config({**inputs, "raw": raw}, tmp_path / "reg.zarr", sources=["gt"], spacings=["regular"])
-    with pytest.raises(RegisterError, match=rf"frame 3 of recording {REC} has no depth reading at all \(every pixel is 0\)"):
+    with pytest.raises(
+        RegisterError, match=rf"frame 3 of recording {REC} has no depth reading at all \(every pixel is 0\)"
+    ):
         register(cfg, InlineExecutor(), NullProgress())
     no_store_left(tmp_path / "reg.zarr")
 
 
-@pytest.mark.parametrize(("edit", "message"), [
-    (lambda T: T.__setitem__((6, 0, 3), np.nan), r"pose source 'gt' of recording field_0000_000: the pose of frame 6 is not a rigid transform: it holds NaN"),
-    (lambda T: T.__setitem__((6, slice(0, 3), slice(0, 3)), T[6, :3, :3] * 1.05), r"frame 6 is not a rigid transform: its rotation is not orthonormal"),
-    (lambda T: T.__setitem__((6, 3, 0), 0.5), r"frame 6 is not a rigid transform: its bottom row is \[0.5, 0.0, 0.0, 1.0\]"),
-])
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            lambda T: T.__setitem__((6, 0, 3), np.nan),
+            r"pose source 'gt' of recording field_0000_000: the pose of frame 6 is not a rigid transform: it holds NaN",
+        ),
+        (
+            lambda T: T.__setitem__((6, slice(0, 3), slice(0, 3)), T[6, :3, :3] * 1.05),
+            r"frame 6 is not a rigid transform: its rotation is not orthonormal",
+        ),
+        (
+            lambda T: T.__setitem__((6, 3, 0), 0.5),
+            r"frame 6 is not a rigid transform: its bottom row is \[0.5, 0.0, 0.0, 1.0\]",
+        ),
+    ],
+)
 def test_bad_poses(inputs, tmp_path, edit, message):
     T = np.asarray(zarr.open_group(str(inputs["raw"]), mode="r")[REC]["gt_pose"][:]).copy()
     edit(T)
@@ -201,7 +221,9 @@ def test_sequence_referencing_a_missing_frame(inputs, tmp_path):
     bad = frames[:]
     bad[2, 1] = 15  # the recording has frames 0..14
     frames[:] = bad
-    with pytest.raises(RegisterError, match=rf"random: sample 2 references frame 15 of recording {REC}, which has frames 0..14"):
+    with pytest.raises(
+        RegisterError, match=rf"random: sample 2 references frame 15 of recording {REC}, which has frames 0..14"
+    ):
         register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
 
 
@@ -214,7 +236,9 @@ def test_stores_of_different_extract_runs(inputs, tmp_path):
         register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
     # poses that record another extract run
     poses = write_poses_from_raw(other, tmp_path / "other_poses.zarr")
-    with pytest.raises(StoreError, match=r"other_poses.zarr was made from another extract run .*Re-run `croptrail refine`"):
+    with pytest.raises(
+        StoreError, match=r"other_poses.zarr was made from another extract run .*Re-run `croptrail refine`"
+    ):
         register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
     # poses that record nothing, but whose stamps are another run's: caught by content
     raw = copy_raw(inputs, tmp_path)
@@ -227,7 +251,10 @@ def test_stores_of_different_extract_runs(inputs, tmp_path):
 
 
 def test_pose_source_the_store_lacks(inputs, tmp_path):
-    with pytest.raises(RegisterError, match=r"poses.zarr lacks the pose source 'kiss_icp' for recording field_0000_000; it has: wheel, refined, gt"):
+    with pytest.raises(
+        RegisterError,
+        match=r"poses.zarr lacks the pose source 'kiss_icp' for recording field_0000_000; it has: wheel, refined, gt",
+    ):
         register(config(inputs, tmp_path / "reg.zarr", sources=["kiss_icp"]), InlineExecutor(), NullProgress())
     with pytest.raises(RegisterError, match=r"has no spacing mode 'jitter'; it has: random, regular"):
         register(config(inputs, tmp_path / "reg.zarr", spacings=["jitter"]), InlineExecutor(), NullProgress())
@@ -250,8 +277,19 @@ def test_failed_run_keeps_the_previous_store(inputs, registered, tmp_path):
 def test_cli(inputs, tmp_path):
     runner = CliRunner()
     out = tmp_path / "reg.zarr"
-    args = ["register", "--raw", str(inputs["raw"]), "--poses", str(inputs["poses"]), "--sequences", str(inputs["sequences"]),
-            "--out", str(out), "--workers", "1"]
+    args = [
+        "register",
+        "--raw",
+        str(inputs["raw"]),
+        "--poses",
+        str(inputs["poses"]),
+        "--sequences",
+        str(inputs["sequences"]),
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    ]
     result = runner.invoke(app, [*args, "--sources", "wheel,gt", "--spacings", "regular"])
     assert result.exit_code == 0, result.output
     assert sorted(open_store(out).groups) == ["gt/regular", "wheel/regular"]

@@ -104,7 +104,9 @@ def ref_resize(shift: np.ndarray, z: np.ndarray, h: int, w: int) -> tuple[np.nda
     return out, zout
 
 
-def ref_warp(features: np.ndarray, shift: np.ndarray, z: np.ndarray, rounding: str = "round", fill: float = EMPTY_FILL) -> np.ndarray:
+def ref_warp(
+    features: np.ndarray, shift: np.ndarray, z: np.ndarray, rounding: str = "round", fill: float = EMPTY_FILL
+) -> np.ndarray:
     """Forward splat cell by cell at the features' size; nearest z_j wins, ties -> smallest source index.
 
     Positions are computed in float32 like the layer (x = u + du, then floor(x + 0.5)), so that the
@@ -146,7 +148,7 @@ def occluding_scene(rng: np.random.Generator, H: int = 12, W: int = 16) -> np.nd
     v, u = np.mgrid[0:H, 0:W]
     depth = 2.0 + 0.05 * u - 0.03 * v + 0.1 * rng.random((H, W))
     y0, x0 = rng.integers(1, H // 2), rng.integers(1, W // 2)
-    depth[y0:y0 + H // 3, x0:x0 + W // 3] = 0.8 + 0.02 * rng.random()
+    depth[y0 : y0 + H // 3, x0 : x0 + W // 3] = 0.8 + 0.02 * rng.random()
     depth[rng.random((H, W)) < 0.1] = 0.0  # holes
     depth[0, 0] = np.nan  # a NaN reading is a hole too
     return depth
@@ -204,7 +206,9 @@ def test_relative_camera_motion_is_paper_eq1():
 # ------------------------------------------------------------------------------------------------ warp
 
 
-def collision_field(rng: np.random.Generator, h: int, w: int, fraction_invalid: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+def collision_field(
+    rng: np.random.Generator, h: int, w: int, fraction_invalid: float = 0.15
+) -> tuple[np.ndarray, np.ndarray]:
     """Shifts drawn to make many sources land in one cell; z from a few levels, so exact z ties happen."""
     shift = rng.normal(scale=2.0, size=(h, w, 2))
     shift[rng.random((h, w)) < fraction_invalid] = np.nan
@@ -249,20 +253,27 @@ def test_warp_with_resize_matches_brute_force_exactly():
     float32, so the layer (torch bilinear + normalisation + Eq. 4 + z-buffer) must match the loops bit for bit."""
     rng = np.random.default_rng(5)
     h, w = 8, 10
-    low = rng.integers(-12, 12, size=(h, w, 2)) + rng.choice([0.0, 0.125, 0.25, 0.375, 0.625, 0.75, 0.875], size=(h, w, 2))
+    low = rng.integers(-12, 12, size=(h, w, 2)) + rng.choice(
+        [0.0, 0.125, 0.25, 0.375, 0.625, 0.75, 0.875], size=(h, w, 2)
+    )
     full = np.repeat(np.repeat(2 * low, 2, axis=0), 2, axis=1)  # Eq. 4 halves it again
     z_full = np.repeat(np.repeat(rng.choice([0.5, 1.25, 1.5, 2.0], size=(h, w)), 2, axis=0), 2, axis=1)
     holes = rng.random(full.shape[:2]) < 0.3  # scattered invalid pixels, some blocks entirely
     full[holes] = np.nan
     z_full[holes] = 0.0
     features = rng.normal(size=(4, h, w)).astype(np.float32)
-    got = warp(torch.from_numpy(features)[None], torch.from_numpy(full.astype(np.float32))[None],
-               torch.from_numpy(z_full.astype(np.float32))[None])[0].numpy()
+    got = warp(
+        torch.from_numpy(features)[None],
+        torch.from_numpy(full.astype(np.float32))[None],
+        torch.from_numpy(z_full.astype(np.float32))[None],
+    )[0].numpy()
     small, z_small = ref_resize(full, z_full, h, w)
     np.testing.assert_array_equal(got, ref_warp(features, small, z_small))
 
 
-@pytest.mark.parametrize(("size", "to"), [((24, 32), (7, 9)), ((24, 32), (12, 16)), ((12, 16), (24, 32)), ((20, 30), (6, 10))])
+@pytest.mark.parametrize(
+    ("size", "to"), [((24, 32), (7, 9)), ((24, 32), (12, 16)), ((12, 16), (24, 32)), ((20, 30), (6, 10))]
+)
 def test_resize_matches_reference_and_ignores_invalid_pixels(size, to):
     rng = np.random.default_rng(sum(size) + sum(to))
     shift, z = collision_field(rng, *size, fraction_invalid=0.35)
@@ -276,7 +287,9 @@ def test_resize_matches_reference_and_ignores_invalid_pixels(size, to):
     # Pollution check: whatever an invalid pixel holds (NaN here, garbage there), the valid cells are the same.
     garbage = shift.copy()
     garbage[np.isnan(shift)] = 1e6
-    again, _ = resize_shift(torch.from_numpy(np.where(np.isnan(shift), np.nan, garbage))[None], torch.from_numpy(z)[None], to)
+    again, _ = resize_shift(
+        torch.from_numpy(np.where(np.isnan(shift), np.nan, garbage))[None], torch.from_numpy(z)[None], to
+    )
     np.testing.assert_array_equal(again.numpy(), got.numpy())
 
 
@@ -338,7 +351,11 @@ def test_warping_a_downsampled_map_equals_downsampling_the_warped_map(factor):
     Z = 2.0
     T = make_pose(np.eye(3), [8 * Z / fx, 4 * Z / fx, 0.0])
     shift, z = compute_shift(torch.full((1, H, W), Z), t64(T)[None], t64(K))
-    assert torch.allclose(shift[torch.isfinite(shift)], torch.tensor([8.0, 4.0]).repeat(int(torch.isfinite(shift[..., 0]).sum())), atol=1e-4)
+    assert torch.allclose(
+        shift[torch.isfinite(shift)],
+        torch.tensor([8.0, 4.0]).repeat(int(torch.isfinite(shift[..., 0]).sum())),
+        atol=1e-4,
+    )
     full = torch.randn(1, 3, H, W)
     pooled_after = F.avg_pool2d(warp(full, shift, z), factor)
     warped_pooled = warp(F.avg_pool2d(full, factor), shift, z)
@@ -474,13 +491,18 @@ def sim_pair(raw_path: Path, i: int, j: int, source: str = "gt_pose") -> dict[st
     E = np.asarray(group.attrs["T_base_camera"])
     poses = np.asarray(group[source][:])
     return {
-        "depth_i": group["depth"][i].astype(np.float32) / 1000, "depth_j": group["depth"][j].astype(np.float32) / 1000,
-        "label_i": group["label"][i], "label_j": group["label"][j],
-        "T": relative_camera_motion(t64(E), t64(poses[i]), t64(poses[j])).numpy(), "K": np.asarray(group.attrs["K"]),
+        "depth_i": group["depth"][i].astype(np.float32) / 1000,
+        "depth_j": group["depth"][j].astype(np.float32) / 1000,
+        "label_i": group["label"][i],
+        "label_j": group["label"][j],
+        "T": relative_camera_motion(t64(E), t64(poses[i]), t64(poses[j])).numpy(),
+        "K": np.asarray(group.attrs["K"]),
     }
 
 
-def covisible_agreement(pair: dict[str, np.ndarray], shift: torch.Tensor, z: torch.Tensor) -> tuple[float, float, float, int]:
+def covisible_agreement(
+    pair: dict[str, np.ndarray], shift: torch.Tensor, z: torch.Tensor
+) -> tuple[float, float, float, int]:
     """(share within 1 cm of warped z_j vs depth_j, same for raw depth_i, label agreement, co-visible pixels)."""
     H, W = pair["depth_j"].shape
     as_map = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).view(1, 1, H, W)  # noqa: E731
@@ -521,7 +543,9 @@ def test_simulator_frames_reproduce_target_depth_and_labels(registration_sim, i,
 # ------------------------------------------------------------------------------------ a real frame
 
 
-needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason=f"the real TUM frame {TUM} is absent (it lives beside the project)")
+needs_tum = pytest.mark.skipif(
+    not TUM.is_dir(), reason=f"the real TUM frame {TUM} is absent (it lives beside the project)"
+)
 
 
 @pytest.fixture(scope="module")
@@ -539,9 +563,13 @@ def test_real_frame_pure_rotation_is_the_homography(tum_frame):
     R = Rotation.from_rotvec(np.deg2rad([1.0, -2.5, 0.7])).as_matrix()
     shift, z = compute_shift(torch.from_numpy(depth)[None], t64(make_pose(R, [0, 0, 0]))[None], t64(TUM_K))
     v, u = np.mgrid[0:480, 0:640]
-    q = np.einsum("ij,hwj->hwi", TUM_K @ R @ np.linalg.inv(TUM_K), np.stack([u, v, np.ones_like(u)], -1).astype(np.float64))
+    q = np.einsum(
+        "ij,hwj->hwi", TUM_K @ R @ np.linalg.inv(TUM_K), np.stack([u, v, np.ones_like(u)], -1).astype(np.float64)
+    )
     expected = np.stack([q[..., 0] / q[..., 2] - u, q[..., 1] / q[..., 2] - v], -1)
-    inside = (depth > 0) & (np.abs(expected[..., 0] + u - 319.5) < 319.9) & (np.abs(expected[..., 1] + v - 239.5) < 239.9)
+    inside = (
+        (depth > 0) & (np.abs(expected[..., 0] + u - 319.5) < 319.9) & (np.abs(expected[..., 1] + v - 239.5) < 239.9)
+    )
     got = shift[0].numpy()
     assert np.isfinite(got[..., 0][inside]).all() and np.isnan(got[..., 0][depth == 0]).all()
     np.testing.assert_allclose(got[inside], expected[inside], atol=2e-3)
@@ -558,8 +586,15 @@ def test_real_frame_warp_matches_numpy_reprojection(tum_frame):
     s, zz = shift[0].numpy(), z[0].numpy()
     uv, zj = project(transform_points(T, depth_to_points(depth.astype(np.float64), TUM_K)), TUM_K)
     v, u = np.mgrid[0:480, 0:640]
-    ok = (depth > 0) & (zj > 0) & (uv[..., 0] > -0.5) & (uv[..., 0] < 639.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < 479.5)
-    borderline = (np.abs(uv[..., 0] + 0.5) < 1e-3) | (np.abs(uv[..., 0] - 639.5) < 1e-3) | (np.abs(uv[..., 1] + 0.5) < 1e-3) | (np.abs(uv[..., 1] - 479.5) < 1e-3)
+    ok = (
+        (depth > 0) & (zj > 0) & (uv[..., 0] > -0.5) & (uv[..., 0] < 639.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < 479.5)
+    )
+    borderline = (
+        (np.abs(uv[..., 0] + 0.5) < 1e-3)
+        | (np.abs(uv[..., 0] - 639.5) < 1e-3)
+        | (np.abs(uv[..., 1] + 0.5) < 1e-3)
+        | (np.abs(uv[..., 1] - 479.5) < 1e-3)
+    )
     np.testing.assert_array_equal(np.isfinite(s[..., 0])[~borderline], ok[~borderline])
     np.testing.assert_allclose(s[ok], (uv - np.stack([u, v], -1))[ok], atol=2e-3)
     np.testing.assert_allclose(zz[ok], zj[ok], rtol=1e-6)

@@ -146,10 +146,13 @@ def test_split_by_recording_counts(raw40, tmp_path):
     assert {k: len(v) for k, v in exact.split_of_recording.items()} == {"train": 2, "val": 1, "eval": 1}
 
 
-@pytest.mark.parametrize(("counts", "message"), [
-    ({"train": "rest", "val": 1, "eval": 4}, r"asks for 5 recording\(s\), but .* holds 4. Record or simulate more"),
-    ({"train": 1, "val": 1, "eval": 1}, r"asks for 3 recording\(s\), but .* holds 4. Give one split the rest"),
-])
+@pytest.mark.parametrize(
+    ("counts", "message"),
+    [
+        ({"train": "rest", "val": 1, "eval": 4}, r"asks for 5 recording\(s\), but .* holds 4. Record or simulate more"),
+        ({"train": 1, "val": 1, "eval": 1}, r"asks for 3 recording\(s\), but .* holds 4. Give one split the rest"),
+    ],
+)
 def test_split_counts_that_do_not_fit(raw40, tmp_path, counts, message):
     with pytest.raises(SequencesError, match=message):
         run(raw40, tmp_path / "s.zarr", splits=SplitConfig(counts=counts))
@@ -161,8 +164,11 @@ def test_eval_split_without_labelled_frames_is_an_error(tmp_path):
     order = sequences_order()
     for name in order[-2:]:  # the recordings the seeded order puts last: the eval split's
         zarr.open_group(str(raw / name), mode="r+")["labeled"][:] = False
-    with pytest.raises(SequencesError, match=r"split 'eval' of .* has no labelled frame \(recordings without labels: .*"
-                                             r"Give it recordings with labels.*Nothing was written"):
+    with pytest.raises(
+        SequencesError,
+        match=r"split 'eval' of .* has no labelled frame \(recordings without labels: .*"
+        r"Give it recordings with labels.*Nothing was written",
+    ):
         run(raw, tmp_path / "s.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
     no_store_left(tmp_path / "s.zarr")
 
@@ -183,15 +189,22 @@ def test_split_by_list(raw40, tmp_path):
     assert summary.samples["regular"] == {"train": 40, "val": 3, "eval": 20}
 
 
-@pytest.mark.parametrize(("lists", "unlisted", "message"), [
-    ({"train": ["rec_x"]}, "drop", r"names recording 'rec_x'.*its recordings are: rec_a, rec_b, rec_c, rec_d"),
-    ({"train": ["rec_a#3"]}, "drop", r"frame 3 of recording rec_a is not labelled"),
-    ({"train": ["rec_a#99"]}, "drop", r"recording rec_a has frames 0..39, not 99"),
-    ({"train": ["rec_a@12"]}, "drop", r"recording rec_a has no frame stamped 12 ns"),
-    ({"train": ["rec_a#x"]}, "drop", r"an integer is expected"),
-    ({"train": ["rec_a"], "val": ["rec_a#4"]}, "drop", r"frame 4 of recording rec_a is in split 'train' and in 'val'"),
-    ({"train": ["rec_a"]}, "error", r"leave 60 labelled frame\(s\) .* in no split \(rec_b#0, rec_b#2"),
-])
+@pytest.mark.parametrize(
+    ("lists", "unlisted", "message"),
+    [
+        ({"train": ["rec_x"]}, "drop", r"names recording 'rec_x'.*its recordings are: rec_a, rec_b, rec_c, rec_d"),
+        ({"train": ["rec_a#3"]}, "drop", r"frame 3 of recording rec_a is not labelled"),
+        ({"train": ["rec_a#99"]}, "drop", r"recording rec_a has frames 0..39, not 99"),
+        ({"train": ["rec_a@12"]}, "drop", r"recording rec_a has no frame stamped 12 ns"),
+        ({"train": ["rec_a#x"]}, "drop", r"an integer is expected"),
+        (
+            {"train": ["rec_a"], "val": ["rec_a#4"]},
+            "drop",
+            r"frame 4 of recording rec_a is in split 'train' and in 'val'",
+        ),
+        ({"train": ["rec_a"]}, "error", r"leave 60 labelled frame\(s\) .* in no split \(rec_b#0, rec_b#2"),
+    ],
+)
 def test_split_list_errors(raw40, tmp_path, lists, unlisted, message):
     with pytest.raises(SequencesError, match=message):
         run(raw40, tmp_path / "s.zarr", splits=SplitConfig(by="list", lists=lists, unlisted=unlisted))
@@ -246,8 +259,20 @@ def test_cli(raw40, tmp_path):
     runner = CliRunner()
     params = tmp_path / "params.yaml"  # the default params.yaml asks for more recordings than raw40 has
     params.write_text("sequences:\n  splits: {counts: {train: rest, val: 1, eval: 2}}\n")
-    result = runner.invoke(app, ["sequences", "--raw", str(raw40), "--out", str(tmp_path / "s.zarr"), "--start", "drop",
-                                 "--params", str(params)])
+    result = runner.invoke(
+        app,
+        [
+            "sequences",
+            "--raw",
+            str(raw40),
+            "--out",
+            str(tmp_path / "s.zarr"),
+            "--start",
+            "drop",
+            "--params",
+            str(params),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert open_store(tmp_path / "s.zarr").group("regular").attrs["start_policy"] == "drop"
     assert "eval: " in result.output

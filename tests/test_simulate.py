@@ -22,9 +22,12 @@ from stages.simulate.recording import TOPICS, recording_calibration, recording_s
 
 TINY = {"recordings": 1, "duration": 1.0, "width": 128, "height": 96, "fps": 15.0}
 #: A perfectly calibrated camera whose depth is exposed with the colour (the camera-odometry offset stays on).
-EXACT_CALIBRATION = {"calibration": CalibrationError(mount_rotation_deg=0.0, mount_translation_m=0.0, focal_error=0.0,
-                                                     principal_point_error=0.0),
-                     "sync": SyncError(colour_depth_offset_ms=0.0)}
+EXACT_CALIBRATION = {
+    "calibration": CalibrationError(
+        mount_rotation_deg=0.0, mount_translation_m=0.0, focal_error=0.0, principal_point_error=0.0
+    ),
+    "sync": SyncError(colour_depth_offset_ms=0.0),
+}
 
 
 def _messages(bag: Path) -> dict[str, list[tuple[int, object]]]:
@@ -52,10 +55,14 @@ def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, f
         types = {c.topic: c.msgtype for c in reader.connections}
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert types == {
-        TOPICS["color"]: "sensor_msgs/msg/Image", TOPICS["depth"]: "sensor_msgs/msg/Image",
-        TOPICS["camera_info"]: "sensor_msgs/msg/CameraInfo", TOPICS["labels"]: "sensor_msgs/msg/Image",
-        TOPICS["tf_static"]: "tf2_msgs/msg/TFMessage", TOPICS["odom"]: "nav_msgs/msg/Odometry",
-        TOPICS["imu"]: "sensor_msgs/msg/Imu", TOPICS["ground_truth"]: "nav_msgs/msg/Odometry",
+        TOPICS["color"]: "sensor_msgs/msg/Image",
+        TOPICS["depth"]: "sensor_msgs/msg/Image",
+        TOPICS["camera_info"]: "sensor_msgs/msg/CameraInfo",
+        TOPICS["labels"]: "sensor_msgs/msg/Image",
+        TOPICS["tf_static"]: "tf2_msgs/msg/TFMessage",
+        TOPICS["odom"]: "nav_msgs/msg/Odometry",
+        TOPICS["imu"]: "sensor_msgs/msg/Imu",
+        TOPICS["ground_truth"]: "nav_msgs/msg/Odometry",
     }
     frames = int(TINY["duration"] * TINY["fps"])
     assert counts[TOPICS["color"]] == counts[TOPICS["depth"]] == counts[TOPICS["camera_info"]] == frames
@@ -103,8 +110,9 @@ def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path)
     with the default camera-odometry offset: ground truth is on the camera's clock, so it stays exact."""
     from stages.simulate.render import render
 
-    config = SimulateConfig(out=str(tmp_path / "bags"), label_every=1, **EXACT_CALIBRATION,
-                            **{**TINY, "width": 160, "height": 128})
+    config = SimulateConfig(
+        out=str(tmp_path / "bags"), label_every=1, **EXACT_CALIBRATION, **{**TINY, "width": 160, "height": 128}
+    )
     assert config.sync.camera_odom_offset_ms > 0
     summary = run(config, InlineExecutor(), NullProgress())
     msgs = _messages(Path(summary.recordings[0].path))
@@ -167,7 +175,9 @@ def test_published_calibration_is_off_by_the_configured_amount(tmp_path: Path) -
     """tf_static and CameraInfo carry the perturbed calibration, off from the true one (which the renderer
     uses) by exactly the configured angle, distance, focal and principal-point errors; each recording
     draws its own directions, reproducibly."""
-    cal = CalibrationError(mount_rotation_deg=1.5, mount_translation_m=0.02, focal_error=0.004, principal_point_error=0.006)
+    cal = CalibrationError(
+        mount_rotation_deg=1.5, mount_translation_m=0.02, focal_error=0.004, principal_point_error=0.006
+    )
     config = SimulateConfig(out=str(tmp_path / "bags"), calibration=cal, **TINY)
     summary = run(config, InlineExecutor(), NullProgress())
     msgs = _messages(Path(summary.recordings[0].path))
@@ -211,8 +221,9 @@ def test_camera_stamps_lag_odometry_by_the_offset_and_ground_truth_follows_the_c
     published on the camera's clock, so GT interpolated at a colour stamp is the base's pose at that
     frame's true time (the GT test above re-renders labels through it)."""
     offset_ms = 40.0
-    config = SimulateConfig(out=str(tmp_path / "bags"), sync=SyncError(camera_odom_offset_ms=offset_ms),
-                            stamp_jitter_ms=0.0, **TINY)
+    config = SimulateConfig(
+        out=str(tmp_path / "bags"), sync=SyncError(camera_odom_offset_ms=offset_ms), stamp_jitter_ms=0.0, **TINY
+    )
     msgs = _messages(Path(run(config, InlineExecutor(), NullProgress()).recordings[0].path))
     odom = np.array([_stamp(m) for _, m in msgs[TOPICS["odom"]]])
     truth = np.array([_stamp(m) for _, m in msgs[TOPICS["ground_truth"]]])
@@ -230,8 +241,13 @@ def test_camera_stamps_lag_odometry_by_the_offset_and_ground_truth_follows_the_c
 
 
 def _glare_run(tmp_path: Path, name: str, glare: float, seed: int = 0) -> tuple[dict, dict]:
-    config = SimulateConfig(out=str(tmp_path / name), seed=seed, label_every=5,
-                            colour=ColourNoise(labelled_glare=glare, glare_probability=0.0), **TINY)
+    config = SimulateConfig(
+        out=str(tmp_path / name),
+        seed=seed,
+        label_every=5,
+        colour=ColourNoise(labelled_glare=glare, glare_probability=0.0),
+        **TINY,
+    )
     summary = run(config, InlineExecutor(), NullProgress())
     return _messages(Path(summary.recordings[0].path)), {"glare_frames": summary.recordings[0].glare_frames}
 
@@ -245,8 +261,9 @@ def test_labelled_glare_saturates_only_labelled_frames_and_keeps_their_labels(tm
     labelled = {_stamp(m) for _, m in glare[TOPICS["labels"]]}
     assert len(labelled) == 3
     for topic in ("labels", "depth", "camera_info", "odom", "ground_truth"):
-        assert [bytes(m.data) if hasattr(m, "data") else _stamp(m) for _, m in glare[TOPICS[topic]]] == \
-            [bytes(m.data) if hasattr(m, "data") else _stamp(m) for _, m in clean[TOPICS[topic]]], topic
+        assert [bytes(m.data) if hasattr(m, "data") else _stamp(m) for _, m in glare[TOPICS[topic]]] == [
+            bytes(m.data) if hasattr(m, "data") else _stamp(m) for _, m in clean[TOPICS[topic]]
+        ], topic
     cfg = ColourNoise()
     labels = {_stamp(m): m.data.reshape(m.height, m.width) for _, m in glare[TOPICS["labels"]]}
     for (_, a), (_, b) in zip(clean[TOPICS["color"]], glare[TOPICS["color"]], strict=True):
@@ -353,7 +370,9 @@ def test_refuses_to_overwrite_a_folder_that_is_not_a_simulation(tmp_path: Path) 
     out = tmp_path / "mine"
     out.mkdir()
     (out / "thesis.tex").write_text("precious")
-    result = CliRunner().invoke(app, ["simulate", "--out", str(out), "--duration", "0.5", "--width", "64", "--height", "64"])
+    result = CliRunner().invoke(
+        app, ["simulate", "--out", str(out), "--duration", "0.5", "--width", "64", "--height", "64"]
+    )
     assert result.exit_code == 2
     assert "not an earlier croptrail simulation" in result.output
     assert (out / "thesis.tex").read_text() == "precious"
@@ -362,8 +381,28 @@ def test_refuses_to_overwrite_a_folder_that_is_not_a_simulation(tmp_path: Path) 
 def test_cli_writes_bags_manifest_and_a_preview(tmp_path: Path) -> None:
     out, preview = tmp_path / "bags", tmp_path / "preview.png"
     result = CliRunner().invoke(
-        app, ["simulate", "--preset", "glasshouse", "--out", str(out), "--duration", "0.7", "--width", "96",
-              "--height", "64", "--recordings", "2", "--workers", "1", "--format", "mcap", "--preview", str(preview)],
+        app,
+        [
+            "simulate",
+            "--preset",
+            "glasshouse",
+            "--out",
+            str(out),
+            "--duration",
+            "0.7",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--recordings",
+            "2",
+            "--workers",
+            "1",
+            "--format",
+            "mcap",
+            "--preview",
+            str(preview),
+        ],
     )
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in out.iterdir()) == ["glasshouse_0000_000", "glasshouse_0000_001", "simulation.json"]

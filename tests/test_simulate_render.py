@@ -17,8 +17,9 @@ W, H = 128, 96
 K = intrinsics(W, H, 69.0)
 NADIR = look_at([1.0, 0.0, 0.9], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0])
 SIDE = look_at([1.0, 0.115, 0.8], [1.0, 1.0, 0.8], [0.0, 0.0, 1.0])
-QUIET_DEPTH = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0,
-                         flying_pixels=0.0)
+QUIET_DEPTH = DepthNoise(
+    sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0, flying_pixels=0.0
+)
 QUIET_COLOUR = ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0, glare_probability=0.0)
 
 
@@ -55,7 +56,7 @@ def test_scene_contains_every_class_with_valid_arrays(preset: str, request: pyte
     assert scene.triangle_class.dtype == np.uint8 and scene.triangle_instance.dtype == np.int32
     assert scene.triangles.min() >= 0 and scene.triangles.max() < len(scene.vertices)
     assert np.isfinite(scene.vertices).all()
-    assert 0.0 <= scene.triangle_albedo.min() and scene.triangle_albedo.max() <= 1.0
+    assert scene.triangle_albedo.min() >= 0.0 and scene.triangle_albedo.max() <= 1.0
     # objects of the foreground classes carry an instance id; soil/background mostly does not
     assert (scene.triangle_instance[scene.triangle_class > 0] >= 0).all()
 
@@ -103,8 +104,9 @@ def test_nadir_field_render_sees_soil_crop_and_weeds(field_scene: Scene) -> None
     assert (frame.instance[frame.label > 0] >= 0).all()
 
 
-def _visible_centroid_checks(scene: Scene, T_world_camera: np.ndarray, width: int, height: int
-                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _visible_centroid_checks(
+    scene: Scene, T_world_camera: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Triangles whose centroid is visible and whose nearest pixel centre lies well inside them.
 
     Visibility comes from an independent ray cast from the camera centre *to the centroid*; the
@@ -191,8 +193,11 @@ def test_rays_that_miss_everything_read_as_empty(field_scene: Scene) -> None:
 def _flat_frame(normal: tuple[float, float, float], albedo: float = 0.5, gloss: float = 0.0) -> RenderedFrame:
     n = np.broadcast_to(np.asarray(normal, np.float32), (H, W, 3)).copy()
     return RenderedFrame(
-        depth=np.ones((H, W), np.float32), label=np.zeros((H, W), np.uint8),
-        albedo=np.full((H, W, 3), albedo, np.float32), normal=n, instance=np.full((H, W), -1, np.int32),
+        depth=np.ones((H, W), np.float32),
+        label=np.zeros((H, W), np.uint8),
+        albedo=np.full((H, W, 3), albedo, np.float32),
+        normal=n,
+        instance=np.full((H, W), -1, np.int32),
         gloss=np.full((H, W), gloss, np.float32),
         view_dir=np.broadcast_to(np.float32([0, 0, -1]), (H, W, 3)).copy(),
     )
@@ -255,8 +260,15 @@ def test_depth_sensor_loses_edges_and_dark_surfaces_only() -> None:
 
 def test_depth_noise_is_correlated_over_the_configured_length_at_the_configured_share() -> None:
     """At 640 px width the correlated share decays as exp(-r^2 / L^2): share / e at L pixels."""
-    cfg = DepthNoise(sigma_at_1m=0.004, correlation_px=5.0, correlated_share=0.7, edge_holes=0.0, dark_dropout=0.0,
-                     random_dropout=0.0, disparity_step_px=0.0)
+    cfg = DepthNoise(
+        sigma_at_1m=0.004,
+        correlation_px=5.0,
+        correlated_share=0.7,
+        edge_holes=0.0,
+        dark_dropout=0.0,
+        random_dropout=0.0,
+        disparity_step_px=0.0,
+    )
     depth = np.full((480, 640), 1.0, np.float32)
     err = depth_sensor(depth, np.full((480, 640, 3), 0.5, np.float32), cfg, np.random.default_rng(2)).astype(np.float64)
     err -= err.mean()
@@ -287,15 +299,23 @@ def test_depth_is_quantised_in_disparity_steps() -> None:
 def test_flying_pixels_blend_foreground_and_background_at_edges() -> None:
     depth = np.full((64, 64), 1.0, np.float32)
     depth[:, 32:] = 0.8
-    cfg = DepthNoise(sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0,
-                     flying_pixels=1.0)
+    cfg = DepthNoise(
+        sigma_at_1m=0.0, edge_holes=0.0, dark_dropout=0.0, random_dropout=0.0, disparity_step_px=0.0, flying_pixels=1.0
+    )
     out = depth_sensor(depth, np.full((64, 64, 3), 0.5, np.float32), cfg, np.random.default_rng(0)) / 1000.0
     band = out[:, 30:33]
     assert ((band >= 0.8) & (band <= 1.0)).all()
     assert ((band > 0.805) & (band < 0.995)).mean() > 0.5  # mixed readings rather than either surface
     assert (out[:, :29] == 1.0).all() and (out[:, 34:] == 0.8).all()  # away from the edge untouched
-    none = depth_sensor(depth, np.full((64, 64, 3), 0.5, np.float32), cfg.model_copy(update={"flying_pixels": 0.0}),
-                        np.random.default_rng(0)) / 1000.0
+    none = (
+        depth_sensor(
+            depth,
+            np.full((64, 64, 3), 0.5, np.float32),
+            cfg.model_copy(update={"flying_pixels": 0.0}),
+            np.random.default_rng(0),
+        )
+        / 1000.0
+    )
     assert np.isin(none, [0.8, 1.0]).all()
 
 
@@ -377,19 +397,32 @@ def test_exposure_noise_vignetting_and_glare_move_the_image_as_expected() -> Non
     brighter = colour_sensor(flat, ColourState(exposure=0.3), QUIET_COLOUR, (0, 0), np.random.default_rng(0))
     assert brighter.astype(float).mean() > base.mean() + 5
     assert base.std() == 0  # no noise, no vignetting: perfectly flat
-    noisy = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.0, glare_probability=0.0), (0, 0),
-                          np.random.default_rng(0)).astype(float)
+    noisy = colour_sensor(
+        flat, ColourState(), ColourNoise(vignetting=0.0, glare_probability=0.0), (0, 0), np.random.default_rng(0)
+    ).astype(float)
     assert 0.5 < noisy.std() < 10 and abs(noisy.mean() - base.mean()) < 1
-    vign = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.4, read_noise=0.0, shot_noise=0.0,
-                                                          glare_probability=0.0), (0, 0), np.random.default_rng(0))
+    vign = colour_sensor(
+        flat,
+        ColourState(),
+        ColourNoise(vignetting=0.4, read_noise=0.0, shot_noise=0.0, glare_probability=0.0),
+        (0, 0),
+        np.random.default_rng(0),
+    )
     assert vign[0, 0].mean() < vign[H // 2, W // 2].mean() - 10
-    glare = colour_sensor(flat, ColourState(), ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0,
-                                                           glare_probability=1.0), (0, 0), np.random.default_rng(0))
+    glare = colour_sensor(
+        flat,
+        ColourState(),
+        ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0, glare_probability=1.0),
+        (0, 0),
+        np.random.default_rng(0),
+    )
     assert glare.astype(float).mean() > base.mean() + 10
 
 
 @pytest.mark.parametrize("preset", ["field", "glasshouse"])
-def test_ordinary_rendering_leaves_no_plant_pixel_saturated_in_all_channels(preset: str, request: pytest.FixtureRequest) -> None:
+def test_ordinary_rendering_leaves_no_plant_pixel_saturated_in_all_channels(
+    preset: str, request: pytest.FixtureRequest
+) -> None:
     """The contract behind ColourNoise.labelled_glare: R == G == B == 255 marks a glare patch, because the
     ordinary pipeline (glare_probability = 0) does not clip plants white, even a little over-exposed."""
     scene: Scene = request.getfixturevalue(f"{preset}_scene")
@@ -399,15 +432,25 @@ def test_ordinary_rendering_leaves_no_plant_pixel_saturated_in_all_channels(pres
     plant = frame.label > 0
     for exposure in (0.0, 0.3):
         for light in ([0.3, 0.2, 0.93], [0.0, 0.0, 1.0]):
-            rgb = colour_sensor(shade(frame, np.array(light)), ColourState(exposure=exposure),
-                                ColourNoise(glare_probability=0.0), (0, 0), np.random.default_rng(0))
+            rgb = colour_sensor(
+                shade(frame, np.array(light)),
+                ColourState(exposure=exposure),
+                ColourNoise(glare_probability=0.0),
+                (0, 0),
+                np.random.default_rng(0),
+            )
             assert ((rgb == 255).all(axis=-1) & plant).mean() < 1e-4 * plant.mean() + 1e-9
 
 
 def test_saturated_glare_patches_are_exactly_the_white_pixels(glasshouse_scene: Scene) -> None:
     frame = render(glasshouse_scene, SIDE, K, W, H)
-    rgb = colour_sensor(shade(frame, np.array([0.3, 0.2, 0.93])), ColourState(), ColourNoise(glare_probability=0.0),
-                        (0, 0), np.random.default_rng(0))
+    rgb = colour_sensor(
+        shade(frame, np.array([0.3, 0.2, 0.93])),
+        ColourState(),
+        ColourNoise(glare_probability=0.0),
+        (0, 0),
+        np.random.default_rng(0),
+    )
     for seed in range(5):
         out, mask = saturated_glare(rgb, frame.label, (0.15, 0.30), np.random.default_rng(seed))
         assert np.array_equal(mask, (out == 255).all(axis=-1))
@@ -419,8 +462,9 @@ def test_saturated_glare_patches_are_exactly_the_white_pixels(glasshouse_scene: 
 
 def test_colour_state_random_walk() -> None:
     cfg = ColourNoise()
-    still = advance_colour_state(ColourState(), ColourNoise(exposure_drift=0, white_balance_drift=0), 0.1,
-                                 np.random.default_rng(0))
+    still = advance_colour_state(
+        ColourState(), ColourNoise(exposure_drift=0, white_balance_drift=0), 0.1, np.random.default_rng(0)
+    )
     assert still == ColourState()
     finals = []
     for seed in range(200):

@@ -46,7 +46,9 @@ def test_the_synthetic_motion_is_a_4_pixel_shift() -> None:
     shift, depth = _registration()
     valid = ~torch.isnan(shift[..., 0])
     assert torch.allclose(shift[valid], torch.tensor([4.0, 0.0]).expand(int(valid.sum()), 2), atol=1e-4)
-    assert bool(valid[0, :, : W - 4].all()) and not bool(valid[0, :, W - 4:].any())  # the last 4 columns leave the image
+    assert bool(valid[0, :, : W - 4].all()) and not bool(
+        valid[0, :, W - 4 :].any()
+    )  # the last 4 columns leave the image
     assert torch.allclose(depth[valid], torch.ones(()))
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,9 +136,10 @@ def test_registration_layout(make_store):
 
 
 def test_writer_rejects_bad_group_names_and_shapes(tmp_path):
-    with pytest.raises(StoreError, match=r"group name 'wheel' does not fit a registration store, whose groups are source/spacing"):
-        with create_store(tmp_path / "r.zarr", "registration") as writer:
-            writer.group("wheel")
+    with pytest.raises(
+        StoreError, match=r"group name 'wheel' does not fit a registration store, whose groups are source/spacing"
+    ), create_store(tmp_path / "r.zarr", "registration") as writer:
+        writer.group("wheel")
     with pytest.raises(StoreError, match=r"array 'rgb' needs 4 dims"):
         with create_store(tmp_path / "x.zarr", "raw") as writer:
             writer.create_array(writer.group("rec0"), "rgb", (5, 24, 32))
@@ -151,36 +151,32 @@ def test_writer_rejects_bad_group_names_and_shapes(tmp_path):
 
 def test_exception_inside_create_store_leaves_nothing(tmp_path):
     dest = tmp_path / "out" / "raw.zarr"
-    with pytest.raises(RuntimeError, match="killed halfway"):
-        with create_store(dest, "raw") as writer:
-            group = writer.group("rec0")
-            writer.write_array(group, "stamp_ns", np.arange(FRAMES))
-            raise RuntimeError("killed halfway")
+    with pytest.raises(RuntimeError, match="killed halfway"), create_store(dest, "raw") as writer:
+        group = writer.group("rec0")
+        writer.write_array(group, "stamp_ns", np.arange(FRAMES))
+        raise RuntimeError("killed halfway")
     assert not dest.exists()
     assert list(dest.parent.iterdir()) == []  # no temporary directory left behind
 
 
 def test_incomplete_store_fails_validation_and_leaves_nothing(tmp_path):
     dest = tmp_path / "raw.zarr"
-    with pytest.raises(StoreError, match=r"being written.*required attrs"):
-        with create_store(dest, "raw") as writer:
-            writer.group("rec0")
+    with pytest.raises(StoreError, match=r"being written.*required attrs"), create_store(dest, "raw") as writer:
+        writer.group("rec0")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_failed_rewrite_keeps_the_previous_store_unchanged(tmp_path):
     dest = write_raw(tmp_path / "raw.zarr")
     before = snapshot(dest)
-    with pytest.raises(ValueError, match="bad frame"):
-        with create_store(dest, "raw") as writer:
-            writer.write_array(writer.group("rec9"), "stamp_ns", np.arange(3))
-            raise ValueError("bad frame")
+    with pytest.raises(ValueError, match="bad frame"), create_store(dest, "raw") as writer:
+        writer.write_array(writer.group("rec9"), "stamp_ns", np.arange(3))
+        raise ValueError("bad frame")
     assert snapshot(dest) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.zarr"]
     # a rewrite that fails validation is refused the same way
-    with pytest.raises(StoreError):
-        with create_store(dest, "raw") as writer:
-            writer.write_array(writer.group("rec0", attrs={"K": [1]}), "stamp_ns", np.arange(3))
+    with pytest.raises(StoreError), create_store(dest, "raw") as writer:
+        writer.write_array(writer.group("rec0", attrs={"K": [1]}), "stamp_ns", np.arange(3))
     assert snapshot(dest) == before
     assert open_store(dest).groups.keys() == {"rec0"}
 
@@ -198,24 +194,23 @@ def test_non_croptrail_directory_is_refused(tmp_path):
     precious = tmp_path / "photos"
     precious.mkdir()
     (precious / "holiday.jpg").write_bytes(b"\xff\xd8 not really")
-    with pytest.raises(StoreError, match=r"refusing to write a raw store to .*photos: the path exists and is not a croptrail store"):
-        with create_store(precious, "raw"):
-            pytest.fail("the body must not run")
+    with pytest.raises(
+        StoreError, match=r"refusing to write a raw store to .*photos: the path exists and is not a croptrail store"
+    ), create_store(precious, "raw"):
+        pytest.fail("the body must not run")
     assert (precious / "holiday.jpg").read_bytes() == b"\xff\xd8 not really"
     plain = tmp_path / "plain.zarr"
     zarr.open_group(str(plain), mode="w").attrs["owner"] = "someone else"
-    with pytest.raises(StoreError, match="is not a croptrail store"):
-        with create_store(plain, "raw"):
-            pass
+    with pytest.raises(StoreError, match="is not a croptrail store"), create_store(plain, "raw"):
+        pass
     assert zarr.open_group(str(plain), mode="r").attrs["owner"] == "someone else"
 
 
 def test_store_of_another_kind_is_not_overwritten(tmp_path):
     dest = write_poses(tmp_path / "poses.zarr")
     before = snapshot(dest)
-    with pytest.raises(StoreError, match=r"holds a croptrail 'poses' store"):
-        with create_store(dest, "raw"):
-            pass
+    with pytest.raises(StoreError, match=r"holds a croptrail 'poses' store"), create_store(dest, "raw"):
+        pass
     assert snapshot(dest) == before
 
 
@@ -244,7 +239,9 @@ def test_missing_path(tmp_path):
 
 def test_plain_zarr_group_is_not_croptrail(tmp_path):
     zarr.open_group(str(tmp_path / "plain.zarr"), mode="w", zarr_format=3)
-    with pytest.raises(StoreError, match=r"plain.zarr is a zarr store but not a croptrail store: its root has no 'croptrail'"):
+    with pytest.raises(
+        StoreError, match=r"plain.zarr is a zarr store but not a croptrail store: its root has no 'croptrail'"
+    ):
         open_store(tmp_path / "plain.zarr")
 
 
@@ -270,13 +267,17 @@ def test_unknown_kind_declared(raw_store):
 
 def test_newer_schema_version(raw_store):
     set_root_meta(raw_store, version=SCHEMA_VERSIONS["raw"] + 1)
-    with pytest.raises(StoreError, match=r"schema version 3, newer than the version 2 this croptrail reads. Upgrade croptrail"):
+    with pytest.raises(
+        StoreError, match=r"schema version 3, newer than the version 2 this croptrail reads. Upgrade croptrail"
+    ):
         open_store(raw_store)
 
 
 def test_older_schema_version(raw_store):
     set_root_meta(raw_store, version=SCHEMA_VERSIONS["raw"] - 1)
-    with pytest.raises(StoreError, match=r"old schema version 1; this croptrail reads version 2. Re-run `croptrail extract`"):
+    with pytest.raises(
+        StoreError, match=r"old schema version 1; this croptrail reads version 2. Re-run `croptrail extract`"
+    ):
         open_store(raw_store)
 
 
@@ -286,10 +287,16 @@ def test_non_integer_schema_version(raw_store):
         open_store(raw_store)
 
 
-@pytest.mark.parametrize(("kind", "group", "array"), [
-    ("raw", "rec0", "rgb"), ("raw", "rec0", "wheel/pose"), ("poses", "rec0", "pair/status"),
-    ("sequences", "regular", "frames"), ("registration", "wheel/regular", "shift"),
-])
+@pytest.mark.parametrize(
+    ("kind", "group", "array"),
+    [
+        ("raw", "rec0", "rgb"),
+        ("raw", "rec0", "wheel/pose"),
+        ("poses", "rec0", "pair/status"),
+        ("sequences", "regular", "frames"),
+        ("registration", "wheel/regular", "shift"),
+    ],
+)
 def test_missing_required_array(make_store, kind, group, array):
     path = make_store(kind)
     shutil.rmtree(path / group / array)
@@ -306,9 +313,17 @@ def test_missing_optional_array_is_fine(raw_store):
 
 
 def test_inconsistent_frame_counts(raw_store):
-    rewrite_array(raw_store, "rec0", "rgb", np.zeros((FRAMES + 1, HEIGHT, WIDTH, 3), np.uint8),
-                  ("frame", "y", "x", "channel"), None)
-    with pytest.raises(StoreError, match=r"rec0/rgb has 6 along 'frame' but 'stamp_ns' has 5: the arrays of this group disagree"):
+    rewrite_array(
+        raw_store,
+        "rec0",
+        "rgb",
+        np.zeros((FRAMES + 1, HEIGHT, WIDTH, 3), np.uint8),
+        ("frame", "y", "x", "channel"),
+        None,
+    )
+    with pytest.raises(
+        StoreError, match=r"rec0/rgb has 6 along 'frame' but 'stamp_ns' has 5: the arrays of this group disagree"
+    ):
         open_store(raw_store)
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import write_registration
 from typer.testing import CliRunner
 
-from conftest import write_registration
 from data_schema import open_store
 from data_schema.registration import read_pairs
 from models.metrics import iou_per_class, weighted_iou
@@ -56,13 +56,16 @@ def test_params_yaml_study_section_is_valid() -> None:
     assert config.presets == []  # not part of the default `dvc repro`
 
 
-@pytest.mark.parametrize("values, words", [
-    ({"simulate": {"out": "x"}}, ["study.simulate cannot set out"]),
-    ({"train": {"registration": "x"}}, ["study.train cannot set registration"]),
-    ({"simulate": {"recordings": 5}}, ["splits 6 recordings", "simulates 5"]),
-    ({"simulate": {"colour": {"labeled_glare": 1.0}}}, ["study.simulate.colour.labeled_glare"]),
-    ({"train": {"size": [100, 96]}}, ["study.train.size"]),
-])
+@pytest.mark.parametrize(
+    "values, words",
+    [
+        ({"simulate": {"out": "x"}}, ["study.simulate cannot set out"]),
+        ({"train": {"registration": "x"}}, ["study.train cannot set registration"]),
+        ({"simulate": {"recordings": 5}}, ["splits 6 recordings", "simulates 5"]),
+        ({"simulate": {"colour": {"labeled_glare": 1.0}}}, ["study.simulate.colour.labeled_glare"]),
+        ({"train": {"size": [100, 96]}}, ["study.train.size"]),
+    ],
+)
 def test_bad_study_params_are_one_clear_error(tmp_path: Path, values: dict, words: list[str]) -> None:
     with pytest.raises(ValueError) as info:
         _config(tmp_path, **values)
@@ -125,9 +128,12 @@ def _fake_models(config: StudyConfig, missing: tuple[str, str]) -> None:
     (config.model_dir(missing[0]) / missing[1]).unlink()
 
 
-@pytest.mark.parametrize("missing", [("st-atte-identity", "best.ckpt"), ("st-atte-identity", "model.json"),
-                                     ("unet", "best.ckpt")])
-def test_a_missing_model_file_is_one_clear_error_and_nothing_is_written(tmp_path: Path, missing: tuple[str, str]) -> None:
+@pytest.mark.parametrize(
+    "missing", [("st-atte-identity", "best.ckpt"), ("st-atte-identity", "model.json"), ("unet", "best.ckpt")]
+)
+def test_a_missing_model_file_is_one_clear_error_and_nothing_is_written(
+    tmp_path: Path, missing: tuple[str, str]
+) -> None:
     config = _config(tmp_path, start_at="evaluate")
     _fake_models(config, missing)
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))

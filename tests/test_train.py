@@ -21,9 +21,9 @@ from typer.testing import CliRunner
 from data_schema.errors import CroptrailError, StoreError
 from pipeline.cli import app
 from pipeline.params import ParamsError, stage_config
+from stages.runtime import NullProgress
 from stages.sequences import SequencesConfig
 from stages.sequences import run as sequences
-from stages.runtime import NullProgress
 from stages.train import TrainConfig, TrainError, load_trained, parse_experiment, run
 from stages.train.data import check_inputs, make_dataset
 from stages.train.experiments import Experiment, forward
@@ -51,23 +51,29 @@ def trained(stores: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -
 
 
 # ------------------------------------------------------------------------------------------- experiments
-@pytest.mark.parametrize(("name", "expected"), [
-    ("st-atte-random-wheel", Experiment("st-atte", "random", "wheel")),
-    ("st-gru-random", Experiment("st-gru", "random", "refined")),
-    ("t-gru-regular", Experiment("t-gru", "regular")),
-    ("unet-my-spacing", Experiment("unet", "my-spacing")),
-    ("st-atte-my-spacing-kiss_icp", Experiment("st-atte", "my-spacing", "kiss_icp")),
-])
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [
+        ("st-atte-random-wheel", Experiment("st-atte", "random", "wheel")),
+        ("st-gru-random", Experiment("st-gru", "random", "refined")),
+        ("t-gru-regular", Experiment("t-gru", "regular")),
+        ("unet-my-spacing", Experiment("unet", "my-spacing")),
+        ("st-atte-my-spacing-kiss_icp", Experiment("st-atte", "my-spacing", "kiss_icp")),
+    ],
+)
 def test_experiment_names(name: str, expected: Experiment) -> None:
     assert parse_experiment(name) == expected
     assert parse_experiment(expected.name) == expected
 
 
-@pytest.mark.parametrize(("name", "message"), [
-    ("resnet-random", "does not start with a model name"),
-    ("unet-random-wheel", "takes no odometry"),
-    ("st-atte-", "needs a spacing"),
-])
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("resnet-random", "does not start with a model name"),
+        ("unet-random-wheel", "takes no odometry"),
+        ("st-atte-", "needs a spacing"),
+    ],
+)
 def test_bad_experiment_names(name: str, message: str) -> None:
     with pytest.raises(TrainError, match=message):
         parse_experiment(name)
@@ -172,11 +178,19 @@ def test_pose_source_the_registration_lacks(stores: dict[str, Path], tmp_path: P
 
 def test_registration_of_other_sequences(stores: dict[str, Path], tmp_path: Path) -> None:
     other = tmp_path / "sequences.zarr"
-    sequences(SequencesConfig.model_validate({
-        "raw": str(stores["raw"]), "out": str(other), "seed": 7,
-        "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
-        "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
-    }), None, NullProgress())
+    sequences(
+        SequencesConfig.model_validate(
+            {
+                "raw": str(stores["raw"]),
+                "out": str(other),
+                "seed": 7,
+                "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
+                "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
+            }
+        ),
+        None,
+        NullProgress(),
+    )
     with pytest.raises(StoreError, match="other samples.*re-run `croptrail register`"):
         run(tiny_config(stores, tmp_path / "x", sequences=str(other)))
 
@@ -197,18 +211,21 @@ def test_unknown_spacing_and_split(stores: dict[str, Path], tmp_path: Path) -> N
         run(tiny_config(stores, tmp_path / "x", "unet-random", val_split="valid"))
 
 
-@pytest.mark.parametrize(("overrides", "message"), [
-    ({"size": [100, 96]}, "multiples of 16"),
-    ({"model": "resnet"}, "train.model"),
-    ({"experiment": "unet-random", "model": "st-gru"}, "give one or the other"),
-    ({"epochs": 2, "val_every": 3}, "no validation would run"),
-    ({"steps": 10, "val_every_steps": 11}, "no validation would run"),
-    ({"steps": 10, "val_every_steps": 4}, "not a multiple of val_every_steps=4"),
-    ({"epochs": 3, "val_every_steps": 2}, "val_every_steps=2 is for step budgets"),
-    ({"seeds": []}, "train.seeds is empty.*at least one seed"),
-    ({"seeds": [0, 1, 1, 2]}, r"lists seed\(s\) \[1\] more than once"),
-    ({"batchsize": 3}, "unknown key 'train.batchsize'"),
-])
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"size": [100, 96]}, "multiples of 16"),
+        ({"model": "resnet"}, "train.model"),
+        ({"experiment": "unet-random", "model": "st-gru"}, "give one or the other"),
+        ({"epochs": 2, "val_every": 3}, "no validation would run"),
+        ({"steps": 10, "val_every_steps": 11}, "no validation would run"),
+        ({"steps": 10, "val_every_steps": 4}, "not a multiple of val_every_steps=4"),
+        ({"epochs": 3, "val_every_steps": 2}, "val_every_steps=2 is for step budgets"),
+        ({"seeds": []}, "train.seeds is empty.*at least one seed"),
+        ({"seeds": [0, 1, 1, 2]}, r"lists seed\(s\) \[1\] more than once"),
+        ({"batchsize": 3}, "unknown key 'train.batchsize'"),
+    ],
+)
 def test_bad_parameters_are_params_errors(overrides: dict[str, object], message: str, tmp_path: Path) -> None:
     params = tmp_path / "params.yaml"
     params.write_text("train: {}\n")  # the stage's defaults, not this checkout's params.yaml
@@ -218,10 +235,15 @@ def test_bad_parameters_are_params_errors(overrides: dict[str, object], message:
 
 
 # ------------------------------------------------------------------------------------------ step budgets
-def test_step_budget_runs_exactly_that_many_steps_with_a_per_step_schedule(stores: dict[str, Path], tmp_path: Path) -> None:
+def test_step_budget_runs_exactly_that_many_steps_with_a_per_step_schedule(
+    stores: dict[str, Path], tmp_path: Path
+) -> None:
     out = tmp_path / "steps"
-    summary = run(tiny_config(stores, out, "unet-random", epochs=None, steps=6, val_every_steps=2, decay_steps=2,
-                              max_train_batches=None))
+    summary = run(
+        tiny_config(
+            stores, out, "unet-random", epochs=None, steps=6, val_every_steps=2, decay_steps=2, max_train_batches=None
+        )
+    )
     meta = json.loads((out / "model.json").read_text())
     assert summary.steps == meta["steps"] == 6
     assert meta["budget"]["steps"] == 6 and meta["budget"]["epochs"] is None and meta["budget"]["decay_steps"] == 2
@@ -242,13 +264,20 @@ def test_epoch_runs_convert_step_size_to_steps(stores: dict[str, Path], tmp_path
 
 def test_steps_and_epochs_that_conflict(stores: dict[str, Path], tmp_path: Path) -> None:
     # 6 training samples (random spacing, 2 variants) at batch 2 = 3 batches per epoch: 2 epochs end after 6 steps
-    with pytest.raises(TrainError, match=r"train.steps=10 and train.epochs=2 conflict.*3 batch\(es\) per epoch.*"
-                                         r"set epochs to null.*Nothing was written"):
-        run(tiny_config(stores, tmp_path / "x", "unet-random", epochs=2, steps=10, val_every_steps=2,
-                        max_train_batches=None))
+    with pytest.raises(
+        TrainError,
+        match=r"train.steps=10 and train.epochs=2 conflict.*3 batch\(es\) per epoch.*"
+        r"set epochs to null.*Nothing was written",
+    ):
+        run(
+            tiny_config(
+                stores, tmp_path / "x", "unet-random", epochs=2, steps=10, val_every_steps=2, max_train_batches=None
+            )
+        )
     assert not (tmp_path / "x").exists()
-    summary = run(tiny_config(stores, tmp_path / "y", "unet-random", epochs=3, steps=5, val_every_steps=5,
-                              max_train_batches=None))  # 3 epochs hold 9 steps: no conflict, the steps decide
+    summary = run(
+        tiny_config(stores, tmp_path / "y", "unet-random", epochs=3, steps=5, val_every_steps=5, max_train_batches=None)
+    )  # 3 epochs hold 9 steps: no conflict, the steps decide
     assert summary.steps == 5
 
 
@@ -260,9 +289,26 @@ def test_default_output_folder_holds_the_seed(stores: dict[str, Path]) -> None:
 # --------------------------------------------------------------------------------------------------- CLI
 def test_cli_train_and_its_errors(stores: dict[str, Path], tmp_path: Path) -> None:
     runner = CliRunner()
-    args = ["train", "--experiment", "unet-random", "--raw", str(stores["raw"]), "--sequences", str(stores["sequences"]),
-            "--out", str(tmp_path / "unet"), "--width", "0.0625", "--epochs", "1", "--max-train-batches", "1",
-            "--threads", "1", "--no-progress"]
+    args = [
+        "train",
+        "--experiment",
+        "unet-random",
+        "--raw",
+        str(stores["raw"]),
+        "--sequences",
+        str(stores["sequences"]),
+        "--out",
+        str(tmp_path / "unet"),
+        "--width",
+        "0.0625",
+        "--epochs",
+        "1",
+        "--max-train-batches",
+        "1",
+        "--threads",
+        "1",
+        "--no-progress",
+    ]
     result = runner.invoke(app, [*args, "--size", "64x48"])
     assert result.exit_code == 0, result.output
     assert "trained unet-random" in result.output and (tmp_path / "unet" / "model.json").exists()

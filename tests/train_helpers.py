@@ -32,28 +32,54 @@ SPLITS = {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}
 def build_stores(base: Path, *, sources: tuple[str, ...] = ("wheel", "refined"), seed: int = 0) -> dict[str, Path]:
     base.mkdir(parents=True, exist_ok=True)
     bags = base / "bags"
-    simulate(SimulateConfig(out=str(bags), recordings=3, duration=1.0, width=128, height=96, fps=15.0, label_every=5,
-                            seed=seed), InlineExecutor(), NullProgress())
+    simulate(
+        SimulateConfig(
+            out=str(bags), recordings=3, duration=1.0, width=128, height=96, fps=15.0, label_every=5, seed=seed
+        ),
+        InlineExecutor(),
+        NullProgress(),
+    )
     raw = base / "raw.zarr"
     extract(ExtractConfig(inputs=[str(bags)], out=str(raw)), InlineExecutor(), NullProgress())
     seq = base / "sequences.zarr"
-    sequences(SequencesConfig.model_validate({
-        "raw": str(raw), "out": str(seq), "seed": seed,
-        "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
-        "splits": {"by": "recording", "fractions": SPLITS},
-    }), None, NullProgress())
+    sequences(
+        SequencesConfig.model_validate(
+            {
+                "raw": str(raw),
+                "out": str(seq),
+                "seed": seed,
+                "spacings": {"regular": {"delta_max": 1}, "random": {"delta_max": 6, "variants": 2}},
+                "splits": {"by": "recording", "fractions": SPLITS},
+            }
+        ),
+        None,
+        NullProgress(),
+    )
     poses = write_poses_from_raw(raw, base / "poses.zarr")
     reg = base / "registration.zarr"
-    register(RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seq), out=str(reg), sources=list(sources)),
-             InlineExecutor(), NullProgress())
+    register(
+        RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seq), out=str(reg), sources=list(sources)),
+        InlineExecutor(),
+        NullProgress(),
+    )
     return {"raw": raw, "sequences": seq, "poses": poses, "registration": reg}
 
 
-def tiny_config(stores: dict[str, Path], out: Path, experiment: str = "st-atte-random-refined", **kwargs: Any) -> TrainConfig:
+def tiny_config(
+    stores: dict[str, Path], out: Path, experiment: str = "st-atte-random-refined", **kwargs: Any
+) -> TrainConfig:
     values: dict[str, Any] = {
-        "experiment": experiment, "raw": str(stores["raw"]), "sequences": str(stores["sequences"]),
-        "registration": str(stores["registration"]), "out": str(out), "size": SIZE, "width": 1 / 16, "epochs": 1,
-        "batch_size": 2, "max_train_batches": 2, "threads": 1,
+        "experiment": experiment,
+        "raw": str(stores["raw"]),
+        "sequences": str(stores["sequences"]),
+        "registration": str(stores["registration"]),
+        "out": str(out),
+        "size": SIZE,
+        "width": 1 / 16,
+        "epochs": 1,
+        "batch_size": 2,
+        "max_train_batches": 2,
+        "threads": 1,
     }
     values.update(kwargs)
     return TrainConfig.model_validate(values)

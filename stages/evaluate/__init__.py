@@ -7,5 +7,16 @@ from stages.evaluate.tables import Bootstrap, Estimate, Evaluation, Tables, Unit
 
 Config = EvaluateConfig
 
-__all__ = ["PAPER_EXPERIMENTS", "Bootstrap", "Config", "Estimate", "EvaluateConfig", "EvaluateError", "EvaluateSummary",
-           "Evaluation", "Tables", "Unit", "run"]
+__all__ = [
+    "PAPER_EXPERIMENTS",
+    "Bootstrap",
+    "Config",
+    "Estimate",
+    "EvaluateConfig",
+    "EvaluateError",
+    "EvaluateSummary",
+    "Evaluation",
+    "Tables",
+    "Unit",
+    "run",
+]

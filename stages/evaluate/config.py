@@ -23,9 +23,18 @@ from stages.train.config import check_seeds
 
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [
-    "unet-random", "deeplabv3-random", "t-gru-random", "st-gru-random-refined", "t-atte-random", "st-atte-random-refined",
-    "t-gru-regular", "st-gru-regular-refined", "t-atte-regular", "st-atte-regular-refined",
-    "st-gru-random-wheel", "st-atte-random-wheel",
+    "unet-random",
+    "deeplabv3-random",
+    "t-gru-random",
+    "st-gru-random-refined",
+    "t-atte-random",
+    "st-atte-random-refined",
+    "t-gru-regular",
+    "st-gru-regular-refined",
+    "t-atte-regular",
+    "st-atte-regular-refined",
+    "st-gru-random-wheel",
+    "st-atte-random-wheel",
 ]
 
 
@@ -35,16 +44,23 @@ class EvaluateConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
     preset: Literal["field", "glasshouse"] = "field"
-    experiments: list[str] = Field(default_factory=lambda: list(PAPER_EXPERIMENTS),
-                                   description="trained folders under checkpoints (the dvc train matrix)")
+    experiments: list[str] = Field(
+        default_factory=lambda: list(PAPER_EXPERIMENTS),
+        description="trained folders under checkpoints (the dvc train matrix)",
+    )
     raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
     sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
     registration: str | None = Field(None, description="default data/<preset>/registration.zarr (ST models)")
-    checkpoints: str | None = Field(None, description="folder holding the trained folders (default checkpoints/<preset>)")
+    checkpoints: str | None = Field(
+        None, description="folder holding the trained folders (default checkpoints/<preset>)"
+    )
     out: str | None = Field(None, description="report folder (default reports/evaluate/<preset>)")
     metrics: str | None = Field(None, description="DVC metrics JSON (default metrics/evaluate/<preset>.json)")
-    seeds: list[int] = Field(default_factory=lambda: [0], description="seeds of every experiment: folders "
-                             "<checkpoints>/<experiment>/seed<k> (the CLI's default: params train.seeds)")
+    seeds: list[int] = Field(
+        default_factory=lambda: [0],
+        description="seeds of every experiment: folders "
+        "<checkpoints>/<experiment>/seed<k> (the CLI's default: params train.seeds)",
+    )
     split: str = Field("eval", description="split of sequences.zarr to evaluate on")
     in_sample: bool = Field(False, description="allow a split the models were trained or validated on (titles say so)")
     bootstrap: int = Field(1000, ge=10, le=100_000, description="bootstrap resamples of the eval images")
@@ -57,7 +73,9 @@ class EvaluateConfig(BaseModel):
     batch_size: int = Field(4, ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     num_workers: int = Field(0, ge=0, le=64)
-    cache: bool = Field(True, description="keep decoded eval samples in memory between the models that read the same ones")
+    cache: bool = Field(
+        True, description="keep decoded eval samples in memory between the models that read the same ones"
+    )
     threads: int | None = Field(None, ge=1, description="torch CPU threads")
     panels: int = Field(3, ge=0, le=12, description="eval samples shown in the qualitative figure (evenly spaced)")
 

@@ -59,9 +59,16 @@ def correctness_overlay(rgb: np.ndarray, label: np.ndarray, pred: np.ndarray, ba
     return np.clip(out, 0, 1)
 
 
-def qualitative(path: Path, rgb: Sequence[np.ndarray], labels: Sequence[np.ndarray], captions: Sequence[str],
-                columns: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float]]], baseline: Sequence[float] | None,
-                classes: Sequence[str], metric: str) -> None:
+def qualitative(
+    path: Path,
+    rgb: Sequence[np.ndarray],
+    labels: Sequence[np.ndarray],
+    captions: Sequence[str],
+    columns: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float]]],
+    baseline: Sequence[float] | None,
+    classes: Sequence[str],
+    metric: str,
+) -> None:
     """``columns``: (model, predictions per row, per-image score per row); ``baseline``: the UNet's scores."""
     plt = _plt()
     rows, cols = len(rgb), 2 + len(columns)
@@ -87,12 +94,23 @@ def qualitative(path: Path, rgb: Sequence[np.ndarray], labels: Sequence[np.ndarr
     axes[0, 0].set_title("RGB (last frame)", fontsize=8, pad=12)
     axes[0, 1].set_title("ground truth", fontsize=8, pad=12)
     for c, (model, _, _) in enumerate(columns):
-        axes[0, 2 + c].text(0.5, 1.22, DISPLAY.get(model, model), transform=axes[0, 2 + c].transAxes, ha="center",
-                            fontsize=8, fontweight="bold")
+        axes[0, 2 + c].text(
+            0.5,
+            1.22,
+            DISPLAY.get(model, model),
+            transform=axes[0, 2 + c].transAxes,
+            ha="center",
+            fontsize=8,
+            fontweight="bold",
+        )
     legend = ", ".join(f"{n}: {_colour_name(k)}" for k, n in enumerate(classes) if k and k < len(CLASS_COLOURS))
-    fig.text(0.01, 0.005, f"ground truth: {legend}, grey = not annotated.  Models: green = correct, red = wrong "
-             f"(where ground truth or prediction is not {classes[0]}); per-image {name} (change against UNet).",
-             fontsize=7)
+    fig.text(
+        0.01,
+        0.005,
+        f"ground truth: {legend}, grey = not annotated.  Models: green = correct, red = wrong "
+        f"(where ground truth or prediction is not {classes[0]}); per-image {name} (change against UNet).",
+        fontsize=7,
+    )
     fig.tight_layout(rect=(0, 0.03, 1, 1), h_pad=0.6, w_pad=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -129,20 +147,34 @@ def table1_bars(path: Path, tables: Tables) -> None:
         offsets = x + (k - (len(models) - 1) / 2) * width
         ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
         if not (math.isnan(est.lo) or math.isnan(est.hi)):
-            ax.errorbar(offsets[metric_column], 100 * est.mean,
-                        yerr=[[100 * (est.mean - est.lo)], [100 * (est.hi - est.mean)]], color="black", capsize=2, lw=1)
+            ax.errorbar(
+                offsets[metric_column],
+                100 * est.mean,
+                yerr=[[100 * (est.mean - est.lo)], [100 * (est.hi - est.mean)]],
+                color="black",
+                capsize=2,
+                lw=1,
+            )
     ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)
     seeds = max(tables.cell(u).seeds for u in units.values())
-    title = (f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
-             f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images")
+    title = (
+        f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
+        f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images"
+    )
     if tables.in_sample:
         title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
     ax.set_title(title, fontsize=8)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=6, ncol=2, title=f"{name} (* Δ interval excludes 0)", title_fontsize=6, loc="upper center",
-              bbox_to_anchor=(0.5, -0.1))
+    ax.legend(
+        fontsize=6,
+        ncol=2,
+        title=f"{name} (* Δ interval excludes 0)",
+        title_fontsize=6,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.1),
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -94,8 +94,11 @@ def run(config: EvaluateConfig, executor: Executor | None = None, progress: Prog
     if config.split not in splits:
         raise EvaluateError(f"{sequences.path} has no split {config.split!r}; its splits are {', '.join(splits)}.")
     units_todo = [(f, str(f.meta["spacing"])) for f in folders]
-    units_todo += [(f, config.spacing) for f in folders
-                   if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing]
+    units_todo += [
+        (f, config.spacing)
+        for f in folders
+        if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing
+    ]
     for spacing in sorted({s for _, s in units_todo}):
         if spacing not in sequences.groups:
             raise EvaluateError(
@@ -120,7 +123,9 @@ def run(config: EvaluateConfig, executor: Executor | None = None, progress: Prog
     evaluations: dict[str, Evaluation] = {}
     for folder, spacing in units_todo:
         dataset = _dataset(datasets, config, folder, spacing)
-        keep = panels if spacing == panel_spacing and folder.model in TABLE1_MODELS and folder.seed == panel_seed else []
+        keep = (
+            panels if spacing == panel_spacing and folder.model in TABLE1_MODELS and folder.seed == panel_seed else []
+        )
         ev, preds = _evaluate(folder, spacing, dataset, targets[spacing], config, device, keep, panel_inputs, progress)
         evaluations[ev.key] = ev
         if keep:
@@ -134,22 +139,41 @@ def run(config: EvaluateConfig, executor: Executor | None = None, progress: Prog
     for unit in units.values():
         lacking = len(images) - len(set(unit.evaluations[0].images))
         if lacking:
-            notes.append(f"{unit.key} was tested on {lacking} fewer image(s) than the others (start policy 'drop'?): "
-                         "its differences count those images as empty")
+            notes.append(
+                f"{unit.key} was tested on {lacking} fewer image(s) than the others (start policy 'drop'?): "
+                "its differences count those images as empty"
+            )
     bootstrap = Bootstrap(images, config.bootstrap, config.bootstrap_seed, config.confidence, metric)
-    tables = Tables(metric, config.preset, *select(units, config.spacing, config.regular, config.odometry,
-                                                   config.ablation_odometry),
-                    config.spacing, config.regular, config.odometry, config.ablation_odometry, bootstrap,
-                    split=config.split, in_sample=config.in_sample)
+    tables = Tables(
+        metric,
+        config.preset,
+        *select(units, config.spacing, config.regular, config.odometry, config.ablation_odometry),
+        config.spacing,
+        config.regular,
+        config.odometry,
+        config.ablation_odometry,
+        bootstrap,
+        split=config.split,
+        in_sample=config.in_sample,
+    )
     for label, table, wanted in (("Table I", tables.table1, TABLE1_MODELS),):
         missing = [m for m in wanted if m not in table]
         if missing:
-            notes.append(f"{label} lacks {', '.join(missing)}: no listed experiment is such a model trained on "
-                         f"{config.spacing} spacing (ST models with {config.odometry} odometry)")
+            notes.append(
+                f"{label} lacks {', '.join(missing)}: no listed experiment is such a model trained on "
+                f"{config.spacing} spacing (ST models with {config.odometry} odometry)"
+            )
     _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes)
-    return EvaluateSummary(out=str(config.out_dir), metrics=str(config.metrics_path), metric=metric,
-                           evaluations=evaluations, units=units, tables=tables, seconds=time.perf_counter() - started,
-                           warnings=notes)
+    return EvaluateSummary(
+        out=str(config.out_dir),
+        metrics=str(config.metrics_path),
+        metric=metric,
+        evaluations=evaluations,
+        units=units,
+        tables=tables,
+        seconds=time.perf_counter() - started,
+        warnings=notes,
+    )
 
 
 def _device(choice: str) -> torch.device:
@@ -172,8 +196,10 @@ def _folder(config: EvaluateConfig, name: str, seed: int) -> _Folder:
     except TrainError as exc:
         raise EvaluateError(str(exc)) from None
     if int(meta.get("seed", seed)) != seed:
-        raise EvaluateError(f"{path} holds the training of seed {meta.get('seed')}, not {seed}: the folder was moved "
-                            f"or copied. Re-train it with --seed {seed}.")
+        raise EvaluateError(
+            f"{path} holds the training of seed {meta.get('seed')}, not {seed}: the folder was moved "
+            f"or copied. Re-train it with --seed {seed}."
+        )
     return _Folder(name, seed, path, meta)
 
 
@@ -210,7 +236,8 @@ def _check_stores(folders: list[_Folder], raw: Any, sequences: Any) -> None:
     if bad:
         raise EvaluateError(
             f"refusing to evaluate {len(bad)} model(s) trained on other stores than {sequences.path} and {raw.path}: "
-            + "; ".join(bad[:6]) + (f"; and {len(bad) - 6} more" if len(bad) > 6 else "")
+            + "; ".join(bad[:6])
+            + (f"; and {len(bad) - 6} more" if len(bad) > 6 else "")
             + ". Their training and validation recordings need not be the ones held out here, so the eval split may "
             "hold their training data and the models' scores would not be comparable. Re-train them on these stores "
             "(`dvc repro`, or `croptrail train --sequences "
@@ -219,9 +246,17 @@ def _check_stores(folders: list[_Folder], raw: Any, sequences: Any) -> None:
 
 
 def _check_split(folders: list[_Folder], config: EvaluateConfig) -> None:
-    seen = sorted({f.name for f in folders
-                   if config.split in {(f.meta.get("config") or {}).get("train_split", "train"),
-                                       (f.meta.get("config") or {}).get("val_split", "val")}})
+    seen = sorted(
+        {
+            f.name
+            for f in folders
+            if config.split
+            in {
+                (f.meta.get("config") or {}).get("train_split", "train"),
+                (f.meta.get("config") or {}).get("val_split", "val"),
+            }
+        }
+    )
     if seen and not config.in_sample:
         raise EvaluateError(
             f"split {config.split!r} is one the models were trained or validated on ({', '.join(seen[:4])}"
@@ -252,15 +287,22 @@ def _targets(sequences: Any, spacing: str, split: str, splits: list[str]) -> lis
     return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
 
 
-def _dataset(cache: dict[tuple[Any, ...], Dataset[dict[str, Any]]], config: EvaluateConfig, folder: _Folder,
-             spacing: str) -> Dataset[dict[str, Any]]:
+def _dataset(
+    cache: dict[tuple[Any, ...], Dataset[dict[str, Any]]], config: EvaluateConfig, folder: _Folder, spacing: str
+) -> Dataset[dict[str, Any]]:
     meta = folder.meta
     registered = bool(meta["uses_registration"])
     size = tuple(int(v) for v in meta["size"])
     key = (spacing, registered, meta["odometry"] if registered else None, size, is_still(folder.model))
     if key not in cache:
-        source = SequenceSource(config.raw_path, config.sequences_path, config.registration_path if registered else None,
-                                spacing, config.split, meta["odometry"] or "refined")
+        source = SequenceSource(
+            config.raw_path,
+            config.sequences_path,
+            config.registration_path if registered else None,
+            spacing,
+            config.split,
+            meta["odometry"] or "refined",
+        )
         dataset = SequenceDataset(source, size, last_only=is_still(folder.model), transform=ToNetworkSize(size))  # type: ignore[arg-type]
         cache[key] = CachedDataset(dataset) if config.cache else dataset
     return cache[key]
@@ -276,10 +318,17 @@ def _panel_positions(config: EvaluateConfig, sequences: Any, spacing: str) -> li
     return sorted({int(round(v)) for v in np.linspace(0, count - 1, min(config.panels, count))})
 
 
-def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], targets: list[tuple[str, int]],
-              config: EvaluateConfig, device: torch.device, keep: list[int],
-              panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
-              progress: Progress) -> tuple[Evaluation, list[np.ndarray]]:
+def _evaluate(
+    folder: _Folder,
+    spacing: str,
+    dataset: Dataset[dict[str, Any]],
+    targets: list[tuple[str, int]],
+    config: EvaluateConfig,
+    device: torch.device,
+    keep: list[int],
+    panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
+    progress: Progress,
+) -> tuple[Evaluation, list[np.ndarray]]:
     try:
         network, meta = load_trained(folder.path, device)
     except TrainError as exc:
@@ -305,26 +354,47 @@ def _evaluate(folder: _Folder, spacing: str, dataset: Dataset[dict[str, Any]], t
                         kept[position] = preds[b].numpy().astype(np.uint8)
                         if position not in panel_inputs:
                             rgb = batch["frames"][b, -1].permute(1, 2, 0).numpy()
-                            panel_inputs[position] = (rgb, labels[b].numpy(), f"{batch['recording'][b]} #{int(batch['sample'][b])}")
+                            panel_inputs[position] = (
+                                rgb,
+                                labels[b].numpy(),
+                                f"{batch['recording'][b]} #{int(batch['sample'][b])}",
+                            )
                     position += 1
                 task.advance()
     finally:
         task.close()
     if position != len(targets):
-        raise EvaluateError(f"{folder.path} on {spacing}: {position} predictions for {len(targets)} samples; the "
-                            "sequences store changed during the evaluation. Re-run it.")
+        raise EvaluateError(
+            f"{folder.path} on {spacing}: {position} predictions for {len(targets)} samples; the "
+            "sequences store changed during the evaluation. Re-run it."
+        )
     ev = Evaluation(
-        name=folder.name, model=folder.model, train_spacing=str(meta["spacing"]), test_spacing=spacing,
-        odometry=meta["odometry"] if is_registered(folder.model) else None, classes=classes, weights=weights,
+        name=folder.name,
+        model=folder.model,
+        train_spacing=str(meta["spacing"]),
+        test_spacing=spacing,
+        odometry=meta["odometry"] if is_registered(folder.model) else None,
+        classes=classes,
+        weights=weights,
         sample_matrices=np.stack(matrices).astype(np.int64) if matrices else np.zeros((0, k, k), np.int64),
-        images=list(targets), seed=folder.seed, best_epoch=int(meta["best"]["epoch"]), steps=int(meta.get("steps", -1)),
+        images=list(targets),
+        seed=folder.seed,
+        best_epoch=int(meta["best"]["epoch"]),
+        steps=int(meta.get("steps", -1)),
     )
     return ev, [kept[p] for p in keep]
 
 
-def _write(config: EvaluateConfig, tables: Tables, evaluations: dict[str, Evaluation], units: dict[str, Unit],
-           panels: list[int], panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
-           panel_preds: dict[str, list[np.ndarray]], notes: list[str]) -> None:
+def _write(
+    config: EvaluateConfig,
+    tables: Tables,
+    evaluations: dict[str, Evaluation],
+    units: dict[str, Unit],
+    panels: list[int],
+    panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
+    panel_preds: dict[str, list[np.ndarray]],
+    notes: list[str],
+) -> None:
     out = config.out_dir
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
@@ -335,35 +405,62 @@ def _write(config: EvaluateConfig, tables: Tables, evaluations: dict[str, Evalua
         (tmp / REPORT).write_text(markdown(tables, units, notes))
         arrays = {f"m{k}": ev.sample_matrices for k, ev in enumerate(evaluations.values())}
         image_list = tables.bootstrap.images
-        np.savez_compressed(tmp / PER_IMAGE, images_recording=np.array([r for r, _ in image_list], dtype=str),
-                            images_frame=np.array([f for _, f in image_list], dtype=np.int64), **arrays,
-                            **{f"i{k}": np.array([tables.bootstrap.index[im] for im in ev.images], dtype=np.int64)
-                               for k, ev in enumerate(evaluations.values())})
+        np.savez_compressed(
+            tmp / PER_IMAGE,
+            images_recording=np.array([r for r, _ in image_list], dtype=str),
+            images_frame=np.array([f for _, f in image_list], dtype=np.int64),
+            **arrays,
+            **{
+                f"i{k}": np.array([tables.bootstrap.index[im] for im in ev.images], dtype=np.int64)
+                for k, ev in enumerate(evaluations.values())
+            },
+        )
         results = {
-            "preset": config.preset, "metric": metric, "split": config.split, "in_sample": config.in_sample,
-            "seeds": config.seeds, "tables": metrics,
+            "preset": config.preset,
+            "metric": metric,
+            "split": config.split,
+            "in_sample": config.in_sample,
+            "seeds": config.seeds,
+            "tables": metrics,
             "evaluations": {key: ev.to_json(metric) for key, ev in evaluations.items()},
             "per_image_counts": {
                 "file": PER_IMAGE,
                 "about": "per evaluation: m<k> [samples, K, K] confusion matrices M[gt, pred] of each eval sample, i<k> "
-                         "[samples] the index of its image in images_recording/images_frame (the bootstrap's unit)",
+                "[samples] the index of its image in images_recording/images_frame (the bootstrap's unit)",
                 "arrays": {key: {"matrices": f"m{k}", "images": f"i{k}"} for k, key in enumerate(evaluations)},
             },
-            "bootstrap": {"resamples": config.bootstrap, "seed": config.bootstrap_seed, "confidence": config.confidence,
-                          "images": len(image_list), "unit": "labelled eval image (recording, frame)"},
-            "notes": notes, "panels": panels, "config": config.model_dump(mode="json"), "software": software_version(),
+            "bootstrap": {
+                "resamples": config.bootstrap,
+                "seed": config.bootstrap_seed,
+                "confidence": config.confidence,
+                "images": len(image_list),
+                "unit": "labelled eval image (recording, frame)",
+            },
+            "notes": notes,
+            "panels": panels,
+            "config": config.model_dump(mode="json"),
+            "software": software_version(),
         }
         (tmp / RESULTS).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
         table1_bars(tmp / BARS, tables)
         first = {m: next(ev for ev in u.evaluations if ev.seed == u.seeds[0]) for m, u in tables.table1.items()}
-        columns = [(m, panel_preds[u.key], [first[m].per_image(metric)[p] for p in panels])
-                   for m, u in tables.table1.items() if u.key in panel_preds]
+        columns = [
+            (m, panel_preds[u.key], [first[m].per_image(metric)[p] for p in panels])
+            for m, u in tables.table1.items()
+            if u.key in panel_preds
+        ]
         if panels and columns:
             base = first.get("unet")
-            qualitative(tmp / QUALITATIVE, [panel_inputs[p][0] for p in panels], [panel_inputs[p][1] for p in panels],
-                        [panel_inputs[p][2] for p in panels], columns,
-                        None if base is None else [base.per_image(metric)[p] for p in panels],
-                        next(iter(evaluations.values())).classes, metric)
+            qualitative(
+                tmp / QUALITATIVE,
+                [panel_inputs[p][0] for p in panels],
+                [panel_inputs[p][1] for p in panels],
+                [panel_inputs[p][2] for p in panels],
+                columns,
+                None if base is None else [base.per_image(metric)[p] for p in panels],
+                next(iter(evaluations.values())).classes,
+                metric,
+            )
         replace_directory(tmp, out)
     finally:
         if tmp.exists():

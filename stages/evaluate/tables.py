@@ -17,14 +17,14 @@ choice of eval images, not training randomness: that is what the seed spread sho
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 import torch
 
-from models.metrics import iou_per_class, weighted_iou
+from models.metrics import iou_per_class
 from stages.train.experiments import DISPLAY, is_registered
 
 #: Row order of the paper's tables.
@@ -49,7 +49,6 @@ PAPER = {
         "field": {"st-gru": (74.1, 75.3), "st-atte": (75.3, 78.0)},
     },
 }
-
 
 
 @dataclass
@@ -107,11 +106,21 @@ class Evaluation:
 
     def to_json(self, metric: str) -> dict[str, Any]:
         return {
-            "name": self.name, "seed": self.seed, "model": self.model, "train_spacing": self.train_spacing,
-            "test_spacing": self.test_spacing, "odometry": self.odometry, "samples": self.samples,
-            "best_epoch": self.best_epoch, "steps": self.steps, "classes": self.classes, "class_weights": self.weights,
-            "confusion_matrix": self.matrix.tolist(), "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou)},
-            "miou": _pct(self.miou), "wiou": _pct(self.wiou),
+            "name": self.name,
+            "seed": self.seed,
+            "model": self.model,
+            "train_spacing": self.train_spacing,
+            "test_spacing": self.test_spacing,
+            "odometry": self.odometry,
+            "samples": self.samples,
+            "best_epoch": self.best_epoch,
+            "steps": self.steps,
+            "classes": self.classes,
+            "class_weights": self.weights,
+            "confusion_matrix": self.matrix.tolist(),
+            "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou)},
+            "miou": _pct(self.miou),
+            "wiou": _pct(self.wiou),
             "per_image": [_pct(v) for v in self.per_image(metric)],
         }
 
@@ -222,8 +231,14 @@ class Estimate:
         return bool(self.lo > 0 or self.hi < 0)
 
     def to_json(self) -> dict[str, Any]:
-        return {"mean": _pct(self.mean), "lo": _pct(self.lo), "hi": _pct(self.hi), "sd_seeds": _pct(self.sd),
-                "seeds": self.seeds, "excludes_0": self.excludes_zero}
+        return {
+            "mean": _pct(self.mean),
+            "lo": _pct(self.lo),
+            "hi": _pct(self.hi),
+            "sd_seeds": _pct(self.sd),
+            "seeds": self.seeds,
+            "excludes_0": self.excludes_zero,
+        }
 
 
 class Bootstrap:
@@ -276,8 +291,11 @@ class Bootstrap:
         lo, hi = self._interval(da - db)
         spread = float("nan")
         if len(a.evaluations) > 1 and len(a.evaluations) == len(b.evaluations):
-            spread = float(np.std([x.score(self.metric) - y.score(self.metric)
-                                   for x, y in zip(a.evaluations, b.evaluations)], ddof=1))
+            spread = float(
+                np.std(
+                    [x.score(self.metric) - y.score(self.metric) for x, y in zip(a.evaluations, b.evaluations)], ddof=1
+                )
+            )
         return Estimate(pa - pb, lo, hi, spread, min(len(a.evaluations), len(b.evaluations)))
 
 
@@ -326,27 +344,48 @@ class Tables:
 
     def metrics_json(self) -> dict[str, Any]:
         """The DVC metrics file: every cell and difference (percent) with its interval and seed spread."""
-        out: dict[str, Any] = {"metric": self.metric, "split": self.split, "in_sample": self.in_sample,
-                               "confidence": self.bootstrap.confidence, "resamples": self.bootstrap.resamples,
-                               "images": len(self.bootstrap.images), "table1": {}, "table2": {}, "table3": {},
-                               "st_minus_t": {}}
+        out: dict[str, Any] = {
+            "metric": self.metric,
+            "split": self.split,
+            "in_sample": self.in_sample,
+            "confidence": self.bootstrap.confidence,
+            "resamples": self.bootstrap.resamples,
+            "images": len(self.bootstrap.images),
+            "table1": {},
+            "table2": {},
+            "table3": {},
+            "st_minus_t": {},
+        }
         base = self.table1.get("unet")
         for model, unit in self.table1.items():
-            out["table1"][model] = {**self.cell(unit).to_json(),
-                                    "delta_bl": None if base is None else self.diff(unit, base).to_json()}
+            out["table1"][model] = {
+                **self.cell(unit).to_json(),
+                "delta_bl": None if base is None else self.diff(unit, base).to_json(),
+            }
         for model, (reg, rnd) in self.table2.items():
-            out["table2"][model] = {self.regular: self.cell(reg).to_json(), self.spacing: self.cell(rnd).to_json(),
-                                    "delta": self.diff(rnd, reg).to_json()}
+            out["table2"][model] = {
+                self.regular: self.cell(reg).to_json(),
+                self.spacing: self.cell(rnd).to_json(),
+                "delta": self.diff(rnd, reg).to_json(),
+            }
         for model, (abl, ref) in self.table3.items():
-            out["table3"][model] = {self.ablation_odometry: self.cell(abl).to_json(), self.odometry: self.cell(ref).to_json(),
-                                    "delta": self.diff(ref, abl).to_json()}
+            out["table3"][model] = {
+                self.ablation_odometry: self.cell(abl).to_json(),
+                self.odometry: self.cell(ref).to_json(),
+                "delta": self.diff(ref, abl).to_json(),
+            }
         for model, where, est in self.st_minus_t:
             out["st_minus_t"][f"{model}@{where}"] = est.to_json()
         return out
 
 
-def select(units: dict[str, Unit], spacing: str, regular: str, odometry: str, ablation_odometry: str,
-           ) -> tuple[dict[str, Unit], dict[str, tuple[Unit, Unit]], dict[str, tuple[Unit, Unit]]]:
+def select(
+    units: dict[str, Unit],
+    spacing: str,
+    regular: str,
+    odometry: str,
+    ablation_odometry: str,
+) -> tuple[dict[str, Unit], dict[str, tuple[Unit, Unit]], dict[str, tuple[Unit, Unit]]]:
     """Fill the tables' cells from the units (the first matching experiment wins)."""
 
     def find(model: str, train: str, test: str, pose: str | None) -> Unit | None:
@@ -415,74 +454,118 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     name = label.split()[0]
     boot = tables.bootstrap
     lines = [f"# {title(tables)}", ""]
-    where = (f"the {tables.split!r} split (IN-SAMPLE: the models saw these frames in training or validation, so the "
-             "scores are not held-out scores)" if tables.in_sample else f"the {tables.split!r} split")
-    lines += [f"Scores in percent of the data-set-level {name} on {where}: {len(boot.images)} labelled images (class "
-              "weights w_c = 1/ln(1.02 + f_c) from each model's training labels). Each cell: mean over seeds ± half of "
-              f"its {100 * boot.confidence:.0f} % bootstrap interval over eval images ({boot.resamples} resamples, paired "
-              "by image across models); sd: standard deviation over seeds. Differences are paired; **bold**: the "
-              "interval excludes 0. Δ_BL: change against the UNet baseline.", ""]
+    where = (
+        f"the {tables.split!r} split (IN-SAMPLE: the models saw these frames in training or validation, so the "
+        "scores are not held-out scores)"
+        if tables.in_sample
+        else f"the {tables.split!r} split"
+    )
+    lines += [
+        f"Scores in percent of the data-set-level {name} on {where}: {len(boot.images)} labelled images (class "
+        "weights w_c = 1/ln(1.02 + f_c) from each model's training labels). Each cell: mean over seeds ± half of "
+        f"its {100 * boot.confidence:.0f} % bootstrap interval over eval images ({boot.resamples} resamples, paired "
+        "by image across models); sd: standard deviation over seeds. Differences are paired; **bold**: the "
+        "interval excludes 0. Δ_BL: change against the UNet baseline.",
+        "",
+    ]
 
-    lines += [f"## Table I: trained and tested on {tables.spacing} spacing", "",
-              f"| Model | {label} | sd seeds | seeds | Δ_BL | paper {paper} | paper Δ_BL |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        f"## Table I: trained and tested on {tables.spacing} spacing",
+        "",
+        f"| Model | {label} | sd seeds | seeds | Δ_BL | paper {paper} | paper Δ_BL |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     base = tables.table1.get("unet")
     paper1 = PAPER["table1"][preset]
     for model, unit in tables.table1.items():
         est = tables.cell(unit)
         delta = "-" if base is None or model == "unet" else fmt_diff(tables.diff(unit, base))
         pdelta = "-" if model == "unet" else _delta(paper1[model] - paper1["unet"])
-        lines.append(f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {delta} | "
-                     f"{_fmt(paper1[model])} | {pdelta} |")
+        lines.append(
+            f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {delta} | "
+            f"{_fmt(paper1[model])} | {pdelta} |"
+        )
     if not tables.table1:
         lines.append("| (no trained folder fits this table) | | | | | | |")
 
-    lines += ["", "## ST minus T (the registration's contribution), paired by image", "",
-              "| Model | trained / tested on | ST − T | sd seeds |", "|---|---|---:|---:|"]
+    lines += [
+        "",
+        "## ST minus T (the registration's contribution), paired by image",
+        "",
+        "| Model | trained / tested on | ST − T | sd seeds |",
+        "|---|---|---:|---:|",
+    ]
     for model, where_, est in tables.st_minus_t:
         lines.append(f"| {DISPLAY[model]} − {DISPLAY[TWINS[model]]} | {where_} | {fmt_diff(est)} | {fmt_sd(est)} |")
     if not tables.st_minus_t:
         lines.append("| (no ST model with its T twin in the matrix) | | | |")
 
-    lines += ["", f"## Table II: trained on {tables.regular} spacing, tested on {tables.regular} and {tables.spacing}", "",
-              f"| Model | {tables.regular} | {tables.spacing} | Δ | paper reg | paper rnd | paper Δ |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        f"## Table II: trained on {tables.regular} spacing, tested on {tables.regular} and {tables.spacing}",
+        "",
+        f"| Model | {tables.regular} | {tables.spacing} | Δ | paper reg | paper rnd | paper Δ |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for model, (reg, rnd) in tables.table2.items():
         p_reg, p_rnd = PAPER["table2"][preset][model]
-        lines.append(f"| {DISPLAY[model]} | {fmt_cell(tables.cell(reg))} | {fmt_cell(tables.cell(rnd))} | "
-                     f"{fmt_diff(tables.diff(rnd, reg))} | {_fmt(p_reg)} | {_fmt(p_rnd)} | {_delta(p_rnd - p_reg)} |")
+        lines.append(
+            f"| {DISPLAY[model]} | {fmt_cell(tables.cell(reg))} | {fmt_cell(tables.cell(rnd))} | "
+            f"{fmt_diff(tables.diff(rnd, reg))} | {_fmt(p_reg)} | {_fmt(p_rnd)} | {_delta(p_rnd - p_reg)} |"
+        )
     if not tables.table2:
         lines.append("| (no trained folder fits this table) | | | | | | |")
 
-    lines += ["", f"## Table III: ST models with {tables.ablation_odometry} vs {tables.odometry} odometry "
-                  f"({tables.spacing} spacing)", "",
-              f"| Model | {tables.ablation_odometry} | {tables.odometry} | Δ | paper wheel | paper RGB-D | paper Δ |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        f"## Table III: ST models with {tables.ablation_odometry} vs {tables.odometry} odometry "
+        f"({tables.spacing} spacing)",
+        "",
+        f"| Model | {tables.ablation_odometry} | {tables.odometry} | Δ | paper wheel | paper RGB-D | paper Δ |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for model, (abl, ref) in tables.table3.items():
         p_w, p_r = PAPER["table3"][preset][model]
-        lines.append(f"| {DISPLAY[model]} | {fmt_cell(tables.cell(abl))} | {fmt_cell(tables.cell(ref))} | "
-                     f"{fmt_diff(tables.diff(ref, abl))} | {_fmt(p_w)} | {_fmt(p_r)} | {_delta(p_r - p_w)} |")
+        lines.append(
+            f"| {DISPLAY[model]} | {fmt_cell(tables.cell(abl))} | {fmt_cell(tables.cell(ref))} | "
+            f"{fmt_diff(tables.diff(ref, abl))} | {_fmt(p_w)} | {_fmt(p_r)} | {_delta(p_r - p_w)} |"
+        )
     if not tables.table3:
         lines.append("| (no trained folder fits this table) | | | | | | |")
 
     first = next(iter(units.values()), None)
     classes = first.classes if first is not None else []
-    lines += ["", "## Per-class IoU of every experiment (mean over seeds)", "",
-              "| Experiment | trained on | tested on | odometry | seeds | images | steps | "
-              + " | ".join(f"IoU {c}" for c in classes) + " | mIoU | wIoU |",
-              "|---|---|---|---|---:|---:|---:|" + "---:|" * (len(classes) + 2)]
+    lines += [
+        "",
+        "## Per-class IoU of every experiment (mean over seeds)",
+        "",
+        "| Experiment | trained on | tested on | odometry | seeds | images | steps | "
+        + " | ".join(f"IoU {c}" for c in classes)
+        + " | mIoU | wIoU |",
+        "|---|---|---|---|---:|---:|---:|" + "---:|" * (len(classes) + 2),
+    ]
     for unit in units.values():
         steps = sorted({ev.steps for ev in unit.evaluations})
-        lines.append(f"| {unit.name} | {unit.train_spacing} | {unit.test_spacing} | {unit.odometry or '-'} | "
-                     f"{','.join(str(s) for s in unit.seeds)} | {len(set(unit.evaluations[0].images))} | "
-                     f"{'/'.join(str(s) for s in steps)} | " + " | ".join(_fmt(100 * v) for v in unit.iou)
-                     + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |")
-    noisy = [f"{unit.name} (sd {100 * tables.cell(unit).sd:.1f} vs ± {100 * tables.cell(unit).half:.1f})"
-             for unit in units.values() if tables.cell(unit).sd > tables.cell(unit).half]
+        lines.append(
+            f"| {unit.name} | {unit.train_spacing} | {unit.test_spacing} | {unit.odometry or '-'} | "
+            f"{','.join(str(s) for s in unit.seeds)} | {len(set(unit.evaluations[0].images))} | "
+            f"{'/'.join(str(s) for s in steps)} | "
+            + " | ".join(_fmt(100 * v) for v in unit.iou)
+            + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |"
+        )
+    noisy = [
+        f"{unit.name} (sd {100 * tables.cell(unit).sd:.1f} vs ± {100 * tables.cell(unit).half:.1f})"
+        for unit in units.values()
+        if tables.cell(unit).sd > tables.cell(unit).half
+    ]
     if noisy:
-        notes = [*notes, "the spread over seeds exceeds the interval over eval images for " + ", ".join(noisy)
-                 + ": training randomness, which the intervals do not cover, dominates; a difference marked bold is "
-                 "then established for these trainings, not for the training procedure (more seeds would tell)"]
+        notes = [
+            *notes,
+            "the spread over seeds exceeds the interval over eval images for "
+            + ", ".join(noisy)
+            + ": training randomness, which the intervals do not cover, dominates; a difference marked bold is "
+            "then established for these trainings, not for the training procedure (more seeds would tell)",
+        ]
     if notes:
         lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines) + "\n"

@@ -35,7 +35,8 @@ def find_bags(inputs: Sequence[str]) -> list[Path]:
                 found.append(path)
                 continue
             inner = sorted(
-                p for p in path.rglob("*")
+                p
+                for p in path.rglob("*")
                 if (p.is_file() and p.suffix in BAG_SUFFIXES and not is_ros2_folder(p.parent)) or is_ros2_folder(p)
             )
             if not inner:
@@ -45,7 +46,9 @@ def find_bags(inputs: Sequence[str]) -> list[Path]:
     names = [recording_name(p) for p in unique]
     duplicates = {n for n in names if names.count(n) > 1}
     if duplicates:
-        raise ExtractError(f"several inputs would become the same recording name {sorted(duplicates)}; rename the bags.")
+        raise ExtractError(
+            f"several inputs would become the same recording name {sorted(duplicates)}; rename the bags."
+        )
     return unique
 
 
@@ -92,7 +95,9 @@ def types_without_definition(path: Path) -> list[str]:
         try:
             if file.suffix == ".db3":
                 with closing(sqlite3.connect(f"file:{file}?mode=ro", uri=True)) as db:
-                    rows = db.execute("SELECT topic_type FROM message_definitions WHERE encoded_message_definition = ''")
+                    rows = db.execute(
+                        "SELECT topic_type FROM message_definitions WHERE encoded_message_definition = ''"
+                    )
                     found.update(str(row[0]) for row in rows)
             elif file.suffix == ".mcap":
                 with file.open("rb") as stream:

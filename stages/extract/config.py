@@ -28,17 +28,27 @@ class ExtractConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
-    inputs: list[str] = Field(["data/bags"], description="bag files, ROS2 bag folders, .mcap files, folders of those, globs")
+    inputs: list[str] = Field(
+        ["data/bags"], description="bag files, ROS2 bag folders, .mcap files, folders of those, globs"
+    )
     out: str = "data/raw.zarr"
     topics: TopicOverrides = TopicOverrides()
     stamps: Literal["header", "receive"] = Field("header", description="header stamps, or the bag's receive time")
-    sync_tolerance_ms: float | None = Field(None, gt=0, description="colour/depth match window (default: half a frame period)")
-    odom_gap_s: float = Field(0.25, gt=0, description="frames inside a longer odometry gap are dropped, not interpolated")
-    depth_scale: float | None = Field(None, gt=0, description="16-bit depth units per metre (default 1000 = mm; TUM: 5000)")
+    sync_tolerance_ms: float | None = Field(
+        None, gt=0, description="colour/depth match window (default: half a frame period)"
+    )
+    odom_gap_s: float = Field(
+        0.25, gt=0, description="frames inside a longer odometry gap are dropped, not interpolated"
+    )
+    depth_scale: float | None = Field(
+        None, gt=0, description="16-bit depth units per metre (default 1000 = mm; TUM: 5000)"
+    )
     base_frame: str = Field("base_link", description="robot body frame of the odometry and extrinsics")
     T_base_camera: list[list[float]] | None = Field(None, description="4x4 extrinsics; overrides /tf_static")
     K: list[list[float]] | None = Field(None, description="3x3 intrinsics; used only when the bag has no CameraInfo")
-    class_names: list[str] | None = Field(None, description="label class names (default: from the simulator's manifest)")
+    class_names: list[str] | None = Field(
+        None, description="label class names (default: from the simulator's manifest)"
+    )
     gt_tum: str | None = Field(None, description="ground-truth trajectory (TUM format) when the bag has none")
 
     @field_validator("T_base_camera")

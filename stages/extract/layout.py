@@ -50,7 +50,9 @@ def stamp_from_stem(stem: str) -> int:
             return int(whole) * 1_000_000_000 + int((frac + "000000000")[:9])
         value = int(stem)
     except ValueError:
-        raise ExtractError(f"image name {stem!r} is not a timestamp; the published layout names images by time stamp.") from None
+        raise ExtractError(
+            f"image name {stem!r} is not a timestamp; the published layout names images by time stamp."
+        ) from None
     digits = len(str(abs(value)))
     scale = 1 if digits >= 18 else 1_000 if digits >= 15 else 1_000_000 if digits >= 12 else 1_000_000_000
     return value * scale
@@ -83,7 +85,9 @@ def read_coco(root: Path, class_names: Sequence[str] | None) -> CocoIndex:
     for category in coco["categories"]:
         name = category.get("supercategory") or category["name"]
         if name not in names:
-            raise ExtractError(f"{coco_path}: category {category['name']!r} ({name!r}) is not in extract.class_names {names}.")
+            raise ExtractError(
+                f"{coco_path}: category {category['name']!r} ({name!r}) is not in extract.class_names {names}."
+            )
         category_class[category["id"]] = names.index(name)
     by_id = {img["id"]: img["file_name"] for img in coco["images"]}
     index = CocoIndex(class_names=names, image_ids={v: k for k, v in by_id.items()})
@@ -115,9 +119,12 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
     coco = read_coco(root, config.class_names)
     folders = recording_folders(root)
     if not folders:
-        raise ExtractError(f"{root} looks like a published data set but holds no recording folder (with params.yaml and depth/).")
+        raise ExtractError(
+            f"{root} looks like a published data set but holds no recording folder (with params.yaml and depth/)."
+        )
     jobs = []
     for folder in folders:
+
         def local(name: str, folder: Path = folder) -> str | None:
             for candidate in (name, f"{folder.name}/{name}"):
                 if candidate in coco.image_ids or candidate in coco.polygons:
@@ -126,13 +133,18 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
 
         images = _images(folder)
         keys = {p.name: local(p.name) for p in images}
-        jobs.append(LayoutJob(
-            folder=str(folder), name=f"{root.name}_{folder.name}", config=config, store_path=store_path,
-            class_names=coco.class_names,
-            image_ids={n: coco.image_ids[k] for n, k in keys.items() if k in coco.image_ids},
-            polygons={n: coco.polygons[k] for n, k in keys.items() if k and k in coco.polygons},
-            image_sets={s: sorted(ids) for s, ids in coco.image_sets.items()},
-        ))
+        jobs.append(
+            LayoutJob(
+                folder=str(folder),
+                name=f"{root.name}_{folder.name}",
+                config=config,
+                store_path=store_path,
+                class_names=coco.class_names,
+                image_ids={n: coco.image_ids[k] for n, k in keys.items() if k in coco.image_ids},
+                polygons={n: coco.polygons[k] for n, k in keys.items() if k and k in coco.polygons},
+                image_sets={s: sorted(ids) for s, ids in coco.image_sets.items()},
+            )
+        )
     return jobs, coco.class_names
 
 
@@ -147,7 +159,9 @@ def _read_csv_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]
         if not parts or not _is_number(parts[1] if len(parts) > 1 else "x"):
             continue  # header or blank line
         if len(parts) != 8:
-            raise ExtractError(f"{path}:{number}: expected 8 columns 'ts, tx, ty, tz, qx, qy, qz, qw', got {len(parts)}.")
+            raise ExtractError(
+                f"{path}:{number}: expected 8 columns 'ts, tx, ty, tz, qx, qy, qz, qw', got {len(parts)}."
+            )
         rows.append((stamp_from_stem(parts[0]), [float(x) for x in parts[1:]]))
     if not rows:
         raise ExtractError(f"{path} holds no pose rows.")
@@ -186,7 +200,14 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     wheel_at, inside = interpolate_poses(wheel_stamps, wheel_poses, stamps, outside="drop")
     missing_depth = np.array([not (folder / "depth" / p.name).exists() for p in images])
     keep = inside & ~missing_depth
-    dropped = {k: int(v) for k, v in {"no depth image": missing_depth.sum(), "outside odometry coverage": (~inside & ~missing_depth).sum()}.items() if v}
+    dropped = {
+        k: int(v)
+        for k, v in {
+            "no depth image": missing_depth.sum(),
+            "outside odometry coverage": (~inside & ~missing_depth).sum(),
+        }.items()
+        if v
+    }
     images, stamps, wheel_at = [p for p, k in zip(images, keep, strict=True) if k], stamps[keep], wheel_at[keep]
     if not images:
         raise ExtractError(f"{folder}: no image is left ({dropped}).")
@@ -205,10 +226,14 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         rgb[lo : lo + len(batch)] = np.stack([_read_rgb(p, (h, w)) for p in batch])
         depth[lo : lo + len(batch)] = np.stack([_read_depth(folder / "depth" / p.name, (h, w), config) for p in batch])
         if labeled[lo : lo + len(batch)].any():
-            label[lo : lo + len(batch)] = np.stack([
-                _rasterise(job.polygons.get(p.name, []), (h, w)) if labeled[lo + k] else np.full((h, w), UNLABELED, np.uint8)
-                for k, p in enumerate(batch)
-            ])
+            label[lo : lo + len(batch)] = np.stack(
+                [
+                    _rasterise(job.polygons.get(p.name, []), (h, w))
+                    if labeled[lo + k]
+                    else np.full((h, w), UNLABELED, np.uint8)
+                    for k, p in enumerate(batch)
+                ]
+            )
     writer.write_array(group, "stamp_ns", stamps)
     writer.write_array(group, "labeled", labeled)
     writer.write_array(group, "wheel_pose", wheel_at)
@@ -216,23 +241,42 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     writer.write_array(group, "wheel/pose", wheel_poses)
     if (folder / RGBD_CSV).exists():
         rgbd_stamps, rgbd_poses = _read_csv_poses(folder / RGBD_CSV)
-        writer.write_array(group, "rgbd_odom_pose", interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")[0])
+        writer.write_array(
+            group, "rgbd_odom_pose", interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")[0]
+        )
     frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
     period = float(np.median(np.diff(stamps))) if n > 1 else 0.0
     summary = RecordingSummary(
-        name=job.name, bag=str(folder), frames=n, labelled=int(labeled.sum()), colour_messages=len(order), dropped=dropped,
-        colour_rate_hz=1e9 / period if period else 0.0, stamp_jitter_ms=float(np.std(np.diff(stamps)) / 1e6) if n > 2 else 0.0,
-        odometry_coverage=float(inside.mean()), imu_samples=0, has_ground_truth=False,
+        name=job.name,
+        bag=str(folder),
+        frames=n,
+        labelled=int(labeled.sum()),
+        colour_messages=len(order),
+        dropped=dropped,
+        colour_rate_hz=1e9 / period if period else 0.0,
+        stamp_jitter_ms=float(np.std(np.diff(stamps)) / 1e6) if n > 2 else 0.0,
+        odometry_coverage=float(inside.mean()),
+        imu_samples=0,
+        has_ground_truth=False,
         warnings=["published layout: no IMU stream"],
     )
-    group.attrs.update({
-        "K": K.tolist(), "distortion": [0.0] * 5, "image_size": [w, h], "T_base_camera": T_base_camera.tolist(),
-        "class_names": job.class_names, "frame_ids": {"odom": "odom", "base": "base_link", "camera": "camera"},
-        "topics": {"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
-        "image_sets": {s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()},
-        "depth_units": "mm", "source": {"folder": str(folder)},
-        "summary": {k: v for k, v in summary.__dict__.items() if k not in ("name", "bag")},
-    })
+    group.attrs.update(
+        {
+            "K": K.tolist(),
+            "distortion": [0.0] * 5,
+            "image_size": [w, h],
+            "T_base_camera": T_base_camera.tolist(),
+            "class_names": job.class_names,
+            "frame_ids": {"odom": "odom", "base": "base_link", "camera": "camera"},
+            "topics": {"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
+            "image_sets": {
+                s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()
+            },
+            "depth_units": "mm",
+            "source": {"folder": str(folder)},
+            "summary": {k: v for k, v in summary.__dict__.items() if k not in ("name", "bag")},
+        }
+    )
     return summary
 
 
@@ -241,7 +285,9 @@ def _read_rgb(path: Path, size: tuple[int, int] | None = None) -> NDArray[np.uin
     if image is None:
         raise ExtractError(f"{path} cannot be decoded as an image.")
     if size and image.shape[:2] != size:
-        raise ExtractError(f"{path} is {image.shape[1]}x{image.shape[0]}, the recording's first image is {size[1]}x{size[0]}.")
+        raise ExtractError(
+            f"{path} is {image.shape[1]}x{image.shape[0]}, the recording's first image is {size[1]}x{size[0]}."
+        )
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
@@ -250,7 +296,9 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
     if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
         raise ExtractError(f"{path} is not a single-channel uint16 depth PNG.")
     if depth.shape != size:
-        raise ExtractError(f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: depth must be aligned to colour.")
+        raise ExtractError(
+            f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: depth must be aligned to colour."
+        )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 
 
@@ -269,4 +317,3 @@ def describe_inputs(inputs: Sequence[str]) -> tuple[list[Path], list[Path]]:
         path = Path(item)
         (roots if is_published_dataset(path) else rest).append(path)
     return roots, rest
-

@@ -26,7 +26,7 @@ from stages.extract.config import ExtractConfig
 from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
 from stages.extract.discovery import assign_roles
 from stages.extract.errors import ExtractError
-from stages.extract.sync import CleanStamps, FramePlan, clean_stamps, plan_frames
+from stages.extract.sync import FramePlan, clean_stamps, plan_frames
 from stages.extract.tf import TransformTree, transform_to_matrix
 
 
@@ -74,7 +74,7 @@ class BagIndex:
     odom_stamps: NDArray[np.int64]
     odom_poses: NDArray[np.float64]
     odom_twist: NDArray[np.float64] | None
-    odom_twist_covariance: NDArray[np.float64] | None   # [n, 6, 6] as published (ROS: all zeros = unknown)
+    odom_twist_covariance: NDArray[np.float64] | None  # [n, 6, 6] as published (ROS: all zeros = unknown)
     gt_stamps: NDArray[np.int64] | None
     gt_poses: NDArray[np.float64] | None
     imu: dict[str, NDArray[Any]] | None
@@ -94,7 +94,9 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
     notes: list[str] = []
     for role, topic in roles.items():
         if topic not in msgtypes:
-            raise ExtractError(f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}.")
+            raise ExtractError(
+                f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}."
+            )
     known_types = getattr(getattr(reader, "typestore", None), "fielddefs", None)
     for role, topic in roles.items():
         if known_types is not None and msgtypes[topic] not in known_types:
@@ -126,7 +128,11 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
         for conn, receive_ns, raw in reader.messages(connections=connections):
             topic = conn.topic
             if topic in by_topic:
-                stamp = receive_ns if config.stamps == "receive" else header_stamp_ns(raw, ros1, lambda r: reader.deserialize(r, conn.msgtype))
+                stamp = (
+                    receive_ns
+                    if config.stamps == "receive"
+                    else header_stamp_ns(raw, ros1, lambda r: reader.deserialize(r, conn.msgtype))
+                )
                 images[by_topic[topic]].stamps.append(int(stamp))
                 if color_frame is None and by_topic[topic] == "color":  # one full read: its frame_id
                     color_frame = str(reader.deserialize(raw, conn.msgtype).header.frame_id).lstrip("/")
@@ -141,7 +147,12 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
             elif topic == roles.get("tf"):
                 for t in msg.transforms:
                     if t.child_frame_id.lstrip("/") == config.base_frame:
-                        odom_tf.append((_stamp(t.header.stamp) if config.stamps == "header" else receive_ns, transform_to_matrix(t.transform)))
+                        odom_tf.append(
+                            (
+                                _stamp(t.header.stamp) if config.stamps == "header" else receive_ns,
+                                transform_to_matrix(t.transform),
+                            )
+                        )
                         odom_frame = t.header.frame_id.lstrip("/")
                     else:
                         dynamic.add(t)
@@ -166,7 +177,9 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
         odom_stamps, odom_poses, twist_and_cov = _columns(odom, path, "odometry")
         odom_twist, odom_cov = twist_and_cov[:, :6], twist_and_cov[:, 6:].reshape(-1, 6, 6)
     elif odom_tf or require_rgbd:
-        odom_stamps, odom_poses, _ = _columns([(s, T, np.zeros(6)) for s, T in odom_tf], path, f"/tf {odom_frame} -> {config.base_frame}")
+        odom_stamps, odom_poses, _ = _columns(
+            [(s, T, np.zeros(6)) for s, T in odom_tf], path, f"/tf {odom_frame} -> {config.base_frame}"
+        )
         odom_twist = None
     else:  # a stream-only read of a bag without odometry
         odom_stamps, odom_poses, odom_twist = np.zeros(0, np.int64), np.zeros((0, 4, 4)), None
@@ -187,10 +200,22 @@ def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd
     elif "imu" not in roles:
         notes.append(f"{path.name} has no IMU topic: imu/ is left out")
     return BagIndex(
-        roles=roles, msgtypes=msgtypes, images=images, camera_info=camera_info, static_tf=tree,
-        odom_stamps=odom_stamps, odom_poses=odom_poses, odom_twist=odom_twist,
-        odom_twist_covariance=odom_cov, gt_stamps=gt_stamps, gt_poses=gt_poses,
-        imu=imu_arrays, imu_frame=imu_frame, odom_frame=odom_frame, warnings=notes, color_frame=color_frame or "",
+        roles=roles,
+        msgtypes=msgtypes,
+        images=images,
+        camera_info=camera_info,
+        static_tf=tree,
+        odom_stamps=odom_stamps,
+        odom_poses=odom_poses,
+        odom_twist=odom_twist,
+        odom_twist_covariance=odom_cov,
+        gt_stamps=gt_stamps,
+        gt_poses=gt_poses,
+        imu=imu_arrays,
+        imu_frame=imu_frame,
+        odom_frame=odom_frame,
+        warnings=notes,
+        color_frame=color_frame or "",
     )
 
 
@@ -204,9 +229,13 @@ def _require_rgbd(roles: dict[str, str], msgtypes: dict[str, str], path: Path, c
             "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
         )
     if "depth" not in roles:
-        raise ExtractError(f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth.")
+        raise ExtractError(
+            f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth."
+        )
     if "odom" not in roles and "tf" not in roles:
-        raise ExtractError(f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); set extract.topics.odom.")
+        raise ExtractError(
+            f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); set extract.topics.odom."
+        )
 
 
 def _stamp(stamp: Any) -> int:
@@ -239,11 +268,16 @@ def _twist_with_covariance(twist: Any) -> NDArray[np.float64]:
 
 def _columns(samples: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]], path: Path, what: str):  # noqa: ANN202
     if not samples:
-        raise ExtractError(f"{path}: the {what} topic holds no messages; croptrail needs wheel odometry at camera stamps.")
+        raise ExtractError(
+            f"{path}: the {what} topic holds no messages; croptrail needs wheel odometry at camera stamps."
+        )
     stamps = np.array([s for s, _, _ in samples], dtype=np.int64)
     clean = clean_stamps(stamps)
     if clean.duplicates or clean.reordered:
-        warnings.warn(f"{path.name}: {what} stamps were out of order or duplicated; sorted, {clean.duplicates} duplicates dropped", stacklevel=1)
+        warnings.warn(
+            f"{path.name}: {what} stamps were out of order or duplicated; sorted, {clean.duplicates} duplicates dropped",
+            stacklevel=1,
+        )
     poses = np.stack([samples[i][1] for i in clean.ordinals])
     twist = np.stack([samples[i][2] for i in clean.ordinals])
     return clean.stamps, poses, twist
@@ -303,17 +337,26 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
         color = clean_stamps(np.asarray(index.images["color"].stamps, dtype=np.int64))
         if color.reordered or color.duplicates:
             found = (["out of order (sorted)"] if color.reordered else []) + (
-                [f"{color.duplicates} duplicate stamp(s) (later messages dropped)"] if color.duplicates else [])
-            warnings.warn(f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}", stacklevel=1)
+                [f"{color.duplicates} duplicate stamp(s) (later messages dropped)"] if color.duplicates else []
+            )
+            warnings.warn(
+                f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}", stacklevel=1
+            )
         if len(color.stamps) < 2:
-            raise ExtractError(f"{path}: the colour topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2.")
+            raise ExtractError(
+                f"{path}: the colour topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2."
+            )
         period = float(np.median(np.diff(color.stamps)))
         tolerance = int(config.sync_tolerance_ms * 1e6) if config.sync_tolerance_ms else int(period / 2)
         labels = index.images.get("labels")
         plan = plan_frames(
-            color, np.asarray(index.images["depth"].stamps, dtype=np.int64),
+            color,
+            np.asarray(index.images["depth"].stamps, dtype=np.int64),
             np.asarray(labels.stamps, dtype=np.int64) if labels else None,
-            index.odom_stamps, index.odom_poses, tolerance, int(config.odom_gap_s * 1e9),
+            index.odom_stamps,
+            index.odom_poses,
+            tolerance,
+            int(config.odom_gap_s * 1e9),
         )
         if len(plan.stamp_ns) == 0:
             raise ExtractError(
@@ -332,11 +375,18 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
             writer.write_array(group, "gt_pose", gt_frames)
         notes = index.warnings + [str(w.message) for w in caught if str(w.message) not in index.warnings]
         summary = RecordingSummary(
-            name=job.name, bag=str(path), frames=len(plan.stamp_ns), labelled=labelled,
-            colour_messages=len(index.images["color"].stamps), dropped=plan.dropped,
-            colour_rate_hz=1e9 / period, stamp_jitter_ms=float(np.std(np.diff(color.stamps)) / 1e6),
-            odometry_coverage=_coverage(color.stamps, index.odom_stamps), imu_samples=0 if index.imu is None else len(index.imu["stamp_ns"]),
-            has_ground_truth=gt_frames is not None, warnings=notes,
+            name=job.name,
+            bag=str(path),
+            frames=len(plan.stamp_ns),
+            labelled=labelled,
+            colour_messages=len(index.images["color"].stamps),
+            dropped=plan.dropped,
+            colour_rate_hz=1e9 / period,
+            stamp_jitter_ms=float(np.std(np.diff(color.stamps)) / 1e6),
+            odometry_coverage=_coverage(color.stamps, index.odom_stamps),
+            imu_samples=0 if index.imu is None else len(index.imu["stamp_ns"]),
+            has_ground_truth=gt_frames is not None,
+            warnings=notes,
         )
         group.attrs.update(_group_attrs(job, index, calib, summary, path))
     return summary
@@ -348,7 +398,9 @@ def _coverage(color: NDArray[np.int64], odom: NDArray[np.int64]) -> float:
     return float(covered / span) if span > 0 else 1.0
 
 
-def _write_frames(reader, index, plan: FramePlan, calib: Calibration, writer: StoreWriter, group, config: ExtractConfig, path: Path) -> int:  # noqa: ANN001
+def _write_frames(
+    reader, index, plan: FramePlan, calib: Calibration, writer: StoreWriter, group, config: ExtractConfig, path: Path
+) -> int:  # noqa: ANN001
     """Decode the planned frames in bag order and write them one shard at a time."""
     n = len(plan.stamp_ns)
     probe_h, probe_w = calib.height, calib.width
@@ -382,7 +434,9 @@ def _write_frames(reader, index, plan: FramePlan, calib: Calibration, writer: St
         if not arrays:
             probe_h, probe_w = image.shape[:2]
             if calib.width and (probe_w, probe_h) != (calib.width, calib.height):
-                raise ExtractError(f"{path}: images are {probe_w}x{probe_h} but CameraInfo says {calib.width}x{calib.height}.")
+                raise ExtractError(
+                    f"{path}: images are {probe_w}x{probe_h} but CameraInfo says {calib.width}x{calib.height}."
+                )
             calib.width, calib.height = probe_w, probe_h
             arrays = {
                 "rgb": writer.create_array(group, "rgb", (n, probe_h, probe_w, 3)),
@@ -407,8 +461,14 @@ def _write_frames(reader, index, plan: FramePlan, calib: Calibration, writer: St
         _wait(futures)
     writes.shutdown()
     if next_shard * shard < n:
-        missing = [f for f in range(next_shard * shard, n) if "color" not in pending.get(f, {}) or "depth" not in pending.get(f, {})]
-        raise ExtractError(f"{path}: {len(missing)} planned frames were not found on the second pass; the bag changed while reading?")
+        missing = [
+            f
+            for f in range(next_shard * shard, n)
+            if "color" not in pending.get(f, {}) or "depth" not in pending.get(f, {})
+        ]
+        raise ExtractError(
+            f"{path}: {len(missing)} planned frames were not found on the second pass; the bag changed while reading?"
+        )
     labeled = np.zeros(n, dtype=bool)
     labeled[plan.label_ordinal >= 0] = True
     writer.write_array(group, "labeled", labeled)
@@ -425,19 +485,25 @@ def _shard_ready(pending, s: int, shard: int, n: int, plan: FramePlan) -> bool: 
     return True
 
 
-def _take_shard(pending: dict[int, dict[str, NDArray[Any]]], s: int, shard: int, n: int) -> list[dict[str, NDArray[Any]]]:
+def _take_shard(
+    pending: dict[int, dict[str, NDArray[Any]]], s: int, shard: int, n: int
+) -> list[dict[str, NDArray[Any]]]:
     return [pending.pop(f) for f in range(s * shard, min(n, (s + 1) * shard))]
 
 
-def _flush(pool: ThreadPoolExecutor, arrays: dict[str, Any], frames: list[dict[str, NDArray[Any]]], lo: int) -> list[Future[None]]:
+def _flush(
+    pool: ThreadPoolExecutor, arrays: dict[str, Any], frames: list[dict[str, NDArray[Any]]], lo: int
+) -> list[Future[None]]:
     """Write one whole shard of each array (never a read-modify-write of a shard)."""
     hi = lo + len(frames)
 
     def put(name: str, data: NDArray[Any]) -> None:
         arrays[name][lo:hi] = data
 
-    futures = [pool.submit(put, "rgb", np.stack([f["color"] for f in frames])),
-               pool.submit(put, "depth", np.stack([f["depth"] for f in frames]))]
+    futures = [
+        pool.submit(put, "rgb", np.stack([f["color"] for f in frames])),
+        pool.submit(put, "depth", np.stack([f["depth"] for f in frames])),
+    ]
     if any("labels" in f for f in frames):
         h, w = frames[0]["depth"].shape
         labels = np.stack([f.get("labels", np.full((h, w), UNLABELED, np.uint8)) for f in frames])
@@ -478,7 +544,9 @@ def _write_streams(writer: StoreWriter, group, index: BagIndex, plan: FramePlan)
             writer.write_array(group, f"imu/{name}", values)
 
 
-def _group_attrs(job: ExtractJob, index: BagIndex, calib: Calibration, summary: RecordingSummary, path: Path) -> dict[str, Any]:
+def _group_attrs(
+    job: ExtractJob, index: BagIndex, calib: Calibration, summary: RecordingSummary, path: Path
+) -> dict[str, Any]:
     return {
         "K": calib.K.tolist(),
         "distortion": calib.distortion.tolist(),
@@ -486,7 +554,12 @@ def _group_attrs(job: ExtractJob, index: BagIndex, calib: Calibration, summary: 
         "T_base_camera": calib.T_base_camera.tolist(),
         "T_base_imu": None if calib.T_base_imu is None else calib.T_base_imu.tolist(),
         "class_names": job.class_names or [],
-        "frame_ids": {"odom": index.odom_frame, "base": job.config.base_frame, "camera": calib.camera_frame, "imu": index.imu_frame},
+        "frame_ids": {
+            "odom": index.odom_frame,
+            "base": job.config.base_frame,
+            "camera": calib.camera_frame,
+            "imu": index.imu_frame,
+        },
         "topics": index.roles,
         "depth_units": "mm",
         "source": {"bag": str(path), "size_bytes": bag_size(path)},

@@ -37,8 +37,12 @@ def run(config: ExtractConfig, executor: Executor, progress: Progress) -> list[R
             jobs.extend(layout_jobs(root, config, str(writer.tmp_path))[0])
         names = [job.name for job in jobs]
         if len(set(names)) != len(names):
-            raise ExtractError(f"several inputs would become the same recording {sorted({n for n in names if names.count(n) > 1})}.")
-        summaries = map_ordered(executor, _extract_one, jobs, progress=progress, description=f"extract {len(jobs)} recording(s)")
+            raise ExtractError(
+                f"several inputs would become the same recording {sorted({n for n in names if names.count(n) > 1})}."
+            )
+        summaries = map_ordered(
+            executor, _extract_one, jobs, progress=progress, description=f"extract {len(jobs)} recording(s)"
+        )
         writer.root.attrs["croptrail"] = {**writer.root.attrs["croptrail"], "recordings": [s.name for s in summaries]}
     return summaries
 

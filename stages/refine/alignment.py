@@ -30,14 +30,20 @@ OCCLUSION_M = 0.1
 
 @dataclass(frozen=True)
 class Residual:
-    depth_m: float          # median |depth residual|, m (NaN: too little overlap)
-    photometric: float      # median |grey residual| after the gain/offset fit (NaN: too little overlap)
-    overlap: float          # fraction of source samples that land on valid target depth
+    depth_m: float  # median |depth residual|, m (NaN: too little overlap)
+    photometric: float  # median |grey residual| after the gain/offset fit (NaN: too little overlap)
+    overlap: float  # fraction of source samples that land on valid target depth
 
 
-def pair_residual(depth_i: NDArray[np.float32], grey_i: NDArray[np.float32], depth_j: NDArray[np.float32],
-                  grey_j: NDArray[np.float32], K: NDArray[np.float64], T_cj_ci: NDArray[np.float64],
-                  stride: int = 2) -> Residual:
+def pair_residual(
+    depth_i: NDArray[np.float32],
+    grey_i: NDArray[np.float32],
+    depth_j: NDArray[np.float32],
+    grey_j: NDArray[np.float32],
+    K: NDArray[np.float64],
+    T_cj_ci: NDArray[np.float64],
+    stride: int = 2,
+) -> Residual:
     """Alignment residual of one frame pair under the camera motion ``T_cj_ci`` (depth in metres, 0 = none)."""
     if not np.isfinite(T_cj_ci).all():
         return Residual(float("nan"), float("nan"), 0.0)

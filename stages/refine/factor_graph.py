@@ -41,24 +41,24 @@ ANCHOR_SIGMA = 1e-6
 @dataclass
 class GraphInput:
     n_frames: int
-    wheel: NDArray[np.float64]                  # [n, 4, 4] T_odom_base (NaN where missing)
-    wheel_cov: NDArray[np.float64]              # [n-1, 6, 6] base-frame covariance of each consecutive wheel step
-    gyro_rotation: NDArray[np.float64] | None   # [n-1, 3, 3] R_bi_bj (NaN where uncovered)
-    gyro_sigma: NDArray[np.float64] | None      # [n-1] rad
-    edges: NDArray[np.int32]                    # [e, 2]
-    measured: NDArray[np.float64]               # [e, 4, 4] T_bi_bj of the RGB-D estimates (NaN where none)
-    measured_cov: NDArray[np.float64]           # [e, 6, 6] base-frame covariance
-    use: NDArray[np.bool_]                      # [e] estimates that enter the graph
+    wheel: NDArray[np.float64]  # [n, 4, 4] T_odom_base (NaN where missing)
+    wheel_cov: NDArray[np.float64]  # [n-1, 6, 6] base-frame covariance of each consecutive wheel step
+    gyro_rotation: NDArray[np.float64] | None  # [n-1, 3, 3] R_bi_bj (NaN where uncovered)
+    gyro_sigma: NDArray[np.float64] | None  # [n-1] rad
+    edges: NDArray[np.int32]  # [e, 2]
+    measured: NDArray[np.float64]  # [e, 4, 4] T_bi_bj of the RGB-D estimates (NaN where none)
+    measured_cov: NDArray[np.float64]  # [e, 6, 6] base-frame covariance
+    use: NDArray[np.bool_]  # [e] estimates that enter the graph
 
 
 @dataclass
 class GraphResult:
-    poses: NDArray[np.float64]                  # [n, 4, 4] T_odom_base
-    initial: NDArray[np.float64]                # the chained start
+    poses: NDArray[np.float64]  # [n, 4, 4] T_odom_base
+    initial: NDArray[np.float64]  # the chained start
     converged: bool
     message: str
-    weights: NDArray[np.float64]                # [e] robust weight of each RGB-D factor (NaN: not in the graph)
-    mahalanobis: NDArray[np.float64]            # [e] whitened residual of each RGB-D factor after optimisation
+    weights: NDArray[np.float64]  # [e] robust weight of each RGB-D factor (NaN: not in the graph)
+    mahalanobis: NDArray[np.float64]  # [e] whitened residual of each RGB-D factor after optimisation
     iterations: int
     initial_error: float
     final_error: float
@@ -114,11 +114,17 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     consecutive_estimate[data.edges[(gaps == 1) & data.use, 0]] = True
     for k in range(n - 1):
         if have[k] and have[k + 1]:
-            graph.add(gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(invert(w[k]) @ w[k + 1]),
-                                               _gaussian(gtsam, data.wheel_cov[k])))
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    k, k + 1, gtsam.Pose3(invert(w[k]) @ w[k + 1]), _gaussian(gtsam, data.wheel_cov[k])
+                )
+            )
         elif not consecutive_estimate[k]:
-            graph.add(gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(np.eye(4)),
-                                               gtsam.noiseModel.Isotropic.Sigma(6, DISCONNECTED_SIGMA)))
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    k, k + 1, gtsam.Pose3(np.eye(4)), gtsam.noiseModel.Isotropic.Sigma(6, DISCONNECTED_SIGMA)
+                )
+            )
         if data.gyro_rotation is not None and data.gyro_sigma is not None and np.isfinite(data.gyro_rotation[k]).all():
             T = np.eye(4)
             T[:3, :3] = data.gyro_rotation[k]
@@ -143,8 +149,17 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
         final_error = float(graph.error(result))
         poses = np.stack([result.atPose3(k).matrix() for k in range(n)])
     except RuntimeError as exc:  # an indeterminant system: GTSAM raises from C++
-        return GraphResult(start, start, False, f"the factor graph could not be solved ({str(exc).splitlines()[0]}); "
-                           "the chained estimates were kept", weights, whitened, 0, initial_error, float("nan"))
+        return GraphResult(
+            start,
+            start,
+            False,
+            f"the factor graph could not be solved ({str(exc).splitlines()[0]}); the chained estimates were kept",
+            weights,
+            whitened,
+            0,
+            initial_error,
+            float("nan"),
+        )
     problem = None
     if not np.isfinite(poses).all() or not np.isfinite(final_error):
         problem = "produced non-finite poses"
@@ -153,15 +168,33 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     elif iterations >= config.max_iterations:
         problem = f"did not converge within {config.max_iterations} iterations"
     if problem is not None:
-        return GraphResult(start, start, False, f"the factor graph {problem}; the chained estimates were kept",
-                           weights, whitened, iterations, initial_error, final_error)
+        return GraphResult(
+            start,
+            start,
+            False,
+            f"the factor graph {problem}; the chained estimates were kept",
+            weights,
+            whitened,
+            iterations,
+            initial_error,
+            final_error,
+        )
     for e in np.flatnonzero(data.use):
         i, j = int(data.edges[e, 0]), int(data.edges[e, 1])
         residual = invert(data.measured[e]) @ invert(poses[i]) @ poses[j]
         whitened[e] = mahalanobis(np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(residual))), data.measured_cov[e])
         weights[e] = _weight(whitened[e], config)
-    return GraphResult(poses, start, True, f"converged in {iterations} iterations (error {initial_error:.4g} -> "
-                       f"{final_error:.4g})", weights, whitened, iterations, initial_error, final_error)
+    return GraphResult(
+        poses,
+        start,
+        True,
+        f"converged in {iterations} iterations (error {initial_error:.4g} -> {final_error:.4g})",
+        weights,
+        whitened,
+        iterations,
+        initial_error,
+        final_error,
+    )
 
 
 def _gaussian(gtsam, cov: NDArray[np.float64]):  # noqa: ANN001, ANN202 - gtsam types

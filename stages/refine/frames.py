@@ -41,19 +41,19 @@ class Camera:
 @dataclass
 class Frame:
     index: int
-    grey: NDArray[np.float32]          # full resolution, 0..1
-    depth: NDArray[np.float32]         # full resolution, metres, 0 = invalid or out of range
-    gate_points: NDArray[np.float64]   # [n, 3] camera points at the gate stride
-    gate_grey: NDArray[np.float32]     # [n]
+    grey: NDArray[np.float32]  # full resolution, 0..1
+    depth: NDArray[np.float32]  # full resolution, metres, 0 = invalid or out of range
+    gate_points: NDArray[np.float64]  # [n, 3] camera points at the gate stride
+    gate_grey: NDArray[np.float32]  # [n]
     probe_points: NDArray[np.float32]  # [m, 3] camera points at PROBE_STRIDE
-    valid_depth: float                 # fraction of pixels with depth in range
-    texture: float                     # mean |grey gradient| per pixel
-    problem: str | None = None         # why the frame cannot be registered, if it cannot
-    rgbd: object | None = None         # open3d.t.geometry.RGBDImage at the coarse working resolution (1/downscale)
-    rgbd_full: object | None = None    # the same at full resolution (the fine stage), None when downscale is 1
+    valid_depth: float  # fraction of pixels with depth in range
+    texture: float  # mean |grey gradient| per pixel
+    problem: str | None = None  # why the frame cannot be registered, if it cannot
+    rgbd: object | None = None  # open3d.t.geometry.RGBDImage at the coarse working resolution (1/downscale)
+    rgbd_full: object | None = None  # the same at full resolution (the fine stage), None when downscale is 1
     depth_image: object | None = None  # open3d.t.geometry.Image of the full-resolution depth (information matrix)
-    cloud: object | None = None        # open3d.t.geometry.PointCloud with normals and colours (as ICP target)
-    source_cloud: object | None = None # the same, voxel-downsampled (as ICP source)
+    cloud: object | None = None  # open3d.t.geometry.PointCloud with normals and colours (as ICP target)
+    source_cloud: object | None = None  # the same, voxel-downsampled (as ICP source)
 
 
 def depth_metres(depth_mm: NDArray[np.uint16], config: RefineConfig) -> NDArray[np.float32]:
@@ -98,8 +98,9 @@ def texture_of(grey: NDArray[np.float32]) -> float:
     return float(0.5 * (np.abs(np.diff(grey, axis=0)).mean() + np.abs(np.diff(grey, axis=1)).mean()))
 
 
-def block_reduce(rgb: NDArray[np.float32], depth: NDArray[np.float32], factor: int, max_spread: float,
-                 noise_at_1m: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+def block_reduce(
+    rgb: NDArray[np.float32], depth: NDArray[np.float32], factor: int, max_spread: float, noise_at_1m: float = 0.0
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Downscale by an integer factor: colour by block mean; depth by the mean of a block's valid readings
     where those span less than ``max(max_spread, 3 noise_at_1m z^2)`` (else 0), so that no depth is invented
     across an edge while isolated holes (active-stereo dropouts) do not empty the image."""
@@ -116,8 +117,9 @@ def block_reduce(rgb: NDArray[np.float32], depth: NDArray[np.float32], factor: i
     fraction = cv2.resize(valid, size, interpolation=cv2.INTER_AREA)
     kernel = np.ones((factor, factor), np.uint8)  # block max/min: dilate/erode anchored at the block's corner
     high = cv2.dilate(d, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)[::factor, ::factor]
-    low = cv2.erode(np.where(d > 0, d, np.float32(1e9)), kernel, anchor=(0, 0),
-                    borderType=cv2.BORDER_REPLICATE)[::factor, ::factor]
+    low = cv2.erode(np.where(d > 0, d, np.float32(1e9)), kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)[
+        ::factor, ::factor
+    ]
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = mean_all / fraction
         # where the sensor's noise (growing with z^2 for active stereo and structured light) exceeds the edge
@@ -126,8 +128,9 @@ def block_reduce(rgb: NDArray[np.float32], depth: NDArray[np.float32], factor: i
     return np.ascontiguousarray(c, dtype=np.float32), np.ascontiguousarray(out, dtype=np.float32)
 
 
-def build_frame(index: int, rgb: NDArray[np.uint8], depth_mm: NDArray[np.uint16], camera: Camera,
-                config: RefineConfig) -> Frame:
+def build_frame(
+    index: int, rgb: NDArray[np.uint8], depth_mm: NDArray[np.uint16], camera: Camera, config: RefineConfig
+) -> Frame:
     """Everything the estimators and the gate need of one frame; Open3D objects only when the frame is usable."""
     depth = depth_metres(depth_mm, config)
     grey = to_grey(rgb)
@@ -143,18 +146,23 @@ def build_frame(index: int, rgb: NDArray[np.uint8], depth_mm: NDArray[np.uint16]
     probe = _points(depth, camera.K, pu[pkeep], pv[pkeep]).astype(np.float32)
     frame = Frame(index, grey, depth, gate_points, gate_grey, probe, valid, texture)
     if valid < config.checks.min_valid_depth:
-        frame.problem = (f"frame {index} has valid depth on only {100 * valid:.1f} % of its pixels (in "
-                         f"[{config.depth_min}, {config.depth_trunc}] m; need {100 * config.checks.min_valid_depth:.0f} %)")
+        frame.problem = (
+            f"frame {index} has valid depth on only {100 * valid:.1f} % of its pixels (in "
+            f"[{config.depth_min}, {config.depth_trunc}] m; need {100 * config.checks.min_valid_depth:.0f} %)"
+        )
     elif config.method in PHOTOMETRIC_METHODS and texture < config.checks.min_texture:
-        frame.problem = (f"frame {index} is blank or textureless (mean grey gradient {texture:.4f} < "
-                         f"{config.checks.min_texture}); the {config.method} method cannot register it")
+        frame.problem = (
+            f"frame {index} is blank or textureless (mean grey gradient {texture:.4f} < "
+            f"{config.checks.min_texture}); the {config.method} method cannot register it"
+        )
     if frame.problem is None:
         _attach_open3d(frame, rgb, camera, config)
     return frame
 
 
-def _points(depth: NDArray[np.float32], K: NDArray[np.float64], u: NDArray[np.intp],
-            v: NDArray[np.intp]) -> NDArray[np.float64]:
+def _points(
+    depth: NDArray[np.float32], K: NDArray[np.float64], u: NDArray[np.intp], v: NDArray[np.intp]
+) -> NDArray[np.float64]:
     z = depth[v, u].astype(np.float64)
     x = (u - K[0, 2]) / K[0, 0] * z
     y = (v - K[1, 2]) / K[1, 1] * z
@@ -174,8 +182,9 @@ def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config:
         if config.downscale > 1 and config.fine_iterations:
             frame.rgbd_full = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(colour)), frame.depth_image)
     if needs_clouds(config):
-        points, normals, colours = grid_cloud(colour, frame.depth, camera, config.icp.block, config.depth_edge,
-                                              config.depth_noise)
+        points, normals, colours = grid_cloud(
+            colour, frame.depth, camera, config.icp.block, config.depth_edge, config.depth_noise
+        )
         ok = np.isfinite(normals).all(axis=-1) & (points[..., 2] > 0)
         if ok.sum() < 30:
             frame.problem = f"frame {frame.index} has too few depth points with normals for ICP ({int(ok.sum())})"
@@ -186,8 +195,9 @@ def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config:
         else:
             step = config.icp.source_step
             sub = ok[::step, ::step]
-            frame.source_cloud = _cloud(o3d, o3c, points[::step, ::step][sub], normals[::step, ::step][sub],
-                                        colours[::step, ::step][sub])
+            frame.source_cloud = _cloud(
+                o3d, o3c, points[::step, ::step][sub], normals[::step, ::step][sub], colours[::step, ::step][sub]
+            )
 
 
 def needs_clouds(config: RefineConfig) -> bool:
@@ -195,9 +205,14 @@ def needs_clouds(config: RefineConfig) -> bool:
     return config.method in ICP_METHODS or config.polish or config.gate.geometric_retry
 
 
-def grid_cloud(colour: NDArray[np.float32], depth: NDArray[np.float32], camera: Camera, block: int,
-               max_spread: float, noise_at_1m: float = 0.0,
-               ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+def grid_cloud(
+    colour: NDArray[np.float32],
+    depth: NDArray[np.float32],
+    camera: Camera,
+    block: int,
+    max_spread: float,
+    noise_at_1m: float = 0.0,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
     """Camera points, unit normals (NaN where undefined) and colours on the block-averaged depth grid.
 
     Averaging ``block x block`` readings cuts the depth noise by ~``block``; normals come from the

@@ -34,8 +34,9 @@ class GyroTrack:
         return (Ri.inv() * Rj).as_matrix()
 
 
-def integrate_gyro(stamp_ns: NDArray[np.int64], angular_velocity: NDArray[np.float64],
-                   T_base_imu: NDArray[np.float64] | None) -> GyroTrack | None:
+def integrate_gyro(
+    stamp_ns: NDArray[np.int64], angular_velocity: NDArray[np.float64], T_base_imu: NDArray[np.float64] | None
+) -> GyroTrack | None:
     """The orientation track, or None when there are fewer than two usable samples."""
     t = np.asarray(stamp_ns, dtype=np.int64)
     w = np.asarray(angular_velocity, dtype=np.float64)

@@ -29,8 +29,9 @@ MIN_GREY_RMSE = 0.004
 UNCONSTRAINED_SIGMA = 1.0
 
 
-def photometric_information(source: Frame, target: Frame, T: NDArray[np.float64], K: NDArray[np.float64],
-                            gate: GateConfig) -> tuple[NDArray[np.float64] | None, int]:
+def photometric_information(
+    source: Frame, target: Frame, T: NDArray[np.float64], K: NDArray[np.float64], gate: GateConfig
+) -> tuple[NDArray[np.float64] | None, int]:
     """``(sum J^T J of the grey residual, samples)`` at the gate's samples that land on matching depth."""
     if len(source.gate_points) == 0:
         return None, 0
@@ -56,27 +57,36 @@ def photometric_information(source: Frame, target: Frame, T: NDArray[np.float64]
     # d(u,v)/d(point) for the pinhole, then d(point)/d(xi) = [-[p]x, I] for a left perturbation
     du = np.stack([K[0, 0] / z, np.zeros_like(z), -K[0, 0] * x / z**2], axis=-1)
     dv = np.stack([np.zeros_like(z), K[1, 1] / z, -K[1, 1] * y / z**2], axis=-1)
-    dg_dp = gu[:, None] * du + gv[:, None] * dv                               # [n, 3]
+    dg_dp = gu[:, None] * du + gv[:, None] * dv  # [n, 3]
     pts = np.stack([x, y, z], axis=-1)
-    J = np.concatenate([np.cross(pts, dg_dp), dg_dp], axis=-1)                # [n, 6]: (-[p]x)^T g = p x g
+    J = np.concatenate([np.cross(pts, dg_dp), dg_dp], axis=-1)  # [n, 6]: (-[p]x)^T g = p x g
     return J.T @ J, int(len(J))
 
 
-def estimate_covariance(info_geometric: NDArray[np.float64], info_photometric: NDArray[np.float64] | None,
-                        n_photometric: int, q: Quality, config: RefineConfig) -> NDArray[np.float64] | None:
+def estimate_covariance(
+    info_geometric: NDArray[np.float64],
+    info_photometric: NDArray[np.float64] | None,
+    n_photometric: int,
+    q: Quality,
+    config: RefineConfig,
+) -> NDArray[np.float64] | None:
     """6x6 covariance of the estimate (camera frame, ``[rotation, translation]``), or None when unconstrained."""
-    n_geometric = float(info_geometric[3, 3])   # point-to-point: the translation block sums I per correspondence
+    n_geometric = float(info_geometric[3, 3])  # point-to-point: the translation block sums I per correspondence
     eff = config.graph.effective_samples
     info = np.zeros((6, 6))
     if n_geometric > 0:
         sigma_d = max(float(q.rmse) if np.isfinite(q.rmse) else config.gate.depth_sigma, MIN_DEPTH_RMSE)
         info += eff * info_geometric / n_geometric / sigma_d**2
     if info_photometric is not None and n_photometric > 0:
-        sigma_g = max(float(q.photometric) if np.isfinite(q.photometric) else config.gate.intensity_sigma, MIN_GREY_RMSE)
+        sigma_g = max(
+            float(q.photometric) if np.isfinite(q.photometric) else config.gate.intensity_sigma, MIN_GREY_RMSE
+        )
         info += eff * info_photometric / n_photometric / sigma_g**2
     if not np.isfinite(info).all() or not np.any(info):
         return None
-    floor = np.diag([np.radians(config.graph.min_sigma_rotation_deg) ** 2] * 3 + [config.graph.min_sigma_translation**2] * 3)
+    floor = np.diag(
+        [np.radians(config.graph.min_sigma_rotation_deg) ** 2] * 3 + [config.graph.min_sigma_translation**2] * 3
+    )
     # a direction the images do not constrain gets a sigma of ~1 m / 1 rad (no weight), not an infinite one
     values, vectors = np.linalg.eigh(0.5 * (info + info.T))
     values = np.maximum(values, 1.0 / UNCONSTRAINED_SIGMA**2)

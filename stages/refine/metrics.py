@@ -14,15 +14,18 @@ from scipy.spatial.transform import Rotation
 from data_schema.geometry import invert, relative_camera_motion
 
 
-def camera_motions(T_odom_base: NDArray[np.float64], T_base_camera: NDArray[np.float64], gap: int) -> NDArray[np.float64]:
+def camera_motions(
+    T_odom_base: NDArray[np.float64], T_base_camera: NDArray[np.float64], gap: int
+) -> NDArray[np.float64]:
     """``T_c(i+gap)_ci`` for every i, ``[n-gap, 4, 4]``."""
     if len(T_odom_base) <= gap:
         return np.zeros((0, 4, 4))
     return relative_camera_motion(T_base_camera, T_odom_base[:-gap], T_odom_base[gap:])
 
 
-def rpe(estimate: NDArray[np.float64], reference: NDArray[np.float64], T_base_camera: NDArray[np.float64],
-        gap: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def rpe(
+    estimate: NDArray[np.float64], reference: NDArray[np.float64], T_base_camera: NDArray[np.float64], gap: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per pair (i, i+gap): translation error (m) and rotation error (deg) of the estimate's camera motion."""
     E = invert(camera_motions(reference, T_base_camera, gap)) @ camera_motions(estimate, T_base_camera, gap)
     t_err = np.full(len(E), np.nan)
@@ -39,8 +42,13 @@ def stats(values: NDArray[np.float64]) -> dict[str, float | int | None]:
     v = v[np.isfinite(v)]
     if v.size == 0:
         return {"n": 0, "mean": None, "median": None, "p95": None, "max": None}
-    return {"n": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
-            "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(v.max()),
+    }
 
 
 def ate(estimate: NDArray[np.float64], reference: NDArray[np.float64]) -> dict[str, float | int | None]:
@@ -58,8 +66,12 @@ def ate(estimate: NDArray[np.float64], reference: NDArray[np.float64]) -> dict[s
     return stats(err) | {"rmse": float(np.sqrt(np.mean(err**2)))}
 
 
-def reprojection_px(points_i: NDArray[np.float32], K: NDArray[np.float64], T_estimate: NDArray[np.float64],
-                    T_reference: NDArray[np.float64]) -> float:
+def reprojection_px(
+    points_i: NDArray[np.float32],
+    K: NDArray[np.float64],
+    T_estimate: NDArray[np.float64],
+    T_reference: NDArray[np.float64],
+) -> float:
     """Mean pixel distance between camera-i points projected into camera j with the estimate and the reference."""
     if len(points_i) == 0:
         return float("nan")

@@ -62,10 +62,17 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     along = noise.translation_floor + noise.translation_per_m * d + noise.translation_per_s * dt + sync * d
     lateral = noise.translation_floor + noise.lateral_ratio * (along - noise.translation_floor)
     vertical = noise.translation_floor + noise.unobserved_translation_per_m * d
-    yaw = np.radians(noise.rotation_floor_deg) + (noise.rotation_fraction + sync) * angle + \
-        np.radians(noise.rotation_per_m_deg) * d + np.radians(noise.rotation_per_s_deg) * dt
-    tilt = np.radians(noise.rotation_floor_deg) + np.radians(noise.unobserved_rotation_per_m_deg) * d + \
-        noise.rotation_fraction * angle
+    yaw = (
+        np.radians(noise.rotation_floor_deg)
+        + (noise.rotation_fraction + sync) * angle
+        + np.radians(noise.rotation_per_m_deg) * d
+        + np.radians(noise.rotation_per_s_deg) * dt
+    )
+    tilt = (
+        np.radians(noise.rotation_floor_deg)
+        + np.radians(noise.unobserved_rotation_per_m_deg) * d
+        + noise.rotation_fraction * angle
+    )
     sigma = np.array([tilt, tilt, yaw, along, lateral, vertical])
     # the along-track axis is the direction of travel where the robot moves, else base x
     axis = T_bi_bj[:3, 3] / d if d > 1e-6 else np.array([1.0, 0.0, 0.0])
@@ -75,8 +82,9 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     return cov
 
 
-def covariance_from_twist(twist_cov: NDArray[np.float64], seconds: float,
-                          sample_period: float) -> NDArray[np.float64] | None:
+def covariance_from_twist(
+    twist_cov: NDArray[np.float64], seconds: float, sample_period: float
+) -> NDArray[np.float64] | None:
     """Relative-pose covariance from the messages' twist covariance, or None where it is not meaningful.
 
     A twist covariance ``S`` (of white velocity noise at the message period ``h``) integrates over ``dt``
@@ -98,7 +106,9 @@ def gyro_rotation_sigma(seconds: float, imu: ImuConfig) -> float:
     """Rotation sigma (rad) of a gyro-integrated rotation over ``seconds``: bias drift (linear) plus
     angle random walk (square root), floored."""
     dt = max(float(seconds), 0.0)
-    return float(np.radians(imu.sigma_floor_deg + imu.bias_deg_per_s * dt + imu.random_walk_deg_per_sqrt_s * np.sqrt(dt)))
+    return float(
+        np.radians(imu.sigma_floor_deg + imu.bias_deg_per_s * dt + imu.random_walk_deg_per_sqrt_s * np.sqrt(dt))
+    )
 
 
 def mahalanobis(delta: NDArray[np.float64], cov: NDArray[np.float64]) -> float:

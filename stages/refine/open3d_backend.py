@@ -33,12 +33,16 @@ class Estimator:
         self._o3c = o3c
         self.config = config
         od = o3d.t.pipelines.odometry
-        self._method = {"hybrid": od.Method.Hybrid, "intensity": od.Method.Intensity,
-                        "point_to_plane": od.Method.PointToPlane}.get(config.method)
+        self._method = {
+            "hybrid": od.Method.Hybrid,
+            "intensity": od.Method.Intensity,
+            "point_to_plane": od.Method.PointToPlane,
+        }.get(config.method)
         self._criteria = [od.OdometryConvergenceCriteria(int(n)) for n in config.iterations]
         self._fine_criteria = [od.OdometryConvergenceCriteria(int(n)) for n in config.fine_iterations]
-        self._loss = od.OdometryLossParams(config.depth_outlier_trunc, config.depth_huber_delta,
-                                           config.intensity_huber_delta)
+        self._loss = od.OdometryLossParams(
+            config.depth_outlier_trunc, config.depth_huber_delta, config.intensity_huber_delta
+        )
         self._K = o3c.Tensor(camera.scaled(config.downscale))
         self._K_full = o3c.Tensor(camera.K)
         reg = o3d.t.pipelines.registration
@@ -58,15 +62,20 @@ class Estimator:
             raise EstimationFailed(_first_line(exc)) from None
         return _finite(T)
 
-    def fine(self, source: Frame, target: Frame, init: NDArray[np.float64],
-             full_resolution: bool = True) -> list[NDArray[np.float64]]:
+    def fine(
+        self, source: Frame, target: Frame, init: NDArray[np.float64], full_resolution: bool = True
+    ) -> list[NDArray[np.float64]]:
         """The precision stages from the coarse result: full-resolution odometry, then the ICP polish. Returns
         every candidate that came out (the caller keeps the one that explains the images best), so that a
         stage that fails or wanders off never costs the result of the one before."""
         out: list[NDArray[np.float64]] = []
         T = init
-        if full_resolution and self.config.method not in ICP_METHODS and source.rgbd_full is not None \
-                and target.rgbd_full is not None:
+        if (
+            full_resolution
+            and self.config.method not in ICP_METHODS
+            and source.rgbd_full is not None
+            and target.rgbd_full is not None
+        ):
             try:
                 T = _finite(self._odometry(source.rgbd_full, target.rgbd_full, self._K_full, init, self._fine_criteria))
                 out.append(T)
@@ -74,7 +83,9 @@ class Estimator:
                 T = init
         if self.config.method not in ICP_METHODS and self.config.polish and source.source_cloud is not None:
             try:
-                out.append(_finite(self._icp(source, target, T, self._point_to_plane, self.config.icp.max_correspondence)))
+                out.append(
+                    _finite(self._icp(source, target, T, self._point_to_plane, self.config.icp.max_correspondence))
+                )
             except (RuntimeError, EstimationFailed):
                 pass
         return out
@@ -101,9 +112,19 @@ class Estimator:
         src = source.rgbd.depth if coarse else source.depth_image
         dst = target.rgbd.depth if coarse else target.depth_image
         try:
-            info = od.compute_odometry_information_matrix(
-                src, dst, self._K if coarse else self._K_full, self._o3c.Tensor(T),
-                self.config.gate.inlier_depth, 1.0, self.config.depth_trunc).numpy().astype(np.float64)
+            info = (
+                od.compute_odometry_information_matrix(
+                    src,
+                    dst,
+                    self._K if coarse else self._K_full,
+                    self._o3c.Tensor(T),
+                    self.config.gate.inlier_depth,
+                    1.0,
+                    self.config.depth_trunc,
+                )
+                .numpy()
+                .astype(np.float64)
+            )
         except RuntimeError:
             return np.zeros((6, 6))
         return info if np.isfinite(info).all() else np.zeros((6, 6))
@@ -111,22 +132,37 @@ class Estimator:
     def _odometry(self, source, target, K, init: NDArray[np.float64], criteria) -> NDArray[np.float64]:  # noqa: ANN001
         od = self._o3d.t.pipelines.odometry
         result = od.rgbd_odometry_multi_scale(
-            source, target, K, self._o3c.Tensor(init), depth_scale=1.0,
-            depth_max=self.config.depth_trunc, criteria_list=criteria, method=self._method, params=self._loss,
+            source,
+            target,
+            K,
+            self._o3c.Tensor(init),
+            depth_scale=1.0,
+            depth_max=self.config.depth_trunc,
+            criteria_list=criteria,
+            method=self._method,
+            params=self._loss,
         )
         return result.transformation.numpy().astype(np.float64)
 
-    def _icp(self, source: Frame, target: Frame, init: NDArray[np.float64], estimation,  # noqa: ANN001
-             distance: float) -> NDArray[np.float64]:
+    def _icp(
+        self,
+        source: Frame,
+        target: Frame,
+        init: NDArray[np.float64],
+        estimation,  # noqa: ANN001
+        distance: float,
+    ) -> NDArray[np.float64]:
         reg = self._o3d.t.pipelines.registration
-        result = reg.icp(source.source_cloud, target.cloud, distance, self._o3c.Tensor(init), estimation,
-                         self._icp_criteria)
+        result = reg.icp(
+            source.source_cloud, target.cloud, distance, self._o3c.Tensor(init), estimation, self._icp_criteria
+        )
         if int(result.fitness * len(source.source_cloud.point.positions)) < 6:
             raise EstimationFailed("ICP found fewer than 6 correspondences")
         return result.transformation.numpy().astype(np.float64)
 
-    def _multi_scale_icp(self, source: Frame, target: Frame, init: NDArray[np.float64],
-                         estimation=None) -> NDArray[np.float64]:  # noqa: ANN001
+    def _multi_scale_icp(
+        self, source: Frame, target: Frame, init: NDArray[np.float64], estimation=None
+    ) -> NDArray[np.float64]:  # noqa: ANN001
         """Coarse-to-fine ICP (correspondences within 4x, 2x, 1x the distance) so that the wheel's slip errors lie
         inside the basin."""
         if source.source_cloud is None or target.cloud is None:

@@ -38,14 +38,14 @@ class ChunkJob:
     recording: str
     config: RefineConfig
     camera: Camera
-    first: int                      # first frame this job reads
-    last: int                       # last frame this job reads (inclusive)
-    sources: tuple[int, int]        # [lo, hi): the source frames whose probes this job returns
-    edges: NDArray[np.int32]        # [n, 2] (source, target)
-    priors: NDArray[np.float64]     # [n, 4, 4] prior T_cj_ci of each edge
-    has_prior: NDArray[np.bool_]    # [n] whether the prior comes from wheel odometry
+    first: int  # first frame this job reads
+    last: int  # last frame this job reads (inclusive)
+    sources: tuple[int, int]  # [lo, hi): the source frames whose probes this job returns
+    edges: NDArray[np.int32]  # [n, 2] (source, target)
+    priors: NDArray[np.float64]  # [n, 4, 4] prior T_cj_ci of each edge
+    has_prior: NDArray[np.bool_]  # [n] whether the prior comes from wheel odometry
     prior_cov: NDArray[np.float64]  # [n, 6, 6] the prior's covariance (camera frame, left perturbation of T_cj_ci)
-    threads: int = 0                # Open3D threads in this process (0 = leave as is)
+    threads: int = 0  # Open3D threads in this process (0 = leave as is)
 
 
 @dataclass
@@ -53,7 +53,7 @@ class ChunkResult:
     recording: str
     edges: NDArray[np.int32]
     status: NDArray[np.uint8]
-    estimate: NDArray[np.float64]   # [n, 4, 4]; NaN where no estimate exists
+    estimate: NDArray[np.float64]  # [n, 4, 4]; NaN where no estimate exists
     fitness: NDArray[np.float32]
     rmse: NDArray[np.float32]
     photometric: NDArray[np.float32]
@@ -62,15 +62,17 @@ class ChunkResult:
     prior_fitness: NDArray[np.float32]
     deviation_t: NDArray[np.float32]
     deviation_r: NDArray[np.float32]
-    retried: NDArray[np.bool_]                  # accepted only on the geometric second try
+    retried: NDArray[np.bool_]  # accepted only on the geometric second try
     seconds: float
-    problems: dict[int, str]                    # frame -> why it could not be used
-    failures: dict[int, str]                    # edge index (in this job) -> Open3D's message
-    probes: dict[int, NDArray[np.float32]]      # source frame -> probe points (camera frame)
+    problems: dict[int, str]  # frame -> why it could not be used
+    failures: dict[int, str]  # edge index (in this job) -> Open3D's message
+    probes: dict[int, NDArray[np.float32]]  # source frame -> probe points (camera frame)
     depth_median: dict[int, float]
-    covariance: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 6, 6)))  # [n, 6, 6] camera frame; NaN = none
+    covariance: NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros((0, 6, 6))
+    )  # [n, 6, 6] camera frame; NaN = none
     mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # [n] from the prior
-    cpu_seconds: float = 0.0                    # CPU time of this job (all its threads)
+    cpu_seconds: float = 0.0  # CPU time of this job (all its threads)
 
 
 def estimate_chunk(job: ChunkJob) -> ChunkResult:
@@ -85,14 +87,26 @@ def estimate_chunk(job: ChunkJob) -> ChunkResult:
     estimator = Estimator(job.config, job.camera)
     n = len(job.edges)
     out = ChunkResult(
-        recording=job.recording, edges=job.edges, status=np.zeros(n, np.uint8), estimate=np.full((n, 4, 4), np.nan),
-        fitness=np.zeros(n, np.float32), rmse=np.full(n, np.nan, np.float32), photometric=np.full(n, np.nan, np.float32),
-        cost=np.full(n, np.inf, np.float32), prior_cost=np.full(n, np.inf, np.float32), prior_fitness=np.zeros(n, np.float32),
-        deviation_t=np.full(n, np.nan, np.float32), deviation_r=np.full(n, np.nan, np.float32),
-        retried=np.zeros(n, bool), seconds=0.0,
+        recording=job.recording,
+        edges=job.edges,
+        status=np.zeros(n, np.uint8),
+        estimate=np.full((n, 4, 4), np.nan),
+        fitness=np.zeros(n, np.float32),
+        rmse=np.full(n, np.nan, np.float32),
+        photometric=np.full(n, np.nan, np.float32),
+        cost=np.full(n, np.inf, np.float32),
+        prior_cost=np.full(n, np.inf, np.float32),
+        prior_fitness=np.zeros(n, np.float32),
+        deviation_t=np.full(n, np.nan, np.float32),
+        deviation_r=np.full(n, np.nan, np.float32),
+        retried=np.zeros(n, bool),
+        seconds=0.0,
         problems={f.index: f.problem for f in frames.values() if f.problem},
-        failures={}, probes={}, depth_median={},
-        covariance=np.full((n, 6, 6), np.nan), mahalanobis=np.full(n, np.nan, np.float32),
+        failures={},
+        probes={},
+        depth_median={},
+        covariance=np.full((n, 6, 6), np.nan),
+        mahalanobis=np.full(n, np.nan, np.float32),
     )
     for k in range(*job.sources):
         if k in frames:
@@ -108,8 +122,14 @@ def estimate_chunk(job: ChunkJob) -> ChunkResult:
     return out
 
 
-def _estimate_edge(job: ChunkJob, e: int, frames: dict[int, Frame], estimator, accepted: dict[int, NDArray[np.float64]],  # noqa: ANN001
-                   out: ChunkResult) -> None:
+def _estimate_edge(
+    job: ChunkJob,
+    e: int,
+    frames: dict[int, Frame],
+    estimator,
+    accepted: dict[int, NDArray[np.float64]],  # noqa: ANN001
+    out: ChunkResult,
+) -> None:
     """initial guesses (prior, constant velocity, identity, chain) -> coarse stage from each, keep the best by the
     image cost -> fine stages -> pre-filter against the prior's noise model and the prior's image cost -> record."""
     from stages.refine.open3d_backend import EstimationFailed
@@ -172,8 +192,9 @@ def _estimate_edge(job: ChunkJob, e: int, frames: dict[int, Frame], estimator, a
         accepted[i] = out.estimate[e]
 
 
-def _starts(names: list[str], prior: NDArray[np.float64], accepted: dict[int, NDArray[np.float64]], i: int,
-            j: int) -> list[NDArray[np.float64]]:
+def _starts(
+    names: list[str], prior: NDArray[np.float64], accepted: dict[int, NDArray[np.float64]], i: int, j: int
+) -> list[NDArray[np.float64]]:
     """The distinct initial guesses of one pair (two closer than 1 mm and 0.05 deg count once)."""
     starts: list[NDArray[np.float64]] = []
     for name in names:
@@ -199,8 +220,15 @@ def _distinct(T: NDArray[np.float64], S: NDArray[np.float64]) -> bool:
     return dt > 1e-3 or dr > 0.05
 
 
-def _covariance(estimator, src: Frame, dst: Frame, T: NDArray[np.float64], q: Quality,  # noqa: ANN001
-                K: NDArray[np.float64], config: RefineConfig) -> NDArray[np.float64] | None:
+def _covariance(
+    estimator,
+    src: Frame,
+    dst: Frame,
+    T: NDArray[np.float64],
+    q: Quality,  # noqa: ANN001
+    K: NDArray[np.float64],
+    config: RefineConfig,
+) -> NDArray[np.float64] | None:
     """Covariance of the estimate (camera frame, left perturbation of ``T_cj_ci``), or None when the images
     do not constrain it (no correspondences)."""
     info_geometric = estimator.information(src, dst, T)
@@ -209,8 +237,15 @@ def _covariance(estimator, src: Frame, dst: Frame, T: NDArray[np.float64], q: Qu
     return estimate_covariance(info_geometric, info_photometric, n_photometric, q, config)
 
 
-def _gate(T: NDArray[np.float64], q: Quality, cov: NDArray[np.float64] | None, prior: NDArray[np.float64],
-          prior_cov: NDArray[np.float64] | None, q_prior: Quality, config: RefineConfig) -> tuple[int, float]:
+def _gate(
+    T: NDArray[np.float64],
+    q: Quality,
+    cov: NDArray[np.float64] | None,
+    prior: NDArray[np.float64],
+    prior_cov: NDArray[np.float64] | None,
+    q_prior: Quality,
+    config: RefineConfig,
+) -> tuple[int, float]:
     """(status, Mahalanobis distance of the estimate from the prior under both noise models)."""
     if cov is None:
         return FALLBACK_QUALITY, float("nan")
@@ -236,4 +271,6 @@ def _load_frames(job: ChunkJob) -> dict[int, Frame]:
     group = zarr.open_group(job.raw, mode="r")[job.recording]
     rgb = group["rgb"][job.first : job.last + 1]
     depth = group["depth"][job.first : job.last + 1]
-    return {job.first + k: build_frame(job.first + k, rgb[k], depth[k], job.camera, job.config) for k in range(len(rgb))}
+    return {
+        job.first + k: build_frame(job.first + k, rgb[k], depth[k], job.camera, job.config) for k in range(len(rgb))
+    }

@@ -67,8 +67,12 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
         "sources": sources,
         "gate": gate_statistics(out),
         "cross_checks": _cross_checks(out),
-        "fusion": {"method": config.graph.fusion, "converged": out.fusion_converged, "message": out.fusion_message,
-                   "wheel_noise": out.noise_source},
+        "fusion": {
+            "method": config.graph.fusion,
+            "converged": out.fusion_converged,
+            "message": out.fusion_message,
+            "wheel_noise": out.noise_source,
+        },
         "seconds_estimating": out.seconds,
         "warnings": out.warnings,
     }
@@ -106,13 +110,24 @@ def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[st
             for i in starts:
                 j = int(i + gap)
                 T = invert(E) @ invert(poses[j]) @ poses[int(i)] @ E
-                residuals.append(pair_residual(frames[int(i)][0], frames[int(i)][1], frames[j][0], frames[j][1],
-                                               out.camera.K, T, stride=ALIGNMENT_STRIDE))
+                residuals.append(
+                    pair_residual(
+                        frames[int(i)][0],
+                        frames[int(i)][1],
+                        frames[j][0],
+                        frames[j][1],
+                        out.camera.K,
+                        T,
+                        stride=ALIGNMENT_STRIDE,
+                    )
+                )
             depth = [r.depth_m for r in residuals if np.isfinite(r.depth_m)]
             photo = [r.photometric for r in residuals if np.isfinite(r.photometric)]
-            entry[str(gap)] = {"pairs": len(residuals),
-                               "depth_residual_mm": _float(1000 * np.median(depth)) if depth else None,
-                               "photometric_residual": _float(float(np.median(photo))) if photo else None}
+            entry[str(gap)] = {
+                "pairs": len(residuals),
+                "depth_residual_mm": _float(1000 * np.median(depth)) if depth else None,
+                "photometric_residual": _float(float(np.median(photo))) if photo else None,
+            }
         result[name] = entry
     return result
 
@@ -129,9 +144,12 @@ def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
     for label, mask in (("consecutive", gaps == 1), ("gap", gaps > 1)):
         counts = {name: int(((out.status == code) & mask).sum()) for code, name in enumerate(STATUS_NAMES)}
         total = int(mask.sum())
-        result[label] = {"pairs": total, "status": counts,
-                         "accept_rate": _float(counts["refined"] / total) if total else None,
-                         "accepted_on_geometric_retry": int((((out.flags & FLAG_RETRY) > 0) & mask).sum())}
+        result[label] = {
+            "pairs": total,
+            "status": counts,
+            "accept_rate": _float(counts["refined"] / total) if total else None,
+            "accepted_on_geometric_retry": int((((out.flags & FLAG_RETRY) > 0) & mask).sum()),
+        }
     gt = out.trajectories.get("gt")
     if gt is None or not len(out.edges):
         result["wrong_accept_rate"] = None
@@ -149,30 +167,43 @@ def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
     rejected = ~accepted & has_est
     wrong = accepted & (err_est > err_prior)
     missed = rejected & (err_est < err_prior)
-    result.update({
-        "accepted": int(accepted.sum()),
-        "wrong_accepts": int(wrong.sum()),
-        "wrong_accept_rate": _float(wrong.sum() / accepted.sum()) if accepted.any() else None,
-        "wrong_accepts_by_more_than_1mm": int((accepted & (err_est > err_prior + 1e-3)).sum()),
-        "rejected_with_estimate": int(rejected.sum()),
-        "wrong_reject_rate": _float(missed.sum() / rejected.sum()) if rejected.any() else None,
-        "accepted_error_m": stats(err_est[accepted]),
-        "accepted_prior_error_m": stats(err_prior[accepted]),
-    })
+    result.update(
+        {
+            "accepted": int(accepted.sum()),
+            "wrong_accepts": int(wrong.sum()),
+            "wrong_accept_rate": _float(wrong.sum() / accepted.sum()) if accepted.any() else None,
+            "wrong_accepts_by_more_than_1mm": int((accepted & (err_est > err_prior + 1e-3)).sum()),
+            "rejected_with_estimate": int(rejected.sum()),
+            "wrong_reject_rate": _float(missed.sum() / rejected.sum()) if rejected.any() else None,
+            "accepted_error_m": stats(err_est[accepted]),
+            "accepted_prior_error_m": stats(err_prior[accepted]),
+        }
+    )
     return result
 
 
 def _cross_checks(out: RecordingOutput) -> dict[str, Any]:
     consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
-    kiss = {"status": "disabled", "message": "kiss-icp cross-check disabled"} if out.kiss is None else {
-        "status": out.kiss.status, "message": out.kiss.message, "frames": out.kiss.frames_done, "seconds": out.kiss.seconds}
+    kiss = (
+        {"status": "disabled", "message": "kiss-icp cross-check disabled"}
+        if out.kiss is None
+        else {
+            "status": out.kiss.status,
+            "message": out.kiss.message,
+            "frames": out.kiss.frames_done,
+            "seconds": out.kiss.seconds,
+        }
+    )
     kiss.update(out.kiss_tracking)
     if "kiss_icp" in out.trajectories:
         flagged = np.flatnonzero((out.flags & FLAG_KISS).astype(bool) & consecutive)
         kiss["disagreeing_consecutive_pairs"] = int(len(flagged))
         kiss["disagreeing_frames"] = [int(out.edges[k, 0]) for k in flagged[:50]]
     flagged = np.flatnonzero((out.flags & FLAG_IMU).astype(bool))
-    imu = {"flagged_pairs": int(len(flagged)), "flagged": [[int(out.edges[k, 0]), int(out.edges[k, 1])] for k in flagged[:50]]}
+    imu = {
+        "flagged_pairs": int(len(flagged)),
+        "flagged": [[int(out.edges[k, 0]), int(out.edges[k, 1])] for k in flagged[:50]],
+    }
     return {"kiss_icp": kiss, "imu": imu}
 
 
@@ -200,15 +231,22 @@ def write_report(folder: str, config: RefineConfig, outputs: list[RecordingOutpu
     if dest.exists() and not dest.is_dir():
         raise RefineError(f"the report path {dest} exists and is not a folder; choose another --report.")
     if dest.exists() and any(dest.iterdir()) and not (dest / "refine.json").exists():
-        raise RefineError(f"refusing to replace {dest}: it is not empty and holds no refine.json (not a refine report). "
-                          "Choose another --report folder.")
+        raise RefineError(
+            f"refusing to replace {dest}: it is not empty and holds no refine.json (not a refine report). "
+            "Choose another --report folder."
+        )
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         tmp.mkdir()
         summary = {
-            "method": config.method, "polish": config.polish, "downscale": config.downscale, "delta_max": config.delta_max,
-            "fusion": config.graph.fusion, "gaps": config.gap_list, "recordings": {o.name: o.metrics for o in outputs},
+            "method": config.method,
+            "polish": config.polish,
+            "downscale": config.downscale,
+            "delta_max": config.delta_max,
+            "fusion": config.graph.fusion,
+            "gaps": config.gap_list,
+            "recordings": {o.name: o.metrics for o in outputs},
             "overall": _overall(outputs, config),
         }
         (tmp / "refine.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
@@ -242,9 +280,13 @@ def _overall(outputs: list[RecordingOutput], config: RefineConfig) -> dict[str, 
     gap = str(config.delta_max)
     result: dict[str, Any] = {}
     for source in ("wheel", "refined", "kiss_icp"):
-        values = [o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"] for o in outputs
-                  if source in o.metrics["sources"] and o.metrics["sources"][source].get("rpe")
-                  and o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"] is not None]
+        values = [
+            o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"]
+            for o in outputs
+            if source in o.metrics["sources"]
+            and o.metrics["sources"][source].get("rpe")
+            and o.metrics["sources"][source]["rpe"][gap]["translation_m"]["median"] is not None
+        ]
         result[f"{source}_rpe{gap}_translation_median_m"] = float(np.median(values)) if values else None
     w, r = result.get(f"wheel_rpe{gap}_translation_median_m"), result.get(f"refined_rpe{gap}_translation_median_m")
     result["refined_over_wheel"] = r / w if w and r is not None else None
@@ -253,8 +295,9 @@ def _overall(outputs: list[RecordingOutput], config: RefineConfig) -> dict[str, 
     result["wrong_accept_rate"] = wrong / accepted if accepted else None
     for source in ("wheel", "refined", "kiss_icp", "gt"):
         for g in sorted({1, config.delta_max}):
-            values = [o.metrics.get("alignment", {}).get(source, {}).get(str(g), {}).get("depth_residual_mm")
-                      for o in outputs]
+            values = [
+                o.metrics.get("alignment", {}).get(source, {}).get(str(g), {}).get("depth_residual_mm") for o in outputs
+            ]
             values = [v for v in values if v is not None]
             if values:
                 result[f"{source}_alignment{g}_depth_residual_median_mm"] = float(np.median(values))
@@ -279,14 +322,20 @@ def plot_trajectories(out: RecordingOutput, path: Path) -> None:
         if not ok.any():
             continue
         xy = poses[ok, :2, 3]
-        ax.plot(xy[:, 0], xy[:, 1], "-", color=COLOURS[name], lw=2.2 if name == "refined" else 1.4, label=name, alpha=0.85)
+        ax.plot(
+            xy[:, 0], xy[:, 1], "-", color=COLOURS[name], lw=2.2 if name == "refined" else 1.4, label=name, alpha=0.85
+        )
         ax.plot(xy[:1, 0], xy[:1, 1], "o", color=COLOURS[name], ms=4)
         if name != out.reference:
             both = ok & np.isfinite(reference).all(axis=(1, 2))
             dist = np.linalg.norm(poses[both, :3, 3] - reference[both, :3, 3], axis=1)
-            ax_err.plot(np.flatnonzero(both), 1000 * np.maximum(dist, 1e-6), "-", color=COLOURS[name], lw=1.4, label=name)
+            ax_err.plot(
+                np.flatnonzero(both), 1000 * np.maximum(dist, 1e-6), "-", color=COLOURS[name], lw=1.4, label=name
+            )
     refined = out.trajectories["refined"]
-    fallback = np.flatnonzero((out.status != REFINED) & ((out.edges[:, 1] - out.edges[:, 0]) == 1) & (out.status != PRUNED))
+    fallback = np.flatnonzero(
+        (out.status != REFINED) & ((out.edges[:, 1] - out.edges[:, 0]) == 1) & (out.status != PRUNED)
+    )
     if len(fallback):
         p = refined[out.edges[fallback, 0], :2, 3]
         ax.plot(p[:, 0], p[:, 1], "x", color="red", ms=6, label=f"fallback ({len(fallback)} pairs)")
@@ -321,8 +370,10 @@ def plot_alignment(out: RecordingOutput, path: Path) -> None:
     gaps = sorted({g for s in sources for g in table[s]}, key=int)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     width = 0.8 / max(len(sources), 1)
-    for ax, key, label in ((axes[0], "depth_residual_mm", "median |depth residual| [mm]"),
-                           (axes[1], "photometric_residual", "median |grey residual| (0..1)")):
+    for ax, key, label in (
+        (axes[0], "depth_residual_mm", "median |depth residual| [mm]"),
+        (axes[1], "photometric_residual", "median |grey residual| (0..1)"),
+    ):
         for s_i, source in enumerate(sources):
             values = [table[source][g][key] for g in gaps]
             x = np.arange(len(gaps)) + (s_i - (len(sources) - 1) / 2) * width
@@ -331,7 +382,9 @@ def plot_alignment(out: RecordingOutput, path: Path) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{out.name}: alignment after moving frame i into frame i+gap (lower is better; no ground truth needed)")
+    fig.suptitle(
+        f"{out.name}: alignment after moving frame i into frame i+gap (lower is better; no ground truth needed)"
+    )
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -27,13 +27,12 @@ from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_finge
 from data_schema.store import Store, create_store, open_store
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
-from stages.refine.frames import Camera
 from stages.refine.factor_graph import GraphInput, chained_start, optimise
-from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_base, to_camera, wheel_covariance
+from stages.refine.frames import Camera
 from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
 from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
+from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_base, to_camera, wheel_covariance
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
-from stages.refine.report import alignment, measure, write_report
 from stages.refine.quality import (
     FALLBACK_INPUT,
     FALLBACK_JUMP,
@@ -48,6 +47,7 @@ from stages.refine.quality import (
     deviation,
     prior_bound,
 )
+from stages.refine.report import alignment, measure, write_report
 from stages.runtime import InlineExecutor, Progress, map_ordered
 
 #: How many frame numbers a warning lists before it says "and N more".
@@ -63,8 +63,8 @@ class RecordingInput:
     gt: NDArray[np.float64] | None
     gyro: GyroTrack | None
     warnings: list[str] = field(default_factory=list)
-    wheel_stamp_ns: NDArray[np.int64] | None = None          # native-rate odometry stamps
-    wheel_twist_cov: NDArray[np.float64] | None = None       # [samples, 6, 6] as published, when meaningful
+    wheel_stamp_ns: NDArray[np.int64] | None = None  # native-rate odometry stamps
+    wheel_twist_cov: NDArray[np.float64] | None = None  # [samples, 6, 6] as published, when meaningful
 
     @property
     def n(self) -> int:
@@ -76,13 +76,13 @@ class Plan:
     edges: NDArray[np.int32]
     priors: NDArray[np.float64]
     has_prior: NDArray[np.bool_]
-    gyro_rotation: NDArray[np.float64] | None   # [edges, 3, 3] camera rotation from the gyro (NaN where uncovered)
+    gyro_rotation: NDArray[np.float64] | None  # [edges, 3, 3] camera rotation from the gyro (NaN where uncovered)
     prior_kind: str
-    prior_cov: NDArray[np.float64]              # [edges, 6, 6] camera-frame covariance of each prior (NaN: no prior)
-    wheel_cov: NDArray[np.float64]              # [n-1, 6, 6] base-frame covariance of each consecutive wheel step
-    gyro_base: NDArray[np.float64] | None       # [n-1, 3, 3] R_bi_bj of consecutive frames from the gyro (NaN: none)
-    gyro_sigma: NDArray[np.float64] | None      # [n-1] rad
-    noise_source: str                           # "message covariance" | "params"
+    prior_cov: NDArray[np.float64]  # [edges, 6, 6] camera-frame covariance of each prior (NaN: no prior)
+    wheel_cov: NDArray[np.float64]  # [n-1, 6, 6] base-frame covariance of each consecutive wheel step
+    gyro_base: NDArray[np.float64] | None  # [n-1, 3, 3] R_bi_bj of consecutive frames from the gyro (NaN: none)
+    gyro_sigma: NDArray[np.float64] | None  # [n-1] rad
+    noise_source: str  # "message covariance" | "params"
 
 
 @dataclass
@@ -115,8 +115,10 @@ class RecordingOutput:
     metrics: dict[str, Any] = field(default_factory=dict)
     fusion_converged: bool = True
     fusion_message: str = ""
-    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))   # from the prior
-    sigma_translation: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # of the estimate, m
+    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # from the prior
+    sigma_translation: NDArray[np.float32] = field(
+        default_factory=lambda: np.zeros(0, np.float32)
+    )  # of the estimate, m
     sigma_rotation_deg: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
     weight: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # robust weight in the graph
     noise_source: str = "params"
@@ -203,8 +205,10 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
     except (TypeError, ValueError) as exc:
         raise RefineError(f"{where}: unreadable calibration attrs ({exc}); re-run `croptrail extract`.") from None
     if K.shape != (3, 3) or E.shape != (4, 4) or not np.isfinite(K).all() or not np.isfinite(E).all():
-        raise RefineError(f"{where}: K must be a finite 3x3 and T_base_camera a finite 4x4 matrix "
-                          f"(got {K.shape} and {E.shape}); fix the calibration and re-run `croptrail extract`.")
+        raise RefineError(
+            f"{where}: K must be a finite 3x3 and T_base_camera a finite 4x4 matrix "
+            f"(got {K.shape} and {E.shape}); fix the calibration and re-run `croptrail extract`."
+        )
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RefineError(f"{where}: K has non-positive focal lengths {K[0, 0]}, {K[1, 1]}; the calibration is broken.")
     stamps = np.asarray(group["stamp_ns"][:], dtype=np.int64)
@@ -215,25 +219,32 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
         gt = _rigid(np.asarray(group["gt_pose"][:], dtype=np.float64), "gt_pose", warnings)
         if not np.isfinite(gt).all():
             bad = int((~np.isfinite(gt).all(axis=(1, 2))).sum())
-            warnings.append(f"ground truth is missing for {bad} of {len(gt)} frames: metrics skip the pairs that "
-                            "touch them")
+            warnings.append(
+                f"ground truth is missing for {bad} of {len(gt)} frames: metrics skip the pairs that touch them"
+            )
     else:
         warnings.append("no ground truth: RPE and ATE are measured against the refined trajectory")
     have_wheel = np.isfinite(wheel).all(axis=(1, 2))
     if not have_wheel.any():
-        warnings.append("no wheel odometry (wheel_pose is not finite): every pair was refined from the identity motion "
-                        "and the gate could not compare estimates with a prior; check the recording's odometry")
+        warnings.append(
+            "no wheel odometry (wheel_pose is not finite): every pair was refined from the identity motion "
+            "and the gate could not compare estimates with a prior; check the recording's odometry"
+        )
     elif not have_wheel.all():
-        warnings.append(f"wheel odometry is missing for {int((~have_wheel).sum())} frames: their pairs start from "
-                        "the identity")
+        warnings.append(
+            f"wheel odometry is missing for {int((~have_wheel).sum())} frames: their pairs start from the identity"
+        )
     gyro = None
     if config.imu.enabled:
         if "imu/angular_velocity" in group and "imu/stamp_ns" in group:
             T_base_imu = group.attrs.get("T_base_imu")
             if T_base_imu is None:
                 warnings.append("the IMU has no extrinsics (T_base_imu); its axes are assumed to be base_link's")
-            gyro = integrate_gyro(group["imu/stamp_ns"][:], group["imu/angular_velocity"][:],
-                                  None if T_base_imu is None else np.asarray(T_base_imu, dtype=np.float64))
+            gyro = integrate_gyro(
+                group["imu/stamp_ns"][:],
+                group["imu/angular_velocity"][:],
+                None if T_base_imu is None else np.asarray(T_base_imu, dtype=np.float64),
+            )
             if gyro is None:
                 warnings.append("the IMU stream has fewer than two usable samples: no gyro cross-check")
         else:
@@ -241,8 +252,10 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
     if len(stamps) < 2:
         warnings.append(f"only {len(stamps)} frame(s): nothing to refine, the refined trajectory is the wheel's")
     elif len(stamps) <= config.delta_max:
-        warnings.append(f"only {len(stamps)} frames, not more than delta_max={config.delta_max}: no gap pairs, and "
-                        f"nothing is measured over {config.delta_max} frames")
+        warnings.append(
+            f"only {len(stamps)} frames, not more than delta_max={config.delta_max}: no gap pairs, and "
+            f"nothing is measured over {config.delta_max} frames"
+        )
     wheel_stamps, twist_cov = None, None
     if config.wheel_noise.use_message_covariance and "wheel/twist_covariance" in group and "wheel/stamp_ns" in group:
         wheel_stamps = np.asarray(group["wheel/stamp_ns"][:], dtype=np.int64)
@@ -250,8 +263,10 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
         usable = [covariance_from_twist(c, 1.0, 1.0) is not None for c in twist_cov[:: max(1, len(twist_cov) // 50)]]
         if not any(usable):
             bad = "NaN" if not np.isfinite(twist_cov).all() else "all zeros or unknown (-1)"
-            warnings.append(f"the odometry messages' twist covariance is {bad}: the wheel noise model comes from "
-                            "params (refine.wheel_noise)")
+            warnings.append(
+                f"the odometry messages' twist covariance is {bad}: the wheel noise model comes from "
+                "params (refine.wheel_noise)"
+            )
             wheel_stamps, twist_cov = None, None
     return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
 
@@ -266,8 +281,10 @@ def _rigid(poses: NDArray[np.float64], name: str, warnings: list[str]) -> NDArra
     projected, error = nearest_rigid(poses)
     if error <= ORTHONORMAL_TOLERANCE:
         return poses  # rigid to rounding: kept bit for bit
-    warnings.append(f"{name} rotations are up to {error:.1e} off orthonormal; they were projected onto the "
-                        "nearest rotations (check how the poses were written)")
+    warnings.append(
+        f"{name} rotations are up to {error:.1e} off orthonormal; they were projected onto the "
+        "nearest rotations (check how the poses were written)"
+    )
     return projected
 
 
@@ -317,8 +334,12 @@ def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:
             consecutive = (e[:, 1] - e[:, 0]) == 1
             gyro_base = np.full((max(n - 1, 0), 3, 3), np.nan)
             gyro_base[e[consecutive, 0]] = R_base_all[consecutive]
-            gyro_sigma = np.array([gyro_rotation_sigma(float((rec.stamp_ns[k + 1] - rec.stamp_ns[k]) * 1e-9), config.imu)
-                                   for k in range(n - 1)])
+            gyro_sigma = np.array(
+                [
+                    gyro_rotation_sigma(float((rec.stamp_ns[k + 1] - rec.stamp_ns[k]) * 1e-9), config.imu)
+                    for k in range(n - 1)
+                ]
+            )
     priors = invert(E) @ invert(base) @ E if len(e) else np.zeros((0, 4, 4))
     prior_cov = np.full((len(e), 6, 6), np.nan)
     for k in np.flatnonzero(has_prior):
@@ -337,8 +358,9 @@ def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArr
     for k in range(n - 1):
         step = invert(rec.wheel[k]) @ rec.wheel[k + 1] if have[k] and have[k + 1] else np.eye(4)
         dt = float((rec.stamp_ns[k + 1] - rec.stamp_ns[k]) * 1e-9)
-        floor = np.diag([np.radians(config.wheel_noise.rotation_floor_deg) ** 2] * 3
-                        + [config.wheel_noise.translation_floor**2] * 3)
+        floor = np.diag(
+            [np.radians(config.wheel_noise.rotation_floor_deg) ** 2] * 3 + [config.wheel_noise.translation_floor**2] * 3
+        )
         cov[k] = wheel_covariance(step, dt, config.wheel_noise)
         if use_messages:
             mid = (rec.stamp_ns[k] + rec.stamp_ns[k + 1]) // 2
@@ -352,13 +374,17 @@ def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArr
 # ------------------------------------------------------------------------------------------- estimate
 
 
-def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Plan], executor: Executor,
-              progress: Progress) -> tuple[dict[str, list[ChunkResult]], dict[str, KissResult]]:
+def _estimate(
+    config: RefineConfig, inputs: list[RecordingInput], plans: list[Plan], executor: Executor, progress: Progress
+) -> tuple[dict[str, list[ChunkResult]], dict[str, KissResult]]:
     threads = _threads_per_job(executor)
     jobs: list[Any] = []
     if config.kiss_icp.enabled:
-        jobs += [KissJob(config.raw, rec.name, config, rec.camera.K.tolist(), _camera_deltas(rec)) for rec in inputs
-                 if rec.n >= 2]
+        jobs += [
+            KissJob(config.raw, rec.name, config, rec.camera.K.tolist(), _camera_deltas(rec))
+            for rec in inputs
+            if rec.n >= 2
+        ]
     for rec, plan in zip(inputs, plans, strict=True):
         step = config.chunk_frames
         for lo in range(0, max(rec.n - 1, 0), step):
@@ -367,11 +393,30 @@ def _estimate(config: RefineConfig, inputs: list[RecordingInput], plans: list[Pl
             if not mask.any():
                 continue
             edges = plan.edges[mask]
-            jobs.append(ChunkJob(config.raw, rec.name, config, rec.camera, lo, int(edges[:, 1].max()), (lo, hi),
-                                 edges, plan.priors[mask], plan.has_prior[mask], plan.prior_cov[mask], threads))
+            jobs.append(
+                ChunkJob(
+                    config.raw,
+                    rec.name,
+                    config,
+                    rec.camera,
+                    lo,
+                    int(edges[:, 1].max()),
+                    (lo, hi),
+                    edges,
+                    plan.priors[mask],
+                    plan.has_prior[mask],
+                    plan.prior_cov[mask],
+                    threads,
+                )
+            )
     n_pairs = sum(len(p.edges) for p in plans)
-    results = map_ordered(executor, _dispatch, jobs, progress=progress,
-                          description=f"refine {n_pairs} frame pairs of {len(inputs)} recording(s)")
+    results = map_ordered(
+        executor,
+        _dispatch,
+        jobs,
+        progress=progress,
+        description=f"refine {n_pairs} frame pairs of {len(inputs)} recording(s)",
+    )
     chunks: dict[str, list[ChunkResult]] = {}
     kiss: dict[str, KissResult] = {}
     for result in results:
@@ -408,14 +453,26 @@ def _threads_per_job(executor: Executor) -> int:
 # ------------------------------------------------------------------------------------------- assemble
 
 
-def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: KissResult | None,
-              config: RefineConfig) -> RecordingOutput:
+def _assemble(
+    rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: KissResult | None, config: RefineConfig
+) -> RecordingOutput:
     n_edges = len(plan.edges)
     index = {(int(i), int(j)): k for k, (i, j) in enumerate(plan.edges)}
     status = np.zeros(n_edges, np.uint8)
     estimate = np.full((n_edges, 4, 4), np.nan)
-    cols = {name: np.full(n_edges, np.nan, np.float32) for name in
-            ("fitness", "rmse", "photometric", "cost", "prior_cost", "deviation_t", "deviation_r", "mahalanobis")}
+    cols = {
+        name: np.full(n_edges, np.nan, np.float32)
+        for name in (
+            "fitness",
+            "rmse",
+            "photometric",
+            "cost",
+            "prior_cost",
+            "deviation_t",
+            "deviation_r",
+            "mahalanobis",
+        )
+    }
     covariance = np.full((n_edges, 6, 6), np.nan)
     retried = np.zeros(n_edges, bool)
     problems: dict[int, str] = {}
@@ -482,20 +539,43 @@ def _assemble(rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: 
     sigma_t = np.sqrt(np.einsum("nii->ni", covariance)[:, 3:].sum(axis=1)).astype(np.float32)
     sigma_r = np.degrees(np.sqrt(np.einsum("nii->ni", covariance)[:, :3].sum(axis=1))).astype(np.float32)
     return RecordingOutput(
-        name=rec.name, camera=rec.camera, stamp_ns=rec.stamp_ns, trajectories=trajectories, edges=plan.edges,
-        status=status, flags=flags, motion=motion, estimate=estimate, prior=plan.priors,
-        fitness=cols["fitness"], rmse=cols["rmse"], photometric=cols["photometric"], cost=cols["cost"],
-        prior_cost=cols["prior_cost"], deviation_t=cols["deviation_t"], deviation_r=cols["deviation_r"],
-        probes=probes, depth_median=float(np.median(medians)) if medians else float("nan"),
-        prior_kind=plan.prior_kind, kiss=kiss, seconds=seconds, warnings=warnings,
-        fusion_converged=fusion.converged, fusion_message=fusion.message, mahalanobis=cols["mahalanobis"],
-        sigma_translation=sigma_t, sigma_rotation_deg=sigma_r, weight=weights.astype(np.float32),
-        noise_source=plan.noise_source, kiss_tracking=kiss_tracking,
+        name=rec.name,
+        camera=rec.camera,
+        stamp_ns=rec.stamp_ns,
+        trajectories=trajectories,
+        edges=plan.edges,
+        status=status,
+        flags=flags,
+        motion=motion,
+        estimate=estimate,
+        prior=plan.priors,
+        fitness=cols["fitness"],
+        rmse=cols["rmse"],
+        photometric=cols["photometric"],
+        cost=cols["cost"],
+        prior_cost=cols["prior_cost"],
+        deviation_t=cols["deviation_t"],
+        deviation_r=cols["deviation_r"],
+        probes=probes,
+        depth_median=float(np.median(medians)) if medians else float("nan"),
+        prior_kind=plan.prior_kind,
+        kiss=kiss,
+        seconds=seconds,
+        warnings=warnings,
+        fusion_converged=fusion.converged,
+        fusion_message=fusion.message,
+        mahalanobis=cols["mahalanobis"],
+        sigma_translation=sigma_t,
+        sigma_rotation_deg=sigma_r,
+        weight=weights.astype(np.float32),
+        noise_source=plan.noise_source,
+        kiss_tracking=kiss_tracking,
     )
 
 
-def _kiss_tracking(kiss_motion: NDArray[np.float64], final: NDArray[np.float64], edges: NDArray[np.int32],
-                   config: RefineConfig) -> dict[str, Any]:
+def _kiss_tracking(
+    kiss_motion: NDArray[np.float64], final: NDArray[np.float64], edges: NDArray[np.int32], config: RefineConfig
+) -> dict[str, Any]:
     """Whether kiss-icp tracks: its consecutive motions must agree with the refined ones to within
     ``tracking_ratio`` of the motion per pair (a cross-check that cannot follow the motion checks nothing)."""
     consecutive = (edges[:, 1] - edges[:, 0]) == 1
@@ -504,15 +584,25 @@ def _kiss_tracking(kiss_motion: NDArray[np.float64], final: NDArray[np.float64],
     diff = np.array([deviation(kiss_motion[k], final[k])[0] for k in np.flatnonzero(consecutive)])
     motion = np.linalg.norm(final[consecutive, :3, 3], axis=1)
     median_diff, median_motion = float(np.nanmedian(diff)), float(np.nanmedian(motion))
-    tracking = bool(np.isfinite(median_diff) and median_diff <= config.kiss_icp.tracking_ratio * max(median_motion, 1e-4))
-    reason = (f"its median per-pair motion differs from the refined one by {1000 * median_diff:.1f} mm, "
-              f"{100 * median_diff / max(median_motion, 1e-9):.0f} % of the median motion per pair "
-              f"({1000 * median_motion:.1f} mm)")
+    tracking = bool(
+        np.isfinite(median_diff) and median_diff <= config.kiss_icp.tracking_ratio * max(median_motion, 1e-4)
+    )
+    reason = (
+        f"its median per-pair motion differs from the refined one by {1000 * median_diff:.1f} mm, "
+        f"{100 * median_diff / max(median_motion, 1e-9):.0f} % of the median motion per pair "
+        f"({1000 * median_motion:.1f} mm)"
+    )
     if not tracking:
-        reason += ("; point-to-point ICP on these clouds is geometrically degenerate or under-constrained (e.g. a "
-                   "flat soil plane, or too few points at this stride)")
-    return {"tracking": tracking, "reason": reason, "median_disagreement_m": median_diff,
-            "median_motion_m": median_motion}
+        reason += (
+            "; point-to-point ICP on these clouds is geometrically degenerate or under-constrained (e.g. a "
+            "flat soil plane, or too few points at this stride)"
+        )
+    return {
+        "tracking": tracking,
+        "reason": reason,
+        "median_disagreement_m": median_diff,
+        "median_motion_m": median_motion,
+    }
 
 
 @dataclass
@@ -524,8 +614,14 @@ class Fusion:
     message: str
 
 
-def _fuse(rec: RecordingInput, plan: Plan, estimate: NDArray[np.float64], covariance: NDArray[np.float64],
-          accepted: NDArray[np.bool_], config: RefineConfig) -> Fusion:
+def _fuse(
+    rec: RecordingInput,
+    plan: Plan,
+    estimate: NDArray[np.float64],
+    covariance: NDArray[np.float64],
+    accepted: NDArray[np.bool_],
+    config: RefineConfig,
+) -> Fusion:
     """The factor graph (or the chain) over the accepted estimates, in the base frame."""
     E = rec.camera.T_base_camera
     n_edges = len(plan.edges)
@@ -533,48 +629,76 @@ def _fuse(rec: RecordingInput, plan: Plan, estimate: NDArray[np.float64], covari
     measured_cov = np.full((n_edges, 6, 6), np.nan)
     use = accepted & np.isfinite(covariance).all(axis=(1, 2)) & np.isfinite(estimate).all(axis=(1, 2))
     for k in np.flatnonzero(use):
-        measured[k] = E @ invert(estimate[k]) @ invert(E)   # T_bi_bj
+        measured[k] = E @ invert(estimate[k]) @ invert(E)  # T_bi_bj
         measured_cov[k] = to_base(covariance[k], E)
-    data = GraphInput(rec.n, rec.wheel, plan.wheel_cov, plan.gyro_base, plan.gyro_sigma, plan.edges, measured,
-                      measured_cov, use)
+    data = GraphInput(
+        rec.n, rec.wheel, plan.wheel_cov, plan.gyro_base, plan.gyro_sigma, plan.edges, measured, measured_cov, use
+    )
     if rec.n < 2:
         poses = np.tile(np.eye(4), (rec.n, 1, 1))
         return Fusion(poses, np.full(n_edges, np.nan), np.full(n_edges, np.nan), True, "nothing to fuse")
     if config.graph.fusion == "chain":
-        return Fusion(chained_start(data), np.full(n_edges, np.nan), np.full(n_edges, np.nan), True,
-                      "chain of the accepted consecutive estimates")
+        return Fusion(
+            chained_start(data),
+            np.full(n_edges, np.nan),
+            np.full(n_edges, np.nan),
+            True,
+            "chain of the accepted consecutive estimates",
+        )
     result = optimise(data, config.graph)
     return Fusion(result.poses, result.weights, result.mahalanobis, result.converged, result.message)
 
 
-def _warnings(plan: Plan, status: NDArray[np.uint8], flags: NDArray[np.uint8], problems: dict[int, str],
-              failures: dict[tuple[int, int], str], cols: dict[str, NDArray[np.float32]], kiss: KissResult | None,
-              config: RefineConfig) -> list[str]:
+def _warnings(
+    plan: Plan,
+    status: NDArray[np.uint8],
+    flags: NDArray[np.uint8],
+    problems: dict[int, str],
+    failures: dict[tuple[int, int], str],
+    cols: dict[str, NDArray[np.float32]],
+    kiss: KissResult | None,
+    config: RefineConfig,
+) -> list[str]:
     notes = []
     if problems:
         frames = sorted(problems)
         pairs = int((status == FALLBACK_INPUT).sum())
-        notes.append(f"{len(frames)} frame(s) could not be registered, their {pairs} pair(s) kept the prior: "
-                     + "; ".join(problems[f] for f in frames[:LIST_AT_MOST]) + _more(frames))
+        notes.append(
+            f"{len(frames)} frame(s) could not be registered, their {pairs} pair(s) kept the prior: "
+            + "; ".join(problems[f] for f in frames[:LIST_AT_MOST])
+            + _more(frames)
+        )
     jumps = np.flatnonzero(status == FALLBACK_JUMP)
     if len(jumps):
-        shown = [f"{plan.edges[k, 0]}->{plan.edges[k, 1]} ({1000 * cols['deviation_t'][k]:.0f} mm, "
-                 f"{cols['deviation_r'][k]:.1f} deg from the prior of "
-                 f"{1000 * np.linalg.norm(plan.priors[k][:3, 3]):.0f} mm: {cols['mahalanobis'][k]:.1f} sigma)"
-                 for k in jumps[:LIST_AT_MOST]]
-        notes.append(f"{len(jumps)} estimate(s) lie further from the prior than its noise model allows (beyond "
-                     f"{prior_bound(config.gate.prior_tail):.1f} sigma, tail {config.gate.prior_tail:g}) and were left out "
-                     "of the graph: " + ", ".join(shown) + _more(jumps)
-                     + ". Check for dropped frames, a stuck or spinning wheel or wrong stamps there, or loosen "
-                     "refine.wheel_noise if the odometry is rougher than its model.")
+        shown = [
+            f"{plan.edges[k, 0]}->{plan.edges[k, 1]} ({1000 * cols['deviation_t'][k]:.0f} mm, "
+            f"{cols['deviation_r'][k]:.1f} deg from the prior of "
+            f"{1000 * np.linalg.norm(plan.priors[k][:3, 3]):.0f} mm: {cols['mahalanobis'][k]:.1f} sigma)"
+            for k in jumps[:LIST_AT_MOST]
+        ]
+        notes.append(
+            f"{len(jumps)} estimate(s) lie further from the prior than its noise model allows (beyond "
+            f"{prior_bound(config.gate.prior_tail):.1f} sigma, tail {config.gate.prior_tail:g}) and were left out "
+            "of the graph: "
+            + ", ".join(shown)
+            + _more(jumps)
+            + ". Check for dropped frames, a stuck or spinning wheel or wrong stamps there, or loosen "
+            "refine.wheel_noise if the odometry is rougher than its model."
+        )
     if failures:
         keys = sorted(failures)
-        notes.append(f"Open3D failed on {len(keys)} pair(s), which kept the prior: "
-                     + ", ".join(f"{i}->{j} ({failures[(i, j)]})" for i, j in keys[:LIST_AT_MOST]) + _more(keys))
+        notes.append(
+            f"Open3D failed on {len(keys)} pair(s), which kept the prior: "
+            + ", ".join(f"{i}->{j} ({failures[(i, j)]})" for i, j in keys[:LIST_AT_MOST])
+            + _more(keys)
+        )
     imu = np.flatnonzero(flags & FLAG_IMU)
     if len(imu):
-        notes.append(f"{len(imu)} pair(s) rotate more than {config.imu.max_disagreement_deg} deg away from the gyro: "
-                     + ", ".join(f"{plan.edges[k, 0]}->{plan.edges[k, 1]}" for k in imu[:LIST_AT_MOST]) + _more(imu))
+        notes.append(
+            f"{len(imu)} pair(s) rotate more than {config.imu.max_disagreement_deg} deg away from the gyro: "
+            + ", ".join(f"{plan.edges[k, 0]}->{plan.edges[k, 1]}" for k in imu[:LIST_AT_MOST])
+            + _more(imu)
+        )
     if kiss is not None and kiss.status != "ok":
         notes.append(kiss.message)
     return notes
@@ -598,14 +722,30 @@ def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput
         with create_store(config.out, "poses", provenance=provenance) as writer:
             for out in outputs:
                 attrs = {
-                    "T_base_camera": out.camera.T_base_camera, "K": out.camera.K, "method": config.method,
-                    "polish": config.polish, "prior": out.prior_kind, "delta_max": config.delta_max,
-                    "status_names": list(STATUS_NAMES), "flag_names": {str(k): v for k, v in FLAG_NAMES.items()},
-                    "kiss_icp": None if out.kiss is None else {"status": out.kiss.status, "message": out.kiss.message,
-                                                              "frames": out.kiss.frames_done, **out.kiss_tracking},
-                    "reference": out.reference, "warnings": out.warnings,
-                    "fusion": {"method": config.graph.fusion, "converged": out.fusion_converged,
-                               "message": out.fusion_message, "wheel_noise": out.noise_source},
+                    "T_base_camera": out.camera.T_base_camera,
+                    "K": out.camera.K,
+                    "method": config.method,
+                    "polish": config.polish,
+                    "prior": out.prior_kind,
+                    "delta_max": config.delta_max,
+                    "status_names": list(STATUS_NAMES),
+                    "flag_names": {str(k): v for k, v in FLAG_NAMES.items()},
+                    "kiss_icp": None
+                    if out.kiss is None
+                    else {
+                        "status": out.kiss.status,
+                        "message": out.kiss.message,
+                        "frames": out.kiss.frames_done,
+                        **out.kiss_tracking,
+                    },
+                    "reference": out.reference,
+                    "warnings": out.warnings,
+                    "fusion": {
+                        "method": config.graph.fusion,
+                        "converged": out.fusion_converged,
+                        "message": out.fusion_message,
+                        "wheel_noise": out.noise_source,
+                    },
                 }
                 group = writer.group(out.name, attrs=attrs)
                 writer.write_array(group, "stamp_ns", out.stamp_ns)

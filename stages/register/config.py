@@ -25,12 +25,16 @@ class RegisterConfig(BaseModel):
         "cpu", description="where Δ is computed; auto = cuda when available. Use --workers 1 with cuda"
     )
     batch_pairs: int | None = Field(
-        None, ge=1, le=1024,
+        None,
+        ge=1,
+        le=1024,
         description="frame pairs per torch call; default 1 on the CPU (a 640x480 pair's temporaries stay in the "
-                    "cache: ~2x the rate of batch 8), 16 on CUDA (~40 MB of GPU memory per pair)",
+        "cache: ~2x the rate of batch 8), 16 on CUDA (~40 MB of GPU memory per pair)",
     )
     shard_samples: int = Field(8, ge=1, le=1024, description="samples per shard file and per parallel job")
-    torch_threads: int | None = Field(None, ge=1, description="torch threads per worker (default 1 in a pool, all inline)")
+    torch_threads: int | None = Field(
+        None, ge=1, description="torch threads per worker (default 1 in a pool, all inline)"
+    )
 
     @field_validator("sources")
     @classmethod

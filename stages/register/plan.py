@@ -79,8 +79,10 @@ def plan_registration(config: RegisterConfig) -> Plan:
         raise RegisterError(f"{config.sequences} holds no samples in {', '.join(spacings)}: nothing to register.")
     lengths = {int(f.shape[1]) for _, f in samples.values()}
     if len(lengths) != 1 or min(lengths) < 2:
-        raise RegisterError(f"{config.sequences}: the spacing modes {spacings} have sample lengths {sorted(lengths)}; "
-                            "register needs one common length of at least 2.")
+        raise RegisterError(
+            f"{config.sequences}: the spacing modes {spacings} have sample lengths {sorted(lengths)}; "
+            "register needs one common length of at least 2."
+        )
     width, height = _image_size(config, raw, used)
     cameras = {name: _camera(config, raw, poses, name, notes) for name in used}
     _check_poses_match_raw(config, raw, poses, used)
@@ -88,8 +90,11 @@ def plan_registration(config: RegisterConfig) -> Plan:
     for source in sources:
         for name in used:
             frames = sorted({int(f) for rec, fr in samples.values() for f in fr[rec == recordings.index(name)].ravel()})
-            _check_rigid(np.asarray(poses.group(name)[source][:], dtype=np.float64), frames,
-                         f"{config.poses}: pose source {source!r} of recording {name}")
+            _check_rigid(
+                np.asarray(poses.group(name)[source][:], dtype=np.float64),
+                frames,
+                f"{config.poses}: pose source {source!r} of recording {name}",
+            )
     provenance = {
         "config": config.model_dump(mode="json"),
         "inputs": provenance_inputs(raw=raw, poses=poses, sequences=sequences),
@@ -97,11 +102,24 @@ def plan_registration(config: RegisterConfig) -> Plan:
         "sequences_fingerprint": sequences_fingerprint(sequences),
         "poses_fingerprint": _poses_fingerprint(poses, used, sources),
     }
-    spacing_attrs = {s: {k: sequences.group(s).attrs.get(k) for k in ("delta_max", "seed", "length", "variants", "start_policy")}
-                     for s in spacings}
-    return Plan(sources=sources, spacings=spacings, recordings=recordings, cameras=cameras, width=width, height=height,
-                length=lengths.pop(), scale=shift_scale(width, height), samples=samples, spacing_attrs=spacing_attrs,
-                provenance=provenance, warnings=notes)
+    spacing_attrs = {
+        s: {k: sequences.group(s).attrs.get(k) for k in ("delta_max", "seed", "length", "variants", "start_policy")}
+        for s in spacings
+    }
+    return Plan(
+        sources=sources,
+        spacings=spacings,
+        recordings=recordings,
+        cameras=cameras,
+        width=width,
+        height=height,
+        length=lengths.pop(),
+        scale=shift_scale(width, height),
+        samples=samples,
+        spacing_attrs=spacing_attrs,
+        provenance=provenance,
+        warnings=notes,
+    )
 
 
 def _spacings(config: RegisterConfig, sequences: Store) -> list[str]:
@@ -110,19 +128,25 @@ def _spacings(config: RegisterConfig, sequences: Store) -> list[str]:
         return available
     missing = [s for s in config.spacings if s not in available]
     if missing:
-        raise RegisterError(f"{config.sequences} has no spacing mode {', '.join(map(repr, missing))}; it has: {', '.join(available)}.")
+        raise RegisterError(
+            f"{config.sequences} has no spacing mode {', '.join(map(repr, missing))}; it has: {', '.join(available)}."
+        )
     return list(dict.fromkeys(config.spacings))
 
 
-def _samples(config: RegisterConfig, sequences: Store, raw: Store, recordings: list[str], spacing: str) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+def _samples(
+    config: RegisterConfig, sequences: Store, raw: Store, recordings: list[str], spacing: str
+) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     group = sequences.group(spacing)
     rec = np.asarray(group["recording"][:], dtype=np.int64)
     frames = np.asarray(group["frames"][:], dtype=np.int64)
     bad_rec = np.flatnonzero((rec < 0) | (rec >= len(recordings)))
     if len(bad_rec):
         k = int(bad_rec[0])
-        raise RegisterError(f"{config.sequences}/{spacing}: sample {k} names recording #{rec[k]}, but the store lists "
-                            f"{len(recordings)} recording(s). The sequences store is damaged; re-run `croptrail sequences`.")
+        raise RegisterError(
+            f"{config.sequences}/{spacing}: sample {k} names recording #{rec[k]}, but the store lists "
+            f"{len(recordings)} recording(s). The sequences store is damaged; re-run `croptrail sequences`."
+        )
     for r, name in enumerate(recordings):
         mine = rec == r
         if not mine.any():
@@ -174,8 +198,10 @@ def _camera(config: RegisterConfig, raw: Store, poses: Store, name: str, notes: 
             )
     distortion = np.asarray(attrs.get("distortion") or [], dtype=np.float64)
     if distortion.size and np.abs(distortion).max() > 1e-6:
-        notes.append(f"{name}: the camera has lens distortion {distortion.tolist()}; shift matrices use the pinhole model "
-                     "(undistorted images are assumed)")
+        notes.append(
+            f"{name}: the camera has lens distortion {distortion.tolist()}; shift matrices use the pinhole model "
+            "(undistorted images are assumed)"
+        )
     return Camera(K=K.tolist(), T_base_camera=E.tolist())
 
 
@@ -213,7 +239,9 @@ def _sources(config: RegisterConfig, poses: Store, used: list[str], notes: list[
     for source in partial:
         notes.append(f"pose source {source!r} is missing for some recordings and is left out")
     if not common:
-        raise RegisterError(f"{config.poses}: no pose source ({', '.join(POSE_SOURCES)}) is present for every recording used.")
+        raise RegisterError(
+            f"{config.poses}: no pose source ({', '.join(POSE_SOURCES)}) is present for every recording used."
+        )
     return common
 
 

@@ -47,18 +47,26 @@ def run(config: RegisterConfig, executor: Executor, progress: Progress) -> Regis
     plan = plan_registration(config)
     for note in plan.warnings:
         progress.log(f"warning: {note}")
-    with create_store(config.out, "registration", provenance=plan.provenance,
-                      root_attrs={"recordings": plan.recordings}) as writer:
+    with create_store(
+        config.out, "registration", provenance=plan.provenance, root_attrs={"recordings": plan.recordings}
+    ) as writer:
         _lay_out(writer, plan, config)
         jobs = _jobs(writer, plan, config, device)
-        results = map_ordered(executor, register_shard, jobs, progress=progress,
-                              description=f"register {plan.pairs} pair(s) on {device}")
+        results = map_ordered(
+            executor, register_shard, jobs, progress=progress, description=f"register {plan.pairs} pair(s) on {device}"
+        )
         fractions = _write_small_arrays(writer, plan, results)
     return RegisterSummary(
-        out=config.out, sources=plan.sources, spacings=plan.spacings,
-        samples={s: len(plan.samples[s][1]) for s in plan.spacings}, pairs=sum(r.pairs for r in results),
-        static_pairs=sum(r.static_pairs for r in results), seconds=time.perf_counter() - started, device=device,
-        valid_fraction=fractions, warnings=plan.warnings,
+        out=config.out,
+        sources=plan.sources,
+        spacings=plan.spacings,
+        samples={s: len(plan.samples[s][1]) for s in plan.spacings},
+        pairs=sum(r.pairs for r in results),
+        static_pairs=sum(r.static_pairs for r in results),
+        seconds=time.perf_counter() - started,
+        device=device,
+        valid_fraction=fractions,
+        warnings=plan.warnings,
     )
 
 
@@ -76,15 +84,30 @@ def _lay_out(writer: StoreWriter, plan: Plan, config: RegisterConfig) -> None:
     for source in plan.sources:
         for spacing in plan.spacings:
             n = len(plan.samples[spacing][1])
-            group = writer.group(f"{source}/{spacing}", attrs={
-                "pose_source": source, "spacing": spacing, "image_size": [plan.width, plan.height],
-                **{k: v for k, v in plan.spacing_attrs[spacing].items() if v is not None},
-            })
-            shift = writer.create_array(group, "shift", (n, pairs, plan.height, plan.width, 2),
-                                        shard_frames=config.shard_samples, fill_value=SHIFT_INVALID)
+            group = writer.group(
+                f"{source}/{spacing}",
+                attrs={
+                    "pose_source": source,
+                    "spacing": spacing,
+                    "image_size": [plan.width, plan.height],
+                    **{k: v for k, v in plan.spacing_attrs[spacing].items() if v is not None},
+                },
+            )
+            shift = writer.create_array(
+                group,
+                "shift",
+                (n, pairs, plan.height, plan.width, 2),
+                shard_frames=config.shard_samples,
+                fill_value=SHIFT_INVALID,
+            )
             shift.attrs.update({"scale_factor": plan.scale, "missing_value": SHIFT_INVALID})
-            writer.create_array(group, "target_depth", (n, pairs, plan.height, plan.width),
-                                shard_frames=config.shard_samples, fill_value=0)
+            writer.create_array(
+                group,
+                "target_depth",
+                (n, pairs, plan.height, plan.width),
+                shard_frames=config.shard_samples,
+                fill_value=0,
+            )
 
 
 def _jobs(writer: StoreWriter, plan: Plan, config: RegisterConfig, device: str) -> list[ShardJob]:
@@ -94,12 +117,27 @@ def _jobs(writer: StoreWriter, plan: Plan, config: RegisterConfig, device: str) 
             recording, frames = plan.samples[spacing]
             for lo in range(0, len(frames), config.shard_samples):
                 hi = min(lo + config.shard_samples, len(frames))
-                jobs.append(ShardJob(
-                    store_path=str(writer.tmp_path), raw=config.raw, poses=config.poses, source=source, spacing=spacing,
-                    lo=lo, hi=hi, recording=recording[lo:hi], frames=frames[lo:hi], recordings=tuple(plan.recordings),
-                    cameras=plan.cameras, width=plan.width, height=plan.height, scale=plan.scale, device=device,
-                    batch_pairs=config.batch_pairs or (16 if device == "cuda" else 1), torch_threads=config.torch_threads,
-                ))
+                jobs.append(
+                    ShardJob(
+                        store_path=str(writer.tmp_path),
+                        raw=config.raw,
+                        poses=config.poses,
+                        source=source,
+                        spacing=spacing,
+                        lo=lo,
+                        hi=hi,
+                        recording=recording[lo:hi],
+                        frames=frames[lo:hi],
+                        recordings=tuple(plan.recordings),
+                        cameras=plan.cameras,
+                        width=plan.width,
+                        height=plan.height,
+                        scale=plan.scale,
+                        device=device,
+                        batch_pairs=config.batch_pairs or (16 if device == "cuda" else 1),
+                        torch_threads=config.torch_threads,
+                    )
+                )
     return jobs
 
 
@@ -111,7 +149,7 @@ def _write_small_arrays(writer: StoreWriter, plan: Plan, results: list[ShardResu
             valid = np.zeros((len(frames), plan.length - 1), np.float32)
             for r in results:
                 if (r.source, r.spacing) == (source, spacing):
-                    valid[r.lo:r.hi] = r.valid_fraction
+                    valid[r.lo : r.hi] = r.valid_fraction
             group = writer.root[f"{source}/{spacing}"]
             writer.write_array(group, "valid_fraction", valid)
             writer.write_array(group, "recording", recording)

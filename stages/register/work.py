@@ -79,7 +79,7 @@ def register_shard(job: ShardJob) -> ShardResult:
         K = torch.tensor(camera.K, dtype=torch.float64, device=device)
         E = torch.tensor(camera.T_base_camera, dtype=torch.float64)
         for start in range(0, len(pairs), job.batch_pairs):
-            batch = pairs[start:start + job.batch_pairs]
+            batch = pairs[start : start + job.batch_pairs]
             i = torch.tensor([b[2] for b in batch])
             j = torch.tensor([b[3] for b in batch])
             T = relative_camera_motion(E, trajectory[i], trajectory[j])  # float64 on the CPU, then moved
@@ -93,10 +93,12 @@ def register_shard(job: ShardJob) -> ShardResult:
                 valid[row, p] = float(fraction[k])
     writer = StoreWriter.attach(job.store_path, "registration")
     group = writer.root[f"{job.source}/{job.spacing}"]
-    group["shift"][job.lo:job.hi] = shift
-    group["target_depth"][job.lo:job.hi] = depth
+    group["shift"][job.lo : job.hi] = shift
+    group["target_depth"][job.lo : job.hi] = depth
     pairs_done = n * (length - 1)
-    return ShardResult(job.source, job.spacing, job.lo, job.hi, valid, pairs_done, static, time.perf_counter() - started)
+    return ShardResult(
+        job.source, job.spacing, job.lo, job.hi, valid, pairs_done, static, time.perf_counter() - started
+    )
 
 
 def _encode(shift: torch.Tensor, z: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -111,7 +113,9 @@ def _encode(shift: torch.Tensor, z: torch.Tensor, scale: float) -> tuple[torch.T
     return q.cpu(), mm.cpu(), fraction.cpu()
 
 
-def _load_depth(array: zarr.Array, frames: list[int], job: ShardJob, name: str, rows: NDArray[np.int64]) -> dict[int, NDArray[np.float32]]:
+def _load_depth(
+    array: zarr.Array, frames: list[int], job: ShardJob, name: str, rows: NDArray[np.int64]
+) -> dict[int, NDArray[np.float32]]:
     """Depth in metres of the given frames; one slice read when they are dense, frame by frame otherwise."""
     lo, hi = frames[0], frames[-1] + 1
     if hi - lo <= 2 * len(frames):

@@ -7,4 +7,13 @@ from stages.sequences.sampling import draw_frames
 
 Config = SequencesConfig
 
-__all__ = ["Config", "SequencesConfig", "SequencesError", "SequencesSummary", "SpacingMode", "SplitConfig", "draw_frames", "run"]
+__all__ = [
+    "Config",
+    "SequencesConfig",
+    "SequencesError",
+    "SequencesSummary",
+    "SpacingMode",
+    "SplitConfig",
+    "draw_frames",
+    "run",
+]

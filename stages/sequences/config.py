@@ -46,12 +46,18 @@ class SplitConfig(_Strict):
     """
 
     by: Literal["recording", "list"] = "recording"
-    fractions: dict[str, float] | None = Field(None, description="share of the recordings per split (default "
-                                               "train 0.7, val 0.15, eval 0.15 unless counts are given)")
+    fractions: dict[str, float] | None = Field(
+        None,
+        description="share of the recordings per split (default "
+        "train 0.7, val 0.15, eval 0.15 unless counts are given)",
+    )
     counts: dict[str, int | Literal["rest"]] | None = Field(
-        None, description="recordings per split, at most one 'rest' (instead of fractions)")
+        None, description="recordings per split, at most one 'rest' (instead of fractions)"
+    )
     lists: dict[str, list[str]] | None = None
-    unlisted: Literal["error", "drop"] = Field("error", description="labelled frames no list names: an error, or left out")
+    unlisted: Literal["error", "drop"] = Field(
+        "error", description="labelled frames no list names: an error, or left out"
+    )
 
     @field_validator("fractions")
     @classmethod
@@ -134,5 +140,7 @@ class SequencesConfig(_Strict):
             raise ValueError("at least one spacing mode is needed (e.g. regular: {delta_max: 1})")
         for name in value:
             if not _NAME.match(name):
-                raise ValueError(f"spacing name {name!r} must be letters, digits, '_', '-', '.' (it names a zarr group)")
+                raise ValueError(
+                    f"spacing name {name!r} must be letters, digits, '_', '-', '.' (it names a zarr group)"
+                )
         return value

@@ -45,7 +45,9 @@ class _Recording:
 def run(config: SequencesConfig, executor: Executor | None, progress: Progress) -> SequencesSummary:
     raw = open_store(config.raw, kind="raw")
     recordings = _read_recordings(raw)
-    notes = [f"recording {r.name} has no labelled frame: it yields no samples" for r in recordings if not len(r.labelled)]
+    notes = [
+        f"recording {r.name} has no labelled frame: it yields no samples" for r in recordings if not len(r.labelled)
+    ]
     for note in notes:
         progress.log(f"warning: {note}")
     split_names = config.splits.names
@@ -58,12 +60,24 @@ def run(config: SequencesConfig, executor: Executor | None, progress: Progress) 
         parts = []
         edge = 0
         for rec in recordings:
-            draw = draw_frames(rec.labelled, length=config.length, delta_max=mode.delta_max, variants=mode.variants,
-                               seed=config.seed, spacing=spacing, recording=rec.name, start=config.start)
+            draw = draw_frames(
+                rec.labelled,
+                length=config.length,
+                delta_max=mode.delta_max,
+                variants=mode.variants,
+                seed=config.seed,
+                spacing=spacing,
+                recording=rec.name,
+                start=config.start,
+            )
             split = np.array([frame_split[rec.index].get(int(f), -1) for f in draw.target], dtype=np.int64)
             keep = split >= 0
             # samples that reach before frame 0: clamped (kept, counted) or dropped (the draws that are missing)
-            edge += len(rec.labelled) * mode.variants - len(draw.target) if config.start == "drop" else int((draw.clamped > 0).sum())
+            edge += (
+                len(rec.labelled) * mode.variants - len(draw.target)
+                if config.start == "drop"
+                else int((draw.clamped > 0).sum())
+            )
             parts.append((rec.index, _subset(draw, keep), split[keep]))
         groups[spacing] = _concat(parts, config.length)
         at_start[spacing] = edge
@@ -86,22 +100,31 @@ def run(config: SequencesConfig, executor: Executor | None, progress: Progress) 
     root_attrs = {"recordings": [r.name for r in recordings], "splits": split_names}
     with create_store(config.out, "sequences", provenance=provenance, root_attrs=root_attrs) as writer:
         for spacing, mode in config.spacings.items():
-            group = writer.group(spacing, attrs={
-                "delta_max": mode.delta_max, "seed": config.seed, "length": config.length,
-                "variants": mode.variants, "start_policy": config.start,
-            })
+            group = writer.group(
+                spacing,
+                attrs={
+                    "delta_max": mode.delta_max,
+                    "seed": config.seed,
+                    "length": config.length,
+                    "variants": mode.variants,
+                    "start_policy": config.start,
+                },
+            )
             for name, data in groups[spacing].items():
                 writer.write_array(group, name, data)
-    samples = {
-        s: {name: int((g["split"] == k).sum()) for k, name in enumerate(split_names)} for s, g in groups.items()
-    }
+    samples = {s: {name: int((g["split"] == k).sum()) for k, name in enumerate(split_names)} for s, g in groups.items()}
     by_split: dict[str, list[str]] = {name: [] for name in split_names}
     for rec in recordings:
         for k in sorted(set(frame_split[rec.index].values())):
             by_split[split_names[k]].append(rec.name)
     return SequencesSummary(
-        out=config.out, recordings=len(recordings), labelled_frames=sum(len(r.labelled) for r in recordings),
-        samples=samples, at_start=at_start, split_of_recording=by_split, warnings=notes,
+        out=config.out,
+        recordings=len(recordings),
+        labelled_frames=sum(len(r.labelled) for r in recordings),
+        samples=samples,
+        at_start=at_start,
+        split_of_recording=by_split,
+        warnings=notes,
     )
 
 
@@ -109,8 +132,15 @@ def _read_recordings(raw: Store) -> list[_Recording]:
     out = []
     for k, (name, group) in enumerate(raw.groups.items()):
         labeled = np.asarray(group["labeled"][:], dtype=bool)
-        out.append(_Recording(k, name, len(labeled), np.flatnonzero(labeled).astype(np.int64),
-                              np.asarray(group["stamp_ns"][:], dtype=np.int64)))
+        out.append(
+            _Recording(
+                k,
+                name,
+                len(labeled),
+                np.flatnonzero(labeled).astype(np.int64),
+                np.asarray(group["stamp_ns"][:], dtype=np.int64),
+            )
+        )
     return out
 
 
@@ -121,7 +151,9 @@ def _subset(draw: Draw, keep: NDArray[np.bool_]) -> Draw:
 def _concat(parts: list[tuple[int, Draw, NDArray[np.int64]]], length: int) -> dict[str, NDArray]:
     frames = [d.frames for _, d, _ in parts] or [np.zeros((0, length), np.int32)]
     return {
-        "recording": np.concatenate([np.full(len(d.target), r, np.int32) for r, d, _ in parts] or [np.zeros(0, np.int32)]),
+        "recording": np.concatenate(
+            [np.full(len(d.target), r, np.int32) for r, d, _ in parts] or [np.zeros(0, np.int32)]
+        ),
         "frames": np.concatenate(frames).astype(np.int32),
         "split": np.concatenate([s.astype(np.uint8) for _, _, s in parts] or [np.zeros(0, np.uint8)]),
         "variant": np.concatenate([d.variant for _, d, _ in parts] or [np.zeros(0, np.int32)]).astype(np.int32),
@@ -145,7 +177,7 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
         split_of: dict[str, int] = {}
         start = 0
         for k, n in enumerate(counts):
-            for name in order[start:start + n]:
+            for name in order[start : start + n]:
                 split_of[name] = k
             start += n
         return [{int(f): split_of[r.name] for f in r.labelled} for r in recordings]
@@ -160,15 +192,19 @@ def _fixed_counts(wanted: dict[str, int | str], recordings: list[_Recording], wh
         ask = ", ".join(f"{k}: {v}" for k, v in wanted.items())
         raise SequencesError(
             f"params sequences.splits.counts {{{ask}}} asks for {fixed} recording(s), but {where} holds {n}. "
-            + ("Record or simulate more recordings (params simulate.recordings), or ask for fewer." if fixed > n else
-               "Give one split the rest (e.g. train: rest), or list counts that add up to the recordings.")
+            + (
+                "Record or simulate more recordings (params simulate.recordings), or ask for fewer."
+                if fixed > n
+                else "Give one split the rest (e.g. train: rest), or list counts that add up to the recordings."
+            )
             + " Nothing was written."
         )
     return [n - fixed if v == "rest" else int(v) for v in wanted.values()]
 
 
-def _check_labelled(cfg: SplitConfig, names: list[str], recordings: list[_Recording], frame_split: list[dict[int, int]],
-                    where: str) -> None:
+def _check_labelled(
+    cfg: SplitConfig, names: list[str], recordings: list[_Recording], frame_split: list[dict[int, int]], where: str
+) -> None:
     """A split given explicitly (counts or lists) must hold labelled frames: samples end on them."""
     if cfg.counts is None and cfg.by != "list":
         return

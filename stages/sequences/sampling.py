@@ -75,7 +75,9 @@ def draw_frames(
         empty = np.zeros((0,), np.int32)
         return Draw(np.zeros((0, length), np.int32), empty, empty, np.zeros((0,), np.uint8))
     m = np.array(meta, dtype=np.int64)
-    return Draw(np.stack(rows).astype(np.int32), m[:, 0].astype(np.int32), m[:, 1].astype(np.int32), m[:, 2].astype(np.uint8))
+    return Draw(
+        np.stack(rows).astype(np.int32), m[:, 0].astype(np.int32), m[:, 1].astype(np.int32), m[:, 2].astype(np.uint8)
+    )
 
 
 def split_counts(n: int, fractions: list[float]) -> list[int]:

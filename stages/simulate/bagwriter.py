@@ -25,8 +25,15 @@ from stages.simulate.config import BagFormat
 SUFFIX = {"ros1": ".bag", "mcap": "", "sqlite3": ""}
 
 _LATCHED_QOS = Qos(
-    QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
-    QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False,
+    QosHistory.KEEP_LAST,
+    1,
+    QosReliability.RELIABLE,
+    QosDurability.TRANSIENT_LOCAL,
+    QosTime(0, 0),
+    QosTime(0, 0),
+    QosLiveliness.AUTOMATIC,
+    QosTime(0, 0),
+    False,
 )
 
 
@@ -42,7 +49,9 @@ class RosMessages:
         self.ros1 = fmt == "ros1"
         self.typestore = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
         if "tf2_msgs/msg/TFMessage" not in self.typestore.types:
-            self.typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+            self.typestore.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         self._types = self.typestore.types
         self._seq: dict[str, int] = {}
 
@@ -50,7 +59,9 @@ class RosMessages:
         return self._types[name]
 
     def stamp(self, stamp_ns: int) -> Any:
-        return self._t("builtin_interfaces/msg/Time")(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+        return self._t("builtin_interfaces/msg/Time")(
+            sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)
+        )
 
     def header(self, stamp_ns: int, frame_id: str) -> Any:
         Header = self._t("std_msgs/msg/Header")
@@ -65,8 +76,13 @@ class RosMessages:
         height, width = array.shape[:2]
         step = array.strides[0]
         return self._t("sensor_msgs/msg/Image")(
-            header=self.header(stamp_ns, frame_id), height=height, width=width, encoding=encoding,
-            is_bigendian=0, step=step, data=array.reshape(-1).view(np.uint8),
+            header=self.header(stamp_ns, frame_id),
+            height=height,
+            width=width,
+            encoding=encoding,
+            is_bigendian=0,
+            step=step,
+            data=array.reshape(-1).view(np.uint8),
         )
 
     def compressed_image(self, stamp_ns: int, frame_id: str, payload: bytes, fmt: str) -> Any:
@@ -82,8 +98,14 @@ class RosMessages:
             fields = {k.lower(): v for k, v in fields.items()}
         roi = self._t("sensor_msgs/msg/RegionOfInterest")(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
         return self._t("sensor_msgs/msg/CameraInfo")(
-            header=self.header(stamp_ns, frame_id), height=height, width=width, distortion_model="plumb_bob",
-            binning_x=0, binning_y=0, roi=roi, **fields,
+            header=self.header(stamp_ns, frame_id),
+            height=height,
+            width=width,
+            distortion_model="plumb_bob",
+            binning_x=0,
+            binning_y=0,
+            roi=roi,
+            **fields,
         )
 
     def _vector(self, xyz: NDArray[np.float64]) -> Any:
@@ -94,34 +116,55 @@ class RosMessages:
         return self._t("geometry_msgs/msg/Quaternion")(x=float(x), y=float(y), z=float(z), w=float(w))
 
     def transform_stamped(self, stamp_ns: int, parent: str, child: str, T: NDArray[np.float64]) -> Any:
-        transform = self._t("geometry_msgs/msg/Transform")(translation=self._vector(T[:3, 3]), rotation=self._quaternion(T[:3, :3]))
-        return self._t("geometry_msgs/msg/TransformStamped")(header=self.header(stamp_ns, parent), child_frame_id=child, transform=transform)
+        transform = self._t("geometry_msgs/msg/Transform")(
+            translation=self._vector(T[:3, 3]), rotation=self._quaternion(T[:3, :3])
+        )
+        return self._t("geometry_msgs/msg/TransformStamped")(
+            header=self.header(stamp_ns, parent), child_frame_id=child, transform=transform
+        )
 
     def tf_message(self, transforms: list[Any]) -> Any:
         return self._t("tf2_msgs/msg/TFMessage")(transforms=transforms)
 
     def odometry(
-        self, stamp_ns: int, frame_id: str, child: str, T: NDArray[np.float64], twist: NDArray[np.float64],
-        pose_covariance: NDArray[np.float64], twist_covariance: NDArray[np.float64],
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        child: str,
+        T: NDArray[np.float64],
+        twist: NDArray[np.float64],
+        pose_covariance: NDArray[np.float64],
+        twist_covariance: NDArray[np.float64],
     ) -> Any:
         point = self._t("geometry_msgs/msg/Point")(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3]))
         pose = self._t("geometry_msgs/msg/Pose")(position=point, orientation=self._quaternion(T[:3, :3]))
         tw = self._t("geometry_msgs/msg/Twist")(linear=self._vector(twist[:3]), angular=self._vector(twist[3:]))
         return self._t("nav_msgs/msg/Odometry")(
-            header=self.header(stamp_ns, frame_id), child_frame_id=child,
+            header=self.header(stamp_ns, frame_id),
+            child_frame_id=child,
             pose=self._t("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=pose_covariance.reshape(-1)),
             twist=self._t("geometry_msgs/msg/TwistWithCovariance")(twist=tw, covariance=twist_covariance.reshape(-1)),
         )
 
-    def imu(self, stamp_ns: int, frame_id: str, gyro: NDArray[np.float64], accel: NDArray[np.float64], gyro_var: float, accel_var: float) -> Any:
+    def imu(
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        gyro: NDArray[np.float64],
+        accel: NDArray[np.float64],
+        gyro_var: float,
+        accel_var: float,
+    ) -> Any:
         no_orientation = np.zeros(9)
         no_orientation[0] = -1.0  # REP-145: orientation not provided
         return self._t("sensor_msgs/msg/Imu")(
             header=self.header(stamp_ns, frame_id),
             orientation=self._t("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0),
             orientation_covariance=no_orientation,
-            angular_velocity=self._vector(gyro), angular_velocity_covariance=(np.eye(3) * gyro_var).reshape(-1),
-            linear_acceleration=self._vector(accel), linear_acceleration_covariance=(np.eye(3) * accel_var).reshape(-1),
+            angular_velocity=self._vector(gyro),
+            angular_velocity_covariance=(np.eye(3) * gyro_var).reshape(-1),
+            linear_acceleration=self._vector(accel),
+            linear_acceleration_covariance=(np.eye(3) * accel_var).reshape(-1),
         )
 
 
@@ -144,7 +187,9 @@ class BagWriter:
         self._writer.open()
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self._writer.close()
 
     def add_topic(self, topic: str, msgtype: str, latched: bool = False) -> None:

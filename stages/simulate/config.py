@@ -31,7 +31,9 @@ class ColourNoise(_Strict):
     jpeg: bool = Field(False, description="publish /camera/color/image_raw/compressed (jpeg) instead of raw rgb8")
     jpeg_quality: int = Field(90, ge=10, le=100)
     labelled_glare: float = Field(
-        0.0, ge=0, le=1,
+        0.0,
+        ge=0,
+        le=1,
         description="mechanism check (issue 12), off by default: chance that a LABELLED frame (every "
         "label_every-th) gets large saturated glare patches over soil and plants alike, while its label image "
         "keeps the true class underneath. Only labelled frames are ever affected, so a temporal model can recover "
@@ -42,10 +44,15 @@ class ColourNoise(_Strict):
         "stream of its own: switching it on changes nothing but the patches",
     )
     labelled_glare_min_coverage: float = Field(
-        0.15, gt=0, lt=1, description="smallest fraction of the image a labelled frame's glare patches cover",
+        0.15,
+        gt=0,
+        lt=1,
+        description="smallest fraction of the image a labelled frame's glare patches cover",
     )
     labelled_glare_max_coverage: float = Field(
-        0.30, gt=0, lt=1,
+        0.30,
+        gt=0,
+        lt=1,
         description="largest fraction; each affected frame draws its coverage uniformly between the two",
     )
 
@@ -84,33 +91,43 @@ class DepthNoise(_Strict):
     """
 
     sigma_at_1m: float = Field(
-        0.0025, ge=0,
+        0.0025,
+        ge=0,
         description="depth noise std at 1 m, in metres; scales with z^2 (a disparity error). D435i: 0.08 px "
         "sub-pixel RMS / (f b ~ 21 px m) at 848x480 is ~3.7 mm, ~2.5 mm at 1280x720; 2.5 mm chosen",
     )
     correlated_share: float = Field(
-        0.85, ge=0, le=1,
+        0.85,
+        ge=0,
+        le=1,
         description="share of the noise variance that is spatially correlated (the rest is white, per pixel). "
         "Fitted with correlation_px to the real Kinect v1 residuals' autocorrelation (benchmarks/fit_depth_noise.py)",
     )
     correlation_px: float = Field(
-        5.0, gt=0, le=50,
+        5.0,
+        gt=0,
+        le=50,
         description="1/e length of the correlated noise's autocorrelation, in pixels of a 640-wide image "
         "(scaled with the published width: a smaller image is a resampled sensor image). A stereo matching "
         "window is 7-9 px; fitted with correlated_share to the real Kinect v1 residuals (best: 5 px)",
     )
     baseline_m: float = Field(0.050, gt=0, description="stereo baseline, m (D435i: 50 mm)")
     stereo_focal_px: float = Field(
-        430.0, gt=0, description="focal length of the depth imagers in their native pixels (D435i at 848x480: ~430)",
+        430.0,
+        gt=0,
+        description="focal length of the depth imagers in their native pixels (D435i at 848x480: ~430)",
     )
     disparity_step_px: float = Field(
-        1.0 / 16.0, ge=0,
+        1.0 / 16.0,
+        ge=0,
         description="sub-pixel disparity quantum (0 = none). With f b ~ 21.5 px m, 1/16 px is a depth step of "
         "~2.9 mm at 1 m and ~26 mm at 3 m (the same steps as the real Kinect v1 data show, whose 1/8 px at "
         "f b = 43.5 px m gives 2.9 mm at 1 m)",
     )
     flying_pixels: float = Field(
-        0.5, ge=0, le=1,
+        0.5,
+        ge=0,
+        le=1,
         description="chance that a pixel at a depth edge which is not lost reads a mixed depth, a random blend of "
         "the foreground and background depths around it (the matching window straddles both surfaces), as real "
         "sensors do instead of a clean edge",
@@ -120,7 +137,9 @@ class DepthNoise(_Strict):
     edge_holes: float = Field(0.6, ge=0, le=1, description="chance a pixel at a depth edge (> 3 cm jump) is lost")
     dark_dropout: float = Field(0.25, ge=0, le=1, description="chance a pixel on a dark surface is lost")
     dark_albedo: float = Field(
-        0.05, ge=0, le=1,
+        0.05,
+        ge=0,
+        le=1,
         description="visible albedo below which a surface counts as dark. Low, because the IR projector sees "
         "foliage bright (NIR reflectance ~0.5) even where it is dark green: only wet soil or black plastic drop out",
     )
@@ -141,14 +160,18 @@ class SyncError(_Strict):
     """
 
     colour_depth_offset_ms: float = Field(
-        8.0, ge=-100, le=100,
+        8.0,
+        ge=-100,
+        le=100,
         description="the depth image shows the scene this much later than the colour image it is published with "
         "(negative: earlier); its stamp still matches the colour stamp within 1 ms, so the offset is invisible "
         "in the bag. Unsynchronised D435i colour and depth imagers are up to half a frame apart (+-16 ms at "
         "30 fps, mean |offset| ~8 ms); the real TUM fr1 Kinect pairs are 9-17 ms apart (median 14 ms)",
     )
     camera_odom_offset_ms: float = Field(
-        25.0, ge=0, le=200,
+        25.0,
+        ge=0,
+        le=200,
         description="camera stamps (colour, depth, CameraInfo, labels) lag the robot's clock (odometry, IMU) by "
         "this much: the driver stamps a frame when it arrives over USB after exposure and readout (tens of ms), "
         "not at mid-exposure. Not negative in this model: a stamp is taken after the exposure",
@@ -164,18 +187,30 @@ class CalibrationError(_Strict):
     """
 
     mount_rotation_deg: float = Field(
-        1.0, ge=0, le=20, description="angle of the rotation between published and true camera mount, degrees "
+        1.0,
+        ge=0,
+        le=20,
+        description="angle of the rotation between published and true camera mount, degrees "
         "(a hand-measured or CAD mount is good to ~1 deg)",
     )
     mount_translation_m: float = Field(
-        0.01, ge=0, le=0.5, description="distance between published and true camera optical centre, m (~1 cm by tape)",
+        0.01,
+        ge=0,
+        le=0.5,
+        description="distance between published and true camera optical centre, m (~1 cm by tape)",
     )
     focal_error: float = Field(
-        0.005, ge=0, lt=0.5, description="relative error of the published fx and fy (same sign for both); factory "
+        0.005,
+        ge=0,
+        lt=0.5,
+        description="relative error of the published fx and fy (same sign for both); factory "
         "RealSense calibrations are good to ~0.5 %",
     )
     principal_point_error: float = Field(
-        0.005, ge=0, lt=0.5, description="distance of the published principal point from the true one, as a "
+        0.005,
+        ge=0,
+        lt=0.5,
+        description="distance of the published principal point from the true one, as a "
         "fraction of the image width (0.005 = 3.2 px at 640)",
     )
 
@@ -234,7 +269,9 @@ class SimulateConfig(_Strict):
     fps: float = Field(15.0, description="camera rate, Hz")
     seed: int = 0
     speed: float | None = Field(None, description="robot speed m/s (preset default)")
-    camera_height: float | None = Field(None, gt=0, description="camera mount height above the ground, m (preset default)")
+    camera_height: float | None = Field(
+        None, gt=0, description="camera mount height above the ground, m (preset default)"
+    )
     horizontal_fov_deg: float = Field(69.0, gt=10, lt=170, description="D435i colour HFOV")
     stamp_jitter_ms: float = Field(1.5, ge=0, description="std of camera stamp jitter")
     drop_probability: float = Field(0.0, ge=0, lt=1, description="chance a camera frame is dropped")

@@ -23,8 +23,20 @@ GRAVITY = 9.80665
 # Amplitudes (m, rad) and frequencies (Hz) of the ground-truth wobble per preset. Soil gives the field
 # robot centimetre sway and ~1 degree of roll/pitch; rails keep the glasshouse trolley almost rigid.
 _WOBBLE = {
-    "field": {"sway": (0.03, 0.08), "bounce": (0.004, 1.3), "roll": (0.012, 0.9), "pitch": (0.01, 1.1), "yaw": (0.02, 0.08)},
-    "glasshouse": {"sway": (0.002, 0.1), "bounce": (0.001, 2.0), "roll": (0.002, 1.5), "pitch": (0.002, 1.7), "yaw": (0.002, 0.1)},
+    "field": {
+        "sway": (0.03, 0.08),
+        "bounce": (0.004, 1.3),
+        "roll": (0.012, 0.9),
+        "pitch": (0.01, 1.1),
+        "yaw": (0.02, 0.08),
+    },
+    "glasshouse": {
+        "sway": (0.002, 0.1),
+        "bounce": (0.001, 2.0),
+        "roll": (0.002, 1.5),
+        "pitch": (0.002, 1.7),
+        "yaw": (0.002, 0.1),
+    },
 }
 
 
@@ -46,7 +58,9 @@ class GroundTruth:
     def _wave(self, name: str, t: NDArray[np.float64]) -> NDArray[np.float64]:
         amp, freq, phase = self.wobble[name]
         # Two incommensurate harmonics so the motion is not a pure sine.
-        return amp * (0.8 * np.sin(2 * np.pi * freq * t + phase) + 0.2 * np.sin(2 * np.pi * 2.7 * freq * t + 1.3 * phase))
+        return amp * (
+            0.8 * np.sin(2 * np.pi * freq * t + phase) + 0.2 * np.sin(2 * np.pi * 2.7 * freq * t + 1.3 * phase)
+        )
 
     def pose(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
         t = np.asarray(t, dtype=np.float64)
@@ -77,13 +91,17 @@ class WheelOdometry:
     slipping: NDArray[np.bool_]
 
 
-def simulate_wheel_odometry(gt: GroundTruth, config: SimulateConfig, t_end: float, rng: np.random.Generator) -> WheelOdometry:
+def simulate_wheel_odometry(
+    gt: GroundTruth, config: SimulateConfig, t_end: float, rng: np.random.Generator
+) -> WheelOdometry:
     """Integrate encoder speed and yaw rate the way a differential-drive base controller does."""
     cfg = config.odometry
     dt = 1.0 / cfg.rate_hz
     t = np.arange(0.0, t_end + dt / 2, dt)
     true = gt.body_twist(t)
-    slip = _slip_profile(t, config.preset_value("slip_rate"), cfg.slip_duration, config.preset_value("slip_magnitude"), rng)
+    slip = _slip_profile(
+        t, config.preset_value("slip_rate"), cfg.slip_duration, config.preset_value("slip_magnitude"), rng
+    )
     scale = 1.0 + config.preset_value("scale_error") * rng.choice([-1.0, 1.0])
     v = true[:, 0] * scale * (1.0 + slip) * (1.0 + cfg.speed_noise * rng.standard_normal(len(t)))
     w = true[:, 5] + cfg.yaw_rate_noise * rng.standard_normal(len(t))
@@ -98,7 +116,9 @@ def simulate_wheel_odometry(gt: GroundTruth, config: SimulateConfig, t_end: floa
     return WheelOdometry(t=t, pose=pose, twist=twist, slipping=slip > 0)
 
 
-def _slip_profile(t: NDArray[np.float64], rate: float, mean_duration: float, magnitude: float, rng: np.random.Generator) -> NDArray[np.float64]:
+def _slip_profile(
+    t: NDArray[np.float64], rate: float, mean_duration: float, magnitude: float, rng: np.random.Generator
+) -> NDArray[np.float64]:
     """Relative extra wheel speed: a Poisson train of slip events with exponential lengths."""
     slip = np.zeros(len(t))
     if rate <= 0 or magnitude <= 0 or len(t) == 0:
@@ -186,8 +206,13 @@ class Calibration:
     tf_published: dict[str, NDArray[np.float64]]
 
 
-def perturbed_calibration(K: NDArray[np.float64], tf: dict[str, NDArray[np.float64]], cfg: CalibrationError,
-                          width: int, rng: np.random.Generator) -> Calibration:
+def perturbed_calibration(
+    K: NDArray[np.float64],
+    tf: dict[str, NDArray[np.float64]],
+    cfg: CalibrationError,
+    width: int,
+    rng: np.random.Generator,
+) -> Calibration:
     """The calibration a user would publish: the mount error is a rotation of ``mount_rotation_deg``
     about a random axis and a shift of ``mount_translation_m`` in a random direction, both in the
     optical frame (``T_base_camera_published = T_base_camera @ error``), carried by the
@@ -198,8 +223,9 @@ def perturbed_calibration(K: NDArray[np.float64], tf: dict[str, NDArray[np.float
     sign_draw, angle = rng.random(2)
     axis /= max(float(np.linalg.norm(axis)), 1e-12)
     direction /= max(float(np.linalg.norm(direction)), 1e-12)
-    error = make_pose(Rotation.from_rotvec(axis * np.radians(cfg.mount_rotation_deg)).as_matrix(),
-                      direction * cfg.mount_translation_m)
+    error = make_pose(
+        Rotation.from_rotvec(axis * np.radians(cfg.mount_rotation_deg)).as_matrix(), direction * cfg.mount_translation_m
+    )
     T_base_camera = compose(tf["T_base_camera"], error)
     published = dict(tf)
     published["T_base_camera"] = T_base_camera

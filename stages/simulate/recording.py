@@ -141,7 +141,9 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     name = recording_name(config, job.index)
     path = bag_path(Path(job.out_dir), name, config.format)
     messages = RosMessages(config.format)
-    preview_at = set(np.linspace(0, len(stamps) - 1, job.keep_preview_frames).astype(int)) if job.keep_preview_frames else set()
+    preview_at = (
+        set(np.linspace(0, len(stamps) - 1, job.keep_preview_frames).astype(int)) if job.keep_preview_frames else set()
+    )
     preview: list[dict[str, NDArray[Any]]] = []
     labelled = glare_frames = 0
     with BagWriter(path, config.format, messages) as bag:
@@ -165,14 +167,26 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             depth_view, albedo_view = frame.depth, frame.albedo
             if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
                 T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
-                depth_view, albedo_view = reproject_depth(frame.depth, frame.albedo, K, compose(invert(T_world_depth), T_world_camera))
+                depth_view, albedo_view = reproject_depth(
+                    frame.depth, frame.albedo, K, compose(invert(T_world_depth), T_world_camera)
+                )
             depth_mm = depth_sensor(depth_view, albedo_view, config.depth, sensor_rng)
             is_labelled = k % config.label_every == 0
             if is_labelled and glare_rng.random() < config.colour.labelled_glare:
                 rgb, _ = saturated_glare(rgb, frame.label, glare_coverage, glare_rng)
                 glare_frames += 1
-            _write_frame(bag, messages, config, calibration.K_published, stamp_ns, receive_ns, rgb, depth_mm,
-                         frame.label if is_labelled else None, sensor_rng)
+            _write_frame(
+                bag,
+                messages,
+                config,
+                calibration.K_published,
+                stamp_ns,
+                receive_ns,
+                rgb,
+                depth_mm,
+                frame.label if is_labelled else None,
+                sensor_rng,
+            )
             labelled += int(is_labelled)
             if k in preview_at:
                 preview.append({"rgb": rgb, "depth": depth_mm, "label": frame.label})
@@ -182,13 +196,22 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     true_end = compose(invert(gt.pose(np.array([0.0]))[0]), gt.pose(np.array([wheel.t[-1]]))[0])
     drift = float(np.linalg.norm(wheel.pose[-1][:3, 3] - true_end[:3, 3]))
     return RecordingResult(
-        name=name, path=str(path), frames=len(stamps), labelled=labelled, duration_s=config.duration,
-        slip_fraction=float(wheel.slipping.mean()), wheel_drift_m=drift, preview=preview, glare_frames=glare_frames,
+        name=name,
+        path=str(path),
+        frames=len(stamps),
+        labelled=labelled,
+        duration_s=config.duration,
+        slip_fraction=float(wheel.slipping.mean()),
+        wheel_drift_m=drift,
+        preview=preview,
+        glare_frames=glare_frames,
         truth={
-            "K": calibration.K.tolist(), "T_base_camera": calibration.tf["T_base_camera"].tolist(),
+            "K": calibration.K.tolist(),
+            "T_base_camera": calibration.tf["T_base_camera"].tolist(),
             "K_published": calibration.K_published.tolist(),
             "T_base_camera_published": calibration.tf_published["T_base_camera"].tolist(),
-            "colour_depth_offset_s": depth_offset_s, "camera_odom_offset_s": camera_offset_ns * 1e-9,
+            "colour_depth_offset_s": depth_offset_s,
+            "camera_odom_offset_s": camera_offset_ns * 1e-9,
         },
     )
 
@@ -232,14 +255,28 @@ def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu, camera_offset_ns)
         odom = m.odometry(stamp, FRAMES["odom"], FRAMES["base"], wheel.pose[k], wheel.twist[k], pose_cov, twist_cov)
         items.append((stamp + LATENCY_NS["odom"], len(items), TOPICS["odom"], odom))
         # Ground truth as an RTK/motion-capture system would give it: T_world_base in the scene's world frame.
-        truth = m.odometry(stamp + camera_offset_ns, FRAMES["world"], FRAMES["base"], gt_poses[k], gt_twist[k],
-                           np.zeros((6, 6)), np.zeros((6, 6)))
+        truth = m.odometry(
+            stamp + camera_offset_ns,
+            FRAMES["world"],
+            FRAMES["base"],
+            gt_poses[k],
+            gt_twist[k],
+            np.zeros((6, 6)),
+            np.zeros((6, 6)),
+        )
         items.append((stamp + camera_offset_ns + LATENCY_NS["odom"], len(items), TOPICS["ground_truth"], truth))
     gyro_var, accel_var = config.imu.gyro_noise**2, config.imu.accel_noise**2
     R_imu = T_base_imu[:3, :3].T
     for k, t in enumerate(imu.t):
         stamp = t0 + int(round(t * 1e9))
-        msg = m.imu(stamp, FRAMES["imu"], R_imu @ imu.angular_velocity[k], R_imu @ imu.linear_acceleration[k], gyro_var, accel_var)
+        msg = m.imu(
+            stamp,
+            FRAMES["imu"],
+            R_imu @ imu.angular_velocity[k],
+            R_imu @ imu.linear_acceleration[k],
+            gyro_var,
+            accel_var,
+        )
         items.append((stamp + LATENCY_NS["imu"], len(items), TOPICS["imu"], msg))
     heapq.heapify(items)
     return items
@@ -255,9 +292,15 @@ def _write_frame(bag, m, config, K, stamp_ns, receive_ns, rgb, depth_mm, label, 
     optical = FRAMES["optical"]
     bag.write(TOPICS["camera_info"], receive_ns, m.camera_info(stamp_ns, optical, K, config.width, config.height))
     if config.colour.jpeg:
-        ok, payload = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, config.colour.jpeg_quality])
+        ok, payload = cv2.imencode(
+            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, config.colour.jpeg_quality]
+        )
         assert ok
-        bag.write(TOPICS["color_compressed"], receive_ns, m.compressed_image(stamp_ns, optical, payload.tobytes(), "rgb8; jpeg compressed bgr8"))
+        bag.write(
+            TOPICS["color_compressed"],
+            receive_ns,
+            m.compressed_image(stamp_ns, optical, payload.tobytes(), "rgb8; jpeg compressed bgr8"),
+        )
     else:
         bag.write(TOPICS["color"], receive_ns, m.image(stamp_ns, optical, rgb, "rgb8"))
     # Depth is stamped with the colour frame it is paired with (up to ~1 ms apart), whatever
@@ -277,7 +320,9 @@ def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float6
     return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
 
 
-def _blur_vector(gt: GroundTruth, T_base_camera, K, t: float, exposure_s: float, depth: NDArray[np.float32]) -> tuple[float, float]:  # noqa: ANN001
+def _blur_vector(
+    gt: GroundTruth, T_base_camera, K, t: float, exposure_s: float, depth: NDArray[np.float32]
+) -> tuple[float, float]:  # noqa: ANN001
     """Image motion during the exposure of the scene point on the optical axis (at the median depth)."""
     valid = depth[depth > 0]
     if exposure_s <= 0 or valid.size == 0:

@@ -165,8 +165,15 @@ def _face_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return np.where(norm > 1e-15, face / np.maximum(norm, 1e-300), [0.0, 0.0, 1.0]).astype(np.float32)
 
 
-def render(scene: Scene, T_world_camera: np.ndarray, K: np.ndarray, width: int, height: int,
-           nthreads: int = 0, smooth_normals: bool = True) -> RenderedFrame:
+def render(
+    scene: Scene,
+    T_world_camera: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    nthreads: int = 0,
+    smooth_normals: bool = True,
+) -> RenderedFrame:
     """Cast one ray per pixel centre and gather the hit triangle's attributes.
 
     ``nthreads`` = 0 lets Embree use every core; pass 1 inside a process pool that already keeps
@@ -228,9 +235,17 @@ def _interpolate_normals(smooth: np.ndarray, prim: np.ndarray, uv: np.ndarray) -
     return np.stack([c * inv for c in comps], axis=1)
 
 
-def shade(frame: RenderedFrame, light_dir_world: np.ndarray, ambient: float = 0.35,
-          rng: np.random.Generator | None = None, *, diffuse: float = 0.65, specular: float = 0.6,
-          shininess: float = 40.0, occlusion: float = 0.5) -> np.ndarray:
+def shade(
+    frame: RenderedFrame,
+    light_dir_world: np.ndarray,
+    ambient: float = 0.35,
+    rng: np.random.Generator | None = None,
+    *,
+    diffuse: float = 0.65,
+    specular: float = 0.6,
+    shininess: float = 40.0,
+    occlusion: float = 0.5,
+) -> np.ndarray:
     """Linear radiance [H, W, 3] float32: Lambert plus sky light, Blinn-Phong glints, cheap occlusion.
 
     ``light_dir_world`` points *towards* the light. Glints on waxy leaves and glossy fruit matter: in
@@ -292,8 +307,9 @@ def _occlusion(depth: np.ndarray, amount: float) -> np.ndarray:
     return cv2.exp(behind)
 
 
-def reproject_depth(depth: np.ndarray, albedo: np.ndarray, K: np.ndarray, T_new_old: np.ndarray,
-                    iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def reproject_depth(
+    depth: np.ndarray, albedo: np.ndarray, K: np.ndarray, T_new_old: np.ndarray, iterations: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth and albedo of a rendered frame as a camera moved by ``T_new_old`` sees them.
 
     What a depth image taken a few ms before or after the colour image shows (``SyncError``), without a
@@ -331,6 +347,12 @@ def reproject_depth(depth: np.ndarray, albedo: np.ndarray, K: np.ndarray, T_new_
         z_new = sampled * (r2[0] * (map_u - cx) / fx + r2[1] * (map_v - cy) / fy + r2[2]) + t2
         z_new[sampled <= 0] = 0
         guess = np.where(z_new > 0, z_new, fallback)
-    new_albedo = cv2.remap(np.ascontiguousarray(albedo, np.float32), map_u, map_v, cv2.INTER_NEAREST,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    new_albedo = cv2.remap(
+        np.ascontiguousarray(albedo, np.float32),
+        map_u,
+        map_v,
+        cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     return np.maximum(z_new, f32(0)), new_albedo

@@ -42,12 +42,17 @@ def run(config: SimulateConfig, executor: Executor, progress: Progress) -> Simul
     try:
         jobs = [
             RecordingJob(
-                config, index, str(tmp), keep_preview_frames=PREVIEW_FRAMES if index == 0 and config.preview else 0,
+                config,
+                index,
+                str(tmp),
+                keep_preview_frames=PREVIEW_FRAMES if index == 0 and config.preview else 0,
                 render_threads=0 if config.recordings == 1 else 1,
             )
             for index in range(config.recordings)
         ]
-        results = map_ordered(executor, simulate_recording, jobs, progress=progress, description=f"simulate {config.preset}")
+        results = map_ordered(
+            executor, simulate_recording, jobs, progress=progress, description=f"simulate {config.preset}"
+        )
         _write_manifest(tmp / MANIFEST, config, results)
         replace_directory(tmp, out)
     finally:

@@ -13,8 +13,8 @@ few hundred thousand triangles builds in about a second instead of minutes of pe
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
@@ -74,8 +74,10 @@ class Scene:
             if len(getattr(self, name)) != n:
                 raise ValueError(f"Scene.{name} has {len(getattr(self, name))} rows for {n} triangles")
         if n and int(self.triangle_class.max()) >= len(self.class_names):
-            raise ValueError(f"triangle_class goes up to {self.triangle_class.max()} but only "
-                             f"{len(self.class_names)} class names are given")
+            raise ValueError(
+                f"triangle_class goes up to {self.triangle_class.max()} but only "
+                f"{len(self.class_names)} class names are given"
+            )
 
     @property
     def num_triangles(self) -> int:
@@ -146,8 +148,9 @@ class _Part:
     gloss: np.ndarray
 
 
-def _part(vertices: np.ndarray, triangles: np.ndarray, cls: Any, albedo: np.ndarray, instance: Any,
-          gloss: Any) -> _Part:
+def _part(
+    vertices: np.ndarray, triangles: np.ndarray, cls: Any, albedo: np.ndarray, instance: Any, gloss: Any
+) -> _Part:
     """Broadcast per-object or scalar attributes to one value per triangle."""
     t = len(triangles)
     albedo = np.clip(np.broadcast_to(albedo, (t, 3)), 0.0, 1.0)
@@ -233,10 +236,25 @@ class _Sheets:
     t: np.ndarray  # [N, T1] position across, -1..1
 
 
-def _sheets(base: np.ndarray, fwd: np.ndarray, up: np.ndarray, length: Any, width: Any, *,
-            elevation: Any = 0.0, curl: Any = 0.0, fold: Any = 0.0, twist: Any = 0.0, wave: Any = 0.0,
-            wave_freq: Any = 3.0, profile: tuple[Any, Any] = (0.5, 0.5), petiole: Any = 0.0,
-            n_along: int = 9, n_across: int = 5, rng: np.random.Generator | None = None) -> _Sheets:
+def _sheets(
+    base: np.ndarray,
+    fwd: np.ndarray,
+    up: np.ndarray,
+    length: Any,
+    width: Any,
+    *,
+    elevation: Any = 0.0,
+    curl: Any = 0.0,
+    fold: Any = 0.0,
+    twist: Any = 0.0,
+    wave: Any = 0.0,
+    wave_freq: Any = 3.0,
+    profile: tuple[Any, Any] = (0.5, 0.5),
+    petiole: Any = 0.0,
+    n_along: int = 9,
+    n_across: int = 5,
+    rng: np.random.Generator | None = None,
+) -> _Sheets:
     """Sheets whose midrib is an arc in the (fwd, up) plane and whose half-width follows a beta-like
     profile ``u^a (1-u)^b`` (a = b = 0.5: ellipse; small a: grass blade; a = b = 0: tape).
 
@@ -283,15 +301,22 @@ def _sheets(base: np.ndarray, fwd: np.ndarray, up: np.ndarray, length: Any, widt
     verts = centre[:, :, None] + across[..., None] * side[:, :, None] + lift[..., None] * normal[:, :, None]
 
     rs, cs = _grid_params(n_along, n_across)
-    return _Sheets(verts, _grid_faces(n_along, n_across, n), np.broadcast_to(rs, (n, len(rs))),
-                   np.broadcast_to(cs * 2 - 1, (n, len(cs))))
+    return _Sheets(
+        verts,
+        _grid_faces(n_along, n_across, n),
+        np.broadcast_to(rs, (n, len(rs))),
+        np.broadcast_to(cs * 2 - 1, (n, len(cs))),
+    )
 
 
 def _tubes(path: np.ndarray, radius: Any, n_seg: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Open tubes around polylines [N, M, 3] (stems, strings, rails, stalks, rings)."""
     n, m, _ = path.shape
-    radius = np.broadcast_to(np.asarray(radius, np.float64), (n, m)) if np.ndim(radius) != 1 \
+    radius = (
+        np.broadcast_to(np.asarray(radius, np.float64), (n, m))
+        if np.ndim(radius) != 1
         else np.broadcast_to(np.asarray(radius, np.float64)[:, None], (n, m))
+    )
     tangent = _unit(np.gradient(path, axis=1))
     mean_t = _unit(tangent.mean(1))
     ref = np.where(np.abs(mean_t @ _Z)[:, None] < 0.9, _Z, np.array([1.0, 0.0, 0.0]))
@@ -326,15 +351,30 @@ def _rotations(rotvec: np.ndarray) -> np.ndarray:
 def _boxes(centre: np.ndarray, rotation: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closed boxes (12 triangles each): slabs, gutters, clips, labels."""
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
-    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    faces = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     local = corners[None] * half[:, None]
     n = len(centre)
     return _place(local, centre, rotation), (faces[None] + 8 * np.arange(n)[:, None, None]).reshape(-1, 3)
 
 
-def _horizontal_frames(n: int, rng: np.random.Generator, azimuth: np.ndarray | None = None,
-                       roll_std: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _horizontal_frames(
+    n: int, rng: np.random.Generator, azimuth: np.ndarray | None = None, roll_std: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(fwd, up) pairs: fwd horizontal at ``azimuth``, up = world z rolled about fwd by N(0, roll_std)."""
     az = rng.uniform(0, 2 * np.pi, n) if azimuth is None else azimuth
     fwd = np.stack([np.cos(az), np.sin(az), np.zeros(n)], -1)
@@ -344,9 +384,17 @@ def _horizontal_frames(n: int, rng: np.random.Generator, azimuth: np.ndarray | N
     return fwd, up
 
 
-def _leaf_texture(colour: np.ndarray, sh: _Sheets, rng: np.random.Generator, *, midrib: float = 1.15,
-                  petiole: Any = 0.0, petiole_colour: np.ndarray | None = None, tip: float = 0.0,
-                  grain: float = 0.06) -> np.ndarray:
+def _leaf_texture(
+    colour: np.ndarray,
+    sh: _Sheets,
+    rng: np.random.Generator,
+    *,
+    midrib: float = 1.15,
+    petiole: Any = 0.0,
+    petiole_colour: np.ndarray | None = None,
+    tip: float = 0.0,
+    grain: float = 0.06,
+) -> np.ndarray:
     """Per-triangle leaf albedo: a paler midrib and petiole, optional lighter tip, fine grain.
 
     Why texture at all: photometric odometry and the segmentation nets both need intra-leaf contrast;
@@ -420,13 +468,22 @@ def _soil(params: SceneParams, length_m: float, rng: np.random.Generator) -> tup
     lumps = np.maximum(clod - 0.9, 0.0) ** 1.2
     crumbs = _smooth_noise(shape, 0.7, rng)
     ridge = np.cos(2 * np.pi * Y / params.row_spacing)
-    height = (0.012 * _smooth_noise(shape, 0.3 / cell, rng) + 0.004 * _smooth_noise(shape, 0.05 / cell, rng)
-              + 0.016 * lumps + 0.002 * crumbs + 0.006 * ridge)
+    height = (
+        0.012 * _smooth_noise(shape, 0.3 / cell, rng)
+        + 0.004 * _smooth_noise(shape, 0.05 / cell, rng)
+        + 0.016 * lumps
+        + 0.002 * crumbs
+        + 0.006 * ridge
+    )
     hf = _Heightfield(x0, y0, cell, height)
 
     faces = _grid_faces(nx, ny, 1)
-    bright = (0.10 * _smooth_noise(shape, 0.025 / cell, rng) + 0.2 * lumps + 0.08 * crumbs
-              + 3.0 * (height - ndimage.uniform_filter(height, 5)))
+    bright = (
+        0.10 * _smooth_noise(shape, 0.025 / cell, rng)
+        + 0.2 * lumps
+        + 0.08 * crumbs
+        + 3.0 * (height - ndimage.uniform_filter(height, 5))
+    )
     wet = 1.0 / (1.0 + np.exp(-4.0 * (_smooth_noise(shape, 0.25 / cell, rng) - 1.1)))
     tri_b = bright.ravel()[faces].mean(1)
     tri_wet = wet.ravel()[faces].mean(1)
@@ -450,15 +507,20 @@ def _stones(length_m: float, hf: _Heightfield, rng: np.random.Generator) -> _Par
     """Half-buried stones: small, greyish, lumpy ellipsoids, a few per square metre."""
     n = rng.poisson(5.0 * (length_m + 2.0) * 2 * _SOIL_Y)
     xy = _uniform_xy(n, length_m, rng)
-    radii = rng.uniform(0.006, 0.03, (n, 1)) * np.stack([np.ones(n), rng.uniform(0.6, 1.0, n),
-                                                          rng.uniform(0.35, 0.7, n)], -1)
+    radii = rng.uniform(0.006, 0.03, (n, 1)) * np.stack(
+        [np.ones(n), rng.uniform(0.6, 1.0, n), rng.uniform(0.35, 0.7, n)], -1
+    )
     theta, phi = _sphere_grid(7, 10)
-    bumps = 1.0 + 0.12 * np.cos(2 * phi[None] + rng.uniform(0, 2 * np.pi, (n, 1, 1))) * np.sin(theta[None]) \
+    bumps = (
+        1.0
+        + 0.12 * np.cos(2 * phi[None] + rng.uniform(0, 2 * np.pi, (n, 1, 1))) * np.sin(theta[None])
         + 0.08 * np.cos(3 * theta[None] + rng.uniform(0, 2 * np.pi, (n, 1, 1)))
+    )
     local = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)[None]
     local = local * bumps[..., None] * radii[:, None, None, :]
-    rot = _rotations(np.stack([0.3 * rng.standard_normal(n), 0.3 * rng.standard_normal(n),
-                               rng.uniform(0, 2 * np.pi, n)], -1))
+    rot = _rotations(
+        np.stack([0.3 * rng.standard_normal(n), 0.3 * rng.standard_normal(n), rng.uniform(0, 2 * np.pi, n)], -1)
+    )
     centre = np.column_stack([xy, hf(xy[:, 0], xy[:, 1]) - 0.25 * radii[:, 2]])
     verts = _place(local, centre, rot)
     faces = _grid_faces(7, 11, n)
@@ -474,15 +536,25 @@ def _residue(length_m: float, hf: _Heightfield, rng: np.random.Generator) -> _Pa
     xy = _uniform_xy(n, length_m, rng)
     fwd, up = _horizontal_frames(n, rng, roll_std=0.3)
     base = np.column_stack([xy, hf(xy[:, 0], xy[:, 1]) + 0.002])
-    sh = _sheets(base, fwd, up, rng.uniform(0.03, 0.12, n), rng.uniform(0.003, 0.008, n),
-                 elevation=rng.uniform(0.0, 0.12, n), curl=rng.uniform(0.0, 0.3, n), profile=(0.05, 0.3),
-                 n_along=5, n_across=2)
+    sh = _sheets(
+        base,
+        fwd,
+        up,
+        rng.uniform(0.03, 0.12, n),
+        rng.uniform(0.003, 0.008, n),
+        elevation=rng.uniform(0.0, 0.12, n),
+        curl=rng.uniform(0.0, 0.3, n),
+        profile=(0.05, 0.3),
+        n_along=5,
+        n_across=2,
+    )
     colour = _pick([[0.3, 0.25, 0.15], [0.22, 0.18, 0.11], [0.34, 0.3, 0.2]], n, rng)
     return _sheet_part(sh, 0, _leaf_texture(colour, sh, rng, midrib=1.0), np.full(n, -1), 0.05)
 
 
-def _sugar_beets(params: SceneParams, length_m: float, hf: _Heightfield,
-                 rng: np.random.Generator) -> tuple[list[_Part], int]:
+def _sugar_beets(
+    params: SceneParams, length_m: float, hf: _Heightfield, rng: np.random.Generator
+) -> tuple[list[_Part], int]:
     """Sugar-beet rosettes in rows along x: 6-12 leaves each, older leaves longer, flatter, droopier."""
     k_max = int(np.floor((_SOIL_Y - 0.1) / params.row_spacing))
     rows = params.row_spacing * np.arange(-k_max, k_max + 1)
@@ -507,11 +579,23 @@ def _sugar_beets(params: SceneParams, length_m: float, hf: _Heightfield,
     centre = np.column_stack([px, py, hf(px, py) + 0.004])
     base = centre[plant] + 0.004 * fwd
     petiole = rng.uniform(0.2, 0.35, n)
-    sh = _sheets(base, fwd, up, length, length * rng.uniform(0.45, 0.6, n),
-                 elevation=np.deg2rad(30 + 45 * young + 8 * rng.standard_normal(n)),
-                 curl=(1.3 - 0.8 * young) * rng.uniform(0.7, 1.2, n), fold=rng.uniform(0.1, 0.5, n),
-                 wave=rng.uniform(0.05, 0.2, n), wave_freq=rng.uniform(2.5, 5.0, n), profile=(0.45, 0.55),
-                 petiole=petiole, n_along=11, n_across=7, rng=rng)
+    sh = _sheets(
+        base,
+        fwd,
+        up,
+        length,
+        length * rng.uniform(0.45, 0.6, n),
+        elevation=np.deg2rad(30 + 45 * young + 8 * rng.standard_normal(n)),
+        curl=(1.3 - 0.8 * young) * rng.uniform(0.7, 1.2, n),
+        fold=rng.uniform(0.1, 0.5, n),
+        wave=rng.uniform(0.05, 0.2, n),
+        wave_freq=rng.uniform(2.5, 5.0, n),
+        profile=(0.45, 0.55),
+        petiole=petiole,
+        n_along=11,
+        n_across=7,
+        rng=rng,
+    )
     _keep_above_soil(sh, hf)
     plant_colour = _pick(_BEET, n_plants, rng, 0.1)
     colour = _jitter(plant_colour[plant], rng, 0.06) * (1.0 + 0.15 * young)[:, None]
@@ -527,8 +611,9 @@ def _keep_above_soil(sh: _Sheets, hf: _Heightfield, clearance: float = 0.002) ->
     v[..., 2] = np.maximum(v[..., 2], ground)
 
 
-def _weeds(params: SceneParams, length_m: float, hf: _Heightfield, rng: np.random.Generator,
-           first_id: int) -> list[_Part]:
+def _weeds(
+    params: SceneParams, length_m: float, hf: _Heightfield, rng: np.random.Generator, first_id: int
+) -> list[_Part]:
     """Weeds of three growth forms at ``weed_density`` per m^2, uniformly placed (also inside rows).
 
     Sizes and greens overlap the crop's on purpose: in SB20 weeds are told apart by shape and
@@ -558,23 +643,36 @@ def _per_plant(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return plant, rank
 
 
-def _grass(ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield,
-           rng: np.random.Generator) -> list[_Part]:
+def _grass(
+    ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield, rng: np.random.Generator
+) -> list[_Part]:
     """Grass-like weeds: tufts of thin, arching, twisting blades."""
     plant, _ = _per_plant(rng.integers(3, 10, len(ground)))
     n = len(plant)
     fwd, up = _horizontal_frames(n, rng, roll_std=0.3)
     base = ground[plant] + 0.003 * fwd
-    sh = _sheets(base, fwd, up, 0.08 * size[plant] * rng.uniform(0.5, 1.4, n), rng.uniform(0.003, 0.007, n),
-                 elevation=rng.uniform(0.9, 1.45, n), curl=rng.uniform(0.8, 2.2, n), twist=rng.uniform(-1.5, 1.5, n),
-                 fold=0.3, profile=(0.05, 0.8), n_along=9, n_across=3)
+    sh = _sheets(
+        base,
+        fwd,
+        up,
+        0.08 * size[plant] * rng.uniform(0.5, 1.4, n),
+        rng.uniform(0.003, 0.007, n),
+        elevation=rng.uniform(0.9, 1.45, n),
+        curl=rng.uniform(0.8, 2.2, n),
+        twist=rng.uniform(-1.5, 1.5, n),
+        fold=0.3,
+        profile=(0.05, 0.8),
+        n_along=9,
+        n_across=3,
+    )
     _keep_above_soil(sh, hf)
     colour = _jitter(_pick(_GRASS, len(ground), rng, 0.1)[plant], rng, 0.05)
     return [_sheet_part(sh, 2, _leaf_texture(colour, sh, rng, midrib=1.05, tip=0.2), ids[plant], 0.1)]
 
 
-def _broadleaf(ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield,
-               rng: np.random.Generator) -> list[_Part]:
+def _broadleaf(
+    ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield, rng: np.random.Generator
+) -> list[_Part]:
     """Broadleaf rosette weeds (chenopodium/amaranth-like): few ovate to diamond leaves, low."""
     counts = rng.integers(4, 11, len(ground))
     plant, rank = _per_plant(counts)
@@ -583,18 +681,29 @@ def _broadleaf(ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heigh
     az = rng.uniform(0, 2 * np.pi, len(ground))[plant] + np.deg2rad(137.5) * rank
     fwd, up = _horizontal_frames(n, rng, az, roll_std=0.2)
     length = 0.045 * size[plant] * (1.0 - 0.4 * young) * rng.uniform(0.8, 1.2, n)
-    sh = _sheets(ground[plant] + 0.002 * fwd, fwd, up, length, length * rng.uniform(0.5, 0.85, n),
-                 elevation=np.deg2rad(rng.uniform(15, 45, n) + 30 * young), curl=rng.uniform(0.3, 1.1, n),
-                 fold=rng.uniform(0.0, 0.4, n), profile=(rng.uniform(0.4, 0.9, n), rng.uniform(0.5, 0.9, n)),
-                 petiole=rng.uniform(0.1, 0.3, n), n_along=8, n_across=5)
+    sh = _sheets(
+        ground[plant] + 0.002 * fwd,
+        fwd,
+        up,
+        length,
+        length * rng.uniform(0.5, 0.85, n),
+        elevation=np.deg2rad(rng.uniform(15, 45, n) + 30 * young),
+        curl=rng.uniform(0.3, 1.1, n),
+        fold=rng.uniform(0.0, 0.4, n),
+        profile=(rng.uniform(0.4, 0.9, n), rng.uniform(0.5, 0.9, n)),
+        petiole=rng.uniform(0.1, 0.3, n),
+        n_along=8,
+        n_across=5,
+    )
     _keep_above_soil(sh, hf)
     colour = _jitter(_pick(_BROADLEAF, len(ground), rng, 0.12)[plant], rng, 0.05)
     alb = _leaf_texture(colour, sh, rng, midrib=1.1)
     return [_sheet_part(sh, 2, alb, ids[plant], 0.1)]
 
 
-def _clover(ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield,
-            rng: np.random.Generator) -> list[_Part]:
+def _clover(
+    ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield, rng: np.random.Generator
+) -> list[_Part]:
     """Clover-like weeds: stalks, each ending in three round leaflets with a pale chevron band."""
     plant, _ = _per_plant(rng.integers(2, 7, len(ground)))
     n_stalk = len(plant)
@@ -606,16 +715,33 @@ def _clover(ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfi
     path = ground[plant][:, None] + s * reach[:, None, None] * dirn + (np.sin(s * np.pi / 2) * lift[:, None, None]) * _Z
     sv, sf = _tubes(path, 0.0008, 4)
     colour_plant = _pick(_CLOVER, len(ground), rng, 0.1)
-    stalks = _part(sv, sf, 2, np.repeat(colour_plant[plant] * 1.3, len(sf) // n_stalk, 0), np.repeat(ids[plant], len(sf) // n_stalk), 0.05)
+    stalks = _part(
+        sv,
+        sf,
+        2,
+        np.repeat(colour_plant[plant] * 1.3, len(sf) // n_stalk, 0),
+        np.repeat(ids[plant], len(sf) // n_stalk),
+        0.05,
+    )
 
     stalk = np.repeat(np.arange(n_stalk), 3)
     n = len(stalk)
     leaf_az = az[stalk] + np.tile([0.0, 2 * np.pi / 3, 4 * np.pi / 3], n_stalk) + 0.15 * rng.standard_normal(n)
     fwd, up = _horizontal_frames(n, rng, leaf_az, roll_std=0.2)
     length = 0.013 * size[plant][stalk] * rng.uniform(0.8, 1.2, n)
-    sh = _sheets(path[stalk, -1], fwd, up, length, length * rng.uniform(0.85, 1.05, n),
-                 elevation=rng.uniform(-0.1, 0.4, n), curl=rng.uniform(0.0, 0.4, n), fold=0.25,
-                 profile=(0.45, 0.45), n_along=6, n_across=5)
+    sh = _sheets(
+        path[stalk, -1],
+        fwd,
+        up,
+        length,
+        length * rng.uniform(0.85, 1.05, n),
+        elevation=rng.uniform(-0.1, 0.4, n),
+        curl=rng.uniform(0.0, 0.4, n),
+        fold=0.25,
+        profile=(0.45, 0.45),
+        n_along=6,
+        n_across=5,
+    )
     _keep_above_soil(sh, hf)
     colour = colour_plant[plant][stalk]
     alb = _leaf_texture(colour, sh, rng, midrib=1.0).reshape(n, -1, 3)
@@ -726,10 +852,23 @@ def _pepper_leaves(stems: _Stems, rng: np.random.Generator) -> _Part:
     base = _on_stem(stems, stem, z) + (0.006 + shoot)[:, None] * fwd - (0.3 * shoot)[:, None] * _Z
     youth = np.clip((z - (stems.top[stem] - 0.35)) / 0.35, 0, 1)  # 1 at the growing tip
     length = rng.uniform(0.12, 0.22, n) * (1.0 - 0.45 * youth)
-    sh = _sheets(base, fwd, up, length, length * 0.75 * rng.uniform(0.5, 0.7, n),
-                 elevation=rng.uniform(-0.6, 1.0, n), curl=rng.uniform(0.3, 1.6, n), fold=rng.uniform(-0.3, 0.4, n),
-                 wave=rng.uniform(0.0, 0.1, n), profile=(rng.uniform(0.35, 0.55, n), 0.65), petiole=0.25,
-                 twist=0.3 * rng.standard_normal(n), n_along=10, n_across=5, rng=rng)
+    sh = _sheets(
+        base,
+        fwd,
+        up,
+        length,
+        length * 0.75 * rng.uniform(0.5, 0.7, n),
+        elevation=rng.uniform(-0.6, 1.0, n),
+        curl=rng.uniform(0.3, 1.6, n),
+        fold=rng.uniform(-0.3, 0.4, n),
+        wave=rng.uniform(0.0, 0.1, n),
+        profile=(rng.uniform(0.35, 0.55, n), 0.65),
+        petiole=0.25,
+        twist=0.3 * rng.standard_normal(n),
+        n_along=10,
+        n_across=5,
+        rng=rng,
+    )
     colour = _pick(_LEAF, n, rng, 0.12) * (1.0 + 0.35 * youth)[:, None]
     old = rng.random(n) < 0.04
     colour[old] = _pick([[0.2, 0.24, 0.05], [0.15, 0.2, 0.04]], int(old.sum()), rng)
@@ -741,18 +880,21 @@ def _growing_media(length_m: float, rng: np.random.Generator) -> _Part:
     """The hanging gutter and the white-wrapped rock-wool slabs the row grows from (z ~ 0.2-0.32 m)."""
     x_slab = np.arange(-1.0, length_m + 1.0, 1.0) + 0.5
     n = len(x_slab)
-    centre = np.concatenate([np.column_stack([x_slab, np.full(n, _ROW_Y), np.full(n, 0.29)]),
-                             [[(length_m) / 2, _ROW_Y, 0.235]]])
-    half = np.concatenate([np.column_stack([np.full(n, 0.49), np.full(n, 0.075), np.full(n, 0.04)]),
-                           [[(length_m + 2) / 2, 0.11, 0.015]]])
+    centre = np.concatenate(
+        [np.column_stack([x_slab, np.full(n, _ROW_Y), np.full(n, 0.29)]), [[(length_m) / 2, _ROW_Y, 0.235]]]
+    )
+    half = np.concatenate(
+        [np.column_stack([np.full(n, 0.49), np.full(n, 0.075), np.full(n, 0.04)]), [[(length_m + 2) / 2, 0.11, 0.015]]]
+    )
     rot = np.repeat(np.eye(3)[None], n + 1, 0)
     v, f = _boxes(centre, rot, half)
     colour = np.vstack([_pick([[0.6, 0.6, 0.58], [0.55, 0.56, 0.55]], n, rng, 0.05), [[0.25, 0.25, 0.26]]])
     return _part(v, f, 0, np.repeat(colour, 12, 0), -1, 0.3)
 
 
-def _pepper_blobs(n: int, rng: np.random.Generator, n_theta: int = 14, n_phi: int = 16
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pepper_blobs(
+    n: int, rng: np.random.Generator, n_theta: int = 14, n_phi: int = 16
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pepper-shaped local grids (top at +z): blocky, 3-4 lobed, tapered, dimpled where the stalk sits.
 
     Returns local vertices [n, nt, nphi+1, 3], per-vertex theta and phi (for ripeness patterns).
@@ -766,7 +908,7 @@ def _pepper_blobs(n: int, rng: np.random.Generator, n_theta: int = 14, n_phi: in
     lobe_amp = rng.uniform(0.05, 0.13, n)[:, None, None]
     taper = np.where(pointed, 0.6, rng.uniform(0.1, 0.3, n))[:, None, None]
     st, ct = np.sin(theta)[None], np.cos(theta)[None]
-    m = (1 + lobe_amp * np.cos(lobes * phi[None] + rng.uniform(0, 2 * np.pi, (n, 1, 1))) * st**0.5)
+    m = 1 + lobe_amp * np.cos(lobes * phi[None] + rng.uniform(0, 2 * np.pi, (n, 1, 1))) * st**0.5
     m = m * (1 - taper * (1 - ct) / 2) * (1 + 0.12 * ct * st)  # broad shoulders, narrower bottom
     z = np.broadcast_to(ct - 0.35 * np.exp(-((theta[None] / 0.45) ** 2)), m.shape)  # dimple at the top
     local = np.stack([m * st * np.cos(phi[None]), m * st * np.sin(phi[None]), z], -1)
@@ -774,13 +916,17 @@ def _pepper_blobs(n: int, rng: np.random.Generator, n_theta: int = 14, n_phi: in
     return local, np.broadcast_to(theta, local.shape[:3]), np.broadcast_to(phi, local.shape[:3])
 
 
-def _fruit_albedo(n: int, faces: np.ndarray, theta: np.ndarray, phi: np.ndarray,
-                  rng: np.random.Generator) -> np.ndarray:
+def _fruit_albedo(
+    n: int, faces: np.ndarray, theta: np.ndarray, phi: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """Ripeness: green (most, leaf-coloured), yellow, orange, red, or patchily turning (mixed)."""
     kind = rng.choice(5, n, p=[0.42, 0.15, 0.06, 0.22, 0.15])
     green = _pick(_FRUIT["green"], n, rng, 0.1)
-    ripe = np.select([(kind == 1)[:, None], (kind == 2)[:, None]], [_pick(_FRUIT["yellow"], n, rng, 0.1), _pick(_FRUIT["orange"], n, rng, 0.1)],
-                     _pick(_FRUIT["red"], n, rng, 0.1))
+    ripe = np.select(
+        [(kind == 1)[:, None], (kind == 2)[:, None]],
+        [_pick(_FRUIT["yellow"], n, rng, 0.1), _pick(_FRUIT["orange"], n, rng, 0.1)],
+        _pick(_FRUIT["red"], n, rng, 0.1),
+    )
     th = theta.reshape(n, -1)
     ph = phi.reshape(n, -1)
     f_local = faces[: len(faces) // n]
@@ -793,8 +939,7 @@ def _fruit_albedo(n: int, faces: np.ndarray, theta: np.ndarray, phi: np.ndarray,
     return (alb * shine).reshape(-1, 3)
 
 
-def _peppers(params: SceneParams, stems: _Stems, rng: np.random.Generator,
-             first_id: int) -> tuple[list[_Part], int]:
+def _peppers(params: SceneParams, stems: _Stems, rng: np.random.Generator, first_id: int) -> tuple[list[_Part], int]:
     """Fruit hanging on short peduncles from stem nodes, tilted, at 0.38-1.5 m (where the harvest is)."""
     plants = np.unique(stems.plant)
     per_plant = rng.poisson(params.fruit_per_plant, len(plants))
@@ -874,8 +1019,7 @@ def _clips(stems: _Stems, rng: np.random.Generator, c: float) -> _Part | None:
     centre = _on_stem(stems, stem, z)
     ang = np.linspace(0, 2 * np.pi, 13)[None, :, None]
     r = rng.uniform(0.012, 0.02, n)[:, None, None]
-    path = centre[:, None] + r * (np.cos(ang) * [1, 0, 0] + np.sin(ang) * [0, 1, 0]) \
-        + 0.004 * np.sin(3 * ang) * _Z
+    path = centre[:, None] + r * (np.cos(ang) * [1, 0, 0] + np.sin(ang) * [0, 1, 0]) + 0.004 * np.sin(3 * ang) * _Z
     v, f = _tubes(path, rng.uniform(0.0025, 0.004, n), 6)
     colour = _pick([[0.55, 0.04, 0.03], [0.7, 0.5, 0.03], [0.1, 0.3, 0.08], [0.7, 0.7, 0.68]], n, rng, 0.08)
     return _part(v, f, 0, np.repeat(colour, len(f) // n, 0), -1, 0.5)
@@ -887,10 +1031,21 @@ def _tapes(n: int, length_m: float, rng: np.random.Generator) -> _Part | None:
         return None
     top = np.stack([rng.uniform(-1, length_m + 1, n), rng.uniform(0.42, 0.75, n), rng.uniform(0.9, 2.1, n)], -1)
     down = _unit(np.column_stack([0.2 * rng.standard_normal((n, 2)), -np.ones(n)]))
-    up_hint = _unit(np.cross(down, np.column_stack([np.cos(a := rng.uniform(0, 2 * np.pi, n)), np.sin(a), np.zeros(n)])))
-    sh = _sheets(top, down, up_hint, rng.uniform(0.1, 0.4, n), rng.uniform(0.015, 0.03, n),
-                 curl=0.3 * rng.standard_normal(n), twist=rng.uniform(-4, 4, n), profile=(0.0, 0.0),
-                 n_along=10, n_across=2)
+    up_hint = _unit(
+        np.cross(down, np.column_stack([np.cos(a := rng.uniform(0, 2 * np.pi, n)), np.sin(a), np.zeros(n)]))
+    )
+    sh = _sheets(
+        top,
+        down,
+        up_hint,
+        rng.uniform(0.1, 0.4, n),
+        rng.uniform(0.015, 0.03, n),
+        curl=0.3 * rng.standard_normal(n),
+        twist=rng.uniform(-4, 4, n),
+        profile=(0.0, 0.0),
+        n_along=10,
+        n_across=2,
+    )
     colour = _pick([[0.55, 0.04, 0.03], [0.7, 0.5, 0.03], [0.7, 0.7, 0.68], [0.03, 0.1, 0.5]], n, rng, 0.08)
     return _sheet_part(sh, 0, _leaf_texture(colour, sh, rng, midrib=1.0, grain=0.03), np.full(n, -1), 0.5)
 
@@ -900,8 +1055,9 @@ def _labels(n: int, length_m: float, rng: np.random.Generator) -> _Part | None:
     if n == 0:
         return None
     centre = np.stack([rng.uniform(-1, length_m + 1, n), rng.uniform(0.45, 0.6, n), rng.uniform(0.5, 1.7, n)], -1)
-    rot = _rotations(np.column_stack([0.3 * rng.standard_normal(n), 0.2 * rng.standard_normal(n),
-                                      0.4 * rng.standard_normal(n)]))
+    rot = _rotations(
+        np.column_stack([0.3 * rng.standard_normal(n), 0.2 * rng.standard_normal(n), 0.4 * rng.standard_normal(n)])
+    )
     half = np.column_stack([rng.uniform(0.02, 0.05, n), np.full(n, 0.0008), rng.uniform(0.01, 0.03, n)])
     v, f = _boxes(centre, rot, half)
     colour = _pick([[0.75, 0.75, 0.72], [0.7, 0.5, 0.03], [0.6, 0.06, 0.04], [0.65, 0.25, 0.02]], n, rng, 0.05)
@@ -932,22 +1088,36 @@ def _next_row(params: SceneParams, length_m: float, rng: np.random.Generator) ->
     Y = _NEXT_ROW_Y + 0.08 * _smooth_noise((nx, nz), 3.0, rng) + 0.03 * _smooth_noise((nx, nz), 0.8, rng)
     faces = _grid_faces(nx, nz, 1)
     lit = _smooth_noise((nx, nz), 1.2, rng).ravel()[faces].mean(1)
-    colour = np.array([0.03, 0.09, 0.02]) * np.exp(0.35 * np.tanh(lit) + 0.1 * rng.standard_normal((len(faces),)))[:, None]
+    colour = (
+        np.array([0.03, 0.09, 0.02]) * np.exp(0.35 * np.tanh(lit) + 0.1 * rng.standard_normal((len(faces),)))[:, None]
+    )
     wall = _part(np.stack([X, Y, Z], -1), faces, 0, colour, -1, 0.05)
 
     n = rng.poisson(70.0 * (length_m + 2) * 2.2)
     base = np.stack([rng.uniform(-1, length_m + 1, n), rng.uniform(1.3, 1.6, n), rng.uniform(0.3, 2.3, n)], -1)
     fwd, up = _horizontal_frames(n, rng, roll_std=0.9)
     length = rng.uniform(0.1, 0.2, n)
-    sh = _sheets(base, fwd, up, length, 0.4 * length, elevation=rng.uniform(-0.3, 0.6, n),
-                 curl=rng.uniform(0.3, 1.4, n), profile=(0.5, 0.6), n_along=5, n_across=3)
+    sh = _sheets(
+        base,
+        fwd,
+        up,
+        length,
+        0.4 * length,
+        elevation=rng.uniform(-0.3, 0.6, n),
+        curl=rng.uniform(0.3, 1.4, n),
+        profile=(0.5, 0.6),
+        n_along=5,
+        n_across=3,
+    )
     leaves = _sheet_part(sh, 0, _leaf_texture(_pick(_LEAF, n, rng, 0.15), sh, rng, midrib=1.15), np.full(n, -1), 0.2)
 
     parts = [wall, leaves]
     nf = rng.poisson(0.25 * params.fruit_per_plant * (length_m + 2))
     if nf:
         local, theta, phi = _pepper_blobs(nf, rng, 10, 12)
-        centre = np.stack([rng.uniform(-1, length_m + 1, nf), rng.uniform(1.4, 1.52, nf), rng.uniform(0.5, 1.7, nf)], -1)
+        centre = np.stack(
+            [rng.uniform(-1, length_m + 1, nf), rng.uniform(1.4, 1.52, nf), rng.uniform(0.5, 1.7, nf)], -1
+        )
         rot = _rotations(np.column_stack([0.3 * rng.standard_normal((nf, 2)), rng.uniform(0, 2 * np.pi, nf)]))
         faces_f = _grid_faces(local.shape[1], local.shape[2], nf)
         alb = _fruit_albedo(nf, faces_f, theta, phi, rng)

@@ -43,7 +43,9 @@ class ColourState:
             return cls()
         spread = np.sqrt(5.0)
         wb = rng.standard_normal(3) * cfg.white_balance_drift * spread
-        return cls(float(rng.standard_normal() * cfg.exposure_drift * spread), (float(wb[0]), float(wb[1]), float(wb[2])))
+        return cls(
+            float(rng.standard_normal() * cfg.exposure_drift * spread), (float(wb[0]), float(wb[1]), float(wb[2]))
+        )
 
 
 def advance_colour_state(state: ColourState, cfg: ColourNoise, dt: float, rng: np.random.Generator) -> ColourState:
@@ -63,8 +65,9 @@ def advance_colour_state(state: ColourState, cfg: ColourNoise, dt: float, rng: n
     return replace(state, exposure=float(exposure), white_balance=(float(wb[0]), float(wb[1]), float(wb[2])))
 
 
-def colour_sensor(radiance: np.ndarray, state: ColourState, cfg: ColourNoise, blur_px: tuple[float, float],
-                  rng: np.random.Generator) -> np.ndarray:
+def colour_sensor(
+    radiance: np.ndarray, state: ColourState, cfg: ColourNoise, blur_px: tuple[float, float], rng: np.random.Generator
+) -> np.ndarray:
     """Linear radiance [H, W, 3] -> published RGB uint8 [H, W, 3].
 
     ``blur_px`` is the image-space motion (du, dv) of the scene during the exposure, in pixels.
@@ -286,8 +289,9 @@ def _edge_shadow(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 SATURATED = 255  #: the value all three channels of a glare-patch pixel have
 
 
-def saturated_glare(rgb: np.ndarray, label: np.ndarray, coverage: tuple[float, float],
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def saturated_glare(
+    rgb: np.ndarray, label: np.ndarray, coverage: tuple[float, float], rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Over-exposed patches on a published image: (new rgb, mask of the patch pixels).
 
     Several large, randomly elongated blobs (half of them centred on plant pixels, so the plants are

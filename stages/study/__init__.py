@@ -6,5 +6,14 @@ from stages.study.run import StudyError, StudySummary, check_models, run, write_
 
 Config = StudyConfig
 
-__all__ = ["ARMS", "STEPS", "Config", "StudyConfig", "StudyError", "StudySummary", "check_models", "run",
-           "write_identity_registration"]
+__all__ = [
+    "ARMS",
+    "STEPS",
+    "Config",
+    "StudyConfig",
+    "StudyError",
+    "StudySummary",
+    "check_models",
+    "run",
+    "write_identity_registration",
+]

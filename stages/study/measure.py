@@ -38,13 +38,21 @@ EVALUATIONS: dict[str, tuple[str, str | None]] = {
     "st-atte-identity": ("st-atte-identity", "identity"),
     "st-atte@identity": ("st-atte", "identity"),
 }
-DISPLAY = {"unet": "UNet (still image)", "t-atte": "T-Atte", "st-atte": "ST-Atte",
-           "st-atte-identity": "ST-Atte, Δ = I (ablation, trained and tested)",
-           "st-atte@identity": "ST-Atte trained with Δ, tested with Δ = I"}
+DISPLAY = {
+    "unet": "UNet (still image)",
+    "t-atte": "T-Atte",
+    "st-atte": "ST-Atte",
+    "st-atte-identity": "ST-Atte, Δ = I (ablation, trained and tested)",
+    "st-atte@identity": "ST-Atte trained with Δ, tested with Δ = I",
+}
 #: Paired differences reported: name -> (a, b) meaning a - b.
-DIFFERENCES = {"st-atte - t-atte": ("st-atte", "t-atte"), "st-atte-identity - t-atte": ("st-atte-identity", "t-atte"),
-               "t-atte - unet": ("t-atte", "unet"), "st-atte - unet": ("st-atte", "unet"),
-               "st-atte - st-atte@identity": ("st-atte", "st-atte@identity")}
+DIFFERENCES = {
+    "st-atte - t-atte": ("st-atte", "t-atte"),
+    "st-atte-identity - t-atte": ("st-atte-identity", "t-atte"),
+    "t-atte - unet": ("t-atte", "unet"),
+    "st-atte - unet": ("st-atte", "unet"),
+    "st-atte - st-atte@identity": ("st-atte", "st-atte@identity"),
+}
 REGIONS = ("affected", "overall", "clean")
 #: An interval "excludes 0" only beyond ±0.05 IoU points, the tables' resolution: the ablation and T-Atte compute the
 #: same function, and float summation order alone makes their scores differ by ~1e-5.
@@ -54,15 +62,19 @@ METRICS = ("wiou", "miou")
 
 def confusion(pred: np.ndarray, label: np.ndarray, k: int) -> np.ndarray:
     """``M[gt, pred]`` over the labelled pixels (255 = not annotated), by training's own ``models.metrics``."""
-    return confusion_matrix(torch.from_numpy(np.ascontiguousarray(pred)), torch.from_numpy(np.ascontiguousarray(label)),
-                            k).numpy()
+    return confusion_matrix(
+        torch.from_numpy(np.ascontiguousarray(pred)), torch.from_numpy(np.ascontiguousarray(label)), k
+    ).numpy()
 
 
 def scores(matrices: np.ndarray, weights: np.ndarray) -> dict[str, np.ndarray]:
     """wIoU, mIoU and per-class IoU (NaN where undefined) of ``matrices [..., K, K]``, as evaluate computes them."""
     iou, defined = class_iou(matrices)
-    return {"wiou": evaluate_scores(matrices, weights, "wiou"), "miou": evaluate_scores(matrices, weights, "miou"),
-            "iou": np.where(defined, iou, np.nan)}
+    return {
+        "wiou": evaluate_scores(matrices, weights, "wiou"),
+        "miou": evaluate_scores(matrices, weights, "miou"),
+        "iou": np.where(defined, iou, np.nan),
+    }
 
 
 def bootstrap_counts(n: int, resamples: int, seed: int) -> np.ndarray:
@@ -103,14 +115,16 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
             raise StudyError(
                 f"{config.model_dir(arm)} was trained on other samples than {config.path('sequences')} (sequences "
                 f"fingerprint {trained_on} vs {fingerprint}): its eval images may have been training data. Re-run "
-                f"`croptrail study --preset {config.preset} --start-at train`.")
+                f"`croptrail study --preset {config.preset} --start-at train`."
+            )
     sizes = {tuple(int(v) for v in m["size"]) for m in metas.values()}
     classes = {tuple(m["classes"]) for m in metas.values()}
     weight_sets = {tuple(round(float(w), 9) for w in m["class_weights"]) for m in metas.values()}
     if len(sizes) != 1 or len(classes) != 1 or len(weight_sets) != 1:
         raise StudyError(
             f"the study's four models disagree on input size, classes or class weights ({sorted(sizes)}, {sorted(classes)}): "
-            f"they were not trained together. Re-run `croptrail study --preset {config.preset} --start-at train`.")
+            f"they were not trained together. Re-run `croptrail study --preset {config.preset} --start-at train`."
+        )
     size = sizes.pop()
     class_names = list(classes.pop())
     k = len(class_names)
@@ -127,8 +141,9 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
     extra: dict[str, Any] = {}
     for row, (arm, registration) in EVALUATIONS.items():
         model = ARMS[arm][0]
-        source = SequenceSource(config.path("raw"), config.path("sequences"), stores[registration], SPACING, "eval",
-                                config.odometry)
+        source = SequenceSource(
+            config.path("raw"), config.path("sequences"), stores[registration], SPACING, "eval", config.odometry
+        )
         dataset = SequenceDataset(source, size, last_only=model == "unet", transform=ToNetworkSize(size))
         if len(dataset) == 0:
             raise StudyError(f"{config.path('sequences')}/{SPACING} has no eval sample: nothing to measure.")
@@ -195,8 +210,10 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
                 d = draws[(a, region, metric)] - draws[(b, region, metric)]
                 lo, hi = interval(d, config.confidence)
                 differences[name][region][metric] = {
-                    "difference": rows[a][region][metric] - rows[b][region][metric], "interval": [lo, hi],
-                    "excludes_zero": bool(lo > RESOLUTION or hi < -RESOLUTION)}
+                    "difference": rows[a][region][metric] - rows[b][region][metric],
+                    "interval": [lo, hi],
+                    "excludes_zero": bool(lo > RESOLUTION or hi < -RESOLUTION),
+                }
 
     masks = extra["masks"]
     identical = float((preds_of["st-atte-identity"] == preds_of["t-atte"]).mean())
@@ -204,18 +221,37 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
     metric = "wiou" if config.preset == "field" else "miou"
     verdict = _verdict(rows, differences, metric, config)
     return {
-        "preset": config.preset, "metric": metric, "classes": class_names, "class_weights": weights.tolist(),
-        "eval_images": n, "eval_recordings": sorted({str(r) for r in _recordings_of(config, reference_samples)}),
-        "bootstrap": {"resamples": config.bootstrap, "seed": config.bootstrap_seed, "confidence": config.confidence,
-                      "paired_by": "eval image (one set of resampled indices for every model)"},
-        "rows": rows, "differences": differences, "verdict": verdict,
+        "preset": config.preset,
+        "metric": metric,
+        "classes": class_names,
+        "class_weights": weights.tolist(),
+        "eval_images": n,
+        "eval_recordings": sorted({str(r) for r in _recordings_of(config, reference_samples)}),
+        "bootstrap": {
+            "resamples": config.bootstrap,
+            "seed": config.bootstrap_seed,
+            "confidence": config.confidence,
+            "paired_by": "eval image (one set of resampled indices for every model)",
+        },
+        "rows": rows,
+        "differences": differences,
+        "verdict": verdict,
         "diagnostics": {
-            "affected_share_of_labelled_pixels": float(rows["unet"]["affected"]["pixels"] / max(1, rows["unet"]["overall"]["pixels"])),
+            "affected_share_of_labelled_pixels": float(
+                rows["unet"]["affected"]["pixels"] / max(1, rows["unet"]["overall"]["pixels"])
+            ),
             "images_with_affected_pixels": int((masks.reshape(n, -1).any(1)).sum()),
-            "last_pair_frame_gap": {"mean": float(extra["gaps"].mean()), "min": int(extra["gaps"].min()),
-                                    "max": int(extra["gaps"].max())},
-            "last_pair_motion_px_at_network_input": {"mean": float(np.nanmean(motion)), "median": float(np.nanmedian(motion)),
-                                                     "min": float(np.nanmin(motion)), "max": float(np.nanmax(motion))},
+            "last_pair_frame_gap": {
+                "mean": float(extra["gaps"].mean()),
+                "min": int(extra["gaps"].min()),
+                "max": int(extra["gaps"].max()),
+            },
+            "last_pair_motion_px_at_network_input": {
+                "mean": float(np.nanmean(motion)),
+                "median": float(np.nanmedian(motion)),
+                "min": float(np.nanmin(motion)),
+                "max": float(np.nanmax(motion)),
+            },
             "network_input": list(size),
             "ablation_predictions_identical_to_t_atte": identical,
         },
@@ -242,6 +278,12 @@ def _verdict(rows: dict[str, Any], differences: dict[str, Any], metric: str, con
         "ablation_within_t_interval": bool(t_lo <= ablation <= t_hi),
         "ablation_minus_t_interval_contains_zero": not abl["excludes_zero"],
     }
-    return {"checks": checks, "target_met": bool(checks["st_minus_t_at_least_target"] and checks["st_minus_t_interval_excludes_zero"]
-                                                 and checks["ablation_within_t_interval"]),
-            "target_gain_points": config.target_gain}
+    return {
+        "checks": checks,
+        "target_met": bool(
+            checks["st_minus_t_at_least_target"]
+            and checks["st_minus_t_interval_excludes_zero"]
+            and checks["ablation_within_t_interval"]
+        ),
+        "target_gain_points": config.target_gain,
+    }

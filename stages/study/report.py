@@ -44,12 +44,22 @@ def markdown(results: dict[str, Any], config: StudyConfig) -> str:
         "|---|---:|---:|---:|",
     ]
     for row in results["rows"].values():
-        lines.append(f"| {row['display']} | " + " | ".join(_cell(row[r][metric], row[r][f"{metric}_interval"])
-                                                        for r in ("affected", "overall", "clean")) + " |")
-    lines += ["", f"Paired differences, {name} points [{conf} % interval] (* = the interval excludes 0):", "",
-              "| difference | affected | overall | unaffected |", "|---|---:|---:|---:|"]
+        lines.append(
+            f"| {row['display']} | "
+            + " | ".join(_cell(row[r][metric], row[r][f"{metric}_interval"]) for r in ("affected", "overall", "clean"))
+            + " |"
+        )
+    lines += [
+        "",
+        f"Paired differences, {name} points [{conf} % interval] (* = the interval excludes 0):",
+        "",
+        "| difference | affected | overall | unaffected |",
+        "|---|---:|---:|---:|",
+    ]
     for label, entry in results["differences"].items():
-        lines.append(f"| {label} | " + " | ".join(_diff(entry[r][metric]) for r in ("affected", "overall", "clean")) + " |")
+        lines.append(
+            f"| {label} | " + " | ".join(_diff(entry[r][metric]) for r in ("affected", "overall", "clean")) + " |"
+        )
     v = results["verdict"]
     checks = v["checks"]
     yes = {True: "yes", False: "**no**"}
@@ -73,9 +83,10 @@ def markdown(results: dict[str, Any], config: StudyConfig) -> str:
         f"frame gap {d['last_pair_frame_gap']['min']}-{d['last_pair_frame_gap']['max']} (mean {d['last_pair_frame_gap']['mean']:.1f})",
         f"- ablation predictions identical to T-Atte's: {100 * d['ablation_predictions_identical_to_t_atte']:.2f} % of pixels",
         f"- Δ from the `{config.odometry}` poses; spacing random (δ ~ U{{1..6}}), N = 5",
-        f"- training seconds per model: " + ", ".join(f"{k} {v:.0f}" for k, v in results["train_seconds"].items()),
+        "- training seconds per model: " + ", ".join(f"{k} {v:.0f}" for k, v in results["train_seconds"].items()),
         f"- study wall time {results['seconds'] / 60:.1f} min (steps: "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in results["step_seconds"].items()) + ")",
+        + ", ".join(f"{k} {v:.0f} s" for k, v in results["step_seconds"].items())
+        + ")",
         f"- load average: {results['load']['start_1min']} at the start; 1/5/15 min {results['load']['end_1min_5min_15min']} "
         f"at the end, on {results['load']['cpus']} CPUs",
         f"- croptrail {results['software']}",
@@ -95,27 +106,44 @@ def figure(path: Any, results: dict[str, Any]) -> None:
     metric = results["metric"]
     rows = results["rows"]
     names = list(rows)
-    labels = {"unet": "UNet", "t-atte": "T-Atte", "st-atte": "ST-Atte", "st-atte-identity": "ST-Atte\nΔ = I (ablation)",
-              "st-atte@identity": "ST-Atte\ntested Δ = I"}
+    labels = {
+        "unet": "UNet",
+        "t-atte": "T-Atte",
+        "st-atte": "ST-Atte",
+        "st-atte-identity": "ST-Atte\nΔ = I (ablation)",
+        "st-atte@identity": "ST-Atte\ntested Δ = I",
+    }
     x = np.arange(len(names))
     width = 0.38
     fig, ax = plt.subplots(figsize=(8.2, 4.0))
     highest = 0.0
-    for offset, region, colour, title in ((-width / 2, "affected", "#d95f02", "affected pixels (glare)"),
-                                          (width / 2, "overall", "#1b9e77", "all labelled pixels")):
+    for offset, region, colour, title in (
+        (-width / 2, "affected", "#d95f02", "affected pixels (glare)"),
+        (width / 2, "overall", "#1b9e77", "all labelled pixels"),
+    ):
         values = np.array([100 * rows[n][region][metric] for n in names])
         lo = np.array([100 * rows[n][region][f"{metric}_interval"][0] for n in names])
         hi = np.array([100 * rows[n][region][f"{metric}_interval"][1] for n in names])
-        ax.bar(x + offset, values, width, color=colour, label=title,
-               yerr=np.vstack([values - lo, hi - values]), capsize=4, ecolor="#333333")
+        ax.bar(
+            x + offset,
+            values,
+            width,
+            color=colour,
+            label=title,
+            yerr=np.vstack([values - lo, hi - values]),
+            capsize=4,
+            ecolor="#333333",
+        )
         for xi, v, top in zip(x + offset, values, hi):
             ax.text(xi, top + 0.8, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
         highest = max(highest, float(hi.max()))
     ax.set_xticks(x, [labels.get(n, n) for n in names], fontsize=8)
     conf = int(round(100 * results["bootstrap"]["confidence"]))
     ax.set_ylabel(f"{NAME[metric]} [%]")
-    ax.set_title(f"Mechanism check ({results['preset']}, {results['eval_images']} eval images, {conf} % bootstrap intervals)",
-                 fontsize=10)
+    ax.set_title(
+        f"Mechanism check ({results['preset']}, {results['eval_images']} eval images, {conf} % bootstrap intervals)",
+        fontsize=10,
+    )
     ax.set_ylim(0, min(100.0, highest + 12))
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")

@@ -45,7 +45,7 @@ MODEL_FILES = ("model.json", "best.ckpt")
 def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySummary:
     started = time.perf_counter()
     load_start = _load()
-    steps = STEPS[STEPS.index(config.start_at):]
+    steps = STEPS[STEPS.index(config.start_at) :]
     if "train" not in steps:
         check_models(config)  # fail before any work when the trainings to measure are not there
     seconds: dict[str, float] = {}
@@ -77,15 +77,22 @@ def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySum
         if len(recordings) != config.splits.total:
             raise StudyError(
                 f"{config.path('raw')} holds {len(recordings)} recording(s), but the study splits {config.splits.total} "
-                "(study.splits): re-run the study from the start (start_at: simulate).")
+                "(study.splits): re-run the study from the start (start_at: simulate)."
+            )
         summary = timed("sequences", sequences.run, config.sequences_config(recordings), None, progress)
         notes += summary.warnings
     if "register" in steps:
-        from stages.register import RegisterConfig
         from stages import register
+        from stages.register import RegisterConfig
 
-        reg = RegisterConfig(raw=config.path("raw"), poses=config.path("poses"), sequences=config.path("sequences"),
-                             out=config.path("registration"), sources=[config.odometry], spacings=[SPACING])
+        reg = RegisterConfig(
+            raw=config.path("raw"),
+            poses=config.path("poses"),
+            sequences=config.path("sequences"),
+            out=config.path("registration"),
+            sources=[config.odometry],
+            spacings=[SPACING],
+        )
         timed("register", register.run, reg, executor, progress)
         timed("identity", write_identity_registration, config)
     trained: dict[str, Any] = {}
@@ -104,8 +111,9 @@ def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySum
     results["load"] = {"start_1min": load_start, "end_1min_5min_15min": _load(all_three=True), "cpus": os.cpu_count()}
     results["notes"] = notes
     write_report(config, results)
-    return StudySummary(report=str(config.report_dir), results=results, seconds=results["seconds"],
-                        step_seconds=seconds, warnings=notes)
+    return StudySummary(
+        report=str(config.report_dir), results=results, seconds=results["seconds"], step_seconds=seconds, warnings=notes
+    )
 
 
 def _load(all_three: bool = False) -> Any:
@@ -136,7 +144,8 @@ def check_models(config: StudyConfig) -> dict[str, dict[str, Any]]:
                     f"nothing was written. The study trains its four models (unet, t-atte, st-atte, st-atte-identity) "
                     f"under {config.data_dir / 'models'} in its train step: re-run `croptrail study --preset "
                     f"{config.preset} --start-at train` (or `dvc repro` / `dvc exp run` of the study stage), or restore "
-                    "the file if it was deleted by mistake.")
+                    "the file if it was deleted by mistake."
+                )
         try:
             meta = read_meta(folder)
         except TrainError as exc:
@@ -144,7 +153,8 @@ def check_models(config: StudyConfig) -> dict[str, dict[str, Any]]:
         if meta.get("model") != model:
             raise StudyError(
                 f"{folder} holds a {meta.get('model')!r} model, but the study's {arm} arm is a {model!r}: the folder was "
-                f"written by something else. Re-run `croptrail study --preset {config.preset} --start-at train`.")
+                f"written by something else. Re-run `croptrail study --preset {config.preset} --start-at train`."
+            )
         metas[arm] = meta
     return metas
 
@@ -170,9 +180,14 @@ def train_arms(config: StudyConfig, executor: Executor, progress: Progress) -> d
     done: list[tuple[str, float]] = []
     n = config.parallel_trainings
     for k in range(0, len(jobs), n):  # at most parallel_trainings at once, whatever the executor's size
-        chunk = jobs[k:k + n]
-        done += map_ordered(executor, _train_one, chunk, progress=progress,
-                            description=f"study {config.preset}: train {', '.join(j.arm for j in chunk)}")
+        chunk = jobs[k : k + n]
+        done += map_ordered(
+            executor,
+            _train_one,
+            chunk,
+            progress=progress,
+            description=f"study {config.preset}: train {', '.join(j.arm for j in chunk)}",
+        )
     return dict(done)
 
 
@@ -188,17 +203,26 @@ def write_identity_registration(config: StudyConfig) -> str:
     """
     real = open_store(config.path("registration"), "registration")
     provenance = {k: v for k, v in real.provenance.items() if k not in ("schema", "version", "software", "created")}
-    provenance["identity"] = {"from": real.path, "note": "every shift forced to 0 (identity registration): the ablation"}
+    provenance["identity"] = {
+        "from": real.path,
+        "note": "every shift forced to 0 (identity registration): the ablation",
+    }
     out = config.path("identity")
-    with create_store(out, "registration", provenance=provenance,
-                      root_attrs={"recordings": list(real.root.attrs["recordings"]), "identity": True}) as writer:
+    with create_store(
+        out,
+        "registration",
+        provenance=provenance,
+        root_attrs={"recordings": list(real.root.attrs["recordings"]), "identity": True},
+    ) as writer:
         for name, group in real.groups.items():
             g = writer.group(name, attrs={**dict(group.attrs), "identity": True})
             shape = tuple(group["shift"].shape)
             shards = group["shift"].shards
             shard = int(shards[0]) if shards else 8
             shift = writer.create_array(g, "shift", shape, shard_frames=shard, fill_value=0)
-            shift.attrs.update({"scale_factor": float(group["shift"].attrs["scale_factor"]), "missing_value": SHIFT_INVALID})
+            shift.attrs.update(
+                {"scale_factor": float(group["shift"].attrs["scale_factor"]), "missing_value": SHIFT_INVALID}
+            )
             writer.create_array(g, "target_depth", shape[:-1], shard_frames=shard, fill_value=0)
             writer.write_array(g, "valid_fraction", np.ones(tuple(group["valid_fraction"].shape), np.float32))
             writer.write_array(g, "recording", group["recording"][:])

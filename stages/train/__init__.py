@@ -8,5 +8,16 @@ from stages.train.run import TrainSummary, run
 
 Config = TrainConfig
 
-__all__ = ["Config", "Experiment", "TrainConfig", "TrainError", "TrainSummary", "default_out", "forward", "load_trained",
-           "parse_experiment", "read_meta", "run"]
+__all__ = [
+    "Config",
+    "Experiment",
+    "TrainConfig",
+    "TrainError",
+    "TrainSummary",
+    "default_out",
+    "forward",
+    "load_trained",
+    "parse_experiment",
+    "read_meta",
+    "run",
+]

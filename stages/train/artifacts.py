@@ -1,11 +1,11 @@
 """What a training leaves in its folder, and how ``croptrail evaluate`` (or anyone) loads it back.
 
-    <out>/best.ckpt    Lightning checkpoint of the best validation (wIoU for field, mIoU for glasshouse)
-    <out>/last.ckpt    the latest epoch's checkpoint (``--resume`` continues from it)
-    <out>/model.json   what the model is and how it was made: name, preset, classes, class frequencies and
-                       weights, width, input size, spacing, odometry, best epoch and metrics, the config,
-                       the input stores' fingerprints; written last, so its presence means "finished"
-    <out>/dvclive/     metrics per epoch (metrics.json, plots/metrics/**.tsv), params.yaml, plots/images/curves.png
+<out>/best.ckpt    Lightning checkpoint of the best validation (wIoU for field, mIoU for glasshouse)
+<out>/last.ckpt    the latest epoch's checkpoint (``--resume`` continues from it)
+<out>/model.json   what the model is and how it was made: name, preset, classes, class frequencies and
+                   weights, width, input size, spacing, odometry, best epoch and metrics, the config,
+                   the input stores' fingerprints; written last, so its presence means "finished"
+<out>/dvclive/     metrics per epoch (metrics.json, plots/metrics/**.tsv), params.yaml, plots/images/curves.png
 """
 
 from __future__ import annotations
@@ -38,7 +38,9 @@ def prepare_out_dir(out: Path, resume: bool) -> Path | None:
     ``--out`` cannot delete a user's files.
     """
     if out.exists() and not out.is_dir():
-        raise TrainError(f"--out {out} is a file; training writes a folder (best.ckpt, last.ckpt, model.json, dvclive/).")
+        raise TrainError(
+            f"--out {out} is a file; training writes a folder (best.ckpt, last.ckpt, model.json, dvclive/)."
+        )
     last = out / LAST
     if resume and last.exists():
         return last
@@ -70,15 +72,20 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 def read_meta(folder: str | os.PathLike[str]) -> dict[str, Any]:
     path = Path(folder) / MODEL_JSON
     if not path.exists():
-        hint = (" It has a last.ckpt: the training did not finish; continue it with `croptrail train --resume`."
-                if (Path(folder) / LAST).exists() else " Train one with `croptrail train --out " + str(folder) + "`.")
+        hint = (
+            " It has a last.ckpt: the training did not finish; continue it with `croptrail train --resume`."
+            if (Path(folder) / LAST).exists()
+            else " Train one with `croptrail train --out " + str(folder) + "`."
+        )
         raise TrainError(f"{folder} holds no trained model ({MODEL_JSON} is missing).{hint}")
     try:
         meta = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise TrainError(f"{path} is not valid JSON ({exc}); re-run the training.") from None
     if meta.get("format") != FORMAT:
-        raise TrainError(f"{path} has model format {meta.get('format')!r}; this croptrail reads format {FORMAT}. Re-train.")
+        raise TrainError(
+            f"{path} has model format {meta.get('format')!r}; this croptrail reads format {FORMAT}. Re-train."
+        )
     return meta
 
 
@@ -91,14 +98,17 @@ def load_state(checkpoint: Path, map_location: str | torch.device = "cpu") -> di
     except Exception as exc:  # torch raises several types for damaged files
         raise TrainError(f"{checkpoint} cannot be read ({type(exc).__name__}: {exc}); re-run the training.") from None
     state = ckpt.get("state_dict", {})
-    weights = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
+    weights = {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
     if not weights:
-        raise TrainError(f"{checkpoint} holds no network weights (no 'model.*' entries); it is not a croptrail checkpoint.")
+        raise TrainError(
+            f"{checkpoint} holds no network weights (no 'model.*' entries); it is not a croptrail checkpoint."
+        )
     return weights
 
 
-def load_trained(folder: str | os.PathLike[str], device: str | torch.device = "cpu",
-                 checkpoint: str = BEST) -> tuple[nn.Module, dict[str, Any]]:
+def load_trained(
+    folder: str | os.PathLike[str], device: str | torch.device = "cpu", checkpoint: str = BEST
+) -> tuple[nn.Module, dict[str, Any]]:
     """``(network in eval mode on device, model.json contents)`` of a finished training folder.
 
     The network is the bare ``nn.Module`` (``UNet``, ``DeepLabV3`` or ``RecurrentSegmenter``); call it through

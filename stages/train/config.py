@@ -34,7 +34,8 @@ class TrainConfig(BaseModel):
 
     # ---- what
     experiment: str | None = Field(
-        None, description="<model>-<spacing>[-<odometry>] (e.g. st-atte-random-refined): sets model, spacing, odometry")
+        None, description="<model>-<spacing>[-<odometry>] (e.g. st-atte-random-refined): sets model, spacing, odometry"
+    )
     model: ModelName = "st-atte"
     spacing: str = Field("random", description="spacing mode of sequences.zarr to train on (regular | random)")
     odometry: PoseSource = Field("refined", description="pose source of Δ (ST models only)")
@@ -57,32 +58,55 @@ class TrainConfig(BaseModel):
     batch_size: int = Field(4, ge=1, le=256)
     # Training length: optimizer steps (equal budgets across experiments whose data sets differ in size) or epochs.
     # Neither given: DEFAULT_EPOCHS epochs. Both given: the epochs cap the run and must leave room for the steps.
-    steps: int | None = Field(None, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)")
-    epochs: int | None = Field(None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs")
+    steps: int | None = Field(
+        None, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)"
+    )
+    epochs: int | None = Field(
+        None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs"
+    )
     lr: float = Field(1e-3, gt=0)
-    step_size: int = Field(10, ge=1, description="StepLR: epochs between learning-rate decays, converted to steps "
-                           "(epoch runs; paper 100, code 10)")
-    decay_steps: int | None = Field(None, ge=1, description="StepLR: optimizer steps between decays (default: steps/5 "
-                                    "in step runs, step_size epochs in epoch runs)")
+    step_size: int = Field(
+        10,
+        ge=1,
+        description="StepLR: epochs between learning-rate decays, converted to steps (epoch runs; paper 100, code 10)",
+    )
+    decay_steps: int | None = Field(
+        None,
+        ge=1,
+        description="StepLR: optimizer steps between decays (default: steps/5 "
+        "in step runs, step_size epochs in epoch runs)",
+    )
     gamma: float = Field(0.8, gt=0, le=1, description="StepLR decay factor")
     val_every: int = Field(1, ge=1, description="validate every k epochs (epoch runs; paper 5)")
-    val_every_steps: int | None = Field(None, ge=1, description="validate every k optimizer steps (step runs; default steps/5)")
+    val_every_steps: int | None = Field(
+        None, ge=1, description="validate every k optimizer steps (step runs; default steps/5)"
+    )
     patience: int = Field(10, ge=1, description="early stopping: validations without a lower validation loss")
-    monitor: Literal["auto", "wiou", "miou"] = Field("auto", description="best-checkpoint metric; auto: field wIoU, glasshouse mIoU")
+    monitor: Literal["auto", "wiou", "miou"] = Field(
+        "auto", description="best-checkpoint metric; auto: field wIoU, glasshouse mIoU"
+    )
     seed: int = Field(0, ge=0, description="seed of this training (initialisation, shuffling)")
-    seeds: list[int] = Field(default_factory=lambda: [0], description="the seeds of the experiment matrix (dvc.yaml "
-                             "trains every experiment once per seed; evaluate aggregates over them)")
+    seeds: list[int] = Field(
+        default_factory=lambda: [0],
+        description="the seeds of the experiment matrix (dvc.yaml "
+        "trains every experiment once per seed; evaluate aggregates over them)",
+    )
     # ---- engine
     num_workers: int = Field(0, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
-    cache: bool = Field(False, description="keep decoded, resized samples in memory after their first read (small data sets)")
+    cache: bool = Field(
+        False, description="keep decoded, resized samples in memory after their first read (small data sets)"
+    )
     accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
     devices: int | Literal["auto"] = Field("auto", description="devices per node (GPUs), or auto")
     strategy: Literal["auto", "ddp", "ddp_spawn", "ddp_find_unused_parameters_true"] = Field(
-        "auto", description="ddp: multi-GPU / multi-node data parallel (BatchNorm synchronised)")
+        "auto", description="ddp: multi-GPU / multi-node data parallel (BatchNorm synchronised)"
+    )
     num_nodes: int = Field(1, ge=1)
     precision: Literal["32-true", "16-mixed", "bf16-mixed"] = "32-true"
     threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
-    deterministic: bool = Field(False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)")
+    deterministic: bool = Field(
+        False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)"
+    )
     resume: bool = Field(False, description="continue from <out>/last.ckpt when it exists")
     max_train_batches: int | None = Field(None, ge=1, description="batches per training epoch at most (tiny CI runs)")
     max_val_batches: int | None = Field(None, ge=1, description="batches per validation at most (tiny CI runs)")
@@ -139,19 +163,25 @@ class TrainConfig(BaseModel):
         if self.steps is None:
             assert self.epochs is not None
             if self.val_every > self.epochs:
-                raise ValueError(f"val_every={self.val_every} > epochs={self.epochs}: no validation would run, so no best checkpoint")
+                raise ValueError(
+                    f"val_every={self.val_every} > epochs={self.epochs}: no validation would run, so no best checkpoint"
+                )
             if self.val_every_steps is not None:
                 raise ValueError(
                     f"val_every_steps={self.val_every_steps} is for step budgets, but this run counts epochs "
-                    f"(epochs={self.epochs}, steps not set): use val_every (epochs), or set steps")
+                    f"(epochs={self.epochs}, steps not set): use val_every (epochs), or set steps"
+                )
         elif self.validation_steps > self.steps:
-            raise ValueError(f"val_every_steps={self.validation_steps} > steps={self.steps}: no validation would run, so no "
-                             "best checkpoint")
+            raise ValueError(
+                f"val_every_steps={self.validation_steps} > steps={self.steps}: no validation would run, so no "
+                "best checkpoint"
+            )
         elif self.steps % self.validation_steps:
             raise ValueError(
                 f"steps={self.steps} is not a multiple of val_every_steps={self.validation_steps}: the last "
                 f"{self.steps % self.validation_steps} steps would never be validated (the best checkpoint could not be "
-                "the end of training). Make steps a multiple of val_every_steps")
+                "the end of training). Make steps a multiple of val_every_steps"
+            )
         if self.train_split == self.val_split:
             raise ValueError(f"train_split and val_split are both {self.train_split!r}: validate on held-out data")
         return self
@@ -219,12 +249,14 @@ def check_seeds(value: list[int], where: str) -> list[int]:
     if not value:
         raise ValueError(
             f"{where} is empty: every experiment is trained once per seed, so at least one seed is needed "
-            "(e.g. [0, 1, 2]); nothing was written")
+            "(e.g. [0, 1, 2]); nothing was written"
+        )
     duplicates = sorted({v for v in value if value.count(v) > 1})
     if duplicates:
         raise ValueError(
             f"{where} lists seed(s) {duplicates} more than once ({value}): each seed names one training folder "
-            "(seed<k>) and one member of the mean over seeds; list each seed once. Nothing was written")
+            "(seed<k>) and one member of the mean over seeds; list each seed once. Nothing was written"
+        )
     negative = [v for v in value if v < 0]
     if negative:
         raise ValueError(f"{where} holds negative seed(s) {negative}: seeds are integers >= 0")

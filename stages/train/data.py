@@ -130,9 +130,16 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
     frequencies = class_frequencies(torch.as_tensor(counts))
     provenance = {"inputs": provenance_inputs(**stores), "sequences_fingerprint": sequences_fingerprint(sequences)}
     return TrainingInputs(
-        raw=raw.path, sequences=sequences.path, registration=registration_path, class_names=class_names,
-        counts=[int(c) for c in counts], frequencies=[float(f) for f in frequencies],
-        weights=[float(w) for w in class_weights(frequencies)], samples=samples, provenance=provenance, warnings=notes,
+        raw=raw.path,
+        sequences=sequences.path,
+        registration=registration_path,
+        class_names=class_names,
+        counts=[int(c) for c in counts],
+        frequencies=[float(f) for f in frequencies],
+        weights=[float(w) for w in class_weights(frequencies)],
+        samples=samples,
+        provenance=provenance,
+        warnings=notes,
     )
 
 
@@ -142,8 +149,11 @@ def _check_registration(registration: Store, sequences: Store, config: TrainConf
         sources = sorted({g.split("/")[0] for g in registration.groups if g.endswith(f"/{config.spacing}")})
         raise TrainError(
             f"{registration.path} has no registration for pose source {config.odometry!r} and spacing {config.spacing!r}"
-            + (f" (pose sources there for {config.spacing}: {', '.join(sources)})" if sources else
-               f" (it holds {', '.join(sorted(registration.groups))})")
+            + (
+                f" (pose sources there for {config.spacing}: {', '.join(sources)})"
+                if sources
+                else f" (it holds {', '.join(sorted(registration.groups))})"
+            )
             + f". Choose one of those (--odometry), or re-run `croptrail register` with the source "
             f"{config.odometry!r} in its sources (it needs that trajectory in poses.zarr)."
         )
@@ -193,12 +203,17 @@ class CachedDataset(Dataset[dict[str, Any]]):
         return self._items[index]
 
 
-def make_dataset(inputs: TrainingInputs, config: TrainConfig, split: str, spacing: str | None = None,
-                 odometry: str | None = None) -> SequenceDataset:
+def make_dataset(
+    inputs: TrainingInputs, config: TrainConfig, split: str, spacing: str | None = None, odometry: str | None = None
+) -> SequenceDataset:
     """The network-ready dataset of one split: resized frames, Δ only for ST models, the last frame only for still ones."""
     registered = config.registered
     source = SequenceSource(
-        inputs.raw, inputs.sequences, inputs.registration if registered else None, spacing or config.spacing, split,
+        inputs.raw,
+        inputs.sequences,
+        inputs.registration if registered else None,
+        spacing or config.spacing,
+        split,
         odometry or config.odometry,
     )
     return SequenceDataset(source, tuple(config.size), last_only=config.exp.still, transform=ToNetworkSize(config.size))
@@ -223,8 +238,12 @@ class SequenceDataModule(L.LightningDataModule):
         assert dataset is not None, "setup() first"
         workers = self.config.num_workers
         return DataLoader(
-            dataset, batch_size=self.config.batch_size, shuffle=shuffle, num_workers=workers,
-            persistent_workers=workers > 0, pin_memory=torch.cuda.is_available() and self.config.accelerator != "cpu",
+            dataset,
+            batch_size=self.config.batch_size,
+            shuffle=shuffle,
+            num_workers=workers,
+            persistent_workers=workers > 0,
+            pin_memory=torch.cuda.is_available() and self.config.accelerator != "cpu",
         )
 
     def train_dataloader(self) -> DataLoader[dict[str, Any]]:

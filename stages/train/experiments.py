@@ -22,8 +22,14 @@ from stages.train.errors import TrainError
 #: Pose source of an ST model whose experiment name gives none (the paper's refined RGB-D odometry).
 DEFAULT_ODOMETRY = "refined"
 #: Display names (paper's Tables I-III).
-DISPLAY = {"unet": "UNet (BL)", "deeplabv3": "DeepLabV3", "t-gru": "T-GRU", "st-gru": "ST-GRU",
-           "t-atte": "T-Atte", "st-atte": "ST-Atte"}
+DISPLAY = {
+    "unet": "UNet (BL)",
+    "deeplabv3": "DeepLabV3",
+    "t-gru": "T-GRU",
+    "st-gru": "ST-GRU",
+    "t-atte": "T-Atte",
+    "st-atte": "ST-Atte",
+}
 
 
 def is_still(model: str) -> bool:
@@ -79,7 +85,7 @@ def parse_experiment(name: str) -> Experiment:
             f"experiment {name!r} does not start with a model name: write <model>-<spacing>[-<odometry>] with model one of "
             f"{', '.join(MODEL_NAMES)} (e.g. st-atte-random-refined, unet-random, t-gru-regular)"
         )
-    rest = text[len(model) + 1:]
+    rest = text[len(model) + 1 :]
     odometry = None
     head, _, tail = rest.rpartition("-")
     if head and tail in POSE_SOURCES:
@@ -91,8 +97,13 @@ def parse_experiment(name: str) -> Experiment:
     return Experiment(model, rest, odometry)
 
 
-def forward(model: nn.Module, model_name: str, frames: torch.Tensor, shift: torch.Tensor | None = None,
-            target_depth: torch.Tensor | None = None) -> torch.Tensor:
+def forward(
+    model: nn.Module,
+    model_name: str,
+    frames: torch.Tensor,
+    shift: torch.Tensor | None = None,
+    target_depth: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Logits of the last frame of ``frames [B, N, 3, H, W]`` for any of the six models.
 
     Still-image models see the last frame only; T models the sequence without Δ; ST models the sequence and Δ

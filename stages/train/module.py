@@ -25,9 +25,13 @@ from stages.train.experiments import forward
 def build_network(hparams: dict[str, Any]) -> torch.nn.Module:
     """The bare network described by a training's hyper-parameters (LightningModule hparams or model.json)."""
     return build_model(
-        hparams["model_name"], int(hparams["num_classes"]), hparams["preset"], float(hparams["width"]),
+        hparams["model_name"],
+        int(hparams["num_classes"]),
+        hparams["preset"],
+        float(hparams["width"]),
         levels=None if hparams.get("levels") is None else tuple(hparams["levels"]),
-        gate=hparams.get("gate", "sigmoid"), rounding=hparams.get("rounding", "round"),
+        gate=hparams.get("gate", "sigmoid"),
+        rounding=hparams.get("rounding", "round"),
         output_stride=int(hparams.get("output_stride", 16)),
     )
 
@@ -60,8 +64,9 @@ class SegmentationTask(L.LightningModule):
         self.criterion = WeightedCrossEntropy(class_weights, frequencies=class_frequencies)
         self.val_matrix = ConfusionMatrix(num_classes, torch.tensor(class_weights, dtype=torch.float64))
 
-    def forward(self, frames: torch.Tensor, shift: torch.Tensor | None = None,
-                target_depth: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, frames: torch.Tensor, shift: torch.Tensor | None = None, target_depth: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return forward(self.model, self.model_name, frames, shift, target_depth)
 
     def _logits(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -69,15 +74,29 @@ class SegmentationTask(L.LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         loss = self.criterion(self._logits(batch), batch["label"])
-        self.log("train/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(batch["label"]),
-                 sync_dist=True)
+        self.log(
+            "train/loss",
+            loss,
+            on_step=False,
+            on_epoch=True,
+            prog_bar=True,
+            batch_size=len(batch["label"]),
+            sync_dist=True,
+        )
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         logits = self._logits(batch)
         loss = self.criterion(logits, batch["label"])
-        self.log("val/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(batch["label"]),
-                 sync_dist=True)
+        self.log(
+            "val/loss",
+            loss,
+            on_step=False,
+            on_epoch=True,
+            prog_bar=True,
+            batch_size=len(batch["label"]),
+            sync_dist=True,
+        )
         self.val_matrix.update(logits.argmax(1), batch["label"])
 
     def on_validation_epoch_end(self) -> None:

@@ -31,8 +31,20 @@ from stages.train.errors import TrainError
 from stages.train.module import History, SegmentationTask
 
 #: Config keys that must not change when a run is resumed (they define the network or its data).
-RESUME_KEYS = ("model", "spacing", "odometry", "preset", "width", "size", "levels", "gate", "rounding", "output_stride",
-               "train_split", "val_split")
+RESUME_KEYS = (
+    "model",
+    "spacing",
+    "odometry",
+    "preset",
+    "width",
+    "size",
+    "levels",
+    "gate",
+    "rounding",
+    "output_stride",
+    "train_split",
+    "val_split",
+)
 
 
 @dataclass
@@ -80,17 +92,31 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     with _quiet_lightning():
         L.seed_everything(config.seed, workers=True, verbose=False)
         task = SegmentationTask(
-            model_name=config.model, num_classes=inputs.num_classes, preset=config.preset, width=config.width,
-            class_names=inputs.class_names, class_weights=inputs.weights, class_frequencies=inputs.frequencies,
-            lr=config.lr, step_size=config.step_size, gamma=config.gamma, decay_steps=config.schedule_steps(batches),
-            levels=config.levels, gate=config.gate,
-            rounding=config.rounding, output_stride=config.output_stride, config=config.model_dump(mode="json"),
+            model_name=config.model,
+            num_classes=inputs.num_classes,
+            preset=config.preset,
+            width=config.width,
+            class_names=inputs.class_names,
+            class_weights=inputs.weights,
+            class_frequencies=inputs.frequencies,
+            lr=config.lr,
+            step_size=config.step_size,
+            gamma=config.gamma,
+            decay_steps=config.schedule_steps(batches),
+            levels=config.levels,
+            gate=config.gate,
+            rounding=config.rounding,
+            output_stride=config.output_stride,
+            config=config.model_dump(mode="json"),
         )
         backbone = task.model.backbone if isinstance(task.model, RecurrentSegmenter) else task.model
         backbone.check_input_size(config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
         parameters = count_parameters(task.model)
-        budget = (f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)" if config.steps
-                  else f"{config.epochs} epochs of {batches} batches")
+        budget = (
+            f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)"
+            if config.steps
+            else f"{config.epochs} epochs of {batches} batches"
+        )
         progress.log(
             f"training {config.exp.name} seed {config.seed} ({parameters / 1e6:.2f} M parameters) for {budget} on "
             f"{inputs.samples[config.train_split]} samples, validating on {inputs.samples[config.val_split]}; classes "
@@ -99,8 +125,14 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
         history = History()
         monitor = f"val/{config.metric}"
         checkpoint = ModelCheckpoint(
-            dirpath=out, filename=Path(BEST).stem, monitor=monitor, mode="max", save_top_k=1, save_last=True,
-            auto_insert_metric_name=False, enable_version_counter=False,
+            dirpath=out,
+            filename=Path(BEST).stem,
+            monitor=monitor,
+            mode="max",
+            save_top_k=1,
+            save_last=True,
+            auto_insert_metric_name=False,
+            enable_version_counter=False,
         )
         early = EarlyStopping(monitor="val/loss", mode="min", patience=config.patience, check_on_train_epoch_end=False)
         callbacks: list[Any] = [history, checkpoint, early]
@@ -111,16 +143,31 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
         logger = DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None))
         ddp = config.strategy.startswith("ddp")
         if config.steps is not None:  # a step budget: validation every k steps, across epoch boundaries
-            length: dict[str, Any] = {"max_steps": config.steps, "max_epochs": config.epochs or -1,
-                                      "check_val_every_n_epoch": None, "val_check_interval": config.validation_steps}
+            length: dict[str, Any] = {
+                "max_steps": config.steps,
+                "max_epochs": config.epochs or -1,
+                "check_val_every_n_epoch": None,
+                "val_check_interval": config.validation_steps,
+            }
         else:
             length = {"max_epochs": config.epochs, "check_val_every_n_epoch": config.val_every}
         trainer = L.Trainer(
-            default_root_dir=str(out), accelerator=config.accelerator, devices=config.devices,
-            strategy=config.strategy, num_nodes=config.num_nodes, precision=config.precision, sync_batchnorm=ddp,
-            num_sanity_val_steps=0, logger=logger, callbacks=callbacks, **length,
-            limit_train_batches=config.max_train_batches or 1.0, limit_val_batches=config.max_val_batches or 1.0,
-            deterministic=config.deterministic, enable_progress_bar=progress_bar, enable_model_summary=False,
+            default_root_dir=str(out),
+            accelerator=config.accelerator,
+            devices=config.devices,
+            strategy=config.strategy,
+            num_nodes=config.num_nodes,
+            precision=config.precision,
+            sync_batchnorm=ddp,
+            num_sanity_val_steps=0,
+            logger=logger,
+            callbacks=callbacks,
+            **length,
+            limit_train_batches=config.max_train_batches or 1.0,
+            limit_val_batches=config.max_val_batches or 1.0,
+            deterministic=config.deterministic,
+            enable_progress_bar=progress_bar,
+            enable_model_summary=False,
             log_every_n_steps=1,
         )
         trainer.fit(task, datamodule=SequenceDataModule(config, inputs), ckpt_path=resume_from)
@@ -130,8 +177,11 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
     if not (out / BEST).exists():
         raise TrainError(
             f"training {config.exp.name} ended without a validation, so there is no {BEST} in {out}: "
-            + (f"give steps >= val_every_steps={config.validation_steps}." if config.steps else
-               f"run at least val_every={config.val_every} epoch(s).")
+            + (
+                f"give steps >= val_every_steps={config.validation_steps}."
+                if config.steps
+                else f"run at least val_every={config.val_every} epoch(s)."
+            )
         )
     summary = _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
     _finish_dvclive(logger, summary)
@@ -161,20 +211,40 @@ def summary_batches(config: TrainConfig, summary: TrainSummary) -> int:
     return batches_per_epoch(config, summary.samples[config.train_split])
 
 
-def _summary(config: TrainConfig, inputs: TrainingInputs, history: History, trainer: L.Trainer,
-             resume_from: Path | None, parameters: int, started: float, monitor: str, early: EarlyStopping) -> TrainSummary:
+def _summary(
+    config: TrainConfig,
+    inputs: TrainingInputs,
+    history: History,
+    trainer: L.Trainer,
+    resume_from: Path | None,
+    parameters: int,
+    started: float,
+    monitor: str,
+    early: EarlyStopping,
+) -> TrainSummary:
     best = history.best(monitor)
     return TrainSummary(
-        out=str(config.out_dir), experiment=config.exp.name, model=config.model, preset=config.preset, monitor=monitor,
-        best_epoch=-1 if best is None else int(best["epoch"]), best={} if best is None else dict(best["metrics"]),
-        epochs_run=int(trainer.current_epoch), steps=int(trainer.global_step), stopped_early=early.stopped_epoch > 0, resumed=resume_from is not None,
-        samples=dict(inputs.samples), parameters=parameters, seconds=time.perf_counter() - started,
+        out=str(config.out_dir),
+        experiment=config.exp.name,
+        model=config.model,
+        preset=config.preset,
+        monitor=monitor,
+        best_epoch=-1 if best is None else int(best["epoch"]),
+        best={} if best is None else dict(best["metrics"]),
+        epochs_run=int(trainer.current_epoch),
+        steps=int(trainer.global_step),
+        stopped_early=early.stopped_epoch > 0,
+        resumed=resume_from is not None,
+        samples=dict(inputs.samples),
+        parameters=parameters,
+        seconds=time.perf_counter() - started,
         warnings=list(inputs.warnings),
     )
 
 
-def _meta(config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, summary: TrainSummary,
-          history: History) -> dict[str, Any]:
+def _meta(
+    config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, summary: TrainSummary, history: History
+) -> dict[str, Any]:
     hparams = {k: v for k, v in dict(task.hparams).items() if k != "config"}
     return {
         "format": FORMAT,
@@ -197,8 +267,13 @@ def _meta(config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, s
         "best": {"epoch": summary.best_epoch, "metrics": summary.best},
         "epochs_run": summary.epochs_run,
         "steps": summary.steps,
-        "budget": {"steps": config.steps, "epochs": config.epochs, "batches_per_epoch": summary_batches(config, summary),
-                   "decay_steps": hparams.get("decay_steps"), "gamma": config.gamma},
+        "budget": {
+            "steps": config.steps,
+            "epochs": config.epochs,
+            "batches_per_epoch": summary_batches(config, summary),
+            "decay_steps": hparams.get("decay_steps"),
+            "gamma": config.gamma,
+        },
         "stopped_early": summary.stopped_early,
         "history": history.entries,
         "samples": summary.samples,
@@ -217,7 +292,9 @@ def _check_resume(last: Path, config: TrainConfig, inputs: TrainingInputs) -> No
     try:
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for damaged files
-        raise TrainError(f"cannot resume from {last} ({type(exc).__name__}: {exc}); start afresh without --resume.") from None
+        raise TrainError(
+            f"cannot resume from {last} ({type(exc).__name__}: {exc}); start afresh without --resume."
+        ) from None
     hparams = ckpt.get("hyper_parameters", {})
     before = hparams.get("config") or {}
     now = config.model_dump(mode="json")
@@ -301,8 +378,15 @@ def _plot_curves(dvclive: Path) -> None:
 @contextlib.contextmanager
 def _quiet_lightning() -> Iterator[None]:
     """Lightning's info lines (GPU available, ...) and its hints for tiny data sets are noise here."""
-    loggers = [logging.getLogger(n) for n in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda",
-                                              "lightning.fabric.utilities.seed", "lightning.pytorch")]
+    loggers = [
+        logging.getLogger(n)
+        for n in (
+            "lightning.pytorch.utilities.rank_zero",
+            "lightning.pytorch.accelerators.cuda",
+            "lightning.fabric.utilities.seed",
+            "lightning.pytorch",
+        )
+    ]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
         lg.setLevel(logging.WARNING)

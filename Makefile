@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.croptrail-installed
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install run test bench clean-venv
+.PHONY: install run test check format bench clean-venv
 
 install: $(STAMP)
 
@@ -30,6 +30,16 @@ run: install
 
 test: install
 	$(BIN)/python -m pytest
+
+# Lint (ruff) and types (mypy; strict on data_schema and models): CI runs this before the tests.
+check: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+format: install
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
 
 bench: install
 	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

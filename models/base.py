@@ -10,7 +10,7 @@ still-image model is ``forward(x)`` (no hook). ``level_strides`` gives each leve
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import nn
@@ -21,11 +21,21 @@ FusionHook = Callable[[str, torch.Tensor], torch.Tensor]
 
 @runtime_checkable
 class SegmentationBackbone(Protocol):
-    num_classes: int
-    level_channels: Mapping[str, int]
-    level_strides: Mapping[str, int]
+    # Read-only members (properties): a plain annotation would make them settable, which mypy checks
+    # invariantly, so a backbone's dict[str, int] would not satisfy Mapping[str, int].
+    @property
+    def num_classes(self) -> int: ...
 
-    def __call__(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor: ...
+    @property
+    def level_channels(self) -> Mapping[str, int]: ...
+
+    @property
+    def level_strides(self) -> Mapping[str, int]: ...
+
+    # nn.Module types __call__ as an attribute ``Callable[..., Any]``; the typed signature is forward's.
+    def __call__(self, *args: Any, **kwargs: Any) -> Any: ...
+
+    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor: ...
 
     def check_input_size(self, height: int, width: int) -> None: ...
 

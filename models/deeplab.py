@@ -84,7 +84,7 @@ class ResNet50(nn.Module):
         # stride or dilation of stages 1..4
         dilate = {16: (False, False, False, True), 8: (False, False, True, True)}[output_stride]
         stages, channels, dilation = [], base, 1
-        for k, (blocks, dilated) in enumerate(zip(BLOCKS, dilate)):
+        for k, (blocks, dilated) in enumerate(zip(BLOCKS, dilate, strict=True)):
             planes = base * 2**k
             stride = 1 if k == 0 else 2
             previous = dilation
@@ -98,7 +98,8 @@ class ResNet50(nn.Module):
         self.out_channels = channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.stages(self.stem(x))
+        out: torch.Tensor = self.stages(self.stem(x))  # nn.Module.__call__ is typed Any
+        return out
 
 
 class ASPP(nn.Module):
@@ -119,7 +120,8 @@ class ASPP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         pooled = self.image_pool(x).expand(-1, -1, x.shape[-2], x.shape[-1])
-        return self.project(torch.cat([branch(x) for branch in self.branches] + [pooled], dim=1))
+        out: torch.Tensor = self.project(torch.cat([branch(x) for branch in self.branches] + [pooled], dim=1))
+        return out
 
 
 class DeepLabV3(nn.Module):

@@ -83,8 +83,9 @@ class ConvGRU(nn.Module):
         with torch.no_grad():
             for chunk in (*self.gates.weight.chunk(2, dim=0), self.candidate.weight):
                 nn.init.orthogonal_(chunk)
-            nn.init.zeros_(self.gates.bias)
-            nn.init.zeros_(self.candidate.bias)
+            for bias in (self.gates.bias, self.candidate.bias):
+                if bias is not None:  # Conv2d(bias=True): always, but typed Optional
+                    nn.init.zeros_(bias)
 
     def forward(self, x: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
         if h is None:
@@ -119,7 +120,8 @@ class SSMA(nn.Module):
         if prior is None:
             prior = torch.full_like(current, PRIOR_FILL)
         cat = torch.cat([prior, current], dim=1)
-        return self.project(self.attention(cat) * cat)
+        out: torch.Tensor = self.project(self.attention(cat) * cat)  # nn.Module.__call__ is typed Any
+        return out
 
 
 class RecurrentSegmenter(nn.Module):
@@ -188,7 +190,7 @@ class RecurrentSegmenter(nn.Module):
         def fuse(level: str, feature: torch.Tensor) -> torch.Tensor:
             if level not in self.cells:
                 return feature
-            fused = self.cells[level](feature, None if state is None else state[level])
+            fused: torch.Tensor = self.cells[level](feature, None if state is None else state[level])
             new_state[level] = fused
             return fused
 
@@ -268,7 +270,7 @@ class RecurrentSegmenter(nn.Module):
         return logits
 
 
-def _backbone(name: str, num_classes: int, width: float, output_stride: int) -> nn.Module:
+def _backbone(name: str, num_classes: int, width: float, output_stride: int) -> UNet | DeepLabV3:
     if name == "unet":
         return UNet(num_classes, width=width)
     if name == "deeplabv3":
@@ -314,7 +316,7 @@ def build_model(
         base,
         tuple(levels),
         fusion,
-        registered,  # type: ignore[arg-type]
+        registered,
         warp=warp,
         rounding=rounding,
         eta=eta,

@@ -344,7 +344,8 @@ def warp(
     _check_shift(shift, target_depth)
     if shift.shape[0] != features.shape[0]:
         raise RegistrationError(f"{shift.shape[0]} shift matrices for a batch of {features.shape[0]} feature maps.")
-    small_shift, small_depth = resize_shift(shift, target_depth, tuple(features.shape[-2:]))
+    h, w = features.shape[-2:]
+    small_shift, small_depth = resize_shift(shift, target_depth, (int(h), int(w)))
     winner, hit = splat_index(small_shift, small_depth, rounding)
     return warp_with_index(features, winner, hit, fill)
 
@@ -390,7 +391,8 @@ class ShiftField:
             raise RegistrationError(
                 f"features {tuple(features.shape)} do not fit a batch of {self.shift.shape[0]} shift matrices."
             )
-        return warp_with_index(features, *self.index(tuple(features.shape[-2:])), fill)
+        h, w = features.shape[-2:]
+        return warp_with_index(features, *self.index((int(h), int(w))), fill)
 
 
 class FeatureWarp(torch.nn.Module):

@@ -89,11 +89,12 @@ class UNet(nn.Module):
             skips.append(x)
             x = self.pool(x)
         x = torch.cat([self.bottleneck(x), skips[3]], dim=1)
-        for block, skip, level in zip(self.decoder, (skips[2], skips[1], skips[0]), ("F3", "F2", "F1")):
+        for block, skip, level in zip(self.decoder, (skips[2], skips[1], skips[0]), ("F3", "F2", "F1"), strict=True):
             x = torch.cat([block(x), skip], dim=1)
             if hook is not None:
                 x = hook(level, x)
         x = self.head0(x)
         if hook is not None:
             x = hook("F0", x)
-        return self.head(x)
+        out: torch.Tensor = self.head(x)  # nn.Module.__call__ is typed Any
+        return out

@@ -52,7 +52,8 @@ def main() -> None:
         extract_s = time.perf_counter() - start
     print(f"rosbags read+deserialize : {pairs / bare_s:8.1f} RGB-D pairs/s ({pairs} pairs in {bare_s:.2f} s)")
     print(
-        f"croptrail extract (1 bag): {summary.frames / extract_s:8.1f} frames/s ({summary.frames} frames in {extract_s:.2f} s,"
+        f"croptrail extract (1 bag): {summary.frames / extract_s:8.1f} frames/s ({summary.frames} frames in "
+        f"{extract_s:.2f} s,"
         f" one process, incl. decode, sync, zstd + sharded zarr write)"
     )
     print(f"ratio extract / bare     : {(summary.frames / extract_s) / (pairs / bare_s):8.3f}")

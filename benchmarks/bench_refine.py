@@ -64,8 +64,10 @@ def main() -> None:
     for r in rows:
         target = "<= 0.25" if r["preset"] == "field" else "<= 1.00"
         print(
-            f"{r['preset']:>10}: wheel {r['wheel']:.2f} mm, refined {r['refined']:.3f} mm, kiss-icp {r['kiss']:.2f} mm, "
-            f"refined/wheel {r['ratio']:.3f} (target {target}), {r['px']:.3f} px, wrong accepts {100 * r['wrong']:.2f} %, "
+            f"{r['preset']:>10}: wheel {r['wheel']:.2f} mm, refined {r['refined']:.3f} mm, kiss-icp "
+            f"{r['kiss']:.2f} mm, "
+            f"refined/wheel {r['ratio']:.3f} (target {target}), {r['px']:.3f} px, wrong accepts "
+            f"{100 * r['wrong']:.2f} %, "
             f"{r['pps']:.1f} pairs/s measured at load {r['load']:.1f} (~{r['pps_idle']:.1f} on idle cores; target >= 8)"
         )
 
@@ -132,7 +134,8 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     for source, values in pooled.items():
         if values.size:
             print(
-                f"  RPE{gap} {source:>8}: median {1000 * np.median(values):7.3f} mm   mean {1000 * values.mean():7.3f} mm   "
+                f"  RPE{gap} {source:>8}: median {1000 * np.median(values):7.3f} mm   mean "
+                f"{1000 * values.mean():7.3f} mm   "
                 f"p95 {1000 * np.percentile(values, 95):7.3f} mm   (n={values.size})"
             )
         rpe1 = _pooled(summary.recordings, source, 1)
@@ -143,7 +146,8 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     print(f"  refined / wheel = {ratio:.4f}  (target <= {target}: {'met' if ratio <= target else 'MISSED'})")
     print(
         f"  registration error over {gap} frames: median {px:.3f} px reprojection (refined vs gt), "
-        f"f*RPE/z at the median range = {px_simple:.3f} px; wheel would give {_pixels(summary.recordings, gap, 'wheel')[0]:.3f} px"
+        f"f*RPE/z at the median range = {px_simple:.3f} px; wheel would give "
+        f"{_pixels(summary.recordings, gap, 'wheel')[0]:.3f} px"
     )
     print(
         f"  gate: {accepted} accepted, {wrong} worse than the prior ({100 * wrong / max(accepted, 1):.2f} %), "
@@ -151,11 +155,13 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     )
     print(
         f"  speed: {wall:.1f} s wall = {pairs / wall:.2f} pairs/s with {args.workers} workers "
-        f"(estimation {summary.timings.get('estimate', 0):.1f} s; load average {load:.1f} before, {load_after:.1f} after)"
+        f"(estimation {summary.timings.get('estimate', 0):.1f} s; load average {load:.1f} before, "
+        f"{load_after:.1f} after)"
     )
     kiss_cpu = sum(o.kiss.cpu_seconds for o in summary.recordings if o.kiss)
     print(
-        f"  CPU time: main process {cpu_main:.1f} s, workers {cpu_workers - kiss_cpu:.1f} s + kiss-icp {kiss_cpu:.1f} s = "
+        f"  CPU time: main process {cpu_main:.1f} s, workers {cpu_workers - kiss_cpu:.1f} s + kiss-icp "
+        f"{kiss_cpu:.1f} s = "
         f"{1000 * (cpu_main + cpu_workers) / pairs:.0f} ms per pair; on {args.workers} otherwise idle cores that is "
         f"~{pairs / idle_wall:.1f} pairs/s"
     )
@@ -187,7 +193,8 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
         c = _pooled(chained.recordings, "refined", gap)
         print(
             f"  fusion: chain of consecutive estimates only -> RPE{gap} median {1000 * np.median(c):.3f} mm, "
-            f"p95 {1000 * np.percentile(c, 95):.3f} mm ({chained.consecutive_pairs / wall_chain:.1f} pairs/s, no kiss-icp) "
+            f"p95 {1000 * np.percentile(c, 95):.3f} mm ({chained.consecutive_pairs / wall_chain:.1f} pairs/s, "
+            "no kiss-icp) "
             f"vs pose graph {row['refined']:.3f} mm"
         )
     open_store(config.out, "poses")  # the written store validates

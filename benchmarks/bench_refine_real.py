@@ -247,7 +247,8 @@ def _print(rows: list[dict], wide: list[dict], speed: list[float], load_before: 
     for e in wide:
         print(
             f"  {e['pair']:<28} {e['baseline_m']:.2f} m  wheel {e['wheel_mm']:6.1f} mm {e['wheel_deg']:5.2f} deg  "
-            f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  | aligned: wheel {e['wheel_align_mm']:5.1f} "
+            f"refined {e['refined_mm']:6.1f} mm {e['refined_deg']:5.2f} deg  | aligned: wheel "
+            f"{e['wheel_align_mm']:5.1f} "
             f"refined {e['refined_align_mm']:5.1f} reference {e['reference_align_mm']:5.1f} mm  {e['status']}"
         )
     if wide:

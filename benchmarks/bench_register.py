@@ -95,7 +95,8 @@ def main() -> None:
             SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")), None, NullProgress()
         )
         print(
-            f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted ({time.perf_counter() - t0:.0f} s)\n"
+            f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted "
+            f"({time.perf_counter() - t0:.0f} s)\n"
         )
         raw = zarr.open_group(str(base / "raw.zarr"), mode="r")
         name = next(iter(raw.group_keys()))
@@ -112,9 +113,10 @@ def main() -> None:
         for n_threads in sorted({1, threads}):
             torch.set_num_threads(n_threads)
             for batch in (1, 8):
-                med, best = timed(lambda: compute_shift(depth[:batch], T[:batch], K), args.repeats)
+                med, best = timed(lambda b=batch: compute_shift(depth[:b], T[:b], K), args.repeats)
                 print(
-                    f"  CPU {n_threads} thread(s), batch {batch}: {batch / med:7.1f} pairs/s  (best {batch / best:7.1f})"
+                    f"  CPU {n_threads} thread(s), batch {batch}: {batch / med:7.1f} pairs/s  (best "
+                    f"{batch / best:7.1f})"
                 )
         torch.set_num_threads(threads)
         if torch.cuda.is_available():
@@ -133,16 +135,17 @@ def main() -> None:
             torch.set_num_threads(n_threads)
             features = torch.randn(4, 64, 120, 160, requires_grad=True)
 
-            def forward_backward() -> None:
+            def forward_backward(features: torch.Tensor = features) -> None:
                 warp(features, shift, z).sum().backward()
 
-            f_med, f_best = timed(lambda: warp(features, shift, z), args.repeats)
+            f_med, f_best = timed(lambda f=features: warp(f, shift, z), args.repeats)
             fb_med, fb_best = timed(forward_backward, args.repeats)
             index = splat_index(*resize_shift(shift, z, (120, 160)))
-            g_med, _ = timed(lambda: warp_with_index(features, *index), args.repeats)
+            g_med, _ = timed(lambda f=features, i=index: warp_with_index(f, *i), args.repeats)
             print(
                 f"  CPU {n_threads} thread(s): forward {1e3 * f_med:6.1f} ms, forward+backward {1e3 * fb_med:6.1f} ms "
-                f"(best {1e3 * fb_best:.1f}); with the resize+z-buffer reused (ShiftField): forward {1e3 * g_med:.1f} ms"
+                f"(best {1e3 * fb_best:.1f}); with the resize+z-buffer reused (ShiftField): forward "
+                f"{1e3 * g_med:.1f} ms"
             )
         torch.set_num_threads(threads)
 

@@ -36,7 +36,8 @@ def main() -> None:
         f"(incl. process start-up and scene building)"
     )
     print(
-        f"simulate throughput: {frames / elapsed:.1f} frames/s  (target >= 10: {'met' if frames / elapsed >= 10 else 'NOT met'})"
+        f"simulate throughput: {frames / elapsed:.1f} frames/s  (target >= 10: "
+        f"{'met' if frames / elapsed >= 10 else 'NOT met'})"
     )
 
 

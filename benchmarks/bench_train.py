@@ -172,7 +172,8 @@ def main() -> None:
             for workers in (0, 2):
                 rate, n = loader_rate(stores, model, workers, args)
                 print(
-                    f"{model + ' (' + what + ')':32s} {workers:7d} {rate:10.1f}   ({n} samples{', registered' if is_registered(model) else ''})"
+                    f"{model + ' (' + what + ')':32s} {workers:7d} {rate:10.1f}   ({n} "
+                    f"samples{', registered' if is_registered(model) else ''})"
                 )
 
 

@@ -273,7 +273,8 @@ def colour_depth_offsets_ms(root: Path) -> np.ndarray:
 
 
 def table(fits: list[Fit]) -> str:
-    head = f"{'data':28s} {'patches':>7s} {'range m':>9s} {'sigma@1m mm':>11s} {'exp p':>6s} {'acf(1)':>6s} {'1/e px':>6s} {'step@1m mm':>10s}"
+    head = f"{'data':28s} {'patches':>7s} {'range m':>9s} {'sigma@1m mm':>11s} {'exp p':>6s} {'acf(1)':>6s} "
+    f"{'1/e px':>6s} {'step@1m mm':>10s}"
     rows = [head, "-" * len(head)]
     for f in fits:
         a, p = f.power_law()
@@ -281,7 +282,8 @@ def table(fits: list[Fit]) -> str:
         z = f.all_z
         span = f"{np.percentile(z, 5):.1f}-{np.percentile(z, 95):.1f}" if len(z) else "-"
         rows.append(
-            f"{f.name:28s} {len(z):7d} {span:>9s} {a * 1000:11.2f} {p:6.2f} {rho1:6.2f} {length:6.1f} {f.step_at_1m_mm():10.2f}"
+            f"{f.name:28s} {len(z):7d} {span:>9s} {a * 1000:11.2f} {p:6.2f} {rho1:6.2f} {length:6.1f} "
+            f"{f.step_at_1m_mm():10.2f}"
         )
     return "\n".join(rows)
 

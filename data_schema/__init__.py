@@ -3,23 +3,75 @@
 Usable on its own by other projects: it imports nothing else of croptrail.
 """
 
+from data_schema.attrs import AttrsModel
+from data_schema.camera import Camera
 from data_schema.errors import CroptrailError, GeometryError, StoreError
-from data_schema.spec import SCHEMA_VERSIONS, SPECS, UNLABELED, ArraySpec, StoreSpec, spec_for
-from data_schema.store import Store, StoreWriter, create_store, describe, open_store
+from data_schema.poses import FusionInfo, PosesAttrs, PosesRecording, PosesStore
+from data_schema.raw import ImuStream, RawAttrs, RawRecording, RawStore, Streams, WheelStream
+from data_schema.registration import (
+    RegistrationAttrs,
+    RegistrationGroup,
+    RegistrationRootAttrs,
+    RegistrationStore,
+    check_matches,
+    read_pairs,
+    write_shift_encoding,
+)
+from data_schema.sequences import SequencesRootAttrs, SequencesStore, SpacingAttrs, SpacingGroup
+from data_schema.spec import (
+    FLAG_NAMES,
+    POSE_SOURCES,
+    SCHEMA_VERSIONS,
+    SPECS,
+    STATUS_NAMES,
+    UNLABELED,
+    ArraySpec,
+    StoreSpec,
+    spec_for,
+)
+from data_schema.store import Store, StoreWriter, ZArray, create_store, describe, open_store, validation_count
 
 __all__ = [
+    "FLAG_NAMES",
+    "POSE_SOURCES",
     "SCHEMA_VERSIONS",
     "SPECS",
+    "STATUS_NAMES",
     "UNLABELED",
     "ArraySpec",
+    "AttrsModel",
+    "Camera",
     "CroptrailError",
+    "FusionInfo",
     "GeometryError",
+    "ImuStream",
+    "PosesAttrs",
+    "PosesRecording",
+    "PosesStore",
+    "RawAttrs",
+    "RawRecording",
+    "RawStore",
+    "RegistrationAttrs",
+    "RegistrationGroup",
+    "RegistrationRootAttrs",
+    "RegistrationStore",
+    "SequencesRootAttrs",
+    "SequencesStore",
+    "SpacingAttrs",
+    "SpacingGroup",
     "Store",
     "StoreError",
     "StoreSpec",
     "StoreWriter",
+    "Streams",
+    "WheelStream",
+    "ZArray",
+    "check_matches",
     "create_store",
     "describe",
     "open_store",
+    "read_pairs",
     "spec_for",
+    "validation_count",
+    "write_shift_encoding",
 ]

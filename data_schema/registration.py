@@ -10,18 +10,31 @@ so CF-aware readers decode it by themselves.
 
 ``target_depth`` is uint16 millimetres like ``raw/depth`` (0 = invalid or unknown): a uniform 0.5 mm
 rounding error to 65 m, where float16 metres would round by up to 1 mm from 2 m and 2 mm from 4 m.
+
+``croptrail register`` writes the attributes as models (:class:`RegistrationRootAttrs`,
+:class:`RegistrationAttrs`, :func:`write_shift_encoding`); readers open the store with
+:meth:`RegistrationStore.open` and check it against the samples with :func:`check_matches`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.attrs import AttrReader, extra_attrs, put
 from data_schema.errors import StoreError
-from data_schema.spec import SHIFT_INVALID
+from data_schema.sequences import SequencesStore, SpacingAttrs
+from data_schema.spec import SHIFT_INVALID, WRITER_STAGE
+from data_schema.store import Store, ZArray, read
+from data_schema.views import GroupView, StoreView
+
+_STAGE = WRITER_STAGE["registration"]
 
 _INT16_MAX = 32767
 #: Finest fixed-point step used (1/256 px): finer buys nothing against float32 Δ computation noise.
@@ -73,14 +86,204 @@ def decode_depth(stored: NDArray[np.uint16]) -> NDArray[np.float32]:
     return np.asarray(stored).astype(np.float32) * np.float32(0.001)
 
 
+# -------------------------------------------------------------------------------------------- attributes
+
+
+@dataclass(frozen=True)
+class RegistrationRootAttrs:
+    """Root attributes: sequences.zarr's recording list, which sample ``recording`` indices point into."""
+
+    recordings: list[str]
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {"recordings": self.recordings}
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> RegistrationRootAttrs:
+        recordings = AttrReader(attrs, where, _STAGE).strings("recordings")
+        assert recordings is not None
+        return cls(recordings)
+
+
+@dataclass(frozen=True)
+class RegistrationAttrs:
+    """Attributes of a ``registration.zarr/<source>/<spacing>`` group, in stored order: the pose source, the
+    spacing mode, the image size Δ was computed at, and the sampling attributes copied from sequences.zarr.
+    Attributes this model does not name (e.g. a study's ``identity`` marker) are kept in ``extra``."""
+
+    pose_source: str
+    spacing: str
+    image_size: list[int] | None = None
+    delta_max: int | None = None
+    seed: int | None = None
+    length: int | None = None
+    variants: int | None = None
+    start_policy: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    _KNOWN = ("pose_source", "spacing", "image_size", "delta_max", "seed", "length", "variants", "start_policy")
+
+    @classmethod
+    def for_samples(
+        cls, pose_source: str, spacing: str, image_size: tuple[int, int], samples: SpacingAttrs
+    ) -> RegistrationAttrs:
+        """The attributes of the registration of one spacing group's samples (its sampling attributes copied)."""
+        return cls(
+            pose_source=pose_source,
+            spacing=spacing,
+            image_size=[int(image_size[0]), int(image_size[1])],
+            delta_max=samples.delta_max,
+            seed=samples.seed,
+            length=samples.length,
+            variants=samples.variants,
+            start_policy=samples.start_policy,
+        )
+
+    def to_attrs(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"pose_source": self.pose_source, "spacing": self.spacing}
+        put(out, "image_size", self.image_size)
+        put(out, "delta_max", self.delta_max)
+        put(out, "seed", self.seed)
+        put(out, "length", self.length)
+        put(out, "variants", self.variants)
+        put(out, "start_policy", self.start_policy)
+        return {**out, **self.extra}
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> RegistrationAttrs:
+        r = AttrReader(attrs, where, _STAGE)
+        source, spacing = r.string("pose_source"), r.string("spacing")
+        assert source is not None and spacing is not None
+        return cls(
+            pose_source=source,
+            spacing=spacing,
+            image_size=r.integers("image_size", length=2, required=False),
+            delta_max=r.integer("delta_max", required=False),
+            seed=r.integer("seed", required=False),
+            length=r.integer("length", required=False),
+            variants=r.integer("variants", required=False),
+            start_policy=r.string("start_policy", required=False),
+            extra=extra_attrs(attrs, cls._KNOWN),
+        )
+
+
+def write_shift_encoding(shift: ZArray, scale: float) -> None:
+    """Record the fixed-point encoding on the ``shift`` array (CF ``scale_factor`` and ``missing_value``)."""
+    shift.attrs.update({"scale_factor": float(scale), "missing_value": SHIFT_INVALID})
+
+
+def shift_scale_of(shift: Any, where: str) -> float:
+    """The ``scale_factor`` of a stored ``shift`` array; a StoreError when it is missing."""
+    try:
+        return float(shift.attrs["scale_factor"])
+    except KeyError:
+        raise StoreError(
+            f"{where}: the shift array has no 'scale_factor' attribute; the registration store is damaged or from "
+            f"another tool. Re-run `{_STAGE}`."
+        ) from None
+
+
 def read_pairs(group: Any, sample: int | slice) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Decoded ``(shift [..., pair, H, W, 2] px, target_depth [..., pair, H, W] m)`` of one sample (or a slice)
     of a ``registration.zarr/<source>/<spacing>`` group."""
-    try:
-        scale = float(group["shift"].attrs["scale_factor"])
-    except KeyError:
-        raise StoreError(
-            f"{group.store_path if hasattr(group, 'store_path') else group}: the shift array has no 'scale_factor' attribute; "
-            "the registration store is damaged or from another tool. Re-run `croptrail register`."
-        ) from None
+    where = group.store_path if hasattr(group, "store_path") else group
+    scale = shift_scale_of(group["shift"], str(where))
     return decode_shift(group["shift"][sample], scale), decode_depth(group["target_depth"][sample])
+
+
+# ----------------------------------------------------------------------------------------------- reading
+
+
+class RegistrationGroup(GroupView):
+    """The registration of one pose source and spacing mode: attributes and lazy arrays."""
+
+    @cached_property
+    def attrs(self) -> RegistrationAttrs:
+        return RegistrationAttrs.from_attrs(self.group.attrs.asdict(), self.where)
+
+    @property
+    def shift(self) -> ZArray:
+        """The stored int16 fixed-point shifts; :meth:`read_pairs` decodes them."""
+        return self.array("shift")
+
+    @property
+    def target_depth(self) -> ZArray:
+        return self.array("target_depth")
+
+    @property
+    def valid_fraction(self) -> ZArray:
+        return self.array("valid_fraction")
+
+    @property
+    def recording(self) -> ZArray:
+        return self.array("recording")
+
+    @property
+    def frames(self) -> ZArray:
+        return self.array("frames")
+
+    @cached_property
+    def scale(self) -> float:
+        return shift_scale_of(self.shift, f"{self.where}/shift")
+
+    def read_pairs(self, sample: int | slice) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Decoded (shift px with NaN = invalid, target depth m with 0 = invalid) of one sample or a slice."""
+        return decode_shift(read(self.shift, sample), self.scale), decode_depth(read(self.target_depth, sample))
+
+
+class RegistrationStore(StoreView[RegistrationGroup]):
+    """A validated ``registration.zarr``: groups ``<source>/<spacing>`` (see :attr:`names`)."""
+
+    KIND = "registration"
+    VIEW = RegistrationGroup
+
+    def __init__(self, store: Store):
+        super().__init__(store)
+        self.root_attrs = RegistrationRootAttrs.from_attrs(store.root.attrs.asdict(), store.path)
+
+    @property
+    def recordings(self) -> list[str]:
+        return list(self.root_attrs.recordings)
+
+    def has(self, source: str, spacing: str) -> bool:
+        return f"{source}/{spacing}" in self.store.groups
+
+    def group(self, source: str, spacing: str) -> RegistrationGroup:
+        return self.view(f"{source}/{spacing}")
+
+
+def check_matches(
+    registration: RegistrationStore, sequences: SequencesStore, pose_source: str, spacing: str
+) -> RegistrationGroup:
+    """The registration of ``pose_source``/``spacing``, checked to belong to the samples of ``sequences``: the group
+    exists, it lists the same recordings, and it holds the same samples (recordings and frames, sample for sample).
+    Each mismatch raises a StoreError saying what to re-run."""
+    name = f"{pose_source}/{spacing}"
+    if not registration.has(pose_source, spacing):
+        sources = sorted({g.split("/")[0] for g in registration.names if g.endswith(f"/{spacing}")})
+        raise StoreError(
+            f"{registration.path} has no registration for pose source {pose_source!r} and spacing {spacing!r}"
+            + (
+                f" (pose sources there for {spacing}: {', '.join(sources)})"
+                if sources
+                else f" (it holds {', '.join(sorted(registration.names))})"
+            )
+            + f". Choose one of those (--odometry), or re-run `croptrail register` with the source "
+            f"{pose_source!r} in its sources (it needs that trajectory in poses.zarr)."
+        )
+    theirs, ours = registration.recordings, sequences.recordings
+    if theirs and theirs != ours:
+        raise StoreError(
+            f"{registration.path} was computed for recordings {theirs}, but {sequences.path} lists {ours}: they come "
+            "from different runs. Re-run `croptrail register` after `croptrail sequences`."
+        )
+    group = registration.group(pose_source, spacing)
+    samples = sequences.spacing(spacing)
+    if not np.array_equal(group.frames[:], samples.frames[:]) or not np.array_equal(
+        group.recording[:], samples.recording[:]
+    ):
+        raise StoreError(
+            f"{registration.path}/{name} was computed for other samples than {sequences.path}/{spacing}; "
+            "re-run `croptrail register` after `croptrail sequences`."
+        )
+    return group

@@ -27,6 +27,23 @@ IMAGE_DIMS = ("y", "x")
 #: Label value of a pixel that carries no annotation.
 UNLABELED = 255
 
+#: Pose sources of poses.zarr (one ``[frame, 4, 4]`` trajectory each), in the order stages process them:
+#: wheel odometry, the refined trajectory, the kiss-icp cross-check, ground truth.
+POSE_SOURCES: tuple[str, ...] = ("wheel", "refined", "kiss_icp", "gt")
+
+#: ``poses.zarr`` ``pair/status`` codes (index = code); the group attr ``status_names`` spells them out.
+STATUS_NAMES: tuple[str, ...] = (
+    "refined",
+    "fallback_quality",
+    "fallback_jump",
+    "fallback_input",
+    "fallback_failed",
+    "pruned",
+)
+
+#: ``poses.zarr`` ``pair/flags`` bits; the group attr ``flag_names`` spells them out.
+FLAG_NAMES: dict[int, str] = {1: "imu_disagrees", 2: "kiss_icp_disagrees", 4: "no_wheel_prior", 8: "geometric_retry"}
+
 
 @dataclass(frozen=True)
 class ArraySpec:

@@ -3,6 +3,12 @@
 Stores are written atomically: everything goes to a temporary sibling directory, which is validated
 against the spec and only then renamed over the destination, so a killed or failed run leaves the
 previous output intact. Readers validate kind, version and array layout before handing out data.
+
+Validation reads every group's and array's metadata, so it is done once per store and process:
+:func:`open_store` keeps the validated :class:`Store` and hands it out again while the store's metadata
+files are unchanged on disk (an atomic rewrite, or a hand edit in a test, gives them new inodes and
+mtimes, and the store is validated afresh). The cache is per process: a forked DataLoader worker
+validates and opens its own handles instead of reusing the parent's.
 """
 
 from __future__ import annotations
@@ -16,12 +22,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from data_schema.attrs import AttrsModel, as_attrs, jsonable
 from data_schema.errors import StoreError
 from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
 
@@ -29,6 +36,14 @@ from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_si
 #: while a writer still holds whole shards in memory (a 640x480 RGB shard is ~28 MB).
 DEFAULT_SHARD_FRAMES = 32
 ATTR_KEY = "croptrail"
+
+#: A zarr array of any dtype, as the typed readers hand them out (slicing reads only the chunks asked for).
+ZArray: TypeAlias = "zarr.Array[Any]"
+
+
+def read(array: ZArray, selection: Any = slice(None)) -> np.ndarray[Any, Any]:
+    """``array[selection]`` as a numpy array (zarr types a read as array-or-scalar)."""
+    return np.asarray(array[selection])
 
 
 def software_version() -> str:
@@ -75,7 +90,13 @@ class Store:
 class StoreWriter:
     """Builds a store in a temporary directory; arrays get their dims, dtype and units from the spec."""
 
-    def __init__(self, tmp_path: Path, spec: StoreSpec, provenance: Mapping[str, Any], root_attrs: Mapping[str, Any]):
+    def __init__(
+        self,
+        tmp_path: Path,
+        spec: StoreSpec,
+        provenance: Mapping[str, Any],
+        root_attrs: Mapping[str, Any] | AttrsModel,
+    ):
         self.spec = spec
         self.tmp_path = tmp_path
         self.root = zarr.open_group(str(tmp_path), mode="w", zarr_format=3)
@@ -86,7 +107,7 @@ class StoreWriter:
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             **dict(provenance),
         }
-        self.root.attrs.update({ATTR_KEY: _jsonable(meta), **_jsonable(dict(root_attrs))})
+        self.root.attrs.update({ATTR_KEY: jsonable(meta), **as_attrs(root_attrs)})
 
     @classmethod
     def attach(cls, tmp_path: str | os.PathLike[str], kind: str) -> StoreWriter:
@@ -100,8 +121,21 @@ class StoreWriter:
         writer.root = zarr.open_group(str(tmp_path), mode="r+", zarr_format=3)
         return writer
 
-    def group(self, name: str, attrs: Mapping[str, Any] | None = None) -> zarr.Group:
-        """Create (or reopen) a leaf group; ``name`` has one part per spec level, joined by '/'."""
+    def set_root_attrs(self, attrs: AttrsModel) -> None:
+        """Add a model's attributes to the root, after the ``croptrail`` provenance (the order ``create_store``'s
+        ``root_attrs`` gives them)."""
+        self.root.attrs.update(as_attrs(attrs))
+
+    def add_provenance(self, **entries: Any) -> None:
+        """Add entries to the root's ``croptrail`` provenance once they are known (e.g. the recordings written)."""
+        meta = self.root.attrs.get(ATTR_KEY)
+        self.root.attrs[ATTR_KEY] = {**(dict(meta) if isinstance(meta, Mapping) else {}), **jsonable(entries)}
+
+    def group(self, name: str, attrs: Mapping[str, Any] | AttrsModel | None = None) -> zarr.Group:
+        """Create (or reopen) a leaf group; ``name`` has one part per spec level, joined by '/'.
+
+        ``attrs`` is the kind's attrs model (``RawAttrs``, ``PosesAttrs``, ...) or, for tests and tools, a mapping.
+        """
         parts = name.split("/")
         if len(parts) != len(self.spec.levels) or not all(parts):
             raise StoreError(
@@ -111,8 +145,9 @@ class StoreWriter:
         group = self.root
         for part in parts:
             group = group.require_group(part)
-        if attrs:
-            group.attrs.update(_jsonable(dict(attrs)))
+        values = as_attrs(attrs)
+        if values:
+            group.attrs.update(values)
         return group
 
     def create_array(
@@ -123,7 +158,7 @@ class StoreWriter:
         *,
         shard_frames: int = DEFAULT_SHARD_FRAMES,
         fill_value: Any = None,
-    ) -> zarr.Array:
+    ) -> ZArray:
         """An empty array laid out per the contract: image-like arrays one frame per chunk, sharded."""
         spec = self.spec.array(path)
         if len(shape) != len(spec.dims):
@@ -147,7 +182,7 @@ class StoreWriter:
             array.attrs["description"] = spec.description
         return array
 
-    def write_array(self, group: zarr.Group, path: str, data: np.ndarray, **kwargs: Any) -> zarr.Array:
+    def write_array(self, group: zarr.Group, path: str, data: np.ndarray, **kwargs: Any) -> ZArray:
         data = np.asarray(data)
         array = self.create_array(group, path, tuple(data.shape), **kwargs)
         if data.size:
@@ -231,11 +266,77 @@ def _existing_kind(path: Path) -> str | None:
 # --------------------------------------------------------------------------------------------- reading
 
 
+#: Validated stores of this process: (pid, resolved path) -> (metadata stamp, store). See the module docstring.
+_OPENED: dict[tuple[int, str], tuple[tuple[Any, ...], Store]] = {}
+_VALIDATIONS = 0
+
+
+def validation_count() -> int:
+    """How many times this process validated a store (a test counts that each store is validated once)."""
+    return _VALIDATIONS
+
+
+def forget_opened() -> None:
+    """Drop every cached store of this process: the next :func:`open_store` validates again."""
+    _OPENED.clear()
+
+
 def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
-    """Open a store read-only and validate it; ``kind`` (when given) is the kind the caller needs."""
+    """Open a store read-only and validate it; ``kind`` (when given) is the kind the caller needs.
+
+    A local store opened before in this process, whose metadata is unchanged since, is not validated again.
+    """
     if kind is not None:
         spec_for(kind)  # a clear error for a caller asking for a kind that does not exist
     where = str(path)
+    key = (os.getpid(), os.path.realpath(where)) if "://" not in where else None
+    if key is not None and key in _OPENED:
+        stamp, cached = _OPENED[key]
+        if _metadata_stamp(cached) == stamp:
+            _check_kind(where, cached.kind, kind)
+            return Store(path=where, root=cached.root, spec=cached.spec, groups=dict(cached.groups))
+        del _OPENED[key]
+    store = _open_and_validate(where, kind)
+    if key is not None:
+        _OPENED[key] = (_metadata_stamp(store), store)
+    return store
+
+
+def _metadata_stamp(store: Store) -> tuple[Any, ...]:
+    """(inode, mtime_ns, size) of every metadata file and group directory the validation read: zarr rewrites a
+    ``zarr.json`` atomically (a new inode), and a group or array added or removed changes its directory's mtime."""
+    base = Path(store.path)
+    paths = [base, base / "zarr.json"]
+    for name in store.groups:
+        parts = name.split("/")
+        for depth in range(1, len(parts) + 1):
+            paths += [base.joinpath(*parts[:depth]), base.joinpath(*parts[:depth], "zarr.json")]
+        group_dir = base.joinpath(*parts)
+        for array_spec in store.spec.arrays:
+            paths += [group_dir / array_spec.path, group_dir / array_spec.path / "zarr.json"]
+            if "/" in array_spec.path:
+                paths.append(group_dir / array_spec.path.rpartition("/")[0])
+    stamp: list[Any] = []
+    for p in dict.fromkeys(paths):
+        try:
+            st = p.stat()
+        except OSError:
+            stamp.append(None)
+            continue
+        stamp.append((st.st_ino, st.st_mtime_ns, st.st_size))
+    return tuple(stamp)
+
+
+def _check_kind(where: str, found: str, wanted: str | None) -> None:
+    if wanted is not None and found != wanted:
+        raise StoreError(
+            f"{where} is a croptrail {found!r} store, but a {wanted!r} store is needed here. "
+            f"Pass the output of `{WRITER_STAGE[wanted]}` instead."
+        )
+
+
+def _open_and_validate(where: str, kind: str | None) -> Store:
+    global _VALIDATIONS
     local = "://" not in where
     if local and not Path(where).exists():
         hint = (
@@ -260,12 +361,9 @@ def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
     found_kind = str(meta["schema"])
     if found_kind not in SPECS:
         raise StoreError(f"{where} declares an unknown croptrail store kind {found_kind!r}; known: {', '.join(SPECS)}.")
-    if kind is not None and found_kind != kind:
-        raise StoreError(
-            f"{where} is a croptrail {found_kind!r} store, but a {kind!r} store is needed here. "
-            f"Pass the output of `{WRITER_STAGE[kind]}` instead."
-        )
+    _check_kind(where, found_kind, kind)
     spec = spec_for(found_kind)
+    _VALIDATIONS += 1
     groups = _validate_root(root, spec, where)
     return Store(path=where, root=root, spec=spec, groups=groups)
 
@@ -334,7 +432,7 @@ def _validate_group(group: zarr.Group, spec: StoreSpec, where: str) -> None:
         _check_array(array, array_spec, f"{where}/{array_spec.path}", sizes)
 
 
-def _check_array(array: zarr.Array, spec: ArraySpec, where: str, sizes: dict[str, tuple[int, str]]) -> None:
+def _check_array(array: ZArray, spec: ArraySpec, where: str, sizes: dict[str, tuple[int, str]]) -> None:
     if np.dtype(array.dtype) != np.dtype(spec.dtype):
         raise StoreError(f"{where} has dtype {array.dtype}, the contract says {spec.dtype}.")
     if len(array.shape) != len(spec.dims):
@@ -405,18 +503,3 @@ def size_on_disk(path: str) -> int | None:
     if "://" in path:
         return None
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-
-
-def _jsonable(value: Any) -> Any:
-    """Attributes are JSON: turn numpy values and paths into plain Python."""
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    return value

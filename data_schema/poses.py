@@ -1,0 +1,166 @@
+"""Typed access to ``poses.zarr``: per recording the trajectories of every pose source and the pair quality.
+
+``croptrail refine`` writes each recording's group attributes as a :class:`PosesAttrs`; readers open the
+store with :meth:`PosesStore.open` and get a :class:`PosesRecording` with the parsed attributes and
+lazy arrays. The pose sources are :data:`data_schema.spec.POSE_SOURCES`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from data_schema.attrs import AttrReader, Matrix, extra_attrs, put
+from data_schema.spec import POSE_SOURCES, WRITER_STAGE
+from data_schema.store import ZArray
+from data_schema.views import GroupView, StoreView
+
+_STAGE = WRITER_STAGE["poses"]
+
+
+@dataclass(frozen=True)
+class FusionInfo:
+    """How the refined trajectory was fused: the method, whether it converged, its message, the wheel noise used."""
+
+    method: str
+    converged: bool
+    message: str
+    wheel_noise: str
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "converged": self.converged,
+            "message": self.message,
+            "wheel_noise": self.wheel_noise,
+        }
+
+
+@dataclass(frozen=True)
+class PosesAttrs:
+    """The attributes of a ``poses.zarr/<recording>`` group, in the order refine stores them.
+
+    Only ``T_base_camera`` is required by the contract; the others are what refine records about its run
+    (None when a store written by another tool lacks them). ``kiss_icp`` is the cross-check's outcome
+    (status, message, frames and its tracking verdict), stored as null when it did not run
+    (``kiss_icp=None`` with ``records_kiss_icp=True``, refine's case).
+    """
+
+    T_base_camera: Matrix
+    K: Matrix | None = None
+    method: str | None = None
+    polish: bool | None = None
+    prior: str | None = None
+    delta_max: int | None = None
+    status_names: list[str] | None = None
+    flag_names: dict[str, str] | None = None
+    kiss_icp: dict[str, Any] | None = None
+    records_kiss_icp: bool = True
+    reference: str | None = None
+    warnings: list[str] | None = None
+    fusion: FusionInfo | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    _KNOWN = (
+        "T_base_camera",
+        "K",
+        "method",
+        "polish",
+        "prior",
+        "delta_max",
+        "status_names",
+        "flag_names",
+        "kiss_icp",
+        "reference",
+        "warnings",
+        "fusion",
+    )
+
+    def to_attrs(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"T_base_camera": self.T_base_camera}
+        put(out, "K", self.K)
+        put(out, "method", self.method)
+        put(out, "polish", self.polish)
+        put(out, "prior", self.prior)
+        put(out, "delta_max", self.delta_max)
+        put(out, "status_names", self.status_names)
+        put(out, "flag_names", self.flag_names)
+        if self.records_kiss_icp:
+            out["kiss_icp"] = self.kiss_icp
+        put(out, "reference", self.reference)
+        put(out, "warnings", self.warnings)
+        put(out, "fusion", None if self.fusion is None else self.fusion.to_attrs())
+        return {**out, **self.extra}
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> PosesAttrs:
+        r = AttrReader(attrs, where, _STAGE)
+        T = r.matrix("T_base_camera", 4, 4)
+        assert T is not None
+        fusion = r.mapping("fusion", required=False)
+        flag_names = r.mapping("flag_names", required=False)
+        return cls(
+            T_base_camera=T,
+            K=r.matrix("K", 3, 3, required=False),
+            method=r.string("method", required=False),
+            polish=r.boolean("polish", required=False),
+            prior=r.string("prior", required=False),
+            delta_max=r.integer("delta_max", required=False),
+            status_names=r.strings("status_names", required=False),
+            flag_names=None if flag_names is None else {str(k): str(v) for k, v in flag_names.items()},
+            kiss_icp=r.mapping("kiss_icp", required=False),
+            records_kiss_icp=r.has("kiss_icp"),
+            reference=r.string("reference", required=False),
+            warnings=r.strings("warnings", required=False),
+            fusion=None if fusion is None else _fusion(fusion, r),
+            extra=extra_attrs(attrs, cls._KNOWN),
+        )
+
+
+def _fusion(value: Mapping[str, Any], r: AttrReader) -> FusionInfo:
+    try:
+        return FusionInfo(
+            str(value["method"]), bool(value["converged"]), str(value["message"]), str(value["wheel_noise"])
+        )
+    except KeyError as exc:
+        raise r.fail("fusion", f"lacks {exc.args[0]!r}") from None
+
+
+class PosesRecording(GroupView):
+    """One recording of a poses store: attributes, trajectories per pose source and per-pair arrays (lazy)."""
+
+    @cached_property
+    def attrs(self) -> PosesAttrs:
+        return PosesAttrs.from_attrs(self.group.attrs.asdict(), self.where)
+
+    @property
+    def T_base_camera(self) -> NDArray[np.float64]:
+        return np.asarray(self.attrs.T_base_camera, dtype=np.float64)
+
+    @property
+    def sources(self) -> list[str]:
+        """The pose sources this recording holds, in :data:`POSE_SOURCES` order."""
+        return [s for s in POSE_SOURCES if s in self.group]
+
+    @property
+    def stamp_ns(self) -> ZArray:
+        return self.array("stamp_ns")
+
+    def trajectory(self, source: str) -> ZArray:
+        """The ``[frame, 4, 4]`` T_odom_base of one pose source (see :attr:`sources` for those present)."""
+        return self.array(source)
+
+
+class PosesStore(StoreView[PosesRecording]):
+    """A validated ``poses.zarr``: recordings by name."""
+
+    KIND = "poses"
+    VIEW = PosesRecording
+
+    def recording(self, name: str) -> PosesRecording:
+        return self.view(name)

@@ -27,12 +27,11 @@ from stages.extract.decode import (
     decode_compressed,
     decode_compressed_depth,
     decode_image,
-    decode_rvl,
     depth_to_mm,
     encode_compressed_depth_png,
     encode_compressed_depth_rvl,
-    encode_rvl,
 )
+from stages.extract.rvl import decode_rvl, encode_rvl
 from stages.extract.errors import DecodeError, ExtractError
 
 TS = get_typestore(Stores.ROS2_HUMBLE)

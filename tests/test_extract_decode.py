@@ -31,8 +31,8 @@ from stages.extract.decode import (
     encode_compressed_depth_png,
     encode_compressed_depth_rvl,
 )
-from stages.extract.rvl import decode_rvl, encode_rvl
 from stages.extract.errors import DecodeError, ExtractError
+from stages.extract.rvl import decode_rvl, encode_rvl
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
 TS1 = get_typestore(Stores.ROS1_NOETIC)

@@ -17,13 +17,12 @@ from torch.utils.data import DataLoader
 from train_helpers import build_stores, tiny_config
 from typer.testing import CliRunner
 
+from models.trained import forward, load_trained
 from pipeline.cli import app
 from pipeline.params import stage_config
 from stages.evaluate import EvaluateConfig, EvaluateError, run
-from stages.train import load_trained
 from stages.train import run as train
 from stages.train.data import check_inputs, make_dataset
-from stages.train.experiments import forward
 
 #: Enough folders for a row of every table: Table I (UNet, T-Atte, ST-Atte), II (T-/ST-Atte), III (ST-Atte).
 EXPERIMENTS = [
@@ -405,7 +404,6 @@ def test_models_from_other_stores_are_refused(setup, tmp_path) -> None:
 
 
 def test_eval_split_without_labelled_frames(setup, tmp_path) -> None:
-    from stages.runtime import NullProgress
     from stages.sequences import SequencesConfig
     from stages.sequences import run as sequences
 
@@ -419,8 +417,6 @@ def test_eval_split_without_labelled_frames(setup, tmp_path) -> None:
                 "splits": {"by": "recording", "fractions": {"train": 0.5, "val": 0.5, "eval": 0.0}},
             }
         ),
-        None,
-        NullProgress(),
     )
     with pytest.raises(EvaluateError, match=r"split 'eval' of .*holds no labelled frame.*splits.*Nothing was written"):
         run(

@@ -16,7 +16,6 @@ from typer.testing import CliRunner
 from data_schema import open_store
 from data_schema.registration import read_pairs
 from models.metrics import iou_per_class, weighted_iou
-from stages.runtime import InlineExecutor, NullProgress
 from stages.study import ARMS, StudyConfig, StudyError, check_models, run, write_identity_registration
 from stages.study.measure import bootstrap_counts, confusion, interval, scores
 
@@ -138,7 +137,7 @@ def test_a_missing_model_file_is_one_clear_error_and_nothing_is_written(
     _fake_models(config, missing)
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     with pytest.raises(StudyError) as info:
-        run(config, InlineExecutor(), NullProgress())
+        run(config)
     message = str(info.value)
     assert str(config.model_dir(missing[0]) / missing[1]) in message
     assert "--start-at train" in message and "nothing was written" in message
@@ -176,7 +175,7 @@ def test_check_models_accepts_complete_folders(tmp_path: Path) -> None:
 def test_the_whole_study_at_a_tiny_size(tmp_path: Path) -> None:
     """~30 s: simulate -> ... -> four trainings -> table, JSON and PNG (numbers meaningless at this size)."""
     config = _config(tmp_path, **TINY)
-    summary = run(config, InlineExecutor(), NullProgress())
+    summary = run(config)
     report = config.report_dir
     assert sorted(p.name for p in report.iterdir()) == ["mechanism.json", "mechanism.md", "mechanism.png"]
     results = json.loads((report / "mechanism.json").read_text())

@@ -19,14 +19,13 @@ from train_helpers import SIZE, build_stores, tiny_config
 from typer.testing import CliRunner
 
 from data_schema.errors import CroptrailError, StoreError
+from models.trained import forward, load_trained
 from pipeline.cli import app
 from pipeline.params import ParamsError, stage_config
-from stages.runtime import NullProgress
 from stages.sequences import SequencesConfig
 from stages.sequences import run as sequences
-from stages.train import TrainConfig, TrainError, load_trained, parse_experiment, run
+from stages.train import Experiment, TrainConfig, TrainError, parse_experiment, run
 from stages.train.data import check_inputs, make_dataset
-from stages.train.experiments import Experiment, forward
 from stages.train.module import SegmentationTask
 
 
@@ -188,8 +187,6 @@ def test_registration_of_other_sequences(stores: dict[str, Path], tmp_path: Path
                 "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
             }
         ),
-        None,
-        NullProgress(),
     )
     with pytest.raises(StoreError, match="other samples.*re-run `croptrail register`"):
         run(tiny_config(stores, tmp_path / "x", sequences=str(other)))

@@ -17,7 +17,6 @@ from stages.extract import ExtractConfig
 from stages.extract import run as extract
 from stages.register import RegisterConfig
 from stages.register import run as register
-from stages.runtime import InlineExecutor, NullProgress
 from stages.sequences import SequencesConfig
 from stages.sequences import run as sequences
 from stages.simulate import SimulateConfig
@@ -36,11 +35,9 @@ def build_stores(base: Path, *, sources: tuple[str, ...] = ("wheel", "refined"),
         SimulateConfig(
             out=str(bags), recordings=3, duration=1.0, width=128, height=96, fps=15.0, label_every=5, seed=seed
         ),
-        InlineExecutor(),
-        NullProgress(),
     )
     raw = base / "raw.zarr"
-    extract(ExtractConfig(inputs=[str(bags)], out=str(raw)), InlineExecutor(), NullProgress())
+    extract(ExtractConfig(inputs=[str(bags)], out=str(raw)))
     seq = base / "sequences.zarr"
     sequences(
         SequencesConfig.model_validate(
@@ -52,15 +49,11 @@ def build_stores(base: Path, *, sources: tuple[str, ...] = ("wheel", "refined"),
                 "splits": {"by": "recording", "fractions": SPLITS},
             }
         ),
-        None,
-        NullProgress(),
     )
     poses = write_poses_from_raw(raw, base / "poses.zarr")
     reg = base / "registration.zarr"
     register(
         RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seq), out=str(reg), sources=list(sources)),
-        InlineExecutor(),
-        NullProgress(),
     )
     return {"raw": raw, "sequences": seq, "poses": poses, "registration": reg}
 

@@ -1,9 +1,23 @@
-"""croptrail evaluate: trained folders -> the paper's Tables I-III, per-class IoU, qualitative panels, DVC metrics."""
+"""croptrail evaluate: trained folders -> the paper's Tables I-III, per-class IoU, qualitative panels, DVC metrics.
+
+The scores and the paired bootstrap (``class_iou``, ``scores``, ``resample_counts``, ``percentile_interval``) are
+public: the study measures with the same implementation.
+"""
 
 from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.run import EvaluateSummary, run
-from stages.evaluate.tables import Bootstrap, Estimate, Evaluation, Tables, Unit
+from stages.evaluate.tables import (
+    Bootstrap,
+    Estimate,
+    Evaluation,
+    Tables,
+    Unit,
+    class_iou,
+    percentile_interval,
+    resample_counts,
+    scores,
+)
 
 Config = EvaluateConfig
 
@@ -18,5 +32,9 @@ __all__ = [
     "Evaluation",
     "Tables",
     "Unit",
+    "class_iou",
+    "percentile_interval",
+    "resample_counts",
     "run",
+    "scores",
 ]

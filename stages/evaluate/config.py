@@ -18,8 +18,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from models.trained import check_seeds
 from stages.runtime import preset_store
-from stages.train.config import check_seeds
 
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [

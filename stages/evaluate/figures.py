@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from data_schema.spec import UNLABELED
+from models.trained import DISPLAY
 from stages.evaluate.tables import METRIC_LABEL, Tables
-from stages.train.experiments import DISPLAY
 
 #: Ground-truth colours per class id (0 = background: none).
 CLASS_COLOURS = [None, (0.0, 0.75, 1.0), (1.0, 0.45, 0.0), (1.0, 0.9, 0.0), (0.8, 0.3, 1.0), (0.3, 1.0, 0.8)]

@@ -19,7 +19,6 @@ import os
 import shutil
 import time
 import uuid
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,20 +27,26 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from data_schema.dataset import SequenceDataset, SequenceSource
+from data_schema.dataset import SequenceSource
 from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
 from data_schema.store import open_store, replace_directory, software_version
 from models.metrics import confusion_matrix
+from models.trained import (
+    CachedDataset,
+    check_classes,
+    forward,
+    is_registered,
+    is_still,
+    load_trained,
+    network_dataset,
+    read_meta,
+    seed_folder,
+)
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.figures import qualitative, table1_bars
 from stages.evaluate.tables import METRIC, TABLE1_MODELS, Bootstrap, Evaluation, Tables, Unit, markdown, select
-from stages.runtime import NullProgress, Progress
-from stages.train.artifacts import load_trained, read_meta
-from stages.train.config import seed_folder
-from stages.train.data import CachedDataset, ToNetworkSize
-from stages.train.errors import TrainError
-from stages.train.experiments import forward, is_registered, is_still
+from stages.runtime import Progress, StageContext
 
 REPORT = "tables.md"
 RESULTS = "results.json"
@@ -74,13 +79,14 @@ class _Folder:
         return str(self.meta["model"])
 
 
-def run(config: EvaluateConfig, executor: Executor | None = None, progress: Progress | None = None) -> EvaluateSummary:
-    """Evaluate every folder of ``config.experiments`` x ``config.seeds``; ``executor`` is unused (torch runs here)."""
-    progress = progress or NullProgress()
+def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSummary:
+    """Evaluate every folder of ``config.experiments`` x ``config.seeds``; the executor is unused (torch runs here)."""
+    ctx = ctx or StageContext.inline()
+    progress = ctx.progress
     started = time.perf_counter()
     notes: list[str] = []
     metric = METRIC[config.preset]
-    device = _device(config.device)
+    device = _device(ctx.device if config.device == "auto" else config.device)
 
     raw = open_store(config.raw_path, "raw")
     sequences = open_store(config.sequences_path, "sequences")
@@ -191,10 +197,7 @@ def _folder(config: EvaluateConfig, name: str, seed: int) -> _Folder:
             f"--experiment {name} --seed {seed} --out {path}` or `dvc repro`), or remove it from params "
             "evaluate.experiments / train.seeds."
         )
-    try:
-        meta = read_meta(path)
-    except TrainError as exc:
-        raise EvaluateError(str(exc)) from None
+    meta = read_meta(path)
     if int(meta.get("seed", seed)) != seed:
         raise EvaluateError(
             f"{path} holds the training of seed {meta.get('seed')}, not {seed}: the folder was moved "
@@ -210,12 +213,7 @@ def _check_folder(folder: _Folder, config: EvaluateConfig, raw: Any) -> None:
             f"{folder.path} was trained for the {meta['preset']!r} preset, but this evaluation is for {config.preset!r}: "
             "its fusion levels and metric belong to the other data set. Point --checkpoints at this preset's folders."
         )
-    names = {tuple(g.attrs.get("class_names") or ()) for g in raw.groups.values()}
-    if tuple(meta["classes"]) not in names:
-        raise EvaluateError(
-            f"{folder.path} predicts classes {meta['classes']}, but {raw.path} labels {sorted(names)}: it was trained on "
-            "another data set."
-        )
+    check_classes(folder.path, meta, [g.attrs.get("class_names") or () for g in raw.groups.values()], raw.path)
 
 
 def _check_stores(folders: list[_Folder], raw: Any, sequences: Any) -> None:
@@ -303,7 +301,7 @@ def _dataset(
             config.split,
             meta["odometry"] or "refined",
         )
-        dataset = SequenceDataset(source, size, last_only=is_still(folder.model), transform=ToNetworkSize(size))  # type: ignore[arg-type]
+        dataset = network_dataset(source, folder.model, size)
         cache[key] = CachedDataset(dataset) if config.cache else dataset
     return cache[key]
 
@@ -329,10 +327,7 @@ def _evaluate(
     panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
     progress: Progress,
 ) -> tuple[Evaluation, list[np.ndarray]]:
-    try:
-        network, meta = load_trained(folder.path, device)
-    except TrainError as exc:
-        raise EvaluateError(str(exc)) from None
+    network, meta = load_trained(folder.path, device)
     classes, weights = list(meta["classes"]), [float(w) for w in meta["class_weights"]]
     k = len(classes)
     matrices: list[np.ndarray] = []

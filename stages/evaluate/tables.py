@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from models.metrics import iou_per_class
-from stages.train.experiments import DISPLAY, is_registered
+from models.trained import DISPLAY, is_registered
 
 #: Row order of the paper's tables.
 TABLE1_MODELS = ("unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte")

@@ -218,18 +218,18 @@ class StudyConfig(BaseModel):
 
     # ---------------------------------------------------------------------------------- stage configs
     def simulate_config(self) -> Any:
-        from stages.simulate.config import SimulateConfig
+        from stages.simulate import SimulateConfig
 
         values = deep_merge(DEFAULT_SIMULATE, self.simulate)
         return _validate(SimulateConfig, "simulate", {**values, "preset": self.preset, "out": self.path("bags")})
 
     def extract_config(self) -> Any:
-        from stages.extract.config import ExtractConfig
+        from stages.extract import ExtractConfig
 
         return ExtractConfig(inputs=[self.path("bags")], out=self.path("raw"))
 
     def refine_config(self) -> Any:
-        from stages.refine.config import RefineConfig
+        from stages.refine import RefineConfig
 
         values = deep_merge(DEFAULT_REFINE, self.refine)
         return _validate(
@@ -240,7 +240,7 @@ class StudyConfig(BaseModel):
 
     def sequences_config(self, recordings: list[str]) -> Any:
         """Splits by list: the first ``splits.train`` recordings train, the next ``splits.val`` validate, the rest evaluate."""
-        from stages.sequences.config import SequencesConfig
+        from stages.sequences import SequencesConfig
 
         values = deep_merge(DEFAULT_SEQUENCES, self.sequences)
         spacings = values.get("spacings", {})
@@ -263,7 +263,7 @@ class StudyConfig(BaseModel):
         )
 
     def train_config(self, arm: str) -> Any:
-        from stages.train.config import TrainConfig
+        from stages.train import TrainConfig
 
         model, registration = ARMS[arm]
         values = deep_merge(DEFAULT_TRAIN, self.train)

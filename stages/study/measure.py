@@ -24,8 +24,9 @@ from data_schema.dataset import SequenceDataset, SequenceSource, resize_nearest
 from data_schema.provenance import sequences_fingerprint
 from data_schema.store import open_store
 from models.metrics import confusion_matrix
-from stages.evaluate.tables import class_iou, percentile_interval, resample_counts
-from stages.evaluate.tables import scores as evaluate_scores
+from models.trained import forward, load_trained, network_dataset
+from stages.evaluate import class_iou, percentile_interval, resample_counts
+from stages.evaluate import scores as evaluate_scores
 from stages.runtime import Progress
 from stages.study.config import ARMS, SPACING, StudyConfig
 
@@ -101,10 +102,6 @@ def _masks_and_motion(config: StudyConfig, dataset: SequenceDataset, size: tuple
 
 
 def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Progress) -> dict[str, Any]:
-    from stages.train.artifacts import load_trained
-    from stages.train.data import ToNetworkSize
-    from stages.train.experiments import forward
-
     sequences = open_store(config.path("sequences"), "sequences")
     fingerprint = sequences_fingerprint(sequences)
     from stages.study.run import StudyError
@@ -144,7 +141,7 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
         source = SequenceSource(
             config.path("raw"), config.path("sequences"), stores[registration], SPACING, "eval", config.odometry
         )
-        dataset = SequenceDataset(source, size, last_only=model == "unet", transform=ToNetworkSize(size))
+        dataset = network_dataset(source, model, size)
         if len(dataset) == 0:
             raise StudyError(f"{config.path('sequences')}/{SPACING} has no eval sample: nothing to measure.")
         if reference_samples is None:

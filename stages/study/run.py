@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,8 @@ import numpy as np
 from data_schema.errors import CroptrailError
 from data_schema.spec import SHIFT_INVALID
 from data_schema.store import create_store, open_store
-from stages.runtime import Progress, map_ordered
+from models.trained import BEST, MODEL_JSON, read_meta
+from stages.runtime import StageContext, map_ordered
 from stages.study.config import ARMS, SPACING, STEPS, StudyConfig
 
 
@@ -39,10 +39,12 @@ class StudySummary:
 
 
 #: Files a finished training folder must hold for the study to measure it.
-MODEL_FILES = ("model.json", "best.ckpt")
+MODEL_FILES = (MODEL_JSON, BEST)
 
 
-def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySummary:
+def run(config: StudyConfig, ctx: StageContext | None = None) -> StudySummary:
+    ctx = ctx or StageContext.inline()
+    progress = ctx.progress
     started = time.perf_counter()
     load_start = _load()
     steps = STEPS[STEPS.index(config.start_at) :]
@@ -61,15 +63,15 @@ def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySum
     if "simulate" in steps:
         from stages import simulate
 
-        timed("simulate", simulate.run, config.simulate_config(), executor, progress)
+        timed("simulate", simulate.run, config.simulate_config(), ctx)
     if "extract" in steps:
         from stages import extract
 
-        timed("extract", extract.run, config.extract_config(), executor, progress)
+        timed("extract", extract.run, config.extract_config(), ctx)
     if "refine" in steps:
         from stages import refine
 
-        timed("refine", refine.run, config.refine_config(), executor, progress)
+        timed("refine", refine.run, config.refine_config(), ctx)
     if "sequences" in steps:
         from stages import sequences
 
@@ -79,7 +81,7 @@ def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySum
                 f"{config.path('raw')} holds {len(recordings)} recording(s), but the study splits {config.splits.total} "
                 "(study.splits): re-run the study from the start (start_at: simulate)."
             )
-        summary = timed("sequences", sequences.run, config.sequences_config(recordings), None, progress)
+        summary = timed("sequences", sequences.run, config.sequences_config(recordings), ctx)
         notes += summary.warnings
     if "register" in steps:
         from stages import register
@@ -93,11 +95,11 @@ def run(config: StudyConfig, executor: Executor, progress: Progress) -> StudySum
             sources=[config.odometry],
             spacings=[SPACING],
         )
-        timed("register", register.run, reg, executor, progress)
+        timed("register", register.run, reg, ctx)
         timed("identity", write_identity_registration, config)
     trained: dict[str, Any] = {}
     if "train" in steps:
-        trained = timed("train", train_arms, config, executor, progress)
+        trained = timed("train", train_arms, config, ctx)
     metas = check_models(config)
 
     from stages.study.measure import measure
@@ -129,9 +131,6 @@ def _load(all_three: bool = False) -> Any:
 
 def check_models(config: StudyConfig) -> dict[str, dict[str, Any]]:
     """``{arm: model.json}`` of the four trained folders; a clear :class:`StudyError` for the first missing file."""
-    from stages.train.artifacts import read_meta
-    from stages.train.errors import TrainError
-
     metas = {}
     for arm, (model, _) in ARMS.items():
         folder = config.model_dir(arm)
@@ -146,10 +145,7 @@ def check_models(config: StudyConfig) -> dict[str, dict[str, Any]]:
                     f"{config.preset} --start-at train` (or `dvc repro` / `dvc exp run` of the study stage), or restore "
                     "the file if it was deleted by mistake."
                 )
-        try:
-            meta = read_meta(folder)
-        except TrainError as exc:
-            raise StudyError(f"the study's {arm} model cannot be read: {exc}") from None
+        meta = read_meta(folder)  # a TrainedModelError names the folder and what to do
         if meta.get("model") != model:
             raise StudyError(
                 f"{folder} holds a {meta.get('model')!r} model, but the study's {arm} arm is a {model!r}: the folder was "
@@ -172,7 +168,7 @@ def _train_one(job: _TrainJob) -> tuple[str, float]:
     return job.arm, summary.seconds
 
 
-def train_arms(config: StudyConfig, executor: Executor, progress: Progress) -> dict[str, float]:
+def train_arms(config: StudyConfig, ctx: StageContext) -> dict[str, float]:
     """Train the four arms on the executor, ``parallel_trainings`` at a time (the two ST networks first: they are the
     slowest and take the same time, so they overlap well; then T-Atte beside UNet)."""
     order = ["st-atte", "st-atte-identity", "t-atte", "unet"]
@@ -182,10 +178,10 @@ def train_arms(config: StudyConfig, executor: Executor, progress: Progress) -> d
     for k in range(0, len(jobs), n):  # at most parallel_trainings at once, whatever the executor's size
         chunk = jobs[k : k + n]
         done += map_ordered(
-            executor,
+            ctx.executor,
             _train_one,
             chunk,
-            progress=progress,
+            progress=ctx.progress,
             description=f"study {config.preset}: train {', '.join(j.arm for j in chunk)}",
         )
     return dict(done)

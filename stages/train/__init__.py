@@ -1,9 +1,11 @@
-"""croptrail train: raw + sequences (+ registration) -> a trained UNet, DeepLabV3, T-/ST-GRU or T-/ST-Atte folder."""
+"""croptrail train: raw + sequences (+ registration) -> a trained UNet, DeepLabV3, T-/ST-GRU or T-/ST-Atte folder.
 
-from stages.train.artifacts import load_trained, read_meta
+Loading a trained folder back, and what a model is, are :mod:`models.trained`'s (evaluate and predict use them).
+"""
+
 from stages.train.config import TrainConfig, default_out
 from stages.train.errors import TrainError
-from stages.train.experiments import Experiment, forward, parse_experiment
+from stages.train.experiments import Experiment, parse_experiment
 from stages.train.run import TrainSummary, run
 
 Config = TrainConfig
@@ -15,9 +17,6 @@ __all__ = [
     "TrainError",
     "TrainSummary",
     "default_out",
-    "forward",
-    "load_trained",
     "parse_experiment",
-    "read_meta",
     "run",
 ]

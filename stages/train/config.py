@@ -12,9 +12,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from models.trained import check_seeds, is_registered, seed_folder
 from stages.runtime import preset_store
 from stages.train.errors import TrainError
-from stages.train.experiments import Experiment, is_registered, parse_experiment
+from stages.train.experiments import Experiment, parse_experiment
 
 ModelName = Literal["unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte"]
 PoseSource = Literal["wheel", "refined", "kiss_icp", "gt"]
@@ -238,26 +239,3 @@ class TrainConfig(BaseModel):
 def default_out(preset: str, experiment: str, seed: int) -> str:
     """Where the default pipeline keeps one training: ``checkpoints/<preset>/<experiment>/seed<seed>``."""
     return f"checkpoints/{preset}/{experiment}/{seed_folder(seed)}"
-
-
-def seed_folder(seed: int) -> str:
-    return f"seed{seed}"
-
-
-def check_seeds(value: list[int], where: str) -> list[int]:
-    """A seed list: at least one seed, none twice, none negative (one error paragraph otherwise)."""
-    if not value:
-        raise ValueError(
-            f"{where} is empty: every experiment is trained once per seed, so at least one seed is needed "
-            "(e.g. [0, 1, 2]); nothing was written"
-        )
-    duplicates = sorted({v for v in value if value.count(v) > 1})
-    if duplicates:
-        raise ValueError(
-            f"{where} lists seed(s) {duplicates} more than once ({value}): each seed names one training folder "
-            "(seed<k>) and one member of the mean over seeds; list each seed once. Nothing was written"
-        )
-    negative = [v for v in value if v < 0]
-    if negative:
-        raise ValueError(f"{where} holds negative seed(s) {negative}: seeds are integers >= 0")
-    return value

@@ -21,7 +21,7 @@ from data_schema.errors import StoreError
 from data_schema.provenance import provenance_inputs, require_same_extract_run, sequences_fingerprint
 from data_schema.store import Store, open_store
 from models.losses import class_frequencies, class_weights
-from models.registration import resize_shift
+from models.trained import CachedDataset, network_dataset
 from stages.train.config import TrainConfig
 from stages.train.errors import TrainError
 
@@ -169,40 +169,6 @@ def _check_registration(registration: Store, sequences: Store, config: TrainConf
 # ------------------------------------------------------------------------------------------------- data
 
 
-class ToNetworkSize:
-    """Dataset transform: Δ and z_j resized to the network input (paper Eq. 4, invalid pixels kept out).
-
-    The RGB frames and labels are resized by the dataset; Δ comes at the camera resolution it was cached at.
-    Picklable, so it runs in DataLoader workers.
-    """
-
-    def __init__(self, size: tuple[int, int]):
-        self.size = (int(size[0]), int(size[1]))
-
-    def __call__(self, item: dict[str, Any]) -> dict[str, Any]:
-        if "shift" in item:
-            width, height = self.size
-            shift, depth = resize_shift(item["shift"], item["target_depth"], (height, width))
-            item["shift"], item["target_depth"] = shift.contiguous(), depth.contiguous()
-        return item
-
-
-class CachedDataset(Dataset[dict[str, Any]]):
-    """Keeps each item after its first read (per process: every DataLoader worker holds its own copy)."""
-
-    def __init__(self, dataset: Dataset[dict[str, Any]]):
-        self.dataset = dataset
-        self._items: dict[int, dict[str, Any]] = {}
-
-    def __len__(self) -> int:
-        return len(self.dataset)  # type: ignore[arg-type]
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        if index not in self._items:
-            self._items[index] = self.dataset[index]
-        return self._items[index]
-
-
 def make_dataset(
     inputs: TrainingInputs, config: TrainConfig, split: str, spacing: str | None = None, odometry: str | None = None
 ) -> SequenceDataset:
@@ -216,7 +182,7 @@ def make_dataset(
         split,
         odometry or config.odometry,
     )
-    return SequenceDataset(source, tuple(config.size), last_only=config.exp.still, transform=ToNetworkSize(config.size))
+    return network_dataset(source, config.model, config.size)
 
 
 class SequenceDataModule(L.LightningDataModule):

@@ -6,43 +6,21 @@ poses, ``t-gru-regular`` is T-GRU trained on regular spacing. Only the spatial-t
 odometry, so only their names carry it; left out, it is ``refined`` (the paper's RGB-D odometry). The spacing
 is any group name of ``sequences.zarr`` (it may contain ``-``); the odometry is one of the pose sources of
 ``poses.zarr``.
+
+What a model *is* (still / temporal / registered) is :mod:`models.trained`'s: evaluate and predict need it too.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-from torch import nn
-
 from models.recurrent import MODEL_NAMES
+from models.trained import is_registered, is_still
 from stages.register.config import POSE_SOURCES
 from stages.train.errors import TrainError
 
 #: Pose source of an ST model whose experiment name gives none (the paper's refined RGB-D odometry).
 DEFAULT_ODOMETRY = "refined"
-#: Display names (paper's Tables I-III).
-DISPLAY = {
-    "unet": "UNet (BL)",
-    "deeplabv3": "DeepLabV3",
-    "t-gru": "T-GRU",
-    "st-gru": "ST-GRU",
-    "t-atte": "T-Atte",
-    "st-atte": "ST-Atte",
-}
-
-
-def is_still(model: str) -> bool:
-    """A still-image model (UNet, DeepLabV3): it sees the last frame only."""
-    return MODEL_NAMES[model] is None
-
-
-def is_registered(model: str) -> bool:
-    """A spatial-temporal model: it needs Δ (a registration store and a pose source)."""
-    spec = MODEL_NAMES[model]
-    return spec is not None and spec[1]
-
-
 @dataclass(frozen=True)
 class Experiment:
     model: str
@@ -95,24 +73,3 @@ def parse_experiment(name: str) -> Experiment:
             f"experiment {name!r}: {model} uses no registration, so its name takes no odometry; write {model}-{rest}"
         )
     return Experiment(model, rest, odometry)
-
-
-def forward(
-    model: nn.Module,
-    model_name: str,
-    frames: torch.Tensor,
-    shift: torch.Tensor | None = None,
-    target_depth: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Logits of the last frame of ``frames [B, N, 3, H, W]`` for any of the six models.
-
-    Still-image models see the last frame only; T models the sequence without Δ; ST models the sequence and Δ
-    (``shift [B, N-1, H, W, 2]``, ``target_depth [B, N-1, H, W]`` at the frames' resolution).
-    """
-    if is_still(model_name):
-        return model(frames[:, -1])
-    if is_registered(model_name):
-        if shift is None or target_depth is None:
-            raise TrainError(f"{model_name} needs the registration (shift, target_depth) of every frame pair")
-        return model(frames, shift, target_depth)
-    return model(frames)

@@ -18,22 +18,7 @@ from lightning.pytorch.callbacks import Callback
 
 from models.losses import WeightedCrossEntropy
 from models.metrics import ConfusionMatrix
-from models.recurrent import build_model
-from stages.train.experiments import forward
-
-
-def build_network(hparams: dict[str, Any]) -> torch.nn.Module:
-    """The bare network described by a training's hyper-parameters (LightningModule hparams or model.json)."""
-    return build_model(
-        hparams["model_name"],
-        int(hparams["num_classes"]),
-        hparams["preset"],
-        float(hparams["width"]),
-        levels=None if hparams.get("levels") is None else tuple(hparams["levels"]),
-        gate=hparams.get("gate", "sigmoid"),
-        rounding=hparams.get("rounding", "round"),
-        output_stride=int(hparams.get("output_stride", 16)),
-    )
+from models.trained import build_network, forward
 
 
 class SegmentationTask(L.LightningModule):

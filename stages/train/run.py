@@ -22,9 +22,9 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProg
 
 from data_schema.store import software_version
 from models.base import count_parameters
-from models.recurrent import RecurrentSegmenter
-from stages.runtime import NullProgress, Progress
-from stages.train.artifacts import BEST, DVCLIVE, FORMAT, LAST, MODEL_JSON, prepare_out_dir, write_json
+from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
+from stages.runtime import StageContext
+from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
 from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs
 from stages.train.errors import TrainError
@@ -67,9 +67,10 @@ class TrainSummary:
     warnings: list[str] = field(default_factory=list)
 
 
-def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: bool = False) -> TrainSummary:
-    """Train one model; ``progress_bar`` shows Lightning's rich progress bar on stderr (the CLI's choice)."""
-    progress = progress or NullProgress()
+def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
+    """Train one model; ``ctx.progress_bar`` shows Lightning's rich progress bar on stderr (the CLI's choice)."""
+    ctx = ctx or StageContext.inline()
+    progress, progress_bar = ctx.progress, ctx.progress_bar
     started = time.perf_counter()
     inputs = check_inputs(config)
     batches = batches_per_epoch(config, inputs.samples[config.train_split])
@@ -109,8 +110,7 @@ def run(config: TrainConfig, progress: Progress | None = None, *, progress_bar: 
             output_stride=config.output_stride,
             config=config.model_dump(mode="json"),
         )
-        backbone = task.model.backbone if isinstance(task.model, RecurrentSegmenter) else task.model
-        backbone.check_input_size(config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
+        check_input_size(task.model, config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
         parameters = count_parameters(task.model)
         budget = (
             f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)"

@@ -1,0 +1,58 @@
+"""What a model is, by name: a still-image model, a temporal one, or a spatial-temporal (registered) one.
+
+These facts decide what a model is fed (the last frame only; the sequence; the sequence and Δ) and how the tables
+name it. They follow from ``models.recurrent.MODEL_NAMES``, so a new model is described in one place.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from models.recurrent import MODEL_NAMES
+from models.trained.errors import TrainedModelError
+
+#: Display names (paper's Tables I-III).
+DISPLAY = {
+    "unet": "UNet (BL)",
+    "deeplabv3": "DeepLabV3",
+    "t-gru": "T-GRU",
+    "st-gru": "ST-GRU",
+    "t-atte": "T-Atte",
+    "st-atte": "ST-Atte",
+}
+
+
+def is_still(model: str) -> bool:
+    """A still-image model (UNet, DeepLabV3): it sees the last frame only."""
+    return MODEL_NAMES[model] is None
+
+
+def is_registered(model: str) -> bool:
+    """A spatial-temporal model: it needs Δ (a registration store and a pose source)."""
+    spec = MODEL_NAMES[model]
+    return spec is not None and spec[1]
+
+
+def forward(
+    model: nn.Module,
+    model_name: str,
+    frames: torch.Tensor,
+    shift: torch.Tensor | None = None,
+    target_depth: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Logits of the last frame of ``frames [B, N, 3, H, W]`` for any of the six models.
+
+    Still-image models see the last frame only; T models the sequence without Δ; ST models the sequence and Δ
+    (``shift [B, N-1, H, W, 2]``, ``target_depth [B, N-1, H, W]`` at the frames' resolution).
+    """
+    logits: torch.Tensor
+    if is_still(model_name):
+        logits = model(frames[:, -1])
+    elif is_registered(model_name):
+        if shift is None or target_depth is None:
+            raise TrainedModelError(f"{model_name} needs the registration (shift, target_depth) of every frame pair")
+        logits = model(frames, shift, target_depth)
+    else:
+        logits = model(frames)
+    return logits

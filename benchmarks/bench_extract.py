@@ -17,7 +17,6 @@ from rosbags.highlevel import AnyReader
 
 from stages.extract import ExtractConfig
 from stages.extract import run as extract
-from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate import SimulateConfig
 from stages.simulate import run as simulate
 
@@ -42,13 +41,13 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         bags = Path(tmp) / "bags"
-        simulate(SimulateConfig(out=str(bags), recordings=1, duration=args.seconds), InlineExecutor(), NullProgress())
+        simulate(SimulateConfig(out=str(bags), recordings=1, duration=args.seconds))
         bag = next(bags.glob("*.bag"))
         print(f"bag: {bag.name}, {bag.stat().st_size / 1e6:.0f} MB, 640x480 rgb8 + 16UC1, uncompressed ROS1")
         bare_rosbags_rate(bag)  # warm the page cache so both runs read from memory
         pairs, bare_s = bare_rosbags_rate(bag)
         start = time.perf_counter()
-        summary = extract(ExtractConfig(inputs=[str(bag)], out=f"{tmp}/raw.zarr"), InlineExecutor(), NullProgress())[0]
+        summary = extract(ExtractConfig(inputs=[str(bag)], out=f"{tmp}/raw.zarr"))[0]
         extract_s = time.perf_counter() - start
     print(f"rosbags read+deserialize : {pairs / bare_s:8.1f} RGB-D pairs/s ({pairs} pairs in {bare_s:.2f} s)")
     print(

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from data_schema.store import open_store
-from pipeline.executor import make_executor
+from pipeline.context import stage_context
 from stages.extract import ExtractConfig
 from stages.extract import run as extract
 from stages.refine import RefineConfig
@@ -75,20 +75,19 @@ def main() -> None:
 def _data(work: Path, preset: str, args: argparse.Namespace) -> Path:
     tag = f"{preset}_{args.recordings}x{args.duration:g}s"
     bags, raw = work / f"bags_{tag}", work / f"{tag}_raw.zarr"
-    with make_executor(None, args.workers) as executor:
+    with stage_context(None, args.workers, progress=NullProgress()) as ctx:
         if not raw.exists():
             if not bags.exists():
                 t = time.perf_counter()
                 simulate(
                     SimulateConfig(preset=preset, out=str(bags), recordings=args.recordings, duration=args.duration),
-                    executor,
-                    NullProgress(),
+                    ctx,
                 )
                 print(
                     f"[{preset}] simulated {args.recordings} x {args.duration:g} s in {time.perf_counter() - t:.0f} s"
                 )
             t = time.perf_counter()
-            extract(ExtractConfig(inputs=[str(bags)], out=str(raw)), executor, NullProgress())
+            extract(ExtractConfig(inputs=[str(bags)], out=str(raw)), ctx)
             print(f"[{preset}] extracted in {time.perf_counter() - t:.0f} s")
     return raw
 
@@ -103,8 +102,8 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     load = os.getloadavg()[0]
     cpu0 = _cpu()
     t = time.perf_counter()
-    with make_executor(None, args.workers) as executor:
-        summary = refine(config, executor, NullProgress())
+    with stage_context(None, args.workers, progress=NullProgress()) as ctx:
+        summary = refine(config, ctx)
     wall = time.perf_counter() - t
     cpu_main = _cpu() - cpu0
     cpu_workers = summary.worker_cpu_seconds
@@ -186,9 +185,9 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
                 "out": str(work / f"{preset}_poses_chain.zarr"),
             }
         )
-        with make_executor(None, args.workers) as executor:
+        with stage_context(None, args.workers, progress=NullProgress()) as ctx:
             t = time.perf_counter()
-            chained = refine(chain, executor, NullProgress())
+            chained = refine(chain, ctx)
             wall_chain = time.perf_counter() - t
         c = _pooled(chained.recordings, "refined", gap)
         print(

@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real_data  # noqa: E402
 
 from data_schema.geometry import invert  # noqa: E402
-from pipeline.executor import make_executor  # noqa: E402
+from pipeline.context import stage_context  # noqa: E402
 from stages.refine import RefineConfig  # noqa: E402
 from stages.refine import run as refine  # noqa: E402
 from stages.refine.alignment import pair_residual  # noqa: E402
@@ -103,8 +103,8 @@ def _case(work: Path, seq: real_data.RealSequence, kind: str, overrides: dict, w
     raw = real_data.write_raw(work / f"{name}.raw.zarr", seq, wheel, gt=reference)
     config = _config(raw, work / f"{name}.poses.zarr", overrides)
     started = time.perf_counter()
-    with make_executor(workers=workers) as executor:
-        summary = refine(config, executor, NullProgress())
+    with stage_context(workers=workers, progress=NullProgress()) as ctx:
+        summary = refine(config, ctx)
     seconds = time.perf_counter() - started
     out = summary.recordings[0]
     trajectories = {"wheel": wheel, "refined": out.trajectories["refined"], "reference": reference}
@@ -180,8 +180,8 @@ def _wide_pairs(work: Path, sequences: list[real_data.RealSequence], overrides: 
             )
             raw = real_data.write_raw(work / f"{pair.name}.raw.zarr", pair, wheel, gt=ref)
             config = _config(raw, work / f"{pair.name}.poses.zarr", overrides)
-            with make_executor(workers=workers) as executor:
-                out = refine(config, executor, NullProgress()).recordings[0]
+            with stage_context(workers=workers, progress=NullProgress()) as ctx:
+                out = refine(config, ctx).recordings[0]
             true = invert(E) @ invert(ref[1]) @ ref[0] @ E
             entry = {
                 "pair": pair.name,

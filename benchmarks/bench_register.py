@@ -33,7 +33,7 @@ from stages.extract import ExtractConfig
 from stages.extract import run as extract
 from stages.register import RegisterConfig
 from stages.register import run as register
-from stages.runtime import InlineExecutor, NullProgress
+from stages.runtime import NullProgress, StageContext
 from stages.sequences import SequencesConfig
 from stages.sequences import run as draw_sequences
 from stages.simulate import SimulateConfig
@@ -84,15 +84,13 @@ def main() -> None:
         t0 = time.perf_counter()
         simulate(
             SimulateConfig(out=str(base / "bags"), recordings=1, duration=args.seconds),
-            InlineExecutor(),
-            NullProgress(),
         )
         extract(
-            ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")), InlineExecutor(), NullProgress()
+            ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr"))
         )
         write_poses(base / "raw.zarr", base / "poses.zarr")
         draw_sequences(
-            SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")), None, NullProgress()
+            SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr"))
         )
         print(
             f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted "
@@ -160,10 +158,10 @@ def main() -> None:
             )
             start = time.perf_counter()
             if workers == 1:
-                summary = register(cfg, InlineExecutor(), NullProgress())
+                summary = register(cfg)
             else:
                 with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
-                    summary = register(cfg, pool, NullProgress())
+                    summary = register(cfg, StageContext(pool, NullProgress(), workers=workers))
             wall = time.perf_counter() - start
             print(
                 f"  {workers} worker(s): {summary.pairs / wall:6.1f} pairs (registered frames)/s "

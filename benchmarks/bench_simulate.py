@@ -12,7 +12,8 @@ import argparse
 import tempfile
 import time
 
-from pipeline.executor import default_workers, make_executor
+from pipeline.context import stage_context
+from pipeline.executor import default_workers
 from stages.runtime import NullProgress
 from stages.simulate import SimulateConfig
 from stages.simulate import run as simulate
@@ -27,8 +28,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         config = SimulateConfig(preset=args.preset, out=f"{tmp}/bags", recordings=workers, duration=args.seconds)
         start = time.perf_counter()
-        with make_executor(workers=workers) as executor:
-            summary = simulate(config, executor, NullProgress())
+        with stage_context(workers=workers, progress=NullProgress()) as ctx:
+            summary = simulate(config, ctx)
         elapsed = time.perf_counter() - start
     frames = sum(r.frames for r in summary.recordings)
     print(

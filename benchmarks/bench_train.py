@@ -42,7 +42,7 @@ def build_stores(base: Path) -> Path:
     from stages.refine import run as refine
     from stages.register import RegisterConfig
     from stages.register import run as register
-    from stages.runtime import InlineExecutor, NullProgress
+    from stages.runtime import NullProgress, StageContext
     from stages.sequences import SequencesConfig
     from stages.sequences import run as sequences
     from stages.simulate import SimulateConfig
@@ -52,11 +52,12 @@ def build_stores(base: Path) -> Path:
         f"building a small simulated field data set in {base} (simulate, extract, refine, sequences, register) ...",
         flush=True,
     )
-    simulate(SimulateConfig(out=str(base / "bags"), recordings=3, duration=4.0), InlineExecutor(), NullProgress())
-    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")), InlineExecutor(), NullProgress())
+    simulate(SimulateConfig(out=str(base / "bags"), recordings=3, duration=4.0))
+    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")))
     with ProcessPoolExecutor(2) as pool:
         refine(
-            RefineConfig(raw=str(base / "raw.zarr"), out=str(base / "poses.zarr"), report=None), pool, NullProgress()
+            RefineConfig(raw=str(base / "raw.zarr"), out=str(base / "poses.zarr"), report=None),
+            StageContext(pool, NullProgress(), workers=2),
         )
     sequences(
         SequencesConfig.model_validate(
@@ -66,8 +67,6 @@ def build_stores(base: Path) -> Path:
                 "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
             }
         ),
-        None,
-        NullProgress(),
     )
     with ProcessPoolExecutor(2) as pool:
         register(
@@ -78,8 +77,7 @@ def build_stores(base: Path) -> Path:
                 out=str(base / "registration.zarr"),
                 sources=["refined"],
             ),
-            pool,
-            NullProgress(),
+            StageContext(pool, NullProgress(), workers=2),
         )
     return base
 

@@ -1,7 +1,8 @@
-"""The typer application every command module registers on, and what all commands share.
+"""What every command shares: the bare typer application, clean errors, and the common options.
 
-Each stage's command lives in its own module (``pipeline/cli.py`` for the first ones,
-``pipeline/cli_<stage>.py`` for later stages) so that stages can be added without touching the others.
+Each command lives in its own module, ``pipeline/cli_<stage>.py`` (and ``pipeline/cli_info.py``), as a
+plain function; ``pipeline/cli.py`` lists them and registers them on :func:`new_app`'s application.
+Nothing registers itself at import.
 """
 
 from __future__ import annotations
@@ -17,14 +18,6 @@ from rich.markup import escape
 from data_schema import CroptrailError
 from data_schema.store import software_version
 from pipeline.progress import stderr_console
-
-app = typer.Typer(
-    name="croptrail",
-    help="Turn agricultural robot recordings into registered spatial-temporal training data.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=False,
-)
 
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_USER_ERROR = 2
@@ -51,13 +44,25 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
 def main(
     version: Annotated[
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
     ] = False,
 ) -> None:
     """croptrail: bags -> raw.zarr -> poses -> sequences -> registration -> models."""
+
+
+def new_app() -> typer.Typer:
+    """The ``croptrail`` application with its global options (``--version``) and no command yet."""
+    app = typer.Typer(
+        name="croptrail",
+        help="Turn agricultural robot recordings into registered spatial-temporal training data.",
+        no_args_is_help=True,
+        pretty_exceptions_enable=False,
+        add_completion=False,
+    )
+    app.callback()(main)
+    return app
 
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="Params file (default: ./params.yaml if present).")]

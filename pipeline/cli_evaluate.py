@@ -8,9 +8,10 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from pipeline.app import ParamsOption, app, friendly_errors
+from pipeline.app import ParamsOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import ParamsError, read_params, stage_config
-from pipeline.progress import RichProgress, stderr_console
+from pipeline.progress import stderr_console
 
 
 def _names(value: str | None) -> list[str] | None:
@@ -31,7 +32,6 @@ def _seeds(value: str | None, params: object) -> list[int] | None:
     return list(seeds) if isinstance(seeds, list) else None
 
 
-@app.command()
 @friendly_errors
 def evaluate(
     preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
@@ -71,7 +71,7 @@ def evaluate(
     panels: Annotated[int | None, typer.Option(help="Eval samples in the qualitative figure.")] = None,
     params: ParamsOption = None,
 ) -> None:
-    """Evaluate trained models on the eval split: Tables I-III (markdown, JSON, DVC metrics), per-class IoU, PNG panels."""
+    """Evaluate trained models on the eval split: Tables I-III (markdown, JSON, DVC metrics), per-class IoU, PNG panels."""  # noqa: E501 -- the --help line; typer keeps a wrapped docstring's line break
     from stages import evaluate as stage
 
     config = stage_config(
@@ -96,8 +96,8 @@ def evaluate(
             "panels": panels,
         },
     )
-    with RichProgress() as progress:
-        summary = stage.run(config, None, progress)
+    with stage_context(workers=1) as ctx:  # inline: torch runs in this process
+        summary = stage.run(config, ctx)
     tables = summary.tables
     name = "wIoU" if summary.metric == "wiou" else "mIoU"
     title = f"Table I, {config.preset}: {name} [%], mean over seeds ± half the 95 % interval over eval images"

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, app, friendly_errors
-from pipeline.executor import make_executor
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import RichProgress, stderr_console
+from pipeline.progress import stderr_console
 
 
-@app.command()
 @friendly_errors
 def refine(
     raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
@@ -50,8 +49,8 @@ def refine(
     config = stage_config("refine", stage.RefineConfig, params, overrides)
     if kiss_icp is not None:
         config = config.model_copy(update={"kiss_icp": config.kiss_icp.model_copy(update={"enabled": kiss_icp})})
-    with make_executor(scheduler, workers) as executor, RichProgress() as progress:
-        summary = stage.run(config, executor, progress)
+    with stage_context(scheduler, workers) as ctx:
+        summary = stage.run(config, ctx)
     gap = config.delta_max
     table = Table(
         title=f"refined {len(summary.recordings)} recording(s) -> {summary.out} "
@@ -95,7 +94,7 @@ def refine(
             )
 
 
-def _rpe(metrics: dict, source: str, gap: int) -> str:
+def _rpe(metrics: dict[str, Any], source: str, gap: int) -> str:
     entry = metrics["sources"].get(source, {})
     value = entry.get("rpe", {}).get(str(gap), {}).get("translation_m", {}).get("median") if entry else None
     return "-" if value is None else f"{1000 * value:.2f} mm"

@@ -7,17 +7,16 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, app, friendly_errors
-from pipeline.executor import make_executor
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import RichProgress, stderr_console
+from pipeline.progress import stderr_console
 
 
 def _names(value: str | None) -> list[str] | None:
     return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
-@app.command()
 @friendly_errors
 def register(
     raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
@@ -53,8 +52,8 @@ def register(
             "device": device,
         },
     )
-    with make_executor(scheduler, workers) as executor, RichProgress() as progress:
-        summary = stage.run(config, executor, progress)
+    with stage_context(scheduler, workers) as ctx:
+        summary = stage.run(config, ctx)
     table = Table(
         title=f"registered {summary.pairs} pair(s) in {summary.seconds:.1f} s ({summary.pairs_per_second:.1f} pairs/s "
         f"on {summary.device}) -> {summary.out}",

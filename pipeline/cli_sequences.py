@@ -7,12 +7,12 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from pipeline.app import ParamsOption, app, friendly_errors
+from pipeline.app import ParamsOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import RichProgress, stderr_console
+from pipeline.progress import stderr_console
 
 
-@app.command()
 @friendly_errors
 def sequences(
     raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
@@ -31,8 +31,8 @@ def sequences(
         params,
         {"raw": raw, "out": out, "length": length, "seed": seed, "start": start},
     )
-    with RichProgress() as progress:
-        summary = stage.run(config, None, progress)
+    with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
+        summary = stage.run(config, ctx)
     splits = list(next(iter(summary.samples.values())))
     table = Table(
         title=f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",

@@ -9,13 +9,12 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, app, friendly_errors
-from pipeline.executor import make_executor
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import RichProgress, stderr_console
+from pipeline.progress import stderr_console
 
 
-@app.command()
 @friendly_errors
 def study(
     preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
@@ -27,7 +26,8 @@ def study(
         str | None,
         typer.Option(
             "--start-at",
-            help="First step: simulate | extract | refine | sequences | register | train | evaluate (earlier outputs must exist).",
+            help="First step: simulate | extract | refine | sequences | register | train | evaluate "
+            "(earlier outputs must exist).",
         ),
     ] = None,
     odometry: Annotated[
@@ -37,7 +37,7 @@ def study(
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
 ) -> None:
-    """Mechanism check: does the registration carry information? Glare on labelled frames, four models, paired intervals."""
+    """Mechanism check: does the registration carry information? Glare on labelled frames, four models, paired intervals."""  # noqa: E501 -- the --help line; typer keeps a wrapped docstring's line break
     from stages import study as stage
 
     config = stage_config(
@@ -52,8 +52,8 @@ def study(
             "odometry": odometry,
         },
     )
-    with make_executor(scheduler, workers) as executor, RichProgress() as progress:
-        summary = stage.run(config, executor, progress)
+    with stage_context(scheduler, workers) as ctx:
+        summary = stage.run(config, ctx)
     results = summary.results
     metric = results["metric"]
     name = "wIoU" if metric == "wiou" else "mIoU"
@@ -74,7 +74,8 @@ def study(
     stderr_console.print(
         f"  ST-Atte − T-Atte on the affected pixels: {100 * gain['difference']:+.1f} points "
         f"[{100 * gain['interval'][0]:+.1f}, {100 * gain['interval'][1]:+.1f}]; target met: "
-        f"{'yes' if results['verdict']['target_met'] else 'no'}; {summary.seconds / 60:.1f} min; report: {summary.report}/mechanism.md",
+        f"{'yes' if results['verdict']['target_met'] else 'no'}; {summary.seconds / 60:.1f} min; "
+        f"report: {summary.report}/mechanism.md",
         highlight=False,
     )
     for note in summary.warnings:

@@ -8,7 +8,8 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from pipeline.app import ParamsOption, app, friendly_errors
+from pipeline.app import ParamsOption, friendly_errors
+from pipeline.context import stage_context
 from pipeline.params import ParamsError, stage_config
 from pipeline.progress import stderr_console
 
@@ -58,7 +59,6 @@ def _replace(model: Any, config: Any, **changes: Any) -> Any:
         raise ParamsError(f"train parameters: {exc}") from None
 
 
-@app.command()
 @friendly_errors
 def train(
     experiment: Annotated[
@@ -168,7 +168,8 @@ def train(
         config = _replace(stage.TrainConfig, config, steps=None, val_every_steps=None)
     elif steps is not None and epochs is None and config.epochs is not None:
         config = _replace(stage.TrainConfig, config, epochs=None)
-    summary = stage.run(config, ConsoleLog(), progress_bar=progress_bar)
+    with stage_context(workers=1, progress=ConsoleLog(), progress_bar=progress_bar) as ctx:  # Lightning runs here
+        summary = stage.run(config, ctx)
     metric = summary.monitor
     title = (
         f"trained {summary.experiment} ({summary.preset}, seed {config.seed}) in {summary.seconds:.0f} s, "

@@ -26,6 +26,16 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
+def local_workers(scheduler: str | None = None, workers: int | None = None) -> int:
+    """How many of :func:`make_executor`'s tasks run at once on this machine: 0 when a dask cluster runs them."""
+    if scheduler:
+        return 0
+    n = workers or default_workers()
+    if n < 1:
+        raise ExecutorError(f"workers must be at least 1, got {n}.")
+    return n
+
+
 @contextmanager
 def make_executor(
     scheduler: str | None = None, workers: int | None = None, *, connect_timeout: float = 5.0
@@ -52,9 +62,7 @@ def make_executor(
         finally:
             client.close()
         return
-    n = workers or default_workers()
-    if n < 1:
-        raise ExecutorError(f"workers must be at least 1, got {n}.")
+    n = local_workers(None, workers)
     if n == 1:
         yield InlineExecutor()
         return

@@ -82,7 +82,10 @@ def stage_config(
 
 def section_model(section: str) -> type[BaseModel]:
     module, _, name = SECTIONS[section].partition(":")
-    return getattr(importlib.import_module(module), name)
+    model = getattr(importlib.import_module(module), name)
+    if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        raise TypeError(f"SECTIONS[{section!r}] = {SECTIONS[section]!r} names no pydantic model")  # a croptrail bug
+    return model
 
 
 def _explain(exc: ValidationError, section: str, path: Path, from_file: set[str], from_cli: set[str]) -> str:

@@ -10,6 +10,7 @@ from rich.progress import (
     MofNCompleteColumn,
     Progress,
     SpinnerColumn,
+    TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -19,7 +20,7 @@ stderr_console = Console(stderr=True)
 
 
 class _RichTask:
-    def __init__(self, progress: Progress, task_id: int):
+    def __init__(self, progress: Progress, task_id: TaskID):
         self._progress = progress
         self._id = task_id
 

@@ -1,14 +1,17 @@
-"""What a stage receives from the outside to run its parallel work: an executor and a progress sink.
+"""What a stage receives from the outside: one :class:`StageContext`, the second argument of every ``run``.
 
-Stages never import ``pipeline``; the CLI hands them a ``concurrent.futures.Executor``-like object
-(a process pool, or a dask.distributed client's executor) and an object that satisfies
-:class:`Progress`. :func:`map_ordered` is the one way stages fan work out over it.
+Every stage has the same entry point, ``run(config, ctx)``. Stages never import ``pipeline``; the CLI
+builds the context (a ``concurrent.futures.Executor``-like object -- a process pool, or a
+dask.distributed client's executor --, a rich :class:`Progress`, the worker count and the device) and
+library users or tests take :meth:`StageContext.inline`. :func:`map_ordered` is the one way stages
+fan work out over the executor.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor, Future, as_completed
+from dataclasses import dataclass
 from typing import Protocol, TypeVar
 
 T = TypeVar("T")
@@ -50,13 +53,35 @@ class NullProgress:
 class InlineExecutor(Executor):
     """Runs each task at submit time in this process: for one worker, debugging and profiling."""
 
-    def submit(self, fn: Callable[..., R], /, *args: object, **kwargs: object) -> Future[R]:  # type: ignore[override]
+    def submit(self, fn: Callable[..., R], /, *args: object, **kwargs: object) -> Future[R]:
         future: Future[R] = Future()
         try:
             future.set_result(fn(*args, **kwargs))
         except BaseException as exc:  # the future carries it to the caller, as a pool would
             future.set_exception(exc)
         return future
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """How a stage runs, as opposed to what it computes (its config): the same for every stage.
+
+    ``workers`` is how many of the executor's tasks run at once on this machine (1 inline; 0 when they
+    run on a remote cluster, whose cores are not this machine's to divide). ``device`` is the torch
+    device a stage uses where its config leaves the choice open (``auto``: cuda when available).
+    ``progress_bar`` asks a stage with its own bar (train: Lightning's) to show it.
+    """
+
+    executor: Executor
+    progress: Progress
+    workers: int = 1
+    device: str = "auto"
+    progress_bar: bool = False
+
+    @classmethod
+    def inline(cls, progress: Progress | None = None, *, device: str = "auto") -> StageContext:
+        """Everything in this process, in turn, silently: library use, tests, debugging and profiling."""
+        return cls(InlineExecutor(), progress or NullProgress(), workers=1, device=device)
 
 
 def map_ordered(

@@ -176,7 +176,6 @@ def simulated_bag(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Pat
     Each (format, jpeg) pair is simulated once per session; the bag lies in a folder of its own beside
     the simulator's ``simulation.json``. Tests must not modify it (copy or :func:`rewrite_bag` it).
     """
-    from stages.runtime import InlineExecutor, NullProgress
     from stages.simulate import SimulateConfig
     from stages.simulate import run as simulate
     from stages.simulate.config import ColourNoise
@@ -188,7 +187,7 @@ def simulated_bag(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Pat
         if key not in cache:
             out = tmp_path_factory.mktemp(f"sim-{fmt}{'-jpeg' if jpeg else ''}") / "bags"
             config = SimulateConfig(out=str(out), format=fmt, colour=ColourNoise(jpeg=jpeg), **SIM_SIZE)
-            summary = simulate(config, InlineExecutor(), NullProgress())
+            summary = simulate(config)
             cache[key] = Path(summary.recordings[0].path)
         return cache[key]
 
@@ -202,7 +201,6 @@ def extracted_sim(
     """``extracted_sim(fmt="ros1", jpeg=False)``: (raw.zarr path, summaries) of the simulated bag, once per session."""
     from stages.extract import ExtractConfig
     from stages.extract import run as extract
-    from stages.runtime import InlineExecutor, NullProgress
 
     cache: dict[tuple[str, bool], tuple[Path, list]] = {}
 
@@ -211,7 +209,7 @@ def extracted_sim(
         if key not in cache:
             out = tmp_path_factory.mktemp(f"raw-{fmt}{'-jpeg' if jpeg else ''}") / "raw.zarr"
             summaries = extract(
-                ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out)), InlineExecutor(), NullProgress()
+                ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out))
             )
             cache[key] = (out, summaries)
         return cache[key]
@@ -294,7 +292,6 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """raw.zarr of one simulated field recording (seed 0, default sensor noise), extracted once per session."""
     from stages.extract import ExtractConfig
     from stages.extract import run as extract
-    from stages.runtime import InlineExecutor, NullProgress
     from stages.simulate import SimulateConfig
     from stages.simulate import run as simulate
 
@@ -310,9 +307,7 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
             ),
             **REG_SIM_SIZE,
         ),
-        InlineExecutor(),
-        NullProgress(),
     )
     out = base / "raw.zarr"
-    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)), InlineExecutor(), NullProgress())
+    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)))
     return out

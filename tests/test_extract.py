@@ -28,7 +28,6 @@ from stages.extract import ExtractConfig, ExtractError, list_topics
 from stages.extract import run as extract
 from stages.extract.bagio import open_bag
 from stages.extract.recording import index_bag
-from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate.bagwriter import BagWriter, RosMessages
 from stages.simulate.config import PRESET_DEFAULTS, SimulateConfig
 from stages.simulate.motion import camera_extrinsics, intrinsics
@@ -252,7 +251,7 @@ def test_several_bags_become_several_recordings(simulated_bag, tmp_path):
     second = tmp_path / "in" / "second"
     shutil.copytree(simulated_bag("sqlite3"), second)
     summaries = extract(
-        ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out)), InlineExecutor(), NullProgress()
+        ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out))
     )
     assert [s.name for s in summaries] == ["field_0000_000", "second"]
     store = open_store(out, "raw")
@@ -270,7 +269,7 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     bag = REAL / "robot_localization" / "test1.bag"
     out = tmp_path / "raw.zarr"
     with pytest.raises(ExtractError) as err:
-        extract(ExtractConfig(inputs=[str(bag)], out=str(out)), InlineExecutor(), NullProgress())
+        extract(ExtractConfig(inputs=[str(bag)], out=str(out)))
     message = str(err.value)
     assert str(bag) in message and "no colour image topic" in message
     assert "/husky_velocity_controller/odom" in message  # it lists what the bag has
@@ -472,7 +471,7 @@ def test_real_rgbd_frames_written_into_a_bag_extract_exactly(source, tmp_path):
         assert rgb[n].shape == (480, 640, 3) and depth[n].dtype == np.uint16 and depth[n].shape == (480, 640)
 
     stamps, T_base_camera = write_rgbd_bag(Path(config.inputs[0]), [(rgb[n], depth[n]) for n in names], K, T_link)
-    (summary,) = extract(config, InlineExecutor(), NullProgress())
+    (summary,) = extract(config)
     assert summary.frames == len(names) and summary.dropped == {}
     assert summary.imu_samples == 0 and not summary.has_ground_truth
     assert any("no IMU topic" in w for w in summary.warnings)

@@ -25,7 +25,6 @@ from data_schema import open_store
 from data_schema.errors import StoreError
 from stages.extract import ExtractConfig, ExtractError, list_topics
 from stages.extract import run as extract
-from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate.recording import TOPICS
 
 CUSTOM = "my_robot_msgs/msg/WheelTicks"
@@ -33,7 +32,7 @@ SEC = 1_000_000_000
 
 
 def run_extract(bag: Path, out: Path, **config):  # noqa: ANN003, ANN201
-    return extract(ExtractConfig(inputs=[str(bag)], out=str(out), **config), InlineExecutor(), NullProgress())
+    return extract(ExtractConfig(inputs=[str(bag)], out=str(out), **config))
 
 
 def refused(bag: Path, out: Path, *fragments: str, error: type[Exception] = ExtractError, **config) -> str:  # noqa: ANN003
@@ -101,8 +100,6 @@ def test_two_bags_with_one_name(simulated_bag, tmp_path):
     with pytest.raises(ExtractError, match=r"same recording name \['run'\]"):
         extract(
             ExtractConfig(inputs=[str(tmp_path / "a"), str(tmp_path / "b")], out=str(tmp_path / "raw.zarr")),
-            InlineExecutor(),
-            NullProgress(),
         )
     no_store_left(tmp_path / "raw.zarr")
 

@@ -14,7 +14,6 @@ from data_schema import open_store
 from stages.extract import ExtractConfig, ExtractError
 from stages.extract import run as extract
 from stages.extract.layout import stamp_from_stem
-from stages.runtime import InlineExecutor, NullProgress
 
 STAMPS = ["1587473227.000000", "1587473227.066667", "1587473227.133333", "1587473227.200000"]
 K = [[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]]
@@ -62,7 +61,7 @@ def sb20(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
 def test_published_layout_imports_into_raw(sb20, tmp_path: Path) -> None:
     root, images = sb20
     out = tmp_path / "raw.zarr"
-    [summary] = extract(ExtractConfig(inputs=[str(root)], out=str(out)), InlineExecutor(), NullProgress())
+    [summary] = extract(ExtractConfig(inputs=[str(root)], out=str(out)))
     assert summary.frames == 4 and summary.labelled == 2
     store = open_store(out, "raw")
     group = store.group("SB20_row01")
@@ -97,10 +96,10 @@ def test_missing_params_yaml_keys_and_bad_depth_are_clear_errors(sb20, tmp_path:
     (root / "row01" / "params.yaml").write_text(yaml.safe_dump({"intrinsics": K}))
     out = tmp_path / "raw.zarr"
     with pytest.raises(ExtractError, match="extrinsics"):
-        extract(ExtractConfig(inputs=[str(root)], out=str(out)), InlineExecutor(), NullProgress())
+        extract(ExtractConfig(inputs=[str(root)], out=str(out)))
     assert not out.exists() and not list(tmp_path.glob(".raw.zarr.tmp-*"))
     (root / "row01" / "params.yaml").write_text(yaml.safe_dump({"intrinsics": K, "extrinsics": E}))
     cv2.imwrite(str(root / "row01" / "depth" / f"{STAMPS[2]}.png"), np.zeros((48, 64, 3), np.uint8))
     with pytest.raises(ExtractError, match="uint16 depth"):
-        extract(ExtractConfig(inputs=[str(root)], out=str(out)), InlineExecutor(), NullProgress())
+        extract(ExtractConfig(inputs=[str(root)], out=str(out)))
     assert not out.exists()

@@ -46,7 +46,6 @@ from stages.refine.quality import (
     Quality,
     decide,
 )
-from stages.runtime import InlineExecutor, NullProgress
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -71,7 +70,7 @@ def refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN201
     settings: dict = {**TINY, "kiss_icp": {"enabled": False}, "report": None}
     settings.update(overrides)
     config = RefineConfig(raw=str(raw), out=str(tmp_path / "poses.zarr"), **settings)
-    summary = run(config, InlineExecutor(), NullProgress())
+    summary = run(config)
     return summary, summary.recordings[0]
 
 

@@ -19,7 +19,6 @@ from data_schema.geometry import invert, make_pose
 from stages.refine import RefineConfig, run
 from stages.refine.noise import adjoint, covariance_from_twist, to_base, to_camera
 from stages.refine.quality import REFINED
-from stages.runtime import InlineExecutor, NullProgress
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -35,7 +34,7 @@ def recording() -> dict[str, np.ndarray]:
 
 def _refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN202
     config = RefineConfig(raw=str(raw), out=str(tmp_path / "poses.zarr"), **{**TINY, **overrides})
-    return run(config, InlineExecutor(), NullProgress()).recordings[0]
+    return run(config).recordings[0]
 
 
 def _with_twist_covariance(raw: Path, cov: np.ndarray) -> None:

@@ -28,7 +28,7 @@ from pipeline.cli import app
 from stages.register import RegisterConfig, RegisterError
 from stages.register import run as register
 from stages.register.work import _encode
-from stages.runtime import InlineExecutor, NullProgress
+from stages.runtime import NullProgress, StageContext
 from stages.sequences import SequencesConfig, SpacingMode
 from stages.sequences import run as draw_sequences
 
@@ -41,7 +41,7 @@ def inputs(registration_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     poses = write_poses_from_raw(registration_sim, base / "poses.zarr")
     seqs = base / "sequences.zarr"
     spacings = {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=4, variants=2)}
-    draw_sequences(SequencesConfig(raw=str(registration_sim), out=str(seqs), spacings=spacings), None, NullProgress())
+    draw_sequences(SequencesConfig(raw=str(registration_sim), out=str(seqs), spacings=spacings))
     return {"raw": registration_sim, "poses": poses, "sequences": seqs, "base": base}
 
 
@@ -54,7 +54,7 @@ def config(inputs: dict[str, Path], out: Path, **kwargs) -> RegisterConfig:
 @pytest.fixture(scope="module")
 def registered(inputs: dict[str, Path]) -> tuple[Path, object]:
     out = inputs["base"] / "registration.zarr"
-    summary = register(config(inputs, out, shard_samples=4, batch_pairs=3), InlineExecutor(), NullProgress())
+    summary = register(config(inputs, out, shard_samples=4, batch_pairs=3))
     return out, summary
 
 
@@ -160,7 +160,7 @@ def test_parallel_workers_write_the_same_store(inputs, registered, tmp_path):
     out, _ = registered
     cfg = config(inputs, tmp_path / "par.zarr", sources=["gt"], spacings=["random"], shard_samples=2)
     with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("forkserver")) as pool:
-        register(cfg, pool, NullProgress())
+        register(cfg, StageContext(pool, NullProgress(), workers=2))
     parallel = open_store(tmp_path / "par.zarr").group("gt/random")
     inline = open_store(out).group("gt/random")
     for name in ("shift", "target_depth", "valid_fraction", "frames"):
@@ -184,7 +184,7 @@ def test_all_zero_depth_frame(inputs, tmp_path):
     with pytest.raises(
         RegisterError, match=rf"frame 3 of recording {REC} has no depth reading at all \(every pixel is 0\)"
     ):
-        register(cfg, InlineExecutor(), NullProgress())
+        register(cfg)
     no_store_left(tmp_path / "reg.zarr")
 
 
@@ -210,7 +210,7 @@ def test_bad_poses(inputs, tmp_path, edit, message):
     edit(T)
     poses = write_poses_from_raw(inputs["raw"], tmp_path / "poses.zarr", edit={f"{REC}/gt": T})
     with pytest.raises(RegisterError, match=message):
-        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
+        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"))
     no_store_left(tmp_path / "reg.zarr")
 
 
@@ -224,29 +224,29 @@ def test_sequence_referencing_a_missing_frame(inputs, tmp_path):
     with pytest.raises(
         RegisterError, match=rf"random: sample 2 references frame 15 of recording {REC}, which has frames 0..14"
     ):
-        register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
+        register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"))
 
 
 def test_stores_of_different_extract_runs(inputs, tmp_path):
     # sequences drawn from another raw store
     other = write_raw(tmp_path / "other_raw.zarr", recordings=(REC,), frames=15)
     seqs = tmp_path / "other_sequences.zarr"
-    draw_sequences(SequencesConfig(raw=str(other), out=str(seqs)), None, NullProgress())
+    draw_sequences(SequencesConfig(raw=str(other), out=str(seqs)))
     with pytest.raises(StoreError, match=r"was made from another extract run .*Re-run `croptrail sequences`"):
-        register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
+        register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"))
     # poses that record another extract run
     poses = write_poses_from_raw(other, tmp_path / "other_poses.zarr")
     with pytest.raises(
         StoreError, match=r"other_poses.zarr was made from another extract run .*Re-run `croptrail refine`"
     ):
-        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
+        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"))
     # poses that record nothing, but whose stamps are another run's: caught by content
     raw = copy_raw(inputs, tmp_path)
     stamps = zarr.open_group(str(raw / REC), mode="r+")["stamp_ns"]
     stamps[:] = stamps[:] + 1
     poses = write_poses_from_raw(raw, tmp_path / "shifted_poses.zarr", record_extract_run=False)
     with pytest.raises(RegisterError, match=r"frame stamps that differ .*provenance mismatch"):
-        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"), InlineExecutor(), NullProgress())
+        register(config({**inputs, "poses": poses}, tmp_path / "reg.zarr"))
     no_store_left(tmp_path / "reg.zarr")
 
 
@@ -255,22 +255,22 @@ def test_pose_source_the_store_lacks(inputs, tmp_path):
         RegisterError,
         match=r"poses.zarr lacks the pose source 'kiss_icp' for recording field_0000_000; it has: wheel, refined, gt",
     ):
-        register(config(inputs, tmp_path / "reg.zarr", sources=["kiss_icp"]), InlineExecutor(), NullProgress())
+        register(config(inputs, tmp_path / "reg.zarr", sources=["kiss_icp"]))
     with pytest.raises(RegisterError, match=r"has no spacing mode 'jitter'; it has: random, regular"):
-        register(config(inputs, tmp_path / "reg.zarr", spacings=["jitter"]), InlineExecutor(), NullProgress())
+        register(config(inputs, tmp_path / "reg.zarr", spacings=["jitter"]))
     with pytest.raises(ValueError, match=r"unknown pose source\(s\) \['odom'\]"):
         config(inputs, tmp_path / "reg.zarr", sources=["odom"])
     if not torch.cuda.is_available():
         with pytest.raises(RegisterError, match=r"device 'cuda' was asked for, but torch sees no CUDA GPU"):
-            register(config(inputs, tmp_path / "reg.zarr", device="cuda"), InlineExecutor(), NullProgress())
+            register(config(inputs, tmp_path / "reg.zarr", device="cuda"))
 
 
 def test_failed_run_keeps_the_previous_store(inputs, registered, tmp_path):
     out = tmp_path / "reg.zarr"
-    register(config(inputs, out, sources=["gt"], spacings=["regular"]), InlineExecutor(), NullProgress())
+    register(config(inputs, out, sources=["gt"], spacings=["regular"]))
     before = snapshot(out)
     with pytest.raises(RegisterError):
-        register(config(inputs, out, sources=["kiss_icp"]), InlineExecutor(), NullProgress())
+        register(config(inputs, out, sources=["kiss_icp"]))
     assert snapshot(out) == before
 
 

@@ -14,7 +14,6 @@ from data_schema import open_store
 from data_schema.provenance import raw_fingerprint
 from pipeline.cli import app
 from pipeline.params import ParamsError, stage_config
-from stages.runtime import NullProgress
 from stages.sequences import SequencesConfig, SequencesError, SpacingMode, SplitConfig, draw_frames
 from stages.sequences import run as sequences
 from stages.sequences.sampling import split_counts
@@ -29,7 +28,7 @@ def raw40(tmp_path: Path) -> Path:
 
 
 def run(raw: Path, out: Path, **kwargs) -> object:
-    return sequences(SequencesConfig(raw=str(raw), out=str(out), **kwargs), None, NullProgress())
+    return sequences(SequencesConfig(raw=str(raw), out=str(out), **kwargs))
 
 
 def group(out: Path, spacing: str) -> dict[str, np.ndarray]:

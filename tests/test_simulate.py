@@ -14,7 +14,6 @@ from typer.testing import CliRunner
 
 from data_schema.geometry import interpolate_poses, invert, make_pose, project, transform_points
 from pipeline.cli import app
-from stages.runtime import InlineExecutor, NullProgress
 from stages.simulate import SimulateConfig, run
 from stages.simulate.config import CalibrationError, ColourNoise, OdometryNoise, SyncError
 from stages.simulate.motion import GroundTruth, camera_extrinsics, intrinsics, simulate_wheel_odometry
@@ -114,7 +113,7 @@ def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path)
         out=str(tmp_path / "bags"), label_every=1, **EXACT_CALIBRATION, **{**TINY, "width": 160, "height": 128}
     )
     assert config.sync.camera_odom_offset_ms > 0
-    summary = run(config, InlineExecutor(), NullProgress())
+    summary = run(config)
     msgs = _messages(Path(summary.recordings[0].path))
     scene = recording_scene(config, 0)
     info = msgs[TOPICS["camera_info"]][0][1]
@@ -179,7 +178,7 @@ def test_published_calibration_is_off_by_the_configured_amount(tmp_path: Path) -
         mount_rotation_deg=1.5, mount_translation_m=0.02, focal_error=0.004, principal_point_error=0.006
     )
     config = SimulateConfig(out=str(tmp_path / "bags"), calibration=cal, **TINY)
-    summary = run(config, InlineExecutor(), NullProgress())
+    summary = run(config)
     msgs = _messages(Path(summary.recordings[0].path))
     truth = recording_calibration(config, 0)
     K_bag = np.asarray(msgs[TOPICS["camera_info"]][0][1].K).reshape(3, 3)
@@ -224,7 +223,7 @@ def test_camera_stamps_lag_odometry_by_the_offset_and_ground_truth_follows_the_c
     config = SimulateConfig(
         out=str(tmp_path / "bags"), sync=SyncError(camera_odom_offset_ms=offset_ms), stamp_jitter_ms=0.0, **TINY
     )
-    msgs = _messages(Path(run(config, InlineExecutor(), NullProgress()).recordings[0].path))
+    msgs = _messages(Path(run(config).recordings[0].path))
     odom = np.array([_stamp(m) for _, m in msgs[TOPICS["odom"]]])
     truth = np.array([_stamp(m) for _, m in msgs[TOPICS["ground_truth"]]])
     colour = np.array([_stamp(m) for _, m in msgs[TOPICS["color"]]])
@@ -248,7 +247,7 @@ def _glare_run(tmp_path: Path, name: str, glare: float, seed: int = 0) -> tuple[
         colour=ColourNoise(labelled_glare=glare, glare_probability=0.0),
         **TINY,
     )
-    summary = run(config, InlineExecutor(), NullProgress())
+    summary = run(config)
     return _messages(Path(summary.recordings[0].path)), {"glare_frames": summary.recordings[0].glare_frames}
 
 
@@ -339,7 +338,7 @@ def test_wheel_odometry_drift_matches_the_configured_scale_error_and_slip() -> N
 
 def test_same_seed_same_bags_and_other_seed_differs(tmp_path: Path) -> None:
     def payloads(seed: int, name: str) -> list[bytes]:
-        summary = run(SimulateConfig(out=str(tmp_path / name), seed=seed, **TINY), InlineExecutor(), NullProgress())
+        summary = run(SimulateConfig(out=str(tmp_path / name), seed=seed, **TINY))
         with AnyReader([Path(summary.recordings[0].path)]) as reader:
             return [bytes(raw) for _, _, raw in reader.messages()]
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from concurrent.futures import Executor
 from pathlib import Path
 
 from data_schema.store import create_store
@@ -13,15 +12,16 @@ from stages.extract.discovery import TopicInfo, assign_roles, describe_topics
 from stages.extract.errors import ExtractError
 from stages.extract.layout import LayoutJob, describe_inputs, import_layout_recording, layout_jobs
 from stages.extract.recording import ExtractJob, RecordingSummary, extract_recording
-from stages.runtime import Progress, map_ordered
+from stages.runtime import StageContext, map_ordered
 
 #: Class names of the simulator's presets, read from its manifest when params give none.
 SIMULATOR_MANIFEST = "simulation.json"
 PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
 
 
-def run(config: ExtractConfig, executor: Executor, progress: Progress) -> list[RecordingSummary]:
+def run(config: ExtractConfig, ctx: StageContext | None = None) -> list[RecordingSummary]:
     """Bags and published-layout data sets alike become one group per recording of one raw.zarr."""
+    ctx = ctx or StageContext.inline()
     roots, others = describe_inputs(config.inputs)
     bags = find_bags([str(p) for p in others]) if others else []
     class_names = config.class_names or _classes_from_manifest(bags)
@@ -41,7 +41,7 @@ def run(config: ExtractConfig, executor: Executor, progress: Progress) -> list[R
                 f"several inputs would become the same recording {sorted({n for n in names if names.count(n) > 1})}."
             )
         summaries = map_ordered(
-            executor, _extract_one, jobs, progress=progress, description=f"extract {len(jobs)} recording(s)"
+            ctx.executor, _extract_one, jobs, progress=ctx.progress, description=f"extract {len(jobs)} recording(s)"
         )
         writer.root.attrs["croptrail"] = {**writer.root.attrs["croptrail"], "recordings": [s.name for s in summaries]}
     return summaries

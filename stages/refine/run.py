@@ -14,21 +14,23 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
 from data_schema.errors import StoreError
 from data_schema.geometry import invert, nearest_rigid
+from data_schema.poses import FusionInfo, KissIcpInfo, PosesAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
-from data_schema.store import Store, create_store, open_store
+from data_schema.raw import RawStore
+from data_schema.spec import FLAG_NAMES, STATUS_NAMES
+from data_schema.store import create_store, read
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
 from stages.refine.factor_graph import GraphInput, chained_start, optimise
-from stages.refine.frames import Camera
 from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
 from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
 from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_base, to_camera, wheel_covariance
@@ -38,17 +40,15 @@ from stages.refine.quality import (
     FALLBACK_JUMP,
     FLAG_IMU,
     FLAG_KISS,
-    FLAG_NAMES,
     FLAG_NO_WHEEL,
     FLAG_RETRY,
     PRUNED,
     REFINED,
-    STATUS_NAMES,
     deviation,
     prior_bound,
 )
 from stages.refine.report import alignment, measure, write_report
-from stages.runtime import InlineExecutor, Progress, map_ordered
+from stages.runtime import InlineExecutor, StageContext, map_ordered
 
 #: How many frame numbers a warning lists before it says "and N more".
 LIST_AT_MOST = 8
@@ -145,13 +145,14 @@ class RefineSummary:
         return self.consecutive_pairs / self.seconds if self.seconds > 0 else float("nan")
 
 
-def run(config: RefineConfig, executor: Executor, progress: Progress) -> RefineSummary:
+def run(config: RefineConfig, ctx: StageContext | None = None) -> RefineSummary:
+    ctx = ctx or StageContext.inline()
     clock = _Clock()
     raw = _open_raw(config.raw)
-    inputs = [_read_recording(raw, name, config) for name in raw.groups]
+    inputs = [_read_recording(raw, name, config) for name in raw.names]
     plans = [_plan(rec, config) for rec in inputs]
     clock.lap("read")
-    chunk_results, kiss_results = _estimate(config, inputs, plans, executor, progress)
+    chunk_results, kiss_results = _estimate(config, inputs, plans, ctx)
     clock.lap("estimate")
     outputs = [
         _assemble(rec, plan, chunk_results.get(rec.name, []), kiss_results.get(rec.name), config)
@@ -159,7 +160,7 @@ def run(config: RefineConfig, executor: Executor, progress: Progress) -> RefineS
     ]
     for out in outputs:
         out.metrics = measure(out, config)
-        out.metrics["alignment"] = alignment(out, raw.group(out.name), config)
+        out.metrics["alignment"] = alignment(out, raw.recording(out.name), config)
     clock.lap("fuse")
     _write_poses(config, raw, outputs)
     clock.lap("write")
@@ -190,20 +191,15 @@ class _Clock:
 # ---------------------------------------------------------------------------------------- read + plan
 
 
-def _open_raw(path: str) -> Store:
-    store = open_store(path, "raw")  # a StoreError names the file and what is wrong with it
-    return store
+def _open_raw(path: str) -> RawStore:
+    return RawStore.open(path)  # a StoreError names the file and what is wrong with it
 
 
-def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInput:
-    group = raw.group(name)
-    where = f"{raw.path}/{name}"
-    try:
-        K = np.asarray(group.attrs["K"], dtype=np.float64)
-        E = np.asarray(group.attrs["T_base_camera"], dtype=np.float64)
-        width, height = (int(v) for v in group.attrs["image_size"])
-    except (TypeError, ValueError) as exc:
-        raise RefineError(f"{where}: unreadable calibration attrs ({exc}); re-run `croptrail extract`.") from None
+def _read_recording(raw: RawStore, name: str, config: RefineConfig) -> RecordingInput:
+    recording = raw.recording(name)
+    where = recording.where
+    camera = recording.camera  # a StoreError names an unreadable calibration attribute
+    K, E = camera.K, camera.T_base_camera
     if K.shape != (3, 3) or E.shape != (4, 4) or not np.isfinite(K).all() or not np.isfinite(E).all():
         raise RefineError(
             f"{where}: K must be a finite 3x3 and T_base_camera a finite 4x4 matrix "
@@ -211,12 +207,12 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
         )
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RefineError(f"{where}: K has non-positive focal lengths {K[0, 0]}, {K[1, 1]}; the calibration is broken.")
-    stamps = np.asarray(group["stamp_ns"][:], dtype=np.int64)
+    stamps = np.asarray(read(recording.stamp_ns), dtype=np.int64)
     warnings: list[str] = []
-    wheel = _rigid(np.asarray(group["wheel_pose"][:], dtype=np.float64), "wheel_pose", warnings)
+    wheel = _rigid(np.asarray(read(recording.wheel_pose), dtype=np.float64), "wheel_pose", warnings)
     gt = None
-    if "gt_pose" in group:
-        gt = _rigid(np.asarray(group["gt_pose"][:], dtype=np.float64), "gt_pose", warnings)
+    if recording.gt_pose is not None:
+        gt = _rigid(np.asarray(read(recording.gt_pose), dtype=np.float64), "gt_pose", warnings)
         if not np.isfinite(gt).all():
             bad = int((~np.isfinite(gt).all(axis=(1, 2))).sum())
             warnings.append(
@@ -236,13 +232,14 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
         )
     gyro = None
     if config.imu.enabled:
-        if "imu/angular_velocity" in group and "imu/stamp_ns" in group:
-            T_base_imu = group.attrs.get("T_base_imu")
+        imu = recording.streams.imu
+        if imu is not None:
+            T_base_imu = recording.attrs.T_base_imu
             if T_base_imu is None:
                 warnings.append("the IMU has no extrinsics (T_base_imu); its axes are assumed to be base_link's")
             gyro = integrate_gyro(
-                group["imu/stamp_ns"][:],
-                group["imu/angular_velocity"][:],
+                read(imu.stamp_ns),
+                read(imu.angular_velocity),
                 None if T_base_imu is None else np.asarray(T_base_imu, dtype=np.float64),
             )
             if gyro is None:
@@ -257,9 +254,10 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
             f"nothing is measured over {config.delta_max} frames"
         )
     wheel_stamps, twist_cov = None, None
-    if config.wheel_noise.use_message_covariance and "wheel/twist_covariance" in group and "wheel/stamp_ns" in group:
-        wheel_stamps = np.asarray(group["wheel/stamp_ns"][:], dtype=np.int64)
-        twist_cov = np.asarray(group["wheel/twist_covariance"][:], dtype=np.float64)
+    wheel_stream = recording.streams.wheel
+    if config.wheel_noise.use_message_covariance and wheel_stream.twist_covariance is not None:
+        wheel_stamps = np.asarray(read(wheel_stream.stamp_ns), dtype=np.int64)
+        twist_cov = np.asarray(read(wheel_stream.twist_covariance), dtype=np.float64)
         usable = [covariance_from_twist(c, 1.0, 1.0) is not None for c in twist_cov[:: max(1, len(twist_cov) // 50)]]
         if not any(usable):
             bad = "NaN" if not np.isfinite(twist_cov).all() else "all zeros or unknown (-1)"
@@ -268,7 +266,7 @@ def _read_recording(raw: Store, name: str, config: RefineConfig) -> RecordingInp
                 "params (refine.wheel_noise)"
             )
             wheel_stamps, twist_cov = None, None
-    return RecordingInput(name, Camera(K, width, height, E), stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
+    return RecordingInput(name, camera, stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
 
 
 #: Rotations further than this from orthonormal are reported when they are projected back onto SO(3).
@@ -375,9 +373,9 @@ def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArr
 
 
 def _estimate(
-    config: RefineConfig, inputs: list[RecordingInput], plans: list[Plan], executor: Executor, progress: Progress
+    config: RefineConfig, inputs: list[RecordingInput], plans: list[Plan], ctx: StageContext
 ) -> tuple[dict[str, list[ChunkResult]], dict[str, KissResult]]:
-    threads = _threads_per_job(executor)
+    threads = _threads_per_job(ctx)
     jobs: list[Any] = []
     if config.kiss_icp.enabled:
         jobs += [
@@ -411,10 +409,10 @@ def _estimate(
             )
     n_pairs = sum(len(p.edges) for p in plans)
     results = map_ordered(
-        executor,
+        ctx.executor,
         _dispatch,
         jobs,
-        progress=progress,
+        progress=ctx.progress,
         description=f"refine {n_pairs} frame pairs of {len(inputs)} recording(s)",
     )
     chunks: dict[str, list[ChunkResult]] = {}
@@ -441,13 +439,12 @@ def _dispatch(job: ChunkJob | KissJob) -> ChunkResult | KissResult:
     return estimate_chunk(job)
 
 
-def _threads_per_job(executor: Executor) -> int:
+def _threads_per_job(ctx: StageContext) -> int:
     """Open3D threads per worker: all cores inline, cores / workers in a local pool, 1 elsewhere."""
-    if isinstance(executor, InlineExecutor):
+    if isinstance(ctx.executor, InlineExecutor):
         return 0
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = getattr(executor, "_max_workers", None)
-    return max(1, cores // workers) if isinstance(workers, int) and workers > 0 else 1
+    return max(1, cores // ctx.workers) if ctx.workers > 0 else 1
 
 
 # ------------------------------------------------------------------------------------------- assemble
@@ -711,42 +708,32 @@ def _more(items: Any) -> str:
 # ---------------------------------------------------------------------------------------------- write
 
 
-def _write_poses(config: RefineConfig, raw: Store, outputs: list[RecordingOutput]) -> None:
+def _write_poses(config: RefineConfig, raw: RawStore, outputs: list[RecordingOutput]) -> None:
     provenance = {
         "config": config.model_dump(mode="json"),
-        "inputs": provenance_inputs(raw=raw),
-        EXTRACT_RUN_KEY: raw_fingerprint(raw),
+        "inputs": provenance_inputs(raw=raw.store),
+        EXTRACT_RUN_KEY: raw_fingerprint(raw.store),
         "recordings": [o.name for o in outputs],
     }
     try:
         with create_store(config.out, "poses", provenance=provenance) as writer:
             for out in outputs:
-                attrs = {
-                    "T_base_camera": out.camera.T_base_camera,
-                    "K": out.camera.K,
-                    "method": config.method,
-                    "polish": config.polish,
-                    "prior": out.prior_kind,
-                    "delta_max": config.delta_max,
-                    "status_names": list(STATUS_NAMES),
-                    "flag_names": {str(k): v for k, v in FLAG_NAMES.items()},
-                    "kiss_icp": None
+                attrs = PosesAttrs(
+                    T_base_camera=out.camera.T_base_camera.tolist(),
+                    K=out.camera.K.tolist(),
+                    method=config.method,
+                    polish=config.polish,
+                    prior=out.prior_kind,
+                    delta_max=config.delta_max,
+                    status_names=list(STATUS_NAMES),
+                    flag_names={str(k): v for k, v in FLAG_NAMES.items()},
+                    kiss_icp=None
                     if out.kiss is None
-                    else {
-                        "status": out.kiss.status,
-                        "message": out.kiss.message,
-                        "frames": out.kiss.frames_done,
-                        **out.kiss_tracking,
-                    },
-                    "reference": out.reference,
-                    "warnings": out.warnings,
-                    "fusion": {
-                        "method": config.graph.fusion,
-                        "converged": out.fusion_converged,
-                        "message": out.fusion_message,
-                        "wheel_noise": out.noise_source,
-                    },
-                }
+                    else KissIcpInfo(out.kiss.status, out.kiss.message, out.kiss.frames_done, out.kiss_tracking),
+                    reference=out.reference,
+                    warnings=out.warnings,
+                    fusion=FusionInfo(config.graph.fusion, out.fusion_converged, out.fusion_message, out.noise_source),
+                )
                 group = writer.group(out.name, attrs=attrs)
                 writer.write_array(group, "stamp_ns", out.stamp_ns)
                 for source, poses in out.trajectories.items():

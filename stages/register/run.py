@@ -7,19 +7,19 @@ of a sample registers its frame p into its frame p + 1 (oldest first, as the rec
 from __future__ import annotations
 
 import time
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from data_schema.registration import RegistrationAttrs, RegistrationRootAttrs, write_shift_encoding
 from data_schema.spec import SHIFT_INVALID
 from data_schema.store import StoreWriter, create_store
 from stages.register.config import RegisterConfig
 from stages.register.errors import RegisterError
 from stages.register.plan import Plan, plan_registration
 from stages.register.work import ShardJob, ShardResult, register_shard
-from stages.runtime import Progress, map_ordered
+from stages.runtime import StageContext, map_ordered
 
 
 @dataclass
@@ -41,19 +41,27 @@ class RegisterSummary:
         return self.pairs / self.seconds if self.seconds > 0 else float("inf")
 
 
-def run(config: RegisterConfig, executor: Executor, progress: Progress) -> RegisterSummary:
+def run(config: RegisterConfig, ctx: StageContext | None = None) -> RegisterSummary:
+    ctx = ctx or StageContext.inline()
     started = time.perf_counter()
-    device = _device(config.device)
+    device = _device(ctx.device if config.device == "auto" else config.device)
     plan = plan_registration(config)
     for note in plan.warnings:
-        progress.log(f"warning: {note}")
+        ctx.progress.log(f"warning: {note}")
     with create_store(
-        config.out, "registration", provenance=plan.provenance, root_attrs={"recordings": plan.recordings}
+        config.out,
+        "registration",
+        provenance=plan.provenance,
+        root_attrs=RegistrationRootAttrs(plan.recordings).to_attrs(),
     ) as writer:
         _lay_out(writer, plan, config)
         jobs = _jobs(writer, plan, config, device)
         results = map_ordered(
-            executor, register_shard, jobs, progress=progress, description=f"register {plan.pairs} pair(s) on {device}"
+            ctx.executor,
+            register_shard,
+            jobs,
+            progress=ctx.progress,
+            description=f"register {plan.pairs} pair(s) on {device}",
         )
         fractions = _write_small_arrays(writer, plan, results)
     return RegisterSummary(
@@ -86,12 +94,9 @@ def _lay_out(writer: StoreWriter, plan: Plan, config: RegisterConfig) -> None:
             n = len(plan.samples[spacing][1])
             group = writer.group(
                 f"{source}/{spacing}",
-                attrs={
-                    "pose_source": source,
-                    "spacing": spacing,
-                    "image_size": [plan.width, plan.height],
-                    **{k: v for k, v in plan.spacing_attrs[spacing].items() if v is not None},
-                },
+                attrs=RegistrationAttrs.for_samples(
+                    source, spacing, (plan.width, plan.height), plan.spacing_attrs[spacing]
+                ),
             )
             shift = writer.create_array(
                 group,
@@ -100,7 +105,7 @@ def _lay_out(writer: StoreWriter, plan: Plan, config: RegisterConfig) -> None:
                 shard_frames=config.shard_samples,
                 fill_value=SHIFT_INVALID,
             )
-            shift.attrs.update({"scale_factor": plan.scale, "missing_value": SHIFT_INVALID})
+            write_shift_encoding(shift, plan.scale)
             writer.create_array(
                 group,
                 "target_depth",

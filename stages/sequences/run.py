@@ -1,20 +1,21 @@
 """The sequences stage: labelled frames of raw.zarr -> N-frame samples per spacing mode -> sequences.zarr.
 
 Reads only the small per-frame arrays of the raw store (labelled flags, stamps), never images, so it
-runs in seconds in this process; the executor argument keeps the interface of every stage.
+runs in seconds in this process: the context's executor is not used.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
-from data_schema.store import Store, create_store, open_store
-from stages.runtime import Progress
+from data_schema.raw import RawStore
+from data_schema.sequences import SequencesRootAttrs, SpacingAttrs
+from data_schema.store import create_store, read
+from stages.runtime import StageContext
 from stages.sequences.config import SequencesConfig, SplitConfig
 from stages.sequences.errors import SequencesError
 from stages.sequences.sampling import Draw, draw_frames, order_recordings, split_counts
@@ -42,18 +43,19 @@ class _Recording:
     stamp_ns: NDArray[np.int64]
 
 
-def run(config: SequencesConfig, executor: Executor | None, progress: Progress) -> SequencesSummary:
-    raw = open_store(config.raw, kind="raw")
+def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSummary:
+    ctx = ctx or StageContext.inline()
+    raw = RawStore.open(config.raw)
     recordings = _read_recordings(raw)
     notes = [
         f"recording {r.name} has no labelled frame: it yields no samples" for r in recordings if not len(r.labelled)
     ]
     for note in notes:
-        progress.log(f"warning: {note}")
+        ctx.progress.log(f"warning: {note}")
     split_names = config.splits.names
     frame_split = _assign_splits(config.splits, recordings, config.seed, config.raw)
     _check_labelled(config.splits, split_names, recordings, frame_split, config.raw)
-    task = progress.task(f"sequences for {len(recordings)} recording(s)", total=len(config.spacings))
+    task = ctx.progress.task(f"sequences for {len(recordings)} recording(s)", total=len(config.spacings))
     groups: dict[str, dict[str, NDArray]] = {}
     at_start: dict[str, int] = {}
     for spacing, mode in config.spacings.items():
@@ -91,24 +93,24 @@ def run(config: SequencesConfig, executor: Executor | None, progress: Progress) 
             + (" with enough frames before it (start policy 'drop')" if config.start == "drop" else "")
             + ". Check the label topic of the bags (croptrail extract --list-topics) or use start: clamp."
         )
-    extract_run = raw_fingerprint(raw)
+    extract_run = raw_fingerprint(raw.store)
     provenance = {
         "config": config.model_dump(mode="json"),
-        "inputs": provenance_inputs(raw=raw),
+        "inputs": provenance_inputs(raw=raw.store),
         EXTRACT_RUN_KEY: extract_run,
     }
-    root_attrs = {"recordings": [r.name for r in recordings], "splits": split_names}
-    with create_store(config.out, "sequences", provenance=provenance, root_attrs=root_attrs) as writer:
+    root_attrs = SequencesRootAttrs(recordings=[r.name for r in recordings], splits=split_names)
+    with create_store(config.out, "sequences", provenance=provenance, root_attrs=root_attrs.to_attrs()) as writer:
         for spacing, mode in config.spacings.items():
             group = writer.group(
                 spacing,
-                attrs={
-                    "delta_max": mode.delta_max,
-                    "seed": config.seed,
-                    "length": config.length,
-                    "variants": mode.variants,
-                    "start_policy": config.start,
-                },
+                attrs=SpacingAttrs(
+                    delta_max=mode.delta_max,
+                    seed=config.seed,
+                    length=config.length,
+                    variants=mode.variants,
+                    start_policy=config.start,
+                ),
             )
             for name, data in groups[spacing].items():
                 writer.write_array(group, name, data)
@@ -128,17 +130,18 @@ def run(config: SequencesConfig, executor: Executor | None, progress: Progress) 
     )
 
 
-def _read_recordings(raw: Store) -> list[_Recording]:
+def _read_recordings(raw: RawStore) -> list[_Recording]:
     out = []
-    for k, (name, group) in enumerate(raw.groups.items()):
-        labeled = np.asarray(group["labeled"][:], dtype=bool)
+    for k, recording in enumerate(raw.recordings()):
+        name = recording.name
+        labeled = np.asarray(read(recording.labeled), dtype=bool)
         out.append(
             _Recording(
                 k,
                 name,
                 len(labeled),
                 np.flatnonzero(labeled).astype(np.int64),
-                np.asarray(group["stamp_ns"][:], dtype=np.int64),
+                np.asarray(read(recording.stamp_ns), dtype=np.int64),
             )
         )
     return out
@@ -274,7 +277,8 @@ def _resolve_entry(entry: str, by_name: dict[str, _Recording], split: str, where
         frame = value
         if not 0 <= frame < rec.frames:
             raise SequencesError(
-                f"splits.lists[{split!r}] entry {entry!r}: recording {name} has frames 0..{rec.frames - 1}, not {frame}."
+                f"splits.lists[{split!r}] entry {entry!r}: recording {name} has frames 0..{rec.frames - 1}, "
+                f"not {frame}."
             )
     else:
         hits = np.flatnonzero(rec.stamp_ns == value)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import uuid
-from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import numpy as np
 
 from data_schema.errors import CroptrailError
 from data_schema.store import replace_directory, software_version
-from stages.runtime import Progress, map_ordered
+from stages.runtime import StageContext, map_ordered
 from stages.simulate.config import SimulateConfig
 from stages.simulate.recording import RecordingJob, RecordingResult, simulate_recording
 
@@ -32,8 +31,9 @@ class SimulationSummary:
     preview: str | None
 
 
-def run(config: SimulateConfig, executor: Executor, progress: Progress) -> SimulationSummary:
+def run(config: SimulateConfig, ctx: StageContext | None = None) -> SimulationSummary:
     """Write ``config.recordings`` bags to ``config.out``; the folder is replaced only on success."""
+    ctx = ctx or StageContext.inline()
     out = Path(config.out)
     _check_destination(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -51,7 +51,7 @@ def run(config: SimulateConfig, executor: Executor, progress: Progress) -> Simul
             for index in range(config.recordings)
         ]
         results = map_ordered(
-            executor, simulate_recording, jobs, progress=progress, description=f"simulate {config.preset}"
+            ctx.executor, simulate_recording, jobs, progress=ctx.progress, description=f"simulate {config.preset}"
         )
         _write_manifest(tmp / MANIFEST, config, results)
         replace_directory(tmp, out)

@@ -1,0 +1,75 @@
+"""``croptrail simulate``: synthetic RGB-D robot recordings written as real bags (the embedded data set)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.context import stage_context
+from pipeline.params import stage_config
+from pipeline.progress import stderr_console
+
+
+@friendly_errors
+def simulate(
+    preset: Annotated[
+        str | None, typer.Option(help="Scene preset: field (SB20-like) or glasshouse (BUP20-like).")
+    ] = None,
+    out: Annotated[str | None, typer.Option(help="Output folder of bags.")] = None,
+    bag_format: Annotated[str | None, typer.Option("--format", help="ros1 | mcap | sqlite3")] = None,
+    recordings: Annotated[int | None, typer.Option(help="Number of recordings (bags).")] = None,
+    duration: Annotated[float | None, typer.Option(help="Seconds per recording.")] = None,
+    width: Annotated[int | None, typer.Option(help="Image width (multiple of 16).")] = None,
+    height: Annotated[int | None, typer.Option(help="Image height (multiple of 16).")] = None,
+    fps: Annotated[float | None, typer.Option(help="Camera rate in Hz.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of every random choice.")] = None,
+    speed: Annotated[float | None, typer.Option(help="Robot speed in m/s (default per preset).")] = None,
+    preview: Annotated[str | None, typer.Option(help="Write a contact sheet PNG of a few frames here.")] = None,
+    params: ParamsOption = None,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
+) -> None:
+    """Write synthetic RGB-D robot recordings (with odometry, IMU, labels, ground truth) as real bags."""
+    from stages import simulate as stage
+
+    config = stage_config(
+        "simulate",
+        stage.SimulateConfig,
+        params,
+        {
+            "preset": preset,
+            "out": out,
+            "format": bag_format,
+            "recordings": recordings,
+            "duration": duration,
+            "width": width,
+            "height": height,
+            "fps": fps,
+            "seed": seed,
+            "speed": speed,
+            "preview": preview,
+        },
+    )
+    with stage_context(scheduler, workers) as ctx:
+        summary = stage.run(config, ctx)
+    table = Table(
+        title=f"simulated {len(summary.recordings)} {config.preset} recording(s) -> {summary.out}", title_justify="left"
+    )
+    for column in ("bag", "frames", "labelled", "seconds", "wheel slip", "wheel drift"):
+        table.add_column(column)
+    for r in summary.recordings:
+        table.add_row(
+            Path(r.path).name,
+            str(r.frames),
+            str(r.labelled),
+            f"{r.duration_s:.1f}",
+            f"{100 * r.slip_fraction:.1f} %",
+            f"{r.wheel_drift_m:.3f} m",
+        )
+    stderr_console.print(table)
+    if summary.preview:
+        stderr_console.print(f"preview: {summary.preview}")

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import shutil
-import uuid
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -28,6 +26,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from data_schema.atomic import atomic_directory
 from data_schema.attrs import AttrsModel, as_attrs, jsonable
 from data_schema.errors import StoreError
 from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
@@ -219,37 +218,24 @@ def create_store(
     """
     spec = spec_for(kind)
     dest = Path(path)
-    existing = _existing_kind(dest)
-    if dest.exists() and existing is None:
-        raise StoreError(
-            f"refusing to write a {kind} store to {dest}: the path exists and is not a croptrail store. "
-            "Choose another output path or remove it yourself."
-        )
-    if existing is not None and existing != kind:
-        raise StoreError(
-            f"refusing to write a {kind} store to {dest}: it holds a croptrail {existing!r} store, the output of "
-            f"`{WRITER_STAGE.get(existing, existing)}`. Choose another output path."
-        )
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
+
+    def refuse(dest: Path) -> None:
+        existing = _existing_kind(dest)
+        if dest.exists() and existing is None:
+            raise StoreError(
+                f"refusing to write a {kind} store to {dest}: the path exists and is not a croptrail store. "
+                "Choose another output path or remove it yourself."
+            )
+        if existing is not None and existing != kind:
+            raise StoreError(
+                f"refusing to write a {kind} store to {dest}: it holds a croptrail {existing!r} store, the output of "
+                f"`{WRITER_STAGE.get(existing, existing)}`. Choose another output path."
+            )
+
+    with atomic_directory(dest, refuse=refuse) as tmp:
         writer = StoreWriter(tmp, spec, provenance or {}, root_attrs or {})
         yield writer
         _validate_root(zarr.open_group(str(tmp), mode="r"), spec, where=f"{dest} (being written)")
-        replace_directory(tmp, dest)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-
-
-def replace_directory(tmp: Path, dest: Path) -> None:
-    """Move a finished directory over ``dest``: the old one is renamed aside first and deleted last, so
-    at every instant ``dest`` is either the complete old output or the complete new one."""
-    old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
-    if dest.exists():
-        os.replace(dest, old)
-    os.replace(tmp, dest)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _existing_kind(path: Path) -> str | None:

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,9 +25,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from data_schema.atomic import atomic_directory
 from data_schema.dataset import SequenceSource
 from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
-from data_schema.store import open_store, replace_directory, software_version
+from data_schema.store import open_store, software_version
 from models.metrics import confusion_matrix
 from models.trained import (
     CachedDataset,
@@ -390,12 +389,8 @@ def _write(
     panel_preds: dict[str, list[np.ndarray]],
     notes: list[str],
 ) -> None:
-    out = config.out_dir
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
     metric = tables.metric
-    try:
+    with atomic_directory(config.out_dir) as tmp:
         metrics = tables.metrics_json()
         (tmp / REPORT).write_text(markdown(tables, units, notes))
         arrays = {f"m{k}": ev.sample_matrices for k, ev in enumerate(evaluations.values())}
@@ -456,10 +451,6 @@ def _write(
                 next(iter(evaluations.values())).classes,
                 metric,
             )
-        replace_directory(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     path = config.metrics_path
     path.parent.mkdir(parents=True, exist_ok=True)
     staging = path.with_name(f".{path.name}.tmp")

@@ -14,14 +14,12 @@ The report folder is written beside its destination and renamed into place, like
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from data_schema.atomic import atomic_directory
 from data_schema.geometry import invert, write_tum
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
@@ -235,43 +233,33 @@ def write_report(folder: str, config: RefineConfig, outputs: list[RecordingOutpu
             f"refusing to replace {dest}: it is not empty and holds no refine.json (not a refine report). "
             "Choose another --report folder."
         )
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
-        tmp.mkdir()
-        summary = {
-            "method": config.method,
-            "polish": config.polish,
-            "downscale": config.downscale,
-            "delta_max": config.delta_max,
-            "fusion": config.graph.fusion,
-            "gaps": config.gap_list,
-            "recordings": {o.name: o.metrics for o in outputs},
-            "overall": _overall(outputs, config),
-        }
-        (tmp / "refine.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
-        for out in outputs:
-            folder_tum = tmp / "tum" / out.name
-            folder_tum.mkdir(parents=True)
-            for source, poses in out.trajectories.items():
-                ok = np.isfinite(poses).all(axis=(1, 2))
-                if ok.any():
-                    write_tum(folder_tum / f"{source}.tum", out.stamp_ns[ok], poses[ok])
-        (tmp / "plots").mkdir()
-        for out in outputs:
-            plot_alignment(out, tmp / "plots" / f"{out.name}_alignment.png")
-            plot_trajectories(out, tmp / "plots" / f"{out.name}_trajectories.png")
-            plot_pair_errors(out, config, tmp / "plots" / f"{out.name}_pair_errors.png")
-        old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
-        if dest.exists():
-            os.replace(dest, old)
-        os.replace(tmp, dest)
-        shutil.rmtree(old, ignore_errors=True)
+        with atomic_directory(dest) as tmp:
+            summary = {
+                "method": config.method,
+                "polish": config.polish,
+                "downscale": config.downscale,
+                "delta_max": config.delta_max,
+                "fusion": config.graph.fusion,
+                "gaps": config.gap_list,
+                "recordings": {o.name: o.metrics for o in outputs},
+                "overall": _overall(outputs, config),
+            }
+            (tmp / "refine.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+            for out in outputs:
+                folder_tum = tmp / "tum" / out.name
+                folder_tum.mkdir(parents=True)
+                for source, poses in out.trajectories.items():
+                    ok = np.isfinite(poses).all(axis=(1, 2))
+                    if ok.any():
+                        write_tum(folder_tum / f"{source}.tum", out.stamp_ns[ok], poses[ok])
+            (tmp / "plots").mkdir()
+            for out in outputs:
+                plot_alignment(out, tmp / "plots" / f"{out.name}_alignment.png")
+                plot_trajectories(out, tmp / "plots" / f"{out.name}_trajectories.png")
+                plot_pair_errors(out, config, tmp / "plots" / f"{out.name}_pair_errors.png")
     except OSError as exc:
         raise RefineError(f"cannot write the report to {dest}: {exc}") from None
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return dest
 
 

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import json
-import shutil
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from data_schema.atomic import atomic_directory
 from data_schema.errors import CroptrailError
-from data_schema.store import replace_directory, software_version
+from data_schema.store import software_version
 from stages.runtime import StageContext, map_ordered
 from stages.simulate.config import SimulateConfig
 from stages.simulate.recording import RecordingJob, RecordingResult, simulate_recording
@@ -35,11 +34,7 @@ def run(config: SimulateConfig, ctx: StageContext | None = None) -> SimulationSu
     """Write ``config.recordings`` bags to ``config.out``; the folder is replaced only on success."""
     ctx = ctx or StageContext.inline()
     out = Path(config.out)
-    _check_destination(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
+    with atomic_directory(out, refuse=_check_destination) as tmp:
         jobs = [
             RecordingJob(
                 config,
@@ -54,10 +49,6 @@ def run(config: SimulateConfig, ctx: StageContext | None = None) -> SimulationSu
             ctx.executor, simulate_recording, jobs, progress=ctx.progress, description=f"simulate {config.preset}"
         )
         _write_manifest(tmp / MANIFEST, config, results)
-        replace_directory(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     results = [_moved(r, tmp, out) for r in results]
     preview = None
     if config.preview:

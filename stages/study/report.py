@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 import json
-import shutil
-import uuid
 from typing import Any
 
-from data_schema.store import replace_directory, software_version
+from data_schema.atomic import atomic_directory
+from data_schema.store import software_version
 from stages.study.config import StudyConfig
 
 FILES = {"markdown": "mechanism.md", "json": "mechanism.json", "figure": "mechanism.png"}
@@ -155,15 +154,7 @@ def figure(path: Any, results: dict[str, Any]) -> None:
 def write_report(config: StudyConfig, results: dict[str, Any]) -> None:
     results["software"] = software_version()
     results["config"] = config.model_dump(mode="json")
-    out = config.report_dir
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
+    with atomic_directory(config.report_dir) as tmp:
         (tmp / FILES["json"]).write_text(json.dumps(results, indent=2, allow_nan=True) + "\n")
         (tmp / FILES["markdown"]).write_text(markdown(results, config))
         figure(tmp / FILES["figure"], results)
-        replace_directory(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,49 @@
+"""All-or-nothing output folders: the one way croptrail replaces a store, a folder of bags or a report.
+
+Every output is built under a temporary sibling (``.<name>.tmp-<random>``, same folder, so the final
+rename stays on one file system) and moved over its destination only when the writer finished
+without an error. A killed or failed run therefore leaves the previous output intact and at most a
+hidden ``.tmp-`` folder behind (a failure that Python sees removes it too).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def atomic_directory(dest: str | os.PathLike[str], *, refuse: Callable[[Path], None] | None = None) -> Iterator[Path]:
+    """Yield an empty temporary sibling of ``dest`` to write into; on success it replaces ``dest``.
+
+    ``refuse`` is called with ``dest`` before anything is created: it raises the caller's own error
+    when ``dest`` must not be replaced (a path that is not an earlier output of the same kind), so a
+    typo cannot delete a user's folder. When the block raises, the temporary is removed and ``dest``
+    is left as it was. The parent folder is created when missing.
+    """
+    path = Path(dest)
+    if refuse is not None:
+        refuse(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        yield tmp
+        replace_directory(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def replace_directory(tmp: Path, dest: Path) -> None:
+    """Move a finished directory over ``dest``: the old one is renamed aside first and deleted last, so
+    at every instant ``dest`` is either the complete old output or the complete new one."""
+    old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+    if dest.exists():
+        os.replace(dest, old)
+    os.replace(tmp, dest)
+    shutil.rmtree(old, ignore_errors=True)

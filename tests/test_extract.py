@@ -27,7 +27,7 @@ from pipeline.cli import app
 from stages.extract import ExtractConfig, ExtractError, list_topics
 from stages.extract import run as extract
 from stages.extract.bagio import open_bag
-from stages.extract.recording import index_bag
+from stages.extract.index import index_bag
 from stages.simulate.bagwriter import BagWriter, RosMessages
 from stages.simulate.config import PRESET_DEFAULTS, SimulateConfig
 from stages.simulate.motion import camera_extrinsics, intrinsics
@@ -275,7 +275,7 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     assert "/husky_velocity_controller/odom" in message  # it lists what the bag has
     no_store_left(out)
 
-    with pytest.warns(UserWarning, match="bz2-compressed"), open_bag(bag) as reader:
+    with open_bag(bag) as reader:  # the bz2 note comes back as a value (below), not as a Python warning
         index = index_bag(reader, bag, ExtractConfig(), require_rgbd=False)
     assert index.roles["odom"] == "/husky_velocity_controller/odom" and index.roles["imu"] == "/imu/data"
     assert "color" not in index.roles
@@ -292,7 +292,7 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     assert imu["angular_velocity"].shape == imu["linear_acceleration"].shape == (11865, 3)
     assert np.all(np.diff(imu["stamp_ns"]) >= 0)
     assert np.linalg.norm(imu["linear_acceleration"].mean(axis=0)) == pytest.approx(9.8, abs=0.15)
-    assert any("bz2" in note for note in index.warnings)
+    assert any("bz2-compressed" in note for note in index.warnings)
 
 
 class _HideTopics:

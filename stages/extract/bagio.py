@@ -10,13 +10,45 @@ from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from stages.extract.errors import ExtractError
 
 BAG_SUFFIXES = (".bag", ".mcap")
+
+
+def _sqlite_errors() -> tuple[type[Exception], ...]:
+    """rosbags reads sqlite3 bags through apsw when it is installed, else the standard library's sqlite3."""
+    try:
+        import apsw
+    except ImportError:  # pragma: no cover - rosbags installs apsw
+        return (sqlite3.Error,)
+    return (sqlite3.Error, apsw.Error)
+
+
+#: What reading a damaged bag raises, by what the reader libraries do on a truncated or corrupt record:
+#: rosbags' reader and deserialiser errors, the mcap library's, sqlite's (``database disk image is
+#: malformed``), a record length that does not fit (OverflowError from the MCAP storage, struct.error
+#: from a short header), and the chunk decompressors' (bz2: OSError, lz4: RuntimeError). Caught only
+#: around the reader's own calls (:func:`read_messages`, :func:`deserialize`), so that the same
+#: exception types raised by croptrail's code still surface as a traceback.
+BAG_READ_ERRORS: tuple[type[Exception], ...] = (
+    AnyReaderError,
+    Ros1ReaderError,
+    Ros2ReaderError,
+    McapError,
+    *_sqlite_errors(),
+    struct.error,
+    OverflowError,
+    EOFError,
+    OSError,
+    RuntimeError,
+)
 
 
 def is_ros2_folder(path: Path) -> bool:
@@ -137,3 +169,43 @@ def header_stamp_ns(raw: bytes | memoryview, ros1: bool, deserialize: Any) -> in
         msg = deserialize(raw)
         sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
     return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def read_failed(path: Path, exc: Exception) -> ExtractError:
+    """The error for a bag whose reading failed part-way (the bag opened, a later record did not read)."""
+    return ExtractError(
+        f"{path}: reading failed part-way ({type(exc).__name__}: {exc}). The bag may be truncated or hold message "
+        "types without definitions; re-record or repair it (`rosbag reindex`), or restrict extract.topics."
+    )
+
+
+def read_messages(reader: AnyReader, connections: Sequence[Any], path: Path) -> Iterator[tuple[Any, int, bytes]]:
+    """``reader.messages(connections=...)``, with a damaged record reported as :func:`read_failed`.
+
+    Only the reader's own advance is guarded: what the caller does with each message runs outside it.
+    """
+    messages = reader.messages(connections=connections)
+    while True:
+        try:
+            item = next(messages)
+        except StopIteration:
+            return
+        except BAG_READ_ERRORS as exc:
+            raise read_failed(path, exc) from None
+        yield item
+
+
+def deserialize(reader: AnyReader, raw: bytes, msgtype: str, path: Path) -> Any:
+    """``reader.deserialize``, with a corrupt payload reported as :func:`read_failed`."""
+    try:
+        return reader.deserialize(raw, msgtype)
+    except BAG_READ_ERRORS as exc:
+        raise read_failed(path, exc) from None
+
+
+def read_header_stamp_ns(reader: AnyReader, raw: bytes, msgtype: str, ros1: bool, path: Path) -> int:
+    """:func:`header_stamp_ns` of one raw message; a record too short for a header is :func:`read_failed`."""
+    try:
+        return header_stamp_ns(raw, ros1, lambda r: reader.deserialize(r, msgtype))
+    except BAG_READ_ERRORS as exc:
+        raise read_failed(path, exc) from None

@@ -37,7 +37,7 @@ def _score(topic: str, preferred: Sequence[str]) -> tuple[int, int, str]:
 
 def assign_roles(topics: Mapping[str, str], overrides: Mapping[str, str | None] | None = None) -> dict[str, str]:
     """Role -> topic for the topics of one bag (``topics`` maps topic -> message type)."""
-    overrides = {k: v for k, v in (overrides or {}).items() if v}
+    chosen: dict[str, str] = {k: v for k, v in (overrides or {}).items() if v}
     images = [t for t, m in topics.items() if m in IMAGE_TYPES]
     depth = [t for t in images if _DEPTH.search(t)]
     labels = [t for t in images if _LABEL.search(t) and t not in depth]
@@ -66,7 +66,7 @@ def assign_roles(topics: Mapping[str, str], overrides: Mapping[str, str | None] 
     for role, name in (("tf_static", "/tf_static"), ("tf", "/tf")):
         if topics.get(name) == TF_TYPE:
             roles[role] = name
-    for role, topic in overrides.items():
+    for role, topic in chosen.items():
         roles[role] = topic
     return roles
 

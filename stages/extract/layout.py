@@ -14,6 +14,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import interpolate_poses, make_pose
+from data_schema.raw import RawAttrs
 from data_schema.spec import UNLABELED
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
 from stages.extract.config import ExtractConfig
@@ -73,7 +75,7 @@ def read_coco(root: Path, class_names: Sequence[str] | None) -> CocoIndex:
     coco_path, sets_path = root / f"{root.name}.json", root / f"{root.name}.yaml"
     try:
         coco = json.loads(coco_path.read_text())
-        sets = yaml.safe_load(sets_path.read_text()) or {}
+        sets: dict[str, Any] = yaml.safe_load(sets_path.read_text()) or {}
     except (OSError, ValueError, yaml.YAMLError) as exc:
         raise ExtractError(f"cannot read the annotations of {root}: {exc}") from None
     for key in ("images", "annotations", "categories"):
@@ -98,7 +100,7 @@ def read_coco(root: Path, class_names: Sequence[str] | None) -> CocoIndex:
             continue  # RLE (crowd) regions are not used by BUP20/SB20
         rings = [np.asarray(ring, dtype=np.float64).reshape(-1, 2) for ring in segmentation if len(ring) >= 6]
         index.polygons.setdefault(file_name, []).append((category_class[ann["category_id"]], rings))
-    image_sets = sets.get("image_sets", sets)
+    image_sets: dict[str, Any] = sets.get("image_sets", sets)
     index.image_sets = {str(k): set(v or []) for k, v in image_sets.items() if isinstance(v, list)}
     return index
 
@@ -260,23 +262,21 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         has_ground_truth=False,
         warnings=["published layout: no IMU stream"],
     )
-    group.attrs.update(
-        {
-            "K": K.tolist(),
-            "distortion": [0.0] * 5,
-            "image_size": [w, h],
-            "T_base_camera": T_base_camera.tolist(),
-            "class_names": job.class_names,
-            "frame_ids": {"odom": "odom", "base": "base_link", "camera": "camera"},
-            "topics": {"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
-            "image_sets": {
-                s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()
-            },
-            "depth_units": "mm",
-            "source": {"folder": str(folder)},
-            "summary": {k: v for k, v in summary.__dict__.items() if k not in ("name", "bag")},
-        }
+    attrs = RawAttrs(
+        K=K.tolist(),
+        distortion=[0.0] * 5,
+        image_size=[w, h],
+        T_base_camera=T_base_camera.tolist(),
+        records_T_base_imu=False,  # the published layout has no IMU
+        class_names=job.class_names,
+        frame_ids={"odom": "odom", "base": "base_link", "camera": "camera"},
+        topics={"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
+        image_sets={s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()},
+        depth_units="mm",
+        source={"folder": str(folder)},
+        summary=summary.stored(),
     )
+    writer.group(job.name, attrs=attrs)
     return summary
 
 
@@ -288,7 +288,7 @@ def _read_rgb(path: Path, size: tuple[int, int] | None = None) -> NDArray[np.uin
         raise ExtractError(
             f"{path} is {image.shape[1]}x{image.shape[0]}, the recording's first image is {size[1]}x{size[0]}."
         )
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return cast(NDArray[np.uint8], cv2.cvtColor(image, cv2.COLOR_BGR2RGB))  # OpenCV's stubs say only "Mat"
 
 
 def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDArray[np.uint16]:
@@ -297,7 +297,8 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
         raise ExtractError(f"{path} is not a single-channel uint16 depth PNG.")
     if depth.shape != size:
         raise ExtractError(
-            f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: depth must be aligned to colour."
+            f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: "
+            "depth must be aligned to colour."
         )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 
@@ -312,7 +313,8 @@ def _rasterise(polygons: list[tuple[int, list[NDArray[np.float64]]]], size: tupl
 
 def describe_inputs(inputs: Sequence[str]) -> tuple[list[Path], list[Path]]:
     """Split the inputs into published data set roots and everything else (bags)."""
-    roots, rest = [], []
+    roots: list[Path] = []
+    rest: list[Path] = []
     for item in inputs:
         path = Path(item)
         (roots if is_published_dataset(path) else rest).append(path)

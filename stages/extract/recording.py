@@ -1,33 +1,33 @@
 """Extraction of one bag into one raw.zarr group, in two passes.
 
-Pass 1 (index) reads every small message fully and only the header stamps of image messages, so all
-checks (topics, calibration, extrinsics, stamps, odometry coverage) fail before any pixel is decoded.
-Pass 2 decodes exactly the frames the plan keeps and writes them shard by shard.
+Pass 1 (:mod:`stages.extract.index`) reads every small message fully and only the header stamps of
+image messages, so all checks (topics, calibration, extrinsics, stamps, odometry coverage) fail before
+any pixel is decoded. Pass 2 (here) decodes exactly the frames the plan keeps and writes them shard by
+shard, then the group's attributes as one :class:`~data_schema.raw.RawAttrs`.
 """
 
 from __future__ import annotations
 
-import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zarr
 from numpy.typing import NDArray
 from rosbags.highlevel import AnyReader
-from scipy.spatial.transform import Rotation
 
-from data_schema.geometry import interpolate_poses, make_pose, read_tum
+from data_schema.geometry import interpolate_poses
+from data_schema.raw import RawAttrs
 from data_schema.spec import UNLABELED
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
-from stages.extract.bagio import bag_size, header_stamp_ns, is_bz2_compressed, is_ros1, open_bag
+from stages.extract.bagio import bag_size, deserialize, open_bag, read_messages
 from stages.extract.config import ExtractConfig
 from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
-from stages.extract.discovery import assign_roles
 from stages.extract.errors import ExtractError
+from stages.extract.index import IMAGE_ROLES, BagIndex, index_bag
 from stages.extract.sync import FramePlan, clean_stamps, plan_frames
-from stages.extract.tf import TransformTree, transform_to_matrix
 
 
 @dataclass(frozen=True)
@@ -52,242 +52,23 @@ class RecordingSummary:
     odometry_coverage: float
     imu_samples: int
     has_ground_truth: bool
-    warnings: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # notes for the user: extraction went on regardless
 
-
-@dataclass
-class _Stream:
-    """Header (or receive) stamps of one image topic, in message order."""
-
-    topic: str
-    msgtype: str
-    stamps: list[int] = field(default_factory=list)
-
-
-@dataclass
-class BagIndex:
-    roles: dict[str, str]
-    msgtypes: dict[str, str]
-    images: dict[str, _Stream]
-    camera_info: Any | None
-    static_tf: TransformTree
-    odom_stamps: NDArray[np.int64]
-    odom_poses: NDArray[np.float64]
-    odom_twist: NDArray[np.float64] | None
-    odom_twist_covariance: NDArray[np.float64] | None  # [n, 6, 6] as published (ROS: all zeros = unknown)
-    gt_stamps: NDArray[np.int64] | None
-    gt_poses: NDArray[np.float64] | None
-    imu: dict[str, NDArray[Any]] | None
-    imu_frame: str | None
-    odom_frame: str
-    warnings: list[str]
-    color_frame: str = ""  # header frame of the colour images: the camera frame when there is no CameraInfo
-
-
-# ---------------------------------------------------------------------------------------------- pass 1
-
-
-def index_bag(reader: AnyReader, path: Path, config: ExtractConfig, require_rgbd: bool = True) -> BagIndex:
-    """Pass 1. ``require_rgbd=False`` reads the pose/IMU/tf streams of any bag (e.g. a LiDAR robot's)."""
-    msgtypes = {c.topic: c.msgtype for c in reader.connections}
-    roles = assign_roles(msgtypes, config.topics.model_dump())
-    notes: list[str] = []
-    for role, topic in roles.items():
-        if topic not in msgtypes:
-            raise ExtractError(
-                f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}."
-            )
-    known_types = getattr(getattr(reader, "typestore", None), "fielddefs", None)
-    for role, topic in roles.items():
-        if known_types is not None and msgtypes[topic] not in known_types:
-            raise ExtractError(
-                f"{path}: topic {topic!r} (role '{role}') has message type {msgtypes[topic]}, whose definition is neither "
-                "in the bag nor among the standard ROS 2 types croptrail knows, so it cannot be read. Choose another "
-                f"topic for extract.topics.{role}."
-            )
-    if require_rgbd:
-        _require_rgbd(roles, msgtypes, path, config)
-    if is_bz2_compressed(reader):
-        notes.append(f"{path.name} is bz2-compressed: reading is ~100x slower than lz4 (`rosbag compress --lz4` first)")
-        warnings.warn(notes[-1], stacklevel=1)
-
-    ros1 = is_ros1(reader)
-    image_roles = {r: roles[r] for r in ("color", "depth", "labels") if r in roles}
-    images = {r: _Stream(t, msgtypes[t]) for r, t in image_roles.items()}
-    by_topic = {t: r for r, t in image_roles.items()}
-    camera_info = None
-    tree, dynamic = TransformTree(), TransformTree()
-    odom: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]] = []
-    odom_tf: list[tuple[int, NDArray[np.float64]]] = []
-    gt: list[tuple[int, NDArray[np.float64]]] = []
-    imu: list[tuple[int, tuple[float, ...], tuple[float, ...]]] = []
-    odom_frame, imu_frame, color_frame = "odom", None, None
-    wanted = {roles[r] for r in roles}
-    connections = [c for c in reader.connections if c.topic in wanted]
-    try:
-        for conn, receive_ns, raw in reader.messages(connections=connections):
-            topic = conn.topic
-            if topic in by_topic:
-                stamp = (
-                    receive_ns
-                    if config.stamps == "receive"
-                    else header_stamp_ns(raw, ros1, lambda r: reader.deserialize(r, conn.msgtype))
-                )
-                images[by_topic[topic]].stamps.append(int(stamp))
-                if color_frame is None and by_topic[topic] == "color":  # one full read: its frame_id
-                    color_frame = str(reader.deserialize(raw, conn.msgtype).header.frame_id).lstrip("/")
-                continue
-            msg = reader.deserialize(raw, conn.msgtype)
-            stamp = receive_ns if config.stamps == "receive" or not hasattr(msg, "header") else _stamp(msg.header.stamp)
-            if topic == roles.get("camera_info") and camera_info is None:
-                camera_info = msg
-            elif topic in (roles.get("tf_static"),):
-                for t in msg.transforms:
-                    tree.add(t)
-            elif topic == roles.get("tf"):
-                for t in msg.transforms:
-                    if t.child_frame_id.lstrip("/") == config.base_frame:
-                        odom_tf.append(
-                            (
-                                _stamp(t.header.stamp) if config.stamps == "header" else receive_ns,
-                                transform_to_matrix(t.transform),
-                            )
-                        )
-                        odom_frame = t.header.frame_id.lstrip("/")
-                    else:
-                        dynamic.add(t)
-            elif topic == roles.get("odom"):
-                odom.append((stamp, _pose_matrix(msg.pose.pose), _twist_with_covariance(msg.twist)))
-                odom_frame = msg.header.frame_id.lstrip("/") or odom_frame
-            elif topic == roles.get("ground_truth"):
-                gt.append((stamp, _pose_matrix(msg.pose.pose)))
-            elif topic == roles.get("imu"):
-                imu.append((stamp, _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration)))
-                imu_frame = msg.header.frame_id.lstrip("/")
-    except ExtractError:
-        raise
-    except Exception as exc:  # a truncated chunk, a type without definition, a corrupt record
-        raise ExtractError(
-            f"{path}: reading failed part-way ({type(exc).__name__}: {exc}). The bag may be truncated or hold message "
-            "types without definitions; re-record or repair it (`rosbag reindex`), or restrict extract.topics."
-        ) from None
-
-    odom_cov = None
-    if "odom" in roles:
-        odom_stamps, odom_poses, twist_and_cov = _columns(odom, path, "odometry")
-        odom_twist, odom_cov = twist_and_cov[:, :6], twist_and_cov[:, 6:].reshape(-1, 6, 6)
-    elif odom_tf or require_rgbd:
-        odom_stamps, odom_poses, _ = _columns(
-            [(s, T, np.zeros(6)) for s, T in odom_tf], path, f"/tf {odom_frame} -> {config.base_frame}"
-        )
-        odom_twist = None
-    else:  # a stream-only read of a bag without odometry
-        odom_stamps, odom_poses, odom_twist = np.zeros(0, np.int64), np.zeros((0, 4, 4)), None
-    gt_stamps = gt_poses = None
-    if gt:
-        gt_stamps, gt_poses, _ = _columns([(s, T, np.zeros(6)) for s, T in gt], path, "ground truth")
-    elif config.gt_tum:
-        gt_stamps, gt_poses = read_tum(config.gt_tum)
-    imu_arrays = None
-    if imu:
-        stamps = np.array([s for s, _, _ in imu], dtype=np.int64)
-        order = np.argsort(stamps, kind="stable")
-        imu_arrays = {
-            "stamp_ns": stamps[order],
-            "angular_velocity": np.array([g for _, g, _ in imu])[order],
-            "linear_acceleration": np.array([a for _, _, a in imu])[order],
-        }
-    elif "imu" not in roles:
-        notes.append(f"{path.name} has no IMU topic: imu/ is left out")
-    return BagIndex(
-        roles=roles,
-        msgtypes=msgtypes,
-        images=images,
-        camera_info=camera_info,
-        static_tf=tree,
-        odom_stamps=odom_stamps,
-        odom_poses=odom_poses,
-        odom_twist=odom_twist,
-        odom_twist_covariance=odom_cov,
-        gt_stamps=gt_stamps,
-        gt_poses=gt_poses,
-        imu=imu_arrays,
-        imu_frame=imu_frame,
-        odom_frame=odom_frame,
-        warnings=notes,
-        color_frame=color_frame or "",
-    )
-
-
-def _require_rgbd(roles: dict[str, str], msgtypes: dict[str, str], path: Path, config: ExtractConfig) -> None:
-    """Fail before any work when the bag cannot give RGB-D frames with odometry."""
-    if "color" not in roles:
-        image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
-        raise ExtractError(
-            f"{path} has no colour image topic (sensor_msgs/Image or CompressedImage); its topics are "
-            f"{sorted(msgtypes)}{' (image-like: ' + str(image_like) + ')' if image_like else ''}. "
-            "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
-        )
-    if "depth" not in roles:
-        raise ExtractError(
-            f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth."
-        )
-    if "odom" not in roles and "tf" not in roles:
-        raise ExtractError(
-            f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); set extract.topics.odom."
-        )
-
-
-def _stamp(stamp: Any) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def _xyz(v: Any) -> tuple[float, float, float]:
-    return (float(v.x), float(v.y), float(v.z))
-
-
-def _pose_matrix(pose: Any) -> NDArray[np.float64]:
-    q = pose.orientation
-    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
-        quat = np.array([0.0, 0.0, 0.0, 1.0])
-    return make_pose(Rotation.from_quat(quat).as_matrix(), [pose.position.x, pose.position.y, pose.position.z])
-
-
-def _twist(twist: Any) -> NDArray[np.float64]:
-    return np.array([*_xyz(twist.linear), *_xyz(twist.angular)])
-
-
-def _twist_with_covariance(twist: Any) -> NDArray[np.float64]:
-    """(vx, vy, vz, wx, wy, wz) then the 36 entries of the row-major twist covariance, as published."""
-    cov = np.asarray(twist.covariance, dtype=np.float64).reshape(-1)
-    if cov.size != 36:
-        cov = np.full(36, np.nan)
-    return np.concatenate([_twist(twist.twist), cov])
-
-
-def _columns(samples: list[tuple[int, NDArray[np.float64], NDArray[np.float64]]], path: Path, what: str):  # noqa: ANN202
-    if not samples:
-        raise ExtractError(
-            f"{path}: the {what} topic holds no messages; croptrail needs wheel odometry at camera stamps."
-        )
-    stamps = np.array([s for s, _, _ in samples], dtype=np.int64)
-    clean = clean_stamps(stamps)
-    if clean.duplicates or clean.reordered:
-        warnings.warn(
-            f"{path.name}: {what} stamps were out of order or duplicated; sorted, {clean.duplicates} duplicates dropped",
-            stacklevel=1,
-        )
-    poses = np.stack([samples[i][1] for i in clean.ordinals])
-    twist = np.stack([samples[i][2] for i in clean.ordinals])
-    return clean.stamps, poses, twist
+    def stored(self) -> dict[str, Any]:
+        """The summary as a group stores it (``RawAttrs.summary``): all but the name and source, which it has."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("name", "bag")}
 
 
 # ----------------------------------------------------------------------------------------- calibration
 
 
-@dataclass
+@dataclass(frozen=True)
 class Calibration:
+    """The camera as the bag (or params) describe it; the image size is CameraInfo's, 0 x 0 when unknown.
+
+    The size the frames really have is what pass 2 decodes (:class:`FramesWritten`), checked against this.
+    """
+
     K: NDArray[np.float64]
     distortion: NDArray[np.float64]
     width: int
@@ -298,11 +79,12 @@ class Calibration:
 
 
 def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibration:
+    """Intrinsics from CameraInfo (else extract.K), extrinsics from extract.T_base_camera (else /tf_static)."""
     info = index.camera_info
     if info is None and config.K is None:
         raise ExtractError(
-            f"{path} has no sensor_msgs/CameraInfo topic, so the intrinsics are unknown. Record the camera_info topic, "
-            "or give extract.K (3x3) in params."
+            f"{path} has no sensor_msgs/CameraInfo topic, so the intrinsics are unknown. Record the camera_info "
+            "topic, or give extract.K (3x3) in params."
         )
     if info is not None:
         K = np.asarray(getattr(info, "k", getattr(info, "K", None)), dtype=np.float64).reshape(3, 3)
@@ -317,8 +99,9 @@ def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibrati
         if T is None:
             known = sorted(index.static_tf.frames) or "none"
             raise ExtractError(
-                f"{path}: no /tf_static chain from {config.base_frame!r} to the camera frame {frame!r} (static frames: {known}). "
-                "Give extract.T_base_camera (4x4, camera optical frame in the base frame) in params, or set extract.base_frame."
+                f"{path}: no /tf_static chain from {config.base_frame!r} to the camera frame {frame!r} "
+                f"(static frames: {known}). Give extract.T_base_camera (4x4, camera optical frame in the base "
+                "frame) in params, or set extract.base_frame."
             )
         T_base_camera = T
     T_base_imu = index.static_tf.lookup(config.base_frame, index.imu_frame) if index.imu_frame else None
@@ -329,19 +112,18 @@ def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibrati
 
 
 def extract_recording(job: ExtractJob) -> RecordingSummary:
+    """Both passes over one bag: its group in the store, and a summary whose notes say what was odd."""
     path, config = Path(job.bag), job.config
-    with warnings.catch_warnings(record=True) as caught, open_bag(path) as reader:
-        warnings.simplefilter("always")
+    with open_bag(path) as reader:
         index = index_bag(reader, path, config)
         calib = calibration(index, path, config)
+        notes = list(index.warnings)
         color = clean_stamps(np.asarray(index.images["color"].stamps, dtype=np.int64))
         if color.reordered or color.duplicates:
             found = (["out of order (sorted)"] if color.reordered else []) + (
                 [f"{color.duplicates} duplicate stamp(s) (later messages dropped)"] if color.duplicates else []
             )
-            warnings.warn(
-                f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}", stacklevel=1
-            )
+            notes.append(f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}")
         if len(color.stamps) < 2:
             raise ExtractError(
                 f"{path}: the colour topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2."
@@ -361,24 +143,24 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
         if len(plan.stamp_ns) == 0:
             raise ExtractError(
                 f"{path}: no frame is left after synchronisation ({plan.dropped}). Colour stamps span "
-                f"[{color.stamps[0]}, {color.stamps[-1]}] ns, odometry [{index.odom_stamps[0]}, {index.odom_stamps[-1]}] ns, "
+                f"[{color.stamps[0]}, {color.stamps[-1]}] ns, odometry "
+                f"[{index.odom_stamps[0]}, {index.odom_stamps[-1]}] ns, "
                 f"depth has {len(index.images['depth'].stamps)} messages: the streams do not overlap in time "
                 "(try extract.stamps: receive if header stamps are broken)."
             )
         writer = StoreWriter.attach(job.store_path, "raw")
         group = writer.group(job.name)
-        labelled = _write_frames(reader, index, plan, calib, writer, group, config, path)
-        _write_streams(writer, group, index, plan)
+        written = _write_frames(reader, index, plan, calib, writer, group, config, path)
+        _write_streams(writer, group, index)
         gt_frames = None
-        if index.gt_stamps is not None:
+        if index.gt_stamps is not None and index.gt_poses is not None:
             gt_frames, _ = interpolate_poses(index.gt_stamps, index.gt_poses, plan.stamp_ns, outside="drop")
             writer.write_array(group, "gt_pose", gt_frames)
-        notes = index.warnings + [str(w.message) for w in caught if str(w.message) not in index.warnings]
         summary = RecordingSummary(
             name=job.name,
             bag=str(path),
             frames=len(plan.stamp_ns),
-            labelled=labelled,
+            labelled=written.labelled,
             colour_messages=len(index.images["color"].stamps),
             dropped=plan.dropped,
             colour_rate_hz=1e9 / period,
@@ -388,7 +170,7 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
             has_ground_truth=gt_frames is not None,
             warnings=notes,
         )
-        group.attrs.update(_group_attrs(job, index, calib, summary, path))
+        writer.group(job.name, attrs=_group_attrs(job, index, calib, written, summary, path))
     return summary
 
 
@@ -398,9 +180,25 @@ def _coverage(color: NDArray[np.int64], odom: NDArray[np.int64]) -> float:
     return float(covered / span) if span > 0 else 1.0
 
 
+@dataclass(frozen=True)
+class FramesWritten:
+    """What pass 2 found out: the labelled frames written and the size the images really have."""
+
+    labelled: int
+    width: int
+    height: int
+
+
 def _write_frames(
-    reader, index, plan: FramePlan, calib: Calibration, writer: StoreWriter, group, config: ExtractConfig, path: Path
-) -> int:  # noqa: ANN001
+    reader: AnyReader,
+    index: BagIndex,
+    plan: FramePlan,
+    calib: Calibration,
+    writer: StoreWriter,
+    group: zarr.Group,
+    config: ExtractConfig,
+    path: Path,
+) -> FramesWritten:
     """Decode the planned frames in bag order and write them one shard at a time."""
     n = len(plan.stamp_ns)
     probe_h, probe_w = calib.height, calib.width
@@ -410,7 +208,7 @@ def _write_frames(
         need["depth"].setdefault(int(plan.depth_ordinal[f]), []).append(f)
         if plan.label_ordinal[f] >= 0:
             need["labels"].setdefault(int(plan.label_ordinal[f]), []).append(f)
-    role_of = {index.roles[r]: r for r in ("color", "depth", "labels") if r in index.roles}
+    role_of = {index.roles[r]: r for r in IMAGE_ROLES if r in index.roles}
     ordinal = {r: 0 for r in role_of.values()}
     arrays: dict[str, Any] = {}
     pending: dict[int, dict[str, NDArray[Any]]] = {}
@@ -422,14 +220,14 @@ def _write_frames(
     next_shard = 0
     labelled = 0
     connections = [c for c in reader.connections if c.topic in role_of]
-    for conn, _, raw in reader.messages(connections=connections):
+    for conn, _, raw in read_messages(reader, connections, path):
         role = role_of[conn.topic]
         k = ordinal[role]
         ordinal[role] += 1
         frames = need[role].get(k)
         if not frames:
             continue
-        msg = reader.deserialize(raw, conn.msgtype)
+        msg = deserialize(reader, raw, conn.msgtype, path)
         image = _decode(role, msg, conn.msgtype, config, path, k)
         if not arrays:
             probe_h, probe_w = image.shape[:2]
@@ -437,7 +235,6 @@ def _write_frames(
                 raise ExtractError(
                     f"{path}: images are {probe_w}x{probe_h} but CameraInfo says {calib.width}x{calib.height}."
                 )
-            calib.width, calib.height = probe_w, probe_h
             arrays = {
                 "rgb": writer.create_array(group, "rgb", (n, probe_h, probe_w, 3)),
                 "depth": writer.create_array(group, "depth", (n, probe_h, probe_w)),
@@ -474,10 +271,10 @@ def _write_frames(
     writer.write_array(group, "labeled", labeled)
     writer.write_array(group, "stamp_ns", plan.stamp_ns)
     writer.write_array(group, "wheel_pose", plan.wheel_pose)
-    return labelled
+    return FramesWritten(labelled, width=probe_w, height=probe_h)
 
 
-def _shard_ready(pending, s: int, shard: int, n: int, plan: FramePlan) -> bool:  # noqa: ANN001
+def _shard_ready(pending: dict[int, dict[str, NDArray[Any]]], s: int, shard: int, n: int, plan: FramePlan) -> bool:
     for f in range(s * shard, min(n, (s + 1) * shard)):
         got = pending.get(f, {})
         if "color" not in got or "depth" not in got or (plan.label_ordinal[f] >= 0 and "labels" not in got):
@@ -532,7 +329,8 @@ def _decode(role: str, msg: Any, msgtype: str, config: ExtractConfig, path: Path
     return image
 
 
-def _write_streams(writer: StoreWriter, group, index: BagIndex, plan: FramePlan) -> None:  # noqa: ANN001
+def _write_streams(writer: StoreWriter, group: zarr.Group, index: BagIndex) -> None:
+    """The native-rate wheel odometry and IMU, untouched (refine fuses them at their own rate)."""
     writer.write_array(group, "wheel/stamp_ns", index.odom_stamps)
     writer.write_array(group, "wheel/pose", index.odom_poses)
     if index.odom_twist is not None:
@@ -545,23 +343,29 @@ def _write_streams(writer: StoreWriter, group, index: BagIndex, plan: FramePlan)
 
 
 def _group_attrs(
-    job: ExtractJob, index: BagIndex, calib: Calibration, summary: RecordingSummary, path: Path
-) -> dict[str, Any]:
-    return {
-        "K": calib.K.tolist(),
-        "distortion": calib.distortion.tolist(),
-        "image_size": [calib.width, calib.height],
-        "T_base_camera": calib.T_base_camera.tolist(),
-        "T_base_imu": None if calib.T_base_imu is None else calib.T_base_imu.tolist(),
-        "class_names": job.class_names or [],
-        "frame_ids": {
+    job: ExtractJob,
+    index: BagIndex,
+    calib: Calibration,
+    written: FramesWritten,
+    summary: RecordingSummary,
+    path: Path,
+) -> RawAttrs:
+    """The recording's attributes, from values: the camera as calibrated, at the size the frames have."""
+    return RawAttrs(
+        K=calib.K.tolist(),
+        distortion=calib.distortion.tolist(),
+        image_size=[written.width, written.height],
+        T_base_camera=calib.T_base_camera.tolist(),
+        T_base_imu=None if calib.T_base_imu is None else calib.T_base_imu.tolist(),
+        class_names=job.class_names or [],
+        frame_ids={
             "odom": index.odom_frame,
             "base": job.config.base_frame,
             "camera": calib.camera_frame,
             "imu": index.imu_frame,
         },
-        "topics": index.roles,
-        "depth_units": "mm",
-        "source": {"bag": str(path), "size_bytes": bag_size(path)},
-        "summary": {k: v for k, v in summary.__dict__.items() if k not in ("name", "bag")},
-    }
+        topics=index.roles,
+        depth_units="mm",
+        source={"bag": str(path), "size_bytes": bag_size(path)},
+        summary=summary.stored(),
+    )

@@ -43,7 +43,7 @@ def run(config: ExtractConfig, ctx: StageContext | None = None) -> list[Recordin
         summaries = map_ordered(
             ctx.executor, _extract_one, jobs, progress=ctx.progress, description=f"extract {len(jobs)} recording(s)"
         )
-        writer.root.attrs["croptrail"] = {**writer.root.attrs["croptrail"], "recordings": [s.name for s in summaries]}
+        writer.add_provenance(recordings=[s.name for s in summaries])
     return summaries
 
 

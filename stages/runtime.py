@@ -128,3 +128,31 @@ def map_ordered(
 def preset_store(preset: str, store: str) -> str:
     """Where the default pipeline (dvc.yaml) keeps a preset's store, e.g. ``data/field/raw.zarr``."""
     return f"data/{preset}/{store}.zarr"
+
+
+@dataclass(frozen=True)
+class InputStores:
+    """The stores a model reads: raw frames, sample sequences and (for ST models) their registration."""
+
+    raw: str
+    sequences: str
+    registration: str | None
+
+
+def input_stores(
+    preset: str, *, raw: str | None = None, sequences: str | None = None, registration: str | None = None
+) -> InputStores:
+    """The stores train and evaluate read, by one rule (the same for both stages).
+
+    A store given is used as given. ``raw`` and ``sequences`` left out are the preset's
+    (:func:`preset_store`, ``data/<preset>/...``). ``registration`` left out is the preset's only when
+    neither ``raw`` nor ``sequences`` was given: stores named explicitly are a layout of their own, and
+    the preset's registration would have been computed from other stores; it is then None, and a
+    spatial-temporal model asks for ``--registration``.
+    """
+    preset_registration = None if raw or sequences else preset_store(preset, "registration")
+    return InputStores(
+        raw=raw or preset_store(preset, "raw"),
+        sequences=sequences or preset_store(preset, "sequences"),
+        registration=registration or preset_registration,
+    )

@@ -19,7 +19,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from models.trained import check_seeds
-from stages.runtime import preset_store
+from stages.runtime import InputStores, input_stores
 
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [
@@ -50,7 +50,9 @@ class EvaluateConfig(BaseModel):
     )
     raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
     sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
-    registration: str | None = Field(None, description="default data/<preset>/registration.zarr (ST models)")
+    registration: str | None = Field(
+        None, description="default data/<preset>/registration.zarr when neither raw nor sequences is given (ST models)"
+    )
     checkpoints: str | None = Field(
         None, description="folder holding the trained folders (default checkpoints/<preset>)"
     )
@@ -95,16 +97,21 @@ class EvaluateConfig(BaseModel):
         return check_seeds(value, "evaluate.seeds")
 
     @property
+    def stores(self) -> InputStores:
+        """raw, sequences and registration paths, defaulted by ``stages.runtime.input_stores`` (as train's)."""
+        return input_stores(self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration)
+
+    @property
     def raw_path(self) -> str:
-        return self.raw or preset_store(self.preset, "raw")
+        return self.stores.raw
 
     @property
     def sequences_path(self) -> str:
-        return self.sequences or preset_store(self.preset, "sequences")
+        return self.stores.sequences
 
     @property
-    def registration_path(self) -> str:
-        return self.registration or preset_store(self.preset, "registration")
+    def registration_path(self) -> str | None:
+        return self.stores.registration
 
     @property
     def checkpoints_dir(self) -> Path:

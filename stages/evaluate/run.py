@@ -93,6 +93,13 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     needs_registration = any(f.meta["uses_registration"] for f in folders)
     stores = [sequences]
     if needs_registration:
+        if config.registration_path is None:
+            raise EvaluateError(
+                "the spatial-temporal models among the experiments need the cached registration (Δ) of the stores "
+                f"they are evaluated on, and {config.raw_path} / {config.sequences_path} were named without one. Pass "
+                "--registration (the output of `croptrail register` for these stores); only with neither --raw nor "
+                "--sequences does it default to data/<preset>/registration.zarr."
+            )
         stores.append(open_store(config.registration_path, "registration"))
     require_same_extract_run(raw, *stores)
     splits = [str(s) for s in sequences.root.attrs["splits"]]

@@ -13,7 +13,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds, is_registered, seed_folder
-from stages.runtime import preset_store
+from stages.runtime import InputStores, input_stores
 from stages.train.errors import TrainError
 from stages.train.experiments import Experiment, parse_experiment
 
@@ -218,18 +218,21 @@ class TrainConfig(BaseModel):
         return PRESET_METRIC[self.preset] if self.monitor == "auto" else self.monitor
 
     @property
+    def stores(self) -> InputStores:
+        """raw, sequences and registration paths, defaulted by ``stages.runtime.input_stores`` (as evaluate's)."""
+        return input_stores(self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration)
+
+    @property
     def raw_path(self) -> str:
-        return self.raw or preset_store(self.preset, "raw")
+        return self.stores.raw
 
     @property
     def sequences_path(self) -> str:
-        return self.sequences or preset_store(self.preset, "sequences")
+        return self.stores.sequences
 
     @property
     def registration_path(self) -> str | None:
-        if self.registration is not None:
-            return self.registration
-        return preset_store(self.preset, "registration") if self.raw is None else None
+        return self.stores.registration
 
     @property
     def out_dir(self) -> Path:

@@ -77,7 +77,9 @@ class GroundTruth:
         return np.concatenate([v, w], axis=-1)
 
     def world_acceleration(self, t: NDArray[np.float64], h: float = 1e-3) -> NDArray[np.float64]:
-        p = lambda s: self.pose(s)[..., :3, 3]  # noqa: E731 - local shorthand
+        def p(s: NDArray[np.float64]) -> NDArray[np.float64]:
+            return self.pose(s)[..., :3, 3]
+
         return (p(t + h) - 2 * p(t) + p(t - h)) / h**2
 
 

@@ -22,6 +22,8 @@ from stages.simulate.config import SimulateConfig
 from stages.simulate.motion import (
     Calibration,
     GroundTruth,
+    ImuSamples,
+    WheelOdometry,
     camera_extrinsics,
     camera_stamps,
     intrinsics,
@@ -239,7 +241,16 @@ def _write_static(bag: BagWriter, m: RosMessages, tf: dict[str, NDArray[np.float
     bag.write(TOPICS["tf_static"], t0, m.tf_message(transforms))
 
 
-def _small_messages(m, gt, wheel, imu, config, t0, T_base_imu, camera_offset_ns) -> list[tuple[int, int, str, Any]]:  # noqa: ANN001
+def _small_messages(
+    m: RosMessages,
+    gt: GroundTruth,
+    wheel: WheelOdometry,
+    imu: ImuSamples,
+    config: SimulateConfig,
+    t0: int,
+    T_base_imu: NDArray[np.float64],
+    camera_offset_ns: int,
+) -> list[tuple[int, int, str, Any]]:
     """Odometry, ground truth and IMU as a receive-time heap, merged into the image stream as it is written.
 
     Odometry and IMU are stamped on the robot's clock; ground truth on the camera's (``camera_offset_ns``
@@ -288,7 +299,18 @@ def _pop_until(heap: list[tuple[int, int, str, Any]], receive_ns: int | None) ->
         yield topic, rx, msg
 
 
-def _write_frame(bag, m, config, K, stamp_ns, receive_ns, rgb, depth_mm, label, rng) -> None:  # noqa: ANN001
+def _write_frame(
+    bag: BagWriter,
+    m: RosMessages,
+    config: SimulateConfig,
+    K: NDArray[np.float64],
+    stamp_ns: int,
+    receive_ns: int,
+    rgb: NDArray[np.uint8],
+    depth_mm: NDArray[np.uint16],
+    label: NDArray[np.uint8] | None,
+    rng: np.random.Generator,
+) -> None:
     optical = FRAMES["optical"]
     bag.write(TOPICS["camera_info"], receive_ns, m.camera_info(stamp_ns, optical, K, config.width, config.height))
     if config.colour.jpeg:
@@ -321,8 +343,13 @@ def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float6
 
 
 def _blur_vector(
-    gt: GroundTruth, T_base_camera, K, t: float, exposure_s: float, depth: NDArray[np.float32]
-) -> tuple[float, float]:  # noqa: ANN001
+    gt: GroundTruth,
+    T_base_camera: NDArray[np.float64],
+    K: NDArray[np.float64],
+    t: float,
+    exposure_s: float,
+    depth: NDArray[np.float32],
+) -> tuple[float, float]:
     """Image motion during the exposure of the scene point on the optical axis (at the median depth)."""
     valid = depth[depth > 0]
     if exposure_s <= 0 or valid.size == 0:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -66,7 +67,7 @@ def _camera_directions(k_bytes: bytes, width: int, height: int) -> tuple[np.ndar
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], -1)
     Kinv = np.linalg.inv(K)
-    d = sum(pix[:, k : k + 1] * Kinv[:, k] for k in range(3))
+    d = cast(np.ndarray, sum(pix[:, k : k + 1] * Kinv[:, k] for k in range(3)))  # sum of arrays: an array
     d /= d[:, 2:3]  # exact unit z even for a K with rounding noise
     unit = d / np.linalg.norm(d, axis=1, keepdims=True)
     d, unit = d.astype(np.float32), unit.astype(np.float32)
@@ -128,6 +129,7 @@ _CREASE_COS = np.cos(np.radians(35.0))  # sharper than this stays a hard edge (b
 
 
 def _build_lookup(scene: Scene) -> _Lookup:
+    assert scene.triangle_gloss is not None  # Scene.__post_init__ fills it in
     vn = _vertex_normals(scene.vertices, scene.triangles)
     face = _face_normals(scene.vertices, scene.triangles)
     corners = []
@@ -220,7 +222,8 @@ def render(
 
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise dot product of two [N, 3] arrays (faster than einsum for three columns)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+    dot: np.ndarray = a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+    return dot
 
 
 def _interpolate_normals(smooth: np.ndarray, prim: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -269,7 +272,7 @@ def shade(
     light_in = _occlusion(frame.depth, occlusion)
     light_in *= np.float32(ambient)
     light_in += np.float32(diffuse * strength) * n_dot_l
-    radiance = frame.albedo * cv2.merge([light_in, light_in, light_in])
+    radiance: np.ndarray = frame.albedo * cv2.merge([light_in, light_in, light_in])
     if specular > 0 and frame.gloss is not None and frame.view_dir is not None:
         glint = _glint(frame, l32, n_dot_l, shininess)
         glint *= np.float32(specular * strength)
@@ -282,12 +285,13 @@ def _glint(frame: RenderedFrame, l32: np.ndarray, n_dot_l: np.ndarray, shininess
     n.h = (n.l - n.v) / |l - v| and |l - v|^2 = 2 - 2 l.v."""
     import cv2
 
-    view = frame.view_dir
+    view, gloss = frame.view_dir, frame.gloss
+    assert view is not None and gloss is not None  # shade() calls this only when both were rendered
     n_dot_v = np.einsum("hwc,hwc->hw", frame.normal, view)
     l_dot_v = cv2.transform(view, l32)
     n_dot_h = (n_dot_l - n_dot_v) / np.sqrt(np.maximum(2.0 - 2.0 * l_dot_v, 1e-6))
-    glint = cv2.pow(np.clip(n_dot_h, 0.0, 1.0), shininess)
-    glint *= frame.gloss
+    glint: np.ndarray = cv2.pow(np.clip(n_dot_h, 0.0, 1.0), shininess)
+    glint *= gloss
     glint[n_dot_l <= 0] = 0.0
     return glint
 
@@ -347,6 +351,7 @@ def reproject_depth(
         z_new = sampled * (r2[0] * (map_u - cx) / fx + r2[1] * (map_v - cy) / fy + r2[2]) + t2
         z_new[sampled <= 0] = 0
         guess = np.where(z_new > 0, z_new, fallback)
+    assert map_u is not None and map_v is not None and z_new is not None  # the loop ran at least once
     new_albedo = cv2.remap(
         np.ascontiguousarray(albedo, np.float32),
         map_u,

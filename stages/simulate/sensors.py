@@ -73,7 +73,7 @@ def colour_sensor(
     ``blur_px`` is the image-space motion (du, dv) of the scene during the exposure, in pixels.
     Draws from ``rng`` in a fixed order: glare decision (+ its parameters), then pixel noise.
     """
-    x = np.ascontiguousarray(radiance, dtype=np.float32)
+    x: np.ndarray = np.ascontiguousarray(radiance, dtype=np.float32)
     if x.ndim != 3 or x.shape[2] != 3:
         raise ValueError(f"colour_sensor expects radiance [H, W, 3], got {x.shape}")
     h, w, _ = x.shape
@@ -86,7 +86,8 @@ def colour_sensor(
         x = x * (_vignette(h, w, cfg.vignetting) * gain)
     x = _add_sensor_noise(x, cfg, rng)
     raw = np.clip(x * np.float32(_ADC_LEVELS - 1) + np.float32(0.5), 0, _ADC_LEVELS - 1).astype(np.uint16)
-    return np.take(_tone_lut(), raw)
+    published: np.ndarray = np.take(_tone_lut(), raw)
+    return published
 
 
 def motion_blur(image: np.ndarray, blur_px: tuple[float, float]) -> np.ndarray:
@@ -111,7 +112,8 @@ def _line_kernel(du: float, dv: float) -> np.ndarray:
     fx, fy = px - x0, py - y0
     for ox, oy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
         np.add.at(k, (y0 + oy, x0 + ox), wgt)
-    return (k / k.sum()).astype(np.float32)
+    kernel: np.ndarray = (k / k.sum()).astype(np.float32)
+    return kernel
 
 
 @lru_cache(maxsize=8)
@@ -152,7 +154,8 @@ def _add_sensor_noise(x: np.ndarray, cfg: ColourNoise, rng: np.random.Generator)
     var += np.float32((cfg.read_noise / 255.0) ** 2)
     noise = _normal(x.shape, rng)
     noise *= np.sqrt(var)
-    return x + noise
+    noisy: np.ndarray = x + noise
+    return noisy
 
 
 def _normal(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
@@ -165,7 +168,7 @@ def _normal(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
     cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
     out = np.empty(shape, np.float32)
     flat = out.reshape(shape[0], -1)
-    cv2.randn(flat, 0.0, 1.0)
+    cv2.randn(flat, 0.0, 1.0)  # type: ignore[call-overload]  # OpenCV's stubs want arrays; scalars are valid
     return out
 
 
@@ -264,7 +267,7 @@ def _correlated_noise(shape: tuple[int, int], cfg: DepthNoise, rng: np.random.Ge
     sigma = max(length / 2.0, 0.3)
     k1 = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma)) + 1, sigma).ravel()
     norm = float((k1**2).sum())  # the 2-D kernel's squared L2 norm is this squared
-    blurred = cv2.sepFilter2D(source, -1, k1, k1, borderType=cv2.BORDER_REFLECT)
+    blurred: np.ndarray = cv2.sepFilter2D(source, -1, k1, k1, borderType=cv2.BORDER_REFLECT)
     blurred *= np.float32(np.sqrt(share) / norm)
     white *= np.float32(np.sqrt(1.0 - share))
     white += blurred

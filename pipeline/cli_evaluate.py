@@ -47,7 +47,11 @@ def evaluate(
         str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
     ] = None,
     registration: Annotated[
-        str | None, typer.Option(help="registration.zarr (default data/<preset>/registration.zarr).")
+        str | None,
+        typer.Option(
+            help="registration.zarr, for ST models (default data/<preset>/registration.zarr when neither --raw nor "
+            "--sequences is given)."
+        ),
     ] = None,
     out: Annotated[str | None, typer.Option(help="Report folder (default reports/evaluate/<preset>).")] = None,
     metrics: Annotated[

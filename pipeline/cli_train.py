@@ -78,7 +78,11 @@ def train(
         str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
     ] = None,
     registration: Annotated[
-        str | None, typer.Option(help="registration.zarr, for ST models (default data/<preset>/registration.zarr).")
+        str | None,
+        typer.Option(
+            help="registration.zarr, for ST models (default data/<preset>/registration.zarr when neither --raw nor "
+            "--sequences is given)."
+        ),
     ] = None,
     out: Annotated[
         str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>/seed<seed>).")

@@ -9,6 +9,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -19,12 +20,15 @@ from train_helpers import SIZE, build_stores, tiny_config
 from typer.testing import CliRunner
 
 from data_schema.errors import CroptrailError, StoreError
+from data_schema.spec import POSE_SOURCES
+from data_schema.store import forget_opened, validation_count
 from models.trained import forward, load_trained
 from pipeline.cli import app
 from pipeline.params import ParamsError, stage_config
 from stages.sequences import SequencesConfig
 from stages.sequences import run as sequences
 from stages.train import Experiment, TrainConfig, TrainError, parse_experiment, run
+from stages.train.config import PoseSource
 from stages.train.data import check_inputs, make_dataset
 from stages.train.module import SegmentationTask
 
@@ -63,6 +67,10 @@ def trained(stores: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -
 def test_experiment_names(name: str, expected: Experiment) -> None:
     assert parse_experiment(name) == expected
     assert parse_experiment(expected.name) == expected
+
+
+def test_the_config_names_the_pose_sources_of_the_contract() -> None:
+    assert get_args(PoseSource) == POSE_SOURCES
 
 
 @pytest.mark.parametrize(
@@ -153,6 +161,17 @@ def test_resume_continues_from_last_checkpoint(stores: dict[str, Path], tmp_path
         run(tiny_config(stores, out, "unet-random", epochs=3, resume=True, width=1 / 8))
 
 
+def test_one_training_validates_each_store_once(stores: dict[str, Path], tmp_path: Path) -> None:
+    """raw, sequences and registration are each opened and validated once in the training process (num_workers=0):
+    not per split, per label count, in setup() and again when the dataset first reads."""
+    forget_opened()  # the module's fixtures opened the stores already
+    before = validation_count()
+    run(tiny_config(stores, tmp_path / "x", num_workers=0))
+    assert validation_count() - before == 3  # each of the three stores is opened, so once each
+    run(tiny_config(stores, tmp_path / "y", num_workers=0))
+    assert validation_count() - before == 3  # and not again for a second training on the same, unchanged stores
+
+
 def test_a_fresh_run_clears_its_own_files_but_refuses_foreign_ones(stores: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "folder"
     out.mkdir()
@@ -170,7 +189,8 @@ def test_spatial_temporal_model_without_registration(stores: dict[str, Path], tm
 
 
 def test_pose_source_the_registration_lacks(stores: dict[str, Path], tmp_path: Path) -> None:
-    with pytest.raises(TrainError, match="no registration for pose source .gt.*refined, wheel") as info:
+    # the data contract's one registration/samples check (data_schema.registration.check_matches) raises it
+    with pytest.raises(StoreError, match="no registration for pose source .gt.*refined, wheel") as info:
         run(tiny_config(stores, tmp_path / "x", "st-gru-random-gt"))
     assert "croptrail register" in str(info.value)
 

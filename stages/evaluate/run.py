@@ -28,7 +28,10 @@ from torch.utils.data import DataLoader, Dataset
 from data_schema.atomic import atomic_directory
 from data_schema.dataset import SequenceSource
 from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
-from data_schema.store import open_store, software_version
+from data_schema.raw import RawStore
+from data_schema.registration import RegistrationStore
+from data_schema.sequences import SequencesStore
+from data_schema.store import read, software_version
 from models.metrics import confusion_matrix
 from models.trained import (
     CachedDataset,
@@ -87,11 +90,11 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     metric = METRIC[config.preset]
     device = _device(ctx.device if config.device == "auto" else config.device)
 
-    raw = open_store(config.raw_path, "raw")
-    sequences = open_store(config.sequences_path, "sequences")
+    raw = RawStore.open(config.raw_path)
+    sequences = SequencesStore.open(config.sequences_path)
     folders = [_folder(config, name, seed) for name in config.experiments for seed in config.seeds]
     needs_registration = any(f.meta["uses_registration"] for f in folders)
-    stores = [sequences]
+    stores = [sequences.store]
     if needs_registration:
         if config.registration_path is None:
             raise EvaluateError(
@@ -100,9 +103,9 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
                 "--registration (the output of `croptrail register` for these stores); only with neither --raw nor "
                 "--sequences does it default to data/<preset>/registration.zarr."
             )
-        stores.append(open_store(config.registration_path, "registration"))
-    require_same_extract_run(raw, *stores)
-    splits = [str(s) for s in sequences.root.attrs["splits"]]
+        stores.append(RegistrationStore.open(config.registration_path).store)
+    require_same_extract_run(raw.store, *stores)
+    splits = sequences.splits
     if config.split not in splits:
         raise EvaluateError(f"{sequences.path} has no split {config.split!r}; its splits are {', '.join(splits)}.")
     units_todo = [(f, str(f.meta["spacing"])) for f in folders]
@@ -112,12 +115,12 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing
     ]
     for spacing in sorted({s for _, s in units_todo}):
-        if spacing not in sequences.groups:
+        if spacing not in sequences:
             raise EvaluateError(
-                f"{sequences.path} has no spacing mode {spacing!r} (it has {', '.join(sorted(sequences.groups))}); "
+                f"{sequences.path} has no spacing mode {spacing!r} (it has {', '.join(sorted(sequences.spacings))}); "
                 "the evaluation needs it to test the models listed."
             )
-        _check_labelled(sequences, spacing, config.split, splits)
+        _check_labelled(sequences, spacing, config.split)
     for f in folders:
         _check_folder(f, config, raw)
     _check_stores(folders, raw, sequences)
@@ -126,7 +129,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         torch.set_num_threads(config.threads)
 
     datasets: dict[tuple[Any, ...], Dataset[dict[str, Any]]] = {}
-    targets = {s: _targets(sequences, s, config.split, splits) for s in {s for _, s in units_todo}}
+    targets = {s: _targets(sequences, s, config.split) for s in {s for _, s in units_todo}}
     panel_spacing = config.spacing
     panels = _panel_positions(config, sequences, panel_spacing)
     panel_seed = config.seeds[0]
@@ -212,20 +215,20 @@ def _folder(config: EvaluateConfig, name: str, seed: int) -> _Folder:
     return _Folder(name, seed, path, meta)
 
 
-def _check_folder(folder: _Folder, config: EvaluateConfig, raw: Any) -> None:
+def _check_folder(folder: _Folder, config: EvaluateConfig, raw: RawStore) -> None:
     meta = folder.meta
     if meta["preset"] != config.preset:
         raise EvaluateError(
             f"{folder.path} was trained for the {meta['preset']!r} preset, but this evaluation is for {config.preset!r}: "
             "its fusion levels and metric belong to the other data set. Point --checkpoints at this preset's folders."
         )
-    check_classes(folder.path, meta, [g.attrs.get("class_names") or () for g in raw.groups.values()], raw.path)
+    check_classes(folder.path, meta, [r.attrs.class_names for r in raw.recordings()], raw.path)
 
 
-def _check_stores(folders: list[_Folder], raw: Any, sequences: Any) -> None:
+def _check_stores(folders: list[_Folder], raw: RawStore, sequences: SequencesStore) -> None:
     """Every model was trained on these very stores: its eval recordings were then held out of its training."""
-    fingerprint = sequences_fingerprint(sequences)
-    extract_run = raw_fingerprint(raw)
+    fingerprint = sequences_fingerprint(sequences.store)
+    extract_run = raw_fingerprint(raw.store)
     bad = []
     for f in folders:
         provenance = f.meta.get("provenance") or {}
@@ -270,8 +273,13 @@ def _check_split(folders: list[_Folder], config: EvaluateConfig) -> None:
         )
 
 
-def _check_labelled(sequences: Any, spacing: str, split: str, splits: list[str]) -> None:
-    count = int((sequences.group(spacing)["split"][:] == splits.index(split)).sum())
+def _split_count(sequences: SequencesStore, spacing: str, split: str) -> int:
+    """How many samples of ``spacing`` end in a labelled frame of ``split``."""
+    return int((read(sequences.spacing(spacing).split) == sequences.split_index(split)).sum())
+
+
+def _check_labelled(sequences: SequencesStore, spacing: str, split: str) -> None:
+    count = _split_count(sequences, spacing, split)
     if count == 0:
         raise EvaluateError(
             f"split {split!r} of {sequences.path} holds no labelled frame for spacing {spacing!r} (no sample ends in it): "
@@ -281,13 +289,13 @@ def _check_labelled(sequences: Any, spacing: str, split: str, splits: list[str])
         )
 
 
-def _targets(sequences: Any, spacing: str, split: str, splits: list[str]) -> list[tuple[str, int]]:
+def _targets(sequences: SequencesStore, spacing: str, split: str) -> list[tuple[str, int]]:
     """(recording, labelled frame) of every sample of the split, in the dataset's order."""
-    group = sequences.group(spacing)
-    index = np.flatnonzero(group["split"][:] == splits.index(split))
-    names = [str(r) for r in sequences.root.attrs["recordings"]]
-    frames = group["frames"][:]
-    recs = group["recording"][:]
+    group = sequences.spacing(spacing)
+    index = np.flatnonzero(read(group.split) == sequences.split_index(split))
+    names = sequences.recordings
+    frames = read(group.frames)
+    recs = read(group.recording)
     return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
 
 
@@ -312,11 +320,10 @@ def _dataset(
     return cache[key]
 
 
-def _panel_positions(config: EvaluateConfig, sequences: Any, spacing: str) -> list[int]:
-    if config.panels == 0 or spacing not in sequences.groups:
+def _panel_positions(config: EvaluateConfig, sequences: SequencesStore, spacing: str) -> list[int]:
+    if config.panels == 0 or spacing not in sequences:
         return []
-    splits = [str(s) for s in sequences.root.attrs["splits"]]
-    count = int((sequences.group(spacing)["split"][:] == splits.index(config.split)).sum())
+    count = _split_count(sequences, spacing, config.split)
     if count == 0:
         return []
     return sorted({int(round(v)) for v in np.linspace(0, count - 1, min(config.panels, count))})

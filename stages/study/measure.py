@@ -22,7 +22,9 @@ from torch.utils.data import DataLoader
 
 from data_schema.dataset import SequenceDataset, SequenceSource, resize_nearest
 from data_schema.provenance import sequences_fingerprint
-from data_schema.store import open_store
+from data_schema.raw import RawStore
+from data_schema.sequences import SequencesStore
+from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import forward, load_trained, network_dataset
 from stages.evaluate import class_iou, percentile_interval, resample_counts
@@ -89,12 +91,12 @@ def interval(values: np.ndarray, confidence: float) -> list[float]:
 
 def _masks_and_motion(config: StudyConfig, dataset: SequenceDataset, size: tuple[int, int]) -> dict[str, Any]:
     """Affected masks at the network size, per eval sample, plus the frame gap of each sample's last pair."""
-    raw = open_store(config.path("raw"), "raw")
+    raw = RawStore.open(config.path("raw"))
     masks, gaps = [], []
     for sample in dataset.indices:
         name = dataset.recordings[int(dataset.recording_of[sample])]
         frames = dataset.frames[sample]
-        rgb = np.asarray(raw.group(name)["rgb"][int(frames[-1])])
+        rgb = read(raw.recording(name).rgb, int(frames[-1]))
         full = (rgb == 255).all(axis=-1)
         masks.append(resize_nearest(full, size))
         gaps.append(int(frames[-1] - frames[-2]))
@@ -102,8 +104,7 @@ def _masks_and_motion(config: StudyConfig, dataset: SequenceDataset, size: tuple
 
 
 def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Progress) -> dict[str, Any]:
-    sequences = open_store(config.path("sequences"), "sequences")
-    fingerprint = sequences_fingerprint(sequences)
+    fingerprint = sequences_fingerprint(SequencesStore.open(config.path("sequences")).store)
     from stages.study.run import StudyError
 
     for arm, meta in metas.items():
@@ -257,9 +258,9 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
 
 
 def _recordings_of(config: StudyConfig, samples: np.ndarray) -> list[str]:
-    sequences = open_store(config.path("sequences"), "sequences")
-    names = list(sequences.root.attrs["recordings"])
-    rec = sequences.group(SPACING)["recording"][:]
+    sequences = SequencesStore.open(config.path("sequences"))
+    names = sequences.recordings
+    rec = read(sequences.spacing(SPACING).recording)
     return [names[int(rec[s])] for s in samples]
 
 

@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from data_schema.errors import CroptrailError
-from data_schema.spec import SHIFT_INVALID
-from data_schema.store import create_store, open_store
+from data_schema.raw import RawStore
+from data_schema.registration import RegistrationRootAttrs, RegistrationStore, write_shift_encoding
+from data_schema.store import create_store, read
 from models.trained import BEST, MODEL_JSON, read_meta
 from stages.runtime import StageContext, map_ordered
 from stages.study.config import ARMS, SPACING, STEPS, StudyConfig
@@ -75,7 +76,7 @@ def run(config: StudyConfig, ctx: StageContext | None = None) -> StudySummary:
     if "sequences" in steps:
         from stages import sequences
 
-        recordings = sorted(open_store(config.path("raw"), "raw").groups)
+        recordings = sorted(RawStore.open(config.path("raw")).names)
         if len(recordings) != config.splits.total:
             raise StudyError(
                 f"{config.path('raw')} holds {len(recordings)} recording(s), but the study splits {config.splits.total} "
@@ -197,8 +198,10 @@ def write_identity_registration(config: StudyConfig) -> str:
     exactly what the T network does (the ablation). Target depth is 0 (unknown): with every shift 0 each cell
     receives exactly one source, so the z-buffer has nothing to decide.
     """
-    real = open_store(config.path("registration"), "registration")
-    provenance = {k: v for k, v in real.provenance.items() if k not in ("schema", "version", "software", "created")}
+    real = RegistrationStore.open(config.path("registration"))
+    provenance = {
+        k: v for k, v in real.store.provenance.items() if k not in ("schema", "version", "software", "created")
+    }
     provenance["identity"] = {
         "from": real.path,
         "note": "every shift forced to 0 (identity registration): the ablation",
@@ -208,21 +211,21 @@ def write_identity_registration(config: StudyConfig) -> str:
         out,
         "registration",
         provenance=provenance,
-        root_attrs={"recordings": list(real.root.attrs["recordings"]), "identity": True},
+        root_attrs={**RegistrationRootAttrs(real.recordings).to_attrs(), "identity": True},
     ) as writer:
-        for name, group in real.groups.items():
-            g = writer.group(name, attrs={**dict(group.attrs), "identity": True})
-            shape = tuple(group["shift"].shape)
-            shards = group["shift"].shards
+        for name in real.names:
+            group = real.view(name)
+            attrs = replace(group.attrs, extra={**group.attrs.extra, "identity": True})
+            g = writer.group(name, attrs=attrs)
+            shape = tuple(group.shift.shape)
+            shards = group.shift.shards
             shard = int(shards[0]) if shards else 8
             shift = writer.create_array(g, "shift", shape, shard_frames=shard, fill_value=0)
-            shift.attrs.update(
-                {"scale_factor": float(group["shift"].attrs["scale_factor"]), "missing_value": SHIFT_INVALID}
-            )
+            write_shift_encoding(shift, group.scale)
             writer.create_array(g, "target_depth", shape[:-1], shard_frames=shard, fill_value=0)
-            writer.write_array(g, "valid_fraction", np.ones(tuple(group["valid_fraction"].shape), np.float32))
-            writer.write_array(g, "recording", group["recording"][:])
-            writer.write_array(g, "frames", group["frames"][:])
+            writer.write_array(g, "valid_fraction", np.ones(tuple(group.valid_fraction.shape), np.float32))
+            writer.write_array(g, "recording", read(group.recording))
+            writer.write_array(g, "frames", read(group.frames))
     return out
 
 

@@ -1,9 +1,10 @@
 """Training inputs: every check before the first batch, and the Lightning data module over ``SequenceDataset``.
 
-:func:`check_inputs` opens the stores and fails early, with one clear paragraph, on anything that would
-otherwise break mid-training: stores of another extract run, a registration computed for other samples or
-lacking the pose source, an empty split, labels outside the class list, no annotated pixel. It also counts
-the training split's labels for the class weights (paper Eq. 9).
+:func:`check_inputs` opens the stores through the typed readers of ``data_schema`` (each validated once per
+process) and fails early, with one clear paragraph, on anything that would otherwise break mid-training:
+stores of another extract run, a registration computed for other samples or lacking the pose source
+(``data_schema.registration.check_matches``), an empty split, labels outside the class list, no annotated
+pixel. It also counts the training split's labels for the class weights (paper Eq. 9).
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ from torch.utils.data import DataLoader, Dataset
 from data_schema.dataset import SequenceDataset, SequenceSource, label_counts
 from data_schema.errors import StoreError
 from data_schema.provenance import provenance_inputs, require_same_extract_run, sequences_fingerprint
-from data_schema.store import Store, open_store
+from data_schema.raw import RawStore
+from data_schema.registration import RegistrationStore, check_matches
+from data_schema.sequences import SequencesStore
+from data_schema.store import read
 from models.losses import class_frequencies, class_weights
 from models.trained import CachedDataset, network_dataset
 from stages.train.config import TrainConfig
@@ -45,21 +49,22 @@ class TrainingInputs:
         return len(self.class_names)
 
 
-def class_names_of(raw: Store, recordings: list[str]) -> list[str]:
+def class_names_of(raw: RawStore, recordings: list[str]) -> list[str]:
     """The one class list of the recordings used (raw.zarr group attrs ``class_names``)."""
     lists = {}
     for name in recordings:
-        names = raw.group(name).attrs.get("class_names")
+        names = raw.recording(name).attrs.class_names
         if not names:
             raise TrainError(
-                f"{raw.path}: recording {name!r} has no class_names attribute, so the classes of its labels are unknown. "
-                "Re-run `croptrail extract` with class_names set (params extract.class_names)."
+                f"{raw.path}: recording {name!r} has no class_names attribute, so the classes of its labels are "
+                "unknown. Re-run `croptrail extract` with class_names set (params extract.class_names)."
             )
         lists[name] = [str(n) for n in names]
     distinct = {tuple(v) for v in lists.values()}
     if len(distinct) > 1:
+        disagree = "; ".join(f"{k}: {v}" for k, v in lists.items())
         raise TrainError(
-            f"{raw.path}: the recordings disagree on the class list ({'; '.join(f'{k}: {v}' for k, v in lists.items())}); "
+            f"{raw.path}: the recordings disagree on the class list ({disagree}); "
             "one model needs one class list: extract them with the same class_names."
         )
     names = next(iter(lists.values()))
@@ -69,16 +74,19 @@ def class_names_of(raw: Store, recordings: list[str]) -> list[str]:
 
 
 def check_inputs(config: TrainConfig) -> TrainingInputs:
+    """Open each store once (validated once per process, ``data_schema.store.open_store``) and check everything a
+    training needs before its first batch; a :class:`TrainError` (or the data contract's ``StoreError``) otherwise."""
     notes: list[str] = []
-    raw = open_store(config.raw_path, "raw")
-    sequences = open_store(config.sequences_path, "sequences")
-    stores = {"raw": raw, "sequences": sequences}
-    if config.spacing not in sequences.groups:
+    raw = RawStore.open(config.raw_path)
+    sequences = SequencesStore.open(config.sequences_path)
+    stores = {"raw": raw.store, "sequences": sequences.store}
+    if config.spacing not in sequences:
         raise TrainError(
-            f"{sequences.path} has no spacing mode {config.spacing!r}; it has {', '.join(sorted(sequences.groups))}. "
-            "Choose one of those (--spacing), or add the mode to params sequences.spacings and re-run `croptrail sequences`."
+            f"{sequences.path} has no spacing mode {config.spacing!r}; it has {', '.join(sorted(sequences.spacings))}. "
+            "Choose one of those (--spacing), or add the mode to params sequences.spacings and re-run "
+            "`croptrail sequences`."
         )
-    splits = [str(s) for s in sequences.root.attrs["splits"]]
+    splits = sequences.splits
     for split in (config.train_split, config.val_split):
         if split not in splits:
             raise TrainError(f"{sequences.path} has no split {split!r}; its splits are {', '.join(splits)}.")
@@ -90,29 +98,32 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
                 f"{config.model} is a spatial-temporal model: it needs the cached registration (Δ) of its frame pairs. "
                 "Pass --registration data/<preset>/registration.zarr (the output of `croptrail register`)."
             )
-        registration = open_store(registration_path, "registration")
-        _check_registration(registration, sequences, config)
-        stores["registration"] = registration
+        registration = RegistrationStore.open(registration_path)
+        check_matches(registration, sequences, config.odometry, config.spacing)  # a StoreError says what to re-run
+        stores["registration"] = registration.store
     elif config.registration is not None:
         notes.append(f"{config.model} uses no registration: {config.registration} is not read")
-    require_same_extract_run(raw, *[s for k, s in stores.items() if k != "raw"])
+    require_same_extract_run(raw.store, *[s for k, s in stores.items() if k != "raw"])
 
-    samples = {}
-    sources = {}
-    for split in (config.train_split, config.val_split):
-        source = SequenceSource(raw.path, sequences.path, registration_path, config.spacing, split, config.odometry)
-        dataset = SequenceDataset(source)  # validates the registration against the samples
-        samples[split] = len(dataset)
-        sources[split] = source
+    group = sequences.spacing(config.spacing)
+    split_of = read(group.split)
+    samples = {
+        split: int(np.count_nonzero(split_of == sequences.split_index(split)))
+        for split in (config.train_split, config.val_split)
+    }
+    sources = {
+        split: SequenceSource(raw.path, sequences.path, registration_path, config.spacing, split, config.odometry)
+        for split in (config.train_split, config.val_split)
+    }
     empty = [s for s, n in samples.items() if n == 0]
     if empty:
         raise TrainError(
-            f"{sequences.path}/{config.spacing} has no samples in split(s) {', '.join(empty)} (samples per split: {samples}); "
-            "training needs both a training and a validation split. Give the splits more recordings (params sequences.splits) "
-            "or record more data."
+            f"{sequences.path}/{config.spacing} has no samples in split(s) {', '.join(empty)} (samples per split: "
+            f"{samples}); training needs both a training and a validation split. Give the splits more recordings "
+            "(params sequences.splits) or record more data."
         )
-    recordings = [str(r) for r in sequences.root.attrs["recordings"]]
-    used = sorted({recordings[int(r)] for r in np.unique(sequences.group(config.spacing)["recording"][:])})
+    recordings = sequences.recordings
+    used = sorted({recordings[int(r)] for r in np.unique(read(group.recording))})
     class_names = class_names_of(raw, used)
     try:
         counts = label_counts(sources[config.train_split], len(class_names))
@@ -128,7 +139,10 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
     if absent:
         notes.append(f"class(es) {', '.join(absent)} never occur in the training labels")
     frequencies = class_frequencies(torch.as_tensor(counts))
-    provenance = {"inputs": provenance_inputs(**stores), "sequences_fingerprint": sequences_fingerprint(sequences)}
+    provenance = {
+        "inputs": provenance_inputs(**stores),
+        "sequences_fingerprint": sequences_fingerprint(sequences.store),
+    }
     return TrainingInputs(
         raw=raw.path,
         sequences=sequences.path,
@@ -143,36 +157,14 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
     )
 
 
-def _check_registration(registration: Store, sequences: Store, config: TrainConfig) -> None:
-    name = f"{config.odometry}/{config.spacing}"
-    if name not in registration.groups:
-        sources = sorted({g.split("/")[0] for g in registration.groups if g.endswith(f"/{config.spacing}")})
-        raise TrainError(
-            f"{registration.path} has no registration for pose source {config.odometry!r} and spacing {config.spacing!r}"
-            + (
-                f" (pose sources there for {config.spacing}: {', '.join(sources)})"
-                if sources
-                else f" (it holds {', '.join(sorted(registration.groups))})"
-            )
-            + f". Choose one of those (--odometry), or re-run `croptrail register` with the source "
-            f"{config.odometry!r} in its sources (it needs that trajectory in poses.zarr)."
-        )
-    theirs = [str(r) for r in registration.root.attrs.get("recordings", [])]
-    ours = [str(r) for r in sequences.root.attrs["recordings"]]
-    if theirs and theirs != ours:
-        raise TrainError(
-            f"{registration.path} was computed for recordings {theirs}, but {sequences.path} lists {ours}: they come from "
-            "different runs. Re-run `croptrail register` after `croptrail sequences`."
-        )
-
-
 # ------------------------------------------------------------------------------------------------- data
 
 
 def make_dataset(
     inputs: TrainingInputs, config: TrainConfig, split: str, spacing: str | None = None, odometry: str | None = None
 ) -> SequenceDataset:
-    """The network-ready dataset of one split: resized frames, Δ only for ST models, the last frame only for still ones."""
+    """The network-ready dataset of one split: resized frames, Δ only for ST models, the last frame only for still
+    ones (:func:`models.trained.network_dataset`, as evaluate reads it)."""
     registered = config.registered
     source = SequenceSource(
         inputs.raw,

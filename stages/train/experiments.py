@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from data_schema.spec import POSE_SOURCES
 from models.recurrent import MODEL_NAMES
 from models.trained import is_registered, is_still
-from stages.register.config import POSE_SOURCES
 from stages.train.errors import TrainError
 
 #: Pose source of an ST model whose experiment name gives none (the paper's refined RGB-D odometry).

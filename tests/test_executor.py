@@ -9,7 +9,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
-from pipeline.executor import ExecutorError, default_workers, make_executor
+from pipeline.context import stage_context
+from pipeline.executor import ExecutorError, default_workers, local_workers, make_executor
 from stages.runtime import InlineExecutor, NullProgress, map_ordered
 
 ITEMS = list(range(6))
@@ -137,6 +138,13 @@ def test_default_workers_is_positive():
     assert default_workers() >= 1
 
 
+def test_local_workers_is_what_the_executor_runs_at_once_here():
+    assert local_workers(None, 3) == 3 and local_workers(None, None) == default_workers()
+    assert local_workers("tcp://elsewhere:8786", 3) == 0  # a cluster's cores are not this machine's
+    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"):
+        local_workers(None, -2)
+
+
 # ---------------------------------------------------------------------------------------------- dask
 
 
@@ -152,6 +160,12 @@ def test_dask_cluster_gives_the_same_results(cluster):
     with make_executor(scheduler=cluster.scheduler_address) as executor:
         results = run_squares(executor)
     assert [r for r, _ in results] == [x * x for x in ITEMS]
+
+
+def test_stage_context_on_a_dask_cluster(cluster):
+    with stage_context(cluster.scheduler_address, progress=NullProgress()) as ctx:
+        assert ctx.workers == 0 and not isinstance(ctx.executor, (InlineExecutor, ProcessPoolExecutor))
+        assert [r for r, _ in run_squares(ctx.executor)] == [x * x for x in ITEMS]
 
 
 def test_dask_error_reaches_the_caller_unchanged(cluster):
@@ -179,6 +193,8 @@ def test_unreachable_scheduler_is_a_clear_error_quickly():
 
 
 def test_malformed_scheduler_address_is_a_clear_error():
-    with pytest.raises(ExecutorError, match="cannot reach the dask scheduler at not-an-address"):
-        with make_executor(scheduler="not-an-address", connect_timeout=1.0):
-            pass
+    with (
+        pytest.raises(ExecutorError, match="cannot reach the dask scheduler at not-an-address"),
+        make_executor(scheduler="not-an-address", connect_timeout=1.0),
+    ):
+        pass

@@ -6,7 +6,7 @@ Usable on its own by other projects: it imports nothing else of croptrail.
 from data_schema.attrs import AttrsModel
 from data_schema.camera import Camera
 from data_schema.errors import CroptrailError, GeometryError, StoreError
-from data_schema.poses import FusionInfo, PosesAttrs, PosesRecording, PosesStore
+from data_schema.poses import FusionInfo, KissIcpInfo, PosesAttrs, PosesRecording, PosesStore
 from data_schema.raw import ImuStream, RawAttrs, RawRecording, RawStore, Streams, WheelStream
 from data_schema.registration import (
     RegistrationAttrs,
@@ -45,6 +45,7 @@ __all__ = [
     "FusionInfo",
     "GeometryError",
     "ImuStream",
+    "KissIcpInfo",
     "PosesAttrs",
     "PosesRecording",
     "PosesStore",

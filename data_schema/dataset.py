@@ -28,12 +28,15 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from torch.utils.data import Dataset
 
 from data_schema.errors import StoreError
-from data_schema.registration import read_pairs
+from data_schema.raw import RawStore
+from data_schema.registration import RegistrationGroup, RegistrationStore, check_matches
+from data_schema.sequences import SequencesStore
 from data_schema.spec import UNLABELED
-from data_schema.store import Store, open_store
+from data_schema.store import ZArray, read
 
 
 @dataclass(frozen=True)
@@ -66,48 +69,28 @@ class SequenceDataset(Dataset[dict[str, Any]]):
         self.size = None if size is None else (int(size[0]), int(size[1]))  # (width, height), None = as recorded
         self.last_only = last_only
         self.transform = transform
-        sequences = open_store(source.sequences, "sequences")
-        group = sequences.group(source.spacing)
-        splits = list(sequences.root.attrs["splits"])
-        if source.split not in splits:
-            raise StoreError(f"{source.sequences} has no split {source.split!r}; it has {splits}.")
-        split = group["split"][:]
-        self.indices = np.flatnonzero(split == splits.index(source.split))
-        self.frames = group["frames"][:]
-        self.recording_of = group["recording"][:]
-        self.recordings = list(sequences.root.attrs["recordings"])
+        sequences = SequencesStore.open(source.sequences)
+        group = sequences.spacing(source.spacing)
+        split_code = sequences.split_index(source.split)
+        self.indices = np.flatnonzero(read(group.split) == split_code)
+        self.frames = read(group.frames)
+        self.recording_of = read(group.recording)
+        self.recordings = sequences.recordings
         if source.registration is not None:
-            self._check_registration(sequences)
+            check_matches(RegistrationStore.open(source.registration), sequences, source.pose_source, source.spacing)
         self._pid: int | None = None
-        self._raw: Store | None = None
-        self._reg: Any = None
-
-    def _check_registration(self, sequences: Store) -> None:
-        registration = open_store(self.source.registration, "registration")  # type: ignore[arg-type]
-        name = f"{self.source.pose_source}/{self.source.spacing}"
-        if name not in registration.groups:
-            raise StoreError(
-                f"{self.source.registration} has no group {name!r} (it has {sorted(registration.groups)}): "
-                f"register the pose source {self.source.pose_source!r} for spacing {self.source.spacing!r}."
-            )
-        group = registration.groups[name]
-        if not np.array_equal(group["frames"][:], self.frames) or not np.array_equal(
-            group["recording"][:], self.recording_of
-        ):
-            raise StoreError(
-                f"{self.source.registration}/{name} was computed for other samples than {self.source.sequences}/"
-                f"{self.source.spacing}; re-run `croptrail register` after `croptrail sequences`."
-            )
+        self._raw: RawStore | None = None
+        self._reg: RegistrationGroup | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def _open(self) -> None:
         if self._pid != os.getpid():
-            self._raw = open_store(self.source.raw, "raw")
+            self._raw = RawStore.open(self.source.raw)
             if self.source.registration is not None:
-                registration = open_store(self.source.registration, "registration")
-                self._reg = registration.groups[f"{self.source.pose_source}/{self.source.spacing}"]
+                registration = RegistrationStore.open(self.source.registration)
+                self._reg = registration.group(self.source.pose_source, self.source.spacing)
             self._pid = os.getpid()
 
     def __getitem__(self, item: int) -> dict[str, Any]:
@@ -115,11 +98,11 @@ class SequenceDataset(Dataset[dict[str, Any]]):
         assert self._raw is not None
         sample = int(self.indices[item])
         name = self.recordings[int(self.recording_of[sample])]
-        group = self._raw.group(name)
+        recording = self._raw.recording(name)
         frames = self.frames[sample][-1:] if self.last_only else self.frames[sample]
         unique, inverse = np.unique(frames, return_inverse=True)
-        rgb = read_frames(group["rgb"], unique)[inverse]  # one read per distinct frame
-        label = group["label"][int(frames[-1])]
+        rgb = read_frames(recording.rgb, unique)[inverse]  # one read per distinct frame
+        label = read(recording.label, int(frames[-1]))
         images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).float().div_(255.0)
         if self.size is not None and (rgb.shape[2], rgb.shape[1]) != self.size:
             width, height = self.size
@@ -132,13 +115,13 @@ class SequenceDataset(Dataset[dict[str, Any]]):
             "recording": name,
         }
         if self._reg is not None:
-            shift, depth = read_pairs(self._reg, sample)
+            shift, depth = self._reg.read_pairs(sample)
             out["shift"] = torch.from_numpy(shift)
             out["target_depth"] = torch.from_numpy(depth)
         return out if self.transform is None else self.transform(out)
 
 
-def read_frames(array: Any, frames: np.ndarray) -> np.ndarray:
+def read_frames(array: ZArray, frames: NDArray[np.integer[Any]]) -> NDArray[Any]:
     """``array[frames]`` for sorted distinct frame indices, one slice per run of consecutive frames.
 
     zarr 3.1's ``get_orthogonal_selection`` with an index array is ~25x slower per frame than plain slicing
@@ -147,30 +130,31 @@ def read_frames(array: Any, frames: np.ndarray) -> np.ndarray:
     frames = np.asarray(frames, dtype=np.int64)
     breaks = np.flatnonzero(np.diff(frames) != 1) + 1
     runs = np.split(frames, breaks)
-    return np.concatenate([array[int(run[0]) : int(run[-1]) + 1] for run in runs if len(run)], axis=0)
+    return np.concatenate([read(array, slice(int(run[0]), int(run[-1]) + 1)) for run in runs if len(run)], axis=0)
 
 
-def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def resize_nearest(image: NDArray[Any], size: tuple[int, int]) -> NDArray[Any]:
     """``image [H, W, ...]`` resampled to ``size = (width, height)`` by the nearest source pixel centre."""
     width, height = size
     rows = np.minimum(((np.arange(height) + 0.5) * image.shape[0] / height).astype(np.int64), image.shape[0] - 1)
     cols = np.minimum(((np.arange(width) + 0.5) * image.shape[1] / width).astype(np.int64), image.shape[1] - 1)
-    return image[rows[:, None], cols[None, :]]
+    resized: NDArray[Any] = image[rows[:, None], cols[None, :]]
+    return resized
 
 
-def label_counts(source: SequenceSource, num_classes: int) -> np.ndarray:
+def label_counts(source: SequenceSource, num_classes: int) -> NDArray[np.int64]:
     """Pixel counts per class over the distinct labelled frames of a split (for the class weights).
 
     Counted at the recorded resolution. A label that is neither a class id ``0..num_classes-1`` nor
     ``UNLABELED`` raises a :class:`StoreError` naming the recording and frame.
     """
     dataset = SequenceDataset(source)
-    raw = open_store(source.raw, "raw")
+    raw = RawStore.open(source.raw)
     counts = np.zeros(num_classes, dtype=np.int64)
     seen = {(int(dataset.recording_of[s]), int(dataset.frames[s][-1])) for s in dataset.indices}
     for recording, frame in sorted(seen):
         name = dataset.recordings[recording]
-        label = raw.group(name)["label"][frame]
+        label = read(raw.recording(name).label, frame)
         values = label[label != UNLABELED].ravel()
         found = np.bincount(values, minlength=num_classes)
         if len(found) > num_classes:

@@ -13,8 +13,9 @@ from data_schema.spec import SPECS, StoreSpec
 
 
 def spec_markdown(spec: StoreSpec) -> str:
+    levels = "/".join("<" + lvl + ">" for lvl in spec.levels)
     lines = [
-        f"#### `{spec.kind}` (schema version {spec.version}) — groups: `{'/'.join('<' + lvl + '>' for lvl in spec.levels)}`",
+        f"#### `{spec.kind}` (schema version {spec.version}) — groups: `{levels}`",
         "",
         spec.description,
         "",
@@ -22,8 +23,9 @@ def spec_markdown(spec: StoreSpec) -> str:
         "|---|---|---|---|---|---|",
     ]
     for a in spec.arrays:
+        required = "yes" if a.required else "no"
         lines.append(
-            f"| `{a.path}` | {', '.join(a.dims)} | {a.dtype} | {a.units or '-'} | {'yes' if a.required else 'no'} | {a.description} |"
+            f"| `{a.path}` | {', '.join(a.dims)} | {a.dtype} | {a.units or '-'} | {required} | {a.description} |"
         )
     if spec.group_attrs:
         lines += ["", "Group attrs: " + ", ".join(f"`{a}`" for a in spec.group_attrs) + "."]

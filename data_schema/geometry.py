@@ -66,12 +66,14 @@ def compose(*poses: ArrayLike) -> NDArray[np.float64]:
 
 
 def transform_points(pose: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
-    """Apply ``pose`` (``[4, 4]``, or a batch ``[..., 4, 4]`` broadcast against the points' batch) to points ``[..., 3]``."""
+    """Apply ``pose`` (``[4, 4]``, or a batch ``[..., 4, 4]`` broadcast against the points' batch) to points
+    ``[..., 3]``."""
     T = np.asarray(pose, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
     if T.ndim == 2:
         return p @ T[:3, :3].T + T[:3, 3]
-    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
+    moved: NDArray[np.float64] = np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
+    return moved
 
 
 def relative_camera_motion(

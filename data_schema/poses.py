@@ -42,6 +42,30 @@ class FusionInfo:
 
 
 @dataclass(frozen=True)
+class KissIcpInfo:
+    """The kiss-icp cross-check's outcome: its status (ok | aborted | ...), message, frames done, and the tracking
+    verdict (``tracking``, ``reason`` and the medians it was judged by), stored flat after the first three."""
+
+    status: str
+    message: str
+    frames: int
+    tracking: dict[str, Any] = field(default_factory=dict)
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {"status": self.status, "message": self.message, "frames": self.frames, **self.tracking}
+
+    @classmethod
+    def from_mapping(cls, value: Mapping[str, Any], r: AttrReader) -> KissIcpInfo:
+        try:
+            status, message, frames = str(value["status"]), str(value["message"]), int(value["frames"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise r.fail("kiss_icp", f"lacks a readable status, message or frames ({exc})") from None
+        return cls(
+            status, message, frames, {k: v for k, v in value.items() if k not in ("status", "message", "frames")}
+        )
+
+
+@dataclass(frozen=True)
 class PosesAttrs:
     """The attributes of a ``poses.zarr/<recording>`` group, in the order refine stores them.
 
@@ -59,7 +83,7 @@ class PosesAttrs:
     delta_max: int | None = None
     status_names: list[str] | None = None
     flag_names: dict[str, str] | None = None
-    kiss_icp: dict[str, Any] | None = None
+    kiss_icp: KissIcpInfo | None = None
     records_kiss_icp: bool = True
     reference: str | None = None
     warnings: list[str] | None = None
@@ -91,7 +115,7 @@ class PosesAttrs:
         put(out, "status_names", self.status_names)
         put(out, "flag_names", self.flag_names)
         if self.records_kiss_icp:
-            out["kiss_icp"] = self.kiss_icp
+            out["kiss_icp"] = None if self.kiss_icp is None else self.kiss_icp.to_attrs()
         put(out, "reference", self.reference)
         put(out, "warnings", self.warnings)
         put(out, "fusion", None if self.fusion is None else self.fusion.to_attrs())
@@ -104,6 +128,7 @@ class PosesAttrs:
         assert T is not None
         fusion = r.mapping("fusion", required=False)
         flag_names = r.mapping("flag_names", required=False)
+        kiss_icp = r.mapping("kiss_icp", required=False)
         return cls(
             T_base_camera=T,
             K=r.matrix("K", 3, 3, required=False),
@@ -113,7 +138,7 @@ class PosesAttrs:
             delta_max=r.integer("delta_max", required=False),
             status_names=r.strings("status_names", required=False),
             flag_names=None if flag_names is None else {str(k): str(v) for k, v in flag_names.items()},
-            kiss_icp=r.mapping("kiss_icp", required=False),
+            kiss_icp=None if kiss_icp is None else KissIcpInfo.from_mapping(kiss_icp, r),
             records_kiss_icp=r.has("kiss_icp"),
             reference=r.string("reference", required=False),
             warnings=r.strings("warnings", required=False),

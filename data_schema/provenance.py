@@ -22,7 +22,7 @@ import numpy as np
 
 from data_schema.errors import StoreError
 from data_schema.spec import WRITER_STAGE
-from data_schema.store import Store
+from data_schema.store import Store, array_at, read
 
 #: Key of the fingerprint inside a derived store's ``attrs["croptrail"]``.
 EXTRACT_RUN_KEY = "extract_run"
@@ -36,8 +36,8 @@ def raw_fingerprint(raw: Store) -> str:
     for name in sorted(raw.groups):
         group = raw.groups[name]
         digest.update(name.encode())
-        digest.update(np.ascontiguousarray(group["stamp_ns"][:], dtype="<i8").tobytes())
-        digest.update(np.ascontiguousarray(group["labeled"][:], dtype=bool).tobytes())
+        digest.update(np.ascontiguousarray(read(array_at(group, "stamp_ns")), dtype="<i8").tobytes())
+        digest.update(np.ascontiguousarray(read(array_at(group, "labeled")), dtype=bool).tobytes())
         digest.update(json.dumps(group.attrs.get("image_size")).encode())
     return digest.hexdigest()[:16]
 
@@ -77,10 +77,11 @@ def sequences_fingerprint(sequences: Store) -> str:
     """Fingerprint of a sequences store's samples (recordings, frames, splits of every spacing mode)."""
     if sequences.kind != "sequences":
         raise StoreError(f"{sequences.path} is a {sequences.kind} store, not a sequences store.")
-    digest = hashlib.sha256(json.dumps(list(sequences.root.attrs.get("recordings", []))).encode())
+    recordings = sequences.root.attrs.asdict().get("recordings", [])
+    digest = hashlib.sha256(json.dumps(list(recordings) if isinstance(recordings, list) else []).encode())
     for name in sorted(sequences.groups):
         group = sequences.groups[name]
         digest.update(name.encode())
         for array in ("recording", "frames", "split"):
-            digest.update(np.ascontiguousarray(group[array][:], dtype="<i4").tobytes())
+            digest.update(np.ascontiguousarray(read(array_at(group, array)), dtype="<i4").tobytes())
     return digest.hexdigest()[:16]

@@ -49,8 +49,8 @@ FLAG_NAMES: dict[int, str] = {1: "imu_disagrees", 2: "kiss_icp_disagrees", 4: "n
 class ArraySpec:
     """One array of a group: its path inside the group, dims, dtype, units and whether it must exist.
 
-    A dimension given as a digit string (``"3"``) or listed in ``FIXED_DIMS`` has that fixed size; any other name is a free size
-    that must agree across every array of the group that uses it.
+    A dimension given as a digit string (``"3"``) or listed in ``FIXED_DIMS`` has that fixed size; any other name
+    is a free size that must agree across every array of the group that uses it.
     """
 
     path: str
@@ -205,7 +205,8 @@ POSES = StoreSpec(
             "float64",
             "m",
             required=False,
-            description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it aborted",
+            description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it "
+            "aborted",
         ),
         ArraySpec(
             "gt",

@@ -45,6 +45,19 @@ def read(array: ZArray, selection: Any = slice(None)) -> np.ndarray[Any, Any]:
     return np.asarray(array[selection])
 
 
+def array_at(group: zarr.Group, path: str) -> ZArray:
+    """The array ``path`` of a validated group (an assertion, not a check: validation made sure of it)."""
+    array = group[path]
+    assert isinstance(array, zarr.Array), f"{path} is not an array"
+    return array
+
+
+def root_meta(root: zarr.Group) -> dict[str, Any]:
+    """The root's ``croptrail`` provenance mapping (empty when there is none)."""
+    meta = root.attrs.asdict().get(ATTR_KEY)
+    return dict(meta) if isinstance(meta, Mapping) else {}
+
+
 def software_version() -> str:
     try:
         return metadata.version("croptrail")
@@ -67,11 +80,11 @@ class Store:
 
     @property
     def version(self) -> int:
-        return int(self.root.attrs[ATTR_KEY]["version"])
+        return int(self.provenance["version"])
 
     @property
     def provenance(self) -> dict[str, Any]:
-        return dict(self.root.attrs[ATTR_KEY])
+        return root_meta(self.root)
 
     def group(self, name: str) -> zarr.Group:
         try:
@@ -355,8 +368,7 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
 
 
 def _validate_root(root: zarr.Group, spec: StoreSpec, where: str) -> dict[str, zarr.Group]:
-    meta = root.attrs.get(ATTR_KEY, {})
-    version = meta.get("version")
+    version = root_meta(root).get("version")
     if not isinstance(version, int):
         raise StoreError(f"{where}: the schema version {version!r} is not an integer; the store is damaged.")
     if version > spec.version:
@@ -423,7 +435,7 @@ def _check_array(array: ZArray, spec: ArraySpec, where: str, sizes: dict[str, tu
         raise StoreError(f"{where} has dtype {array.dtype}, the contract says {spec.dtype}.")
     if len(array.shape) != len(spec.dims):
         raise StoreError(f"{where} has {len(array.shape)} dims {array.shape}, the contract says {spec.dims}.")
-    names = tuple(array.metadata.dimension_names or ())
+    names = tuple(getattr(array.metadata, "dimension_names", None) or ())
     if names != spec.dims:
         raise StoreError(f"{where} has dimension names {names}, the contract says {spec.dims}.")
     if spec.units is not None and array.attrs.get("units") != spec.units:
@@ -449,13 +461,13 @@ def describe(store: Store) -> dict[str, Any]:
     """What ``croptrail info`` prints: kind, version, groups with sizes, arrays with layout, bytes on disk."""
     groups: dict[str, Any] = {}
     for name, group in store.groups.items():
-        arrays = {}
+        arrays: dict[str, dict[str, Any]] = {}
         for array_spec in store.spec.arrays:
             if array_spec.path not in group:
                 continue
-            array = group[array_spec.path]
+            array = array_at(group, array_spec.path)
             arrays[array_spec.path] = {
-                "dims": list(array.metadata.dimension_names or ()),
+                "dims": list(getattr(array.metadata, "dimension_names", None) or ()),
                 "shape": list(array.shape),
                 "dtype": str(array.dtype),
                 "chunks": list(array.chunks),

@@ -11,7 +11,7 @@ from typing import ClassVar, Generic, Self, TypeVar
 
 import zarr
 
-from data_schema.store import Store, ZArray, open_store
+from data_schema.store import Store, ZArray, array_at, open_store
 
 
 class GroupView:
@@ -28,9 +28,7 @@ class GroupView:
 
     def array(self, path: str) -> ZArray:
         """The array ``path`` (lazy: slicing reads only the chunks asked for)."""
-        array = self.group[path]
-        assert isinstance(array, zarr.Array)  # the store was validated against the spec
-        return array
+        return array_at(self.group, path)
 
     def optional(self, path: str) -> ZArray | None:
         return self.array(path) if self.has(path) else None

@@ -136,13 +136,18 @@ def test_registration_layout(make_store):
 
 
 def test_writer_rejects_bad_group_names_and_shapes(tmp_path):
-    with pytest.raises(
-        StoreError, match=r"group name 'wheel' does not fit a registration store, whose groups are source/spacing"
-    ), create_store(tmp_path / "r.zarr", "registration") as writer:
+    with (
+        pytest.raises(
+            StoreError, match=r"group name 'wheel' does not fit a registration store, whose groups are source/spacing"
+        ),
+        create_store(tmp_path / "r.zarr", "registration") as writer,
+    ):
         writer.group("wheel")
-    with pytest.raises(StoreError, match=r"array 'rgb' needs 4 dims"):
-        with create_store(tmp_path / "x.zarr", "raw") as writer:
-            writer.create_array(writer.group("rec0"), "rgb", (5, 24, 32))
+    with (
+        pytest.raises(StoreError, match=r"array 'rgb' needs 4 dims"),
+        create_store(tmp_path / "x.zarr", "raw") as writer,
+    ):
+        writer.create_array(writer.group("rec0"), "rgb", (5, 24, 32))
     assert not any(tmp_path.iterdir())
 
 
@@ -194,9 +199,12 @@ def test_non_croptrail_directory_is_refused(tmp_path):
     precious = tmp_path / "photos"
     precious.mkdir()
     (precious / "holiday.jpg").write_bytes(b"\xff\xd8 not really")
-    with pytest.raises(
-        StoreError, match=r"refusing to write a raw store to .*photos: the path exists and is not a croptrail store"
-    ), create_store(precious, "raw"):
+    with (
+        pytest.raises(
+            StoreError, match=r"refusing to write a raw store to .*photos: the path exists and is not a croptrail store"
+        ),
+        create_store(precious, "raw"),
+    ):
         pytest.fail("the body must not run")
     assert (precious / "holiday.jpg").read_bytes() == b"\xff\xd8 not really"
     plain = tmp_path / "plain.zarr"
@@ -377,3 +385,36 @@ def test_damaged_array_metadata(raw_store):
     (raw_store / "rec0" / "rgb" / "zarr.json").write_text("{not json")
     with pytest.raises(StoreError, match=r"rec0: cannot read the array 'rgb' \(JSONDecodeError.*the store is damaged"):
         open_store(raw_store)
+
+
+# ------------------------------------------------------------------------------ one validation per process
+
+
+def test_opening_twice_validates_once_and_a_replaced_store_is_validated_again(tmp_path):
+    from data_schema.store import validation_count
+
+    path = write_raw(tmp_path / "raw.zarr")
+    before = validation_count()
+    first = open_store(path, "raw")
+    second = open_store(str(path), "raw")
+    assert validation_count() == before + 1  # the second open reuses the validated store
+    assert second.groups.keys() == first.groups.keys() and second.path == str(path)
+
+    write_raw(path, recordings=("rec0", "rec1"))  # an atomic rewrite: new directory, new metadata files
+    third = open_store(path, "raw")
+    assert validation_count() == before + 2
+    assert list(third.groups) == ["rec0", "rec1"]
+
+
+def test_a_store_damaged_after_opening_is_validated_again(raw_store):
+    open_store(raw_store)
+    group = zarr.open_group(str(raw_store / "rec0"), mode="r+")
+    del group.attrs["K"]
+    with pytest.raises(StoreError, match=r"rec0: required attrs \['K'\] are missing"):
+        open_store(raw_store)
+
+
+def test_a_cached_store_still_checks_the_kind_asked_for(raw_store):
+    open_store(raw_store, "raw")
+    with pytest.raises(StoreError, match=r"is a croptrail 'raw' store, but a 'poses' store is needed here"):
+        open_store(raw_store, "poses")

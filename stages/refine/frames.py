@@ -13,29 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
 from stages.refine.config import ICP_METHODS, PHOTOMETRIC_METHODS, RefineConfig
 
 #: Pixel stride of the probe points used for the report's reprojection error.
 PROBE_STRIDE = 16
-
-
-@dataclass(frozen=True)
-class Camera:
-    """Intrinsics at full resolution and the extrinsic ``T_base_camera`` (paper's T_e)."""
-
-    K: NDArray[np.float64]
-    width: int
-    height: int
-    T_base_camera: NDArray[np.float64]
-
-    def scaled(self, factor: int) -> NDArray[np.float64]:
-        """K of the image block-averaged by ``factor`` (pixel centres stay at integer coordinates)."""
-        K = self.K.copy()
-        K[0, 0] /= factor
-        K[1, 1] /= factor
-        K[0, 2] = (self.K[0, 2] + 0.5) / factor - 0.5
-        K[1, 2] = (self.K[1, 2] + 0.5) / factor - 0.5
-        return K
 
 
 @dataclass

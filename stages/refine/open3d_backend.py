@@ -16,8 +16,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
 from stages.refine.config import ICP_METHODS, RefineConfig
-from stages.refine.frames import Camera, Frame
+from stages.refine.frames import Frame
 
 
 class EstimationFailed(Exception):

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
 from data_schema.geometry import invert
 from stages.refine.config import PHOTOMETRIC_METHODS, RefineConfig
-from stages.refine.frames import Camera, Frame, build_frame
+from stages.refine.frames import Frame, build_frame
 from stages.refine.information import estimate_covariance, photometric_information
 from stages.refine.noise import log_se3, mahalanobis
 from stages.refine.quality import (

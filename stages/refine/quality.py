@@ -22,14 +22,13 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import invert
+from data_schema.spec import STATUS_NAMES
 from stages.refine.config import GateConfig
 from stages.refine.frames import Frame
 
-#: ``pair/status`` codes of poses.zarr (index = code).
-STATUS_NAMES = ("refined", "fallback_quality", "fallback_jump", "fallback_input", "fallback_failed", "pruned")
-REFINED, FALLBACK_QUALITY, FALLBACK_JUMP, FALLBACK_INPUT, FALLBACK_FAILED, PRUNED = range(6)
-#: ``pair/flags`` bits of poses.zarr.
-FLAG_NAMES = {1: "imu_disagrees", 2: "kiss_icp_disagrees", 4: "no_wheel_prior", 8: "geometric_retry"}
+#: ``pair/status`` codes of poses.zarr (index = code; the names are the contract's, data_schema.spec).
+REFINED, FALLBACK_QUALITY, FALLBACK_JUMP, FALLBACK_INPUT, FALLBACK_FAILED, PRUNED = range(len(STATUS_NAMES))
+#: ``pair/flags`` bits of poses.zarr (named in data_schema.spec.FLAG_NAMES).
 FLAG_IMU, FLAG_KISS, FLAG_NO_WHEEL, FLAG_RETRY = 1, 2, 4, 8
 
 _TRUNCATE = 9.0  # (3 sigma)^2

@@ -21,15 +21,18 @@ import numpy as np
 
 from data_schema.atomic import atomic_directory
 from data_schema.geometry import invert, write_tum
+from data_schema.spec import POSE_SOURCES, STATUS_NAMES
+from data_schema.store import read
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
 from stages.refine.metrics import ate, camera_motions, reprojection_px, rpe, stats
-from stages.refine.quality import FLAG_IMU, FLAG_KISS, FLAG_RETRY, PRUNED, REFINED, STATUS_NAMES
+from stages.refine.quality import FLAG_IMU, FLAG_KISS, FLAG_RETRY, PRUNED, REFINED
 
 if TYPE_CHECKING:
+    from data_schema.raw import RawRecording
     from stages.refine.run import RecordingOutput
 
-SOURCE_ORDER = ("wheel", "refined", "kiss_icp", "gt")
+SOURCE_ORDER = POSE_SOURCES
 COLOURS = {"wheel": "tab:orange", "refined": "tab:blue", "kiss_icp": "tab:green", "gt": "black"}
 
 
@@ -82,7 +85,7 @@ ALIGNMENT_PAIRS = 16
 ALIGNMENT_STRIDE = 4
 
 
-def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[str, Any]:
+def alignment(out: RecordingOutput, recording: RawRecording, config: RefineConfig) -> dict[str, Any]:
     """GT-free alignment quality per source and gap (1 and delta_max): median depth (mm) and photometric
     (grey x 1000) residuals after moving frame i into frame i+gap (``stages.refine.alignment``)."""
     from stages.refine.alignment import pair_residual, pairs_to_measure
@@ -95,7 +98,7 @@ def alignment(out: RecordingOutput, group: Any, config: RefineConfig) -> dict[st
         return {}
     frames = {}
     for f in needed:
-        frames[f] = (depth_metres(group["depth"][f], config), to_grey(group["rgb"][f]))
+        frames[f] = (depth_metres(read(recording.depth, f), config), to_grey(read(recording.rgb, f)))
     E = out.camera.T_base_camera
     result: dict[str, Any] = {}
     for name in SOURCE_ORDER:
@@ -182,7 +185,7 @@ def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
 
 def _cross_checks(out: RecordingOutput) -> dict[str, Any]:
     consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
-    kiss = (
+    kiss: dict[str, Any] = (
         {"status": "disabled", "message": "kiss-icp cross-check disabled"}
         if out.kiss is None
         else {

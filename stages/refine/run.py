@@ -260,13 +260,18 @@ def _read_recording(raw: RawStore, name: str, config: RefineConfig) -> Recording
         twist_cov = np.asarray(read(wheel_stream.twist_covariance), dtype=np.float64)
         usable = [covariance_from_twist(c, 1.0, 1.0) is not None for c in twist_cov[:: max(1, len(twist_cov) // 50)]]
         if not any(usable):
-            bad = "NaN" if not np.isfinite(twist_cov).all() else "all zeros or unknown (-1)"
+            why = "NaN" if not np.isfinite(twist_cov).all() else "all zeros or unknown (-1)"
             warnings.append(
-                f"the odometry messages' twist covariance is {bad}: the wheel noise model comes from "
+                f"the odometry messages' twist covariance is {why}: the wheel noise model comes from "
                 "params (refine.wheel_noise)"
             )
             wheel_stamps, twist_cov = None, None
     return RecordingInput(name, camera, stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
+
+
+def _finite_poses(poses: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Per pose of ``[n, 4, 4]``: whether every entry is finite (NaN marks a frame without a pose)."""
+    return np.asarray(np.isfinite(poses).all(axis=(1, 2)))
 
 
 #: Rotations further than this from orthonormal are reported when they are projected back onto SO(3).
@@ -294,7 +299,7 @@ def _plan(rec: RecordingInput, config: RefineConfig) -> Plan:
         edges += [(i, i + gap) for i in range(0, n - gap, config.graph.gap_stride)]
     e = np.array(sorted(edges), dtype=np.int32).reshape(-1, 2)
     E = rec.camera.T_base_camera
-    have = np.isfinite(rec.wheel).all(axis=(1, 2))
+    have = _finite_poses(rec.wheel)
     has_prior = have[e[:, 0]] & have[e[:, 1]] if len(e) else np.zeros(0, bool)
     base = np.tile(np.eye(4), (len(e), 1, 1))
     if has_prior.any():
@@ -349,9 +354,9 @@ def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArr
     """Base-frame covariance of every consecutive wheel step: from the messages where meaningful, else params."""
     n = rec.n
     cov = np.zeros((max(n - 1, 0), 6, 6))
-    have = np.isfinite(rec.wheel).all(axis=(1, 2))
+    have = _finite_poses(rec.wheel)
     use_messages = rec.wheel_twist_cov is not None and rec.wheel_stamp_ns is not None and len(rec.wheel_stamp_ns) > 1
-    period = float(np.median(np.diff(rec.wheel_stamp_ns)) * 1e-9) if use_messages else 0.0  # type: ignore[arg-type]
+    period = float(np.median(np.diff(rec.wheel_stamp_ns)) * 1e-9) if use_messages else 0.0  # type: ignore[arg-type,type-var]  # use_messages: not None; median of int64 is float64
     source = "message covariance" if use_messages else "params"
     for k in range(n - 1):
         step = invert(rec.wheel[k]) @ rec.wheel[k + 1] if have[k] and have[k + 1] else np.eye(4)
@@ -430,7 +435,9 @@ def _camera_deltas(rec: RecordingInput) -> list[list[list[float]]]:
     E = rec.camera.T_base_camera
     w = rec.wheel
     deltas = invert(E) @ invert(w[:-1]) @ w[1:] @ E
-    return np.where(np.isfinite(deltas).all(axis=(1, 2))[:, None, None], deltas, np.nan).tolist()
+    finite = _finite_poses(deltas)
+    listed: list[list[list[float]]] = np.where(finite[:, None, None], deltas, np.nan).tolist()
+    return listed
 
 
 def _dispatch(job: ChunkJob | KissJob) -> ChunkResult | KissResult:

@@ -6,8 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-#: Pose sources of poses.zarr that register knows, in the order they are processed.
-POSE_SOURCES = ("wheel", "refined", "kiss_icp", "gt")
+from data_schema.spec import POSE_SOURCES
 
 
 class RegisterConfig(BaseModel):

@@ -15,25 +15,24 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
+from data_schema.poses import PosesStore
 from data_schema.provenance import (
     EXTRACT_RUN_KEY,
     provenance_inputs,
     require_same_extract_run,
     sequences_fingerprint,
 )
+from data_schema.raw import RawStore
 from data_schema.registration import shift_scale
-from data_schema.store import Store, open_store
-from stages.register.config import POSE_SOURCES, RegisterConfig
+from data_schema.sequences import SequencesStore, SpacingAttrs
+from data_schema.spec import POSE_SOURCES
+from data_schema.store import read
+from stages.register.config import RegisterConfig
 from stages.register.errors import RegisterError
 
 #: Tolerance of the rigidity test on stored poses (|R^T R - I|, |det R - 1|, bottom row).
 RIGID_TOLERANCE = 1e-6
-
-
-@dataclass(frozen=True)
-class Camera:
-    K: list[list[float]]
-    T_base_camera: list[list[float]]
 
 
 @dataclass
@@ -49,7 +48,8 @@ class Plan:
     scale: float
     #: spacing -> (recording [sample], frames [sample, N])
     samples: dict[str, tuple[NDArray[np.int32], NDArray[np.int32]]]
-    spacing_attrs: dict[str, dict[str, Any]]
+    #: spacing -> the sampling attributes of its sequences.zarr group (copied into the registration's)
+    spacing_attrs: dict[str, SpacingAttrs]
     provenance: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
 
@@ -59,18 +59,18 @@ class Plan:
 
 
 def plan_registration(config: RegisterConfig) -> Plan:
-    raw = open_store(config.raw, kind="raw")
-    poses = open_store(config.poses, kind="poses")
-    sequences = open_store(config.sequences, kind="sequences")
-    extract_run = require_same_extract_run(raw, sequences, poses)
+    raw = RawStore.open(config.raw)
+    poses = PosesStore.open(config.poses)
+    sequences = SequencesStore.open(config.sequences)
+    extract_run = require_same_extract_run(raw.store, sequences.store, poses.store)
     notes: list[str] = []
 
-    recordings = [str(r) for r in sequences.root.attrs["recordings"]]
+    recordings = sequences.recordings
     for name in recordings:
-        if name not in raw.groups:
+        if name not in raw:
             raise RegisterError(
                 f"{config.sequences} names recording {name!r}, which {config.raw} does not hold (it has "
-                f"{', '.join(raw.groups)}): the stores come from different extract runs. Re-run `croptrail sequences`."
+                f"{', '.join(raw.names)}): the stores come from different extract runs. Re-run `croptrail sequences`."
             )
     spacings = _spacings(config, sequences)
     samples = {s: _samples(config, sequences, raw, recordings, s) for s in spacings}
@@ -91,21 +91,18 @@ def plan_registration(config: RegisterConfig) -> Plan:
         for name in used:
             frames = sorted({int(f) for rec, fr in samples.values() for f in fr[rec == recordings.index(name)].ravel()})
             _check_rigid(
-                np.asarray(poses.group(name)[source][:], dtype=np.float64),
+                np.asarray(read(poses.recording(name).trajectory(source)), dtype=np.float64),
                 frames,
                 f"{config.poses}: pose source {source!r} of recording {name}",
             )
     provenance = {
         "config": config.model_dump(mode="json"),
-        "inputs": provenance_inputs(raw=raw, poses=poses, sequences=sequences),
+        "inputs": provenance_inputs(raw=raw.store, poses=poses.store, sequences=sequences.store),
         EXTRACT_RUN_KEY: extract_run,
-        "sequences_fingerprint": sequences_fingerprint(sequences),
+        "sequences_fingerprint": sequences_fingerprint(sequences.store),
         "poses_fingerprint": _poses_fingerprint(poses, used, sources),
     }
-    spacing_attrs = {
-        s: {k: sequences.group(s).attrs.get(k) for k in ("delta_max", "seed", "length", "variants", "start_policy")}
-        for s in spacings
-    }
+    spacing_attrs = {s: sequences.spacing(s).attrs for s in spacings}
     return Plan(
         sources=sources,
         spacings=spacings,
@@ -122,8 +119,8 @@ def plan_registration(config: RegisterConfig) -> Plan:
     )
 
 
-def _spacings(config: RegisterConfig, sequences: Store) -> list[str]:
-    available = list(sequences.groups)
+def _spacings(config: RegisterConfig, sequences: SequencesStore) -> list[str]:
+    available = sequences.spacings
     if config.spacings is None:
         return available
     missing = [s for s in config.spacings if s not in available]
@@ -135,11 +132,11 @@ def _spacings(config: RegisterConfig, sequences: Store) -> list[str]:
 
 
 def _samples(
-    config: RegisterConfig, sequences: Store, raw: Store, recordings: list[str], spacing: str
+    config: RegisterConfig, sequences: SequencesStore, raw: RawStore, recordings: list[str], spacing: str
 ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-    group = sequences.group(spacing)
-    rec = np.asarray(group["recording"][:], dtype=np.int64)
-    frames = np.asarray(group["frames"][:], dtype=np.int64)
+    group = sequences.spacing(spacing)
+    rec = np.asarray(read(group.recording), dtype=np.int64)
+    frames = np.asarray(read(group.frames), dtype=np.int64)
     bad_rec = np.flatnonzero((rec < 0) | (rec >= len(recordings)))
     if len(bad_rec):
         k = int(bad_rec[0])
@@ -151,7 +148,7 @@ def _samples(
         mine = rec == r
         if not mine.any():
             continue
-        n = int(raw.group(name)["stamp_ns"].shape[0])
+        n = raw.recording(name).frames
         bad = mine[:, None] & ((frames < 0) | (frames >= n))
         if bad.any():
             k, p = (int(x) for x in np.argwhere(bad)[0])
@@ -163,14 +160,14 @@ def _samples(
     return rec.astype(np.int32), frames.astype(np.int32)
 
 
-def _image_size(config: RegisterConfig, raw: Store, used: list[str]) -> tuple[int, int]:
+def _image_size(config: RegisterConfig, raw: RawStore, used: list[str]) -> tuple[int, int]:
     sizes = {}
     for name in used:
-        group = raw.group(name)
-        units = group.attrs.get("depth_units", "mm")
+        recording = raw.recording(name)
+        units = recording.attrs.depth_units or "mm"
         if units != "mm":
             raise RegisterError(f"{config.raw}/{name}: depth_units is {units!r}; register reads uint16 millimetres.")
-        _, h, w = group["depth"].shape
+        _, h, w = recording.depth.shape
         sizes[name] = (int(w), int(h))
     distinct = set(sizes.values())
     if len(distinct) != 1:
@@ -182,38 +179,36 @@ def _image_size(config: RegisterConfig, raw: Store, used: list[str]) -> tuple[in
     return distinct.pop()
 
 
-def _camera(config: RegisterConfig, raw: Store, poses: Store, name: str, notes: list[str]) -> Camera:
-    attrs = raw.group(name).attrs
-    K = np.asarray(attrs["K"], dtype=np.float64)
-    E = np.asarray(attrs["T_base_camera"], dtype=np.float64)
+def _camera(config: RegisterConfig, raw: RawStore, poses: PosesStore, name: str, notes: list[str]) -> Camera:
+    camera = raw.recording(name).camera
+    K, E = camera.K, camera.T_base_camera
     if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RegisterError(f"{config.raw}/{name}: the intrinsics K {K.tolist()} are not a valid pinhole matrix.")
     _check_rigid(E[None], [0], f"{config.raw}/{name}: T_base_camera")
-    if name in poses.groups and "T_base_camera" in poses.group(name).attrs:
-        E_poses = np.asarray(poses.group(name).attrs["T_base_camera"], dtype=np.float64)
+    if name in poses:
+        E_poses = poses.recording(name).T_base_camera
         if E_poses.shape != (4, 4) or not np.allclose(E_poses, E, atol=1e-6):
             raise RegisterError(
                 f"{config.poses}/{name} was refined with another camera extrinsic (T_base_camera) than {config.raw} "
                 "holds: the stores do not belong together. Re-run `croptrail refine` on this raw store."
             )
-    distortion = np.asarray(attrs.get("distortion") or [], dtype=np.float64)
-    if distortion.size and np.abs(distortion).max() > 1e-6:
+    if camera.has_distortion:
         notes.append(
-            f"{name}: the camera has lens distortion {distortion.tolist()}; shift matrices use the pinhole model "
-            "(undistorted images are assumed)"
+            f"{name}: the camera has lens distortion {camera.distortion.tolist()}; shift matrices use the pinhole "
+            "model (undistorted images are assumed)"
         )
-    return Camera(K=K.tolist(), T_base_camera=E.tolist())
+    return camera
 
 
-def _check_poses_match_raw(config: RegisterConfig, raw: Store, poses: Store, used: list[str]) -> None:
+def _check_poses_match_raw(config: RegisterConfig, raw: RawStore, poses: PosesStore, used: list[str]) -> None:
     for name in used:
-        if name not in poses.groups:
+        if name not in poses:
             raise RegisterError(
-                f"{config.poses} has no recording {name!r} (it has {', '.join(poses.groups)}): it was made from another "
+                f"{config.poses} has no recording {name!r} (it has {', '.join(poses.names)}): it was made from another "
                 f"raw store than {config.raw}. Re-run `croptrail refine`."
             )
-        raw_stamps = np.asarray(raw.group(name)["stamp_ns"][:])
-        pose_stamps = np.asarray(poses.group(name)["stamp_ns"][:])
+        raw_stamps = read(raw.recording(name).stamp_ns)
+        pose_stamps = read(poses.recording(name).stamp_ns)
         if raw_stamps.shape != pose_stamps.shape or not np.array_equal(raw_stamps, pose_stamps):
             raise RegisterError(
                 f"{config.poses}/{name} has {len(pose_stamps)} frame stamps that differ from the {len(raw_stamps)} of "
@@ -222,8 +217,8 @@ def _check_poses_match_raw(config: RegisterConfig, raw: Store, poses: Store, use
             )
 
 
-def _sources(config: RegisterConfig, poses: Store, used: list[str], notes: list[str]) -> list[str]:
-    have = {name: [s for s in POSE_SOURCES if s in poses.group(name)] for name in used}
+def _sources(config: RegisterConfig, poses: PosesStore, used: list[str], notes: list[str]) -> list[str]:
+    have = {name: poses.recording(name).sources for name in used}
     if config.sources is not None:
         for source in config.sources:
             lacking = [n for n in used if source not in have[n]]
@@ -273,10 +268,10 @@ def _check_rigid(T: NDArray[np.float64], frames: list[int], what: str) -> None:
     )
 
 
-def _poses_fingerprint(poses: Store, used: list[str], sources: list[str]) -> str:
+def _poses_fingerprint(poses: PosesStore, used: list[str], sources: list[str]) -> str:
     digest = hashlib.sha256()
     for name in used:
         for source in sources:
             digest.update(f"{name}/{source}".encode())
-            digest.update(np.ascontiguousarray(poses.group(name)[source][:], dtype="<f8").tobytes())
+            digest.update(np.ascontiguousarray(read(poses.recording(name).trajectory(source)), dtype="<f8").tobytes())
     return digest.hexdigest()[:16]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import zarr
 
 from data_schema.registration import RegistrationAttrs, RegistrationRootAttrs, write_shift_encoding
 from data_schema.spec import SHIFT_INVALID
@@ -156,6 +157,7 @@ def _write_small_arrays(writer: StoreWriter, plan: Plan, results: list[ShardResu
                 if (r.source, r.spacing) == (source, spacing):
                     valid[r.lo : r.hi] = r.valid_fraction
             group = writer.root[f"{source}/{spacing}"]
+            assert isinstance(group, zarr.Group)  # laid out by _lay_out
             writer.write_array(group, "valid_fraction", valid)
             writer.write_array(group, "recording", recording)
             writer.write_array(group, "frames", frames)

@@ -17,11 +17,11 @@ import torch
 import zarr
 from numpy.typing import NDArray
 
+from data_schema.camera import Camera
 from data_schema.spec import SHIFT_INVALID
 from data_schema.store import StoreWriter
 from models.registration import STATIC_TOLERANCE, compute_shift, relative_camera_motion
 from stages.register.errors import RegisterError
-from stages.register.plan import Camera
 
 
 @dataclass(frozen=True)

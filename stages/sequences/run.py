@@ -6,7 +6,9 @@ runs in seconds in this process: the context's executor is not used.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,7 +58,7 @@ def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSu
     frame_split = _assign_splits(config.splits, recordings, config.seed, config.raw)
     _check_labelled(config.splits, split_names, recordings, frame_split, config.raw)
     task = ctx.progress.task(f"sequences for {len(recordings)} recording(s)", total=len(config.spacings))
-    groups: dict[str, dict[str, NDArray]] = {}
+    groups: dict[str, dict[str, NDArray[Any]]] = {}
     at_start: dict[str, int] = {}
     for spacing, mode in config.spacings.items():
         parts = []
@@ -151,7 +153,7 @@ def _subset(draw: Draw, keep: NDArray[np.bool_]) -> Draw:
     return Draw(draw.frames[keep], draw.target[keep], draw.variant[keep], draw.clamped[keep])
 
 
-def _concat(parts: list[tuple[int, Draw, NDArray[np.int64]]], length: int) -> dict[str, NDArray]:
+def _concat(parts: list[tuple[int, Draw, NDArray[np.int64]]], length: int) -> dict[str, NDArray[Any]]:
     frames = [d.frames for _, d, _ in parts] or [np.zeros((0, length), np.int32)]
     return {
         "recording": np.concatenate(
@@ -187,7 +189,7 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
     return _splits_from_lists(cfg, recordings, where)
 
 
-def _fixed_counts(wanted: dict[str, int | str], recordings: list[_Recording], where: str) -> list[int]:
+def _fixed_counts(wanted: Mapping[str, int | str], recordings: list[_Recording], where: str) -> list[int]:
     """Recordings per split from ``splits.counts`` (one split may take the rest)."""
     fixed = sum(int(n) for n in wanted.values() if n != "rest")
     n = len(recordings)

@@ -15,13 +15,15 @@ def test_first_lines_give_the_two_commands() -> None:
     assert "make run" in head and "make test" in head
 
 
-def test_ci_runs_the_readme_test_command_and_nothing_else() -> None:
+def test_ci_runs_the_check_then_the_readme_test_command_and_nothing_else() -> None:
+    """CI = lint and types (``make check``, issue 13), then exactly the README's test command."""
     commands = [
         line
         for line in (ROOT / ".ci" / "run").read_text().splitlines()
         if line and not line.startswith(("#", "set ", "cd "))
     ]
-    assert commands == ["make test"]
+    assert commands == ["make check", "make test"]
+    assert "make test" in README.split("\n## ", 1)[0], "the README's first lines must give the test command"
 
 
 def test_readme_store_tables_match_the_data_contract() -> None:

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import contextmanager
+from typing import Protocol
 
 from data_schema.errors import CroptrailError
 from stages.runtime import InlineExecutor
@@ -20,6 +21,14 @@ from stages.runtime import InlineExecutor
 
 class ExecutorError(CroptrailError):
     pass
+
+
+class _DaskClient(Protocol):
+    """What croptrail uses of ``distributed.Client`` (which has no type annotations)."""
+
+    def get_executor(self) -> Executor: ...
+
+    def close(self) -> None: ...
 
 
 def default_workers() -> int:
@@ -51,7 +60,8 @@ def make_executor(
         except ImportError as exc:  # pragma: no cover - dask[distributed] is a dependency
             raise ExecutorError(f"--scheduler needs dask.distributed, which does not import: {exc}") from None
         try:
-            client = Client(scheduler, timeout=f"{connect_timeout}s")
+            connect: Callable[..., _DaskClient] = Client
+            client = connect(scheduler, timeout=f"{connect_timeout}s")
         except (OSError, TimeoutError, ValueError) as exc:  # ValueError: a malformed address
             raise ExecutorError(
                 f"cannot reach the dask scheduler at {scheduler}: {exc}. Start one (`dask scheduler`) and "

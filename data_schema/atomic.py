@@ -1,9 +1,10 @@
-"""All-or-nothing output folders: the one way croptrail replaces a store, a folder of bags or a report.
+"""All-or-nothing outputs: the one way croptrail replaces a store, a folder of bags, a report or a file.
 
 Every output is built under a temporary sibling (``.<name>.tmp-<random>``, same folder, so the final
 rename stays on one file system) and moved over its destination only when the writer finished
 without an error. A killed or failed run therefore leaves the previous output intact and at most a
-hidden ``.tmp-`` folder behind (a failure that Python sees removes it too).
+hidden ``.tmp-`` folder behind (a failure that Python sees removes it too). Single files (a metrics
+JSON, a model's ``model.json``) are written beside themselves and renamed over, by :func:`atomic_write_text`.
 """
 
 from __future__ import annotations
@@ -47,3 +48,11 @@ def replace_directory(tmp: Path, dest: Path) -> None:
         os.replace(dest, old)
     os.replace(tmp, dest)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write one file all or nothing: to a hidden ``.<name>.tmp`` beside it, then renamed over it."""
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, dest)

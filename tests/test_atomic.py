@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from data_schema.atomic import atomic_directory, replace_directory
+from data_schema.atomic import atomic_directory, atomic_write_text, replace_directory
 
 
 class Refused(Exception):
@@ -90,3 +90,11 @@ def test_replace_directory_moves_a_finished_folder_over_another(tmp_path: Path) 
     replace_directory(new, dest)
     assert not new.exists() and sorted(p.name for p in dest.iterdir()) == ["new.txt"]
     assert _leftovers(tmp_path) == []
+
+
+def test_atomic_write_text_replaces_a_file_and_leaves_no_temporary(tmp_path: Path) -> None:
+    path = tmp_path / "metrics.json"
+    path.write_text("old")
+    atomic_write_text(path, "new\n")
+    assert path.read_text() == "new\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]

@@ -15,7 +15,6 @@ place, so a failed run leaves the previous report intact.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from data_schema.atomic import atomic_directory
+from data_schema.atomic import atomic_directory, atomic_write_text
 from data_schema.dataset import SequenceSource
 from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
 from data_schema.raw import RawStore
@@ -467,6 +466,4 @@ def _write(
             )
     path = config.metrics_path
     path.parent.mkdir(parents=True, exist_ok=True)
-    staging = path.with_name(f".{path.name}.tmp")
-    staging.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-    os.replace(staging, path)
+    atomic_write_text(path, json.dumps(metrics, indent=2, allow_nan=False) + "\n")

@@ -12,11 +12,11 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+from data_schema.atomic import atomic_write_text
 from models.trained import BEST, LAST, MODEL_JSON
 from stages.train.errors import TrainError
 
@@ -58,6 +58,4 @@ def prepare_out_dir(out: Path, resume: bool) -> Path | None:
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write JSON atomically (temporary file in the same folder, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=True) + "\n")

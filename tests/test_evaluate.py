@@ -126,7 +126,7 @@ def test_metrics_match_a_hand_computed_confusion_matrix(setup, evaluated) -> Non
         iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
         w = np.array(ev["class_weights"])
         defined = ~np.isnan(iou)
-        for c, value in zip(ev["classes"], iou):
+        for c, value in zip(ev["classes"], iou, strict=True):
             assert ev["iou"][c] == (None if math.isnan(value) else pytest.approx(100 * value, abs=0.006))
         assert ev["miou"] == pytest.approx(100 * np.nanmean(iou), abs=0.006)
         assert ev["wiou"] == pytest.approx(100 * (w * np.nan_to_num(iou))[defined].sum() / w[defined].sum(), abs=0.006)

@@ -133,7 +133,7 @@ def test_dataset_in_two_dataloader_workers_gives_the_same_items(stores: dict[str
     inline = list(DataLoader(dataset, batch_size=2, num_workers=0))
     workers = list(DataLoader(dataset, batch_size=2, num_workers=2))
     assert len(inline) == len(workers) == math.ceil(len(dataset) / 2)
-    for a, b in zip(inline, workers):
+    for a, b in zip(inline, workers, strict=True):
         assert a["recording"] == b["recording"] and torch.equal(a["sample"], b["sample"])
         for key in ("frames", "label", "shift", "target_depth"):
             assert torch.equal(a[key].nan_to_num(-1), b[key].nan_to_num(-1)), key

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,7 +28,7 @@ DIM = 0.45
 ALPHA = 0.7
 
 
-def _plt():  # type: ignore[no-untyped-def]
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,7 +45,8 @@ def ground_truth_overlay(rgb: np.ndarray, label: np.ndarray) -> np.ndarray:
         mask = label == k
         out[mask] = (1 - ALPHA) * out[mask] + ALPHA * np.array(colour)
     out[label == UNLABELED] = 0.5 * out[label == UNLABELED] + 0.25
-    return np.clip(out, 0, 1)
+    clipped: np.ndarray = np.clip(out, 0, 1)
+    return clipped
 
 
 def correctness_overlay(rgb: np.ndarray, label: np.ndarray, pred: np.ndarray, background: int = 0) -> np.ndarray:

@@ -35,7 +35,7 @@ METRIC = {"field": "wiou", "glasshouse": "miou"}
 METRIC_LABEL = {"wiou": "wIoU [%]", "miou": "mIoU [%]"}
 PAPER_DATASET = {"field": "SB20", "glasshouse": "BUP20"}
 #: The paper's figures: field = SB20 (wIoU), glasshouse = BUP20 (mIoU).
-PAPER = {
+PAPER: dict[str, dict[str, dict[str, Any]]] = {
     "table1": {
         "glasshouse": {"unet": 75.1, "deeplabv3": 73.6, "t-gru": 75.0, "st-gru": 77.5, "t-atte": 74.4, "st-atte": 77.7},
         "field": {"unet": 73.3, "deeplabv3": 74.6, "t-gru": 76.2, "st-gru": 75.3, "t-atte": 77.5, "st-atte": 78.0},
@@ -83,7 +83,8 @@ class Evaluation:
 
     @property
     def matrix(self) -> np.ndarray:
-        return self.sample_matrices.sum(0)
+        total: np.ndarray = self.sample_matrices.sum(0)
+        return total
 
     @property
     def iou(self) -> list[float]:
@@ -118,7 +119,7 @@ class Evaluation:
             "classes": self.classes,
             "class_weights": self.weights,
             "confusion_matrix": self.matrix.tolist(),
-            "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou)},
+            "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou, strict=True)},
             "miou": _pct(self.miou),
             "wiou": _pct(self.wiou),
             "per_image": [_pct(v) for v in self.per_image(metric)],
@@ -141,8 +142,10 @@ def scores(matrices: np.ndarray, weights: list[float] | np.ndarray, metric: str)
     with np.errstate(invalid="ignore", divide="ignore"):
         if metric == "wiou":
             w = np.broadcast_to(np.asarray(weights, dtype=np.float64), iou.shape)
-            return (w * iou * defined).sum(-1) / (w * defined).sum(-1)
-        return (iou * defined).sum(-1) / defined.sum(-1)
+            weighted: np.ndarray = (w * iou * defined).sum(-1) / (w * defined).sum(-1)
+            return weighted
+        mean: np.ndarray = (iou * defined).sum(-1) / defined.sum(-1)
+        return mean
 
 
 def resample_counts(n: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
@@ -201,7 +204,7 @@ class Unit:
         defined = ~np.isnan(values)
         sums = np.where(defined, values, 0.0).sum(0)
         counts = defined.sum(0)
-        return [float(s / c) if c else float("nan") for s, c in zip(sums, counts)]
+        return [float(s / c) if c else float("nan") for s, c in zip(sums, counts, strict=True)]
 
     @property
     def miou(self) -> float:
@@ -293,7 +296,11 @@ class Bootstrap:
         if len(a.evaluations) > 1 and len(a.evaluations) == len(b.evaluations):
             spread = float(
                 np.std(
-                    [x.score(self.metric) - y.score(self.metric) for x, y in zip(a.evaluations, b.evaluations)], ddof=1
+                    [
+                        x.score(self.metric) - y.score(self.metric)
+                        for x, y in zip(a.evaluations, b.evaluations, strict=False)
+                    ],
+                    ddof=1,
                 )
             )
         return Estimate(pa - pb, lo, hi, spread, min(len(a.evaluations), len(b.evaluations)))

@@ -182,7 +182,8 @@ class StudyConfig(BaseModel):
         recordings = self.simulate_config().recordings
         if recordings != self.splits.total:
             raise ValueError(
-                f"the study splits {self.splits.total} recordings (splits train {self.splits.train} + val {self.splits.val} + "
+                f"the study splits {self.splits.total} recordings (splits train {self.splits.train} + val "
+                f"{self.splits.val} + "
                 f"eval {self.splits.eval}) but simulates {recordings} (study.simulate.recordings): make them equal"
             )
         self.refine_config()
@@ -201,7 +202,8 @@ class StudyConfig(BaseModel):
         return Path(self.report or f"reports/study/{self.preset}")
 
     def path(self, name: str) -> str:
-        """Where the study keeps ``bags``, ``raw``, ``poses``, ``sequences``, ``registration``, ``identity``, ``refine``."""
+        """Where the study keeps ``bags``, ``raw``, ``poses``, ``sequences``, ``registration``, ``identity``,
+        ``refine``."""
         files = {
             "bags": "bags",
             "raw": "raw.zarr",
@@ -239,7 +241,8 @@ class StudyConfig(BaseModel):
         )
 
     def sequences_config(self, recordings: list[str]) -> Any:
-        """Splits by list: the first ``splits.train`` recordings train, the next ``splits.val`` validate, the rest evaluate."""
+        """Splits by list: the first ``splits.train`` recordings train, the next ``splits.val`` validate, the rest
+        evaluate."""
         from stages.sequences import SequencesConfig
 
         values = deep_merge(DEFAULT_SEQUENCES, self.sequences)

@@ -120,10 +120,12 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
     weight_sets = {tuple(round(float(w), 9) for w in m["class_weights"]) for m in metas.values()}
     if len(sizes) != 1 or len(classes) != 1 or len(weight_sets) != 1:
         raise StudyError(
-            f"the study's four models disagree on input size, classes or class weights ({sorted(sizes)}, {sorted(classes)}): "
+            f"the study's four models disagree on input size, classes or class weights ({sorted(sizes)}, "
+            f"{sorted(classes)}): "
             f"they were not trained together. Re-run `croptrail study --preset {config.preset} --start-at train`."
         )
-    size = sizes.pop()
+    width, height = sizes.pop()
+    size = (width, height)
     class_names = list(classes.pop())
     k = len(class_names)
     weights = np.asarray(weight_sets.pop(), np.float64)
@@ -153,7 +155,7 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
         if arm not in networks:
             networks[arm] = load_trained(config.model_dir(arm), "cpu")[0]
         network = networks[arm]
-        matrices = {r: [] for r in REGIONS}
+        matrices: dict[str, list[np.ndarray]] = {r: [] for r in REGIONS}
         preds_all, motion = [], []
         task = progress.task(f"study: evaluate {row}", total=len(dataset))
         position = 0
@@ -197,18 +199,20 @@ def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Pro
                 draws[(row, region, metric)] = resampled[metric]
                 entry[metric] = float(point[metric])
                 entry[f"{metric}_interval"] = interval(resampled[metric], config.confidence)
-            entry["iou_per_class"] = {c: (None if np.isnan(v) else float(v)) for c, v in zip(class_names, point["iou"])}
+            entry["iou_per_class"] = {
+                c: (None if np.isnan(v) else float(v)) for c, v in zip(class_names, point["iou"], strict=True)
+            }
             rows[row][region] = entry
     differences: dict[str, Any] = {}
-    for name, (a, b) in DIFFERENCES.items():
+    for name, (first, second) in DIFFERENCES.items():
         differences[name] = {}
         for region in REGIONS:
             differences[name][region] = {}
             for metric in METRICS:
-                d = draws[(a, region, metric)] - draws[(b, region, metric)]
+                d = draws[(first, region, metric)] - draws[(second, region, metric)]
                 lo, hi = interval(d, config.confidence)
                 differences[name][region][metric] = {
-                    "difference": rows[a][region][metric] - rows[b][region][metric],
+                    "difference": rows[first][region][metric] - rows[second][region][metric],
                     "interval": [lo, hi],
                     "excludes_zero": bool(lo > RESOLUTION or hi < -RESOLUTION),
                 }

@@ -35,9 +35,11 @@ def markdown(results: dict[str, Any], config: StudyConfig) -> str:
         f"Labelled frames carry saturated glare patches (R = G = B = 255) over soil and plants; their labels keep the "
         f"true class, the frames before are clean. **Affected pixels** = the patches of the labelled frame "
         f"({100 * d['affected_share_of_labelled_pixels']:.1f} % of the labelled eval pixels, in "
-        f"{d['images_with_affected_pixels']} of {results['eval_images']} eval images). {name} [%] with {conf} % bootstrap "
+        f"{d['images_with_affected_pixels']} of {results['eval_images']} eval images). {name} [%] with {conf} % "
+        "bootstrap "
         f"intervals over the {results['eval_images']} eval images ({', '.join(results['eval_recordings'])}), "
-        f"{results['bootstrap']['resamples']} resamples paired by image across models, seed {results['bootstrap']['seed']}.",
+        f"{results['bootstrap']['resamples']} resamples paired by image across models, seed "
+        f"{results['bootstrap']['seed']}.",
         "",
         f"| model | affected {name} | overall {name} | unaffected {name} |",
         "|---|---:|---:|---:|",
@@ -68,7 +70,8 @@ def markdown(results: dict[str, Any], config: StudyConfig) -> str:
         "",
         f"- ST-Atte > T-Atte > UNet on the affected pixels: {yes[checks['st_gt_t_gt_unet_on_affected']]}",
         f"- ST-Atte − T-Atte ≥ +{v['target_gain_points']:g} points on the affected pixels: "
-        f"{yes[checks['st_minus_t_at_least_target']]}; its interval excludes 0: {yes[checks['st_minus_t_interval_excludes_zero']]}",
+        f"{yes[checks['st_minus_t_at_least_target']]}; its interval excludes 0: "
+        f"{yes[checks['st_minus_t_interval_excludes_zero']]}",
         f"- the ablation (Δ = I) within T-Atte's interval: {yes[checks['ablation_within_t_interval']]}; "
         f"ablation − T-Atte interval contains 0: {yes[checks['ablation_minus_t_interval_contains_zero']]}",
         f"- **target met: {'yes' if v['target_met'] else 'no'}**",
@@ -78,15 +81,19 @@ def markdown(results: dict[str, Any], config: StudyConfig) -> str:
         f"- motion of the last pair (predecessor -> labelled frame) at the network input {d['network_input'][0]}x"
         f"{d['network_input'][1]}: mean {d['last_pair_motion_px_at_network_input']['mean']:.1f} px, median "
         f"{d['last_pair_motion_px_at_network_input']['median']:.1f} px, range "
-        f"{d['last_pair_motion_px_at_network_input']['min']:.1f}-{d['last_pair_motion_px_at_network_input']['max']:.1f} px; "
-        f"frame gap {d['last_pair_frame_gap']['min']}-{d['last_pair_frame_gap']['max']} (mean {d['last_pair_frame_gap']['mean']:.1f})",
-        f"- ablation predictions identical to T-Atte's: {100 * d['ablation_predictions_identical_to_t_atte']:.2f} % of pixels",
+        f"{d['last_pair_motion_px_at_network_input']['min']:.1f}-"
+        f"{d['last_pair_motion_px_at_network_input']['max']:.1f} px; "
+        f"frame gap {d['last_pair_frame_gap']['min']}-{d['last_pair_frame_gap']['max']} (mean "
+        f"{d['last_pair_frame_gap']['mean']:.1f})",
+        f"- ablation predictions identical to T-Atte's: {100 * d['ablation_predictions_identical_to_t_atte']:.2f} % "
+        "of pixels",
         f"- Δ from the `{config.odometry}` poses; spacing random (δ ~ U{{1..6}}), N = 5",
         "- training seconds per model: " + ", ".join(f"{k} {v:.0f}" for k, v in results["train_seconds"].items()),
         f"- study wall time {results['seconds'] / 60:.1f} min (steps: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in results["step_seconds"].items())
         + ")",
-        f"- load average: {results['load']['start_1min']} at the start; 1/5/15 min {results['load']['end_1min_5min_15min']} "
+        f"- load average: {results['load']['start_1min']} at the start; 1/5/15 min "
+        f"{results['load']['end_1min_5min_15min']} "
         f"at the end, on {results['load']['cpus']} CPUs",
         f"- croptrail {results['software']}",
     ]
@@ -133,7 +140,7 @@ def figure(path: Any, results: dict[str, Any]) -> None:
             capsize=4,
             ecolor="#333333",
         )
-        for xi, v, top in zip(x + offset, values, hi):
+        for xi, v, top in zip(x + offset, values, hi, strict=False):
             ax.text(xi, top + 0.8, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
         highest = max(highest, float(hi.max()))
     ax.set_xticks(x, [labels.get(n, n) for n in names], fontsize=8)

@@ -79,7 +79,8 @@ def run(config: StudyConfig, ctx: StageContext | None = None) -> StudySummary:
         recordings = sorted(RawStore.open(config.path("raw")).names)
         if len(recordings) != config.splits.total:
             raise StudyError(
-                f"{config.path('raw')} holds {len(recordings)} recording(s), but the study splits {config.splits.total} "
+                f"{config.path('raw')} holds {len(recordings)} recording(s), but the study splits "
+                f"{config.splits.total} "
                 "(study.splits): re-run the study from the start (start_at: simulate)."
             )
         summary = timed("sequences", sequences.run, config.sequences_config(recordings), ctx)
@@ -143,13 +144,15 @@ def check_models(config: StudyConfig) -> dict[str, dict[str, Any]]:
                     f"the study cannot measure {what}: its model file {path} is missing, so no table can be made and "
                     f"nothing was written. The study trains its four models (unet, t-atte, st-atte, st-atte-identity) "
                     f"under {config.data_dir / 'models'} in its train step: re-run `croptrail study --preset "
-                    f"{config.preset} --start-at train` (or `dvc repro` / `dvc exp run` of the study stage), or restore "
+                    f"{config.preset} --start-at train` (or `dvc repro` / `dvc exp run` of the study stage), or "
+                    "restore "
                     "the file if it was deleted by mistake."
                 )
         meta = read_meta(folder)  # a TrainedModelError names the folder and what to do
         if meta.get("model") != model:
             raise StudyError(
-                f"{folder} holds a {meta.get('model')!r} model, but the study's {arm} arm is a {model!r}: the folder was "
+                f"{folder} holds a {meta.get('model')!r} model, but the study's {arm} arm is a {model!r}: the folder "
+                "was "
                 f"written by something else. Re-run `croptrail study --preset {config.preset} --start-at train`."
             )
         metas[arm] = meta

@@ -154,7 +154,8 @@ class TrainConfig(BaseModel):
         if w <= 0 or h <= 0 or w % SIZE_DIVISOR or h % SIZE_DIVISOR:
             raise ValueError(
                 f"network input {w}x{h} does not work: both sides must be positive multiples of {SIZE_DIVISOR} "
-                f"(UNet's 4 poolings, DeepLabV3's output stride), e.g. {max(16, w // 16 * 16)}x{max(16, h // 16 * 16)}; "
+                "(UNet's 4 poolings, DeepLabV3's output stride), e.g. "
+                f"{max(16, w // 16 * 16)}x{max(16, h // 16 * 16)}; "
                 "128x96, 192x144 and 640x480 keep a 4:3 camera's aspect"
             )
         return value
@@ -180,7 +181,8 @@ class TrainConfig(BaseModel):
         elif self.steps % self.validation_steps:
             raise ValueError(
                 f"steps={self.steps} is not a multiple of val_every_steps={self.validation_steps}: the last "
-                f"{self.steps % self.validation_steps} steps would never be validated (the best checkpoint could not be "
+                f"{self.steps % self.validation_steps} steps would never be validated (the best checkpoint could not "
+                "be "
                 "the end of training). Make steps a multiple of val_every_steps"
             )
         if self.train_split == self.val_split:

@@ -21,6 +21,8 @@ from stages.train.errors import TrainError
 
 #: Pose source of an ST model whose experiment name gives none (the paper's refined RGB-D odometry).
 DEFAULT_ODOMETRY = "refined"
+
+
 @dataclass(frozen=True)
 class Experiment:
     model: str
@@ -60,7 +62,8 @@ def parse_experiment(name: str) -> Experiment:
     model = next((m for m in sorted(MODEL_NAMES, key=len, reverse=True) if text.startswith(m + "-")), None)
     if model is None:
         raise TrainError(
-            f"experiment {name!r} does not start with a model name: write <model>-<spacing>[-<odometry>] with model one of "
+            f"experiment {name!r} does not start with a model name: write <model>-<spacing>[-<odometry>] with model "
+            "one of "
             f"{', '.join(MODEL_NAMES)} (e.g. st-atte-random-refined, unet-random, t-gru-regular)"
         )
     rest = text[len(model) + 1 :]

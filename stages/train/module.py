@@ -52,13 +52,15 @@ class SegmentationTask(L.LightningModule):
     def forward(
         self, frames: torch.Tensor, shift: torch.Tensor | None = None, target_depth: torch.Tensor | None = None
     ) -> torch.Tensor:
-        return forward(self.model, self.model_name, frames, shift, target_depth)
+        logits: torch.Tensor = forward(self.model, self.model_name, frames, shift, target_depth)
+        return logits
 
     def _logits(self, batch: dict[str, Any]) -> torch.Tensor:
-        return self(batch["frames"], batch.get("shift"), batch.get("target_depth"))
+        logits: torch.Tensor = self(batch["frames"], batch.get("shift"), batch.get("target_depth"))
+        return logits
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        loss = self.criterion(self._logits(batch), batch["label"])
+        loss: torch.Tensor = self.criterion(self._logits(batch), batch["label"])
         self.log(
             "train/loss",
             loss,
@@ -88,7 +90,7 @@ class SegmentationTask(L.LightningModule):
         result = self.val_matrix.compute()
         self.log("val/miou", result["miou"].float(), prog_bar=True)
         self.log("val/wiou", result["wiou"].float(), prog_bar=True)
-        for name, iou in zip(self.class_names, result["iou"].tolist()):
+        for name, iou in zip(self.class_names, result["iou"].tolist(), strict=True):
             self.log(f"val/iou/{name}", float("nan") if math.isnan(iou) else float(iou))
         self.val_matrix.reset()
 

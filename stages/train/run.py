@@ -200,10 +200,14 @@ def check_budget(config: TrainConfig, batches: int) -> None:
     """Steps and epochs both given: the epoch cap must leave room for the step budget."""
     if config.steps is not None and config.epochs is not None and config.epochs * batches < config.steps:
         raise TrainError(
-            f"train.steps={config.steps} and train.epochs={config.epochs} conflict for {config.exp.name}: its training split "
-            f"gives {batches} batch(es) per epoch, so {config.epochs} epoch(s) stop after {config.epochs * batches} steps, "
-            f"before the step budget. The length of a run is one or the other: set epochs to null (params train.epochs) to "
-            f"train for {config.steps} steps, or leave steps out to train for {config.epochs} epochs. Nothing was written."
+            f"train.steps={config.steps} and train.epochs={config.epochs} conflict for {config.exp.name}: its "
+            "training split "
+            f"gives {batches} batch(es) per epoch, so {config.epochs} epoch(s) stop after {config.epochs * batches} "
+            "steps, "
+            "before the step budget. The length of a run is one or the other: set epochs to null (params "
+            "train.epochs) to "
+            f"train for {config.steps} steps, or leave steps out to train for {config.epochs} epochs. Nothing was "
+            "written."
         )
 
 
@@ -302,10 +306,13 @@ def _check_resume(last: Path, config: TrainConfig, inputs: TrainingInputs) -> No
     if changed:
         raise TrainError(
             f"cannot resume {last}: it was trained with {', '.join(f'{k}={before[k]!r}' for k in changed)}, now "
-            f"{', '.join(f'{k}={now[k]!r}' for k in changed)}. Resume with the same settings, or start afresh without --resume."
+            f"{', '.join(f'{k}={now[k]!r}' for k in changed)}. Resume with the same settings, or start afresh "
+            "without --resume."
         )
     weights = hparams.get("class_weights")
-    if weights is not None and not all(math.isclose(a, b, rel_tol=1e-9) for a, b in zip(weights, inputs.weights)):
+    if weights is not None and not all(
+        math.isclose(a, b, rel_tol=1e-9) for a, b in zip(weights, inputs.weights, strict=False)
+    ):
         raise TrainError(
             f"cannot resume {last}: the training labels changed since it was written (other class frequencies). "
             "Start afresh without --resume."
@@ -320,9 +327,9 @@ def _file_live(folder: Path, resume: bool) -> Any:
     and prepares DVC experiments. The train stage is a DVC stage itself (its outputs and metrics are declared
     in dvc.yaml), so none of that is wanted: the repository hook is skipped.
     """
-    from dvclive import Live
+    from dvclive.live import Live
 
-    class FileLive(Live):  # type: ignore[misc]
+    class FileLive(Live):
         def _init_dvc(self) -> None:
             self._dvc_file = self._init_dvc_file()
             self._save_dvc_exp = False
@@ -398,5 +405,5 @@ def _quiet_lightning() -> Iterator[None]:
         try:
             yield
         finally:
-            for lg, level in zip(loggers, levels):
+            for lg, level in zip(loggers, levels, strict=True):
                 lg.setLevel(level)

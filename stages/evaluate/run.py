@@ -218,7 +218,8 @@ def _check_folder(folder: _Folder, config: EvaluateConfig, raw: RawStore) -> Non
     meta = folder.meta
     if meta["preset"] != config.preset:
         raise EvaluateError(
-            f"{folder.path} was trained for the {meta['preset']!r} preset, but this evaluation is for {config.preset!r}: "
+            f"{folder.path} was trained for the {meta['preset']!r} preset, but this evaluation is for "
+            f"{config.preset!r}: "
             "its fusion levels and metric belong to the other data set. Point --checkpoints at this preset's folders."
         )
     check_classes(folder.path, meta, [r.attrs.class_names for r in raw.recordings()], raw.path)
@@ -247,7 +248,8 @@ def _check_stores(folders: list[_Folder], raw: RawStore, sequences: SequencesSto
             + ". Their training and validation recordings need not be the ones held out here, so the eval split may "
             "hold their training data and the models' scores would not be comparable. Re-train them on these stores "
             "(`dvc repro`, or `croptrail train --sequences "
-            f"{sequences.path} --raw {raw.path}`), or evaluate with the stores they were trained on. Nothing was written."
+            f"{sequences.path} --raw {raw.path}`), or evaluate with the stores they were trained on. Nothing was "
+            "written."
         )
 
 
@@ -266,7 +268,8 @@ def _check_split(folders: list[_Folder], config: EvaluateConfig) -> None:
     if seen and not config.in_sample:
         raise EvaluateError(
             f"split {config.split!r} is one the models were trained or validated on ({', '.join(seen[:4])}"
-            f"{' ...' if len(seen) > 4 else ''}): its scores would be in-sample, not held out. Evaluate on the held-out "
+            f"{' ...' if len(seen) > 4 else ''}): its scores would be in-sample, not held out. Evaluate on the "
+            "held-out "
             "split (--split eval), or pass --in-sample (params evaluate.in_sample: true) to evaluate on it anyway; the "
             "tables' titles then say so. Nothing was written."
         )
@@ -281,9 +284,12 @@ def _check_labelled(sequences: SequencesStore, spacing: str, split: str) -> None
     count = _split_count(sequences, spacing, split)
     if count == 0:
         raise EvaluateError(
-            f"split {split!r} of {sequences.path} holds no labelled frame for spacing {spacing!r} (no sample ends in it): "
-            "there is nothing to evaluate. Give the split recordings with labels (params sequences.splits, e.g. counts: "
-            "{train: rest, val: 1, eval: 4}; params simulate.recordings for more data) and re-run `croptrail sequences` "
+            f"split {split!r} of {sequences.path} holds no labelled frame for spacing {spacing!r} (no sample ends in "
+            "it): "
+            "there is nothing to evaluate. Give the split recordings with labels (params sequences.splits, e.g. "
+            "counts: "
+            "{train: rest, val: 1, eval: 4}; params simulate.recordings for more data) and re-run `croptrail "
+            "sequences` "
             "and the stages after it. Nothing was written."
         )
 
@@ -408,16 +414,16 @@ def _write(
         (tmp / REPORT).write_text(markdown(tables, units, notes))
         arrays = {f"m{k}": ev.sample_matrices for k, ev in enumerate(evaluations.values())}
         image_list = tables.bootstrap.images
-        np.savez_compressed(
-            tmp / PER_IMAGE,
-            images_recording=np.array([r for r, _ in image_list], dtype=str),
-            images_frame=np.array([f for _, f in image_list], dtype=np.int64),
+        payload: dict[str, Any] = {
+            "images_recording": np.array([r for r, _ in image_list], dtype=str),
+            "images_frame": np.array([f for _, f in image_list], dtype=np.int64),
             **arrays,
             **{
                 f"i{k}": np.array([tables.bootstrap.index[im] for im in ev.images], dtype=np.int64)
                 for k, ev in enumerate(evaluations.values())
             },
-        )
+        }
+        np.savez_compressed(tmp / PER_IMAGE, **payload)
         results = {
             "preset": config.preset,
             "metric": metric,
@@ -428,7 +434,8 @@ def _write(
             "evaluations": {key: ev.to_json(metric) for key, ev in evaluations.items()},
             "per_image_counts": {
                 "file": PER_IMAGE,
-                "about": "per evaluation: m<k> [samples, K, K] confusion matrices M[gt, pred] of each eval sample, i<k> "
+                "about": "per evaluation: m<k> [samples, K, K] confusion matrices M[gt, pred] of each eval sample, "
+                "i<k> "
                 "[samples] the index of its image in images_recording/images_frame (the bootstrap's unit)",
                 "arrays": {key: {"matrices": f"m{k}", "images": f"i{k}"} for k, key in enumerate(evaluations)},
             },

@@ -43,7 +43,8 @@ def prepare_out_dir(out: Path, resume: bool) -> Path | None:
         foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN and not p.name.startswith("."))
         if foreign:
             raise TrainError(
-                f"refusing to train into {out}: it holds files that are not a croptrail training's ({', '.join(foreign[:5])}). "
+                f"refusing to train into {out}: it holds files that are not a croptrail training's "
+                f"({', '.join(foreign[:5])}). "
                 "Choose another --out folder or remove them yourself."
             )
         for name in OWN:

@@ -94,22 +94,28 @@ class RegistrationRootAttrs:
     """Root attributes: sequences.zarr's recording list, which sample ``recording`` indices point into."""
 
     recordings: list[str]
+    #: True for the study's ablation store, whose every shift is 0 (Δ = identity); stored only when True.
+    identity: bool = False
 
     def to_attrs(self) -> dict[str, Any]:
-        return {"recordings": self.recordings}
+        out: dict[str, Any] = {"recordings": self.recordings}
+        if self.identity:
+            out["identity"] = True
+        return out
 
     @classmethod
     def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> RegistrationRootAttrs:
         recordings = AttrReader(attrs, where, _STAGE).strings("recordings")
         assert recordings is not None
-        return cls(recordings)
+        return cls(recordings, identity=attrs.get("identity") is True)
 
 
 @dataclass(frozen=True)
 class RegistrationAttrs:
     """Attributes of a ``registration.zarr/<source>/<spacing>`` group, in stored order: the pose source, the
     spacing mode, the image size Δ was computed at, and the sampling attributes copied from sequences.zarr.
-    Attributes this model does not name (e.g. a study's ``identity`` marker) are kept in ``extra``."""
+    Attributes this model does not name are kept in ``extra``; ``identity`` marks the study's ablation (every shift
+    0) and is stored, last, only when True."""
 
     pose_source: str
     spacing: str
@@ -120,8 +126,19 @@ class RegistrationAttrs:
     variants: int | None = None
     start_policy: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    identity: bool = False
 
-    _KNOWN = ("pose_source", "spacing", "image_size", "delta_max", "seed", "length", "variants", "start_policy")
+    _KNOWN = (
+        "pose_source",
+        "spacing",
+        "image_size",
+        "delta_max",
+        "seed",
+        "length",
+        "variants",
+        "start_policy",
+        "identity",
+    )
 
     @classmethod
     def for_samples(
@@ -147,7 +164,10 @@ class RegistrationAttrs:
         put(out, "length", self.length)
         put(out, "variants", self.variants)
         put(out, "start_policy", self.start_policy)
-        return {**out, **self.extra}
+        out.update(self.extra)
+        if self.identity:
+            out["identity"] = True
+        return out
 
     @classmethod
     def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> RegistrationAttrs:
@@ -164,6 +184,7 @@ class RegistrationAttrs:
             variants=r.integer("variants", required=False),
             start_policy=r.string("start_policy", required=False),
             extra=extra_attrs(attrs, cls._KNOWN),
+            identity=attrs.get("identity") is True,
         )
 
 

@@ -222,7 +222,7 @@ def create_store(
     kind: str,
     *,
     provenance: Mapping[str, Any] | None = None,
-    root_attrs: Mapping[str, Any] | None = None,
+    root_attrs: Mapping[str, Any] | AttrsModel | None = None,
 ) -> Iterator[StoreWriter]:
     """Write a store atomically: build it under a temporary name, validate it, then rename it into place.
 

@@ -171,9 +171,21 @@ def test_check_matches_names_each_mismatch(tmp_path):
 
 
 def test_registration_attrs_keep_unknown_attributes(tmp_path):
-    stored = {"pose_source": "wheel", "spacing": "regular", "image_size": [4, 3], "identity": True}
+    stored = {"pose_source": "wheel", "spacing": "regular", "image_size": [4, 3], "note": "from another tool"}
     attrs = RegistrationAttrs.from_attrs(stored, "r.zarr/wheel/regular")
-    assert attrs.extra == {"identity": True} and attrs.to_attrs() == stored
+    assert attrs.extra == {"note": "from another tool"} and attrs.to_attrs() == stored
+    assert not attrs.identity
     group = zarr.open_group(str(tmp_path), mode="w")
     group.attrs.update(attrs.to_attrs())
     assert RegistrationAttrs.from_attrs(group.attrs.asdict(), "w") == attrs
+
+
+def test_the_identity_marker_is_a_field_stored_only_when_true():
+    """The study's ablation store says so in its attrs; ordinary stores carry no trace of the field."""
+    plain = RegistrationAttrs(pose_source="wheel", spacing="regular")
+    assert "identity" not in plain.to_attrs()
+    marked = RegistrationAttrs(pose_source="wheel", spacing="regular", identity=True)
+    assert list(marked.to_attrs())[-1] == "identity"
+    assert RegistrationAttrs.from_attrs(marked.to_attrs(), "r").identity
+    assert RegistrationRootAttrs.from_attrs(RegistrationRootAttrs(["a"], identity=True).to_attrs(), "r").identity
+    assert RegistrationRootAttrs(["a"]).to_attrs() == {"recordings": ["a"]}

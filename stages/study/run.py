@@ -214,11 +214,11 @@ def write_identity_registration(config: StudyConfig) -> str:
         out,
         "registration",
         provenance=provenance,
-        root_attrs={**RegistrationRootAttrs(real.recordings).to_attrs(), "identity": True},
+        root_attrs=RegistrationRootAttrs(real.recordings, identity=True),
     ) as writer:
         for name in real.names:
             group = real.view(name)
-            attrs = replace(group.attrs, extra={**group.attrs.extra, "identity": True})
+            attrs = replace(group.attrs, identity=True)
             g = writer.group(name, attrs=attrs)
             shape = tuple(group.shift.shape)
             shards = group.shift.shards

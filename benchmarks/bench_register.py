@@ -85,13 +85,9 @@ def main() -> None:
         simulate(
             SimulateConfig(out=str(base / "bags"), recordings=1, duration=args.seconds),
         )
-        extract(
-            ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr"))
-        )
+        extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")))
         write_poses(base / "raw.zarr", base / "poses.zarr")
-        draw_sequences(
-            SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr"))
-        )
+        draw_sequences(SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")))
         print(
             f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted "
             f"({time.perf_counter() - t0:.0f} s)\n"

@@ -208,9 +208,7 @@ def extracted_sim(
         key = (fmt, jpeg)
         if key not in cache:
             out = tmp_path_factory.mktemp(f"raw-{fmt}{'-jpeg' if jpeg else ''}") / "raw.zarr"
-            summaries = extract(
-                ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out))
-            )
+            summaries = extract(ExtractConfig(inputs=[str(simulated_bag(fmt, jpeg))], out=str(out)))
             cache[key] = (out, summaries)
         return cache[key]
 

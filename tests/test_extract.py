@@ -250,9 +250,7 @@ def test_several_bags_become_several_recordings(simulated_bag, tmp_path):
     out = tmp_path / "raw.zarr"
     second = tmp_path / "in" / "second"
     shutil.copytree(simulated_bag("sqlite3"), second)
-    summaries = extract(
-        ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out))
-    )
+    summaries = extract(ExtractConfig(inputs=[str(simulated_bag("ros1")), str(second)], out=str(out)))
     assert [s.name for s in summaries] == ["field_0000_000", "second"]
     store = open_store(out, "raw")
     assert sorted(store.groups) == ["field_0000_000", "second"]

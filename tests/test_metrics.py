@@ -73,7 +73,9 @@ def test_confusion_matrix_and_ious_by_hand() -> None:
     assert iou_per_class(matrix).tolist() == pytest.approx(IOU)
     assert mean_iou(matrix).item() == pytest.approx(sum(IOU) / 3)
     w = [REFERENCE["bg"], REFERENCE["crop"], REFERENCE["weed"]]
-    assert weighted_iou(matrix, torch.tensor(w)).item() == pytest.approx(sum(a * b for a, b in zip(w, IOU)) / sum(w))
+    assert weighted_iou(matrix, torch.tensor(w)).item() == pytest.approx(
+        sum(a * b for a, b in zip(w, IOU, strict=True)) / sum(w)
+    )
 
     logits = torch.nn.functional.one_hot(PRED, 3).permute(0, 3, 1, 2).float()  # logits are argmaxed
     assert torch.equal(confusion_matrix(logits, TARGET, 3), MATRIX)

@@ -128,7 +128,7 @@ def test_deeplab_output_strides_and_recurrent_variant() -> None:
         model = DeepLabV3(K, width=WIDTH, output_stride=stride).eval()
         seen = {}
         with torch.no_grad():
-            assert model(x, hook=lambda level, f: seen.setdefault(level, f)).shape == (1, K, H, W)
+            assert model(x, hook=lambda level, f, seen=seen: seen.setdefault(level, f)).shape == (1, K, H, W)
         assert seen["aspp"].shape[-2:] == (H // stride, W // stride)
     model = make_model("st-gru", backbone="deeplabv3", output_stride=8).eval()
     frames, shifts, depths = sequence()

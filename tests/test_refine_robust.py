@@ -159,7 +159,8 @@ def test_flying_pixels_on_real_frames_are_the_misaligned_ones() -> None:
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-1, 1), min_size=6, max_size=6), st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6))
 def test_noise_models_move_between_frames_like_the_poses(extrinsic: list[float], x: list[float]) -> None:
-    """T_ci_cj = inv(E) T_bi_bj E: a right perturbation Exp(x) of the base motion is Exp(Ad_inv(E) x) of the camera's."""
+    """T_ci_cj = inv(E) T_bi_bj E: a right perturbation Exp(x) of the base motion is Exp(Ad_inv(E) x) of the
+    camera's."""
     E = make_pose(Rotation.from_rotvec(extrinsic[:3]).as_matrix(), extrinsic[3:])
     xi = np.asarray(x) * 1e-4
     T_b = make_pose(Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix(), [0.2, 0.1, -0.05])

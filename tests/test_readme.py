@@ -59,10 +59,10 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
         "data/field/sequences.zarr": str(seqs),
         "data/field/registration.zarr": str(reg),
     }
-    for name in ("xarray", "torch"):
+    for name in ("xarray", "torch", "typed"):
         code = _example(name)
         for old, new in paths.items():
-            assert old in code or name == "xarray" and old != "data/field/raw.zarr"
+            assert old in code or name != "torch" and old == "data/field/registration.zarr" or name == "xarray"
             code = code.replace(old, new)
         exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
     printed = capsys.readouterr().out.splitlines()
@@ -70,3 +70,4 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
     assert printed[1].startswith(
         "torch.Size([2, 5, 3, 96, 128]) torch.Size([2, 96, 128]) torch.Size([2, 4, 240, 320, 2])"
     )
+    assert printed[2].startswith("320 240 ['background', 'crop', 'weed'] ['train', 'val', 'eval']"), printed[2]

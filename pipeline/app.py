@@ -35,7 +35,7 @@ def friendly_errors(command: F) -> F:
             stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_USER_ERROR) from None
 
-    return wrapper  # type: ignore[return-value]
+    return wrapper  # type: ignore[return-value]  # functools.wraps keeps the signature mypy cannot see through F
 
 
 def _version(value: bool) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -18,14 +19,14 @@ def _names(value: str | None) -> list[str] | None:
     return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
-def _seeds(value: str | None, params: object) -> list[int] | None:
+def _seeds(value: str | None, params: Path | None) -> list[int] | None:
     """``--seeds 0,1,2``; not given: params evaluate.seeds, else params train.seeds (the DVC matrix's)."""
     if value is not None:
         try:
             return [int(v) for v in value.split(",") if v.strip()]
         except ValueError:
             raise ParamsError(f"--seeds {value!r}: give comma-separated integers, e.g. 0,1,2.") from None
-    values, _ = read_params(params)  # type: ignore[arg-type]
+    values, _ = read_params(params)
     if "seeds" in (values.get("evaluate") or {}):
         return None
     seeds = (values.get("train") or {}).get("seeds")

@@ -122,7 +122,7 @@ def map_ordered(
         raise
     finally:
         task.close()
-    return results  # type: ignore[return-value]
+    return results  # type: ignore[return-value]  # every slot was filled: each future set its own index
 
 
 def preset_store(preset: str, store: str) -> str:

@@ -53,11 +53,11 @@ def read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
     return topics
 
 
-def stamp(msg) -> int:  # noqa: ANN001
+def stamp(msg: object) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
-def pixels(msg) -> np.ndarray:  # noqa: ANN001
+def pixels(msg) -> np.ndarray:
     """An uncompressed sensor_msgs/Image as the simulator wrote it (no row padding, little-endian)."""
     dtype = {"rgb8": np.uint8, "mono8": np.uint8, "16UC1": np.dtype("<u2")}[msg.encoding]
     channels = 3 if msg.encoding == "rgb8" else 1
@@ -66,12 +66,12 @@ def pixels(msg) -> np.ndarray:  # noqa: ANN001
     return data.reshape(shape)
 
 
-def pose_of(pose) -> np.ndarray:  # noqa: ANN001
+def pose_of(pose) -> np.ndarray:
     q, p = pose.orientation, pose.position
     return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [p.x, p.y, p.z])
 
 
-def odometry(messages) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: ANN001
+def odometry(messages) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     stamps = np.array([stamp(m) for _, m in messages], dtype=np.int64)
     poses = np.stack([pose_of(m.pose.pose) for _, m in messages])
     twist = np.array(
@@ -296,14 +296,14 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
 class _HideTopics:
     """A reader that does not show some topics (to read /tf odometry from a bag that also has /odom)."""
 
-    def __init__(self, reader, hidden: set[str]):  # noqa: ANN001
+    def __init__(self, reader, hidden: set[str]):
         self._reader, self._hidden = reader, hidden
 
     @property
-    def connections(self):  # noqa: ANN201
+    def connections(self):
         return [c for c in self._reader.connections if c.topic not in self._hidden]
 
-    def __getattr__(self, name: str):  # noqa: ANN204
+    def __getattr__(self, name: str):
         return getattr(self._reader, name)
 
 

@@ -31,11 +31,11 @@ CUSTOM = "my_robot_msgs/msg/WheelTicks"
 SEC = 1_000_000_000
 
 
-def run_extract(bag: Path, out: Path, **config):  # noqa: ANN003, ANN201
+def run_extract(bag: Path, out: Path, **config):
     return extract(ExtractConfig(inputs=[str(bag)], out=str(out), **config))
 
 
-def refused(bag: Path, out: Path, *fragments: str, error: type[Exception] = ExtractError, **config) -> str:  # noqa: ANN003
+def refused(bag: Path, out: Path, *fragments: str, error: type[Exception] = ExtractError, **config) -> str:
     """Run extract, expect ``error`` whose message holds every fragment, and no output left behind."""
     with pytest.raises(error) as caught:
         run_extract(bag, out, **config)
@@ -47,11 +47,11 @@ def refused(bag: Path, out: Path, *fragments: str, error: type[Exception] = Extr
     return message
 
 
-def header_stamp(msg) -> int:  # noqa: ANN001
+def header_stamp(msg) -> int:
     return int(msg.header.stamp.sec) * SEC + int(msg.header.stamp.nanosec)
 
 
-def set_stamp(msg, stamp_ns: int):  # noqa: ANN001, ANN201
+def set_stamp(msg, stamp_ns: int):
     msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_ns // SEC, stamp_ns % SEC
     return msg
 
@@ -170,7 +170,7 @@ def test_no_extrinsics(simulated_bag, tmp_path):
 
 
 def test_colour_and_depth_of_different_sizes(simulated_bag, tmp_path):
-    def half(msg, k, receive_ns):  # noqa: ANN001, ANN202
+    def half(msg, k, receive_ns):
         full = np.frombuffer(np.asarray(msg.data).tobytes(), "<u2").reshape(msg.height, msg.width)
         small = np.ascontiguousarray(full[::2, ::2])
         msg.height, msg.width, msg.step = small.shape[0], small.shape[1], small.strides[0]
@@ -185,7 +185,7 @@ def test_unsorted_and_duplicate_colour_stamps(simulated_bag, tmp_path):
     source = simulated_bag("ros1")
     original = stamps_of(source, TOPICS["color"])
 
-    def shuffle(msg, k, receive_ns):  # noqa: ANN001, ANN202
+    def shuffle(msg, k, receive_ns):
         if k in (3, 4):  # swapped: out of order
             return set_stamp(msg, int(original[7 - k]))
         if k == 7:  # a second message with frame 6's stamp
@@ -219,7 +219,7 @@ def test_odometry_gap_drops_the_frames_inside(simulated_bag, tmp_path):
     odom = stamps_of(source, TOPICS["odom"])
     lo, hi = odom[0] + int(0.35 * SEC), odom[0] + int(0.65 * SEC)  # a 0.3 s hole (> odom_gap_s = 0.25 s)
 
-    def gap(msg, k, receive_ns):  # noqa: ANN001, ANN202
+    def gap(msg, k, receive_ns):
         return None if lo < header_stamp(msg) < hi else msg
 
     bag = rewrite_bag(source, tmp_path / "gap.bag", edit={TOPICS["odom"]: gap})
@@ -243,7 +243,7 @@ def test_odometry_gap_drops_the_frames_inside(simulated_bag, tmp_path):
 
 
 def test_empty_time_range(simulated_bag, tmp_path):
-    def later(msg, k, receive_ns):  # noqa: ANN001, ANN202
+    def later(msg, k, receive_ns):
         return set_stamp(msg, header_stamp(msg) + 1000 * SEC)
 
     bag = rewrite_bag(simulated_bag("ros1"), tmp_path / "shifted.bag", edit={TOPICS["odom"]: later})

@@ -66,7 +66,7 @@ def recording(scene: Scene) -> dict[str, np.ndarray]:
     return {"gt": gt, "rgb": rgb, "depth": depth, "wheel": slipping_wheel(gt, 1.1)}
 
 
-def refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN201
+def refine(tmp_path: Path, raw: Path, **overrides: object):
     settings: dict = {**TINY, "kiss_icp": {"enabled": False}, "report": None}
     settings.update(overrides)
     config = RefineConfig(raw=str(raw), out=str(tmp_path / "poses.zarr"), **settings)
@@ -74,7 +74,7 @@ def refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN201
     return summary, summary.recordings[0]
 
 
-def consecutive(out) -> np.ndarray:  # noqa: ANN001
+def consecutive(out) -> np.ndarray:
     return (out.edges[:, 1] - out.edges[:, 0]) == 1
 
 
@@ -414,7 +414,7 @@ def test_gyro_integration_matches_a_constant_rate() -> None:
     assert integrate_gyro(t[:1], w[:1], None) is None
 
 
-def _graph_case(n: int = 40, bias: float = 0.0008, outlier: bool = False):  # noqa: ANN202
+def _graph_case(n: int = 40, bias: float = 0.0008, outlier: bool = False):
     """Base poses moving 2 cm per frame along x; consecutive RGB-D estimates biased by ``bias`` m, exact gap-6
     estimates, a wheel 10 % long with a loose noise model; optionally one gap estimate 10 cm off."""
     from stages.refine.config import WheelNoise
@@ -560,11 +560,11 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(
         T[0, 3] += 0.05
         return T
 
-    def misled_coarse(self, source, target, init):  # noqa: ANN001, ANN202
+    def misled_coarse(self, source, target, init):
         T = real_coarse(self, source, target, init)
         return off(T) if source.index == 2 and target.index == 3 else T
 
-    def misled_fine(self, source, target, init, full_resolution=True):  # noqa: ANN001, ANN202
+    def misled_fine(self, source, target, init, full_resolution=True):
         out = real_fine(self, source, target, init, full_resolution)
         return [off(T) for T in out] if source.index == 2 and target.index == 3 else out
 

@@ -32,7 +32,7 @@ def recording() -> dict[str, np.ndarray]:
     return {"gt": gt, "rgb": rgb, "depth": depth, "wheel": slipping_wheel(gt, 1.1)}
 
 
-def _refine(tmp_path: Path, raw: Path, **overrides: object):  # noqa: ANN202
+def _refine(tmp_path: Path, raw: Path, **overrides: object):
     config = RefineConfig(raw=str(raw), out=str(tmp_path / "poses.zarr"), **{**TINY, **overrides})
     return run(config).recordings[0]
 

@@ -38,12 +38,12 @@ def _messages(bag: Path) -> dict[str, list[tuple[int, object]]]:
 
 
 def _pose(msg: object) -> np.ndarray:
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation  # type: ignore[attr-defined]
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation  # type: ignore[attr-defined]  # rosbags messages are typed object
     return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [p.x, p.y, p.z])
 
 
 def _stamp(msg: object) -> int:
-    s = msg.header.stamp  # type: ignore[attr-defined]
+    s = msg.header.stamp  # type: ignore[attr-defined]  # rosbags messages are typed object
     return s.sec * 1_000_000_000 + s.nanosec
 
 
@@ -121,7 +121,7 @@ def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path)
     tf = {t.child_frame_id: t.transform for t in msgs[TOPICS["tf_static"]][0][1].transforms}
 
     def matrix(transform: object) -> np.ndarray:
-        t, q = transform.translation, transform.rotation  # type: ignore[attr-defined]
+        t, q = transform.translation, transform.rotation  # type: ignore[attr-defined]  # rosbags messages are typed object
         return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [t.x, t.y, t.z])
 
     T_base_camera = matrix(tf["camera_link"]) @ matrix(tf["camera_color_optical_frame"])
@@ -192,7 +192,7 @@ def test_published_calibration_is_off_by_the_configured_amount(tmp_path: Path) -
     tf = {t.child_frame_id: t.transform for t in msgs[TOPICS["tf_static"]][0][1].transforms}
 
     def matrix(transform: object) -> np.ndarray:
-        t, q = transform.translation, transform.rotation  # type: ignore[attr-defined]
+        t, q = transform.translation, transform.rotation  # type: ignore[attr-defined]  # rosbags messages are typed object
         return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [t.x, t.y, t.z])
 
     T_bag = matrix(tf["camera_link"]) @ matrix(tf["camera_color_optical_frame"])
@@ -280,7 +280,7 @@ def test_labelled_glare_saturates_only_labelled_frames_and_keeps_their_labels(tm
         assert (saturated & plant).any() and (saturated & ~plant).any()  # over plants and soil alike
     again, _ = _glare_run(tmp_path, "again", 1.0)
     other, _ = _glare_run(tmp_path, "other", 1.0, seed=1)
-    colours = lambda msgs: [bytes(m.data) for _, m in msgs[TOPICS["color"]]]  # noqa: E731
+    colours = lambda msgs: [bytes(m.data) for _, m in msgs[TOPICS["color"]]]  # noqa: E731  # a one-line local reader reads best as a lambda
     assert colours(again) == colours(glare) and colours(other) != colours(glare)
 
 

@@ -7,12 +7,12 @@ from typing import Any
 
 import matplotlib
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
+matplotlib.use("Agg")  # headless: must precede the pyplot import below
+import matplotlib.pyplot as plt  # noqa: E402  # after matplotlib.use, on purpose
+import numpy as np
+from numpy.typing import NDArray
 
-from stages.simulate.config import SimulateConfig  # noqa: E402
+from stages.simulate.config import SimulateConfig
 
 CLASS_COLOURS = {
     "field": np.array([[60, 40, 30], [40, 200, 60], [230, 60, 60]], dtype=np.uint8),

@@ -22,6 +22,7 @@ result says so: the report and the warnings carry it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +30,9 @@ from numpy.typing import NDArray
 from data_schema.geometry import invert
 from stages.refine.config import GraphConfig
 from stages.refine.noise import mahalanobis
+
+if TYPE_CHECKING:
+    import gtsam
 
 #: Sigma of a factor that only keeps the graph connected (m, rad): no information.
 DISCONNECTED_SIGMA = 10.0
@@ -79,7 +83,7 @@ def _consecutive_steps(data: GraphInput) -> NDArray[np.float64]:
     n = data.n_frames
     steps = np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
     w = data.wheel
-    have = np.isfinite(w).all(axis=(1, 2))
+    have = _finite_poses(w)
     for k in range(n - 1):
         if have[k] and have[k + 1]:
             steps[k] = invert(w[k]) @ w[k + 1]
@@ -106,18 +110,16 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     for k in range(n):
         values.insert(k, gtsam.Pose3(start[k]))
     graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(start[0]), gtsam.noiseModel.Isotropic.Sigma(6, ANCHOR_SIGMA)))
-    robust = _robust(gtsam, config)
+    robust = _robust(config)
     w = data.wheel
-    have = np.isfinite(w).all(axis=(1, 2))
+    have = _finite_poses(w)
     consecutive_estimate = np.zeros(max(n - 1, 0), bool)
     gaps = data.edges[:, 1] - data.edges[:, 0]
     consecutive_estimate[data.edges[(gaps == 1) & data.use, 0]] = True
     for k in range(n - 1):
         if have[k] and have[k + 1]:
             graph.add(
-                gtsam.BetweenFactorPose3(
-                    k, k + 1, gtsam.Pose3(invert(w[k]) @ w[k + 1]), _gaussian(gtsam, data.wheel_cov[k])
-                )
+                gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(invert(w[k]) @ w[k + 1]), _gaussian(data.wheel_cov[k]))
             )
         elif not consecutive_estimate[k]:
             graph.add(
@@ -129,13 +131,13 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
             T = np.eye(4)
             T[:3, :3] = data.gyro_rotation[k]
             sigma = np.array([data.gyro_sigma[k]] * 3 + [FREE_TRANSLATION_SIGMA] * 3)
-            gyro_noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
+            gyro_noise: gtsam.noiseModel.Base = gtsam.noiseModel.Diagonal.Sigmas(sigma)
             if robust is not None:  # a biased or saturated gyro must not override consistent images
                 gyro_noise = gtsam.noiseModel.Robust.Create(robust, gyro_noise)
             graph.add(gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(T), gyro_noise))
     for e in np.flatnonzero(data.use):
         i, j = int(data.edges[e, 0]), int(data.edges[e, 1])
-        noise = _gaussian(gtsam, data.measured_cov[e])
+        noise: gtsam.noiseModel.Base = _gaussian(data.measured_cov[e])
         if robust is not None:
             noise = gtsam.noiseModel.Robust.Create(robust, noise)
         graph.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(data.measured[e]), noise))
@@ -197,12 +199,21 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     )
 
 
-def _gaussian(gtsam, cov: NDArray[np.float64]):  # noqa: ANN001, ANN202 - gtsam types
+def _finite_poses(poses: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """``[n]``: whether each ``[4, 4]`` pose is finite (numpy types ``all`` over axes as array-or-scalar)."""
+    return cast(NDArray[np.bool_], np.isfinite(poses).all(axis=(1, 2)))
+
+
+def _gaussian(cov: NDArray[np.float64]) -> gtsam.noiseModel.Gaussian:
+    import gtsam
+
     sym = 0.5 * (cov + cov.T)
     return gtsam.noiseModel.Gaussian.Covariance(sym)
 
 
-def _robust(gtsam, config: GraphConfig):  # noqa: ANN001, ANN202
+def _robust(config: GraphConfig) -> gtsam.noiseModel.mEstimator.Base | None:
+    import gtsam
+
     if config.robust == "cauchy":
         return gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_k)
     if config.robust == "huber":

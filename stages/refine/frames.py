@@ -9,12 +9,17 @@ a sparse probe of camera points for the report's reprojection error.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from stages.refine.config import ICP_METHODS, PHOTOMETRIC_METHODS, RefineConfig
+
+if TYPE_CHECKING:
+    import open3d as o3d
+    import open3d.core as o3c
 
 #: Pixel stride of the probe points used for the report's reprojection error.
 PROBE_STRIDE = 16
@@ -31,11 +36,11 @@ class Frame:
     valid_depth: float  # fraction of pixels with depth in range
     texture: float  # mean |grey gradient| per pixel
     problem: str | None = None  # why the frame cannot be registered, if it cannot
-    rgbd: object | None = None  # open3d.t.geometry.RGBDImage at the coarse working resolution (1/downscale)
-    rgbd_full: object | None = None  # the same at full resolution (the fine stage), None when downscale is 1
-    depth_image: object | None = None  # open3d.t.geometry.Image of the full-resolution depth (information matrix)
-    cloud: object | None = None  # open3d.t.geometry.PointCloud with normals and colours (as ICP target)
-    source_cloud: object | None = None  # the same, voxel-downsampled (as ICP source)
+    rgbd: o3d.t.geometry.RGBDImage | None = None  # at the coarse working resolution (1/downscale)
+    rgbd_full: o3d.t.geometry.RGBDImage | None = None  # the same at full resolution (fine stage); None at downscale 1
+    depth_image: o3d.t.geometry.Image | None = None  # the full-resolution depth (information matrix)
+    cloud: o3d.t.geometry.PointCloud | None = None  # with normals and colours (as ICP target)
+    source_cloud: o3d.t.geometry.PointCloud | None = None  # the same, voxel-downsampled (as ICP source)
 
 
 def depth_metres(depth_mm: NDArray[np.uint16], config: RefineConfig) -> NDArray[np.float32]:
@@ -70,7 +75,8 @@ def remove_flying_pixels(depth: NDArray[np.float32], relative_jump: float) -> ND
 def to_grey(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
     """ITU-R 601 luma in 0..1 (the weights Open3D's RGBToGray uses)."""
     c = rgb.astype(np.float32) * np.float32(1 / 255)
-    return (0.299 * c[..., 0] + 0.587 * c[..., 1] + 0.114 * c[..., 2]).astype(np.float32)
+    grey: NDArray[np.float32] = (0.299 * c[..., 0] + 0.587 * c[..., 1] + 0.114 * c[..., 2]).astype(np.float32)
+    return grey
 
 
 def texture_of(grey: NDArray[np.float32]) -> float:
@@ -151,18 +157,24 @@ def _points(
     return np.stack([x, y, z], axis=-1)
 
 
-def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config: RefineConfig) -> None:
-    import open3d as o3d
+def as_tensor(array: NDArray[Any]) -> o3c.Tensor:
+    """``open3d.core.Tensor(array)``: a copy of ``array``, same dtype, on the CPU."""
     import open3d.core as o3c
 
+    return o3c.Tensor(array)  # type: ignore[call-overload]  # open3d's stub drops the defaults dtype=None, device=None
+
+
+def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config: RefineConfig) -> None:
+    import open3d as o3d
+
     colour = rgb.astype(np.float32) * np.float32(1 / 255)
-    frame.depth_image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.depth[..., None])))
+    frame.depth_image = o3d.t.geometry.Image(as_tensor(np.ascontiguousarray(frame.depth[..., None])))
     if config.method not in ICP_METHODS:
         c, d = block_reduce(colour, frame.depth, config.downscale, config.depth_edge, config.depth_noise)
-        image, depth_image = o3d.t.geometry.Image(o3c.Tensor(c)), o3d.t.geometry.Image(o3c.Tensor(d[..., None]))
+        image, depth_image = o3d.t.geometry.Image(as_tensor(c)), o3d.t.geometry.Image(as_tensor(d[..., None]))
         frame.rgbd = o3d.t.geometry.RGBDImage(image, depth_image)
         if config.downscale > 1 and config.fine_iterations:
-            frame.rgbd_full = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3c.Tensor(colour)), frame.depth_image)
+            frame.rgbd_full = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(as_tensor(colour)), frame.depth_image)
     if needs_clouds(config):
         points, normals, colours = grid_cloud(
             colour, frame.depth, camera, config.icp.block, config.depth_edge, config.depth_noise
@@ -171,14 +183,14 @@ def _attach_open3d(frame: Frame, rgb: NDArray[np.uint8], camera: Camera, config:
         if ok.sum() < 30:
             frame.problem = f"frame {frame.index} has too few depth points with normals for ICP ({int(ok.sum())})"
             return
-        frame.cloud = _cloud(o3d, o3c, points[ok], normals[ok], colours[ok])
+        frame.cloud = _cloud(points[ok], normals[ok], colours[ok])
         if config.icp.source_voxel > 0:  # metric thinning: as dense at 2.5 m as at 0.5 m
             frame.source_cloud = frame.cloud.voxel_down_sample(config.icp.source_voxel)
         else:
             step = config.icp.source_step
             sub = ok[::step, ::step]
             frame.source_cloud = _cloud(
-                o3d, o3c, points[::step, ::step][sub], normals[::step, ::step][sub], colours[::step, ::step][sub]
+                points[::step, ::step][sub], normals[::step, ::step][sub], colours[::step, ::step][sub]
             )
 
 
@@ -216,8 +228,12 @@ def grid_cloud(
     return P, N, c
 
 
-def _cloud(o3d, o3c, points, normals, colours):  # noqa: ANN001, ANN202 - open3d types
-    cloud = o3d.t.geometry.PointCloud(o3c.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
-    cloud.point.normals = o3c.Tensor(np.ascontiguousarray(normals, dtype=np.float32))
-    cloud.point.colors = o3c.Tensor(np.ascontiguousarray(colours, dtype=np.float32))
+def _cloud(
+    points: NDArray[np.float32], normals: NDArray[np.float32], colours: NDArray[np.float32]
+) -> o3d.t.geometry.PointCloud:
+    import open3d as o3d
+
+    cloud = o3d.t.geometry.PointCloud(as_tensor(np.ascontiguousarray(points, dtype=np.float32)))
+    cloud.point.normals = as_tensor(np.ascontiguousarray(normals, dtype=np.float32))
+    cloud.point.colors = as_tensor(np.ascontiguousarray(colours, dtype=np.float32))
     return cloud

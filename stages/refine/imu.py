@@ -22,7 +22,8 @@ class GyroTrack:
     orientation: Rotation
 
     def covers(self, stamp_ns: NDArray[np.int64]) -> NDArray[np.bool_]:
-        return (stamp_ns >= self.t_ns[0]) & (stamp_ns <= self.t_ns[-1])
+        covered: NDArray[np.bool_] = (stamp_ns >= self.t_ns[0]) & (stamp_ns <= self.t_ns[-1])
+        return covered
 
     def relative(self, stamp_i: NDArray[np.int64], stamp_j: NDArray[np.int64]) -> NDArray[np.float64]:
         """``R_base_i_base_j`` for each pair of stamps (inside the coverage), ``[n, 3, 3]``."""
@@ -31,7 +32,8 @@ class GyroTrack:
         clip = (rel[0], rel[-1])
         Ri = slerp(np.clip((stamp_i - self.t_ns[0]) * 1e-9, *clip))
         Rj = slerp(np.clip((stamp_j - self.t_ns[0]) * 1e-9, *clip))
-        return (Ri.inv() * Rj).as_matrix()
+        R_ij: NDArray[np.float64] = (Ri.inv() * Rj).as_matrix()
+        return R_ij
 
 
 def integrate_gyro(
@@ -67,4 +69,5 @@ def integrate_gyro(
 def camera_rotation(R_base_i_base_j: NDArray[np.float64], T_base_camera: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rotation part of ``T_cj_ci`` (paper Eq. 1) from the base rotation between the two frames."""
     R_e = T_base_camera[:3, :3]
-    return np.einsum("ji,njk,kl->nil", R_e, np.swapaxes(R_base_i_base_j, -1, -2), R_e)
+    R_cj_ci: NDArray[np.float64] = np.einsum("ji,njk,kl->nil", R_e, np.swapaxes(R_base_i_base_j, -1, -2), R_e)
+    return R_cj_ci

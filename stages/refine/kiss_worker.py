@@ -21,7 +21,10 @@ def main(job_path: str, out_path: str) -> int:
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
 
-    job = json.loads(open(job_path).read())
+    from data_schema.store import array_at, read
+
+    with open(job_path) as file:
+        job = json.loads(file.read())
     K = np.asarray(job["K"], dtype=np.float64)
     config = KISSConfig()
     config.data.max_range = job["max_range"]
@@ -32,7 +35,7 @@ def main(job_path: str, out_path: str) -> int:
     config.adaptive_threshold.min_motion_th = job["min_motion_th"]
     config.registration.max_num_threads = job.get("threads", 1)
     odometry = KissICP(config)
-    depth = zarr.open_group(job["raw"], mode="r")[job["recording"]]["depth"]
+    depth = array_at(zarr.open_group(job["raw"], mode="r"), f"{job['recording']}/depth")
     s = job["stride"]
     n = depth.shape[0]
     v, u = np.mgrid[0 : depth.shape[1] : s, 0 : depth.shape[2] : s]
@@ -41,7 +44,7 @@ def main(job_path: str, out_path: str) -> int:
     # motion is a far better prediction on a robot, so it replaces last_delta before each frame
     deltas = np.asarray(job["prior_deltas"], dtype=np.float64) if job.get("prior_deltas") else None
     for lo in range(0, n, BLOCK):
-        block = depth[lo : min(n, lo + BLOCK), ::s, ::s]
+        block = read(depth, (slice(lo, min(n, lo + BLOCK)), slice(None, None, s), slice(None, None, s)))
         for k, d_mm in enumerate(block):
             z = d_mm.astype(np.float64) * 1e-3
             keep = (z >= job["depth_min"]) & (z <= job["depth_trunc"])

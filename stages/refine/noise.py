@@ -8,6 +8,8 @@ covariance between frames rigidly attached to each other (camera <-> base throug
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -18,7 +20,7 @@ from stages.refine.config import ImuConfig, WheelNoise
 ROS_UNKNOWN = -1.0
 
 
-def adjoint(T: NDArray[np.float64]) -> NDArray[np.float64]:
+def adjoint(T: NDArray[np.floating[Any]]) -> NDArray[np.float64]:
     """Adjoint of a rigid transform in ``[rotation, translation]`` order: ``T Exp(x) inv(T) = Exp(Ad_T x)``."""
     R, t = T[:3, :3], T[:3, 3]
     skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])

@@ -13,12 +13,21 @@ outright on wide baselines ("Singular 6x6 linear system"), hence the full-resolu
 
 from __future__ import annotations
 
+from contextlib import suppress
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from stages.refine.config import ICP_METHODS, RefineConfig
-from stages.refine.frames import Frame
+from stages.refine.frames import Frame, as_tensor
+
+if TYPE_CHECKING:
+    import open3d as o3d
+    import open3d.core as o3c
+    from open3d.t.pipelines.odometry import OdometryConvergenceCriteria
+    from open3d.t.pipelines.registration import TransformationEstimation
 
 
 class EstimationFailed(Exception):
@@ -28,10 +37,8 @@ class EstimationFailed(Exception):
 class Estimator:
     def __init__(self, config: RefineConfig, camera: Camera):
         import open3d as o3d
-        import open3d.core as o3c
 
         self._o3d = o3d
-        self._o3c = o3c
         self.config = config
         od = o3d.t.pipelines.odometry
         self._method = {
@@ -44,8 +51,8 @@ class Estimator:
         self._loss = od.OdometryLossParams(
             config.depth_outlier_trunc, config.depth_huber_delta, config.intensity_huber_delta
         )
-        self._K = o3c.Tensor(camera.scaled(config.downscale))
-        self._K_full = o3c.Tensor(camera.K)
+        self._K = as_tensor(camera.scaled(config.downscale))
+        self._K_full = as_tensor(camera.K)
         reg = o3d.t.pipelines.registration
         change = config.icp.relative_change
         self._icp_criteria = reg.ICPConvergenceCriteria(change, change, config.icp.iterations)
@@ -58,6 +65,7 @@ class Estimator:
             if self.config.method in ICP_METHODS:
                 T = self._multi_scale_icp(source, target, init)
             else:
+                assert source.rgbd is not None and target.rgbd is not None, "a usable frame has its RGB-D image"
                 T = self._odometry(source.rgbd, target.rgbd, self._K, init, self._criteria)
         except RuntimeError as exc:  # Open3D's LogError: e.g. "Singular 6x6 linear system detected"
             raise EstimationFailed(_first_line(exc)) from None
@@ -83,12 +91,10 @@ class Estimator:
             except (RuntimeError, EstimationFailed):
                 T = init
         if self.config.method not in ICP_METHODS and self.config.polish and source.source_cloud is not None:
-            try:
+            with suppress(RuntimeError, EstimationFailed):
                 out.append(
                     _finite(self._icp(source, target, T, self._point_to_plane, self.config.icp.max_correspondence))
                 )
-            except (RuntimeError, EstimationFailed):
-                pass
         return out
 
     def geometric(self, source: Frame, target: Frame, init: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -109,16 +115,20 @@ class Estimator:
         block-averaged depth: it is normalised per correspondence later, so the resolution changes its shape
         little and its cost 16-fold (~2 ms instead of ~26 ms at 640x480)."""
         od = self._o3d.t.pipelines.odometry
-        coarse = source.rgbd is not None and target.rgbd is not None
-        src = source.rgbd.depth if coarse else source.depth_image
-        dst = target.rgbd.depth if coarse else target.depth_image
+        src: o3d.t.geometry.Image | None
+        dst: o3d.t.geometry.Image | None
+        if source.rgbd is not None and target.rgbd is not None:
+            src, dst, K = source.rgbd.depth, target.rgbd.depth, self._K
+        else:
+            src, dst, K = source.depth_image, target.depth_image, self._K_full
+        assert src is not None and dst is not None, "a usable frame has its depth image"
         try:
-            info = (
+            info: NDArray[np.float64] = (
                 od.compute_odometry_information_matrix(
                     src,
                     dst,
-                    self._K if coarse else self._K_full,
-                    self._o3c.Tensor(T),
+                    K,
+                    as_tensor(T),
                     self.config.gate.inlier_depth,
                     1.0,
                     self.config.depth_trunc,
@@ -130,40 +140,51 @@ class Estimator:
             return np.zeros((6, 6))
         return info if np.isfinite(info).all() else np.zeros((6, 6))
 
-    def _odometry(self, source, target, K, init: NDArray[np.float64], criteria) -> NDArray[np.float64]:  # noqa: ANN001
+    def _odometry(
+        self,
+        source: o3d.t.geometry.RGBDImage,
+        target: o3d.t.geometry.RGBDImage,
+        K: o3c.Tensor,
+        init: NDArray[np.float64],
+        criteria: list[OdometryConvergenceCriteria],
+    ) -> NDArray[np.float64]:
         od = self._o3d.t.pipelines.odometry
         result = od.rgbd_odometry_multi_scale(
             source,
             target,
             K,
-            self._o3c.Tensor(init),
+            as_tensor(init),
             depth_scale=1.0,
             depth_max=self.config.depth_trunc,
             criteria_list=criteria,
             method=self._method,
             params=self._loss,
         )
-        return result.transformation.numpy().astype(np.float64)
+        return _matrix(result.transformation)
 
     def _icp(
         self,
         source: Frame,
         target: Frame,
         init: NDArray[np.float64],
-        estimation,  # noqa: ANN001
+        estimation: TransformationEstimation,
         distance: float,
     ) -> NDArray[np.float64]:
         reg = self._o3d.t.pipelines.registration
-        result = reg.icp(
-            source.source_cloud, target.cloud, distance, self._o3c.Tensor(init), estimation, self._icp_criteria
-        )
-        if int(result.fitness * len(source.source_cloud.point.positions)) < 6:
+        source_cloud, target_cloud = source.source_cloud, target.cloud
+        assert source_cloud is not None and target_cloud is not None, "ICP runs only on frames with point clouds"
+        result = reg.icp(source_cloud, target_cloud, distance, as_tensor(init), estimation, self._icp_criteria)
+        if int(result.fitness * len(source_cloud.point.positions)) < 6:
             raise EstimationFailed("ICP found fewer than 6 correspondences")
-        return result.transformation.numpy().astype(np.float64)
+        return _matrix(result.transformation)
 
     def _multi_scale_icp(
-        self, source: Frame, target: Frame, init: NDArray[np.float64], estimation=None
-    ) -> NDArray[np.float64]:  # noqa: ANN001
+        self,
+        source: Frame,
+        target: Frame,
+        init: NDArray[np.float64],
+        estimation: TransformationEstimation | None = None,
+    ) -> NDArray[np.float64]:
         """Coarse-to-fine ICP (correspondences within 4x, 2x, 1x the distance) so that the wheel's slip errors lie
         inside the basin."""
         if source.source_cloud is None or target.cloud is None:
@@ -176,10 +197,16 @@ class Estimator:
         for scale in (4.0, 2.0):
             src = source.source_cloud.voxel_down_sample(d * scale / 2)
             dst = target.cloud.voxel_down_sample(d * scale / 4)
-            result = reg.icp(src, dst, d * scale, self._o3c.Tensor(T), estimation, self._icp_criteria)
+            result = reg.icp(src, dst, d * scale, as_tensor(T), estimation, self._icp_criteria)
             if result.fitness > 0:
-                T = result.transformation.numpy().astype(np.float64)
+                T = _matrix(result.transformation)
         return self._icp(source, target, T, estimation, d)
+
+
+def _matrix(transformation: o3c.Tensor) -> NDArray[np.float64]:
+    """An Open3D result's transformation as a float64 numpy matrix."""
+    T: NDArray[np.float64] = transformation.numpy().astype(np.float64)
+    return T
 
 
 def _finite(T: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -3,20 +3,23 @@
 For each edge the core reads like the method: initial guesses (the prior from wheel + gyro, Eq. 1, and
 constant velocity, identity, the chained estimates) -> coarse estimate from each, the best by the image
 cost -> full-resolution stages -> covariance from the information matrices -> pre-filter against the
-prior's noise model -> record. Fusion (the factor graph) happens once per recording, in ``run``. A job reads its frames from the raw store
-itself (read-only), so only small arrays travel between processes.
+prior's noise model -> record. Fusion (the factor graph) happens once per recording, in ``run``. A job reads
+its frames from the raw store itself (read-only), so only small arrays travel between processes.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from data_schema.geometry import invert
+from data_schema.store import array_at, read
 from stages.refine.config import PHOTOMETRIC_METHODS, RefineConfig
 from stages.refine.frames import Frame, build_frame
 from stages.refine.information import estimate_covariance, photometric_information
@@ -31,6 +34,9 @@ from stages.refine.quality import (
     deviation,
     quality,
 )
+
+if TYPE_CHECKING:
+    from stages.refine.open3d_backend import Estimator
 
 
 @dataclass(frozen=True)
@@ -127,8 +133,8 @@ def _estimate_edge(
     job: ChunkJob,
     e: int,
     frames: dict[int, Frame],
-    estimator,
-    accepted: dict[int, NDArray[np.float64]],  # noqa: ANN001
+    estimator: Estimator,
+    accepted: dict[int, NDArray[np.float64]],
     out: ChunkResult,
 ) -> None:
     """initial guesses (prior, constant velocity, identity, chain) -> coarse stage from each, keep the best by the
@@ -194,7 +200,7 @@ def _estimate_edge(
 
 
 def _starts(
-    names: list[str], prior: NDArray[np.float64], accepted: dict[int, NDArray[np.float64]], i: int, j: int
+    names: Sequence[str], prior: NDArray[np.float64], accepted: dict[int, NDArray[np.float64]], i: int, j: int
 ) -> list[NDArray[np.float64]]:
     """The distinct initial guesses of one pair (two closer than 1 mm and 0.05 deg count once)."""
     starts: list[NDArray[np.float64]] = []
@@ -222,11 +228,11 @@ def _distinct(T: NDArray[np.float64], S: NDArray[np.float64]) -> bool:
 
 
 def _covariance(
-    estimator,
+    estimator: Estimator,
     src: Frame,
     dst: Frame,
     T: NDArray[np.float64],
-    q: Quality,  # noqa: ANN001
+    q: Quality,
     K: NDArray[np.float64],
     config: RefineConfig,
 ) -> NDArray[np.float64] | None:
@@ -269,9 +275,10 @@ def _chain(accepted: dict[int, NDArray[np.float64]], i: int, j: int) -> NDArray[
 def _load_frames(job: ChunkJob) -> dict[int, Frame]:
     import zarr
 
-    group = zarr.open_group(job.raw, mode="r")[job.recording]
-    rgb = group["rgb"][job.first : job.last + 1]
-    depth = group["depth"][job.first : job.last + 1]
+    root = zarr.open_group(job.raw, mode="r")
+    frames = slice(job.first, job.last + 1)
+    rgb = read(array_at(root, f"{job.recording}/rgb"), frames)
+    depth = read(array_at(root, f"{job.recording}/depth"), frames)
     return {
         job.first + k: build_frame(job.first + k, rgb[k], depth[k], job.camera, job.config) for k in range(len(rgb))
     }

@@ -93,9 +93,9 @@ def decide(q_est: Quality, q_prior: Quality, distance: float, gate: GateConfig, 
     """The pre-filter: REFINED, or the reason for leaving the estimate out of the graph.
 
     Low fitness (overlap) rejects only where the prior overlaps better: on a wide baseline the true motion may
-    leave little overlap. ``distance`` is the Mahalanobis distance of the estimate from the prior under the prior's (and the
-    estimate's) noise model; beyond the chi-square bound of ``gate.prior_tail`` (6 dof) the estimate is a
-    gross failure. ``use_prior=False`` (no wheel odometry for this pair) skips the comparisons with the
+    leave little overlap. ``distance`` is the Mahalanobis distance of the estimate from the prior under the
+    prior's (and the estimate's) noise model; beyond the chi-square bound of ``gate.prior_tail`` (6 dof) the
+    estimate is a gross failure. ``use_prior=False`` (no wheel odometry for this pair) skips the comparisons with the
     prior: only the estimate's own fitness decides.
     """
     if not np.isfinite(q_est.cost):
@@ -113,7 +113,8 @@ def decide(q_est: Quality, q_prior: Quality, distance: float, gate: GateConfig, 
 
 
 def prior_bound(tail: float) -> float:
-    """Mahalanobis distance (6 dof) exceeded with probability ``tail`` by an estimate the prior's noise model explains."""
+    """Mahalanobis distance (6 dof) exceeded with probability ``tail`` by an estimate the prior's noise model
+    explains."""
     from scipy.stats import chi2
 
     return float(np.sqrt(chi2.isf(tail, 6)))

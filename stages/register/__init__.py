@@ -1,9 +1,9 @@
 """croptrail register: raw + poses + sequences -> registration.zarr (cached shift matrices Δ and target depth)."""
 
-from stages.register.config import POSE_SOURCES, RegisterConfig
+from stages.register.config import RegisterConfig
 from stages.register.errors import RegisterError
 from stages.register.run import RegisterSummary, run
 
 Config = RegisterConfig
 
-__all__ = ["POSE_SOURCES", "Config", "RegisterConfig", "RegisterError", "RegisterSummary", "run"]
+__all__ = ["Config", "RegisterConfig", "RegisterError", "RegisterSummary", "run"]

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from data_schema.spec import SHIFT_INVALID
-from data_schema.store import StoreWriter
+from data_schema.store import StoreWriter, ZArray, array_at, read
 from models.registration import STATIC_TOLERANCE, compute_shift, relative_camera_motion
 from stages.register.errors import RegisterError
 
@@ -73,8 +73,8 @@ def register_shard(job: ShardJob) -> ShardResult:
         name = job.recordings[int(r)]
         rows = np.flatnonzero(job.recording == r)
         pairs = [(int(s), p, int(job.frames[s, p]), int(job.frames[s, p + 1])) for s in rows for p in range(length - 1)]
-        depth_m = _load_depth(raw[name]["depth"], sorted({i for _, _, i, _ in pairs}), job, name, rows)
-        trajectory = torch.from_numpy(np.asarray(poses[name][job.source][:], dtype=np.float64))
+        depth_m = _load_depth(array_at(raw, f"{name}/depth"), sorted({i for _, _, i, _ in pairs}), job, name, rows)
+        trajectory = torch.from_numpy(np.asarray(read(array_at(poses, f"{name}/{job.source}")), dtype=np.float64))
         camera = job.cameras[name]
         K = torch.tensor(camera.K, dtype=torch.float64, device=device)
         E = torch.tensor(camera.T_base_camera, dtype=torch.float64)
@@ -92,9 +92,9 @@ def register_shard(job: ShardJob) -> ShardResult:
                 torch.from_numpy(depth[row, p]).copy_(mm[k])
                 valid[row, p] = float(fraction[k])
     writer = StoreWriter.attach(job.store_path, "registration")
-    group = writer.root[f"{job.source}/{job.spacing}"]
-    group["shift"][job.lo : job.hi] = shift
-    group["target_depth"][job.lo : job.hi] = depth
+    prefix = f"{job.source}/{job.spacing}"
+    array_at(writer.root, f"{prefix}/shift")[job.lo : job.hi] = shift
+    array_at(writer.root, f"{prefix}/target_depth")[job.lo : job.hi] = depth
     pairs_done = n * (length - 1)
     return ShardResult(
         job.source, job.spacing, job.lo, job.hi, valid, pairs_done, static, time.perf_counter() - started
@@ -114,15 +114,15 @@ def _encode(shift: torch.Tensor, z: torch.Tensor, scale: float) -> tuple[torch.T
 
 
 def _load_depth(
-    array: zarr.Array, frames: list[int], job: ShardJob, name: str, rows: NDArray[np.int64]
+    array: ZArray, frames: list[int], job: ShardJob, name: str, rows: NDArray[np.int64]
 ) -> dict[int, NDArray[np.float32]]:
     """Depth in metres of the given frames; one slice read when they are dense, frame by frame otherwise."""
     lo, hi = frames[0], frames[-1] + 1
     if hi - lo <= 2 * len(frames):
-        block = np.asarray(array[lo:hi])
+        block = read(array, slice(lo, hi))
         images = {f: block[f - lo] for f in frames}
     else:
-        images = {f: np.asarray(array[f]) for f in frames}
+        images = {f: read(array, f) for f in frames}
     out = {}
     for f, mm in images.items():
         if not mm.any():

@@ -48,3 +48,7 @@ def build_app(commands: Sequence[Callable[..., Any]] = COMMANDS) -> typer.Typer:
 
 #: The entry point of pyproject's ``croptrail`` script.
 app = build_app()
+
+
+if __name__ == "__main__":  # python -m pipeline.cli, as the croptrail script
+    app()

@@ -129,6 +129,17 @@ evaluate:
   threads: 1                      # see train.threads
   panels: 3                       # eval samples in the qualitative figure (Fig. 5 style)
 
+predict:
+  # `croptrail predict`: a trained model over recordings frame by frame, its state carried (one frame in, one label
+  # map out) -> predictions.zarr [+ --mcap overlay for Foxglove, --video]. --model, --raw [--poses] or --bag, and
+  # --out name what runs on what (the DVC stage passes them per preset); a bag is extracted (and refined) with the
+  # extract and refine sections above.
+  odometry: null                  # pose source of Δ for ST models: refined | wheel | gt | kiss_icp | none (identity Δ,
+                                  # with a warning); null = the one the model was trained with
+  device: auto                    # auto | cpu | cuda
+  size: null                      # network input [W, H]; null = the model's training size (model.json)
+  threads: 1                      # see train.threads
+
 study:
   # The registration mechanism check (issue 12 part 5; `croptrail study`, stages/study): its own small pipeline under
   # data/study/<preset>/ with glare patches on the labelled frames only (labels keep the true class underneath);

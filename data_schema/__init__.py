@@ -7,6 +7,13 @@ from data_schema.attrs import AttrsModel
 from data_schema.camera import Camera
 from data_schema.errors import CroptrailError, GeometryError, StoreError
 from data_schema.poses import FusionInfo, KissIcpInfo, PosesAttrs, PosesRecording, PosesStore
+from data_schema.predictions import (
+    PredictedModel,
+    PredictionsAttrs,
+    PredictionsRecording,
+    PredictionsRootAttrs,
+    PredictionsStore,
+)
 from data_schema.raw import ImuStream, RawAttrs, RawRecording, RawStore, Streams, WheelStream
 from data_schema.registration import (
     RegistrationAttrs,
@@ -49,6 +56,11 @@ __all__ = [
     "PosesAttrs",
     "PosesRecording",
     "PosesStore",
+    "PredictedModel",
+    "PredictionsAttrs",
+    "PredictionsRecording",
+    "PredictionsRootAttrs",
+    "PredictionsStore",
     "RawAttrs",
     "RawRecording",
     "RawStore",

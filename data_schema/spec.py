@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 #: Version of each store layout. Bump it when a layout changes incompatibly; readers refuse others.
 #: raw and poses 2: the 4x4 pose dims were renamed ("4", "4") -> ("pose_row", "pose_col").
 #: poses 3: the factor graph: per-pair covariance sigmas, Mahalanobis distance from the prior, robust weight.
-SCHEMA_VERSIONS: dict[str, int] = {"raw": 2, "poses": 3, "sequences": 1, "registration": 1}
+SCHEMA_VERSIONS: dict[str, int] = {"raw": 2, "poses": 3, "sequences": 1, "registration": 1, "predictions": 1}
 
 #: Stage that writes each kind, named in errors so the user knows what to re-run.
 WRITER_STAGE: dict[str, str] = {
@@ -19,6 +19,7 @@ WRITER_STAGE: dict[str, str] = {
     "poses": "croptrail refine",
     "sequences": "croptrail sequences",
     "registration": "croptrail register",
+    "predictions": "croptrail predict",
 }
 
 #: Dimensions that are image axes: arrays with both are chunked one frame per chunk and sharded.
@@ -418,7 +419,47 @@ REGISTRATION = StoreSpec(
     },
 )
 
-SPECS: dict[str, StoreSpec] = {spec.kind: spec for spec in (RAW, POSES, SEQUENCES, REGISTRATION)}
+#: ``predictions.zarr/<recording>/confidence``: probability = stored value / CONFIDENCE_SCALE.
+CONFIDENCE_SCALE = 255
+
+PREDICTIONS = StoreSpec(
+    kind="predictions",
+    levels=("recording",),
+    description=(
+        "A trained model's label map and confidence for every frame of every recording, predicted in time order "
+        "with the model's state carried from frame to frame (`croptrail predict`), at the network's input size "
+        "(group attr `image_size`, width x height). Root attr `model`: which trained folder and checkpoint made them."
+    ),
+    arrays=(
+        ArraySpec(
+            "stamp_ns", ("frame",), "int64", "ns", description="camera stamps of the source frames, as in raw.zarr"
+        ),
+        ArraySpec(
+            "label",
+            ("frame", "y", "x"),
+            "uint8",
+            None,
+            description="predicted class ids (argmax of the logits), indices into the group attr `class_names`",
+        ),
+        ArraySpec(
+            "confidence",
+            ("frame", "y", "x"),
+            "uint8",
+            None,
+            description="max softmax probability, quantised: probability = stored value / 255 (rounded to nearest)",
+        ),
+    ),
+    group_attrs=("class_names", "image_size", "frames", "pose_source"),
+    root_attrs=("model",),
+    extra={
+        "group attrs also written": "source_size (camera width x height), invalid_pairs (frame pairs without a "
+        "usable pose: Δ all invalid)",
+        "root attrs": "model: name, experiment, preset, folder, checkpoint, checkpoint_sha256, size, mode",
+        "provenance": "attrs['croptrail']['extract_run'] and the inputs' fingerprints (data_schema.provenance)",
+    },
+)
+
+SPECS: dict[str, StoreSpec] = {spec.kind: spec for spec in (RAW, POSES, SEQUENCES, REGISTRATION, PREDICTIONS)}
 
 
 def spec_for(kind: str) -> StoreSpec:

@@ -17,6 +17,7 @@ from pipeline.app import new_app
 from pipeline.cli_evaluate import evaluate
 from pipeline.cli_extract import extract
 from pipeline.cli_info import info
+from pipeline.cli_predict import predict
 from pipeline.cli_refine import refine
 from pipeline.cli_register import register
 from pipeline.cli_sequences import sequences
@@ -34,6 +35,7 @@ COMMANDS: tuple[Callable[..., Any], ...] = (
     refine,
     train,
     evaluate,
+    predict,
     study,
 )
 

@@ -27,6 +27,7 @@ SECTIONS: dict[str, str] = {
     "refine": "stages.refine.config:RefineConfig",
     "train": "stages.train.config:TrainConfig",
     "evaluate": "stages.evaluate.config:EvaluateConfig",
+    "predict": "stages.predict.config:PredictConfig",
     "study": "stages.study.config:StudyConfig",
 }
 

@@ -111,15 +111,36 @@ def write_registration(path: Path) -> Path:
     return path
 
 
+def write_predictions(path: Path) -> Path:
+    from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
+
+    model = PredictedModel("unet", "checkpoints/unet", "best.ckpt", "0123456789abcdef", [WIDTH, HEIGHT])
+    with create_store(path, "predictions", root_attrs=PredictionsRootAttrs(model)) as writer:
+        group = writer.group(
+            "rec0", attrs=PredictionsAttrs(["soil", "crop", "weed"], [WIDTH, HEIGHT], FRAMES, pose_source=None)
+        )
+        writer.write_array(group, "stamp_ns", _stamps(FRAMES))
+        writer.write_array(group, "label", np.zeros((FRAMES, HEIGHT, WIDTH), np.uint8))
+        writer.write_array(group, "confidence", np.full((FRAMES, HEIGHT, WIDTH), 255, np.uint8))
+    return path
+
+
 WRITERS: dict[str, Callable[[Path], Path]] = {
     "raw": write_raw,
     "poses": write_poses,
     "sequences": write_sequences,
     "registration": write_registration,
+    "predictions": write_predictions,
 }
 
 #: The leaf group each builder writes (checked by the store and CLI tests).
-FIRST_GROUP = {"raw": "rec0", "poses": "rec0", "sequences": "random", "registration": "wheel/regular"}
+FIRST_GROUP = {
+    "raw": "rec0",
+    "poses": "rec0",
+    "sequences": "random",
+    "registration": "wheel/regular",
+    "predictions": "rec0",
+}
 
 
 @pytest.fixture

@@ -16,8 +16,8 @@ from pipeline.cli import COMMANDS, app, build_app
 from pipeline.context import stage_context
 from stages.runtime import InlineExecutor, InputStores, NullProgress, StageContext, input_stores, preset_store
 
-STAGES = ("simulate", "extract", "refine", "sequences", "register", "train", "evaluate", "study")
-HELP_ORDER = ["info", "simulate", "extract", "sequences", "register", "refine", "train", "evaluate", "study"]
+STAGES = ("simulate", "extract", "refine", "sequences", "register", "train", "evaluate", "predict", "study")
+HELP_ORDER = ["info", "simulate", "extract", "sequences", "register", "refine", "train", "evaluate", "predict", "study"]
 
 
 # ------------------------------------------------------------------------------------------ run(config, ctx)

@@ -1,0 +1,86 @@
+"""``croptrail predict``: a trained model over recordings, streaming, into predictions.zarr (+ overlay MCAP, video)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from pipeline.app import ParamsOption, friendly_errors
+from pipeline.cli_train import parse_size
+from pipeline.context import stage_context
+from pipeline.params import read_params, stage_config
+from pipeline.progress import stderr_console
+
+
+@friendly_errors
+def predict(
+    model: Annotated[
+        str | None, typer.Option(help="Trained folder, e.g. checkpoints/field/st-atte-random-refined/seed0.")
+    ] = None,
+    bag: Annotated[
+        str | None, typer.Option(help="Bag (file, ROS2 folder, .mcap, folder of bags): extracted to temporaries.")
+    ] = None,
+    raw: Annotated[str | None, typer.Option(help="raw.zarr to predict on (instead of --bag).")] = None,
+    poses: Annotated[str | None, typer.Option(help="poses.zarr of --raw (refined / kiss_icp / gt Δ).")] = None,
+    out: Annotated[str | None, typer.Option(help="Output predictions.zarr.")] = None,
+    mcap: Annotated[str | None, typer.Option(help="Overlay MCAP for Foxglove (label, overlay, camera info).")] = None,
+    video: Annotated[str | None, typer.Option(help="Overlay video (H.264): RGB | prediction | confidence.")] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(help="Pose source of Δ for ST models: refined | wheel | gt | kiss_icp | none (default: trained)."),
+    ] = None,
+    device: Annotated[str | None, typer.Option(help="auto | cpu | cuda")] = None,
+    size: Annotated[
+        str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (default: the model's).")
+    ] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    params: ParamsOption = None,
+) -> None:
+    """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
+    from stages import predict as stage
+
+    overrides: dict[str, Any] = {
+        "model": model,
+        "bag": bag,
+        "raw": raw,
+        "poses": poses,
+        "out": out,
+        "mcap": mcap,
+        "video": video,
+        "odometry": odometry,
+        "device": device,
+        "size": parse_size(size),
+        "threads": threads,
+    }
+    values, _ = read_params(params)
+    section = values.get("predict") or {}
+    for name in ("extract", "refine"):  # a bag is extracted and refined with the pipeline's own parameters
+        if bag is not None and name not in section and values.get(name):
+            overrides[name] = dict(values[name])
+    config = stage_config("predict", stage.PredictConfig, params, overrides)
+    with stage_context(workers=None if bag is not None else 1) as ctx:  # the model runs in this process
+        summary = stage.run(config, ctx)
+    table = Table(title=escape(f"{summary.model_name} ({summary.model}) on {summary.device} -> {summary.out}"))
+    for column in ("recording", "frames", "frames/s", "Δ ms/frame", "pairs without pose"):
+        table.add_column(column)
+    for r in summary.recordings:
+        table.add_row(
+            r.name,
+            str(r.frames),
+            f"{r.frames_per_second:.1f}",
+            f"{1000 * r.registration_seconds / max(1, r.frames):.1f}",
+            str(r.invalid_pairs) if summary.pose_source is not None else "-",
+        )
+    stderr_console.print(table)
+    source = "no Δ" if summary.pose_source is None else f"Δ from {summary.pose_source}"
+    stderr_console.print(
+        f"  {summary.frames} frame(s) at {summary.size[0]}x{summary.size[1]}, {source}, "
+        f"{summary.frames_per_second:.1f} frames/s in {summary.seconds:.0f} s"
+        + "".join(f"; {p}" for p in (summary.mcap, summary.video) if p),
+        highlight=False,
+    )
+    for note in summary.warnings:
+        stderr_console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)

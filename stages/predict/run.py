@@ -1,0 +1,498 @@
+"""The predict stage: a trained folder + recordings -> predictions.zarr (+ an overlay MCAP, an overlay video).
+
+Every frame of every recording runs through the model in time order, one frame in and one label map out, with the
+model's state carried from frame to frame (:mod:`stages.predict.stream`). ST models register the carried state
+with Δ computed on the fly from the chosen pose source (``odometry``: the model's training one by default;
+``none``: identity Δ, with a warning). A bag is extracted to a temporary raw store first and, when Δ needs the
+refined (or kiss-icp) trajectory, refined to a temporary poses store; both are removed afterwards, also on error.
+
+Every check runs before the first frame is predicted; the store is written under a temporary name and renamed into
+place (``create_store``), the MCAP and the video beside themselves and renamed after it, so a failed run leaves
+nothing behind (and earlier outputs intact).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from pydantic import BaseModel, ValidationError
+from torch import nn
+
+from data_schema.camera import Camera
+from data_schema.poses import PosesStore
+from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
+from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
+from data_schema.raw import RawRecording, RawStore
+from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
+from models.trained import check_classes, check_input_size, is_registered, load_trained
+from stages.extract import ExtractConfig
+from stages.extract import run as extract
+from stages.predict.config import PredictConfig
+from stages.predict.errors import PredictError
+from stages.predict.stream import DeltaSource, StreamStats, stream_recording
+from stages.refine import RefineConfig
+from stages.refine import run as refine
+from stages.runtime import StageContext
+
+#: Pose sources that only a poses store holds: a bag is refined for them.
+REFINED_SOURCES = ("refined", "kiss_icp")
+
+
+@dataclass
+class RecordingPrediction:
+    name: str
+    frames: int
+    seconds: float
+    #: time spent computing Δ, a part of ``seconds``
+    registration_seconds: float
+    invalid_pairs: int
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+@dataclass
+class PredictSummary:
+    out: str
+    mcap: str | None
+    video: str | None
+    model: str
+    model_name: str
+    #: pose source of Δ (None: the model takes no Δ; "none": identity Δ)
+    pose_source: str | None
+    device: str
+    size: tuple[int, int]
+    recordings: list[RecordingPrediction]
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def frames(self) -> int:
+        return sum(r.frames for r in self.recordings)
+
+    @property
+    def frames_per_second(self) -> float:
+        """Streaming rate over every recording (Δ included; store and overlay writes included)."""
+        seconds = sum(r.seconds for r in self.recordings)
+        return self.frames / seconds if seconds > 0 else float("inf")
+
+    @property
+    def registration_ms_per_frame(self) -> float:
+        return 1000 * sum(r.registration_seconds for r in self.recordings) / max(1, self.frames)
+
+
+class OverlayWriter(Protocol):
+    def add(
+        self, stamp_ns: int, rgb: NDArray[np.uint8], label: NDArray[np.uint8], confidence: NDArray[np.uint8]
+    ) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummary:
+    ctx = ctx or StageContext.inline()
+    started = time.perf_counter()
+    notes: list[str] = []
+    model_folder, out = _check_request(config)
+    device = _device(ctx.device if config.device == "auto" else config.device)
+    network, meta = load_trained(model_folder, device, config.checkpoint)  # a TrainedModelError says what to do
+    model_name = str(meta["model"])
+    size = _size(config, meta, network, model_folder)
+    source = _pose_source(config, meta, model_name, notes)
+    for note in notes:
+        ctx.progress.log(f"warning: {note}")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    identity = PredictedModel(
+        name=model_name,
+        folder=str(model_folder),
+        checkpoint=config.checkpoint,
+        checkpoint_sha256=_sha256(model_folder / config.checkpoint),
+        size=[size[0], size[1]],
+        experiment=meta.get("experiment"),
+        preset=meta.get("preset"),
+    )
+    overlay_files: list[tuple[Path, Path]] = []  # (temporary, destination), renamed once the store is in place
+    results: list[RecordingPrediction] = []
+    try:
+        with (
+            create_store(out, "predictions", root_attrs=PredictionsRootAttrs(identity)) as writer,
+            _inputs(config, out, source, ctx) as (raw_path, poses_path),
+        ):
+            raw = RawStore.open(raw_path)
+            poses = PosesStore.open(poses_path) if poses_path is not None else None
+            extract_run = require_same_extract_run(raw.store, *([poses.store] if poses is not None else []))
+            recordings = raw.recordings()
+            more = _check_recordings(model_folder, meta, raw, recordings, size, source)
+            for note in more:
+                ctx.progress.log(f"warning: {note}")
+            notes += more
+            trajectories = {
+                r.name: _trajectory(r, poses, source, raw.path, model_name) for r in recordings if source is not None
+            }
+            inputs = provenance_inputs(raw=raw.store, **({"poses": poses.store} if poses is not None else {}))
+            if config.bag is not None:
+                inputs = {"bag": {"path": config.bag}, **{k: {**v, "path": "(temporary)"} for k, v in inputs.items()}}
+            writer.add_provenance(
+                config=config.model_dump(mode="json"), inputs=inputs, **{EXTRACT_RUN_KEY: extract_run}
+            )
+            classes = [str(c) for c in meta["classes"]]
+            overlays = _open_overlays(config, classes, recordings[0].camera, overlay_files)
+            try:
+                for recording in recordings:
+                    results.append(
+                        _predict_recording(
+                            writer,
+                            network,
+                            model_name,
+                            recording,
+                            trajectories,
+                            source,
+                            classes,
+                            size,
+                            device,
+                            overlays,
+                            ctx,
+                        )
+                    )
+            finally:
+                for overlay in overlays:
+                    overlay.close()
+        for tmp, dest in overlay_files:
+            os.replace(tmp, dest)
+    finally:
+        for tmp, _ in overlay_files:
+            if tmp.exists():
+                tmp.unlink()
+    return PredictSummary(
+        out=str(out),
+        mcap=config.mcap,
+        video=config.video,
+        model=str(model_folder),
+        model_name=model_name,
+        pose_source=source,
+        device=str(device),
+        size=size,
+        recordings=results,
+        seconds=time.perf_counter() - started,
+        warnings=notes,
+    )
+
+
+# ------------------------------------------------------------------------------------------------- checks
+
+
+def _check_request(config: PredictConfig) -> tuple[Path, Path]:
+    if config.model is None:
+        raise PredictError(
+            "no model given: pass --model <trained folder> (a `croptrail train` output holding model.json and "
+            "best.ckpt, e.g. checkpoints/field/st-atte-random-refined/seed0). Nothing was written."
+        )
+    if (config.raw is None) == (config.bag is None):
+        raise PredictError(
+            "give the recordings to predict on either as --raw raw.zarr [--poses poses.zarr] or as --bag PATH"
+            + (", not both" if config.raw is not None else "")
+            + ". Nothing was written."
+        )
+    if config.bag is not None and config.poses is not None:
+        raise PredictError(
+            "--poses goes with --raw: a bag is extracted and (for the refined trajectory) refined into temporaries "
+            "of its own. Drop --poses, or extract and refine the bag yourself and pass --raw and --poses."
+        )
+    if config.out is None:
+        raise PredictError("no output given: pass --out predictions.zarr. Nothing was written.")
+    for flag, path in (("--mcap", config.mcap), ("--video", config.video)):
+        if path is not None and Path(path).is_dir():
+            raise PredictError(f"{flag} {path} is a directory; name the file to write. Nothing was written.")
+    if config.mcap is not None and config.mcap == config.video:
+        raise PredictError(f"--mcap and --video both name {config.mcap}; give each its own file.")
+    return Path(config.model), Path(config.out)
+
+
+def _device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise PredictError("device 'cuda' was asked for, but torch sees no CUDA GPU here. Use --device cpu (or auto).")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def _size(config: PredictConfig, meta: dict[str, Any], network: nn.Module, folder: Path) -> tuple[int, int]:
+    if config.size is not None:
+        size = (int(config.size[0]), int(config.size[1]))
+    elif isinstance(meta.get("size"), list) and len(meta["size"]) == 2:
+        size = (int(meta["size"][0]), int(meta["size"][1]))
+    else:
+        raise PredictError(f"{folder}/model.json records no input size; pass --size WIDTHxHEIGHT (multiples of 16).")
+    check_input_size(network, size[1], size[0])  # a ModelError names the sizes that work
+    return size
+
+
+def _pose_source(config: PredictConfig, meta: dict[str, Any], model_name: str, notes: list[str]) -> str | None:
+    """The pose source of Δ: None for a model without Δ; the requested one, else the one the model was trained with."""
+    if not is_registered(model_name):
+        if config.odometry is not None:
+            notes.append(f"{model_name} takes no registration: --odometry {config.odometry} is not used")
+        return None
+    trained = meta.get("odometry")
+    source = config.odometry or (str(trained) if trained else "refined")
+    if source == "none":
+        notes.append(
+            f"{model_name} runs with identity Δ (--odometry none): the carried state is fused without registering it "
+            "to the camera's motion, which the model was not trained for; expect worse predictions than with a pose "
+            "source"
+        )
+    elif trained and source != trained:
+        notes.append(f"{model_name} was trained with {trained} odometry and runs with {source}")
+    return source
+
+
+def _check_recordings(
+    folder: Path,
+    meta: dict[str, Any],
+    raw: RawStore,
+    recordings: list[RawRecording],
+    size: tuple[int, int],
+    source: str | None,
+) -> list[str]:
+    """Each recording is one the model can take: its class list (when it has one) and an image at least the network
+    input's size; for Δ, depth in millimetres. Returns notes."""
+    notes = []
+    width, height = size
+    for recording in recordings:
+        where = f"{raw.path}/{recording.name}"
+        names = recording.attrs.class_names
+        if names:
+            check_classes(folder, meta, [names], where)  # a TrainedModelError: another data set
+        else:
+            notes.append(f"{where} carries no class list (unlabelled): the label ids are the model's {meta['classes']}")
+        camera = recording.camera
+        if camera.width < width or camera.height < height:
+            raise PredictError(
+                f"{where} has {camera.width}x{camera.height} images, smaller than the network input {width}x{height}: "
+                "the model would see upsampled images unlike any it was trained on. Pass a smaller --size "
+                f"(multiples of 16, at most {camera.width // 16 * 16}x{camera.height // 16 * 16}). Nothing was written."
+            )
+        units = recording.attrs.depth_units or "mm"
+        if source is not None and units != "mm":
+            raise PredictError(
+                f"{where}: depth_units is {units!r}; the registration reads uint16 millimetres (re-extract the "
+                "recording). Nothing was written."
+            )
+    return notes
+
+
+def _trajectory(
+    recording: RawRecording, poses: PosesStore | None, source: str, raw_path: str, model_name: str
+) -> NDArray[np.float64] | None:
+    """The ``[frame, 4, 4]`` T_odom_base of ``source`` for one recording (None for identity Δ): from the poses store
+    when it holds it, else (wheel, ground truth) from the raw store; a PredictError when neither does."""
+    if source == "none":
+        return None
+    name = recording.name
+    trajectory = None
+    have: list[str] = []
+    if poses is not None:
+        if name not in poses:
+            raise PredictError(
+                f"{poses.path} has no recording {name!r} (it has {', '.join(poses.names)}): it was made from another "
+                f"raw store than {raw_path}. Pass the poses store of this raw store (`croptrail refine`)."
+            )
+        refined = poses.recording(name)
+        stamps, raw_stamps = read(refined.stamp_ns), read(recording.stamp_ns)
+        if stamps.shape != raw_stamps.shape or not np.array_equal(stamps, raw_stamps):
+            raise PredictError(
+                f"{poses.path}/{name} has other frame stamps than {raw_path}/{name}: the stores do not belong "
+                "together. Pass the poses store of this raw store (`croptrail refine`)."
+            )
+        have = refined.sources
+        if source in have:
+            trajectory = read(refined.trajectory(source))
+    if trajectory is None and source == "wheel":
+        trajectory = read(recording.wheel_pose)
+    elif trajectory is None and source == "gt" and recording.gt_pose is not None:
+        trajectory = read(recording.gt_pose)
+    if trajectory is None:
+        held = (
+            f"{poses.path} holds {', '.join(have) or 'none'} for it"
+            if poses is not None
+            else "no poses store was given"
+        )
+        raise PredictError(
+            f"{model_name} is a spatial-temporal model: it registers its carried state with Δ from the {source!r} "
+            f"trajectory, which recording {name!r} lacks ({held}; {raw_path} holds wheel"
+            f"{', gt' if recording.gt_pose is not None else ''}). Pass --poses poses.zarr (the output of `croptrail "
+            f"refine` on {raw_path}), choose an available source with --odometry, or run with identity Δ behind "
+            "--odometry none (the model then sees no motion). Nothing was written."
+        )
+    trajectory = np.asarray(trajectory, dtype=np.float64)
+    if len(trajectory) > 1 and not np.isfinite(trajectory).all(axis=(1, 2)).any():
+        raise PredictError(
+            f"the {source!r} trajectory of recording {name!r} has no finite pose, so no Δ can be computed. Choose "
+            "another pose source with --odometry, or --odometry none for identity Δ. Nothing was written."
+        )
+    return trajectory
+
+
+# ------------------------------------------------------------------------------------------------- inputs
+
+
+@contextmanager
+def _inputs(
+    config: PredictConfig, out: Path, source: str | None, ctx: StageContext
+) -> Iterator[tuple[str, str | None]]:
+    """``(raw, poses)`` paths: as given, or a bag's extract (and refine) in a temporary folder removed afterwards."""
+    if config.bag is None:
+        assert config.raw is not None
+        yield config.raw, config.poses
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.inputs-", dir=out.parent))
+    try:
+        raw = tmp / "raw.zarr"
+        extract(
+            _stage_config(ExtractConfig, "extract", {**config.extract, "inputs": [config.bag], "out": str(raw)}), ctx
+        )
+        poses = None
+        if source in REFINED_SOURCES:
+            poses = tmp / "poses.zarr"
+            refine(
+                _stage_config(
+                    RefineConfig, "refine", {**config.refine, "raw": str(raw), "out": str(poses), "report": None}
+                ),
+                ctx,
+            )
+        yield str(raw), None if poses is None else str(poses)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _stage_config(model: type[Any], section: str, values: dict[str, Any]) -> Any:
+    try:
+        config: BaseModel = model.model_validate(values)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise PredictError(
+            f"predict's {section} parameters do not validate: {problems}. Nothing was written."
+        ) from None
+    return config
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------------ outputs
+
+
+def _temporary_beside(dest: Path) -> Path:
+    """A hidden temporary file beside ``dest``, with its suffix (writers pick the container by it)."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    return dest.with_name(f".{dest.stem}.tmp-{uuid.uuid4().hex[:8]}{dest.suffix}")
+
+
+def _open_overlays(
+    config: PredictConfig, classes: list[str], camera: Camera, files: list[tuple[Path, Path]]
+) -> list[OverlayWriter]:
+    writers: list[OverlayWriter] = []
+    if config.mcap is not None:
+        raise PredictError("--mcap: the MCAP overlay writer is not built yet (stages/predict/mcap_out.py).")
+    if config.video is not None:
+        raise PredictError("--video: the overlay video writer is not built yet (stages/predict/video.py).")
+    return writers
+
+
+class _Buffer:
+    """Label and confidence frames collected into whole shards before they are written (no shard rewritten)."""
+
+    def __init__(self, label: ZArray, confidence: ZArray, frames: int, height: int, width: int):
+        self.arrays = (label, confidence)
+        self.block = DEFAULT_SHARD_FRAMES
+        self.data = (np.zeros((self.block, height, width), np.uint8), np.zeros((self.block, height, width), np.uint8))
+        self.lo = 0
+        self.count = 0
+        self.frames = frames
+
+    def put(self, frame: int, label: NDArray[np.uint8], confidence: NDArray[np.uint8]) -> None:
+        assert frame == self.lo + self.count, "frames arrive in order"
+        self.data[0][self.count] = label
+        self.data[1][self.count] = confidence
+        self.count += 1
+        if self.count == self.block:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.count:
+            for array, data in zip(self.arrays, self.data, strict=True):
+                array[self.lo : self.lo + self.count] = data[: self.count]
+            self.lo += self.count
+            self.count = 0
+
+
+def _predict_recording(
+    writer: StoreWriter,
+    network: nn.Module,
+    model_name: str,
+    recording: RawRecording,
+    trajectories: dict[str, NDArray[np.float64] | None],
+    source: str | None,
+    classes: list[str],
+    size: tuple[int, int],
+    device: torch.device,
+    overlays: list[OverlayWriter],
+    ctx: StageContext,
+) -> RecordingPrediction:
+    width, height = size
+    n = recording.frames
+    stamps = read(recording.stamp_ns)
+    group = writer.group(recording.name)
+    writer.write_array(group, "stamp_ns", stamps)
+    buffer = _Buffer(
+        writer.create_array(group, "label", (n, height, width)),
+        writer.create_array(group, "confidence", (n, height, width)),
+        n,
+        height,
+        width,
+    )
+
+    def sink(frame: int, label: NDArray[np.uint8], confidence: NDArray[np.uint8], rgb: NDArray[np.uint8]) -> None:
+        buffer.put(frame, label, confidence)
+        for overlay in overlays:
+            overlay.add(int(stamps[frame]), rgb, label, confidence)
+
+    camera = recording.camera
+    delta = None if source is None else DeltaSource(camera, trajectories[recording.name], size, device)
+    task = ctx.progress.task(f"predict {recording.name}", total=n)
+    try:
+        stats: StreamStats = stream_recording(network, model_name, recording, delta, size, device, sink, task.advance)
+    finally:
+        task.close()
+    buffer.flush()
+    writer.group(
+        recording.name,
+        attrs=PredictionsAttrs(
+            class_names=classes,
+            image_size=[width, height],
+            frames=n,
+            pose_source=source,
+            source_size=[camera.width, camera.height],
+            invalid_pairs=None if source is None else stats.invalid_pairs,
+        ),
+    )
+    return RecordingPrediction(recording.name, n, stats.seconds, stats.registration_seconds, stats.invalid_pairs)

@@ -4,7 +4,8 @@ Every output is built under a temporary sibling (``.<name>.tmp-<random>``, same 
 rename stays on one file system) and moved over its destination only when the writer finished
 without an error. A killed or failed run therefore leaves the previous output intact and at most a
 hidden ``.tmp-`` folder behind (a failure that Python sees removes it too). Single files (a metrics
-JSON, a model's ``model.json``) are written beside themselves and renamed over, by :func:`atomic_write_text`.
+JSON, a model's ``model.json``) are written beside themselves and renamed over, by :func:`atomic_write_text`
+(text) or :func:`atomic_file` (a file another library writes: an MCAP, a video).
 """
 
 from __future__ import annotations
@@ -48,6 +49,22 @@ def replace_directory(tmp: Path, dest: Path) -> None:
         os.replace(dest, old)
     os.replace(tmp, dest)
     shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def atomic_file(dest: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a hidden temporary sibling path of ``dest`` (``.<name>.tmp-<random>``, not yet created) to write one
+    file into (a binary file written by another library: an MCAP, a video); on success it is renamed over ``dest``.
+    When the block raises, the temporary is removed and ``dest`` is left as it was. The parent folder is created
+    when missing."""
+    path = Path(dest)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:

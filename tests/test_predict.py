@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from data_schema.dataset import SequenceDataset, SequenceSource
 from data_schema.errors import StoreError
 from data_schema.poses import PosesStore
-from data_schema.predictions import PredictionsStore, decode_confidence
+from data_schema.predictions import PredictionsStore, decode_confidence, encode_confidence
 from data_schema.provenance import raw_fingerprint
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore
@@ -160,17 +160,54 @@ def test_still_models_stream_too_and_odometry_is_not_used(setup, tmp_path) -> No
     assert pred.attrs.pose_source is None and pred.attrs.invalid_pairs is None
 
 
+def test_mcap_and_video_beside_the_store(setup, tmp_path) -> None:
+    """The MCAP holds every frame's label map with the source stamps (mcap reader and AnyReader); the video one frame
+    per source frame; both written whole."""
+    import av
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    out, mcap, video = tmp_path / "p.zarr", tmp_path / "overlay.mcap", tmp_path / "overlay.mp4"
+    summary = run(config(setup, out, mcap=str(mcap), video=str(video)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["overlay.mcap", "overlay.mp4", "p.zarr"]
+    store = PredictionsStore.open(out)
+    stamps = np.concatenate([read(r.stamp_ns) for r in store.recordings()])
+    labels = np.concatenate([read(r.label) for r in store.recordings()])
+    with mcap.open("rb") as f:
+        logged = [m.log_time for _, c, m in make_reader(f).iter_messages() if c.topic.endswith("/label")]
+    assert logged == stamps.tolist()
+    with AnyReader([mcap]) as reader:
+        got = [
+            (t, np.asarray(msg.data).reshape(msg.height, msg.width))
+            for c, t, raw in reader.messages()
+            if c.topic.endswith("/label")
+            for msg in [reader.deserialize(raw, c.msgtype)]
+        ]
+    assert [t for t, _ in got] == stamps.tolist()
+    assert all(np.array_equal(label, expected) for (_, label), expected in zip(got, labels, strict=True))
+    with av.open(str(video)) as container:
+        frames = sum(1 for _ in container.decode(video=0))
+    assert frames == summary.frames == len(stamps)
+
+
 # ----------------------------------------------------------------------------------- sequence mode = evaluate
 def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> None:
     evaluate_run = importlib.import_module("stages.evaluate.run")  # the package exports its run function as run
 
-    seen: list[torch.Tensor] = []
-    original = evaluate_run.confusion_matrix
+    seen: list[torch.Tensor] = []  # evaluate's label maps and logits, sample by sample
+    logits: list[torch.Tensor] = []
+    original, original_forward = evaluate_run.confusion_matrix, evaluate_run.forward
 
     def recording(pred: torch.Tensor, label: torch.Tensor, k: int) -> torch.Tensor:
         seen.append(pred.clone())
         return original(pred, label, k)
 
+    def forward(*args: object) -> torch.Tensor:
+        out = original_forward(*args)
+        logits.extend(out.clone())
+        return out
+
+    monkeypatch.setattr(evaluate_run, "forward", forward)
     monkeypatch.setattr(evaluate_run, "confusion_matrix", recording)
     summary = evaluate(
         EvaluateConfig.model_validate(
@@ -195,9 +232,11 @@ def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> 
             folder(setup, name), str(setup["raw"]), str(setup["sequences"]), str(setup["registration"])
         )
         theirs = torch.stack(seen[start : start + len(ours.label)]).numpy()
+        probability = torch.softmax(torch.stack(logits[start : start + len(ours.label)]), 1).amax(1).numpy()
         start += len(ours.label)
         assert len(ours.label) == len(ev.images) == 6
         assert np.array_equal(ours.label, theirs.astype(np.uint8)), name  # the same label maps, pixel for pixel
+        assert np.array_equal(ours.confidence, encode_confidence(probability)), name  # and the same logits
         assert list(zip(ours.recordings, ours.frames.tolist(), strict=True)) == ev.images
     assert start == len(seen)
 
@@ -234,9 +273,14 @@ def test_a_failure_while_streaming_leaves_nothing(setup, tmp_path, monkeypatch) 
         raise RuntimeError("stream broke")
 
     monkeypatch.setattr(predict_run, "stream_recording", failing)
+    outputs = {"mcap": str(tmp_path / "o.mcap"), "video": str(tmp_path / "o.mp4")}
     with pytest.raises(RuntimeError, match="stream broke"):
-        run(config(setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel"))
-    assert list(tmp_path.iterdir()) == []
+        run(
+            config(
+                setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel", **outputs
+            )
+        )
+    assert list(tmp_path.iterdir()) == []  # no store, MCAP, video or temporary
 
 
 def test_a_bag_extract_refuses_raises_its_own_error(setup, tmp_path) -> None:

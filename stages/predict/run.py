@@ -7,20 +7,18 @@ with Δ computed on the fly from the chosen pose source (``odometry``: the model
 refined (or kiss-icp) trajectory, refined to a temporary poses store; both are removed afterwards, also on error.
 
 Every check runs before the first frame is predicted; the store is written under a temporary name and renamed into
-place (``create_store``), the MCAP and the video beside themselves and renamed after it, so a failed run leaves
-nothing behind (and earlier outputs intact).
+place (``create_store``), the MCAP and the video under temporary names renamed when every frame is done, so a
+failed run leaves nothing behind (and earlier outputs intact).
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
 import shutil
 import tempfile
 import time
-import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -31,7 +29,6 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
 from torch import nn
 
-from data_schema.camera import Camera
 from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
@@ -96,11 +93,11 @@ class PredictSummary:
 
 
 class OverlayWriter(Protocol):
+    """A per-frame output beside the store (the MCAP; the video through :class:`_Unstamped`)."""
+
     def add(
         self, stamp_ns: int, rgb: NDArray[np.uint8], label: NDArray[np.uint8], confidence: NDArray[np.uint8]
     ) -> None: ...
-
-    def close(self) -> None: ...
 
 
 def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummary:
@@ -126,58 +123,35 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
         experiment=meta.get("experiment"),
         preset=meta.get("preset"),
     )
-    overlay_files: list[tuple[Path, Path]] = []  # (temporary, destination), renamed once the store is in place
     results: list[RecordingPrediction] = []
-    try:
-        with (
-            create_store(out, "predictions", root_attrs=PredictionsRootAttrs(identity)) as writer,
-            _inputs(config, out, source, ctx) as (raw_path, poses_path),
-        ):
-            raw = RawStore.open(raw_path)
-            poses = PosesStore.open(poses_path) if poses_path is not None else None
-            extract_run = require_same_extract_run(raw.store, *([poses.store] if poses is not None else []))
-            recordings = raw.recordings()
-            more = _check_recordings(model_folder, meta, raw, recordings, size, source)
-            for note in more:
-                ctx.progress.log(f"warning: {note}")
-            notes += more
-            trajectories = {
-                r.name: _trajectory(r, poses, source, raw.path, model_name) for r in recordings if source is not None
-            }
-            inputs = provenance_inputs(raw=raw.store, **({"poses": poses.store} if poses is not None else {}))
-            if config.bag is not None:
-                inputs = {"bag": {"path": config.bag}, **{k: {**v, "path": "(temporary)"} for k, v in inputs.items()}}
-            writer.add_provenance(
-                config=config.model_dump(mode="json"), inputs=inputs, **{EXTRACT_RUN_KEY: extract_run}
+    with (
+        create_store(out, "predictions", root_attrs=PredictionsRootAttrs(identity)) as writer,
+        _inputs(config, out, source, ctx) as (raw_path, poses_path),
+        ExitStack() as overlay_stack,  # exits first: the MCAP and video are renamed into place, or removed on error
+    ):
+        raw = RawStore.open(raw_path)
+        poses = PosesStore.open(poses_path) if poses_path is not None else None
+        extract_run = require_same_extract_run(raw.store, *([poses.store] if poses is not None else []))
+        recordings = raw.recordings()
+        more = _check_recordings(model_folder, meta, raw, recordings, size, source)
+        for note in more:
+            ctx.progress.log(f"warning: {note}")
+        notes += more
+        trajectories = {
+            r.name: _trajectory(r, poses, source, raw.path, model_name) for r in recordings if source is not None
+        }
+        inputs = provenance_inputs(raw=raw.store, **({"poses": poses.store} if poses is not None else {}))
+        if config.bag is not None:
+            inputs = {"bag": {"path": config.bag}, **{k: {**v, "path": "(temporary)"} for k, v in inputs.items()}}
+        writer.add_provenance(config=config.model_dump(mode="json"), inputs=inputs, **{EXTRACT_RUN_KEY: extract_run})
+        classes = [str(c) for c in meta["classes"]]
+        overlays = _open_overlays(config, classes, recordings, overlay_stack)
+        for recording in recordings:
+            results.append(
+                _predict_recording(
+                    writer, network, model_name, recording, trajectories, source, classes, size, device, overlays, ctx
+                )
             )
-            classes = [str(c) for c in meta["classes"]]
-            overlays = _open_overlays(config, classes, recordings[0].camera, overlay_files)
-            try:
-                for recording in recordings:
-                    results.append(
-                        _predict_recording(
-                            writer,
-                            network,
-                            model_name,
-                            recording,
-                            trajectories,
-                            source,
-                            classes,
-                            size,
-                            device,
-                            overlays,
-                            ctx,
-                        )
-                    )
-            finally:
-                for overlay in overlays:
-                    overlay.close()
-        for tmp, dest in overlay_files:
-            os.replace(tmp, dest)
-    finally:
-        for tmp, _ in overlay_files:
-            if tmp.exists():
-                tmp.unlink()
     return PredictSummary(
         out=str(out),
         mcap=config.mcap,
@@ -401,21 +375,43 @@ def _sha256(path: Path) -> str:
 # ------------------------------------------------------------------------------------------------ outputs
 
 
-def _temporary_beside(dest: Path) -> Path:
-    """A hidden temporary file beside ``dest``, with its suffix (writers pick the container by it)."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    return dest.with_name(f".{dest.stem}.tmp-{uuid.uuid4().hex[:8]}{dest.suffix}")
-
-
 def _open_overlays(
-    config: PredictConfig, classes: list[str], camera: Camera, files: list[tuple[Path, Path]]
+    config: PredictConfig, classes: list[str], recordings: list[RawRecording], stack: ExitStack
 ) -> list[OverlayWriter]:
+    """The MCAP and video writers asked for, entered on ``stack`` (each writes under a temporary name, renamed when
+    the stack closes without an error, removed otherwise). The MCAP's camera is the first recording's."""
     writers: list[OverlayWriter] = []
+    first = recordings[0]
     if config.mcap is not None:
-        raise PredictError("--mcap: the MCAP overlay writer is not built yet (stages/predict/mcap_out.py).")
+        from stages.predict.mcap_out import OverlayMcapWriter
+
+        frame_id = str(first.attrs.frame_ids.get("camera") or "camera_color_optical_frame")
+        writers.append(stack.enter_context(OverlayMcapWriter(config.mcap, first.camera, classes, frame_id=frame_id)))
     if config.video is not None:
-        raise PredictError("--video: the overlay video writer is not built yet (stages/predict/video.py).")
+        from stages.predict.video import OverlayVideoWriter
+
+        video = stack.enter_context(OverlayVideoWriter(config.video, config.fps or _fps(recordings), classes))
+        writers.append(_Unstamped(video))
     return writers
+
+
+class _Unstamped:
+    """A writer whose frames carry no stamp (the video: frames at a fixed rate) as an :class:`OverlayWriter`."""
+
+    def __init__(self, writer: Any):
+        self.writer = writer
+
+    def add(
+        self, stamp_ns: int, rgb: NDArray[np.uint8], label: NDArray[np.uint8], confidence: NDArray[np.uint8]
+    ) -> None:
+        self.writer.add(rgb, label, confidence)
+
+
+def _fps(recordings: list[RawRecording]) -> float:
+    """The camera rate: the median frame interval of the recordings (15 when no recording has two frames)."""
+    steps = np.concatenate([np.diff(read(r.stamp_ns)) for r in recordings])
+    steps = steps[steps > 0]
+    return float(1e9 / np.median(steps)) if len(steps) else 15.0
 
 
 class _Buffer:

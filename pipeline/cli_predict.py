@@ -37,6 +37,16 @@ def predict(
         str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (default: the model's).")
     ] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    sequences: Annotated[
+        str | None, typer.Option(help="sequences.zarr: picks the recordings of --split; compared against (--report).")
+    ] = None,
+    split: Annotated[str | None, typer.Option(help="Predict only the recordings of this split (e.g. eval).")] = None,
+    registration: Annotated[
+        str | None, typer.Option(help="registration.zarr for the sequence-mode comparison of an ST model.")
+    ] = None,
+    report: Annotated[
+        str | None, typer.Option(help="Folder for modes.md/json: streaming vs the paper's N-frame sequence mode.")
+    ] = None,
     params: ParamsOption = None,
 ) -> None:
     """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
@@ -54,6 +64,10 @@ def predict(
         "device": device,
         "size": parse_size(size),
         "threads": threads,
+        "sequences": sequences,
+        "split": split,
+        "registration": registration,
+        "report": report,
     }
     values, _ = read_params(params)
     section = values.get("predict") or {}
@@ -82,5 +96,15 @@ def predict(
         + "".join(f"; {p}" for p in (summary.mcap, summary.video) if p),
         highlight=False,
     )
+    if summary.comparison is not None:
+        c = summary.comparison
+        stderr_console.print(
+            f"  {c.metric} on {c.images} {c.split} images: streaming {100 * c.streaming.mean:.1f} "
+            f"[{100 * c.streaming.lo:.1f}, {100 * c.streaming.hi:.1f}], sequence N={c.sequence_length} "
+            f"{100 * c.sequence.mean:.1f} [{100 * c.sequence.lo:.1f}, {100 * c.sequence.hi:.1f}], difference "
+            f"{100 * c.difference.mean:+.1f} [{100 * c.difference.lo:+.1f}, {100 * c.difference.hi:+.1f}] "
+            f"-> {config.report}",
+            highlight=False,
+        )
     for note in summary.warnings:
         stderr_console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)

@@ -363,3 +363,82 @@ def test_cli_predict(setup, tmp_path) -> None:
     result = CliRunner().invoke(app, ["predict", "--model", folder(setup), "--raw", str(setup["raw"]), "--out", "x"])
     assert result.exit_code == 2 and "--odometry none" in result.output
     assert not (tmp_path / "q.zarr").exists()
+
+
+# ------------------------------------------------------------------------------- streaming vs sequence mode
+def test_streaming_against_sequence_mode_on_the_eval_split(setup, tmp_path) -> None:
+    """--split eval predicts only the eval recordings; --report scores both modes on the same labelled frames: the
+    sequence-mode score is evaluate's, the streaming one is recomputed here from the store, with paired intervals."""
+    from models.metrics import confusion_matrix
+    from stages.evaluate.tables import scores
+
+    out, report = tmp_path / "eval.zarr", tmp_path / "modes"
+    summary = run(
+        config(
+            setup,
+            out,
+            sequences=str(setup["sequences"]),
+            split="eval",
+            registration=str(setup["registration"]),
+            report=str(report),
+            bootstrap=200,
+        )
+    )
+    sequences = SequencesStore.open(setup["sequences"])
+    code = sequences.split_index("eval")
+    group = sequences.spacing("random")
+    eval_recordings = {sequences.recordings[int(i)] for i in read(group.recording)[read(group.split) == code]}
+    assert {r.name for r in summary.recordings} == eval_recordings
+    assert set(PredictionsStore.open(out).names) == eval_recordings
+
+    c = summary.comparison
+    assert c is not None and c.split == "eval" and c.sequence_length == 5
+    ours = predict_samples(folder(setup), str(setup["raw"]), str(setup["sequences"]), str(setup["registration"]))
+    meta = json.loads((Path(folder(setup)) / "model.json").read_text())
+    k, weights = len(meta["classes"]), meta["class_weights"]
+    store = PredictionsStore.open(out)
+    first: dict[tuple[str, int], int] = {}
+    for i, image in enumerate(zip(ours.recordings, ours.frames.tolist(), strict=True)):
+        first.setdefault(image, i)
+    streamed = sum(
+        confusion_matrix(
+            torch.from_numpy(read(store.recording(name).label)[frame]), torch.from_numpy(ours.target[i]), k
+        ).numpy()
+        for (name, frame), i in first.items()
+    )
+    assert c.images == len(first) and c.samples == len(ours.samples)
+    assert c.streaming.mean == pytest.approx(float(scores(streamed, weights, c.metric)))
+    evaluated = evaluate(
+        EvaluateConfig.model_validate(
+            {
+                "experiments": [ST],
+                "raw": str(setup["raw"]),
+                "sequences": str(setup["sequences"]),
+                "registration": str(setup["registration"]),
+                "checkpoints": str(setup["checkpoints"]),
+                "out": str(tmp_path / "report"),
+                "metrics": str(tmp_path / "m.json"),
+                "panels": 0,
+                "bootstrap": 100,
+                "device": "cpu",
+            }
+        )
+    )
+    (ev,) = evaluated.evaluations.values()
+    assert c.sequence.mean == pytest.approx(ev.score(c.metric))  # sequence mode is evaluate's number
+    assert c.difference.mean == pytest.approx(c.streaming.mean - c.sequence.mean)
+    assert c.sequence.lo <= c.sequence.mean <= c.sequence.hi
+    written = json.loads((report / "modes.json").read_text())
+    assert written["streaming"]["mean"] == pytest.approx(round(100 * c.streaming.mean, 2), abs=0.01)
+    assert "streaming − sequence" in (report / "modes.md").read_text()
+
+
+def test_split_selection_and_report_need_their_stores(setup, tmp_path) -> None:
+    with pytest.raises(PredictError, match="pass --sequences too"):
+        run(config(setup, tmp_path / "a.zarr", split="eval"))
+    with pytest.raises(PredictError, match="no recording"):
+        run(config(setup, tmp_path / "b.zarr", recordings=["nope"]))
+    with pytest.raises(PredictError, match="compares streaming with the paper's sequence mode"):
+        run(config(setup, tmp_path / "c.zarr", report=str(tmp_path / "r")))
+    assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()
+    assert not (tmp_path / "c.zarr").exists() and not (tmp_path / "r").exists()

@@ -2,6 +2,7 @@
 -> predictions.zarr (+ an overlay MCAP for Foxglove, an overlay video); :func:`predict_samples` is the paper's
 N-frame sequence mode on sequences.zarr samples, exactly as evaluate predicts them."""
 
+from stages.predict.compare import ModeComparison, compare_modes, write_comparison
 from stages.predict.config import PredictConfig
 from stages.predict.errors import PredictError
 from stages.predict.run import PredictSummary, RecordingPrediction, run
@@ -11,11 +12,14 @@ Config = PredictConfig
 
 __all__ = [
     "Config",
+    "ModeComparison",
     "PredictConfig",
     "PredictError",
     "PredictSummary",
     "RecordingPrediction",
     "SamplePredictions",
+    "compare_modes",
     "predict_samples",
     "run",
+    "write_comparison",
 ]

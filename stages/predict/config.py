@@ -39,6 +39,18 @@ class PredictConfig(BaseModel):
     threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
     fps: float | None = Field(None, gt=0, description="video frame rate (default: from the camera stamps)")
     checkpoint: str = Field("best.ckpt", description="checkpoint file of the trained folder")
+    recordings: list[str] | None = Field(None, description="recordings to predict (default: all of the raw store)")
+    sequences: str | None = Field(
+        None, description="sequences.zarr: with `split`, predict the recordings of that split; with `report`, compare"
+    )
+    split: str | None = Field(None, description="predict only the recordings holding samples of this split (eval)")
+    registration: str | None = Field(None, description="registration.zarr of the sequence-mode comparison (ST models)")
+    report: str | None = Field(
+        None, description="folder for modes.{md,json}: streaming vs the paper's N-frame sequence mode on `split`"
+    )
+    bootstrap: int = Field(1000, ge=100, description="bootstrap resamples of the comparison's images")
+    bootstrap_seed: int = 0
+    confidence: float = Field(0.95, gt=0, lt=1, description="interval coverage of the comparison")
     extract: dict[str, Any] = Field(
         default_factory=dict, description="extract parameters for --bag (the CLI passes params' extract section)"
     )

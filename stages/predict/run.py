@@ -33,10 +33,12 @@ from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
 from data_schema.raw import RawRecording, RawStore
+from data_schema.sequences import SequencesStore
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
 from models.trained import check_classes, check_input_size, is_registered, load_trained
 from stages.extract import ExtractConfig
 from stages.extract import run as extract
+from stages.predict.compare import ModeComparison, compare_modes, write_comparison
 from stages.predict.config import PredictConfig
 from stages.predict.errors import PredictError
 from stages.predict.stream import DeltaSource, StreamStats, stream_recording
@@ -76,6 +78,8 @@ class PredictSummary:
     recordings: list[RecordingPrediction]
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    #: streaming vs sequence mode (with --report)
+    comparison: ModeComparison | None = None
 
     @property
     def frames(self) -> int:
@@ -105,6 +109,11 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
     started = time.perf_counter()
     notes: list[str] = []
     model_folder, out = _check_request(config)
+    if config.report is not None and (config.sequences is None or config.bag is not None):
+        raise PredictError(
+            "--report compares streaming with the paper's sequence mode on the samples of sequences.zarr: pass "
+            "--raw with its --sequences (and --registration for ST models), not --bag."
+        )
     device = _device(ctx.device if config.device == "auto" else config.device)
     network, meta = load_trained(model_folder, device, config.checkpoint)  # a TrainedModelError says what to do
     model_name = str(meta["model"])
@@ -132,7 +141,7 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
         raw = RawStore.open(raw_path)
         poses = PosesStore.open(poses_path) if poses_path is not None else None
         extract_run = require_same_extract_run(raw.store, *([poses.store] if poses is not None else []))
-        recordings = raw.recordings()
+        recordings = _selected(raw, config)
         more = _check_recordings(model_folder, meta, raw, recordings, size, source)
         for note in more:
             ctx.progress.log(f"warning: {note}")
@@ -152,7 +161,11 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
                     writer, network, model_name, recording, trajectories, source, classes, size, device, overlays, ctx
                 )
             )
+    comparison = None
+    if config.report is not None:
+        comparison = _compare(config, model_folder, out, raw_path, device)
     return PredictSummary(
+        comparison=comparison,
         out=str(out),
         mcap=config.mcap,
         video=config.video,
@@ -168,6 +181,57 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
 
 
 # ------------------------------------------------------------------------------------------------- checks
+
+
+def _selected(raw: RawStore, config: PredictConfig) -> list[RawRecording]:
+    """The recordings to predict: named ones, those of a split of sequences.zarr, or all."""
+    names = list(raw.names)
+    if config.recordings is not None:
+        unknown = [n for n in config.recordings if n not in raw]
+        if unknown:
+            raise PredictError(f"{raw.path} has no recording(s) {unknown}; it has {names}.")
+        names = [n for n in names if n in config.recordings]
+    if config.split is not None:
+        if config.sequences is None:
+            raise PredictError(
+                f"split {config.split!r} names the recordings of a split of sequences.zarr: pass --sequences too."
+            )
+        names = [n for n in names if n in recordings_of_split(SequencesStore.open(config.sequences), config.split)]
+        if not names:
+            raise PredictError(f"no recording of {raw.path} holds {config.split!r} samples in {config.sequences}.")
+    return [raw.recording(n) for n in names]
+
+
+def recordings_of_split(sequences: SequencesStore, split: str) -> set[str]:
+    """Names of the recordings with at least one sample of ``split`` in any spacing group."""
+    code = sequences.split_index(split)
+    found: set[str] = set()
+    for spacing in sequences.spacings:
+        group = sequences.spacing(spacing)
+        index = read(group.recording)[read(group.split) == code]
+        found |= {sequences.recordings[int(i)] for i in np.unique(index)}
+    return found
+
+
+def _compare(
+    config: PredictConfig, model_folder: Path, out: Path, raw_path: str, device: torch.device
+) -> ModeComparison:
+    """Streaming (just written to ``out``) against sequence mode on ``split``, written to ``config.report``."""
+    assert config.report is not None and config.sequences is not None  # _check_request
+    comparison = compare_modes(
+        model_folder,
+        str(out),
+        raw_path,
+        config.sequences,
+        config.registration,
+        split=config.split or "eval",
+        resamples=config.bootstrap,
+        seed=config.bootstrap_seed,
+        confidence=config.confidence,
+        device=str(device),
+    )
+    write_comparison(comparison, config.report)
+    return comparison
 
 
 def _check_request(config: PredictConfig) -> tuple[Path, Path]:

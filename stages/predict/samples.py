@@ -41,6 +41,10 @@ class SamplePredictions:
     #: [sample, h, w] class ids (argmax of the logits) and uint8 max softmax (stored / 255)
     label: NDArray[np.uint8]
     confidence: NDArray[np.uint8]
+    #: [sample, h, w] the ground truth evaluate scores against (255 = not annotated), at the same size
+    target: NDArray[np.uint8]
+    #: frames per sample (N)
+    length: int
 
 
 def predict_samples(
@@ -81,6 +85,7 @@ def predict_samples(
     dataset = network_dataset(source, model_name, (width, height))
     labels: list[NDArray[np.uint8]] = []
     confidences: list[NDArray[np.uint8]] = []
+    targets: list[NDArray[np.uint8]] = []
     samples: list[int] = []
     names: list[str] = []
     loader: DataLoader[dict[str, Any]] = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
@@ -92,6 +97,7 @@ def predict_samples(
             logits = forward(network, model_name, frames, shift, depth)
             labels.append(logits.argmax(1).to(torch.uint8).cpu().numpy())
             confidences.append(encode_confidence(torch.softmax(logits, 1).amax(1).cpu().numpy()))
+            targets.append(batch["label"].numpy().astype(np.uint8))  # int64 class ids and 255 (ignore)
             samples += [int(s) for s in batch["sample"]]
             names += list(batch["recording"])
     frames_of = dataset.frames[np.asarray(samples, dtype=np.int64), -1] if samples else np.zeros(0, np.int64)
@@ -103,4 +109,6 @@ def predict_samples(
         frames=np.asarray(frames_of, dtype=np.int64),
         label=np.concatenate(labels) if labels else np.zeros((0, height, width), np.uint8),
         confidence=np.concatenate(confidences) if confidences else np.zeros((0, height, width), np.uint8),
+        target=np.concatenate(targets) if targets else np.zeros((0, height, width), np.uint8),
+        length=int(dataset.frames.shape[1]),
     )

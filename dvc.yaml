@@ -132,6 +132,38 @@ stages:
       metrics:
         - metrics/evaluate/${item}.json:
             cache: false
+  predict:
+    # The best ST model of the default matrix (params predict.experiment/seed: ST-Atte, random spacing, refined Δ,
+    # seed 0) streamed over the eval
+    # recordings (state carried, Δ from the refined poses on the fly) -> predictions.zarr, a Foxglove-ready MCAP and
+    # an overlay video; --report scores streaming against the paper's N = 5 sequence mode on the same eval frames.
+    foreach: [field, glasshouse]
+    do:
+      cmd: >-
+        croptrail predict --preset ${item}
+        --raw data/${item}/raw.zarr --poses data/${item}/poses.zarr
+        --sequences data/${item}/sequences.zarr --registration data/${item}/registration.zarr --split eval
+        --out data/${item}/predictions.zarr --mcap reports/predict/${item}/overlay.mcap
+        --video reports/predict/${item}/overlay.mp4 --report reports/predict/${item}/modes
+      deps:
+        - data/${item}/raw.zarr
+        - data/${item}/poses.zarr
+        - data/${item}/sequences.zarr
+        - data/${item}/registration.zarr
+        - checkpoints/${item}/${predict.experiment}/seed${predict.seed}
+      params:
+        - predict
+      outs:
+        - data/${item}/predictions.zarr
+        - reports/predict/${item}/overlay.mcap:
+            cache: false
+        - reports/predict/${item}/overlay.mp4:
+            cache: false
+        - reports/predict/${item}/modes/modes.md:
+            cache: false
+      metrics:
+        - reports/predict/${item}/modes/modes.json:
+            cache: false
   study:
     # The registration mechanism check (croptrail study): its own small pipeline under data/study/<preset>. Params
     # study.presets is empty by default, so `dvc repro` (make run) generates no study stage; run it with

@@ -134,11 +134,16 @@ predict:
   # map out) -> predictions.zarr [+ --mcap overlay for Foxglove, --video]. --model, --raw [--poses] or --bag, and
   # --out name what runs on what (the DVC stage passes them per preset); a bag is extracted (and refined) with the
   # extract and refine sections above.
+  experiment: st-atte-random-refined  # the model the DVC stage streams (--preset): the best ST model of the matrix
+  seed: 0                         # ... its training seed
   odometry: null                  # pose source of Δ for ST models: refined | wheel | gt | kiss_icp | none (identity Δ,
                                   # with a warning); null = the one the model was trained with
   device: auto                    # auto | cpu | cuda
   size: null                      # network input [W, H]; null = the model's training size (model.json)
   threads: 1                      # see train.threads
+  bootstrap: 1000                 # streaming vs sequence mode (--report): resamples of the eval images, paired
+  bootstrap_seed: 0
+  confidence: 0.95
 
 study:
   # The registration mechanism check (issue 12 part 5; `croptrail study`, stages/study): its own small pipeline under

@@ -20,6 +20,10 @@ def predict(
     model: Annotated[
         str | None, typer.Option(help="Trained folder, e.g. checkpoints/field/st-atte-random-refined/seed0.")
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="No --model: checkpoints/<preset>/<predict.experiment>/seed<predict.seed> of the pipeline."),
+    ] = None,
     bag: Annotated[
         str | None, typer.Option(help="Bag (file, ROS2 folder, .mcap, folder of bags): extracted to temporaries.")
     ] = None,
@@ -54,6 +58,7 @@ def predict(
 
     overrides: dict[str, Any] = {
         "model": model,
+        "preset": preset,
         "bag": bag,
         "raw": raw,
         "poses": poses,

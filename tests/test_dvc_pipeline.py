@@ -31,6 +31,7 @@ TINY = {
         "seeds": [0, 1],
     },
     "evaluate": {"experiments": ["unet-random", "st-gru-random-refined"], "panels": 1, "bootstrap": 50},
+    "predict": {"experiment": "st-gru-random-refined", "bootstrap": 100},
 }
 
 
@@ -81,6 +82,7 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
         "train@field-unet-random-0",
         "train@glasshouse-st-gru-random-refined-1",
         "evaluate@field",
+        "predict@glasshouse",
     ):
         assert f"Running stage '{stage}'" in first.stdout, stage
     assert (repo / "data/field/registration.zarr").is_dir()
@@ -89,6 +91,10 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     metrics = json.loads((repo / "metrics/evaluate/field.json").read_text())
     assert metrics["table1"]["st-gru"]["seeds"] == 2 and "delta_bl" in metrics["table1"]["st-gru"]
     assert (repo / "reports/evaluate/field/per_image.npz").exists()
+    modes = json.loads((repo / "reports/predict/field/modes/modes.json").read_text())
+    assert modes["split"] == "eval" and modes["sequence_length"] == 5 and modes["images"] > 0
+    for overlay in ("overlay.mcap", "overlay.mp4"):
+        assert (repo / "reports/predict/field" / overlay).stat().st_size > 0
     second = _run([str(BIN / "dvc"), "repro"], repo)
     assert second.returncode == 0, second.stderr
     assert "Running stage" not in second.stdout, second.stdout

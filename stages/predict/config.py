@@ -7,6 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from models.trained import seed_folder
+
 #: Pose sources of Δ for ST models; ``none`` runs them with identity Δ (a warning says so).
 Odometry = Literal["refined", "wheel", "gt", "kiss_icp", "none"]
 #: Input sides must be multiples of this (UNet: 4 poolings; DeepLabV3: output stride 16), as train's.
@@ -22,6 +24,11 @@ class PredictConfig(BaseModel):
     model: str | None = Field(
         None, description="trained folder (model.json, best.ckpt), e.g. checkpoints/field/st-atte-random-refined/seed0"
     )
+    preset: str | None = Field(
+        None, description="with no --model: the default pipeline's checkpoints/<preset>/<experiment>/seed<seed>"
+    )
+    experiment: str = Field("st-atte-random-refined", description="experiment of the default model (with preset)")
+    seed: int = Field(0, ge=0, description="training seed of the default model (with preset)")
     raw: str | None = Field(None, description="raw.zarr to predict on (or bag)")
     poses: str | None = Field(None, description="poses.zarr of that raw store (refined / kiss_icp / gt trajectories)")
     bag: str | None = Field(
@@ -57,6 +64,13 @@ class PredictConfig(BaseModel):
     refine: dict[str, Any] = Field(
         default_factory=dict, description="refine parameters for --bag (the CLI passes params' refine section)"
     )
+
+    @property
+    def model_folder(self) -> str | None:
+        """--model, else the default pipeline's folder of ``experiment`` and ``seed`` for ``preset``."""
+        if self.model is not None or self.preset is None:
+            return self.model
+        return f"checkpoints/{self.preset}/{self.experiment}/{seed_folder(self.seed)}"
 
     @field_validator("size", mode="before")
     @classmethod

@@ -235,10 +235,11 @@ def _compare(
 
 
 def _check_request(config: PredictConfig) -> tuple[Path, Path]:
-    if config.model is None:
+    if config.model_folder is None:
         raise PredictError(
             "no model given: pass --model <trained folder> (a `croptrail train` output holding model.json and "
-            "best.ckpt, e.g. checkpoints/field/st-atte-random-refined/seed0). Nothing was written."
+            "best.ckpt, e.g. checkpoints/field/st-atte-random-refined/seed0), or --preset for the default "
+            "pipeline's predict.experiment / predict.seed. Nothing was written."
         )
     if (config.raw is None) == (config.bag is None):
         raise PredictError(
@@ -258,7 +259,7 @@ def _check_request(config: PredictConfig) -> tuple[Path, Path]:
             raise PredictError(f"{flag} {path} is a directory; name the file to write. Nothing was written.")
     if config.mcap is not None and config.mcap == config.video:
         raise PredictError(f"--mcap and --video both name {config.mcap}; give each its own file.")
-    return Path(config.model), Path(config.out)
+    return Path(config.model_folder), Path(config.out)
 
 
 def _device(choice: str) -> torch.device:

@@ -1,6 +1,6 @@
 """The public trained-model API: what a model is, what a trained folder holds, loading it, and what it can take.
 
-Everything a stage that *uses* a trained model needs (evaluate, the study, the coming predict), so that none of them
+Everything a stage that *uses* a trained model needs (evaluate, the study, predict), so that none of them
 depends on how ``croptrail train`` works inside:
 
 - identity (:mod:`models.trained.identity`): :data:`DISPLAY`, :func:`is_still`, :func:`is_registered` and

@@ -17,10 +17,12 @@ runs with 2 threads (both cores) and 1 thread. The input is synthetic: a nadir c
 with 5 % depth holes, moving 0.4 m/s at 15 fps (the field preset), random RGB (speed does not depend on the
 pixels). The machine's load average is printed beside the figures: other processes on the 2 cores slow
 everything, the 2-thread runs most: OpenMP threads spin waiting for a busy core (see params.yaml train.threads);
-``OMP_WAIT_POLICY=PASSIVE`` in the environment makes them sleep instead, which helps on a shared machine.
+``OMP_WAIT_POLICY=PASSIVE`` makes them sleep instead, which helps on a shared machine; ``croptrail predict`` sets
+it unless the environment already does. The policy must be set before torch starts, so the benchmark runs itself
+twice, side by side: PASSIVE (what predict uses) and ACTIVE (OpenMP's spinning), unless OMP_WAIT_POLICY is set.
 
     .venv/bin/python benchmarks/bench_predict.py [--frames 30] [--no-paper] [--paper-one-thread]
-    OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_predict.py
+    OMP_WAIT_POLICY=ACTIVE .venv/bin/python benchmarks/bench_predict.py    # one policy only
 
 Target (issue 14): streaming ST-Atte at the default CPU size >= 15 frames/s on both cores, registration included.
 """
@@ -29,6 +31,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 
@@ -218,5 +222,18 @@ def main() -> None:
     print(f"load average at end {os.getloadavg()}; {time.perf_counter() - started:.0f} s in all")
 
 
+def _each_policy() -> bool:
+    """Run this benchmark once per OpenMP wait policy in child processes; False when the policy is already set."""
+    if os.environ.get("OMP_WAIT_POLICY"):
+        return False
+    for policy in ("PASSIVE", "ACTIVE"):
+        print(f"######## OMP_WAIT_POLICY={policy}", flush=True)
+        subprocess.run(
+            [sys.executable, __file__, *sys.argv[1:]], env={**os.environ, "OMP_WAIT_POLICY": policy}, check=True
+        )
+    return True
+
+
 if __name__ == "__main__":
-    main()
+    if not _each_policy():
+        main()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Annotated, Any
 
 import typer
@@ -54,6 +55,9 @@ def predict(
     params: ParamsOption = None,
 ) -> None:
     """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
+    # One small frame at a time: OpenMP threads that spin-wait between the many tiny ops cost up to 5x on a loaded
+    # machine (benchmarks/bench_predict.py); waiting passively costs nothing measurable. Before torch starts.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from stages import predict as stage
 
     overrides: dict[str, Any] = {

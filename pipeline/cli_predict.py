@@ -55,8 +55,10 @@ def predict(
     params: ParamsOption = None,
 ) -> None:
     """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
-    # One small frame at a time: OpenMP threads that spin-wait between the many tiny ops cost up to 5x on a loaded
-    # machine (benchmarks/bench_predict.py); waiting passively costs nothing measurable. Before torch starts.
+    # One small frame at a time: with more than one torch thread, OpenMP threads that spin-wait between the many
+    # tiny ops collapse on a loaded machine (ST-Atte 128x96 on 2 threads: 5.8 frames/s at load 5.4), passive waiting
+    # does not (44 at load 3.7) but halves the idle-machine speed (30 vs 62 frames/s at load 1; with the default
+    # one thread the policy makes no difference). Robustness first; set OMP_WAIT_POLICY to choose. Before torch.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from stages import predict as stage
 

@@ -59,10 +59,11 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
         "data/field/sequences.zarr": str(seqs),
         "data/field/registration.zarr": str(reg),
     }
-    for name in ("xarray", "torch", "typed"):
+    for name in ("xarray", "torch", "typed", "xarray-registration"):
         code = _example(name)
         for old, new in paths.items():
-            assert old in code or name != "torch" and old == "data/field/registration.zarr" or name == "xarray"
+            needed = {"xarray": ["raw"], "torch": ["raw", "sequences", "registration"], "typed": ["raw", "sequences"]}
+            assert old in code or not any(f"/{store}.zarr" in old for store in needed.get(name, ["registration"]))
             code = code.replace(old, new)
         exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
     printed = capsys.readouterr().out.splitlines()
@@ -71,3 +72,5 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
         "torch.Size([2, 5, 3, 96, 128]) torch.Size([2, 96, 128]) torch.Size([2, 4, 240, 320, 2])"
     )
     assert printed[2].startswith("320 240 ['background', 'crop', 'weed'] ['train', 'val', 'eval']"), printed[2]
+    # decoded by xarray itself: float64 px, the fixed-point step of 320x240 (1/64 px) in .encoding, NaN = invalid
+    assert printed[3] == "float64 0.015625 (240, 320, 2) True True", printed[3]

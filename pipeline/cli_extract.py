@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import dataclasses
+import json
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import stage_config
 from pipeline.progress import stderr_console
+
+_TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 
 
 @friendly_errors
@@ -21,9 +26,12 @@ def extract(
     ] = None,
     out: Annotated[str | None, typer.Option(help="Output raw.zarr store.")] = None,
     list_topics: Annotated[
-        str | None,
-        typer.Option("--list-topics", help="Print the topics of this bag and the role of each; extract nothing."),
-    ] = None,
+        bool,
+        typer.Option(
+            "--list-topics", help="Print the topics of the bags given (type, count, rate, role); extract nothing."
+        ),
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="With --list-topics: one JSON object on stdout.")] = False,
     stamps: Annotated[
         str | None, typer.Option(help="header (default) or receive: which time stamps to synchronise on.")
     ] = None,
@@ -41,15 +49,10 @@ def extract(
         "extract",
         stage.ExtractConfig,
         params,
-        {"inputs": inputs or None, "out": out, "stamps": stamps, "depth_scale": depth_scale},
+        {"inputs": None if list_topics else (inputs or None), "out": out, "stamps": stamps, "depth_scale": depth_scale},
     )
     if list_topics:
-        table = Table(title=f"topics of {list_topics}", title_justify="left")
-        for column in ("topic", "type", "messages", "rate [Hz]", "role"):
-            table.add_column(column)
-        for t in stage.list_topics(list_topics, config):
-            table.add_row(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}", t.role or "-")
-        Console().print(table)
+        _print_topics(stage.list_topics_of(list(inputs or []), config), as_json)
         return
     with stage_context(scheduler, workers) as ctx:
         summaries = stage.run(config, ctx)
@@ -83,3 +86,22 @@ def extract(
     for s in summaries:
         for note in s.warnings:
             stderr_console.print(f"[yellow]warning:[/] {s.name}: {note}", highlight=False)
+
+
+def _print_topics(bags: dict[str, list[Any]], as_json: bool) -> None:
+    """One table per bag, as wide as its longest names: a topic or type is never cut, whatever the terminal width
+    (the README's first step for your own bags is copying a topic from here into params)."""
+    if as_json:
+        typer.echo(json.dumps({bag: [dataclasses.asdict(t) for t in topics] for bag, topics in bags.items()}, indent=2))
+        return
+    for bag, topics in bags.items():
+        table = Table(title=escape(f"topics of {bag}"), title_justify="left")
+        for column in _TOPIC_COLUMNS:
+            table.add_column(column, no_wrap=True)
+        rows = [(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}", t.role or "-") for t in topics]
+        for row in rows:
+            table.add_row(*(escape(cell) for cell in row))
+        # the natural width: each column's longest cell, plus borders and padding (3 per column, 1 closing border)
+        needed = sum(max([len(h), *(len(r[k]) for r in rows)]) for k, h in enumerate(_TOPIC_COLUMNS)) + 3 * 5 + 1
+        console = Console()
+        Console(width=max(console.width, needed)).print(table)

@@ -7,6 +7,7 @@ Bad inputs are in ``test_extract_bad_inputs.py``.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -520,6 +521,26 @@ def test_cli_list_topics(cli, simulated_bag):
     # 50 Hz odometry; the simulator's camera-odometry offset (simulate.sync) stretches the bag's span a little
     assert odom_cells[1] == "nav_msgs/msg/Odometry" and odom_cells[2] == "51" and abs(float(odom_cells[3]) - 50.0) < 1.0
     assert not (Path.cwd() / "data").exists()  # listing writes nothing
+
+
+def test_cli_list_topics_is_a_flag_over_every_bag_never_cut_at_80_columns(cli, simulated_bag, monkeypatch):
+    """`extract BAG BAG --list-topics` (issue 17): the flag takes no value, every bag gets its table, full topic and
+    type names at an 80-column terminal, and --json gives the same as one object on stdout."""
+    monkeypatch.setenv("COLUMNS", "80")
+    first, second = simulated_bag("ros1"), simulated_bag("mcap")
+    result = cli.invoke(app, ["extract", str(first), str(second), "--list-topics"])
+    assert result.exit_code == 0, result.output
+    assert f"topics of {first}" in result.stdout and f"topics of {second}" in result.stdout
+    for topic in (TOPICS["odom"], TOPICS["camera_info"], TOPICS["depth"]):
+        assert result.stdout.count(f" {topic} ") == 2, topic  # whole, once per bag
+    assert " nav_msgs/msg/Odometry " in result.stdout and "…" not in result.stdout
+    as_json = cli.invoke(app, ["extract", str(first), "--list-topics", "--json"])
+    assert as_json.exit_code == 0, as_json.output
+    (topics,) = json.loads(as_json.stdout).values()
+    odom = next(t for t in topics if t["topic"] == TOPICS["odom"])
+    assert odom["msgtype"] == "nav_msgs/msg/Odometry" and odom["role"] == "odom" and odom["count"] == 51
+    missing = cli.invoke(app, ["extract", "--list-topics"])
+    assert missing.exit_code == 2 and "name at least one bag" in missing.stderr
 
 
 def test_cli_extract_a_folder(cli, simulated_bag, tmp_path):

@@ -55,8 +55,9 @@ def is_ros2_folder(path: Path) -> bool:
     return path.is_dir() and (path / "metadata.yaml").exists()
 
 
-def find_bags(inputs: Sequence[str]) -> list[Path]:
-    """Expand files, ROS2 bag folders, folders of bags and globs into a sorted list of bags."""
+def find_bags(inputs: Sequence[str], *, unique_names: bool = True) -> list[Path]:
+    """Expand files, ROS2 bag folders, folders of bags and globs into a sorted list of bags; ``unique_names``: bags
+    that would become one recording name are refused (extracting them; listing their topics does not care)."""
     found: list[Path] = []
     for item in inputs:
         matches = [Path(p) for p in sorted(glob.glob(item))] or [Path(item)]
@@ -77,7 +78,7 @@ def find_bags(inputs: Sequence[str]) -> list[Path]:
     unique = sorted(dict.fromkeys(p.resolve() for p in found))
     names = [recording_name(p) for p in unique]
     duplicates = {n for n in names if names.count(n) > 1}
-    if duplicates:
+    if duplicates and unique_names:
         raise ExtractError(
             f"several inputs would become the same recording name {sorted(duplicates)}; rename the bags."
         )

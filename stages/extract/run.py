@@ -51,6 +51,13 @@ def _extract_one(job: ExtractJob | LayoutJob) -> RecordingSummary:
     return import_layout_recording(job) if isinstance(job, LayoutJob) else extract_recording(job)
 
 
+def list_topics_of(inputs: list[str], config: ExtractConfig) -> dict[str, list[TopicInfo]]:
+    """The topics of every bag the inputs name (files, ROS2 bag folders, folders of bags, globs), bag by bag."""
+    if not inputs:
+        raise ExtractError("--list-topics lists the topics of the bags given as arguments: name at least one bag.")
+    return {str(bag): list_topics(str(bag), config) for bag in find_bags(inputs, unique_names=False)}
+
+
 def list_topics(bag: str, config: ExtractConfig) -> list[TopicInfo]:
     """Every topic of one bag with type, count, rate and the role extract would give it."""
     path = Path(bag)

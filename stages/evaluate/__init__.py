@@ -8,6 +8,7 @@ from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.run import EvaluateSummary, run
 from stages.evaluate.tables import (
+    METRIC,
     Bootstrap,
     Estimate,
     Evaluation,
@@ -22,6 +23,7 @@ from stages.evaluate.tables import (
 Config = EvaluateConfig
 
 __all__ = [
+    "METRIC",
     "PAPER_EXPERIMENTS",
     "Bootstrap",
     "Config",

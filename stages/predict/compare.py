@@ -23,7 +23,7 @@ from data_schema.predictions import PredictionsStore
 from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import DISPLAY, read_meta
-from stages.evaluate import Bootstrap, Estimate, Evaluation, Unit
+from stages.evaluate import METRIC, Bootstrap, Estimate, Evaluation, Unit
 from stages.predict.errors import PredictError
 from stages.predict.samples import SamplePredictions, predict_samples
 
@@ -78,7 +78,7 @@ def compare_modes(
 ) -> ModeComparison:
     """Score the streaming predictions in ``predictions`` and the sequence mode of ``model`` on ``split``."""
     meta = read_meta(model)
-    metric = "wiou" if meta.get("preset") == "field" else "miou"  # the paper's (and evaluate's) per data set
+    metric = METRIC.get(str(meta.get("preset")), "miou")  # evaluate's metric of the preset (the paper's)
     classes, weights = [str(c) for c in meta["classes"]], [float(w) for w in meta["class_weights"]]
     seq = predict_samples(model, raw, sequences, registration, split=split, device=device)
     if not len(seq.samples):

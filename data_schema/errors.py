@@ -18,3 +18,11 @@ class StoreError(CroptrailError):
 
 class GeometryError(CroptrailError):
     """A geometric request cannot be answered honestly (e.g. a stamp outside the pose coverage)."""
+
+
+class CorruptedChunkError(StoreError):
+    """A chunk's bytes on disk fail their checksum (or do not decode): the store is damaged, not the code.
+
+    The message names the store, the array, the chunk index and the file, and says to run ``croptrail info
+    --verify`` and re-run the stage that wrote the store.
+    """

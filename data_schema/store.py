@@ -24,7 +24,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from data_schema.atomic import atomic_directory
 from data_schema.attrs import AttrsModel, as_attrs, jsonable
@@ -41,8 +41,19 @@ ZArray: TypeAlias = "zarr.Array[Any]"
 
 
 def read(array: ZArray, selection: Any = slice(None)) -> np.ndarray[Any, Any]:
-    """``array[selection]`` as a numpy array (zarr types a read as array-or-scalar)."""
-    return np.asarray(array[selection])
+    """``array[selection]`` as a numpy array (zarr types a read as array-or-scalar).
+
+    A chunk failing its checksum raises :class:`~data_schema.errors.CorruptedChunkError` naming the store, array,
+    chunk and file (zarr's own error is a bare ``ValueError``); any other error passes unchanged.
+    """
+    try:
+        return np.asarray(array[selection])
+    except ValueError as exc:
+        from data_schema.verify import corrupted_chunk_error, is_checksum_error  # verify imports this module
+
+        if not is_checksum_error(exc):
+            raise
+        raise corrupted_chunk_error(array, selection, exc) from None
 
 
 def array_at(group: zarr.Group, path: str) -> ZArray:
@@ -171,7 +182,11 @@ class StoreWriter:
         shard_frames: int = DEFAULT_SHARD_FRAMES,
         fill_value: Any = None,
     ) -> ZArray:
-        """An empty array laid out per the contract: image-like arrays one frame per chunk, sharded."""
+        """An empty array laid out per the contract: image-like arrays one frame per chunk, sharded.
+
+        Every chunk ends in a crc32c checksum of its compressed bytes (:func:`chunk_codecs`); a shard's index
+        carries one too (zarr's default ``index_codecs``), so a corrupted byte anywhere in a file fails its read.
+        """
         spec = self.spec.array(path)
         if len(shape) != len(spec.dims):
             raise StoreError(f"array {path!r} needs {len(spec.dims)} dims {spec.dims}, got shape {shape}")
@@ -184,7 +199,7 @@ class StoreWriter:
             chunks=chunks,
             shards=shards,
             dtype=spec.dtype,
-            compressors=ZstdCodec(level=spec.zstd_level),
+            compressors=chunk_codecs(spec.zstd_level),
             dimension_names=list(spec.dims),
             fill_value=fill_value,
         )
@@ -200,6 +215,13 @@ class StoreWriter:
         if data.size:
             array[...] = data.astype(self.spec.array(path).dtype, copy=False)
         return array
+
+
+def chunk_codecs(zstd_level: int) -> tuple[ZstdCodec, Crc32cCodec]:
+    """The bytes-to-bytes codecs of every chunk: zstd, then a crc32c of the compressed bytes (decoded first, so a
+    corrupted chunk fails its checksum before zstd sees it). Stores written before the checksums (no crc32c in
+    their ``zarr.json``) still open: zarr reads each array's codecs from its metadata."""
+    return ZstdCodec(level=zstd_level), Crc32cCodec()
 
 
 def layout_for(

@@ -17,6 +17,7 @@ from rich.markup import escape
 
 from data_schema import CroptrailError
 from data_schema.store import software_version
+from pipeline.help import install_help_format
 from pipeline.progress import stderr_console
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -54,6 +55,7 @@ def main(
 
 def new_app() -> typer.Typer:
     """The ``croptrail`` application with its global options (``--version``) and no command yet."""
+    install_help_format()
     app = typer.Typer(
         name="croptrail",
         help="Turn agricultural robot recordings into registered spatial-temporal training data.",
@@ -65,8 +67,28 @@ def new_app() -> typer.Typer:
     return app
 
 
-ParamsOption = Annotated[Path | None, typer.Option("--params", help="Params file (default: ./params.yaml if present).")]
-WorkersOption = Annotated[int | None, typer.Option("--workers", help="Local worker processes (default: all cores).")]
+ParamsOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--params", metavar="FILE", help="Params file: one section per stage.", show_default="./params.yaml if present"
+    ),
+]
+WorkersOption = Annotated[
+    int | None,
+    typer.Option(
+        "--workers",
+        metavar="N",
+        help="Local worker processes of the process pool that runs the per-recording / per-pair work "
+        "(not torch's DataLoader: that is train's --loader-workers).",
+        show_default="all cores",
+    ),
+]
 SchedulerOption = Annotated[
-    str | None, typer.Option("--scheduler", help="dask.distributed scheduler address (tcp://host:8786) to scale out.")
+    str | None,
+    typer.Option(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="dask.distributed scheduler address (tcp://host:8786) to scale out instead of the local pool.",
+        show_default="none: the local pool",
+    ),
 ]

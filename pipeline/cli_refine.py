@@ -10,26 +10,33 @@ from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
+from pipeline.help import ParamsKey
 from pipeline.params import stage_config
 from pipeline.progress import stderr_console
 
 
 @friendly_errors
 def refine(
-    raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output poses.zarr.")] = None,
-    report: Annotated[str | None, typer.Option(help="Report folder: refine.json, TUM files, PNG plots.")] = None,
+    raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr (croptrail extract).")] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output poses.zarr.")] = None,
+    report: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Report folder: refine.json, TUM files, PNG plots.")
+    ] = None,
     method: Annotated[
         str | None,
         typer.Option(
-            help="hybrid (default) | intensity | point_to_plane (Open3D RGB-D odometry) | icp_point_to_plane | "
-            "colored_icp."
+            metavar="NAME",
+            help="Camera-motion estimator: hybrid, intensity or point_to_plane (Open3D RGB-D odometry), "
+            "icp_point_to_plane or colored_icp (ICP on depth clouds).",
         ),
     ] = None,
     delta_max: Annotated[int | None, typer.Option(help="Largest frame gap the sequences use (paper: 6).")] = None,
     downscale: Annotated[int | None, typer.Option(help="Image downscale of the RGB-D odometry stage.")] = None,
     kiss_icp: Annotated[
-        bool | None, typer.Option("--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.")
+        bool | None,
+        typer.Option(
+            "--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.", show_default=ParamsKey("kiss_icp.enabled")
+        ),
     ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,

@@ -19,18 +19,22 @@ def _names(value: str | None) -> list[str] | None:
 
 @friendly_errors
 def register(
-    raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
-    poses: Annotated[str | None, typer.Option(help="Input poses.zarr (croptrail refine).")] = None,
-    sequences: Annotated[str | None, typer.Option(help="Input sequences.zarr (croptrail sequences).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output registration.zarr.")] = None,
+    raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr (croptrail extract).")] = None,
+    poses: Annotated[str | None, typer.Option(metavar="PATH", help="Input poses.zarr (croptrail refine).")] = None,
+    sequences: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Input sequences.zarr (croptrail sequences).")
+    ] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output registration.zarr.")] = None,
     sources: Annotated[
         str | None,
-        typer.Option(help="Pose sources, comma-separated: wheel,refined,kiss_icp,gt (default: all present)."),
+        typer.Option(metavar="A,B", help="Pose sources, comma-separated, of wheel, refined, kiss_icp, gt."),
     ] = None,
     spacings: Annotated[
-        str | None, typer.Option(help="Spacing modes of sequences.zarr, comma-separated (default: all).")
+        str | None, typer.Option(metavar="A,B", help="Spacing modes of sequences.zarr, comma-separated.")
     ] = None,
-    device: Annotated[str | None, typer.Option(help="cpu (default), cuda or auto. With cuda use --workers 1.")] = None,
+    device: Annotated[
+        str | None, typer.Option(metavar="cpu|cuda|auto", help="Where Δ is computed. With cuda use --workers 1.")
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,

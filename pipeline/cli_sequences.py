@@ -15,11 +15,16 @@ from pipeline.progress import stderr_console
 
 @friendly_errors
 def sequences(
-    raw: Annotated[str | None, typer.Option(help="Input raw.zarr (croptrail extract).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output sequences.zarr.")] = None,
+    raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr (croptrail extract).")] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output sequences.zarr.")] = None,
     length: Annotated[int | None, typer.Option(help="Frames per sample, N (paper: 5).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the random spacing draws and the split order.")] = None,
-    start: Annotated[str | None, typer.Option(help="Samples reaching before frame 0: clamp (default) or drop.")] = None,
+    start: Annotated[
+        str | None,
+        typer.Option(
+            metavar="clamp|drop", help="Samples reaching before frame 0: clamp them to frame 0, or drop them."
+        ),
+    ] = None,
     params: ParamsOption = None,
 ) -> None:
     """Draw sample sequences (regular and random spacing) ending on every labelled frame, with splits."""

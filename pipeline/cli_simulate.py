@@ -10,6 +10,7 @@ from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
+from pipeline.help import ParamsKey
 from pipeline.params import stage_config
 from pipeline.progress import stderr_console
 
@@ -17,18 +18,29 @@ from pipeline.progress import stderr_console
 @friendly_errors
 def simulate(
     preset: Annotated[
-        str | None, typer.Option(help="Scene preset: field (SB20-like) or glasshouse (BUP20-like).")
+        str | None,
+        typer.Option(metavar="field|glasshouse", help="Scene preset: field (SB20-like) or glasshouse (BUP20-like)."),
     ] = None,
-    out: Annotated[str | None, typer.Option(help="Output folder of bags.")] = None,
-    bag_format: Annotated[str | None, typer.Option("--format", help="ros1 | mcap | sqlite3")] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output folder of bags.")] = None,
+    bag_format: Annotated[
+        str | None,
+        typer.Option(
+            "--format", metavar="ros1|mcap|sqlite3", help="Bag format to write.", show_default=ParamsKey("format")
+        ),
+    ] = None,
     recordings: Annotated[int | None, typer.Option(help="Number of recordings (bags).")] = None,
     duration: Annotated[float | None, typer.Option(help="Seconds per recording.")] = None,
     width: Annotated[int | None, typer.Option(help="Image width (multiple of 16).")] = None,
     height: Annotated[int | None, typer.Option(help="Image height (multiple of 16).")] = None,
     fps: Annotated[float | None, typer.Option(help="Camera rate in Hz.")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of every random choice.")] = None,
-    speed: Annotated[float | None, typer.Option(help="Robot speed in m/s (default per preset).")] = None,
-    preview: Annotated[str | None, typer.Option(help="Write a contact sheet PNG of a few frames here.")] = None,
+    speed: Annotated[
+        float | None, typer.Option(help="Robot speed in m/s.", show_default="per preset: field 0.4, glasshouse 0.2")
+    ] = None,
+    preview: Annotated[
+        str | None,
+        typer.Option(metavar="PATH", help="Write a contact sheet PNG of a few frames here.", show_default="none"),
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,

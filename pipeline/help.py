@@ -1,0 +1,157 @@
+"""How ``croptrail <command> --help`` renders: readable at 80 columns, every default visible.
+
+typer 0.29's rich help formatter (``typer.rich_utils``) has three habits that make the options panel hard to
+read, and no setting for any of them, so :func:`install_help_format` replaces the three methods involved, once,
+for every croptrail command:
+
+- it prints a type column for every parameter, flags included (``--json <bool>`` reads as if ``--json`` took a
+  value): flags get no type column, valued options their ``metavar`` or a short word (``N``, ``X``, ``TEXT``,
+  ``PATH``), arguments only their name;
+- it shows no default for an option whose value comes from ``params.yaml`` (the flag's own default is ``None``):
+  such an option shows ``[default: params <section>.<key> = <value>]``, the stage config's field default, where
+  ``<section>`` is the command's name and ``<key>`` the option's parameter name (or the :class:`ParamsKey` its
+  ``show_default`` names); any other ``show_default`` string (a path rule such as ``data/<preset>/raw.zarr``) is
+  shown as written, without typer's parentheses;
+- it lays help, default and "required" side by side in a ``rich.columns.Columns`` whose cells cut a word longer
+  than the column with ``…`` (``data/<preset>/sequences.za…``): they become one text that wraps, and folds a
+  word longer than its column.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from rich.text import Text
+from typer import rich_utils
+from typer.core import TyperArgument, TyperOption
+
+
+class ParamsKey(str):
+    """``show_default=ParamsKey("format")``: the option sets params key ``format`` (dotted for nested sections,
+    ``kiss_icp.enabled``) of the command's section, though its parameter is named otherwise."""
+
+
+#: The type column of a valued option without a metavar, by typer's type label.
+_SHORT_TYPES = {"<int>": "N", "<float>": "X", "<str>": "TEXT", "<path>": "PATH", "<list[str]>": "TEXT"}
+
+
+class ParamsDefault:
+    """A default that comes from a stage config's field: shown as ``params extract.stamps = header``."""
+
+    def __init__(self, key: str, value: Any, rule: str | None = None) -> None:
+        self.key = key
+        self.value = value
+        #: what an unset (None) key means, from the field's description: "(default data/<preset>/raw.zarr)"
+        self.rule = rule
+
+    def __str__(self) -> str:
+        if self.value is None and self.rule:
+            return f"params {self.key}; unset: {self.rule}"
+        return f"params {self.key} = {format_value(self.value)}"
+
+
+def format_value(value: Any) -> str:
+    """A params value as the user would write it in params.yaml (true, null, [0, 1])."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    return str(value)
+
+
+def params_default(command: str | None, key: str | None) -> ParamsDefault | None:
+    """The config field default of key ``key`` (dotted: nested) of section ``command``; None if there is none."""
+    from pydantic import BaseModel
+
+    from pipeline.params import SECTIONS, section_model
+
+    if command is None or key is None or command not in SECTIONS:
+        return None
+    model: Any = section_model(command)
+    value: Any = None
+    description = ""
+    for part in key.split("."):
+        if not (isinstance(model, type) and issubclass(model, BaseModel)) or part not in model.model_fields:
+            return None
+        field = model.model_fields[part]
+        value, description = field.get_default(call_default_factory=True), field.description or ""
+        model = type(value)
+    if isinstance(value, BaseModel):
+        return None  # a whole section: not a value to show
+    rule = _RULE.search(description)
+    return ParamsDefault(f"{command}.{key}", value, rule.group(1).strip() if rule else None)
+
+
+#: "(default data/<preset>/raw.zarr)", "(default: all)" in a config field's description
+_RULE = re.compile(r"\(default:? ([^()]*(?:\([^()]*\)[^()]*)*)\)")
+
+
+def _is_flag(param: TyperOption) -> bool:
+    return bool(param.is_flag or param.count)
+
+
+def _option_type(self: TyperOption, ctx: Any) -> str | None:
+    if _is_flag(self):
+        return None
+    shown = _ORIGINAL["option_type"](self, ctx)
+    return _SHORT_TYPES.get(shown, shown) if self.metavar is None else shown
+
+
+def _argument_type(self: TyperArgument, ctx: Any) -> str | None:
+    return None  # the name column already shows the argument's metavar
+
+
+def _option_default(self: TyperOption, *, ctx: Any) -> Any:
+    value = _ORIGINAL["option_default"](self, ctx=ctx)
+    if value is None and not isinstance(self.show_default, str) and self.show_default is not False:
+        return params_default(ctx.command.name, self.name)
+    return value
+
+
+def _default_string(
+    self: TyperOption | TyperArgument, *, ctx: Any, show_default_is_str: bool, default_value: Any
+) -> str:
+    if isinstance(self.show_default, ParamsKey):
+        return str(params_default(ctx.command.name, str(self.show_default)) or "")
+    if show_default_is_str:
+        return str(self.show_default)
+    if isinstance(default_value, ParamsDefault):
+        return str(default_value)
+    original = _ORIGINAL["option_string" if isinstance(self, TyperOption) else "argument_string"]
+    return str(original(self, ctx=ctx, show_default_is_str=show_default_is_str, default_value=default_value))
+
+
+def _parameter_help(*, param: Any, ctx: Any, markup_mode: Any) -> Text:
+    columns = _ORIGINAL["parameter_help"](param=param, ctx=ctx, markup_mode=markup_mode)
+    text = Text(overflow="fold")
+    for item in columns.renderables:
+        if isinstance(item, Text):  # markdown help is not used by croptrail (rich markup mode)
+            if text:
+                text.append(" ")
+            text.append(item)
+    return text
+
+
+_ORIGINAL: dict[str, Any] = {}
+
+
+def install_help_format() -> None:
+    """Replace the four typer methods described above (idempotent)."""
+    if _ORIGINAL:
+        return
+    _ORIGINAL.update(
+        option_type=TyperOption.display_type_rich,
+        option_default=TyperOption._extract_default_help_str,
+        option_string=TyperOption._get_default_string,
+        argument_string=TyperArgument._get_default_string,
+        parameter_help=rich_utils._get_parameter_help,
+    )
+    TyperOption.display_type_rich = _option_type  # type: ignore[method-assign]  # typer has no setting for this
+    TyperArgument.display_type_rich = _argument_type  # type: ignore[method-assign,assignment]  # same
+    TyperOption._extract_default_help_str = _option_default  # type: ignore[method-assign]  # same
+    TyperOption._get_default_string = _default_string  # type: ignore[method-assign]  # same
+    TyperArgument._get_default_string = _default_string  # type: ignore[method-assign]  # same
+    rich_utils._get_parameter_help = _parameter_help  # type: ignore[assignment]  # same

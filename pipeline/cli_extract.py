@@ -14,7 +14,7 @@ from rich.table import Table
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.summary import Summary, jsonable
 
 _TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 
@@ -22,18 +22,38 @@ _TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 @friendly_errors
 def extract(
     inputs: Annotated[
-        list[str] | None, typer.Argument(help="Bags, ROS2 bag folders, .mcap files, folders or globs.")
+        list[str] | None,
+        typer.Argument(
+            metavar="BAG",
+            help="Bags, ROS2 bag folders, .mcap files, folders or globs.",
+            show_default="with --preset: data/bags/<preset>",
+        ),
     ] = None,
-    out: Annotated[str | None, typer.Option(help="Output raw.zarr store.")] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output raw.zarr store.")] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            metavar="field|glasshouse",
+            help="Built-in data set: reads data/bags/<preset> if no bag is given, "
+            "writes data/<preset>/raw.zarr if no --out.",
+            show_default="none: the bags given",
+        ),
+    ] = None,
     list_topics: Annotated[
         bool,
         typer.Option(
             "--list-topics", help="Print the topics of the bags given (type, count, rate, role); extract nothing."
         ),
     ] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="With --list-topics: one JSON object on stdout.")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the summary (or with --list-topics the topics) as one JSON object.")
+    ] = False,
     stamps: Annotated[
-        str | None, typer.Option(help="header (default) or receive: which time stamps to synchronise on.")
+        str | None,
+        typer.Option(
+            metavar="header|receive",
+            help="Which time stamps to synchronise on: the messages' header stamps, or the bag's receive times.",
+        ),
     ] = None,
     depth_scale: Annotated[
         float | None, typer.Option(help="16-bit depth units per metre (1000 = mm; TUM 5000).")
@@ -49,43 +69,50 @@ def extract(
         "extract",
         stage.ExtractConfig,
         params,
-        {"inputs": None if list_topics else (inputs or None), "out": out, "stamps": stamps, "depth_scale": depth_scale},
+        {
+            "inputs": None if list_topics else (inputs or None),
+            "preset": preset,
+            "out": out,
+            "stamps": stamps,
+            "depth_scale": depth_scale,
+        },
     )
     if list_topics:
         _print_topics(stage.list_topics_of(list(inputs or []), config), as_json)
         return
     with stage_context(scheduler, workers) as ctx:
-        summaries = stage.run(config, ctx)
-    table = Table(title=f"extracted {len(summaries)} recording(s) -> {config.out}", title_justify="left")
-    for column in (
-        "recording",
-        "frames",
-        "labelled",
-        "dropped",
-        "colour Hz",
-        "jitter ms",
-        "odom coverage",
-        "IMU",
-        "GT",
-    ):
-        table.add_column(column)
-    for s in summaries:
-        dropped = ", ".join(f"{v} {k}" for k, v in s.dropped.items()) or "0"
-        table.add_row(
+        result = stage.run(config, ctx)
+    extract_summary(result).emit(as_json)
+
+
+def extract_summary(result: Any) -> Summary:
+    """The extract summary (``stages.extract.ExtractSummary``): a table per recording, what was replaced, notes."""
+    summary = Summary({"command": "extract", "out": result.out, "recordings": jsonable(list(result)), "replaced": None})
+    rows = [
+        [
             s.name,
             f"{s.frames}/{s.colour_messages}",
             str(s.labelled),
-            dropped,
+            ", ".join(f"{v} {k}" for k, v in s.dropped.items()) or "0",
             f"{s.colour_rate_hz:.2f}",
             f"{s.stamp_jitter_ms:.2f}",
             f"{100 * s.odometry_coverage:.1f} %",
             str(s.imu_samples),
             "yes" if s.has_ground_truth else "no",
+        ]
+        for s in result
+    ]
+    columns = ("recording", "frames", "labelled", "dropped", "colour Hz", "jitter ms", "odom coverage", "IMU", "GT")
+    summary.table(f"extracted {len(rows)} recording(s) -> {result.out}", columns, rows)
+    if result.replaced is not None:
+        old = result.replaced
+        summary.data["replaced"] = jsonable(old)
+        summary.line(
+            f"replaced the raw store at {old.path} ({len(old.recordings)} recording(s)); "
+            + (f"not in the new store: {', '.join(old.dropped)}" if old.dropped else "every old recording is in it")
         )
-    stderr_console.print(table)
-    for s in summaries:
-        for note in s.warnings:
-            stderr_console.print(f"[yellow]warning:[/] {s.name}: {note}", highlight=False)
+    summary.warnings.extend(f"{s.name}: {note}" for s in result for note in s.warnings)
+    return summary
 
 
 def _print_topics(bags: dict[str, list[Any]], as_json: bool) -> None:

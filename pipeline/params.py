@@ -15,6 +15,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from data_schema.errors import CroptrailError
+from stages.runtime import preset_bags, preset_store
 
 DEFAULT_PARAMS = Path("params.yaml")
 
@@ -62,19 +63,58 @@ def read_params(path: Path | None) -> tuple[dict[str, Any], Path]:
     return dict(data), path
 
 
+#: The default layout of the built-in data, per section: path key -> where it lies for a preset. ``store`` names
+#: are ``data/<preset>/<store>.zarr`` (:func:`stages.runtime.preset_store`), the same rule train and evaluate use;
+#: dvc.yaml passes every path explicitly, so these defaults never change the pipeline.
+LAYOUT: dict[str, dict[str, str]] = {
+    "simulate": {"out": "bags"},
+    "refine": {"raw": "raw", "out": "poses", "report": "reports/refine"},
+    "sequences": {"raw": "raw", "out": "sequences"},
+    "register": {"raw": "raw", "poses": "poses", "sequences": "sequences", "out": "registration"},
+}
+
+#: The preset a command's default layout uses when neither ``--preset`` nor the params file names one.
+DEFAULT_PRESET = "field"
+
+
+def layout_paths(section: str, preset: str) -> dict[str, str]:
+    """The default paths of ``section`` for ``preset``, e.g. refine: raw ``data/field/raw.zarr``."""
+    paths = {}
+    for key, where in LAYOUT.get(section, {}).items():
+        if where == "bags":
+            paths[key] = preset_bags(preset)
+        elif "/" in where:  # a report folder: one per preset
+            paths[key] = f"{where}/{preset}"
+        else:
+            paths[key] = preset_store(preset, where)
+    return paths
+
+
+def param_value(section: str, key: str, params_path: Path | None, flag: Any = None) -> Any:
+    """``flag`` if given, else the params file's ``section.key`` (None when neither sets it)."""
+    if flag is not None:
+        return flag
+    values = read_params(params_path)[0].get(section) or {}
+    return values.get(key) if isinstance(values, Mapping) else None
+
+
 def stage_config(
     section: str,
     model: type[C],
     params_path: Path | None = None,
     overrides: Mapping[str, Any] | None = None,
+    *,
+    preset: str | None = None,
 ) -> C:
-    """The config of one stage: defaults <- params file section <- flags that were given (not None)."""
+    """The config of one stage: defaults <- the preset's layout (:data:`LAYOUT`, with ``preset``) <- params file
+    section <- flags that were given (not None)."""
     params, path = read_params(params_path)
     values = params.get(section) or {}
     if not isinstance(values, Mapping):
         raise ParamsError(f"{path}: section '{section}' must be a mapping of keys, not {type(values).__name__}.")
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
-    merged = {**values, **given}
+    layout = layout_paths(section, preset) if preset is not None else {}
+    merged = {**layout, **values, **given}
     try:
         return model.model_validate(merged)
     except ValidationError as exc:

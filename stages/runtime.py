@@ -125,9 +125,19 @@ def map_ordered(
     return results  # type: ignore[return-value]  # every slot was filled: each future set its own index
 
 
+#: The one default layout of the built-in data (dvc.yaml passes the same paths explicitly): the simulator's bags
+#: of a preset under ``data/bags/<preset>``, every store of it under ``data/<preset>/``.
+DATA_ROOT = "data"
+
+
+def preset_bags(preset: str) -> str:
+    """Where the default pipeline keeps a preset's simulated bags, e.g. ``data/bags/field``."""
+    return f"{DATA_ROOT}/bags/{preset}"
+
+
 def preset_store(preset: str, store: str) -> str:
     """Where the default pipeline (dvc.yaml) keeps a preset's store, e.g. ``data/field/raw.zarr``."""
-    return f"data/{preset}/{store}.zarr"
+    return f"{DATA_ROOT}/{preset}/{store}.zarr"
 
 
 @dataclass(frozen=True)

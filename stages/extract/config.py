@@ -29,9 +29,14 @@ class ExtractConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
     inputs: list[str] = Field(
-        ["data/bags"], description="bag files, ROS2 bag folders, .mcap files, folders of those, globs"
+        [],
+        description="bag files, ROS2 bag folders, .mcap files, folders of those, globs (none: the preset's "
+        "data/bags/<preset>)",
     )
-    out: str = "data/raw.zarr"
+    preset: Literal["field", "glasshouse"] | None = Field(
+        None, description="built-in data set: reads data/bags/<preset> when no input is given, writes data/<preset>"
+    )
+    out: str | None = Field(None, description="output raw.zarr (default data/<preset>/raw.zarr)")
     topics: TopicOverrides = TopicOverrides()
     stamps: Literal["header", "receive"] = Field("header", description="header stamps, or the bag's receive time")
     sync_tolerance_ms: float | None = Field(

@@ -8,6 +8,7 @@ shard, then the group's attributes as one :class:`~data_schema.raw.RawAttrs`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -111,8 +112,11 @@ def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibrati
 # ---------------------------------------------------------------------------------------------- pass 2
 
 
-def extract_recording(job: ExtractJob) -> RecordingSummary:
-    """Both passes over one bag: its group in the store, and a summary whose notes say what was odd."""
+def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None = None) -> RecordingSummary:
+    """Both passes over one bag: its group in the store, and a summary whose notes say what was odd.
+
+    ``on_frames(n)`` is told of every shard of ``n`` frames written (the progress display counts frames).
+    """
     path, config = Path(job.bag), job.config
     with open_bag(path) as reader:
         index = index_bag(reader, path, config)
@@ -150,7 +154,12 @@ def extract_recording(job: ExtractJob) -> RecordingSummary:
             )
         writer = StoreWriter.attach(job.store_path, "raw")
         group = writer.group(job.name)
-        written = _write_frames(reader, index, plan, calib, writer, group, config, path)
+        written = _write_frames(reader, index, plan, calib, writer, group, config, path, on_frames)
+        if written.labelled and not job.class_names:
+            notes.append(
+                f"{written.labelled} labelled frame(s) but no class names: the label ids have no meaning and train "
+                "refuses the store. Set params extract.class_names (e.g. [background, crop, weed]) and extract again"
+            )
         _write_streams(writer, group, index)
         gt_frames = None
         if index.gt_stamps is not None and index.gt_poses is not None:
@@ -198,6 +207,7 @@ def _write_frames(
     group: zarr.Group,
     config: ExtractConfig,
     path: Path,
+    on_frames: Callable[[int], None] | None = None,
 ) -> FramesWritten:
     """Decode the planned frames in bag order and write them one shard at a time."""
     n = len(plan.stamp_ns)
@@ -254,6 +264,8 @@ def _write_frames(
             labelled += sum("labels" in f for f in frames_of_shard)
             in_flight.append(_flush(writes, arrays, frames_of_shard, next_shard * shard))
             next_shard += 1
+            if on_frames is not None:
+                on_frames(len(frames_of_shard))
     for futures in in_flight:
         _wait(futures)
     writes.shutdown()

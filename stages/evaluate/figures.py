@@ -10,6 +10,7 @@ against the baseline (UNet) on the same image.
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ import numpy as np
 
 from data_schema.spec import UNLABELED
 from models.trained import DISPLAY
-from stages.evaluate.tables import METRIC_LABEL, Tables
+from stages.evaluate.tables import METRIC_LABEL, PAPER, PAPER_DATASET, Tables, training_note
 
 #: Ground-truth colours per class id (0 = background: none).
 CLASS_COLOURS = [None, (0.0, 0.75, 1.0), (1.0, 0.45, 0.0), (1.0, 0.9, 0.0), (0.8, 0.3, 1.0), (0.3, 1.0, 0.8)]
@@ -123,31 +124,47 @@ def _colour_name(k: int) -> str:
 
 
 def table1_bars(path: Path, tables: Tables) -> None:
-    """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars (means over seeds); the preset's metric
-    with its 95 % bootstrap interval as error bars, and in the legend each model's cell as mean ± interval and its
-    change against UNet (``*``: the paired interval excludes 0)."""
+    """Write :func:`table1_figure` to ``path`` (nothing when Table I is empty)."""
+    fig = table1_figure(tables)
+    if fig is None:
+        return
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+
+
+def table1_figure(tables: Tables) -> Any:
+    """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars (means over seeds), each bar with its value;
+    the preset's metric with its 95 % bootstrap interval as error bars and the paper's figure of each model marked
+    (dashed); in the legend each model's cell as mean ± interval, its change against the baseline UNet (BL, ``*``:
+    the paired interval excludes 0) and the paper's figure; below, what the models are (width, input size and
+    training budget from their model.json) beside how the paper trained. ``None`` when Table I is empty."""
     plt = _plt()
     models = list(tables.table1)
     if not models:
-        return
+        return None
     units = tables.table1
     classes = units[models[0]].classes
     groups = [*classes, "mIoU", "wIoU"]
     values = np.array([[*units[m].iou, units[m].miou, units[m].wiou] for m in models]) * 100
     metric_column = len(classes) + (1 if tables.metric == "wiou" else 0)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 + 1.1 * len(groups) * max(1, len(models)) / 4), 4.6))
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.3 + 1.1 * len(groups) * max(1, len(models)) / 4), 5.4))
     width = 0.8 / len(models)
     x = np.arange(len(groups))
     base = units.get("unet")
     name = METRIC_LABEL[tables.metric].split()[0]
+    paper_name = PAPER_DATASET[tables.preset]
+    paper = PAPER["table1"][tables.preset]
+    rotate = len(models) > 3
     for k, model in enumerate(models):
         est = tables.cell(units[model])
         label = f"{DISPLAY[model]}: {100 * est.mean:.1f} ± {100 * est.half:.1f}"
         if base is not None and model != "unet":
             d = tables.diff(units[model], base)
             label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.excludes_zero else ''})"
+        label += f"; paper {paper[model]:.1f}"
         offsets = x + (k - (len(models) - 1) / 2) * width
-        ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
+        bars = ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
+        top = values[k].copy()
         if not (math.isnan(est.lo) or math.isnan(est.hi)):
             ax.errorbar(
                 offsets[metric_column],
@@ -157,13 +174,44 @@ def table1_bars(path: Path, tables: Tables) -> None:
                 capsize=2,
                 lw=1,
             )
+            top[metric_column] = max(top[metric_column], 100 * est.hi)
+        for xi, v, t in zip(offsets, values[k], top, strict=True):
+            ax.text(
+                xi,
+                np.nan_to_num(t) + 1.0,
+                "–" if math.isnan(v) else f"{v:.1f}",
+                ha="center",
+                va="bottom",
+                fontsize=6,
+                rotation=90 if rotate else 0,
+                color=bars.patches[0].get_facecolor(),
+            )
+        ax.hlines(
+            paper[model],
+            offsets[metric_column] - width / 2,
+            offsets[metric_column] + width / 2,
+            colors="black",
+            linestyles="--",
+            lw=1.4,
+            label=f"paper {paper_name} {name} (Smitt et al. 2022, Table I)" if k == 0 else None,
+        )
+        ax.text(
+            offsets[metric_column],
+            paper[model] + 1.0,
+            f"{paper[model]:.1f}",
+            ha="center",
+            va="bottom",
+            fontsize=6,
+            rotation=90 if rotate else 0,
+        )
     ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)
     seeds = max(tables.cell(u).seeds for u in units.values())
     title = (
         f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
-        f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images"
+        f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images; "
+        f"dashed: the paper's {paper_name} {name}"
     )
     if tables.in_sample:
         title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
@@ -172,11 +220,14 @@ def table1_bars(path: Path, tables: Tables) -> None:
     ax.legend(
         fontsize=6,
         ncol=2,
-        title=f"{name} (* Δ interval excludes 0)",
+        title=f"{name} ours vs paper. BL = baseline (UNet); Δ_BL = change against it, paired by image "
+        "(* its interval excludes 0)",
         title_fontsize=6,
         loc="upper center",
-        bbox_to_anchor=(0.5, -0.1),
+        bbox_to_anchor=(0.5, -0.08),
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    evaluations = [ev for unit in units.values() for ev in unit.evaluations]
+    note = textwrap.fill(training_note(evaluations, tables.preset) + ".", 150)
+    fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=6.5, style="italic")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return fig

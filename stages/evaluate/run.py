@@ -394,6 +394,9 @@ def _evaluate(
         seed=folder.seed,
         best_epoch=int(meta["best"]["epoch"]),
         steps=int(meta.get("steps", -1)),
+        width=float(meta.get("width", float("nan"))),
+        size=(int(meta["size"][0]), int(meta["size"][1])) if meta.get("size") else None,
+        budget=dict(meta.get("budget") or {}),
     )
     return ev, [kept[p] for p in keep]
 

@@ -17,7 +17,8 @@ choice of eval images, not training randomness: that is what the seed spread sho
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from fractions import Fraction
 from functools import cached_property
 from typing import Any
 
@@ -34,6 +35,9 @@ TABLE3_MODELS = ("st-gru", "st-atte")
 METRIC = {"field": "wiou", "glasshouse": "miou"}
 METRIC_LABEL = {"wiou": "wIoU [%]", "miou": "mIoU [%]"}
 PAPER_DATASET = {"field": "SB20", "glasshouse": "BUP20"}
+#: How the paper trained (§IV-E and its Table of data sets): full-width networks at the camera resolution.
+PAPER_TRAINING = {"field": "full-width (1.0) networks at 640x480", "glasshouse": "full-width (1.0) networks at 704x416"}
+PAPER_EPOCHS = 500
 #: The paper's figures: field = SB20 (wIoU), glasshouse = BUP20 (mIoU).
 PAPER: dict[str, dict[str, dict[str, Any]]] = {
     "table1": {
@@ -68,6 +72,11 @@ class Evaluation:
     seed: int = 0
     best_epoch: int = -1
     steps: int = -1
+    #: how the model was trained (its model.json): channel width multiplier, network input (W, H), and the
+    #: training length asked for (``budget``: steps, epochs, batches_per_epoch)
+    width: float = float("nan")
+    size: tuple[int, int] | None = None
+    budget: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> str:
@@ -455,6 +464,43 @@ def title(tables: Tables) -> str:
     return head
 
 
+def width_text(width: float) -> str:
+    """A channel width multiplier as people say it: ``1/16`` for 0.0625, ``1`` for 1.0, ``0.3`` otherwise."""
+    if math.isnan(width):
+        return "?"
+    frac = Fraction(width).limit_denominator(256)
+    if frac.numerator == 1 and frac.denominator > 1 and math.isclose(float(frac), width, rel_tol=1e-9):
+        return f"1/{frac.denominator}"
+    return f"{width:g}"
+
+
+def budget_text(ev: Evaluation) -> str:
+    """The training length asked for (``120-step budget (8.0 epochs of 15 batches)``, ``3-epoch budget (...)``)."""
+    steps, epochs, per = (ev.budget.get(k) for k in ("steps", "epochs", "batches_per_epoch"))
+    if steps:
+        return f"{steps}-step budget" + (f" ({steps / per:.1f} epochs of {per} batches)" if per else "")
+    if epochs:
+        return f"{epochs}-epoch budget" + (f" ({epochs * per} optimizer steps)" if per else "")
+    return f"{ev.steps} optimizer steps" if ev.steps >= 0 else "an unrecorded training length"
+
+
+def training_note(evaluations: list[Evaluation], preset: str) -> str:
+    """What the models are, taken from their model.json (width, input size, budget), beside what the paper trained:
+    the reader of a table that puts ours beside the paper's numbers needs both."""
+    widths = sorted({width_text(ev.width) for ev in evaluations})
+    sizes = sorted({f"{ev.size[0]}x{ev.size[1]}" for ev in evaluations if ev.size is not None})
+    budgets = sorted({budget_text(ev) for ev in evaluations})
+    ours = f"width-{'/'.join(widths)} networks" + (f" at {'/'.join(sizes)} input" if sizes else "")
+    ours += ", " + "; ".join(budgets)
+    short = sorted({ev.steps for ev in evaluations if ev.budget.get("steps") and 0 <= ev.steps < ev.budget["steps"]})
+    if short:
+        ours += f" (stopped early after {'/'.join(str(s) for s in short)} steps)"
+    return (
+        f"ours: {ours}; the paper: {PAPER_TRAINING[preset]}, up to {PAPER_EPOCHS} epochs. Tiny, briefly trained "
+        "models: their scores are not a reproduction of the paper's"
+    )
+
+
 def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     m, preset = tables.metric, tables.preset
     label, paper = METRIC_LABEL[m], PAPER_DATASET[preset]
@@ -472,13 +518,22 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
         "weights w_c = 1/ln(1.02 + f_c) from each model's training labels). Each cell: mean over seeds ± half of "
         f"its {100 * boot.confidence:.0f} % bootstrap interval over eval images ({boot.resamples} resamples, paired "
         "by image across models); sd: standard deviation over seeds. Differences are paired; **bold**: the "
-        "interval excludes 0. Δ_BL: change against the UNet baseline.",
+        "interval excludes 0. Δ_BL: change against the UNet baseline (BL).",
         "",
     ]
+    every = [ev for unit in units.values() for ev in unit.evaluations]
+    first_table = [ev for unit in tables.table1.values() for ev in unit.evaluations]
+    note = training_note(first_table, preset) if first_table else ""
+    if every and training_note(every, preset) != note:
+        lines += [f"**Ours vs the paper {paper}** (every experiment): {training_note(every, preset)}.", ""]
 
     lines += [
         f"## Table I: trained and tested on {tables.spacing} spacing",
         "",
+    ]
+    if note:
+        lines += [f"**Ours vs the paper {paper}**: {note}.", ""]
+    lines += [
         f"| Model | {label} | sd seeds | seeds | Δ_BL | paper {paper} | paper Δ_BL |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]

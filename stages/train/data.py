@@ -9,13 +9,14 @@ pixel. It also counts the training split's labels for the class weights (paper E
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from data_schema.dataset import SequenceDataset, SequenceSource, label_counts
 from data_schema.errors import StoreError
@@ -192,20 +193,75 @@ class SequenceDataModule(L.LightningDataModule):
             self.train_set = CachedDataset(train) if self.config.cache else train
             self.val_set = CachedDataset(val) if self.config.cache else val
 
-    def _loader(self, dataset: Dataset[dict[str, Any]] | None, shuffle: bool) -> DataLoader[dict[str, Any]]:
+    def _rank(self) -> tuple[int, int]:
+        """(global rank, world size) of this process: (0, 1) outside DDP or without a trainer."""
+        trainer = getattr(self, "trainer", None)
+        return (0, 1) if trainer is None else (int(trainer.global_rank), int(trainer.world_size))
+
+    def _loader(
+        self, dataset: Dataset[dict[str, Any]] | None, shuffle: bool, sampler: Sampler[int] | None = None
+    ) -> DataLoader[dict[str, Any]]:
         assert dataset is not None, "setup() first"
         workers = self.config.num_workers
         return DataLoader(
             dataset,
             batch_size=self.config.batch_size,
-            shuffle=shuffle,
+            shuffle=shuffle if sampler is None else False,
+            sampler=sampler,
             num_workers=workers,
             persistent_workers=workers > 0,
             pin_memory=torch.cuda.is_available() and self.config.accelerator != "cpu",
         )
 
     def train_dataloader(self) -> DataLoader[dict[str, Any]]:
-        return self._loader(self.train_set, shuffle=True)
+        rank, world = self._rank()
+        if world == 1:
+            return self._loader(self.train_set, shuffle=True)
+        assert self.train_set is not None, "setup() first"
+        return self._loader(
+            self.train_set, shuffle=True, sampler=train_sampler(self.train_set, rank, world, self.config.seed)
+        )
 
     def val_dataloader(self) -> DataLoader[dict[str, Any]]:
-        return self._loader(self.val_set, shuffle=False)
+        rank, world = self._rank()
+        if world == 1:
+            return self._loader(self.val_set, shuffle=False)
+        assert self.val_set is not None, "setup() first"
+        return self._loader(self.val_set, shuffle=False, sampler=ShardSampler(len(self.val_set), rank, world))  # type: ignore[arg-type]  # map-style datasets have __len__
+
+
+# ------------------------------------------------------------------------------------------------- DDP
+
+
+def train_sampler(dataset: Any, rank: int, world: int, seed: int) -> DistributedSampler[int]:
+    """Rank ``rank``'s share of the training split: shuffled with ``seed`` and the epoch (Lightning calls
+    ``set_epoch`` every epoch), the ranks' shares disjoint. ``drop_last``: the few samples past a multiple of
+    ``world`` are left out of that epoch (a different few every epoch) rather than repeated on another rank."""
+    return DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True)
+
+
+class ShardSampler(Sampler[int]):
+    """Validation under DDP: rank ``r`` of ``w`` reads samples ``r, r + w, r + 2w, ...``: every sample exactly once
+    over the ranks, with no padding (``DistributedSampler`` repeats samples to even the shares out, which would count
+    them twice in the summed confusion matrix)."""
+
+    def __init__(self, size: int, rank: int, world: int) -> None:
+        self.size, self.rank, self.world = size, rank, world
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.rank, self.size, self.world))
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.size, self.world))
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """The seed of rank ``rank``'s random streams (dropout, any augmentation) after the network is built: derived
+    from the base ``seed`` and the rank, so ranks differ and a rerun repeats them. The network's initialisation uses
+    ``seed`` itself on every rank (DDP starts every rank from rank 0's weights anyway)."""
+    return int(np.random.SeedSequence([seed, rank]).generate_state(1)[0])
+
+
+def per_process_samples(samples: int, world: int) -> int:
+    """Training samples one of ``world`` processes sees per epoch (:func:`train_sampler` drops the remainder)."""
+    return samples if world == 1 else samples // world

@@ -10,15 +10,19 @@ validation's metrics (kept in the checkpoints, so a resumed run knows its best e
 from __future__ import annotations
 
 import math
+import random
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
+from torchmetrics import MeanMetric
 
 from models.losses import WeightedCrossEntropy
 from models.metrics import ConfusionMatrix
 from models.trained import build_network, forward
+from stages.train.data import rank_seed
 
 
 class SegmentationTask(L.LightningModule):
@@ -48,6 +52,23 @@ class SegmentationTask(L.LightningModule):
         self.model = build_network(dict(self.hparams))
         self.criterion = WeightedCrossEntropy(class_weights, frequencies=class_frequencies)
         self.val_matrix = ConfusionMatrix(num_classes, torch.tensor(class_weights, dtype=torch.float64))
+        # the batch-size-weighted mean of the validation loss, summed over DDP processes (exact for uneven shares)
+        self.val_loss = MeanMetric()
+
+    def on_fit_start(self) -> None:
+        """Under DDP: each rank's own random streams (:func:`stages.train.data.rank_seed`); one process: untouched."""
+        if self.trainer.world_size > 1:
+            seed = rank_seed(int((self.hparams.get("config") or {}).get("seed", 0)), self.trainer.global_rank)
+            random.seed(seed)
+            np.random.seed(seed % 2**32)
+            torch.manual_seed(seed)
+
+    def on_validation_epoch_start(self) -> None:
+        """Under DDP every rank validates rank 0's network, the one the checkpoint saves: BatchNorm's running
+        statistics are per rank on CPU (SyncBatchNorm needs GPUs), so they are broadcast from rank 0 first."""
+        if self.trainer.world_size > 1 and torch.distributed.is_initialized():
+            for buffer in self.model.buffers():
+                torch.distributed.broadcast(buffer, src=0)
 
     def forward(
         self, frames: torch.Tensor, shift: torch.Tensor | None = None, target_depth: torch.Tensor | None = None
@@ -75,23 +96,19 @@ class SegmentationTask(L.LightningModule):
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         logits = self._logits(batch)
         loss = self.criterion(logits, batch["label"])
-        self.log(
-            "val/loss",
-            loss,
-            on_step=False,
-            on_epoch=True,
-            prog_bar=True,
-            batch_size=len(batch["label"]),
-            sync_dist=True,
-        )
+        self.val_loss.update(loss.detach(), len(batch["label"]))
         self.val_matrix.update(logits.argmax(1), batch["label"])
 
     def on_validation_epoch_end(self) -> None:
+        # compute() sums the states over DDP processes, so every process logs the same values (sync_dist: their
+        # mean, the same value again, and no Lightning warning about unsynchronised epoch metrics)
+        self.log("val/loss", self.val_loss.compute(), prog_bar=True, sync_dist=True)
+        self.val_loss.reset()
         result = self.val_matrix.compute()
-        self.log("val/miou", result["miou"].float(), prog_bar=True)
-        self.log("val/wiou", result["wiou"].float(), prog_bar=True)
+        self.log("val/miou", result["miou"].float(), prog_bar=True, sync_dist=True)
+        self.log("val/wiou", result["wiou"].float(), prog_bar=True, sync_dist=True)
         for name, iou in zip(self.class_names, result["iou"].tolist(), strict=True):
-            self.log(f"val/iou/{name}", float("nan") if math.isnan(iou) else float(iou))
+            self.log(f"val/iou/{name}", float("nan") if math.isnan(iou) else float(iou), sync_dist=True)
         self.val_matrix.reset()
 
     def configure_optimizers(self) -> Any:

@@ -9,6 +9,7 @@ import csv
 import datetime as _dt
 import logging
 import math
+import os
 import time
 import warnings
 from collections.abc import Iterator
@@ -23,10 +24,10 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProg
 from data_schema.store import software_version
 from models.base import count_parameters
 from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
-from stages.runtime import StageContext
+from stages.runtime import NullProgress, StageContext
 from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
-from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs
+from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs, per_process_samples, rank_seed
 from stages.train.errors import TrainError
 from stages.train.module import History, SegmentationTask
 
@@ -73,13 +74,23 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
     progress, progress_bar = ctx.progress, ctx.progress_bar
     started = time.perf_counter()
     inputs = check_inputs(config)
-    batches = batches_per_epoch(config, inputs.samples[config.train_split])
+    world = process_count(config)
+    check_processes(config, inputs, world)
+    batches = batches_per_epoch(config, inputs.samples[config.train_split], world)
     check_budget(config, batches)
+    # Under DDP every process runs this function (Lightning's launcher re-runs the command; torchrun and SLURM
+    # start them all): only the first prepares the folder, logs and writes; the others train and validate.
+    first = launch_rank() == 0
+    if not first:
+        progress = NullProgress()
     for note in inputs.warnings:
         progress.log(f"warning: {note}")
     out = config.out_dir
-    resume_from = prepare_out_dir(out, config.resume)
-    if resume_from is not None:
+    if first:
+        resume_from = prepare_out_dir(out, config.resume)
+    else:
+        resume_from = out / LAST if config.resume and (out / LAST).exists() else None
+    if resume_from is not None and first:
         _check_resume(resume_from, config, inputs)
         (out / MODEL_JSON).unlink(missing_ok=True)  # "finished" again only when the resumed run finishes
         progress.log(f"resuming from {resume_from}")
@@ -140,8 +151,9 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
             callbacks.append(RichProgressBar(leave=True, console_kwargs={"stderr": True}))
         from dvclive.lightning import DVCLiveLogger  # imported late: it pulls in dvc's machinery
 
-        logger = DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None))
-        ddp = config.strategy.startswith("ddp")
+        logger: Any = (
+            DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None)) if first else False
+        )
         if config.steps is not None:  # a step budget: validation every k steps, across epoch boundaries
             length: dict[str, Any] = {
                 "max_steps": config.steps,
@@ -158,7 +170,8 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
             strategy=config.strategy,
             num_nodes=config.num_nodes,
             precision=config.precision,
-            sync_batchnorm=ddp,
+            sync_batchnorm=world > 1 and _on_gpu(config),  # SyncBatchNorm runs on GPUs only
+            use_distributed_sampler=False,  # SequenceDataModule shards the splits itself (no padded validation)
             num_sanity_val_steps=0,
             logger=logger,
             callbacks=callbacks,
@@ -171,9 +184,12 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
             log_every_n_steps=1,
         )
         trainer.fit(task, datamodule=SequenceDataModule(config, inputs), ckpt_path=resume_from)
+    position = (int(trainer.current_epoch), int(trainer.global_step))
+    if config.strategy == "ddp_spawn" and first and (out / LAST).exists():
+        position = _recover_spawned(out / LAST, history, early)
 
     if not trainer.is_global_zero:
-        return _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
+        return _summary(config, inputs, history, position, resume_from, parameters, started, monitor, early)
     if not (out / BEST).exists():
         raise TrainError(
             f"training {config.exp.name} ended without a validation, so there is no {BEST} in {out}: "
@@ -183,17 +199,86 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
                 else f"run at least val_every={config.val_every} epoch(s)."
             )
         )
-    summary = _summary(config, inputs, history, trainer, resume_from, parameters, started, monitor, early)
+    summary = _summary(config, inputs, history, position, resume_from, parameters, started, monitor, early)
     _finish_dvclive(logger, summary)
     _plot_curves(out / DVCLIVE)
-    write_json(out / MODEL_JSON, _meta(config, inputs, task, summary, history))
+    meta = _meta(config, inputs, task, summary, history)
+    if world > 1:
+        meta["distributed"] = _distributed(config, inputs, world)
+    write_json(out / MODEL_JSON, meta)
     return summary
 
 
-def batches_per_epoch(config: TrainConfig, train_samples: int) -> int:
-    """Optimizer steps per epoch (one process; with DDP each device sees its share of them)."""
-    batches = max(1, math.ceil(train_samples / config.batch_size))
+def batches_per_epoch(config: TrainConfig, train_samples: int, processes: int = 1) -> int:
+    """Optimizer steps per epoch: the batches of one process's share of the training split (all of it without DDP;
+    with DDP every process takes one step per batch of its share, and the steps are the same on every process)."""
+    batches = max(1, math.ceil(per_process_samples(train_samples, processes) / config.batch_size))
     return min(batches, config.max_train_batches) if config.max_train_batches else batches
+
+
+def process_count(config: TrainConfig) -> int:
+    """Training processes: 1 without a DDP strategy, else devices per node x nodes (``devices: auto`` counts the
+    GPUs on a GPU accelerator, 1 on the CPU, as Lightning does)."""
+    if not config.strategy.startswith("ddp"):
+        return 1
+    auto = torch.cuda.device_count() if _on_gpu(config) else 1
+    return max(1, auto if config.devices == "auto" else config.devices) * config.num_nodes
+
+
+def check_processes(config: TrainConfig, inputs: TrainingInputs, world: int) -> None:
+    """DDP gives each process its share of both splits; a split smaller than the process count leaves a process
+    without samples (and the others waiting for it): refused before any process is launched."""
+    if world == 1:
+        return
+    small = {s: inputs.samples[s] for s in (config.train_split, config.val_split) if inputs.samples[s] < world}
+    if small:
+        raise TrainError(
+            f"DDP with {world} processes (devices={config.devices} x num_nodes={config.num_nodes}, strategy "
+            f"{config.strategy}) needs at least {world} samples per split, but "
+            + ", ".join(f"the {s!r} split of {inputs.sequences}/{config.spacing} has {n}" for s, n in small.items())
+            + ": every process needs its own share. Use fewer devices (--devices, --num-nodes), train without DDP "
+            "(--strategy auto), or give the split more recordings (params sequences.splits). Nothing was written."
+        )
+
+
+def launch_rank() -> int:
+    """This process's global rank as its launcher announces it before training starts: ``RANK`` (torchrun),
+    ``SLURM_PROCID`` (srun), or ``NODE_RANK`` / ``LOCAL_RANK`` (Lightning's own launcher); 0 for the process
+    that launches the others, and without DDP."""
+    for name in ("RANK", "SLURM_PROCID"):
+        if os.environ.get(name, "").isdigit():
+            return int(os.environ[name])
+    return int(os.environ.get("NODE_RANK", "0") or 0) + int(os.environ.get("LOCAL_RANK", "0") or 0)
+
+
+def _recover_spawned(last: Path, history: History, early: EarlyStopping) -> tuple[int, int]:
+    """``ddp_spawn`` trains in spawned copies of the trainer: this process's callbacks never ran. Their state, the
+    epoch and the step come back from the last checkpoint (saved after the last validation, with the callbacks'
+    states)."""
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)
+    states = ckpt.get("callbacks", {})
+    for callback in (history, early):
+        if callback.state_key in states:
+            callback.load_state_dict(states[callback.state_key])
+    epochs = ckpt.get("loops", {}).get("fit_loop", {}).get("epoch_progress", {}).get("current", {}).get("processed")
+    return int(ckpt.get("epoch", 0) if epochs is None else epochs), int(ckpt.get("global_step", 0))
+
+
+def _on_gpu(config: TrainConfig) -> bool:
+    return config.accelerator in ("gpu", "cuda") or (config.accelerator == "auto" and torch.cuda.is_available())
+
+
+def _distributed(config: TrainConfig, inputs: TrainingInputs, world: int) -> dict[str, Any]:
+    """model.json's record of a DDP training: processes, each one's share of the splits, and each one's seed."""
+    val = inputs.samples[config.val_split]
+    return {
+        "processes": world,
+        "strategy": config.strategy,
+        "num_nodes": config.num_nodes,
+        "train_samples_per_process": per_process_samples(inputs.samples[config.train_split], world),
+        "val_samples_per_process": [len(range(r, val, world)) for r in range(world)],
+        "rank_seeds": [rank_seed(config.seed, r) for r in range(world)],
+    }
 
 
 def check_budget(config: TrainConfig, batches: int) -> None:
@@ -219,7 +304,7 @@ def _summary(
     config: TrainConfig,
     inputs: TrainingInputs,
     history: History,
-    trainer: L.Trainer,
+    position: tuple[int, int],
     resume_from: Path | None,
     parameters: int,
     started: float,
@@ -235,8 +320,8 @@ def _summary(
         monitor=monitor,
         best_epoch=-1 if best is None else int(best["epoch"]),
         best={} if best is None else dict(best["metrics"]),
-        epochs_run=int(trainer.current_epoch),
-        steps=int(trainer.global_step),
+        epochs_run=position[0],
+        steps=position[1],
         stopped_early=early.stopped_epoch > 0,
         resumed=resume_from is not None,
         samples=dict(inputs.samples),

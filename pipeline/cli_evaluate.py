@@ -35,43 +35,53 @@ def _seeds(value: str | None, params: Path | None) -> list[int] | None:
 
 @friendly_errors
 def evaluate(
-    preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
+    preset: Annotated[
+        str | None, typer.Option(metavar="PRESET", help="field (metric wIoU) or glasshouse (metric mIoU).")
+    ] = None,
     experiments: Annotated[
         str | None,
-        typer.Option(help="Trained folders to evaluate, comma-separated (default: params evaluate.experiments)."),
+        typer.Option(
+            metavar="A,B",
+            help="Experiments to evaluate, comma-separated <model>-<spacing>[-<odometry>] names (folders under "
+            "--checkpoints).",
+            show_default="params evaluate.experiments; unset: the paper's 12",
+        ),
     ] = None,
-    checkpoints: Annotated[
-        str | None, typer.Option(help="Folder holding the trained folders (default checkpoints/<preset>).")
+    checkpoints: Annotated[str | None, typer.Option(metavar="PATH", help="Folder holding the trained folders.")] = None,
+    raw: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Input raw.zarr.", show_default="data/<preset>/raw.zarr")
     ] = None,
-    raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
     sequences: Annotated[
-        str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
+        str | None,
+        typer.Option(metavar="PATH", help="Input sequences.zarr.", show_default="data/<preset>/sequences.zarr"),
     ] = None,
     registration: Annotated[
         str | None,
         typer.Option(
-            help="registration.zarr, for ST models (default data/<preset>/registration.zarr when neither --raw nor "
-            "--sequences is given)."
+            metavar="PATH",
+            help="Input registration.zarr, for ST models.",
+            show_default="data/<preset>/registration.zarr when neither --raw nor --sequences is given",
         ),
     ] = None,
-    out: Annotated[str | None, typer.Option(help="Report folder (default reports/evaluate/<preset>).")] = None,
-    metrics: Annotated[
-        str | None, typer.Option(help="DVC metrics JSON (default metrics/evaluate/<preset>.json).")
-    ] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Report folder.")] = None,
+    metrics: Annotated[str | None, typer.Option(metavar="PATH", help="DVC metrics JSON.")] = None,
     seeds: Annotated[
-        str | None, typer.Option(help="Seeds of every experiment, comma-separated (default: params train.seeds).")
+        str | None,
+        typer.Option(
+            metavar="A,B",
+            help="Seeds of every experiment, comma-separated.",
+            show_default="params evaluate.seeds, else params train.seeds",
+        ),
     ] = None,
-    split: Annotated[str | None, typer.Option(help="Split to evaluate on (default eval).")] = None,
+    split: Annotated[str | None, typer.Option(metavar="NAME", help="Split of sequences.zarr to evaluate on.")] = None,
     in_sample: Annotated[
         bool | None,
         typer.Option(
             "--in-sample/--held-out", help="Allow a split the models were trained or validated on (the titles say so)."
         ),
     ] = None,
-    bootstrap: Annotated[
-        int | None, typer.Option(help="Bootstrap resamples of the eval images (default 1000).")
-    ] = None,
-    device: Annotated[str | None, typer.Option(help="auto | cpu | cuda")] = None,
+    bootstrap: Annotated[int | None, typer.Option(help="Bootstrap resamples of the eval images.")] = None,
+    device: Annotated[str | None, typer.Option(metavar="DEVICE", help="auto, cpu or cuda.")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch.")] = None,
     panels: Annotated[int | None, typer.Option(help="Eval samples in the qualitative figure.")] = None,
     params: ParamsOption = None,

@@ -33,8 +33,8 @@ def extract(
     preset: Annotated[
         str | None,
         typer.Option(
-            metavar="field|glasshouse",
-            help="Built-in data set: reads data/bags/<preset> if no bag is given, "
+            metavar="PRESET",
+            help="Built-in data set, field or glasshouse: reads data/bags/<preset> if no bag is given, "
             "writes data/<preset>/raw.zarr if no --out.",
             show_default="none: the bags given",
         ),
@@ -51,8 +51,9 @@ def extract(
     stamps: Annotated[
         str | None,
         typer.Option(
-            metavar="header|receive",
-            help="Which time stamps to synchronise on: the messages' header stamps, or the bag's receive times.",
+            metavar="NAME",
+            help="Which time stamps to synchronise on: header (the messages' header stamps) or receive (the bag's "
+            "receive times).",
         ),
     ] = None,
     depth_scale: Annotated[

@@ -11,20 +11,82 @@ from rich.markup import escape
 from rich.table import Table
 
 from data_schema import describe, open_store
+from data_schema.errors import CorruptedChunkError
+from data_schema.spec import WRITER_STAGE
+from data_schema.store import Store
+from data_schema.verify import VerifyReport, count_files, verify_store
 from pipeline.app import friendly_errors
+from pipeline.progress import RichProgress
 
 
 @friendly_errors
 def info(
-    store: Annotated[str, typer.Argument(help="Path of a croptrail zarr store.")],
+    store: Annotated[str, typer.Argument(metavar="STORE", help="Path of a croptrail zarr store.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")] = False,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify",
+            help="Also read and decode every chunk of every array (checksums), list the corrupted ones by array, "
+            "chunk index and file, and exit 2 when there is any.",
+        ),
+    ] = False,
 ) -> None:
     """Validate a croptrail store and summarise it (kind, version, groups, arrays, size)."""
-    summary = describe(open_store(store))
+    opened = open_store(store)
+    summary = describe(opened)
+    report = _verify(opened) if verify else None
     if as_json:
+        if report is not None:
+            summary["verify"] = report.to_json()
         typer.echo(json.dumps(summary, indent=2))
-        return
-    _print_summary(summary, Console())
+    else:
+        console = Console()
+        _print_summary(summary, console)
+        if report is not None:
+            _print_report(report, console)
+    if report is not None and not report.ok:
+        files = len({c.file for c in report.corrupt})
+        raise CorruptedChunkError(
+            f"{store}: {len(report.corrupt)} corrupted chunk(s) or shard index(es) in {files} file(s), listed "
+            f"{'in the JSON' if as_json else 'above'}. Re-run `{WRITER_STAGE.get(opened.kind, opened.kind)}` to "
+            "rewrite the store (or restore it from a copy)."
+        )
+
+
+def _verify(store: Store) -> VerifyReport:
+    with RichProgress() as progress:
+        task = progress.task(f"verify {store.path}", total=count_files(store))
+        report = verify_store(store, task.advance)
+        task.close()
+    return report
+
+
+def _print_report(report: VerifyReport, console: Console) -> None:
+    console.print(
+        f"verified {report.arrays} arrays: {report.files_present} of {report.files_expected} files present "
+        f"(absent ones hold only fill values), {report.chunks_decoded} chunks decoded, "
+        f"{report.bytes_read / 1e6:.1f} MB read: "
+        + ("[green]no corrupted chunk[/]" if report.ok else f"[bold red]{len(report.corrupt)} corrupted[/]"),
+        highlight=False,
+    )
+    if report.unchecksummed:
+        console.print(
+            f"[yellow]warning:[/] {len(report.unchecksummed)} array(s) were written without chunk checksums (an older "
+            "croptrail), so a damaged chunk there can decode to wrong values unnoticed: "
+            + escape(", ".join(report.unchecksummed)),
+            highlight=False,
+        )
+    if report.corrupt:
+        table = Table(title="corrupted", title_justify="left")
+        table.add_column("array", no_wrap=True)
+        table.add_column("chunk", no_wrap=True)
+        table.add_column("file", overflow="fold")
+        table.add_column("reason", overflow="fold")
+        for c in report.corrupt:
+            chunk = "all" if c.chunk is None else ", ".join(map(str, c.chunk))
+            table.add_row(escape(c.array), chunk, escape(c.file), escape(c.reason))
+        console.print(table)
 
 
 def _print_summary(summary: dict[str, Any], console: Console) -> None:

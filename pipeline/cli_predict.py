@@ -19,38 +19,62 @@ from pipeline.progress import stderr_console
 @friendly_errors
 def predict(
     model: Annotated[
-        str | None, typer.Option(help="Trained folder, e.g. checkpoints/field/st-atte-random-refined/seed0.")
+        str | None,
+        typer.Option(
+            metavar="PATH",
+            help="Trained folder, e.g. checkpoints/field/st-atte-random-refined/seed0.",
+            show_default="with --preset: the pipeline's model",
+        ),
     ] = None,
     preset: Annotated[
         str | None,
-        typer.Option(help="No --model: checkpoints/<preset>/<predict.experiment>/seed<predict.seed> of the pipeline."),
+        typer.Option(
+            metavar="PRESET",
+            help="No --model: the pipeline's checkpoints/<preset>/<predict.experiment>/seed<predict.seed>.",
+        ),
     ] = None,
     bag: Annotated[
-        str | None, typer.Option(help="Bag (file, ROS2 folder, .mcap, folder of bags): extracted to temporaries.")
+        str | None,
+        typer.Option(metavar="PATH", help="Bag (file, ROS2 folder, .mcap, folder of bags): extracted to temporaries."),
     ] = None,
-    raw: Annotated[str | None, typer.Option(help="raw.zarr to predict on (instead of --bag).")] = None,
-    poses: Annotated[str | None, typer.Option(help="poses.zarr of --raw (refined / kiss_icp / gt Δ).")] = None,
-    out: Annotated[str | None, typer.Option(help="Output predictions.zarr.")] = None,
-    mcap: Annotated[str | None, typer.Option(help="Overlay MCAP for Foxglove (label, overlay, camera info).")] = None,
-    video: Annotated[str | None, typer.Option(help="Overlay video (H.264): RGB | prediction | confidence.")] = None,
+    raw: Annotated[str | None, typer.Option(metavar="PATH", help="raw.zarr to predict on (instead of --bag).")] = None,
+    poses: Annotated[
+        str | None, typer.Option(metavar="PATH", help="poses.zarr of --raw (refined / kiss_icp / gt Δ).")
+    ] = None,
+    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output predictions.zarr (required).")] = None,
+    mcap: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Overlay MCAP for Foxglove (label, overlay, camera info).")
+    ] = None,
+    video: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Overlay video (H.264): RGB | prediction | confidence.")
+    ] = None,
     odometry: Annotated[
         str | None,
-        typer.Option(help="Pose source of Δ for ST models: refined | wheel | gt | kiss_icp | none (default: trained)."),
+        typer.Option(
+            metavar="SOURCE", help="Pose source of Δ for ST models: refined, wheel, gt, kiss_icp or none (identity)."
+        ),
     ] = None,
-    device: Annotated[str | None, typer.Option(help="auto | cpu | cuda")] = None,
+    device: Annotated[str | None, typer.Option(metavar="DEVICE", help="auto, cpu or cuda.")] = None,
     size: Annotated[
-        str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (default: the model's).")
+        str | None, typer.Option(metavar="WxH", help="Network input width x height, multiples of 16.")
     ] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
     sequences: Annotated[
-        str | None, typer.Option(help="sequences.zarr: picks the recordings of --split; compared against (--report).")
+        str | None,
+        typer.Option(
+            metavar="PATH", help="sequences.zarr: picks the recordings of --split; compared against (--report)."
+        ),
     ] = None,
-    split: Annotated[str | None, typer.Option(help="Predict only the recordings of this split (e.g. eval).")] = None,
+    split: Annotated[
+        str | None, typer.Option(metavar="NAME", help="Predict only the recordings of this split (e.g. eval).")
+    ] = None,
     registration: Annotated[
-        str | None, typer.Option(help="registration.zarr for the sequence-mode comparison of an ST model.")
+        str | None,
+        typer.Option(metavar="PATH", help="registration.zarr for the sequence-mode comparison of an ST model."),
     ] = None,
     report: Annotated[
-        str | None, typer.Option(help="Folder for modes.md/json: streaming vs the paper's N-frame sequence mode.")
+        str | None,
+        typer.Option(metavar="PATH", help="Folder for modes.md/json: streaming vs the paper's N-frame sequence mode."),
     ] = None,
     params: ParamsOption = None,
 ) -> None:

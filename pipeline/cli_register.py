@@ -5,12 +5,11 @@ from __future__ import annotations
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.summary import Summary, jsonable
 
 
 def _names(value: str | None) -> list[str] | None:
@@ -33,8 +32,14 @@ def register(
         str | None, typer.Option(metavar="A,B", help="Spacing modes of sequences.zarr, comma-separated.")
     ] = None,
     device: Annotated[
-        str | None, typer.Option(metavar="cpu|cuda|auto", help="Where Δ is computed. With cuda use --workers 1.")
+        str | None,
+        typer.Option(metavar="DEVICE", help="Where Δ is computed: cpu, cuda or auto. With cuda use --workers 1."),
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -55,23 +60,22 @@ def register(
             "spacings": _names(spacings),
             "device": device,
         },
+        preset=preset or DEFAULT_PRESET,
     )
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)
-    table = Table(
-        title=f"registered {summary.pairs} pair(s) in {summary.seconds:.1f} s ({summary.pairs_per_second:.1f} pairs/s "
-        f"on {summary.device}) -> {summary.out}",
-        title_justify="left",
-    )
-    for column in ("source", "spacing", "samples", "valid pixels"):
-        table.add_column(column)
+    shown = Summary({"command": "register", **jsonable(summary), "pairs_per_second": summary.pairs_per_second})
+    rows = []
     for key, fraction in summary.valid_fraction.items():
         source, spacing = key.split("/")
-        table.add_row(source, spacing, str(summary.samples[spacing]), f"{100 * fraction:.1f} %")
-    stderr_console.print(table)
+        rows.append([source, spacing, str(summary.samples[spacing]), f"{100 * fraction:.1f} %"])
+    shown.table(
+        f"registered {summary.pairs} pair(s) in {summary.seconds:.1f} s ({summary.pairs_per_second:.1f} pairs/s "
+        f"on {summary.device}) -> {summary.out}",
+        ("source", "spacing", "samples", "valid pixels"),
+        rows,
+    )
     if summary.static_pairs:
-        stderr_console.print(
-            f"  {summary.static_pairs} static pair(s) (no camera motion: identity registration)", highlight=False
-        )
-    for note in summary.warnings:
-        stderr_console.print(f"[yellow]warning:[/] {note}", highlight=False)
+        shown.line(f"  {summary.static_pairs} static pair(s) (no camera motion: identity registration)")
+    shown.warnings.extend(summary.warnings)
+    shown.emit(as_json)

@@ -5,12 +5,11 @@ from __future__ import annotations
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.summary import Summary, jsonable
 
 
 @friendly_errors
@@ -21,10 +20,13 @@ def sequences(
     seed: Annotated[int | None, typer.Option(help="Seed of the random spacing draws and the split order.")] = None,
     start: Annotated[
         str | None,
-        typer.Option(
-            metavar="clamp|drop", help="Samples reaching before frame 0: clamp them to frame 0, or drop them."
-        ),
+        typer.Option(metavar="NAME", help="Samples reaching before frame 0: clamp (to frame 0) or drop (them)."),
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
     """Draw sample sequences (regular and random spacing) ending on every labelled frame, with splits."""
@@ -35,20 +37,21 @@ def sequences(
         stage.SequencesConfig,
         params,
         {"raw": raw, "out": out, "length": length, "seed": seed, "start": start},
+        preset=preset or DEFAULT_PRESET,
     )
     with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
         summary = stage.run(config, ctx)
     splits = list(next(iter(summary.samples.values())))
-    table = Table(
-        title=f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",
-        title_justify="left",
+    shown = Summary({"command": "sequences", **jsonable(summary)})
+    shown.table(
+        f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",
+        ("spacing", *splits, "clamped at start" if config.start == "clamp" else "dropped at start"),
+        [
+            [spacing, *(str(counts[s]) for s in splits), str(summary.at_start[spacing])]
+            for spacing, counts in summary.samples.items()
+        ],
     )
-    table.add_column("spacing")
-    for name in splits:
-        table.add_column(name)
-    table.add_column("clamped at start" if config.start == "clamp" else "dropped at start")
-    for spacing, counts in summary.samples.items():
-        table.add_row(spacing, *(str(counts[s]) for s in splits), str(summary.at_start[spacing]))
-    stderr_console.print(table)
     for name, recordings in summary.split_of_recording.items():
-        stderr_console.print(f"  {name}: {', '.join(recordings) or '-'}", highlight=False)
+        shown.line(f"  {name}: {', '.join(recordings) or '-'}")
+    shown.warnings.extend(summary.warnings)
+    shown.emit(as_json)

@@ -6,26 +6,25 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.help import ParamsKey
-from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.params import DEFAULT_PRESET, param_value, stage_config
+from pipeline.summary import Summary, jsonable
 
 
 @friendly_errors
 def simulate(
     preset: Annotated[
         str | None,
-        typer.Option(metavar="field|glasshouse", help="Scene preset: field (SB20-like) or glasshouse (BUP20-like)."),
+        typer.Option(metavar="PRESET", help="Scene preset: field (SB20-like) or glasshouse (BUP20-like)."),
     ] = None,
     out: Annotated[str | None, typer.Option(metavar="PATH", help="Output folder of bags.")] = None,
     bag_format: Annotated[
         str | None,
         typer.Option(
-            "--format", metavar="ros1|mcap|sqlite3", help="Bag format to write.", show_default=ParamsKey("format")
+            "--format", metavar="FORMAT", help="Bag format: ros1, mcap or sqlite3.", show_default=ParamsKey("format")
         ),
     ] = None,
     recordings: Annotated[int | None, typer.Option(help="Number of recordings (bags).")] = None,
@@ -41,6 +40,7 @@ def simulate(
         str | None,
         typer.Option(metavar="PATH", help="Write a contact sheet PNG of a few frames here.", show_default="none"),
     ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -65,23 +65,26 @@ def simulate(
             "speed": speed,
             "preview": preview,
         },
+        preset=param_value("simulate", "preset", params, preset) or DEFAULT_PRESET,
     )
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)
-    table = Table(
-        title=f"simulated {len(summary.recordings)} {config.preset} recording(s) -> {summary.out}", title_justify="left"
+    shown = Summary({"command": "simulate", "preset": config.preset, **jsonable(summary)})
+    shown.table(
+        f"simulated {len(summary.recordings)} {config.preset} recording(s) -> {summary.out}",
+        ("bag", "frames", "labelled", "seconds", "wheel slip", "wheel drift"),
+        [
+            [
+                Path(r.path).name,
+                str(r.frames),
+                str(r.labelled),
+                f"{r.duration_s:.1f}",
+                f"{100 * r.slip_fraction:.1f} %",
+                f"{r.wheel_drift_m:.3f} m",
+            ]
+            for r in summary.recordings
+        ],
     )
-    for column in ("bag", "frames", "labelled", "seconds", "wheel slip", "wheel drift"):
-        table.add_column(column)
-    for r in summary.recordings:
-        table.add_row(
-            Path(r.path).name,
-            str(r.frames),
-            str(r.labelled),
-            f"{r.duration_s:.1f}",
-            f"{100 * r.slip_fraction:.1f} %",
-            f"{r.wheel_drift_m:.3f} m",
-        )
-    stderr_console.print(table)
     if summary.preview:
-        stderr_console.print(f"preview: {summary.preview}")
+        shown.line(f"preview: {summary.preview}")
+    shown.emit(as_json)

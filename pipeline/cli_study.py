@@ -17,21 +17,23 @@ from pipeline.progress import stderr_console
 
 @friendly_errors
 def study(
-    preset: Annotated[str | None, typer.Option(help="field (wIoU) | glasshouse (mIoU).")] = None,
-    data: Annotated[
-        str | None, typer.Option(help="Folder of the study's stores and models (default data/study/<preset>).")
+    preset: Annotated[
+        str | None, typer.Option(metavar="PRESET", help="field (metric wIoU) or glasshouse (metric mIoU).")
     ] = None,
-    report: Annotated[str | None, typer.Option(help="Report folder (default reports/study/<preset>).")] = None,
+    data: Annotated[str | None, typer.Option(metavar="PATH", help="Folder of the study's stores and models.")] = None,
+    report: Annotated[str | None, typer.Option(metavar="PATH", help="Report folder.")] = None,
     start_at: Annotated[
         str | None,
         typer.Option(
             "--start-at",
-            help="First step: simulate | extract | refine | sequences | register | train | evaluate "
+            metavar="STEP",
+            help="First step: simulate, extract, refine, sequences, register, train or evaluate "
             "(earlier outputs must exist).",
         ),
     ] = None,
     odometry: Annotated[
-        str | None, typer.Option(help="Pose source of the ST model's Δ: refined | gt | wheel | kiss_icp.")
+        str | None,
+        typer.Option(metavar="SOURCE", help="Pose source of the ST model's Δ: refined, gt, wheel or kiss_icp."),
     ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,

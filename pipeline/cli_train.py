@@ -59,43 +59,77 @@ def _replace(model: Any, config: Any, **changes: Any) -> Any:
         raise ParamsError(f"train parameters: {exc}") from None
 
 
+def _loader_workers(value: int | None, deprecated: int | None) -> int | None:
+    if deprecated is not None:
+        stderr_console.print("warning: --num-workers is now --loader-workers (torch DataLoader processes).")
+    return value if value is not None else deprecated
+
+
 @friendly_errors
 def train(
     experiment: Annotated[
         str | None,
-        typer.Option(help="<model>-<spacing>[-<odometry>], e.g. st-atte-random-refined (sets the next three)."),
+        typer.Option(
+            metavar="NAME",
+            help="Sets --model, --spacing and --odometry at once: <model>-<spacing>, plus -<odometry> for ST "
+            "models, e.g. st-atte-random-refined, unet-random.",
+            show_default="none: --model, --spacing, --odometry",
+        ),
     ] = None,
-    model: Annotated[str | None, typer.Option(help="unet | deeplabv3 | t-gru | st-gru | t-atte | st-atte")] = None,
-    spacing: Annotated[str | None, typer.Option(help="Spacing mode of sequences.zarr: regular | random.")] = None,
+    model: Annotated[
+        str | None, typer.Option(metavar="NAME", help="unet, deeplabv3, t-gru, st-gru, t-atte or st-atte.")
+    ] = None,
+    spacing: Annotated[
+        str | None, typer.Option(metavar="NAME", help="Spacing mode of sequences.zarr: regular or random.")
+    ] = None,
     odometry: Annotated[
-        str | None, typer.Option(help="Pose source of Δ for ST models: wheel | refined | gt | kiss_icp.")
+        str | None,
+        typer.Option(metavar="SOURCE", help="Pose source of Δ for ST models: wheel, refined, gt or kiss_icp."),
     ] = None,
     preset: Annotated[
-        str | None, typer.Option(help="field (SB20-like, wIoU) | glasshouse (BUP20-like, mIoU): fusion levels, metric.")
+        str | None,
+        typer.Option(
+            metavar="PRESET",
+            help="field (SB20-like, wIoU) or glasshouse (BUP20-like, mIoU): fusion levels, metric, default paths.",
+        ),
     ] = None,
-    raw: Annotated[str | None, typer.Option(help="raw.zarr (default data/<preset>/raw.zarr).")] = None,
+    raw: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Input raw.zarr.", show_default="data/<preset>/raw.zarr")
+    ] = None,
     sequences: Annotated[
-        str | None, typer.Option(help="sequences.zarr (default data/<preset>/sequences.zarr).")
+        str | None,
+        typer.Option(metavar="PATH", help="Input sequences.zarr.", show_default="data/<preset>/sequences.zarr"),
     ] = None,
     registration: Annotated[
         str | None,
         typer.Option(
-            help="registration.zarr, for ST models (default data/<preset>/registration.zarr when neither --raw nor "
-            "--sequences is given)."
+            metavar="PATH",
+            help="Input registration.zarr, for ST models.",
+            show_default="data/<preset>/registration.zarr when neither --raw nor --sequences is given",
         ),
     ] = None,
     out: Annotated[
-        str | None, typer.Option(help="Output folder (default checkpoints/<preset>/<experiment>/seed<seed>).")
+        str | None,
+        typer.Option(
+            metavar="PATH", help="Output folder.", show_default="checkpoints/<preset>/<experiment>/seed<seed>"
+        ),
     ] = None,
     width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
     size: Annotated[
-        str | None, typer.Option(help="Network input WIDTHxHEIGHT, multiples of 16 (e.g. 128x96, 640x480).")
+        str | None, typer.Option(metavar="WxH", help="Network input width x height, multiples of 16 (e.g. 640x480).")
     ] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
     steps: Annotated[
-        int | None, typer.Option(help="Optimizer steps (the training budget; params train.steps).")
+        int | None,
+        typer.Option(help="Optimizer steps: the training budget.", show_default="params train.steps; unset: --epochs"),
     ] = None,
-    epochs: Annotated[int | None, typer.Option(help="Epochs (without --steps), or a cap on epochs.")] = None,
+    epochs: Annotated[
+        int | None,
+        typer.Option(
+            help="Epochs (without --steps), or a cap on epochs.",
+            show_default="params train.epochs; unset: no cap with --steps, else 8",
+        ),
+    ] = None,
     decay_steps: Annotated[
         int | None, typer.Option(help="StepLR: optimizer steps between learning-rate decays.")
     ] = None,
@@ -108,14 +142,31 @@ def train(
         int | None, typer.Option(help="Early stopping: validations without a lower validation loss.")
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of initialisation and shuffling.")] = None,
-    num_workers: Annotated[int | None, typer.Option("--num-workers", help="DataLoader worker processes.")] = None,
+    num_workers: Annotated[
+        int | None,
+        typer.Option(
+            "--loader-workers",
+            metavar="N",
+            help="torch DataLoader worker processes that read and decode samples beside the training process "
+            "(0 = in it). train has no --workers: it runs in one process.",
+        ),
+    ] = None,
+    deprecated_num_workers: Annotated[
+        int | None, typer.Option("--num-workers", hidden=True, help="Old name of --loader-workers.")
+    ] = None,
     cache: Annotated[bool | None, typer.Option("--cache/--no-cache", help="Keep decoded samples in memory.")] = None,
-    accelerator: Annotated[str | None, typer.Option(help="auto | cpu | gpu | cuda | mps")] = None,
-    devices: Annotated[str | None, typer.Option(help="Devices per node, or auto.")] = None,
-    strategy: Annotated[str | None, typer.Option(help="auto | ddp | ddp_spawn (multi-GPU / multi-node).")] = None,
+    accelerator: Annotated[
+        str | None, typer.Option(metavar="NAME", help="Lightning accelerator: auto, cpu, gpu, cuda or mps.")
+    ] = None,
+    devices: Annotated[str | None, typer.Option(metavar="N|auto", help="Devices per node.")] = None,
+    strategy: Annotated[
+        str | None, typer.Option(metavar="NAME", help="auto, ddp or ddp_spawn (multi-GPU / multi-node).")
+    ] = None,
     num_nodes: Annotated[int | None, typer.Option(help="Nodes for DDP.")] = None,
-    precision: Annotated[str | None, typer.Option(help="32-true | 16-mixed | bf16-mixed")] = None,
-    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
+    precision: Annotated[str | None, typer.Option(metavar="NAME", help="32-true, 16-mixed or bf16-mixed.")] = None,
+    threads: Annotated[
+        int | None, typer.Option(help="torch CPU threads.", show_default="params train.threads; unset: torch's choice")
+    ] = None,
     resume: Annotated[bool | None, typer.Option("--resume/--no-resume", help="Continue from <out>/last.ckpt.")] = None,
     max_train_batches: Annotated[
         int | None, typer.Option(help="At most this many batches per epoch (tiny runs).")
@@ -150,7 +201,7 @@ def train(
         "val_every": val_every,
         "patience": patience,
         "seed": seed,
-        "num_workers": num_workers,
+        "num_workers": _loader_workers(num_workers, deprecated_num_workers),
         "cache": cache,
         "accelerator": accelerator,
         "devices": _devices(devices),

@@ -5,14 +5,12 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
-from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.help import ParamsKey
-from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.summary import Summary, jsonable
 
 
 @friendly_errors
@@ -38,6 +36,11 @@ def refine(
             "--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.", show_default=ParamsKey("kiss_icp.enabled")
         ),
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -53,52 +56,48 @@ def refine(
         "delta_max": delta_max,
         "downscale": downscale,
     }
-    config = stage_config("refine", stage.RefineConfig, params, overrides)
+    config = stage_config("refine", stage.RefineConfig, params, overrides, preset=preset or DEFAULT_PRESET)
     if kiss_icp is not None:
         config = config.model_copy(update={"kiss_icp": config.kiss_icp.model_copy(update={"enabled": kiss_icp})})
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)
     gap = config.delta_max
-    table = Table(
-        title=f"refined {len(summary.recordings)} recording(s) -> {summary.out} "
-        f"({summary.pairs_per_second:.1f} pairs/s)",
-        title_justify="left",
+    shown = Summary(
+        {
+            "command": "refine",
+            "out": summary.out,
+            "report": summary.report,
+            "seconds": summary.seconds,
+            "pairs_per_second": summary.pairs_per_second,
+            "recordings": [{"name": r.name, "metrics": jsonable(r.metrics)} for r in summary.recordings],
+        }
     )
-    for column in (
-        "recording",
-        "frames",
-        "refined",
-        "fallback",
-        "kiss-icp",
-        "vs",
-        f"RPE{gap} wheel",
-        f"RPE{gap} refined",
-    ):
-        table.add_column(column)
+    rows = []
     for rec in summary.recordings:
         m = rec.metrics
         gate = m["gate"]["consecutive"]
         fallback = sum(v for k, v in gate["status"].items() if k.startswith("fallback"))
-        table.add_row(
-            rec.name,
-            str(m["frames"]),
-            f"{gate['status']['refined']}/{gate['pairs']}",
-            str(fallback),
-            m["cross_checks"]["kiss_icp"]["status"],
-            m["reference"],
-            _rpe(m, "wheel", gap),
-            _rpe(m, "refined", gap),
+        rows.append(
+            [
+                rec.name,
+                str(m["frames"]),
+                f"{gate['status']['refined']}/{gate['pairs']}",
+                str(fallback),
+                m["cross_checks"]["kiss_icp"]["status"],
+                m["reference"],
+                _rpe(m, "wheel", gap),
+                _rpe(m, "refined", gap),
+            ]
         )
-    stderr_console.print(table)
+    shown.table(
+        f"refined {len(rows)} recording(s) -> {summary.out} ({summary.pairs_per_second:.1f} pairs/s)",
+        ("recording", "frames", "refined", "fallback", "kiss-icp", "vs", f"RPE{gap} wheel", f"RPE{gap} refined"),
+        rows,
+    )
     if summary.report:
-        stderr_console.print(
-            f"report: {escape(summary.report)}/refine.json (TUM files in tum/, plots in plots/)", highlight=False
-        )
-    for rec in summary.recordings:
-        for note in rec.warnings:
-            stderr_console.print(
-                f"[yellow]warning:[/] {escape(rec.name)}: {escape(note)}", highlight=False, soft_wrap=True
-            )
+        shown.line(f"report: {summary.report}/refine.json (TUM files in tum/, plots in plots/)")
+    shown.warnings.extend(f"{rec.name}: {note}" for rec in summary.recordings for note in rec.warnings)
+    shown.emit(as_json)
 
 
 def _rpe(metrics: dict[str, Any], source: str, gap: int) -> str:

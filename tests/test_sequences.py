@@ -107,7 +107,7 @@ def test_seeded_reproducible_and_stable(raw40, tmp_path):
     assert not np.array_equal(a["frames"], c["frames"])
     # a recording's samples do not change when other recordings come or go
     fewer = write_raw(tmp_path / "raw2.zarr", recordings=("rec_c",), frames=40)
-    run(fewer, tmp_path / "d.zarr")
+    run(fewer, tmp_path / "d.zarr", splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}))
     d = group(tmp_path / "d.zarr", "random")
     np.testing.assert_array_equal(d["frames"], a["frames"][a["recording"] == 2])
 
@@ -277,3 +277,21 @@ def test_cli(raw40, tmp_path):
     assert "eval: " in result.output
     bad = runner.invoke(app, ["sequences", "--raw", str(tmp_path / "nothing.zarr"), "--out", str(tmp_path / "t.zarr")])
     assert bad.exit_code == 2 and "no store at" in bad.output and "Traceback" not in bad.output
+
+
+@pytest.mark.parametrize(
+    ("splits", "empty"),
+    [
+        (SplitConfig(), "'val', 'eval'"),  # fractions 0.7/0.15/0.15 of two recordings: (1, 1, 0) -> eval empty
+        (SplitConfig(counts={"train": "rest", "val": 1, "eval": 1}), "'train'"),  # the rest of two is none
+    ],
+)
+def test_a_split_asking_for_recordings_and_getting_none_is_refused(tmp_path, splits, empty):
+    raw = write_raw(tmp_path / "raw.zarr", recordings=("rec_a", "rec_b"), frames=40)
+    if empty == "'val', 'eval'":
+        raw = write_raw(tmp_path / "raw1.zarr", recordings=("rec_a",), frames=40)
+    with pytest.raises(SequencesError, match=rf"split\(s\) {empty} would hold no recording: .* holds \d recording"):
+        run(raw, tmp_path / "s.zarr", splits=splits)
+    assert not (tmp_path / "s.zarr").exists()
+    # a split given 0 is empty on purpose
+    run(raw, tmp_path / "ok.zarr", splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}))

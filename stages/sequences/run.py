@@ -178,6 +178,8 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
         else:
             assert cfg.fractions is not None
             counts = split_counts(len(names), list(cfg.fractions.values()))
+        if any(len(r.labelled) for r in recordings):  # else nothing can be drawn at all: run() says so
+            _check_empty(cfg, counts, len(names), where)
         order = order_recordings(names, seed)
         split_of: dict[str, int] = {}
         start = 0
@@ -187,6 +189,22 @@ def _assign_splits(cfg: SplitConfig, recordings: list[_Recording], seed: int, wh
             start += n
         return [{int(f): split_of[r.name] for f in r.labelled} for r in recordings]
     return _splits_from_lists(cfg, recordings, where)
+
+
+def _check_empty(cfg: SplitConfig, counts: list[int], n: int, where: str) -> None:
+    """A split that asks for recordings (a share > 0, or the rest) but gets none is refused: an empty val or eval
+    split would surface only in train or evaluate. A count of 0 (or a share of 0) leaves a split empty on purpose."""
+    key = "counts" if cfg.counts is not None else "fractions"
+    wanted: dict[str, int | float | str] = dict(cfg.counts if cfg.counts is not None else cfg.fractions or {})
+    empty = [name for (name, share), got in zip(wanted.items(), counts, strict=True) if got == 0 and share != 0]
+    if empty:
+        asked = ", ".join(f"{k}: {v}" for k, v in wanted.items())
+        raise SequencesError(
+            f"split(s) {', '.join(repr(e) for e in empty)} would hold no recording: {where} holds {n} recording(s) "
+            f"and params sequences.splits.{key} {{{asked}}} leave none for them. Record or simulate more recordings "
+            "(params simulate.recordings), set sequences.splits.counts to numbers that fit (e.g. {train: rest, val: 1, "
+            "eval: 1}), or give a split 0 to leave it empty on purpose. Nothing was written."
+        )
 
 
 def _fixed_counts(wanted: Mapping[str, int | str], recordings: list[_Recording], where: str) -> list[int]:

@@ -121,3 +121,71 @@ def test_training_note_names_the_width_as_people_say_it(width: float, text: str)
     ev = _evaluation("unet-random", "unet", 0, np.random.default_rng(0))
     ev.width = width
     assert text in training_note([ev], "glasshouse") and "704x416" in training_note([ev], "glasshouse")
+
+
+# -------------------------------------------------------------------------------------------------- refine
+
+
+def _recording(n: int = 40, offset: float = 0.03) -> Any:
+    """A 4 m straight run: gt, and a wheel trajectory starting 30 mm off with a slow lateral drift."""
+    from types import SimpleNamespace
+
+    from data_schema.geometry import make_pose
+    from stages.refine.quality import FALLBACK_QUALITY, REFINED
+
+    gt = np.stack([make_pose(np.eye(3), [0.1 * k, 0.0, 0.0]) for k in range(n)])
+    wheel = np.stack([make_pose(np.eye(3), [0.1 * k, offset + 0.001 * k, 0.0]) for k in range(n)])
+    refined = np.stack([make_pose(np.eye(3), [0.1 * k, 0.0005 * k, 0.0]) for k in range(n)])
+    edges = np.array([(i, i + 1) for i in range(n - 1)] + [(i, i + 6) for i in range(0, n - 6, 2)], np.int32)
+    status = np.full(len(edges), REFINED, np.uint8)
+    status[[3, 4, 5, 20]] = FALLBACK_QUALITY
+    camera = SimpleNamespace(T_base_camera=np.eye(4))
+    return SimpleNamespace(
+        name="rec0",
+        trajectories={"wheel": wheel, "refined": refined, "gt": gt},
+        reference="gt",
+        edges=edges,
+        status=status,
+        camera=camera,
+    )
+
+
+def test_refine_top_down_fits_the_run_and_drift_is_aligned(tmp_path: Path) -> None:
+    from stages.refine.report import DRIFT_FLOOR_MM, align_first_pose, trajectories_figure
+
+    out = _recording()
+    fig = trajectories_figure(out)
+    top, drift = fig.axes[0], fig.axes[1]
+    x0, x1 = top.get_xlim()
+    y0, y1 = top.get_ylim()
+    assert -0.3 < x0 < 0 and 3.9 < x1 < 4.2, "x limits from the data with a margin"
+    assert y1 - y0 < 0.6, "not ±1.5 m for a 4 m straight run"
+    assert top.get_aspect() == 1.0  # equal aspect: to scale
+    assert "aligned" in drift.get_title() and "SE(3)" in drift.get_title()
+    wheel = next(line for line in drift.lines if line.get_label() == "wheel")
+    y = wheel.get_ydata()
+    assert y[0] == pytest.approx(DRIFT_FLOOR_MM)  # the 30 mm start offset is aligned away
+    assert y[-1] == pytest.approx(1000 * 0.001 * 39, rel=1e-6)  # what is left is the drift
+    assert top.get_legend() is not None and "fallback (4 pairs)" in _texts(fig)
+    _png(fig, tmp_path / "trajectories.png")
+    aligned = align_first_pose(out.trajectories["wheel"], out.trajectories["gt"])
+    assert np.allclose(aligned[0], out.trajectories["gt"][0])
+    assert np.isnan(align_first_pose(out.trajectories["wheel"], np.full_like(aligned, np.nan))).all()
+
+
+def test_refine_pair_errors_shade_fallbacks_in_the_legend_outside_the_axes(tmp_path: Path) -> None:
+    from matplotlib.patches import Polygon, Rectangle
+
+    from stages.refine.config import RefineConfig
+    from stages.refine.report import pair_errors_figure
+
+    fig = pair_errors_figure(_recording(), RefineConfig(delta_max=6))
+    consecutive, gap = fig.axes
+    spans = [p for p in consecutive.patches if isinstance(p, Polygon | Rectangle)]
+    assert len(spans) == 2, "frames 3-5 are one run, 20 another"
+    assert all(p.get_hatch() == "///" and p.get_facecolor()[3] >= 0.25 for p in spans)
+    labels = [t.get_text() for t in consecutive.get_legend().get_texts()]
+    assert "fell back to the prior (4 of 39 pairs)" in labels and "wheel" in labels
+    assert consecutive.get_legend().get_bbox_to_anchor().x0 > consecutive.get_window_extent().x1 - 1
+    assert "fell back" not in " ".join(t.get_text() for t in gap.get_legend().get_texts())
+    _png(fig, tmp_path / "pair_errors.png")

@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 
 SOURCE_ORDER = POSE_SOURCES
 COLOURS = {"wheel": "tab:orange", "refined": "tab:blue", "kiss_icp": "tab:green", "gt": "black"}
+#: Shading of the pairs that fell back to the prior (RGBA: visible, yet the lines show through).
+FALLBACK_FACE = (0.84, 0.15, 0.16, 0.28)
 
 
 # -------------------------------------------------------------------------------------------- measure
@@ -295,33 +297,93 @@ def _overall(outputs: list[RecordingOutput], config: RefineConfig) -> dict[str, 
     return result
 
 
-def plot_trajectories(out: RecordingOutput, path: Path) -> None:
-    """Left: top-down (x-y) view of every source, to scale. Right: each source's distance from the reference
-    position per frame (all start at the same pose), which shows the drift the to-scale view cannot."""
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(13, 5.5), dpi=110, gridspec_kw={"width_ratios": [1.2, 1]})
+    return plt
+
+
+def _save(fig: Any, path: Path) -> None:
+    fig.savefig(path)
+    _pyplot().close(fig)
+
+
+#: Margin around the trajectories in the top-down view: this share of their larger extent, at least MIN_MARGIN_M.
+MARGIN = 0.05
+MIN_MARGIN_M = 0.05
+#: Below this height/width ratio of the trajectories the top-down view spans the figure's width above the drift.
+FLAT = 0.5
+#: Lower end of the drift axis (log scale), mm: the aligned first frame is 0 by construction.
+DRIFT_FLOOR_MM = 0.1
+
+
+def align_first_pose(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``poses`` moved rigidly (SE(3)) so that their first pose valid in both equals the reference's there; all
+    NaN when there is no such frame."""
+    both = np.flatnonzero(np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(reference).all(axis=(1, 2)))
+    if not len(both):
+        return np.full_like(poses, np.nan)
+    k = int(both[0])
+    aligned: np.ndarray = reference[k] @ invert(poses[k]) @ poses
+    return aligned
+
+
+def top_down_limits(xy: list[np.ndarray]) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(x, y) limits around every point of ``xy`` (lists of [n, 2] positions) with a margin of MARGIN of the
+    larger extent (at least MIN_MARGIN_M), so that an equal-aspect view fits the trajectories."""
+    points = np.concatenate([p for p in xy if len(p)]) if any(len(p) for p in xy) else np.zeros((1, 2))
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    margin = max(MARGIN * float((hi - lo).max()), MIN_MARGIN_M)
+    return (float(lo[0] - margin), float(hi[0] + margin)), (float(lo[1] - margin), float(hi[1] + margin))
+
+
+def plot_trajectories(out: RecordingOutput, path: Path) -> None:
+    _save(trajectories_figure(out), path)
+
+
+def trajectories_figure(out: RecordingOutput) -> Any:
+    """Top-down (x-y) view of every source, to scale (equal aspect, limits fitted to the trajectories with a
+    margin), and each source's distance from the reference position per frame after aligning its first pose onto
+    the reference's (SE(3)), which shows the drift the to-scale view cannot. A flat trajectory (a straight run)
+    gets the figure's width above the drift plot; a compact one sits beside it."""
+    plt = _pyplot()
     reference = out.trajectories[out.reference]
+    shown = []
     for name in SOURCE_ORDER:
         poses = out.trajectories.get(name)
         if poses is None:
             continue
         ok = np.isfinite(poses).all(axis=(1, 2))
-        if not ok.any():
-            continue
+        if ok.any():
+            shown.append((name, poses, ok))
+    xlim, ylim = top_down_limits([poses[ok, :2, 3] for _, poses, ok in shown])
+    ratio = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
+    if ratio < FLAT:
+        fig = plt.figure(figsize=(13, 4.2 + 12 * max(ratio, 0.08)), dpi=110, layout="constrained")
+        ax, ax_err = fig.subplots(2, 1, gridspec_kw={"height_ratios": [max(ratio, 0.08) * 3.2, 1]})
+    else:
+        fig = plt.figure(figsize=(13, 5.5), dpi=110, layout="constrained")
+        ax, ax_err = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.2, 1]})
+    for name, poses, ok in shown:
         xy = poses[ok, :2, 3]
         ax.plot(
             xy[:, 0], xy[:, 1], "-", color=COLOURS[name], lw=2.2 if name == "refined" else 1.4, label=name, alpha=0.85
         )
         ax.plot(xy[:1, 0], xy[:1, 1], "o", color=COLOURS[name], ms=4)
         if name != out.reference:
-            both = ok & np.isfinite(reference).all(axis=(1, 2))
-            dist = np.linalg.norm(poses[both, :3, 3] - reference[both, :3, 3], axis=1)
+            aligned = align_first_pose(poses, reference)
+            both = np.isfinite(aligned).all(axis=(1, 2)) & np.isfinite(reference).all(axis=(1, 2))
+            dist = np.linalg.norm(aligned[both, :3, 3] - reference[both, :3, 3], axis=1)
             ax_err.plot(
-                np.flatnonzero(both), 1000 * np.maximum(dist, 1e-6), "-", color=COLOURS[name], lw=1.4, label=name
+                np.flatnonzero(both),
+                1000 * np.maximum(dist, DRIFT_FLOOR_MM / 1000),
+                "-",
+                color=COLOURS[name],
+                lw=1.4,
+                label=name,
             )
     refined = out.trajectories["refined"]
     fallback = np.flatnonzero(
@@ -330,31 +392,31 @@ def plot_trajectories(out: RecordingOutput, path: Path) -> None:
     if len(fallback):
         p = refined[out.edges[fallback, 0], :2, 3]
         ax.plot(p[:, 0], p[:, 1], "x", color="red", ms=6, label=f"fallback ({len(fallback)} pairs)")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m] (odom)")
     ax.set_ylabel("y [m] (odom)")
-    ax.set_title("top-down, to scale")
+    ax.set_title(f"top-down, to scale ({xlim[1] - xlim[0]:.2f} m x {ylim[1] - ylim[0]:.2f} m shown)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
     ax_err.set_yscale("log")
+    ax_err.set_ylim(bottom=DRIFT_FLOOR_MM)
     ax_err.set_xlabel("frame index")
     ax_err.set_ylabel(f"distance from {out.reference} position [mm]")
-    ax_err.set_title("drift (no alignment; refined and kiss-icp start at the first wheel pose)")
+    ax_err.set_title(
+        f"drift: each source aligned to {out.reference} at its first frame (SE(3), first pose onto first pose)"
+    )
     ax_err.grid(alpha=0.3, which="both")
     if ax_err.lines:
-        ax_err.legend(loc="best", fontsize=8)
+        ax_err.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
     fig.suptitle(f"{out.name}: trajectories (T_odom_base)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig
 
 
 def plot_alignment(out: RecordingOutput, path: Path) -> None:
     """Median depth and photometric residual per source and gap: the GT-free measure a user can read on any bag."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     table = out.metrics.get("alignment") or {}
     sources = [s for s in SOURCE_ORDER if s in table]
@@ -382,15 +444,31 @@ def plot_alignment(out: RecordingOutput, path: Path) -> None:
 
 
 def plot_pair_errors(out: RecordingOutput, config: RefineConfig, path: Path) -> None:
-    import matplotlib
+    _save(pair_errors_figure(out, config), path)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def _runs(frames: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive runs ``(first, last)`` of sorted frame indices."""
+    runs: list[tuple[int, int]] = []
+    for k in np.sort(frames.astype(int)):
+        if runs and k == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], int(k))
+        else:
+            runs.append((int(k), int(k)))
+    return runs
+
+
+def pair_errors_figure(out: RecordingOutput, config: RefineConfig) -> Any:
+    """Per-pair translation error of each source's camera motion against the reference (1 and delta_max frames);
+    the pairs that fell back to the prior shaded (red, hatched, in the legend); legends beside the axes."""
+    from matplotlib.patches import Patch
+
+    plt = _pyplot()
     reference = out.trajectories[out.reference]
     E = out.camera.T_base_camera
     gaps = sorted({1, config.delta_max})
-    fig, axes = plt.subplots(len(gaps), 1, figsize=(9, 3.2 * len(gaps)), dpi=110, sharex=True, squeeze=False)
+    fig = plt.figure(figsize=(10.5, 3.2 * len(gaps)), dpi=110, layout="constrained")
+    axes = fig.subplots(len(gaps), 1, sharex=True, squeeze=False)
     for ax, gap in zip(axes[:, 0], gaps, strict=True):
         for name in SOURCE_ORDER:
             if name == out.reference or name not in out.trajectories:
@@ -401,14 +479,17 @@ def plot_pair_errors(out: RecordingOutput, config: RefineConfig, path: Path) -> 
             ax.plot(np.arange(len(t_err)), 1000 * np.maximum(t_err, 1e-6), "-", color=COLOURS[name], lw=1.2, label=name)
         mask = (out.edges[:, 1] - out.edges[:, 0]) == gap
         bad = out.edges[mask & (out.status != REFINED) & (out.status != PRUNED), 0]
-        for k in bad:
-            ax.axvspan(k - 0.5, k + 0.5, color="red", alpha=0.12, lw=0)
+        for first, last in _runs(bad):
+            ax.axvspan(first - 0.5, last + 0.5, facecolor=FALLBACK_FACE, edgecolor="tab:red", hatch="///", lw=0)
+        handles, labels = ax.get_legend_handles_labels()
+        if len(bad):
+            handles.append(Patch(facecolor=FALLBACK_FACE, edgecolor="tab:red", hatch="///", lw=0))
+            labels.append(f"fell back to the prior ({len(bad)} of {int(mask.sum())} pairs)")
         ax.set_ylabel(f"translation error [mm]\nover {gap} frame(s)")
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("source frame index i (red: the pair fell back to the prior)")
+        if handles:
+            ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
+    axes[-1, 0].set_xlabel("source frame index i (shaded, hatched: the pair fell back to the prior)")
     fig.suptitle(f"{out.name}: relative camera motion error vs {out.reference}")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig

@@ -19,6 +19,7 @@ from data_schema import CroptrailError
 from data_schema.store import software_version
 from pipeline.help import install_help_format
 from pipeline.progress import stderr_console
+from pipeline.signals import guarded
 
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_USER_ERROR = 2
@@ -30,7 +31,8 @@ def friendly_errors(command: F) -> F:
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return command(*args, **kwargs)
+            with guarded():  # Ctrl-C / SIGTERM: temporaries removed, one line, exit 130 / 143 (pipeline/signals.py)
+                return command(*args, **kwargs)
         except CroptrailError as exc:
             # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
             stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)

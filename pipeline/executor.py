@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from typing import Protocol
 
 from data_schema.errors import CroptrailError
+from pipeline.signals import quiet_worker
 from stages.runtime import InlineExecutor
 
 
@@ -76,5 +77,21 @@ def make_executor(
     if n == 1:
         yield InlineExecutor()
         return
-    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("forkserver")) as pool:
-        yield pool
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=quiet_worker) as pool:
+        try:
+            yield pool
+        except BaseException as exc:
+            if not isinstance(exc, Exception):  # Ctrl-C / SIGTERM: stop the workers rather than wait for their tasks
+                _stop_workers(pool)
+            raise
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate a pool's workers now (their tasks may be writing into a temporary output being removed)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public API before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=10)

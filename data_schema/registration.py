@@ -209,7 +209,7 @@ def read_pairs(group: Any, sample: int | slice) -> tuple[NDArray[np.float32], ND
     of a ``registration.zarr/<source>/<spacing>`` group."""
     where = group.store_path if hasattr(group, "store_path") else group
     scale = shift_scale_of(group["shift"], str(where))
-    return decode_shift(group["shift"][sample], scale), decode_depth(group["target_depth"][sample])
+    return decode_shift(read(group["shift"], sample), scale), decode_depth(read(group["target_depth"], sample))
 
 
 # ----------------------------------------------------------------------------------------------- reading

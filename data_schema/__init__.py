@@ -5,7 +5,7 @@ Usable on its own by other projects: it imports nothing else of croptrail.
 
 from data_schema.attrs import AttrsModel
 from data_schema.camera import Camera
-from data_schema.errors import CroptrailError, GeometryError, StoreError
+from data_schema.errors import CorruptedChunkError, CroptrailError, GeometryError, StoreError
 from data_schema.poses import FusionInfo, KissIcpInfo, PosesAttrs, PosesRecording, PosesStore
 from data_schema.predictions import (
     PredictedModel,
@@ -37,6 +37,7 @@ from data_schema.spec import (
     spec_for,
 )
 from data_schema.store import Store, StoreWriter, ZArray, create_store, describe, open_store, validation_count
+from data_schema.verify import CorruptChunk, VerifyReport, verify_store
 
 __all__ = [
     "FLAG_NAMES",
@@ -48,6 +49,8 @@ __all__ = [
     "ArraySpec",
     "AttrsModel",
     "Camera",
+    "CorruptChunk",
+    "CorruptedChunkError",
     "CroptrailError",
     "FusionInfo",
     "GeometryError",
@@ -77,6 +80,7 @@ __all__ = [
     "StoreSpec",
     "StoreWriter",
     "Streams",
+    "VerifyReport",
     "WheelStream",
     "ZArray",
     "check_matches",
@@ -86,5 +90,6 @@ __all__ = [
     "read_pairs",
     "spec_for",
     "validation_count",
+    "verify_store",
     "write_shift_encoding",
 ]

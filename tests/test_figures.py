@@ -189,3 +189,40 @@ def test_refine_pair_errors_shade_fallbacks_in_the_legend_outside_the_axes(tmp_p
     assert consecutive.get_legend().get_bbox_to_anchor().x0 > consecutive.get_window_extent().x1 - 1
     assert "fell back" not in " ".join(t.get_text() for t in gap.get_legend().get_texts())
     _png(fig, tmp_path / "pair_errors.png")
+
+
+# ------------------------------------------------------------------------------------------------ simulate
+
+
+def test_simulate_preview_has_a_class_key_one_depth_scale_and_frame_indices(tmp_path: Path) -> None:
+    from stages.simulate import SimulateConfig
+    from stages.simulate.preview import contact_sheet, contact_sheet_figure, depth_range
+
+    rng = np.random.default_rng(0)
+    frames = []
+    for k, base in ((0, 800), (5, 1200)):  # two frames whose depths differ: one scale must cover both
+        depth = (base + rng.integers(0, 100, (48, 64))).astype(np.uint16)
+        depth[:4] = 0  # holes
+        frames.append(
+            {
+                "rgb": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                "depth": depth,
+                "label": rng.integers(0, 3, (48, 64)).astype(np.uint8),
+                "frame": np.array(k),
+                "labelled": np.array(k == 0),
+            }
+        )
+    config = SimulateConfig(width=128, height=96, label_every=5)
+    fig = contact_sheet_figure(frames, config)
+    texts = _texts(fig) + [t.get_text() for legend in fig.legends for t in legend.get_texts()]
+    assert {"background", "crop", "weed"} <= set(texts), "a class colour key by name"
+    assert "frame 0 (t = 0.00 s)" in texts and "frame 5 (t = 0.33 s)" in texts
+    assert "labels published" in texts and "labels not published (published every 5 frames)" in texts
+    images = [ax.images[0] for ax in fig.axes if ax.images and ax.images[0].get_cmap().name == "turbo"]
+    assert len(images) == 2 and images[0].get_clim() == images[1].get_clim() == depth_range(frames)
+    lo, hi = depth_range(frames)
+    assert lo < 0.81 and hi > 1.2
+    bars = [ax for ax in fig.axes if "one scale" in ax.get_ylabel()]
+    assert len(bars) == 1, "one colour bar in metres"
+    _png(fig, tmp_path / "sheet.png")
+    assert contact_sheet(frames, config, tmp_path / "sub" / "p.png") == str(tmp_path / "sub" / "p.png")

@@ -191,7 +191,15 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             )
             labelled += int(is_labelled)
             if k in preview_at:
-                preview.append({"rgb": rgb, "depth": depth_mm, "label": frame.label})
+                preview.append(
+                    {
+                        "rgb": rgb,
+                        "depth": depth_mm,
+                        "label": frame.label,
+                        "frame": np.array(k),
+                        "labelled": np.array(is_labelled),
+                    }
+                )
         for topic, rx, msg in _pop_until(small, None):
             bag.write(topic, rx, msg)
 

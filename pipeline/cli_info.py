@@ -17,6 +17,7 @@ from data_schema.store import Store
 from data_schema.verify import VerifyReport, count_files, verify_store
 from pipeline.app import friendly_errors
 from pipeline.progress import RichProgress
+from pipeline.summary import SummaryTable, fit_table
 
 
 @friendly_errors
@@ -100,14 +101,8 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
     )
     for name, group in summary["groups"].items():
         counts = ", ".join(f"{v} {k}" for k, v in group.items() if k not in ("arrays", "attrs"))
-        table = Table(title=escape(f"{'/'.join(summary['levels'])} {name} ({counts})"), title_justify="left")
-        # Never hide text behind an ellipsis (output is often piped, i.e. 80 columns): array names keep
-        # their full width, the other cells fold onto more lines.
-        table.add_column("array", no_wrap=True, min_width=max((len(p) for p in group["arrays"]), default=5))
-        for column in ("dims", "shape", "dtype", "chunks", "shards", "units"):
-            table.add_column(column, overflow="fold")
-        for path, a in group["arrays"].items():
-            table.add_row(
+        rows = [
+            [
                 path,
                 ", ".join(a["dims"]),
                 "x".join(map(str, a["shape"])),
@@ -115,7 +110,16 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
                 "x".join(map(str, a["chunks"])),
                 "x".join(map(str, a["shards"])) if a["shards"] else "-",
                 a["units"] or "-",
-            )
-        console.print(table)
+            ]
+            for path, a in group["arrays"].items()
+        ]
+        # fits the width (80 when piped) without cutting an array name or breaking a value mid-word
+        table = SummaryTable(
+            f"{'/'.join(summary['levels'])} {name} ({counts})",
+            ("array", "dims", "shape", "dtype", "chunks", "shards", "units"),
+            rows,
+        )
+        for part in fit_table(table, console.width):
+            console.print(part)
         if group["attrs"]:
             console.print("  " + escape("; ".join(f"{k}: {v}" for k, v in group["attrs"].items())), highlight=False)

@@ -8,7 +8,8 @@ mid-word, in this order of preference:
 
 1. a boxed table, every cell on one line at its natural width, or else with the headers wrapped at their spaces
    (``odom coverage`` over two lines), cells still whole;
-2. the same without the box (two spaces between columns, a rule under the headers);
+2. the same without the box (two spaces between columns, a rule under the headers), then with cells also wrapped
+   at their spaces (``frame, y, x,`` / ``channel``), never inside a word;
 3. cells of columns marked ``abbreviate`` shortened in the middle, keeping the distinguishing tail
    (:func:`abbreviate_middle`: ``/husky_…/odom``);
 4. one block per row, ``header: value`` lines under the row's first cell, which always fits.
@@ -98,7 +99,8 @@ def fit_table(table: SummaryTable, width: int) -> list[Any]:
     n = len(table.columns)
     natural = [max([len(h), *(len(r[k]) for r in table.rows)]) for k, h in enumerate(table.columns)]
     wrapped = [max([_longest_word(h), *(len(r[k]) for r in table.rows)]) for k, h in enumerate(table.columns)]
-    for widths, compact in ((natural, False), (wrapped, False), (natural, True), (wrapped, True)):
+    words = [max([_longest_word(h), *(_longest_word(r[k]) for r in table.rows)]) for k, h in enumerate(table.columns)]
+    for widths, compact in ((natural, False), (wrapped, False), (natural, True), (wrapped, True), (words, True)):
         candidate = _rich_table(table.columns, table.rows, widths, compact)
         if _rendered_width(candidate) <= width:
             return [title, candidate]
@@ -186,7 +188,7 @@ class Summary:
         console = console or stdout_console()
         for table in self.tables:
             for part in fit_table(table, console.width):
-                console.print(part, soft_wrap=isinstance(part, Text))
+                console.print(part)
         for text in self.lines:
             console.print(escape(text), highlight=False, soft_wrap=True)
         for note in self.warnings:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -79,7 +80,7 @@ def test_info_raw_mentions_recordings_and_arrays_at_80_columns(runner, make_stor
     assert "croptrail raw store, schema version 2" in " ".join(out.split())
     assert f"recording rec0 ({FRAMES} frames)" in out
     for name in ("stamp_ns", "rgb", "depth", "label", "labeled", "wheel_pose", "wheel/stamp_ns", "wheel/pose"):
-        assert f" {name} " in out  # whole names, never cut to an ellipsis
+        assert re.search(rf"(?<!\S){re.escape(name)}(?!\S)", out), name  # whole names, never cut to an ellipsis
     assert "…" not in out
     assert "class_names" in out
 

@@ -548,8 +548,8 @@ def test_cli_extract_a_folder(cli, simulated_bag, tmp_path):
     out = tmp_path / "out" / "raw.zarr"
     result = cli.invoke(app, ["extract", str(bags), "--out", str(out), "--workers", "1"])
     assert result.exit_code == 0, result.output
-    assert f"extracted 1 recording(s) -> {out}" in result.stderr
-    (row,) = [ln for ln in result.stderr.splitlines() if "field_0000_000" in ln]
+    assert f"extracted 1 recording(s) -> {out}" in result.stdout
+    (row,) = [ln for ln in result.stdout.splitlines() if "field_0000_000" in ln]
     assert "15/15" in row and "100.0 %" in row and "200" in row and "yes" in row
     np.testing.assert_array_equal(the_group(out)["stamp_ns"][:].shape, (15,))
 

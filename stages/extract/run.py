@@ -127,11 +127,13 @@ def _source_of(bag: Path, config: ExtractConfig) -> _Source:
 
 
 def _one_class_list(sources: dict[Path, _Source], config: ExtractConfig) -> list[str] | None:
-    """One store, one class list: bags of different presets (or with and without a known list) are refused."""
-    kinds = {(s.preset, tuple(s.class_names or ())) for s in sources.values()}
+    """One store, one class list: bags of different presets or class lists are refused; a bag whose folder has no
+    simulator manifest (and params give no list) takes the list of the others."""
+    known = {b: s for b, s in sources.items() if s.class_names is not None}
+    kinds = {(s.preset, tuple(s.class_names or ())) for s in known.values()}
     if len(kinds) > 1:
         groups: dict[tuple[str | None, tuple[str, ...]], list[str]] = {}
-        for bag, s in sources.items():
+        for bag, s in known.items():
             groups.setdefault((s.preset, tuple(s.class_names or ())), []).append(str(bag))
         described = "; ".join(
             f"{', '.join(b)}: preset {p or 'none'}, class names {list(c) if c else 'none'}"
@@ -143,7 +145,7 @@ def _one_class_list(sources: dict[Path, _Source], config: ExtractConfig) -> list
             + ("" if config.class_names else ", or set params extract.class_names if they really share one list")
             + ". Nothing was written."
         )
-    return next(iter(sources.values())).class_names if sources else config.class_names
+    return next(iter(known.values())).class_names if known else config.class_names
 
 
 def _output(config: ExtractConfig, sources: dict[Path, _Source]) -> str:

@@ -5,9 +5,11 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import typer
+from pydantic import ValidationError
 from rich.markup import escape
 from rich.table import Table
 
+from data_schema.errors import pydantic_message
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import ParamsError, stage_config
@@ -55,8 +57,8 @@ def _devices(value: str | None) -> int | str | None:
 def _replace(model: Any, config: Any, **changes: Any) -> Any:
     try:
         return model.model_validate({**config.model_dump(mode="python"), **changes})
-    except ValueError as exc:
-        raise ParamsError(f"train parameters: {exc}") from None
+    except ValidationError as exc:
+        raise ParamsError(f"train parameters: {'; '.join(pydantic_message(e) for e in exc.errors())}") from None
 
 
 def _loader_workers(value: int | None, deprecated: int | None) -> int | None:
@@ -213,7 +215,7 @@ def train(
         "max_train_batches": max_train_batches,
         "max_val_batches": max_val_batches,
     }
-    config = stage_config("train", stage.TrainConfig, params, overrides)
+    config = stage_config("train", stage.TrainConfig, params, overrides, flags={"num_workers": "--loader-workers"})
     # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)
     if epochs is not None and steps is None and config.steps is not None:
         stderr_console.print(

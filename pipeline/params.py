@@ -6,6 +6,7 @@ wrong types are errors that name the key and the file). DVC reads the same file 
 
 from __future__ import annotations
 
+import difflib
 import importlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -14,7 +15,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from data_schema.errors import CroptrailError
+from data_schema.errors import CroptrailError, pydantic_message
 from stages.runtime import preset_bags, preset_store
 
 DEFAULT_PARAMS = Path("params.yaml")
@@ -57,8 +58,10 @@ def read_params(path: Path | None) -> tuple[dict[str, Any], Path]:
         )
     unknown = [str(k) for k in data if k not in SECTIONS]
     if unknown:
+        guesses = "".join(_did_you_mean(name, SECTIONS, "section") for name in unknown)
         raise ParamsError(
-            f"{path}: unknown section(s) {', '.join(unknown)}; known sections are {', '.join(SECTIONS) or 'none'}."
+            f"{path}: unknown section(s) {', '.join(unknown)}{guesses}; known sections are "
+            f"{', '.join(SECTIONS) or 'none'}."
         )
     return dict(data), path
 
@@ -105,9 +108,14 @@ def stage_config(
     overrides: Mapping[str, Any] | None = None,
     *,
     preset: str | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> C:
     """The config of one stage: defaults <- the preset's layout (:data:`LAYOUT`, with ``preset``) <- params file
-    section <- flags that were given (not None)."""
+    section <- flags that were given (not None).
+
+    ``overrides`` are keyed by config key; an error in one of them names the flag the user typed: ``--<key>``
+    with ``_`` as ``-``, or ``flags[key]`` where the flag is named otherwise (``{"num_workers": "--loader-workers"}``).
+    """
     params, path = read_params(params_path)
     values = params.get(section) or {}
     if not isinstance(values, Mapping):
@@ -118,7 +126,8 @@ def stage_config(
     try:
         return model.model_validate(merged)
     except ValidationError as exc:
-        raise ParamsError(_explain(exc, section, path, set(values) - set(given), set(given))) from None
+        cli = {key: (flags or {}).get(key, "--" + key.replace("_", "-")) for key in given}
+        raise ParamsError(_explain(exc, model, section, path, set(values) - set(given), cli, given)) from None
 
 
 def section_model(section: str) -> type[BaseModel]:
@@ -129,19 +138,74 @@ def section_model(section: str) -> type[BaseModel]:
     return model
 
 
-def _explain(exc: ValidationError, section: str, path: Path, from_file: set[str], from_cli: set[str]) -> str:
+def _did_you_mean(name: str, known: Any, what: str = "", prefix: str = "") -> str:
+    close = difflib.get_close_matches(name, [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean {what + ' ' if what else ''}'{prefix}{close[0]}'?)" if close else ""
+
+
+def _fields_at(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
+    """The keys the (nested) section ``loc`` of ``model`` accepts, for a "did you mean"."""
+    current: Any = model
+    for part in loc:
+        field = current.model_fields.get(str(part))
+        if field is None:
+            return []
+        nested = [a for a in (field.annotation, *getattr(field.annotation, "__args__", ())) if _is_model(a)]
+        if not nested:
+            return []
+        current = nested[0]
+    return list(current.model_fields)
+
+
+def _is_model(value: Any) -> bool:
+    return isinstance(value, type) and issubclass(value, BaseModel)
+
+
+def _explain(
+    exc: ValidationError,
+    model: type[BaseModel],
+    section: str,
+    path: Path,
+    from_file: set[str],
+    cli: Mapping[str, str],
+    given: Mapping[str, Any],
+) -> str:
+    """One clause per problem: a flag's names the flag as typed, a params key's the key and the file."""
     problems = []
     for error in exc.errors():
-        key = ".".join(str(p) for p in error["loc"])
-        if not error["loc"]:  # a model-level validator: it concerns the section as a whole, no single key
-            origin = " and ".join(([str(path)] if from_file else []) + (["the command line"] if from_cli else []))
-            origin = origin or "the defaults"
-            problems.append(f"section '{section}' (from {origin}): {error['msg']}")
+        message = pydantic_message(error)
+        loc = tuple(error["loc"])
+        key = ".".join(str(p) for p in loc)
+        if not loc:  # a model-level validator: it concerns the section as a whole, no single key
+            typed = [f"{cli[k]} {_as_typed(given[k])}" for k in cli]
+            origin = ", ".join(([str(path)] if from_file else []) + typed) or "the defaults"
+            problems.append(f"{section} parameters (from {origin}): {message}")
             continue
-        top = str(error["loc"][0])
-        origin = str(path) if top in from_file else "the command line" if top in from_cli else f"{path} (not set)"
+        top = str(loc[0])
+        if top in cli:  # a flag: named as typed
+            inner = key[len(top) + 1 :]
+            typed = "" if error["type"] in _OWN_MESSAGES else f" (got {_as_typed(error.get('input'))})"
+            problems.append(f"{cli[top]}{f' (item {inner})' if inner else ''}: {message}{typed}")
+            continue
+        origin = str(path) if top in from_file else f"{path} (not set)"
         if error["type"] == "extra_forbidden":
-            problems.append(f"unknown key '{section}.{key}' in {origin}")
+            parent = "".join(f"{p}." for p in loc[:-1])
+            guess = _did_you_mean(str(loc[-1]), _fields_at(model, loc[:-1]), prefix=f"{section}.{parent}")
+            problems.append(f"unknown key '{section}.{key}' in {origin}{guess}")
+        elif error["type"] == "literal_error":
+            problems.append(f"'{section}.{key}' in {origin}: {message}")
         else:
-            problems.append(f"'{section}.{key}' in {origin}: {error['msg']} (got {error.get('input')!r})")
-    return "invalid parameters: " + "; ".join(problems) + ". Fix the value or remove the key."
+            problems.append(f"'{section}.{key}' in {origin}: {message} (got {error.get('input')!r})")
+    advice = "Fix the value or remove the key." if from_file else "Fix the value."
+    return "invalid parameters: " + "; ".join(problems) + ". " + advice
+
+
+#: Error types whose message already shows the value (a croptrail validator's, a choice's).
+_OWN_MESSAGES = ("literal_error", "value_error", "assertion_error")
+
+
+def _as_typed(value: Any) -> str:
+    """A flag's value as the user typed it (a list as a,b)."""
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value)
+    return str(value)

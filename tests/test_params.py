@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import pytest
 from pydantic import BaseModel, ConfigDict, model_validator
@@ -107,17 +108,18 @@ def test_wrong_type_names_the_key_and_the_file(sections):
     assert "valid integer" in message
 
 
-def test_wrong_type_from_the_command_line_says_so(sections):
+def test_wrong_type_from_the_command_line_names_the_flag_typed(sections):
     write(sections / "params.yaml", "toy:\n  count: 2\n")
-    with pytest.raises(ParamsError, match=r"'toy.count' in the command line: .*\(got 'lots'\)"):
+    with pytest.raises(ParamsError, match=r"--count: Input should be a valid integer.*\(got lots\)") as info:
         stage_config("toy", Toy, overrides={"count": "lots"})
+    assert "toy.count" not in str(info.value) and "command line" not in str(info.value)
+    with pytest.raises(ParamsError, match=r"--how-many: Input should be a valid integer"):
+        stage_config("toy", Toy, overrides={"count": "lots"}, flags={"count": "--how-many"})
 
 
 def test_model_level_error_is_explained_not_a_crash(sections):
     write(sections / "params.yaml", "toy:\n  name: forbidden\n")
-    with pytest.raises(
-        ParamsError, match=r"section 'toy' \(from params.yaml\): Value error, name may not be 'forbidden'"
-    ):
+    with pytest.raises(ParamsError, match=r"toy parameters \(from params.yaml\): name may not be 'forbidden'"):
         stage_config("toy", Toy)
 
 
@@ -192,11 +194,94 @@ def test_simulate_nested_unknown_key(sections, SimulateConfig):
 def test_simulate_cross_field_check_is_explained(sections, SimulateConfig):
     write(sections / "params.yaml", "simulate:\n  fps: 500\n")
     with pytest.raises(
-        ParamsError, match=r"section 'simulate' \(from params.yaml\): .*fps must be in \(0, 120\], got 500"
+        ParamsError, match=r"simulate parameters \(from params.yaml\): .*fps must be in \(0, 120\], got 500"
     ):
         stage_config("simulate", SimulateConfig)
     write(sections / "params.yaml", "simulate:\n  fps: 30\n")
     with pytest.raises(
-        ParamsError, match=r"section 'simulate' \(from params.yaml and the command line\): .*width 100 is not supported"
-    ):
+        ParamsError, match=r"simulate parameters \(from params.yaml, --width 100\): width 100 is not supported"
+    ) as info:
         stage_config("simulate", SimulateConfig, overrides={"width": 100})
+    assert "Value error" not in str(info.value)
+
+
+# -------------------------------------------------------------------------- issue 17: errors that name what was typed
+
+
+class Nested(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    color: str | None = None
+    depth: str | None = None
+
+
+class Choosy(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    stamps: Literal["header", "receive"] = "header"
+    depth_scale: float | None = None
+    topics: Nested = Nested()
+
+
+@pytest.fixture
+def choosy(monkeypatch, sections):
+    monkeypatch.setitem(params.SECTIONS, "choosy", f"{__name__}:Choosy")
+    return sections
+
+
+def test_a_bad_choice_on_the_command_line_names_the_flag_and_the_choices(choosy):
+    with pytest.raises(ParamsError) as info:
+        stage_config("choosy", Choosy, overrides={"stamps": "foo"})
+    message = str(info.value)
+    assert "--stamps: 'foo' is not one of header, receive" in message
+    assert "choosy.stamps" not in message and "command line" not in message
+
+
+def test_a_bad_choice_in_the_file_names_the_key_and_the_file(choosy):
+    write(choosy / "params.yaml", "choosy:\n  stamps: foo\n")
+    with pytest.raises(ParamsError, match=r"'choosy.stamps' in params.yaml: 'foo' is not one of header, receive"):
+        stage_config("choosy", Choosy)
+
+
+def test_a_params_key_typo_gets_did_you_mean_also_nested(choosy):
+    write(choosy / "params.yaml", "choosy:\n  depth_scal: 2\n  topics:\n    colour: /rgb\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("choosy", Choosy)
+    message = str(info.value)
+    assert "unknown key 'choosy.depth_scal' in params.yaml (did you mean 'choosy.depth_scale'?)" in message
+    assert "unknown key 'choosy.topics.colour' in params.yaml (did you mean 'choosy.topics.color'?)" in message
+
+
+def test_an_unrelated_unknown_key_gets_no_guess(choosy):
+    write(choosy / "params.yaml", "choosy:\n  zzzz: 2\n")
+    with pytest.raises(ParamsError) as info:
+        stage_config("choosy", Choosy)
+    assert "unknown key 'choosy.zzzz'" in str(info.value) and "did you mean" not in str(info.value)
+
+
+def test_a_section_typo_gets_did_you_mean(choosy):
+    write(choosy / "params.yaml", "choosyy: {}\n")
+    with pytest.raises(ParamsError, match=r"unknown section\(s\) choosyy \(did you mean section 'choosy'\?\)"):
+        stage_config("choosy", Choosy)
+
+
+def test_the_real_extract_topics_colour_key_suggests_color(sections):
+    from stages.extract.config import ExtractConfig
+
+    path = write(sections / "params.yaml", "extract:\n  topics:\n    colour: /camera/rgb\n")
+    with pytest.raises(ParamsError, match=r"did you mean 'extract.topics.color'\?"):
+        stage_config("extract", ExtractConfig, path)
+
+
+def test_no_pydantic_prefix_in_any_message():
+    from data_schema.errors import pydantic_message
+
+    assert pydantic_message({"msg": "Value error, width 100 is bad", "type": "value_error"}) == "width 100 is bad"
+    assert pydantic_message({"msg": "Assertion failed, x", "type": "assertion_error"}) == "x"
+    literal = {
+        "msg": "Input should be 'a', 'b' or 'c'",
+        "type": "literal_error",
+        "input": "d",
+        "ctx": {"expected": "'a', 'b' or 'c'"},
+    }
+    assert pydantic_message(literal) == "'d' is not one of a, b, c"

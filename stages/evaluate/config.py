@@ -89,6 +89,13 @@ class EvaluateConfig(BaseModel):
         duplicates = sorted({v for v in value if value.count(v) > 1})
         if duplicates:
             raise ValueError(f"experiments lists {duplicates} more than once")
+        from stages.train import TrainError, parse_experiment  # here: the train package imports Lightning
+
+        for name in value:  # a wrong name is told apart here, before any folder is looked for
+            try:
+                parse_experiment(name)
+            except TrainError as exc:
+                raise ValueError(str(exc)) from None
         return value
 
     @field_validator("seeds")

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
 from torch import nn
 
+from data_schema.errors import pydantic_message
 from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
@@ -422,7 +423,7 @@ def _stage_config(model: type[Any], section: str, values: dict[str, Any]) -> Any
     try:
         config: BaseModel = model.model_validate(values)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {pydantic_message(e)}" for e in exc.errors())
         raise PredictError(
             f"predict's {section} parameters do not validate: {problems}. Nothing was written."
         ) from None

@@ -25,6 +25,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from data_schema.errors import pydantic_message
+
 Preset = Literal["field", "glasshouse"]
 #: The steps of the study, in order; ``start_at`` skips the earlier ones (their outputs must exist).
 STEPS = ("simulate", "extract", "refine", "sequences", "register", "train", "evaluate")
@@ -291,9 +293,9 @@ def _validate(model: type[BaseModel], section: str, values: dict[str, Any]) -> A
         return model.model_validate(values)
     except ValidationError as exc:
         problems = "; ".join(
-            f"study.{section}.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+            f"study.{section}.{'.'.join(str(p) for p in e['loc'])}: {pydantic_message(e)}"
             if e["loc"]
-            else f"study.{section}: {e['msg']}"
+            else f"study.{section}: {pydantic_message(e)}"
             for e in exc.errors()
         )
         raise ValueError(problems) from None

@@ -12,6 +12,7 @@ What a model *is* (still / temporal / registered) is :mod:`models.trained`'s: ev
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 from data_schema.spec import POSE_SOURCES
@@ -56,23 +57,45 @@ class Experiment:
         return is_still(self.model)
 
 
+#: How an experiment is written, for the error messages.
+FORM = "<model>-<spacing>[-<odometry>] (e.g. st-atte-random-refined, unet-random, t-gru-regular)"
+
+
 def parse_experiment(name: str) -> Experiment:
-    """``st-atte-random-wheel`` -> Experiment("st-atte", "random", "wheel"); a clear error for anything else."""
+    """``st-atte-random-wheel`` -> Experiment("st-atte", "random", "wheel"); else an error naming the wrong part."""
     text = name.strip()
+    if text in MODEL_NAMES:
+        form = f"{text}-<spacing>-<odometry>" if is_registered(text) else f"{text}-<spacing>"
+        example = f"{text}-random-{DEFAULT_ODOMETRY}" if is_registered(text) else f"{text}-random"
+        raise TrainError(f"experiment {name!r} names a model but no spacing mode: write {form}, e.g. {example}")
     model = next((m for m in sorted(MODEL_NAMES, key=len, reverse=True) if text.startswith(m + "-")), None)
     if model is None:
-        raise TrainError(
-            f"experiment {name!r} does not start with a model name: write <model>-<spacing>[-<odometry>] with model "
-            "one of "
-            f"{', '.join(MODEL_NAMES)} (e.g. st-atte-random-refined, unet-random, t-gru-regular)"
-        )
+        raise TrainError(f"experiment {name!r} does not start with a model name: {_unknown_model(text)}; write {FORM}")
     rest = text[len(model) + 1 :]
     odometry = None
     head, _, tail = rest.rpartition("-")
     if head and tail in POSE_SOURCES:
         rest, odometry = head, tail
+    elif head and is_registered(model) and (close := difflib.get_close_matches(tail, POSE_SOURCES, n=1, cutoff=0.75)):
+        raise TrainError(
+            f"experiment {name!r}: the odometry {tail!r} is unknown (did you mean {close[0]!r}, "
+            f"{model}-{head}-{close[0]}?); the pose sources are {', '.join(POSE_SOURCES)}. If {rest!r} is a spacing "
+            f"mode, name the odometry too: {model}-{rest}-{DEFAULT_ODOMETRY}"
+        )
     if odometry is not None and not is_registered(model):
         raise TrainError(
             f"experiment {name!r}: {model} uses no registration, so its name takes no odometry; write {model}-{rest}"
         )
     return Experiment(model, rest, odometry)
+
+
+def _unknown_model(text: str) -> str:
+    """Which leading part of ``text`` was meant as the model, and the closest model name."""
+    parts = text.split("-")
+    prefixes = ["-".join(parts[:2]), parts[0]] if len(parts) > 2 else [parts[0]]
+    for prefix in prefixes:
+        close = difflib.get_close_matches(prefix, MODEL_NAMES, n=1, cutoff=0.6)
+        if close:
+            return f"{prefix!r} is not a model name (did you mean {close[0]!r}?)"
+    part = prefixes[0] if parts[0] in ("st", "t") else parts[0]
+    return f"{part!r} is not a model name; the models are {', '.join(MODEL_NAMES)}"

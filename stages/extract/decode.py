@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from stages.extract.errors import DecodeError, ExtractError
-from stages.extract.rvl import as_uint8, check_depth_u16, decode_rvl, encode_rvl
+from stages.extract.rvl import MAX_PIXELS, as_uint8, check_depth_u16, decode_rvl, encode_rvl
 
 __all__ = [
     "COMPRESSED_DEPTH_PNG_FORMAT",
@@ -52,6 +52,8 @@ __all__ = [
     "encode_compressed_depth_png",
     "encode_compressed_depth_rvl",
     "encode_rvl",
+    "imdecode_checked",
+    "sniff_image_size",
 ]
 
 COMPRESSED_DEPTH_PNG_FORMAT: Final = "16UC1; compressedDepth png"
@@ -177,17 +179,77 @@ def decode_compressed(msg: Any) -> np.ndarray:
 
 
 def _imdecode(data: np.ndarray, fmt: str, msg: Any) -> np.ndarray:
-    image = None
-    if data.size:
-        try:
-            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        except cv2.error:  # OpenCV raises on some corrupt headers instead of returning None
-            image = None
+    return imdecode_checked(data, cv2.IMREAD_UNCHANGED, f"CompressedImage{_where(msg)}", f"format {fmt!r}")
+
+
+_PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF: Final = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT/JPG/DAC)
+_JPEG_NO_LENGTH: Final = frozenset({0x01, *range(0xD0, 0xD8)})  # TEM, RSTn: markers without a length field
+
+
+def sniff_image_size(data: np.ndarray | bytes) -> tuple[str, int, int] | None:
+    """(codec, width, height) from a PNG's IHDR or a JPEG's start-of-frame, without decoding; None when the bytes
+    are neither a PNG nor a JPEG, or end before their size is stated."""
+    head = as_uint8(data)
+    if head[:8].tobytes() == _PNG_SIGNATURE:
+        if head.size < 24 or head[12:16].tobytes() != b"IHDR":
+            return None
+        width, height = (int.from_bytes(head[k : k + 4].tobytes(), "big") for k in (16, 20))
+        return "png", width, height
+    if head[:2].tobytes() != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 1 < head.size:
+        if head[pos] != 0xFF:
+            return None  # a JPEG's segments follow each other: anything else is corruption
+        marker = int(head[pos + 1])
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in _JPEG_NO_LENGTH:
+            pos += 2
+            continue
+        if pos + 4 > head.size or marker in (0xD9, 0xDA):  # EOI or the scan before any frame header
+            return None
+        if marker in _JPEG_SOF:
+            if pos + 9 > head.size:
+                return None
+            height = int.from_bytes(head[pos + 5 : pos + 7].tobytes(), "big")
+            width = int.from_bytes(head[pos + 7 : pos + 9].tobytes(), "big")
+            return "jpeg", width, height
+        pos += 2 + int.from_bytes(head[pos + 2 : pos + 4].tobytes(), "big")
+    return None
+
+
+def imdecode_checked(data: np.ndarray | bytes, flags: int, what: str, detail: str = "") -> np.ndarray:
+    """``cv2.imdecode`` of a PNG or JPEG whose header states a size that fits :data:`MAX_PIXELS`, else DecodeError.
+
+    The size is read from the header first, so that a corrupt one (10^10 pixels) is refused before OpenCV
+    allocates for it. ``what`` names the payload in the error, ``detail`` (e.g. its format string) goes beside it.
+    """
+    data = as_uint8(data)
+    found = sniff_image_size(data)
+    start = data[:8].tobytes().hex() or "with nothing"
+    detail = f"{detail}, " if detail else ""
+    if found is None:
+        raise DecodeError(
+            f"{what} ({detail}{data.size} bytes, starting {start}) is not a decodable JPEG or PNG: the payload is "
+            "corrupt, truncated or of a codec croptrail does not read (supported: jpeg, png, compressedDepth png/rvl)."
+        )
+    codec, width, height = found
+    if width == 0 or height == 0 or width * height > MAX_PIXELS:
+        raise DecodeError(
+            f"{what} ({detail}{data.size} bytes): its {codec.upper()} header states {width}x{height} pixels (at "
+            f"most {MAX_PIXELS} croptrail decodes): the payload is corrupt."
+        )
+    try:
+        image = cv2.imdecode(data, flags)
+    except cv2.error:  # OpenCV raises on some corrupt headers instead of returning None
+        image = None
     if image is None:
         raise DecodeError(
-            f"CompressedImage{_where(msg)} (format {fmt!r}, {data.size} bytes, starting "
-            f"{data[:8].tobytes().hex() or 'with nothing'}) is not a decodable JPEG or PNG: the payload is "
-            "corrupt or of a codec croptrail does not read (supported: jpeg, png, compressedDepth png/rvl)."
+            f"{what} ({detail}{data.size} bytes, a {width}x{height} {codec.upper()} by its header) cannot be "
+            "decoded: the payload is corrupt or truncated."
         )
     return image
 

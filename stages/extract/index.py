@@ -10,6 +10,7 @@ that does not stop extraction comes back as notes on the :class:`BagIndex`, as v
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,7 @@ class BagIndex:
     roles: dict[str, str]
     msgtypes: dict[str, str]
     images: dict[str, ImageStream]
-    camera_info: Any | None
+    camera_info: Any | None  # the first CameraInfo message, as read (parse_camera_info checks it)
     static_tf: TransformTree
     odom_stamps: NDArray[np.int64]
     odom_poses: NDArray[np.float64]
@@ -77,6 +78,11 @@ class IndexState:
     imu: list[tuple[int, tuple[float, ...], tuple[float, ...]]] = field(default_factory=list)
     odom_frame: str = "odom"
     imu_frame: str | None = None
+    #: messages left out for non-finite values, per stream ("odometry", "ground truth", "IMU"): a note each
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    def drop(self, what: str) -> None:
+        self.dropped[what] = self.dropped.get(what, 0) + 1
 
 
 #: (state, message, stamp_ns, receive_ns): ``stamp_ns`` is the header stamp, or the receive time when
@@ -91,36 +97,55 @@ def on_camera_info(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) 
 
 
 def on_tf_static(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) -> None:
-    """Static transforms build the tree the extrinsics are looked up in."""
+    """Static transforms build the tree the extrinsics are looked up in (an unusable one is an ExtractError)."""
     for t in msg.transforms:
-        state.static_tf.add(t)
+        state.static_tf.add(t, "/tf_static")
 
 
 def on_tf(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) -> None:
-    """Dynamic /tf: transforms to the base frame are odometry (when there is no Odometry topic)."""
+    """Dynamic /tf: transforms to the base frame are odometry (when there is no Odometry topic).
+
+    An unusable odometry transform is an ExtractError; an unusable transform between other frames is left out
+    of the tree (nothing is looked up in it but what connects the base and the camera).
+    """
     for t in msg.transforms:
-        if t.child_frame_id.lstrip("/") == state.config.base_frame:
+        parent = str(t.header.frame_id).lstrip("/")
+        if str(t.child_frame_id).lstrip("/") == state.config.base_frame:
             stamp = _stamp(t.header.stamp) if state.config.stamps == "header" else receive_ns
-            state.odom_tf.append((stamp, transform_to_matrix(t.transform)))
-            state.odom_frame = t.header.frame_id.lstrip("/")
+            T = transform_to_matrix(t.transform, f"/tf odometry {parent} -> {state.config.base_frame} at {stamp} ns")
+            state.odom_tf.append((stamp, T))
+            state.odom_frame = parent
         else:
-            state.dynamic_tf.add(t)
+            with suppress(ExtractError):  # e.g. an arm's uninitialised (zero) quaternion: not croptrail's concern
+                state.dynamic_tf.add(t, "/tf")
 
 
 def on_odom(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) -> None:
-    """nav_msgs/Odometry: pose, body twist and its covariance."""
-    state.odom.append((stamp_ns, _pose_matrix(msg.pose.pose), _twist_with_covariance(msg.twist)))
+    """nav_msgs/Odometry: pose, body twist and its covariance (a message with a non-finite pose is left out)."""
+    T = _pose_matrix(msg.pose.pose)
+    if T is None:
+        state.drop("odometry")
+        return
+    state.odom.append((stamp_ns, T, _twist_with_covariance(msg.twist)))
     state.odom_frame = msg.header.frame_id.lstrip("/") or state.odom_frame
 
 
 def on_ground_truth(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) -> None:
-    """A ground-truth Odometry topic: poses only."""
-    state.gt.append((stamp_ns, _pose_matrix(msg.pose.pose)))
+    """A ground-truth Odometry topic: poses only (a non-finite one is left out)."""
+    T = _pose_matrix(msg.pose.pose)
+    if T is None:
+        state.drop("ground truth")
+        return
+    state.gt.append((stamp_ns, T))
 
 
 def on_imu(state: IndexState, msg: Any, stamp_ns: int, receive_ns: int) -> None:
-    """sensor_msgs/Imu: gyro and accelerometer, and the IMU's frame for its extrinsics."""
-    state.imu.append((stamp_ns, _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration)))
+    """sensor_msgs/Imu: gyro and accelerometer, and the IMU's frame for its extrinsics (non-finite: left out)."""
+    gyro, accel = _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration)
+    if not np.isfinite(gyro + accel).all():
+        state.drop("IMU")
+        return
+    state.imu.append((stamp_ns, gyro, accel))
     state.imu_frame = msg.header.frame_id.lstrip("/")
 
 
@@ -133,6 +158,51 @@ MESSAGE_HANDLERS: dict[str, MessageHandler] = {
     "ground_truth": on_ground_truth,
     "imu": on_imu,
 }
+
+
+def check_intrinsics(values: NDArray[np.float64], what: str, fix: str) -> NDArray[np.float64]:
+    """``values`` (9 numbers) as a 3x3 pinhole camera matrix, or an ExtractError starting with ``what``, ending
+    with ``fix``: finite, fx > 0, fy > 0, last row 0 0 1 (all zeros: an uncalibrated camera)."""
+    if values.size != 9:
+        raise ExtractError(f"{what} holds {values.size} values, 9 (3x3) expected. {fix}")
+    K = values.reshape(3, 3)
+    if not K.any():
+        raise ExtractError(f"{what} is all zeros: the camera is uncalibrated. {fix}")
+    pinhole = np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0])
+    if not pinhole:
+        raise ExtractError(
+            f"{what} {K.tolist()} is not a pinhole camera matrix (finite values, fx > 0, fy > 0, last row 0 0 1). {fix}"
+        )
+    return K
+
+
+@dataclass(frozen=True)
+class CameraInfoData:
+    """What croptrail takes from a sensor_msgs/CameraInfo: pinhole K, distortion, size (0 x 0: unknown), frame."""
+
+    K: NDArray[np.float64]
+    distortion: NDArray[np.float64]
+    width: int
+    height: int
+    frame: str
+
+
+def parse_camera_info(msg: Any, where: str) -> CameraInfoData:
+    """The intrinsics of a CameraInfo (ROS 2 ``k``/``d`` or ROS 1 ``K``/``D``), or an ExtractError saying what is
+    wrong with them. ``where`` names the message (bag and topic) in the error."""
+    fix = "Publish a calibrated CameraInfo, or give extract.K (3x3) in params and leave the topic out (extract.topics)."
+    try:
+        k = np.asarray(getattr(msg, "k", getattr(msg, "K", ())), dtype=np.float64).reshape(-1)
+        distortion = np.asarray(getattr(msg, "d", getattr(msg, "D", ())), dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ExtractError(f"{where}: CameraInfo K/D are not numbers ({exc}). {fix}") from None
+    K = check_intrinsics(k, f"{where}: CameraInfo K", fix)
+    if not np.isfinite(distortion).all():
+        raise ExtractError(f"{where}: CameraInfo distortion D {distortion.tolist()} is not finite. {fix}")
+    width, height = int(msg.width), int(msg.height)
+    if width < 0 or height < 0:
+        raise ExtractError(f"{where}: CameraInfo size {width}x{height} is negative. {fix}")
+    return CameraInfoData(K, distortion, width, height, str(msg.header.frame_id).lstrip("/"))
 
 
 # ---------------------------------------------------------------------------------------------- pass 1
@@ -191,6 +261,8 @@ def _finish(
     """The collected samples as sorted arrays; notes on re-sorted stamps and a missing IMU join ``notes``."""
     config = state.config
     stamp_notes: list[str] = []
+    for what, count in state.dropped.items():
+        notes.append(f"{path.name}: {count} {what} message(s) with non-finite values were left out")
     odom_cov = None
     odom_twist: NDArray[np.float64] | None
     if "odom" in roles:
@@ -287,12 +359,17 @@ def _xyz(v: Any) -> tuple[float, float, float]:
     return (float(v.x), float(v.y), float(v.z))
 
 
-def _pose_matrix(pose: Any) -> NDArray[np.float64]:
+def _pose_matrix(pose: Any) -> NDArray[np.float64] | None:
+    """The pose as a 4x4 matrix; None when its position is not finite. An unset (zero or non-finite) orientation
+    is the identity, as planar odometry drivers that never fill it in mean it."""
     q = pose.orientation
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
     if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
         quat = np.array([0.0, 0.0, 0.0, 1.0])
-    return make_pose(Rotation.from_quat(quat).as_matrix(), [pose.position.x, pose.position.y, pose.position.z])
+    position = np.array(_xyz(pose.position))
+    if not np.isfinite(position).all():
+        return None
+    return make_pose(Rotation.from_quat(quat).as_matrix(), position)
 
 
 def _twist(twist: Any) -> NDArray[np.float64]:

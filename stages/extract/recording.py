@@ -27,7 +27,7 @@ from stages.extract.bagio import bag_size, deserialize, open_bag, read_messages
 from stages.extract.config import ExtractConfig
 from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
 from stages.extract.errors import ExtractError
-from stages.extract.index import IMAGE_ROLES, BagIndex, index_bag
+from stages.extract.index import IMAGE_ROLES, BagIndex, index_bag, parse_camera_info
 from stages.extract.sync import FramePlan, clean_stamps, plan_frames
 
 
@@ -88,9 +88,8 @@ def calibration(index: BagIndex, path: Path, config: ExtractConfig) -> Calibrati
             "topic, or give extract.K (3x3) in params."
         )
     if info is not None:
-        K = np.asarray(getattr(info, "k", getattr(info, "K", None)), dtype=np.float64).reshape(3, 3)
-        distortion = np.asarray(getattr(info, "d", getattr(info, "D", [])), dtype=np.float64)
-        width, height, frame = int(info.width), int(info.height), info.header.frame_id.lstrip("/")
+        parsed = parse_camera_info(info, f"{path} ({index.roles.get('camera_info', 'camera_info')})")
+        K, distortion, width, height, frame = parsed.K, parsed.distortion, parsed.width, parsed.height, parsed.frame
     else:
         K, distortion, width, height, frame = np.asarray(config.K), np.zeros(5), 0, 0, index.color_frame
     if config.T_base_camera is not None:

@@ -22,10 +22,11 @@ import numpy as np
 
 from stages.extract.errors import DecodeError
 
-__all__ = ["as_uint8", "check_depth_u16", "decode_rvl", "encode_rvl"]
+__all__ = ["MAX_PIXELS", "as_uint8", "check_depth_u16", "decode_rvl", "encode_rvl"]
 
-_MAX_PIXELS: Final = 1 << 26
-"""Refuse RVL sizes above 64 Mpixel: a corrupt header would otherwise make us allocate gigabytes."""
+MAX_PIXELS: Final = 1 << 26
+"""Refuse image sizes above 64 Mpixel (RVL, PNG, JPEG headers): a corrupt header would otherwise make us allocate
+gigabytes before the decoder finds out that the data cannot fill them."""
 
 
 _MAX_TOKEN_NIBBLES: Final = 11  # 33 bits: every value an encoder can write (< 2**32) fits
@@ -57,7 +58,7 @@ def decode_rvl(block: np.ndarray | bytes) -> np.ndarray:
     if block.size < 8:
         raise DecodeError(f"RVL block of {block.size} bytes is shorter than its 8-byte size prefix: truncated.")
     cols, rows = (int(v) for v in np.frombuffer(block[:8].tobytes(), dtype="<u4"))
-    if rows == 0 or cols == 0 or rows * cols > _MAX_PIXELS:
+    if rows == 0 or cols == 0 or rows * cols > MAX_PIXELS:
         raise DecodeError(f"RVL block reports a size of {cols}x{rows} pixels: the payload is corrupt.")
     tokens = _vle_values(_unpack_nibbles(block[8:]))
     zeros, nonzeros, starts = _rvl_runs_of(tokens, rows * cols, cols, rows)

@@ -10,12 +10,28 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import invert, make_pose
+from stages.extract.errors import ExtractError
+
+#: A quaternion shorter than this has no direction: not a rotation, whatever its normalisation.
+MIN_QUATERNION_NORM = 1e-6
 
 
-def transform_to_matrix(transform: Any) -> NDArray[np.float64]:
-    """geometry_msgs/Transform -> 4x4 T_parent_child."""
+def transform_to_matrix(transform: Any, what: str = "a transform") -> NDArray[np.float64]:
+    """geometry_msgs/Transform -> 4x4 T_parent_child; ExtractError when it holds no usable rigid motion.
+
+    ``what`` names the transform in the error (e.g. "/tf_static base_link -> camera_link").
+    """
     t, q = transform.translation, transform.rotation
-    return make_pose(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), [t.x, t.y, t.z])
+    translation = np.array([t.x, t.y, t.z], dtype=np.float64)
+    quaternion = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    norm = float(np.linalg.norm(quaternion)) if np.isfinite(quaternion).all() else float("nan")
+    if not np.isfinite(translation).all() or not norm >= MIN_QUATERNION_NORM:
+        raise ExtractError(
+            f"{what} holds no usable rigid motion (translation {translation.tolist()}, quaternion xyzw "
+            f"{quaternion.tolist()}): values must be finite and the quaternion non-zero. Fix the publisher, or "
+            "give the extrinsics in params (extract.T_base_camera) and leave this topic out (extract.topics)."
+        )
+    return make_pose(Rotation.from_quat(quaternion / norm).as_matrix(), translation)
 
 
 class TransformTree:
@@ -24,10 +40,10 @@ class TransformTree:
     def __init__(self) -> None:
         self.edges: dict[tuple[str, str], NDArray[np.float64]] = {}
 
-    def add(self, stamped: Any) -> None:
-        parent = stamped.header.frame_id.lstrip("/")
-        child = stamped.child_frame_id.lstrip("/")
-        self.edges[(parent, child)] = transform_to_matrix(stamped.transform)
+    def add(self, stamped: Any, topic: str = "/tf_static") -> None:
+        parent = str(stamped.header.frame_id).lstrip("/")
+        child = str(stamped.child_frame_id).lstrip("/")
+        self.edges[(parent, child)] = transform_to_matrix(stamped.transform, f"{topic} {parent} -> {child}")
 
     @property
     def frames(self) -> set[str]:

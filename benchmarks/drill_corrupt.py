@@ -28,8 +28,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import google_crc32c  # zarr's own dependency (its crc32c codec)
 import numpy as np
 import zarr
+from numcodecs import Zstd
 from zarr.codecs import Crc32cCodec, ShardingCodec, ZstdCodec
 
 from data_schema.errors import CorruptedChunkError
@@ -152,7 +154,7 @@ def tiny_store(folder: Path) -> Path:
 # ------------------------------------------------------------------------------------------------ codec cost
 
 
-def codec_cost(frames: int = 64, repeats: int = 5) -> None:
+def codec_cost(frames: int = 64, repeats: int = 7) -> None:
     """Write and read MB/s of 640x480 RGB (zstd 1) and depth (zstd 3) shards with and without chunk crc32c."""
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:480, 0:640]
@@ -185,10 +187,31 @@ def codec_cost(frames: int = 64, repeats: int = 5) -> None:
                     w, r = results.setdefault((name, crc), ([], []))
                     w.append(data.nbytes / 1e6 / write)
                     r.append(data.nbytes / 1e6 / read_s)
-    print(f"{frames} frames of 640x480, shards of 32, median of {repeats} (uncompressed MB/s):")
-    print(f"{'array':6} {'crc32c':6} {'write MB/s':>10} {'read MB/s':>10}")
-    for (name, crc), (w, r) in results.items():
-        print(f"{name:6} {'yes' if crc else 'no':6} {statistics.median(w):10.0f} {statistics.median(r):10.0f}")
+    print(f"{frames} frames of 640x480, shards of 32, {repeats} runs alternating (uncompressed MB/s, best / median):")
+    print(f"{'array':6} {'crc32c':6} {'write MB/s':>12} {'read MB/s':>12}")
+    for (name, crc), (w, r) in sorted(results.items()):
+        print(
+            f"{name:6} {'yes' if crc else 'no':6} {max(w):5.0f} / {statistics.median(w):4.0f} "
+            f"{max(r):5.0f} / {statistics.median(r):4.0f}"
+        )
+    # The checksum's own work, apart from the load on the machine: crc32c of each compressed chunk plus the copy
+    # that appends it (what zarr's Crc32cCodec does per chunk), against compressing that chunk.
+    for name, (data, level) in cases.items():
+        zstd = Zstd(level=level)  # numcodecs' Zstd: the compressor behind zarr's ZstdCodec
+        start = time.perf_counter()
+        compressed = [np.frombuffer(zstd.encode(np.ascontiguousarray(frame)), np.uint8) for frame in data]
+        compress = time.perf_counter() - start
+        start = time.perf_counter()
+        for _ in range(repeats):
+            for buf in compressed:
+                np.append(buf, np.array([google_crc32c.value(buf)], np.uint32).view(np.uint8))
+        checksum = (time.perf_counter() - start) / repeats
+        ratio = data.nbytes / sum(len(b) for b in compressed)
+        print(
+            f"{name}: crc32c + append {checksum / frames * 1e3:.3f} ms per frame, zstd {compress / frames * 1e3:.2f} "
+            f"ms per frame ({100 * checksum / compress:.1f} %; compression {ratio:.2f}x, "
+            f"google_crc32c implementation {google_crc32c.implementation!r})"
+        )
 
 
 def main() -> None:

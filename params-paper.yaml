@@ -100,7 +100,7 @@ train:
   threads: null           # torch's choice
   accelerator: auto       # gpu
   devices: auto
-  strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU)
+  strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU; README "Multi-process and GPU training")
   precision: 32-true      # the paper's; bf16-mixed is ~2x faster on recent GPUs
 
 evaluate:

@@ -300,8 +300,8 @@ def check_matches(
         )
     group = registration.group(pose_source, spacing)
     samples = sequences.spacing(spacing)
-    if not np.array_equal(group.frames[:], samples.frames[:]) or not np.array_equal(
-        group.recording[:], samples.recording[:]
+    if not np.array_equal(read(group.frames), read(samples.frames)) or not np.array_equal(
+        read(group.recording), read(samples.recording)
     ):
         raise StoreError(
             f"{registration.path}/{name} was computed for other samples than {sequences.path}/{spacing}; "

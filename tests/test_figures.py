@@ -226,3 +226,40 @@ def test_simulate_preview_has_a_class_key_one_depth_scale_and_frame_indices(tmp_
     assert len(bars) == 1, "one colour bar in metres"
     _png(fig, tmp_path / "sheet.png")
     assert contact_sheet(frames, config, tmp_path / "sub" / "p.png") == str(tmp_path / "sub" / "p.png")
+
+
+# --------------------------------------------------------------------------------------------------- train
+
+
+def _dvclive(folder: Path) -> Path:
+    """A dvclive folder as train leaves it: validations logged at dvclive steps 2, 5, 8 (optimizer steps 3, 6, 9)."""
+    rows = {"train/loss": [1.2, 1.0, 0.9], "val/loss": [1.1, 1.05, 1.07], "val/wiou": [0.10, 0.25, 0.20]}
+    for name, values in rows.items():
+        tsv = folder / "plots" / "metrics" / f"{name}.tsv"
+        tsv.parent.mkdir(parents=True, exist_ok=True)
+        key = name.split("/")[-1]
+        tsv.write_text(f"step\t{key}\n" + "".join(f"{s}\t{v}\n" for s, v in zip((2, 5, 8), values, strict=True)))
+    return folder
+
+
+def test_curves_name_the_experiment_and_mark_the_best_checkpoint(tmp_path: Path) -> None:
+    from stages.train.curves import best_x, curves_figure, plot_curves, read_series
+
+    dvclive = _dvclive(tmp_path / "dvclive")
+    series = read_series(dvclive)
+    best = {"epoch": 1, "step": 6, "metrics": {"val/wiou": 0.25, "val/loss": 1.05}}
+    assert best_x(series, "val/wiou", best) == 5.0
+    fig = curves_figure(series, "st-atte-random-refined", 1, "val/wiou", best, "120-step budget")
+    title = fig._suptitle.get_text()
+    assert "st-atte-random-refined, seed 1" in title and "120-step budget" in title
+    right = fig.axes[1]
+    star = next(line for line in right.lines if line.get_marker() == "*")
+    assert (star.get_xdata()[0], star.get_ydata()[0]) == (5.0, pytest.approx(25.0))
+    labels = [t.get_text() for t in right.get_legend().get_texts()]
+    assert "best checkpoint: epoch 1, after 6 optimizer steps, wiou 25.0 %" in labels
+    assert any(line.get_label() == "best checkpoint" for line in fig.axes[0].lines)
+    _png(fig, tmp_path / "curves_fig.png")
+    plot_curves(dvclive, "unet-random", 0, "val/wiou", None)  # no best (no validation): curves only
+    assert mpimg.imread(dvclive / "plots" / "images" / "curves.png").shape[1] > 500
+    plot_curves(tmp_path / "empty", "unet-random", 0, "val/wiou", best)
+    assert not (tmp_path / "empty").exists()

@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import contextlib
-import csv
 import datetime as _dt
 import logging
 import math
@@ -27,6 +26,7 @@ from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
 from stages.runtime import NullProgress, StageContext
 from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
+from stages.train.curves import plot_curves
 from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs, per_process_samples, rank_seed
 from stages.train.errors import TrainError
 from stages.train.module import History, SegmentationTask
@@ -201,7 +201,8 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
         )
     summary = _summary(config, inputs, history, position, resume_from, parameters, started, monitor, early)
     _finish_dvclive(logger, summary)
-    _plot_curves(out / DVCLIVE)
+    note = _curves_note(config, batches)
+    plot_curves(out / DVCLIVE, config.exp.name, config.seed, monitor, history.best(monitor), note)
     meta = _meta(config, inputs, task, summary, history)
     if world > 1:
         meta["distributed"] = _distributed(config, inputs, world)
@@ -422,49 +423,16 @@ def _file_live(folder: Path, resume: bool) -> Any:
     return FileLive(dir=str(folder), save_dvc_exp=False, dvcyaml=False, report=None, resume=resume)
 
 
+def _curves_note(config: TrainConfig, batches: int) -> str:
+    """What the curves' title says about the run: width, network input and budget."""
+    length = f"{config.steps}-step budget" if config.steps else f"{config.epochs}-epoch budget"
+    return f"width {config.width:g}, {config.size[0]}x{config.size[1]} input, {length}, {batches} batches per epoch"
+
+
 def _finish_dvclive(logger: Any, summary: TrainSummary) -> None:
     live = logger.experiment
     live.summary["best"] = {"epoch": summary.best_epoch, **{k.replace("val/", ""): v for k, v in summary.best.items()}}
     live.make_summary()
-
-
-def _plot_curves(dvclive: Path) -> None:
-    """``dvclive/plots/images/curves.png``: losses and IoUs over the training steps, from dvclive's own TSVs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    series: dict[str, tuple[list[float], list[float]]] = {}
-    root = dvclive / "plots" / "metrics"
-    for tsv in sorted(root.rglob("*.tsv")):
-        name = str(tsv.relative_to(root).with_suffix(""))
-        with tsv.open() as handle:
-            rows = list(csv.DictReader(handle, delimiter="\t"))
-        key = tsv.stem
-        xs = [float(r["step"]) for r in rows if r.get(key) not in (None, "")]
-        ys = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
-        if xs:
-            series[name] = (xs, ys)
-    if not series:
-        return
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
-    for name, (xs, ys) in series.items():
-        if name.endswith("loss"):
-            left.plot(xs, ys, marker=".", label=name)
-        elif name.startswith("val/"):
-            right.plot(xs, [100 * y for y in ys], marker=".", label=name.replace("val/", ""))
-    left.set(xlabel="step", ylabel="weighted cross-entropy", title="loss")
-    right.set(xlabel="step", ylabel="IoU [%]", title="validation")
-    for ax in (left, right):
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    images = dvclive / "plots" / "images"
-    images.mkdir(parents=True, exist_ok=True)
-    fig.savefig(images / "curves.png", dpi=90)
-    plt.close(fig)
 
 
 @contextlib.contextmanager

@@ -96,12 +96,14 @@ def test_verify_names_a_corrupted_chunk_and_a_broken_shard_index(raw):
     assert "rec0/rgb/c/1/0/0/0" in text.stdout and "3, 0, 0, 0" in text.stdout and "rec0/depth/c/0/0/0" in text.stdout
 
 
-def test_an_empty_file_is_corrupt_a_missing_one_is_not(raw):
+def test_empty_and_truncated_files_are_corrupt_a_missing_one_is_not(raw):
     (raw / "rec0" / "rgb" / "c" / "2" / "0" / "0" / "0").write_bytes(b"")  # zarr would read fill values from it
+    truncated = raw / "rec0" / "rgb" / "c" / "0" / "0" / "0" / "0"
+    truncated.write_bytes(truncated.read_bytes()[:-30])  # the index is at the end
     (raw / "rec0" / "depth" / "c" / "1" / "0" / "0").unlink()  # legal: a shard of fill values is never written
     report = verify_store(open_store(raw))
-    assert [(c.file, c.chunk) for c in report.corrupt] == [("rec0/rgb/c/2/0/0/0", None)]
-    assert "empty file" in report.corrupt[0].reason
+    assert [(c.file, c.chunk) for c in report.corrupt] == [("rec0/rgb/c/0/0/0/0", None), ("rec0/rgb/c/2/0/0/0", None)]
+    assert "index checksum" in report.corrupt[0].reason and "empty file" in report.corrupt[1].reason
     assert report.files_present == report.files_expected - 1
 
 

@@ -85,6 +85,15 @@ WorkersOption = Annotated[
         show_default="all cores",
     ),
 ]
+LayoutPresetOption = Annotated[
+    str | None,
+    typer.Option(
+        "--preset",
+        metavar="PRESET",
+        help="Built-in data set (field or glasshouse) whose layout gives the default paths: data/<preset>/...",
+        show_default="field",
+    ),
+]
 SchedulerOption = Annotated[
     str | None,
     typer.Option(

@@ -6,7 +6,7 @@ from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.help import ParamsKey
 from pipeline.params import DEFAULT_PRESET, stage_config
@@ -36,10 +36,7 @@ def refine(
             "--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.", show_default=ParamsKey("kiss_icp.enabled")
         ),
     ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
-    ] = None,
+    preset: LayoutPresetOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import DEFAULT_PRESET, stage_config
 from pipeline.summary import Summary, jsonable
@@ -35,10 +35,7 @@ def register(
         str | None,
         typer.Option(metavar="DEVICE", help="Where Δ is computed: cpu, cuda or auto. With cuda use --workers 1."),
     ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
-    ] = None,
+    preset: LayoutPresetOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from pipeline.app import ParamsOption, friendly_errors
+from pipeline.app import LayoutPresetOption, ParamsOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import DEFAULT_PRESET, stage_config
 from pipeline.summary import Summary, jsonable
@@ -22,10 +22,7 @@ def sequences(
         str | None,
         typer.Option(metavar="NAME", help="Samples reaching before frame 0: clamp (to frame 0) or drop (them)."),
     ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(help="Layout of the built-in data: the stores default to data/<preset>/ (default field)."),
-    ] = None,
+    preset: LayoutPresetOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:

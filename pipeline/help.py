@@ -66,10 +66,12 @@ def params_default(command: str | None, key: str | None) -> ParamsDefault | None
     """The config field default of key ``key`` (dotted: nested) of section ``command``; None if there is none."""
     from pydantic import BaseModel
 
-    from pipeline.params import SECTIONS, section_model
+    from pipeline.params import LAYOUT, SECTIONS, layout_paths, section_model
 
     if command is None or key is None or command not in SECTIONS:
         return None
+    if key in LAYOUT.get(command, {}):  # a path of the default layout: its rule, e.g. data/<preset>/raw.zarr
+        return ParamsDefault(f"{command}.{key}", None, layout_paths(command, "<preset>")[key])
     model: Any = section_model(command)
     value: Any = None
     description = ""

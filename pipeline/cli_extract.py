@@ -103,7 +103,7 @@ def extract_summary(result: Any) -> Summary:
         ]
         for s in result
     ]
-    columns = ("recording", "frames", "labelled", "dropped", "colour Hz", "jitter ms", "odom coverage", "IMU", "GT")
+    columns = ("recording", "frames", "labelled", "dropped", "color Hz", "jitter ms", "odom coverage", "IMU", "GT")
     summary.table(f"extracted {len(rows)} recording(s) -> {result.out}", columns, rows)
     if result.replaced is not None:
         old = result.replaced

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from pipeline.cli import app
 from pipeline.summary import Summary, SummaryTable, abbreviate_middle, fit_table
 
-EXTRACT_COLUMNS = ("recording", "frames", "labelled", "dropped", "colour Hz", "jitter ms", "odom coverage", "IMU", "GT")
+EXTRACT_COLUMNS = ("recording", "frames", "labelled", "dropped", "color Hz", "jitter ms", "odom coverage", "IMU", "GT")
 DEFAULT_RUN_ROW = ["field_0000_003", "180/180", "18", "0", "14.99", "2.18", "100.0 %", "2400", "yes"]
 
 

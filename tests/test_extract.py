@@ -270,7 +270,7 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     with pytest.raises(ExtractError) as err:
         extract(ExtractConfig(inputs=[str(bag)], out=str(out)))
     message = str(err.value)
-    assert str(bag) in message and "no colour image topic" in message
+    assert str(bag) in message and "no color image topic" in message
     assert "/husky_velocity_controller/odom" in message  # it lists what the bag has
     no_store_left(out)
 

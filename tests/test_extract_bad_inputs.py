@@ -111,7 +111,7 @@ def test_bag_with_no_image_topics(simulated_bag, tmp_path):
     bag = rewrite_bag(
         simulated_bag("ros1"), tmp_path / "noimages.bag", drop=(TOPICS["color"], TOPICS["depth"], TOPICS["labels"])
     )
-    refused(bag, tmp_path / "raw.zarr", str(bag), "has no colour image topic", TOPICS["odom"], "extract.topics.color")
+    refused(bag, tmp_path / "raw.zarr", str(bag), "has no color image topic", TOPICS["odom"], "extract.topics.color")
 
 
 def test_bag_with_colour_but_no_depth(simulated_bag, tmp_path):
@@ -195,9 +195,9 @@ def test_unsorted_and_duplicate_colour_stamps(simulated_bag, tmp_path):
     bag = rewrite_bag(source, tmp_path / "stamps.bag", edit={TOPICS["color"]: shuffle})
     (summary,) = run_extract(bag, tmp_path / "raw.zarr")
     assert summary.colour_messages == 15 and summary.frames == 14
-    assert summary.dropped == {"duplicate colour stamp": 1}
+    assert summary.dropped == {"duplicate color stamp": 1}
     joined = " ".join(summary.warnings)
-    assert "colour" in joined and "out of order" in joined and "1 duplicate" in joined, summary.warnings
+    assert "color stamps" in joined and "out of order" in joined and "1 duplicate" in joined, summary.warnings
 
     group = open_store(tmp_path / "raw.zarr").group("stamps")
     expected = np.delete(original, 7)

@@ -40,7 +40,7 @@ class ExtractConfig(BaseModel):
     topics: TopicOverrides = TopicOverrides()
     stamps: Literal["header", "receive"] = Field("header", description="header stamps, or the bag's receive time")
     sync_tolerance_ms: float | None = Field(
-        None, gt=0, description="colour/depth match window (default: half a frame period)"
+        None, gt=0, description="color/depth match window (default: half a frame period)"
     )
     odom_gap_s: float = Field(
         0.25, gt=0, description="frames inside a longer odometry gap are dropped, not interpolated"

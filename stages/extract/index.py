@@ -26,7 +26,7 @@ from stages.extract.config import ExtractConfig
 from stages.extract.discovery import assign_roles
 from stages.extract.errors import ExtractError
 from stages.extract.sync import clean_stamps
-from stages.extract.tf import TransformTree, transform_to_matrix
+from stages.extract.tf import TransformTree, transform_to_matrix, unit_quaternion
 
 #: The roles whose messages are images: pass 1 reads only their stamps.
 IMAGE_ROLES = ("color", "depth", "labels")
@@ -336,7 +336,7 @@ def _require_rgbd(roles: dict[str, str], msgtypes: dict[str, str], path: Path, c
     if "color" not in roles:
         image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
         raise ExtractError(
-            f"{path} has no colour image topic (sensor_msgs/Image or CompressedImage); its topics are "
+            f"{path} has no color image topic (sensor_msgs/Image or CompressedImage); its topics are "
             f"{sorted(msgtypes)}{' (image-like: ' + str(image_like) + ')' if image_like else ''}. "
             "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
         )
@@ -363,8 +363,8 @@ def _pose_matrix(pose: Any) -> NDArray[np.float64] | None:
     """The pose as a 4x4 matrix; None when its position is not finite. An unset (zero or non-finite) orientation
     is the identity, as planar odometry drivers that never fill it in mean it."""
     q = pose.orientation
-    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
+    quat = unit_quaternion(np.array([q.x, q.y, q.z, q.w], dtype=np.float64))
+    if quat is None:
         quat = np.array([0.0, 0.0, 0.0, 1.0])
     position = np.array(_xyz(pose.position))
     if not np.isfinite(position).all():

@@ -33,6 +33,7 @@ from stages.extract.decode import depth_to_mm, imdecode_checked
 from stages.extract.errors import ExtractError
 from stages.extract.index import check_intrinsics
 from stages.extract.recording import RecordingSummary
+from stages.extract.tf import unit_quaternion
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 WHEEL_CSVS = ("odometry.csv", "poseDict.csv")
@@ -267,7 +268,7 @@ def read_csv_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         if not all(_is_number(x) for x in parts[1:]):
             raise ExtractError(f"{path}:{number}: columns tx .. qw must be numbers, got {parts[1:]}.")
         values = np.array([float(x) for x in parts[1:]])
-        if not np.isfinite(values).all() or np.linalg.norm(values[3:]) < 1e-6:
+        if not np.isfinite(values).all() or unit_quaternion(values[3:]) is None:
             raise ExtractError(
                 f"{path}:{number}: the pose {values.tolist()} is not finite or its quaternion is zero; fix the row."
             )
@@ -280,7 +281,8 @@ def read_csv_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         twice = int(stamps[1:][np.diff(stamps) == 0][0])
         raise ExtractError(f"{path} holds two rows with the stamp {twice} ns; each stamp may appear once.")
     values = np.array([r[1] for r in rows])
-    quats = values[:, 3:7] / np.linalg.norm(values[:, 3:7], axis=1, keepdims=True)
+    quats = unit_quaternion(values[:, 3:7])
+    assert quats is not None, "every row's quaternion was checked"
     return stamps, make_pose(Rotation.from_quat(quats).as_matrix(), values[:, :3])
 
 
@@ -448,8 +450,8 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
         raise ExtractError(f"{path} is not a single-channel uint16 depth PNG.")
     if depth.shape != size:
         raise ExtractError(
-            f"{path} is {depth.shape[1]}x{depth.shape[0]} but its colour image is {size[1]}x{size[0]}: "
-            "depth must be aligned to colour."
+            f"{path} is {depth.shape[1]}x{depth.shape[0]} but its color image is {size[1]}x{size[0]}: "
+            "depth must be aligned to color."
         )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 

@@ -126,10 +126,10 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
             found = (["out of order (sorted)"] if color.reordered else []) + (
                 [f"{color.duplicates} duplicate stamp(s) (later messages dropped)"] if color.duplicates else []
             )
-            notes.append(f"{path.name}: colour stamps on {index.roles['color']} were {' and '.join(found)}")
+            notes.append(f"{path.name}: color stamps on {index.roles['color']} were {' and '.join(found)}")
         if len(color.stamps) < 2:
             raise ExtractError(
-                f"{path}: the colour topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2."
+                f"{path}: the color topic {index.roles['color']} has {len(color.stamps)} messages; need at least 2."
             )
         period = float(np.median(np.diff(color.stamps)))
         tolerance = int(config.sync_tolerance_ms * 1e6) if config.sync_tolerance_ms else int(period / 2)
@@ -145,7 +145,7 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
         )
         if len(plan.stamp_ns) == 0:
             raise ExtractError(
-                f"{path}: no frame is left after synchronisation ({plan.dropped}). Colour stamps span "
+                f"{path}: no frame is left after synchronisation ({plan.dropped}). Color stamps span "
                 f"[{color.stamps[0]}, {color.stamps[-1]}] ns, odometry "
                 f"[{index.odom_stamps[0]}, {index.odom_stamps[-1]}] ns, "
                 f"depth has {len(index.images['depth'].stamps)} messages: the streams do not overlap in time "
@@ -252,7 +252,7 @@ def _write_frames(
         if image.shape[:2] != (probe_h, probe_w):
             raise ExtractError(
                 f"{path}: {role} message {k} on {conn.topic} is {image.shape[1]}x{image.shape[0]}, but frames are "
-                f"{probe_w}x{probe_h}. croptrail needs depth aligned to colour (e.g. /camera/aligned_depth_to_color)."
+                f"{probe_w}x{probe_h}. croptrail needs depth aligned to color (e.g. /camera/aligned_depth_to_color)."
             )
         for f in frames:
             pending.setdefault(f, {})[role] = image

@@ -81,7 +81,7 @@ def plan_frames(
     has_depth = depth_match >= 0
     keep = has_depth & inside & ~in_gap
     dropped = {
-        "duplicate colour stamp": color.duplicates,
+        "duplicate color stamp": color.duplicates,
         "no depth within tolerance": int((~has_depth).sum()),
         "outside odometry coverage": int((has_depth & ~inside).sum()),
         "inside an odometry gap": int((has_depth & in_gap).sum()),

@@ -243,7 +243,7 @@ def _check_unit(array: ZArray, unit: Chunk, report: VerifyReport | None) -> list
     if sharding is not None and path is not None:
         per_shard = math.prod(s // c for s, c in zip(grid, chunk_grid, strict=True))
         if _index_broken(path, sharding, per_shard):
-            return [CorruptChunk(array.path, None, key, "shard index checksum mismatch (every chunk of the file)")]
+            return [CorruptChunk(array.path, None, key, "shard index checksum mismatch")]
     found: list[CorruptChunk] = []
     for chunk in chunks:
         try:

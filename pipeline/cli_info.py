@@ -8,7 +8,6 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
 from data_schema import describe, open_store
 from data_schema.errors import CorruptedChunkError
@@ -79,15 +78,13 @@ def _print_report(report: VerifyReport, console: Console) -> None:
             highlight=False,
         )
     if report.corrupt:
-        table = Table(title="corrupted", title_justify="left")
-        table.add_column("array", no_wrap=True)
-        table.add_column("chunk", no_wrap=True)
-        table.add_column("file", overflow="fold")
-        table.add_column("reason", overflow="fold")
-        for c in report.corrupt:
-            chunk = "all" if c.chunk is None else ", ".join(map(str, c.chunk))
-            table.add_row(escape(c.array), chunk, escape(c.file), escape(c.reason))
-        console.print(table)
+        rows = [
+            [c.array, "all" if c.chunk is None else ",".join(map(str, c.chunk)), c.file, c.reason]
+            for c in report.corrupt
+        ]
+        table = SummaryTable("corrupted chunks", ("array", "chunk", "file", "reason"), rows)
+        for part in fit_table(table, console.width):
+            console.print(part)
 
 
 def _print_summary(summary: dict[str, Any], console: Console) -> None:

@@ -86,14 +86,17 @@ def test_verify_names_a_corrupted_chunk_and_a_broken_shard_index(raw):
             "array": "rec0/depth",
             "chunk": None,
             "file": "rec0/depth/c/0/0/0",
-            "reason": "shard index checksum mismatch (every chunk of the file)",
+            "reason": "shard index checksum mismatch",
         },
     ]
     err = result.stderr.strip().splitlines()[-1]  # after the progress bar
     assert err.startswith("error: ") and "2 corrupted" in err and "croptrail extract" in err
     text = verify_cli(raw)
     assert text.exit_code == 2
-    assert "rec0/rgb/c/1/0/0/0" in text.stdout and "3, 0, 0, 0" in text.stdout and "rec0/depth/c/0/0/0" in text.stdout
+    assert "rec0/rgb/c/1/0/0/0" in text.stdout and " 3,0,0,0 " in text.stdout and "rec0/depth/c/0/0/0" in text.stdout
+    narrow = CliRunner().invoke(app, ["info", "--verify", str(raw)], env={"COLUMNS": "80"})
+    assert narrow.exit_code == 2 and "rec0/depth/c/0/0/0" in narrow.stdout  # file names are never cut
+    assert max(len(line) for line in narrow.stdout.splitlines()) <= 80
 
 
 def test_empty_and_truncated_files_are_corrupt_a_missing_one_is_not(raw):

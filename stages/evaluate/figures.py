@@ -27,6 +27,8 @@ CORRECT = np.array([0.1, 0.85, 0.1])
 WRONG = np.array([0.95, 0.1, 0.1])
 DIM = 0.45
 ALPHA = 0.7
+#: Height (percent) of the row of the paper's figures in table1.png, above the bars' values.
+PAPER_ROW = 99.0
 
 
 def _plt() -> Any:
@@ -175,7 +177,7 @@ def table1_figure(tables: Tables) -> Any:
                 lw=1,
             )
             top[metric_column] = max(top[metric_column], 100 * est.hi)
-        for xi, v, t in zip(offsets, values[k], top, strict=True):
+        for column, (xi, v, t) in enumerate(zip(offsets, values[k], top, strict=True)):
             ax.text(
                 xi,
                 np.nan_to_num(t) + 1.0,
@@ -185,6 +187,8 @@ def table1_figure(tables: Tables) -> Any:
                 fontsize=6,
                 rotation=90 if rotate else 0,
                 color=bars.patches[0].get_facecolor(),
+                zorder=4,
+                bbox={"facecolor": "white", "alpha": 0.75, "lw": 0, "pad": 0.3} if column == metric_column else None,
             )
         ax.hlines(
             paper[model],
@@ -195,15 +199,25 @@ def table1_figure(tables: Tables) -> Any:
             lw=1.4,
             label=f"paper {paper_name} {name} (Smitt et al. 2022, Table I)" if k == 0 else None,
         )
-        ax.text(
+        ax.text(  # in a row at the top, clear of the bars' own values
             offsets[metric_column],
-            paper[model] + 1.0,
+            PAPER_ROW,
             f"{paper[model]:.1f}",
             ha="center",
-            va="bottom",
+            va="top",
             fontsize=6,
+            style="italic",
             rotation=90 if rotate else 0,
         )
+    ax.text(
+        x[metric_column] - 0.45,
+        PAPER_ROW,
+        f"paper {paper_name}:",
+        ha="right",
+        va="top",
+        fontsize=6,
+        style="italic",
+    )
     ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)

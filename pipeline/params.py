@@ -177,8 +177,8 @@ def _explain(
         loc = tuple(error["loc"])
         key = ".".join(str(p) for p in loc)
         if not loc:  # a model-level validator: it concerns the section as a whole, no single key
-            typed = [f"{cli[k]} {_as_typed(given[k])}" for k in cli]
-            origin = ", ".join(([str(path)] if from_file else []) + typed) or "the defaults"
+            flags_typed = [f"{cli[k]} {_as_typed(given[k])}" for k in cli]
+            origin = ", ".join(([str(path)] if from_file else []) + flags_typed) or "the defaults"
             problems.append(f"{section} parameters (from {origin}): {message}")
             continue
         top = str(loc[0])

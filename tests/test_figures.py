@@ -183,7 +183,7 @@ def test_refine_pair_errors_shade_fallbacks_in_the_legend_outside_the_axes(tmp_p
     consecutive, gap = fig.axes
     spans = [p for p in consecutive.patches if isinstance(p, Polygon | Rectangle)]
     assert len(spans) == 2, "frames 3-5 are one run, 20 another"
-    assert all(p.get_hatch() == "///" and p.get_facecolor()[3] >= 0.25 for p in spans)
+    assert all(p.get_hatch() == "///" and float(p.get_facecolor()[-1]) >= 0.25 for p in spans)
     labels = [t.get_text() for t in consecutive.get_legend().get_texts()]
     assert "fell back to the prior (4 of 39 pairs)" in labels and "wheel" in labels
     assert consecutive.get_legend().get_bbox_to_anchor().x0 > consecutive.get_window_extent().x1 - 1
@@ -199,7 +199,7 @@ def test_simulate_preview_has_a_class_key_one_depth_scale_and_frame_indices(tmp_
     from stages.simulate.preview import contact_sheet, contact_sheet_figure, depth_range
 
     rng = np.random.default_rng(0)
-    frames = []
+    frames: list[dict[str, Any]] = []
     for k, base in ((0, 800), (5, 1200)):  # two frames whose depths differ: one scale must cover both
         depth = (base + rng.integers(0, 100, (48, 64))).astype(np.uint16)
         depth[:4] = 0  # holes

@@ -7,11 +7,14 @@ the process's start tick against pid reuse, command). The marker is created befo
 removed after it, and never lies inside it, so no reader (zarr, ``open_store``, ``croptrail info``) can see
 it and a finished output is byte for byte what the writer wrote.
 
-**Lock.** The whole write holds ``.X.lock`` (``fcntl.flock``, the file holds the holder's marker), taken
-before anything else is created and removed when the write ends, on success and failure. A second writer
-of ``X`` gets :class:`~data_schema.errors.OutputLockedError` naming the holder. The kernel releases a flock
-when its process dies, so a lock file that can be locked is stale: it is taken over with a notice. A lock
-written on another host is never taken over (its flock may not reach this host).
+**Lock.** The whole write holds ``.X.lock`` (a POSIX record lock, ``fcntl.lockf``; the file holds the
+holder's marker), taken before anything else is created and removed when the write ends, on success and
+failure. A second writer of ``X`` gets :class:`~data_schema.errors.OutputLockedError` naming the holder. The
+kernel releases the lock when its process dies, and a POSIX lock (unlike ``flock``) is not inherited by
+``fork`` children (a ``multiprocessing`` manager or a forked worker outliving a killed main process), so a
+lock file that can be locked is stale: it is taken over with a notice. A lock written on another host is
+never taken over (its lock may not reach this host). Within one process, the lock file must not be opened
+and closed by anything else (closing any descriptor of it drops a POSIX lock).
 
 **Recovery.** With the lock held, before the new temporary is made:
 
@@ -195,6 +198,10 @@ def lock_path(dest: str | os.PathLike[str]) -> Path:
     return path.with_name(f".{path.name}{LOCK_SUFFIX}")
 
 
+#: Lock files this process holds: POSIX locks do not conflict within one process, this set does.
+_LOCKED_HERE: set[str] = set()
+
+
 @dataclass
 class _Held:
     path: Path
@@ -223,11 +230,16 @@ def _holder(fd: int) -> Writer | None:
 
 def _acquire(dest: Path) -> _Held:
     path = lock_path(dest)
-    for _ in range(50):  # retried only while other runs remove the file between our open and flock
+    for _ in range(50):  # retried only while other runs remove the file between our open and lock
+        if os.path.realpath(path) in _LOCKED_HERE:
+            raise OutputLockedError(
+                f"{dest} is already being written by this process (it holds {path}): an output cannot be written "
+                "twice at once. This is a croptrail bug; please report it."
+            )
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except (BlockingIOError, PermissionError):  # EAGAIN / EACCES: another process holds it
             holder = _holder(fd)
             os.close(fd)
             who = holder.describe() if holder else "another process (its lock file names none)"
@@ -235,9 +247,9 @@ def _acquire(dest: Path) -> _Held:
                 f"{dest} is being written by another croptrail run: {who} holds the lock {path}. Wait for that "
                 "run to finish (or stop it), or write to another output path."
             ) from None
-        except OSError as exc:  # a file system without flock: write without exclusion rather than not at all
+        except OSError as exc:  # a file system without locks: write without exclusion rather than not at all
             log.debug("no lock for %s: %s", dest, exc)
-        if not _same_file(fd, path):  # the file was removed (a run ended) between our open and our flock
+        if not _same_file(fd, path):  # the file was removed (a run ended) between our open and our lock
             os.close(fd)
             continue
         previous = Writer.parse(os.pread(fd, 65536, 0))
@@ -256,6 +268,7 @@ def _acquire(dest: Path) -> _Held:
             if exc.errno in _NO_SPACE:
                 raise _disk_full(dest, None, exc) from exc
             raise
+        _LOCKED_HERE.add(os.path.realpath(path))
         if previous is not None:
             log.warning("took over the stale lock %s of %s: that run is no longer running", path, previous.describe())
         return _Held(path, fd, previous)
@@ -263,6 +276,7 @@ def _acquire(dest: Path) -> _Held:
 
 
 def _release(held: _Held) -> None:
+    _LOCKED_HERE.discard(os.path.realpath(held.path))
     try:
         if _same_file(held.fd, held.path):
             held.path.unlink(missing_ok=True)

@@ -27,7 +27,6 @@ from contextlib import contextmanager, suppress
 from types import FrameType
 from typing import Any
 
-import typer
 from rich.markup import escape
 
 from data_schema.atomic import AbortedWrite, sweep_abandoned, take_aborted
@@ -92,6 +91,7 @@ def guarded() -> Iterator[None]:
     outputs.addHandler(notices)
     outputs.propagate = False
     _State.main_pid, _State.received = os.getpid(), None
+    interrupted = False
     for sig in EXIT_CODES:
         signal.signal(sig, _handler)
     try:
@@ -101,15 +101,17 @@ def guarded() -> Iterator[None]:
         if isinstance(exc, SystemExit) and _State.received is None:
             raise
         signum = _State.received or signal.SIGINT
+        interrupted = True
         sweep_abandoned()
         stderr_console.print(escape(interrupted_line(signum, take_aborted())), highlight=False, soft_wrap=True)
-        raise typer.Exit(EXIT_CODES[signal.Signals(signum)]) from None
+        # SystemExit, not typer.Exit: it passes every `except Exception` (the CLI's bug handler) unchanged
+        raise SystemExit(EXIT_CODES[signal.Signals(signum)]) from None
     finally:
         sweep_abandoned()
         take_aborted()
         for number, before in previous.items():
-            if before is not None:
-                signal.signal(number, before)
+            if before is not None:  # exiting on an interrupt: a late signal must not break the exit
+                signal.signal(number, signal.SIG_IGN if interrupted else before)
         _State.main_pid, _State.received = None, None
         outputs.removeHandler(notices)
         outputs.propagate = True

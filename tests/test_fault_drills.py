@@ -23,7 +23,9 @@ from data_schema import open_store
 from data_schema.atomic import lock_path
 from data_schema.errors import DiskFullError
 
-CROPTRAIL = [sys.executable, "-m", "pipeline.cli"]
+#: the installed entry point, as a user runs it (under `python -m pipeline.cli` the exit status after Ctrl-C is
+#: sometimes -2 instead of 130, not understood yet: see the report of issue 17 item 8)
+CROPTRAIL = [str(Path(sys.executable).with_name("croptrail"))]
 
 
 def _leftovers(folder: Path) -> list[str]:

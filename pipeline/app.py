@@ -8,10 +8,12 @@ Nothing registers itself at import.
 from __future__ import annotations
 
 import functools
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 from rich.markup import escape
 
@@ -23,10 +25,14 @@ from pipeline.signals import guarded
 
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_USER_ERROR = 2
+EXIT_BUG = 1
+#: Where a croptrail bug is reported (the project publishes no issue tracker address).
+BUG_REPORTS = "the croptrail maintainers"
 
 
 def friendly_errors(command: F) -> F:
-    """Turn croptrail's own errors into a clean message and exit code 2."""
+    """Turn croptrail's own errors into a clean message and exit code 2; any other exception is a bug: its
+    traceback, a request to report it, and exit code 1."""
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -37,6 +43,17 @@ def friendly_errors(command: F) -> F:
             # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
             stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_USER_ERROR) from None
+        except (click.exceptions.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+            raise  # typer/click's own exits and usage errors (click's Exit is a RuntimeError)
+        except Exception:  # anything else is a croptrail bug: the traceback, a request to report it, exit 1
+            traceback.print_exc()
+            stderr_console.print(
+                f"[bold red]this is a bug in croptrail {escape(software_version())}[/]; please report it with the "
+                f"command and the traceback above: {BUG_REPORTS}",
+                highlight=False,
+                soft_wrap=True,
+            )
+            raise typer.Exit(EXIT_BUG) from None
 
     return wrapper  # type: ignore[return-value]  # functools.wraps keeps the signature mypy cannot see through F
 

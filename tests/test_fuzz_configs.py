@@ -99,10 +99,10 @@ def _number(kind: type, metadata: list[Any], default: Any) -> st.SearchStrategy[
         lo = int(low) + int(low_open) if low is not None else -100
         hi = int(high) - int(high_open) if high is not None else max(lo + 100, int(default or 0) * 4)
         return st.integers(lo, hi)
-    # floats: anywhere in the allowed range, its edges, tiny and huge values and infinity where unbounded
+    # floats: anywhere in the allowed range, its edges, tiny and huge values (infinity is refused by the models)
     lo = float(low) if low is not None else -1e6
     hi = float(high) if high is not None else max(10.0 * abs(float(default or 1.0)), lo + 1.0)
-    special = [v for v in (lo, hi, float(default), 1e-9, 1e9, math.inf) if _inside(v, low, high, low_open, high_open)]
+    special = [v for v in (lo, hi, float(default), 1e-9, 1e9) if _inside(v, low, high, low_open, high_open)]
     inner = st.floats(lo, hi, exclude_min=low_open, exclude_max=high_open, allow_nan=False)
     return inner | st.sampled_from(special)
 
@@ -222,6 +222,16 @@ def test_refine_over_valid_params_never_gives_a_traceback(stores: dict[str, Path
         RefineConfig, raw=str(stores["raw"]), out=str(out), report=str(report_dir) if report else None, **params
     )
     runs_or_refuses(refine, config, out)
+
+
+def test_non_finite_numbers_are_refused_by_name() -> None:
+    for params in (
+        {"depth_trunc": math.inf},
+        {"wheel_noise": {"translation_per_m": math.inf}},
+        {"kiss_icp": {"timeout_s": math.nan}},
+    ):
+        with pytest.raises(ValidationError, match="finite number"):
+            RefineConfig(**params)
 
 
 def test_refine_without_polish_at_full_resolution_runs(stores: dict[str, Path]) -> None:

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 
 from stages.extract.errors import ExtractError
@@ -32,22 +33,31 @@ def _sqlite_errors() -> tuple[type[Exception], ...]:
 
 
 #: What reading a damaged bag raises, by what the reader libraries do on a truncated or corrupt record:
-#: rosbags' reader and deserialiser errors, the mcap library's, sqlite's (``database disk image is
-#: malformed``), a record length that does not fit (OverflowError from the MCAP storage, struct.error
-#: from a short header), and the chunk decompressors' (bz2: OSError, lz4: RuntimeError). Caught only
-#: around the reader's own calls (:func:`read_messages`, :func:`deserialize`), so that the same
-#: exception types raised by croptrail's code still surface as a traceback.
+#: rosbags' reader and deserialiser errors (SerdeError: a message's bytes do not fit its type), the mcap
+#: library's, sqlite's (``database disk image is malformed``), a record length that does not fit (OverflowError
+#: from the MCAP storage, struct.error from a short header, MemoryError when a corrupt length is taken as an
+#: allocation size), the chunk decompressors' (bz2: OSError, lz4: RuntimeError), and what rosbags lets through
+#: from damaged records as they are: AssertionError (the ROS1 reader asserts a record's time against its index),
+#: KeyError (a corrupt connection id or type name), ValueError (UnicodeDecodeError of a damaged string or
+#: metadata.yaml). All seen on simulated bags with flipped, zeroed or cut bytes. Caught only around the reader's
+#: own calls (:func:`open_bag`, :func:`read_messages`, :func:`deserialize`), so that the same exception types
+#: raised by croptrail's code still surface as a traceback.
 BAG_READ_ERRORS: tuple[type[Exception], ...] = (
     AnyReaderError,
     Ros1ReaderError,
     Ros2ReaderError,
+    SerdeError,
     McapError,
     *_sqlite_errors(),
     struct.error,
     OverflowError,
+    MemoryError,
     EOFError,
     OSError,
     RuntimeError,
+    AssertionError,
+    KeyError,
+    ValueError,
 )
 
 
@@ -101,7 +111,7 @@ def open_bag(path: Path) -> Iterator[AnyReader]:
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
-    except Exception as exc:  # rosbags raises several reader errors, all meaning "cannot read this"
+    except BAG_READ_ERRORS as exc:  # rosbags raises several reader errors, all meaning "cannot read this"
         undefined = types_without_definition(path)
         if undefined:  # rosbag2 (Iron and later) stores an empty definition for a type it could not find
             raise ExtractError(
@@ -137,7 +147,7 @@ def types_without_definition(path: Path) -> list[str]:
                     summary = make_reader(stream).get_summary()
                 # encoding '' with no data is "no schema", which rosbags reads; anything else empty it cannot
                 found.update(s.name for s in (summary.schemas.values() if summary else ()) if not s.data and s.encoding)
-        except Exception:  # no such table, not an MCAP, unreadable: nothing to say about definitions
+        except BAG_READ_ERRORS:  # no such table, not an MCAP, unreadable: nothing to say about definitions
             continue
     return sorted(found)
 

@@ -24,14 +24,32 @@ def transform_to_matrix(transform: Any, what: str = "a transform") -> NDArray[np
     t, q = transform.translation, transform.rotation
     translation = np.array([t.x, t.y, t.z], dtype=np.float64)
     quaternion = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    norm = float(np.linalg.norm(quaternion)) if np.isfinite(quaternion).all() else float("nan")
-    if not np.isfinite(translation).all() or not norm >= MIN_QUATERNION_NORM:
+    unit = unit_quaternion(quaternion)
+    if not np.isfinite(translation).all() or unit is None:
         raise ExtractError(
             f"{what} holds no usable rigid motion (translation {translation.tolist()}, quaternion xyzw "
             f"{quaternion.tolist()}): values must be finite and the quaternion non-zero. Fix the publisher, or "
             "give the extrinsics in params (extract.T_base_camera) and leave this topic out (extract.topics)."
         )
-    return make_pose(Rotation.from_quat(quaternion / norm).as_matrix(), translation)
+    return make_pose(Rotation.from_quat(unit).as_matrix(), translation)
+
+
+def unit_quaternion(q: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``q`` (xyzw, or rows of them) normalised, or None when one is not finite or is shorter than
+    :data:`MIN_QUATERNION_NORM`. Scaled by its largest entry first, so that 1e300 does not overflow to inf."""
+    q = np.asarray(q, dtype=np.float64)
+    if not np.isfinite(q).all():
+        return None
+    scale = np.abs(q).max(axis=-1, keepdims=True)
+    if not (scale > 0).all():
+        return None
+    with np.errstate(under="ignore"):
+        direction = q / scale
+        norm = np.linalg.norm(direction, axis=-1, keepdims=True) * scale
+    if not (norm >= MIN_QUATERNION_NORM).all():
+        return None
+    unit: NDArray[np.float64] = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    return unit
 
 
 class TransformTree:

@@ -19,7 +19,8 @@ PHOTOMETRIC_METHODS = ("hybrid", "intensity", "colored_icp")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    # allow_inf_nan=False: an infinite noise, range or timeout is no setting (it turned covariances into NaN)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 class IcpConfig(_Strict):

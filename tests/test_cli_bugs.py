@@ -1,0 +1,46 @@
+"""A croptrail bug surfaces as a bug (issue 16, item 6): the traceback, a request to report it, and exit code 1;
+croptrail's own errors stay one paragraph with exit code 2 and no traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+import stages.sequences
+from data_schema.store import software_version
+from pipeline.cli import app
+from stages.sequences import SequencesError
+
+
+def _sequences(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, raises: BaseException) -> tuple[int, str]:
+    """``croptrail sequences`` whose stage raises ``raises``: (exit code, everything printed)."""
+
+    def broken(config: object, ctx: object = None) -> None:
+        raise raises
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(stages.sequences, "run", broken)
+    args = ["sequences", "--raw", "raw.zarr", "--out", "sequences.zarr"]
+    result = CliRunner().invoke(app, args, env={"COLUMNS": "400"})
+    return result.exit_code, result.output
+
+
+def test_an_unexpected_exception_is_reported_as_a_bug_with_its_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    code, output = _sequences(tmp_path, monkeypatch, RuntimeError("an invariant croptrail broke"))
+    assert code == 1, output
+    assert "Traceback (most recent call last)" in output and "RuntimeError: an invariant croptrail broke" in output
+    text = " ".join(output.split())
+    assert (
+        f"this is a bug in croptrail {software_version()}; please report it with the command and the traceback" in text
+    )
+
+
+def test_a_croptrail_error_is_one_paragraph_and_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    code, output = _sequences(tmp_path, monkeypatch, SequencesError("raw.zarr holds no recording; run extract"))
+    assert code == 2, output
+    assert "error: raw.zarr holds no recording; run extract" in " ".join(output.split())
+    assert "Traceback" not in output and "this is a bug" not in output

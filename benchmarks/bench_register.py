@@ -34,7 +34,7 @@ from stages.extract import run as extract
 from stages.register import RegisterConfig
 from stages.register import run as register
 from stages.runtime import NullProgress, StageContext
-from stages.sequences import SequencesConfig
+from stages.sequences import SequencesConfig, SplitConfig
 from stages.sequences import run as draw_sequences
 from stages.simulate import SimulateConfig
 from stages.simulate import run as simulate
@@ -87,7 +87,13 @@ def main() -> None:
         )
         extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")))
         write_poses(base / "raw.zarr", base / "poses.zarr")
-        draw_sequences(SequencesConfig(raw=str(base / "raw.zarr"), out=str(base / "sequences.zarr")))
+        draw_sequences(
+            SequencesConfig(
+                raw=str(base / "raw.zarr"),
+                out=str(base / "sequences.zarr"),
+                splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}),
+            )
+        )
         print(
             f"data: simulated {args.seconds:.0f} s of 640x480 field frames, extracted "
             f"({time.perf_counter() - t0:.0f} s)\n"

@@ -44,13 +44,15 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
 
     from stages.register import RegisterConfig
     from stages.register import run as register
-    from stages.sequences import SequencesConfig
+    from stages.sequences import SequencesConfig, SplitConfig
     from stages.sequences import run as sequences
 
     raw = registration_sim
     poses = write_poses_from_raw(raw, tmp_path / "poses.zarr")
     seqs, reg = tmp_path / "sequences.zarr", tmp_path / "registration.zarr"
-    sequences(SequencesConfig(raw=str(raw), out=str(seqs)))
+    sequences(
+        SequencesConfig(raw=str(raw), out=str(seqs), splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}))
+    )
     register(
         RegisterConfig(raw=str(raw), poses=str(poses), sequences=str(seqs), out=str(reg), sources=["refined"]),
     )

@@ -29,7 +29,7 @@ from stages.register import RegisterConfig, RegisterError
 from stages.register import run as register
 from stages.register.work import _encode
 from stages.runtime import NullProgress, StageContext
-from stages.sequences import SequencesConfig, SpacingMode
+from stages.sequences import SequencesConfig, SpacingMode, SplitConfig
 from stages.sequences import run as draw_sequences
 
 REC = "field_0000_000"
@@ -41,7 +41,14 @@ def inputs(registration_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     poses = write_poses_from_raw(registration_sim, base / "poses.zarr")
     seqs = base / "sequences.zarr"
     spacings = {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=4, variants=2)}
-    draw_sequences(SequencesConfig(raw=str(registration_sim), out=str(seqs), spacings=spacings))
+    draw_sequences(
+        SequencesConfig(
+            raw=str(registration_sim),
+            out=str(seqs),
+            spacings=spacings,
+            splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}),
+        )
+    )
     return {"raw": registration_sim, "poses": poses, "sequences": seqs, "base": base}
 
 
@@ -231,7 +238,11 @@ def test_stores_of_different_extract_runs(inputs, tmp_path):
     # sequences drawn from another raw store
     other = write_raw(tmp_path / "other_raw.zarr", recordings=(REC,), frames=15)
     seqs = tmp_path / "other_sequences.zarr"
-    draw_sequences(SequencesConfig(raw=str(other), out=str(seqs)))
+    draw_sequences(
+        SequencesConfig(
+            raw=str(other), out=str(seqs), splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0})
+        )
+    )
     with pytest.raises(StoreError, match=r"was made from another extract run .*Re-run `croptrail sequences`"):
         register(config({**inputs, "sequences": seqs}, tmp_path / "reg.zarr"))
     # poses that record another extract run

@@ -616,3 +616,68 @@ def test_a_published_layout_with_a_corrupt_file_is_refused_and_leaves_no_store(t
     (rec / "odometry.csv").write_text(CSV)
     [summary] = extract(ExtractConfig(inputs=[str(root)], out=str(out)))
     assert summary.frames == 3 and summary.labelled == 2
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
+def test_damaged_bags_are_refused_as_damaged_or_extracted(
+    fmt: str, simulated_bag: Callable[..., Path], tmp_path: Path
+) -> None:
+    """Bytes flipped, zeroed or cut in a real bag (a file, or one file of a ROS 2 folder): extract either reads
+    it or says the bag is damaged (an ExtractError), never a traceback from the reader's internals."""
+    import random
+    import shutil
+
+    bag = simulated_bag(fmt)
+    rng = random.Random(16)
+    outcomes = []
+    for trial in range(4):
+        work = tmp_path / f"bag{trial}"
+        if bag.is_file():
+            work.mkdir()
+            target = work / bag.name
+            shutil.copy(bag, target)
+            victim = target
+        else:
+            target = shutil.copytree(bag, work / bag.name)
+            victim = max((p for p in target.iterdir() if p.suffix in (".mcap", ".db3")), key=lambda p: p.stat().st_size)
+        data = bytearray(victim.read_bytes())
+        at = rng.randrange(len(data) // 8, len(data))
+        kind = ("flip", "zero", "cut", "flip")[trial]
+        if kind == "flip":
+            for k in rng.sample(range(at, len(data)), 40):
+                data[k] ^= 0xFF
+        elif kind == "zero":
+            data[at : at + 4096] = bytes(len(data[at : at + 4096]))
+        else:
+            del data[at:]
+        victim.write_bytes(bytes(data))
+        out = tmp_path / f"raw{trial}.zarr"
+        try:
+            extract(ExtractConfig(inputs=[str(target)], out=str(out)))
+            outcomes.append("read")
+        except CroptrailError as exc:
+            assert str(target) in str(exc), exc
+            assert not out.exists() and not list(tmp_path.glob(f".raw{trial}.zarr*"))
+            outcomes.append("refused")
+    assert "refused" in outcomes, outcomes
+
+
+def test_a_corrupt_image_in_a_bag_is_named_by_topic_and_message_index(
+    simulated_bag: Callable[..., Path], tmp_path: Path
+) -> None:
+    from conftest import no_store_left, rewrite_bag
+
+    topic = "/camera/color/image_raw"
+
+    def corrupt(msg: Any, k: int, receive_ns: int) -> Any:
+        if k == 3:
+            msg.data = msg.data[: len(msg.data) // 2]
+        return msg
+
+    bag = rewrite_bag(simulated_bag("ros1"), tmp_path / "bags" / "cut_image.bag", edit={topic: corrupt})
+    out = tmp_path / "raw.zarr"
+    with pytest.raises(
+        CroptrailError, match=rf"cut_image.bag: color message 3 on {topic}: Image .* truncated or corrupt"
+    ):
+        extract(ExtractConfig(inputs=[str(bag)], out=str(out)))
+    no_store_left(out)

@@ -26,7 +26,7 @@ from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
 from stages.extract.bagio import bag_size, deserialize, open_bag, read_messages
 from stages.extract.config import ExtractConfig
 from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
-from stages.extract.errors import ExtractError
+from stages.extract.errors import DecodeError, ExtractError
 from stages.extract.index import IMAGE_ROLES, BagIndex, index_bag, parse_camera_info
 from stages.extract.sync import FramePlan, clean_stamps, plan_frames
 
@@ -237,7 +237,10 @@ def _write_frames(
         if not frames:
             continue
         msg = deserialize(reader, raw, conn.msgtype, path)
-        image = _decode(role, msg, conn.msgtype, config, path, k)
+        try:
+            image = _decode(role, msg, conn.msgtype, config, path, k)
+        except DecodeError as exc:  # the decoders know the message, not where it sits in the bag
+            raise DecodeError(f"{path}: {role} message {k} on {conn.topic}: {exc}") from None
         if not arrays:
             probe_h, probe_w = image.shape[:2]
             if calib.width and (probe_w, probe_h) != (calib.width, calib.height):

@@ -237,7 +237,9 @@ def _in_local_pool(
     jobs: list[ExtractJob | LayoutJob], frames: list[int], ctx: StageContext, task: ProgressTask
 ) -> list[RecordingSummary]:
     """Jobs in the local process pool; each reports the frames of every shard it writes through a manager queue."""
-    with multiprocessing.Manager() as manager:
+    # forkserver, not fork: a forked manager would inherit the main process's descriptors (the pool's liveness pipe)
+    # and keep the workers of a killed run alive, writing on
+    with multiprocessing.get_context("forkserver").Manager() as manager:
         queue = manager.Queue()
         futures = {ctx.executor.submit(_extract_reporting, job, k, queue): k for k, job in enumerate(jobs)}
         results: list[RecordingSummary | None] = [None] * len(jobs)

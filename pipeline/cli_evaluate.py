@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
-from rich.table import Table
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import ParamsError, read_params, stage_config
-from pipeline.progress import stderr_console
+from pipeline.summary import Summary
 
 
 def _names(value: str | None) -> list[str] | None:
@@ -84,6 +82,7 @@ def evaluate(
     device: Annotated[str | None, typer.Option(metavar="DEVICE", help="auto, cpu or cuda.")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch.")] = None,
     panels: Annotated[int | None, typer.Option(help="Eval samples in the qualitative figure.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
     """Evaluate trained models on the eval split: Tables I-III (markdown, JSON, DVC metrics), per-class IoU, PNG panels."""  # noqa: E501 -- the --help line; typer keeps a wrapped docstring's line break
@@ -113,15 +112,33 @@ def evaluate(
     )
     with stage_context(workers=1) as ctx:  # inline: torch runs in this process
         summary = stage.run(config, ctx)
+    evaluate_summary(summary).emit(as_json)
+
+
+def evaluate_summary(summary: Any) -> Summary:
+    """The evaluate summary (``stages.evaluate.EvaluateSummary``): Table I, ST minus T, where the reports are.
+
+    ``--json`` carries every table as the DVC metrics file has them (percent, intervals, seed spread).
+    """
     tables = summary.tables
     name = "wIoU" if summary.metric == "wiou" else "mIoU"
-    title = f"Table I, {config.preset}: {name} [%], mean over seeds ± half the 95 % interval over eval images"
+    shown = Summary(
+        {
+            "command": "evaluate",
+            "preset": tables.preset,
+            "out": summary.out,
+            "tables_md": f"{summary.out}/tables.md",
+            "metrics": summary.metrics,
+            "seconds": summary.seconds,
+            "evaluations": sorted(summary.evaluations),
+            **tables.metrics_json(),
+        }
+    )
+    title = f"Table I, {tables.preset}: {name} [%], mean over seeds ± half the 95 % interval over eval images"
     if tables.in_sample:
-        title = f"IN-SAMPLE ({config.split!r} split) " + title
-    table = Table(title=escape(title), title_justify="left")
-    for column in ("model", name, "sd seeds", "Δ_BL"):
-        table.add_column(column)
+        title = f"IN-SAMPLE ({tables.split!r} split) " + title
     base = tables.table1.get("unet")
+    rows = []
     for model, unit in tables.table1.items():
         est = tables.cell(unit)
         delta = "-"
@@ -129,18 +146,15 @@ def evaluate(
             d = tables.diff(unit, base)
             delta = f"{100 * d.mean:+.1f} ± {100 * d.half:.1f}" + (" *" if d.excludes_zero else "")
         sd = "-" if est.sd != est.sd else f"{100 * est.sd:.1f}"
-        table.add_row(model, f"{100 * est.mean:.1f} ± {100 * est.half:.1f}", sd, delta)
-    stderr_console.print(table)
+        rows.append([model, f"{100 * est.mean:.1f} ± {100 * est.half:.1f}", sd, delta])
+    shown.table(title, ("model", name, "sd seeds", "Δ_BL"), rows)
     for model, where, est in tables.st_minus_t:
-        stderr_console.print(
+        shown.line(
             f"  {model} − its T twin ({where}): {100 * est.mean:+.1f} ± {100 * est.half:.1f}"
-            f"{' (interval excludes 0)' if est.excludes_zero else ''}",
-            highlight=False,
+            f"{' (interval excludes 0)' if est.excludes_zero else ''}"
         )
-    stderr_console.print(
-        f"  {len(summary.evaluations)} evaluation(s) in {summary.seconds:.0f} s; tables: {summary.out}/tables.md, "
-        f"metrics: {summary.metrics}",
-        highlight=False,
-    )
-    for note in summary.warnings:
-        stderr_console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
+    shown.line(f"{len(summary.evaluations)} evaluation(s) in {summary.seconds:.0f} s")
+    shown.line(f"tables: {summary.out}/tables.md")
+    shown.line(f"metrics: {summary.metrics}")
+    shown.warnings.extend(summary.warnings)
+    return shown

@@ -6,14 +6,12 @@ import os
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
-from rich.table import Table
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.cli_train import parse_size
 from pipeline.context import stage_context
 from pipeline.params import read_params, stage_config
-from pipeline.progress import stderr_console
+from pipeline.summary import Summary, jsonable
 
 
 @friendly_errors
@@ -76,6 +74,7 @@ def predict(
         str | None,
         typer.Option(metavar="PATH", help="Folder for modes.md/json: streaming vs the paper's N-frame sequence mode."),
     ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
     """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
@@ -112,34 +111,63 @@ def predict(
     config = stage_config("predict", stage.PredictConfig, params, overrides)
     with stage_context(workers=None if bag is not None else 1) as ctx:  # the model runs in this process
         summary = stage.run(config, ctx)
-    table = Table(title=escape(f"{summary.model_name} ({summary.model}) on {summary.device} -> {summary.out}"))
-    for column in ("recording", "frames", "frames/s", "Δ ms/frame", "pairs without pose"):
-        table.add_column(column)
-    for r in summary.recordings:
-        table.add_row(
-            r.name,
-            str(r.frames),
-            f"{r.frames_per_second:.1f}",
-            f"{1000 * r.registration_seconds / max(1, r.frames):.1f}",
-            str(r.invalid_pairs) if summary.pose_source is not None else "-",
-        )
-    stderr_console.print(table)
-    source = "no Δ" if summary.pose_source is None else f"Δ from {summary.pose_source}"
-    stderr_console.print(
-        f"  {summary.frames} frame(s) at {summary.size[0]}x{summary.size[1]}, {source}, "
-        f"{summary.frames_per_second:.1f} frames/s in {summary.seconds:.0f} s"
-        + "".join(f"; {p}" for p in (summary.mcap, summary.video) if p),
-        highlight=False,
+    predict_summary(summary, config.report).emit(as_json)
+
+
+def predict_summary(summary: Any, report: str | None = None) -> Summary:
+    """The predict summary (``stages.predict.PredictSummary``): a row per recording, the rate, the mode comparison."""
+    c = summary.comparison
+    shown = Summary(
+        {
+            "command": "predict",
+            "out": summary.out,
+            "mcap": summary.mcap,
+            "video": summary.video,
+            "model": summary.model,
+            "model_name": summary.model_name,
+            "pose_source": summary.pose_source,
+            "device": summary.device,
+            "size": list(summary.size),
+            "frames": summary.frames,
+            "frames_per_second": summary.frames_per_second,
+            "seconds": summary.seconds,
+            "recordings": [{**jsonable(r), "frames_per_second": r.frames_per_second} for r in summary.recordings],
+            "comparison": None if c is None else c.to_json(),
+            "report": report if c is not None else None,
+        }
     )
-    if summary.comparison is not None:
-        c = summary.comparison
-        stderr_console.print(
-            f"  {c.metric} on {c.images} {c.split} images: streaming {100 * c.streaming.mean:.1f} "
-            f"[{100 * c.streaming.lo:.1f}, {100 * c.streaming.hi:.1f}], sequence N={c.sequence_length} "
-            f"{100 * c.sequence.mean:.1f} [{100 * c.sequence.lo:.1f}, {100 * c.sequence.hi:.1f}], difference "
-            f"{100 * c.difference.mean:+.1f} [{100 * c.difference.lo:+.1f}, {100 * c.difference.hi:+.1f}] "
-            f"-> {config.report}",
-            highlight=False,
+    registered = summary.pose_source is not None
+    shown.table(
+        f"{summary.model_name} ({summary.model}) on {summary.device} -> {summary.out}",
+        ("recording", "frames", "frames/s", "Δ ms/frame", "pairs without pose"),
+        [
+            [
+                r.name,
+                str(r.frames),
+                f"{r.frames_per_second:.1f}",
+                f"{1000 * r.registration_seconds / max(1, r.frames):.1f}",
+                str(r.invalid_pairs) if registered else "-",
+            ]
+            for r in summary.recordings
+        ],
+    )
+    source = "no Δ" if summary.pose_source is None else f"Δ from {summary.pose_source}"
+    shown.line(
+        f"{summary.frames} frame(s) at {summary.size[0]}x{summary.size[1]}, {source}, "
+        f"{summary.frames_per_second:.1f} frames/s in {summary.seconds:.0f} s"
+    )
+    overlays = [p for p in (summary.mcap, summary.video) if p]
+    if overlays:
+        shown.line(f"overlays: {', '.join(overlays)}")
+    if c is not None:
+        shown.line(
+            f"{c.metric} [%] on {c.images} {c.split} images, streaming vs the N={c.sequence_length} sequence mode "
+            f"-> {report}"
         )
-    for note in summary.warnings:
-        stderr_console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)
+        shown.line(
+            f"  streaming {100 * c.streaming.mean:.1f} [{100 * c.streaming.lo:.1f}, {100 * c.streaming.hi:.1f}], "
+            f"sequence {100 * c.sequence.mean:.1f} [{100 * c.sequence.lo:.1f}, {100 * c.sequence.hi:.1f}], "
+            f"difference {100 * c.difference.mean:+.1f} [{100 * c.difference.lo:+.1f}, {100 * c.difference.hi:+.1f}]"
+        )
+    shown.warnings.extend(summary.warnings)
+    return shown

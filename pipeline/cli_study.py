@@ -3,16 +3,14 @@ ST-Atte with Δ forced to the identity), from simulation to ``reports/study/<pre
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
-from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.progress import stderr_console
+from pipeline.summary import Summary
 
 
 @friendly_errors
@@ -35,6 +33,7 @@ def study(
         str | None,
         typer.Option(metavar="SOURCE", help="Pose source of the ST model's Δ: refined, gt, wheel or kiss_icp."),
     ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -56,29 +55,48 @@ def study(
     )
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)
+    study_summary(summary).emit(as_json)
+
+
+#: What ``--json`` keeps of the results (mechanism.json holds them all: config, software, diagnostics, load).
+JSON_KEYS = ("preset", "metric", "classes", "eval_images", "eval_recordings", "rows", "differences", "verdict")
+
+
+def study_summary(summary: Any) -> Summary:
+    """The study summary (``stages.study.StudySummary``): the four models on the affected pixels and overall."""
     results = summary.results
     metric = results["metric"]
     name = "wIoU" if metric == "wiou" else "mIoU"
-    table = Table(
-        title=escape(f"mechanism check, {config.preset}: {name} [%], {results['eval_images']} eval images"),
-        title_justify="left",
+    shown = Summary(
+        {
+            "command": "study",
+            "report": summary.report,
+            "mechanism_json": f"{summary.report}/mechanism.json",
+            "seconds": summary.seconds,
+            "step_seconds": summary.step_seconds,
+            **{k: results[k] for k in JSON_KEYS if k in results},
+        }
     )
-    for column in ("model", "affected", "overall"):
-        table.add_column(column)
-    for row in results["rows"].values():
+    rows = []
+    for key, row in results["rows"].items():
         cells = []
         for region in ("affected", "overall"):
             lo, hi = row[region][f"{metric}_interval"]
             cells.append(f"{100 * row[region][metric]:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
-        table.add_row(escape(row["display"]), *cells)
-    stderr_console.print(table)
-    gain = results["differences"]["st-atte - t-atte"]["affected"][metric]
-    stderr_console.print(
-        f"  ST-Atte − T-Atte on the affected pixels: {100 * gain['difference']:+.1f} points "
-        f"[{100 * gain['interval'][0]:+.1f}, {100 * gain['interval'][1]:+.1f}]; target met: "
-        f"{'yes' if results['verdict']['target_met'] else 'no'}; {summary.seconds / 60:.1f} min; "
-        f"report: {summary.report}/mechanism.md",
-        highlight=False,
+        rows.append([key, *cells])
+    shown.table(
+        f"mechanism check, {results['preset']}: {name} [%] and its 95 % interval, {results['eval_images']} eval images",
+        ("model", "affected pixels", "overall"),
+        rows,
     )
-    for note in summary.warnings:
-        stderr_console.print(f"[yellow]note:[/] {escape(note)}", highlight=False)
+    # the short names keep the table narrow; what each one is, one per line (the display names run to 46 characters)
+    shown.lines.extend(f"  {key}: {row['display']}" for key, row in results["rows"].items())
+    gain = results["differences"]["st-atte - t-atte"]["affected"][metric]
+    shown.line(
+        f"ST-Atte − T-Atte, affected pixels: {100 * gain['difference']:+.1f} points "
+        f"[{100 * gain['interval'][0]:+.1f}, {100 * gain['interval'][1]:+.1f}]; target met: "
+        f"{'yes' if results['verdict']['target_met'] else 'no'}"
+    )
+    shown.line(f"{summary.seconds / 60:.1f} min; report: {summary.report}/mechanism.md")
+    shown.warnings.extend(summary.warnings)
+    return shown

@@ -7,13 +7,13 @@ from typing import Annotated, Any
 import typer
 from pydantic import ValidationError
 from rich.markup import escape
-from rich.table import Table
 
 from data_schema.errors import pydantic_message
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import ParamsError, stage_config
 from pipeline.progress import stderr_console
+from pipeline.summary import Summary, jsonable
 
 
 class ConsoleLog:
@@ -177,6 +177,7 @@ def train(
         int | None, typer.Option(help="At most this many validation batches (tiny runs).")
     ] = None,
     progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
     """Train UNet, DeepLabV3, T-GRU, ST-GRU, T-Atte or ST-Atte on raw + sequences (+ registration) stores."""
@@ -227,31 +228,48 @@ def train(
         config = _replace(stage.TrainConfig, config, epochs=None)
     with stage_context(workers=1, progress=ConsoleLog(), progress_bar=progress_bar) as ctx:  # Lightning runs here
         summary = stage.run(config, ctx)
-    metric = summary.monitor
-    title = (
-        f"trained {summary.experiment} ({summary.preset}, seed {config.seed}) in {summary.seconds:.0f} s, "
-        f"{summary.steps} steps, {summary.epochs_run} epoch(s)"
-        f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}"
-    )
-    stderr_console.print(escape(title), highlight=False, soft_wrap=True)
-    table = Table()
-    for column in (
-        "best epoch",
-        "val loss",
-        "val mIoU [%]",
-        "val wIoU [%]",
-        *(k.split("/")[-1] for k in summary.best if "/iou/" in k),
-    ):
-        table.add_column(column)
+    if _first_process():  # under DDP every process returns here; one summary is enough
+        train_summary(summary, config.seed).emit(as_json)
+
+
+def _first_process() -> bool:
+    """Whether this is the first (or only) training process: Lightning's global rank, set when training starts."""
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    return int(getattr(rank_zero_only, "rank", 0)) == 0
+
+
+def train_summary(summary: Any, seed: int) -> Summary:
+    """The train summary (``stages.train.TrainSummary``): the run in the title, the best validation in a table."""
     best = summary.best
-    table.add_row(
-        str(summary.best_epoch),
-        f"{best.get('val/loss', float('nan')):.3f}",
-        f"{100 * best.get('val/miou', float('nan')):.1f}",
-        f"{100 * best.get('val/wiou', float('nan')):.1f}",
-        *(f"{100 * v:.1f}" for k, v in best.items() if "/iou/" in k),
+    classes = [k for k in best if "/iou/" in k]
+    shown = Summary(
+        {
+            "command": "train",
+            **jsonable(summary),
+            "seed": seed,
+            "best_checkpoint": f"{summary.out}/best.ckpt",
+            "dvclive": f"{summary.out}/dvclive",
+        }
     )
-    stderr_console.print(table)
-    stderr_console.print(
-        f"  best checkpoint by {metric}: {summary.out}/best.ckpt; metrics in {summary.out}/dvclive", highlight=False
+    shown.table(
+        f"trained {summary.experiment} ({summary.preset}, seed {seed}) in {summary.seconds:.0f} s, "
+        f"{summary.steps} steps, {summary.epochs_run} epoch(s)"
+        f"{' (stopped early)' if summary.stopped_early else ''} -> {summary.out}",
+        ("best epoch", "val loss", "val mIoU %", "val wIoU %", *(k.split("/")[-1] for k in classes)),
+        [
+            [
+                str(summary.best_epoch),
+                f"{best.get('val/loss', float('nan')):.3f}",
+                f"{100 * best.get('val/miou', float('nan')):.1f}",
+                f"{100 * best.get('val/wiou', float('nan')):.1f}",
+                *(f"{100 * best[k]:.1f}" for k in classes),
+            ]
+        ],
     )
+    if classes:
+        shown.line(f"{', '.join(k.split('/')[-1] for k in classes)}: validation IoU % of each class")
+    shown.line(f"best checkpoint (by {summary.monitor}): {summary.out}/best.ckpt")
+    shown.line(f"metrics per validation: {summary.out}/dvclive")
+    shown.warnings.extend(summary.warnings)
+    return shown

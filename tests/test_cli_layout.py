@@ -93,3 +93,39 @@ def test_labels_without_class_names_warn_and_replacing_a_store_names_what_is_los
     replaced = json.loads(again.stdout)["replaced"]
     assert replaced == {"path": "raw.zarr", "recordings": ["a", "b"], "dropped": ["b"]}
     assert ExtractConfig().inputs == []
+
+
+#: Tiny parameters for the whole default chain (3 recordings of 1 s at 128x96: one per split; a 2-step training).
+TINY_CHAIN = """
+simulate: {recordings: 3, duration: 1.0, width: 128, height: 96, label_every: 5}
+refine: {kiss_icp: {enabled: false}}
+sequences: {splits: {counts: {train: 1, val: 1, eval: 1}}}
+register: {sources: [refined]}
+train: {size: [64, 48], width: 0.0625, steps: 2, val_every_steps: 2, decay_steps: 2, batch_size: 2, threads: 1}
+"""
+
+
+def test_a_default_extract_then_a_default_train_preset_field(in_tmp):
+    """The issue's target: simulate, extract --preset field, then refine, sequences, register and train --preset field
+    with their defaults (tiny params) find each other's stores; the trained folder is where evaluate looks."""
+    Path("params.yaml").write_text(TINY_CHAIN)
+    for step in (
+        ["simulate", "--preset", "field"],
+        ["extract", "--preset", "field"],
+        ["refine"],
+        ["sequences"],
+        ["register"],
+        ["train", "--preset", "field", "--no-progress", "--json"],
+    ):
+        inline = ["--workers", "1"] if step[0] not in ("sequences", "train") else []
+        result = CliRunner().invoke(app, [*step, *inline])
+        assert result.exit_code == 0, (step, result.output)
+    assert sorted(p.name for p in Path("data/field").iterdir()) == [
+        "poses.zarr",
+        "raw.zarr",
+        "registration.zarr",
+        "sequences.zarr",
+    ]
+    trained = json.loads(result.stdout)
+    assert trained["out"] == "checkpoints/field/st-atte-random-refined/seed0"
+    assert (Path(trained["out"]) / "model.json").exists() and trained["steps"] == 2

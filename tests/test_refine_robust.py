@@ -237,3 +237,82 @@ def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tm
     for k in range(len(steps)):
         chained.append(chained[-1] @ E @ invert(steps[k]) @ invert(E))
     np.testing.assert_allclose(out.trajectories["refined"], np.stack(chained), atol=1e-9)
+
+
+def _isolated_frame_graph(twist_cov: np.ndarray | None) -> tuple[object, np.ndarray, np.ndarray]:
+    """A bumpy 9-frame drive with slipping wheels (5 % over-count) and exact gyro and RGB-D estimates, except that
+    both pairs of frame 4 fell back (no estimate), as on soil where the images of a frame fail: the graph the
+    refine stage builds for it (wheel covariances from the messages or the params, gyro and gap factors)."""
+    from data_schema.camera import Camera
+    from stages.refine.config import GraphConfig, ImuConfig
+    from stages.refine.factor_graph import GraphInput, optimise
+    from stages.refine.noise import gyro_rotation_sigma
+    from stages.refine.run import RecordingInput, _wheel_covariances
+
+    n, isolated = 9, 4
+    gt = base_trajectory(n, step=0.027)
+    wheel = slipping_wheel(gt, 1.05)
+    stamps = np.arange(n, dtype=np.int64) * 66_666_667
+    rec = RecordingInput("rec0", Camera(np.eye(3), 2, 2, np.eye(4)), stamps, wheel, gt, None)
+    if twist_cov is not None:  # one message per frame, as the simulator and a diff-drive controller publish them
+        rec.wheel_stamp_ns, rec.wheel_twist_cov = stamps, np.broadcast_to(twist_cov, (n, 6, 6)).copy()
+    config = RefineConfig()
+    wheel_cov, _ = _wheel_covariances(rec, config)
+    edges = [(i, i + 1) for i in range(n - 1)] + [(0, 6), (2, 8)]
+    use = np.array([isolated not in (i, j) or j - i > 1 for i, j in edges])
+    measured = np.stack([invert(gt[i]) @ gt[j] for i, j in edges])
+    tight = np.diag([np.radians(0.05) ** 2] * 3 + [0.0005**2] * 3)
+    steps = np.stack([invert(gt[k]) @ gt[k + 1] for k in range(n - 1)])
+    gyro_sigma = np.full(n - 1, gyro_rotation_sigma(1 / 15, ImuConfig()))
+    data = GraphInput(
+        n,
+        wheel,
+        wheel_cov,
+        steps[:, :3, :3].copy(),
+        gyro_sigma,
+        np.array(edges, np.int32),
+        measured,
+        np.stack([tight] * len(edges)),
+        use,
+    )
+    result = optimise(data, GraphConfig())
+    assert result.converged, result.message
+    return result, gt, wheel
+
+
+@pytest.mark.parametrize(
+    "twist_cov",
+    [np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4]), None],  # the simulator's planar odometry messages; params model
+    ids=["message covariance", "params"],
+)
+def test_a_frame_whose_pairs_all_fell_back_stays_within_the_wheel_noise(twist_cov: np.ndarray | None) -> None:
+    """Planar odometry publishes height, roll and pitch as unknown (1e6): taken as is, a frame without RGB-D
+    estimates floated in height between two nearly parallel along-track constraints (0.1-2.5 m outliers on the
+    simulated field). Every refined step must stay within 3 sigma of the wheel step's own noise model."""
+    from stages.refine.config import WheelNoise
+    from stages.refine.noise import wheel_covariance
+
+    result, gt, wheel = _isolated_frame_graph(twist_cov)
+    poses = result.poses  # type: ignore[attr-defined]  # GraphResult
+    assert abs(poses[4, 2, 3] - gt[4, 2, 3]) < 0.01  # was 1.17 m with the messages' unknown height taken as free
+    for k in range(len(gt) - 1):
+        error = invert(invert(gt[k]) @ gt[k + 1]) @ invert(poses[k]) @ poses[k + 1]
+        # the wheel step's own noise model (params): what the wheels alone would be trusted to
+        bound = 3 * np.sqrt(np.trace(wheel_covariance(invert(wheel[k]) @ wheel[k + 1], 1 / 15, WheelNoise())[3:, 3:]))
+        assert np.linalg.norm(error[:3, 3]) < bound < 0.1, (k, error[:3, 3], bound)
+
+
+def test_planar_motion_constrains_only_what_the_messages_leave_unknown() -> None:
+    from stages.refine.config import WheelNoise
+    from stages.refine.noise import with_planar_motion
+
+    step = make_pose(np.eye(3), [0.027, 0.0, 0.0])
+    noise = WheelNoise()
+    unknown = np.diag([1e3, 1e3, 1e-6, 1e-6, 1e-6, 1e3])  # planar odometry: roll, pitch, z unknown
+    fused = np.sqrt(np.diag(with_planar_motion(unknown, step, noise)))
+    tilt = np.radians(noise.rotation_floor_deg + noise.unobserved_rotation_per_m_deg * 0.027)
+    vertical = noise.translation_floor + noise.unobserved_translation_per_m * 0.027
+    np.testing.assert_allclose(fused[[0, 1, 5]], [tilt, tilt, vertical], rtol=1e-3)
+    np.testing.assert_allclose(fused[2:5], 1e-3, rtol=1e-3)  # observed axes kept
+    observed = np.diag([1e-8] * 6)  # 3-D odometry that does observe them keeps its own, tighter values
+    np.testing.assert_allclose(np.diag(with_planar_motion(observed, step, noise)), 1e-8, rtol=0.01)

@@ -63,18 +63,13 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     sync = noise.sync_error_s / dt if dt > 0 else 0.0
     along = noise.translation_floor + noise.translation_per_m * d + noise.translation_per_s * dt + sync * d
     lateral = noise.translation_floor + noise.lateral_ratio * (along - noise.translation_floor)
-    vertical = noise.translation_floor + noise.unobserved_translation_per_m * d
     yaw = (
         np.radians(noise.rotation_floor_deg)
         + (noise.rotation_fraction + sync) * angle
         + np.radians(noise.rotation_per_m_deg) * d
         + np.radians(noise.rotation_per_s_deg) * dt
     )
-    tilt = (
-        np.radians(noise.rotation_floor_deg)
-        + np.radians(noise.unobserved_rotation_per_m_deg) * d
-        + noise.rotation_fraction * angle
-    )
+    tilt, vertical = _planar_sigmas(d, angle, noise)
     sigma = np.array([tilt, tilt, yaw, along, lateral, vertical])
     # the along-track axis is the direction of travel where the robot moves, else base x
     axis = T_bi_bj[:3, 3] / d if d > 1e-6 else np.array([1.0, 0.0, 0.0])
@@ -82,6 +77,42 @@ def wheel_covariance(T_bi_bj: NDArray[np.float64], seconds: float, noise: WheelN
     cov = np.diag(sigma**2)
     cov[3:, 3:] = R_track @ cov[3:, 3:] @ R_track.T
     return cov
+
+
+def _planar_sigmas(distance: float, angle: float, noise: WheelNoise) -> tuple[float, float]:
+    """(roll/pitch rad, height m) sigmas of a ground robot's step: it stays on the ground, so these change only as
+    much as the terrain's bumps and tilt allow over the distance driven (``unobserved_*`` per metre, floored)."""
+    tilt = (
+        np.radians(noise.rotation_floor_deg)
+        + np.radians(noise.unobserved_rotation_per_m_deg) * distance
+        + noise.rotation_fraction * angle
+    )
+    vertical = noise.translation_floor + noise.unobserved_translation_per_m * distance
+    return float(tilt), float(vertical)
+
+
+def with_planar_motion(
+    cov: NDArray[np.float64], T_bi_bj: NDArray[np.float64], noise: WheelNoise
+) -> NDArray[np.float64]:
+    """A wheel step's covariance from the odometry messages, fused with the planar-motion constraint.
+
+    Planar odometry publishes height, roll and pitch as unknown (ROS: a variance of ~1e6), and taken as is such a
+    factor leaves them free: a frame whose RGB-D estimates all fell back then floats in height, pinned only by
+    two nearly parallel along-track constraints whose millimetre disagreement (slip, scale) lands it metres up
+    or down. The robot stays on the ground, which the messages do not say but the params model does: its
+    height and roll/pitch sigmas (``unobserved_*`` per metre, as in ``wheel_covariance``) are added as
+    information, so a message that does observe them (3-D odometry) keeps its own, tighter values.
+    """
+    d = float(np.linalg.norm(T_bi_bj[:3, 3]))
+    angle = float(Rotation.from_matrix(T_bi_bj[:3, :3]).magnitude())
+    tilt, vertical = _planar_sigmas(d, angle, noise)
+    planar = np.zeros((6, 6))
+    planar[0, 0] = planar[1, 1] = 1.0 / tilt**2 if tilt > 0 else 0.0
+    planar[5, 5] = 1.0 / vertical**2 if vertical > 0 else 0.0
+    sym = 0.5 * (cov + cov.T)
+    info = np.linalg.inv(sym) + planar
+    fused = np.linalg.inv(info)
+    return np.asarray(0.5 * (fused + fused.T), dtype=np.float64)
 
 
 def covariance_from_twist(

@@ -33,7 +33,14 @@ from stages.refine.errors import RefineError
 from stages.refine.factor_graph import GraphInput, chained_start, optimise
 from stages.refine.imu import GyroTrack, camera_rotation, integrate_gyro
 from stages.refine.kiss import KissJob, KissResult, run_kiss_icp
-from stages.refine.noise import covariance_from_twist, gyro_rotation_sigma, to_base, to_camera, wheel_covariance
+from stages.refine.noise import (
+    covariance_from_twist,
+    gyro_rotation_sigma,
+    to_base,
+    to_camera,
+    wheel_covariance,
+    with_planar_motion,
+)
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
 from stages.refine.quality import (
     FALLBACK_INPUT,
@@ -370,7 +377,8 @@ def _wheel_covariances(rec: RecordingInput, config: RefineConfig) -> tuple[NDArr
             sample = int(np.clip(np.searchsorted(rec.wheel_stamp_ns, mid), 0, len(rec.wheel_stamp_ns) - 1))  # type: ignore[arg-type]
             measured = covariance_from_twist(rec.wheel_twist_cov[sample], dt, period)  # type: ignore[index]
             if measured is not None:  # the floor keeps an exactly-zero axis of a message from locking the graph
-                cov[k] = measured + floor
+                # planar odometry leaves height, roll and pitch unknown: the robot stays on the ground
+                cov[k] = with_planar_motion(measured + floor, step, config.wheel_noise)
     return cov, source
 
 

@@ -192,7 +192,8 @@ class Summary:
         for text in self.lines:
             console.print(escape(text), highlight=False, soft_wrap=True)
         for note in self.warnings:
-            console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=True)
+            # wrapped at spaces to the width (a warning is prose; soft_wrap would run it past 80 columns)
+            console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=False)
 
 
 __all__ = ["Summary", "SummaryTable", "abbreviate_middle", "fit_table", "jsonable", "stdout_console"]

@@ -20,12 +20,10 @@ from pipeline.cli import app
 
 
 def fits(out: str, words: list[str], width: int = 80) -> None:
-    """Every line within ``width`` columns, and each of ``words`` whole on one line somewhere.
-
-    Warnings are the stage's own sentences, printed unwrapped by ``Summary.emit`` (the terminal wraps them).
-    """
+    """Every line within ``width`` columns (warnings included: ``Summary.emit`` wraps them at spaces), and each of
+    ``words`` whole on one line somewhere."""
     assert out.strip(), "nothing on stdout"
-    assert max(len(line) for line in out.splitlines() if not line.startswith("warning:")) <= width, out
+    assert max(len(line) for line in out.splitlines()) <= width, out
     for word in words:
         assert re.search(rf"(?<![\w/.-]){re.escape(word)}(?![\w/-])", out), (word, out)
 

@@ -316,3 +316,23 @@ def test_planar_motion_constrains_only_what_the_messages_leave_unknown() -> None
     np.testing.assert_allclose(fused[2:5], 1e-3, rtol=1e-3)  # observed axes kept
     observed = np.diag([1e-8] * 6)  # 3-D odometry that does observe them keeps its own, tighter values
     np.testing.assert_allclose(np.diag(with_planar_motion(observed, step, noise)), 1e-8, rtol=0.01)
+
+
+def test_a_frame_without_depth_keeps_the_wheel_height_with_planar_odometry_messages(
+    tmp_path: Path, recording: dict
+) -> None:
+    """End to end: frame 3 has no depth (both its pairs fall back, status 'input') and the odometry messages mark
+    height, roll and pitch unknown, as planar odometry does; the refined frame 3 stays within the wheel noise of
+    its neighbours instead of floating."""
+    depth = recording["depth"].copy()
+    depth[3] = 0
+    raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], depth, recording["wheel"], recording["gt"])
+    _with_twist_covariance(raw, np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4]))
+    out = _refine(tmp_path, raw)
+    assert out.noise_source == "message covariance"
+    refined, gt = out.trajectories["refined"], recording["gt"]
+    consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
+    assert set(out.edges[consecutive & (out.status != REFINED), 0]) >= {2, 3}
+    noise = RefineConfig().wheel_noise  # one wheel step's height sigma (~4 mm): was 13 mm off, 0.4 mm now
+    sigma = noise.translation_floor + noise.unobserved_translation_per_m * np.linalg.norm(gt[3, :3, 3] - gt[2, :3, 3])
+    assert abs(refined[3, 2, 3] - gt[3, 2, 3]) < sigma, refined[:, 2, 3] - gt[:, 2, 3]

@@ -5,7 +5,9 @@ One node per frame: the base pose ``X_k = T_odom_base_k``. Factors (all ``Betwee
 
 - an anchor on the first node at the first wheel pose (the trajectory stays in the odom frame);
 - wheel odometry between consecutive frames, with its own noise model (the messages' covariance where
-  meaningful, else params);
+  meaningful, else params) in all six axes: height, roll and pitch, which planar odometry messages mark
+  unknown, get the params model's planar-motion sigmas (``noise.with_planar_motion``), so a frame whose
+  RGB-D estimates all fell back follows the wheels instead of floating;
 - the gyro's rotation between consecutive frames (translation left free by a huge sigma), under the same
   robust kernel (a biased or saturated gyro must not override consistent images);
 - every RGB-D estimate that passed the pre-filter, consecutive and gap pairs, with its information matrix

@@ -172,6 +172,7 @@ def _explain(
 ) -> str:
     """One clause per problem: a flag's names the flag as typed, a params key's the key and the file."""
     problems = []
+    in_file = False  # a problem in the params file: the advice may be to remove the key
     for error in exc.errors():
         message = pydantic_message(error)
         loc = tuple(error["loc"])
@@ -180,6 +181,7 @@ def _explain(
             flags_typed = [f"{cli[k]} {_as_typed(given[k])}" for k in cli]
             origin = ", ".join(([str(path)] if from_file else []) + flags_typed) or "the defaults"
             problems.append(f"{section} parameters (from {origin}): {message}")
+            in_file = in_file or bool(from_file)
             continue
         top = str(loc[0])
         if top in cli:  # a flag: named as typed
@@ -188,6 +190,7 @@ def _explain(
             problems.append(f"{cli[top]}{f' (item {inner})' if inner else ''}: {message}{typed}")
             continue
         origin = str(path) if top in from_file else f"{path} (not set)"
+        in_file = in_file or top in from_file
         if error["type"] == "extra_forbidden":
             parent = "".join(f"{p}." for p in loc[:-1])
             guess = _did_you_mean(str(loc[-1]), _fields_at(model, loc[:-1]), prefix=f"{section}.{parent}")
@@ -196,7 +199,7 @@ def _explain(
             problems.append(f"'{section}.{key}' in {origin}: {message}")
         else:
             problems.append(f"'{section}.{key}' in {origin}: {message} (got {error.get('input')!r})")
-    advice = "Fix the value or remove the key." if from_file else "Fix the value."
+    advice = "Fix the value or remove the key." if in_file else "Fix the value."
     return "invalid parameters: " + "; ".join(problems) + ". " + advice
 
 

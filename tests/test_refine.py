@@ -395,7 +395,9 @@ def test_cli_refine(tmp_path: Path, recording: dict) -> None:
     wrong = runner.invoke(
         app, ["refine", "--raw", str(raw), "--method", "sift", "--params", str(params), "--workers", "1"]
     )
-    assert wrong.exit_code == 2 and "refine.method" in wrong.output
+    # the flag typed is named (not the params key), and the advice does not ask to remove a key from the file
+    assert wrong.exit_code == 2 and "--method: 'sift' is not one of" in wrong.output
+    assert "remove the key" not in wrong.output
 
 
 # ------------------------------------------------------------------------------------------ units

@@ -60,11 +60,17 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
         "data/field/raw.zarr": str(raw),
         "data/field/sequences.zarr": str(seqs),
         "data/field/registration.zarr": str(reg),
+        "data/field/poses.zarr": str(poses),
     }
-    for name in ("xarray", "torch", "typed", "xarray-registration"):
+    for name in ("xarray", "torch", "typed", "xarray-registration", "xarray-poses-sequences"):
         code = _example(name)
         for old, new in paths.items():
-            needed = {"xarray": ["raw"], "torch": ["raw", "sequences", "registration"], "typed": ["raw", "sequences"]}
+            needed = {
+                "xarray": ["raw"],
+                "torch": ["raw", "sequences", "registration"],
+                "typed": ["raw", "sequences"],
+                "xarray-poses-sequences": ["poses", "sequences"],
+            }
             assert old in code or not any(f"/{store}.zarr" in old for store in needed.get(name, ["registration"]))
             code = code.replace(old, new)
         exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
@@ -76,3 +82,5 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
     assert printed[2].startswith("320 240 ['background', 'crop', 'weed'] ['train', 'val', 'eval']"), printed[2]
     # decoded by xarray itself: float64 px, the fixed-point step of 320x240 (1/64 px) in .encoding, NaN = invalid
     assert printed[3] == "float64 0.015625 (240, 320, 2) True True", printed[3]
+    # 15 frames, 14 consecutive pairs all refined (the helper's poses), 5-frame samples ending on labelled frames
+    assert printed[4].startswith("(15, 3) 14 14 field_0000_000 5 ("), printed[4]

@@ -43,7 +43,13 @@ def friendly_errors(command: F) -> F:
             # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
             stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_USER_ERROR) from None
-        except (click.exceptions.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+        except (
+            typer.Exit,
+            typer.Abort,
+            click.exceptions.Exit,
+            click.exceptions.ClickException,
+            click.exceptions.Abort,
+        ):
             raise  # typer/click's own exits and usage errors (click's Exit is a RuntimeError)
         except Exception:  # anything else is a croptrail bug: the traceback, a request to report it, exit 1
             traceback.print_exc()

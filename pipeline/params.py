@@ -184,6 +184,10 @@ def _explain(
             in_file = in_file or bool(from_file)
             continue
         top = str(loc[0])
+        if error["type"] == "extra_forbidden" and top in cli:  # no flag sets an unknown key: a caller's override
+            guess = _did_you_mean(str(loc[-1]), _fields_at(model, loc[:-1]), prefix=f"{section}.")
+            problems.append(f"unknown key '{section}.{key}' (given as {cli[top]}){guess}")
+            continue
         if top in cli:  # a flag: named as typed
             inner = key[len(top) + 1 :]
             typed = "" if error["type"] in _OWN_MESSAGES else f" (got {_as_typed(error.get('input'))})"

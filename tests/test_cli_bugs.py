@@ -44,3 +44,14 @@ def test_a_croptrail_error_is_one_paragraph_and_exit_2(tmp_path: Path, monkeypat
     assert code == 2, output
     assert "error: raw.zarr holds no recording; run extract" in " ".join(output.split())
     assert "Traceback" not in output and "this is a bug" not in output
+
+
+@pytest.mark.parametrize("code", [0, 3])
+def test_a_typer_exit_inside_a_command_is_its_exit_code_not_a_bug(
+    code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import typer
+
+    exit_code, output = _sequences(tmp_path, monkeypatch, typer.Exit(code))  # typer's Exit is not click's
+    assert exit_code == code, output
+    assert "this is a bug" not in output and "Traceback" not in output

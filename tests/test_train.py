@@ -238,7 +238,7 @@ def test_unknown_spacing_and_split(stores: dict[str, Path], tmp_path: Path) -> N
     ("overrides", "message"),
     [
         ({"size": [100, 96]}, "multiples of 16"),
-        ({"model": "resnet"}, "train.model"),
+        ({"model": "resnet"}, "--model: 'resnet' is not one of"),
         ({"experiment": "unet-random", "model": "st-gru"}, "give one or the other"),
         ({"epochs": 2, "val_every": 3}, "no validation would run"),
         ({"steps": 10, "val_every_steps": 11}, "no validation would run"),

@@ -20,10 +20,11 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProgressBar
 
+from data_schema.atomic import output_lock
 from data_schema.store import software_version
 from models.base import count_parameters
 from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
-from stages.runtime import NullProgress, StageContext
+from stages.runtime import NullProgress, Progress, StageContext
 from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
 from stages.train.curves import plot_curves
@@ -85,6 +86,23 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
         progress = NullProgress()
     for note in inputs.warnings:
         progress.log(f"warning: {note}")
+    # The first process holds --out's lock (.NAME.lock beside it) from preparing the folder to model.json: a
+    # second run on the same folder gets OutputLockedError naming this one; a killed run's lock is taken over.
+    with output_lock(config.out_dir) if first else contextlib.nullcontext():
+        return _fit(config, inputs, world, batches, first, progress, progress_bar, started)
+
+
+def _fit(
+    config: TrainConfig,
+    inputs: TrainingInputs,
+    world: int,
+    batches: int,
+    first: bool,
+    progress: Progress,
+    progress_bar: bool,
+    started: float,
+) -> TrainSummary:
+    """:func:`run` after the checks: prepare ``--out``, fit, write model.json and the curves."""
     out = config.out_dir
     if first:
         resume_from = prepare_out_dir(out, config.resume)

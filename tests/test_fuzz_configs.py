@@ -200,6 +200,8 @@ def runs_or_refuses(stage: Callable[[Any], Any], config: Any, out: Path) -> None
 # -------------------------------------------------------------------------------------------------- tests
 
 
+# .example() draws outside @given on purpose: this checks the strategies themselves, not the stages
+@pytest.mark.filterwarnings("ignore::hypothesis.errors.NonInteractiveExampleWarning")
 def test_strategies_cover_every_field_and_respect_the_bounds() -> None:
     """The generic strategy knows every field of both configs (a new field with an odd type fails here)."""
     for model, caps, paths in (

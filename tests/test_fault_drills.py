@@ -1,4 +1,5 @@
-"""Fault drills, tiny (issue 16 item 5, issue 17 item 8): kill -9 during extract, Ctrl-C during extract, a full disk.
+"""Fault drills, tiny (issue 16 item 5, issue 17 item 8): kill -9 during extract, Ctrl-C during extract, a full disk,
+train's output lock (a second run refused, a killed run's lock taken over) and kill -9 during train, then --resume.
 
 The full drills (20 kill points per stage, 20 SIGINTs) are ``benchmarks/drill_kill.py`` and
 ``benchmarks/drill_sigint.py``; these are their smallest versions, in the suite.
@@ -6,6 +7,7 @@ The full drills (20 kill points per stage, 20 SIGINTs) are ``benchmarks/drill_ki
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import signal
@@ -17,11 +19,15 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import snapshot, write_raw
+from train_helpers import build_stores, tiny_config
 
 from data_schema import open_store
 from data_schema.atomic import lock_path
-from data_schema.errors import DiskFullError
+from data_schema.errors import DiskFullError, OutputLockedError
+from models.trained import LAST
+from stages.train import run as train
 
 #: the installed entry point, as a user runs it (under `python -m pipeline.cli` the exit status after Ctrl-C is
 #: sometimes -2 instead of 130, not understood yet: see the report of issue 17 item 8)
@@ -120,3 +126,64 @@ def test_a_full_disk_is_a_clear_error_and_leaves_the_old_store(small_disk: Path)
     assert "no space left on device" in message.lower() and str(out) in message and "as it was" in message
     assert snapshot(out) == before
     assert _leftovers(small_disk) == []
+
+
+# --------------------------------------------------------------------------------------------- train's lock
+
+
+@pytest.fixture(scope="module")
+def train_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return build_stores(tmp_path_factory.mktemp("drill-train-stores"))
+
+
+def _hold_lock(out: Path) -> subprocess.Popen[str]:
+    """Another process that holds ``out``'s output lock until it is killed."""
+    hold = (
+        "import sys, time; from data_schema.atomic import output_lock; "
+        "lock = output_lock(sys.argv[1]); lock.__enter__(); print('held', flush=True); time.sleep(300)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_train_refuses_an_out_that_another_run_holds_and_takes_over_a_killed_runs_lock(
+    train_stores: dict[str, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    out = tmp_path / "unet"
+    holder = _hold_lock(out)
+    try:
+        with pytest.raises(OutputLockedError, match=rf"{out}.*pid {holder.pid} on .*holds the lock"):
+            train(tiny_config(train_stores, out, "unet-random"))
+        assert not out.exists()  # refused before anything was written
+    finally:
+        holder.kill()  # kill -9: its lock file stays, naming a dead process
+        holder.wait()
+    assert lock_path(out).exists()
+    with caplog.at_level(logging.WARNING, logger="croptrail.outputs"):
+        summary = train(tiny_config(train_stores, out, "unet-random"))
+    assert summary.steps > 0 and (out / "model.json").exists()
+    assert f"took over the stale lock {lock_path(out)} of pid {holder.pid}" in caplog.text
+    assert _leftovers(tmp_path) == []  # the lock is gone after the run
+
+
+def test_kill_9_during_train_then_resume(train_stores: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "unet"
+    args = ["train", "--model", "unet", "--spacing", "random", "--raw", str(train_stores["raw"])]
+    args += ["--sequences", str(train_stores["sequences"]), "--out", str(out), "--size", "64x48", "--width", "0.0625"]
+    args += ["--steps", "1000", "--val-every-steps", "2", "--batch-size", "2", "--threads", "1", "--no-progress"]
+    proc = subprocess.Popen(
+        [*CROPTRAIL, *args], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and not (out / LAST).exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert proc.poll() is None, proc.communicate()[1][-2000:]
+    os.killpg(proc.pid, signal.SIGKILL)  # the run and its workers, mid-training
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL and lock_path(out).exists() and not (out / "model.json").exists()
+    step = int(torch.load(out / LAST, map_location="cpu", weights_only=True)["global_step"])  # saved atomically
+    summary = train(tiny_config(train_stores, out, "unet-random", epochs=None, steps=step + 2, resume=True))
+    assert summary.resumed and summary.steps == step + 2
+    assert (out / "model.json").exists() and _leftovers(tmp_path) == []

@@ -78,7 +78,9 @@ def make_executor(
         yield InlineExecutor()
         return
     context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=quiet_worker) as pool:
+    with ProcessPoolExecutor(
+        max_workers=n, mp_context=context, initializer=quiet_worker, initargs=(os.getpid(),)
+    ) as pool:
         try:
             yield pool
         except BaseException as exc:

@@ -31,6 +31,7 @@ from rich.markup import escape
 
 from data_schema.atomic import AbortedWrite, sweep_abandoned, take_aborted
 from pipeline.progress import stderr_console
+from stages.runtime import exit_with
 
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 _PR_SET_PDEATHSIG = 1
@@ -117,10 +118,14 @@ def guarded() -> Iterator[None]:
         outputs.propagate = True
 
 
-def quiet_worker() -> None:
+def quiet_worker(main_pid: int | None = None) -> None:
     """Initializer of the executor's worker processes: ignore Ctrl-C (the main process stops the workers) and
-    die with the parent, so that no worker writes on after its command was killed."""
+    die with the parent and with the command's main process ``main_pid`` (a forkserver worker's parent is the
+    forkserver, which a ``kill -9`` of the command does not end), so that no worker writes on after its command
+    was killed."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if main_pid is not None:
+        exit_with(main_pid)
     if sys.platform.startswith("linux"):
         with suppress(OSError, AttributeError):  # no prctl: workers then finish their task after a kill -9
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)

@@ -9,6 +9,9 @@ fan work out over the executor.
 
 from __future__ import annotations
 
+import os
+import threading
+import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor, Future, as_completed
 from dataclasses import dataclass
@@ -82,6 +85,26 @@ class StageContext:
     def inline(cls, progress: Progress | None = None, *, device: str = "auto") -> StageContext:
         """Everything in this process, in turn, silently: library use, tests, debugging and profiling."""
         return cls(InlineExecutor(), progress or NullProgress(), workers=1, device=device)
+
+
+def exit_with(main_pid: int, poll_s: float = 1.0) -> None:
+    """In a helper process (a pool worker, a multiprocessing manager): end this process soon after ``main_pid``
+    is gone. A ``kill -9`` of a command reaches only its main process; forkserver children are not its children
+    (``PR_SET_PDEATHSIG`` watches the forkserver, which lives on), so without this they would idle, or write
+    into a temporary the next run's recovery has removed, forever. A daemon thread polls the pid (a reused pid
+    within one poll is not a practical risk)."""
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            try:
+                os.kill(main_pid, 0)
+            except ProcessLookupError:
+                os._exit(70)  # EX_SOFTWARE; no clean-up to run: the command that owned the work is gone
+            except PermissionError:  # the pid now belongs to another user's process: ours is gone
+                os._exit(70)
+
+    threading.Thread(target=watch, name=f"exit-with-{main_pid}", daemon=True).start()
 
 
 def map_ordered(

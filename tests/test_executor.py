@@ -198,3 +198,47 @@ def test_malformed_scheduler_address_is_a_clear_error():
         make_executor(scheduler="not-an-address", connect_timeout=1.0),
     ):
         pass
+
+
+def test_pool_workers_end_soon_after_a_kill_9_of_the_main_process(tmp_path) -> None:
+    """A forkserver worker's parent is the forkserver, not the command: without ``exit_with`` the workers (and the
+    forkserver) of a ``kill -9``-ed command idled forever."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "main.py"
+    script.write_text(
+        "import os, time\n"
+        "from pipeline.executor import make_executor\n"
+        "if __name__ == '__main__':\n"
+        "    with make_executor(None, 2) as pool:\n"
+        "        futures = [pool.submit(os.getpid) for _ in range(8)]\n"
+        "        print(' '.join(str(p) for p in sorted({f.result() for f in futures})), flush=True)\n"
+        "        time.sleep(60)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    main = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert main.stdout is not None
+        workers = [int(p) for p in main.stdout.readline().split()]
+        assert workers and main.pid not in workers
+        main.send_signal(signal.SIGKILL)
+        main.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        alive = workers
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [p for p in workers if os.path.exists(f"/proc/{p}") and "Z" not in _state(p)]
+        assert not alive, f"workers {alive} outlived their killed command"
+    finally:
+        main.kill()
+
+
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"

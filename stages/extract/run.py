@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 from queue import Empty
 from typing import Any
@@ -25,6 +27,7 @@ from stages.runtime import (
     NullProgress,
     ProgressTask,
     StageContext,
+    exit_with,
     map_ordered,
     preset_bags,
     preset_store,
@@ -239,7 +242,10 @@ def _in_local_pool(
     """Jobs in the local process pool; each reports the frames of every shard it writes through a manager queue."""
     # forkserver, not fork: a forked manager would inherit the main process's descriptors (the pool's liveness pipe)
     # and keep the workers of a killed run alive, writing on
-    with multiprocessing.get_context("forkserver").Manager() as manager:
+    # and the manager ends with the main process (exit_with): a kill -9 of the command must not leave it idling
+    manager = SyncManager(ctx=multiprocessing.get_context("forkserver"))
+    manager.start(initializer=exit_with, initargs=(os.getpid(),))
+    with manager:
         queue = manager.Queue()
         futures = {ctx.executor.submit(_extract_reporting, job, k, queue): k for k, job in enumerate(jobs)}
         results: list[RecordingSummary | None] = [None] * len(jobs)

@@ -23,7 +23,8 @@ and closed by anything else (closing any descriptor of it drops a POSIX lock).
 - every other ``.X.tmp-*`` / ``.X.old-*`` is removed when it is abandoned: its marker names a process on
   this host that is no longer running; or it has no marker and either the lock was taken over from a dead
   holder or it is older than :data:`STALE_UNMARKED_S` (a writer of an older croptrail). A temporary whose
-  marker names a running process, or another host, is kept. ``.old-`` siblings while ``X`` exists are
+  marker names a running process, or another host, is kept. ``.old-`` siblings while ``X`` exists, and
+  every ``.X.del-*`` (an old output renamed for its delete, which a kill cut short: never restored), are
   left-overs of an interrupted delete and removed.
 
 Each thing cleaned or kept is one ``logging`` warning on the ``croptrail.outputs`` logger (the CLI prints
@@ -361,8 +362,9 @@ def _remove(path: Path) -> None:
 
 
 def _siblings(dest: Path) -> tuple[list[Path], list[Path], list[Path]]:
-    """(temporaries, old outputs, markers) of ``dest`` in its folder."""
-    pattern = re.compile(rf"^\.{re.escape(dest.name)}\.(tmp|old)-[0-9a-f]{{8}}({re.escape(MARKER_SUFFIX)})?$")
+    """(temporaries, old outputs, markers) of ``dest`` in its folder; a ``.del-`` (an old output whose delete
+    began) counts as an old output that is never restored."""
+    pattern = re.compile(rf"^\.{re.escape(dest.name)}\.(tmp|old|del)-[0-9a-f]{{8}}({re.escape(MARKER_SUFFIX)})?$")
     tmps: list[Path] = []
     olds: list[Path] = []
     markers: list[Path] = []
@@ -379,6 +381,10 @@ def _siblings(dest: Path) -> tuple[list[Path], list[Path], list[Path]]:
     return tmps, olds, markers
 
 
+def _restorable(old: Path) -> bool:
+    return ".old-" in old.name
+
+
 def recover(dest: str | os.PathLike[str], *, stale_lock: bool = False) -> list[str]:
     """Restore a missing ``dest`` from its ``.old-`` and remove its abandoned temporaries (module docstring).
 
@@ -388,14 +394,15 @@ def recover(dest: str | os.PathLike[str], *, stale_lock: bool = False) -> list[s
     path = Path(dest)
     notes: list[str] = []
     tmps, olds, markers = _siblings(path)
-    if olds and not os.path.lexists(path):
-        newest = max(olds, key=lambda p: p.stat().st_mtime)
+    restorable = [old for old in olds if _restorable(old)]
+    if restorable and not os.path.lexists(path):
+        newest = max(restorable, key=lambda p: p.stat().st_mtime)
         os.replace(newest, path)
         olds.remove(newest)
         notes.append(
             f"restored {path} from {newest.name}: a run stopped between moving the old output aside and the new one in"
         )
-    for old in olds:  # dest exists: left-overs of a delete that did not finish
+    for old in olds:  # dest exists (or only .del- remain): left-overs of a delete that did not finish
         size = _size(old)
         _remove(old)
         notes.append(f"removed {old} ({_human(size)}), the remains of an old output whose delete was interrupted")
@@ -498,7 +505,7 @@ def _write(
     dest.parent.mkdir(parents=True, exist_ok=True)
     held = _acquire(dest)
     tmp: Path | None = None
-    interrupted = False
+    interrupted = committed = False
     try:
         if recover(dest, stale_lock=held.previous is not None) and refuse is not None:
             refuse(dest)  # a restored .old- is an output like any other
@@ -507,6 +514,7 @@ def _write(
             yield tmp
             with signals_deferred():
                 commit(tmp, dest)
+                committed = True  # a signal held during the commit arrives on leaving this block: X is the new one
                 _marker(tmp).unlink(missing_ok=True)
                 _ACTIVE.discard(tmp)
         except OSError as exc:
@@ -525,7 +533,7 @@ def _write(
             if tmp is not None:
                 kept = os.path.lexists(dest)
                 _discard(tmp)
-                if interrupted:
+                if interrupted and not committed:
                     _ABORTED.append(AbortedWrite(dest, tmp, kept))
             _release(held)
 
@@ -554,11 +562,16 @@ def replace_directory(tmp: Path, dest: Path) -> None:
     """Move a finished directory over ``dest``: the old one is renamed aside first and deleted last, so
     at every instant ``dest`` is either the complete old output or the complete new one, except between
     the two renames, where a crash leaves ``.<name>.old-<hex>`` that the next write of ``dest`` restores."""
-    old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+    hex8 = uuid.uuid4().hex[:8]
+    old = dest.with_name(f".{dest.name}.old-{hex8}")
     if os.path.lexists(dest):
         os.replace(dest, old)
     os.replace(tmp, dest)
-    shutil.rmtree(old, ignore_errors=True)
+    if os.path.lexists(old):
+        # renamed before the delete: a delete cut short (kill -9) must never be restored as the output
+        doomed = dest.with_name(f".{dest.name}.del-{hex8}")
+        os.replace(old, doomed)
+        shutil.rmtree(doomed, ignore_errors=True)
 
 
 @contextmanager

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import contextmanager
@@ -78,6 +79,7 @@ def make_executor(
         yield InlineExecutor()
         return
     context = multiprocessing.get_context("forkserver")
+    _start_forkserver_deaf_to_ctrl_c()
     with ProcessPoolExecutor(
         max_workers=n, mp_context=context, initializer=quiet_worker, initargs=(os.getpid(),)
     ) as pool:
@@ -87,6 +89,19 @@ def make_executor(
             if not isinstance(exc, Exception):  # Ctrl-C / SIGTERM: stop the workers rather than wait for their tasks
                 _stop_workers(pool)
             raise
+
+
+def _start_forkserver_deaf_to_ctrl_c() -> None:
+    """Start the forkserver with SIGINT blocked: the mask survives its exec and every fork, so a Ctrl-C sent to the
+    whole process group while it (a fresh interpreter) or a worker or manager forked from it is still starting
+    cannot print a KeyboardInterrupt traceback from there; the main process stops them (SIGTERM, not blocked)."""
+    from multiprocessing import forkserver
+
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -202,6 +203,22 @@ def test_a_missing_output_is_restored_from_its_old_copy(tmp_path: Path, caplog: 
     with atomic_directory(dest) as tmp:
         (tmp / "new.txt").write_text("new")
     assert not partial.exists() and (dest / "new.txt").exists()
+
+
+def test_an_old_output_whose_delete_began_is_never_restored(tmp_path: Path) -> None:
+    """replace_directory renames the old output to .del- before deleting it: a kill -9 during that delete leaves
+    a partial tree that must not come back as the output (even when the user then removed the output)."""
+    dest = _old_output(tmp_path)
+    with atomic_directory(dest) as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.")] == []  # nothing left by a full delete
+    doomed = tmp_path / ".out.del-0a1b2c3d"
+    doomed.mkdir()
+    (doomed / "half.txt").write_text("half of an old store")
+    shutil.rmtree(dest)  # the user removed the output
+    notes = recover(dest)
+    assert not dest.exists() and not doomed.exists()
+    assert len(notes) == 1 and "removed" in notes[0] and "restored" not in notes[0]
 
 
 def test_a_stale_lock_is_taken_over_with_a_notice(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:

@@ -81,7 +81,7 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
     check_budget(config, batches)
     # Under DDP every process runs this function (Lightning's launcher re-runs the command; torchrun and SLURM
     # start them all): only the first prepares the folder, logs and writes; the others train and validate.
-    first = launch_rank() == 0
+    first = world == 1 or launch_rank() == 0  # one process (a SLURM array task, a stray RANK): it writes
     if not first:
         progress = NullProgress()
     for note in inputs.warnings:

@@ -3,6 +3,9 @@
 Stores are written atomically: everything goes to a temporary sibling directory, which is validated
 against the spec and only then renamed over the destination, so a killed or failed run leaves the
 previous output intact. Readers validate kind, version and array layout before handing out data.
+A store can also live at an fsspec URL (``s3://``, ``gs://``, ``memory://``; ``data_schema.location``): there
+the temporary is a sibling prefix and a commit marker written last replaces the rename
+(``data_schema.remote``), and readers refuse a remote store without it.
 
 Validation reads every group's and array's metadata, so it is done once per store and process:
 :func:`open_store` keeps the validated :class:`Store` and hands it out again while the store's metadata
@@ -29,6 +32,8 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from data_schema.atomic import atomic_directory
 from data_schema.attrs import AttrsModel, as_attrs, jsonable
 from data_schema.errors import StoreError
+from data_schema.location import is_remote, normalize
+from data_schema.remote import atomic_prefix, read_commit, require_committed
 from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
 
 #: Frames per shard file for image-like arrays (one frame per chunk). ~30 keeps DVC's file count low
@@ -84,6 +89,9 @@ class Store:
     root: zarr.Group
     spec: StoreSpec
     groups: dict[str, zarr.Group]
+    #: a remote store's commit record (``data_schema.remote``: its ``commit`` id changes with every write); None
+    #: on local disk. A long reader that must not overlap a rewrite compares it with ``remote.read_commit`` after.
+    commit: dict[str, Any] | None = None
 
     @property
     def kind(self) -> str:
@@ -115,14 +123,16 @@ class StoreWriter:
 
     def __init__(
         self,
-        tmp_path: Path,
+        tmp_path: str,
         spec: StoreSpec,
         provenance: Mapping[str, Any],
         root_attrs: Mapping[str, Any] | AttrsModel,
     ):
         self.spec = spec
+        #: where the store is being written: a local path, or the URL of its temporary prefix (a plain string, so
+        #: that worker jobs can carry it and ``attach`` to it)
         self.tmp_path = tmp_path
-        self.root = zarr.open_group(str(tmp_path), mode="w", zarr_format=3)
+        self.root = zarr.open_group(tmp_path, mode="w", zarr_format=3)
         meta = {
             "schema": spec.kind,
             "version": spec.version,
@@ -140,8 +150,8 @@ class StoreWriter:
         """
         writer = cls.__new__(cls)
         writer.spec = spec_for(kind)
-        writer.tmp_path = Path(tmp_path)
-        writer.root = zarr.open_group(str(tmp_path), mode="r+", zarr_format=3)
+        writer.tmp_path = normalize(tmp_path)
+        writer.root = zarr.open_group(writer.tmp_path, mode="r+", zarr_format=3)
         return writer
 
     def set_root_attrs(self, attrs: AttrsModel) -> None:
@@ -249,14 +259,16 @@ def create_store(
     """Write a store atomically: build it under a temporary name, validate it, then rename it into place.
 
     An existing *croptrail* store at ``path`` is replaced only after the new one validated; any other
-    existing path is refused, so that a typo cannot delete a user's directory.
+    existing path is refused, so that a typo cannot delete a user's directory. At a remote URL the temporary
+    is a sibling prefix committed by a marker written last (``data_schema.remote``).
     """
     spec = spec_for(kind)
-    dest = Path(path)
+    where = normalize(path)
 
-    def refuse(dest: Path) -> None:
+    def refuse(dest: str | Path) -> None:
+        dest = str(dest)
         existing = _existing_kind(dest)
-        if dest.exists() and existing is None:
+        if existing is None and _exists(dest):
             raise StoreError(
                 f"refusing to write a {kind} store to {dest}: the path exists and is not a croptrail store. "
                 "Choose another output path or remove it yourself."
@@ -267,18 +279,35 @@ def create_store(
                 f"`{WRITER_STAGE.get(existing, existing)}`. Choose another output path."
             )
 
-    with atomic_directory(dest, refuse=refuse) as tmp:
-        writer = StoreWriter(tmp, spec, provenance or {}, root_attrs or {})
+    if is_remote(where):
+        with atomic_prefix(where, refuse=refuse) as tmp_url:
+            writer = StoreWriter(tmp_url, spec, provenance or {}, root_attrs or {})
+            yield writer
+            _validate_root(zarr.open_group(tmp_url, mode="r"), spec, where=f"{where} (being written)")
+        return
+    with atomic_directory(where, refuse=refuse) as tmp:
+        writer = StoreWriter(str(tmp), spec, provenance or {}, root_attrs or {})
         yield writer
-        _validate_root(zarr.open_group(str(tmp), mode="r"), spec, where=f"{dest} (being written)")
+        _validate_root(zarr.open_group(str(tmp), mode="r"), spec, where=f"{where} (being written)")
 
 
-def _existing_kind(path: Path) -> str | None:
-    """The kind of the croptrail store at ``path``, or None when there is none (or something else)."""
-    if not path.exists():
+def _exists(where: str) -> bool:
+    """Whether anything is at ``where`` (for a URL: any object under the prefix)."""
+    if not is_remote(where):
+        return Path(where).exists()
+    from data_schema.location import filesystem
+
+    fs, path = filesystem(where)
+    return bool(fs.exists(path) and fs.find(path))
+
+
+def _existing_kind(where: str) -> str | None:
+    """The kind of the croptrail store at ``where`` (committed or not), or None when there is none (or something
+    else)."""
+    if not _exists(where):
         return None
     try:
-        meta = zarr.open_group(str(path), mode="r").attrs.get(ATTR_KEY)
+        meta = zarr.open_group(where, mode="r").attrs.get(ATTR_KEY)
     except Exception:  # not a zarr group at all
         return None
     return str(meta.get("schema")) if isinstance(meta, Mapping) else None
@@ -309,8 +338,8 @@ def open_store(path: str | os.PathLike[str], kind: str | None = None) -> Store:
     """
     if kind is not None:
         spec_for(kind)  # a clear error for a caller asking for a kind that does not exist
-    where = str(path)
-    key = (os.getpid(), os.path.realpath(where)) if "://" not in where else None
+    where = normalize(path)
+    key = (os.getpid(), os.path.realpath(where)) if not is_remote(where) else None
     if key is not None and key in _OPENED:
         stamp, cached = _OPENED[key]
         if _metadata_stamp(cached) == stamp:
@@ -358,13 +387,13 @@ def _check_kind(where: str, found: str, wanted: str | None) -> None:
 
 def _open_and_validate(where: str, kind: str | None) -> Store:
     global _VALIDATIONS
-    local = "://" not in where
-    if local and not Path(where).exists():
-        hint = (
-            f" Run `{WRITER_STAGE[kind]}` to create it, or check the path."
-            if kind in WRITER_STAGE
-            else " Check the path."
-        )
+    hint = (
+        f" Run `{WRITER_STAGE[kind]}` to create it, or check the path." if kind in WRITER_STAGE else " Check the path."
+    )
+    commit = None
+    if is_remote(where):
+        commit = require_committed(where, hint=hint)
+    elif not Path(where).exists():
         raise StoreError(f"no store at {where}: the path does not exist.{hint}")
     try:
         root = zarr.open_group(where, mode="r", zarr_format=3)
@@ -386,7 +415,7 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
     spec = spec_for(found_kind)
     _VALIDATIONS += 1
     groups = _validate_root(root, spec, where)
-    return Store(path=where, root=root, spec=spec, groups=groups)
+    return Store(path=where, root=root, spec=spec, groups=groups, commit=commit)
 
 
 def _validate_root(root: zarr.Group, spec: StoreSpec, where: str) -> dict[str, zarr.Group]:
@@ -520,6 +549,8 @@ _SUMMARY_ATTRS = {"image_size", "class_names", "pose_source", "spacing", "delta_
 
 
 def size_on_disk(path: str) -> int | None:
-    if "://" in path:
-        return None
+    """Bytes of the store's files; for a remote store, what its commit record counts."""
+    if is_remote(path):
+        commit = read_commit(path)
+        return int(commit["bytes"]) if commit and isinstance(commit.get("bytes"), int) else None
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())

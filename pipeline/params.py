@@ -124,10 +124,53 @@ def stage_config(
     layout = layout_paths(section, preset) if preset is not None else {}
     merged = {**layout, **values, **given}
     try:
-        return model.model_validate(merged)
+        config = model.model_validate(merged)
     except ValidationError as exc:
         cli = {key: (flags or {}).get(key, "--" + key.replace("_", "-")) for key in given}
         raise ParamsError(_explain(exc, model, section, path, set(values) - set(given), cli, given)) from None
+    check_store_urls(section, config, {key: (flags or {}).get(key, "--" + key.replace("_", "-")) for key in given})
+    return config
+
+
+#: The config keys of each stage that name zarr stores, which may be URLs (``data_schema.location``); the key
+#: ``out`` is written, the others read. Every other path (bags, checkpoint folders, reports, MCAP, video) is local.
+STORE_KEYS: dict[str, tuple[str, ...]] = {
+    "extract": ("out",),
+    "refine": ("raw", "out"),
+    "sequences": ("raw", "out"),
+    "register": ("raw", "poses", "sequences", "out"),
+    "train": ("raw", "sequences", "registration"),
+    "evaluate": ("raw", "sequences", "registration"),
+    "predict": ("raw", "poses", "sequences", "registration", "out"),
+}
+
+
+def check_store_urls(section: str, config: BaseModel, flags: Mapping[str, str] | None = None) -> None:
+    """Refuse a URL where a stage needs a local path, and check every store URL's endpoint, credentials and bucket
+    before any work (``data_schema.location.check_access``): the error names the URL and what to set."""
+    from data_schema.errors import StoreError
+    from data_schema.location import check_access, is_remote
+
+    allowed = STORE_KEYS.get(section, ())
+    for key, value in config.model_dump().items():
+        values = value if isinstance(value, list) else [value]
+        for item in values:
+            if not isinstance(item, str) or not is_remote(item):
+                continue
+            flag = (flags or {}).get(key, f"{section}.{key}")
+            if key not in allowed:
+                what = (
+                    "bag inputs are read from local files (rosbags and mcap open files, not URLs): copy them to "
+                    "local disk first (e.g. `aws s3 cp --recursive URL bags/`)"
+                    if section == "extract" and key == "inputs"
+                    else "only zarr stores can be URLs here; "
+                    + (f"{section}'s stores are {', '.join(allowed)}" if allowed else f"{section} writes local files")
+                )
+                raise ParamsError(f"{flag} = {item}: {what}. Give a local path.")
+            try:
+                check_access(item, write=key == "out")
+            except StoreError as exc:
+                raise ParamsError(f"{flag}: {exc}") from None
 
 
 def section_model(section: str) -> type[BaseModel]:

@@ -330,3 +330,6 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = base / "raw.zarr"
     extract(ExtractConfig(inputs=[str(base / "bags")], out=str(out)))
     return out
+
+
+from s3_server import s3_bucket, s3_server  # noqa: E402,F401  (fixtures: a moto S3 server and a fresh bucket)

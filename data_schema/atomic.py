@@ -345,7 +345,7 @@ def _size(path: Path) -> int:
     return total
 
 
-def _human(n: int) -> str:
+def human_size(n: int) -> str:
     size = float(n)
     for unit in ("B", "kB", "MB", "GB"):
         if size < 1000 or unit == "GB":
@@ -405,7 +405,7 @@ def recover(dest: str | os.PathLike[str], *, stale_lock: bool = False) -> list[s
     for old in olds:  # dest exists (or only .del- remain): left-overs of a delete that did not finish
         size = _size(old)
         _remove(old)
-        notes.append(f"removed {old} ({_human(size)}), the remains of an old output whose delete was interrupted")
+        notes.append(f"removed {old} ({human_size(size)}), the remains of an old output whose delete was interrupted")
     for tmp in tmps:
         if tmp in _ACTIVE:
             continue
@@ -434,7 +434,7 @@ def recover(dest: str | os.PathLike[str], *, stale_lock: bool = False) -> list[s
         size = _size(tmp)
         _remove(tmp)
         marker.unlink(missing_ok=True)
-        notes.append(f"removed {tmp} ({_human(size)}), a partial output left {why}")
+        notes.append(f"removed {tmp} ({human_size(size)}), a partial output left {why}")
     for marker in markers:  # a marker whose temporary is gone: its writer stopped between the two removals
         tmp = marker.with_name(marker.name[: -len(MARKER_SUFFIX)])
         writer = Writer.read(marker)
@@ -485,7 +485,7 @@ atexit.register(sweep_abandoned)  # atexit runs after the interpreter joined the
 def _disk_full(dest: Path, tmp: Path | None, exc: OSError) -> DiskFullError:
     try:
         usage = shutil.disk_usage(dest.parent)
-        free = f"{_human(usage.free)} free of {_human(usage.total)}"
+        free = f"{human_size(usage.free)} free of {human_size(usage.total)}"
     except OSError:
         free = "free space unknown"
     where = f" (in its temporary {tmp.name})" if tmp is not None else ""

@@ -141,6 +141,14 @@ def check_access(url: str, *, write: bool) -> None:
     """
     fs, path = filesystem(url)
     bucket = path.split("/", 1)[0]
+    if scheme_of(url) in ("s3", "s3a"):  # a probe of its own: few retries and short timeouts, so a wrong endpoint
+        import fsspec  # fails in seconds rather than after botocore's backoff
+
+        fs = fsspec.filesystem(
+            "s3",
+            skip_instance_cache=True,
+            config_kwargs={"connect_timeout": 5, "read_timeout": 30, "retries": {"max_attempts": 2}},
+        )
     try:
         if scheme_of(url) == "memory":
             return

@@ -48,7 +48,7 @@ from contextlib import contextmanager, suppress
 from datetime import UTC, datetime
 from typing import Any
 
-from data_schema.atomic import MARKER_SUFFIX, STALE_UNMARKED_S, Writer, signals_deferred
+from data_schema.atomic import MARKER_SUFFIX, STALE_UNMARKED_S, Writer, human_size, signals_deferred
 from data_schema.errors import StoreError
 from data_schema.location import access_error, check_access, filesystem, parent_and_name
 
@@ -60,15 +60,6 @@ ROOT_META = "zarr.json"
 
 #: Temporary prefixes this process is writing now (its own recovery never touches them).
 _ACTIVE: set[str] = set()
-
-
-def _human(n: int) -> str:
-    size = float(n)
-    for unit in ("B", "kB", "MB", "GB"):
-        if size < 1000 or unit == "GB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1000
-    return f"{size:.1f} TB"  # pragma: no cover - the loop returns
 
 
 def _fs(url: str) -> tuple[Any, str]:
@@ -275,7 +266,7 @@ def recover(url: str) -> list[str]:
             continue
         size = sum(_objects(fs, tmp_path).values()) if fs.exists(tmp_path) else 0
         _discard(fs, tmp_path)
-        notes.append(f"removed {shown} ({_human(size)}), a partial output left {why}")
+        notes.append(f"removed {shown} ({human_size(size)}), a partial output left {why}")
     return notes
 
 

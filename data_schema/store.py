@@ -397,6 +397,7 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
         raise StoreError(f"no store at {where}: the path does not exist.{hint}")
     try:
         root = zarr.open_group(where, mode="r", zarr_format=3)
+        _drop_listings(root)
     except Exception as exc:  # zarr raises several types for "not a group here"
         raise StoreError(
             f"{where} is not a zarr v3 store ({type(exc).__name__}: {exc}). croptrail stores are zarr v3 "
@@ -416,6 +417,15 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
     _VALIDATIONS += 1
     groups = _validate_root(root, spec, where)
     return Store(path=where, root=root, spec=spec, groups=groups, commit=commit)
+
+
+def _drop_listings(root: zarr.Group) -> None:
+    """Forget the directory listings zarr's fsspec filesystem cached (s3fs keeps them per process, shared by every
+    store of that filesystem): another process may have rewritten the store since this one last listed it."""
+    fs = getattr(root.store, "fs", None)
+    invalidate = getattr(fs, "invalidate_cache", None)
+    if callable(invalidate):
+        invalidate()
 
 
 def _validate_root(root: zarr.Group, spec: StoreSpec, where: str) -> dict[str, zarr.Group]:

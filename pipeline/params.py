@@ -152,25 +152,26 @@ def check_store_urls(section: str, config: BaseModel, flags: Mapping[str, str] |
     from data_schema.location import check_access, is_remote
 
     allowed = STORE_KEYS.get(section, ())
+    urls: list[tuple[str, str, str]] = []  # (key, flag, url)
     for key, value in config.model_dump().items():
-        values = value if isinstance(value, list) else [value]
-        for item in values:
-            if not isinstance(item, str) or not is_remote(item):
-                continue
-            flag = (flags or {}).get(key, f"{section}.{key}")
-            if key not in allowed:
-                what = (
-                    "bag inputs are read from local files (rosbags and mcap open files, not URLs): copy them to "
-                    "local disk first (e.g. `aws s3 cp --recursive URL bags/`)"
-                    if section == "extract" and key == "inputs"
-                    else "only zarr stores can be URLs here; "
-                    + (f"{section}'s stores are {', '.join(allowed)}" if allowed else f"{section} writes local files")
-                )
-                raise ParamsError(f"{flag} = {item}: {what}. Give a local path.")
-            try:
-                check_access(item, write=key == "out")
-            except StoreError as exc:
-                raise ParamsError(f"{flag}: {exc}") from None
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, str) and is_remote(item):
+                urls.append((key, (flags or {}).get(key, f"{section}.{key}"), item))
+    for key, flag, item in urls:  # every refusal before the first request
+        if key not in allowed:
+            what = (
+                "bag inputs are read from local files (rosbags and mcap open files, not URLs): copy them to "
+                "local disk first (e.g. `aws s3 cp --recursive URL bags/`)"
+                if section == "extract" and key == "inputs"
+                else "only zarr stores can be URLs here; "
+                + (f"{section}'s stores are {', '.join(allowed)}" if allowed else f"{section} writes local files")
+            )
+            raise ParamsError(f"{flag} = {item}: {what}. Give a local path.")
+    for key, flag, item in urls:
+        try:
+            check_access(item, write=key == "out")
+        except StoreError as exc:
+            raise ParamsError(f"{flag}: {exc}") from None
 
 
 def section_model(section: str) -> type[BaseModel]:

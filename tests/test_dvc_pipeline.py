@@ -100,3 +100,44 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     assert "Running stage" not in second.stdout, second.stdout
     status = _run([str(BIN / "dvc"), "status"], repo)
     assert "up to date" in status.stdout.lower(), status.stdout
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for a DVC repository")
+def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path) -> None:
+    """examples/object-storage/dvc.yaml on the moto S3 server: every store at a URL, receipts tracked by DVC."""
+    import fsspec
+
+    repo = tmp_path / "project"
+    repo.mkdir()
+    example = ROOT / "examples" / "object-storage"
+    shutil.copy(example / "dvc.yaml", repo / "dvc.yaml")
+    stores = f"{s3_bucket}/croptrail"
+    (repo / "stores.yaml").write_text(yaml.safe_dump({"stores": stores}))
+    params = _tiny_params()
+    params["train"]["seeds"] = [0]
+    params["evaluate"]["experiments"] = ["unet-random", "st-gru-random-refined"]
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (repo / ".gitignore").write_text("/bags/\n/reports/\n/metrics/\n/checkpoints/\n/receipts/\n")
+    for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"]):
+        assert _run(command, repo).returncode == 0
+    assert _run(["git", "commit", "-qm", "tiny"], repo).returncode == 0
+    first = _run([str(BIN / "dvc"), "repro"], repo)
+    assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
+    for stage in ("extract", "refine", "sequences", "register", "train@st-gru-random-refined-0", "evaluate"):
+        assert f"Running stage '{stage}'" in first.stdout, stage
+    assert not (repo / "data").exists()  # no store on local disk
+    fs, root = fsspec.core.url_to_fs(stores)
+    fs.invalidate_cache()
+    assert sorted(p.rpartition("/")[2] for p in fs.ls(root, detail=False)) == [
+        "poses.zarr",
+        "raw.zarr",
+        "registration.zarr",
+        "sequences.zarr",
+    ]
+    receipt = json.loads((repo / "receipts/register.json").read_text())
+    assert receipt["command"] == "register" and receipt["out"] == f"{stores}/registration.zarr"
+    metrics = json.loads((repo / "metrics/evaluate.json").read_text())
+    assert metrics["table1"]["st-gru"]["seeds"] == 1
+    second = _run([str(BIN / "dvc"), "repro"], repo)
+    assert second.returncode == 0, second.stderr
+    assert "Running stage" not in second.stdout, second.stdout

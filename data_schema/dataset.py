@@ -36,7 +36,7 @@ from data_schema.raw import RawStore
 from data_schema.registration import RegistrationGroup, RegistrationStore, check_matches
 from data_schema.sequences import SequencesStore
 from data_schema.spec import UNLABELED
-from data_schema.store import ZArray, read
+from data_schema.store import ZArray, read, read_many
 
 
 @dataclass(frozen=True)
@@ -101,8 +101,8 @@ class SequenceDataset(Dataset[dict[str, Any]]):
         recording = self._raw.recording(name)
         frames = self.frames[sample][-1:] if self.last_only else self.frames[sample]
         unique, inverse = np.unique(frames, return_inverse=True)
-        rgb = read_frames(recording.rgb, unique)[inverse]  # one read per distinct frame
-        label = read(recording.label, int(frames[-1]))
+        *runs, label = read_many([*frame_runs(recording.rgb, unique), (recording.label, int(frames[-1]))])
+        rgb = np.concatenate(runs, axis=0)[inverse]  # one read per distinct frame, all at once
         images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).float().div_(255.0)
         if self.size is not None and (rgb.shape[2], rgb.shape[1]) != self.size:
             width, height = self.size
@@ -127,10 +127,14 @@ def read_frames(array: ZArray, frames: NDArray[np.integer[Any]]) -> NDArray[Any]
     zarr 3.1's ``get_orthogonal_selection`` with an index array is ~25x slower per frame than plain slicing
     on sharded arrays (measured: 66 ms vs 2.4 ms per 640x480 RGB frame), so runs are read as slices.
     """
+    return np.concatenate(read_many(frame_runs(array, frames)), axis=0)
+
+
+def frame_runs(array: ZArray, frames: NDArray[np.integer[Any]]) -> list[tuple[ZArray, slice]]:
+    """(array, slice) per run of consecutive frames of sorted distinct indices (see :func:`read_frames`)."""
     frames = np.asarray(frames, dtype=np.int64)
     breaks = np.flatnonzero(np.diff(frames) != 1) + 1
-    runs = np.split(frames, breaks)
-    return np.concatenate([read(array, slice(int(run[0]), int(run[-1]) + 1)) for run in runs if len(run)], axis=0)
+    return [(array, slice(int(run[0]), int(run[-1]) + 1)) for run in np.split(frames, breaks) if len(run)]
 
 
 def resize_nearest(image: NDArray[Any], size: tuple[int, int]) -> NDArray[Any]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import metadata
@@ -59,6 +59,28 @@ def read(array: ZArray, selection: Any = slice(None)) -> np.ndarray[Any, Any]:
         if not is_checksum_error(exc):
             raise
         raise corrupted_chunk_error(array, selection, exc) from None
+
+
+def read_many(requests: Sequence[tuple[ZArray, Any]]) -> list[np.ndarray[Any, Any]]:
+    """``[array[selection] for array, selection in requests]``, fetched concurrently.
+
+    zarr runs one read's chunk requests concurrently but several reads one after the other; on object storage every
+    read then costs its own round trips. Gathered on zarr's event loop, the reads of a sample (its frames' runs
+    and its label) overlap. Errors are :func:`read`'s (a failed gather is re-read one by one to name the chunk).
+    """
+    import asyncio
+
+    from zarr.core.sync import sync
+
+    async def gather() -> list[Any]:
+        return list(await asyncio.gather(*(array.async_array.getitem(sel) for array, sel in requests)))
+
+    if len(requests) < 2:
+        return [read(array, sel) for array, sel in requests]
+    try:
+        return [np.asarray(result) for result in sync(gather())]
+    except ValueError:
+        return [read(array, sel) for array, sel in requests]
 
 
 def array_at(group: zarr.Group, path: str) -> ZArray:
@@ -396,7 +418,7 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
     elif not Path(where).exists():
         raise StoreError(f"no store at {where}: the path does not exist.{hint}")
     try:
-        root = zarr.open_group(where, mode="r", zarr_format=3)
+        root = zarr.open_group(_read_store(where) if is_remote(where) else where, mode="r", zarr_format=3)
         _drop_listings(root)
     except Exception as exc:  # zarr raises several types for "not a group here"
         raise StoreError(
@@ -419,10 +441,33 @@ def _open_and_validate(where: str, kind: str | None) -> Store:
     return Store(path=where, root=root, spec=spec, groups=groups, commit=commit)
 
 
+#: Bytes of object-storage reads each process keeps (per remote store opened): zarr.json documents, shard indexes
+#: and recently read chunks. Every chunk read from a shard costs two requests (its index, then its bytes); with the
+#: indexes and metadata cached, and a sample's frames shared with its neighbours, most become one or none.
+REMOTE_READ_CACHE_BYTES = 64 * 2**20
+
+
+def _read_store(url: str) -> Any:
+    """A read-only zarr store for a remote URL, behind an in-memory LRU cache of its reads (zarr's CacheStore).
+
+    The cache never outlives the opened :class:`Store`; a store rewritten meanwhile is a new commit, which a reader
+    sees on its next ``open_store`` (a long reader can compare ``Store.commit``)."""
+    from zarr.experimental.cache_store import CacheStore
+    from zarr.storage import FsspecStore, MemoryStore
+
+    return CacheStore(
+        FsspecStore.from_url(url, read_only=True),
+        cache_store=MemoryStore(),
+        max_size=REMOTE_READ_CACHE_BYTES,
+        cache_set_data=False,
+    )
+
+
 def _drop_listings(root: zarr.Group) -> None:
     """Forget the directory listings zarr's fsspec filesystem cached (s3fs keeps them per process, shared by every
     store of that filesystem): another process may have rewritten the store since this one last listed it."""
-    fs = getattr(root.store, "fs", None)
+    store = root.store
+    fs = getattr(getattr(store, "_store", store), "fs", None)  # a CacheStore wraps the FsspecStore
     invalidate = getattr(fs, "invalidate_cache", None)
     if callable(invalidate):
         invalidate()

@@ -173,7 +173,18 @@ class StoreWriter:
         writer = cls.__new__(cls)
         writer.spec = spec_for(kind)
         writer.tmp_path = normalize(tmp_path)
-        writer.root = zarr.open_group(writer.tmp_path, mode="r+", zarr_format=3)
+        try:
+            writer.root = zarr.open_group(writer.tmp_path, mode="r+", zarr_format=3)
+        except Exception as exc:
+            if not is_remote(writer.tmp_path):
+                raise
+            from data_schema.location import access_error
+
+            error = access_error(writer.tmp_path, exc, "a worker opened the store being written")
+            raise StoreError(
+                f"{error} On a dask cluster every worker needs the storage settings the command has (set them in "
+                "the workers' environment)."
+            ) from None
         return writer
 
     def set_root_attrs(self, attrs: AttrsModel) -> None:

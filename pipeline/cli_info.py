@@ -10,7 +10,9 @@ from rich.console import Console
 from rich.markup import escape
 
 from data_schema import describe, open_store
-from data_schema.errors import CorruptedChunkError
+from data_schema.errors import CorruptedChunkError, StoreError
+from data_schema.location import is_remote
+from data_schema.remote import verify_commit
 from data_schema.spec import WRITER_STAGE
 from data_schema.store import Store
 from data_schema.verify import VerifyReport, count_files, verify_store
@@ -36,15 +38,23 @@ def info(
     opened = open_store(store)
     summary = describe(opened)
     report = _verify(opened) if verify else None
+    remote_problems = verify_commit(opened.path) if verify and is_remote(opened.path) else []
     if as_json:
         if report is not None:
-            summary["verify"] = report.to_json()
+            summary["verify"] = {**report.to_json(), "commit_problems": remote_problems}
         typer.echo(json.dumps(summary, indent=2))
     else:
         console = Console()
         _print_summary(summary, console)
         if report is not None:
-            _print_report(report, console)
+            _print_report(report, console, remote=is_remote(opened.path))
+            for problem in remote_problems:
+                console.print(f"[bold red]commit record:[/] {escape(problem)}", highlight=False)
+    if remote_problems:
+        raise StoreError(
+            f"{store}: its objects differ from its commit record ({'; '.join(remote_problems)}): objects were "
+            f"removed or replaced after the commit. Re-run `{WRITER_STAGE.get(opened.kind, opened.kind)}`."
+        )
     if report is not None and not report.ok:
         files = len({c.file for c in report.corrupt})
         raise CorruptedChunkError(
@@ -62,11 +72,15 @@ def _verify(store: Store) -> VerifyReport:
     return report
 
 
-def _print_report(report: VerifyReport, console: Console) -> None:
+def _print_report(report: VerifyReport, console: Console, *, remote: bool = False) -> None:
+    files = (
+        f"{report.files_expected} files (object count and bytes checked against the commit record)"
+        if remote
+        else f"{report.files_present} of {report.files_expected} files present (absent ones hold only fill values), "
+        f"{report.bytes_read / 1e6:.1f} MB read"
+    )
     console.print(
-        f"verified {report.arrays} arrays: {report.files_present} of {report.files_expected} files present "
-        f"(absent ones hold only fill values), {report.chunks_decoded} chunks decoded, "
-        f"{report.bytes_read / 1e6:.1f} MB read: "
+        f"verified {report.arrays} arrays: {files}, {report.chunks_decoded} chunks decoded: "
         + ("[green]no corrupted chunk[/]" if report.ok else f"[bold red]{len(report.corrupt)} corrupted[/]"),
         highlight=False,
     )

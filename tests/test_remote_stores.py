@@ -357,3 +357,15 @@ def test_urls_where_a_stage_writes_local_files_are_refused(tmp_path: Path) -> No
         tmp_path,
     )
     assert done.returncode == 2 and "--out = s3://bucket/ckpt" in done.stderr and "Give a local path" in done.stderr
+
+
+def test_info_verify_checks_a_remote_store_against_its_commit_record(s3_bucket: str, tmp_path: Path) -> None:
+    url = f"{s3_bucket}/raw.zarr"
+    write_raw(url)
+    done = _croptrail(["info", url, "--verify"], dict(os.environ), tmp_path)
+    assert done.returncode == 0 and "checked against the commit record" in done.stdout, done.stderr
+    fs, path = _fs(url)
+    shard = next(p for p in fs.find(path) if "/rgb/c/" in p)
+    fs.rm_file(shard)  # an object removed after the commit: zarr would read fill values there
+    done = _croptrail(["info", url, "--verify"], dict(os.environ), tmp_path)
+    assert done.returncode == 2 and "differ from its commit record" in done.stderr, done.stdout + done.stderr

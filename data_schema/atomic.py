@@ -314,13 +314,27 @@ _ABANDONED: set[Path] = set()
 class AbortedWrite:
     """A write that an interrupt (not an error) stopped: its temporary is removed, ``dest`` kept as it was."""
 
-    dest: Path
-    tmp: Path
+    #: a path, or the URL of a remote store (``data_schema.remote``)
+    dest: Path | str
+    tmp: Path | str
     #: whether ``dest`` existed (and so was kept as it was)
     kept: bool
 
 
 _ABORTED: list[AbortedWrite] = []
+
+
+def record_aborted(write: AbortedWrite) -> None:
+    """Note a write an interrupt stopped (``data_schema.remote`` records its own here) for the CLI's notice."""
+    _ABORTED.append(write)
+
+
+#: Further sweeps :func:`sweep_abandoned` runs (``data_schema.remote`` removes its failed prefixes again).
+_SWEEPERS: list[Callable[[], None]] = []
+
+
+def register_sweeper(sweep: Callable[[], None]) -> None:
+    _SWEEPERS.append(sweep)
 
 
 def take_aborted() -> list[AbortedWrite]:
@@ -470,6 +484,8 @@ def sweep_abandoned() -> list[Path]:
     had to be removed again.
     """
     again = []
+    for sweep in _SWEEPERS:
+        sweep()
     for tmp in sorted(_ABANDONED):
         if os.path.lexists(tmp) and tmp not in _ACTIVE:
             _remove(tmp)

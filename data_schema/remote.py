@@ -48,7 +48,16 @@ from contextlib import contextmanager, suppress
 from datetime import UTC, datetime
 from typing import Any
 
-from data_schema.atomic import MARKER_SUFFIX, STALE_UNMARKED_S, Writer, human_size, signals_deferred
+from data_schema.atomic import (
+    MARKER_SUFFIX,
+    STALE_UNMARKED_S,
+    AbortedWrite,
+    Writer,
+    human_size,
+    record_aborted,
+    register_sweeper,
+    signals_deferred,
+)
 from data_schema.errors import StoreError
 from data_schema.location import access_error, check_access, filesystem, parent_and_name
 
@@ -60,6 +69,19 @@ ROOT_META = "zarr.json"
 
 #: Temporary prefixes this process is writing now (its own recovery never touches them).
 _ACTIVE: set[str] = set()
+#: Temporary prefixes of failed writes, removed again once the workers stopped (they may have written on).
+_ABANDONED: dict[str, Any] = {}
+
+
+def sweep_abandoned() -> None:
+    """Remove again the prefixes of failed writes (``data_schema.atomic.sweep_abandoned`` calls this)."""
+    for tmp_path, fs in list(_ABANDONED.items()):
+        with suppress(Exception):  # at exit, or after an interrupt: best effort; the next run recovers the rest
+            _discard(fs, tmp_path)
+        _ABANDONED.pop(tmp_path, None)
+
+
+register_sweeper(sweep_abandoned)
 
 
 def _fs(url: str) -> tuple[Any, str]:
@@ -156,16 +178,27 @@ def atomic_prefix(url: str, *, refuse: Callable[[str], None] | None = None) -> I
     except Exception as exc:
         raise access_error(url, exc, "writing the writer marker") from None
     _ACTIVE.add(tmp_path)
-    committed = False
+    committed = interrupted = False
     try:
         yield tmp
         with signals_deferred():
             commit(tmp, url, writer)
             committed = True
+    except Exception:
+        raise
+    except BaseException:  # Ctrl-C, SIGTERM: recorded for the CLI's one-line notice
+        interrupted = True
+        raise
     finally:
         if not committed:
             with signals_deferred():
                 _discard(fs, tmp_path)
+                _ABANDONED[tmp_path] = fs
+                if interrupted:
+                    kept = False
+                    with suppress(Exception):  # the notice only: never a second error on the way out
+                        kept = read_commit(url) is not None
+                    record_aborted(AbortedWrite(url, tmp, kept))
         _ACTIVE.discard(tmp_path)
 
 

@@ -369,3 +369,38 @@ def test_info_verify_checks_a_remote_store_against_its_commit_record(s3_bucket: 
     fs.rm_file(shard)  # an object removed after the commit: zarr would read fill values there
     done = _croptrail(["info", url, "--verify"], dict(os.environ), tmp_path)
     assert done.returncode == 2 and "differ from its commit record" in done.stderr, done.stdout + done.stderr
+
+
+def test_ctrl_c_during_a_remote_write_removes_its_prefix_and_says_so(
+    s3_bucket: str, simulated_bag, tmp_path: Path
+) -> None:
+    url = f"{s3_bucket}/raw.zarr"
+    write_raw(url)
+    before = _content(url)
+    bag = simulated_bag("ros1")
+    parent, _, _ = url.rpartition("/")
+    fs, parent_path = _fs(parent)
+    proc = subprocess.Popen(
+        [str(BIN / "croptrail"), "extract", str(bag), "--out", url, "--workers", "1"],
+        env={**os.environ, "COLUMNS": "200"},
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 60
+    while not any(".writer.json" in p for p in fs.ls(parent_path, detail=False, refresh=True)):
+        assert proc.poll() is None and time.monotonic() < deadline, "extract never began its write"
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    lines = [line for line in err.splitlines() if line.startswith("interrupted")]
+    assert len(lines) == 1, err
+    assert _siblings(url) == []
+    if f"kept {url} as it was" in lines[0]:
+        assert _content(url) == before
+    else:  # the signal came during the commit, which finishes first (held): the new store, complete
+        assert "no output was being written" in lines[0], err
+        assert _content(url) != before

@@ -143,7 +143,7 @@ def require_committed(url: str, *, hint: str) -> dict[str, Any]:
         raise StoreError(
             f"{url} is not committed: its root has no '{COMMIT_ATTR}' record, so croptrail did not write it there "
             "(a store copied by another tool, e.g. `aws s3 sync`, is not known to be complete). Write it with the "
-            "stage itself: its --out can be this URL."
+            f"stage itself (its --out can be this URL), or copy it there with `croptrail copy SOURCE {url}`."
         )
     raise StoreError(
         f"{url} is not committed: it has objects but no root zarr.json, so it is half-written (its writer was "

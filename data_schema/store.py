@@ -346,6 +346,44 @@ def _existing_kind(where: str) -> str | None:
     return str(meta.get("schema")) if isinstance(meta, Mapping) else None
 
 
+def copy_store(src: str | os.PathLike[str], dest: str | os.PathLike[str]) -> Store:
+    """Copy a validated store to ``dest`` (a path or URL) the way a stage writes one: all or nothing, validated,
+    committed; the layout (chunks, shards, codecs), attributes and provenance are kept. For publishing a local
+    store to object storage, or fetching one back."""
+    source = open_store(src)
+    root_attrs = {k: v for k, v in source.root.attrs.asdict().items() if k not in (ATTR_KEY, "croptrail_commit")}
+    meta = root_meta(source.root)
+    with create_store(dest, source.kind, root_attrs=root_attrs) as writer:
+        writer.root.attrs[ATTR_KEY] = jsonable(meta)  # the source's provenance, as it was (not a new run's)
+        for name, group in source.groups.items():
+            target = writer.group(name, attrs=group.attrs.asdict())
+            for spec in source.spec.arrays:
+                if spec.path not in group:
+                    continue
+                array = array_at(group, spec.path)
+                parent, _, leaf = spec.path.rpartition("/")
+                holder = target.require_group(parent) if parent else target
+                copy = holder.create_array(
+                    leaf,
+                    shape=array.shape,
+                    chunks=array.chunks,
+                    shards=array.shards,
+                    dtype=array.dtype,
+                    compressors=array.compressors,
+                    dimension_names=list(getattr(array.metadata, "dimension_names", None) or ()),
+                    fill_value=array.fill_value,
+                    attributes=array.attrs.asdict(),
+                )
+                step = array.shards[0] if array.shards else max(1, array.shape[0]) if array.shape else 1
+                for lo in range(0, array.shape[0] if array.shape else 1, step):  # one shard at a time: flat memory
+                    region = slice(lo, lo + step)
+                    if array.shape and array.shape[0]:
+                        copy[region] = read(array, region)
+                if not array.shape:
+                    copy[...] = read(array)
+    return open_store(dest, source.kind)
+
+
 # --------------------------------------------------------------------------------------------- reading
 
 
@@ -472,6 +510,13 @@ def _read_store(url: str) -> Any:
         max_size=REMOTE_READ_CACHE_BYTES,
         cache_set_data=False,
     )
+
+
+def open_group_read(where: str) -> zarr.Group:
+    """A zarr group opened read-only without validation, for workers whose command validated the store already;
+    a remote one reads through the same cache as :func:`open_store`'s."""
+    where = normalize(where)
+    return zarr.open_group(_read_store(where) if is_remote(where) else where, mode="r", zarr_format=3)
 
 
 def _drop_listings(root: zarr.Group) -> None:

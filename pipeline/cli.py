@@ -14,6 +14,7 @@ from typing import Any
 import typer
 
 from pipeline.app import new_app
+from pipeline.cli_copy import copy
 from pipeline.cli_evaluate import evaluate
 from pipeline.cli_extract import extract
 from pipeline.cli_info import info
@@ -37,6 +38,7 @@ COMMANDS: tuple[Callable[..., Any], ...] = (
     evaluate,
     predict,
     study,
+    copy,
 )
 
 

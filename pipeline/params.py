@@ -141,7 +141,7 @@ STORE_KEYS: dict[str, tuple[str, ...]] = {
     "register": ("raw", "poses", "sequences", "out"),
     "train": ("raw", "sequences", "registration"),
     "evaluate": ("raw", "sequences", "registration"),
-    "predict": (),  # predict's stores, MCAP and video are local (not tested on object storage)
+    "predict": ("raw", "poses", "sequences", "registration", "out"),  # its MCAP, video and report are local
 }
 
 

@@ -442,3 +442,24 @@ def test_split_selection_and_report_need_their_stores(setup, tmp_path) -> None:
         run(config(setup, tmp_path / "c.zarr", report=str(tmp_path / "r")))
     assert not (tmp_path / "a.zarr").exists() and not (tmp_path / "b.zarr").exists()
     assert not (tmp_path / "c.zarr").exists() and not (tmp_path / "r").exists()
+
+
+def test_predict_reads_and_writes_stores_on_s3(setup, streamed, s3_bucket: str) -> None:
+    """raw and poses published to the S3 server (copy_store), predictions.zarr written there: the same predictions."""
+    from data_schema.store import copy_store, open_store
+
+    raw, poses = f"{s3_bucket}/raw.zarr", f"{s3_bucket}/poses.zarr"
+    copy_store(setup["raw"], raw)
+    copy_store(setup["poses"], poses)
+    out = f"{s3_bucket}/predictions.zarr"
+    run(config(setup, out, raw=raw, poses=poses))
+    local, remote = open_store(streamed[0]), open_store(out)
+    assert remote.commit is not None and sorted(remote.groups) == sorted(local.groups)
+    for name, group in local.groups.items():
+        for spec in local.spec.arrays:
+            if spec.path in group:
+                np.testing.assert_array_equal(
+                    np.asarray(remote.groups[name][spec.path][...]),
+                    np.asarray(group[spec.path][...]),
+                    err_msg=spec.path,
+                )

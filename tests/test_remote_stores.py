@@ -104,7 +104,7 @@ def test_an_uncommitted_store_is_refused(s3_bucket: str, tmp_path: Path) -> None
         open_store(url)
     copied = f"{s3_bucket}/copied/raw.zarr"  # a store uploaded by another tool: no commit record
     fs.put(str(write_raw(tmp_path / "raw.zarr")), _fs(copied)[1], recursive=True)
-    with pytest.raises(StoreError, match=f"not committed.*'{COMMIT_ATTR}'.*another tool"):
+    with pytest.raises(StoreError, match=f"not committed.*'{COMMIT_ATTR}'.*another tool.*croptrail copy"):
         open_store(copied)
     with pytest.raises(StoreError, match="no store at"):
         open_store(f"{s3_bucket}/nothing/raw.zarr", "raw")
@@ -404,3 +404,21 @@ def test_ctrl_c_during_a_remote_write_removes_its_prefix_and_says_so(
     else:  # the signal came during the commit, which finishes first (held): the new store, complete
         assert "no output was being written" in lines[0], err
         assert _content(url) != before
+
+
+def test_croptrail_copy_publishes_a_local_store_and_fetches_it_back(s3_bucket: str, tmp_path: Path) -> None:
+    local = write_raw(tmp_path / "raw.zarr")
+    url = f"{s3_bucket}/published/raw.zarr"
+    done = _croptrail(["copy", str(local), url, "--json"], dict(os.environ), tmp_path)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["out"] == url and summary["kind"] == "raw" and summary["groups"] == 1
+    assert _content(url) == _content(str(local)) and read_commit(url) is not None
+    assert open_store(url).provenance == open_store(str(local)).provenance  # kept, not a new run's
+    back = tmp_path / "back" / "raw.zarr"
+    done = _croptrail(["copy", url, str(back)], dict(os.environ), tmp_path)
+    assert done.returncode == 0 and "copied the raw store" in done.stdout, done.stderr
+    assert _content(str(back)) == _content(str(local))
+    done = _croptrail(["copy", str(tmp_path / "nothing.zarr"), f"{s3_bucket}/x.zarr"], dict(os.environ), tmp_path)
+    assert done.returncode == 2 and "no store at" in done.stderr
+    assert _fs(f"{s3_bucket}/x.zarr")[0].find(_fs(f"{s3_bucket}/x.zarr")[1]) == []

@@ -17,7 +17,19 @@ from pipeline.context import stage_context
 from stages.runtime import InlineExecutor, InputStores, NullProgress, StageContext, input_stores, preset_store
 
 STAGES = ("simulate", "extract", "refine", "sequences", "register", "train", "evaluate", "predict", "study")
-HELP_ORDER = ["info", "simulate", "extract", "sequences", "register", "refine", "train", "evaluate", "predict", "study"]
+HELP_ORDER = [
+    "info",
+    "simulate",
+    "extract",
+    "sequences",
+    "register",
+    "refine",
+    "train",
+    "evaluate",
+    "predict",
+    "study",
+    "copy",
+]
 
 
 # ------------------------------------------------------------------------------------------ run(config, ctx)

@@ -30,6 +30,7 @@ from pydantic import BaseModel, ValidationError
 from torch import nn
 
 from data_schema.errors import pydantic_message
+from data_schema.location import is_remote, normalize
 from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
@@ -215,7 +216,7 @@ def recordings_of_split(sequences: SequencesStore, split: str) -> set[str]:
 
 
 def _compare(
-    config: PredictConfig, model_folder: Path, out: Path, raw_path: str, device: torch.device
+    config: PredictConfig, model_folder: Path, out: str, raw_path: str, device: torch.device
 ) -> ModeComparison:
     """Streaming (just written to ``out``) against sequence mode on ``split``, written to ``config.report``."""
     assert config.report is not None and config.sequences is not None  # _check_request
@@ -235,7 +236,7 @@ def _compare(
     return comparison
 
 
-def _check_request(config: PredictConfig) -> tuple[Path, Path]:
+def _check_request(config: PredictConfig) -> tuple[Path, str]:
     if config.model_folder is None:
         raise PredictError(
             "no model given: pass --model <trained folder> (a `croptrail train` output holding model.json and "
@@ -260,7 +261,7 @@ def _check_request(config: PredictConfig) -> tuple[Path, Path]:
             raise PredictError(f"{flag} {path} is a directory; name the file to write. Nothing was written.")
     if config.mcap is not None and config.mcap == config.video:
         raise PredictError(f"--mcap and --video both name {config.mcap}; give each its own file.")
-    return Path(config.model_folder), Path(config.out)
+    return Path(config.model_folder), normalize(config.out)
 
 
 def _device(choice: str) -> torch.device:
@@ -390,16 +391,17 @@ def _trajectory(
 
 
 @contextmanager
-def _inputs(
-    config: PredictConfig, out: Path, source: str | None, ctx: StageContext
-) -> Iterator[tuple[str, str | None]]:
+def _inputs(config: PredictConfig, out: str, source: str | None, ctx: StageContext) -> Iterator[tuple[str, str | None]]:
     """``(raw, poses)`` paths: as given, or a bag's extract (and refine) in a temporary folder removed afterwards."""
     if config.bag is None:
         assert config.raw is not None
         yield config.raw, config.poses
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.inputs-", dir=out.parent))
+    if is_remote(out):  # the bag's stores are local temporaries whatever --out is
+        tmp = Path(tempfile.mkdtemp(prefix=".predict.inputs-"))
+    else:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{Path(out).name}.inputs-", dir=Path(out).parent))
     try:
         raw = tmp / "raw.zarr"
         extract(

@@ -17,11 +17,10 @@ BLOCK = 32
 
 
 def main(job_path: str, out_path: str) -> int:
-    import zarr
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
 
-    from data_schema.store import array_at, read
+    from data_schema.store import array_at, open_group_read, read
 
     with open(job_path) as file:
         job = json.loads(file.read())
@@ -35,7 +34,7 @@ def main(job_path: str, out_path: str) -> int:
     config.adaptive_threshold.min_motion_th = job["min_motion_th"]
     config.registration.max_num_threads = job.get("threads", 1)
     odometry = KissICP(config)
-    depth = array_at(zarr.open_group(job["raw"], mode="r"), f"{job['recording']}/depth")
+    depth = array_at(open_group_read(job["raw"]), f"{job['recording']}/depth")
     s = job["stride"]
     n = depth.shape[0]
     v, u = np.mgrid[0 : depth.shape[1] : s, 0 : depth.shape[2] : s]

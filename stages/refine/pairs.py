@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from data_schema.geometry import invert
-from data_schema.store import array_at, read
+from data_schema.store import array_at, open_group_read, read
 from stages.refine.config import PHOTOMETRIC_METHODS, RefineConfig
 from stages.refine.frames import Frame, build_frame
 from stages.refine.information import estimate_covariance, photometric_information
@@ -273,9 +273,7 @@ def _chain(accepted: dict[int, NDArray[np.float64]], i: int, j: int) -> NDArray[
 
 
 def _load_frames(job: ChunkJob) -> dict[int, Frame]:
-    import zarr
-
-    root = zarr.open_group(job.raw, mode="r")
+    root = open_group_read(job.raw)
     frames = slice(job.first, job.last + 1)
     rgb = read(array_at(root, f"{job.recording}/rgb"), frames)
     depth = read(array_at(root, f"{job.recording}/depth"), frames)

@@ -14,12 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import zarr
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
 from data_schema.spec import SHIFT_INVALID
-from data_schema.store import StoreWriter, ZArray, array_at, read
+from data_schema.store import StoreWriter, ZArray, array_at, open_group_read, read
 from models.registration import STATIC_TOLERANCE, compute_shift, relative_camera_motion
 from stages.register.errors import RegisterError
 
@@ -66,8 +65,8 @@ def register_shard(job: ShardJob) -> ShardResult:
     shift = np.full((n, length - 1, job.height, job.width, 2), SHIFT_INVALID, np.int16)
     depth = np.zeros((n, length - 1, job.height, job.width), np.uint16)
     valid = np.zeros((n, length - 1), np.float32)
-    raw = zarr.open_group(job.raw, mode="r")
-    poses = zarr.open_group(job.poses, mode="r")
+    raw = open_group_read(job.raw)
+    poses = open_group_read(job.poses)
     static = 0
     for r in np.unique(job.recording):
         name = job.recordings[int(r)]

@@ -3,8 +3,9 @@ with the stores on local disk and on an S3 server (moto's, HTTP on localhost), s
 
 For each size (default 1, 8 and 32 short recordings of small frames) the simulator writes the bags once; then
 for each backend ``croptrail extract``, ``refine``, ``sequences`` and ``register`` run as real commands (fresh
-processes, ``--workers W``), every store at ``DIR/<size>/...`` or ``s3://bench/<size>/...``. While a command runs,
-its whole process tree is sampled every 50 ms (psutil): the peak RSS of the command's main process and the
+processes, ``--workers W``), every store at ``DIR/<size>/...`` or ``s3://bench-<size>/stores/...`` (a bucket
+per size: moto lists a prefix by scanning its whole bucket, which real S3 does not). While a command runs, its
+whole process tree is sampled every 50 ms (psutil): the peak RSS of the command's main process and the
 largest peak of any other process in its tree (a pool worker, the forkserver, kiss-icp's helper) are printed with
 the wall time per recording::
 
@@ -186,13 +187,15 @@ def main() -> None:
         if moto is not None:
             import boto3
 
-            boto3.client(
+            client = boto3.client(
                 "s3",
                 endpoint_url=endpoint,
                 aws_access_key_id="bench",
                 aws_secret_access_key="bench",
                 region_name="us-east-1",
-            ).create_bucket(Bucket="bench")
+            )
+            for size in sizes:
+                client.create_bucket(Bucket=f"bench-{size}")
         print(f"{'size':>4}  {'backend':7}  {'stage':9}  {'s/rec':>6}  {'main MB':>7}  {'worker MB':>9}", flush=True)
         for size in sizes:
             bags = work / f"bags-{size}"
@@ -216,7 +219,7 @@ def main() -> None:
                     env,
                 )
             for backend in backends:
-                base = f"s3://bench/{size}" if backend == "s3" else str(work / backend / str(size))
+                base = f"s3://bench-{size}/stores" if backend == "s3" else str(work / backend / str(size))
                 for stage in STAGES:
                     seconds, main_peak, other_peak = run_stage(
                         stage_args(stage, base, bags, work / "reports" / backend / str(size), args.workers), env
@@ -237,17 +240,17 @@ def main() -> None:
                         flush=True,
                     )
         if len(sizes) > 1:
-            lo, hi = sizes[-2], sizes[-1]
-            print(f"\nmarginal s/rec from {lo} to {hi} recordings (start-up costs cancel):")
+            pairs = list(zip(sizes, sizes[1:], strict=False))
+            print("\nmarginal s/rec between sizes (start-up costs cancel): " + ", ".join(f"{a}->{b}" for a, b in pairs))
             for backend in backends:
                 for stage in STAGES:
-                    a = next(r for r in rows if (r["size"], r["backend"], r["stage"]) == (lo, backend, stage))
-                    b = next(r for r in rows if (r["size"], r["backend"], r["stage"]) == (hi, backend, stage))
-                    print(f"  {backend:7} {stage:9} {(b['seconds'] - a['seconds']) / (hi - lo):6.2f}")
+                    by_size = {r["size"]: r["seconds"] for r in rows if (r["backend"], r["stage"]) == (backend, stage)}
+                    marginal = [(by_size[b] - by_size[a]) / (b - a) for a, b in pairs]
+                    print(f"  {backend:7} {stage:9} " + "  ".join(f"{m:6.2f}" for m in marginal))
         biggest = sizes[-1]
         rates = {}
         for backend in backends:
-            base = f"s3://bench/{biggest}" if backend == "s3" else str(work / backend / str(biggest))
+            base = f"s3://bench-{biggest}/stores" if backend == "s3" else str(work / backend / str(biggest))
             rates[backend] = dataset_rate(f"{base}/raw.zarr", f"{base}/sequences.zarr", env)
         print(
             f"\nDataset read rate ({biggest} recordings, 2 DataLoader workers): "

@@ -7,9 +7,9 @@ processes, ``--workers W``), every store at ``DIR/<size>/...`` or ``s3://bench-<
 per size: moto lists a prefix by scanning its whole bucket, which real S3 does not). While a command runs, its
 whole process tree is sampled every 50 ms (psutil): the peak RSS of the command's main process and the
 largest peak of any other process in its tree (a pool worker, the forkserver, kiss-icp's helper) are printed with
-the wall time per recording::
+the wall time per recording and, on S3, the HTTP requests per recording moto logged, by kind::
 
-    size  backend  stage      s/rec   main MB  worker MB
+    size  backend  stage      s/rec   main MB  worker MB  requests/rec GET g HEAD h LIST l PUT p ...
 
 Target: s/rec and worker MB flat within +-20 % from 1 to 32 recordings (fixed start-up costs, ~imports, weigh on
 the smallest size: the ``s/rec`` column includes them; ``marginal s/rec`` between two sizes does not).
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -47,12 +48,14 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def start_moto() -> tuple[subprocess.Popen[bytes], str]:
+def start_moto(log: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
+    """moto's S3 server on a free port; with ``log``, its request log (one line per HTTP request) goes there."""
     port = _free_port()
+    sink = log.open("wb") if log is not None else subprocess.DEVNULL
     proc = subprocess.Popen(
         [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stdout=sink,
+        stderr=sink,
     )
     for _ in range(300):
         try:
@@ -97,6 +100,19 @@ class TreeSampler:
         self._stop.set()
         self._thread.join()
         return self.main_peak, max(self.other_peak.values(), default=0)
+
+
+def count_requests(log: Path, start: int) -> dict[str, int]:
+    """HTTP requests moto logged after byte ``start`` of its log, by kind (a list is a GET with list-type)."""
+    kinds: dict[str, int] = {}
+    with log.open("rb") as f:
+        f.seek(start)
+        for line in f.read().decode(errors="replace").splitlines():
+            match = re.search(r'"(GET|PUT|POST|HEAD|DELETE) (\S+)', line)
+            if match:
+                kind = "LIST" if "list-type" in match.group(2) else match.group(1)
+                kinds[kind] = kinds.get(kind, 0) + 1
+    return kinds
 
 
 def run_stage(args: list[str], env: dict[str, str]) -> tuple[float, int, int]:
@@ -178,10 +194,11 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",")]
     backends = args.backends.split(",")
     work = args.work or Path(tempfile.mkdtemp(prefix="croptrail-scale-"))
-    moto, endpoint = start_moto() if "s3" in backends else (None, "")
+    moto_log = work / "moto.log"
+    work.mkdir(parents=True, exist_ok=True)
+    moto, endpoint = start_moto(moto_log) if "s3" in backends else (None, "")
     env = {**os.environ, "COLUMNS": "120", **S3_ENV, "AWS_ENDPOINT_URL": endpoint}
     rows = []
-    work.mkdir(parents=True, exist_ok=True)
     (work / "params.yaml").write_text(json.dumps(PARAMS))  # JSON is YAML
     try:
         if moto is not None:
@@ -221,9 +238,11 @@ def main() -> None:
             for backend in backends:
                 base = f"s3://bench-{size}/stores" if backend == "s3" else str(work / backend / str(size))
                 for stage in STAGES:
+                    logged = moto_log.stat().st_size if backend == "s3" else 0
                     seconds, main_peak, other_peak = run_stage(
                         stage_args(stage, base, bags, work / "reports" / backend / str(size), args.workers), env
                     )
+                    requests = count_requests(moto_log, logged) if backend == "s3" else {}
                     row = {
                         "size": size,
                         "backend": backend,
@@ -232,11 +251,17 @@ def main() -> None:
                         "s_per_recording": seconds / size,
                         "main_mb": main_peak / 1e6,
                         "worker_mb": other_peak / 1e6,
+                        "requests": requests,
                     }
                     rows.append(row)
                     print(
                         f"{size:>4}  {backend:7}  {stage:9}  {row['s_per_recording']:6.2f}  {row['main_mb']:7.0f}  "
-                        f"{row['worker_mb']:9.0f}",
+                        f"{row['worker_mb']:9.0f}"
+                        + (
+                            "  requests/rec " + " ".join(f"{k} {v / size:.0f}" for k, v in sorted(requests.items()))
+                            if requests
+                            else ""
+                        ),
                         flush=True,
                     )
         if len(sizes) > 1:

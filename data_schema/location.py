@@ -135,10 +135,9 @@ def access_error(url: str, exc: BaseException, doing: str) -> StoreError:
 
 
 def check_access(url: str, *, write: bool) -> None:
-    """Fail before any work when ``url``'s endpoint, credentials or bucket are wrong (one cheap request).
-
-    A read needs the store's prefix to exist; a write needs its bucket (or parent, for memory://) to exist.
-    """
+    """Fail before any work when ``url``'s endpoint, credentials or bucket are wrong (one cheap request about the
+    bucket; a missing store in an existing bucket is ``open_store``'s "no store at" error). ``write`` only changes
+    the wording; memory:// has nothing to check."""
     fs, path = filesystem(url)
     bucket = path.split("/", 1)[0]
     if scheme_of(url) in ("s3", "s3a"):  # a probe of its own: few retries and short timeouts, so a wrong endpoint

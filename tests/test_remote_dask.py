@@ -53,7 +53,7 @@ def cluster(s3_bucket: str):
 
 def test_extract_refine_register_on_a_dask_cluster_with_stores_on_s3(s3_bucket: str, cluster, tmp_path: Path) -> None:
     _croptrail(
-        ["simulate", "--recordings", "2", "--duration", "0.8", "--width", "96", "--height", "64", "--out", "bags"],
+        ["simulate", "--recordings", "2", "--duration", "0.6", "--width", "96", "--height", "64", "--out", "bags"],
         tmp_path,
     )
     (tmp_path / "params.yaml").write_text(

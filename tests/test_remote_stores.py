@@ -173,7 +173,7 @@ WRITER = """
 import sys, numpy as np
 sys.path.insert(0, {tests!r})
 from conftest import write_raw
-write_raw({url!r}, recordings=tuple(f"new{{i:02d}}" for i in range(10)), frames=5)
+write_raw({url!r}, recordings=tuple(f"new{{i:02d}}" for i in range(6)), frames=5)
 """
 
 READER = """

@@ -141,3 +141,11 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
     second = _run([str(BIN / "dvc"), "repro"], repo)
     assert second.returncode == 0, second.stderr
     assert "Running stage" not in second.stdout, second.stdout
+
+
+def test_dvc_in_this_repository_sees_only_the_projects_pipeline() -> None:
+    """`make run` is `dvc repro` here: DVC collects every dvc.yaml of the tree, so examples/ must be ignored
+    (.dvcignore), or its object-storage pipeline, whose params live elsewhere, stops every repro."""
+    done = _run([str(BIN / "dvc"), "dag", "--md"], ROOT)  # builds the whole repository's graph, as repro does
+    assert done.returncode == 0 and "ERROR" not in done.stderr, done.stderr
+    assert "extract@field" in done.stdout and "examples" not in done.stdout + done.stderr

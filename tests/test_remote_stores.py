@@ -177,8 +177,9 @@ write_raw({url!r}, recordings=tuple(f"new{{i:02d}}" for i in range(6)), frames=5
 """
 
 READER = """
-import hashlib, json, os, sys, time
-import numpy as np
+import json, os, sys, time
+sys.path.insert(0, {tests!r})
+from test_remote_stores import digest_of
 from data_schema.errors import StoreError
 from data_schema.remote import read_commit
 from data_schema.store import open_store
@@ -187,14 +188,10 @@ seen = []
 while not os.path.exists(stop):
     try:
         store = open_store(url)
-        digest = hashlib.sha256()
-        for name in sorted(store.groups):
-            for spec in store.spec.arrays:
-                if spec.path in store.groups[name]:
-                    digest.update(np.asarray(store.groups[name][spec.path][...]).tobytes())
+        digest = digest_of(store)
         after = read_commit(url)
         same = after is not None and after["commit"] == store.commit["commit"]
-        seen.append(digest.hexdigest()[:16] if same else "changed-while-reading")
+        seen.append(digest if same else "changed-while-reading")
     except StoreError as exc:
         seen.append("refused: " + str(exc)[:60])
     except Exception as exc:
@@ -204,16 +201,20 @@ print(json.dumps(seen))
 """
 
 
-def _digest(url: str) -> str:
+def digest_of(store) -> str:
+    """A digest of every array of an opened store (also used by the reader process)."""
     import hashlib
 
-    store = open_store(url)
     digest = hashlib.sha256()
     for name in sorted(store.groups):
         for spec in store.spec.arrays:
             if spec.path in store.groups[name]:
                 digest.update(np.asarray(store.groups[name][spec.path][...]).tobytes())
     return digest.hexdigest()[:16]
+
+
+def _digest(url: str) -> str:
+    return digest_of(open_store(url))
 
 
 def test_a_reader_sees_the_old_or_the_new_store_while_writers_are_killed(s3_bucket: str, tmp_path: Path) -> None:
@@ -223,7 +224,7 @@ def test_a_reader_sees_the_old_or_the_new_store_while_writers_are_killed(s3_buck
     stop = tmp_path / "stop"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     reader = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(READER.format()), url, str(stop)],
+        [sys.executable, "-c", textwrap.dedent(READER.format(tests=str(ROOT / "tests"))), url, str(stop)],
         env=env,
         stdout=subprocess.PIPE,
         text=True,

@@ -108,6 +108,8 @@ def evaluate(
             "device": device,
             "batch_size": batch_size,
             "panels": panels,
+            # the params file the run used is the one compared with a registered profile (evaluate.profile)
+            "params_file": str(params) if params is not None else None,
         },
     )
     with stage_context(workers=1) as ctx:  # inline: torch runs in this process
@@ -134,7 +136,7 @@ def evaluate_summary(summary: Any) -> Summary:
             **tables.metrics_json(),
         }
     )
-    title = f"Table I, {tables.preset}: {name} [%], mean over seeds ± half the 95 % interval over eval images"
+    title = f"Table I, {tables.preset}: {name} [%], mean over seeds ± half the 95 % interval over seeds and eval blocks"
     if tables.in_sample:
         title = f"IN-SAMPLE ({tables.split!r} split) " + title
     base = tables.table1.get("unet")
@@ -144,17 +146,18 @@ def evaluate_summary(summary: Any) -> Summary:
         delta = "-"
         if base is not None and model != "unet":
             d = tables.diff(unit, base)
-            delta = f"{100 * d.mean:+.1f} ± {100 * d.half:.1f}" + (" *" if d.excludes_zero else "")
+            delta = f"{100 * d.mean:+.1f} ± {100 * d.half:.1f}" + (" *" if d.marked else "")
         sd = "-" if est.sd != est.sd else f"{100 * est.sd:.1f}"
         rows.append([model, f"{100 * est.mean:.1f} ± {100 * est.half:.1f}", sd, delta])
     shown.table(title, ("model", name, "sd seeds", "Δ_BL"), rows)
     for model, where, est in tables.st_minus_t:
         shown.line(
             f"  {model} − its T twin ({where}): {100 * est.mean:+.1f} ± {100 * est.half:.1f}"
-            f"{' (interval excludes 0)' if est.excludes_zero else ''}"
+            f"{' (interval excludes 0)' if est.marked else ''}"
         )
     shown.line(f"{len(summary.evaluations)} evaluation(s) in {summary.seconds:.0f} s")
     shown.line(f"tables: {summary.out}/tables.md")
+    shown.line(f"claims: {summary.out}/claims.md")
     shown.line(f"metrics: {summary.metrics}")
     shown.warnings.extend(summary.warnings)
     return shown

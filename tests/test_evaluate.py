@@ -11,6 +11,7 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import scipy.stats
 import torch
 import yaml
 from torch.utils.data import DataLoader
@@ -148,7 +149,16 @@ def test_tables_cells_and_metrics_file(setup, evaluated) -> None:
     assert metrics["table1"]["unet"]["delta_bl"]["lo"] == metrics["table1"]["unet"]["delta_bl"]["hi"] == 0.0
     assert metrics["table1"]["st-atte"]["mean"] == pytest.approx(100 * refined.wiou, abs=0.006)
     cell = metrics["table1"]["st-atte"]
-    assert cell["lo"] <= cell["mean"] <= cell["hi"] and cell["seeds"] == 1 and cell["sd_seeds"] is None
+    # one seed, one eval recording, 3 images: neither level can be resampled, so there is no interval and
+    # nothing can be decided (the tables say so instead of printing an interval blind to both)
+    assert cell["seeds"] == 1 and cell["sd_seeds"] is None and cell["lo"] is None and not cell["decidable"]
+    assert "1 seed" in cell["not_decidable_because"] and "1 eval recording" in cell["not_decidable_because"]
+    assert not metrics["decidable"] and metrics["recordings"] == 1
+    assert metrics["missing"]["table1"] == {
+        "deeplabv3": ["deeplabv3-random"],
+        "t-gru": ["t-gru-random"],
+        "st-gru": ["st-gru-random-refined"],
+    }
     assert metrics["table2"]["st-atte"]["delta"]["mean"] == pytest.approx(100 * (rnd.wiou - reg.wiou), abs=0.02)
     assert set(metrics["table3"]["st-atte"]) == {"wheel", "refined", "delta"}
     assert set(metrics["st_minus_t"]) == {"st-atte@random/random", "st-atte@regular/regular", "st-atte@regular/random"}
@@ -156,7 +166,16 @@ def test_tables_cells_and_metrics_file(setup, evaluated) -> None:
     for heading in ("## Table I", "## Table II", "## Table III", "## ST minus T", "## Per-class IoU"):
         assert heading in text
     assert "| ST-Atte |" in text and "paper SB20" in text and "lacks deeplabv3" in text and "IN-SAMPLE" not in text
-    assert " ± " in text and "bootstrap interval" in text
+    assert "interval over seeds and eval blocks" in text and "No claim can be decided" in text
+    assert not [line for line in text.splitlines() if line.startswith("| ") and "**" in line]  # no cell is marked
+    assert "| DeepLabV3 | not trained: deeplabv3-random |" in text  # a missing row stays, naming its training
+    claims_md = (setup["base"] / "report" / "claims.md").read_text()
+    claims_json = json.loads((setup["base"] / "report" / "claims.json").read_text())
+    assert len(claims_json["effects"]) == 13 and "No claim can be decided" in claims_md
+    verdicts = {e["effect"]: e["verdict"] for e in claims_json["effects"]}
+    assert verdicts["T-Atte − UNet"] == "inconclusive" and verdicts["T-GRU − UNet"] == "missing"
+    assert "missing: t-gru-random" in claims_md and "train deeplabv3-random" in claims_md
+    assert claims_json["provenance"]["profile"] is None and "not a registered profile" in claims_md
     assert text.count("| st-atte-regular-refined |") == 2  # tested on regular and on random
 
 
@@ -306,41 +325,45 @@ def test_seeds_are_averaged_and_intervals_are_paired_bootstraps(setup, seeded) -
     same = tables.diff(unit, unit)
     assert (same.mean, same.lo, same.hi) == (0.0, 0.0, 0.0) and not same.excludes_zero  # paired: identical resamples
 
-    # recompute the ST-Atte minus UNet interval from per_image.npz, as the report documents it
+    # recompute the ST-Atte minus UNet interval from per_image.npz, as the report documents it: per-seed scores on
+    # all eval images, paired by seed; one eval recording here, so only the seed level varies (t with S - 1 dof)
     results = json.loads((setup["base"] / "report2" / "results.json").read_text())
     data = np.load(setup["base"] / "report2" / "per_image.npz")
     n = len(data["images_frame"])
-    boot = results["bootstrap"]
-    rng = np.random.default_rng(np.random.SeedSequence([boot["seed"], n]))
-    weights = np.stack([np.bincount(d, minlength=n) for d in rng.integers(0, n, size=(boot["resamples"], n))])
+    assert results["bootstrap"]["blocks"] == len(set(data["images_recording"].tolist())) == 1
 
-    def resampled(name: str) -> np.ndarray:
-        per_seed = []
+    def per_seed(name: str) -> np.ndarray:
+        out = []
         for seed in (0, 1):
             key = f"{name}/seed{seed}@random"
             arrays = results["per_image_counts"]["arrays"][key]
-            per_image = np.zeros((n, 3, 3))
-            np.add.at(per_image, data[arrays["images"]], data[arrays["matrices"]])
-            m = np.einsum("bn,nij->bij", weights, per_image)
-            tp = np.diagonal(m, axis1=1, axis2=2)
-            union = m.sum(1) + m.sum(2) - tp
+            m = np.zeros((n, 3, 3))
+            np.add.at(m, data[arrays["images"]], data[arrays["matrices"]])
+            m = m.sum(0)
+            tp = np.diagonal(m)
+            union = m.sum(0) + m.sum(1) - tp
             iou = np.where(union > 0, tp / np.maximum(union, 1), 0.0)
             w = np.array(results["evaluations"][key]["class_weights"]) * (union > 0)
-            per_seed.append((w * iou).sum(1) / w.sum(1))
-        return np.mean(per_seed, 0)
+            out.append((w * iou).sum() / w.sum())
+        return np.array(out)
 
-    diff = resampled("st-atte-random-refined") - resampled("unet-random")
-    lo, hi = np.percentile(diff, [2.5, 97.5])
+    diff = per_seed("st-atte-random-refined") - per_seed("unet-random")
+    half = scipy.stats.t.ppf(0.975, 1) * np.std(diff, ddof=1) / np.sqrt(2)
     delta = results["tables"]["table1"]["st-atte"]["delta_bl"]
-    assert (delta["lo"], delta["hi"]) == (pytest.approx(100 * lo, abs=0.006), pytest.approx(100 * hi, abs=0.006))
-    assert delta["excludes_0"] == bool(lo > 0 or hi < 0)
+    assert delta["mean"] == pytest.approx(100 * diff.mean(), abs=0.006)
+    assert (delta["lo"], delta["hi"]) == (
+        pytest.approx(100 * (diff.mean() - half), abs=0.006),
+        pytest.approx(100 * (diff.mean() + half), abs=0.006),
+    )
+    assert delta["df"] == pytest.approx(1.0) and not delta["decidable"]  # 2 seeds: nothing can be decided
     text = (setup["base"] / "report2" / "tables.md").read_text()
     assert "| UNet (BL) |" in text and "| 2 |" in text  # seeds column
     assert "ST-Atte − T-Atte" in text
 
 
 def test_marks_only_differences_whose_interval_excludes_zero() -> None:
-    from stages.evaluate.tables import Estimate, fmt_cell, fmt_diff
+    from models.trained.scoring import Estimate
+    from stages.evaluate.tables import fmt_cell, fmt_diff
 
     assert fmt_diff(Estimate(0.05, 0.02, 0.08, float("nan"), 2)) == "**+5.0 ± 3.0**"
     assert fmt_diff(Estimate(0.01, -0.02, 0.04, float("nan"), 2)) == "+1.0 ± 3.0"

@@ -10,8 +10,9 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from models.trained.scoring import Evaluation, SeedBlockBootstrap, Unit
 from stages.evaluate.figures import table1_bars, table1_figure
-from stages.evaluate.tables import Bootstrap, Evaluation, Tables, Unit, markdown, select, training_note
+from stages.evaluate.tables import Tables, markdown, select, training_note
 
 
 def _texts(fig: Any) -> list[str]:
@@ -68,7 +69,7 @@ def _tables(models: tuple[str, ...] = ("unet", "t-atte", "st-atte"), steps: int 
         evs = [_evaluation(names[model], model, seed, rng, steps) for seed in (0, 1)]
         units[evs[0].unit_key] = Unit(evs)
     images = sorted({im for u in units.values() for ev in u.evaluations for im in ev.images})
-    boot = Bootstrap(images, 200, 0, 0.95, "wiou")
+    boot = SeedBlockBootstrap(images, 200, 0, 0.95, "wiou")
     chosen = select(units, "random", "regular", "refined", "wheel")
     return Tables("wiou", "field", *chosen, "random", "regular", "refined", "wheel", boot), units
 

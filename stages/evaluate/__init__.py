@@ -1,31 +1,32 @@
 """croptrail evaluate: trained folders -> the paper's Tables I-III, per-class IoU, qualitative panels, DVC metrics.
 
-The scores and the paired bootstrap (``class_iou``, ``scores``, ``resample_counts``, ``percentile_interval``) are
-public: the study measures with the same implementation.
+The scores and the intervals live in the shared scoring core (:mod:`models.trained.scoring`), which evaluate, the
+study and predict use alike; they are re-exported here for code that imported them from evaluate.
 """
 
-from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
-from stages.evaluate.errors import EvaluateError
-from stages.evaluate.run import EvaluateSummary, run
-from stages.evaluate.tables import (
-    METRIC,
-    Bootstrap,
+from models.trained.scoring import (
     Estimate,
     Evaluation,
-    Tables,
+    ImageBootstrap,
+    SeedBlockBootstrap,
     Unit,
     class_iou,
     percentile_interval,
     resample_counts,
     scores,
 )
+from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
+from stages.evaluate.errors import EvaluateError
+from stages.evaluate.run import EvaluateSummary, run
+from stages.evaluate.tables import METRIC, Tables
 
 Config = EvaluateConfig
 
 __all__ = [
     "METRIC",
     "PAPER_EXPERIMENTS",
-    "Bootstrap",
+    "ImageBootstrap",
+    "SeedBlockBootstrap",
     "Config",
     "Estimate",
     "EvaluateConfig",

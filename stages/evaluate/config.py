@@ -72,6 +72,21 @@ class EvaluateConfig(BaseModel):
     regular: str = Field("regular", description="training spacing of Table II")
     odometry: str = Field("refined", description="pose source of the ST models in Tables I and II")
     ablation_odometry: str = Field("wheel", description="pose source compared against `odometry` in Table III")
+    block_frames: int | None = Field(
+        None,
+        ge=1,
+        description="eval-side resampling unit: runs of this many consecutive labelled frames (null: whole "
+        "recordings, the default: neighbouring labelled frames overlap by 80-94 %)",
+    )
+    claim_margin: float = Field(
+        1.0, ge=0, le=20, description="points: the margin of the claims' 'no gain' and 'loss' rules (claims.md)"
+    )
+    profile: str | None = Field(
+        None,
+        description="the registered params profile this run is meant to be (e.g. params-bench.yaml): claims.md "
+        "says whether params_file equals it",
+    )
+    params_file: str = Field("params.yaml", description="the params file the run used (compared with profile)")
     batch_size: int = Field(4, ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     num_workers: int = Field(0, ge=0, le=64)

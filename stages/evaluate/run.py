@@ -43,13 +43,18 @@ from models.trained import (
     read_meta,
     seed_folder,
 )
+from models.trained.scoring import Evaluation, ScoringError, SeedBlockBootstrap, Unit
+from stages.evaluate import claims
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.figures import qualitative, table1_bars
-from stages.evaluate.tables import METRIC, TABLE1_MODELS, Bootstrap, Evaluation, Tables, Unit, markdown, select
+from stages.evaluate.profile import compare_profile
+from stages.evaluate.tables import METRIC, TABLE1_MODELS, Tables, markdown, select
 from stages.runtime import Progress, StageContext
 
 REPORT = "tables.md"
+CLAIMS = "claims.md"
+CLAIMS_JSON = "claims.json"
 RESULTS = "results.json"
 PER_IMAGE = "per_image.npz"
 QUALITATIVE = "qualitative.png"
@@ -157,7 +162,13 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
                 f"{unit.key} was tested on {lacking} fewer image(s) than the others (start policy 'drop'?): "
                 "its differences count those images as empty"
             )
-    bootstrap = Bootstrap(images, config.bootstrap, config.bootstrap_seed, config.confidence, metric)
+    bootstrap = SeedBlockBootstrap(
+        images, config.bootstrap, config.bootstrap_seed, config.confidence, metric, config.block_frames
+    )
+    _check_seeds(units)
+    reason = bootstrap.undecidable_reason(len(config.seeds))
+    if reason:
+        notes.append(f"no claim can be decided from these tables ({reason}): nothing is marked")
     tables = Tables(
         metric,
         config.preset,
@@ -188,6 +199,18 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         seconds=time.perf_counter() - started,
         warnings=notes,
     )
+
+
+def _check_seeds(units: dict[str, Unit]) -> None:
+    """Differences are paired by seed: every experiment must hold the same seeds (named when they do not)."""
+    seeds = {key: unit.seeds for key, unit in units.items()}
+    if len({tuple(v) for v in seeds.values()}) > 1:
+        raise EvaluateError(
+            "the experiments were evaluated with different seeds: "
+            + "; ".join(f"{key} seeds {value}" for key, value in seeds.items())
+            + ". The intervals pair differences by seed, so every experiment needs the same seeds: train the "
+            "missing seeds or pass --seeds with the ones they share. Nothing was written."
+        )
 
 
 def _device(choice: str) -> torch.device:
@@ -412,9 +435,19 @@ def _write(
     notes: list[str],
 ) -> None:
     metric = tables.metric
+    try:
+        found = claims.effects(tables, config.claim_margin)
+    except ScoringError as exc:
+        raise EvaluateError(str(exc)) from None
+    provenance = compare_profile(config.profile, config.params_file)
+    hint = f"`croptrail train --preset {config.preset} --experiment NAME --seed K` per seed, or `dvc repro`"
     with atomic_directory(config.out_dir) as tmp:
         metrics = tables.metrics_json()
+        metrics["claims"] = {f"{e.claim}: {e.what}": e.verdict for e in found}
         (tmp / REPORT).write_text(markdown(tables, units, notes))
+        (tmp / CLAIMS).write_text(claims.markdown(tables, found, provenance, hint))
+        claims_json = claims.to_json(tables, found, provenance)
+        (tmp / CLAIMS_JSON).write_text(json.dumps(claims_json, indent=2, allow_nan=False) + "\n")
         arrays = {f"m{k}": ev.sample_matrices for k, ev in enumerate(evaluations.values())}
         image_list = tables.bootstrap.images
         payload: dict[str, Any] = {
@@ -447,7 +480,10 @@ def _write(
                 "seed": config.bootstrap_seed,
                 "confidence": config.confidence,
                 "images": len(image_list),
-                "unit": "labelled eval image (recording, frame)",
+                "unit": "seeds x blocks of labelled eval frames (crossed; blocks: "
+                + ("whole recordings" if config.block_frames is None else f"{config.block_frames} frames")
+                + ")",
+                "blocks": tables.bootstrap.blocks,
             },
             "notes": notes,
             "panels": panels,

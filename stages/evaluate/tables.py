@@ -6,27 +6,24 @@ SB20, glasshouse against BUP20.
 
 One *evaluation* is one trained folder (one experiment, one seed) tested on one spacing mode; a *unit* is one
 experiment on one test spacing, over its seeds. A cell is the unit's mean over seeds of the data-set-level score,
-with the spread (standard deviation) over seeds and a 95 % percentile bootstrap interval over eval images: the
-labelled eval frames are resampled with replacement, the same resampled index sets for every model, and the
-data-set-level score recomputed from the resampled images' summed confusion matrices (then averaged over seeds).
-Differences (against UNet, ST minus T, random minus regular, refined minus wheel) use the same resamples, so
-they are paired by image; a difference whose interval excludes 0 is marked (bold). The interval covers the
-choice of eval images, not training randomness: that is what the seed spread shows.
+with the spread (standard deviation) over seeds and a 95 % interval that covers both training randomness and the
+choice of eval frames (:class:`models.trained.scoring.SeedBlockBootstrap`: seeds x blocks of consecutive labelled
+eval frames, whole recordings by default). Differences (against UNet, ST minus T, random minus regular, refined
+minus wheel, and the difference of two such differences) are paired by seed and by eval block; a difference is
+marked (bold) only when its interval excludes 0 *and* the data can decide at all (at least 3 seeds, 2 eval
+recordings and 30 labelled eval images); otherwise the tables say why nothing is marked.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from fractions import Fraction
 from functools import cached_property
 from typing import Any
 
-import numpy as np
-import torch
-
-from models.metrics import iou_per_class
 from models.trained import DISPLAY, is_registered
+from models.trained.scoring import Estimate, Evaluation, SeedBlockBootstrap, Unit
 
 #: Row order of the paper's tables.
 TABLE1_MODELS = ("unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte")
@@ -55,270 +52,6 @@ PAPER: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-@dataclass
-class Evaluation:
-    """One trained folder (one experiment, one seed) tested on one spacing mode of the eval split."""
-
-    name: str
-    model: str
-    train_spacing: str
-    test_spacing: str
-    odometry: str | None
-    classes: list[str]
-    weights: list[float]
-    #: per-sample confusion matrices M[gt, pred] [samples, K, K] and each sample's image (recording, labelled frame)
-    sample_matrices: np.ndarray
-    images: list[tuple[str, int]]
-    seed: int = 0
-    best_epoch: int = -1
-    steps: int = -1
-    #: how the model was trained (its model.json): channel width multiplier, network input (W, H), and the
-    #: training length asked for (``budget``: steps, epochs, batches_per_epoch)
-    width: float = float("nan")
-    size: tuple[int, int] | None = None
-    budget: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}/seed{self.seed}@{self.test_spacing}"
-
-    @property
-    def unit_key(self) -> str:
-        return f"{self.name}@{self.test_spacing}"
-
-    @property
-    def samples(self) -> int:
-        return len(self.images)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        total: np.ndarray = self.sample_matrices.sum(0)
-        return total
-
-    @property
-    def iou(self) -> list[float]:
-        return [float(v) for v in iou_per_class(torch.as_tensor(self.matrix))]
-
-    @property
-    def miou(self) -> float:
-        return float(scores(self.matrix, self.weights, "miou"))
-
-    @property
-    def wiou(self) -> float:
-        return float(scores(self.matrix, self.weights, "wiou"))
-
-    def score(self, metric: str) -> float:
-        return self.wiou if metric == "wiou" else self.miou
-
-    def per_image(self, metric: str) -> list[float]:
-        """Each sample's own score (its own confusion matrix; NaN where it has no annotated pixel)."""
-        return [float(v) for v in scores(self.sample_matrices, self.weights, metric)]
-
-    def to_json(self, metric: str) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "seed": self.seed,
-            "model": self.model,
-            "train_spacing": self.train_spacing,
-            "test_spacing": self.test_spacing,
-            "odometry": self.odometry,
-            "samples": self.samples,
-            "best_epoch": self.best_epoch,
-            "steps": self.steps,
-            "classes": self.classes,
-            "class_weights": self.weights,
-            "confusion_matrix": self.matrix.tolist(),
-            "iou": {c: _pct(v) for c, v in zip(self.classes, self.iou, strict=True)},
-            "miou": _pct(self.miou),
-            "wiou": _pct(self.wiou),
-            "per_image": [_pct(v) for v in self.per_image(metric)],
-        }
-
-
-def class_iou(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(IoU per class, defined)`` of confusion matrices ``[..., K, K]`` (``M[gt, pred]``); a class with no
-    pixel in ground truth or prediction is undefined (IoU 0 there, masked by ``defined``)."""
-    m = np.asarray(matrices, dtype=np.float64)
-    tp = np.diagonal(m, axis1=-2, axis2=-1)
-    union = m.sum(-1) + m.sum(-2) - tp
-    defined = union > 0
-    return np.where(defined, tp / np.maximum(union, 1), 0.0), defined
-
-
-def scores(matrices: np.ndarray, weights: list[float] | np.ndarray, metric: str) -> np.ndarray:
-    """mIoU or wIoU (fractions) of confusion matrices ``[..., K, K]`` (NaN where no class is defined)."""
-    iou, defined = class_iou(matrices)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        if metric == "wiou":
-            w = np.broadcast_to(np.asarray(weights, dtype=np.float64), iou.shape)
-            weighted: np.ndarray = (w * iou * defined).sum(-1) / (w * defined).sum(-1)
-            return weighted
-        mean: np.ndarray = (iou * defined).sum(-1) / defined.sum(-1)
-        return mean
-
-
-def resample_counts(n: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
-    """``[resamples, n]``: how often each of ``n`` images is drawn in each bootstrap resample. One such draw set
-    shared by every model makes the bootstrap paired by image."""
-    if n == 0:
-        return np.zeros((resamples, 0), np.float64)
-    draws = rng.integers(0, n, size=(resamples, n))
-    return np.stack([np.bincount(d, minlength=n) for d in draws]).astype(np.float64)
-
-
-def percentile_interval(values: np.ndarray, confidence: float) -> tuple[float, float]:
-    """Percentile interval of bootstrap values, NaNs left out (``(nan, nan)`` when none is left)."""
-    values = np.asarray(values, dtype=np.float64)
-    values = values[~np.isnan(values)]
-    if not len(values):
-        return float("nan"), float("nan")
-    tail = 100 * (1 - confidence) / 2
-    lo, hi = np.percentile(values, [tail, 100 - tail])
-    return float(lo), float(hi)
-
-
-@dataclass
-class Unit:
-    """One experiment tested on one spacing mode: its evaluations, one per seed."""
-
-    evaluations: list[Evaluation]
-
-    def __post_init__(self) -> None:
-        assert self.evaluations
-        first = self.evaluations[0]
-        self.name, self.model, self.train_spacing = first.name, first.model, first.train_spacing
-        self.test_spacing, self.odometry, self.classes = first.test_spacing, first.odometry, first.classes
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}@{self.test_spacing}"
-
-    @property
-    def seeds(self) -> list[int]:
-        return [ev.seed for ev in self.evaluations]
-
-    def score(self, metric: str) -> float:
-        """Mean over seeds of the data-set-level score."""
-        return float(np.mean([ev.score(metric) for ev in self.evaluations]))
-
-    def spread(self, metric: str) -> float:
-        """Standard deviation over seeds (NaN with one seed)."""
-        values = [ev.score(metric) for ev in self.evaluations]
-        return float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
-
-    @property
-    def iou(self) -> list[float]:
-        """Per-class IoU, mean over the seeds where the class is defined (NaN where it never is)."""
-        values = np.array([ev.iou for ev in self.evaluations], dtype=np.float64)
-        defined = ~np.isnan(values)
-        sums = np.where(defined, values, 0.0).sum(0)
-        counts = defined.sum(0)
-        return [float(s / c) if c else float("nan") for s, c in zip(sums, counts, strict=True)]
-
-    @property
-    def miou(self) -> float:
-        return self.score("miou")
-
-    @property
-    def wiou(self) -> float:
-        return self.score("wiou")
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """A cell: mean over seeds, its 95 % bootstrap interval over eval images, the spread over seeds (fractions)."""
-
-    mean: float
-    lo: float
-    hi: float
-    sd: float
-    seeds: int
-
-    @property
-    def half(self) -> float:
-        return (self.hi - self.lo) / 2
-
-    @property
-    def excludes_zero(self) -> bool:
-        return bool(self.lo > 0 or self.hi < 0)
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "mean": _pct(self.mean),
-            "lo": _pct(self.lo),
-            "hi": _pct(self.hi),
-            "sd_seeds": _pct(self.sd),
-            "seeds": self.seeds,
-            "excludes_0": self.excludes_zero,
-        }
-
-
-class Bootstrap:
-    """Paired percentile bootstrap over eval images: one set of resampled image indices for every unit."""
-
-    def __init__(self, images: list[tuple[str, int]], resamples: int, seed: int, confidence: float, metric: str):
-        self.images = images
-        self.index = {im: k for k, im in enumerate(images)}
-        self.metric = metric
-        self.confidence = confidence
-        self.resamples = resamples
-        rng = np.random.default_rng(np.random.SeedSequence([seed, len(images)]))
-        #: [B, n]: how often each image is in each resample
-        self.weights = resample_counts(len(images), resamples, rng)
-        self._cache: dict[str, tuple[float, np.ndarray]] = {}
-
-    def image_matrices(self, ev: Evaluation) -> np.ndarray:
-        """[n images, K, K]: the samples of each image summed (random spacing may draw several per image)."""
-        k = ev.sample_matrices.shape[-1]
-        out = np.zeros((len(self.images), k, k), np.int64)
-        rows = np.array([self.index[im] for im in ev.images], dtype=np.int64)
-        np.add.at(out, rows, ev.sample_matrices)
-        return out
-
-    def distribution(self, unit: Unit) -> tuple[float, np.ndarray]:
-        """(point estimate, [B] resampled estimates) of the unit's mean over seeds."""
-        if unit.key not in self._cache:
-            point = unit.score(self.metric)
-            per_seed = []
-            for ev in unit.evaluations:
-                m = self.image_matrices(ev).astype(np.float64)
-                resampled = np.einsum("bn,nij->bij", self.weights, m)
-                per_seed.append(scores(resampled, ev.weights, self.metric))
-            with np.errstate(invalid="ignore"):
-                self._cache[unit.key] = (point, np.nanmean(np.stack(per_seed), 0) if per_seed else np.zeros(0))
-        return self._cache[unit.key]
-
-    def _interval(self, values: np.ndarray) -> tuple[float, float]:
-        return percentile_interval(values, self.confidence)
-
-    def estimate(self, unit: Unit) -> Estimate:
-        point, dist = self.distribution(unit)
-        lo, hi = self._interval(dist)
-        return Estimate(point, lo, hi, unit.spread(self.metric), len(unit.evaluations))
-
-    def difference(self, a: Unit, b: Unit) -> Estimate:
-        """``a - b``, paired by image (the same resamples)."""
-        pa, da = self.distribution(a)
-        pb, db = self.distribution(b)
-        lo, hi = self._interval(da - db)
-        spread = float("nan")
-        if len(a.evaluations) > 1 and len(a.evaluations) == len(b.evaluations):
-            spread = float(
-                np.std(
-                    [
-                        x.score(self.metric) - y.score(self.metric)
-                        for x, y in zip(a.evaluations, b.evaluations, strict=False)
-                    ],
-                    ddof=1,
-                )
-            )
-        return Estimate(pa - pb, lo, hi, spread, min(len(a.evaluations), len(b.evaluations)))
-
-
-def _pct(value: float) -> float | None:
-    return None if value is None or math.isnan(value) else round(100.0 * value, 2)
-
-
 #: ST model -> its T twin (the paper's claim: registering the state helps).
 TWINS = {"st-gru": "t-gru", "st-atte": "t-atte"}
 
@@ -335,12 +68,31 @@ class Tables:
     regular: str
     odometry: str
     ablation_odometry: str
-    bootstrap: Bootstrap
+    bootstrap: SeedBlockBootstrap
     split: str = "eval"
     in_sample: bool = False
 
     def cell(self, unit: Unit) -> Estimate:
         return self.bootstrap.estimate(unit)
+
+    def missing(self, table: str) -> dict[str, list[str]]:
+        """model -> the experiments that a row of ``table`` (table1/2/3) needs and that were not evaluated."""
+        out: dict[str, list[str]] = {}
+        if table == "table1":
+            for m in TABLE1_MODELS:
+                if m not in self.table1:
+                    out[m] = [experiment_name(m, self.spacing, self.odometry)]
+        elif table == "table2":
+            for m in TABLE2_MODELS:
+                if m not in self.table2:
+                    out[m] = [experiment_name(m, self.regular, self.odometry)]
+        else:
+            for m in TABLE3_MODELS:
+                if m not in self.table3:
+                    wanted = [experiment_name(m, self.spacing, o) for o in (self.ablation_odometry, self.odometry)]
+                    have = {u.name for u in self.table1.values()}
+                    out[m] = [w for w in wanted if w not in have] or wanted
+        return out
 
     def diff(self, a: Unit, b: Unit) -> Estimate:
         return self.bootstrap.difference(a, b)
@@ -392,7 +144,18 @@ class Tables:
             }
         for model, where, est in self.st_minus_t:
             out["st_minus_t"][f"{model}@{where}"] = est.to_json()
+        out["missing"] = {t: self.missing(t) for t in ("table1", "table2", "table3")}
+        seeds = max((len(u.evaluations) for u in self.table1.values()), default=0)
+        out["decidable"] = not self.bootstrap.undecidable_reason(seeds)
+        out["not_decidable_because"] = self.bootstrap.undecidable_reason(seeds)
+        out["recordings"] = self.bootstrap.recordings
+        out["blocks"] = self.bootstrap.blocks
         return out
+
+
+def experiment_name(model: str, spacing: str, odometry: str) -> str:
+    """The experiment (trained folder) name of a model trained on ``spacing`` (ST models: with ``odometry``)."""
+    return f"{model}-{spacing}" + (f"-{odometry}" if is_registered(model) else "")
 
 
 def select(
@@ -445,15 +208,21 @@ def fmt_cell(est: Estimate) -> str:
 
 
 def fmt_diff(est: Estimate) -> str:
-    """``**+2.1 ± 1.5**`` (bold where the interval excludes 0)."""
+    """``**+2.1 ± 1.5**`` (bold where the data can decide and the interval excludes 0)."""
     if math.isnan(est.mean):
         return "–"
     text = f"{100 * est.mean:+.1f} ± {100 * est.half:.1f}" if not math.isnan(est.half) else f"{100 * est.mean:+.1f}"
-    return f"**{text}**" if est.excludes_zero else text
+    return f"**{text}**" if est.marked else text
 
 
 def fmt_sd(est: Estimate) -> str:
     return "–" if math.isnan(est.sd) else f"{100 * est.sd:.1f}"
+
+
+def block_text(boot: SeedBlockBootstrap) -> str:
+    """What one block of the eval-side resampling is (``4 blocks: whole recordings``)."""
+    what = "whole recordings" if boot.block_frames is None else f"runs of {boot.block_frames} labelled frames"
+    return f"{boot.blocks} blocks: {what}"
 
 
 def title(tables: Tables) -> str:
@@ -514,13 +283,23 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
         else f"the {tables.split!r} split"
     )
     lines += [
-        f"Scores in percent of the data-set-level {name} on {where}: {len(boot.images)} labelled images (class "
-        "weights w_c = 1/ln(1.02 + f_c) from each model's training labels). Each cell: mean over seeds ± half of "
-        f"its {100 * boot.confidence:.0f} % bootstrap interval over eval images ({boot.resamples} resamples, paired "
-        "by image across models); sd: standard deviation over seeds. Differences are paired; **bold**: the "
-        "interval excludes 0. Δ_BL: change against the UNet baseline (BL).",
+        f"Scores in percent of the data-set-level {name} on {where}: {len(boot.images)} labelled images in "
+        f"{boot.recordings} recording(s) (class weights w_c = 1/ln(1.02 + f_c) from each model's training labels). "
+        "Each cell: mean over seeds ± half of its "
+        f"{100 * boot.confidence:.0f} % interval over seeds and eval blocks ({block_text(boot)}; seeds and blocks "
+        "resampled, t quantile with Welch-Satterthwaite degrees of freedom); sd: standard deviation over seeds. "
+        "Differences are paired by seed and by block; **bold**: the interval excludes 0 and the data can decide. "
+        "Δ_BL: change against the UNet baseline (BL).",
         "",
     ]
+    seeds = max((len(u.evaluations) for u in units.values()), default=0)
+    reason = boot.undecidable_reason(seeds)
+    if reason:
+        lines += [
+            f"**No claim can be decided from these tables**: {reason}. Nothing is marked; the intervals are shown "
+            "for what they are worth.",
+            "",
+        ]
     every = [ev for unit in units.values() for ev in unit.evaluations]
     first_table = [ev for unit in tables.table1.values() for ev in unit.evaluations]
     note = training_note(first_table, preset) if first_table else ""
@@ -547,8 +326,8 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {delta} | "
             f"{_fmt(paper1[model])} | {pdelta} |"
         )
-    if not tables.table1:
-        lines.append("| (no trained folder fits this table) | | | | | | |")
+    for model, names in tables.missing("table1").items():
+        lines.append(f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | | {_fmt(paper1[model])} | |")
 
     lines += [
         "",
@@ -575,8 +354,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             f"| {DISPLAY[model]} | {fmt_cell(tables.cell(reg))} | {fmt_cell(tables.cell(rnd))} | "
             f"{fmt_diff(tables.diff(rnd, reg))} | {_fmt(p_reg)} | {_fmt(p_rnd)} | {_delta(p_rnd - p_reg)} |"
         )
-    if not tables.table2:
-        lines.append("| (no trained folder fits this table) | | | | | | |")
+    for model, names in tables.missing("table2").items():
+        p_reg, p_rnd = PAPER["table2"][preset][model]
+        lines.append(
+            f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | {_fmt(p_reg)} | {_fmt(p_rnd)} | "
+            f"{_delta(p_rnd - p_reg)} |"
+        )
 
     lines += [
         "",
@@ -592,8 +375,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             f"| {DISPLAY[model]} | {fmt_cell(tables.cell(abl))} | {fmt_cell(tables.cell(ref))} | "
             f"{fmt_diff(tables.diff(ref, abl))} | {_fmt(p_w)} | {_fmt(p_r)} | {_delta(p_r - p_w)} |"
         )
-    if not tables.table3:
-        lines.append("| (no trained folder fits this table) | | | | | | |")
+    for model, names in tables.missing("table3").items():
+        p_w, p_r = PAPER["table3"][preset][model]
+        lines.append(
+            f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | {_fmt(p_w)} | {_fmt(p_r)} | "
+            f"{_delta(p_r - p_w)} |"
+        )
 
     first = next(iter(units.values()), None)
     classes = first.classes if first is not None else []
@@ -615,19 +402,6 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             + " | ".join(_fmt(100 * v) for v in unit.iou)
             + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |"
         )
-    noisy = [
-        f"{unit.name} (sd {100 * tables.cell(unit).sd:.1f} vs ± {100 * tables.cell(unit).half:.1f})"
-        for unit in units.values()
-        if tables.cell(unit).sd > tables.cell(unit).half
-    ]
-    if noisy:
-        notes = [
-            *notes,
-            "the spread over seeds exceeds the interval over eval images for "
-            + ", ".join(noisy)
-            + ": training randomness, which the intervals do not cover, dominates; a difference marked bold is "
-            "then established for these trainings, not for the training procedure (more seeds would tell)",
-        ]
     if notes:
         lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines) + "\n"

@@ -1,9 +1,10 @@
 """Streaming (unbounded history, state carried frame to frame) against the paper's N-frame sequence mode.
 
 Both are scored on the same labelled frames of one split, against the same ground truth at the network size (the
-labels the sequence dataset serves, so that both modes are judged on identical pixels), with evaluate's scores and
-its paired percentile bootstrap over images (:class:`stages.evaluate.Bootstrap`): one set of resampled images for
-both modes, so the interval of their difference is paired. A labelled frame drawn in several samples (random
+labels the sequence dataset serves, so that both modes are judged on identical pixels), with the shared scores and
+the paired percentile bootstrap over images (:class:`models.trained.scoring.ImageBootstrap`: one trained model, no
+training randomness enters): one set of resampled images for both modes, so the interval of their difference is
+paired. A labelled frame drawn in several samples (random
 spacing) counts each of its sequence-mode samples, summed per image as evaluate does; streaming predicts the frame
 once, and that one prediction is counted once per image.
 """
@@ -23,7 +24,8 @@ from data_schema.predictions import PredictionsStore
 from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import DISPLAY, read_meta
-from stages.evaluate import METRIC, Bootstrap, Estimate, Evaluation, Unit
+from models.trained.scoring import Estimate, Evaluation, ImageBootstrap, Unit
+from stages.evaluate import METRIC
 from stages.predict.errors import PredictError
 from stages.predict.samples import SamplePredictions, predict_samples
 
@@ -106,7 +108,7 @@ def compare_modes(
     sample_images = [(name, int(frame)) for name, frame in zip(seq.recordings, seq.frames, strict=True)]
     stream_unit = Unit([evaluation(STREAMING, streaming_matrices, images)])
     sequence_unit = Unit([evaluation(SEQUENCE, sequence_matrices, sample_images)])
-    bootstrap = Bootstrap(images, resamples, seed, confidence, metric)
+    bootstrap = ImageBootstrap(images, resamples, seed, confidence, metric)
     iou = {
         mode: {c: (None if np.isnan(v) else round(100 * v, 2)) for c, v in zip(classes, unit.iou, strict=True)}
         for mode, unit in ((STREAMING, stream_unit), (SEQUENCE, sequence_unit))

@@ -27,8 +27,8 @@ from data_schema.sequences import SequencesStore
 from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import forward, load_trained, network_dataset
-from stages.evaluate import class_iou, percentile_interval, resample_counts
-from stages.evaluate import scores as evaluate_scores
+from models.trained.scoring import class_iou, percentile_interval, resample_counts
+from models.trained.scoring import scores as evaluate_scores
 from stages.runtime import Progress
 from stages.study.config import ARMS, SPACING, StudyConfig
 

@@ -114,6 +114,54 @@ stages:
       - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/dvclive/plots/metrics:
           x: step
           cache: false
+  train_ablations:
+    # params evaluate.ablations x evaluate.ablation_seeds x preset: experiments with their own seed list (a profile
+    # that gives Table I more seeds than Tables II/III, params-bench.yaml); empty by default (no stage).
+    matrix:
+      preset: [field, glasshouse]
+      experiment: ${evaluate.ablations}
+      seed: ${evaluate.ablation_seeds}
+    cmd: >-
+      croptrail train --preset ${item.preset} --experiment ${item.experiment} --seed ${item.seed}
+      --raw data/${item.preset}/raw.zarr --sequences data/${item.preset}/sequences.zarr
+      --registration data/${item.preset}/registration.zarr
+      --out checkpoints/${item.preset}/${item.experiment}/seed${item.seed}
+    deps:
+      - data/${item.preset}/raw.zarr
+      - data/${item.preset}/sequences.zarr
+      - data/${item.preset}/registration.zarr
+    params:
+      - train.width
+      - train.size
+      - train.batch_size
+      - train.steps
+      - train.epochs
+      - train.lr
+      - train.step_size
+      - train.decay_steps
+      - train.gamma
+      - train.val_every
+      - train.val_every_steps
+      - train.patience
+      - train.monitor
+      - train.num_workers
+      - train.cache
+      - train.threads
+      - train.accelerator
+      - train.devices
+      - train.strategy
+      - train.precision
+    outs:
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/best.ckpt
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/last.ckpt
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/model.json
+    metrics:
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/dvclive/metrics.json:
+          cache: false
+    plots:
+      - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/dvclive/plots/metrics:
+          x: step
+          cache: false
   evaluate:
     foreach: [field, glasshouse]
     do:

@@ -93,8 +93,8 @@ train:
   val_every_steps: 40     # steps between validations (step runs)
   patience: 10            # early stopping: validations without a lower validation loss
   monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
-  seeds: [0, 1]           # every experiment once per seed; evaluate: mean, spread and intervals over them
-                          # (a third seed adds ~4 min to the default run)
+  seeds: [0]              # every experiment once per seed; evaluate: mean, spread and intervals over them
+                          # (claims need >= 3 seeds: params-bench.yaml)
   num_workers: 1          # one loader process beside the one torch thread (reads overlap compute in epoch 1)
   cache: true             # keep decoded, resized samples in memory: epochs after the first read nothing
   threads: 1              # torch threads. 1, not 2: on a shared 2-core machine OpenMP's spinning threads made a
@@ -106,24 +106,35 @@ train:
 
 evaluate:
   # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>
-  # per seed (train.seeds). dvc.yaml's train stage iterates over this list (x seeds x preset), so the tables and
-  # the trainings always agree. The CPU default keeps the experiments of the paper's main claim, ST > T > UNet
-  # (Table I's UNet, T-Atte, ST-Atte and their paired ST - T difference), with 2 seeds each.
-  # The paper's full matrix (12 experiments, Tables I-III: + DeepLabV3, T-/ST-GRU, regular-spacing training, wheel
-  # odometry; ~4x the training time, ~40 min here) is one switch away:
-  #   dvc exp run -S 'evaluate.experiments=[unet-random,deeplabv3-random,t-gru-random,st-gru-random-refined,t-atte-random,st-atte-random-refined,t-gru-regular,st-gru-regular-refined,t-atte-regular,st-atte-regular-refined,st-gru-random-wheel,st-atte-random-wheel]'
-  # (or the list in params-paper.yaml). At 96x64 the wheel odometry's registration error (3.4 px at 640x480) is
-  # below a pixel, so Table III says little at this size; Table II adds t-atte-regular, st-atte-regular-refined.
+  # per seed. dvc.yaml's train stage iterates over `experiments` x train.seeds x preset and train_ablations over
+  # `ablations` x `ablation_seeds` x preset, so the tables and the trainings always agree. The default run trains the
+  # paper's full matrix (12 experiments, Tables I-III) once (seed 0) per preset: every row of every table is filled,
+  # and the claims table (claims.md) says that one seed cannot decide any claim. params-bench.yaml is the profile that
+  # can (>= 5 seeds for Table I, 3 for the ablations). At 96x64 the wheel odometry's registration error (3.4 px at
+  # 640x480) is below a pixel, so Table III says little at this size.
   experiments:
     - unet-random                 # Table I (random spacing; ST with refined odometry)
+    - deeplabv3-random
+    - t-gru-random
+    - st-gru-random-refined
     - t-atte-random
     - st-atte-random-refined
+    - t-gru-regular               # Table II (trained on regular spacing, tested on regular and random)
+    - st-gru-regular-refined
+    - t-atte-regular
+    - st-atte-regular-refined
+    - st-gru-random-wheel         # Table III (wheel against refined odometry)
+    - st-atte-random-wheel
+  ablations: []                   # more experiments with their own seeds (params-bench.yaml)
+  ablation_seeds: [0]
+  block_frames: null              # eval-side resampling unit: null = whole recordings (neighbouring frames overlap)
+  claim_margin: 1.0               # points: margin of the claims' "no gain" / "loss" rules (stages/evaluate/claims.py)
   split: eval                     # held out; train / val need in_sample: true (the titles then say so)
   spacing: random                 # Tables I and III: trained and tested on random spacing
   regular: regular                # Table II: trained on regular spacing
   odometry: refined               # pose source of the ST models in Tables I and II
   ablation_odometry: wheel        # compared against `odometry` in Table III
-  bootstrap: 1000                 # resamples of the eval images (95 % intervals, paired by image across models)
+  bootstrap: 1000                 # resamples of the eval blocks (95 % two-level intervals over seeds and blocks)
   batch_size: 8
   device: auto
   threads: 1                      # see train.threads

@@ -18,7 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_scoring import _draw, _truth  # noqa: E402  (the synthetic world is the test's)
 
-from models.trained.scoring import SeedBlockBootstrap, Unit, percentile_interval  # noqa: E402
+from models.trained.scoring import SeedBlockBootstrap, percentile_interval  # noqa: E402
 
 WORLD = {"mu_a": 0.25, "mu_b": 0.22, "sd_seed": 0.03, "sd_block": 0.03, "sd_inter": 0.01, "sd_image": 0.02}
 
@@ -39,7 +39,7 @@ def main() -> None:
             e, d = boot.estimate(a), boot.difference(a, b)
             cell += e.lo <= truth_a <= e.hi
             diff += d.lo <= truth_a - truth_b <= d.hi
-            per_seed = np.stack([boot._pieces(Unit([ev]))[1] for ev in a.evaluations])  # [S, R]
+            per_seed = boot._pieces(a)[1]  # [S, R]
             draws = rng.integers(0, seeds, size=(args.resamples, seeds))
             lo, hi = percentile_interval(per_seed[draws, np.arange(args.resamples)[:, None]].mean(1), 0.95)
             pct += lo <= truth_a <= hi

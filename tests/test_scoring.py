@@ -89,9 +89,9 @@ def test_a_percentile_interval_of_the_same_resamples_undercovers(world: dict[str
     for trial in range(trials):
         a, _ = _draw(rng, world, 5, 4, per_block=10)
         boot = SeedBlockBootstrap(sorted(set(a.evaluations[0].images)), 300, trial, 0.95, "miou")
-        full, replicates = boot._pieces(a)
+        full = boot._pieces(a)[0]
         seed_draws = rng.integers(0, len(full), size=(300, len(full)))
-        per_seed = np.stack([boot._pieces(Unit([ev]))[1] for ev in a.evaluations])  # [S, R]
+        per_seed = boot._pieces(a)[1]  # [S, R]
         crossed = per_seed[seed_draws, np.arange(300)[:, None]].mean(1)
         lo, hi = percentile_interval(crossed, 0.95)
         hits += lo <= truth <= hi
@@ -121,14 +121,23 @@ def test_few_seeds_recordings_or_images_mark_nothing() -> None:
     assert boot.difference(a, b).marked
 
 
-def test_experiments_with_different_seeds_are_refused() -> None:
+def test_experiments_with_different_seeds_pair_on_the_shared_ones_or_are_refused() -> None:
     rng = np.random.default_rng(0)
     w = {"mu_a": 0.3, "mu_b": 0.1, "sd_seed": 0.01, "sd_block": 0.01, "sd_inter": 0.0, "sd_image": 0.01}
-    a, b = _draw(rng, w, 3, 4, 10)
-    b = Unit(b.evaluations[:2])
+    a, b = _draw(rng, w, 5, 4, 10)
     boot = SeedBlockBootstrap(sorted(set(a.evaluations[0].images)), 100, 0, 0.95, "miou")
-    with pytest.raises(ScoringError, match=r"A seeds \[0, 1, 2\]; B seeds \[0, 1\]"):
-        boot.difference(a, b)
+    three = Unit(b.evaluations[:3])
+    diff = boot.difference(a, three)
+    assert diff.seeds == 3
+    pairs = zip(a.evaluations[:3], three.evaluations, strict=True)
+    expected = np.mean([x.score("miou") - y.score("miou") for x, y in pairs])
+    assert diff.mean == pytest.approx(expected)
+    assert boot.estimate(a).seeds == 5
+    other = Unit([*(Evaluation(**{**ev.__dict__, "seed": ev.seed + 10}) for ev in b.evaluations[:3])])
+    with pytest.raises(
+        ScoringError, match=r"share no training seed: A seeds \[0, 1, 2, 3, 4\]; B seeds \[10, 11, 12\]"
+    ):
+        boot.difference(a, other)
 
 
 def test_blocks_follow_recordings_or_runs_of_frames() -> None:

@@ -360,7 +360,7 @@ class SeedBlockBootstrap:
         return out
 
     def _pieces(self, unit: Unit) -> tuple[np.ndarray, np.ndarray]:
-        """``(per-seed full scores [S], per-resample mean-over-seeds scores [R])`` of a unit."""
+        """``(per-seed full scores [S], per-seed resampled scores [S, R])`` of a unit, in its seed order."""
         if unit.key not in self._cache:
             full, resampled = [], []
             for ev in unit.evaluations:
@@ -371,37 +371,50 @@ class SeedBlockBootstrap:
                 full.append(float(scores(per_block.sum(0), ev.weights, self.metric)))
                 drawn = np.einsum("rg,gij->rij", self.weights, per_block)
                 resampled.append(scores(drawn, ev.weights, self.metric))
-            with np.errstate(invalid="ignore"):
-                self._cache[unit.key] = (np.array(full), np.nanmean(np.stack(resampled), 0))
+            self._cache[unit.key] = (np.array(full), np.stack(resampled))
         return self._cache[unit.key]
+
+    @staticmethod
+    def shared_seeds(units: Sequence[Unit]) -> list[int]:
+        """The seeds every unit holds (a comparison pairs by seed, so it uses only these)."""
+        common = set(units[0].seeds)
+        for u in units[1:]:
+            common &= set(u.seeds)
+        return sorted(common)
 
     # -- estimates ---------------------------------------------------------------------------------------------
 
     def combination(self, terms: Mapping[str, tuple[Unit, float]]) -> Estimate:
-        """``Σ coef * unit`` (e.g. ``{a: (A, 1), b: (B, -1)}`` for A - B), paired by seed index and by block draw.
+        """``Σ coef * unit`` (e.g. ``{a: (A, 1), b: (B, -1)}`` for A - B), paired by seed and by block draw.
 
-        Every unit must hold the same seeds: a pairing by seed index of different seed lists is refused.
+        Units trained with different seed lists are compared on the seeds they share (the estimate's ``seeds``
+        says how many); units that share no seed cannot be paired and are refused, naming them.
         """
         units = [u for u, _ in terms.values()]
-        seeds = units[0].seeds
-        odd = [u for u in units if u.seeds != seeds]
-        if odd:
+        seeds = self.shared_seeds(units)
+        if not seeds:
             raise ScoringError(
-                "the experiments compared were trained with different seeds: "
-                + "; ".join(f"{u.name} seeds {u.seeds}" for u in [units[0], *odd])
-                + ". Differences are paired by seed, so every experiment needs the same seeds: train the missing "
-                "seeds (params train.seeds, `dvc repro`) or evaluate with the seeds they share (--seeds)."
+                "the experiments compared share no training seed: "
+                + "; ".join(f"{u.name} seeds {u.seeds}" for u in units)
+                + ". Differences are paired by seed, so they need common seeds: train the same seeds for both "
+                "(params train.seeds / train.ablation_seeds, `dvc repro`)."
             )
-        per_seed = sum(coef * self._pieces(u)[0] for u, coef in terms.values())
-        replicates = sum(coef * self._pieces(u)[1] for u, coef in terms.values())
-        assert isinstance(per_seed, np.ndarray) and isinstance(replicates, np.ndarray)
-        return self._estimate(per_seed, replicates)
+        per_seed = np.zeros(len(seeds))
+        replicates = np.zeros((len(seeds), self.resamples))
+        for unit, coef in terms.values():
+            full, resampled = self._pieces(unit)
+            rows = [unit.seeds.index(s) for s in seeds]
+            per_seed = per_seed + coef * full[rows]
+            replicates = replicates + coef * resampled[rows]
+        with np.errstate(invalid="ignore"):
+            mean_replicates = np.nanmean(replicates, 0) if len(seeds) else np.zeros(0)
+        return self._estimate(per_seed, mean_replicates)
 
     def estimate(self, unit: Unit) -> Estimate:
         return self.combination({"a": (unit, 1.0)})
 
     def difference(self, a: Unit, b: Unit) -> Estimate:
-        """``a - b``, paired by seed index and by eval block."""
+        """``a - b``, paired by seed and by eval block."""
         if a.key == b.key:  # exactly 0, whatever the data could decide
             reason = self.undecidable_reason(len(a.seeds))
             return Estimate(0.0, 0.0, 0.0, 0.0, len(a.seeds), 0.0, 0.0, float("nan"), not reason, reason)

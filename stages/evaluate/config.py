@@ -16,7 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds
 from stages.runtime import InputStores, input_stores
@@ -38,6 +38,20 @@ PAPER_EXPERIMENTS = [
 ]
 
 
+def _check_names(value: list[str]) -> list[str]:
+    duplicates = sorted({v for v in value if value.count(v) > 1})
+    if duplicates:
+        raise ValueError(f"experiments lists {duplicates} more than once")
+    from stages.train import TrainError, parse_experiment  # here: the train package imports Lightning
+
+    for name in value:  # a wrong name is told apart here, before any folder is looked for
+        try:
+            parse_experiment(name)
+        except TrainError as exc:
+            raise ValueError(str(exc)) from None
+    return value
+
+
 class EvaluateConfig(BaseModel):
     """``croptrail evaluate``: trained folders + raw/sequences/registration -> tables (md, JSON), PNGs, DVC metrics."""
 
@@ -47,6 +61,14 @@ class EvaluateConfig(BaseModel):
     experiments: list[str] = Field(
         default_factory=lambda: list(PAPER_EXPERIMENTS),
         description="trained folders under checkpoints (the dvc train matrix)",
+    )
+    ablations: list[str] = Field(
+        default_factory=list,
+        description="more trained folders, with their own seeds (ablation_seeds): the Table II/III experiments "
+        "of a profile that gives the main comparison more seeds (dvc.yaml's train_ablations matrix)",
+    )
+    ablation_seeds: list[int] | None = Field(
+        None, description="seeds of the ablations (null: the seeds of the experiments)"
     )
     raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
     sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
@@ -101,22 +123,34 @@ class EvaluateConfig(BaseModel):
     def _experiments(cls, value: list[str]) -> list[str]:
         if not value:
             raise ValueError("experiments must name at least one trained folder")
-        duplicates = sorted({v for v in value if value.count(v) > 1})
-        if duplicates:
-            raise ValueError(f"experiments lists {duplicates} more than once")
-        from stages.train import TrainError, parse_experiment  # here: the train package imports Lightning
+        return _check_names(value)
 
-        for name in value:  # a wrong name is told apart here, before any folder is looked for
-            try:
-                parse_experiment(name)
-            except TrainError as exc:
-                raise ValueError(str(exc)) from None
-        return value
+    @field_validator("ablations")
+    @classmethod
+    def _ablations(cls, value: list[str]) -> list[str]:
+        return _check_names(value)
 
     @field_validator("seeds")
     @classmethod
     def _seeds(cls, value: list[int]) -> list[int]:
         return check_seeds(value, "evaluate.seeds")
+
+    @field_validator("ablation_seeds")
+    @classmethod
+    def _ablation_seeds(cls, value: list[int] | None) -> list[int] | None:
+        return None if value is None else check_seeds(value, "evaluate.ablation_seeds")
+
+    @model_validator(mode="after")
+    def _no_overlap(self) -> EvaluateConfig:
+        both = sorted(set(self.experiments) & set(self.ablations))
+        if both:
+            raise ValueError(f"{both} are listed in both experiments and ablations: list each once")
+        return self
+
+    def folders(self) -> list[tuple[str, int]]:
+        """(experiment, seed) of every trained folder evaluated."""
+        extra = self.seeds if self.ablation_seeds is None else self.ablation_seeds
+        return [(n, s) for n in self.experiments for s in self.seeds] + [(n, s) for n in self.ablations for s in extra]
 
     @property
     def stores(self) -> InputStores:

@@ -96,7 +96,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
 
     raw = RawStore.open(config.raw_path)
     sequences = SequencesStore.open(config.sequences_path)
-    folders = [_folder(config, name, seed) for name in config.experiments for seed in config.seeds]
+    folders = [_folder(config, name, seed) for name, seed in config.folders()]
     needs_registration = any(f.meta["uses_registration"] for f in folders)
     stores = [sequences.store]
     if needs_registration:
@@ -165,7 +165,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     bootstrap = SeedBlockBootstrap(
         images, config.bootstrap, config.bootstrap_seed, config.confidence, metric, config.block_frames
     )
-    _check_seeds(units)
+    notes.extend(_seed_notes(units))
     reason = bootstrap.undecidable_reason(len(config.seeds))
     if reason:
         notes.append(f"no claim can be decided from these tables ({reason}): nothing is marked")
@@ -188,7 +188,10 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
                 f"{label} lacks {', '.join(missing)}: no listed experiment is such a model trained on "
                 f"{config.spacing} spacing (ST models with {config.odometry} odometry)"
             )
-    _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes)
+    try:
+        _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes)
+    except ScoringError as exc:
+        raise EvaluateError(f"{exc} Nothing was written.") from None
     return EvaluateSummary(
         out=str(config.out_dir),
         metrics=str(config.metrics_path),
@@ -201,16 +204,16 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     )
 
 
-def _check_seeds(units: dict[str, Unit]) -> None:
-    """Differences are paired by seed: every experiment must hold the same seeds (named when they do not)."""
-    seeds = {key: unit.seeds for key, unit in units.items()}
-    if len({tuple(v) for v in seeds.values()}) > 1:
-        raise EvaluateError(
-            "the experiments were evaluated with different seeds: "
-            + "; ".join(f"{key} seeds {value}" for key, value in seeds.items())
-            + ". The intervals pair differences by seed, so every experiment needs the same seeds: train the "
-            "missing seeds or pass --seeds with the ones they share. Nothing was written."
-        )
+def _seed_notes(units: dict[str, Unit]) -> list[str]:
+    """Differences are paired by seed: experiments with other seed lists are compared on the seeds they share."""
+    lists = sorted({tuple(u.seeds) for u in units.values()}, key=len, reverse=True)
+    if len(lists) < 2:
+        return []
+    groups = "; ".join(
+        f"seeds {list(seeds)}: " + ", ".join(sorted(k for k, u in units.items() if tuple(u.seeds) == seeds))
+        for seeds in lists
+    )
+    return [f"the experiments hold different seeds ({groups}); each difference uses the seeds both share"]
 
 
 def _device(choice: str) -> torch.device:
@@ -435,10 +438,7 @@ def _write(
     notes: list[str],
 ) -> None:
     metric = tables.metric
-    try:
-        found = claims.effects(tables, config.claim_margin)
-    except ScoringError as exc:
-        raise EvaluateError(str(exc)) from None
+    found = claims.effects(tables, config.claim_margin)
     provenance = compare_profile(config.profile, config.params_file)
     hint = f"`croptrail train --preset {config.preset} --experiment NAME --seed K` per seed, or `dvc repro`"
     with atomic_directory(config.out_dir) as tmp:

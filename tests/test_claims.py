@@ -1,0 +1,62 @@
+"""The claims table's verdict rules and its registered-profile check (stages/evaluate/claims.py, profile.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from models.trained.scoring import Estimate
+from stages.evaluate.claims import INCONCLUSIVE, MISSING, NOT_REPRODUCED, REPRODUCED, Effect
+from stages.evaluate.errors import EvaluateError
+from stages.evaluate.profile import compare_profile
+
+
+def _est(lo: float, hi: float, decidable: bool = True) -> Estimate:
+    return Estimate((lo + hi) / 200, lo / 100, hi / 100, 0.01, 5, 0.0, 0.0, 4.0, decidable, "" if decidable else "x")
+
+
+@pytest.mark.parametrize(
+    ("kind", "threshold", "lo", "hi", "verdict"),
+    [
+        ("gain", 0.0, 0.5, 3.0, REPRODUCED),
+        ("gain", 0.0, -3.0, -0.5, NOT_REPRODUCED),
+        ("gain", 0.0, -1.0, 3.0, INCONCLUSIVE),
+        ("no_gain", 1.0, -2.0, 0.8, REPRODUCED),
+        ("no_gain", 1.0, 0.2, 2.0, NOT_REPRODUCED),
+        ("no_gain", 1.0, -1.0, 1.5, INCONCLUSIVE),
+        ("mixed", 2.0, -1.5, 1.5, REPRODUCED),
+        ("mixed", 2.0, 2.5, 4.0, NOT_REPRODUCED),
+        ("mixed", 2.0, 0.5, 3.0, INCONCLUSIVE),
+        ("loss", 1.0, -4.0, -0.5, REPRODUCED),
+        ("loss", 1.0, -0.5, 1.0, NOT_REPRODUCED),
+        ("loss", 1.0, -2.0, 0.5, INCONCLUSIVE),
+        ("at_most", 1.0, -0.8, 0.5, REPRODUCED),
+        ("at_most", 1.0, -3.0, -1.5, NOT_REPRODUCED),
+        ("at_most", 1.0, -1.5, 0.5, INCONCLUSIVE),
+    ],
+)
+def test_verdict_rules(kind: str, threshold: float, lo: float, hi: float, verdict: str) -> None:
+    effect = Effect(1, "x", kind, 1.0, _est(lo, hi), threshold=threshold)
+    assert effect.verdict == verdict
+    assert Effect(1, "x", kind, 1.0, _est(lo, hi, decidable=False), threshold=threshold).verdict == INCONCLUSIVE
+    assert Effect(1, "x", kind, 1.0, None, ["t-gru-random"], threshold).verdict == MISSING
+
+
+def test_registered_profile_or_not(tmp_path: Path) -> None:
+    profile = tmp_path / "params-bench.yaml"
+    profile.write_text("# fixed before the run\ntrain:\n  steps: 400\n  seeds: [0, 1, 2]\n")
+    same = tmp_path / "params.yaml"
+    same.write_text("train: {seeds: [0, 1, 2], steps: 400}  # layout and comments do not count\n")
+    result = compare_profile(str(profile), str(same))
+    assert result.registered and "the registered profile" in result.line() and result.sha256
+    changed = tmp_path / "changed.yaml"
+    changed.write_text("train: {seeds: [0, 1], steps: 400, lr: 0.01}\n")
+    result = compare_profile(str(profile), str(changed))
+    assert not result.registered
+    assert "**not the registered profile**" in result.line()
+    assert "train.seeds (run [0, 1], profile [0, 1, 2])" in result.line()
+    assert "train.lr (run 0.01, profile '<unset>')" in result.line()
+    assert compare_profile(None, str(same)).line().startswith("Run profile: not a registered profile")
+    with pytest.raises(EvaluateError, match="cannot read the registered profile .*missing.yaml"):
+        compare_profile(str(tmp_path / "missing.yaml"), str(same))

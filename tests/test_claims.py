@@ -60,3 +60,24 @@ def test_registered_profile_or_not(tmp_path: Path) -> None:
     assert compare_profile(None, str(same)).line().startswith("Run profile: not a registered profile")
     with pytest.raises(EvaluateError, match="cannot read the registered profile .*missing.yaml"):
         compare_profile(str(tmp_path / "missing.yaml"), str(same))
+
+
+def test_the_benchmark_profile_is_the_one_described() -> None:
+    """params-bench.yaml: every section validates, only simulate/sequences/train/evaluate differ from params.yaml,
+    >= 5 seeds for the experiments of claims 1-2 and >= 3 for those of claims 3-4, the paper's 12 experiments."""
+    from pipeline.params import read_params, section_model, stage_config
+    from stages.evaluate.config import PAPER_EXPERIMENTS
+
+    root = Path(__file__).resolve().parents[1]
+    bench, _ = read_params(root / "params-bench.yaml")
+    default, _ = read_params(root / "params.yaml")
+    assert set(bench) == set(default)
+    for section in bench:
+        stage_config(section, section_model(section), root / "params-bench.yaml")
+    for section in set(bench) - {"simulate", "sequences", "train", "evaluate"}:
+        assert bench[section] == default[section], section
+    evaluate = stage_config("evaluate", section_model("evaluate"), root / "params-bench.yaml")
+    assert sorted(evaluate.experiments + evaluate.ablations) == sorted(PAPER_EXPERIMENTS)
+    assert len(bench["train"]["seeds"]) >= 5 and len(evaluate.ablation_seeds or []) >= 3
+    assert evaluate.profile == "params-bench.yaml"
+    assert compare_profile(str(root / "params-bench.yaml"), str(root / "params-bench.yaml")).registered

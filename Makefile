@@ -25,8 +25,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+# reports/run.json records the repro's commit, start and wall time (benchmarks/publish_results.py reads it)
 run: install
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+	@start=$$(date +%s); started=$$(date -Iseconds); \
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro && \
+	mkdir -p reports && printf '{"commit": "%s", "command": "make run (dvc repro)", "started": "%s", "wall_time_s": %s}\n' \
+	  "$$(git rev-parse HEAD 2>/dev/null || echo unknown)" "$$started" "$$(( $$(date +%s) - start ))" > reports/run.json
 
 test: install
 	$(BIN)/python -m pytest

@@ -187,10 +187,19 @@ def test_figures_are_images(setup, evaluated) -> None:
 
 
 def test_missing_folder_wrong_preset_and_missing_split(setup, tmp_path) -> None:
-    with pytest.raises(EvaluateError, match="no trained folder .*st-gru-random-refined.*croptrail train"):
-        run(config(setup, experiments=[*EXPERIMENTS, "st-gru-random-refined"], out=str(tmp_path / "r")))
-    with pytest.raises(EvaluateError, match="no trained folder .*t-atte-regular/seed1.*seed 1"):
+    with pytest.raises(EvaluateError, match="(?s)no trained folder .*st-gru-random-refined.*croptrail train") as err:
+        run(config(setup, experiments=[*EXPERIMENTS, "st-gru-random-refined", "t-gru-random"], out=str(tmp_path / "r")))
+    # every missing training is named, each with a command that keeps the store paths given
+    assert "for 2 of the" in str(err.value) and "--experiment t-gru-random --seed 0" in str(err.value)
+    assert f"--raw {setup['raw']}" in str(err.value) and f"--sequences {setup['sequences']}" in str(err.value)
+    with pytest.raises(EvaluateError, match="(?s)no trained folder .*t-atte-regular/seed1.*--seed 1"):
         run(config(setup, experiments=["t-atte-regular"], seeds=[0, 1], out=str(tmp_path / "r")))
+    # a seed folder given as --checkpoints: the layout wanted is shown
+    seed_dir = setup["checkpoints"] / "unet-random" / "seed0"
+    with pytest.raises(
+        EvaluateError, match=r"is itself a trained folder.*<checkpoints>/<experiment>/seed<k>/model.json"
+    ):
+        run(config(setup, experiments=["unet-random"], checkpoints=str(seed_dir), out=str(tmp_path / "r")))
     assert not (tmp_path / "r").exists()
     moved = tmp_path / "checkpoints"
     shutil.copytree(setup["checkpoints"] / "unet-random", moved / "unet-random")

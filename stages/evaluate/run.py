@@ -33,6 +33,7 @@ from data_schema.sequences import SequencesStore
 from data_schema.store import read, software_version
 from models.metrics import confusion_matrix
 from models.trained import (
+    MODEL_JSON,
     CachedDataset,
     check_classes,
     forward,
@@ -96,7 +97,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
 
     raw = RawStore.open(config.raw_path)
     sequences = SequencesStore.open(config.sequences_path)
-    folders = [_folder(config, name, seed) for name, seed in config.folders()]
+    folders = _folders(config)
     needs_registration = any(f.meta["uses_registration"] for f in folders)
     stores = [sequences.store]
     if needs_registration:
@@ -222,15 +223,48 @@ def _device(choice: str) -> torch.device:
     return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
 
 
+def _train_command(config: EvaluateConfig, name: str, seed: int, path: Path) -> str:
+    """The train command of one missing folder, keeping the store paths this evaluation was given."""
+    parts = [f"croptrail train --preset {config.preset} --experiment {name} --seed {seed}"]
+    for flag, value in (
+        ("--raw", config.raw),
+        ("--sequences", config.sequences),
+        ("--registration", config.registration),
+    ):
+        if value is not None:
+            parts.append(f"{flag} {value}")
+    parts.append(f"--out {path}")
+    return " ".join(parts)
+
+
+def _folders(config: EvaluateConfig) -> list[_Folder]:
+    """Every trained folder of the matrix; all missing ones named at once, each with the command that trains it."""
+    root = config.checkpoints_dir
+    if (root / MODEL_JSON).is_file():
+        raise EvaluateError(
+            f"{root} is itself a trained folder (it holds {MODEL_JSON}); --checkpoints names the folder that holds "
+            "one folder per experiment and seed: <checkpoints>/<experiment>/seed<k>/model.json, e.g. "
+            f"{root.parent / 'checkpoints'}/{config.experiments[0]}/{seed_folder(config.seeds[0])}/. Move it there "
+            f"(or train with --out <checkpoints>/<experiment>/seed<k>) and pass that --checkpoints. Nothing was "
+            "written."
+        )
+    wanted = config.folders()
+    missing = [(n, s) for n, s in wanted if not (root / n / seed_folder(s)).is_dir()]
+    if missing:
+        commands = [_train_command(config, n, s, root / n / seed_folder(s)) for n, s in missing]
+        shown = "\n  ".join(commands[:12]) + (f"\n  ... and {len(commands) - 12} more" if len(commands) > 12 else "")
+        names = ", ".join(f"{root / n / seed_folder(s)}" for n, s in missing[:6])
+        raise EvaluateError(
+            f"no trained folder for {len(missing)} of the {len(wanted)} trainings evaluate lists ({names}"
+            f"{' ...' if len(missing) > 6 else ''}): the experiments and seeds of params evaluate / train.seeds "
+            f"(folders <checkpoints>/<experiment>/seed<k>) were not all trained. Train them with `dvc repro`, or:\n  "
+            f"{shown}\nor remove them from evaluate.experiments / the seeds. Nothing was written."
+        )
+    return [_folder(config, n, s) for n, s in wanted]
+
+
 def _folder(config: EvaluateConfig, name: str, seed: int) -> _Folder:
     path = config.checkpoints_dir / name / seed_folder(seed)
-    if not path.is_dir():
-        raise EvaluateError(
-            f"no trained folder {path}: evaluate lists {name!r} in its experiments and seed {seed} in its seeds "
-            f"({config.seeds}), but that training was not run. Train it (`croptrail train --preset {config.preset} "
-            f"--experiment {name} --seed {seed} --out {path}` or `dvc repro`), or remove it from params "
-            "evaluate.experiments / train.seeds."
-        )
     meta = read_meta(path)
     if int(meta.get("seed", seed)) != seed:
         raise EvaluateError(

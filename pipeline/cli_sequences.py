@@ -8,8 +8,40 @@ import typer
 
 from pipeline.app import LayoutPresetOption, ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.params import DEFAULT_PRESET, ParamsError, stage_config
 from pipeline.summary import Summary, jsonable
+
+#: The split names the later stages read: train and val (croptrail train), eval (croptrail evaluate).
+SPLIT_NAMES = ("train", "val", "eval")
+
+
+def parse_splits(text: str | None) -> dict[str, object] | None:
+    """``--splits train=rest,val=1,eval=1`` -> params sequences.splits (whole recordings per split)."""
+    if text is None:
+        return None
+    counts: dict[str, int | str] = {}
+    for part in text.split(","):
+        name, sep, value = part.strip().partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or not name or not value:
+            raise ParamsError(
+                f"--splits {text!r}: write NAME=COUNT pairs separated by commas, e.g. train=rest,val=1,eval=1 "
+                "(COUNT a number of recordings, or rest for one split)."
+            )
+        if name not in SPLIT_NAMES:
+            raise ParamsError(
+                f"--splits {text!r}: unknown split {name!r}; the stages read {', '.join(SPLIT_NAMES)} "
+                "(train and val: croptrail train, eval: croptrail evaluate)."
+            )
+        if name in counts:
+            raise ParamsError(f"--splits {text!r}: split {name!r} is given twice.")
+        if value == "rest":
+            counts[name] = "rest"
+        elif value.isdigit():
+            counts[name] = int(value)
+        else:
+            raise ParamsError(f"--splits {text!r}: {name}={value!r} is neither a number of recordings nor rest.")
+    return {"by": "recording", "counts": counts}
 
 
 @friendly_errors
@@ -22,6 +54,14 @@ def sequences(
         str | None,
         typer.Option(metavar="NAME", help="Samples reaching before frame 0: clamp (to frame 0) or drop (them)."),
     ] = None,
+    splits: Annotated[
+        str | None,
+        typer.Option(
+            metavar="NAME=N,...",
+            help="Whole recordings per split, e.g. train=rest,val=1,eval=1 (one split may take the rest).",
+            show_default="params sequences.splits",
+        ),
+    ] = None,
     preset: LayoutPresetOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
@@ -33,18 +73,18 @@ def sequences(
         "sequences",
         stage.SequencesConfig,
         params,
-        {"raw": raw, "out": out, "length": length, "seed": seed, "start": start},
+        {"raw": raw, "out": out, "length": length, "seed": seed, "start": start, "splits": parse_splits(splits)},
         preset=preset or DEFAULT_PRESET,
     )
     with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
         summary = stage.run(config, ctx)
-    splits = list(next(iter(summary.samples.values())))
+    names = list(next(iter(summary.samples.values())))
     shown = Summary({"command": "sequences", **jsonable(summary)})
     shown.table(
         f"{summary.labelled_frames} labelled frame(s) of {summary.recordings} recording(s) -> {summary.out}",
-        ("spacing", *splits, "clamped at start" if config.start == "clamp" else "dropped at start"),
+        ("spacing", *names, "clamped at start" if config.start == "clamp" else "dropped at start"),
         [
-            [spacing, *(str(counts[s]) for s in splits), str(summary.at_start[spacing])]
+            [spacing, *(str(counts[s]) for s in names), str(summary.at_start[spacing])]
             for spacing, counts in summary.samples.items()
         ],
     )

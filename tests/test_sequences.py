@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -295,3 +296,36 @@ def test_a_split_asking_for_recordings_and_getting_none_is_refused(tmp_path, spl
     assert not (tmp_path / "s.zarr").exists()
     # a split given 0 is empty on purpose
     run(raw, tmp_path / "ok.zarr", splits=SplitConfig(counts={"train": "rest", "val": 0, "eval": 0}))
+
+
+def test_cli_splits_flag_and_small_split_warning(raw40, tmp_path):
+    """--splits sets whole-recording counts from the command line; a train or eval split of fewer than 2
+    recordings is warned about (evaluate marks nothing with one eval recording)."""
+    runner = CliRunner()
+    out = tmp_path / "s.zarr"
+    result = runner.invoke(
+        app, ["sequences", "--raw", str(raw40), "--out", str(out), "--splits", "train=rest,val=1,eval=1", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert {k: len(v) for k, v in data["split_of_recording"].items()}["eval"] == 1
+    assert any("split 'eval' holds 1 recording(s)" in w for w in data["warnings"])
+    assert not any("split 'val'" in w for w in data["warnings"])
+
+
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        ("train=rest,test=1", "unknown split 'test'; the stages read train, val, eval"),
+        ("train=rest,val=x", "val='x' is neither a number of recordings nor rest"),
+        ("train", "write NAME=COUNT pairs"),
+        ("train=rest,train=1", "split 'train' is given twice"),
+        ("train=1,val=1,eval=9", "asks for 11 recording(s)"),
+    ],
+)
+def test_cli_bad_splits_flag(raw40, tmp_path, flag, message):
+    out = tmp_path / "s.zarr"
+    result = CliRunner().invoke(app, ["sequences", "--raw", str(raw40), "--out", str(out), "--splits", flag])
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.split()) and "Traceback" not in result.output
+    assert not out.exists()

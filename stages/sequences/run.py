@@ -121,6 +121,17 @@ def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSu
     for rec in recordings:
         for k in sorted(set(frame_split[rec.index].values())):
             by_split[split_names[k]].append(rec.name)
+    for name, members in by_split.items():
+        # val with one recording only picks the best checkpoint; a train or eval split of one recording cannot
+        # show recording-to-recording variation
+        if len(members) < 2 and name != "val":
+            note = (
+                f"split {name!r} holds {len(members)} recording(s): with fewer than 2, evaluate cannot tell "
+                "recording-to-recording variation from an effect and marks nothing (give it more recordings: "
+                "--splits, params sequences.splits, or more data)"
+            )
+            notes.append(note)
+            ctx.progress.log(f"warning: {note}")
     return SequencesSummary(
         out=config.out,
         recordings=len(recordings),

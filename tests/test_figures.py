@@ -264,3 +264,30 @@ def test_curves_name_the_experiment_and_mark_the_best_checkpoint(tmp_path: Path)
     assert mpimg.imread(dvclive / "plots" / "images" / "curves.png").shape[1] > 500
     plot_curves(tmp_path / "empty", "unet-random", 0, "val/wiou", best)
     assert not (tmp_path / "empty").exists()
+
+
+@pytest.mark.parametrize("models", [1, 3, 6])
+def test_qualitative_texts_fit_inside_the_figure(tmp_path: Path, models: int) -> None:
+    """No caption or title is cut: every text's extent lies within the figure (issue 25 item 9)."""
+    from stages.evaluate.figures import qualitative
+
+    rng = np.random.default_rng(0)
+    rgb = [rng.random((48, 64, 3)) for _ in range(2)]
+    labels = [rng.integers(0, 3, (48, 64)).astype(np.uint8) for _ in range(2)]
+    names = ["unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte"][:models]
+    columns = [(m, labels, [0.5, 0.6]) for m in names]
+    fig = qualitative(
+        tmp_path / "q.png", rgb, labels, ["a #1", "b #2"], columns, [0.4, 0.5], ["bg", "crop", "weed"], "wiou"
+    )
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)  # the closed figure's canvas is a bare one
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    box = fig.bbox
+    texts = [t for t in fig.findobj(lambda a: a.__class__.__name__ in ("Text", "Annotation")) if t.get_text()]
+    assert any("change against UNet" in t.get_text() for t in texts)
+    for t in texts:
+        extent = t.get_window_extent(renderer)
+        assert extent.x0 >= box.x0 - 1 and extent.x1 <= box.x1 + 1, (t.get_text()[:40], extent, box)
+        assert extent.y0 >= box.y0 - 1 and extent.y1 <= box.y1 + 1, (t.get_text()[:40], extent, box)

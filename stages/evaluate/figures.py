@@ -73,8 +73,11 @@ def qualitative(
     baseline: Sequence[float] | None,
     classes: Sequence[str],
     metric: str,
-) -> None:
-    """``columns``: (model, predictions per row, per-image score per row); ``baseline``: the UNet's scores."""
+) -> Any:
+    """``columns``: (model, predictions per row, per-image score per row); ``baseline``: the UNet's scores.
+
+    The caption is wrapped to the figure's width (a test checks that every text lies inside the figure); the
+    figure is returned (closed) so that a caller can check its texts."""
     plt = _plt()
     rows, cols = len(rgb), 2 + len(columns)
     h, w = labels[0].shape
@@ -96,29 +99,27 @@ def qualitative(
         for ax in axes[r]:
             ax.set_xticks([])
             ax.set_yticks([])
-    axes[0, 0].set_title("RGB (last frame)", fontsize=8, pad=12)
-    axes[0, 1].set_title("ground truth", fontsize=8, pad=12)
-    for c, (model, _, _) in enumerate(columns):
-        axes[0, 2 + c].text(
-            0.5,
-            1.22,
-            DISPLAY.get(model, model),
-            transform=axes[0, 2 + c].transAxes,
-            ha="center",
-            fontsize=8,
-            fontweight="bold",
-        )
+    axes[0, 0].set_title("RGB (last frame)", fontsize=8, pad=2)
+    axes[0, 1].set_title("ground truth", fontsize=8, pad=2)
+    for c, (model, _, _) in enumerate(columns):  # the model's name above its first panel's score (a title:
+        # tight_layout keeps titles inside the figure, which free text above the axes it does not)
+        ax = axes[0, 2 + c]
+        ax.set_title(f"{DISPLAY.get(model, model)}\n{ax.get_title()}", fontsize=8, pad=2)
     legend = ", ".join(f"{n}: {_colour_name(k)}" for k, n in enumerate(classes) if k and k < len(CLASS_COLOURS))
-    fig.text(
-        0.01,
-        0.005,
-        f"ground truth: {legend}, grey = not annotated.  Models: green = correct, red = wrong "
-        f"(where ground truth or prediction is not {classes[0]}); per-image {name} (change against UNet).",
-        fontsize=7,
+    caption = (
+        f"Ground truth: {legend}; pixels without a label (ignored in scoring) are shown in plain grey, the "
+        f"RGB underneath dimmed elsewhere. Models: green = correct, red = wrong (where ground truth or prediction "
+        f"is not {classes[0]}); above each panel the per-image {name} and, in brackets, its change against UNet."
     )
-    fig.tight_layout(rect=(0, 0.03, 1, 1), h_pad=0.6, w_pad=0.3)
+    fig_width = fig.get_size_inches()[0]
+    per_line = max(40, int(fig_width * 72 / (7 * 0.55)))  # ~0.55 em per character of a 7 pt sans-serif font
+    lines = textwrap.wrap(caption, per_line)
+    fig.text(0.01, 0.005, "\n".join(lines), fontsize=7, va="bottom")
+    caption_height = (len(lines) * 7 * 1.3 / 72 + 0.05) / fig.get_size_inches()[1]  # 7 pt lines, 1.3 spacing
+    fig.tight_layout(rect=(0, caption_height, 1, 1), h_pad=0.6, w_pad=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return fig
 
 
 def _colour_name(k: int) -> str:

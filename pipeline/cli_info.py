@@ -33,6 +33,12 @@ def info(
             "chunk index and file, and exit 2 when there is any.",
         ),
     ] = False,
+    recordings: Annotated[
+        bool,
+        typer.Option(
+            "--recordings", help="One table per group (recording) instead of one block per array across groups."
+        ),
+    ] = False,
 ) -> None:
     """Validate a croptrail store and summarise it (kind, version, groups, arrays, size)."""
     opened = open_store(store)
@@ -45,7 +51,7 @@ def info(
         typer.echo(json.dumps(summary, indent=2))
     else:
         console = Console()
-        _print_summary(summary, console)
+        _print_summary(summary, console, per_group=recordings)
         if report is not None:
             _print_report(report, console, remote=is_remote(opened.path))
             for problem in remote_problems:
@@ -101,7 +107,59 @@ def _print_report(report: VerifyReport, console: Console, *, remote: bool = Fals
             console.print(part)
 
 
-def _print_summary(summary: dict[str, Any], console: Console) -> None:
+def _span(values: list[int]) -> str:
+    low, high = min(values), max(values)
+    return str(low) if low == high else f"{low}-{high}"
+
+
+def _print_across(summary: dict[str, Any], console: Console) -> None:
+    """One block per array kind across every group (recording): the shape's varying sizes as ranges."""
+    groups = summary["groups"]
+    level = "/".join(summary["levels"]) or "group"
+    count_rows = [
+        [name, ", ".join(f"{v} {k}" for k, v in group.items() if k not in ("arrays", "attrs")) or "-"]
+        for name, group in groups.items()
+    ]
+    for part in fit_table(SummaryTable(f"{len(groups)} {level}(s)", (level, "holds"), count_rows), console.width):
+        console.print(part)
+    arrays: dict[str, list[dict[str, Any]]] = {}
+    for group in groups.values():
+        for path, a in group["arrays"].items():
+            arrays.setdefault(path, []).append(a)
+    rows = []
+    for path, found in arrays.items():
+        first = found[0]
+        shape = "x".join(_span([a["shape"][k] for a in found]) for k in range(len(first["shape"])))
+        partial = f" ({len(found)} of {len(groups)})" if len(found) < len(groups) else ""
+        rows.append(
+            [
+                path + partial,
+                ", ".join(first["dims"]),
+                shape,
+                first["dtype"],
+                "x".join(map(str, first["chunks"])),
+                "x".join(map(str, first["shards"])) if first["shards"] else "-",
+                first["units"] or "-",
+            ]
+        )
+    table = SummaryTable(
+        f"arrays across the {level}s (ranges over them; --recordings: one table each)",
+        ("array", "dims", "shape", "dtype", "chunks", "shards", "units"),
+        rows,
+    )
+    for part in fit_table(table, console.width):
+        console.print(part)
+    attrs = [g["attrs"] for g in groups.values() if g["attrs"]]
+    if attrs:
+        same = {k: v for k, v in attrs[0].items() if all(a.get(k) == v for a in attrs)}
+        differ = sorted({k for a in attrs for k in a} - set(same))
+        if same:
+            console.print("  " + escape("; ".join(f"{k}: {v}" for k, v in same.items())), highlight=False)
+        if differ:
+            console.print(f"  differ between {level}s: {escape(', '.join(differ))} (--recordings)", highlight=False)
+
+
+def _print_summary(summary: dict[str, Any], console: Console, *, per_group: bool = False) -> None:
     size = summary["size_bytes"]
     console.print(
         f"[bold]{escape(summary['path'])}[/]: croptrail [cyan]{summary['kind']}[/] store, "
@@ -110,6 +168,9 @@ def _print_summary(summary: dict[str, Any], console: Console) -> None:
         + (f", {size / 1e6:.1f} MB on disk" if size is not None else ""),
         highlight=False,
     )
+    if not per_group and len(summary["groups"]) > 1:
+        _print_across(summary, console)
+        return
     for name, group in summary["groups"].items():
         counts = ", ".join(f"{v} {k}" for k, v in group.items() if k not in ("arrays", "attrs"))
         rows = [

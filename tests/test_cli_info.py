@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import zarr
-from conftest import FIRST_GROUP, FRAMES, HEIGHT, WIDTH, set_root_meta
+from conftest import FIRST_GROUP, FRAMES, HEIGHT, WIDTH, set_root_meta, write_raw
 from typer.testing import CliRunner
 
 from data_schema import SCHEMA_VERSIONS, SPECS
@@ -184,3 +184,21 @@ def test_installed_command(make_store, tmp_path):
     assert broken.returncode == 2
     assert broken.stdout == ""
     assert broken.stderr.startswith("error: no store at") and "Traceback" not in broken.stderr
+
+
+def test_info_of_many_recordings_is_one_block_per_array(runner, tmp_path):
+    """Issue 25 item 8: arrays are listed once across recordings (sizes as ranges), each recording once; the
+    per-recording tables with --recordings."""
+    names = ("rec_a", "rec_b", "rec_c", "rec_d")
+    path = write_raw(tmp_path / "raw.zarr", recordings=names, frames=12)
+    short = runner.invoke(app, ["info", str(path)], env={"COLUMNS": "80"})
+    full = runner.invoke(app, ["info", str(path), "--recordings"], env={"COLUMNS": "80"})
+    assert short.exit_code == 0 and full.exit_code == 0, short.output + full.output
+    lines, long_lines = short.stdout.splitlines(), full.stdout.splitlines()
+    assert len(lines) * 2 < len(long_lines), (len(lines), len(long_lines))
+    assert max(len(line) for line in lines) <= 80
+    for name in names:
+        assert sum(name in line for line in lines) == 1, name
+    rgb_rows = [line for line in lines if re.search(r"(?<!\S)rgb(?!\S)", line)]
+    assert len(rgb_rows) == 1 and "12x24x32x3" in rgb_rows[0]
+    assert "class_names" in short.stdout

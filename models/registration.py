@@ -67,7 +67,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from data_schema.errors import CroptrailError
+from models.errors import RegistrationError
 
 Rounding = Literal["round", "trunc"]
 
@@ -82,10 +82,6 @@ RIGID_TOLERANCE = 1e-6
 
 _NO_KEY = torch.iinfo(torch.int64).max
 _LOW_WORD = 0xFFFFFFFF
-
-
-class RegistrationError(CroptrailError, ValueError):
-    """Inputs that cannot be registered: wrong shapes, non-finite or non-rigid poses, bad intrinsics."""
 
 
 # ----------------------------------------------------------------------------------------- camera motion

@@ -1,7 +1,8 @@
 """``croptrail simulate``: synthetic robot recordings written as real bags (the built-in default data)."""
 
 from stages.simulate.config import SimulateConfig
-from stages.simulate.run import SimulateError, SimulationSummary, run
+from stages.simulate.errors import SimulateError
+from stages.simulate.run import SimulationSummary, run
 
 Config = SimulateConfig
 

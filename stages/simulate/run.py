@@ -9,18 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from data_schema.atomic import atomic_directory
-from data_schema.errors import CroptrailError
 from data_schema.store import software_version
 from stages.runtime import StageContext, map_ordered
 from stages.simulate.config import SimulateConfig
+from stages.simulate.errors import SimulateError
 from stages.simulate.recording import RecordingJob, RecordingResult, simulate_recording
 
 MANIFEST = "simulation.json"
 PREVIEW_FRAMES = 4
-
-
-class SimulateError(CroptrailError):
-    pass
 
 
 @dataclass

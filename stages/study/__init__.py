@@ -3,7 +3,8 @@
 intervals."""
 
 from stages.study.config import ARMS, STEPS, StudyConfig
-from stages.study.run import StudyError, StudySummary, check_models, run, write_identity_registration
+from stages.study.errors import StudyError
+from stages.study.run import StudySummary, check_models, run, write_identity_registration
 
 Config = StudyConfig
 

@@ -31,6 +31,7 @@ from models.trained.scoring import class_iou, percentile_interval, resample_coun
 from models.trained.scoring import scores as evaluate_scores
 from stages.runtime import Progress
 from stages.study.config import ARMS, SPACING, StudyConfig
+from stages.study.errors import StudyError
 
 #: What is measured: row name -> (trained arm whose weights are used, registration fed at test time).
 #: The last row is an extra diagnostic: the trained ST-Atte, tested with Δ forced to the identity.
@@ -105,7 +106,6 @@ def _masks_and_motion(config: StudyConfig, dataset: SequenceDataset, size: tuple
 
 def measure(config: StudyConfig, metas: dict[str, dict[str, Any]], progress: Progress) -> dict[str, Any]:
     fingerprint = sequences_fingerprint(SequencesStore.open(config.path("sequences")).store)
-    from stages.study.run import StudyError
 
     for arm, meta in metas.items():
         trained_on = meta.get("provenance", {}).get("sequences_fingerprint")

@@ -17,17 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from data_schema.errors import CroptrailError
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationRootAttrs, RegistrationStore, write_shift_encoding
 from data_schema.store import create_store, read
 from models.trained import BEST, MODEL_JSON, read_meta
 from stages.runtime import StageContext, map_ordered
 from stages.study.config import ARMS, SPACING, STEPS, StudyConfig
-
-
-class StudyError(CroptrailError):
-    """The study cannot run: a model file or a store of an earlier step is missing or does not fit."""
+from stages.study.errors import StudyError
 
 
 @dataclass

@@ -19,6 +19,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds
+from models.trained.experiments import ExperimentError, parse_experiment
 from stages.runtime import InputStores, input_stores
 
 #: The paper's twelve trainings per data set (Tables I-III).
@@ -42,12 +43,10 @@ def _check_names(value: list[str]) -> list[str]:
     duplicates = sorted({v for v in value if value.count(v) > 1})
     if duplicates:
         raise ValueError(f"experiments lists {duplicates} more than once")
-    from stages.train import TrainError, parse_experiment  # here: the train package imports Lightning
-
     for name in value:  # a wrong name is told apart here, before any folder is looked for
         try:
             parse_experiment(name)
-        except TrainError as exc:
+        except ExperimentError as exc:
             raise ValueError(str(exc)) from None
     return value
 

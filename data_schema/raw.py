@@ -31,7 +31,9 @@ class RawAttrs:
 
     ``T_base_imu`` is None when the IMU has no extrinsics; bag extracts always record the key (as null then),
     the published folder layout, which has no IMU, records none (``records_T_base_imu=False``).
-    ``image_sets`` is the published layout's own split of the labelled frames. Attributes this model does not
+    ``image_sets`` is the published layout's own split of the labelled frames, ``published`` the statistics of
+    its yaml as the authors computed them (``weights``: their class weights mapped onto ``class_names``,
+    ``img_mu``/``img_std``, ``super_categories``, ...). Attributes this model does not
     name are kept in ``extra`` and written after the named ones.
     """
 
@@ -48,6 +50,7 @@ class RawAttrs:
     depth_units: str | None = None
     source: dict[str, Any] | None = None
     summary: dict[str, Any] | None = None
+    published: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     _KNOWN = (
@@ -63,6 +66,7 @@ class RawAttrs:
         "depth_units",
         "source",
         "summary",
+        "published",
     )
 
     @property
@@ -89,6 +93,7 @@ class RawAttrs:
         put(out, "depth_units", self.depth_units)
         put(out, "source", self.source)
         put(out, "summary", self.summary)
+        put(out, "published", self.published)
         return {**out, **self.extra}
 
     @classmethod
@@ -110,6 +115,7 @@ class RawAttrs:
             depth_units=r.string("depth_units", required=False),
             source=r.mapping("source", required=False),
             summary=r.mapping("summary", required=False),
+            published=r.mapping("published", required=False),
             extra=extra_attrs(attrs, cls._KNOWN),
         )
 
@@ -199,6 +205,10 @@ class RawRecording(GroupView):
     @property
     def rgbd_odom_pose(self) -> ZArray | None:
         return self.optional("rgbd_odom_pose")
+
+    @property
+    def robot_mask(self) -> ZArray | None:
+        return self.optional("robot_mask")
 
     @property
     def streams(self) -> Streams:

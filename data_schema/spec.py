@@ -136,6 +136,14 @@ RAW = StoreSpec(
             required=False,
             description="T_odom_base from the data set's own RGB-D odometry (published BUP20/SB20 layout)",
         ),
+        ArraySpec(
+            "robot_mask",
+            ("y", "x"),
+            "bool",
+            None,
+            required=False,
+            description="robot parts in view (published layout's robot_mask.png); their label pixels are 255",
+        ),
         ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
         ArraySpec(

@@ -6,6 +6,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+#: Class names of the simulator's presets, and the paper's classes of the published data sets they stand for
+#: (field: SB20 as background, crop, weed; glasshouse: BUP20 as background and sweet pepper).
+PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
+
 ROLES = ("color", "depth", "camera_info", "odom", "imu", "labels", "ground_truth", "tf", "tf_static")
 
 
@@ -53,6 +57,16 @@ class ExtractConfig(BaseModel):
     K: list[list[float]] | None = Field(None, description="3x3 intrinsics; used only when the bag has no CameraInfo")
     class_names: list[str] | None = Field(
         None, description="label class names (default: from the simulator's manifest)"
+    )
+    unknown: Literal["ignore", "background"] = Field(
+        "ignore",
+        description="published data sets: pixels of the 'unknown' super category (SB20) become ignore (255, "
+        "neither trained nor scored) or background (as the authors' code paints them)",
+    )
+    skip_incomplete: bool = Field(
+        False,
+        description="published data sets: go on without image folders that lack depth/ or params.yaml and without "
+        "COCO images that match no file (each reported); without it they are an error",
     )
     gt_tum: str | None = Field(None, description="ground-truth trajectory (TUM format) when the bag has none")
 

@@ -1,27 +1,27 @@
 """Import of the authors' published data set layout (BUP20 / SB20) into the same raw.zarr as bags.
 
-Layout (reference-notes.md): ``<root>/<NAME>/<NAME>.yaml`` (image sets train/valid/eval as COCO image
-ids) and ``<NAME>.json`` (COCO instance polygons); one folder per recording with RGB images named by
-timestamp, ``depth/`` with the same names (uint16 mm), ``params.yaml`` (``intrinsics`` 3x3,
-``extrinsics`` 4x4 = camera in the robot frame), ``odometry.csv`` or ``poseDict.csv`` (wheel) and
-``rgbd_odom.csv`` (the authors' refined odometry, kept as a pose source of its own). CSV rows are
-``ts, tx, ty, tz, qx, qy, qz, qw`` with ``ts`` the image file stem.
+Layout (reference-notes.md, "Published data layout"): ``<root>/<NAME>/<NAME>.yaml`` (image sets train/valid/eval
+as COCO image ids, and the authors' class statistics) and ``<NAME>.json`` (COCO instance polygons); per recording
+an image folder of RGB images named by timestamp, ``depth/`` with the same names (uint16 mm), ``params.yaml``
+(``intrinsics`` 3x3, ``extrinsics`` 4x4 = camera in the robot frame), ``odometry.csv`` or ``poseDict.csv``
+(wheel), ``rgbd_odom.csv`` (the authors' refined odometry, kept as a pose source of its own) and optionally
+``robot_mask.png``, each in the image folder or the folder above (:mod:`stages.extract.layout_folders`). CSV
+rows are ``ts, tx, ty, tz, qx, qy, qz, qw`` with ``ts`` the image file stem. The COCO file and the classes:
+:mod:`stages.extract.layout_coco`.
 """
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Annotated, Any, cast
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any, cast
 
 import cv2
 import numpy as np
 import yaml
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import interpolate_poses, make_pose
@@ -32,20 +32,25 @@ from stages.extract.config import ExtractConfig
 from stages.extract.decode import depth_to_mm, imdecode_checked
 from stages.extract.errors import ExtractError
 from stages.extract.index import check_intrinsics
+from stages.extract.layout_coco import UNKNOWN, CocoImage, Polygons, read_coco
+from stages.extract.layout_folders import (
+    PARAMS,
+    WHEEL_CSVS,
+    RecordingFolder,
+    coco_candidates,
+    find_recordings,
+    first_three,
+    inside_root,
+    recording_name,
+)
 from stages.extract.recording import RecordingSummary
 from stages.extract.tf import unit_quaternion
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-WHEEL_CSVS = ("odometry.csv", "poseDict.csv")
-RGBD_CSV = "rgbd_odom.csv"
+__all__ = ["LayoutJob", "describe_inputs", "import_layout_recording", "layout_jobs", "read_coco", "stamp_from_stem"]
 
 
 def is_published_dataset(path: Path) -> bool:
     return path.is_dir() and (path / f"{path.name}.json").exists() and (path / f"{path.name}.yaml").exists()
-
-
-def recording_folders(root: Path) -> list[Path]:
-    return sorted(p for p in root.iterdir() if p.is_dir() and (p / "params.yaml").exists() and (p / "depth").is_dir())
 
 
 _MAX_STAMP_NS = int(np.iinfo(np.int64).max)
@@ -72,179 +77,121 @@ def stamp_from_stem(stem: str) -> int:
     return stamp
 
 
-@dataclass
-class CocoIndex:
-    """Per image file name: its COCO id, and its polygons as (class id, [N,2] points)."""
-
-    class_names: list[str]
-    image_ids: dict[str, int]
-    polygons: dict[str, list[tuple[int, list[NDArray[np.float64]]]]] = field(default_factory=dict)
-    image_sets: dict[str, set[int]] = field(default_factory=dict)
-
-
-#: Polygon coordinates beyond this (px) are corruption, not annotations (and would overflow int32 when drawn).
-_MAX_COORDINATE = 1e6
-_Coordinate = Annotated[float, Field(ge=-_MAX_COORDINATE, le=_MAX_COORDINATE, allow_inf_nan=False)]
-
-
-class _Coco(BaseModel):
-    """The COCO fields croptrail reads (others are ignored); checked before use, so a malformed file is named."""
-
-    model_config = ConfigDict(extra="ignore")
-
-    class Image(BaseModel):
-        model_config = ConfigDict(extra="ignore")
-        id: int
-        file_name: str
-
-    class Category(BaseModel):
-        model_config = ConfigDict(extra="ignore")
-        id: int
-        name: str
-        supercategory: str | None = None
-
-    class Annotation(BaseModel):
-        model_config = ConfigDict(extra="ignore")
-        image_id: int
-        category_id: int
-        segmentation: list[list[_Coordinate]] | dict[str, Any] | None = None  # polygons, or RLE (crowd; unused)
-
-    images: list[Image]
-    annotations: list[Annotation]
-    categories: list[Category]
-
-
-def _first_problem(exc: ValidationError) -> str:
-    error = exc.errors()[0]
-    where = ".".join(str(part) for part in error["loc"]) or "the top level"
-    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-    return f"{where}: {error['msg']}{more}"
-
-
-def read_coco(root: Path, class_names: Sequence[str] | None) -> CocoIndex:
-    """Classes are the categories' supercategories (SB20: crop/weed; BUP20: pepper), background first."""
-    coco_path, sets_path = root / f"{root.name}.json", root / f"{root.name}.yaml"
-    try:
-        raw_coco = json.loads(coco_path.read_text())
-        sets_raw: Any = yaml.safe_load(sets_path.read_text())
-    except (OSError, ValueError, yaml.YAMLError) as exc:
-        raise ExtractError(f"cannot read the annotations of {root}: {exc}") from None
-    if not isinstance(raw_coco, dict):
-        raise ExtractError(
-            f"{coco_path} is not COCO json: its top level is a {type(raw_coco).__name__}, not an object."
-        )
-    for key in ("images", "annotations", "categories"):
-        if key not in raw_coco:
-            raise ExtractError(f"{coco_path} is not COCO json: it has no '{key}' list.")
-    try:
-        coco = _Coco.model_validate(raw_coco)
-    except ValidationError as exc:
-        raise ExtractError(f"{coco_path} is not COCO json croptrail can read: {_first_problem(exc)}.") from None
-    categories = sorted(coco.categories, key=lambda c: c.id)
-    supers = [c.supercategory or c.name for c in categories]
-    names = list(class_names) if class_names else ["background", *dict.fromkeys(supers)]
-    category_class: dict[int, int] = {}
-    for category in coco.categories:
-        name = category.supercategory or category.name
-        if name not in names:
-            raise ExtractError(
-                f"{coco_path}: category {category.name!r} ({name!r}) is not in extract.class_names {names}."
-            )
-        category_class[category.id] = names.index(name)
-    if len(names) > UNLABELED:
-        raise ExtractError(f"{coco_path} has {len(names)} classes; label maps hold at most {UNLABELED} (uint8).")
-    by_id = {img.id: img.file_name for img in coco.images}
-    index = CocoIndex(class_names=names, image_ids={v: k for k, v in by_id.items()})
-    for number, ann in enumerate(coco.annotations):
-        file_name = by_id.get(ann.image_id)
-        if file_name is None or not isinstance(ann.segmentation, list):
-            continue  # RLE (crowd) regions are not used by BUP20/SB20
-        if ann.category_id not in category_class:
-            raise ExtractError(
-                f"{coco_path}: annotation {number} has category_id {ann.category_id}, which no category has "
-                f"(categories: {sorted(category_class)})."
-            )
-        odd = [len(ring) for ring in ann.segmentation if len(ring) % 2]
-        if odd:
-            raise ExtractError(
-                f"{coco_path}: annotation {number} has a polygon of {odd[0]} coordinates; COCO polygons are x, y pairs."
-            )
-        rings = [np.asarray(ring, dtype=np.float64).reshape(-1, 2) for ring in ann.segmentation if len(ring) >= 6]
-        index.polygons.setdefault(file_name, []).append((category_class[ann.category_id], rings))
-    index.image_sets = _image_sets(sets_raw, sets_path)
-    return index
-
-
-def _image_sets(sets: Any, path: Path) -> dict[str, set[int]]:
-    """``image_sets: {name: [COCO image ids]}`` (or the sets at the top level); entries that are not lists are
-    other metadata and ignored."""
-    if sets is None:
-        return {}
-    image_sets = sets.get("image_sets", sets) if isinstance(sets, dict) else None
-    if not isinstance(image_sets, dict):
-        raise ExtractError(
-            f"{path} should map image set names to lists of COCO image ids; it holds {type(sets).__name__}."
-        )
-    out: dict[str, set[int]] = {}
-    for name, ids in image_sets.items():
-        if not isinstance(ids, list):
-            continue
-        bad = [i for i in ids if isinstance(i, bool) or not isinstance(i, int)]
-        if bad:
-            raise ExtractError(
-                f"{path}: image set {name!r} holds {bad[0]!r}; image sets list COCO image ids (integers)."
-            )
-        out[str(name)] = set(ids)
-    return out
-
-
 @dataclass(frozen=True)
 class LayoutJob:
-    folder: str
+    root: str
+    folder: RecordingFolder
     name: str
     config: ExtractConfig
     store_path: str
     class_names: list[str]
+    #: per image file name of the folder: its COCO id, and its polygons
     image_ids: dict[str, int]
-    polygons: dict[str, list[tuple[int, list[NDArray[np.float64]]]]]
+    polygons: dict[str, Polygons]
     image_sets: dict[str, list[int]]
+    published: dict[str, Any]
+    unknown_categories: list[str]
+    #: notes about the data set as a whole (folders or COCO images skipped), reported with this recording
+    notes: list[str]
 
 
 def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[list[LayoutJob], list[str]]:
-    coco = read_coco(root, config.class_names)
-    folders = recording_folders(root)
+    """One job per recording folder of a published data set, its COCO images matched; every check that can fail
+    on the data set as a whole runs here, before any frame is read."""
+    coco = read_coco(root, config.class_names, config.preset)
+    folders, incomplete = find_recordings(root)
+    notes: list[str] = []
+    skip = "--skip-incomplete (params extract.skip_incomplete)"
+    if incomplete:
+        described = "; ".join(f.describe(root) for f in incomplete)
+        if not config.skip_incomplete:
+            raise ExtractError(
+                f"{root}: {len(incomplete)} image folder(s) cannot be imported: {described}. Each recording needs "
+                "depth/ (frames of the images' names) and params.yaml in its image folder or the folder above. Add "
+                f"the missing files, or pass {skip} to import the other recordings without them. Nothing was written."
+            )
+        notes.append(f"skipped {len(incomplete)} incomplete image folder(s) ({skip}): {described}")
     if not folders:
         raise ExtractError(
-            f"{root} looks like a published data set but holds no recording folder (with params.yaml and depth/)."
+            f"{root} looks like a published data set but holds no recording: no folder of time-stamped images with "
+            "depth/ and params.yaml beside or above it. Nothing was written."
         )
+    files: dict[PurePosixPath, tuple[int, Path]] = {}
+    for k, folder in enumerate(folders):
+        for image in folder.image_files():
+            inside_root(root, image, f"{folder.images}")
+            files[folder.relative / image.name] = (k, image)
+    matched: dict[int, tuple[int, str]] = {}
+    claimed: dict[tuple[int, str], int] = {}
+    unmatched: list[str] = []
+    coco_file = root / f"{root.name}.json"
+    for image in coco.images:
+        where = f"{coco_file}: image {image.id}"
+        hit = _match(root, image, folders, files, where)
+        if hit is None:
+            unmatched.append(image.path or image.file_name)
+            continue
+        if hit in claimed:
+            raise ExtractError(
+                f"{coco_file}: images {claimed[hit]} and {image.id} both name {folders[hit[0]].images / hit[1]}; each "
+                "file may carry one annotation. Remove one of the entries. Nothing was written."
+            )
+        claimed[hit] = image.id
+        matched[image.id] = hit
+    if unmatched:
+        what = f"{len(unmatched)} of {len(coco.images)} COCO images of {coco_file} match no image on disk"
+        if not config.skip_incomplete:
+            raise ExtractError(
+                f"{what} (by their 'path' after {root.name!r}, or 'file_name'): {first_three(unmatched)}. Check that "
+                f"the data set is complete under {root}, or pass {skip} to import without them. Nothing was written."
+            )
+        notes.append(f"{what}, imported without them ({skip}): {first_three(unmatched)}")
     jobs = []
-    for folder in folders:
-
-        def local(name: str, folder: Path = folder) -> str | None:
-            for candidate in (name, f"{folder.name}/{name}"):
-                if candidate in coco.image_ids or candidate in coco.polygons:
-                    return candidate
-            return None
-
-        images = _images(folder)
-        keys = {p.name: local(p.name) for p in images}
+    image_sets = {s: sorted(ids & set(matched)) for s, ids in coco.image_sets.items()}
+    for k, folder in enumerate(folders):
+        ids = {name: image_id for image_id, (f, name) in matched.items() if f == k}
         jobs.append(
             LayoutJob(
-                folder=str(folder),
-                name=f"{root.name}_{folder.name}",
+                root=str(root),
+                folder=folder,
+                name=recording_name(root, folder),
                 config=config,
                 store_path=store_path,
                 class_names=coco.class_names,
-                image_ids={n: coco.image_ids[k] for n, k in keys.items() if k in coco.image_ids},
-                polygons={n: coco.polygons[k] for n, k in keys.items() if k and k in coco.polygons},
-                image_sets={s: sorted(ids) for s, ids in coco.image_sets.items()},
+                image_ids=ids,
+                polygons={name: coco.polygons[i] for name, i in ids.items() if i in coco.polygons},
+                image_sets=image_sets,
+                published=coco.published,
+                unknown_categories=coco.unknown_categories,
+                notes=notes if k == 0 else [],
             )
         )
     return jobs, coco.class_names
 
 
-def _images(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+def _match(
+    root: Path,
+    image: CocoImage,
+    folders: list[RecordingFolder],
+    files: dict[PurePosixPath, tuple[int, Path]],
+    where: str,
+) -> tuple[int, str] | None:
+    """(recording, file name) of a COCO image: its root-relative candidates first, then ``file_name`` relative to
+    a recording folder (two recordings holding that name is an error: the image would be ambiguous)."""
+    for candidate in coco_candidates(root, image.file_name, image.path, where):
+        if candidate in files:
+            k, file = files[candidate]
+            return k, file.name
+        holders = [k for k, f in enumerate(folders) if f.relative / candidate in files]
+        if len(holders) > 1:
+            raise ExtractError(
+                f"{where} ({candidate}) is claimed by {len(holders)} recordings: "
+                f"{first_three(str(folders[k].relative) for k in holders)}. Give the COCO image its 'path' (after "
+                f"{root.name!r}) or a file_name relative to the root, so that it names one file. Nothing was written."
+            )
+        if holders:
+            return holders[0], candidate.name
+    return None
 
 
 def _read_text(path: Path) -> str:
@@ -286,9 +233,10 @@ def read_csv_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     return stamps, make_pose(Rotation.from_quat(quats).as_matrix(), values[:, :3])
 
 
-def read_recording_params(folder: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(K, T_base_camera) from a recording folder's ``params.yaml`` (``intrinsics`` 3x3, ``extrinsics`` 4x4)."""
-    path = folder / "params.yaml"
+def read_recording_params(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(K, T_base_camera) from a recording's ``params.yaml`` (``intrinsics`` 3x3, ``extrinsics`` 4x4), or from
+    that of a folder."""
+    path = path / PARAMS if path.is_dir() else path
     fix = "params.yaml needs 'intrinsics' (3x3 pinhole matrix) and 'extrinsics' (4x4 rigid transform, camera in base)."
     try:
         params = yaml.safe_load(_read_text(path))
@@ -300,7 +248,8 @@ def read_recording_params(folder: Path) -> tuple[NDArray[np.float64], NDArray[np
         K = np.asarray(params["intrinsics"], dtype=np.float64).reshape(-1)
         t = np.asarray(params["extrinsics"], dtype=np.float64).reshape(-1)
     except (KeyError, TypeError, ValueError) as exc:
-        raise ExtractError(f"{path}: {type(exc).__name__} {exc}. {fix}") from None
+        missing = f"has no {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__} {exc}"
+        raise ExtractError(f"{path}: {missing}. {fix} Nothing was written.") from None
     K = check_intrinsics(K, f"{path}: intrinsics", fix)
     if t.size != 16:
         raise ExtractError(f"{path}: extrinsics holds {t.size} values, 16 (4x4) expected. {fix}")
@@ -329,12 +278,16 @@ def _is_number(text: str) -> bool:
 
 
 def import_layout_recording(job: LayoutJob) -> RecordingSummary:
-    folder, config = Path(job.folder), job.config
-    K, T_base_camera = read_recording_params(folder)
-    wheel_csv = next((folder / n for n in WHEEL_CSVS if (folder / n).exists()), None)
-    if wheel_csv is None:
-        raise ExtractError(f"{folder} has no wheel odometry ({' or '.join(WHEEL_CSVS)}).")
-    images = _images(folder)
+    rec, config = job.folder, job.config
+    folder = rec.images
+    K, T_base_camera = read_recording_params(rec.params)
+    if rec.wheel_csv is None:
+        raise ExtractError(
+            f"{folder} has no wheel odometry ({' or '.join(WHEEL_CSVS)} in it or the folder above); every recording "
+            "needs one. Nothing was written."
+        )
+    wheel_csv = rec.wheel_csv
+    images = rec.image_files()
     if len(images) < 2:
         raise ExtractError(f"{folder} holds {len(images)} images; need at least 2.")
     stamps = np.array([stamp_from_stem(p.stem) for p in images], dtype=np.int64)
@@ -344,10 +297,12 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     if same.size:
         first, second = images[same[0]].name, images[same[0] + 1].name
         raise ExtractError(f"{folder}: images {first} and {second} have the same time stamp; rename or remove one.")
+    warnings = [*job.notes, "published layout: no IMU stream"]
     wheel_stamps, wheel_poses = read_csv_poses(wheel_csv)
     wheel_at, inside = interpolate_poses(wheel_stamps, wheel_poses, stamps, outside="drop")
-    missing_depth = np.array([not (folder / "depth" / p.name).exists() for p in images])
+    missing_depth = np.array([not (rec.depth / p.name).exists() for p in images])
     keep = inside & ~missing_depth
+    warnings += _coverage_notes(wheel_csv, wheel_stamps, stamps, inside, "dropped")
     dropped = {
         k: int(v)
         for k, v in {
@@ -359,39 +314,64 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     images, stamps, wheel_at = [p for p, k in zip(images, keep, strict=True) if k], stamps[keep], wheel_at[keep]
     if not images:
         raise ExtractError(f"{folder}: no image is left ({dropped}).")
+    for path in [*(rec.depth / p.name for p in images), *([rec.robot_mask] if rec.robot_mask else [])]:
+        inside_root(Path(job.root), path, str(folder))
     writer = StoreWriter.attach(job.store_path, "raw")
     group = writer.group(job.name)
     first = _read_rgb(images[0])
     h, w = first.shape[:2]
     n = len(images)
+    robot = _read_robot_mask(rec.robot_mask, (h, w)) if rec.robot_mask else None
     rgb = writer.create_array(group, "rgb", (n, h, w, 3))
     depth = writer.create_array(group, "depth", (n, h, w))
     label = writer.create_array(group, "label", (n, h, w), fill_value=UNLABELED)
     # an image listed in the COCO file without polygons is annotated as all background
     labeled = np.array([p.name in job.image_ids or p.name in job.polygons for p in images])
+    unknown_value = UNLABELED if config.unknown == "ignore" else 0
+    unknown_pixels = unknown_images = robot_pixels = 0
     for lo in range(0, n, DEFAULT_SHARD_FRAMES):
         batch = images[lo : lo + DEFAULT_SHARD_FRAMES]
         rgb[lo : lo + len(batch)] = np.stack([_read_rgb(p, (h, w)) for p in batch])
-        depth[lo : lo + len(batch)] = np.stack([_read_depth(folder / "depth" / p.name, (h, w), config) for p in batch])
+        depth[lo : lo + len(batch)] = np.stack([_read_depth(rec.depth / p.name, (h, w), config) for p in batch])
         if labeled[lo : lo + len(batch)].any():
-            label[lo : lo + len(batch)] = np.stack(
-                [
-                    _rasterise(job.polygons.get(p.name, []), (h, w))
-                    if labeled[lo + k]
-                    else np.full((h, w), UNLABELED, np.uint8)
-                    for k, p in enumerate(batch)
-                ]
-            )
+            maps = []
+            for k, p in enumerate(batch):
+                if not labeled[lo + k]:
+                    maps.append(np.full((h, w), UNLABELED, np.uint8))
+                    continue
+                mask = _rasterise(job.polygons.get(p.name, []), (h, w))
+                unknown = mask == UNKNOWN
+                if unknown.any():
+                    unknown_pixels += int(unknown.sum())
+                    unknown_images += 1
+                    mask[unknown] = unknown_value
+                if robot is not None:
+                    robot_pixels += int((robot & (mask != UNLABELED)).sum())
+                    mask[robot] = UNLABELED
+                maps.append(mask)
+            label[lo : lo + len(batch)] = np.stack(maps)
     writer.write_array(group, "stamp_ns", stamps)
     writer.write_array(group, "labeled", labeled)
     writer.write_array(group, "wheel_pose", wheel_at)
     writer.write_array(group, "wheel/stamp_ns", wheel_stamps)
     writer.write_array(group, "wheel/pose", wheel_poses)
-    if (folder / RGBD_CSV).exists():
-        rgbd_stamps, rgbd_poses = read_csv_poses(folder / RGBD_CSV)
-        writer.write_array(
-            group, "rgbd_odom_pose", interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")[0]
+    if robot is not None:
+        writer.write_array(group, "robot_mask", robot)
+        warnings.append(
+            f"{rec.robot_mask}: {int(robot.sum())} robot pixels per frame; {robot_pixels} labelled pixels of "
+            f"{int(labeled.sum())} labelled frames set to ignore (255)"
         )
+    if job.unknown_categories:
+        choice = "ignore (255)" if config.unknown == "ignore" else "background (0, as the authors' code)"
+        warnings.append(
+            f"'unknown' ({', '.join(job.unknown_categories)}): {unknown_pixels} pixels in {unknown_images} of "
+            f"{int(labeled.sum())} labelled images set to {choice} (extract.unknown: {config.unknown})"
+        )
+    if rec.rgbd_csv is not None:
+        rgbd_stamps, rgbd_poses = read_csv_poses(rec.rgbd_csv)
+        rgbd_at, rgbd_inside = interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")
+        warnings += _coverage_notes(rec.rgbd_csv, rgbd_stamps, stamps, rgbd_inside, "left without a pose (NaN)")
+        writer.write_array(group, "rgbd_odom_pose", rgbd_at)
     frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
     period = float(np.median(np.diff(stamps))) if n > 1 else 0.0
     summary = RecordingSummary(
@@ -406,7 +386,7 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         odometry_coverage=float(inside.mean()),
         imu_samples=0,
         has_ground_truth=False,
-        warnings=["published layout: no IMU stream"],
+        warnings=warnings,
     )
     attrs = RawAttrs(
         K=K.tolist(),
@@ -416,14 +396,40 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         records_T_base_imu=False,  # the published layout has no IMU
         class_names=job.class_names,
         frame_ids={"odom": "odom", "base": "base_link", "camera": "camera"},
-        topics={"color": folder.name, "depth": "depth/", "odom": wheel_csv.name},
+        topics={"color": str(rec.relative), "depth": "depth/", "odom": wheel_csv.name},
         image_sets={s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()},
         depth_units="mm",
         source={"folder": str(folder)},
         summary=summary.stored(),
+        published=job.published or None,
     )
     writer.group(job.name, attrs=attrs)
     return summary
+
+
+def _coverage_notes(
+    csv: Path, rows: NDArray[np.int64], stamps: NDArray[np.int64], inside: NDArray[np.bool_], outside: str
+) -> list[str]:
+    """An odometry CSV without a row for every image is no error, but the user hears how many and what happened."""
+    no_row = ~np.isin(stamps, rows)
+    if not no_row.any():
+        return []
+    between, beyond = int((no_row & inside).sum()), int((~inside).sum())
+    return [
+        f"{csv}: {int(no_row.sum())} of {len(stamps)} frames have no row: {between} interpolated between rows, "
+        f"{beyond} outside the rows {outside}"
+    ]
+
+
+def _read_robot_mask(path: Path, size: tuple[int, int]) -> NDArray[np.bool_]:
+    """``robot_mask.png``: non-zero pixels are parts of the robot in view (their labels become ignore)."""
+    mask = _read_image(path, cv2.IMREAD_GRAYSCALE)
+    if mask.shape != size:
+        raise ExtractError(
+            f"{path} is {mask.shape[1]}x{mask.shape[0]}, the images are {size[1]}x{size[0]}: the robot mask must "
+            "have the images' size (non-zero = robot). Fix or remove it. Nothing was written."
+        )
+    return np.asarray(mask > 0)
 
 
 def _read_image(path: Path, flags: int) -> NDArray[Any]:
@@ -451,13 +457,15 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
     if depth.shape != size:
         raise ExtractError(
             f"{path} is {depth.shape[1]}x{depth.shape[0]} but its color image is {size[1]}x{size[0]}: "
-            "depth must be aligned to color."
+            "depth must be aligned to color (the same size, pixel for pixel). Re-export the depth frames aligned to "
+            "the colour camera, or remove the recording. Nothing was written."
         )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 
 
-def _rasterise(polygons: list[tuple[int, list[NDArray[np.float64]]]], size: tuple[int, int]) -> NDArray[np.uint8]:
-    """Background 0, then instances painted in annotation order (later ones on top, as COCO viewers do)."""
+def _rasterise(polygons: Polygons, size: tuple[int, int]) -> NDArray[np.uint8]:
+    """Background 0, then instances painted in annotation order (later ones on top, as COCO viewers do);
+    ``unknown`` ones as :data:`~stages.extract.layout_coco.UNKNOWN`, mapped by the caller."""
     mask = np.zeros(size, dtype=np.uint8)
     for class_id, rings in polygons:
         cv2.fillPoly(mask, [np.round(r).astype(np.int32) for r in rings], int(class_id))

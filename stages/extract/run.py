@@ -17,10 +17,10 @@ from data_schema.errors import CroptrailError
 from data_schema.raw import RawStore
 from data_schema.store import create_store
 from stages.extract.bagio import bag_size, find_bags, open_bag, recording_name
-from stages.extract.config import ExtractConfig
+from stages.extract.config import PRESET_CLASSES, ExtractConfig
 from stages.extract.discovery import TopicInfo, assign_roles, describe_topics
 from stages.extract.errors import ExtractError
-from stages.extract.layout import IMAGE_SUFFIXES, LayoutJob, describe_inputs, import_layout_recording, layout_jobs
+from stages.extract.layout import LayoutJob, describe_inputs, import_layout_recording, layout_jobs
 from stages.extract.recording import ExtractJob, RecordingSummary, extract_recording
 from stages.runtime import (
     InlineExecutor,
@@ -35,7 +35,6 @@ from stages.runtime import (
 
 #: Class names of the simulator's presets, read from its manifest when params give none.
 SIMULATOR_MANIFEST = "simulation.json"
-PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
 
 
 @dataclass(frozen=True)
@@ -190,7 +189,7 @@ def _previous(out: str) -> ReplacedStore | None:
 def _frames_of(job: ExtractJob | LayoutJob) -> int:
     """Colour frames a job will read, known before decoding: the bag index's message count, or the image files."""
     if isinstance(job, LayoutJob):
-        return sum(1 for p in Path(job.folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        return len(job.folder.image_files())
     try:
         with open_bag(Path(job.bag)) as reader:
             msgtypes = {c.topic: c.msgtype for c in reader.connections}

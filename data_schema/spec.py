@@ -30,7 +30,7 @@ UNLABELED = 255
 
 #: Pose sources of poses.zarr (one ``[frame, 4, 4]`` trajectory each), in the order stages process them:
 #: wheel odometry, the refined trajectory, the kiss-icp cross-check, ground truth.
-POSE_SOURCES: tuple[str, ...] = ("wheel", "refined", "kiss_icp", "gt")
+POSE_SOURCES: tuple[str, ...] = ("wheel", "refined", "kiss_icp", "rgbd_odom", "gt")
 
 #: ``poses.zarr`` ``pair/status`` codes (index = code); the group attr ``status_names`` spells them out.
 STATUS_NAMES: tuple[str, ...] = (
@@ -216,6 +216,15 @@ POSES = StoreSpec(
             required=False,
             description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it "
             "aborted",
+        ),
+        ArraySpec(
+            "rgbd_odom",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_odom_base of the data set's own RGB-D odometry (published layout's rgbd_odom.csv), as in "
+            "raw.zarr (NaN where it had none); absent without one",
         ),
         ArraySpec(
             "gt",

@@ -271,7 +271,7 @@ def layout_for(
     spec: ArraySpec, shape: tuple[int, ...], shard_frames: int
 ) -> tuple[tuple[int, ...], tuple[int, ...] | None]:
     """Chunk and shard shapes: per-frame chunks in multi-frame shards for images, one chunk otherwise."""
-    if not spec.is_image:
+    if not spec.is_image or spec.dims[0] == "y":  # a single image (raw robot_mask): one chunk
         return tuple(max(1, n) for n in shape), None
     first_image_axis = spec.dims.index("y")
     chunks = tuple(1 if axis < first_image_axis else max(1, n) for axis, n in enumerate(shape))

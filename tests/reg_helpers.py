@@ -35,7 +35,7 @@ def write_poses_from_raw(
             stamps = np.asarray(g["stamp_ns"][:])
             wheel = np.asarray(g["wheel_pose"][:])
             gt = np.asarray(g["gt_pose"][:]) if "gt_pose" in g else wheel
-            trajectories = {"wheel": wheel, "refined": gt, "gt": gt, "kiss_icp": wheel}
+            trajectories = {"wheel": wheel, "refined": gt, "gt": gt, "kiss_icp": wheel, "rgbd_odom": wheel}
             writer.write_array(group, "stamp_ns", stamps)
             for source in {"wheel", "refined", *sources}:  # wheel and refined are required by the contract
                 trajectories_for = (edit or {}).get(f"{name}/{source}", trajectories[source])

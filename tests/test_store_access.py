@@ -106,7 +106,7 @@ def test_poses_attrs_store_kiss_icp_as_null_when_it_did_not_run():
     assert PosesAttrs.from_attrs(stored, "poses.zarr/rec0").kiss_icp == info
     only_extrinsic = PosesAttrs.from_attrs({"T_base_camera": np.eye(4).tolist()}, "w")
     assert only_extrinsic.kiss_icp is None and "kiss_icp" not in only_extrinsic.to_attrs()
-    assert POSE_SOURCES == ("wheel", "refined", "kiss_icp", "gt")
+    assert POSE_SOURCES == ("wheel", "refined", "kiss_icp", "rgbd_odom", "gt")
 
 
 def _sequences_and_registration(tmp_path, registered_frames=None, recordings=("rec0",)):

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from models.trained import seed_folder
 
 #: Pose sources of Δ for ST models; ``none`` runs them with identity Δ (a warning says so).
-Odometry = Literal["refined", "wheel", "gt", "kiss_icp", "none"]
+Odometry = Literal["refined", "wheel", "gt", "kiss_icp", "rgbd_odom", "none"]
 #: Input sides must be multiples of this (UNet: 4 poolings; DeepLabV3: output stride 16), as train's.
 SIZE_DIVISOR = 16
 

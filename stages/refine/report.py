@@ -33,7 +33,13 @@ if TYPE_CHECKING:
     from stages.refine.run import RecordingOutput
 
 SOURCE_ORDER = POSE_SOURCES
-COLOURS = {"wheel": "tab:orange", "refined": "tab:blue", "kiss_icp": "tab:green", "gt": "black"}
+COLOURS = {
+    "wheel": "tab:orange",
+    "refined": "tab:blue",
+    "kiss_icp": "tab:green",
+    "rgbd_odom": "tab:purple",
+    "gt": "black",
+}
 #: Shading of the pairs that fell back to the prior (RGBA: visible, yet the lines show through).
 FALLBACK_FACE = (0.84, 0.15, 0.16, 0.28)
 

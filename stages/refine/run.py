@@ -72,6 +72,8 @@ class RecordingInput:
     warnings: list[str] = field(default_factory=list)
     wheel_stamp_ns: NDArray[np.int64] | None = None  # native-rate odometry stamps
     wheel_twist_cov: NDArray[np.float64] | None = None  # [samples, 6, 6] as published, when meaningful
+    #: the published layout's own RGB-D odometry (raw rgbd_odom_pose), passed through as a pose source
+    rgbd_odom: NDArray[np.float64] | None = None
 
     @property
     def n(self) -> int:
@@ -273,7 +275,10 @@ def _read_recording(raw: RawStore, name: str, config: RefineConfig) -> Recording
                 "params (refine.wheel_noise)"
             )
             wheel_stamps, twist_cov = None, None
-    return RecordingInput(name, camera, stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov)
+    rgbd_odom = None
+    if recording.rgbd_odom_pose is not None:
+        rgbd_odom = np.asarray(read(recording.rgbd_odom_pose), dtype=np.float64)
+    return RecordingInput(name, camera, stamps, wheel, gt, gyro, warnings, wheel_stamps, twist_cov, rgbd_odom)
 
 
 def _finite_poses(poses: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -518,6 +523,8 @@ def _assemble(
     trajectories = {"wheel": rec.wheel, "refined": refined}
     if kiss is not None and kiss.status == "ok" and kiss.poses is not None and len(kiss.poses) == rec.n:
         trajectories["kiss_icp"] = origin @ E @ kiss.poses @ invert(E)
+    if rec.rgbd_odom is not None:
+        trajectories["rgbd_odom"] = rec.rgbd_odom
     if rec.gt is not None:
         trajectories["gt"] = rec.gt
     flags = np.zeros(n_edges, np.uint8)

@@ -148,7 +148,7 @@ class StudyConfig(BaseModel):
     )
     report: str | None = Field(None, description="report folder (default reports/study/<preset>)")
     start_at: Step = Field("simulate", description="first step to run; the outputs of the earlier ones must exist")
-    odometry: Literal["wheel", "refined", "kiss_icp", "gt"] = Field(
+    odometry: Literal["wheel", "refined", "kiss_icp", "rgbd_odom", "gt"] = Field(
         "refined", description="pose source of the ST model's Δ (the paper's refined RGB-D odometry)"
     )
     splits: SplitCounts = SplitCounts()

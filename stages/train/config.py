@@ -18,7 +18,7 @@ from stages.train.errors import TrainError
 from stages.train.experiments import Experiment, parse_experiment
 
 ModelName = Literal["unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte"]
-PoseSource = Literal["wheel", "refined", "kiss_icp", "gt"]
+PoseSource = Literal["wheel", "refined", "kiss_icp", "rgbd_odom", "gt"]
 Preset = Literal["field", "glasshouse"]
 #: Input sides must be multiples of this (UNet: 4 poolings; DeepLabV3: output stride 16).
 SIZE_DIVISOR = 16
@@ -55,6 +55,11 @@ class TrainConfig(BaseModel):
     gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
     rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
     output_stride: Literal[8, 16] = Field(16, description="DeepLabV3 output stride")
+    class_weights: Literal["data", "published"] = Field(
+        "data",
+        description="loss and wIoU weights: data = 1/ln(1.02 + f) of the training labels (paper Eq. 9); published = "
+        "the data set's own (BUP20/SB20 yaml, raw.zarr attr published.weights)",
+    )
     # ---- optimisation (paper §IV-E)
     batch_size: int = Field(4, ge=1, le=256)
     # Training length: optimizer steps (equal budgets across experiments whose data sets differ in size) or epochs.

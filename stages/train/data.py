@@ -50,6 +50,39 @@ class TrainingInputs:
         return len(self.class_names)
 
 
+def _weights(
+    config: TrainConfig,
+    raw: RawStore,
+    recordings: list[str],
+    class_names: list[str],
+    frequencies: torch.Tensor,
+    notes: list[str],
+) -> list[float]:
+    """The class weights of the loss and of wIoU: computed from the training labels, or the data set's own."""
+    if config.class_weights == "data":
+        return [float(w) for w in class_weights(frequencies)]
+    found = {}
+    for name in recordings:
+        published = raw.recording(name).attrs.published or {}
+        weights = published.get("weights")
+        if not isinstance(weights, list) or len(weights) != len(class_names):
+            raise TrainError(
+                f"train.class_weights is 'published', but {raw.path}/{name} holds no published class weights for its "
+                f"classes {class_names} (raw attr published.weights: {weights!r}; only a BUP20/SB20 import whose yaml "
+                "has super_categories names and weights for every class has them). Use train.class_weights: data, "
+                "or re-extract the published data set."
+            )
+        found[name] = [float(w) for w in weights]
+    if len({tuple(w) for w in found.values()}) > 1:
+        raise TrainError(
+            f"train.class_weights is 'published', but the recordings of {raw.path} hold different published weights "
+            f"({found}); use train.class_weights: data."
+        )
+    weights = next(iter(found.values()))
+    notes.append(f"class weights: the data set's published ones {weights} (train.class_weights: published)")
+    return weights
+
+
 def class_names_of(raw: RawStore, recordings: list[str]) -> list[str]:
     """The one class list of the recordings used (raw.zarr group attrs ``class_names``)."""
     lists = {}
@@ -151,7 +184,7 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
         class_names=class_names,
         counts=[int(c) for c in counts],
         frequencies=[float(f) for f in frequencies],
-        weights=[float(w) for w in class_weights(frequencies)],
+        weights=_weights(config, raw, used, class_names, frequencies, notes),
         samples=samples,
         provenance=provenance,
         warnings=notes,

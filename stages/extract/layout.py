@@ -361,7 +361,7 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
             f"{rec.robot_mask}: {int(robot.sum())} robot pixels per frame; {robot_pixels} labelled pixels of "
             f"{int(labeled.sum())} labelled frames set to ignore (255)"
         )
-    if job.unknown_categories:
+    if job.unknown_categories and labeled.any():
         choice = "ignore (255)" if config.unknown == "ignore" else "background (0, as the authors' code)"
         warnings.append(
             f"'unknown' ({', '.join(job.unknown_categories)}): {unknown_pixels} pixels in {unknown_images} of "

@@ -175,4 +175,4 @@ def inside_root(root: Path, file: Path, where: str) -> None:
 
 def first_three(items: Iterable[str]) -> str:
     items = list(items)
-    return ", ".join(items[:3]) + (", ..." if len(items) > 3 else "")
+    return ", ".join(items[:3]) + (f" and {len(items) - 3} more" if len(items) > 3 else "")

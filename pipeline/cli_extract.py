@@ -1,4 +1,4 @@
-"""``croptrail extract``: bags (or a published-layout folder data set) -> one raw.zarr, or a bag's topics listed."""
+"""``croptrail extract``: bags (or a published BUP20/SB20 data set folder) -> one raw.zarr, or a bag's topics listed."""
 
 from __future__ import annotations
 
@@ -59,6 +59,22 @@ def extract(
     depth_scale: Annotated[
         float | None, typer.Option(help="16-bit depth units per metre (1000 = mm; TUM 5000).")
     ] = None,
+    unknown: Annotated[
+        str | None,
+        typer.Option(
+            metavar="NAME",
+            help="Published data sets: SB20's 'unknown' pixels become ignore (255, neither trained nor scored) or "
+            "background (as the authors' code).",
+        ),
+    ] = None,
+    skip_incomplete: Annotated[
+        bool | None,
+        typer.Option(
+            "--skip-incomplete/--no-skip-incomplete",
+            help="Published data sets: go on without image folders lacking depth/ or params.yaml and without COCO "
+            "images that match no file (each is reported).",
+        ),
+    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -76,6 +92,8 @@ def extract(
             "out": out,
             "stamps": stamps,
             "depth_scale": depth_scale,
+            "unknown": unknown,
+            "skip_incomplete": skip_incomplete,
         },
     )
     if list_topics:

@@ -86,7 +86,9 @@ def train(
     ] = None,
     odometry: Annotated[
         str | None,
-        typer.Option(metavar="SOURCE", help="Pose source of Δ for ST models: wheel, refined, gt or kiss_icp."),
+        typer.Option(
+            metavar="SOURCE", help="Pose source of Δ for ST models: wheel, refined, gt, kiss_icp or rgbd_odom."
+        ),
     ] = None,
     preset: Annotated[
         str | None,
@@ -176,6 +178,13 @@ def train(
     max_val_batches: Annotated[
         int | None, typer.Option(help="At most this many validation batches (tiny runs).")
     ] = None,
+    class_weights: Annotated[
+        str | None,
+        typer.Option(
+            metavar="NAME",
+            help="Loss and wIoU class weights: data (from the training labels) or published (BUP20/SB20 yaml's).",
+        ),
+    ] = None,
     progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
@@ -215,6 +224,7 @@ def train(
         "resume": resume,
         "max_train_batches": max_train_batches,
         "max_val_batches": max_val_batches,
+        "class_weights": class_weights,
     }
     config = stage_config("train", stage.TrainConfig, params, overrides, flags={"num_workers": "--loader-workers"})
     # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)

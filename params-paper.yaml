@@ -82,7 +82,8 @@ train:
   # sequence per labelled frame (sequences.spacings.random.variants 1, as the authors), so that regular- and
   # random-spacing trainings see the same number of samples and steps per epoch (Table II on equal budgets).
   width: 1.0              # UNet 64..1024 channels: 34.5 M parameters (ST-Atte SB20: 42.3 M)
-  size: [640, 480]        # SB20's 640x480 (the simulated glasshouse is 640x480 too; BUP20 was 704x416)
+  size: [640, 480]        # SB20's 640x480 (= size: sb20; the simulated glasshouse is 640x480 too)
+  # size: bup20           # BUP20 as downloaded: the paper's H 704 x W 416 (= [416, 704]), bicubic RGB, nearest labels
   batch_size: 4           # paper: 6, 4 for the GRU models (one value for all here); per GPU with ddp
   steps: null             # the paper counts epochs
   epochs: 500

@@ -12,10 +12,10 @@ Stores are opened read-only, lazily, once per process: a DataLoader worker (fork
 own handles on first use instead of inheriting the parent's.
 
 Resizing uses torch only (no OpenCV), so the module needs nothing but torch, numpy and zarr: RGB by
-area averaging (``F.interpolate(mode="area")``, OpenCV's INTER_AREA for integer factors), labels by
-nearest pixel centre. ``last_only=True`` reads only the labelled last frame (still-image models), and
-``transform`` (a picklable callable, item -> item) runs in the worker, e.g. to resize Δ to the network
-size where the models layer is available.
+area averaging (``F.interpolate(mode="area")``, OpenCV's INTER_AREA for integer factors) or bicubic
+(``rgb_resize="bicubic"``: the paper's BUP20 input), labels by nearest pixel centre. ``last_only=True``
+reads only the labelled last frame (still-image models), and ``transform`` (a picklable callable, item ->
+item) runs in the worker, e.g. to resize Δ to the network size where the models layer is available.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -37,6 +37,9 @@ from data_schema.registration import RegistrationGroup, RegistrationStore, check
 from data_schema.sequences import SequencesStore
 from data_schema.spec import UNLABELED
 from data_schema.store import ZArray, read, read_many
+
+#: How RGB frames are resized to the network input (labels: always nearest).
+RgbResize = Literal["area", "bicubic"]
 
 
 @dataclass(frozen=True)
@@ -64,8 +67,10 @@ class SequenceDataset(Dataset[dict[str, Any]]):
         *,
         last_only: bool = False,
         transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+        rgb_resize: RgbResize = "area",
     ):
         self.source = source
+        self.rgb_resize: RgbResize = rgb_resize
         self.size = None if size is None else (int(size[0]), int(size[1]))  # (width, height), None = as recorded
         self.last_only = last_only
         self.transform = transform
@@ -105,8 +110,7 @@ class SequenceDataset(Dataset[dict[str, Any]]):
         rgb = np.concatenate(runs, axis=0)[inverse]  # one read per distinct frame, all at once
         images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).float().div_(255.0)
         if self.size is not None and (rgb.shape[2], rgb.shape[1]) != self.size:
-            width, height = self.size
-            images = F.interpolate(images, size=(height, width), mode="area")
+            images = resize_rgb(images, self.size, self.rgb_resize)
             label = resize_nearest(label, self.size)
         out: dict[str, Any] = {
             "frames": images,
@@ -119,6 +123,15 @@ class SequenceDataset(Dataset[dict[str, Any]]):
             out["shift"] = torch.from_numpy(shift)
             out["target_depth"] = torch.from_numpy(depth)
         return out if self.transform is None else self.transform(out)
+
+
+def resize_rgb(images: torch.Tensor, size: tuple[int, int], mode: RgbResize = "area") -> torch.Tensor:
+    """``[N, 3, H, W]`` in [0, 1] -> ``[N, 3, h, w]`` at ``size = (w, h)``: area averaging, or bicubic (clamped to
+    [0, 1]: its overshoot at edges is no colour) as the paper resizes BUP20."""
+    width, height = size
+    if mode == "bicubic":
+        return F.interpolate(images, size=(height, width), mode="bicubic", align_corners=False).clamp_(0.0, 1.0)
+    return F.interpolate(images, size=(height, width), mode="area")
 
 
 def read_frames(array: ZArray, frames: NDArray[np.integer[Any]]) -> NDArray[Any]:

@@ -302,3 +302,20 @@ def test_sb20_as_downloaded_end_to_end(tmp_path: Path) -> None:
     )
     table3 = json.loads(metrics.read_text())["table3"]["st-atte"]
     assert {"wheel", "rgbd_odom"} <= set(table3)
+
+
+def test_bup20_is_a_named_train_size_with_bicubic_rgb() -> None:
+    import torch
+
+    from data_schema.dataset import resize_rgb
+    from stages.train import TrainConfig
+
+    bup20 = TrainConfig.model_validate({"size": "bup20"})
+    assert (bup20.size, bup20.rgb_resize) == ((416, 704), "bicubic")
+    assert TrainConfig.model_validate({"size": "sb20"}).size == (640, 480)
+    assert TrainConfig.model_validate({"size": "bup20", "rgb_resize": "area"}).rgb_resize == "area"
+    paper = (Path(__file__).parents[1] / "params-paper.yaml").read_text()
+    assert "size: bup20" in paper
+    images = torch.rand(2, 3, 96, 128)
+    resized = resize_rgb(images, (64, 112), "bicubic")
+    assert resized.shape == (2, 3, 112, 64) and float(resized.min()) >= 0.0 and float(resized.max()) <= 1.0

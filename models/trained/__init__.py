@@ -18,7 +18,14 @@ Every failure is a :class:`TrainedModelError` whose message names the folder and
 from models.trained.errors import TrainedModelError
 from models.trained.folder import BEST, FORMAT, LAST, MODEL_JSON, check_seeds, read_meta, seed_folder
 from models.trained.identity import DISPLAY, forward, is_registered, is_still
-from models.trained.inputs import CachedDataset, MapDataset, ToNetworkSize, check_classes, network_dataset
+from models.trained.inputs import (
+    CachedDataset,
+    MapDataset,
+    ToNetworkSize,
+    check_classes,
+    network_dataset,
+    rgb_resize_of,
+)
 from models.trained.load import build_network, check_input_size, load_state, load_trained
 
 __all__ = [
@@ -41,6 +48,7 @@ __all__ = [
     "load_state",
     "load_trained",
     "network_dataset",
+    "rgb_resize_of",
     "read_meta",
     "seed_folder",
 ]

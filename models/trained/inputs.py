@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 from torch.utils.data import Dataset
 
-from data_schema.dataset import SequenceDataset, SequenceSource
+from data_schema.dataset import RgbResize, SequenceDataset, SequenceSource
 from models.registration import resize_shift
 from models.trained.errors import TrainedModelError
 from models.trained.identity import is_still
@@ -62,11 +62,24 @@ class CachedDataset(Dataset[dict[str, Any]]):
         return self._items[index]
 
 
-def network_dataset(source: SequenceSource, model: str, size: Sequence[int]) -> SequenceDataset:
+def network_dataset(
+    source: SequenceSource, model: str, size: Sequence[int], rgb_resize: RgbResize = "area"
+) -> SequenceDataset:
     """The samples of ``source`` as ``model`` takes them at input ``size`` (width, height): resized frames, the last
     frame only for still-image models, Δ resized to the input (only when ``source`` names a registration store)."""
     width, height = int(size[0]), int(size[1])
-    return SequenceDataset(source, (width, height), last_only=is_still(model), transform=ToNetworkSize((width, height)))
+    return SequenceDataset(
+        source,
+        (width, height),
+        last_only=is_still(model),
+        transform=ToNetworkSize((width, height)),
+        rgb_resize=rgb_resize,
+    )
+
+
+def rgb_resize_of(meta: dict[str, Any]) -> RgbResize:
+    """How a trained model's frames were resized (model.json ``rgb_resize``; area before it was recorded)."""
+    return "bicubic" if meta.get("rgb_resize") == "bicubic" else "area"
 
 
 def check_classes(

@@ -41,6 +41,7 @@ from models.trained import (
     load_trained,
     network_dataset,
     read_meta,
+    rgb_resize_of,
     seed_folder,
 )
 from stages.evaluate.config import EvaluateConfig
@@ -310,7 +311,14 @@ def _dataset(
     meta = folder.meta
     registered = bool(meta["uses_registration"])
     size = tuple(int(v) for v in meta["size"])
-    key = (spacing, registered, meta["odometry"] if registered else None, size, is_still(folder.model))
+    key = (
+        spacing,
+        registered,
+        meta["odometry"] if registered else None,
+        size,
+        rgb_resize_of(meta),
+        is_still(folder.model),
+    )
     if key not in cache:
         source = SequenceSource(
             config.raw_path,
@@ -320,7 +328,7 @@ def _dataset(
             config.split,
             meta["odometry"] or "refined",
         )
-        dataset = network_dataset(source, folder.model, size)
+        dataset = network_dataset(source, folder.model, size, rgb_resize_of(meta))
         cache[key] = CachedDataset(dataset) if config.cache else dataset
     return cache[key]
 

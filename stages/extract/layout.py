@@ -125,19 +125,19 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
     claimed: dict[tuple[int, str], int] = {}
     unmatched: list[str] = []
     coco_file = root / f"{root.name}.json"
-    for image in coco.images:
-        where = f"{coco_file}: image {image.id}"
-        hit = _match(root, image, folders, files, where)
+    for entry in coco.images:
+        where = f"{coco_file}: image {entry.id}"
+        hit = _match(root, entry, folders, files, where)
         if hit is None:
-            unmatched.append(image.path or image.file_name)
+            unmatched.append(entry.path or entry.file_name)
             continue
         if hit in claimed:
             raise ExtractError(
-                f"{coco_file}: images {claimed[hit]} and {image.id} both name {folders[hit[0]].images / hit[1]}; each "
+                f"{coco_file}: images {claimed[hit]} and {entry.id} both name {folders[hit[0]].images / hit[1]}; each "
                 "file may carry one annotation. Remove one of the entries. Nothing was written."
             )
-        claimed[hit] = image.id
-        matched[image.id] = hit
+        claimed[hit] = entry.id
+        matched[entry.id] = hit
     if unmatched:
         what = f"{len(unmatched)} of {len(coco.images)} COCO images of {coco_file} match no image on disk"
         if not config.skip_incomplete:

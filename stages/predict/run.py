@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
 from torch import nn
 
+from data_schema.dataset import RgbResize
 from data_schema.errors import pydantic_message
 from data_schema.location import is_remote, normalize
 from data_schema.poses import PosesStore
@@ -37,7 +38,7 @@ from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_s
 from data_schema.raw import RawRecording, RawStore
 from data_schema.sequences import SequencesStore
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
-from models.trained import check_classes, check_input_size, is_registered, load_trained
+from models.trained import check_classes, check_input_size, is_registered, load_trained, rgb_resize_of
 from stages.extract import ExtractConfig
 from stages.extract import run as extract
 from stages.predict.compare import ModeComparison, compare_modes, write_comparison
@@ -160,7 +161,18 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
         for recording in recordings:
             results.append(
                 _predict_recording(
-                    writer, network, model_name, recording, trajectories, source, classes, size, device, overlays, ctx
+                    writer,
+                    network,
+                    model_name,
+                    recording,
+                    trajectories,
+                    source,
+                    classes,
+                    size,
+                    device,
+                    overlays,
+                    ctx,
+                    rgb_resize_of(meta),
                 )
             )
     comparison = None
@@ -521,6 +533,7 @@ def _predict_recording(
     device: torch.device,
     overlays: list[OverlayWriter],
     ctx: StageContext,
+    rgb_resize: RgbResize = "area",
 ) -> RecordingPrediction:
     width, height = size
     n = recording.frames
@@ -544,7 +557,9 @@ def _predict_recording(
     delta = None if source is None else DeltaSource(camera, trajectories[recording.name], size, device)
     task = ctx.progress.task(f"predict {recording.name}", total=n)
     try:
-        stats: StreamStats = stream_recording(network, model_name, recording, delta, size, device, sink, task.advance)
+        stats: StreamStats = stream_recording(
+            network, model_name, recording, delta, size, device, sink, task.advance, rgb_resize=rgb_resize
+        )
     finally:
         task.close()
     buffer.flush()

@@ -23,7 +23,7 @@ from data_schema.provenance import require_same_extract_run
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore
 from data_schema.sequences import SequencesStore
-from models.trained import check_classes, forward, is_registered, load_trained, network_dataset
+from models.trained import check_classes, forward, is_registered, load_trained, network_dataset, rgb_resize_of
 from stages.predict.errors import PredictError
 
 
@@ -82,7 +82,7 @@ def predict_samples(
         raw, sequences, registration if registered else None, spacing, split, odometry or meta["odometry"] or "refined"
     )
     width, height = size or (int(meta["size"][0]), int(meta["size"][1]))
-    dataset = network_dataset(source, model_name, (width, height))
+    dataset = network_dataset(source, model_name, (width, height), rgb_resize_of(meta))
     labels: list[NDArray[np.uint8]] = []
     confidences: list[NDArray[np.uint8]] = []
     targets: list[NDArray[np.uint8]] = []

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import nn
 
 from data_schema.camera import Camera
+from data_schema.dataset import RgbResize, resize_rgb
 from data_schema.predictions import encode_confidence
 from data_schema.raw import RawRecording
 from data_schema.registration import shift_scale
@@ -43,13 +43,14 @@ Registration = tuple[torch.Tensor, torch.Tensor]
 Sink = Callable[[int, NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]], None]
 
 
-def network_image(rgb: NDArray[np.uint8], size: Sequence[int]) -> torch.Tensor:
+def network_image(rgb: NDArray[np.uint8], size: Sequence[int], rgb_resize: RgbResize = "area") -> torch.Tensor:
     """``rgb [N, H, W, 3]`` uint8 -> ``[N, 3, h, w]`` float32 in [0, 1] at ``size = (w, h)``, exactly as
-    ``SequenceDataset`` makes a sample's frames (``/ 255``, then ``F.interpolate(mode="area")`` if the size differs)."""
+    ``SequenceDataset`` makes a sample's frames (``/ 255``, then ``resize_rgb`` (area, or the model's bicubic) if
+    the size differs)."""
     width, height = int(size[0]), int(size[1])
     images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).float().div_(255.0)
     if (rgb.shape[2], rgb.shape[1]) != (width, height):
-        images = F.interpolate(images, size=(height, width), mode="area")
+        images = resize_rgb(images, (width, height), rgb_resize)
     return images
 
 
@@ -132,6 +133,7 @@ def stream_recording(
     device: torch.device,
     sink: Sink,
     advance: Callable[[], Any] | None = None,
+    rgb_resize: RgbResize = "area",
 ) -> StreamStats:
     """Every frame of ``recording`` in stored (time) order through the network, the state carried from one to the next
     (reset at the start); each frame's label map (argmax of the logits, as evaluate) and confidence (max softmax,
@@ -150,7 +152,7 @@ def stream_recording(
             hi = min(n, lo + READ_BLOCK)
             rgb = read(recording.rgb, slice(lo, hi))
             depth = read(recording.depth, slice(lo, hi)) if registered else None
-            images = network_image(rgb, size).to(device)
+            images = network_image(rgb, size, rgb_resize).to(device)
             for k in range(hi - lo):
                 t = lo + k
                 registration = None

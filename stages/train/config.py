@@ -2,7 +2,8 @@
 
 The defaults are the CPU-sized configuration of the default pipeline (width 1/16, 128x96 network input,
 a few epochs: every training of both presets within minutes on a 2-core machine); ``params-paper.yaml``
-holds the paper's (width 1.0, 640x480 / 704x416, 500 epochs, validation every 5, StepLR every 100).
+holds the paper's (width 1.0, 640x480 / the named size bup20 = W 416 x H 704, 500 epochs, validation every 5,
+StepLR every 100).
 """
 
 from __future__ import annotations
@@ -24,6 +25,12 @@ Preset = Literal["field", "glasshouse"]
 SIZE_DIVISOR = 16
 #: Checkpoint selection metric per preset (paper §IV-D: wIoU for SB20 (field), mIoU for BUP20 (glasshouse)).
 PRESET_METRIC = {"field": "wiou", "glasshouse": "miou"}
+#: Named network inputs (width, height) and their RGB resize: the paper's SB20 640x480 and BUP20 H 704 x W 416
+#: (bicubic RGB, nearest labels; Δ scaled per axis, paper Eq. 4), reference-notes.md.
+NAMED_SIZES: dict[str, tuple[tuple[int, int], Literal["area", "bicubic"]]] = {
+    "sb20": ((640, 480), "area"),
+    "bup20": ((416, 704), "bicubic"),
+}
 #: Training length when neither steps nor epochs is given.
 DEFAULT_EPOCHS = 8
 
@@ -50,7 +57,14 @@ class TrainConfig(BaseModel):
     val_split: str = "val"
     # ---- network
     width: float = Field(0.0625, gt=0, le=4, description="channel width multiplier (1.0 = paper: UNet 64..1024)")
-    size: tuple[int, int] = Field((128, 96), description="network input (width, height), multiples of 16")
+    size: tuple[int, int] = Field(
+        (128, 96),
+        description="network input (width, height), multiples of 16, or a name: sb20 (640x480), bup20 (the paper's "
+        "BUP20 input, W 416 x H 704, bicubic RGB)",
+    )
+    rgb_resize: Literal["area", "bicubic"] = Field(
+        "area", description="how RGB frames are resized to the input (labels: nearest); a named size sets its own"
+    )
     levels: list[str] | None = Field(None, description="fusion levels (default per preset, reference-notes.md)")
     gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
     rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
@@ -134,6 +148,17 @@ class TrainConfig(BaseModel):
                 f"{', '.join(f'{k}={data[k]}' for k in clash)} was given too: give one or the other"
             )
         return {**data, **{k: v for k, v in given.items() if v is not None}}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _named_size(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not isinstance(data.get("size"), str):
+            return data
+        name = data["size"].strip().lower()
+        if name not in NAMED_SIZES:
+            return data  # the size validator says what sizes look like
+        size, resize = NAMED_SIZES[name]
+        return {**data, "size": size, "rgb_resize": data.get("rgb_resize", resize)}
 
     @model_validator(mode="before")
     @classmethod

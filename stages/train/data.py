@@ -208,7 +208,7 @@ def make_dataset(
         split,
         odometry or config.odometry,
     )
-    return network_dataset(source, config.model, config.size)
+    return network_dataset(source, config.model, config.size, config.rgb_resize)
 
 
 class SequenceDataModule(L.LightningDataModule):

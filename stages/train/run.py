@@ -368,6 +368,7 @@ def _meta(
         "class_weights": inputs.weights,
         "width": config.width,
         "size": list(config.size),
+        "rgb_resize": config.rgb_resize,
         "spacing": config.spacing,
         "odometry": config.odometry if config.registered else None,
         "uses_registration": config.registered,

@@ -34,14 +34,21 @@ class ConsoleLog:
         stderr_console.print(escape(message), highlight=False, soft_wrap=True)
 
 
-def parse_size(value: str | None) -> list[int] | None:
-    """``"128x96"`` -> [128, 96] (width x height)."""
+def parse_size(value: str | None) -> list[int] | str | None:
+    """``"128x96"`` -> [128, 96] (width x height); a named size (``bup20``, ``sb20``) stays a name."""
+    from stages.train.config import NAMED_SIZES  # here: the stage (torch) loads only when a command runs
+
     if value is None:
         return None
+    if value.strip().lower() in NAMED_SIZES:
+        return value.strip().lower()
     try:
         width, height = (int(v) for v in value.lower().split("x"))
     except ValueError:
-        raise ParamsError(f"--size {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16).") from None
+        raise ParamsError(
+            f"--size {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16), or a name: "
+            f"{', '.join(NAMED_SIZES)}."
+        ) from None
     return [width, height]
 
 
@@ -120,7 +127,10 @@ def train(
     ] = None,
     width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
     size: Annotated[
-        str | None, typer.Option(metavar="WxH", help="Network input width x height, multiples of 16 (e.g. 640x480).")
+        str | None,
+        typer.Option(
+            metavar="WxH", help="Network input width x height, multiples of 16 (e.g. 640x480), or bup20 / sb20."
+        ),
     ] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
     steps: Annotated[

@@ -69,6 +69,13 @@ def test_sb20_as_downloaded_gives_the_papers_three_classes_with_unknown_ignored(
     assert any("poseDict.csv: 1 of 10 frames have no row: 1 interpolated" in w for w in summaries[1].warnings)
 
 
+def test_the_folder_above_the_data_set_stands_for_it(tmp_path: Path) -> None:
+    """The authors' loaders take the folder holding <NAME>/ as their root; croptrail takes either."""
+    sb20 = build_sb20(tmp_path / "data")
+    summaries = _run(sb20.root.parent, tmp_path / "raw.zarr", preset="field")
+    assert [s.name for s in summaries] == SB20_NAMES
+
+
 def test_unknown_as_background_and_explicit_class_names_win(tmp_path: Path) -> None:
     sb20 = build_sb20(tmp_path / "data")
     [summary, *_] = _run(sb20.root, tmp_path / "a.zarr", preset="field", unknown="background")

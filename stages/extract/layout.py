@@ -473,10 +473,18 @@ def _rasterise(polygons: Polygons, size: tuple[int, int]) -> NDArray[np.uint8]:
 
 
 def describe_inputs(inputs: Sequence[str]) -> tuple[list[Path], list[Path]]:
-    """Split the inputs into published data set roots and everything else (bags)."""
+    """Split the inputs into published data set roots and everything else (bags). A folder holding data sets
+    (``<root>/<NAME>/<NAME>.json``, the root the authors' loaders take) stands for them."""
     roots: list[Path] = []
     rest: list[Path] = []
     for item in inputs:
         path = Path(item)
-        (roots if is_published_dataset(path) else rest).append(path)
+        if is_published_dataset(path):
+            roots.append(path)
+            continue
+        inside = sorted(p for p in path.iterdir() if is_published_dataset(p)) if path.is_dir() else []
+        if inside:
+            roots.extend(inside)
+        else:
+            rest.append(path)
     return roots, rest

@@ -79,21 +79,34 @@ def _square(x: int, y: int, s: int) -> list[float]:
     return [x, y, x + s, y, x + s, y + s, x, y + s]
 
 
+def _coco_dict(categories: list[dict[str, object]]) -> dict[str, list[dict[str, object]]]:
+    return {"images": [], "annotations": [], "categories": categories}
+
+
+def _add_image(
+    coco: dict[str, list[dict[str, object]]], out: Published, name: str, folder: str, stamp: int, image_id: int
+) -> None:
+    """A COCO image as the authors' file has it: its path on their machine, and the bare file name."""
+    file_name = f"{stamp}.png"
+    coco["images"].append(
+        {"id": image_id, "file_name": file_name, "path": f"{AUTHORS_MACHINE}/{name}/{folder}/{file_name}"}
+    )
+    out.images[image_id] = (folder, file_name)
+
+
 def build_sb20(base: Path, name: str = "SB20") -> Published:
     """Two recordings of two sessions each (four recordings for croptrail), labelled frames 4 and 9 of each."""
     root = base / name
     out = Published(root, [])
-    coco: dict[str, list[dict[str, object]]] = {
-        "images": [],
-        "annotations": [],
-        "categories": [
+    coco = _coco_dict(
+        [
             {"id": 1, "name": "SB", "supercategory": "crop"},
             {"id": 3, "name": "Ch", "supercategory": "weed"},
             {"id": 5, "name": "Th", "supercategory": "weed"},
             {"id": 9, "name": "unknown", "supercategory": "unknown"},
             {"id": 20, "name": "An", "supercategory": "weed"},
-        ],
-    }
+        ]
+    )
     t0 = 1_589_534_554_022_054_213
     image_id, annotation = 100, 1
     sessions = [("2020_05_15_r11", "2020_05_15_11_22_33"), ("2020_05_15_r11", "2020_05_15_11_40_02")]
@@ -109,11 +122,7 @@ def build_sb20(base: Path, name: str = "SB20") -> Published:
         folder = f"{recording}/{session_name}/rgb"
         out.folders.append(folder)
         for k in LABELLED:
-            file_name = f"{stamps[k]}.png"
-            coco["images"].append(
-                {"id": image_id, "file_name": file_name, "path": f"{AUTHORS_MACHINE}/{name}/{folder}/{file_name}"}
-            )
-            out.images[image_id] = (folder, file_name)
+            _add_image(coco, out, name, folder, stamps[k], image_id)
             for category, polygon in ((1, _square(8, 8, 16)), (3, [40, 4, 60, 4, 50, 20]), (9, _square(30, 30, 8))):
                 coco["annotations"].append(
                     {"id": annotation, "image_id": image_id, "category_id": category, "segmentation": [polygon]}
@@ -151,11 +160,7 @@ def build_bup20(base: Path, name: str = "BUP20") -> Published:
     """Three recording folders, flat; one category of sweet pepper, labelled frames 4 and 9 of each."""
     root = base / name
     out = Published(root, [])
-    coco: dict[str, list[dict[str, object]]] = {
-        "images": [],
-        "annotations": [],
-        "categories": [{"id": 1, "name": "sweet_pepper", "supercategory": "pepper"}],
-    }
+    coco = _coco_dict([{"id": 1, "name": "sweet_pepper", "supercategory": "pepper"}])
     t0 = 1_587_473_227_000_000_000
     image_id = 1
     for n, folder in enumerate(("CKA_row_1", "CKA_row_2", "CKA_row_3")):
@@ -163,11 +168,7 @@ def build_bup20(base: Path, name: str = "BUP20") -> Published:
         _recording(root / folder, root / folder, stamps, seed=10 + n, wheel="odometry.csv")
         out.folders.append(folder)
         for k in LABELLED:
-            file_name = f"{stamps[k]}.png"
-            coco["images"].append(
-                {"id": image_id, "file_name": file_name, "path": f"{AUTHORS_MACHINE}/{name}/{folder}/{file_name}"}
-            )
-            out.images[image_id] = (folder, file_name)
+            _add_image(coco, out, name, folder, stamps[k], image_id)
             coco["annotations"].append(
                 {"id": image_id, "image_id": image_id, "category_id": 1, "segmentation": [_square(20, 12, 12)]}
             )

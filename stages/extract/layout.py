@@ -458,7 +458,7 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
         raise ExtractError(
             f"{path} is {depth.shape[1]}x{depth.shape[0]} but its color image is {size[1]}x{size[0]}: "
             "depth must be aligned to color (the same size, pixel for pixel). Re-export the depth frames aligned to "
-            "the colour camera, or remove the recording. Nothing was written."
+            "the color camera, or remove the recording. Nothing was written."
         )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 

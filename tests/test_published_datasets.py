@@ -69,6 +69,19 @@ def test_sb20_as_downloaded_gives_the_papers_three_classes_with_unknown_ignored(
     assert any("poseDict.csv: 1 of 10 frames have no row: 1 interpolated" in w for w in summaries[1].warnings)
 
 
+def test_odometry_csvs_covering_part_of_the_images_are_reported(tmp_path: Path) -> None:
+    sb20 = build_sb20(tmp_path / "data")
+    session = sb20.root / "2020_05_15_r11" / "2020_05_15_11_22_33"
+    for csv in ("poseDict.csv", "rgbd_odom.csv"):
+        lines = (session / csv).read_text().splitlines()
+        (session / csv).write_text("\n".join(lines[:-2]) + "\n")  # no rows for the last two frames
+    [first, *_] = _run(sb20.root, tmp_path / "raw.zarr", preset="field")
+    notes = " | ".join(first.warnings)
+    assert "poseDict.csv: 2 of 10 frames have no row: 0 interpolated between rows, 2 outside the rows dropped" in notes
+    assert first.frames == 8 and first.dropped == {"outside odometry coverage": 2}
+    assert "rgbd_odom.csv: 2 of 8 frames have no row" not in notes  # the dropped frames are not asked for again
+
+
 def test_the_folder_above_the_data_set_stands_for_it(tmp_path: Path) -> None:
     """The authors' loaders take the folder holding <NAME>/ as their root; croptrail takes either."""
     sb20 = build_sb20(tmp_path / "data")
@@ -163,6 +176,13 @@ def _absolute_after_prefix(root: Path) -> None:
     _write_coco(root, coco)
 
 
+def _file_name_out(root: Path) -> None:
+    coco = _coco(root)
+    del coco["images"][0]["path"]
+    coco["images"][0]["file_name"] = "../SB20/2020_05_15_r11/x.png"
+    _write_coco(root, coco)
+
+
 def _symlink_out(root: Path) -> None:
     outside = root.parent / "elsewhere.png"
     cv2.imwrite(str(outside), np.zeros((H, W, 3), np.uint8))
@@ -195,6 +215,7 @@ BAD = {
     "claimed twice": (_claimed_twice, r"SB20\.json: image 100 .* is claimed by 2 recordings"),
     "dot-dot": (_dotdot, r"SB20\.json: image 100 points outside the data set's root .*'\.\.'"),
     "absolute": (_absolute_after_prefix, r"SB20\.json: image 100 points outside .* is absolute after 'SB20'"),
+    "file_name dot-dot": (_file_name_out, r"SB20\.json: image 100 points outside .*\(file_name '\.\./SB20"),
     "symlink": (_symlink_out, r"is a symlink to .*elsewhere\.png, outside the data set's root"),
     "no intrinsics": (_no_intrinsics, r"09_01_10/rgb/params\.yaml: has no 'intrinsics'.*params\.yaml needs"),
     "depth size": (_depth_size, r"depth/\d+\.png is 32x24 but its color image is 64x48.*Re-export"),

@@ -71,7 +71,7 @@ sequences:
 register:
   # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
   # data (4 recordings x 180 frames, 640x480): 288 samples x 4 pairs x 4 sources ~ 4600 pairs, ~2 GB per preset.
-  # sources: [wheel, refined, kiss_icp, gt]   # default: every source the poses store holds
+  # sources: [wheel, refined, kiss_icp, rgbd_odom, gt]   # default: every source the poses store holds
   device: cpu             # cpu | cuda | auto (cuda: run with --workers 1)
   # batch_pairs: 1        # frame pairs per torch call; default 1 on the CPU (cache-friendly, ~2x batch 8), 16 on CUDA
   shard_samples: 8        # samples per shard file and per parallel job
@@ -137,7 +137,7 @@ predict:
   # extract and refine sections above.
   experiment: st-atte-random-refined  # the model the DVC stage streams (--preset): the best ST model of the matrix
   seed: 0                         # ... its training seed
-  odometry: null                  # pose source of Δ for ST models: refined | wheel | gt | kiss_icp | none (identity Δ,
+  odometry: null                  # pose source of Δ for ST models: refined | wheel | gt | kiss_icp | rgbd_odom | none (identity Δ,
                                   # with a warning); null = the one the model was trained with
   device: auto                    # auto | cpu | cuda
   size: null                      # network input [W, H]; null = the model's training size (model.json)

@@ -26,7 +26,7 @@ def register(
     out: Annotated[str | None, typer.Option(metavar="PATH", help="Output registration.zarr.")] = None,
     sources: Annotated[
         str | None,
-        typer.Option(metavar="A,B", help="Pose sources, comma-separated, of wheel, refined, kiss_icp, gt."),
+        typer.Option(metavar="A,B", help="Pose sources, comma-separated, of wheel, refined, kiss_icp, rgbd_odom, gt."),
     ] = None,
     spacings: Annotated[
         str | None, typer.Option(metavar="A,B", help="Spacing modes of sequences.zarr, comma-separated.")

@@ -377,6 +377,8 @@ def _trajectory(
         trajectory = read(recording.wheel_pose)
     elif trajectory is None and source == "gt" and recording.gt_pose is not None:
         trajectory = read(recording.gt_pose)
+    elif trajectory is None and source == "rgbd_odom" and recording.rgbd_odom_pose is not None:
+        trajectory = read(recording.rgbd_odom_pose)  # the published layout's own, as refine passes it on
     if trajectory is None:
         held = (
             f"{poses.path} holds {', '.join(have) or 'none'} for it"

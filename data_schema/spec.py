@@ -30,7 +30,7 @@ UNLABELED = 255
 
 #: Pose sources of poses.zarr (one ``[frame, 4, 4]`` trajectory each), in the order stages process them:
 #: wheel odometry, the refined trajectory, the kiss-icp cross-check, ground truth.
-POSE_SOURCES: tuple[str, ...] = ("wheel", "refined", "kiss_icp", "gt")
+POSE_SOURCES: tuple[str, ...] = ("wheel", "refined", "kiss_icp", "rgbd_odom", "gt")
 
 #: ``poses.zarr`` ``pair/status`` codes (index = code); the group attr ``status_names`` spells them out.
 STATUS_NAMES: tuple[str, ...] = (
@@ -136,6 +136,14 @@ RAW = StoreSpec(
             required=False,
             description="T_odom_base from the data set's own RGB-D odometry (published BUP20/SB20 layout)",
         ),
+        ArraySpec(
+            "robot_mask",
+            ("y", "x"),
+            "bool",
+            None,
+            required=False,
+            description="robot parts in view (published layout's robot_mask.png); their label pixels are 255",
+        ),
         ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
         ArraySpec(
@@ -208,6 +216,15 @@ POSES = StoreSpec(
             required=False,
             description="T_odom_base of the kiss-icp cross-check, starting at the first wheel pose; absent when it "
             "aborted",
+        ),
+        ArraySpec(
+            "rgbd_odom",
+            ("frame", *POSE),
+            "float64",
+            "m",
+            required=False,
+            description="T_odom_base of the data set's own RGB-D odometry (published layout's rgbd_odom.csv), as in "
+            "raw.zarr (NaN where it had none); absent without one",
         ),
         ArraySpec(
             "gt",

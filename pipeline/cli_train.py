@@ -34,14 +34,21 @@ class ConsoleLog:
         stderr_console.print(escape(message), highlight=False, soft_wrap=True)
 
 
-def parse_size(value: str | None) -> list[int] | None:
-    """``"128x96"`` -> [128, 96] (width x height)."""
+def parse_size(value: str | None) -> list[int] | str | None:
+    """``"128x96"`` -> [128, 96] (width x height); a named size (``bup20``, ``sb20``) stays a name."""
+    from stages.train.config import NAMED_SIZES  # here: the stage (torch) loads only when a command runs
+
     if value is None:
         return None
+    if value.strip().lower() in NAMED_SIZES:
+        return value.strip().lower()
     try:
         width, height = (int(v) for v in value.lower().split("x"))
     except ValueError:
-        raise ParamsError(f"--size {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16).") from None
+        raise ParamsError(
+            f"--size {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16), or a name: "
+            f"{', '.join(NAMED_SIZES)}."
+        ) from None
     return [width, height]
 
 
@@ -86,7 +93,9 @@ def train(
     ] = None,
     odometry: Annotated[
         str | None,
-        typer.Option(metavar="SOURCE", help="Pose source of Δ for ST models: wheel, refined, gt or kiss_icp."),
+        typer.Option(
+            metavar="SOURCE", help="Pose source of Δ for ST models: wheel, refined, gt, kiss_icp or rgbd_odom."
+        ),
     ] = None,
     preset: Annotated[
         str | None,
@@ -118,7 +127,10 @@ def train(
     ] = None,
     width: Annotated[float | None, typer.Option(help="Channel width multiplier (1.0 = paper).")] = None,
     size: Annotated[
-        str | None, typer.Option(metavar="WxH", help="Network input width x height, multiples of 16 (e.g. 640x480).")
+        str | None,
+        typer.Option(
+            metavar="WxH", help="Network input width x height, multiples of 16 (e.g. 640x480), or bup20 / sb20."
+        ),
     ] = None,
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
     steps: Annotated[
@@ -176,6 +188,13 @@ def train(
     max_val_batches: Annotated[
         int | None, typer.Option(help="At most this many validation batches (tiny runs).")
     ] = None,
+    class_weights: Annotated[
+        str | None,
+        typer.Option(
+            metavar="NAME",
+            help="Loss and wIoU class weights: data (from the training labels) or published (BUP20/SB20 yaml's).",
+        ),
+    ] = None,
     progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
@@ -215,6 +234,7 @@ def train(
         "resume": resume,
         "max_train_batches": max_train_batches,
         "max_val_batches": max_val_batches,
+        "class_weights": class_weights,
     }
     config = stage_config("train", stage.TrainConfig, params, overrides, flags={"num_workers": "--loader-workers"})
     # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)

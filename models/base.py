@@ -5,6 +5,13 @@ names the decoder features where a recurrent wrapper may fuse temporal informati
 ``level_channels``: name -> channels) and, during ``forward(x, hook)``, passes each of them, in decoder
 order, through ``hook(name, feature) -> feature``: whatever the hook returns replaces the feature. The
 still-image model is ``forward(x)`` (no hook). ``level_strides`` gives each level's downsampling factor.
+
+The same forward, in pieces (what lets a recurrent wrapper batch the work no fusion touches over all frames of
+a sequence): ``encode(x) -> carry`` runs everything before the first stage, then ``run_stage(name, carry)``
+for each name of ``stage_names`` in order; every fusion level is one stage (its output feature is ``carry[0]``)
+and the last stage, ``"logits"``, leaves the logits in ``carry[0]``. A *carry* is a tuple of tensors whose first
+dimension is the batch (the current feature first, then what later stages still need, e.g. UNet skips), so it
+can be split and joined along the batch. :func:`staged_forward` is ``forward(x, hook)`` from the pieces.
 """
 
 from __future__ import annotations
@@ -17,6 +24,10 @@ from torch import nn
 
 #: ``hook(level_name, feature [B, C, h, w]) -> feature [B, C, h, w]``, called once per fusion level.
 FusionHook = Callable[[str, torch.Tensor], torch.Tensor]
+#: The running state of a staged forward: the current feature first, then what later stages need; batch first.
+Carry = tuple[torch.Tensor, ...]
+#: The name of the last stage of every backbone (its ``carry[0]`` is the logits).
+LOGITS = "logits"
 
 
 @runtime_checkable
@@ -38,6 +49,37 @@ class SegmentationBackbone(Protocol):
     def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor: ...
 
     def check_input_size(self, height: int, width: int) -> None: ...
+
+    @property
+    def stage_names(self) -> tuple[str, ...]: ...
+
+    def encode(self, x: torch.Tensor) -> Carry: ...
+
+    def run_stage(self, name: str, carry: Carry) -> Carry: ...
+
+
+class Staged(Protocol):
+    """What :func:`staged_forward` needs of a backbone."""
+
+    @property
+    def stage_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def level_channels(self) -> Mapping[str, int]: ...
+
+    def encode(self, x: torch.Tensor) -> Carry: ...
+
+    def run_stage(self, name: str, carry: Carry) -> Carry: ...
+
+
+def staged_forward(backbone: Staged, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+    """``backbone.forward(x, hook)`` from its pieces: encode, then every stage, the hook after each fusion level."""
+    carry = backbone.encode(x)
+    for name in backbone.stage_names:
+        carry = backbone.run_stage(name, carry)
+        if hook is not None and name in backbone.level_channels:
+            carry = (hook(name, carry[0]), *carry[1:])
+    return carry[0]
 
 
 def scaled(channels: int, width: float) -> int:

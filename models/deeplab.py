@@ -25,11 +25,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.base import FusionHook, scaled
+from models.base import LOGITS, Carry, FusionHook, scaled, staged_forward
 from models.errors import ModelError
 
 BLOCKS = (3, 4, 6, 3)
 ATROUS_RATES = {16: (6, 12, 18), 8: (12, 24, 36)}
+#: The stages after the ResNet (:mod:`models.base`).
+STAGES = ("aspp", LOGITS)
 
 
 def conv_bn_relu(in_channels: int, out_channels: int, kernel: int, dilation: int = 1) -> nn.Sequential:
@@ -153,10 +155,23 @@ class DeepLabV3(nn.Module):
                 f"Resize or crop to e.g. {width // s * s}x{height // s * s} (640x480 and 416x704 work)."
             )
 
-    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        """The stages after :meth:`encode` (the ResNet): the ASPP (fusion level ``"aspp"``), then the logits."""
+        return STAGES
+
+    def encode(self, x: torch.Tensor) -> Carry:
         self.check_input_size(x.shape[-2], x.shape[-1])
-        size = x.shape[-2:]
-        features = self.aspp(self.backbone(x))
-        if hook is not None:
-            features = hook("aspp", features)
-        return F.interpolate(self.head(features), size=size, mode="bilinear", align_corners=False)
+        return (self.backbone(x),)
+
+    def run_stage(self, name: str, carry: Carry) -> Carry:
+        if name == "aspp":
+            return (self.aspp(carry[0]),)
+        if name == LOGITS:  # features at H / output_stride exactly (sides are multiples of it)
+            h, w = carry[0].shape[-2:]
+            size = (int(h) * self.output_stride, int(w) * self.output_stride)
+            return (F.interpolate(self.head(carry[0]), size=size, mode="bilinear", align_corners=False),)
+        raise ModelError(f"DeepLabV3 has no stage {name!r}: its stages are {list(STAGES)}")
+
+    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+        return staged_forward(self, x, hook)

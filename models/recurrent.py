@@ -19,6 +19,9 @@ levels of the same size share the resize and z-buffer; any other callable can be
 
 Sequence forward: ``frames [B,N,3,H,W]``, ``shifts [B,N-1,H,W,2]`` and ``target_depths [B,N-1,H,W]``
 (pair k registers frame k into frame k+1) -> logits of the last frame ``[B,K,H,W]`` (the labelled one).
+It batches what no fusion touches: the backbone's stages before the first fusion level run once on all B*N
+frames (so in training their BatchNorm statistics are over B*N frames), the recurrence runs frame by frame, and
+the stages after the last fusion level run only for the frames whose logits are returned (see ``forward``).
 Streaming: ``reset()``, then ``step(frame, registration)`` per frame, ``registration = (shift, target_depth)``
 from the previous frame into this one (``None`` for the first frame, ignored by T variants).
 """
@@ -34,7 +37,7 @@ from torch import nn
 from models.base import SegmentationBackbone
 from models.deeplab import DeepLabV3
 from models.errors import ModelError
-from models.registration import EMPTY_FILL, Rounding, ShiftField
+from models.registration import EMPTY_FILL, Rounding, ShiftField, warp_with_index
 from models.unet import UNet
 
 Warp = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -214,14 +217,9 @@ class RecurrentSegmenter(nn.Module):
             )
 
     # ------------------------------------------------------------------------------------------ sequence
-    def forward(
-        self,
-        frames: torch.Tensor,
-        shifts: torch.Tensor | None = None,
-        target_depths: torch.Tensor | None = None,
-        return_all: bool = False,
-    ) -> torch.Tensor:
-        """Logits of the last frame ``[B, K, H, W]`` (all frames ``[B, N, K, H, W]`` with ``return_all``)."""
+    def _check_sequence(
+        self, frames: torch.Tensor, shifts: torch.Tensor | None, target_depths: torch.Tensor | None
+    ) -> None:
         if frames.ndim != 5:
             raise ModelError(f"frames must be [B, N, 3, H, W], got {list(frames.shape)}")
         b, n = frames.shape[:2]
@@ -235,6 +233,107 @@ class RecurrentSegmenter(nn.Module):
                     f"{n} frames need {n - 1} registrations per sample: shifts {list(shifts.shape)}, "
                     f"target_depths {list(target_depths.shape)}"
                 )
+
+    def forward(
+        self,
+        frames: torch.Tensor,
+        shifts: torch.Tensor | None = None,
+        target_depths: torch.Tensor | None = None,
+        return_all: bool = False,
+    ) -> torch.Tensor:
+        """Logits of the last frame ``[B, K, H, W]`` (all frames ``[B, N, K, H, W]`` with ``return_all``).
+
+        Each piece of work is done once, and batched where no fusion separates the frames: the backbone's
+        stages before the first fusion level (encoder, bottleneck, and the decoder levels above it) run once on
+        all ``B*N`` frames; from the first to the last fusion level the recurrence runs frame by frame (batch
+        ``B``); the stages after the last fusion level and the head run only for the frames whose logits are
+        returned (the last one, or all ``N`` as one batch with ``return_all``). In eval mode this equals the
+        per-frame forward (:meth:`_forward_per_frame`, what :meth:`step` does) up to float rounding.
+
+        In training mode the BatchNorm layers of the batched stages take their batch statistics over the
+        ``B*N`` frames of the batch (the per-frame forward took them over the ``B`` samples of one frame at a
+        time, and updated the running statistics ``N`` times per batch); the stages of the recurrence still
+        see ``B`` frames at a time.
+        """
+        self._check_sequence(frames, shifts, target_depths)
+        b, n = frames.shape[:2]
+        stages = self.backbone.stage_names
+        fused = [k for k, name in enumerate(stages) if name in self.cells]
+        first, last = fused[0], fused[-1]
+        # time-major, so that frame t is the contiguous rows [t*B, (t+1)*B) of every batched tensor
+        carry = self.backbone.encode(frames.transpose(0, 1).reshape(n * b, *frames.shape[2:]))
+        for name in stages[:first]:
+            carry = self.backbone.run_stage(name, carry)
+        register = self._sequence_registration(frames, shifts, target_depths)
+        state: dict[str, torch.Tensor] | None = None
+        kept: list[tuple[torch.Tensor, ...]] = []
+        for t in range(n):
+            frame_carry = tuple(c[t * b : (t + 1) * b] for c in carry)
+            if state is not None and register is not None:
+                state = register(t, state)
+            new_state: dict[str, torch.Tensor] = {}
+            for name in stages[first : last + 1]:
+                frame_carry = self.backbone.run_stage(name, frame_carry)
+                if name in self.cells:
+                    out: torch.Tensor = self.cells[name](frame_carry[0], None if state is None else state[name])
+                    new_state[name] = out
+                    frame_carry = (out, *frame_carry[1:])
+            state = new_state
+            if return_all or t == n - 1:
+                kept.append(frame_carry)
+        tail = tuple(torch.cat(parts, dim=0) for parts in zip(*kept, strict=True)) if return_all else kept[-1]
+        for name in stages[last + 1 :]:
+            tail = self.backbone.run_stage(name, tail)
+        logits = tail[0]
+        if return_all:  # [N*B, K, H, W] time-major -> [B, N, K, H, W]
+            return logits.view(n, b, *logits.shape[1:]).transpose(0, 1)
+        return logits
+
+    def _sequence_registration(
+        self, frames: torch.Tensor, shifts: torch.Tensor | None, target_depths: torch.Tensor | None
+    ) -> Callable[[int, dict[str, torch.Tensor]], dict[str, torch.Tensor]] | None:
+        """``register(t, state)``: the state of frame t-1 registered into frame t (ST models; None for T)."""
+        b, n, _, h, w = frames.shape
+        if not self.registered or n < 2:
+            return None
+        assert shifts is not None and target_depths is not None
+        self._check_registration(frames[:, 0], shifts[:, 0], target_depths[:, 0])  # every pair has that shape
+        warp = self.warp
+        if warp is not None:
+            return lambda t, state: {
+                level: warp(h, shifts[:, t - 1], target_depths[:, t - 1]) for level, h in state.items()
+            }
+        # one ShiftField for all N-1 pairs (time-major): each map size is resized and z-buffered once, batched
+        field = ShiftField(
+            shifts.transpose(0, 1).reshape((n - 1) * b, h, w, 2),
+            target_depths.transpose(0, 1).reshape((n - 1) * b, h, w),
+            rounding=self.rounding,
+        )
+
+        def register(t: int, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            out = {}
+            for level, features in state.items():
+                winner, hit = field.index((int(features.shape[-2]), int(features.shape[-1])))
+                rows = slice((t - 1) * b, t * b)
+                out[level] = warp_with_index(features, winner[rows], hit[rows])
+            return out
+
+        return register
+
+    def _forward_per_frame(
+        self,
+        frames: torch.Tensor,
+        shifts: torch.Tensor | None = None,
+        target_depths: torch.Tensor | None = None,
+        return_all: bool = False,
+    ) -> torch.Tensor:
+        """The reference sequence forward: the whole network frame after frame, as :meth:`step` does.
+
+        What :meth:`forward` was before it batched the work no fusion touches; kept for the equality tests and
+        ``benchmarks/bench_train.py`` (it is N times the encoder at batch B, and the head for every frame).
+        """
+        self._check_sequence(frames, shifts, target_depths)
+        n = frames.shape[1]
         state: dict[str, torch.Tensor] | None = None
         outputs = []
         for t in range(n):

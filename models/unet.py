@@ -24,11 +24,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from models.base import FusionHook, scaled
+from models.base import LOGITS, Carry, FusionHook, scaled, staged_forward
 from models.errors import ModelError
 
 #: Fusion levels: name -> (channels in units of the base width c, downsampling factor).
 LEVELS: dict[str, tuple[int, int]] = {"F3": (8, 4), "F2": (4, 2), "F1": (2, 1), "F0": (1, 1)}
+#: The stages after the encoder, in decoder order (:mod:`models.base`), and the decoder block of F3, F2, F1.
+STAGES = ("F3", "F2", "F1", "F0", LOGITS)
+_DECODER = {"F3": 0, "F2": 1, "F1": 2}
 
 
 def conv_block(in_channels: int, out_channels: int) -> list[nn.Module]:
@@ -81,20 +84,30 @@ class UNet(nn.Module):
                 f"Resize or crop to e.g. {width // 16 * 16}x{height // 16 * 16} (640x480 and 416x704 work)."
             )
 
-    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        """The decoder stages after :meth:`encode`: the fusion levels in decoder order, then the logits."""
+        return STAGES
+
+    def encode(self, x: torch.Tensor) -> Carry:
+        """Encoder and bottleneck: ``(bottleneck ⊕ enc3, enc0, enc1, enc2)`` (the skips the decoder still needs)."""
         self.check_input_size(x.shape[-2], x.shape[-1])
         skips = []
         for block in self.encoder:
             x = block(x)
             skips.append(x)
             x = self.pool(x)
-        x = torch.cat([self.bottleneck(x), skips[3]], dim=1)
-        for block, skip, level in zip(self.decoder, (skips[2], skips[1], skips[0]), ("F3", "F2", "F1"), strict=True):
-            x = torch.cat([block(x), skip], dim=1)
-            if hook is not None:
-                x = hook(level, x)
-        x = self.head0(x)
-        if hook is not None:
-            x = hook("F0", x)
-        out: torch.Tensor = self.head(x)  # nn.Module.__call__ is typed Any
-        return out
+        return (torch.cat([self.bottleneck(x), skips[3]], dim=1), skips[0], skips[1], skips[2])
+
+    def run_stage(self, name: str, carry: Carry) -> Carry:
+        if name in _DECODER:  # F3, F2, F1: a decoder block, then the concat with the last skip left
+            x, *skips = carry
+            return (torch.cat([self.decoder[_DECODER[name]](x), skips[-1]], dim=1), *skips[:-1])
+        if name == "F0":
+            return (self.head0(carry[0]),)
+        if name == LOGITS:
+            return (self.head(carry[0]),)
+        raise ModelError(f"UNet has no stage {name!r}: its stages are {list(STAGES)}")
+
+    def forward(self, x: torch.Tensor, hook: FusionHook | None = None) -> torch.Tensor:
+        return staged_forward(self, x, hook)

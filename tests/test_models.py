@@ -282,3 +282,95 @@ def test_default_warp_identity_motion_matches_t_and_carries_gradients(fusion: st
     frames.requires_grad_(True)
     st_model.train()(frames, shifts, depths).square().mean().backward()
     assert frames.grad is not None and frames.grad[:, 0].abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------ the batched sequence forward
+def _randomise_batchnorm(model: torch.nn.Module, seed: int) -> None:
+    """Running statistics and affine parameters away from their initial values, so eval mode is not a no-op."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                c = module.num_features
+                module.running_mean.copy_(0.2 * torch.randn(c, generator=g))
+                module.running_var.copy_(0.5 + torch.rand(c, generator=g))
+                module.weight.copy_(0.5 + torch.rand(c, generator=g))
+                module.bias.copy_(0.2 * torch.randn(c, generator=g))
+
+
+EQUALITY_CASES = [
+    (name, preset, backbone)
+    for name in RECURRENT
+    for preset, backbone in (("field", "unet"), ("glasshouse", "unet"), ("field", "deeplabv3"))
+]
+
+
+@pytest.mark.parametrize(("name", "preset", "backbone"), EQUALITY_CASES)
+def test_sequence_forward_equals_the_per_frame_forward(name: str, preset: str, backbone: str) -> None:
+    """Eval mode: the batched sequence forward gives the per-frame forward's logits (last frame and return_all) and
+    streaming step's, for both presets' fusion levels, GRU and attention, UNet and DeepLabV3, with the real warp."""
+    torch.manual_seed(3)
+    model = build_model(name, K, preset, width=WIDTH if backbone == "unet" else 1 / 8, backbone=backbone)  # type: ignore[arg-type]
+    _randomise_batchnorm(model, 4)
+    model.eval()
+    n, h, w = 5, 64, 96
+    g = torch.Generator().manual_seed(5)
+    frames = torch.rand(B, n, 3, h, w, generator=g)
+    shifts = 3 * torch.randn(B, n - 1, h, w, 2, generator=g)
+    shifts[:, :, :6] = float("nan")  # invalid rows (no depth)
+    depths = 0.5 + torch.rand(B, n - 1, h, w, generator=g)
+    with torch.no_grad():
+        new = model(frames, shifts, depths)
+        old = model._forward_per_frame(frames, shifts, depths)
+        new_all = model(frames, shifts, depths, return_all=True)
+        old_all = model._forward_per_frame(frames, shifts, depths, return_all=True)
+        model.reset()
+        for t in range(n):
+            streamed = model.step(frames[:, t], None if t == 0 else (shifts[:, t - 1], depths[:, t - 1]))
+        # the earlier frames matter (the recurrence is not bypassed)
+        changed = frames.clone()
+        changed[:, -2] = torch.rand(B, 3, h, w, generator=g)
+        other = model(changed, shifts, depths)
+    assert new.shape == (B, K, h, w) and new_all.shape == (B, n, K, h, w)
+    assert (new - old).abs().max() <= 1e-5
+    assert (new_all - old_all).abs().max() <= 1e-5
+    assert (new_all[:, -1] - new).abs().max() <= 1e-5
+    assert (streamed - new).abs().max() <= 1e-5
+    assert not torch.equal(other, new)
+
+
+def test_sequence_forward_with_an_injected_warp_equals_the_per_frame_forward() -> None:
+    model = make_model("st-atte").eval()
+    frames, shifts, depths = sequence(seed=2, shift_px=3.0, n=4)
+    with torch.no_grad():
+        assert (model(frames, shifts, depths) - model._forward_per_frame(frames, shifts, depths)).abs().max() <= 1e-5
+
+
+def test_return_all_of_a_still_model_is_a_clear_error() -> None:
+    from models.trained import TrainedModelError, forward
+
+    frames, _, _ = sequence()
+    with pytest.raises(TrainedModelError, match="still-image model"):
+        forward(make_model("unet"), "unet", frames, return_all=True)
+    logits = forward(make_model("t-gru"), "t-gru", frames, return_all=True)
+    assert logits.shape == (B, N, K, H, W)
+
+
+def test_training_with_batchnorm_over_all_frames_still_converges() -> None:
+    """Training mode: the batched stages' BatchNorm takes its statistics over B*N frames; the loss still falls."""
+    torch.manual_seed(0)
+    model = build_model("st-atte", K, "field", width=WIDTH).train()
+    frames, _, _ = sequence(seed=6, n=5)
+    g = torch.Generator().manual_seed(1)
+    shifts = torch.randn(B, 4, H, W, 2, generator=g)
+    depths = 1 + torch.rand(B, 4, H, W, generator=g)
+    labels = torch.randint(0, K, (B, H // 8, W // 8), generator=g).repeat_interleave(8, 1).repeat_interleave(8, 2)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(25):
+        optimiser.zero_grad()
+        loss = torch.nn.functional.cross_entropy(model(frames, shifts, depths), labels)
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 3, f"loss {losses[0]:.3f} -> {losses[-1]:.3f}"

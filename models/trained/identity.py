@@ -40,19 +40,27 @@ def forward(
     frames: torch.Tensor,
     shift: torch.Tensor | None = None,
     target_depth: torch.Tensor | None = None,
+    return_all: bool = False,
 ) -> torch.Tensor:
     """Logits of the last frame of ``frames [B, N, 3, H, W]`` for any of the six models.
 
     Still-image models see the last frame only; T models the sequence without Δ; ST models the sequence and Δ
-    (``shift [B, N-1, H, W, 2]``, ``target_depth [B, N-1, H, W]`` at the frames' resolution).
+    (``shift [B, N-1, H, W, 2]``, ``target_depth [B, N-1, H, W]`` at the frames' resolution). ``return_all``:
+    the logits of every frame ``[B, N, K, H, W]`` (recurrent models only; a still model has no per-frame logits
+    of a sequence, so asking is a :class:`TrainedModelError`).
     """
     logits: torch.Tensor
+    if return_all and is_still(model_name):
+        raise TrainedModelError(
+            f"return_all asks for the logits of every frame of a sequence, but {model_name} is a still-image model "
+            "that sees the last frame only; run it on each frame (frames[:, t]) instead, or use a recurrent model"
+        )
     if is_still(model_name):
         logits = model(frames[:, -1])
     elif is_registered(model_name):
         if shift is None or target_depth is None:
             raise TrainedModelError(f"{model_name} needs the registration (shift, target_depth) of every frame pair")
-        logits = model(frames, shift, target_depth)
+        logits = model(frames, shift, target_depth, return_all=return_all)
     else:
-        logits = model(frames)
+        logits = model(frames, return_all=return_all)
     return logits

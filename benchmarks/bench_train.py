@@ -1,178 +1,263 @@
-"""Training speed on this CPU: step time per batch of UNet vs ST-Atte (and the others) at the default size, and the
-DataLoader's samples/s reading from the stores.
+"""Training step time on this CPU: UNet vs the recurrent models, the batched sequence forward vs the per-frame one,
+and where a recurrent step's time goes.
 
-The step is forward + weighted cross-entropy on the last frame + backward + Adam, on real batches (held in
-memory, so it measures compute only), at the CPU default of ``croptrail train`` (width 1/16, 128x96 input,
-batch 4, N = 5). Models are timed in interleaved rounds and the median (best in brackets) is printed, because
-this machine is shared: compare figures of one run only. The DataLoader part reads the first ``--samples``
-samples of the training split from the stores (RGB read and resize, Δ decode and resize) with 0 and 2 worker
-processes.
+A step is forward + the weighted cross-entropy on the last frame + backward + Adam, on batches held in memory
+(random frames and labels, Δ a smooth few-pixel motion with an invalid band, z_j around 1 m: the step's cost does
+not depend on the values), so it measures compute only; the DataLoader is ``benchmarks/bench_loader.py``. Every
+configuration is timed in interleaved rounds (each round runs every configuration's steps once, in turn) and the
+median is printed with the best in brackets, because this machine is shared: compare figures of one run only.
 
-Stores: ``--stores DIR`` holding raw.zarr, sequences.zarr, registration.zarr (e.g. data/field, the default
-pipeline's); without it, a small simulated field set (2 recordings x 4 s, 640x480) is built in a temporary folder.
+Sizes: the CPU default of params.yaml ``train`` (width 1/16, 96x64, batch 4, N = 5, 1 thread) and width 1/4 at
+128x96. For each: UNet's step, each recurrent model's step with the sequence forward (``new``) and with the
+reference per-frame forward (``old``, :meth:`models.recurrent.RecurrentSegmenter._forward_per_frame`), their ratios
+to UNet, and a profile of one recurrent step (forward pieces timed by module hooks: encoder + bottleneck, each
+decoder level, the fusion cells, the warp, the tail; backward + Adam as the rest of the step). ``--options``
+also times the params switches (channels_last, torch.compile, bf16 autocast) on UNet and ST-Atte.
 
-    .venv/bin/python benchmarks/bench_train.py [--stores data/field] [--models unet st-atte] [--rounds 5]
+    .venv/bin/python benchmarks/bench_train.py [--rounds 5] [--sizes default large] [--options]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import statistics
-import tempfile
 import time
-from pathlib import Path
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import torch
-from torch.utils.data import DataLoader
+from torch import nn
 
-from stages.train.config import TrainConfig
-from stages.train.data import check_inputs, make_dataset
-from stages.train.experiments import is_registered
-from stages.train.module import SegmentationTask
+import models.recurrent as recurrent
+import models.registration as registration
+from models.losses import WeightedCrossEntropy
+from models.recurrent import RecurrentSegmenter, build_model
+from models.registration import ShiftField
 
-DEFAULT_MODELS = ["unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte"]
-
-
-def build_stores(base: Path) -> Path:
-    from concurrent.futures import ProcessPoolExecutor
-
-    from stages.extract import ExtractConfig
-    from stages.extract import run as extract
-    from stages.refine import RefineConfig
-    from stages.refine import run as refine
-    from stages.register import RegisterConfig
-    from stages.register import run as register
-    from stages.runtime import NullProgress, StageContext
-    from stages.sequences import SequencesConfig
-    from stages.sequences import run as sequences
-    from stages.simulate import SimulateConfig
-    from stages.simulate import run as simulate
-
-    print(
-        f"building a small simulated field data set in {base} (simulate, extract, refine, sequences, register) ...",
-        flush=True,
-    )
-    simulate(SimulateConfig(out=str(base / "bags"), recordings=3, duration=4.0))
-    extract(ExtractConfig(inputs=[str(base / "bags")], out=str(base / "raw.zarr")))
-    with ProcessPoolExecutor(2) as pool:
-        refine(
-            RefineConfig(raw=str(base / "raw.zarr"), out=str(base / "poses.zarr"), report=None),
-            StageContext(pool, NullProgress(), workers=2),
-        )
-    sequences(
-        SequencesConfig.model_validate(
-            {
-                "raw": str(base / "raw.zarr"),
-                "out": str(base / "sequences.zarr"),
-                "splits": {"by": "recording", "fractions": {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}},
-            }
-        ),
-    )
-    with ProcessPoolExecutor(2) as pool:
-        register(
-            RegisterConfig(
-                raw=str(base / "raw.zarr"),
-                poses=str(base / "poses.zarr"),
-                sequences=str(base / "sequences.zarr"),
-                out=str(base / "registration.zarr"),
-                sources=["refined"],
-            ),
-            StageContext(pool, NullProgress(), workers=2),
-        )
-    return base
+RECURRENT = ["t-gru", "st-gru", "t-atte", "st-atte"]
+SIZES = {  # name -> (width multiplier, W, H, steps per round)
+    "default": (1 / 16, 96, 64, 6),
+    "large": (1 / 4, 128, 96, 2),
+}
+K, N = 3, 5
 
 
-def config_for(stores: Path, model: str, args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        model=model,
-        spacing="random",
-        odometry="refined",
-        raw=str(stores / "raw.zarr"),
-        sequences=str(stores / "sequences.zarr"),
-        registration=str(stores / "registration.zarr"),
-        width=args.width,
-        size=tuple(args.size),
-        batch_size=args.batch,
-    )  # type: ignore[arg-type]
+def make_batch(batch: int, width: int, height: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.rand(batch, N, 3, height, width, generator=g)
+    shift = torch.empty(batch, N - 1, height, width, 2)
+    shift[..., 0] = 3.0 + 0.3 * torch.randn(batch, N - 1, height, width, generator=g)
+    shift[..., 1] = 1.0 + 0.3 * torch.randn(batch, N - 1, height, width, generator=g)
+    shift[:, :, : height // 10] = float("nan")  # rows without depth
+    depth = 0.8 + 0.4 * torch.rand(batch, N - 1, height, width, generator=g)
+    label = torch.randint(0, K, (batch, height, width), generator=g)
+    return {"frames": frames, "shift": shift, "target_depth": depth, "label": label}
 
 
-def step_times(stores: Path, args: argparse.Namespace) -> dict[str, list[float]]:
-    """Seconds per training step for every model, in interleaved rounds."""
-    setups = {}
-    for model in args.models:
-        config = config_for(stores, model, args)
-        inputs = check_inputs(config)
-        dataset = make_dataset(inputs, config, "train")
-        batches = list(DataLoader(dataset, batch_size=args.batch, shuffle=False))[: args.steps]
+class Setup:
+    """One timed configuration: a model in training mode, its optimiser and how its logits are computed."""
+
+    def __init__(self, name: str, width: float, old: bool = False, wrap: Callable[[nn.Module], nn.Module] | None = None):
         torch.manual_seed(0)
-        task = SegmentationTask(
-            model, inputs.num_classes, "field", args.width, inputs.class_names, inputs.weights, inputs.frequencies
-        ).train()
-        setups[model] = (task, torch.optim.Adam(task.parameters(), 1e-3), batches)
-    times: dict[str, list[float]] = {m: [] for m in args.models}
-    for _ in range(args.rounds):
-        for model, (task, optimiser, batches) in setups.items():
+        self.name = name
+        self.model = build_model(name, K, "field", width).train()
+        self.network = wrap(self.model) if wrap else self.model
+        self.old = old
+        self.optimiser = torch.optim.Adam(self.model.parameters(), 1e-3)
+        self.criterion = WeightedCrossEntropy([1.0, 2.0, 4.0])
+        self.context: Callable[[], contextlib.AbstractContextManager[Any]] = contextlib.nullcontext
+
+    def logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        frames = batch["frames"]
+        if not isinstance(self.model, RecurrentSegmenter):
+            out: torch.Tensor = self.network(frames[:, -1])
+            return out
+        if self.old:
+            return self.model._forward_per_frame(frames, batch["shift"], batch["target_depth"])
+        out = self.network(frames, batch["shift"], batch["target_depth"])
+        return out
+
+    def step(self, batch: dict[str, torch.Tensor]) -> None:
+        with self.context():
+            loss = self.criterion(self.logits(batch).float(), batch["label"])
+        self.optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimiser.step()
+
+
+def interleaved(setups: dict[str, Setup], batches: list[dict[str, torch.Tensor]], rounds: int) -> dict[str, list[float]]:
+    """Seconds per step of every setup, in interleaved rounds (the first step of each round is a warm-up)."""
+    times: dict[str, list[float]] = {key: [] for key in setups}
+    for _ in range(rounds):
+        for key, setup in setups.items():
             for k, batch in enumerate(batches):
                 start = time.perf_counter()
-                loss = task.criterion(task._logits(batch), batch["label"])
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                if k > 0:  # the first step of a round warms caches up
-                    times[model].append(time.perf_counter() - start)
+                setup.step(batch)
+                if k > 0:
+                    times[key].append(time.perf_counter() - start)
     return times
 
 
-def loader_rate(stores: Path, model: str, workers: int, args: argparse.Namespace) -> tuple[float, int]:
-    config = config_for(stores, model, args)
-    dataset = make_dataset(check_inputs(config), config, "train")
-    n = min(len(dataset), args.samples)
-    subset = torch.utils.data.Subset(dataset, range(n))
-    loader = DataLoader(subset, batch_size=args.batch, num_workers=workers)
-    start = time.perf_counter()
-    for _ in loader:
-        pass
-    return n / (time.perf_counter() - start), n
+# ---------------------------------------------------------------------------------------------------- profile
+@contextlib.contextmanager
+def piece_timer(model: RecurrentSegmenter) -> Iterator[dict[str, list[float]]]:
+    """Seconds spent per forward piece (module hooks and wrapped warp functions) while the block runs."""
+    spent: dict[str, list[float]] = defaultdict(list)
+    handles = []
+    backbone = model.backbone
+    pieces: dict[str, nn.Module] = {}
+    for k, block in enumerate(backbone.encoder):  # type: ignore[union-attr]
+        pieces[f"encoder {k}"] = block
+    pieces["bottleneck"] = backbone.bottleneck  # type: ignore[union-attr]
+    for k, level in enumerate(("F3", "F2", "F1")):
+        pieces[f"decoder {level}"] = backbone.decoder[k]  # type: ignore[union-attr,index]
+    pieces["decoder F0 (head0)"] = backbone.head0  # type: ignore[union-attr]
+    pieces["head"] = backbone.head  # type: ignore[union-attr]
+    for level, cell in model.cells.items():
+        pieces[f"cell {level}"] = cell
+    for name, module in pieces.items():
+        started: list[float] = []
+
+        def pre(_m: nn.Module, _i: Any, started: list[float] = started) -> None:
+            started.append(time.perf_counter())
+
+        def post(_m: nn.Module, _i: Any, _o: Any, name: str = name, started: list[float] = started) -> None:
+            spent[name].append(time.perf_counter() - started.pop())
+
+        handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+    originals = (recurrent.warp_with_index, registration.warp_with_index, ShiftField.index)
+
+    def timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def inner(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            out = fn(*args, **kwargs)
+            spent[name].append(time.perf_counter() - start)
+            return out
+
+        return inner
+
+    recurrent.warp_with_index = timed("warp (gather)", originals[0])
+    registration.warp_with_index = timed("warp (gather)", originals[1])
+    ShiftField.index = timed("warp (resize + z-buffer)", originals[2])  # type: ignore[method-assign]
+    try:
+        yield spent
+    finally:
+        for handle in handles:
+            handle.remove()
+        recurrent.warp_with_index, registration.warp_with_index, ShiftField.index = originals  # type: ignore[method-assign]
+
+
+def profile(setup: Setup, batches: list[dict[str, torch.Tensor]], rounds: int) -> tuple[dict[str, float], float, float]:
+    """Median ms per step of every forward piece, of the whole forward, and of the whole step."""
+    model = setup.model
+    assert isinstance(model, RecurrentSegmenter)
+    per_piece: dict[str, list[float]] = defaultdict(list)
+    forwards, steps = [], []
+    for _ in range(rounds):
+        for batch in batches[1:]:
+            with piece_timer(model) as spent:
+                start = time.perf_counter()
+                loss = setup.criterion(setup.logits(batch), batch["label"])
+                forward = time.perf_counter() - start
+            setup.optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            setup.optimiser.step()
+            steps.append(time.perf_counter() - start)
+            forwards.append(forward)
+            for name in set(spent) | set(per_piece):
+                per_piece[name].append(sum(spent.get(name, [])))
+    return (
+        {name: 1000 * statistics.median(v) for name, v in per_piece.items()},
+        1000 * statistics.median(forwards),
+        1000 * statistics.median(steps),
+    )
+
+
+def print_profile(name: str, setups: dict[str, Setup], batches: list[dict[str, torch.Tensor]], rounds: int) -> None:
+    new, old = setups[f"{name} new"], setups[f"{name} old"]
+    (p_new, f_new, s_new), (p_old, f_old, s_old) = profile(new, batches, rounds), profile(old, batches, rounds)
+    print(f"\nprofile of one {name} step (ms, median; pieces timed by hooks, each summed over its calls)")
+    print(f"  {'piece':26s} {'new':>8s} {'old':>8s}")
+    order = [k for k in p_old if not k.startswith("warp")] + sorted(k for k in p_old if k.startswith("warp"))
+    for piece in order:
+        print(f"  {piece:26s} {p_new.get(piece, 0.0):8.1f} {p_old[piece]:8.1f}")
+    print(f"  {'forward (+ loss)':26s} {f_new:8.1f} {f_old:8.1f}")
+    print(f"  {'backward + Adam':26s} {s_new - f_new:8.1f} {s_old - f_old:8.1f}")
+    print(f"  {'step':26s} {s_new:8.1f} {s_old:8.1f}")
+
+
+# ---------------------------------------------------------------------------------------------------- options
+def channels_last(model: nn.Module) -> nn.Module:
+    return model.to(memory_format=torch.channels_last)
+
+
+def compiled(model: nn.Module) -> nn.Module:
+    return torch.compile(model)  # type: ignore[return-value]
+
+
+def option_setups(width: float) -> dict[str, Setup]:
+    setups: dict[str, Setup] = {}
+    for name in ("unet", "st-atte"):
+        setups[f"{name} fp32"] = Setup(name, width)
+        setups[f"{name} channels_last"] = Setup(name, width, wrap=channels_last)
+        bf16 = Setup(name, width)
+        bf16.context = lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+        setups[f"{name} bf16-mixed"] = bf16
+        setups[f"{name} compile"] = Setup(name, width, wrap=compiled)
+    return setups
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--stores", type=Path, help="folder with raw.zarr, sequences.zarr, registration.zarr")
-    parser.add_argument("--models", nargs="+", default=DEFAULT_MODELS, choices=DEFAULT_MODELS)
-    parser.add_argument("--width", type=float, default=1 / 16)
-    parser.add_argument("--size", type=int, nargs=2, default=[128, 96], metavar=("W", "H"))
+    parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--steps", type=int, default=6, help="batches per model per round")
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--samples", type=int, default=48, help="samples read per DataLoader measurement")
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--options", action="store_true", help="also time channels_last, torch.compile, bf16")
+    parser.add_argument("--no-profile", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
-        stores = args.stores or build_stores(Path(tmp))
-        print(
-            f"stores: {stores}; width {args.width:g}, input {args.size[0]}x{args.size[1]}, batch {args.batch}, "
-            f"N = 5, {args.threads} torch thread(s)"
-        )
-        times = step_times(stores, args)
-        base = statistics.median(times["unet"]) if "unet" in times else None
-        print(f"\n{'model':10s} {'ms / batch (best)':>18s} {'samples/s':>10s} {'x UNet':>7s}")
-        for model, values in times.items():
-            med, best = statistics.median(values), min(values)
-            ratio = f"{med / base:7.2f}" if base else "      -"
-            print(f"{model:10s} {1000 * med:10.0f} ({1000 * best:4.0f}) {args.batch / med:10.1f} {ratio}")
-        if "unet" in times and "st-atte" in times:
-            ratio = statistics.median(times["st-atte"]) / statistics.median(times["unet"])
-            print(f"\nST-Atte / UNet step time: {ratio:.2f}x (5 frames with fusion and registration vs 1 frame)")
-        print(f"\n{'DataLoader (train split)':32s} {'workers':>7s} {'samples/s':>10s}")
-        for model in ("unet", "t-atte", "st-atte"):
-            what = {"unet": "last frame only", "t-atte": "5 frames", "st-atte": "5 frames + Δ"}[model]
-            for workers in (0, 2):
-                rate, n = loader_rate(stores, model, workers, args)
-                print(
-                    f"{model + ' (' + what + ')':32s} {workers:7d} {rate:10.1f}   ({n} "
-                    f"samples{', registered' if is_registered(model) else ''})"
-                )
+    print(f"torch {torch.__version__}, {args.threads} thread(s), batch {args.batch}, N = {N}; load {os.getloadavg()}")
+    for size in args.sizes:
+        width, w, h, steps = SIZES[size]
+        batches = [make_batch(args.batch, w, h, seed) for seed in range(steps)]
+        print(f"\n== {size}: width {width:g}, input {w}x{h} ==")
+        setups = {"unet": Setup("unet", width)}
+        for name in RECURRENT:
+            setups[f"{name} new"] = Setup(name, width)
+            setups[f"{name} old"] = Setup(name, width, old=True)
+        times = interleaved(setups, batches, args.rounds)
+        med = {key: statistics.median(v) for key, v in times.items()}
+        best = {key: min(v) for key, v in times.items()}
+        unet = med["unet"]
+        print(f"{'model':9s} {'new ms (best)':>15s} {'x UNet':>7s} {'old ms (best)':>15s} {'x UNet':>7s} {'old/new':>8s}")
+        print(f"{'unet':9s} {1000 * unet:8.1f} ({1000 * best['unet']:5.1f}) {1.0:7.2f}")
+        for name in RECURRENT:
+            n_, o_ = med[f"{name} new"], med[f"{name} old"]
+            print(
+                f"{name:9s} {1000 * n_:8.1f} ({1000 * best[f'{name} new']:5.1f}) {n_ / unet:7.2f} "
+                f"{1000 * o_:8.1f} ({1000 * best[f'{name} old']:5.1f}) {o_ / unet:7.2f} {o_ / n_:8.2f}"
+            )
+        st, t = med["st-atte new"], med["t-atte new"]
+        print(f"ST-Atte / UNet {st / unet:.2f} (target <= 5.0 at the default size); T-Atte / ST-Atte {t / st:.2f}")
+        if not args.no_profile:
+            print_profile("st-atte", setups, batches, args.rounds)
+        if args.options:
+            opts = option_setups(width)
+            try:
+                otimes = interleaved(opts, batches, args.rounds)
+            except Exception as exc:  # torch.compile without a C compiler, bf16 without support
+                print(f"options: {type(exc).__name__}: {str(exc).splitlines()[0]}")
+                continue
+            print(f"\n{'option':24s} {'ms (best)':>15s} {'x fp32':>7s}")
+            for key, values in otimes.items():
+                base = statistics.median(otimes[key.split()[0] + " fp32"])
+                m = statistics.median(values)
+                print(f"{key:24s} {1000 * m:8.1f} ({1000 * min(values):5.1f}) {m / base:7.2f}")
+        print(f"load after {size}: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

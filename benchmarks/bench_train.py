@@ -60,7 +60,9 @@ def make_batch(batch: int, width: int, height: int, seed: int = 0) -> dict[str, 
 class Setup:
     """One timed configuration: a model in training mode, its optimiser and how its logits are computed."""
 
-    def __init__(self, name: str, width: float, old: bool = False, wrap: Callable[[nn.Module], nn.Module] | None = None):
+    def __init__(
+        self, name: str, width: float, old: bool = False, wrap: Callable[[nn.Module], nn.Module] | None = None
+    ):
         torch.manual_seed(0)
         self.name = name
         self.model = build_model(name, K, "field", width).train()
@@ -88,7 +90,9 @@ class Setup:
         self.optimiser.step()
 
 
-def interleaved(setups: dict[str, Setup], batches: list[dict[str, torch.Tensor]], rounds: int) -> dict[str, list[float]]:
+def interleaved(
+    setups: dict[str, Setup], batches: list[dict[str, torch.Tensor]], rounds: int
+) -> dict[str, list[float]]:
     """Seconds per step of every setup, in interleaved rounds (the first step of each round is a warm-up)."""
     times: dict[str, list[float]] = {key: [] for key in setups}
     for _ in range(rounds):
@@ -233,7 +237,9 @@ def main() -> None:
         med = {key: statistics.median(v) for key, v in times.items()}
         best = {key: min(v) for key, v in times.items()}
         unet = med["unet"]
-        print(f"{'model':9s} {'new ms (best)':>15s} {'x UNet':>7s} {'old ms (best)':>15s} {'x UNet':>7s} {'old/new':>8s}")
+        print(
+            f"{'model':9s} {'new ms (best)':>15s} {'x UNet':>7s} {'old ms (best)':>15s} {'x UNet':>7s} {'old/new':>8s}"
+        )
         print(f"{'unet':9s} {1000 * unet:8.1f} ({1000 * best['unet']:5.1f}) {1.0:7.2f}")
         for name in RECURRENT:
             n_, o_ = med[f"{name} new"], med[f"{name} old"]

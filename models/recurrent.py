@@ -267,8 +267,10 @@ class RecurrentSegmenter(nn.Module):
         register = self._sequence_registration(frames, shifts, target_depths)
         state: dict[str, torch.Tensor] | None = None
         kept: list[tuple[torch.Tensor, ...]] = []
+        # one split per tensor (its backward is one concat), not N slices (each slice's backward is a full-size add)
+        per_frame = list(zip(*(c.split(b) for c in carry), strict=True))
         for t in range(n):
-            frame_carry = tuple(c[t * b : (t + 1) * b] for c in carry)
+            frame_carry = per_frame[t]
             if state is not None and register is not None:
                 state = register(t, state)
             new_state: dict[str, torch.Tensor] = {}

@@ -165,7 +165,15 @@ def train(
         str | None, typer.Option(metavar="NAME", help="auto, ddp or ddp_spawn (multi-GPU / multi-node).")
     ] = None,
     num_nodes: Annotated[int | None, typer.Option(help="Nodes for DDP.")] = None,
-    precision: Annotated[str | None, typer.Option(metavar="NAME", help="32-true, 16-mixed or bf16-mixed.")] = None,
+    precision: Annotated[
+        str | None, typer.Option(metavar="NAME", help="32-true, bf16-mixed (CPU, GPU) or 16-mixed (CUDA).")
+    ] = None,
+    channels_last: Annotated[
+        bool | None, typer.Option("--channels-last/--no-channels-last", help="Network in channels_last format.")
+    ] = None,
+    compile: Annotated[
+        bool | None, typer.Option("--compile/--no-compile", help="torch.compile the network (eager if it cannot).")
+    ] = None,
     threads: Annotated[
         int | None, typer.Option(help="torch CPU threads.", show_default="params train.threads; unset: torch's choice")
     ] = None,
@@ -211,6 +219,8 @@ def train(
         "strategy": strategy,
         "num_nodes": num_nodes,
         "precision": precision,
+        "channels_last": channels_last,
+        "compile": compile,
         "threads": threads,
         "resume": resume,
         "max_train_batches": max_train_batches,

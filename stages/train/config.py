@@ -103,7 +103,15 @@ class TrainConfig(BaseModel):
         "auto", description="ddp: multi-GPU / multi-node data parallel (BatchNorm synchronised)"
     )
     num_nodes: int = Field(1, ge=1)
-    precision: Literal["32-true", "16-mixed", "bf16-mixed"] = "32-true"
+    precision: Literal["32-true", "16-mixed", "bf16-mixed"] = Field(
+        "32-true",
+        description="Lightning precision: 32-true; bf16-mixed (bfloat16 autocast, CPU or a GPU with bf16); "
+        "16-mixed (float16 autocast, CUDA only)",
+    )
+    channels_last: bool = Field(False, description="the network in channels_last memory format (measured: README)")
+    compile: bool = Field(
+        False, description="torch.compile the network (inductor; eager with one notice where it cannot work)"
+    )
     threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
     deterministic: bool = Field(
         False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)"

@@ -31,6 +31,7 @@ from stages.train.curves import plot_curves
 from stages.train.data import SequenceDataModule, TrainingInputs, check_inputs, per_process_samples, rank_seed
 from stages.train.errors import TrainError
 from stages.train.module import History, SegmentationTask
+from stages.train.speed import apply_speed_options, check_precision
 
 #: Config keys that must not change when a run is resumed (they define the network or its data).
 RESUME_KEYS = (
@@ -140,6 +141,8 @@ def _fit(
             config=config.model_dump(mode="json"),
         )
         check_input_size(task.model, config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
+        check_precision(config.precision, _on_gpu(config))  # TrainError naming the device and its choices
+        apply_speed_options(task.model, config.channels_last, config.compile, progress.log)
         parameters = count_parameters(task.model)
         budget = (
             f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)"

@@ -268,7 +268,7 @@ class RecurrentSegmenter(nn.Module):
         state: dict[str, torch.Tensor] | None = None
         kept: list[tuple[torch.Tensor, ...]] = []
         # one split per tensor (its backward is one concat), not N slices (each slice's backward is a full-size add)
-        per_frame = list(zip(*(c.split(b) for c in carry), strict=True))
+        per_frame = list(zip(*(c.chunk(n) for c in carry), strict=True))
         for t in range(n):
             frame_carry = per_frame[t]
             if state is not None and register is not None:

@@ -12,7 +12,8 @@ Sizes: the CPU default of params.yaml ``train`` (width 1/16, 96x64, batch 4, N =
 reference per-frame forward (``old``, :meth:`models.recurrent.RecurrentSegmenter._forward_per_frame`), their ratios
 to UNet, and a profile of one recurrent step (forward pieces timed by module hooks: encoder + bottleneck, each
 decoder level, the fusion cells, the warp, the tail; backward + Adam as the rest of the step). ``--options``
-also times the params switches (channels_last, torch.compile, bf16 autocast) on UNet and ST-Atte.
+also times the params switches (channels_last, torch.compile, bf16 autocast) on UNet and ST-Atte at the default
+size. The forward FLOPs (torch's FlopCounterMode) show how much of a ratio is arithmetic rather than overhead.
 
     .venv/bin/python benchmarks/bench_train.py [--rounds 5] [--sizes default large] [--options]
 """
@@ -214,6 +215,19 @@ def option_setups(width: float) -> dict[str, Setup]:
     return setups
 
 
+def forward_flops(setups: dict[str, Setup], batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    """FLOPs of one forward (convolutions and matrix products, torch's FlopCounterMode) per setup."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flops = {}
+    for key, setup in setups.items():
+        counter = FlopCounterMode(display=False)
+        with torch.no_grad(), counter:
+            setup.logits(batch)
+        flops[key] = float(counter.get_total_flops())
+    return flops
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
@@ -247,11 +261,16 @@ def main() -> None:
                 f"{name:9s} {1000 * n_:8.1f} ({1000 * best[f'{name} new']:5.1f}) {n_ / unet:7.2f} "
                 f"{1000 * o_:8.1f} ({1000 * best[f'{name} old']:5.1f}) {o_ / unet:7.2f} {o_ / n_:8.2f}"
             )
+        flops = forward_flops(setups, batches[0])
+        print(
+            "forward GFLOP per batch (x UNet): "
+            + ", ".join(f"{key} {flops[key] / 1e9:.2f} ({flops[key] / flops['unet']:.1f})" for key in setups)
+        )
         st, t = med["st-atte new"], med["t-atte new"]
         print(f"ST-Atte / UNet {st / unet:.2f} (target <= 5.0 at the default size); T-Atte / ST-Atte {t / st:.2f}")
         if not args.no_profile:
             print_profile("st-atte", setups, batches, args.rounds)
-        if args.options:
+        if args.options and size == "default":
             opts = option_setups(width)
             try:
                 otimes = interleaved(opts, batches, args.rounds)

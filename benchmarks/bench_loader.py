@@ -7,8 +7,8 @@ first batch is not timed (worker start-up, store opening). Then a profile of one
 ``__getitem__`` spends its time, and the size of what a worker ships to the training process.
 
 Stores: ``--stores DIR`` holding raw.zarr, sequences.zarr, registration.zarr; a folder without them gets a small
-simulated field set built there at 640x480 (3 recordings x 4 s, one per split: simulate, extract, refine, sequences, register),
-kept for the next run. Without ``--stores`` the set is built in a temporary folder.
+simulated field set built there at 640x480 (3 recordings x 4 s, one per split: simulate, extract, refine,
+sequences, register), kept for the next run. Without ``--stores`` the set is built in a temporary folder.
 
     .venv/bin/python benchmarks/bench_loader.py [--stores /tmp/loader-stores] [--workers 0 1 2] [--samples 48]
 """

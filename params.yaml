@@ -102,7 +102,9 @@ train:
   accelerator: auto       # cpu here; a GPU when there is one
   devices: auto
   strategy: auto          # ddp: multi-GPU data parallel (devices: N, num_nodes: M)
-  precision: 32-true
+  precision: 32-true      # bf16-mixed (CPU or GPU with bf16), 16-mixed (CUDA); measured: README "Measured figures"
+  channels_last: false    # channels_last memory format (measured on this CPU: no gain)
+  compile: false          # torch.compile (eager with one notice where it cannot work; measured: no clear gain here)
 
 evaluate:
   # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>

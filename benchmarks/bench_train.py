@@ -72,6 +72,7 @@ class Setup:
         self.optimiser = torch.optim.Adam(self.model.parameters(), 1e-3)
         self.criterion = WeightedCrossEntropy([1.0, 2.0, 4.0])
         self.context: Callable[[], contextlib.AbstractContextManager[Any]] = contextlib.nullcontext
+        self.first_step = float("nan")  # seconds of the very first step (torch.compile compiles there)
 
     def logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         frames = batch["frames"]
@@ -96,13 +97,15 @@ def interleaved(
 ) -> dict[str, list[float]]:
     """Seconds per step of every setup, in interleaved rounds (the first step of each round is a warm-up)."""
     times: dict[str, list[float]] = {key: [] for key in setups}
-    for _ in range(rounds):
+    for r in range(rounds):
         for key, setup in setups.items():
             for k, batch in enumerate(batches):
                 start = time.perf_counter()
                 setup.step(batch)
                 if k > 0:
                     times[key].append(time.perf_counter() - start)
+                elif r == 0:
+                    setup.first_step = time.perf_counter() - start
     return times
 
 
@@ -186,7 +189,11 @@ def print_profile(name: str, setups: dict[str, Setup], batches: list[dict[str, t
     (p_new, f_new, s_new), (p_old, f_old, s_old) = profile(new, batches, rounds), profile(old, batches, rounds)
     print(f"\nprofile of one {name} step (ms, median; pieces timed by hooks, each summed over its calls)")
     print(f"  {'piece':26s} {'new':>8s} {'old':>8s}")
-    order = [k for k in p_old if not k.startswith("warp")] + sorted(k for k in p_old if k.startswith("warp"))
+    sequence = [f"encoder {k}" for k in range(4)] + ["bottleneck"]
+    for level in ("F3", "F2", "F1", "F0"):
+        sequence += [f"decoder {level}" if level != "F0" else "decoder F0 (head0)", f"cell {level}"]
+    sequence += ["head", "warp (resize + z-buffer)", "warp (gather)"]
+    order = [k for k in sequence if k in p_old]
     for piece in order:
         print(f"  {piece:26s} {p_new.get(piece, 0.0):8.1f} {p_old[piece]:8.1f}")
     print(f"  {'forward (+ loss)':26s} {f_new:8.1f} {f_old:8.1f}")
@@ -277,11 +284,14 @@ def main() -> None:
             except Exception as exc:  # torch.compile without a C compiler, bf16 without support
                 print(f"options: {type(exc).__name__}: {str(exc).splitlines()[0]}")
                 continue
-            print(f"\n{'option':24s} {'ms (best)':>15s} {'x fp32':>7s}")
+            print(f"\n{'option':24s} {'ms (best)':>15s} {'x fp32':>7s} {'first step s':>12s}")
             for key, values in otimes.items():
                 base = statistics.median(otimes[key.split()[0] + " fp32"])
                 m = statistics.median(values)
-                print(f"{key:24s} {1000 * m:8.1f} ({1000 * min(values):5.1f}) {m / base:7.2f}")
+                print(
+                    f"{key:24s} {1000 * m:8.1f} ({1000 * min(values):5.1f}) {m / base:7.2f} "
+                    f"{opts[key].first_step:12.1f}"
+                )
         print(f"load after {size}: {os.getloadavg()}")
 
 

@@ -194,6 +194,12 @@ def test_spatial_temporal_model_without_registration(stores: dict[str, Path], tm
     assert not (tmp_path / "x").exists()  # failed before touching the output
 
 
+def test_a_precision_the_device_cannot_run(stores: dict[str, Path], tmp_path: Path) -> None:
+    with pytest.raises(TrainError, match=r"'16-mixed' cannot run on cpu.*Choose one of 32-true, bf16-mixed"):
+        run(tiny_config(stores, tmp_path / "x", precision="16-mixed", accelerator="cpu"))
+    assert not (tmp_path / "x").exists()  # failed before touching the output
+
+
 def test_pose_source_the_registration_lacks(stores: dict[str, Path], tmp_path: Path) -> None:
     # the data contract's one registration/samples check (data_schema.registration.check_matches) raises it
     with pytest.raises(StoreError, match="no registration for pose source .gt.*refined, wheel") as info:

@@ -80,6 +80,7 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
     check_processes(config, inputs, world)
     batches = batches_per_epoch(config, inputs.samples[config.train_split], world)
     check_budget(config, batches)
+    check_precision(config.precision, _on_gpu(config))  # TrainError naming the device and its choices
     # Under DDP every process runs this function (Lightning's launcher re-runs the command; torchrun and SLURM
     # start them all): only the first prepares the folder, logs and writes; the others train and validate.
     first = world == 1 or launch_rank() == 0  # one process (a SLURM array task, a stray RANK): it writes
@@ -141,7 +142,6 @@ def _fit(
             config=config.model_dump(mode="json"),
         )
         check_input_size(task.model, config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
-        check_precision(config.precision, _on_gpu(config))  # TrainError naming the device and its choices
         apply_speed_options(task.model, config.channels_last, config.compile, progress.log)
         parameters = count_parameters(task.model)
         budget = (

@@ -153,6 +153,8 @@ stages:
       - train.devices
       - train.strategy
       - train.precision
+      - train.channels_last
+      - train.compile
     outs:
       - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/best.ckpt
       - checkpoints/${item.preset}/${item.experiment}/seed${item.seed}/last.ckpt

@@ -107,7 +107,9 @@ train:
   accelerator: auto       # cpu here; a GPU when there is one
   devices: auto
   strategy: auto          # ddp: multi-GPU data parallel (devices: N, num_nodes: M)
-  precision: 32-true
+  precision: 32-true      # bf16-mixed (CPU or GPU with bf16): 5-8x slower on this CPU (no native bf16); 16-mixed: CUDA only
+  channels_last: false    # channels_last memory format: 0.99-1.06x of a step here (README "Measured figures")
+  compile: false          # torch.compile: ST-Atte step 0.96x, UNet 0.81x, after a 3-10 s first step
 
 evaluate:
   # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>

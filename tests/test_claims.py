@@ -81,3 +81,23 @@ def test_the_benchmark_profile_is_the_one_described() -> None:
     assert len(bench["train"]["seeds"]) >= 5 and len(evaluate.ablation_seeds or []) >= 3
     assert evaluate.profile == "params-bench.yaml"
     assert compare_profile(str(root / "params-bench.yaml"), str(root / "params-bench.yaml")).registered
+
+
+def test_dvc_trains_ablations_like_the_matrix() -> None:
+    """train_ablations is the train matrix over evaluate.ablations x evaluate.ablation_seeds: same command, same
+    tracked train keys (a key tracked by one and not the other would let the two disagree)."""
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    stages = yaml.safe_load((root / "dvc.yaml").read_text())["stages"]
+    train, ablations = stages["train"], stages["train_ablations"]
+    assert ablations["params"] == train["params"] and ablations["cmd"] == train["cmd"]
+    assert ablations["outs"] == train["outs"]
+    assert ablations["matrix"] == {
+        "preset": train["matrix"]["preset"],
+        "experiment": "${evaluate.ablations}",
+        "seed": "${evaluate.ablation_seeds}",
+    }
+    bench = yaml.safe_load((root / "params-bench.yaml").read_text())
+    default = yaml.safe_load((root / "params.yaml").read_text())
+    assert set(bench["train"]) == set(default["train"]), "params-bench.yaml must set every train key DVC tracks"

@@ -14,7 +14,7 @@ from data_schema.predictions import (
     PredictionsRootAttrs,
     PredictionsStore,
 )
-from data_schema.raw import ImuStream, RawAttrs, RawRecording, RawStore, Streams, WheelStream
+from data_schema.raw import ImuStream, RawAttrs, RawRecording, RawRootAttrs, RawStore, Streams, WheelStream
 from data_schema.registration import (
     RegistrationAttrs,
     RegistrationGroup,
@@ -66,6 +66,7 @@ __all__ = [
     "PredictionsStore",
     "RawAttrs",
     "RawRecording",
+    "RawRootAttrs",
     "RawStore",
     "RegistrationAttrs",
     "RegistrationGroup",

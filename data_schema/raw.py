@@ -120,6 +120,32 @@ class RawAttrs:
         )
 
 
+#: The presets a store's setup can name (the simulator's, standing for SB20 and BUP20).
+PRESETS = ("field", "glasshouse")
+
+
+@dataclass(frozen=True)
+class RawRootAttrs:
+    """The root attribute ``setup`` of ``raw.zarr``: which data set kind the store is (``preset``: field = SB20-like,
+    glasshouse = BUP20-like, or None) and how extract knew it (``source``: ``--preset``, ``simulator manifest``,
+    ``class list`` or ``none``). The later stages take their fusion levels, metric and report folder from it, so
+    data given by paths is trained and scored as what it is. Stores written before it existed have none."""
+
+    preset: str | None
+    source: str
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {"setup": {"preset": self.preset, "source": self.source}}
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any], where: str) -> RawRootAttrs:
+        setup = attrs.get("setup")
+        if not isinstance(setup, Mapping):
+            return cls(None, "not recorded (a store from an older extract)")
+        preset = setup.get("preset")
+        return cls(str(preset) if preset in PRESETS else None, str(setup.get("source") or "none"))
+
+
 def _required(value: Any) -> Any:
     assert value is not None  # AttrReader raised for a missing required attribute
     return value
@@ -240,3 +266,12 @@ class RawStore(StoreView[RawRecording]):
 
     def recordings(self) -> list[RawRecording]:
         return [self.view(name) for name in self.names]
+
+    @property
+    def setup(self) -> RawRootAttrs:
+        """The data set kind the store records (its preset and how it was known)."""
+        return RawRootAttrs.from_attrs(self.store.root.attrs.asdict(), self.path)
+
+    @property
+    def preset(self) -> str | None:
+        return self.setup.preset

@@ -9,7 +9,7 @@ import typer
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import ParamsError, read_params, stage_config
+from pipeline.params import ParamsError, read_params, stage_config, store_preset
 from pipeline.summary import Summary
 
 
@@ -93,7 +93,7 @@ def evaluate(
         stage.EvaluateConfig,
         params,
         {
-            "preset": preset,
+            "preset": store_preset("evaluate", preset, params, raw),
             "experiments": _names(experiments),
             "checkpoints": checkpoints,
             "raw": raw,

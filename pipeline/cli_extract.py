@@ -106,7 +106,17 @@ def extract(
 
 def extract_summary(result: Any) -> Summary:
     """The extract summary (``stages.extract.ExtractSummary``): a table per recording, what was replaced, notes."""
-    summary = Summary({"command": "extract", "out": result.out, "recordings": jsonable(list(result)), "replaced": None})
+    setup = result.setup
+    summary = Summary(
+        {
+            "command": "extract",
+            "out": result.out,
+            "recordings": jsonable(list(result)),
+            "replaced": None,
+            "preset": setup.preset,
+            "preset_from": setup.source,
+        }
+    )
     rows = [
         [
             s.name,
@@ -129,6 +139,14 @@ def extract_summary(result: Any) -> Summary:
         summary.line(
             f"replaced the raw store at {old.path} ({len(old.recordings)} recording(s)); "
             + (f"not in the new store: {', '.join(old.dropped)}" if old.dropped else "every old recording is in it")
+        )
+    if setup.preset is not None:
+        summary.line(f"setup: {setup.preset} (from the {setup.source})")
+    else:
+        summary.line("setup: no preset (classes of neither field nor glasshouse)")
+        summary.warnings.append(
+            "the store records no preset: pass --preset field or glasshouse to train, refine, sequences, register "
+            "and evaluate (fusion levels, metric and report folders follow it)"
         )
     summary.warnings.extend(f"{s.name}: {note}" for s in result for note in s.warnings)
     return summary

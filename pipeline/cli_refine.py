@@ -9,7 +9,7 @@ import typer
 from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.help import ParamsKey
-from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 
@@ -53,7 +53,8 @@ def refine(
         "delta_max": delta_max,
         "downscale": downscale,
     }
-    config = stage_config("refine", stage.RefineConfig, params, overrides, preset=preset or DEFAULT_PRESET)
+    layout = store_preset("refine", preset, params, raw) or DEFAULT_PRESET  # reports under the store's preset
+    config = stage_config("refine", stage.RefineConfig, params, overrides, preset=layout)
     if kiss_icp is not None:
         config = config.model_copy(update={"kiss_icp": config.kiss_icp.model_copy(update={"enabled": kiss_icp})})
     with stage_context(scheduler, workers) as ctx:

@@ -8,7 +8,7 @@ import typer
 
 from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import DEFAULT_PRESET, stage_config
+from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 
@@ -57,7 +57,7 @@ def register(
             "spacings": _names(spacings),
             "device": device,
         },
-        preset=preset or DEFAULT_PRESET,
+        preset=store_preset("register", preset, params, raw) or DEFAULT_PRESET,
     )
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)

@@ -8,7 +8,7 @@ import typer
 
 from pipeline.app import LayoutPresetOption, ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import DEFAULT_PRESET, ParamsError, stage_config
+from pipeline.params import DEFAULT_PRESET, ParamsError, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 #: The split names the later stages read: train and val (croptrail train), eval (croptrail evaluate).
@@ -74,7 +74,7 @@ def sequences(
         stage.SequencesConfig,
         params,
         {"raw": raw, "out": out, "length": length, "seed": seed, "start": start, "splits": parse_splits(splits)},
-        preset=preset or DEFAULT_PRESET,
+        preset=store_preset("sequences", preset, params, raw) or DEFAULT_PRESET,
     )
     with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
         summary = stage.run(config, ctx)

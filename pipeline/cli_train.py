@@ -11,7 +11,7 @@ from rich.markup import escape
 from data_schema.errors import pydantic_message
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import ParamsError, stage_config
+from pipeline.params import ParamsError, stage_config, store_preset
 from pipeline.progress import stderr_console
 from pipeline.summary import Summary, jsonable
 
@@ -215,7 +215,7 @@ def train(
         "model": model,
         "spacing": spacing,
         "odometry": odometry,
-        "preset": preset,
+        "preset": store_preset("train", preset, params, raw),
         "raw": raw,
         "sequences": sequences,
         "registration": registration,

@@ -260,3 +260,34 @@ def _as_typed(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value)
     return str(value)
+
+
+def store_preset(
+    command: str, flag: str | None, params_path: Path | None, raw: str | None, *, flag_name: str = "--preset"
+) -> str | None:
+    """The preset a command runs with: ``--preset`` (or the params file's ``<command>.preset``), else the one the
+    raw store records (``raw.zarr``'s setup, written by extract), else None (the command's own default).
+
+    Data given by paths is then trained, scored and reported as what it is; a preset given that contradicts the
+    store is refused with both named, before any work."""
+    from data_schema.errors import StoreError
+    from data_schema.raw import RawStore
+
+    given = param_value(command, "preset", params_path, flag)
+    raw_path = raw if raw is not None else param_value(command, "raw", params_path)
+    if raw_path is None:
+        raw_path = preset_store(str(given or DEFAULT_PRESET), "raw")
+    try:
+        setup = RawStore.open(raw_path).setup
+    except StoreError:
+        return str(given) if given is not None else None  # the stage reports a missing or bad store itself
+    if given is not None and setup.preset is not None and given != setup.preset:
+        where = flag_name if flag is not None else f"params {command}.preset"
+        raise ParamsError(
+            f"{where} is {given!r}, but {raw_path} holds {setup.preset!r} data (extract recorded it from the "
+            f"{setup.source}): the {given} setup (fusion levels, metric, reports) would be wrong for it. Leave "
+            f"{where} out to use the store's {setup.preset!r}, or point --raw at a {given} store."
+        )
+    if given is not None:
+        return str(given)
+    return setup.preset

@@ -17,6 +17,9 @@ from concurrent.futures import Executor, Future, as_completed
 from dataclasses import dataclass
 from typing import Protocol, TypeVar
 
+from data_schema.errors import CroptrailError
+from data_schema.raw import RawStore
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -189,3 +192,20 @@ def input_stores(
         sequences=sequences or preset_store(preset, "sequences"),
         registration=registration or preset_registration,
     )
+
+
+class PresetMismatchError(CroptrailError):
+    """A stage was asked for one preset's setup on a store of the other's data."""
+
+
+def check_store_preset(preset: str, raw: RawStore, what: str) -> None:
+    """Refuse to run ``what`` with the setup of ``preset`` on a raw store that records another data set kind (the
+    fusion levels and the metric of one preset are wrong for the other's data). A store that records none is taken
+    as given."""
+    setup = raw.setup
+    if setup.preset is not None and setup.preset != preset:
+        raise PresetMismatchError(
+            f"{what} was asked for the {preset!r} setup, but {raw.path} holds {setup.preset!r} data (extract recorded "
+            f"it from the {setup.source}). Run it with --preset {setup.preset} (the CLI takes the store's preset when "
+            f"--preset is left out), or give it a {preset} store. Nothing was written."
+        )

@@ -28,12 +28,24 @@ SIZE = (64, 48)
 SPLITS = {"train": 1 / 3, "val": 1 / 3, "eval": 1 / 3}
 
 
-def build_stores(base: Path, *, sources: tuple[str, ...] = ("wheel", "refined"), seed: int = 0) -> dict[str, Path]:
+def build_stores(
+    base: Path, *, sources: tuple[str, ...] = ("wheel", "refined"), seed: int = 0, preset: str = "field"
+) -> dict[str, Path]:
     base.mkdir(parents=True, exist_ok=True)
     bags = base / "bags"
     simulate(
-        SimulateConfig(
-            out=str(bags), recordings=3, duration=1.0, width=128, height=96, fps=15.0, label_every=5, seed=seed
+        SimulateConfig.model_validate(
+            {
+                "preset": preset,
+                "out": str(bags),
+                "recordings": 3,
+                "duration": 1.0,
+                "width": 128,
+                "height": 96,
+                "fps": 15.0,
+                "label_every": 5,
+                "seed": seed,
+            }
         ),
     )
     raw = base / "raw.zarr"

@@ -52,7 +52,7 @@ from stages.evaluate.errors import EvaluateError
 from stages.evaluate.figures import qualitative, table1_bars
 from stages.evaluate.profile import compare_profile
 from stages.evaluate.tables import METRIC, TABLE1_MODELS, Tables, markdown, select
-from stages.runtime import Progress, StageContext
+from stages.runtime import Progress, StageContext, check_store_preset
 
 REPORT = "tables.md"
 CLAIMS = "claims.md"
@@ -97,6 +97,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     device = _device(ctx.device if config.device == "auto" else config.device)
 
     raw = RawStore.open(config.raw_path)
+    check_store_preset(config.preset, raw, "the evaluation")
     sequences = SequencesStore.open(config.sequences_path)
     folders = _folders(config)
     needs_registration = any(f.meta["uses_registration"] for f in folders)

@@ -14,7 +14,7 @@ from queue import Empty
 from typing import Any
 
 from data_schema.errors import CroptrailError
-from data_schema.raw import RawStore
+from data_schema.raw import RawRootAttrs, RawStore
 from data_schema.store import create_store
 from stages.extract.bagio import bag_size, find_bags, open_bag, recording_name
 from stages.extract.config import PRESET_CLASSES, ExtractConfig
@@ -49,10 +49,18 @@ class ReplacedStore:
 class ExtractSummary(list[RecordingSummary]):
     """The recordings extracted, in input order (a list, as before), with where they went and what was replaced."""
 
-    def __init__(self, recordings: list[RecordingSummary], out: str, replaced: ReplacedStore | None = None):
+    def __init__(
+        self,
+        recordings: list[RecordingSummary],
+        out: str,
+        replaced: ReplacedStore | None = None,
+        setup: RawRootAttrs | None = None,
+    ):
         super().__init__(recordings)
         self.out = out
         self.replaced = replaced
+        #: the data set kind recorded in the store (preset and how it was known)
+        self.setup = setup or RawRootAttrs(None, "none")
 
     @property
     def recordings(self) -> list[RecordingSummary]:
@@ -93,10 +101,30 @@ def run(config: ExtractConfig, ctx: StageContext | None = None) -> ExtractSummar
             )
         summaries = run_jobs(jobs, ctx)
         writer.add_provenance(recordings=[s.name for s in summaries])
+        setup = store_setup(config, sources, [list(j.class_names or []) for j in jobs])
+        writer.set_root_attrs(setup)
     if replaced is not None:
         new = {s.name for s in summaries}
         replaced = ReplacedStore(replaced.path, replaced.recordings, [n for n in replaced.recordings if n not in new])
-    return ExtractSummary(summaries, out, replaced)
+    return ExtractSummary(summaries, out, replaced, setup)
+
+
+def store_setup(config: ExtractConfig, sources: dict[Path, _Source], class_lists: list[list[str]]) -> RawRootAttrs:
+    """The data set kind the store records: ``--preset``, else the simulator preset the bags were made with, else
+    the preset whose class list the data have (e.g. a published SB20 imported with background, crop, weed), else
+    none (the class list stays as given; the later stages then ask for --preset)."""
+    if config.preset is not None:
+        return RawRootAttrs(config.preset, "--preset")
+    made_with = {s.preset for s in sources.values() if s.preset is not None}
+    if len(made_with) == 1:
+        return RawRootAttrs(made_with.pop(), "simulator manifest")
+    lists = {tuple(c) for c in class_lists if c}
+    if len(lists) == 1:
+        (classes,) = lists
+        for preset, names in PRESET_CLASSES.items():
+            if list(classes) == names:
+                return RawRootAttrs(preset, "class list")
+    return RawRootAttrs(None, "none")
 
 
 def _inputs(config: ExtractConfig) -> list[str]:

@@ -27,6 +27,7 @@ from data_schema.sequences import SequencesStore
 from data_schema.store import read
 from models.losses import class_frequencies, class_weights
 from models.trained import CachedDataset, network_dataset
+from stages.runtime import check_store_preset
 from stages.train.config import TrainConfig
 from stages.train.errors import TrainError
 
@@ -112,6 +113,7 @@ def check_inputs(config: TrainConfig) -> TrainingInputs:
     training needs before its first batch; a :class:`TrainError` (or the data contract's ``StoreError``) otherwise."""
     notes: list[str] = []
     raw = RawStore.open(config.raw_path)
+    check_store_preset(config.preset, raw, f"training {config.exp.name}")
     sequences = SequencesStore.open(config.sequences_path)
     stores = {"raw": raw.store, "sequences": sequences.store}
     if config.spacing not in sequences:

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import textwrap
 from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
 from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
 from pipeline.params import stage_config
-from pipeline.summary import Summary, jsonable
+from pipeline.summary import Summary, SummaryTable, fit_table, jsonable
 
 _TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 
@@ -152,20 +152,51 @@ def extract_summary(result: Any) -> Summary:
     return summary
 
 
+#: What extract needs of a bag (role -> what it is and the params key that names its topic), and what it can use.
+_NEEDED = {
+    "color": "colour image",
+    "depth": "depth (aligned to colour)",
+    "odom": "wheel odometry",
+}
+_OPTIONAL = {"labels": "labels (to train and evaluate)", "camera_info": "CameraInfo", "imu": "IMU"}
+
+
+def usability(topics: list[Any]) -> tuple[bool, str]:
+    """Whether extract can use a bag with these topics, in one line saying what it found and what to set."""
+    roles = {t.role: t.topic for t in topics if t.role}
+    if "odom" not in roles and "tf" in roles:
+        roles["odom"] = roles["tf"]
+    missing = [role for role in _NEEDED if role not in roles]
+    if missing:
+        wanted = ", ".join(_NEEDED[m] for m in missing)
+        keys = ", ".join(f"extract.topics.{m}" for m in missing)
+        return False, (
+            f"extract cannot use it: it has no {wanted} topic. If the bag has one under another name or type, name "
+            f"it in a params file ({keys}: the topic) and pass --params FILE."
+        )
+    found = [what for role, what in {**_NEEDED, **_OPTIONAL}.items() if role in roles]
+    absent = [what for role, what in _OPTIONAL.items() if role not in roles]
+    return True, "extract can use it: " + ", ".join(found) + " (roles above)" + (
+        f"; no {', '.join(absent)}" if absent else ""
+    )
+
+
 def _print_topics(bags: dict[str, list[Any]], as_json: bool) -> None:
-    """One table per bag, as wide as its longest names: a topic or type is never cut, whatever the terminal width
-    (the README's first step for your own bags is copying a topic from here into params)."""
+    """One table per bag through the summaries' width fitting (80 columns when piped, the terminal's otherwise): a
+    topic or type is never cut (the README's first step for your own bags is copying a topic from here into params);
+    below it, whether extract can use the bag and, if not, which topic to set and how."""
     if as_json:
-        typer.echo(json.dumps({bag: [dataclasses.asdict(t) for t in topics] for bag, topics in bags.items()}, indent=2))
+        out = {}
+        for bag, topics in bags.items():
+            usable, why = usability(topics)
+            out[bag] = {"topics": [dataclasses.asdict(t) for t in topics], "usable": usable, "verdict": why}
+        typer.echo(json.dumps(out, indent=2))
         return
+    console = Console()
     for bag, topics in bags.items():
-        table = Table(title=escape(f"topics of {bag}"), title_justify="left")
-        for column in _TOPIC_COLUMNS:
-            table.add_column(column, no_wrap=True)
-        rows = [(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}", t.role or "-") for t in topics]
-        for row in rows:
-            table.add_row(*(escape(cell) for cell in row))
-        # the natural width: each column's longest cell, plus borders and padding (3 per column, 1 closing border)
-        needed = sum(max([len(h), *(len(r[k]) for r in rows)]) for k, h in enumerate(_TOPIC_COLUMNS)) + 3 * 5 + 1
-        console = Console()
-        Console(width=max(console.width, needed)).print(table)
+        rows = [[t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}", t.role or "-"] for t in topics]
+        for part in fit_table(SummaryTable(f"topics of {bag}", _TOPIC_COLUMNS, rows), console.width):
+            console.print(part)
+        usable, why = usability(topics)
+        text = "\n".join(textwrap.wrap(why, max(40, console.width - 2), initial_indent="", subsequent_indent="  "))
+        console.print(escape(text) if usable else f"[yellow]{escape(text)}[/]", highlight=False, soft_wrap=True)

@@ -8,6 +8,7 @@ Bad inputs are in ``test_extract_bad_inputs.py``.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -497,7 +498,8 @@ def cli(tmp_path, monkeypatch):
     return CliRunner()
 
 
-def test_cli_list_topics(cli, simulated_bag):
+def test_cli_list_topics(cli, simulated_bag, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")  # wide: the boxed table (at 80 columns it is fitted, see below)
     bag = simulated_bag("ros1")
     result = cli.invoke(app, ["extract", "--list-topics", str(bag)])
     assert result.exit_code == 0, result.output
@@ -521,6 +523,9 @@ def test_cli_list_topics(cli, simulated_bag):
     # 50 Hz odometry; the simulator's camera-odometry offset (simulate.sync) stretches the bag's span a little
     assert odom_cells[1] == "nav_msgs/msg/Odometry" and odom_cells[2] == "51" and abs(float(odom_cells[3]) - 50.0) < 1.0
     assert not (Path.cwd() / "data").exists()  # listing writes nothing
+    assert "extract can use it: colour image, depth (aligned to colour), wheel odometry" in " ".join(
+        result.stdout.split()
+    )
 
 
 def test_cli_list_topics_is_a_flag_over_every_bag_never_cut_at_80_columns(cli, simulated_bag, monkeypatch):
@@ -531,12 +536,15 @@ def test_cli_list_topics_is_a_flag_over_every_bag_never_cut_at_80_columns(cli, s
     result = cli.invoke(app, ["extract", str(first), str(second), "--list-topics"])
     assert result.exit_code == 0, result.output
     assert f"topics of {first}" in result.stdout and f"topics of {second}" in result.stdout
-    for topic in (TOPICS["odom"], TOPICS["camera_info"], TOPICS["depth"]):
-        assert result.stdout.count(f" {topic} ") == 2, topic  # whole, once per bag
-    assert " nav_msgs/msg/Odometry " in result.stdout and "…" not in result.stdout
+    for topic in (TOPICS["odom"], TOPICS["camera_info"], TOPICS["depth"]):  # whole, once per bag's table
+        assert len(re.findall(rf"(?<!\S){re.escape(topic)}(?!\S)", result.stdout)) == 2, topic
+    assert re.search(r"(?<!\S)nav_msgs/msg/Odometry(?!\S)", result.stdout) and "…" not in result.stdout
+    assert max(len(line) for line in result.stdout.splitlines()) <= 80  # fitted like every summary (issue 25)
     as_json = cli.invoke(app, ["extract", str(first), "--list-topics", "--json"])
     assert as_json.exit_code == 0, as_json.output
-    (topics,) = json.loads(as_json.stdout).values()
+    (listed,) = json.loads(as_json.stdout).values()
+    assert listed["usable"] and listed["verdict"].startswith("extract can use it")
+    topics = listed["topics"]
     odom = next(t for t in topics if t["topic"] == TOPICS["odom"])
     assert odom["msgtype"] == "nav_msgs/msg/Odometry" and odom["role"] == "odom" and odom["count"] == 51
     missing = cli.invoke(app, ["extract", "--list-topics"])
@@ -573,3 +581,18 @@ def test_cli_bad_bag_is_one_paragraph_exit_2(cli, tmp_path):
     assert (
         result.exit_code == 2 and "cannot be opened as a ROS bag" in result.stderr and "Traceback" not in result.output
     )
+
+
+@needs_real
+def test_cli_list_topics_of_a_real_bag_fits_and_says_it_is_unusable(cli, monkeypatch):
+    """A real Husky bag (odometry, IMU, GPS; no camera): --list-topics fits 80 columns and says extract cannot use
+    it, naming the missing roles and the params keys to set (issue 25 item 2)."""
+    monkeypatch.setenv("COLUMNS", "80")
+    bag = REAL / "robot_localization" / "test1.bag"
+    result = cli.invoke(app, ["extract", "--list-topics", str(bag)])
+    assert result.exit_code == 0, result.output
+    assert max(len(line) for line in result.stdout.splitlines()) <= 80
+    text = " ".join(result.stdout.split())
+    assert "/husky_velocity_controller/odom" in text and "/imu/data" in text
+    assert "extract cannot use it: it has no colour image, depth (aligned to colour) topic" in text
+    assert "extract.topics.color, extract.topics.depth" in text

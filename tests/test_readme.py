@@ -84,3 +84,44 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
     assert printed[3] == "float64 0.015625 (240, 320, 2) True True", printed[3]
     # 15 frames, 14 consecutive pairs all refined (the helper's poses), 5-frame samples ending on labelled frames
     assert printed[4].startswith("(15, 3) 14 14 field_0000_000 5 ("), printed[4]
+
+
+def test_readme_own_bags_chain_runs_as_written(tmp_path, monkeypatch) -> None:
+    """The "Your own bags" commands, run line by line as written (issue 25 item 10) on tiny simulated glasshouse
+    bags in ``my_bags/``, with a tiny ./params.yaml in the working folder (as a user's own params would be)."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+    from stages.simulate import SimulateConfig
+    from stages.simulate import run as simulate
+
+    start = README.index("<!-- example: own-bags -->")
+    body = README.index("```sh", start) + len("```sh")
+    lines = [line for line in README[body : README.index("```", body)].splitlines() if line.strip()]
+    monkeypatch.chdir(tmp_path)
+    simulate(
+        SimulateConfig.model_validate(
+            {"preset": "glasshouse", "out": "my_bags", "recordings": 3, "duration": 1.0, "width": 128, "height": 96,
+             "fps": 15.0, "label_every": 5}
+        )
+    )  # fmt: skip
+    (tmp_path / "params.yaml").write_text(
+        "refine: {kiss_icp: {enabled: false}}\n"
+        "train: {size: [64, 48], width: 0.0625, steps: 2, val_every_steps: 1, batch_size: 2, threads: 1}\n"
+        "evaluate: {panels: 1, bootstrap: 50}\n"
+        "predict: {threads: 1}\n"
+    )
+    assert lines[0].startswith("export PATH=")
+    for line in lines[1:]:
+        words = shlex.split(line)
+        assert words[0] == "croptrail", line
+        result = CliRunner().invoke(app, words[1:])
+        assert result.exit_code == 0, f"{line}\n{result.output}"
+    assert (tmp_path / "ckpt" / "st-atte-random-refined" / "seed0" / "model.json").is_file()
+    assert (tmp_path / "reports" / "mine" / "claims.md").is_file() and (
+        tmp_path / "stores" / "predictions.zarr"
+    ).exists()
+    meta = (tmp_path / "ckpt" / "unet-random" / "seed0" / "model.json").read_text()
+    assert '"preset": "glasshouse"' in meta  # taken from the store, not the default field

@@ -39,16 +39,19 @@ _SHORT_TYPES = {"<int>": "N", "<float>": "X", "<str>": "TEXT", "<path>": "PATH",
 class ParamsDefault:
     """A default that comes from a stage config's field: shown as ``params extract.stamps = header``."""
 
-    def __init__(self, key: str, value: Any, rule: str | None = None) -> None:
+    def __init__(self, key: str, value: Any, rule: str | None = None, source: str | None = None) -> None:
         self.key = key
         self.value = value
         #: what an unset (None) key means, from the field's description: "(default data/<preset>/raw.zarr)"
         self.rule = rule
+        #: the params file the value was read from (None: the stage config's own default)
+        self.source = source
 
     def __str__(self) -> str:
+        where = f" (from {self.source})" if self.source else ""
         if self.value is None and self.rule:
-            return f"params {self.key}; unset: {self.rule}"
-        return f"params {self.key} = {format_value(self.value)}"
+            return f"params {self.key}{where}; unset: {self.rule}"
+        return f"params {self.key} = {format_value(self.value)}{where}"
 
 
 def format_value(value: Any) -> str:
@@ -84,7 +87,26 @@ def params_default(command: str | None, key: str | None) -> ParamsDefault | None
     if isinstance(value, BaseModel):
         return None  # a whole section: not a value to show
     rule = _RULE.search(description)
-    return ParamsDefault(f"{command}.{key}", value, rule.group(1).strip() if rule else None)
+    source = None
+    found, from_file = _from_params_file(command, key)
+    if found:  # ./params.yaml sets it: that is the default this command runs with here
+        value, source = from_file, "./params.yaml"
+    return ParamsDefault(f"{command}.{key}", value, rule.group(1).strip() if rule else None, source)
+
+
+def _from_params_file(command: str, key: str) -> tuple[bool, Any]:
+    """``(True, value)`` when ./params.yaml (read as the commands read it) sets ``command.key``."""
+    from pipeline.params import ParamsError, read_params
+
+    try:
+        values: Any = read_params(None)[0].get(command) or {}
+    except ParamsError:
+        return False, None  # a broken params.yaml is reported when the command runs, not in --help
+    for part in key.split("."):
+        if not isinstance(values, dict) or part not in values:
+            return False, None
+        values = values[part]
+    return True, values
 
 
 #: "(default data/<preset>/raw.zarr)", "(default: all)" in a config field's description

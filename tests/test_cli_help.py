@@ -4,6 +4,7 @@ default shown, the two worker flags told apart."""
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 import typer
@@ -57,14 +58,29 @@ def test_expected_defaults_counts_something() -> None:
     assert _expected_defaults("info") == 0
 
 
-def test_params_defaults_come_from_the_stage_config(helps: dict[str, str]) -> None:
-    flat = {name: " ".join(text.replace("│", " ").split()) for name, text in helps.items()}
+def test_params_defaults_come_from_the_stage_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Outside a project (no ./params.yaml) --help shows the stage config's defaults."""
+    monkeypatch.chdir(tmp_path)
+    flat = {
+        name: " ".join(_help(name).replace("│", " ").split()) for name in ("extract", "simulate", "refine", "train")
+    }
     assert "[default: params extract.stamps = header]" in flat["extract"]
     assert "[default: params simulate.format = ros1]" in flat["simulate"]  # --format sets key 'format'
     assert "[default: params refine.kiss_icp.enabled = true]" in flat["refine"]  # a nested key
     assert "[default: params refine.raw; unset: data/<preset>/raw.zarr]" in flat["refine"]  # the layout rule
     assert "[default: params train.num_workers = 0]" in flat["train"]
     assert "[default: ./params.yaml if present]" in flat["train"]  # a rule, without typer's parentheses
+    assert "from ./params.yaml" not in flat["train"]
+
+
+def test_help_shows_the_effective_default_of_the_params_file_here(helps: dict[str, str]) -> None:
+    """In the repository, ./params.yaml sets train.size [96, 64] and train.num_workers 1: --help shows those, and
+    says where they come from (issue 25 item 3); keys it does not set keep the config's default."""
+    flat = {name: " ".join(text.replace("│", " ").split()) for name, text in helps.items()}
+    assert "[default: params train.size = [96, 64] (from ./params.yaml)]" in flat["train"]
+    assert "[default: params train.num_workers = 1 (from ./params.yaml)]" in flat["train"]
+    assert "[default: params extract.stamps = header (from ./params.yaml)]" in flat["extract"]
+    assert "[default: params refine.kiss_icp.enabled = true]" in flat["refine"]  # commented out in params.yaml
 
 
 def test_flags_show_no_type_and_valued_options_a_metavar(helps: dict[str, str]) -> None:

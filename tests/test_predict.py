@@ -370,7 +370,7 @@ def test_streaming_against_sequence_mode_on_the_eval_split(setup, tmp_path) -> N
     """--split eval predicts only the eval recordings; --report scores both modes on the same labelled frames: the
     sequence-mode score is evaluate's, the streaming one is recomputed here from the store, with paired intervals."""
     from models.metrics import confusion_matrix
-    from stages.evaluate.tables import scores
+    from models.trained.scoring import scores
 
     out, report = tmp_path / "eval.zarr", tmp_path / "modes"
     summary = run(

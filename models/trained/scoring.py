@@ -50,6 +50,9 @@ from scipy import stats
 from models.metrics import iou_per_class
 from models.trained.errors import TrainedModelError
 
+#: The paper's metric per preset (§IV-D): wIoU for SB20 (field), mIoU for BUP20 (glasshouse).
+METRIC = {"field": "wiou", "glasshouse": "miou"}
+
 #: Fewest seeds, eval blocks and labelled eval images with which a difference can be decided.
 MIN_SEEDS = 3
 MIN_BLOCKS = 2

@@ -5,6 +5,7 @@ study and predict use alike; they are re-exported here for code that imported th
 """
 
 from models.trained.scoring import (
+    METRIC,
     Estimate,
     Evaluation,
     ImageBootstrap,
@@ -18,7 +19,7 @@ from models.trained.scoring import (
 from stages.evaluate.config import PAPER_EXPERIMENTS, EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.run import EvaluateSummary, run
-from stages.evaluate.tables import METRIC, Tables
+from stages.evaluate.tables import Tables
 
 Config = EvaluateConfig
 

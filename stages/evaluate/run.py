@@ -45,13 +45,13 @@ from models.trained import (
     rgb_resize_of,
     seed_folder,
 )
-from models.trained.scoring import Evaluation, ScoringError, SeedBlockBootstrap, Unit
+from models.trained.scoring import METRIC, Evaluation, ScoringError, SeedBlockBootstrap, Unit
 from stages.evaluate import claims
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError
 from stages.evaluate.figures import qualitative, table1_bars
 from stages.evaluate.profile import compare_profile
-from stages.evaluate.tables import METRIC, TABLE1_MODELS, Tables, markdown, select
+from stages.evaluate.tables import TABLE1_MODELS, Tables, markdown, select
 from stages.runtime import Progress, StageContext, check_store_preset
 
 REPORT = "tables.md"

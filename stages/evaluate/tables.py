@@ -29,7 +29,6 @@ from models.trained.scoring import Estimate, Evaluation, SeedBlockBootstrap, Uni
 TABLE1_MODELS = ("unet", "deeplabv3", "t-gru", "st-gru", "t-atte", "st-atte")
 TABLE2_MODELS = ("t-gru", "t-atte", "st-gru", "st-atte")
 TABLE3_MODELS = ("st-gru", "st-atte")
-METRIC = {"field": "wiou", "glasshouse": "miou"}
 METRIC_LABEL = {"wiou": "wIoU [%]", "miou": "mIoU [%]"}
 PAPER_DATASET = {"field": "SB20", "glasshouse": "BUP20"}
 #: How the paper trained (§IV-E and its Table of data sets): full-width networks at the camera resolution.

@@ -24,8 +24,7 @@ from data_schema.predictions import PredictionsStore
 from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import DISPLAY, read_meta
-from models.trained.scoring import Estimate, Evaluation, ImageBootstrap, Unit
-from stages.evaluate import METRIC
+from models.trained.scoring import METRIC, Estimate, Evaluation, ImageBootstrap, Unit
 from stages.predict.errors import PredictError
 from stages.predict.samples import SamplePredictions, predict_samples
 

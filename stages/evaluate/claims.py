@@ -37,7 +37,15 @@ from typing import Any
 
 from models.trained import DISPLAY
 from models.trained.scoring import Estimate
-from stages.evaluate.tables import PAPER, PAPER_DATASET, TABLE1_MODELS, TWINS, Tables, experiment_name
+from stages.evaluate.tables import (
+    METRIC_LABEL,
+    PAPER,
+    PAPER_DATASET,
+    TABLE1_MODELS,
+    TWINS,
+    Tables,
+    experiment_name,
+)
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE, MISSING = "reproduced", "not reproduced", "inconclusive", "missing"
 
@@ -236,7 +244,8 @@ def markdown(tables: Tables, found: list[Effect], provenance: Provenance, train_
         "",
         f"Ours: mean over {seeds} seed(s) with the {100 * tables.bootstrap.confidence:.0f} % two-level interval "
         f"(seeds x eval blocks, paired; {len(tables.bootstrap.images)} labelled eval images in "
-        f"{tables.bootstrap.recordings} recording(s)), in points of {tables.metric}. The rules are fixed in "
+        f"{tables.bootstrap.recordings} recording(s)), in points of {METRIC_LABEL[tables.metric].split()[0]}. The "
+        "rules are fixed in "
         "stages/evaluate/claims.py before any result is seen.",
         "",
     ]

@@ -171,7 +171,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     notes.extend(_seed_notes(units))
     reason = bootstrap.undecidable_reason(len(config.seeds))
     if reason:
-        notes.append(f"no claim can be decided from these tables ({reason}): nothing is marked")
+        notes.append(f"no claim can be decided from these tables: {reason}. Nothing is marked")
     tables = Tables(
         metric,
         config.preset,

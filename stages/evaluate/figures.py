@@ -163,7 +163,7 @@ def table1_figure(tables: Tables) -> Any:
         label = f"{DISPLAY[model]}: {100 * est.mean:.1f} ± {100 * est.half:.1f}"
         if base is not None and model != "unet":
             d = tables.diff(units[model], base)
-            label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.excludes_zero else ''})"
+            label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.marked else ''})"
         label += f"; paper {paper[model]:.1f}"
         offsets = x + (k - (len(models) - 1) / 2) * width
         bars = ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
@@ -225,9 +225,12 @@ def table1_figure(tables: Tables) -> Any:
     seeds = max(tables.cell(u).seeds for u in units.values())
     title = (
         f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
-        f"{name} ± 95 % interval over {len(tables.bootstrap.images)} {tables.split!r} images; "
-        f"dashed: the paper's {paper_name} {name}"
+        f"{name} ± 95 % interval over seeds and {tables.bootstrap.recordings} {tables.split!r} recordings "
+        f"({len(tables.bootstrap.images)} images); dashed: the paper's {paper_name} {name}"
     )
+    reason = tables.bootstrap.undecidable_reason(seeds)
+    if reason:
+        title += f"\nno claim can be decided: {reason}"
     if tables.in_sample:
         title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
     ax.set_title(title, fontsize=8)
@@ -235,8 +238,8 @@ def table1_figure(tables: Tables) -> Any:
     ax.legend(
         fontsize=6,
         ncol=2,
-        title=f"{name} ours vs paper. BL = baseline (UNet); Δ_BL = change against it, paired by image "
-        "(* its interval excludes 0)",
+        title=f"{name} ours vs paper. BL = baseline (UNet); Δ_BL = change against it, paired by seed and "
+        "recording (* its interval excludes 0 and the data can decide)",
         title_fontsize=6,
         loc="upper center",
         bbox_to_anchor=(0.5, -0.08),

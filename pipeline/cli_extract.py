@@ -154,8 +154,8 @@ def extract_summary(result: Any) -> Summary:
 
 #: What extract needs of a bag (role -> what it is and the params key that names its topic), and what it can use.
 _NEEDED = {
-    "color": "colour image",
-    "depth": "depth (aligned to colour)",
+    "color": "color image",
+    "depth": "depth (aligned to color)",
     "odom": "wheel odometry",
 }
 _OPTIONAL = {"labels": "labels (to train and evaluate)", "camera_info": "CameraInfo", "imu": "IMU"}

@@ -523,7 +523,7 @@ def test_cli_list_topics(cli, simulated_bag, monkeypatch):
     # 50 Hz odometry; the simulator's camera-odometry offset (simulate.sync) stretches the bag's span a little
     assert odom_cells[1] == "nav_msgs/msg/Odometry" and odom_cells[2] == "51" and abs(float(odom_cells[3]) - 50.0) < 1.0
     assert not (Path.cwd() / "data").exists()  # listing writes nothing
-    assert "extract can use it: colour image, depth (aligned to colour), wheel odometry" in " ".join(
+    assert "extract can use it: color image, depth (aligned to color), wheel odometry" in " ".join(
         result.stdout.split()
     )
 
@@ -594,5 +594,5 @@ def test_cli_list_topics_of_a_real_bag_fits_and_says_it_is_unusable(cli, monkeyp
     assert max(len(line) for line in result.stdout.splitlines()) <= 80
     text = " ".join(result.stdout.split())
     assert "/husky_velocity_controller/odom" in text and "/imu/data" in text
-    assert "extract cannot use it: it has no colour image, depth (aligned to colour) topic" in text
+    assert "extract cannot use it: it has no color image, depth (aligned to color) topic" in text
     assert "extract.topics.color, extract.topics.depth" in text

@@ -1,5 +1,5 @@
 # The benchmark profile (issue 23): sized to decide the paper's claims on these 2 CPU cores in at most ~2 hours
-# (an estimate from benchmarks/bench_train.py's step times, not yet a measurement: see README "Results"). Its budget,
+# (an estimate from benchmarks/bench_train.py's step times: see README "Results"). Its budget,
 # seeds and experiment list are FIXED HERE BEFORE IT IS RUN and are not changed after looking at results; evaluate
 # compares the params file of a run with this file (evaluate.profile) and claims.md says "not the registered profile"
 # when they differ. Run it with
@@ -7,6 +7,9 @@
 # DVC caches every finished training, so a run that is cut short resumes where it stopped.
 # Differs from params.yaml in simulate (more, smaller recordings), sequences.splits, train (input size, budget,
 # seeds) and evaluate (ablations with their own seeds, profile); every other section is params.yaml's.
+# One change, made before any result of it was looked at (2026-12-23): the first version trained at 128x96 for 360
+# steps; its data stages and first trainings showed that it would need ~3.5 h here (80 recurrent trainings at
+# ~0.4 s a step), so the network input went to 96x64 and the budget to 180 steps (1.5x the default run's).
 
 simulate:
   # More training data rendered small: per preset 22 recordings of 10 s at 256x192 and 15 fps (12 train, 2 val,
@@ -87,13 +90,13 @@ train:
   # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
-  size: [128, 96]         # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
+  size: [96, 64]          # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  steps: 360              # optimizer steps per training (~5 epochs of the ~300 training samples at batch 4)
+  steps: 180              # optimizer steps per training (~2.4 epochs of the ~300 training samples at batch 4)
   epochs: null            # or: a number of epochs (then leave steps null; both set: epochs cap the steps)
   lr: 0.001               # Adam (paper)
   step_size: 10           # StepLR period in epochs (epoch runs only: converted to steps)
-  decay_steps: 120        # StepLR: x gamma every 120 steps
+  decay_steps: 60         # StepLR: x gamma every 60 steps
   gamma: 0.8
   val_every: 1            # epochs between validations (epoch runs only)
   val_every_steps: 60     # steps between validations (step runs)

@@ -175,7 +175,6 @@ stages:
         - data/${item}/sequences.zarr
         - data/${item}/registration.zarr
         - checkpoints/${item}
-        - params-bench.yaml   # the registered benchmark profile that claims.md compares a run with
       params:
         - evaluate
         - train.seeds

@@ -277,16 +277,22 @@ def test_a_lock_of_another_host_is_not_taken_over(tmp_path: Path) -> None:
 
 
 def test_signals_during_a_commit_are_delivered_after_it(tmp_path: Path) -> None:
-    dest = _old_output(tmp_path)
-    new = tmp_path / "staged"
-    new.mkdir()
-    (new / "new.txt").write_text("new")
-    done: list[str] = []
-    with pytest.raises(KeyboardInterrupt), signals_deferred():
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)  # without the deferral, KeyboardInterrupt would be raised here
-        replace_directory(new, dest)
-        done.append("renamed")
+    # Python's own Ctrl-C handler: a run started in the background by a non-interactive shell inherits SIGINT
+    # ignored, and then no KeyboardInterrupt could be delivered at all
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        dest = _old_output(tmp_path)
+        new = tmp_path / "staged"
+        new.mkdir()
+        (new / "new.txt").write_text("new")
+        done: list[str] = []
+        with pytest.raises(KeyboardInterrupt), signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # without the deferral, KeyboardInterrupt would be raised here
+            replace_directory(new, dest)
+            done.append("renamed")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert done == ["renamed"] and (dest / "new.txt").exists() and _leftovers(tmp_path) == []
 
 

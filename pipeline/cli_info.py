@@ -107,6 +107,22 @@ def _print_report(report: VerifyReport, console: Console, *, remote: bool = Fals
             console.print(part)
 
 
+ARRAY_COLUMNS = ("array", "dims", "shape", "dtype", "chunks", "shards", "units")
+
+
+def _array_row(name: str, a: dict[str, Any], shape: str) -> list[str]:
+    """One array's row of the info tables (``shape`` as shown: one group's, or ranges across groups)."""
+    return [
+        name,
+        ", ".join(a["dims"]),
+        shape,
+        a["dtype"],
+        "x".join(map(str, a["chunks"])),
+        "x".join(map(str, a["shards"])) if a["shards"] else "-",
+        a["units"] or "-",
+    ]
+
+
 def _span(values: list[int]) -> str:
     low, high = min(values), max(values)
     return str(low) if low == high else f"{low}-{high}"
@@ -131,20 +147,10 @@ def _print_across(summary: dict[str, Any], console: Console) -> None:
         first = found[0]
         shape = "x".join(_span([a["shape"][k] for a in found]) for k in range(len(first["shape"])))
         partial = f" ({len(found)} of {len(groups)})" if len(found) < len(groups) else ""
-        rows.append(
-            [
-                path + partial,
-                ", ".join(first["dims"]),
-                shape,
-                first["dtype"],
-                "x".join(map(str, first["chunks"])),
-                "x".join(map(str, first["shards"])) if first["shards"] else "-",
-                first["units"] or "-",
-            ]
-        )
+        rows.append(_array_row(path + partial, first, shape))
     table = SummaryTable(
         f"arrays across the {level}s (ranges over them; --recordings: one table each)",
-        ("array", "dims", "shape", "dtype", "chunks", "shards", "units"),
+        ARRAY_COLUMNS,
         rows,
     )
     for part in fit_table(table, console.width):
@@ -173,22 +179,11 @@ def _print_summary(summary: dict[str, Any], console: Console, *, per_group: bool
         return
     for name, group in summary["groups"].items():
         counts = ", ".join(f"{v} {k}" for k, v in group.items() if k not in ("arrays", "attrs"))
-        rows = [
-            [
-                path,
-                ", ".join(a["dims"]),
-                "x".join(map(str, a["shape"])),
-                a["dtype"],
-                "x".join(map(str, a["chunks"])),
-                "x".join(map(str, a["shards"])) if a["shards"] else "-",
-                a["units"] or "-",
-            ]
-            for path, a in group["arrays"].items()
-        ]
+        rows = [_array_row(path, a, "x".join(map(str, a["shape"]))) for path, a in group["arrays"].items()]
         # fits the width (80 when piped) without cutting an array name or breaking a value mid-word
         table = SummaryTable(
             f"{'/'.join(summary['levels'])} {name} ({counts})",
-            ("array", "dims", "shape", "dtype", "chunks", "shards", "units"),
+            ARRAY_COLUMNS,
             rows,
         )
         for part in fit_table(table, console.width):

@@ -79,7 +79,14 @@ def extract(
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
 ) -> None:
-    """Extract time-synchronised RGB-D frames, odometry, IMU, calibration and labels from bags into raw.zarr."""
+    """Extract time-synchronised RGB-D frames, odometry, IMU, calibration and labels from bags into raw.zarr.
+
+    Topics are found by type and name; --list-topics shows which topic plays which role. To choose one:
+
+    a params file with extract: {topics: {color: /cam/color/image_raw, depth: /cam/depth/image_raw, odom: /odom}}
+
+    and --params FILE (roles: color, depth, labels, camera_info, odom, ground_truth, imu).
+    """
     from stages import extract as stage
 
     config = stage_config(
@@ -152,30 +159,19 @@ def extract_summary(result: Any) -> Summary:
     return summary
 
 
-#: What extract needs of a bag (role -> what it is and the params key that names its topic), and what it can use.
-_NEEDED = {
-    "color": "color image",
-    "depth": "depth (aligned to color)",
-    "odom": "wheel odometry",
-}
-_OPTIONAL = {"labels": "labels (to train and evaluate)", "camera_info": "CameraInfo", "imu": "IMU"}
-
-
 def usability(topics: list[Any]) -> tuple[bool, str]:
     """Whether extract can use a bag with these topics, in one line saying what it found and what to set."""
+    from stages.extract.discovery import NEEDED_ROLES, OPTIONAL_ROLES, how_to_name_topics, missing_roles
+
     roles = {t.role: t.topic for t in topics if t.role}
+    missing = missing_roles(roles)
+    if missing:
+        wanted = ", ".join(NEEDED_ROLES[m] for m in missing)
+        return False, f"extract cannot use it: it has no {wanted} topic. " + how_to_name_topics(missing)
     if "odom" not in roles and "tf" in roles:
         roles["odom"] = roles["tf"]
-    missing = [role for role in _NEEDED if role not in roles]
-    if missing:
-        wanted = ", ".join(_NEEDED[m] for m in missing)
-        keys = ", ".join(f"extract.topics.{m}" for m in missing)
-        return False, (
-            f"extract cannot use it: it has no {wanted} topic. If the bag has one under another name or type, name "
-            f"it in a params file ({keys}: the topic) and pass --params FILE."
-        )
-    found = [what for role, what in {**_NEEDED, **_OPTIONAL}.items() if role in roles]
-    absent = [what for role, what in _OPTIONAL.items() if role not in roles]
+    found = [what for role, what in {**NEEDED_ROLES, **OPTIONAL_ROLES}.items() if role in roles]
+    absent = [what for role, what in OPTIONAL_ROLES.items() if role not in roles]
     return True, "extract can use it: " + ", ".join(found) + " (roles above)" + (
         f"; no {', '.join(absent)}" if absent else ""
     )

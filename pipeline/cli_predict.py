@@ -10,7 +10,7 @@ import typer
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.cli_train import parse_size
 from pipeline.context import stage_context
-from pipeline.params import read_params, stage_config
+from pipeline.params import param_value, read_params, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 
@@ -103,6 +103,9 @@ def predict(
         "registration": registration,
         "report": report,
     }
+    if model is None and param_value("predict", "model", params) is None and bag is None:
+        # the pipeline's model of the store's own preset (extract recorded it in raw.zarr): --raw alone picks it
+        overrides["preset"] = store_preset("predict", preset, params, raw) if raw is not None else preset
     values, _ = read_params(params)
     section = values.get("predict") or {}
     for name in ("extract", "refine"):  # a bag is extracted and refined with the pipeline's own parameters

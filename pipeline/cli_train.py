@@ -135,13 +135,12 @@ def train(
     batch_size: Annotated[int | None, typer.Option(help="Samples per batch (per device).")] = None,
     steps: Annotated[
         int | None,
-        typer.Option(help="Optimizer steps: the training budget.", show_default="params train.steps; unset: --epochs"),
+        typer.Option(help="Optimizer steps: the training budget (--epochs alone: an epoch run instead)."),
     ] = None,
     epochs: Annotated[
         int | None,
         typer.Option(
-            help="Epochs (without --steps), or a cap on epochs.",
-            show_default="params train.epochs; unset: no cap with --steps, else 8",
+            help="Epochs (without --steps: an epoch run), or a cap on the epochs of a step run.",
         ),
     ] = None,
     decay_steps: Annotated[

@@ -13,8 +13,11 @@ for every croptrail command:
   ``show_default`` names); any other ``show_default`` string (a path rule such as ``data/<preset>/raw.zarr``) is
   shown as written, without typer's parentheses;
 - it lays help, default and "required" side by side in a ``rich.columns.Columns`` whose cells cut a word longer
-  than the column with ``…`` (``data/<preset>/sequences.za…``): they become one text that wraps, and folds a
-  word longer than its column.
+  than the column with ``…`` (``data/<preset>/sequences.za…``): they become one text that wraps; a default longer
+  than :data:`_SHORT_DEFAULT` characters starts its own line;
+- its options table gives ``--flag`` and ``--no-flag`` a column each, so one long switch (``--no-channels-last``)
+  widens the name columns of every row to ~45 of 80 characters and squeezes the help into ~29, breaking paths
+  mid-word: :func:`_print_options_panel` shows a switch as ``--[no-]flag`` in a single name column.
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from rich import box
+from rich.panel import Panel
+from rich.table import Table
 from rich.text import Text
 from typer import rich_utils
 from typer.core import TyperArgument, TyperOption
@@ -51,6 +57,8 @@ class ParamsDefault:
         where = f" (from {self.source})" if self.source else ""
         if self.value is None and self.rule:
             return f"params {self.key}{where}; unset: {self.rule}"
+        if self.value is None:  # an optional input or output: "null" would read as a value
+            return f"params {self.key}{where}: not set"
         return f"params {self.key} = {format_value(self.value)}{where}"
 
 
@@ -148,22 +156,76 @@ def _default_string(
     return str(original(self, ctx=ctx, show_default_is_str=show_default_is_str, default_value=default_value))
 
 
+#: A default shown after the help on the same line only when it is at most this long ("[default: 4]").
+_SHORT_DEFAULT = 24
+
+
 def _parameter_help(*, param: Any, ctx: Any, markup_mode: Any) -> Text:
     columns = _ORIGINAL["parameter_help"](param=param, ctx=ctx, markup_mode=markup_mode)
     text = Text(overflow="fold")
     for item in columns.renderables:
         if isinstance(item, Text):  # markdown help is not used by croptrail (rich markup mode)
             if text:
-                text.append(" ")
+                long_default = item.plain.startswith("[default:") and len(item.plain) > _SHORT_DEFAULT
+                text.append("\n" if long_default else " ")
             text.append(item)
     return text
+
+
+def _option_names(param: TyperOption | TyperArgument) -> str:
+    """``--cache`` and ``--no-cache`` as ``--[no-]cache``; other names joined by commas, aliases after a slash."""
+    if isinstance(param, TyperArgument):
+        return str(param.display_name_raw) + ("..." if param.metavar is None and param.nargs != 1 else "")
+    primary = sorted(param.opts, key=lambda opt: (not opt.startswith("--"), opt))
+    secondary = list(param.secondary_opts)
+    longs = [opt for opt in primary if opt.startswith("--")]
+    if len(longs) == 1 and secondary == ["--no-" + longs[0][2:]]:
+        return ",".join(["--[no-]" + longs[0][2:], *[opt for opt in primary if not opt.startswith("--")]])
+    return ",".join(primary) + (" / " + ",".join(secondary) if secondary else "")
+
+
+def _print_options_panel(*, name: str, params: Any, ctx: Any, markup_mode: Any, console: Any) -> None:
+    """typer's options panel with one name column (see the module docstring); types and help as typer's."""
+    if not params:
+        return
+    required = any(param.required for param in params)
+    table = Table(highlight=True, show_header=False, expand=True, box=None, padding=(0, 1), pad_edge=False)
+    if required:
+        table.add_column(no_wrap=True)
+    table.add_column(no_wrap=True)
+    table.add_column(no_wrap=True)
+    table.add_column(ratio=1, overflow="fold")
+    for param in params:
+        types = Text(style=rich_utils.STYLE_TYPES, overflow="fold")
+        shown_type = param.display_type_rich(ctx=ctx)
+        if shown_type is not None:
+            types.append(shown_type)
+        number_range = param._get_number_range_help_str()
+        if number_range:
+            types.append(rich_utils.RANGE_STRING.format(number_range))
+        row: list[Any] = []
+        if required:
+            mark = rich_utils.REQUIRED_SHORT_STRING if param.required else ""
+            row.append(Text(mark, style=rich_utils.STYLE_REQUIRED_SHORT))
+        names = rich_utils.highlighter(_option_names(param))
+        help_text = _parameter_help(param=param, ctx=ctx, markup_mode=markup_mode)
+        table.add_row(*row, names, rich_utils.types_highlighter(types), help_text)
+    console.print(
+        Panel(
+            table,
+            border_style=rich_utils.STYLE_OPTIONS_PANEL_BORDER,
+            title=name,
+            title_align=rich_utils.ALIGN_OPTIONS_PANEL,
+            box=box.ROUNDED,
+        )
+    )
 
 
 _ORIGINAL: dict[str, Any] = {}
 
 
 def install_help_format() -> None:
-    """Replace the four typer methods described above (idempotent)."""
+    """Replace the typer methods described above (idempotent)."""
     if _ORIGINAL:
         return
     _ORIGINAL.update(
@@ -172,6 +234,7 @@ def install_help_format() -> None:
         option_string=TyperOption._get_default_string,
         argument_string=TyperArgument._get_default_string,
         parameter_help=rich_utils._get_parameter_help,
+        options_panel=rich_utils._print_options_panel,
     )
     TyperOption.display_type_rich = _option_type  # type: ignore[method-assign]  # typer has no setting for this
     TyperArgument.display_type_rich = _argument_type  # type: ignore[method-assign,assignment]  # same
@@ -179,3 +242,4 @@ def install_help_format() -> None:
     TyperOption._get_default_string = _default_string  # type: ignore[method-assign]  # same
     TyperArgument._get_default_string = _default_string  # type: ignore[method-assign]  # same
     rich_utils._get_parameter_help = _parameter_help  # type: ignore[assignment]  # same
+    rich_utils._print_options_panel = _print_options_panel  # same

@@ -187,7 +187,7 @@ def rewrite_array(
 # ------------------------------------------------------------------------------------------------------
 
 #: The simulated recordings of the extract tests: 15 frames of 128x96 in one second (labels on frames 0 and 10).
-SIM_SIZE = {"recordings": 1, "duration": 1.0, "width": 128, "height": 96, "fps": 15.0}
+SIM_SIZE = {"recordings": 1, "duration": 1.0, "width": 128, "height": 96, "fps": 15.0, "label_every": 10}
 
 
 @pytest.fixture(scope="session")

@@ -68,7 +68,7 @@ def test_params_defaults_come_from_the_stage_config(tmp_path: Path, monkeypatch:
     assert "[default: params simulate.format = ros1]" in flat["simulate"]  # --format sets key 'format'
     assert "[default: params refine.kiss_icp.enabled = true]" in flat["refine"]  # a nested key
     assert "[default: params refine.raw; unset: data/<preset>/raw.zarr]" in flat["refine"]  # the layout rule
-    assert "[default: params train.num_workers = 0]" in flat["train"]
+    assert "[default: params train.num_workers = 1]" in flat["train"]  # the code's default is params.yaml's
     assert "[default: ./params.yaml if present]" in flat["train"]  # a rule, without typer's parentheses
     assert "from ./params.yaml" not in flat["train"]
 
@@ -81,6 +81,25 @@ def test_help_shows_the_effective_default_of_the_params_file_here(helps: dict[st
     assert "[default: params train.num_workers = 1 (from ./params.yaml)]" in flat["train"]
     assert "[default: params extract.stamps = header (from ./params.yaml)]" in flat["extract"]
     assert "[default: params refine.kiss_icp.enabled = true]" in flat["refine"]  # commented out in params.yaml
+
+
+def test_switches_take_one_narrow_name_column(helps: dict[str, str]) -> None:
+    """--x and --no-x share one cell (``--[no-]x``): one long switch no longer widens the name column of every row
+    to ~45 of 80 characters (issue 25 item 6), so the help column holds a whole path."""
+    train = helps["train"]
+    assert "--[no-]channels-last" in train and "--no-channels-last" not in train
+    experiment = next(line for line in train.splitlines() if "--experiment" in line)
+    assert experiment.index("NAME") <= 26, experiment
+    lines = [line.strip("│ ") for line in train.splitlines()]
+    assert "data/<preset>/sequences.zarr]" in " ".join(lines)  # not folded mid-word
+    assert any(line.startswith("[default: data/<preset>/registration.zarr") for line in lines)  # its own line
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_no_default_reads_as_a_bare_null(name: str, helps: dict[str, str]) -> None:
+    """An unset key says what unset means (``unset: all``, ``not set``), never ``= null`` (issue 25 item 6)."""
+    flat = " ".join(helps[name].replace("│", " ").split())
+    assert "= null" not in flat
 
 
 def test_flags_show_no_type_and_valued_options_a_metavar(helps: dict[str, str]) -> None:

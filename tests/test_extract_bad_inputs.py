@@ -111,7 +111,16 @@ def test_bag_with_no_image_topics(simulated_bag, tmp_path):
     bag = rewrite_bag(
         simulated_bag("ros1"), tmp_path / "noimages.bag", drop=(TOPICS["color"], TOPICS["depth"], TOPICS["labels"])
     )
-    refused(bag, tmp_path / "raw.zarr", str(bag), "has no color image topic", TOPICS["odom"], "extract.topics.color")
+    refused(
+        bag,
+        tmp_path / "raw.zarr",
+        str(bag),
+        "has no color image topic",
+        TOPICS["odom"],
+        "extract.topics.color",
+        "no depth image topic",
+        "extract.topics.depth",  # both missing: both named at once (issue 25 item 7)
+    )
 
 
 def test_bag_with_colour_but_no_depth(simulated_bag, tmp_path):

@@ -194,6 +194,26 @@ def test_video_is_h264_with_every_frame(tmp_path: Path) -> None:
     assert (codec, width, height, count) == ("h264", 3 * 64, 48, 10)
 
 
+def test_video_legend_swatches_and_confidence_scale(tmp_path: Path) -> None:
+    """Issue 25 item 9: each class is a swatch of its exact colour on a darkened box (no colour-on-colour text), and
+    the confidence panel carries a viridis bar from 1.0 (top) to 0 (bottom)."""
+    from stages.predict.overlay import confidence_rgb
+
+    with OverlayVideoWriter(tmp_path / "v.mp4", 15.0, NAMES) as video:
+        rgb = np.full((240, 320, 3), 200, np.uint8)
+        frame = video.compose(rgb, np.ones((240, 320), np.uint8), np.full((240, 320), 128, np.uint8))
+        video.add(rgb, np.ones((240, 320), np.uint8), np.full((240, 320), 128, np.uint8))
+    prediction, confidence = frame[:, 320:640], frame[:, 640:]
+    colours = default_colours(NAMES)
+    swatch_pixels = {tuple(int(c) for c in px) for px in prediction.reshape(-1, 3)}
+    assert all(tuple(int(c) for c in colour) in swatch_pixels for colour in colours)
+    column = confidence[:, -12]  # inside the bar, right edge
+    top = next(y for y in range(240) if tuple(column[y]) == tuple(confidence_rgb(np.full((1, 1), 255, np.uint8))[0, 0]))
+    bottom = max(y for y in range(240) if tuple(column[y]) == tuple(confidence_rgb(np.zeros((1, 1), np.uint8))[0, 0]))
+    assert bottom - top > 120  # a bar over most of the panel's height, 1.0 above 0
+    assert tuple(confidence[5, 5]) != tuple(column[top])  # the map itself (0.5) is not the bar's top
+
+
 def test_video_panels_show_rgb_overlay_and_confidence(tmp_path: Path) -> None:
     """Flat frames: the left panel is the RGB, the middle the blend with the class colour, the right viridis."""
     path = tmp_path / "flat.mp4"

@@ -28,8 +28,16 @@ def raw40(tmp_path: Path) -> Path:
     return write_raw(tmp_path / "raw.zarr", recordings=RECS, frames=40)
 
 
+#: The small stores here hold 1-4 recordings; the default counts (4 eval recordings) are for the built-in data.
+SHARES = SplitConfig(fractions={"train": 0.7, "val": 0.15, "eval": 0.15})
+
+
+#: Three random draws per labelled frame, so that the tests below see variants (the default is the authors' one).
+SPACINGS = {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=3)}
+
+
 def run(raw: Path, out: Path, **kwargs) -> object:
-    return sequences(SequencesConfig(raw=str(raw), out=str(out), **kwargs))
+    return sequences(SequencesConfig(raw=str(raw), out=str(out), **{"splits": SHARES, "spacings": SPACINGS, **kwargs}))
 
 
 def group(out: Path, spacing: str) -> dict[str, np.ndarray]:
@@ -251,7 +259,7 @@ def test_bad_parameters(tmp_path, monkeypatch):
         SplitConfig(counts={"train": "rest"}, fractions={"train": 1.0})
     with pytest.raises(ValueError, match=r"counts\['eval'\] must be a number of recordings"):
         SplitConfig(counts={"train": "rest", "eval": -1})
-    assert SplitConfig().fractions == {"train": 0.7, "val": 0.15, "eval": 0.15}
+    assert SplitConfig(counts=None).fractions == {"train": 0.7, "val": 0.15, "eval": 0.15}  # counts: null
     assert SpacingMode(delta_max=6, variants=3).variants == 3
 
 
@@ -283,7 +291,7 @@ def test_cli(raw40, tmp_path):
 @pytest.mark.parametrize(
     ("splits", "empty"),
     [
-        (SplitConfig(), "'val', 'eval'"),  # fractions 0.7/0.15/0.15 of two recordings: (1, 1, 0) -> eval empty
+        (SHARES, "'val', 'eval'"),  # fractions 0.7/0.15/0.15 of one recording: (1, 0, 0) -> val, eval empty
         (SplitConfig(counts={"train": "rest", "val": 1, "eval": 1}), "'train'"),  # the rest of two is none
     ],
 )

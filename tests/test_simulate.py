@@ -65,7 +65,7 @@ def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, f
     }
     frames = int(TINY["duration"] * TINY["fps"])
     assert counts[TOPICS["color"]] == counts[TOPICS["depth"]] == counts[TOPICS["camera_info"]] == frames
-    assert counts[TOPICS["labels"]] == len(range(0, frames, SimulateConfig().label_every))
+    assert counts[TOPICS["labels"]] == len(range(0, frames, 10))  # conftest SIM_SIZE: label_every 10
     assert counts[TOPICS["odom"]] == counts[TOPICS["ground_truth"]] == 51  # 50 Hz over [0, 1] s
     assert counts[TOPICS["imu"]] == 200
     assert counts[TOPICS["tf_static"]] == 1

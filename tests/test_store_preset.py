@@ -83,3 +83,28 @@ def test_refine_reports_under_the_stores_preset(
     assert result.exit_code == 0, result.output
     assert (tmp_path / "reports" / "refine" / "glasshouse").is_dir()
     assert not (tmp_path / "reports" / "refine" / "field").exists()
+
+
+def test_predict_takes_the_stores_preset_and_refuses_a_model_of_the_other(
+    glass: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """predict --raw without --model looks for the pipeline's model of the store's preset; a model whose model.json
+    records the other preset is refused with both named, and nothing is written."""
+    model = tmp_path / "model"
+    tiny = ["--size", "64x48", "--width", "0.0625", "--epochs", "1", "--max-train-batches", "2", "--threads", "1"]
+    trained = invoke(
+        "train", "--experiment", "unet-random", "--raw", str(glass["raw"]), "--sequences", str(glass["sequences"]),
+        "--out", str(model), *tiny, "--no-progress",
+    )  # fmt: skip
+    assert trained.exit_code == 0, trained.output
+    meta = json.loads((model / "model.json").read_text())
+    (model / "model.json").write_text(json.dumps({**meta, "preset": "field"}))  # as a field training records it
+    out = tmp_path / "pred.zarr"
+    refused = invoke("predict", "--model", str(model), "--raw", str(glass["raw"]), "--out", str(out))
+    text = " ".join(refused.output.split())
+    assert refused.exit_code != 0 and "trained on 'field' data" in text and "holds 'glasshouse' data" in text
+    assert "Traceback" not in text and not out.exists()
+    monkeypatch.chdir(tmp_path)  # no checkpoints/ here: the error names the folder predict looked for
+    default = invoke("predict", "--raw", str(glass["raw"]), "--out", str(out))
+    assert default.exit_code != 0 and "checkpoints/glasshouse/st-atte-random-refined/seed0" in default.output
+    assert not out.exists()

@@ -67,7 +67,7 @@ class EvaluateConfig(BaseModel):
         "of a profile that gives the main comparison more seeds (dvc.yaml's train_ablations matrix)",
     )
     ablation_seeds: list[int] | None = Field(
-        None, description="seeds of the ablations (null: the seeds of the experiments)"
+        default_factory=lambda: [0], description="seeds of the ablations (null: the seeds of the experiments)"
     )
     raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
     sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
@@ -108,13 +108,13 @@ class EvaluateConfig(BaseModel):
         "says whether params_file equals it",
     )
     params_file: str = Field("params.yaml", description="the params file the run used (compared with profile)")
-    batch_size: int = Field(4, ge=1, le=256)
+    batch_size: int = Field(8, ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     num_workers: int = Field(0, ge=0, le=64)
     cache: bool = Field(
         True, description="keep decoded eval samples in memory between the models that read the same ones"
     )
-    threads: int | None = Field(None, ge=1, description="torch CPU threads")
+    threads: int | None = Field(1, ge=1, description="torch CPU threads (null: torch's choice; see train.threads)")
     panels: int = Field(3, ge=0, le=12, description="eval samples shown in the qualitative figure (evenly spaced)")
 
     @field_validator("experiments")

@@ -29,6 +29,27 @@ class TopicInfo:
     role: str | None = None
 
 
+#: What extract needs of a bag, by role (the key of extract.topics that names its topic), and what it can use.
+NEEDED_ROLES = {"color": "color image", "depth": "depth (aligned to color)", "odom": "wheel odometry"}
+OPTIONAL_ROLES = {"labels": "labels (to train and evaluate)", "camera_info": "CameraInfo", "imu": "IMU"}
+
+
+def missing_roles(roles: Mapping[str, str]) -> list[str]:
+    """The needed roles no topic plays (odometry may come from /tf as well)."""
+    return [role for role in NEEDED_ROLES if role not in roles and not (role == "odom" and "tf" in roles)]
+
+
+def how_to_name_topics(missing: Sequence[str]) -> str:
+    """The one way to tell extract which topic plays a role, shown with the roles that are missing."""
+    keys = ", ".join(f"extract.topics.{role}" for role in missing)
+    example = ", ".join(f"{role}: /your/{role}/topic" for role in missing)
+    return (
+        f"If the bag has it under another name or type, name the topic as {keys} in a params file "
+        f"(extract: {{topics: {{{example}}}}}) and pass --params FILE; `croptrail extract --list-topics BAG` lists "
+        "the bag's topics."
+    )
+
+
 def _score(topic: str, preferred: Sequence[str]) -> tuple[int, int, str]:
     """Lower is better: the first preferred word found, then shorter names, then alphabetical."""
     rank = next((k for k, word in enumerate(preferred) if word in topic.lower()), len(preferred))

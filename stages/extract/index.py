@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from data_schema.geometry import make_pose, read_tum
 from stages.extract.bagio import deserialize, is_bz2_compressed, is_ros1, read_header_stamp_ns, read_messages
 from stages.extract.config import ExtractConfig
-from stages.extract.discovery import assign_roles
+from stages.extract.discovery import assign_roles, how_to_name_topics, missing_roles
 from stages.extract.errors import ExtractError
 from stages.extract.sync import clean_stamps
 from stages.extract.tf import TransformTree, transform_to_matrix, unit_quaternion
@@ -333,22 +333,20 @@ def _check_roles(reader: AnyReader, roles: dict[str, str], msgtypes: dict[str, s
 
 def _require_rgbd(roles: dict[str, str], msgtypes: dict[str, str], path: Path, config: ExtractConfig) -> None:
     """Fail before any work when the bag cannot give RGB-D frames with odometry."""
-    if "color" not in roles:
-        image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
-        raise ExtractError(
-            f"{path} has no color image topic (sensor_msgs/Image or CompressedImage); its topics are "
-            f"{sorted(msgtypes)}{' (image-like: ' + str(image_like) + ')' if image_like else ''}. "
-            "croptrail extract needs RGB-D recordings; set extract.topics.color if discovery missed it."
-        )
-    if "depth" not in roles:
-        raise ExtractError(
-            f"{path} has no depth image topic (a topic with 'depth' in its name); set extract.topics.depth."
-        )
-    if "odom" not in roles and "tf" not in roles:
-        raise ExtractError(
-            f"{path} has no wheel odometry (nav_msgs/Odometry or /tf odom -> {config.base_frame}); "
-            "set extract.topics.odom."
-        )
+    missing = missing_roles(roles)
+    if not missing:
+        return
+    what = {
+        "color": "no color image topic (sensor_msgs/Image or CompressedImage)",
+        "depth": "no depth image topic (an image topic with 'depth' in its name)",
+        "odom": f"no wheel odometry topic (nav_msgs/Odometry, or /tf odom -> {config.base_frame})",
+    }
+    image_like = sorted(t for t, m in msgtypes.items() if "Image" in m)
+    raise ExtractError(
+        f"{path} has {', '.join(what[role] for role in missing)}: extract needs RGB-D frames with odometry. "
+        f"Its topics are {sorted(msgtypes)}"
+        f"{' (image-like: ' + str(image_like) + ')' if image_like else ''}. " + how_to_name_topics(missing)
+    )
 
 
 def _stamp(stamp: Any) -> int:

@@ -42,8 +42,10 @@ class PredictConfig(BaseModel):
         description="pose source of Δ for ST models (default: the one the model was trained with); none = identity Δ",
     )
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    size: tuple[int, int] | None = Field(None, description="network input (width, height); default: model.json size")
-    threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
+    size: tuple[int, int] | None = Field(
+        None, description="network input (width, height) (default: the training size, model.json)"
+    )
+    threads: int | None = Field(1, ge=1, description="torch CPU threads (null: torch's choice; see train.threads)")
     fps: float | None = Field(None, gt=0, description="video frame rate (default: from the camera stamps)")
     checkpoint: str = Field("best.ckpt", description="checkpoint file of the trained folder")
     recordings: list[str] | None = Field(None, description="recordings to predict (default: all of the raw store)")

@@ -324,6 +324,14 @@ def _check_recordings(
     input's size; for Δ, depth in millimetres. Returns notes."""
     notes = []
     width, height = size
+    trained_on, holds = meta.get("preset"), raw.setup.preset
+    if trained_on is not None and holds is not None and trained_on != holds:
+        raise PredictError(
+            f"{folder} was trained on {trained_on!r} data (model.json preset), but {raw.path} holds {holds!r} data "
+            f"(extract recorded it from the {raw.setup.source}): its fusion levels, classes and metric are the "
+            f"{trained_on} setup's. Predict with a model trained on {holds} data (e.g. "
+            f"checkpoints/{holds}/<experiment>/seed0), or on a {trained_on} store. Nothing was written."
+        )
     for recording in recordings:
         where = f"{raw.path}/{recording.name}"
         names = recording.attrs.class_names

@@ -103,21 +103,51 @@ class OverlayVideoWriter(FileWriter):
         return frame
 
     def _annotate(self, panels: list[NDArray[np.uint8]]) -> None:
-        height = panels[0].shape[0]
-        scale = max(0.35, height / 800)
+        """Captions; on the prediction panel a legend of colour swatches on a dark box (a class colour is never
+        text on a background of its own colour); on the confidence panel a viridis scale bar from 0 to 1."""
+        height, width = panels[0].shape[:2]
+        scale = max(0.45, height / 640)
         thick = max(1, round(scale * 2))
         line = round(28 * scale) + 6
 
-        def text(img: NDArray[np.uint8], s: str, y: int, colour: tuple[int, int, int]) -> None:
-            cv2.putText(img, s, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
-            cv2.putText(img, s, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
+        def text(img: NDArray[np.uint8], s: str, x: int, y: int) -> None:
+            cv2.putText(img, s, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+            cv2.putText(img, s, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick, cv2.LINE_AA)
 
         for img, caption in zip(panels, ("RGB", "prediction", "confidence (max softmax)"), strict=True):
-            text(img, caption, line, (255, 255, 255))
+            text(img, caption, 8, line)
+        self._legend(panels[1], line, text)
+        self._scale_bar(panels[2], line, text)
+
+    def _legend(self, img: NDArray[np.uint8], line: int, text: Any) -> None:
+        swatch = line - 8
+        rows = len(self.class_names)
+        box_w = min(img.shape[1] - 8, 16 + swatch + max(len(n) for n in self.class_names) * swatch * 3 // 4 + 40)
+        top = line + 6
+        bottom = min(img.shape[0] - 2, top + rows * line + 4)
+        region = img[top:bottom, 4 : 4 + box_w]
+        region[:] = (region.astype(np.uint16) * 2 // 7).astype(np.uint8)  # darkened: white text and swatches read
         for k, name in enumerate(self.class_names):
-            r, g, b = (int(c) for c in self.colours[k])
-            shown = (r, g, b) if r + g + b > 200 else (200, 200, 200)  # a dark background colour, readable
-            text(panels[1], f"{k} {name}", line * (k + 2), shown)
+            y0 = top + 4 + k * line
+            if y0 + swatch > bottom:
+                break
+            colour = tuple(int(c) for c in self.colours[k])
+            cv2.rectangle(img, (10, y0), (10 + swatch, y0 + swatch), colour, thickness=-1)
+            cv2.rectangle(img, (10, y0), (10 + swatch, y0 + swatch), (255, 255, 255), thickness=1)
+            text(img, f"{k} {name}", 18 + swatch, y0 + swatch - 2)
+
+    def _scale_bar(self, img: NDArray[np.uint8], line: int, text: Any) -> None:
+        height, width = img.shape[:2]
+        bar_w = max(8, width // 32)
+        top, bottom = line + 10, max(line + 20, height - line)
+        x1 = width - 8
+        x0 = x1 - bar_w
+        values = np.linspace(255, 0, bottom - top).round().astype(np.uint8)  # 1.0 at the top
+        img[top:bottom, x0:x1] = confidence_rgb(np.repeat(values[:, None], bar_w, axis=1))
+        cv2.rectangle(img, (x0 - 1, top - 1), (x1, bottom), (255, 255, 255), thickness=1)
+        label_w = cv2.getTextSize("1.0", cv2.FONT_HERSHEY_SIMPLEX, line / 34, 1)[0][0]
+        text(img, "1.0", x0 - label_w - 10, top + line // 2)
+        text(img, "0", x0 - label_w - 10, bottom)
 
     def add(self, rgb: NDArray[np.uint8], label: NDArray[np.uint8], confidence: NDArray[np.uint8]) -> None:
         """One frame: RGB ``[H, W, 3]`` (any size), label and confidence ``[h, w]`` uint8."""

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: The default split (params.yaml's): 4 whole eval recordings, 1 for validation, the rest for training.
+DEFAULT_COUNTS: dict[str, int | Literal["rest"]] = {"train": "rest", "val": 1, "eval": 4}
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -52,12 +55,22 @@ class SplitConfig(_Strict):
         "train 0.7, val 0.15, eval 0.15 unless counts are given)",
     )
     counts: dict[str, int | Literal["rest"]] | None = Field(
-        None, description="recordings per split, at most one 'rest' (instead of fractions)"
+        default_factory=lambda: dict(DEFAULT_COUNTS),
+        description="recordings per split, at most one 'rest' (instead of fractions)",
     )
     lists: dict[str, list[str]] | None = None
     unlisted: Literal["error", "drop"] = Field(
         "error", description="labelled frames no list names: an error, or left out"
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_rule(cls, data: Any) -> Any:
+        """The default counts give way to fractions or lists that are given (one set of defaults, params.yaml's)."""
+        other_rule = isinstance(data, dict) and (data.get("fractions") is not None or data.get("by") == "list")
+        if other_rule and "counts" not in data:
+            return {**data, "counts": None}
+        return data
 
     @field_validator("fractions")
     @classmethod
@@ -124,7 +137,7 @@ class SequencesConfig(_Strict):
     out: str = "data/sequences.zarr"
     length: int = Field(5, ge=2, le=1000, description="frames per sample, N (paper: 5); the last one is labelled")
     spacings: dict[str, SpacingMode] = Field(
-        default_factory=lambda: {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=3)},
+        default_factory=lambda: {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=1)},
         description="spacing modes by name; each becomes one group of sequences.zarr",
     )
     seed: int = Field(0, ge=0, description="seed of every random draw (spacing gaps, split order)")

@@ -227,7 +227,8 @@ def _fixed_counts(wanted: Mapping[str, int | str], recordings: list[_Recording],
         raise SequencesError(
             f"params sequences.splits.counts {{{ask}}} asks for {fixed} recording(s), but {where} holds {n}. "
             + (
-                "Record or simulate more recordings (params simulate.recordings), or ask for fewer."
+                "Record or simulate more recordings (params simulate.recordings), or ask for fewer "
+                "(sequences --splits train=rest,val=1,eval=1, or params sequences.splits.counts)."
                 if fixed > n
                 else "Give one split the rest (e.g. train: rest), or list counts that add up to the recordings."
             )

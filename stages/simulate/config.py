@@ -262,7 +262,7 @@ class SimulateConfig(_Strict):
     preset: Preset = "field"
     out: str = Field("data/bags", description="output folder; one bag per recording")
     format: BagFormat = "ros1"
-    recordings: int = Field(4, ge=1, le=1000)
+    recordings: int = Field(7, ge=1, le=1000)
     duration: float = Field(12.0, gt=0, description="seconds per recording")
     width: int = 640
     height: int = 480
@@ -275,7 +275,7 @@ class SimulateConfig(_Strict):
     horizontal_fov_deg: float = Field(69.0, gt=10, lt=170, description="D435i colour HFOV")
     stamp_jitter_ms: float = Field(1.5, ge=0, description="std of camera stamp jitter")
     drop_probability: float = Field(0.0, ge=0, lt=1, description="chance a camera frame is dropped")
-    label_every: int = Field(10, ge=1, description="labels are published on every k-th frame")
+    label_every: int = Field(6, ge=1, description="labels are published on every k-th frame")
     preview: str | None = Field(None, description="write a contact sheet PNG of a few frames here")
     colour: ColourNoise = ColourNoise()
     depth: DepthNoise = DepthNoise()

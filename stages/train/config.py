@@ -1,7 +1,8 @@
 """Parameters of ``croptrail train``: what to train, on which stores, at which size, for how long, where.
 
-The defaults are the CPU-sized configuration of the default pipeline (width 1/16, 128x96 network input,
-a few epochs: every training of both presets within minutes on a 2-core machine); ``params-paper.yaml``
+The defaults are params.yaml's, the CPU-sized configuration of the default pipeline (width 1/16, 96x64 network
+input, 120 optimizer steps: every training of both presets within minutes on a 2-core machine; tests/test_defaults.py
+keeps the two equal); ``params-paper.yaml``
 holds the paper's (width 1.0, 640x480 / the named size bup20 = W 416 x H 704, 500 epochs, validation every 5,
 StepLR every 100).
 """
@@ -31,8 +32,12 @@ NAMED_SIZES: dict[str, tuple[tuple[int, int], Literal["area", "bicubic"]]] = {
     "sb20": ((640, 480), "area"),
     "bup20": ((416, 704), "bicubic"),
 }
-#: Training length when neither steps nor epochs is given.
+#: Training length when steps and epochs are both set to null.
 DEFAULT_EPOCHS = 8
+#: The default budget (params.yaml's): optimizer steps, with validation and learning-rate decay every 40 steps.
+DEFAULT_STEPS = 120
+#: Keys that only mean something in a step run: an input that names epochs but none of these runs by epochs.
+_STEP_RUN_KEYS = ("steps", "val_every_steps", "decay_steps")
 
 
 class TrainConfig(BaseModel):
@@ -58,7 +63,7 @@ class TrainConfig(BaseModel):
     # ---- network
     width: float = Field(0.0625, gt=0, le=4, description="channel width multiplier (1.0 = paper: UNet 64..1024)")
     size: tuple[int, int] = Field(
-        (128, 96),
+        (96, 64),
         description="network input (width, height), multiples of 16, or a name: sb20 (640x480), bup20 (the paper's "
         "BUP20 input, W 416 x H 704, bicubic RGB)",
     )
@@ -77,12 +82,13 @@ class TrainConfig(BaseModel):
     # ---- optimisation (paper §IV-E)
     batch_size: int = Field(4, ge=1, le=256)
     # Training length: optimizer steps (equal budgets across experiments whose data sets differ in size) or epochs.
-    # Neither given: DEFAULT_EPOCHS epochs. Both given: the epochs cap the run and must leave room for the steps.
+    # Defaults: DEFAULT_STEPS steps. Epochs given without steps: an epoch run (the step-run defaults do not apply).
+    # Both null: DEFAULT_EPOCHS epochs. Both given: the epochs cap the run and must leave room for the steps.
     steps: int | None = Field(
-        None, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)"
+        DEFAULT_STEPS, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)"
     )
     epochs: int | None = Field(
-        None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs"
+        None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs (default: no cap)"
     )
     lr: float = Field(1e-3, gt=0)
     step_size: int = Field(
@@ -91,15 +97,15 @@ class TrainConfig(BaseModel):
         description="StepLR: epochs between learning-rate decays, converted to steps (epoch runs; paper 100, code 10)",
     )
     decay_steps: int | None = Field(
-        None,
+        40,
         ge=1,
-        description="StepLR: optimizer steps between decays (default: steps/5 "
+        description="StepLR: optimizer steps between decays (null: steps/5 "
         "in step runs, step_size epochs in epoch runs)",
     )
     gamma: float = Field(0.8, gt=0, le=1, description="StepLR decay factor")
     val_every: int = Field(1, ge=1, description="validate every k epochs (epoch runs; paper 5)")
     val_every_steps: int | None = Field(
-        None, ge=1, description="validate every k optimizer steps (step runs; default steps/5)"
+        40, ge=1, description="validate every k optimizer steps (step runs; null: steps/5)"
     )
     patience: int = Field(10, ge=1, description="early stopping: validations without a lower validation loss")
     monitor: Literal["auto", "wiou", "miou"] = Field(
@@ -112,9 +118,9 @@ class TrainConfig(BaseModel):
         "trains every experiment once per seed; evaluate aggregates over them)",
     )
     # ---- engine
-    num_workers: int = Field(0, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
+    num_workers: int = Field(1, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
     cache: bool = Field(
-        False, description="keep decoded, resized samples in memory after their first read (small data sets)"
+        True, description="keep decoded, resized samples in memory after their first read (small data sets)"
     )
     accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
     devices: int | Literal["auto"] = Field("auto", description="devices per node (GPUs), or auto")
@@ -131,13 +137,19 @@ class TrainConfig(BaseModel):
     compile: bool = Field(
         False, description="torch.compile the network (inductor; eager with one notice where it cannot work)"
     )
-    threads: int | None = Field(None, ge=1, description="torch CPU threads (default: torch's choice)")
+    threads: int | None = Field(
+        1, ge=1, description="torch CPU threads (null: torch's choice; 1 suits a shared machine, README)"
+    )
     deterministic: bool = Field(
         False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)"
     )
     resume: bool = Field(False, description="continue from <out>/last.ckpt when it exists")
-    max_train_batches: int | None = Field(None, ge=1, description="batches per training epoch at most (tiny CI runs)")
-    max_val_batches: int | None = Field(None, ge=1, description="batches per validation at most (tiny CI runs)")
+    max_train_batches: int | None = Field(
+        None, ge=1, description="batches per training epoch at most, for tiny CI runs (default: all)"
+    )
+    max_val_batches: int | None = Field(
+        None, ge=1, description="batches per validation at most, for tiny CI runs (default: all)"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -171,8 +183,17 @@ class TrainConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _length(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("steps") is None and data.get("epochs") is None:
-            return {**data, "epochs": DEFAULT_EPOCHS}
+        """One set of defaults (params.yaml's 120-step budget) that still lets a file or flag ask for epochs alone:
+        ``epochs: 3`` without ``steps`` is a 3-epoch run, not 120 steps capped at 3 epochs; ``steps: 50`` without a
+        validation and decay cadence gets steps/5 for each (the default 40 belongs to the default 120 steps)."""
+        if not isinstance(data, dict):
+            return data
+        epoch_run = data.get("steps", DEFAULT_STEPS if data.get("epochs") is None else None) is None
+        if epoch_run:
+            data = {**{key: None for key in _STEP_RUN_KEYS if key not in data}, **data}
+            return data if data.get("epochs") is not None else {**data, "epochs": DEFAULT_EPOCHS}
+        if data.get("steps") is not None and data["steps"] != DEFAULT_STEPS:  # another budget: its own cadence
+            return {**{key: None for key in _STEP_RUN_KEYS[1:] if key not in data}, **data}
         return data
 
     @field_validator("seeds")

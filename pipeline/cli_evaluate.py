@@ -93,7 +93,7 @@ def evaluate(
         stage.EvaluateConfig,
         params,
         {
-            "preset": store_preset("evaluate", preset, params, raw),
+            "preset": store_preset("evaluate", preset, params, raw, choose=True),
             "experiments": _names(experiments),
             "checkpoints": checkpoints,
             "raw": raw,

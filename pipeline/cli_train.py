@@ -214,7 +214,7 @@ def train(
         "model": model,
         "spacing": spacing,
         "odometry": odometry,
-        "preset": store_preset("train", preset, params, raw),
+        "preset": store_preset("train", preset, params, raw, choose=True),
         "raw": raw,
         "sequences": sequences,
         "registration": registration,

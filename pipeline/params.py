@@ -263,13 +263,21 @@ def _as_typed(value: Any) -> str:
 
 
 def store_preset(
-    command: str, flag: str | None, params_path: Path | None, raw: str | None, *, flag_name: str = "--preset"
+    command: str,
+    flag: str | None,
+    params_path: Path | None,
+    raw: str | None,
+    *,
+    flag_name: str = "--preset",
+    choose: bool = False,
 ) -> str | None:
     """The preset a command runs with: ``--preset`` (or the params file's ``<command>.preset``), else the one the
     raw store records (``raw.zarr``'s setup, written by extract), else None (the command's own default).
 
     Data given by paths is then trained, scored and reported as what it is; a preset given that contradicts the
-    store is refused with both named, before any work."""
+    store is refused with both named, before any work. With ``choose`` (train, evaluate: the preset sets fusion
+    levels and metric), a store whose classes extract matched to neither preset is refused until the user
+    chooses: ``--preset``, or for train both ``train.levels`` and ``train.monitor`` given explicitly."""
     from data_schema.errors import StoreError
     from data_schema.raw import RawStore
 
@@ -290,4 +298,14 @@ def store_preset(
         )
     if given is not None:
         return str(given)
+    explicit = command == "train" and param_value(command, "levels", params_path) is not None
+    explicit = explicit and param_value(command, "monitor", params_path) not in (None, "auto")
+    if choose and setup.preset is None and setup.source == "none" and not explicit:
+        raise ParamsError(
+            f"{raw_path} records no preset: extract matched its classes to neither field (SB20-like: fusion levels "
+            "of the field UNet, wIoU) nor glasshouse (BUP20-like: mIoU). Choose one: --preset field or --preset "
+            "glasshouse"
+            + (", or give train.levels and train.monitor (wiou|miou) in a params file" if command == "train" else "")
+            + ". Nothing was written."
+        )
     return setup.preset

@@ -108,3 +108,24 @@ def test_predict_takes_the_stores_preset_and_refuses_a_model_of_the_other(
     default = invoke("predict", "--raw", str(glass["raw"]), "--out", str(out))
     assert default.exit_code != 0 and "checkpoints/glasshouse/st-atte-random-refined/seed0" in default.output
     assert not out.exists()
+
+
+def test_a_store_of_neither_preset_asks_for_a_choice(glass: dict[str, Path], tmp_path: Path) -> None:
+    """extract recorded no preset (classes of neither): train and evaluate given it by path refuse to guess field,
+    naming the store and the two ways to choose; nothing is written."""
+    import shutil
+
+    import zarr
+
+    raw = tmp_path / "raw.zarr"
+    shutil.copytree(glass["raw"], raw)
+    zarr.open_group(str(raw), mode="r+").attrs["setup"] = {"preset": None, "source": "none"}
+    out = tmp_path / "ckpt" / "unet-random" / "seed0"
+    args = ["--raw", str(raw), "--sequences", str(glass["sequences"])]
+    result = invoke("train", "--experiment", "unet-random", *args, "--out", str(out))
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and f"{raw} records no preset" in text, result.output
+    assert "--preset field or --preset glasshouse" in text and "train.levels and train.monitor" in text
+    assert not out.exists()
+    result = invoke("evaluate", *args, "--checkpoints", str(tmp_path / "ckpt"), "--out", str(tmp_path / "report"))
+    assert result.exit_code == 2 and "records no preset" in result.output and not (tmp_path / "report").exists()

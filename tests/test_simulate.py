@@ -407,3 +407,23 @@ def test_cli_writes_bags_manifest_and_a_preview(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.iterdir()) == ["glasshouse_0000_000", "glasshouse_0000_001", "simulation.json"]
     assert preview.stat().st_size > 10_000
     assert "glasshouse_0000_001" in result.output
+
+
+def test_the_sunny_variant_changes_the_colour_images_only(tmp_path: Path) -> None:
+    """colour.cast_shadows 1 darkens shaded soil (more dark pixels), and leaves depth, labels and odometry as they
+    were: the nuisance is a lighting change, drawn from no stream the rest of the recording uses."""
+    runs = {}
+    for strength in (0.0, 1.0):
+        config = SimulateConfig.model_validate(
+            {"out": str(tmp_path / f"bags{strength}"), **TINY, "duration": 0.4, "colour": {"cast_shadows": strength}}
+        )
+        runs[strength] = _messages(Path(run(config).recordings[0].path))
+    plain, sunny = runs[0.0], runs[1.0]
+    for topic in (TOPICS["depth"], TOPICS["labels"], TOPICS["odom"]):
+        assert [m for _, m in plain[topic]].__repr__() == [m for _, m in sunny[topic]].__repr__(), topic
+
+    def dark_share(msgs: dict) -> float:
+        images = [np.asarray(m.data).reshape(m.height, m.width, 3) for _, m in msgs[TOPICS["color"]]]
+        return float(np.mean([(img.mean(axis=2) < 40).mean() for img in images]))
+
+    assert dark_share(sunny) > dark_share(plain) + 0.02

@@ -6,6 +6,8 @@ import pickle
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stages.simulate.config import ColourNoise, DepthNoise, SceneParams
 from stages.simulate.motion import intrinsics
@@ -476,3 +478,87 @@ def test_colour_state_random_walk() -> None:
     assert abs(np.std(finals) - cfg.exposure_drift) < 0.3 * cfg.exposure_drift
     a = advance_colour_state(ColourState(), cfg, 0.1, np.random.default_rng(3))
     assert a == advance_colour_state(ColourState(), cfg, 0.1, np.random.default_rng(3))
+
+
+# ----------------------------------------------------------------------------------------------
+# Cast shadows (issue 26)
+# ----------------------------------------------------------------------------------------------
+
+
+def _flat_ground(half: float = 3.0, with_post: bool = False) -> Scene:
+    """A 6 x 6 m soil square at z = 0, optionally with a 0.1 m square post 0.5 m tall at the origin."""
+    v = [[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]]
+    t = [[0, 1, 2], [0, 2, 3]]
+    if with_post:  # the post's top face only: enough to block a sun ray from below
+        v += [[-0.05, -0.05, 0.5], [0.05, -0.05, 0.5], [0.05, 0.05, 0.5], [-0.05, 0.05, 0.5]]
+        t += [[4, 5, 6], [4, 6, 7]]
+    n = len(t)
+    return Scene(
+        vertices=np.array(v, np.float32),
+        triangles=np.array(t, np.int32),
+        triangle_class=np.zeros(n, np.uint8),
+        triangle_albedo=np.full((n, 3), 0.4, np.float32),
+        triangle_instance=np.full(n, -1, np.int32),
+        class_names=["soil"],
+    )
+
+
+@given(x=st.floats(-0.4, 0.4), y=st.floats(-0.3, 0.3), elevation=st.floats(40, 89), azimuth=st.floats(0, 360))
+@settings(max_examples=15, deadline=None)
+def test_an_occluders_shadow_is_its_footprint_cast_along_the_sun(x, y, elevation, azimuth):
+    """A 0.2 m box 0.6 m above flat ground: the shadowed ground is the box's footprint moved by 0.6 / tan(elevation)
+    away from the sun; seen by a nadir camera at 1.5 m, the shadow mask holds the pixel of that point and no pixel
+    far from it."""
+    from stages.simulate.render import Occluder, cast_shadow
+
+    scene = _flat_ground()
+    width, height = 160, 120
+    K = intrinsics(width, height, 69.0)
+    T_cam = look_at([0, 0, 1.5], [0, 0, 0], up=(1, 0, 0))
+    frame = render(scene, T_cam, K, width, height)
+    el, az = np.radians(elevation), np.radians(azimuth)
+    sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    box = np.eye(4)
+    box[:3, 3] = [x, y, 0.6]
+    shadow = cast_shadow(scene, frame, K, T_cam, sun, (Occluder(box, (0.1, 0.1, 0.01)),))
+    centre = np.array([x, y, 0.6]) - sun / sun[2] * 0.6  # where the sun ray through the box centre meets z = 0
+    uv = K @ (np.linalg.inv(T_cam)[:3, :3] @ centre + np.linalg.inv(T_cam)[:3, 3])
+    u, v = uv[:2] / uv[2]
+    if 3 <= u < width - 3 and 3 <= v < height - 3:
+        assert shadow[int(round(v)), int(round(u))]
+    rows, cols = np.nonzero(shadow)
+    metres_per_px = 1.5 / K[0, 0]
+    if rows.size:
+        assert np.hypot(cols - u, rows - v).max() * metres_per_px < 0.15 + 0.01 + 0.02  # within the box's reach
+    assert shadow.mean() < 0.2
+
+
+def test_scene_geometry_shades_the_ground_and_shade_removes_the_direct_light():
+    """A post shades the ground behind it; shade() with that mask keeps only the sky light there."""
+    from stages.simulate.render import cast_shadow
+
+    scene = _flat_ground(with_post=True)
+    width, height = 160, 120
+    K = intrinsics(width, height, 69.0)
+    T_cam = look_at([0.3, 0, 1.5], [0.3, 0, 0], up=(1, 0, 0))
+    frame = render(scene, T_cam, K, width, height)
+    sun = np.array([-1.0, 0.0, 1.0]) / np.sqrt(2)  # 45 deg: the post's shadow falls 0.5 m towards +x
+    shadow = cast_shadow(scene, frame, K, T_cam, sun)
+    ground = (frame.depth > 1.4) & (frame.depth < 1.6)  # the soil, not the post's top
+    assert shadow[ground].any() and shadow[ground].mean() < 0.1
+    lit = shade(frame, sun, ambient=0.065, diffuse=1.08, occlusion=0.0)
+    dark = shade(frame, sun, ambient=0.065, diffuse=1.08, occlusion=0.0, shadow=shadow)
+    where = shadow & ground
+    np.testing.assert_allclose(dark[where], 0.4 * 0.065, rtol=1e-5)
+    assert np.all(dark[~shadow] == lit[~shadow])
+
+
+@pytest.mark.parametrize(
+    ("direction", "message"),
+    [([0, 0, 0], "is not a direction"), ([1, 0, float("nan")], "is not a direction"), ([1, 0, -0.2], "horizon")],
+)
+def test_a_sun_direction_that_is_not_one_is_refused(direction, message):
+    with pytest.raises(ValueError, match=message):
+        ColourNoise.model_validate({"sun_direction": direction})
+    with pytest.raises(ValueError, match="less than or equal to 1"):
+        ColourNoise.model_validate({"cast_shadows": 1.5})

@@ -6,9 +6,10 @@ and slips more on soil than the glasshouse robot on its pipe rails.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Preset = Literal["field", "glasshouse"]
 BagFormat = Literal["ros1", "mcap", "sqlite3"]
@@ -55,6 +56,41 @@ class ColourNoise(_Strict):
         lt=1,
         description="largest fraction; each affected frame draws its coverage uniformly between the two",
     )
+
+    cast_shadows: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="sun strength of hard cast shadows (issue 26): 0 = off (the diffuse daylight of earlier "
+        "versions: sky light 0.35, sun 0.65, no shadow rays), 1 = the sunny variant matched to real SB20 frames "
+        "(sky light 0.065: shadowed soil ~0.2x the lit soil's L*). Each pixel's sun ray is traced through the scene "
+        "(plants shade soil and each other) and the robot's body, so the shadow moves with the robot",
+    )
+    sun_direction: tuple[float, float, float] | None = Field(
+        None,
+        description="direction towards the sun in the world frame (x along the rows, z up), any length; "
+        "null = drawn per recording (field: 35-65 deg elevation, any azimuth)",
+    )
+
+    @field_validator("sun_direction", mode="before")
+    @classmethod
+    def _sun_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value  # YAML gives lists
+
+    @field_validator("sun_direction")
+    @classmethod
+    def _sun(cls, value: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if value is None:
+            return value
+        v = np.asarray(value, np.float64)
+        if not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9:
+            raise ValueError(f"colour.sun_direction {list(value)} is not a direction: give 3 finite numbers, not all 0")
+        if v[2] / np.linalg.norm(v) < 0.05:
+            raise ValueError(
+                f"colour.sun_direction {list(value)} puts the sun at or below the horizon (z must be > 0: it "
+                "points towards the sun, z up)"
+            )
+        return value
 
     @model_validator(mode="after")
     def _check_coverage(self) -> ColourNoise:

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from data_schema.geometry import compose, invert, project, transform_points
+from data_schema.geometry import compose, invert, make_pose, project, transform_points
 from stages.simulate.bagwriter import BagWriter, RosMessages, bag_path
 from stages.simulate.config import SimulateConfig
 from stages.simulate.motion import (
@@ -31,7 +31,7 @@ from stages.simulate.motion import (
     simulate_imu,
     simulate_wheel_odometry,
 )
-from stages.simulate.render import render, reproject_depth, shade
+from stages.simulate.render import Occluder, cast_shadow, render, reproject_depth, shade
 from stages.simulate.scene import Scene, build_scene
 from stages.simulate.sensors import (
     ColourState,
@@ -152,7 +152,9 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
         _add_topics(bag, config)
         _write_static(bag, messages, calibration.tf_published, t0)
         small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
-        light = _light_direction(config.preset, scene_rng)
+        light = _light_direction(config.preset, scene_rng)  # drawn even when given: the later draws stay the same
+        if config.colour.sun_direction is not None:
+            light = np.asarray(config.colour.sun_direction, np.float64) / np.linalg.norm(config.colour.sun_direction)
         colour_state = ColourState.initial(config.colour, sensor_rng)
         previous_t = 0.0
         for k, t in enumerate(stamps):  # t: the colour frame's true capture time on the robot's clock
@@ -160,12 +162,14 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             receive_ns = stamp_ns + LATENCY_NS["image"]
             for topic, rx, msg in _pop_until(small, receive_ns):
                 bag.write(topic, rx, msg)
-            T_world_camera = compose(gt.pose(np.array([t]))[0], tf["T_base_camera"])
+            T_world_base = gt.pose(np.array([t]))[0]
+            T_world_camera = compose(T_world_base, tf["T_base_camera"])
             frame = render(scene, T_world_camera, K, config.width, config.height, nthreads=job.render_threads)
             colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
             previous_t = t
             blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
-            rgb = colour_sensor(shade(frame, light, rng=sensor_rng), colour_state, config.colour, blur, sensor_rng)
+            radiance = _sunlit(scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job)
+            rgb = colour_sensor(radiance, colour_state, config.colour, blur, sensor_rng)
             depth_view, albedo_view = frame.depth, frame.albedo
             if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
                 T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
@@ -339,6 +343,42 @@ def _write_frame(
     bag.write(TOPICS["depth"], receive_ns + 2_000_000, m.image(depth_stamp, optical, depth_mm, "16UC1"))
     if label is not None:
         bag.write(TOPICS["labels"], receive_ns + 3_000_000, m.image(stamp_ns, optical, label, "mono8"))
+
+
+#: The robot's body in base_link (centre, half extents; metres): what shades the ground in view on a sunny day. The
+#: field robot's chassis spans the bed above the nadir camera (0.35 m ahead of base_link at 0.9 m), like BoniRob.
+ROBOT_BODY: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "field": ((-0.3, 0.0, 1.25), (0.45, 0.45, 0.1)),
+    "glasshouse": ((0.0, 0.0, 0.8), (0.5, 0.35, 0.3)),
+}
+#: Sky (ambient) and sun (direct) light at colour.cast_shadows 0 and 1; in between linearly. Real sunny SB20 soil in
+#: shadow is ~0.2x the lit soil's L* (Y ~0.05x): sky 0.065 against sun 1.08 on flat ground at ~45 deg elevation.
+AMBIENT = (0.35, 0.065)
+DIRECT = (0.65, 1.08)
+
+
+def _sunlit(
+    scene: Scene,
+    frame: Any,
+    K: NDArray[np.float64],
+    T_world_camera: NDArray[np.float64],
+    T_world_base: NDArray[np.float64],
+    light: NDArray[np.float64],
+    config: SimulateConfig,
+    rng: np.random.Generator,
+    job: RecordingJob,
+) -> NDArray[np.float32]:
+    """Shaded radiance; with colour.cast_shadows > 0, hard shadows of the plants and the robot body (which moves with
+    the robot, so its shadow lies still in the image over new ground each frame) under a stronger sun."""
+    strength = config.colour.cast_shadows
+    if strength <= 0:
+        return np.asarray(shade(frame, light, rng=rng), np.float32)
+    centre, half = ROBOT_BODY[config.preset]
+    body = Occluder(compose(T_world_base, make_pose(np.eye(3), centre)), half)
+    shadow = cast_shadow(scene, frame, K, T_world_camera, light, (body,), nthreads=job.render_threads)
+    ambient = AMBIENT[0] + strength * (AMBIENT[1] - AMBIENT[0])
+    direct = DIRECT[0] + strength * (DIRECT[1] - DIRECT[0])
+    return np.asarray(shade(frame, light, ambient, rng, diffuse=direct, shadow=shadow), np.float32)
 
 
 def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float64]:

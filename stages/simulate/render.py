@@ -220,6 +220,71 @@ def render(
     )
 
 
+@dataclass(frozen=True)
+class Occluder:
+    """A box that casts shadows but is not seen (the robot's body above the camera): ``T_world_box`` places its
+    centre and axes, ``half_extents`` its half sizes along them, in metres."""
+
+    T_world_box: np.ndarray
+    half_extents: tuple[float, float, float]
+
+
+def cast_shadow(
+    scene: Scene,
+    frame: RenderedFrame,
+    K: np.ndarray,
+    T_world_camera: np.ndarray,
+    towards_sun: np.ndarray,
+    occluders: tuple[Occluder, ...] = (),
+    nthreads: int = 0,
+) -> np.ndarray:
+    """[H, W] bool: the pixel's surface point cannot see the sun (a plant, the ground or an occluder is in the way).
+
+    One secondary Embree ray per hit pixel, from the point (lifted 2 mm towards the sun, so a surface does not
+    shadow itself) along ``towards_sun``; occluders are tested analytically (slab test). Pixels that hit nothing
+    are never shadowed.
+    """
+    import open3d as o3d
+
+    K, T = _check_camera(K, T_world_camera)
+    height, width = frame.depth.shape
+    sun = np.asarray(towards_sun, np.float64)
+    sun = (sun / np.linalg.norm(sun)).astype(np.float32)
+    depth = frame.depth.reshape(-1)
+    hit = depth > 0
+    directions, _ = _camera_directions(K.tobytes(), int(width), int(height))
+    points = _rotate(T[:3, :3], directions[hit] * depth[hit, None]) + T[:3, 3].astype(np.float32)
+    points += np.float32(0.002) * sun
+    rays = np.concatenate([points, np.broadcast_to(sun, points.shape)], axis=1).astype(np.float32)
+    blocked = np.isfinite(
+        scene.raycaster.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)), nthreads=nthreads)[
+            "t_hit"
+        ].numpy()
+    )
+    for box in occluders:
+        blocked |= _ray_hits_box(points, sun, box)
+    shadow = np.zeros(height * width, bool)
+    shadow[hit] = blocked
+    return shadow.reshape(height, width)
+
+
+def _ray_hits_box(points: np.ndarray, direction: np.ndarray, box: Occluder) -> np.ndarray:
+    """Slab test of rays ``points + s direction`` (s > 0) against an oriented box."""
+    R, t = box.T_world_box[:3, :3], box.T_world_box[:3, 3]
+    origin = (points.astype(np.float64) - t) @ R  # into the box frame
+    d = R.T @ direction.astype(np.float64)
+    half = np.asarray(box.half_extents, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(np.abs(d) > 1e-12, 1.0 / d, np.inf)
+        t1, t2 = (-half - origin) * inv, (half - origin) * inv
+    # an axis the ray runs parallel to: inside the slab (any s) or never
+    parallel = np.abs(d) <= 1e-12
+    inside = np.abs(origin) <= half
+    t_near = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(axis=1)
+    t_far = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2)).min(axis=1)
+    return np.asarray((t_far >= np.maximum(t_near, 0.0)) & (t_far > 0))
+
+
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise dot product of two [N, 3] arrays (faster than einsum for three columns)."""
     dot: np.ndarray = a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
@@ -248,6 +313,7 @@ def shade(
     specular: float = 0.6,
     shininess: float = 40.0,
     occlusion: float = 0.5,
+    shadow: np.ndarray | None = None,
 ) -> np.ndarray:
     """Linear radiance [H, W, 3] float32: Lambert plus sky light, Blinn-Phong glints, cheap occlusion.
 
@@ -256,7 +322,8 @@ def shade(
     darkens pixels that lie behind their neighbourhood (soil between leaves, the inside of the
     canopy), standing in for the shadows and inter-reflections a ray tracer would give, at the cost
     of two box blurs instead of a second ray cast. With ``rng``, the light direction and strength
-    wobble a little (haze, passing thin cloud); leave it None for a fixed light.
+    wobble a little (haze, passing thin cloud); leave it None for a fixed light. ``shadow`` ([H, W] bool, from
+    :func:`cast_shadow`) removes the direct light (diffuse and glints) where the sun is blocked.
     """
     import cv2
 
@@ -269,6 +336,8 @@ def shade(
         strength = float(np.exp(0.03 * rng.standard_normal()))
     l32 = light.astype(np.float32)[None]
     n_dot_l = np.maximum(cv2.transform(frame.normal, l32), 0.0)
+    if shadow is not None:
+        n_dot_l[shadow] = 0.0  # the glint below is zero wherever n.l is
     light_in = _occlusion(frame.depth, occlusion)
     light_in *= np.float32(ambient)
     light_in += np.float32(diffuse * strength) * n_dot_l

@@ -1,0 +1,67 @@
+"""Colour statistics of field frames, measured the way reference-notes.md states them for real sunny SB20 frames,
+so the simulator can be compared with the real data on the same scale.
+
+The stated method: CIE L* in 0-100; plant = excess green 2G - R - B > 20 (8-bit RGB); soil = every other pixel;
+shadow = soil pixels darker than 0.6 x the soil's median L* (cast shadows, the robot wheel); saturated = a pixel
+with a channel at 255. The real frames' figures (8 frames of one sunny session) are :data:`REAL_SB20`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+#: reference-notes.md, "Real SB20 frames": ranges over the 8 measured frames, or the one figure given (medians).
+REAL_SB20: dict[str, tuple[float, float]] = {
+    "plant_cover": (0.03, 0.08),
+    "shadow_share": (0.15, 0.18),
+    "soil_L_median": (55.0, 55.0),
+    "shadow_L_median": (10.0, 10.0),
+    "soil_R": (121.0, 121.0),
+    "soil_G": (118.0, 118.0),
+    "soil_B": (118.0, 118.0),
+    "saturated": (0.0, 0.0),
+}
+
+
+@dataclass(frozen=True)
+class FrameColour:
+    plant_cover: float  # share of the image
+    shadow_share: float  # share of the soil (non-plant) area
+    soil_L_median: float
+    shadow_L_median: float  # nan without shadow pixels
+    soil_R: float  # soil mean RGB
+    soil_G: float
+    soil_B: float
+    saturated: float  # share of the image
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def frame_colour(rgb: NDArray[np.uint8]) -> FrameColour:
+    """The statistics of one 8-bit RGB frame ``[H, W, 3]``."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"frame_colour wants an 8-bit RGB image [H, W, 3], got {rgb.dtype} {rgb.shape}")
+    r, g, b = (rgb[..., k].astype(np.int16) for k in range(3))
+    plant = 2 * g - r - b > 20
+    soil = ~plant
+    lightness = cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)[..., 0]
+    soil_l = lightness[soil]
+    median = float(np.median(soil_l)) if soil_l.size else float("nan")
+    shadow = soil & (lightness < 0.6 * median)
+    soil_rgb = rgb[soil].astype(np.float64)
+    mean = soil_rgb.mean(axis=0) if soil_rgb.size else np.full(3, np.nan)
+    return FrameColour(
+        plant_cover=float(plant.mean()),
+        shadow_share=float(shadow.sum() / max(1, soil.sum())),
+        soil_L_median=median,
+        shadow_L_median=float(np.median(lightness[shadow])) if shadow.any() else float("nan"),
+        soil_R=float(mean[0]),
+        soil_G=float(mean[1]),
+        soil_B=float(mean[2]),
+        saturated=float((rgb == 255).any(axis=2).mean()),
+    )

@@ -184,6 +184,23 @@ stages:
       metrics:
         - metrics/evaluate/${item}.json:
             cache: false
+  robustness:
+    # The ST models of the matrix with Δ swapped at test time (croptrail robustness): every pose source of the
+    # registration store and the identity / shuffled controls, against the T and UNet models (issue 26).
+    foreach: [field, glasshouse]
+    do:
+      cmd: croptrail robustness --preset ${item}
+      deps:
+        - data/${item}/raw.zarr
+        - data/${item}/sequences.zarr
+        - data/${item}/registration.zarr
+        - checkpoints/${item}
+      params:
+        - robustness
+        - train.seeds
+      outs:
+        - reports/robustness/${item}:
+            cache: false
   predict:
     # The best ST model of the default matrix (params predict.experiment/seed: ST-Atte, random spacing, refined Δ,
     # seed 0) streamed over the eval

@@ -151,6 +151,17 @@ evaluate:
   threads: 1                      # see train.threads
   panels: 3                       # eval samples in the qualitative figure (Fig. 5 style)
 
+robustness:
+  # `croptrail robustness` (stages/robustness): the ST models of the matrix scored with Δ swapped at test time: Δ from
+  # every pose source the registration store holds (refined, wheel, kiss_icp, gt, ...) and two controls (identity:
+  # no motion; shuffled: another sample's Δ, the same statistics with the wrong geometry), beside the T and UNet
+  # models as flat lines; x = registration error against the ground truth's Δ where the store has one. Seeds:
+  # train.seeds. -> reports/robustness/<preset>/registration.{md,json,png}
+  experiments: [st-atte-random-refined, st-gru-random-refined]
+  baselines: [t-atte-random, t-gru-random, unet-random]
+  controls: [identity, shuffled]
+  bootstrap: 1000                 # resamples of the two-level (seeds x eval recordings) intervals
+
 predict:
   # `croptrail predict`: a trained model over recordings frame by frame, its state carried (one frame in, one label
   # map out) -> predictions.zarr [+ --mcap overlay for Foxglove, --video]. --model, --raw [--poses] or --bag, and

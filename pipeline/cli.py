@@ -21,6 +21,7 @@ from pipeline.cli_info import info
 from pipeline.cli_predict import predict
 from pipeline.cli_refine import refine
 from pipeline.cli_register import register
+from pipeline.cli_robustness import robustness
 from pipeline.cli_sequences import sequences
 from pipeline.cli_simulate import simulate
 from pipeline.cli_study import study
@@ -36,6 +37,7 @@ COMMANDS: tuple[Callable[..., Any], ...] = (
     refine,
     train,
     evaluate,
+    robustness,
     predict,
     study,
     copy,

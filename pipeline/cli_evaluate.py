@@ -9,7 +9,7 @@ import typer
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import ParamsError, read_params, stage_config, store_preset
+from pipeline.params import matrix_seeds, stage_config, store_preset
 from pipeline.summary import Summary
 
 
@@ -19,16 +19,7 @@ def _names(value: str | None) -> list[str] | None:
 
 def _seeds(value: str | None, params: Path | None) -> list[int] | None:
     """``--seeds 0,1,2``; not given: params evaluate.seeds, else params train.seeds (the DVC matrix's)."""
-    if value is not None:
-        try:
-            return [int(v) for v in value.split(",") if v.strip()]
-        except ValueError:
-            raise ParamsError(f"--seeds {value!r}: give comma-separated integers, e.g. 0,1,2.") from None
-    values, _ = read_params(params)
-    if "seeds" in (values.get("evaluate") or {}):
-        return None
-    seeds = (values.get("train") or {}).get("seeds")
-    return list(seeds) if isinstance(seeds, list) else None
+    return matrix_seeds("evaluate", value, params)
 
 
 @friendly_errors

@@ -30,6 +30,7 @@ SECTIONS: dict[str, str] = {
     "train": "stages.train.config:TrainConfig",
     "evaluate": "stages.evaluate.config:EvaluateConfig",
     "predict": "stages.predict.config:PredictConfig",
+    "robustness": "stages.robustness.config:RobustnessConfig",
     "study": "stages.study.config:StudyConfig",
 }
 
@@ -142,6 +143,7 @@ STORE_KEYS: dict[str, tuple[str, ...]] = {
     "train": ("raw", "sequences", "registration"),
     "evaluate": ("raw", "sequences", "registration"),
     "predict": ("raw", "poses", "sequences", "registration", "out"),  # its MCAP, video and report are local
+    "robustness": ("raw", "sequences", "registration"),
 }
 
 
@@ -260,6 +262,21 @@ def _as_typed(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value)
     return str(value)
+
+
+def matrix_seeds(section: str, value: str | None, params_path: Path | None) -> list[int] | None:
+    """``--seeds 0,1,2``; not given: params ``<section>.seeds``, else params train.seeds (the DVC matrix's), else
+    None (the section's default)."""
+    if value is not None:
+        try:
+            return [int(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            raise ParamsError(f"--seeds {value!r}: give comma-separated integers, e.g. 0,1,2.") from None
+    values, _ = read_params(params_path)
+    if "seeds" in (values.get(section) or {}):
+        return None
+    seeds = (values.get("train") or {}).get("seeds")
+    return list(seeds) if isinstance(seeds, list) else None
 
 
 def store_preset(

@@ -32,6 +32,7 @@ TINY = {
     },
     "evaluate": {"experiments": ["unet-random", "st-gru-random-refined"], "panels": 1, "bootstrap": 50},
     "predict": {"experiment": "st-gru-random-refined", "bootstrap": 100},
+    "robustness": {"experiments": ["st-gru-random-refined"], "baselines": ["unet-random"], "bootstrap": 100},
 }
 
 
@@ -82,6 +83,7 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
         "train@field-unet-random-0",
         "train@glasshouse-st-gru-random-refined-1",
         "evaluate@field",
+        "robustness@glasshouse",
         "predict@glasshouse",
     ):
         assert f"Running stage '{stage}'" in first.stdout, stage
@@ -91,6 +93,9 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     metrics = json.loads((repo / "metrics/evaluate/field.json").read_text())
     assert metrics["table1"]["st-gru"]["seeds"] == 2 and "delta_bl" in metrics["table1"]["st-gru"]
     assert (repo / "reports/evaluate/field/per_image.npz").exists()
+    robust = json.loads((repo / "reports/robustness/field/registration.json").read_text())
+    assert {v["delta"] for v in robust["variants"]} >= {"refined", "wheel", "identity", "shuffled"}
+    assert robust["seeds"] == [0, 1] and robust["undecidable"]  # 2 seeds of train.seeds: nothing decided
     modes = json.loads((repo / "reports/predict/field/modes/modes.json").read_text())
     assert modes["split"] == "eval" and modes["sequence_length"] == 5 and modes["images"] > 0
     for overlay in ("overlay.mcap", "overlay.mp4"):

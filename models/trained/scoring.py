@@ -132,6 +132,36 @@ class Evaluation:
     size: tuple[int, int] | None = None
     budget: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def of_trained(
+        cls,
+        name: str,
+        meta: Mapping[str, Any],
+        test_spacing: str,
+        sample_matrices: np.ndarray,
+        images: list[tuple[str, int]],
+        seed: int,
+        odometry: str | None = None,
+    ) -> Evaluation:
+        """The evaluation of the trained folder whose model.json is ``meta`` (model, classes, weights, budget)."""
+        return cls(
+            name=name,
+            model=str(meta["model"]),
+            train_spacing=str(meta["spacing"]),
+            test_spacing=test_spacing,
+            odometry=odometry,
+            classes=list(meta["classes"]),
+            weights=[float(w) for w in meta["class_weights"]],
+            sample_matrices=sample_matrices,
+            images=images,
+            seed=seed,
+            best_epoch=int(meta["best"]["epoch"]),
+            steps=int(meta.get("steps", -1)),
+            width=float(meta.get("width", float("nan"))),
+            size=(int(meta["size"][0]), int(meta["size"][1])) if meta.get("size") else None,
+            budget=dict(meta.get("budget") or {}),
+        )
+
     @property
     def key(self) -> str:
         return f"{self.name}/seed{self.seed}@{self.test_spacing}"

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from data_schema.atomic import atomic_directory, atomic_write_text
 from data_schema.dataset import SequenceSource
-from data_schema.provenance import raw_fingerprint, require_same_extract_run, sequences_fingerprint
+from data_schema.provenance import require_same_extract_run
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore
 from data_schema.sequences import SequencesStore
@@ -36,7 +36,6 @@ from models.trained import (
     MODEL_JSON,
     CachedDataset,
     check_classes,
-    forward,
     is_registered,
     is_still,
     load_trained,
@@ -45,6 +44,8 @@ from models.trained import (
     rgb_resize_of,
     seed_folder,
 )
+from models.trained.inference import batches, predictions
+from models.trained.provenance import trained_elsewhere
 from models.trained.scoring import METRIC, Evaluation, ScoringError, SeedBlockBootstrap, Unit
 from stages.evaluate import claims
 from stages.evaluate.config import EvaluateConfig
@@ -289,19 +290,7 @@ def _check_folder(folder: _Folder, config: EvaluateConfig, raw: RawStore) -> Non
 
 def _check_stores(folders: list[_Folder], raw: RawStore, sequences: SequencesStore) -> None:
     """Every model was trained on these very stores: its eval recordings were then held out of its training."""
-    fingerprint = sequences_fingerprint(sequences.store)
-    extract_run = raw_fingerprint(raw.store)
-    bad = []
-    for f in folders:
-        provenance = f.meta.get("provenance") or {}
-        seq = provenance.get("sequences_fingerprint")
-        run_of = ((provenance.get("inputs") or {}).get("raw") or {}).get("extract_run")
-        if seq is None:
-            bad.append(f"{f.path} (its model.json records no training stores)")
-        elif seq != fingerprint:
-            bad.append(f"{f.path} (sequences fingerprint {seq}, here {fingerprint})")
-        elif run_of is not None and run_of != extract_run:
-            bad.append(f"{f.path} (raw extract run {run_of}, here {extract_run})")
+    bad = [why for f in folders if (why := trained_elsewhere(f.path, f.meta, raw, sequences)) is not None]
     if bad:
         raise EvaluateError(
             f"refusing to evaluate {len(bad)} model(s) trained on other stores than {sequences.path} and {raw.path}: "
@@ -415,34 +404,29 @@ def _evaluate(
     progress: Progress,
 ) -> tuple[Evaluation, list[np.ndarray]]:
     network, meta = load_trained(folder.path, device)
-    classes, weights = list(meta["classes"]), [float(w) for w in meta["class_weights"]]
-    k = len(classes)
+    k = len(meta["classes"])
     matrices: list[np.ndarray] = []
     kept: dict[int, np.ndarray] = {}
-    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers)
-    task = progress.task(f"evaluate {folder.name} seed {folder.seed} on {spacing}", total=len(loader))
+    task = progress.task(
+        f"evaluate {folder.name} seed {folder.seed} on {spacing}", total=batches(dataset, config.batch_size)
+    )
     position = 0
     try:
-        with torch.inference_mode():
-            for batch in loader:
-                frames = batch["frames"].to(device)
-                shift = batch["shift"].to(device) if "shift" in batch else None
-                depth = batch["target_depth"].to(device) if "target_depth" in batch else None
-                preds = forward(network, meta["model"], frames, shift, depth).argmax(1).cpu()
-                labels = batch["label"]
-                for b in range(len(labels)):
-                    matrices.append(confusion_matrix(preds[b], labels[b], k).numpy())
-                    if position in keep:
-                        kept[position] = preds[b].numpy().astype(np.uint8)
-                        if position not in panel_inputs:
-                            rgb = batch["frames"][b, -1].permute(1, 2, 0).numpy()
-                            panel_inputs[position] = (
-                                rgb,
-                                labels[b].numpy(),
-                                f"{batch['recording'][b]} #{int(batch['sample'][b])}",
-                            )
-                    position += 1
-                task.advance()
+        for preds, batch in predictions(network, meta["model"], dataset, config.batch_size, device, config.num_workers):
+            labels = batch["label"]
+            for b in range(len(labels)):
+                matrices.append(confusion_matrix(preds[b], labels[b], k).numpy())
+                if position in keep:
+                    kept[position] = preds[b].numpy().astype(np.uint8)
+                    if position not in panel_inputs:
+                        rgb = batch["frames"][b, -1].permute(1, 2, 0).numpy()
+                        panel_inputs[position] = (
+                            rgb,
+                            labels[b].numpy(),
+                            f"{batch['recording'][b]} #{int(batch['sample'][b])}",
+                        )
+                position += 1
+            task.advance()
     finally:
         task.close()
     if position != len(targets):
@@ -450,23 +434,9 @@ def _evaluate(
             f"{folder.path} on {spacing}: {position} predictions for {len(targets)} samples; the "
             "sequences store changed during the evaluation. Re-run it."
         )
-    ev = Evaluation(
-        name=folder.name,
-        model=folder.model,
-        train_spacing=str(meta["spacing"]),
-        test_spacing=spacing,
-        odometry=meta["odometry"] if is_registered(folder.model) else None,
-        classes=classes,
-        weights=weights,
-        sample_matrices=np.stack(matrices).astype(np.int64) if matrices else np.zeros((0, k, k), np.int64),
-        images=list(targets),
-        seed=folder.seed,
-        best_epoch=int(meta["best"]["epoch"]),
-        steps=int(meta.get("steps", -1)),
-        width=float(meta.get("width", float("nan"))),
-        size=(int(meta["size"][0]), int(meta["size"][1])) if meta.get("size") else None,
-        budget=dict(meta.get("budget") or {}),
-    )
+    matrix_stack = np.stack(matrices).astype(np.int64) if matrices else np.zeros((0, k, k), np.int64)
+    odometry = meta["odometry"] if is_registered(folder.model) else None
+    ev = Evaluation.of_trained(folder.name, meta, spacing, matrix_stack, list(targets), folder.seed, odometry)
     return ev, [kept[p] for p in keep]
 
 

@@ -1,0 +1,93 @@
+"""Parameters of ``croptrail robustness``: which trained ST models are tested with which registration.
+
+Each ST experiment (trained on ``spacing`` with its own odometry) is scored on the eval split with Δ from every
+pose source of the registration store (``sources``; the one it was trained with among them) and with the controls
+(``controls``: identity, shuffled); the ``baselines`` (T and still-image models) are scored as they are. Every
+score and difference carries the two-level interval over seeds and eval recordings of the claims (the shared
+scoring core, ``models.trained.scoring``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from models.trained import check_seeds
+from models.trained.controls import CONTROLS, Control
+from stages.runtime import input_stores
+
+
+class RobustnessConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    preset: Literal["field", "glasshouse"] = "field"
+    experiments: list[str] = Field(
+        default_factory=lambda: ["st-atte-random-refined", "st-gru-random-refined"],
+        description="ST experiments tested with the registration swapped",
+    )
+    baselines: list[str] = Field(
+        default_factory=lambda: ["t-atte-random", "t-gru-random", "unet-random"],
+        description="models scored as trained, the flat lines: T models (no Δ) and the still-image baseline",
+    )
+    seeds: list[int] = Field(default_factory=lambda: [0], description="seeds of every experiment (train.seeds)")
+    sources: list[str] | None = Field(
+        None, description="pose sources of the test-time Δ (default: every one the registration store holds)"
+    )
+    controls: list[Control] = Field(default_factory=lambda: list(CONTROLS), description="identity and/or shuffled Δ")
+    shuffle_seed: int = Field(0, ge=0, description="seed of the derangement that gives each sample another's Δ")
+    spacing: str = "random"
+    split: str = "eval"
+    raw: str | None = Field(None, description="input raw.zarr (default data/<preset>/raw.zarr)")
+    sequences: str | None = Field(None, description="input sequences.zarr (default data/<preset>/sequences.zarr)")
+    registration: str | None = Field(
+        None, description="input registration.zarr (default data/<preset>/registration.zarr without --raw, --sequences)"
+    )
+    checkpoints: str | None = Field(None, description="folder of the trained folders (default checkpoints/<preset>)")
+    out: str | None = Field(None, description="report folder (default reports/robustness/<preset>)")
+    bootstrap: int = Field(1000, ge=100)
+    bootstrap_seed: int = 0
+    confidence: float = Field(0.95, gt=0, lt=1)
+    block_frames: int | None = Field(None, ge=1, description="eval resampling unit (default: whole recordings)")
+    batch_size: int = Field(8, ge=1, le=256)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: int | None = Field(1, ge=1, description="torch CPU threads (null: torch's choice)")
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, value: list[int]) -> list[int]:
+        return check_seeds(value, "robustness.seeds")
+
+    @field_validator("experiments")
+    @classmethod
+    def _experiments(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("robustness.experiments must name at least one ST experiment")
+        bad = [name for name in value if not name.startswith("st-")]
+        if bad:
+            raise ValueError(f"robustness.experiments {bad} are not ST experiments (st-gru-..., st-atte-...)")
+        return value
+
+    @property
+    def raw_path(self) -> str:
+        return input_stores(self.preset, raw=self.raw, sequences=self.sequences).raw
+
+    @property
+    def sequences_path(self) -> str:
+        return input_stores(self.preset, raw=self.raw, sequences=self.sequences).sequences
+
+    @property
+    def registration_path(self) -> str | None:
+        """As train's rule: the preset's only when neither raw nor sequences is given (else --registration)."""
+        return input_stores(
+            self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration
+        ).registration
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return Path(self.checkpoints or f"checkpoints/{self.preset}")
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out or f"reports/robustness/{self.preset}")

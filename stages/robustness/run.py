@@ -1,0 +1,264 @@
+"""The registration test: each trained ST model scored with Δ swapped at test time, beside the T and UNet models.
+
+For every ST experiment and seed the eval split is scored with Δ from each pose source of the registration store
+and with the controls (identity, shuffled); the baselines are scored once. Registration error is the mean
+end-point distance of a source's Δ from the ground truth's (pixels at the network input), where the store holds
+ground truth. Every cell and difference gets the two-level (seeds x eval recordings) interval of the scoring core.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from data_schema.dataset import SequenceSource
+from data_schema.errors import StoreError
+from data_schema.provenance import require_same_extract_run
+from data_schema.raw import RawStore
+from data_schema.registration import RegistrationStore, check_matches
+from data_schema.sequences import SequencesStore
+from data_schema.store import read
+from models.trained import (
+    MODEL_JSON,
+    check_classes,
+    is_registered,
+    load_trained,
+    network_dataset,
+    read_meta,
+    rgb_resize_of,
+    seed_folder,
+)
+from models.trained.controls import RegistrationControl, shift_error
+from models.trained.inference import sample_confusions
+from models.trained.provenance import trained_elsewhere
+from models.trained.scoring import METRIC, Estimate, Evaluation, SeedBlockBootstrap, Unit
+from stages.robustness.config import RobustnessConfig
+from stages.robustness.errors import RobustnessError
+from stages.robustness.report import write_report
+from stages.runtime import StageContext, check_store_preset
+
+#: Ground-truth poses: the reference of the registration error (a real store has none; the error is then unknown).
+REFERENCE = "gt"
+
+
+@dataclass
+class Variant:
+    """One test-time Δ of one ST experiment: a pose source, or a control of the Δ it was trained with."""
+
+    experiment: str
+    delta: str  # the pose source, or "identity" / "shuffled"
+    trained_with: str
+    unit: Unit
+    error_px: float  # mean end-point distance from the ground truth's Δ (nan: no ground truth)
+    lost_share: float  # share of ground-truth-valid pixels this Δ leaves invalid
+    estimate: Estimate | None = None
+    versus_trained: Estimate | None = None  # this Δ - the Δ it was trained with
+    versus_temporal: Estimate | None = None  # ST with this Δ - the T model of its family
+
+
+@dataclass
+class RobustnessSummary:
+    out: str
+    metric: str
+    variants: list[Variant]
+    baselines: dict[str, tuple[Unit, Estimate]]
+    undecidable: str
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def run(config: RobustnessConfig, ctx: StageContext | None = None) -> RobustnessSummary:
+    ctx = ctx or StageContext.inline()
+    started = time.perf_counter()
+    notes: list[str] = []
+    metric = METRIC[config.preset]
+    device = torch.device(
+        "cuda" if config.device == "cuda" or (config.device == "auto" and ctx.device == "cuda") else "cpu"
+    )
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.registration_path is None:
+        raise RobustnessError(
+            f"{config.raw_path} / {config.sequences_path} were named without their registration: pass --registration "
+            "(the output of `croptrail register` for these stores). Nothing was written."
+        )
+    raw = RawStore.open(config.raw_path)
+    check_store_preset(config.preset, raw, "the registration test")
+    sequences = SequencesStore.open(config.sequences_path)
+    registration = RegistrationStore.open(config.registration_path)
+    require_same_extract_run(raw.store, sequences.store, registration.store)
+    if config.split not in sequences.splits:
+        raise RobustnessError(f"{sequences.path} has no split {config.split!r}; it has {', '.join(sequences.splits)}.")
+    sources = _sources(config, registration, sequences)
+    folders = _folders(config, raw, sequences)
+    targets = _targets(sequences, config.spacing, config.split)
+
+    evaluations: dict[str, list[Evaluation]] = {}
+    errors: dict[str, tuple[float, float]] = {}
+    variants_of: list[tuple[str, str, str]] = []  # (experiment, delta, trained_with)
+    task = ctx.progress.task("registration test", total=len(folders))
+    try:
+        for (name, seed), (path, meta) in folders.items():
+            network, meta = load_trained(path, device)
+            if is_registered(str(meta["model"])):
+                trained_with = str(meta["odometry"])
+                for delta in [*sources, *config.controls]:
+                    source = trained_with if delta in config.controls else delta
+                    dataset = _dataset(config, meta, source)
+                    if delta in config.controls:
+                        dataset = RegistrationControl(dataset, delta, config.shuffle_seed)
+                    key = f"{name}|Δ={delta}"
+                    evaluations.setdefault(key, []).append(
+                        _score(network, meta, dataset, targets, key, seed, config, device)
+                    )
+                    if seed == config.seeds[0]:
+                        variants_of.append((name, delta, trained_with))
+                        if key not in errors:
+                            errors[key] = _error(config, meta, dataset, sources)
+            else:
+                dataset = _dataset(config, meta, None)
+                evaluations.setdefault(name, []).append(
+                    _score(network, meta, dataset, targets, name, seed, config, device)
+                )
+            task.advance()
+    finally:
+        task.close()
+
+    images = sorted({im for evs in evaluations.values() for ev in evs for im in ev.images})
+    bootstrap = SeedBlockBootstrap(
+        images, config.bootstrap, config.bootstrap_seed, config.confidence, metric, config.block_frames
+    )
+    units = {key: Unit(evs) for key, evs in evaluations.items()}
+    baselines = {name: (units[name], bootstrap.estimate(units[name])) for name in config.baselines if name in units}
+    variants = []
+    for name, delta, trained_with in variants_of:
+        key = f"{name}|Δ={delta}"
+        unit = units[key]
+        variant = Variant(name, delta, trained_with, unit, *errors[key], estimate=bootstrap.estimate(unit))
+        if delta != trained_with:
+            variant.versus_trained = bootstrap.difference(unit, units[f"{name}|Δ={trained_with}"])
+        temporal = _temporal_of(name)
+        if temporal in units:
+            variant.versus_temporal = bootstrap.difference(unit, units[temporal])
+        if variant.lost_share == variant.lost_share and variant.lost_share > 0.99:
+            notes.append(f"{name} with Δ from {delta}: {100 * variant.lost_share:.0f} % of the pixels have no valid Δ")
+        variants.append(variant)
+    undecidable = bootstrap.undecidable_reason(len(config.seeds))
+    if undecidable:
+        notes.append(f"nothing can be decided from this test: {undecidable}. Nothing is marked")
+    summary = RobustnessSummary(str(config.out_dir), metric, variants, baselines, undecidable, 0.0, notes)
+    write_report(config, summary)
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _temporal_of(experiment: str) -> str:
+    """The T experiment of an ST one's family and spacing: st-atte-random-refined -> t-atte-random."""
+    parts = experiment.split("-")
+    return "-".join(["t", parts[1], parts[2]])
+
+
+def _sources(config: RobustnessConfig, registration: RegistrationStore, sequences: SequencesStore) -> list[str]:
+    held = sorted({g.split("/")[0] for g in registration.names if g.endswith(f"/{config.spacing}")})
+    wanted = config.sources if config.sources is not None else held
+    missing = [s for s in wanted if s not in held]
+    if missing:
+        raise RobustnessError(
+            f"{registration.path} holds no {config.spacing} registration for pose source(s) {', '.join(missing)} "
+            f"(it has {', '.join(held) or 'none'}): choose among those (robustness.sources), or re-run `croptrail "
+            "register` with them. Nothing was written."
+        )
+    for source in wanted:
+        try:
+            check_matches(registration, sequences, source, config.spacing)
+        except StoreError as exc:
+            raise RobustnessError(f"{exc} Nothing was written.") from None
+    return list(wanted)
+
+
+def _folders(
+    config: RobustnessConfig, raw: RawStore, sequences: SequencesStore
+) -> dict[tuple[str, int], tuple[Path, dict[str, Any]]]:
+    root = config.checkpoints_dir
+    wanted = [(n, s) for n in [*config.experiments, *config.baselines] for s in config.seeds]
+    missing = [root / n / seed_folder(s) for n, s in wanted if not (root / n / seed_folder(s) / MODEL_JSON).is_file()]
+    if missing:
+        raise RobustnessError(
+            f"no trained folder at {', '.join(str(p) for p in missing[:6])}{' ...' if len(missing) > 6 else ''} "
+            f"({len(missing)} of {len(wanted)}): the test reads <checkpoints>/<experiment>/seed<k>/ for every "
+            "experiment, baseline and seed. Train them (`dvc repro`, or `croptrail train --experiment NAME --seed K "
+            "--out <checkpoints>/NAME/seedK`), or drop them from robustness.experiments / baselines / seeds. "
+            "Nothing was written."
+        )
+    folders = {}
+    bad = []
+    for name, seed in wanted:
+        path = root / name / seed_folder(seed)
+        meta = read_meta(path)
+        if meta["preset"] != config.preset:
+            bad.append(f"{path} (trained for the {meta['preset']!r} preset, this test is {config.preset!r})")
+        elif str(meta["spacing"]) != config.spacing:
+            bad.append(f"{path} (trained on {meta['spacing']} spacing, this test is on {config.spacing})")
+        elif (why := trained_elsewhere(path, meta, raw, sequences)) is not None:
+            bad.append(why)
+        check_classes(path, meta, [r.attrs.class_names for r in raw.recordings()], raw.path)
+        folders[(name, seed)] = (path, meta)
+    if bad:
+        raise RobustnessError(
+            f"refusing to test {len(bad)} model(s) on {sequences.path} and {raw.path}: "
+            + "; ".join(bad[:6])
+            + ". A model is tested only on the stores it was trained on (its eval recordings were held out of its "
+            "training), for its own preset and spacing. Re-train it on these stores, or point --checkpoints at the "
+            "folders trained on them. Nothing was written."
+        )
+    return folders
+
+
+def _targets(sequences: SequencesStore, spacing: str, split: str) -> list[tuple[str, int]]:
+    group = sequences.spacing(spacing)
+    index = np.flatnonzero(read(group.split) == sequences.split_index(split))
+    names, frames, recs = sequences.recordings, read(group.frames), read(group.recording)
+    return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
+
+
+def _dataset(config: RobustnessConfig, meta: dict[str, Any], source: str | None) -> Dataset[dict[str, Any]]:
+    registration = config.registration_path if source is not None else None
+    sample_source = SequenceSource(
+        config.raw_path, config.sequences_path, registration, config.spacing, config.split, source or "refined"
+    )
+    return network_dataset(sample_source, str(meta["model"]), [int(v) for v in meta["size"]], rgb_resize_of(meta))
+
+
+def _score(
+    network: torch.nn.Module,
+    meta: dict[str, Any],
+    dataset: Dataset[dict[str, Any]],
+    targets: list[tuple[str, int]],
+    name: str,
+    seed: int,
+    config: RobustnessConfig,
+    device: torch.device,
+) -> Evaluation:
+    classes = list(meta["classes"])
+    matrices = sample_confusions(network, str(meta["model"]), dataset, len(classes), config.batch_size, device)
+    if len(matrices) != len(targets):
+        raise RobustnessError(f"{name} seed {seed}: {len(matrices)} predictions for {len(targets)} samples.")
+    return Evaluation.of_trained(name, meta, config.spacing, matrices, list(targets), seed, meta.get("odometry"))
+
+
+def _error(
+    config: RobustnessConfig, meta: dict[str, Any], dataset: Dataset[dict[str, Any]], sources: list[str]
+) -> tuple[float, float]:
+    """Registration error of the Δ ``dataset`` feeds, against the ground truth's, at the network input."""
+    if REFERENCE not in sources:
+        return float("nan"), float("nan")
+    reference = _dataset(config, meta, REFERENCE)
+    n = len(dataset)  # type: ignore[arg-type]  # map-style
+    shifts = [dataset[i]["shift"] for i in range(n)]
+    return shift_error(shifts, [reference[i]["shift"] for i in range(n)])

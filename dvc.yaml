@@ -192,6 +192,7 @@ stages:
       cmd: croptrail robustness --preset ${item}
       deps:
         - data/${item}/raw.zarr
+        - data/${item}/poses.zarr
         - data/${item}/sequences.zarr
         - data/${item}/registration.zarr
         - checkpoints/${item}

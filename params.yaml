@@ -151,6 +151,7 @@ robustness:
   experiments: [st-atte-random-refined, st-gru-random-refined]
   baselines: [t-atte-random, t-gru-random, unet-random]
   controls: [identity, shuffled]
+  pose_noise: [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # [m, deg] per frame pose, added to gt (else refined)
   bootstrap: 1000                 # resamples of the two-level (seeds x eval recordings) intervals
 
 predict:

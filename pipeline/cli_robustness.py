@@ -39,6 +39,9 @@ def robustness(
     raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr.")] = None,
     sequences: Annotated[str | None, typer.Option(metavar="PATH", help="Input sequences.zarr.")] = None,
     registration: Annotated[str | None, typer.Option(metavar="PATH", help="Input registration.zarr.")] = None,
+    poses: Annotated[
+        str | None, typer.Option(metavar="PATH", help="Input poses.zarr (the Δ from noise-injected poses).")
+    ] = None,
     checkpoints: Annotated[
         str | None, typer.Option(metavar="PATH", help="Folder of <experiment>/seed<k> trained folders.")
     ] = None,
@@ -58,6 +61,7 @@ def robustness(
         "raw": raw,
         "sequences": sequences,
         "registration": registration,
+        "poses": poses,
         "checkpoints": checkpoints,
         "out": out,
     }

@@ -6,6 +6,7 @@ params.yaml value drifts from its config default fails here with both values nam
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 from typing import Any
@@ -21,9 +22,8 @@ PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 
 
 def _same(documented: Any, default: Any) -> bool:
-    if isinstance(default, tuple):
-        default = list(default)
-    return bool(documented == default)
+    """Equal as params.yaml writes them (tuples are YAML lists)."""
+    return bool(json.loads(json.dumps(documented)) == json.loads(json.dumps(default)))
 
 
 def _drift(documented: dict[str, Any], defaults: dict[str, Any], prefix: str) -> list[str]:

@@ -36,6 +36,7 @@ def config(setup: dict[str, Path], **kwargs: object) -> RobustnessConfig:
         "raw": str(setup["raw"]),
         "sequences": str(setup["sequences"]),
         "registration": str(setup["registration"]),
+        "poses": str(setup["poses"]),
         "checkpoints": str(setup["checkpoints"]),
         "out": str(setup["base"] / "report"),
         "bootstrap": 100,
@@ -47,7 +48,10 @@ def config(setup: dict[str, Path], **kwargs: object) -> RobustnessConfig:
 def test_every_source_and_control_is_scored_with_its_registration_error(setup: dict[str, Path]) -> None:
     summary = robustness(config(setup))
     deltas = {v.delta: v for v in summary.variants}
-    assert set(deltas) == {"gt", "refined", "wheel", "identity", "shuffled"}
+    noise = [f"noise {c} cm {d} deg" for c, d in (("0.5", "0.25"), ("1", "0.5"), ("2", "1"), ("4", "2"))]
+    assert set(deltas) == {"gt", "refined", "wheel", "identity", "shuffled", *noise}
+    errors = [deltas[name].error_px for name in noise]
+    assert errors == sorted(errors) and errors[0] > 0  # more pose noise, farther from the ground truth's Δ
     assert deltas["refined"].trained_with == "refined" and deltas["refined"].versus_trained is None
     assert deltas["wheel"].versus_trained is not None and deltas["wheel"].versus_temporal is not None
     assert deltas["gt"].error_px == pytest.approx(0.0, abs=1e-6)  # refined = gt in these stores
@@ -57,7 +61,7 @@ def test_every_source_and_control_is_scored_with_its_registration_error(setup: d
     assert summary.undecidable  # one seed: nothing is decided, nothing marked
     out = Path(summary.out)
     report = json.loads((out / "registration.json").read_text())
-    assert report["undecidable"] and len(report["variants"]) == 5
+    assert report["undecidable"] and len(report["variants"]) == 9
     text = (out / "registration.md").read_text()
     assert "Nothing is marked" in text and "**" not in text.split("Nothing is marked")[1]
     assert (out / "registration.png").stat().st_size > 10_000

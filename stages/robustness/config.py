@@ -9,8 +9,9 @@ scoring core, ``models.trained.scoring``).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -37,6 +38,15 @@ class RobustnessConfig(BaseModel):
     )
     controls: list[Control] = Field(default_factory=lambda: list(CONTROLS), description="identity and/or shuffled Δ")
     shuffle_seed: int = Field(0, ge=0, description="seed of the derangement that gives each sample another's Δ")
+    pose_noise: list[tuple[float, float]] = Field(
+        default_factory=lambda: [(0.005, 0.25), (0.01, 0.5), (0.02, 1.0), (0.04, 2.0)],
+        description="noise levels [translation sigma m, yaw sigma deg] per frame pose, each a test-time Δ computed "
+        "from noise_source's poses plus that noise ([] = none); spans the wheel and refine errors of "
+        "benchmarks/bench_refine*.py",
+    )
+    noise_source: str = Field("gt", description="the poses the noise is added to (refined where there is no gt)")
+    noise_seed: int = Field(0, ge=0, description="seed of the pose noise (the same draws for every model)")
+    poses: str | None = Field(None, description="input poses.zarr, for pose_noise (default data/<preset>/poses.zarr)")
     spacing: str = "random"
     split: str = "eval"
     raw: str | None = Field(None, description="input raw.zarr (default data/<preset>/raw.zarr)")
@@ -58,6 +68,22 @@ class RobustnessConfig(BaseModel):
     @classmethod
     def _seeds(cls, value: list[int]) -> list[int]:
         return check_seeds(value, "robustness.seeds")
+
+    @field_validator("pose_noise", mode="before")
+    @classmethod
+    def _noise_pairs(cls, value: Any) -> Any:
+        return [tuple(v) if isinstance(v, list) else v for v in value] if isinstance(value, list) else value
+
+    @field_validator("pose_noise")
+    @classmethod
+    def _noise(cls, value: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for sigma_t, sigma_yaw in value:
+            if not (math.isfinite(sigma_t) and math.isfinite(sigma_yaw)) or sigma_t < 0 or sigma_yaw < 0:
+                raise ValueError(
+                    f"pose_noise [{sigma_t}, {sigma_yaw}]: give [translation sigma in m, yaw sigma in deg], both "
+                    "finite and >= 0"
+                )
+        return value
 
     @field_validator("experiments")
     @classmethod
@@ -83,6 +109,13 @@ class RobustnessConfig(BaseModel):
         return input_stores(
             self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration
         ).registration
+
+    @property
+    def poses_path(self) -> str | None:
+        """--poses, else the preset's when neither raw nor sequences is given (a layout of one's own names it)."""
+        if self.poses is not None:
+            return self.poses
+        return None if self.raw or self.sequences else f"data/{self.preset}/poses.zarr"
 
     @property
     def checkpoints_dir(self) -> Path:

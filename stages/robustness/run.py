@@ -19,6 +19,7 @@ from torch.utils.data import Dataset
 
 from data_schema.dataset import SequenceSource
 from data_schema.errors import StoreError
+from data_schema.poses import PosesStore
 from data_schema.provenance import require_same_extract_run
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore, check_matches
@@ -40,6 +41,7 @@ from models.trained.provenance import trained_elsewhere
 from models.trained.scoring import METRIC, Estimate, Evaluation, SeedBlockBootstrap, Unit
 from stages.robustness.config import RobustnessConfig
 from stages.robustness.errors import RobustnessError
+from stages.robustness.noise import NoisyPoseRegistration
 from stages.robustness.report import write_report
 from stages.runtime import StageContext, check_store_preset
 
@@ -99,6 +101,7 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
     folders = _folders(config, raw, sequences)
     targets = _targets(sequences, config.spacing, config.split)
 
+    noise_base = _noise_base(config, notes)
     evaluations: dict[str, list[Evaluation]] = {}
     errors: dict[str, tuple[float, float]] = {}
     variants_of: list[tuple[str, str, str]] = []  # (experiment, delta, trained_with)
@@ -108,19 +111,24 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
             network, meta = load_trained(path, device)
             if is_registered(str(meta["model"])):
                 trained_with = str(meta["odometry"])
-                for delta in [*sources, *config.controls]:
-                    source = trained_with if delta in config.controls else delta
-                    dataset = _dataset(config, meta, source)
-                    if delta in config.controls:
-                        dataset = RegistrationControl(dataset, delta, config.shuffle_seed)
+                deltas = [*sources, *config.controls, *(_noise_name(n) for n in config.pose_noise if noise_base)]
+                for delta in deltas:
+                    dataset = _delta_dataset(config, meta, delta, trained_with, noise_base)
                     key = f"{name}|Δ={delta}"
+                    if key not in errors:
+                        errors[key] = _error(config, meta, dataset, sources)
+                        if errors[key][1] > 0.999:  # every pixel without Δ: reported, not scored as 0
+                            notes.append(
+                                f"{name} with Δ from {delta}: {100 * errors[key][1]:.1f} % of the pixels have no valid "
+                                "Δ; not scored"
+                            )
+                    if errors[key][1] > 0.999:
+                        continue
                     evaluations.setdefault(key, []).append(
                         _score(network, meta, dataset, targets, key, seed, config, device)
                     )
                     if seed == config.seeds[0]:
                         variants_of.append((name, delta, trained_with))
-                        if key not in errors:
-                            errors[key] = _error(config, meta, dataset, sources)
             else:
                 dataset = _dataset(config, meta, None)
                 evaluations.setdefault(name, []).append(
@@ -146,8 +154,6 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
         temporal = _temporal_of(name)
         if temporal in units:
             variant.versus_temporal = bootstrap.difference(unit, units[temporal])
-        if variant.lost_share == variant.lost_share and variant.lost_share > 0.99:
-            notes.append(f"{name} with Δ from {delta}: {100 * variant.lost_share:.0f} % of the pixels have no valid Δ")
         variants.append(variant)
     undecidable = bootstrap.undecidable_reason(len(config.seeds))
     if undecidable:
@@ -156,6 +162,54 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
     write_report(config, summary)
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _noise_name(level: tuple[float, float]) -> str:
+    return f"noise {100 * level[0]:g} cm {level[1]:g} deg"
+
+
+def _noise_base(config: RobustnessConfig, notes: list[str]) -> str | None:
+    """The pose source the noise is added to, or None (no noise levels, or no poses store to read)."""
+    if not config.pose_noise:
+        return None
+    if config.poses_path is None:
+        notes.append("pose_noise skipped: the stores were given by path without --poses (poses.zarr)")
+        return None
+    first = SequencesStore.open(config.sequences_path).recordings[0]
+    try:
+        held = PosesStore.open(config.poses_path).recording(first).sources
+    except (StoreError, KeyError):
+        raise RobustnessError(
+            f"pose_noise needs the poses store of these recordings, and {config.poses_path} is not one (it lacks "
+            f"{first}): pass --poses (the output of `croptrail refine`), or set robustness.pose_noise to []. Nothing "
+            "was written."
+        ) from None
+    if config.noise_source in held:
+        return config.noise_source
+    if "refined" in held:
+        notes.append(f"{config.poses_path} holds no {config.noise_source!r} poses: the noise is added to 'refined'")
+        return "refined"
+    raise RobustnessError(
+        f"{config.poses_path} holds neither {config.noise_source!r} nor 'refined' poses (it has {', '.join(held)}): "
+        "set robustness.noise_source to one of those. Nothing was written."
+    )
+
+
+def _delta_dataset(
+    config: RobustnessConfig, meta: dict[str, Any], delta: str, trained_with: str, noise_base: str | None
+) -> Dataset[dict[str, Any]]:
+    """The samples with the Δ ``delta`` names: a pose source's cached Δ, a control of the trained-with Δ, or Δ from
+    noise-injected poses."""
+    if delta in config.controls:
+        return RegistrationControl(_dataset(config, meta, trained_with), delta, config.shuffle_seed)
+    if delta.startswith("noise "):
+        level = next(n for n in config.pose_noise if _noise_name(n) == delta)
+        assert noise_base is not None and config.poses_path is not None
+        return NoisyPoseRegistration(
+            _dataset(config, meta, None), config.raw_path, config.sequences_path, config.poses_path, config.spacing,
+            noise_base, level[0], level[1], config.noise_seed,
+        )  # fmt: skip
+    return _dataset(config, meta, delta)
 
 
 def _temporal_of(experiment: str) -> str:

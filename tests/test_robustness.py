@@ -49,7 +49,8 @@ def test_every_source_and_control_is_scored_with_its_registration_error(setup: d
     summary = robustness(config(setup))
     deltas = {v.delta: v for v in summary.variants}
     noise = [f"noise {c} cm {d} deg" for c, d in (("0.5", "0.25"), ("1", "0.5"), ("2", "1"), ("4", "2"))]
-    assert set(deltas) == {"gt", "refined", "wheel", "identity", "shuffled", *noise}
+    assert set(deltas) == {"gt", "refined", "wheel", "identity", "shuffled", "plane", *noise}
+    assert 0 < deltas["plane"].error_px < deltas["identity"].error_px  # the motion is right, the relief is gone
     errors = [deltas[name].error_px for name in noise]
     assert errors == sorted(errors) and errors[0] > 0  # more pose noise, farther from the ground truth's Δ
     assert deltas["refined"].trained_with == "refined" and deltas["refined"].versus_trained is None
@@ -61,7 +62,7 @@ def test_every_source_and_control_is_scored_with_its_registration_error(setup: d
     assert summary.undecidable  # one seed: nothing is decided, nothing marked
     out = Path(summary.out)
     report = json.loads((out / "registration.json").read_text())
-    assert report["undecidable"] and len(report["variants"]) == 9
+    assert report["undecidable"] and len(report["variants"]) == 10
     text = (out / "registration.md").read_text()
     assert "Nothing is marked" in text and "**" not in text.split("Nothing is marked")[1]
     assert (out / "registration.png").stat().st_size > 10_000

@@ -16,8 +16,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from models.trained import check_seeds
-from models.trained.controls import CONTROLS, Control
 from stages.runtime import input_stores
+
+#: The controls of the test: the two of ``models.trained.controls`` and the plane (a flat scene, the poses' motion).
+TestControl = Literal["identity", "shuffled", "plane"]
+TEST_CONTROLS: tuple[TestControl, ...] = ("identity", "shuffled", "plane")
 
 
 class RobustnessConfig(BaseModel):
@@ -36,7 +39,11 @@ class RobustnessConfig(BaseModel):
     sources: list[str] | None = Field(
         None, description="pose sources of the test-time Δ (default: every one the registration store holds)"
     )
-    controls: list[Control] = Field(default_factory=lambda: list(CONTROLS), description="identity and/or shuffled Δ")
+    controls: list[TestControl] = Field(
+        default_factory=lambda: list(TEST_CONTROLS),
+        description="identity (no motion), shuffled (another sample's Δ) and plane (Δ of the noise_source poses over "
+        "a flat scene at the median depth: right motion, no parallax)",
+    )
     shuffle_seed: int = Field(0, ge=0, description="seed of the derangement that gives each sample another's Δ")
     pose_noise: list[tuple[float, float]] = Field(
         default_factory=lambda: [(0.005, 0.25), (0.01, 0.5), (0.02, 1.0), (0.04, 2.0)],

@@ -37,7 +37,9 @@ def noisy_trajectory(
 
 class NoisyPoseRegistration(Dataset[dict[str, Any]]):
     """``dataset``'s items (network-sized, with the sample index and recording) with Δ and z_j recomputed from the
-    base source's poses plus noise. The draws depend on (seed, recording) only: every model sees the same Δ."""
+    base source's poses plus noise. The draws depend on (seed, recording) only: every model sees the same Δ. With
+    ``flat`` the depth of each first frame is replaced by one plane facing the camera at its median depth (the
+    ``plane`` control: the camera's motion right, the scene's relief gone)."""
 
     def __init__(
         self,
@@ -50,8 +52,9 @@ class NoisyPoseRegistration(Dataset[dict[str, Any]]):
         sigma_t: float,
         sigma_yaw_deg: float,
         seed: int,
+        flat: bool = False,
     ) -> None:
-        self.dataset = dataset
+        self.dataset, self.flat = dataset, flat
         self.raw = RawStore.open(raw)
         group = SequencesStore.open(sequences).spacing(spacing)
         self.frames = read(group.frames)
@@ -77,6 +80,8 @@ class NoisyPoseRegistration(Dataset[dict[str, Any]]):
         i, j = frames[:-1], frames[1:]
         T = relative_camera_motion(torch.from_numpy(camera.T_base_camera), trajectory[i], trajectory[j])
         depth = torch.from_numpy(np.stack([read(recording.depth, f) for f in i]).astype(np.float32) * 0.001)
+        if self.flat:  # a plane facing the camera at the frame's median depth: the right motion, no parallax
+            depth = torch.stack([torch.full_like(d, float(d[d > 0].median()) if (d > 0).any() else 0.0) for d in depth])
         shift, target = compute_shift(depth, T.to(torch.float32), torch.from_numpy(camera.K).to(torch.float32))
         height, width = item["label"].shape[-2:]
         item["shift"], item["target_depth"] = resize_shift(shift, target, (int(height), int(width)))

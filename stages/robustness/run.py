@@ -35,7 +35,7 @@ from models.trained import (
     rgb_resize_of,
     seed_folder,
 )
-from models.trained.controls import RegistrationControl, shift_error
+from models.trained.controls import CONTROLS, RegistrationControl, shift_error
 from models.trained.inference import sample_confusions
 from models.trained.provenance import trained_elsewhere
 from models.trained.scoring import METRIC, Estimate, Evaluation, SeedBlockBootstrap, Unit
@@ -111,7 +111,8 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
             network, meta = load_trained(path, device)
             if is_registered(str(meta["model"])):
                 trained_with = str(meta["odometry"])
-                deltas = [*sources, *config.controls, *(_noise_name(n) for n in config.pose_noise if noise_base)]
+                controls = [c for c in config.controls if c != "plane" or noise_base]  # plane needs poses
+                deltas = [*sources, *controls, *(_noise_name(n) for n in config.pose_noise if noise_base)]
                 for delta in deltas:
                     dataset = _delta_dataset(config, meta, delta, trained_with, noise_base)
                     key = f"{name}|Δ={delta}"
@@ -170,10 +171,10 @@ def _noise_name(level: tuple[float, float]) -> str:
 
 def _noise_base(config: RobustnessConfig, notes: list[str]) -> str | None:
     """The pose source the noise is added to, or None (no noise levels, or no poses store to read)."""
-    if not config.pose_noise:
+    if not config.pose_noise and "plane" not in config.controls:
         return None
     if config.poses_path is None:
-        notes.append("pose_noise skipped: the stores were given by path without --poses (poses.zarr)")
+        notes.append("pose_noise and the plane control skipped: the stores were given by path without --poses")
         return None
     first = SequencesStore.open(config.sequences_path).recordings[0]
     try:
@@ -200,14 +201,14 @@ def _delta_dataset(
 ) -> Dataset[dict[str, Any]]:
     """The samples with the Δ ``delta`` names: a pose source's cached Δ, a control of the trained-with Δ, or Δ from
     noise-injected poses."""
-    if delta in config.controls:
+    if delta in CONTROLS:
         return RegistrationControl(_dataset(config, meta, trained_with), delta, config.shuffle_seed)
-    if delta.startswith("noise "):
-        level = next(n for n in config.pose_noise if _noise_name(n) == delta)
+    if delta.startswith("noise ") or delta == "plane":
+        level = (0.0, 0.0) if delta == "plane" else next(n for n in config.pose_noise if _noise_name(n) == delta)
         assert noise_base is not None and config.poses_path is not None
         return NoisyPoseRegistration(
             _dataset(config, meta, None), config.raw_path, config.sequences_path, config.poses_path, config.spacing,
-            noise_base, level[0], level[1], config.noise_seed,
+            noise_base, level[0], level[1], config.noise_seed, flat=delta == "plane",
         )  # fmt: skip
     return _dataset(config, meta, delta)
 

@@ -1,7 +1,8 @@
 """The registration test: each trained ST model scored with Δ swapped at test time, beside the T and UNet models.
 
-For every ST experiment and seed the eval split is scored with Δ from each pose source of the registration store
-and with the controls (identity, shuffled); the baselines are scored once. Registration error is the mean
+For every ST experiment and seed the eval split is scored with Δ from each pose source of the registration store,
+with the controls (identity, shuffled, plane) and with Δ from noise-injected poses (:mod:`stages.robustness.noise`);
+the baselines (T and UNet) are scored as trained. Registration error is the mean
 end-point distance of a source's Δ from the ground truth's (pixels at the network input), where the store holds
 ground truth. Every cell and difference gets the two-level (seeds x eval recordings) interval of the scoring core.
 """
@@ -54,7 +55,7 @@ class Variant:
     """One test-time Δ of one ST experiment: a pose source, or a control of the Δ it was trained with."""
 
     experiment: str
-    delta: str  # the pose source, or "identity" / "shuffled"
+    delta: str  # the pose source, a control ("identity", "shuffled", "plane") or "noise <cm> cm <deg> deg"
     trained_with: str
     unit: Unit
     error_px: float  # mean end-point distance from the ground truth's Δ (nan: no ground truth)

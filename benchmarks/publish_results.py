@@ -26,6 +26,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("field", "glasshouse")
 COPIED = ("tables.md", "claims.md", "claims.json", "table1.png", "qualitative.png")
+#: The registration test (croptrail robustness), copied when the run has it.
+ROBUSTNESS = ("registration.md", "registration.json", "registration.png")
 
 
 def _git(*args: str) -> str:
@@ -89,6 +91,7 @@ def main() -> None:
     parser.add_argument("--reports", type=Path, default=ROOT / "reports" / "evaluate")
     parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
     parser.add_argument("--command", default="make run")
+    parser.add_argument("--robustness", type=Path, default=ROOT / "reports" / "robustness")
     parser.add_argument("--run-record", type=Path, default=ROOT / "reports" / "run.json")
     parser.add_argument("--wall-time", type=float, default=None, help="seconds (default: from --run-record)")
     parser.add_argument("--note", default=None, help="what else the reader must know (e.g. a re-run of one stage)")
@@ -103,8 +106,8 @@ def main() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for preset in PRESETS:
-        for name in COPIED:
-            source = args.reports / preset / name
+        for folder, name in [(args.reports, n) for n in COPIED] + [(args.robustness, n) for n in ROBUSTNESS]:
+            source = folder / preset / name
             if not source.is_file():
                 continue
             target = tmp / f"{preset}-{name}"

@@ -102,37 +102,50 @@ def as_json(config: RobustnessConfig, summary: RobustnessSummary) -> dict[str, A
     }
 
 
-def figure(path: Any, config: RobustnessConfig, summary: RobustnessSummary) -> None:
+def figure(path: Any, report: dict[str, Any]) -> None:
+    """registration.png from registration.json's content (so a figure can be redrawn from a published report):
+    top, each Δ's score against its registration error with the T and UNet models as bands; bottom, the paired
+    difference ST with that Δ - its T model, where a point above 0 is registration paying off."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    experiments = list(dict.fromkeys(v.experiment for v in summary.variants))
-    fig, axes = plt.subplots(1, len(experiments), figsize=(6.2 * len(experiments), 4.6), squeeze=False)
-    for ax, experiment in zip(axes[0], experiments, strict=True):
-        rows = [v for v in summary.variants if v.experiment == experiment]
-        known = [v.error_px for v in rows if not math.isnan(v.error_px)]
+    variants = report["variants"]
+    experiments = list(dict.fromkeys(v["experiment"] for v in variants))
+    fig, axes = plt.subplots(2, len(experiments), figsize=(6.4 * len(experiments), 8.2), squeeze=False, sharex="col")
+    controls = {"identity", "shuffled", "plane"}
+    for col, experiment in enumerate(experiments):
+        rows = [v for v in variants if v["experiment"] == experiment]
+        known = [v["error_px"] for v in rows if v["error_px"] is not None]
         right = max(known) * 1.15 + 0.05 if known else 1.0
-        for k, (unit, est) in enumerate(summary.baselines.values()):
+        top, bottom = axes[0][col], axes[1][col]
+        for k, (name, base) in enumerate(report["baselines"].items()):
             colour = f"C{k + 2}"
-            ax.axhspan(100 * est.lo, 100 * est.hi, color=colour, alpha=0.15)
-            ax.axhline(100 * est.mean, color=colour, lw=1.2, label=f"{DISPLAY.get(unit.model, unit.model)} (no Δ)")
-        for v in rows:
-            assert v.estimate is not None
-            x = v.error_px if not math.isnan(v.error_px) else right
-            marker = "s" if v.delta in config.controls else "o"
-            mean, lo, hi = (100 * value for value in (v.estimate.mean, v.estimate.lo, v.estimate.hi))
-            colour = "C0" if v.delta == v.trained_with else "C1"
-            ax.errorbar([x], [mean], yerr=[[mean - lo], [hi - mean]], fmt=marker, color=colour, capsize=4)
-            ax.annotate(v.delta, (x, mean), textcoords="offset points", xytext=(6, 4), fontsize=8)
-        ax.set_xlabel("registration error of the Δ fed [px at the network input]" + ("" if known else " (no gt)"))
-        ax.set_ylabel(f"{summary.metric} [%] ({config.split})")
-        ax.set_title(f"{experiment} ({config.preset})", fontsize=10)
-        ax.legend(fontsize=7, loc="lower left")
+            top.axhspan(base["lo"], base["hi"], color=colour, alpha=0.12)  # to_json's figures are percent
+            top.axhline(base["mean"], color=colour, lw=1.2, label=f"{name} (no Δ)")
+        bottom.axhline(0.0, color="k", lw=0.8)
+        for k, v in enumerate(rows):
+            x = v["error_px"] if v["error_px"] is not None else right
+            marker = "s" if v["delta"] in controls else "o"
+            colour = "C0" if v["delta"] == v["trained_with"] else ("C3" if v["delta"] in controls else "C1")
+            for ax, estimate in ((top, v["score"]), (bottom, v["versus_temporal"])):
+                if estimate is None:
+                    continue
+                mean, lo, hi = (estimate[key] for key in ("mean", "lo", "hi"))
+                ax.errorbar([x], [mean], yerr=[[mean - lo], [hi - mean]], fmt=marker, color=colour, capsize=3)
+                ax.annotate(v["delta"], (x, mean), textcoords="offset points", xytext=(5, 6 if k % 2 else -10),
+                            fontsize=7)  # fmt: skip
+        top.set_ylabel(f"{report['metric']} [%] ({report['split']})")
+        top.set_title(f"{experiment} ({report['preset']})", fontsize=10)
+        top.legend(fontsize=7, loc="lower left")
+        bottom.set_ylabel("ST with this Δ - its T model [points]")
+        bottom.set_xlabel("registration error of the Δ fed [px at the network input, against the gt Δ]")
+    seeds = len(report["seeds"])
     fig.suptitle(
-        f"ST models with Δ swapped at test time (circles: pose sources, squares: controls); {len(config.seeds)} "
-        f"seed(s), {int(config.confidence * 100)} % intervals over seeds and eval recordings",
+        f"ST models with Δ swapped at test time; circles: pose sources and pose noise, squares: controls; {seeds} "
+        "seed(s), 95 % intervals over seeds and eval recordings"
+        + (" (nothing decidable)" if report["undecidable"] else ""),
         fontsize=9,
     )
     fig.tight_layout()
@@ -143,5 +156,6 @@ def figure(path: Any, config: RobustnessConfig, summary: RobustnessSummary) -> N
 def write_report(config: RobustnessConfig, summary: RobustnessSummary) -> None:
     with atomic_directory(config.out_dir) as folder:
         (folder / "registration.md").write_text(markdown(config, summary))
-        (folder / "registration.json").write_text(json.dumps(as_json(config, summary), indent=2) + "\n")
-        figure(folder / "registration.png", config, summary)
+        report = as_json(config, summary)
+        (folder / "registration.json").write_text(json.dumps(report, indent=2) + "\n")
+        figure(folder / "registration.png", report)

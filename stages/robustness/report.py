@@ -20,12 +20,16 @@ if TYPE_CHECKING:
 def _cell(estimate: Estimate | None, decide: bool) -> str:
     if estimate is None:
         return "-"
+    if math.isnan(estimate.lo) or math.isnan(estimate.hi):
+        return f"{100 * estimate.mean:+.1f}"
     text = f"{100 * estimate.mean:+.1f} [{100 * estimate.lo:+.1f}, {100 * estimate.hi:+.1f}]"
     return f"**{text}**" if decide and estimate.marked else text
 
 
 def _score(estimate: Estimate) -> str:
     mean, lo, hi, sd = (100 * value for value in (estimate.mean, estimate.lo, estimate.hi, estimate.sd))
+    if math.isnan(lo) or math.isnan(hi):
+        return f"{mean:.1f} (no interval: {estimate.seeds} seed)"
     return f"{mean:.1f} [{lo:.1f}, {hi:.1f}] (seed sd {sd:.1f})"
 
 
@@ -122,7 +126,8 @@ def figure(path: Any, report: dict[str, Any]) -> None:
         top, bottom = axes[0][col], axes[1][col]
         for k, (name, base) in enumerate(report["baselines"].items()):
             colour = f"C{k + 2}"
-            top.axhspan(base["lo"], base["hi"], color=colour, alpha=0.12)  # to_json's figures are percent
+            if base["lo"] is not None and base["hi"] is not None:  # to_json's figures are percent
+                top.axhspan(base["lo"], base["hi"], color=colour, alpha=0.12)
             top.axhline(base["mean"], color=colour, lw=1.2, label=f"{name} (no Δ)")
         bottom.axhline(0.0, color="k", lw=0.8)
         for k, v in enumerate(rows):
@@ -133,7 +138,10 @@ def figure(path: Any, report: dict[str, Any]) -> None:
                 if estimate is None:
                     continue
                 mean, lo, hi = (estimate[key] for key in ("mean", "lo", "hi"))
-                ax.errorbar([x], [mean], yerr=[[mean - lo], [hi - mean]], fmt=marker, color=colour, capsize=3)
+                if mean is None:
+                    continue
+                bars = None if lo is None or hi is None else [[mean - lo], [hi - mean]]  # one seed: no interval
+                ax.errorbar([x], [mean], yerr=bars, fmt=marker, color=colour, capsize=3)
                 ax.annotate(v["delta"], (x, mean), textcoords="offset points", xytext=(5, 6 if k % 2 else -10),
                             fontsize=7)  # fmt: skip
         top.set_ylabel(f"{report['metric']} [%] ({report['split']})")

@@ -196,7 +196,8 @@ def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> 
 
     seen: list[torch.Tensor] = []  # evaluate's label maps and logits, sample by sample
     logits: list[torch.Tensor] = []
-    original, original_forward = evaluate_run.confusion_matrix, evaluate_run.forward
+    inference = importlib.import_module("models.trained.inference")  # evaluate's batches run through its loop
+    original, original_forward = evaluate_run.confusion_matrix, inference.forward
 
     def recording(pred: torch.Tensor, label: torch.Tensor, k: int) -> torch.Tensor:
         seen.append(pred.clone())
@@ -207,7 +208,7 @@ def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> 
         logits.extend(out.clone())
         return out
 
-    monkeypatch.setattr(evaluate_run, "forward", forward)
+    monkeypatch.setattr(inference, "forward", forward)
     monkeypatch.setattr(evaluate_run, "confusion_matrix", recording)
     summary = evaluate(
         EvaluateConfig.model_validate(

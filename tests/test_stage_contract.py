@@ -16,7 +16,18 @@ from pipeline.cli import COMMANDS, app, build_app
 from pipeline.context import stage_context
 from stages.runtime import InlineExecutor, InputStores, NullProgress, StageContext, input_stores, preset_store
 
-STAGES = ("simulate", "extract", "refine", "sequences", "register", "train", "evaluate", "predict", "study")
+STAGES = (
+    "simulate",
+    "extract",
+    "refine",
+    "sequences",
+    "register",
+    "train",
+    "evaluate",
+    "robustness",
+    "predict",
+    "study",
+)
 HELP_ORDER = [
     "info",
     "simulate",
@@ -26,6 +37,7 @@ HELP_ORDER = [
     "refine",
     "train",
     "evaluate",
+    "robustness",
     "predict",
     "study",
     "copy",

@@ -16,6 +16,13 @@ def _names(value: str | None) -> list[str] | None:
     return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
+def _difference(estimate: Any) -> str:
+    """+4.0 [-1.5, +9.4] in points; the mean alone where one seed gives no interval."""
+    if estimate.lo != estimate.lo or estimate.hi != estimate.hi:
+        return f"{100 * estimate.mean:+.1f}"
+    return f"{100 * estimate.mean:+.1f} [{100 * estimate.lo:+.1f}, {100 * estimate.hi:+.1f}]"
+
+
 @friendly_errors
 def robustness(
     preset: Annotated[
@@ -79,7 +86,7 @@ def robustness(
                 v.delta,
                 "-" if v.error_px != v.error_px else f"{v.error_px:.2f}",
                 f"{100 * v.estimate.mean:.1f}",
-                "-" if versus is None else f"{100 * versus.mean:+.1f} [{100 * versus.lo:+.1f}, {100 * versus.hi:+.1f}]",
+                "-" if versus is None else _difference(versus),
             ]
         )
     shown.table(

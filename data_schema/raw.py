@@ -24,6 +24,10 @@ from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["raw"]
 
+#: Bits of the raw store's ``affected`` array (and of the simulator's ``/ground_truth/affected`` images): which
+#: nuisance changed a pixel away from what its label shows.
+AFFECTED_BITS: dict[str, int] = {"shadow": 1, "robot": 2, "blur": 4, "exposure": 8, "glare": 16}
+
 
 @dataclass(frozen=True)
 class RawAttrs:
@@ -235,6 +239,11 @@ class RawRecording(GroupView):
     @property
     def robot_mask(self) -> ZArray | None:
         return self.optional("robot_mask")
+
+    @property
+    def affected(self) -> ZArray | None:
+        """Per-pixel nuisance flags (:data:`AFFECTED_BITS`), when the source's ground truth has them."""
+        return self.optional("affected")
 
     @property
     def streams(self) -> Streams:

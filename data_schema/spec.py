@@ -144,6 +144,15 @@ RAW = StoreSpec(
             required=False,
             description="robot parts in view (published layout's robot_mask.png); their label pixels are 255",
         ),
+        ArraySpec(
+            "affected",
+            ("frame", "y", "x"),
+            "uint8",
+            None,
+            required=False,
+            description="per-pixel nuisance flags from the source's ground truth (simulator: /ground_truth/affected), "
+            "bits: 1 cast shadow, 2 robot part, 4 motion-blur burst, 8 exposure jump, 16 glare; 0 = clean",
+        ),
         ArraySpec("wheel/stamp_ns", ("wheel_sample",), "int64", "ns", description="native-rate odometry stamps"),
         ArraySpec("wheel/pose", ("wheel_sample", *POSE), "float64", "m", description="native-rate T_odom_base"),
         ArraySpec(

@@ -18,6 +18,7 @@ from pipeline.cli_copy import copy
 from pipeline.cli_evaluate import evaluate
 from pipeline.cli_extract import extract
 from pipeline.cli_info import info
+from pipeline.cli_nuisances import nuisances
 from pipeline.cli_predict import predict
 from pipeline.cli_refine import refine
 from pipeline.cli_register import register
@@ -38,6 +39,7 @@ COMMANDS: tuple[Callable[..., Any], ...] = (
     train,
     evaluate,
     robustness,
+    nuisances,
     predict,
     study,
     copy,

@@ -9,12 +9,8 @@ import typer
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import matrix_seeds, stage_config, store_preset
+from pipeline.params import comma_list, matrix_seeds, stage_config, store_preset
 from pipeline.summary import Summary
-
-
-def _names(value: str | None) -> list[str] | None:
-    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 def _seeds(value: str | None, params: Path | None) -> list[int] | None:
@@ -85,7 +81,7 @@ def evaluate(
         params,
         {
             "preset": store_preset("evaluate", preset, params, raw, choose=True),
-            "experiments": _names(experiments),
+            "experiments": comma_list(experiments),
             "checkpoints": checkpoints,
             "raw": raw,
             "sequences": sequences,

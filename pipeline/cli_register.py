@@ -8,12 +8,8 @@ import typer
 
 from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
+from pipeline.params import DEFAULT_PRESET, comma_list, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
-
-
-def _names(value: str | None) -> list[str] | None:
-    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 @friendly_errors
@@ -53,8 +49,8 @@ def register(
             "poses": poses,
             "sequences": sequences,
             "out": out,
-            "sources": _names(sources),
-            "spacings": _names(spacings),
+            "sources": comma_list(sources),
+            "spacings": comma_list(spacings),
             "device": device,
         },
         preset=store_preset("register", preset, params, raw) or DEFAULT_PRESET,

@@ -8,19 +8,8 @@ import typer
 
 from pipeline.app import ParamsOption, friendly_errors
 from pipeline.context import stage_context
-from pipeline.params import matrix_seeds, stage_config, store_preset
-from pipeline.summary import Summary
-
-
-def _names(value: str | None) -> list[str] | None:
-    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
-
-
-def _difference(estimate: Any) -> str:
-    """+4.0 [-1.5, +9.4] in points; the mean alone where one seed gives no interval."""
-    if estimate.lo != estimate.lo or estimate.hi != estimate.hi:
-        return f"{100 * estimate.mean:+.1f}"
-    return f"{100 * estimate.mean:+.1f} [{100 * estimate.lo:+.1f}, {100 * estimate.hi:+.1f}]"
+from pipeline.params import comma_list, matrix_seeds, stage_config, store_preset
+from pipeline.summary import Summary, points
 
 
 @friendly_errors
@@ -61,10 +50,10 @@ def robustness(
 
     overrides: dict[str, Any] = {
         "preset": store_preset("robustness", preset, params, raw),
-        "experiments": _names(experiments),
-        "baselines": _names(baselines),
+        "experiments": comma_list(experiments),
+        "baselines": comma_list(baselines),
         "seeds": matrix_seeds("robustness", seeds, params),
-        "sources": _names(sources),
+        "sources": comma_list(sources),
         "raw": raw,
         "sequences": sequences,
         "registration": registration,
@@ -86,7 +75,7 @@ def robustness(
                 v.delta,
                 "-" if v.error_px != v.error_px else f"{v.error_px:.2f}",
                 f"{100 * v.estimate.mean:.1f}",
-                "-" if versus is None else _difference(versus),
+                "-" if versus is None else points(versus),
             ]
         )
     shown.table(

@@ -40,6 +40,15 @@ def simulate(
         str | None,
         typer.Option(metavar="PATH", help="Write a contact sheet PNG of a few frames here.", show_default="none"),
     ] = None,
+    variant: Annotated[
+        str | None,
+        typer.Option(
+            metavar="NUISANCE",
+            help="One nuisance only (a study's data set): shadow, robot, blur, exposure or glare keeps that one as "
+            "params simulate.nuisances / colour.cast_shadows configure it and switches the others off; clean: none.",
+            show_default="every nuisance as configured",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
     workers: WorkersOption = None,
@@ -47,6 +56,7 @@ def simulate(
 ) -> None:
     """Write synthetic RGB-D robot recordings (with odometry, IMU, labels, ground truth) as real bags."""
     from stages import simulate as stage
+    from stages.simulate.config import NUISANCES
 
     config = stage_config(
         "simulate",
@@ -64,6 +74,7 @@ def simulate(
             "seed": seed,
             "speed": speed,
             "preview": preview,
+            "variant": variant,
         },
         preset=param_value("simulate", "preset", params, preset) or DEFAULT_PRESET,
     )
@@ -85,6 +96,9 @@ def simulate(
             for r in summary.recordings
         ],
     )
+    touched = {k: sum((r.nuisance_frames or {}).get(k, 0) for r in summary.recordings) for k in NUISANCES}
+    if any(touched.values()):
+        shown.line("frames with nuisances: " + ", ".join(f"{k} {v}" for k, v in touched.items() if v))
     if summary.preview:
         shown.line(f"preview: {summary.preview}")
     shown.emit(as_json)

@@ -31,6 +31,7 @@ SECTIONS: dict[str, str] = {
     "evaluate": "stages.evaluate.config:EvaluateConfig",
     "predict": "stages.predict.config:PredictConfig",
     "robustness": "stages.robustness.config:RobustnessConfig",
+    "nuisances": "stages.nuisances.config:NuisancesConfig",
     "study": "stages.study.config:StudyConfig",
 }
 
@@ -262,6 +263,11 @@ def _as_typed(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value)
     return str(value)
+
+
+def comma_list(value: str | None) -> list[str] | None:
+    """``--experiments a,b`` -> ["a", "b"]; not given -> None (the params file's or the config's value)."""
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 def matrix_seeds(section: str, value: str | None, params_path: Path | None) -> list[int] | None:

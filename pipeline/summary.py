@@ -40,6 +40,16 @@ MIN_ABBREVIATED = 12
 ELLIPSIS = "…"
 
 
+def points(estimate: Any) -> str:
+    """A difference in points: +4.0 [-1.5, +9.4]; the mean alone where one seed gives no interval; n/a where it is
+    undefined (no pixel to score)."""
+    if estimate is None or math.isnan(estimate.mean):
+        return "n/a"
+    if math.isnan(estimate.lo) or math.isnan(estimate.hi):
+        return f"{100 * estimate.mean:+.1f}"
+    return f"{100 * estimate.mean:+.1f} [{100 * estimate.lo:+.1f}, {100 * estimate.hi:+.1f}]"
+
+
 def stdout_console() -> Console:
     """The console summaries print on: stdout, as wide as the terminal (80 when piped, unless ``COLUMNS`` says)."""
     return Console(file=sys.stdout, highlight=False)

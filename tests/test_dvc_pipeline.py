@@ -5,17 +5,14 @@ git + DVC repository holding this project's dvc.yaml and a shrunken params.yaml.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from dvc_helpers import BIN, run_in
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 
 TINY = {
     "simulate": {"recordings": 3, "duration": 0.8, "width": 96, "height": 64, "label_every": 2},
@@ -43,20 +40,6 @@ def _tiny_params() -> dict:
     return params
 
 
-def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {
-        **os.environ,
-        "PATH": f"{BIN}:{os.environ['PATH']}",
-        "DVC_NO_ANALYTICS": "1",
-        "COLUMNS": "120",
-        "GIT_AUTHOR_NAME": "ci",
-        "GIT_AUTHOR_EMAIL": "ci@example.org",
-        "GIT_COMMITTER_NAME": "ci",
-        "GIT_COMMITTER_EMAIL": "ci@example.org",
-    }
-    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
-
-
 @pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for a DVC repository")
 def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) -> None:
     repo = tmp_path / "project"
@@ -70,9 +53,9 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
         ["git", "add", "-A"],
         ["git", "commit", "-qm", "tiny"],
     ):
-        result = _run(command, repo)
+        result = run_in(command, repo)
         assert result.returncode == 0, result.stderr
-    first = _run([str(BIN / "dvc"), "repro"], repo)
+    first = run_in([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for stage in (
         "simulate@field",
@@ -100,10 +83,10 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     assert modes["split"] == "eval" and modes["sequence_length"] == 5 and modes["images"] > 0
     for overlay in ("overlay.mcap", "overlay.mp4"):
         assert (repo / "reports/predict/field" / overlay).stat().st_size > 0
-    second = _run([str(BIN / "dvc"), "repro"], repo)
+    second = run_in([str(BIN / "dvc"), "repro"], repo)
     assert second.returncode == 0, second.stderr
     assert "Running stage" not in second.stdout, second.stdout
-    status = _run([str(BIN / "dvc"), "status"], repo)
+    status = run_in([str(BIN / "dvc"), "status"], repo)
     assert "up to date" in status.stdout.lower(), status.stdout
 
 
@@ -124,9 +107,9 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (repo / ".gitignore").write_text("/bags/\n/reports/\n/metrics/\n/checkpoints/\n/receipts/\n")
     for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"]):
-        assert _run(command, repo).returncode == 0
-    assert _run(["git", "commit", "-qm", "tiny"], repo).returncode == 0
-    first = _run([str(BIN / "dvc"), "repro"], repo)
+        assert run_in(command, repo).returncode == 0
+    assert run_in(["git", "commit", "-qm", "tiny"], repo).returncode == 0
+    first = run_in([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for stage in ("extract", "refine", "sequences", "register", "train@st-gru-random-refined-0", "evaluate"):
         assert f"Running stage '{stage}'" in first.stdout, stage
@@ -143,7 +126,7 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
     assert receipt["command"] == "register" and receipt["out"] == f"{stores}/registration.zarr"
     metrics = json.loads((repo / "metrics/evaluate.json").read_text())
     assert metrics["table1"]["st-gru"]["seeds"] == 1
-    second = _run([str(BIN / "dvc"), "repro"], repo)
+    second = run_in([str(BIN / "dvc"), "repro"], repo)
     assert second.returncode == 0, second.stderr
     assert "Running stage" not in second.stdout, second.stdout
 
@@ -151,6 +134,6 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
 def test_dvc_in_this_repository_sees_only_the_projects_pipeline() -> None:
     """`make run` is `dvc repro` here: DVC collects every dvc.yaml of the tree, so examples/ must be ignored
     (.dvcignore), or its object-storage pipeline, whose params live elsewhere, stops every repro."""
-    done = _run([str(BIN / "dvc"), "dag", "--md"], ROOT)  # builds the whole repository's graph, as repro does
+    done = run_in([str(BIN / "dvc"), "dag", "--md"], ROOT)  # builds the whole repository's graph, as repro does
     assert done.returncode == 0 and "ERROR" not in done.stderr, done.stderr
     assert "extract@field" in done.stdout and "examples" not in done.stdout + done.stderr

@@ -25,6 +25,7 @@ STAGES = (
     "train",
     "evaluate",
     "robustness",
+    "nuisances",
     "predict",
     "study",
 )
@@ -38,6 +39,7 @@ HELP_ORDER = [
     "train",
     "evaluate",
     "robustness",
+    "nuisances",
     "predict",
     "study",
     "copy",

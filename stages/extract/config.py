@@ -25,6 +25,8 @@ class TopicOverrides(BaseModel):
     imu: str | None = None
     labels: str | None = None
     ground_truth: str | None = None
+    affected: str | None = None  # per-pixel nuisance flags (mono8 bits, data_schema.raw.AFFECTED_BITS)
+    robot_mask: str | None = None  # robot parts in view (mono8, non-zero = robot; the first message is used)
 
 
 class ExtractConfig(BaseModel):

@@ -18,6 +18,8 @@ TF_TYPE = "tf2_msgs/msg/TFMessage"
 _TRUTH = re.compile(r"ground_?truth|/gt\b|_gt\b|truth|mocap|vicon", re.I)
 _DEPTH = re.compile(r"depth", re.I)
 _LABEL = re.compile(r"label|mask|segment|annotation", re.I)
+_AFFECTED = re.compile(r"affected", re.I)
+_ROBOT_MASK = re.compile(r"robot_?mask", re.I)
 
 
 @dataclass(frozen=True)
@@ -31,7 +33,13 @@ class TopicInfo:
 
 #: What extract needs of a bag, by role (the key of extract.topics that names its topic), and what it can use.
 NEEDED_ROLES = {"color": "color image", "depth": "depth (aligned to color)", "odom": "wheel odometry"}
-OPTIONAL_ROLES = {"labels": "labels (to train and evaluate)", "camera_info": "CameraInfo", "imu": "IMU"}
+OPTIONAL_ROLES = {
+    "labels": "labels (to train and evaluate)",
+    "camera_info": "CameraInfo",
+    "imu": "IMU",
+    "affected": "per-pixel nuisance flags (ground truth)",
+    "robot_mask": "robot mask",
+}
 
 
 def missing_roles(roles: Mapping[str, str]) -> list[str]:
@@ -61,8 +69,11 @@ def assign_roles(topics: Mapping[str, str], overrides: Mapping[str, str | None] 
     chosen: dict[str, str] = {k: v for k, v in (overrides or {}).items() if v}
     images = [t for t, m in topics.items() if m in IMAGE_TYPES]
     depth = [t for t in images if _DEPTH.search(t)]
-    labels = [t for t in images if _LABEL.search(t) and t not in depth]
-    colour = [t for t in images if t not in depth and t not in labels]
+    affected = [t for t in images if _AFFECTED.search(t) and t not in depth]
+    robot = [t for t in images if _ROBOT_MASK.search(t) and t not in depth and t not in affected]
+    masks = {*affected, *robot}
+    labels = [t for t in images if _LABEL.search(t) and t not in depth and t not in masks]
+    colour = [t for t in images if t not in depth and t not in labels and t not in masks]
     odometry = [t for t, m in topics.items() if m == ODOM_TYPE]
     roles: dict[str, str] = {}
 
@@ -78,6 +89,8 @@ def assign_roles(topics: Mapping[str, str], overrides: Mapping[str, str | None] 
             pick("color", raw, ("color", "rgb", "image_raw"))
     pick("depth", depth, ("aligned_depth_to_color", "aligned", "depth/image_raw", "depth"))
     pick("labels", labels, ("labels", "label", "mask"))
+    pick("affected", affected, ("affected",))
+    pick("robot_mask", robot, ("robot_mask", "robot"))
     infos = [t for t, m in topics.items() if m == "sensor_msgs/msg/CameraInfo"]
     colour_ns = roles.get("color", "").rsplit("/", 2)[0]
     pick("camera_info", [t for t in infos if t.startswith(colour_ns)] or infos, ("color", "rgb", "camera_info"))

@@ -29,7 +29,7 @@ from stages.extract.sync import clean_stamps
 from stages.extract.tf import TransformTree, transform_to_matrix, unit_quaternion
 
 #: The roles whose messages are images: pass 1 reads only their stamps.
-IMAGE_ROLES = ("color", "depth", "labels")
+IMAGE_ROLES = ("color", "depth", "labels", "affected", "robot_mask")
 
 
 @dataclass
@@ -321,6 +321,15 @@ def _check_roles(reader: AnyReader, roles: dict[str, str], msgtypes: dict[str, s
             raise ExtractError(
                 f"{path}: topic {topic!r} given for role '{role}' is not in the bag; it has {sorted(msgtypes)}."
             )
+    image_roles = [r for r in IMAGE_ROLES if r in roles]
+    for k, role in enumerate(image_roles):
+        for other in image_roles[k + 1 :]:
+            if roles[role] == roles[other]:
+                raise ExtractError(
+                    f"{path}: topic {roles[role]!r} is given for both '{role}' and '{other}'; each image role needs "
+                    f"a topic of its own. Name another for extract.topics.{other} (or extract.topics.{role}), or "
+                    "leave the override out."
+                )
     known_types = getattr(getattr(reader, "typestore", None), "fielddefs", None)
     for role, topic in roles.items():
         if known_types is not None and msgtypes[topic] not in known_types:

@@ -134,6 +134,7 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
         period = float(np.median(np.diff(color.stamps)))
         tolerance = int(config.sync_tolerance_ms * 1e6) if config.sync_tolerance_ms else int(period / 2)
         labels = index.images.get("labels")
+        affected = index.images.get("affected")
         plan = plan_frames(
             color,
             np.asarray(index.images["depth"].stamps, dtype=np.int64),
@@ -142,6 +143,7 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
             index.odom_poses,
             tolerance,
             int(config.odom_gap_s * 1e9),
+            np.asarray(affected.stamps, dtype=np.int64) if affected else None,
         )
         if len(plan.stamp_ns) == 0:
             raise ExtractError(
@@ -153,7 +155,14 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
             )
         writer = StoreWriter.attach(job.store_path, "raw")
         group = writer.group(job.name)
-        written = _write_frames(reader, index, plan, calib, writer, group, config, path, on_frames)
+        robot = _robot_mask(reader, index, path, (calib.height, calib.width)) if "robot_mask" in index.roles else None
+        written = _write_frames(reader, index, plan, calib, writer, group, config, path, on_frames, robot)
+        if robot is not None:
+            writer.write_array(group, "robot_mask", robot)
+            notes.append(
+                f"{path.name}: robot mask on {index.roles['robot_mask']}: {int(robot.sum())} robot pixels per frame, "
+                f"their labels set to ignore (255) in {written.labelled} labelled frames"
+            )
         if written.labelled and not job.class_names:
             notes.append(
                 f"{written.labelled} labelled frame(s) but no class names: the label ids have no meaning and train "
@@ -207,17 +216,21 @@ def _write_frames(
     config: ExtractConfig,
     path: Path,
     on_frames: Callable[[int], None] | None = None,
+    robot: NDArray[np.bool_] | None = None,
 ) -> FramesWritten:
-    """Decode the planned frames in bag order and write them one shard at a time."""
+    """Decode the planned frames in bag order and write them one shard at a time (labels under the robot mask,
+    when the bag has one, become 255: robot parts are not what the annotation is about)."""
     n = len(plan.stamp_ns)
     probe_h, probe_w = calib.height, calib.width
-    need: dict[str, dict[int, list[int]]] = {"color": {}, "depth": {}, "labels": {}}
+    need: dict[str, dict[int, list[int]]] = {"color": {}, "depth": {}, "labels": {}, "affected": {}}
     for f in range(n):
         need["color"].setdefault(int(plan.color_ordinal[f]), []).append(f)
         need["depth"].setdefault(int(plan.depth_ordinal[f]), []).append(f)
         if plan.label_ordinal[f] >= 0:
             need["labels"].setdefault(int(plan.label_ordinal[f]), []).append(f)
-    role_of = {index.roles[r]: r for r in IMAGE_ROLES if r in index.roles}
+        if plan.affected_ordinal is not None and plan.affected_ordinal[f] >= 0:
+            need["affected"].setdefault(int(plan.affected_ordinal[f]), []).append(f)
+    role_of = {index.roles[r]: r for r in IMAGE_ROLES if r in index.roles and r != "robot_mask"}
     ordinal = {r: 0 for r in role_of.values()}
     arrays: dict[str, Any] = {}
     pending: dict[int, dict[str, NDArray[Any]]] = {}
@@ -252,6 +265,8 @@ def _write_frames(
                 "depth": writer.create_array(group, "depth", (n, probe_h, probe_w)),
                 "label": writer.create_array(group, "label", (n, probe_h, probe_w), fill_value=UNLABELED),
             }
+            if plan.affected_ordinal is not None:
+                arrays["affected"] = writer.create_array(group, "affected", (n, probe_h, probe_w), fill_value=0)
         if image.shape[:2] != (probe_h, probe_w):
             raise ExtractError(
                 f"{path}: {role} message {k} on {conn.topic} is {image.shape[1]}x{image.shape[0]}, but frames are "
@@ -264,7 +279,7 @@ def _write_frames(
             if len(in_flight) >= 2:  # bound memory: at most two shards waiting for the writers
                 _wait(in_flight.pop(0))
             labelled += sum("labels" in f for f in frames_of_shard)
-            in_flight.append(_flush(writes, arrays, frames_of_shard, next_shard * shard))
+            in_flight.append(_flush(writes, arrays, frames_of_shard, next_shard * shard, robot))
             next_shard += 1
             if on_frames is not None:
                 on_frames(len(frames_of_shard))
@@ -293,6 +308,8 @@ def _shard_ready(pending: dict[int, dict[str, NDArray[Any]]], s: int, shard: int
         got = pending.get(f, {})
         if "color" not in got or "depth" not in got or (plan.label_ordinal[f] >= 0 and "labels" not in got):
             return False
+        if plan.affected_ordinal is not None and plan.affected_ordinal[f] >= 0 and "affected" not in got:
+            return False
     return True
 
 
@@ -303,7 +320,11 @@ def _take_shard(
 
 
 def _flush(
-    pool: ThreadPoolExecutor, arrays: dict[str, Any], frames: list[dict[str, NDArray[Any]]], lo: int
+    pool: ThreadPoolExecutor,
+    arrays: dict[str, Any],
+    frames: list[dict[str, NDArray[Any]]],
+    lo: int,
+    robot: NDArray[np.bool_] | None = None,
 ) -> list[Future[None]]:
     """Write one whole shard of each array (never a read-modify-write of a shard)."""
     hi = lo + len(frames)
@@ -318,7 +339,13 @@ def _flush(
     if any("labels" in f for f in frames):
         h, w = frames[0]["depth"].shape
         labels = np.stack([f.get("labels", np.full((h, w), UNLABELED, np.uint8)) for f in frames])
+        if robot is not None:
+            labels[:, robot] = UNLABELED
         futures.append(pool.submit(put, "label", labels))
+    if "affected" in arrays and any("affected" in f for f in frames):
+        h, w = frames[0]["depth"].shape
+        flags = np.stack([f.get("affected", np.zeros((h, w), np.uint8)) for f in frames])
+        futures.append(pool.submit(put, "affected", flags))
     return futures
 
 
@@ -339,8 +366,26 @@ def _decode(role: str, msg: Any, msgtype: str, config: ExtractConfig, path: Path
         encoding = getattr(msg, "encoding", "16UC1") or "16UC1"
         return depth_to_mm(image, "16UC1" if image.dtype == np.uint16 else encoding, config.depth_scale)
     if image.ndim != 2 or image.dtype != np.uint8:
-        raise ExtractError(f"{path}: label message {k} is {image.dtype} {image.shape}; labels must be mono8 class ids.")
+        what = "labels must be mono8 class ids" if role == "labels" else "nuisance flags must be mono8 bits"
+        raise ExtractError(f"{path}: {role} message {k} is {image.dtype} {image.shape}; {what}.")
     return image
+
+
+def _robot_mask(reader: AnyReader, index: BagIndex, path: Path, size: tuple[int, int]) -> NDArray[np.bool_]:
+    """The robot mask topic's first message (it is latched: one mask for the recording), non-zero = robot."""
+    topic = index.roles["robot_mask"]
+    connections = [c for c in reader.connections if c.topic == topic]
+    for conn, _, raw in read_messages(reader, connections, path):
+        image = decode_any(deserialize(reader, raw, conn.msgtype, path), conn.msgtype)
+        if image.ndim != 2 or image.dtype != np.uint8 or (size[0] and image.shape != size):
+            raise ExtractError(
+                f"{path}: the robot mask on {topic} is {image.shape[1]}x{image.shape[0]}"
+                f"{'' if image.ndim == 2 else ' with channels'} {image.dtype}, the images are {size[1]}x{size[0]}: it "
+                "must be one mono8 image of the images' size (non-zero = robot). Name another topic as "
+                "extract.topics.robot_mask, or leave it out. Nothing was written."
+            )
+        return np.asarray(image > 0)
+    raise ExtractError(f"{path}: the robot mask topic {topic} has no message. Nothing was written.")
 
 
 def _write_streams(writer: StoreWriter, group: zarr.Group, index: BagIndex) -> None:

@@ -61,6 +61,7 @@ class FramePlan:
     label_ordinal: NDArray[np.int64]  # -1 = not labelled
     wheel_pose: NDArray[np.float64]
     dropped: dict[str, int] = field(default_factory=dict)
+    affected_ordinal: NDArray[np.int64] | None = None  # per-pixel nuisance flags; -1 = none for this frame
 
 
 def plan_frames(
@@ -71,6 +72,7 @@ def plan_frames(
     odom_poses: NDArray[np.float64],
     tolerance_ns: int,
     max_gap_ns: int,
+    affected_stamps: NDArray[np.int64] | None = None,
 ) -> FramePlan:
     t = color.stamps
     depth_match = match_nearest(t, depth_stamps, tolerance_ns)
@@ -87,6 +89,7 @@ def plan_frames(
         "inside an odometry gap": int((has_depth & in_gap).sum()),
     }
     labels = match_nearest(t, label_stamps, tolerance_ns) if label_stamps is not None else np.full(len(t), -1)
+    affected = match_nearest(t, affected_stamps, tolerance_ns) if affected_stamps is not None else None
     return FramePlan(
         stamp_ns=t[keep],
         color_ordinal=color.ordinals[keep],
@@ -94,4 +97,5 @@ def plan_frames(
         label_ordinal=labels[keep],
         wheel_pose=poses[keep],
         dropped={k: v for k, v in dropped.items() if v},
+        affected_ordinal=None if affected is None else affected[keep],
     )

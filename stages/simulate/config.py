@@ -19,6 +19,13 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
+def _ordered(model: BaseModel, where: str, low: str, high: str) -> None:
+    """A range given as two fields: the low end must not exceed the high end."""
+    lo, hi = getattr(model, low), getattr(model, high)
+    if lo > hi:
+        raise ValueError(f"{where}.{low} ({lo}) must not exceed {where}.{high} ({hi})")
+
+
 class ColourNoise(_Strict):
     """Colour camera nuisances (RealSense D435i RGB module-like)."""
 
@@ -94,12 +101,78 @@ class ColourNoise(_Strict):
 
     @model_validator(mode="after")
     def _check_coverage(self) -> ColourNoise:
-        if self.labelled_glare_min_coverage > self.labelled_glare_max_coverage:
-            raise ValueError(
-                f"colour.labelled_glare_min_coverage ({self.labelled_glare_min_coverage}) must not exceed "
-                f"colour.labelled_glare_max_coverage ({self.labelled_glare_max_coverage})"
-            )
+        _ordered(self, "colour", "labelled_glare_min_coverage", "labelled_glare_max_coverage")
         return self
+
+
+#: The nuisances a study can switch on one at a time (``simulate.variant``); ``clean`` switches every one off. They are
+#: the raw store's affected flags (data_schema.raw.AFFECTED_BITS); tests check that the two agree.
+NUISANCES = ("shadow", "robot", "blur", "exposure", "glare")
+Variant = Literal["clean", "shadow", "robot", "blur", "exposure", "glare"]
+
+
+class GlareNuisance(_Strict):
+    """Saturated glare patches (sun on wet leaves, a lamp in view) on random frames, labelled ones included."""
+
+    probability: float = Field(0.0, ge=0, le=1, description="chance per frame of saturated glare patches")
+    min_coverage: float = Field(0.15, gt=0, lt=1, description="smallest fraction of the image the patches cover")
+    max_coverage: float = Field(0.30, gt=0, lt=1, description="largest fraction (drawn uniformly in between)")
+
+    @model_validator(mode="after")
+    def _coverage(self) -> GlareNuisance:
+        _ordered(self, "nuisances.glare", "min_coverage", "max_coverage")
+        return self
+
+
+class BlurBurst(_Strict):
+    """A vibration or speed spike: a few frames smeared much more than the robot's motion alone would."""
+
+    probability: float = Field(0.0, ge=0, le=1, description="chance per frame that a burst starts")
+    frames: int = Field(3, ge=1, le=100, description="frames a burst lasts")
+    min_px: float = Field(10.0, ge=0, description="shortest extra blur streak, pixels at 640 wide (scaled with width)")
+    max_px: float = Field(30.0, ge=0, description="longest extra blur streak (drawn uniformly, random direction)")
+
+    @model_validator(mode="after")
+    def _lengths(self) -> BlurBurst:
+        _ordered(self, "nuisances.blur", "min_px", "max_px")
+        return self
+
+
+class ExposureJump(_Strict):
+    """Auto-exposure hunting: the exposure jumps by one or two stops for a few frames (clouds passing, a row end)."""
+
+    probability: float = Field(0.0, ge=0, le=1, description="chance per frame that a jump starts")
+    frames: int = Field(4, ge=1, le=100, description="frames a jump lasts")
+    min_stops: float = Field(1.0, ge=0, le=6, description="smallest jump, photographic stops (sign drawn at random)")
+    max_stops: float = Field(2.0, ge=0, le=6, description="largest jump")
+
+    @model_validator(mode="after")
+    def _stops(self) -> ExposureJump:
+        _ordered(self, "nuisances.exposure", "min_stops", "max_stops")
+        return self
+
+
+class RobotParts(_Strict):
+    """A wheel of the robot in a bottom corner of the view, static in the image (the camera is rigidly mounted),
+    published as the robot mask (``/camera/robot_mask``); extract sets its label pixels to ignore, as the published
+    layout's ``robot_mask.png`` does."""
+
+    enabled: bool = Field(False, description="put a wheel in view")
+    corner: Literal["bottom_left", "bottom_right"] = Field("bottom_right", description="where the wheel shows")
+    size: float = Field(0.22, gt=0, le=0.5, description="visible wheel radius as a fraction of the image width")
+
+
+class Nuisances(_Strict):
+    """Field nuisances beyond the camera's own noise (issue 26), each with a per-pixel "affected" mask published on
+    ``/ground_truth/affected`` (bit flags, :data:`data_schema.raw.AFFECTED_BITS`) on every frame whenever one is on,
+    so scoring needs no colour tricks. Cast shadows are ``colour.cast_shadows``. Each nuisance draws from its own
+    random stream: switching one on changes nothing else in the recording (a clean and a corrupted data set of the
+    same seed show the same scenes, motion and sensor noise)."""
+
+    glare: GlareNuisance = GlareNuisance()
+    blur: BlurBurst = BlurBurst()
+    exposure: ExposureJump = ExposureJump()
+    robot: RobotParts = RobotParts()
 
 
 class DepthNoise(_Strict):
@@ -320,6 +393,13 @@ class SimulateConfig(_Strict):
     odometry: OdometryNoise = OdometryNoise()
     imu: ImuNoise = ImuNoise()
     scene: SceneParams = SceneParams()
+    nuisances: Nuisances = Nuisances()
+    variant: Variant | None = Field(
+        None,
+        description="one nuisance only, for a study's data sets: shadow, robot, blur, exposure or glare keeps that "
+        "nuisance as configured and switches the others off (cast shadows included); clean switches all off; "
+        "not set = every nuisance as configured",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SimulateConfig:
@@ -336,6 +416,34 @@ class SimulateConfig(_Strict):
         if self.depth.min_range >= self.depth.max_range:
             raise ValueError("depth.min_range must be below depth.max_range")
         return self
+
+    def effective(self) -> SimulateConfig:
+        """This config with ``variant`` applied: the nuisances it switches off set to off (the labelled-glare
+        mechanism check, colour.labelled_glare, is not a nuisance of the study and is left as it is)."""
+        if self.variant is None:
+            return self
+        keep = self.variant
+        n = self.nuisances
+        nuisances = Nuisances(
+            glare=n.glare if keep == "glare" else n.glare.model_copy(update={"probability": 0.0}),
+            blur=n.blur if keep == "blur" else n.blur.model_copy(update={"probability": 0.0}),
+            exposure=n.exposure if keep == "exposure" else n.exposure.model_copy(update={"probability": 0.0}),
+            robot=n.robot if keep == "robot" else n.robot.model_copy(update={"enabled": False}),
+        )
+        colour = self.colour if keep == "shadow" else self.colour.model_copy(update={"cast_shadows": 0.0})
+        return self.model_copy(update={"nuisances": nuisances, "colour": colour, "variant": None})
+
+    @property
+    def any_nuisance(self) -> bool:
+        """Whether any nuisance with an affected mask is on (then every frame publishes one)."""
+        n = self.nuisances
+        return bool(
+            self.colour.cast_shadows > 0
+            or n.robot.enabled
+            or n.glare.probability > 0
+            or n.blur.probability > 0
+            or n.exposure.probability > 0
+        )
 
     def preset_value(self, name: str) -> float:
         """A parameter that defaults per preset: the given value, else the preset's default."""

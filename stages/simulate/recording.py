@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.geometry import compose, invert, make_pose, project, transform_points
+from stages.simulate import nuisances
 from stages.simulate.bagwriter import BagWriter, RosMessages, bag_path
 from stages.simulate.config import SimulateConfig
 from stages.simulate.motion import (
@@ -51,6 +52,8 @@ TOPICS = {
     "imu": "/imu/data",
     "ground_truth": "/ground_truth/odom",
     "labels": "/camera/labels",
+    "affected": "/ground_truth/affected",
+    "robot_mask": "/camera/robot_mask",
 }
 FRAMES = {
     "world": "world",
@@ -88,6 +91,8 @@ class RecordingResult:
     preview: list[dict[str, NDArray[Any]]]
     #: labelled frames that got saturated glare patches (``colour.labelled_glare``)
     glare_frames: int = 0
+    #: frames each nuisance of ``simulate.nuisances`` (and cast shadows) touched
+    nuisance_frames: dict[str, int] | None = None
     #: what the bag does not say: the true K and T_base_camera and the time offsets (JSON-ready lists)
     truth: dict[str, Any] | None = None
 
@@ -101,7 +106,7 @@ def _random_streams(config: SimulateConfig, index: int) -> list[np.random.Genera
     check's glare: changing one nuisance parameter never reshuffles the scene, switching
     ``colour.labelled_glare`` on changes nothing but the patches, and each recording of a seed differs
     from the others. (``spawn(6)`` yields the same first four children as ``spawn(4)`` did.)"""
-    seeds = np.random.SeedSequence([config.seed, index, 0 if config.preset == "field" else 1]).spawn(6)
+    seeds = np.random.SeedSequence([config.seed, index, 0 if config.preset == "field" else 1]).spawn(8)
     return [np.random.default_rng(s) for s in seeds]
 
 
@@ -123,8 +128,10 @@ def recording_calibration(config: SimulateConfig, index: int) -> Calibration:
 
 
 def simulate_recording(job: RecordingJob) -> RecordingResult:
-    config = job.config
-    motion_rng, scene_rng, sensor_rng, timing_rng, calibration_rng, glare_rng = _random_streams(config, job.index)
+    config = job.config.effective()
+    streams = _random_streams(config, job.index)
+    motion_rng, scene_rng, sensor_rng, timing_rng, calibration_rng, glare_rng = streams[:6]
+    schedule_rng, patch_rng = streams[6:]
     speed = config.preset_value("speed")
     gt = GroundTruth.draw(config.preset, speed, motion_rng)
     wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
@@ -148,9 +155,16 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     )
     preview: list[dict[str, NDArray[Any]]] = []
     labelled = glare_frames = 0
+    plan = nuisances.schedule(config.nuisances, len(stamps), config.width, schedule_rng)
+    robot = config.nuisances.robot
+    in_view = nuisances.wheel(config.width, config.height, robot.corner, robot.size) if robot.enabled else None
+    touched = dict.fromkeys(("shadow", "robot", "blur", "exposure", "glare"), 0)
     with BagWriter(path, config.format, messages) as bag:
         _add_topics(bag, config)
         _write_static(bag, messages, calibration.tf_published, t0)
+        if in_view is not None:  # latched, like tf_static: the mask holds for the whole recording
+            mask_image = (in_view.mask * np.uint8(255)).astype(np.uint8)
+            bag.write(TOPICS["robot_mask"], t0, messages.image(t0, FRAMES["optical"], mask_image, "mono8"))
         small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
         light = _light_direction(config.preset, scene_rng)  # drawn even when given: the later draws stay the same
         if config.colour.sun_direction is not None:
@@ -168,8 +182,40 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
             previous_t = t
             blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
-            radiance = _sunlit(scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job)
-            rgb = colour_sensor(radiance, colour_state, config.colour, blur, sensor_rng)
+            radiance, shadow = _sunlit(scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job)
+            label = frame.label
+            if in_view is not None:  # the wheel hides the scene; an annotator would call it background
+                radiance = np.where(in_view.mask[..., None], in_view.radiance, radiance)
+                label = np.where(in_view.mask, np.uint8(0), label).astype(np.uint8)
+                frame = replace(
+                    frame,
+                    depth=np.where(in_view.mask, in_view.depth_m, frame.depth).astype(np.float32),
+                    albedo=np.where(in_view.mask[..., None], in_view.radiance, frame.albedo).astype(np.float32),
+                )
+            now = plan[k]
+            if now.blurred:
+                blur = (blur[0] + now.blur_px[0], blur[1] + now.blur_px[1])
+            exposed = replace(colour_state, exposure=colour_state.exposure + now.exposure_log)
+            rgb = colour_sensor(radiance, exposed, config.colour, blur, sensor_rng)
+            glare_mask = None
+            if now.glare:
+                rgb, glare_mask = nuisances.glare(rgb, label, config.nuisances, patch_rng)
+            affected = nuisances.affected_mask(
+                None if shadow is None else shadow & ~in_view.mask if in_view is not None else shadow,
+                None if in_view is None else in_view.mask,
+                nuisances.smeared(label, blur) if now.blurred else None,
+                now.exposure_log != 0.0,
+                glare_mask,
+                label.shape,
+            )
+            for name, hit in (
+                ("shadow", shadow is not None and bool(shadow.any())),
+                ("robot", in_view is not None),
+                ("blur", now.blurred),
+                ("exposure", now.exposure_log != 0.0),
+                ("glare", now.glare),
+            ):
+                touched[name] += int(hit)
             depth_view, albedo_view = frame.depth, frame.albedo
             if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
                 T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
@@ -179,7 +225,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             depth_mm = depth_sensor(depth_view, albedo_view, config.depth, sensor_rng)
             is_labelled = k % config.label_every == 0
             if is_labelled and glare_rng.random() < config.colour.labelled_glare:
-                rgb, _ = saturated_glare(rgb, frame.label, glare_coverage, glare_rng)
+                rgb, _ = saturated_glare(rgb, label, glare_coverage, glare_rng)
                 glare_frames += 1
             _write_frame(
                 bag,
@@ -190,16 +236,23 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
                 receive_ns,
                 rgb,
                 depth_mm,
-                frame.label if is_labelled else None,
+                label if is_labelled else None,
                 sensor_rng,
             )
+            if config.any_nuisance:  # the ground truth of what the nuisances changed, on every frame
+                bag.write(
+                    TOPICS["affected"],
+                    receive_ns + 4_000_000,
+                    messages.image(stamp_ns, FRAMES["optical"], affected, "mono8"),
+                )
             labelled += int(is_labelled)
             if k in preview_at:
                 preview.append(
                     {
                         "rgb": rgb,
                         "depth": depth_mm,
-                        "label": frame.label,
+                        "label": label,
+                        "affected": affected,
                         "frame": np.array(k),
                         "labelled": np.array(is_labelled),
                     }
@@ -219,6 +272,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
         wheel_drift_m=drift,
         preview=preview,
         glare_frames=glare_frames,
+        nuisance_frames=touched,
         truth={
             "K": calibration.K.tolist(),
             "T_base_camera": calibration.tf["T_base_camera"].tolist(),
@@ -238,6 +292,10 @@ def _add_topics(bag: BagWriter, config: SimulateConfig) -> None:
     bag.add_topic(TOPICS["depth"], "sensor_msgs/msg/Image")
     bag.add_topic(TOPICS["camera_info"], "sensor_msgs/msg/CameraInfo")
     bag.add_topic(TOPICS["labels"], "sensor_msgs/msg/Image")
+    if config.any_nuisance:
+        bag.add_topic(TOPICS["affected"], "sensor_msgs/msg/Image")
+    if config.nuisances.robot.enabled:
+        bag.add_topic(TOPICS["robot_mask"], "sensor_msgs/msg/Image", latched=True)
     bag.add_topic(TOPICS["tf_static"], "tf2_msgs/msg/TFMessage", latched=True)
     bag.add_topic(TOPICS["odom"], "nav_msgs/msg/Odometry")
     bag.add_topic(TOPICS["imu"], "sensor_msgs/msg/Imu")
@@ -367,18 +425,20 @@ def _sunlit(
     config: SimulateConfig,
     rng: np.random.Generator,
     job: RecordingJob,
-) -> NDArray[np.float32]:
-    """Shaded radiance; with colour.cast_shadows > 0, hard shadows of the plants and the robot body (which moves with
-    the robot, so its shadow lies still in the image over new ground each frame) under a stronger sun."""
+) -> tuple[NDArray[np.float32], NDArray[np.bool_] | None]:
+    """Shaded radiance and the cast-shadow mask (None without cast shadows); with colour.cast_shadows > 0, hard
+    shadows of the plants and the robot body (which moves with the robot, so its shadow lies still in the image over
+    new ground each frame) under a stronger sun."""
     strength = config.colour.cast_shadows
     if strength <= 0:
-        return np.asarray(shade(frame, light, rng=rng), np.float32)
+        return np.asarray(shade(frame, light, rng=rng), np.float32), None
     centre, half = ROBOT_BODY[config.preset]
     body = Occluder(compose(T_world_base, make_pose(np.eye(3), centre)), half)
     shadow = cast_shadow(scene, frame, K, T_world_camera, light, (body,), nthreads=job.render_threads)
     ambient = AMBIENT[0] + strength * (AMBIENT[1] - AMBIENT[0])
     direct = DIRECT[0] + strength * (DIRECT[1] - DIRECT[0])
-    return np.asarray(shade(frame, light, ambient, rng, diffuse=direct, shadow=shadow), np.float32)
+    radiance = np.asarray(shade(frame, light, ambient, rng, diffuse=direct, shadow=shadow), np.float32)
+    return radiance, np.asarray(shadow, bool)
 
 
 def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float64]:

@@ -90,6 +90,21 @@ def test_the_controls_replace_the_shift_as_they_say(setup: dict[str, Path]) -> N
     assert error > 0 and lost == 0.0
 
 
+def test_a_shift_that_leaves_the_image_carries_nothing() -> None:
+    from models.trained.controls import lands
+
+    shift = torch.zeros(1, 4, 6, 2)
+    assert bool(lands(shift).all())
+    shift[..., 0] = 10.0  # everything moves 10 px right: off a 6 px wide image
+    assert not bool(lands(shift).any())
+    shift[0, :, :, 0] = torch.arange(6, dtype=torch.float32).neg()  # every column to column 0
+    assert bool(lands(shift).all())
+    shift[0, 0, 0, 1] = float("nan")
+    assert not bool(lands(shift)[0, 0, 0]) and int(lands(shift).sum()) == 23
+    _, lost = shift_error([shift], [torch.zeros_like(shift)])
+    assert lost == pytest.approx(1 / 24)
+
+
 @given(n=st.integers(2, 60), seed=st.integers(0, 10_000))
 @settings(max_examples=40, deadline=None)
 def test_derangement_moves_every_sample(n: int, seed: int) -> None:
@@ -113,3 +128,37 @@ def test_bad_inputs_are_refused_and_nothing_is_written(setup: dict[str, Path], t
     with pytest.raises(ValueError, match="not ST experiments"):
         config(setup, experiments=["t-atte-random"])
     assert not out.exists()
+
+
+def test_pose_noise_that_leaves_no_valid_shift_is_reported_not_scored_as_zero(
+    setup: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A noise level whose Δ carries no pixel (every one lost: invalid or off the image, see
+    test_a_shift_that_leaves_the_image_carries_nothing) is named in the notes and left out of the curve, never scored
+    as if the model had predicted nothing. The tiny stores' clamped samples repeat frames (Δ = 0 whatever the noise),
+    so the level's loss is set here, where the test's question is what the stage does with it."""
+    import importlib
+
+    from stages.robustness.noise import NoisyPoseRegistration
+
+    stage = importlib.import_module("stages.robustness.run")  # the package's `run` is the function
+
+    measured = stage._error
+
+    def error(config, meta, dataset, sources):  # noqa: ANN001, ANN202  # the stage's own signature
+        if isinstance(dataset, NoisyPoseRegistration) and dataset.trajectories and _huge(dataset):
+            return 500.0, 1.0
+        return measured(config, meta, dataset, sources)
+
+    def _huge(dataset: NoisyPoseRegistration) -> bool:
+        return any(abs(float(t[:, :2, 3].max())) > 50 for t in dataset.trajectories.values())
+
+    monkeypatch.setattr(stage, "_error", error)
+    summary = robustness(
+        config(setup, pose_noise=[[0.01, 0.5], [200.0, 170.0]], controls=["identity"], out=str(tmp_path / "report"))
+    )
+    deltas = {v.delta for v in summary.variants}
+    assert "noise 1 cm 0.5 deg" in deltas and "noise 20000 cm 170 deg" not in deltas
+    assert any("noise 20000 cm 170 deg" in note and "not scored" in note for note in summary.warnings)
+    report = json.loads((tmp_path / "report" / "registration.json").read_text())
+    assert all(v["delta"] != "noise 20000 cm 170 deg" for v in report["variants"])

@@ -57,17 +57,27 @@ class RegistrationControl(Dataset[dict[str, Any]]):
         return item
 
 
+def lands(shift: torch.Tensor) -> torch.Tensor:
+    """Pixels whose Δ is finite and moves them to a cell inside the image: the pixels the forward warp carries (a Δ
+    that leaves the image carries nothing, like an invalid one)."""
+    h, w = shift.shape[-3], shift.shape[-2]
+    x = torch.arange(w, dtype=shift.dtype).view(w, 1) + shift[..., 0:1]
+    y = torch.arange(h, dtype=shift.dtype).view(h, 1, 1) + shift[..., 1:2]
+    inside = (x >= -0.5) & (x < w - 0.5) & (y >= -0.5) & (y < h - 0.5)  # NaN compares False
+    return inside[..., 0]
+
+
 def shift_error(shifts: Sequence[torch.Tensor], references: Sequence[torch.Tensor]) -> tuple[float, float]:
-    """(mean end-point error in pixels, share of pixels valid in the reference but not in the other) of Δ against
-    reference Δ (e.g. from ground-truth poses), over every pixel valid in both."""
+    """(mean end-point error in pixels over every pixel finite in both, share of the pixels the reference Δ carries
+    (:func:`lands`) that this Δ does not) of Δ against reference Δ (e.g. from ground-truth poses)."""
     errors, missing, valid = 0.0, 0, 0
     count = 0
     for shift, reference in zip(shifts, references, strict=True):
-        ref_ok = torch.isfinite(reference).all(dim=-1)
-        both = ref_ok & torch.isfinite(shift).all(dim=-1)
+        both = torch.isfinite(reference).all(dim=-1) & torch.isfinite(shift).all(dim=-1)
         diff = (shift - reference)[both]
         errors += float(torch.linalg.vector_norm(diff, dim=-1).sum())
         count += int(both.sum())
-        missing += int((ref_ok & ~both).sum())
-        valid += int(ref_ok.sum())
+        carried = lands(reference)
+        missing += int((carried & ~lands(shift)).sum())
+        valid += int(carried.sum())
     return (errors / count if count else float("nan")), (missing / valid if valid else float("nan"))

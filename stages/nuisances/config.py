@@ -20,14 +20,15 @@ from models.trained.experiments import parse_experiment
 #: The nuisances a study can name: those of the raw store's affected flags (the simulator's nuisances).
 STUDY_NUISANCES = tuple(AFFECTED_BITS)
 CLEAN = "clean"
+Preset = Literal["field", "glasshouse"]
 
 
 class NuisancesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    preset: Literal["field", "glasshouse"] = "field"
-    presets: list[Literal["field", "glasshouse"]] = Field(
-        default_factory=lambda: ["field"],
+    preset: Preset = "field"
+    presets: list[Preset] = Field(
+        default_factory=lambda: list[Preset](["field"]),
         description="presets the study's DVC pipeline runs (its matrix); the command scores one, --preset",
     )
     datasets: list[str] = Field(

@@ -174,7 +174,9 @@ def figure(path: Path, report: dict[str, Any]) -> None:
         labels = ["clean→V\nall", "clean→V\naffected", "V→V\nall", "V→V\naffected"]
         top, bottom = axes[0][col], axes[1][col]
         for k, e in enumerate(report["experiments"]):
-            xs, ys, errs = [], [], [[], []]
+            xs: list[float] = []
+            ys: list[float] = []
+            errs: list[list[float]] = [[], []]
             for x, (arm, region) in enumerate(slots):
                 s = next(
                     (c for c in nz["scores"] if c["arm"] == arm and c["experiment"] == e and c["region"] == region),

@@ -433,9 +433,11 @@ def _exposure(stores: Stores, images: list[tuple[str, int]]) -> tuple[float, flo
     for i in index:
         name = names[int(recs[i])]
         if name not in touched:
-            flags = stores.raw.recording(name).affected
+            per_frame = stores.raw.recording(name).affected
             touched[name] = (
-                np.zeros(0, bool) if flags is None else ((read(flags) & bit) > 0).reshape(flags.shape[0], -1).any(1)
+                np.zeros(0, bool)
+                if per_frame is None
+                else np.asarray(((read(per_frame) & bit) > 0).reshape(per_frame.shape[0], -1).any(1))
             )
         before = frames[i, :-1]
         earlier.append(bool(touched[name].size and touched[name][before].any()))

@@ -169,25 +169,3 @@ predict:
   bootstrap: 1000                 # streaming vs sequence mode (--report): resamples of the eval images, paired
   bootstrap_seed: 0
   confidence: 0.95
-
-study:
-  # The registration mechanism check (issue 12 part 5; `croptrail study`, stages/study): its own small pipeline under
-  # data/study/<preset>/ with glare patches on the labelled frames only (labels keep the true class underneath);
-  # UNet, T-Atte, ST-Atte and ST-Atte with Δ = I trained on the same samples, seed and budget; IoU on the affected
-  # pixels and overall with paired 95 % bootstrap intervals -> reports/study/<preset>/mechanism.{md,json,png}.
-  # The stage sections below override the study's defaults (stages/study/config.py) key by key: simulate 6 x 12 s
-  # at 256x192, label_every 3, colour.labelled_glare 1.0, glare_probability 0; refine without kiss-icp; random
-  # spacing, one draw per labelled frame; train width 1/16, 128x96, batch 4, 8 epochs (~340 steps), seed 0.
-  presets: []                     # not part of `dvc repro` by default; `dvc exp run -S 'study.presets=[field]'` runs it
-  odometry: refined               # pose source of the ST model's Δ
-  splits: {train: 3, val: 1, eval: 2}
-  simulate: {}                    # overrides of the study's simulate parameters
-  refine: {}
-  sequences: {}
-  train: {}                       # overrides of the study's train parameters (all four arms)
-  parallel_trainings: 2           # trainings run at once (one process each)
-  bootstrap: 2000                 # bootstrap resamples of the eval images
-  bootstrap_seed: 0
-  confidence: 0.95
-  target_gain: 5.0                # IoU points ST-Atte must gain over T-Atte on the affected pixels
-  batch_size: 8                   # evaluation batch size

@@ -25,7 +25,6 @@ from pipeline.cli_register import register
 from pipeline.cli_robustness import robustness
 from pipeline.cli_sequences import sequences
 from pipeline.cli_simulate import simulate
-from pipeline.cli_study import study
 from pipeline.cli_train import train
 
 #: The commands, in the order of ``croptrail --help``: the store summary, then the stages.
@@ -41,7 +40,6 @@ COMMANDS: tuple[Callable[..., Any], ...] = (
     robustness,
     nuisances,
     predict,
-    study,
     copy,
 )
 

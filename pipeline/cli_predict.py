@@ -83,6 +83,7 @@ def predict(
     # does not (44 at load 3.7) but halves the idle-machine speed (30 vs 62 frames/s at load 1; with the default
     # one thread the policy makes no difference). Robustness first; set OMP_WAIT_POLICY to choose. Before torch.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from pipeline.predict_bag import predict_on_bag
     from stages import predict as stage
 
     overrides: dict[str, Any] = {
@@ -113,7 +114,7 @@ def predict(
             overrides[name] = dict(values[name])
     config = stage_config("predict", stage.PredictConfig, params, overrides)
     with stage_context(workers=None if bag is not None else 1) as ctx:  # the model runs in this process
-        summary = stage.run(config, ctx)
+        summary = predict_on_bag(config, ctx)
     predict_summary(summary, config.report).emit(as_json)
 
 

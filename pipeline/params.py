@@ -32,7 +32,6 @@ SECTIONS: dict[str, str] = {
     "predict": "stages.predict.config:PredictConfig",
     "robustness": "stages.robustness.config:RobustnessConfig",
     "nuisances": "stages.nuisances.config:NuisancesConfig",
-    "study": "stages.study.config:StudyConfig",
 }
 
 C = TypeVar("C", bound=BaseModel)

@@ -82,6 +82,20 @@ def test_no_stage_imports_another_stages_module() -> None:
     assert not violations, "\n".join(violations)
 
 
+def test_stages_stand_side_by_side() -> None:
+    """No stage uses another at all (issue 27): composing stages is the CLI's (pipeline/) and DVC's job, so each can
+    be read, tested and replaced on its own. Shared code lives below them (stages.runtime, models, data_schema)."""
+    violations = []
+    for path in _sources("stages"):
+        parts = path.relative_to(ROOT).parts
+        own = parts[1] if len(parts) > 2 else None
+        for line, module in _imports(path):
+            names = module.split(".")
+            if names[0] == "stages" and len(names) > 1 and names[1] not in (own, *SHARED_STAGE_MODULES):
+                violations.append(f"{_rel(path)}:{line} imports {module}: compose stages in pipeline/ or dvc.yaml")
+    assert not violations, "\n".join(violations)
+
+
 #: Reading or writing a zarr node's ``attrs`` by key (subscript, mapping methods, copies, membership tests)
 #: and hand-built attrs dicts. Typed models are fine: ``recording.attrs.class_names`` is a field of RawAttrs.
 ATTRS_BY_KEY = re.compile(

@@ -1,5 +1,5 @@
-"""Issue 17 items 1 and 7 for train, evaluate, predict and study: the summary on stdout, fitting 80 columns with
-whole names and values, and ``--json`` giving one JSON object on stdout (progress and notices on stderr).
+"""Issue 17 items 1 and 7 for train, evaluate, predict and the nuisance study: the summary on stdout, fitting 80
+columns with whole names and values, and ``--json`` giving one JSON object on stdout (progress and notices on stderr).
 
 Tiny: the stores of ``train_helpers`` (3 recordings of 1 s), a width-1/16 UNet at 64x48 trained for 2 batches.
 """
@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -146,46 +145,29 @@ def test_predict_summary_at_80_columns_and_json(stores, trained, tmp_path: Path,
     assert data["frames"] == sum(r["frames"] for r in data["recordings"]) > 0 and data["comparison"] is None
 
 
-def study_results() -> dict[str, Any]:
-    """The shape of mechanism.json's results, with made-up numbers (what the study CLI prints from)."""
-    displays = {
-        "unet": "UNet (still image)",
-        "t-atte": "T-Atte",
-        "st-atte": "ST-Atte",
-        "st-atte-identity": "ST-Atte, Δ = I (ablation, trained and tested)",
-        "st-atte@identity": "ST-Atte trained with Δ, tested with Δ = I",
-    }
-    region = {"pixels": 10, "wiou": 0.25, "wiou_interval": [0.2, 0.3], "miou": 0.5, "miou_interval": [0.4, 0.6]}
-    gain = {"wiou": {"difference": 0.185, "interval": [0.164, 0.209]}}
-    return {
-        "preset": "field",
-        "metric": "wiou",
-        "eval_images": 111,
-        "rows": {k: {"display": v, "affected": region, "overall": region} for k, v in displays.items()},
-        "differences": {"st-atte - t-atte": {"affected": gain}},
-        "verdict": {"target_met": True},
-        "config": {"not": "in the --json summary"},
-    }
+def test_nuisances_summary_at_80_columns_and_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The nuisance study's CLI around a stand-in for its stage run (the real scoring needs the study's trainings)."""
+    import stages.nuisances
+    from models.trained.scoring import Estimate
+    from stages.nuisances.run import NuisanceResult, NuisancesSummary
 
-
-def test_study_summary_at_80_columns_and_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The study's CLI around a stand-in for its stage run (the real study takes minutes)."""
-    import stages.study
-
-    summary = SimpleNamespace(
-        report="reports/study/field",
-        results=study_results(),
-        seconds=816.0,
-        step_seconds={"simulate": 60.0},
-        warnings=["a note"],
-    )
-    monkeypatch.setattr(stages.study, "run", lambda config, ctx: summary)
+    gain = Estimate(0.185, 0.164, 0.209, 0.01, 3)
+    result_glare = NuisanceResult("glare", 0.2, 0.3, 0.8)
+    result_glare.differences = [
+        ("st-atte-random-refined − t-atte-random", "clean→glare", "affected", gain),
+        ("st-atte-random-refined − t-atte-random", "glare→glare", "all", Estimate(float("nan"), 0, 0, 0, 3)),
+        ("t-atte-random − unet-random", "glare→glare", "all", gain),
+    ]
+    summary = NuisancesSummary(
+        out="reports/field", metric="wiou", preset="field", experiments=["unet-random"], seeds=[0, 1, 2], images=150,
+        recordings=3, undecidable="", clean={}, clean_differences=[("st-atte-random-refined − t-atte-random", gain)],
+        results=[result_glare], warnings=["a note"],
+    )  # fmt: skip
+    monkeypatch.setattr(stages.nuisances, "run", lambda config, ctx: summary)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("COLUMNS", "80")
-    result = invoke(["study", "--workers", "1"])
-    keys = list(summary.results["rows"])
-    fits(result.stdout, [*keys, "25.0 [20.0, 30.0]", "+18.5", "reports/study/field/mechanism.md", "(ablation,"])
-    assert "ST-Atte, Δ = I (ablation, trained and tested)" in result.stdout  # the long names, one per line
-    data = json.loads(invoke(["study", "--workers", "1", "--json"]).stdout)
-    assert data["command"] == "study" and list(data["rows"]) == keys and data["verdict"]["target_met"] is True
-    assert data["warnings"] == ["a note"] and "config" not in data
+    result = invoke(["nuisances"])
+    fits(result.stdout, ["glare", "clean→glare", "affected", "+18.5 [+16.4, +20.9]", "n/a", "reports/field"])
+    assert "t-atte-random − unet-random" not in result.stdout  # the table is ST − T; the report has the rest
+    data = json.loads(invoke(["nuisances", "--json"]).stdout)
+    assert data["command"] == "nuisances" and data["out"] == "reports/field" and data["warnings"] == ["a note"]

@@ -27,6 +27,7 @@ from data_schema.sequences import SequencesStore
 from data_schema.store import read
 from models.trained import ToNetworkSize, TrainedModelError
 from pipeline.cli import app
+from pipeline.predict_bag import predict_on_bag
 from stages.evaluate import EvaluateConfig
 from stages.evaluate import run as evaluate
 from stages.extract import ExtractConfig, ExtractError
@@ -245,7 +246,7 @@ def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> 
 # ----------------------------------------------------------------------------------------------------- bags
 def test_a_bag_is_extracted_to_temporaries_that_are_removed(setup, tmp_path) -> None:
     out = tmp_path / "p.zarr"
-    summary = run(config(setup, out, raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel"))
+    summary = predict_on_bag(config(setup, out, raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel"))
     raw = RawStore.open(setup["raw"])  # extracted from the same bags with the same parameters
     store = PredictionsStore.open(out)
     assert store.names == raw.names and summary.pose_source == "wheel"
@@ -256,14 +257,14 @@ def test_a_bag_is_extracted_to_temporaries_that_are_removed(setup, tmp_path) -> 
 
 
 def test_a_failure_after_extract_removes_the_temporaries(setup, tmp_path, monkeypatch) -> None:
-    predict_run = importlib.import_module("stages.predict.run")
+    composer = importlib.import_module("pipeline.predict_bag")
 
     def failing_refine(*args: object, **kwargs: object) -> None:
         raise RuntimeError("refine broke")
 
-    monkeypatch.setattr(predict_run, "refine", failing_refine)
+    monkeypatch.setattr(composer, "refine", failing_refine)
     with pytest.raises(RuntimeError, match="refine broke"):
-        run(config(setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"])))  # refined: refines
+        predict_on_bag(config(setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"])))  # refines
     assert list(tmp_path.iterdir()) == []
 
 
@@ -276,7 +277,7 @@ def test_a_failure_while_streaming_leaves_nothing(setup, tmp_path, monkeypatch) 
     monkeypatch.setattr(predict_run, "stream_recording", failing)
     outputs = {"mcap": str(tmp_path / "o.mcap"), "video": str(tmp_path / "o.mp4")}
     with pytest.raises(RuntimeError, match="stream broke"):
-        run(
+        predict_on_bag(
             config(
                 setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel", **outputs
             )
@@ -290,7 +291,7 @@ def test_a_bag_extract_refuses_raises_its_own_error(setup, tmp_path) -> None:
     with pytest.raises(ExtractError) as direct:
         extract(ExtractConfig(inputs=[str(bag)], out=str(tmp_path / "elsewhere" / "raw.zarr")))
     with pytest.raises(ExtractError) as ours:
-        run(config(setup, tmp_path / "out" / "p.zarr", raw=None, poses=None, bag=str(bag)))
+        predict_on_bag(config(setup, tmp_path / "out" / "p.zarr", raw=None, poses=None, bag=str(bag)))
     assert str(ours.value) == str(direct.value)  # unchanged
     assert not (tmp_path / "out" / "p.zarr").exists() and list((tmp_path / "out").iterdir()) == []
 
@@ -349,7 +350,9 @@ def test_inputs_must_be_raw_or_bag(setup, tmp_path) -> None:
     with pytest.raises(PredictError, match="either as --raw.*or as --bag"):
         run(config(setup, tmp_path / "p.zarr", raw=None, poses=None))
     with pytest.raises(PredictError, match="not both"):
-        run(config(setup, tmp_path / "p.zarr", bag=str(setup["bags"])))
+        predict_on_bag(config(setup, tmp_path / "p.zarr", bag=str(setup["bags"])))
+    with pytest.raises(PredictError, match="reads stores.*predict --bag"):  # the stage itself takes no bag
+        run(config(setup, tmp_path / "p.zarr", raw=None, poses=None, bag=str(setup["bags"])))
     assert list(tmp_path.iterdir()) == []
 
 

@@ -27,7 +27,6 @@ STAGES = (
     "robustness",
     "nuisances",
     "predict",
-    "study",
 )
 HELP_ORDER = [
     "info",
@@ -41,7 +40,6 @@ HELP_ORDER = [
     "robustness",
     "nuisances",
     "predict",
-    "study",
     "copy",
 ]
 

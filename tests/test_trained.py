@@ -197,8 +197,8 @@ def _imported_modules(folder: Path) -> dict[str, set[str]]:
     return found
 
 
-@pytest.mark.parametrize("stage", ["evaluate", "study"])
-def test_evaluate_and_study_use_other_stages_only_through_their_packages(stage: str) -> None:
+@pytest.mark.parametrize("stage", ["evaluate", "robustness", "nuisances"])
+def test_the_stages_that_score_models_use_other_stages_only_through_their_packages(stage: str) -> None:
     bad = {
         f"{name}: {module}"
         for name, modules in _imported_modules(ROOT / "stages" / stage).items()

@@ -60,6 +60,9 @@ class PredictConfig(BaseModel):
     bootstrap: int = Field(1000, ge=100, description="bootstrap resamples of the comparison's images")
     bootstrap_seed: int = 0
     confidence: float = Field(0.95, gt=0, lt=1, description="interval coverage of the comparison")
+    from_bag: str | None = Field(
+        None, description="provenance only: the bag the --raw / --poses temporaries were made from (predict --bag)"
+    )
     extract: dict[str, Any] = Field(
         default_factory=dict, description="extract parameters for --bag (the CLI passes params' extract section)"
     )

@@ -3,8 +3,8 @@
 Every frame of every recording runs through the model in time order, one frame in and one label map out, with the
 model's state carried from frame to frame (:mod:`stages.predict.stream`). ST models register the carried state
 with Δ computed on the fly from the chosen pose source (``odometry``: the model's training one by default;
-``none``: identity Δ, with a warning). A bag is extracted to a temporary raw store first and, when Δ needs the
-refined (or kiss-icp) trajectory, refined to a temporary poses store; both are removed afterwards, also on error.
+``none``: identity Δ, with a warning). The stage reads stores; ``croptrail predict --bag`` extracts (and refines) a bag
+into temporaries first (:mod:`pipeline.predict_bag`) and names it as ``from_bag`` for the provenance.
 
 Every check runs before the first frame is predicted; the store is written under a temporary name and renamed into
 place (``create_store``), the MCAP and the video under temporary names renamed when every frame is done, so a
@@ -14,11 +14,8 @@ failed run leaves nothing behind (and earlier outputs intact).
 from __future__ import annotations
 
 import hashlib
-import shutil
-import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,12 +23,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from pydantic import BaseModel, ValidationError
 from torch import nn
 
 from data_schema.dataset import RgbResize
-from data_schema.errors import pydantic_message
-from data_schema.location import is_remote, normalize
+from data_schema.location import normalize
 from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
@@ -39,18 +34,11 @@ from data_schema.raw import RawRecording, RawStore
 from data_schema.sequences import SequencesStore
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
 from models.trained import check_classes, check_input_size, is_registered, load_trained, rgb_resize_of
-from stages.extract import ExtractConfig
-from stages.extract import run as extract
 from stages.predict.compare import ModeComparison, compare_modes, write_comparison
 from stages.predict.config import PredictConfig
 from stages.predict.errors import PredictError
 from stages.predict.stream import DeltaSource, StreamStats, stream_recording
-from stages.refine import RefineConfig
-from stages.refine import run as refine
 from stages.runtime import StageContext
-
-#: Pose sources that only a poses store holds: a bag is refined for them.
-REFINED_SOURCES = ("refined", "kiss_icp")
 
 
 @dataclass
@@ -111,8 +99,14 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
     ctx = ctx or StageContext.inline()
     started = time.perf_counter()
     notes: list[str] = []
-    model_folder, out = _check_request(config)
-    if config.report is not None and (config.sequences is None or config.bag is not None):
+    model_folder, out = check_request(config)
+    if config.bag is not None:
+        raise PredictError(
+            f"the predict stage reads stores; the bag {config.bag} is extracted (and refined) first by `croptrail "
+            "predict --bag` (pipeline.predict_bag.predict_on_bag). Call that, or pass --raw [--poses]. Nothing was "
+            "written."
+        )
+    if config.report is not None and config.sequences is None:
         raise PredictError(
             "--report compares streaming with the paper's sequence mode on the samples of sequences.zarr: pass "
             "--raw with its --sequences (and --registration for ST models), not --bag."
@@ -138,11 +132,11 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
     results: list[RecordingPrediction] = []
     with (
         create_store(out, "predictions", root_attrs=PredictionsRootAttrs(identity)) as writer,
-        _inputs(config, out, source, ctx) as (raw_path, poses_path),
         ExitStack() as overlay_stack,  # exits first: the MCAP and video are renamed into place, or removed on error
     ):
-        raw = RawStore.open(raw_path)
-        poses = PosesStore.open(poses_path) if poses_path is not None else None
+        assert config.raw is not None  # check_request
+        raw = RawStore.open(config.raw)
+        poses = PosesStore.open(config.poses) if config.poses is not None else None
         extract_run = require_same_extract_run(raw.store, *([poses.store] if poses is not None else []))
         recordings = _selected(raw, config)
         more = _check_recordings(model_folder, meta, raw, recordings, size, source)
@@ -153,8 +147,8 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
             r.name: _trajectory(r, poses, source, raw.path, model_name) for r in recordings if source is not None
         }
         inputs = provenance_inputs(raw=raw.store, **({"poses": poses.store} if poses is not None else {}))
-        if config.bag is not None:
-            inputs = {"bag": {"path": config.bag}, **{k: {**v, "path": "(temporary)"} for k, v in inputs.items()}}
+        if config.from_bag is not None:
+            inputs = {"bag": {"path": config.from_bag}, **{k: {**v, "path": "(temporary)"} for k, v in inputs.items()}}
         writer.add_provenance(config=config.model_dump(mode="json"), inputs=inputs, **{EXTRACT_RUN_KEY: extract_run})
         classes = [str(c) for c in meta["classes"]]
         overlays = _open_overlays(config, classes, recordings, overlay_stack)
@@ -177,7 +171,7 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
             )
     comparison = None
     if config.report is not None:
-        comparison = _compare(config, model_folder, out, raw_path, device)
+        comparison = _compare(config, model_folder, out, config.raw, device)
     return PredictSummary(
         comparison=comparison,
         out=str(out),
@@ -248,7 +242,8 @@ def _compare(
     return comparison
 
 
-def _check_request(config: PredictConfig) -> tuple[Path, str]:
+def check_request(config: PredictConfig) -> tuple[Path, str]:
+    """The model folder and the output of a request whose inputs and outputs make sense together (or an error)."""
     if config.model_folder is None:
         raise PredictError(
             "no model given: pass --model <trained folder> (a `croptrail train` output holding model.json and "
@@ -407,51 +402,6 @@ def _trajectory(
             "another pose source with --odometry, or --odometry none for identity Δ. Nothing was written."
         )
     return trajectory
-
-
-# ------------------------------------------------------------------------------------------------- inputs
-
-
-@contextmanager
-def _inputs(config: PredictConfig, out: str, source: str | None, ctx: StageContext) -> Iterator[tuple[str, str | None]]:
-    """``(raw, poses)`` paths: as given, or a bag's extract (and refine) in a temporary folder removed afterwards."""
-    if config.bag is None:
-        assert config.raw is not None
-        yield config.raw, config.poses
-        return
-    if is_remote(out):  # the bag's stores are local temporaries whatever --out is
-        tmp = Path(tempfile.mkdtemp(prefix=".predict.inputs-"))
-    else:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{Path(out).name}.inputs-", dir=Path(out).parent))
-    try:
-        raw = tmp / "raw.zarr"
-        extract(
-            _stage_config(ExtractConfig, "extract", {**config.extract, "inputs": [config.bag], "out": str(raw)}), ctx
-        )
-        poses = None
-        if source in REFINED_SOURCES:
-            poses = tmp / "poses.zarr"
-            refine(
-                _stage_config(
-                    RefineConfig, "refine", {**config.refine, "raw": str(raw), "out": str(poses), "report": None}
-                ),
-                ctx,
-            )
-        yield str(raw), None if poses is None else str(poses)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _stage_config(model: type[Any], section: str, values: dict[str, Any]) -> Any:
-    try:
-        config: BaseModel = model.model_validate(values)
-    except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {pydantic_message(e)}" for e in exc.errors())
-        raise PredictError(
-            f"predict's {section} parameters do not validate: {problems}. Nothing was written."
-        ) from None
-    return config
 
 
 def _sha256(path: Path) -> str:

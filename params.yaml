@@ -2,14 +2,15 @@
 # command-line flags override these values. DVC tracks the same keys (dvc.yaml `params:`).
 
 simulate:
-  # The built-in default data set: per preset, 7 recordings of 12 s at 640x480 and 15 fps (~1260 frames, 210
-  # labelled): 2 train, 1 val and 4 eval recordings (sequences.splits), sized so that the default pipeline stays
-  # within ~30 minutes on a 2-core machine.
+  # The built-in default data set: per preset, 7 recordings of 12 s at 320x240 and 15 fps (~1260 frames, 210
+  # labelled): 2 train, 1 val and 4 eval recordings (sequences.splits). Sized so that `make run` stays within 30
+  # minutes from a fresh clone on a 2-core machine: at 640x480 (the D435i's size; real bags keep theirs) the data
+  # stages alone took 17.5 min and the whole run ~55 min here (README "Measured figures").
   format: ros1            # ros1 | mcap | sqlite3
   recordings: 7
   duration: 12.0          # seconds per recording
-  width: 640
-  height: 480
+  width: 320
+  height: 240
   fps: 15.0               # RealSense D435i colour rate used for SB20/BUP20
   seed: 0
   label_every: 6          # sparse annotation: every 6th frame carries labels (30 per recording)
@@ -69,7 +70,7 @@ sequences:
 
 register:
   # Δ and z_j for every consecutive pair of every sample, per pose source and spacing mode. Default
-  # data (4 recordings x 180 frames, 640x480): 288 samples x 4 pairs x 4 sources ~ 4600 pairs, ~2 GB per preset.
+  # data (4 recordings x 180 frames, 320x240): 288 samples x 4 pairs x 4 sources ~ 4600 pairs, ~0.5 GB per preset.
   # sources: [wheel, refined, kiss_icp, rgbd_odom, gt]   # default: every source the poses store holds
   device: cpu             # cpu | cuda | auto (cuda: run with --workers 1)
   # batch_pairs: 1        # frame pairs per torch call; default 1 on the CPU (cache-friendly, ~2x batch 8), 16 on CUDA
@@ -81,9 +82,9 @@ train:
   # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
-  size: [96, 64]          # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
+  size: [64, 48]          # network input W x H, multiples of 16 (the camera's 4:3; 96x64: the benchmark profile's); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  steps: 120              # optimizer steps per training (8 epochs of the 60 training samples)
+  steps: 80               # optimizer steps per training (~5 epochs of the 60 training samples)
   epochs: null            # or: a number of epochs (then leave steps null; both set: epochs cap the steps)
   lr: 0.001               # Adam (paper)
   step_size: 10           # StepLR period in epochs (epoch runs only: converted to steps)
@@ -104,7 +105,7 @@ train:
   strategy: auto          # ddp: multi-GPU data parallel (devices: N, num_nodes: M)
   precision: 32-true      # bf16-mixed (CPU or GPU with bf16): 5-8x slower on this CPU (no native bf16); 16-mixed: CUDA only
   channels_last: false    # channels_last memory format: 0.99-1.06x of a step here (README "Measured figures")
-  compile: false          # torch.compile: ST-Atte step 0.96x, UNet 0.81x, after a 3-10 s first step (not won back in 120 steps)
+  compile: false          # torch.compile: ST-Atte step 0.96x, UNet 0.81x, after a 3-10 s first step (not won back in 80 steps)
 
 evaluate:
   # The experiment matrix: <model>-<spacing>[-<odometry>], one trained folder checkpoints/<preset>/<name>/seed<k>
@@ -112,7 +113,7 @@ evaluate:
   # `ablations` x `ablation_seeds` x preset, so the tables and the trainings always agree. The default run trains the
   # paper's full matrix (12 experiments, Tables I-III) once (seed 0) per preset: every row of every table is filled,
   # and the claims table (claims.md) says that one seed cannot decide any claim. params-bench.yaml is the profile that
-  # can (>= 5 seeds for Table I, 3 for the ablations). At 96x64 the wheel odometry's registration error (3.4 px at
+  # can (>= 5 seeds for Table I, 3 for the ablations). At 64x48 the wheel odometry's registration error (3.4 px at
   # 640x480) is below a pixel, so Table III says little at this size.
   experiments:
     - unet-random                 # Table I (random spacing; ST with refined odometry)
@@ -148,8 +149,8 @@ robustness:
   # no motion; shuffled: another sample's Δ, the same statistics with the wrong geometry), beside the T and UNet
   # models as flat lines; x = registration error against the ground truth's Δ where the store has one. Seeds:
   # train.seeds. -> reports/robustness/<preset>/registration.{md,json,png}
-  experiments: [st-atte-random-refined, st-gru-random-refined]
-  baselines: [t-atte-random, t-gru-random, unet-random]
+  experiments: [st-atte-random-refined]   # the bench profile tests ST-GRU too; here one model keeps make run short
+  baselines: [t-atte-random, unet-random]
   controls: [identity, shuffled, plane]  # plane: the poses' motion over a flat scene at the median depth (no parallax)
   pose_noise: [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # [m, deg] per frame pose, added to gt (else refined)
   bootstrap: 1000                 # resamples of the two-level (seeds x eval recordings) intervals

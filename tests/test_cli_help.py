@@ -74,10 +74,10 @@ def test_params_defaults_come_from_the_stage_config(tmp_path: Path, monkeypatch:
 
 
 def test_help_shows_the_effective_default_of_the_params_file_here(helps: dict[str, str]) -> None:
-    """In the repository, ./params.yaml sets train.size [96, 64] and train.num_workers 1: --help shows those, and
+    """In the repository, ./params.yaml sets train.size [64, 48] and train.num_workers 1: --help shows those, and
     says where they come from (issue 25 item 3); keys it does not set keep the config's default."""
     flat = {name: " ".join(text.replace("│", " ").split()) for name, text in helps.items()}
-    assert "[default: params train.size = [96, 64] (from ./params.yaml)]" in flat["train"]
+    assert "[default: params train.size = [64, 48] (from ./params.yaml)]" in flat["train"]
     assert "[default: params train.num_workers = 1 (from ./params.yaml)]" in flat["train"]
     assert "[default: params extract.stamps = header (from ./params.yaml)]" in flat["extract"]
     assert "[default: params refine.kiss_icp.enabled = true]" in flat["refine"]  # commented out in params.yaml

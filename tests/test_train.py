@@ -288,7 +288,7 @@ def test_epoch_runs_convert_step_size_to_steps(stores: dict[str, Path], tmp_path
     config = tiny_config(stores, tmp_path / "x", "unet-random", epochs=2, step_size=3)
     assert config.steps is None and config.schedule_steps(batches_per_epoch=2) == 6
     assert tiny_config(stores, tmp_path / "x", steps=50, epochs=None).schedule_steps(2) == 10  # steps / 5
-    assert TrainConfig.model_validate({}).steps == 120  # neither given: params.yaml's default budget
+    assert TrainConfig.model_validate({}).steps == 80  # neither given: params.yaml's default budget
     assert TrainConfig.model_validate({"steps": None}).epochs == 8  # steps unset, no epochs: the default epochs
 
 

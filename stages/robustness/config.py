@@ -28,11 +28,11 @@ class RobustnessConfig(BaseModel):
 
     preset: Literal["field", "glasshouse"] = "field"
     experiments: list[str] = Field(
-        default_factory=lambda: ["st-atte-random-refined", "st-gru-random-refined"],
+        default_factory=lambda: ["st-atte-random-refined"],
         description="ST experiments tested with the registration swapped",
     )
     baselines: list[str] = Field(
-        default_factory=lambda: ["t-atte-random", "t-gru-random", "unet-random"],
+        default_factory=lambda: ["t-atte-random", "unet-random"],
         description="models scored as trained, the flat lines: T models (no Δ) and the still-image baseline",
     )
     seeds: list[int] = Field(default_factory=lambda: [0], description="seeds of every experiment (train.seeds)")

@@ -373,8 +373,8 @@ class SimulateConfig(_Strict):
     format: BagFormat = "ros1"
     recordings: int = Field(7, ge=1, le=1000)
     duration: float = Field(12.0, gt=0, description="seconds per recording")
-    width: int = 640
-    height: int = 480
+    width: int = Field(320, description="image width (multiple of 16); 320x240: the default data set's CPU size")
+    height: int = 240
     fps: float = Field(15.0, description="camera rate, Hz")
     seed: int = 0
     speed: float | None = Field(None, description="robot speed m/s (preset default)")

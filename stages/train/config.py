@@ -1,7 +1,7 @@
 """Parameters of ``croptrail train``: what to train, on which stores, at which size, for how long, where.
 
-The defaults are params.yaml's, the CPU-sized configuration of the default pipeline (width 1/16, 96x64 network
-input, 120 optimizer steps: every training of both presets within minutes on a 2-core machine; tests/test_defaults.py
+The defaults are params.yaml's, the CPU-sized configuration of the default pipeline (width 1/16, 64x48 network
+input, 80 optimizer steps: all 24 trainings of both presets in ~11 minutes on a 2-core machine; tests/test_defaults.py
 keeps the two equal); ``params-paper.yaml``
 holds the paper's (width 1.0, 640x480 / the named size bup20 = W 416 x H 704, 500 epochs, validation every 5,
 StepLR every 100).
@@ -35,7 +35,7 @@ NAMED_SIZES: dict[str, tuple[tuple[int, int], Literal["area", "bicubic"]]] = {
 #: Training length when steps and epochs are both set to null.
 DEFAULT_EPOCHS = 8
 #: The default budget (params.yaml's): optimizer steps, with validation and learning-rate decay every 40 steps.
-DEFAULT_STEPS = 120
+DEFAULT_STEPS = 80
 #: Keys that only mean something in a step run: an input that names epochs but none of these runs by epochs.
 _STEP_RUN_KEYS = ("steps", "val_every_steps", "decay_steps")
 
@@ -63,7 +63,7 @@ class TrainConfig(BaseModel):
     # ---- network
     width: float = Field(0.0625, gt=0, le=4, description="channel width multiplier (1.0 = paper: UNet 64..1024)")
     size: tuple[int, int] = Field(
-        (96, 64),
+        (64, 48),
         description="network input (width, height), multiples of 16, or a name: sb20 (640x480), bup20 (the paper's "
         "BUP20 input, W 416 x H 704, bicubic RGB)",
     )
@@ -183,9 +183,9 @@ class TrainConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _length(cls, data: Any) -> Any:
-        """One set of defaults (params.yaml's 120-step budget) that still lets a file or flag ask for epochs alone:
-        ``epochs: 3`` without ``steps`` is a 3-epoch run, not 120 steps capped at 3 epochs; ``steps: 50`` without a
-        validation and decay cadence gets steps/5 for each (the default 40 belongs to the default 120 steps)."""
+        """One set of defaults (params.yaml's 80-step budget) that still lets a file or flag ask for epochs alone:
+        ``epochs: 3`` without ``steps`` is a 3-epoch run, not 80 steps capped at 3 epochs; ``steps: 50`` without a
+        validation and decay cadence gets steps/5 for each (the default 40 belongs to the default 80 steps)."""
         if not isinstance(data, dict):
             return data
         epoch_run = data.get("steps", DEFAULT_STEPS if data.get("epochs") is None else None) is None

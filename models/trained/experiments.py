@@ -18,13 +18,8 @@ from dataclasses import dataclass
 
 from data_schema.spec import POSE_SOURCES
 from models.recurrent import MODEL_NAMES
-from models.trained.errors import TrainedModelError
+from models.trained.errors import ExperimentError
 from models.trained.identity import is_registered, is_still
-
-
-class ExperimentError(TrainedModelError):
-    """An experiment name that names no model, spacing or pose source."""
-
 
 TrainError = ExperimentError  # the name this module's messages were written with
 

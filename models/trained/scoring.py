@@ -48,7 +48,7 @@ import torch
 from scipy import stats
 
 from models.metrics import iou_per_class
-from models.trained.errors import TrainedModelError
+from models.trained.errors import ScoringError
 
 #: The paper's metric per preset (§IV-D): wIoU for SB20 (field), mIoU for BUP20 (glasshouse).
 METRIC = {"field": "wiou", "glasshouse": "miou"}
@@ -57,10 +57,6 @@ METRIC = {"field": "wiou", "glasshouse": "miou"}
 MIN_SEEDS = 3
 MIN_BLOCKS = 2
 MIN_IMAGES = 30
-
-
-class ScoringError(TrainedModelError):
-    """The evaluations cannot be compared as asked (e.g. experiments trained with different seeds)."""
 
 
 def class_iou(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,12 @@
-"""The error type of ``croptrail predict``."""
+"""The error types of ``croptrail predict``."""
 
 from __future__ import annotations
 
 from data_schema.errors import CroptrailError
+
+
+class OverlayError(CroptrailError, ValueError):
+    """A predictions output (MCAP, video) cannot be written: a bad path, palette or frame."""
 
 
 class PredictError(CroptrailError):

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.atomic import atomic_file
-from data_schema.errors import CroptrailError
+from stages.predict.errors import OverlayError
 
 #: Colours (RGB) of the class names croptrail's presets and the published data sets use.
 NAMED: dict[str, tuple[int, int, int]] = {
@@ -50,10 +50,6 @@ FALLBACK: tuple[tuple[int, int, int], ...] = (
 )
 #: Weight of the class colour in the overlay (the RGB frame has 1 - ALPHA).
 ALPHA = 0.5
-
-
-class OverlayError(CroptrailError, ValueError):
-    """A predictions output (MCAP, video) cannot be written: a bad path, palette or frame."""
 
 
 def default_colours(class_names: Sequence[str]) -> NDArray[np.uint8]:

@@ -2,7 +2,7 @@
 
 One class for every stage that projects pixels (refine's odometry and alignment checks, register's shift
 matrices), built from a raw recording's attributes by :attr:`data_schema.raw.RawRecording.camera`.
-Pixel centres are at integer coordinates (ARCHITECTURE.md section 4).
+Pixel centres are at integer coordinates (docs/architecture.md, Geometry conventions).
 """
 
 from __future__ import annotations

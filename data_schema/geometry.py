@@ -1,4 +1,4 @@
-"""Geometry conventions of croptrail (ARCHITECTURE.md section 4), in numpy.
+"""Geometry conventions of croptrail (docs/architecture.md, Geometry conventions), in numpy.
 
 ``T_a_b`` maps coordinates in frame b to frame a (``p_a = T_a_b @ p_b``), 4x4 homogeneous, float64.
 Every function accepts a single pose ``[4, 4]`` or a batch ``[..., 4, 4]``. Rotations and their

@@ -5,7 +5,7 @@ This is the one implementation of the registration: the ``register`` stage preco
 device of its inputs), batched and vectorised (no Python loop over pixels or batch items, no
 GPU->CPU synchronisation), and does no I/O.
 
-Conventions (ARCHITECTURE.md §4): pixel centres at integer coordinates, so an image of width W covers
+Conventions (docs/architecture.md): pixel centres at integer coordinates, so an image of width W covers
 ``u`` in ``(-0.5, W - 0.5)``; ``T_cj_ci`` maps points of camera i into camera j; depth is z along the
 optical axis, in metres. Shifts are ``[B, H, W, 2]`` = (du, dv) as the store and the paper index
 them (:func:`compute_shift` returns a view of channel-first planes, which is what the resize reads).

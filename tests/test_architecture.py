@@ -1,4 +1,4 @@
-"""The layering and data-contract rules of ARCHITECTURE.md, checked on the source so that they stay true.
+"""The layering and data-contract rules of docs/architecture.md, checked on the source so that they stay true.
 
 - Imports point one way: pipeline -> stages -> models -> data_schema. data_schema imports nothing of
   croptrail; models imports only data_schema; stages never import pipeline.
@@ -136,3 +136,31 @@ def test_no_store_attrs_by_string_key_outside_data_schema(package: str) -> None:
 )
 def test_the_attrs_rule_catches_what_it_should(line: str, caught: bool) -> None:
     assert bool(ATTRS_BY_KEY.search(line)) is caught
+
+
+def test_the_architecture_picture_is_the_current_one() -> None:
+    from pipeline.architecture import END, START, mermaid
+
+    page = (ROOT / "docs" / "architecture.md").read_text()
+    shown = page[page.index(START) + len(START) : page.index(END)].strip()
+    assert shown == mermaid().strip(), "docs/architecture.md is stale: python -m pipeline.architecture --update it"
+
+
+def test_the_picture_sees_every_kind_of_import(tmp_path: Path) -> None:
+    from pipeline.architecture import edges
+
+    for package, body in {
+        "stages/a/__init__.py": "from stages.b import x\nimport models.trained.load\n",
+        "stages/b/__init__.py": "def f():\n    from stages import a\n",
+        "models/__init__.py": "import numpy\nfrom data_schema.store import read\n",
+        "data_schema/__init__.py": "",
+        "pipeline/__init__.py": "",
+    }.items():
+        (tmp_path / package).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / package).write_text(body)
+    assert edges(tmp_path) == {
+        ("stages.a", "stages.b"),
+        ("stages.a", "models.trained"),
+        ("stages.b", "stages.a"),
+        ("models", "data_schema"),
+    }

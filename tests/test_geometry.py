@@ -1,4 +1,4 @@
-"""Geometry conventions (ARCHITECTURE.md section 4): SE(3) algebra, interpolation, pinhole, paper Eq. 1, TUM."""
+"""The geometry conventions (docs/architecture.md): SE(3) algebra, interpolation, pinhole, paper Eq. 1, TUM."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Ray-cast rendering of a :class:`~stages.simulate.scene.Scene` into exact per-pixel ground truth.
 
 Why our own pinhole rays rather than ``RaycastingScene.create_rays_pinhole``: Open3D puts pixel
-centres at ``u + 0.5`` while the project's convention (ARCHITECTURE.md §4) puts them at integer
+centres at ``u + 0.5`` while the project's convention (docs/architecture.md, Geometry conventions) puts them at integer
 coordinates; a half-pixel shift would silently bias every registration and depth check downstream.
 Our ray directions are ``R_world_camera @ K^-1 [u, v, 1]``, whose camera-frame z component is 1, so
 Embree's ``t_hit`` (measured in units of the direction's length) *is* the z-depth — no per-pixel

@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.croptrail-installed
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install run test check format bench clean-venv
+.PHONY: install run test check docs format bench clean-venv
 
 install: $(STAMP)
 
@@ -40,6 +40,11 @@ check: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/mkdocs build --strict --quiet
+
+# The documentation site (mkdocs.yml) -> site/
+docs: install
+	$(BIN)/mkdocs build --strict
 
 format: install
 	$(BIN)/ruff format .

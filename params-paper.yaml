@@ -101,7 +101,7 @@ train:
   threads: null           # torch's choice
   accelerator: auto       # gpu
   devices: auto
-  strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU; README "Multi-process and GPU training")
+  strategy: auto          # ddp for several GPUs / nodes (batch_size is per GPU; docs/scaling.md, "Multi-process and GPU training")
   precision: 32-true      # the paper's; bf16-mixed is ~2x faster on recent GPUs
   channels_last: false    # not measured on a GPU (this machine has none)
   compile: false          # not measured on a GPU; the compile time is paid once per training

@@ -5,7 +5,7 @@ simulate:
   # The built-in default data set: per preset, 7 recordings of 12 s at 320x240 and 15 fps (~1260 frames, 210
   # labelled): 2 train, 1 val and 4 eval recordings (sequences.splits). Sized so that `make run` stays within 30
   # minutes from a fresh clone on a 2-core machine: at 640x480 (the D435i's size; real bags keep theirs) the data
-  # stages alone took 17.5 min and the whole run ~55 min here (README "Measured figures").
+  # stages alone took 17.5 min and the whole run ~55 min here (docs/measured.md).
   format: ros1            # ros1 | mcap | sqlite3
   recordings: 7
   duration: 12.0          # seconds per recording
@@ -79,7 +79,7 @@ register:
 train:
   # CPU-sized default, equal budgets: every experiment trains for the same number of optimizer steps (the
   # learning-rate schedule counts steps too), 2 seeds each (dvc.yaml's matrix: experiment x seed x preset).
-  # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
+  # Timings: see docs/measured.md. Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
   size: [64, 48]          # network input W x H, multiples of 16 (the camera's 4:3; 96x64: the benchmark profile's); paper 640x480
@@ -104,7 +104,7 @@ train:
   devices: auto
   strategy: auto          # ddp: multi-GPU data parallel (devices: N, num_nodes: M)
   precision: 32-true      # bf16-mixed (CPU or GPU with bf16): 5-8x slower on this CPU (no native bf16); 16-mixed: CUDA only
-  channels_last: false    # channels_last memory format: 0.99-1.06x of a step here (README "Measured figures")
+  channels_last: false    # channels_last memory format: 0.99-1.06x of a step here (docs/measured.md)
   compile: false          # torch.compile: ST-Atte step 0.96x, UNet 0.81x, after a 3-10 s first step (not won back in 80 steps)
 
 evaluate:

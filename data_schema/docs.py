@@ -15,7 +15,7 @@ from data_schema.spec import SPECS, StoreSpec
 def spec_markdown(spec: StoreSpec) -> str:
     levels = "/".join("<" + lvl + ">" for lvl in spec.levels)
     lines = [
-        f"#### `{spec.kind}` (schema version {spec.version}) — groups: `{levels}`",
+        f"### `{spec.kind}` (schema version {spec.version}) — groups: `{levels}`",
         "",
         spec.description,
         "",

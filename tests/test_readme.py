@@ -1,4 +1,5 @@
-"""The README's promises: the two commands first, CI running exactly the test command, the contract tables."""
+"""The README's and the docs' promises: the two commands first, CI running exactly the test command, the contract
+tables and examples current, a README short enough to read, and no link that leads nowhere."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from data_schema.docs import all_specs_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+#: The page with the data contract's tables and the reuse examples (docs/, built by mkdocs).
+CONTRACT = (ROOT / "docs" / "data-contract.md").read_text()
 
 
 def test_first_lines_give_the_two_commands() -> None:
@@ -26,20 +29,58 @@ def test_ci_runs_the_check_then_the_readme_test_command_and_nothing_else() -> No
     assert "make test" in README.split("\n## ", 1)[0], "the README's first lines must give the test command"
 
 
-def test_readme_store_tables_match_the_data_contract() -> None:
-    start = README.index("<!-- contract:")
-    body = README[README.index("\n", start) + 1 : README.index("<!-- /contract -->")].strip()
-    assert body == all_specs_markdown().strip(), "README tables are stale: paste `python -m data_schema.docs`"
+def test_the_store_tables_match_the_data_contract() -> None:
+    start = CONTRACT.index("<!-- contract:")
+    body = CONTRACT[CONTRACT.index("\n", start) + 1 : CONTRACT.index("<!-- /contract -->")].strip()
+    assert body == all_specs_markdown().strip(), (
+        "docs/data-contract.md tables are stale: python -m data_schema.docs --update docs/data-contract.md"
+    )
 
 
 def _example(name: str) -> str:
-    start = README.index(f"<!-- example: {name} -->")
-    body = README.index("```python", start) + len("```python")
-    return README[body : README.index("```", body)]
+    start = CONTRACT.index(f"<!-- example: {name} -->")
+    body = CONTRACT.index("```python", start) + len("```python")
+    return CONTRACT[body : CONTRACT.index("```", body)]
+
+
+def test_the_readme_is_short_and_its_lines_are_readable() -> None:
+    lines = README.splitlines()
+    assert len(lines) <= 250, f"README.md is {len(lines)} lines: put the detail in docs/ and link it"
+    long = [k + 1 for k, line in enumerate(lines) if len(line) > 250 and not line.startswith("|")]
+    assert not long, f"README.md lines {long} are longer than 250 characters"
+
+
+def _links(text: str) -> list[str]:
+    import re
+
+    inside = re.sub(r"```.*?```", "", text, flags=re.S)  # code blocks hold no links
+    return re.findall(r"\]\(([^)\s]+)\)", inside)
+
+
+def test_no_link_in_the_readme_or_the_docs_leads_nowhere() -> None:
+    """Relative links to files (and to headings of markdown files) resolve; mkdocs --strict checks the site too."""
+    import re
+
+    def anchors(page: Path) -> set[str]:
+        titles = re.findall(r"^#+ (.+)$", re.sub(r"```.*?```", "", page.read_text(), flags=re.S), flags=re.M)
+        return {re.sub(r"[^\w\- ]", "", t).strip().lower().replace(" ", "-") for t in titles}
+
+    broken = []
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for link in _links(page.read_text()):
+            if re.match(r"^[a-z]+:", link):
+                continue
+            path, _, anchor = link.partition("#")
+            target = (page.parent / path).resolve() if path else page
+            if not target.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {link}")
+            elif anchor and target.suffix == ".md" and anchor not in anchors(target):
+                broken.append(f"{page.relative_to(ROOT)}: {link} (no heading #{anchor})")
+    assert not broken, "\n".join(broken)
 
 
 def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_path, capsys) -> None:
-    """The README's xarray and torch snippets, run as written, with the paths pointed at tiny stores."""
+    """The data contract page's xarray and torch snippets, run as written, with the paths pointed at tiny stores."""
     from reg_helpers import write_poses_from_raw
 
     from stages.register import RegisterConfig
@@ -73,7 +114,7 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
             }
             assert old in code or not any(f"/{store}.zarr" in old for store in needed.get(name, ["registration"]))
             code = code.replace(old, new)
-        exec(compile(code, f"README example {name}", "exec"), {"__name__": "readme_example"})
+        exec(compile(code, f"docs example {name}", "exec"), {"__name__": "readme_example"})
     printed = capsys.readouterr().out.splitlines()
     assert "'frame': 15" in printed[0] and "mm" in printed[0] and "crop" in printed[0]
     assert printed[1].startswith(

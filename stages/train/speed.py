@@ -2,7 +2,7 @@
 
 Each is checked or applied before the first batch, so that a precision the device cannot run is a clear error at
 the start, and a ``torch.compile`` that cannot work here (inductor on the CPU needs a C++ compiler) is one notice,
-after which the run goes on in eager mode. Measured effects on this machine: README "Measured figures".
+after which the run goes on in eager mode. Measured effects on this machine: docs/measured.md.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Each of ``--n`` corruptions overwrites 1-16 random bytes (each byte changed) of one random data file of a tiny
 raw store (a shard or an unsharded chunk file; never ``zarr.json``, which store validation guards): in a shard
 file, half of the time inside its index, else in its chunk bytes. It then runs
-:func:`data_schema.verify.verify_store` and a plain read of the damaged array through
+:func:`data_schema.storage.verify.verify_store` and a plain read of the damaged array through
 :func:`data_schema.store.read` (what every stage calls), and puts the bytes back. A corruption counts as found
 when ``--verify`` names that file and exactly the chunks whose bytes were hit (from the shard's index; the whole
 file for damage in the index), nothing else, and the read raises ``CorruptedChunkError`` naming the file.
@@ -35,8 +35,8 @@ from numcodecs import Zstd
 from zarr.codecs import Crc32cCodec, ShardingCodec, ZstdCodec
 
 from data_schema.errors import CorruptedChunkError
+from data_schema.storage.verify import store_arrays, verify_store
 from data_schema.store import open_store, read
-from data_schema.verify import store_arrays, verify_store
 
 
 @dataclass

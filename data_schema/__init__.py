@@ -36,8 +36,8 @@ from data_schema.spec import (
     StoreSpec,
     spec_for,
 )
+from data_schema.storage.verify import CorruptChunk, VerifyReport, verify_store
 from data_schema.store import Store, StoreWriter, ZArray, create_store, describe, open_store, validation_count
-from data_schema.verify import CorruptChunk, VerifyReport, verify_store
 
 __all__ = [
     "FLAG_NAMES",

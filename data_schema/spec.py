@@ -94,6 +94,9 @@ class StoreSpec:
         raise KeyError(f"store kind {self.kind!r} defines no array {path!r} (it has: {known})")
 
 
+#: The key of the attribute that holds a croptrail store's (or group's) typed attributes.
+ATTR_KEY = "croptrail"
+
 #: Dimensions of a 4x4 homogeneous transform. Distinct names, not ("4", "4"): xarray and most
 #: labelled-array tools refuse or mishandle a dimension name that appears twice in one array.
 POSE = ("pose_row", "pose_col")

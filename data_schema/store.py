@@ -3,9 +3,9 @@
 Stores are written atomically: everything goes to a temporary sibling directory, which is validated
 against the spec and only then renamed over the destination, so a killed or failed run leaves the
 previous output intact. Readers validate kind, version and array layout before handing out data.
-A store can also live at an fsspec URL (``s3://``, ``gs://``, ``memory://``; ``data_schema.location``): there
+A store can also live at an fsspec URL (``s3://``, ``gs://``, ``memory://``; ``data_schema.storage.location``): there
 the temporary is a sibling prefix and a commit marker written last replaces the rename
-(``data_schema.remote``), and readers refuse a remote store without it.
+(``data_schema.storage.remote``), and readers refuse a remote store without it.
 
 Validation reads every group's and array's metadata, so it is done once per store and process:
 :func:`open_store` keeps the validated :class:`Store` and hands it out again while the store's metadata
@@ -29,17 +29,17 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-from data_schema.atomic import atomic_directory
 from data_schema.attrs import AttrsModel, as_attrs, jsonable
 from data_schema.errors import StoreError
-from data_schema.location import is_remote, normalize
-from data_schema.remote import atomic_prefix, read_commit, require_committed
-from data_schema.spec import SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
+from data_schema.spec import ATTR_KEY, SPECS, WRITER_STAGE, ArraySpec, StoreSpec, fixed_size, spec_for
+from data_schema.storage.atomic import atomic_directory
+from data_schema.storage.location import access_error, filesystem, is_remote, normalize
+from data_schema.storage.remote import atomic_prefix, read_commit, require_committed
+from data_schema.storage.verify import corrupted_chunk_error, is_checksum_error
 
 #: Frames per shard file for image-like arrays (one frame per chunk). ~30 keeps DVC's file count low
 #: while a writer still holds whole shards in memory (a 640x480 RGB shard is ~28 MB).
 DEFAULT_SHARD_FRAMES = 32
-ATTR_KEY = "croptrail"
 
 #: A zarr array of any dtype, as the typed readers hand them out (slicing reads only the chunks asked for).
 ZArray: TypeAlias = "zarr.Array[Any]"
@@ -54,8 +54,6 @@ def read(array: ZArray, selection: Any = slice(None)) -> np.ndarray[Any, Any]:
     try:
         return np.asarray(array[selection])
     except ValueError as exc:
-        from data_schema.verify import corrupted_chunk_error, is_checksum_error  # verify imports this module
-
         if not is_checksum_error(exc):
             raise
         raise corrupted_chunk_error(array, selection, exc) from None
@@ -111,7 +109,7 @@ class Store:
     root: zarr.Group
     spec: StoreSpec
     groups: dict[str, zarr.Group]
-    #: a remote store's commit record (``data_schema.remote``: its ``commit`` id changes with every write); None
+    #: a remote store's commit record (``data_schema.storage.remote``: its ``commit`` id changes with every write); None
     #: on local disk. A long reader that must not overlap a rewrite compares it with ``remote.read_commit`` after.
     commit: dict[str, Any] | None = None
 
@@ -178,8 +176,6 @@ class StoreWriter:
         except Exception as exc:
             if not is_remote(writer.tmp_path):
                 raise
-            from data_schema.location import access_error
-
             error = access_error(writer.tmp_path, exc, "a worker opened the store being written")
             raise StoreError(
                 f"{error} On a dask cluster every worker needs the storage settings the command has (set them in "
@@ -293,7 +289,7 @@ def create_store(
 
     An existing *croptrail* store at ``path`` is replaced only after the new one validated; any other
     existing path is refused, so that a typo cannot delete a user's directory. At a remote URL the temporary
-    is a sibling prefix committed by a marker written last (``data_schema.remote``).
+    is a sibling prefix committed by a marker written last (``data_schema.storage.remote``).
     """
     spec = spec_for(kind)
     where = normalize(path)
@@ -328,8 +324,6 @@ def _exists(where: str) -> bool:
     """Whether anything is at ``where`` (for a URL: any object under the prefix)."""
     if not is_remote(where):
         return Path(where).exists()
-    from data_schema.location import filesystem
-
     fs, path = filesystem(where)
     return bool(fs.exists(path) and fs.find(path))
 

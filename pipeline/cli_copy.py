@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from data_schema.location import check_access, is_remote
+from data_schema.storage.location import check_access, is_remote
 from data_schema.store import copy_store, size_on_disk
 from pipeline.app import friendly_errors
 from pipeline.summary import Summary

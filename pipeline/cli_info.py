@@ -11,11 +11,11 @@ from rich.markup import escape
 
 from data_schema import describe, open_store
 from data_schema.errors import CorruptedChunkError, StoreError
-from data_schema.location import is_remote
-from data_schema.remote import verify_commit
 from data_schema.spec import WRITER_STAGE
+from data_schema.storage.location import is_remote
+from data_schema.storage.remote import verify_commit
+from data_schema.storage.verify import VerifyReport, count_files, verify_store
 from data_schema.store import Store
-from data_schema.verify import VerifyReport, count_files, verify_store
 from pipeline.app import friendly_errors
 from pipeline.progress import RichProgress
 from pipeline.summary import SummaryTable, fit_table

@@ -133,7 +133,7 @@ def stage_config(
     return config
 
 
-#: The config keys of each stage that name zarr stores, which may be URLs (``data_schema.location``); the key
+#: The config keys of each stage that name zarr stores, which may be URLs (``data_schema.storage.location``); the key
 #: ``out`` is written, the others read. Every other path (bags, checkpoint folders, reports, MCAP, video) is local.
 STORE_KEYS: dict[str, tuple[str, ...]] = {
     "extract": ("out",),
@@ -149,9 +149,9 @@ STORE_KEYS: dict[str, tuple[str, ...]] = {
 
 def check_store_urls(section: str, config: BaseModel, flags: Mapping[str, str] | None = None) -> None:
     """Refuse a URL where a stage needs a local path, and check every store URL's endpoint, credentials and bucket
-    before any work (``data_schema.location.check_access``): the error names the URL and what to set."""
+    before any work (``data_schema.storage.location.check_access``): the error names the URL and what to set."""
     from data_schema.errors import StoreError
-    from data_schema.location import check_access, is_remote
+    from data_schema.storage.location import check_access, is_remote
 
     allowed = STORE_KEYS.get(section, ())
     urls: list[tuple[str, str, str]] = []  # (key, flag, url)

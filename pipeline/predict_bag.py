@@ -14,7 +14,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from data_schema.errors import pydantic_message
-from data_schema.location import is_remote, normalize
+from data_schema.storage.location import is_remote, normalize
 from models.trained import is_registered, read_meta
 from stages.extract import ExtractConfig
 from stages.extract import run as extract

@@ -2,15 +2,15 @@
 
 :func:`guarded` wraps every command (``pipeline.app.friendly_errors``). In the command's main process it
 turns SIGINT into ``KeyboardInterrupt`` and SIGTERM into :class:`Terminated` (a ``KeyboardInterrupt``, so no
-``except Exception`` swallows it); the stage's ``with`` blocks then unwind: ``data_schema.atomic`` removes
+``except Exception`` swallows it); the stage's ``with`` blocks then unwind: ``data_schema.storage.atomic`` removes
 the temporary output and the lock, the executor stops its worker processes (``pipeline.executor``) without
 waiting for their tasks. Once the command's blocks are left, what workers wrote into a removed temporary is
-removed again (``data_schema.atomic.sweep_abandoned``) and one line names what was removed and what was kept.
+removed again (``data_schema.storage.atomic.sweep_abandoned``) and one line names what was removed and what was kept.
 
 A second signal while that clean-up runs is ignored (the clean-up finishes first; ``kill -9`` still stops
 everything, and the next run of the stage recovers). Worker processes ignore SIGINT (a terminal sends it to
 the whole process group; the main process stops them) and die with their parent (Linux ``PR_SET_PDEATHSIG``),
-so a killed command leaves no worker writing on. Notices of ``data_schema.atomic`` (stale temporaries removed,
+so a killed command leaves no worker writing on. Notices of ``data_schema.storage.atomic`` (stale temporaries removed,
 a stale lock taken over) are printed as ``note:`` lines on stderr.
 """
 
@@ -29,7 +29,7 @@ from typing import Any
 
 from rich.markup import escape
 
-from data_schema.atomic import AbortedWrite, sweep_abandoned, take_aborted
+from data_schema.storage.atomic import AbortedWrite, sweep_abandoned, take_aborted
 from pipeline.progress import stderr_console
 from stages.runtime import exit_with
 
@@ -62,7 +62,7 @@ def _handler(signum: int, frame: FrameType | None) -> None:
 
 
 class _NoticeHandler(logging.Handler):
-    """``data_schema.atomic``'s notices as ``note:`` lines on stderr (above a progress display)."""
+    """``data_schema.storage.atomic``'s notices as ``note:`` lines on stderr (above a progress display)."""
 
     def emit(self, record: logging.LogRecord) -> None:
         stderr_console.print(f"[yellow]note:[/] {escape(record.getMessage())}", highlight=False, soft_wrap=True)

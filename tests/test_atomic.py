@@ -1,5 +1,5 @@
-"""data_schema.atomic: the one all-or-nothing replace of stores, bag folders and report folders, its writer markers,
-the output lock and the recovery of what killed runs left (issue 16 items 1-2)."""
+"""data_schema.storage.atomic: the one all-or-nothing replace of stores, bag folders and report folders, its writer
+markers, the output lock and the recovery of what killed runs left (issue 16 items 1-2)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from data_schema.atomic import (
+from data_schema.errors import OutputLockedError
+from data_schema.storage.atomic import (
     STALE_UNMARKED_S,
     Writer,
     atomic_directory,
@@ -27,7 +28,6 @@ from data_schema.atomic import (
     signals_deferred,
     take_aborted,
 )
-from data_schema.errors import OutputLockedError
 
 
 class Refused(Exception):
@@ -240,7 +240,7 @@ def test_a_second_writer_is_refused_while_a_live_one_holds_the_lock(tmp_path: Pa
         [
             sys.executable,
             "-c",
-            "import sys, time; from data_schema.atomic import atomic_directory\n"
+            "import sys, time; from data_schema.storage.atomic import atomic_directory\n"
             "with atomic_directory(sys.argv[1]) as tmp:\n"
             "    (tmp / 'new.txt').write_text('new'); print('ready', flush=True); time.sleep(60)\n",
             str(dest),

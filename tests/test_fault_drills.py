@@ -24,8 +24,8 @@ from conftest import snapshot, write_raw
 from train_helpers import build_stores, tiny_config
 
 from data_schema import open_store
-from data_schema.atomic import lock_path
 from data_schema.errors import DiskFullError, OutputLockedError
+from data_schema.storage.atomic import lock_path
 from models.trained import LAST
 from stages.train import run as train
 
@@ -139,7 +139,7 @@ def train_stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def _hold_lock(out: Path) -> subprocess.Popen[str]:
     """Another process that holds ``out``'s output lock until it is killed."""
     hold = (
-        "import sys, time; from data_schema.atomic import output_lock; "
+        "import sys, time; from data_schema.storage.atomic import output_lock; "
         "lock = output_lock(sys.argv[1]); lock.__enter__(); print('held', flush=True); time.sleep(300)"
     )
     proc = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)

@@ -18,8 +18,8 @@ from zarr.codecs import ZstdCodec
 from data_schema import open_store
 from data_schema.dataset import SequenceDataset, SequenceSource
 from data_schema.errors import CorruptedChunkError
+from data_schema.storage.verify import is_checksum_error, verify_store
 from data_schema.store import read
-from data_schema.verify import is_checksum_error, verify_store
 from pipeline.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]

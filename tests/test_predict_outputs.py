@@ -12,8 +12,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from data_schema.atomic import atomic_file
 from data_schema.camera import Camera
+from data_schema.storage.atomic import atomic_file
 from stages.predict.mcap_out import OverlayMcapWriter, scaled_intrinsics
 from stages.predict.overlay import OverlayError, default_colours
 from stages.predict.video import OverlayVideoWriter

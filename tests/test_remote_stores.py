@@ -1,5 +1,5 @@
 """Stores at URLs (issue 15 items 1 and 2): written and read on a real S3 protocol server (moto, HTTP on localhost)
-and on ``memory://``; the commit protocol of ``data_schema.remote``; the bad inputs of the issue."""
+and on ``memory://``; the commit protocol of ``data_schema.storage.remote``; the bad inputs of the issue."""
 
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ import zarr
 from conftest import write_raw, write_registration, write_sequences
 
 from data_schema import create_store
-from data_schema.atomic import Writer
 from data_schema.errors import StoreError
-from data_schema.location import normalize
-from data_schema.remote import COMMIT_ATTR, read_commit, recover, verify_commit
+from data_schema.storage.atomic import Writer
+from data_schema.storage.location import normalize
+from data_schema.storage.remote import COMMIT_ATTR, read_commit, recover, verify_commit
 from data_schema.store import open_store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,7 +181,7 @@ import json, os, sys, time
 sys.path.insert(0, {tests!r})
 from test_remote_stores import digest_of
 from data_schema.errors import StoreError
-from data_schema.remote import read_commit
+from data_schema.storage.remote import read_commit
 from data_schema.store import open_store
 url, stop = sys.argv[1], sys.argv[2]
 seen = []

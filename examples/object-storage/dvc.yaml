@@ -3,7 +3,7 @@
 # (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL for a non-AWS server), then `dvc repro`.
 #
 # DVC 3 cannot track an output at a URL, so each store stage tracks its `--json` summary instead (a receipt,
-# written once the store is committed: data_schema.remote) and the next stages depend on the receipts. A stage
+# written once the store is committed: data_schema.storage.remote) and the next stages depend on the receipts. A stage
 # re-runs when its params or an upstream receipt change; the stores themselves never go through DVC's cache.
 # Bags, checkpoints and reports stay local (croptrail refuses URLs for them).
 vars:

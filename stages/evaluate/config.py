@@ -19,7 +19,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds
-from models.trained.experiments import ExperimentError, parse_experiment
+from models.trained.errors import ExperimentError
+from models.trained.experiments import parse_experiment
 from stages.runtime import InputStores, input_stores
 
 #: The paper's twelve trainings per data set (Tables I-III).

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from data_schema.atomic import atomic_directory, atomic_write_text
 from data_schema.dataset import SequenceSource
 from data_schema.provenance import require_same_extract_run
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore
 from data_schema.sequences import SequencesStore
+from data_schema.storage.atomic import atomic_directory, atomic_write_text
 from data_schema.store import read, software_version
 from models.metrics import confusion_matrix
 from models.trained import (
@@ -44,9 +44,10 @@ from models.trained import (
     rgb_resize_of,
     seed_folder,
 )
+from models.trained.errors import ScoringError
 from models.trained.inference import batches, predictions
 from models.trained.provenance import trained_elsewhere
-from models.trained.scoring import METRIC, Evaluation, ScoringError, SeedBlockBootstrap, Unit
+from models.trained.scoring import METRIC, Evaluation, SeedBlockBootstrap, Unit
 from stages.evaluate import claims
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError

@@ -10,7 +10,7 @@ import subprocess
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from data_schema.atomic import atomic_directory
+from data_schema.storage.atomic import atomic_directory
 from data_schema.store import software_version
 
 if TYPE_CHECKING:

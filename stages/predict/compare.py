@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from data_schema.atomic import atomic_directory
 from data_schema.predictions import PredictionsStore
+from data_schema.storage.atomic import atomic_directory
 from data_schema.store import read
 from models.metrics import confusion_matrix
 from models.trained import DISPLAY, read_meta

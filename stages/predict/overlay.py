@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from data_schema.atomic import atomic_file
+from data_schema.storage.atomic import atomic_file
 from stages.predict.errors import OverlayError
 
 #: Colours (RGB) of the class names croptrail's presets and the published data sets use.
@@ -109,7 +109,7 @@ class _Aborted(Exception):
 
 class FileWriter:
     """Base of the frame-by-frame file writers (MCAP, video): the file is written under a hidden temporary name
-    (:func:`data_schema.atomic.atomic_file`); :meth:`close` finishes it and renames it to ``path``, an exception
+    (:func:`data_schema.storage.atomic.atomic_file`); :meth:`close` finishes it and renames it to ``path``, an exception
     inside the ``with`` block (or :meth:`abort`) removes it, and an earlier file at ``path`` is left as it was."""
 
     def __init__(self, path: str | os.PathLike[str], where: str) -> None:

@@ -26,12 +26,12 @@ from numpy.typing import NDArray
 from torch import nn
 
 from data_schema.dataset import RgbResize
-from data_schema.location import normalize
 from data_schema.poses import PosesStore
 from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
 from data_schema.raw import RawRecording, RawStore
 from data_schema.sequences import SequencesStore
+from data_schema.storage.location import normalize
 from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
 from models.trained import check_classes, check_input_size, is_registered, load_trained, rgb_resize_of
 from stages.predict.compare import ModeComparison, compare_modes, write_comparison

@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from data_schema.atomic import atomic_directory
 from data_schema.geometry import invert, write_tum
 from data_schema.spec import POSE_SOURCES, STATUS_NAMES
+from data_schema.storage.atomic import atomic_directory
 from data_schema.store import read
 from stages.refine.config import RefineConfig
 from stages.refine.errors import RefineError
@@ -30,7 +30,7 @@ from stages.refine.quality import FLAG_IMU, FLAG_KISS, FLAG_RETRY, PRUNED, REFIN
 
 if TYPE_CHECKING:
     from data_schema.raw import RawRecording
-    from stages.refine.run import RecordingOutput
+    from stages.refine.output import RecordingOutput
 
 SOURCE_ORDER = POSE_SOURCES
 COLOURS = {

@@ -41,6 +41,7 @@ from stages.refine.noise import (
     wheel_covariance,
     with_planar_motion,
 )
+from stages.refine.output import RecordingOutput
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
 from stages.refine.quality import (
     FALLBACK_INPUT,
@@ -92,50 +93,6 @@ class Plan:
     gyro_base: NDArray[np.float64] | None  # [n-1, 3, 3] R_bi_bj of consecutive frames from the gyro (NaN: none)
     gyro_sigma: NDArray[np.float64] | None  # [n-1] rad
     noise_source: str  # "message covariance" | "params"
-
-
-@dataclass
-class RecordingOutput:
-    """Everything refine found for one recording: what goes into poses.zarr and the report."""
-
-    name: str
-    camera: Camera
-    stamp_ns: NDArray[np.int64]
-    trajectories: dict[str, NDArray[np.float64]]
-    edges: NDArray[np.int32]
-    status: NDArray[np.uint8]
-    flags: NDArray[np.uint8]
-    motion: NDArray[np.float64]
-    estimate: NDArray[np.float64]
-    prior: NDArray[np.float64]
-    fitness: NDArray[np.float32]
-    rmse: NDArray[np.float32]
-    photometric: NDArray[np.float32]
-    cost: NDArray[np.float32]
-    prior_cost: NDArray[np.float32]
-    deviation_t: NDArray[np.float32]
-    deviation_r: NDArray[np.float32]
-    probes: dict[int, NDArray[np.float32]]
-    depth_median: float
-    prior_kind: str
-    kiss: KissResult | None
-    seconds: float
-    warnings: list[str]
-    metrics: dict[str, Any] = field(default_factory=dict)
-    fusion_converged: bool = True
-    fusion_message: str = ""
-    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # from the prior
-    sigma_translation: NDArray[np.float32] = field(
-        default_factory=lambda: np.zeros(0, np.float32)
-    )  # of the estimate, m
-    sigma_rotation_deg: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
-    weight: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # robust weight in the graph
-    noise_source: str = "params"
-    kiss_tracking: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def reference(self) -> str:
-        return "gt" if "gt" in self.trajectories else "refined"
 
 
 @dataclass

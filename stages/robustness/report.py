@@ -7,7 +7,7 @@ import json
 import math
 from typing import TYPE_CHECKING, Any
 
-from data_schema.atomic import atomic_directory
+from data_schema.storage.atomic import atomic_directory
 from data_schema.store import software_version
 from models.trained import DISPLAY
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_schema.atomic import atomic_directory
+from data_schema.storage.atomic import atomic_directory
 from data_schema.store import software_version
 from stages.runtime import StageContext, map_ordered
 from stages.simulate.config import SimulateConfig

@@ -16,7 +16,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from data_schema.atomic import atomic_write_text
+from data_schema.storage.atomic import atomic_write_text
 from models.trained import BEST, LAST, MODEL_JSON
 from stages.train.errors import TrainError
 

@@ -3,7 +3,8 @@
 
 from __future__ import annotations
 
-from models.trained.experiments import DEFAULT_ODOMETRY, FORM, Experiment, ExperimentError
+from models.trained.errors import ExperimentError
+from models.trained.experiments import DEFAULT_ODOMETRY, FORM, Experiment
 from models.trained.experiments import parse_experiment as _parse
 from stages.train.errors import TrainError
 

@@ -20,7 +20,7 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProgressBar
 
-from data_schema.atomic import output_lock
+from data_schema.storage.atomic import output_lock
 from data_schema.store import software_version
 from models.base import count_parameters
 from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size

@@ -2,8 +2,8 @@
 
 Stores are addressed by plain strings everywhere (configs, jobs, the Dataset), so that they pickle into worker
 processes and a URL is never mangled by ``Path`` (which collapses ``s3://b`` to ``s3:/b``). ``file://`` URLs are
-local paths and are turned into paths here, so that on disk the ``os.replace`` commit of ``data_schema.atomic``
-applies; every other scheme is *remote* and written through ``data_schema.remote``'s commit marker.
+local paths and are turned into paths here, so that on disk the ``os.replace`` commit of ``data_schema.storage.atomic``
+applies; every other scheme is *remote* and written through ``data_schema.storage.remote``'s commit marker.
 
 Storage options come from the environment and the provider's own configuration, never from params or stores:
 for S3 the ``AWS_*`` variables (``AWS_ENDPOINT_URL`` for MinIO/Ceph/moto), ``~/.aws/config`` and profiles; for

@@ -33,8 +33,7 @@ from zarr.core.metadata import ArrayV3Metadata
 from zarr.storage import LocalStore
 
 from data_schema.errors import CorruptedChunkError
-from data_schema.spec import WRITER_STAGE
-from data_schema.store import ATTR_KEY
+from data_schema.spec import ATTR_KEY, WRITER_STAGE
 
 if TYPE_CHECKING:
     from data_schema.store import Store, ZArray

@@ -314,7 +314,7 @@ _ABANDONED: set[Path] = set()
 class AbortedWrite:
     """A write that an interrupt (not an error) stopped: its temporary is removed, ``dest`` kept as it was."""
 
-    #: a path, or the URL of a remote store (``data_schema.remote``)
+    #: a path, or the URL of a remote store (``data_schema.storage.remote``)
     dest: Path | str
     tmp: Path | str
     #: whether ``dest`` existed (and so was kept as it was)
@@ -325,11 +325,11 @@ _ABORTED: list[AbortedWrite] = []
 
 
 def record_aborted(write: AbortedWrite) -> None:
-    """Note a write an interrupt stopped (``data_schema.remote`` records its own here) for the CLI's notice."""
+    """Note a write an interrupt stopped (``data_schema.storage.remote`` records its own here) for the CLI's notice."""
     _ABORTED.append(write)
 
 
-#: Further sweeps :func:`sweep_abandoned` runs (``data_schema.remote`` removes its failed prefixes again).
+#: Further sweeps :func:`sweep_abandoned` runs (``data_schema.storage.remote`` removes its failed prefixes again).
 _SWEEPERS: list[Callable[[], None]] = []
 
 

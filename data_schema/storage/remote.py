@@ -1,7 +1,7 @@
 """All-or-nothing stores on object storage (S3, GCS, any fsspec filesystem): a temporary prefix, committed by
 writing the store's root ``zarr.json`` last.
 
-Object stores have no rename, so ``data_schema.atomic``'s ``os.replace`` does not carry over. A store at ``URL``
+Object stores have no rename, so ``data_schema.storage.atomic``'s ``os.replace`` does not carry over. A store at ``URL``
 (``s3://bucket/dir/raw.zarr``) is written like this instead:
 
 1. **Temporary prefix.** Everything is written under the sibling prefix ``URL-parent/.raw.zarr.tmp-<8 hex>``,
@@ -28,7 +28,7 @@ and is still reading when step 3 runs can meet deleted objects. Write each versi
 **Recovery.** Each write first looks at its output's siblings: a temporary whose writer ran on this host and
 died is removed, or, when it was staged (step 2 done) and ``URL`` has no committed root, its commit is finished.
 A temporary of a live writer, or of another host, is kept and reported (another host's liveness cannot be seen
-from here); one without a marker is removed once older than ``data_schema.atomic.STALE_UNMARKED_S``.
+from here); one without a marker is removed once older than ``data_schema.storage.atomic.STALE_UNMARKED_S``.
 
 **Not here:** an output lock. Object stores have no advisory locks; two runs writing the same URL at once are
 not refused (each commit is complete, the last one wins, but their replaces can interleave). Run one writer per
@@ -48,7 +48,8 @@ from contextlib import contextmanager, suppress
 from datetime import UTC, datetime
 from typing import Any
 
-from data_schema.atomic import (
+from data_schema.errors import StoreError
+from data_schema.storage.atomic import (
     MARKER_SUFFIX,
     STALE_UNMARKED_S,
     AbortedWrite,
@@ -58,8 +59,7 @@ from data_schema.atomic import (
     register_sweeper,
     signals_deferred,
 )
-from data_schema.errors import StoreError
-from data_schema.location import access_error, check_access, filesystem, parent_and_name
+from data_schema.storage.location import access_error, check_access, filesystem, parent_and_name
 
 log = logging.getLogger("croptrail.outputs")
 
@@ -74,7 +74,7 @@ _ABANDONED: dict[str, Any] = {}
 
 
 def sweep_abandoned() -> None:
-    """Remove again the prefixes of failed writes (``data_schema.atomic.sweep_abandoned`` calls this)."""
+    """Remove again the prefixes of failed writes (``data_schema.storage.atomic.sweep_abandoned`` calls this)."""
     for tmp_path, fs in list(_ABANDONED.items()):
         with suppress(Exception):  # at exit, or after an interrupt: best effort; the next run recovers the rest
             _discard(fs, tmp_path)

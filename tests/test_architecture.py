@@ -164,3 +164,32 @@ def test_the_picture_sees_every_kind_of_import(tmp_path: Path) -> None:
         ("stages.b", "stages.a"),
         ("models", "data_schema"),
     }
+
+
+def _runtime_imports(path: Path) -> Iterator[str]:
+    """Modules ``path`` imports when it runs (``if TYPE_CHECKING:`` blocks left out)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    skip: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", getattr(node.test, "attr", "")) == "TYPE_CHECKING":
+            skip.update(id(child) for stmt in node.body for child in ast.walk(stmt))
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module
+
+
+def test_storage_sits_below_the_contract() -> None:
+    """data_schema/storage/ uses only data_schema's errors and spec constants (and itself) at run time, so the
+    contract's modules (store.py above all) import it without a circle."""
+    allowed = {"data_schema.errors", "data_schema.spec"}
+    bad = [
+        f"{_rel(path)} imports {module}"
+        for path in sorted((ROOT / "data_schema" / "storage").glob("*.py"))
+        for module in _runtime_imports(path)
+        if module.startswith("data_schema") and module not in allowed and not module.startswith("data_schema.storage")
+    ]
+    assert not bad, "\n".join(bad)

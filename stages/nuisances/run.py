@@ -120,7 +120,7 @@ def run(config: NuisancesConfig, ctx: StageContext | None = None) -> NuisancesSu
     try:
         for (arm, experiment, seed), (path, meta) in folders.items():
             network, meta = load_trained(path, device)
-            dataset = _dataset(stores[arm.test], meta)
+            dataset = _dataset(stores[arm.test], meta, config.split)
             size = (int(meta["size"][0]), int(meta["size"][1]))
             if (arm.test, size) not in masks:
                 masks[(arm.test, size)] = _affected_masks(stores[arm.test], dataset, size)
@@ -154,7 +154,7 @@ def run(config: NuisancesConfig, ctx: StageContext | None = None) -> NuisancesSu
     ]
     results = []
     for variant in config.variants:
-        result = NuisanceResult(variant, *_exposure(stores[variant], images))
+        result = NuisanceResult(variant, *_exposure(stores[variant], images, config.split))
         here = [Arm(CLEAN, variant), Arm(variant, variant)]
         for arm in here:
             for e in config.experiments:
@@ -355,14 +355,14 @@ def _folders(
     return {(arm, e, s): (config.folder(arm.train, e, s), metas[(arm.train, e, s)]) for arm, e, s in wanted}
 
 
-def _dataset(stores: Stores, meta: dict[str, Any]) -> SequenceDataset:
+def _dataset(stores: Stores, meta: dict[str, Any], split: str) -> SequenceDataset:
     registered = is_registered(str(meta["model"]))
     source = SequenceSource(
         stores.paths["raw"],
         stores.paths["sequences"],
         stores.paths["registration"] if registered else None,
         str(meta["spacing"]),
-        "eval",
+        split,
         str(meta.get("odometry") or "refined"),
     )
     return network_dataset(source, str(meta["model"]), [int(v) for v in meta["size"]], rgb_resize_of(meta))
@@ -409,7 +409,7 @@ def _confusions(
     return {r: np.stack(m).astype(np.int64) for r, m in out.items()}
 
 
-def _exposure(stores: Stores, images: list[tuple[str, int]]) -> tuple[float, float, float]:
+def _exposure(stores: Stores, images: list[tuple[str, int]], split: str) -> tuple[float, float, float]:
     """How much of the eval data the nuisance touches: share of labelled pixels, of labelled frames, and of samples
     with an affected earlier frame (at the recorded resolution)."""
     bit = AFFECTED_BITS[stores.variant]
@@ -427,7 +427,7 @@ def _exposure(stores: Stores, images: list[tuple[str, int]]) -> tuple[float, flo
     group = stores.sequences.spacing(
         "random" if "random" in stores.sequences.spacings else stores.sequences.spacings[0]
     )
-    index = np.flatnonzero(read(group.split) == stores.sequences.split_index("eval"))
+    index = np.flatnonzero(read(group.split) == stores.sequences.split_index(split))
     names, frames, recs = stores.sequences.recordings, read(group.frames), read(group.recording)
     touched: dict[str, np.ndarray] = {}
     for i in index:

@@ -138,8 +138,8 @@ robustness:
   # no motion; shuffled: another sample's Δ, the same statistics with the wrong geometry), beside the T and UNet
   # models as flat lines; x = registration error against the ground truth's Δ where the store has one. Seeds:
   # train.seeds. -> reports/robustness/<preset>/registration.{md,json,png}
-  experiments: [st-atte-random-refined, st-gru-random-refined]
-  baselines: [t-atte-random, t-gru-random, unet-random]
+  experiments: [st-atte-random-refined]   # the bench profile tests ST-GRU too; here one model keeps make run short
+  baselines: [t-atte-random, unet-random]
   controls: [identity, shuffled, plane]  # plane: the poses' motion over a flat scene at the median depth (no parallax)
   pose_noise: [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # [m, deg] per frame pose, added to gt (else refined)
   bootstrap: 1000                 # resamples of the two-level (seeds x eval recordings) intervals

@@ -10,7 +10,19 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 #: (field: SB20 as background, crop, weed; glasshouse: BUP20 as background and sweet pepper).
 PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
 
-ROLES = ("color", "depth", "camera_info", "odom", "imu", "labels", "ground_truth", "tf", "tf_static")
+ROLES = (
+    "color",
+    "depth",
+    "camera_info",
+    "odom",
+    "imu",
+    "labels",
+    "ground_truth",
+    "tf",
+    "tf_static",
+    "affected",
+    "robot_mask",
+)
 
 
 class TopicOverrides(BaseModel):

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from data_schema.raw import AFFECTED_BITS
 from models.trained import check_seeds, seed_folder
+from models.trained.errors import ExperimentError
 from models.trained.experiments import parse_experiment
 
 #: The nuisances a study can name: those of the raw store's affected flags (the simulator's nuisances).
@@ -78,7 +79,10 @@ class NuisancesConfig(BaseModel):
     @classmethod
     def _experiments(cls, value: list[str]) -> list[str]:
         for name in value:
-            parse_experiment(name)
+            try:
+                parse_experiment(name)
+            except ExperimentError as exc:  # a params error: pydantic reports ValueErrors against the key
+                raise ValueError(str(exc)) from None
         if not value:
             raise ValueError("nuisances.experiments must name at least one experiment")
         return value

@@ -42,7 +42,7 @@ from models.trained.experiments import parse_experiment
 from models.trained.inference import predictions
 from models.trained.provenance import trained_elsewhere
 from models.trained.scoring import METRIC, Estimate, Evaluation, SeedBlockBootstrap, Unit
-from stages.nuisances.config import CLEAN, NuisancesConfig
+from stages.nuisances.config import CLEAN, STUDY_NUISANCES, NuisancesConfig
 from stages.nuisances.errors import NuisancesError
 from stages.runtime import StageContext, check_store_preset
 
@@ -331,6 +331,11 @@ def _folders(
             bad.append(
                 f"{why}: its arm declares it trained on {declared.paths['raw']} and {declared.paths['sequences']}"
             )
+        elif (recorded := _recorded_data_set(meta)) is not None and recorded != config.dataset(variant).name:
+            bad.append(
+                f"{path} (its model.json records training on the {recorded} data set, {_recorded_path(meta)}; its arm "
+                f"declares {declared.paths['raw']})"
+            )
         check_classes(path, meta, [r.attrs.class_names for r in declared.raw.recordings()], declared.paths["raw"])
         metas[(variant, experiment, seed)] = meta
     for arm in arms:
@@ -353,6 +358,25 @@ def _folders(
             "written."
         )
     return {(arm, e, s): (config.folder(arm.train, e, s), metas[(arm.train, e, s)]) for arm, e, s in wanted}
+
+
+def _recorded_path(meta: dict[str, Any]) -> str | None:
+    raw = ((meta.get("provenance") or {}).get("inputs") or {}).get("raw") or {}
+    return str(raw["path"]) if raw.get("path") else None
+
+
+def _recorded_data_set(meta: dict[str, Any]) -> str | None:
+    """The study data set (``<preset>-<variant>`` folder) a trained folder's raw store sat in, when it was one.
+
+    The study's data sets share their frame lists (same seed, same frames: only the pixels differ), so the
+    fingerprints that keep other recordings apart cannot tell them apart; the data set's folder name, which the
+    study's pipeline gives every training, does."""
+    recorded = _recorded_path(meta)
+    if recorded is None:
+        return None
+    name = Path(recorded).parent.name
+    preset, _, variant = name.partition("-")
+    return name if preset in ("field", "glasshouse") and variant in (CLEAN, *STUDY_NUISANCES) else None
 
 
 def _dataset(stores: Stores, meta: dict[str, Any], split: str) -> SequenceDataset:

@@ -63,20 +63,25 @@ class RosMessages:
             sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)
         )
 
-    def header(self, stamp_ns: int, frame_id: str) -> Any:
+    def header(self, stamp_ns: int, frame_id: str, publisher: str | None = None) -> Any:
+        """A header; ROS1's ``seq`` counts per publisher (by default the frame: the camera driver's topics share
+        one count), so a topic added to a recording leaves the others' headers as they were."""
         Header = self._t("std_msgs/msg/Header")
         if self.ros1:
-            seq = self._seq.get(frame_id, 0)
-            self._seq[frame_id] = seq + 1
+            key = publisher or frame_id
+            seq = self._seq.get(key, 0)
+            self._seq[key] = seq + 1
             return Header(seq=seq, stamp=self.stamp(stamp_ns), frame_id=frame_id)
         return Header(stamp=self.stamp(stamp_ns), frame_id=frame_id)
 
-    def image(self, stamp_ns: int, frame_id: str, array: NDArray[Any], encoding: str) -> Any:
+    def image(
+        self, stamp_ns: int, frame_id: str, array: NDArray[Any], encoding: str, publisher: str | None = None
+    ) -> Any:
         array = np.ascontiguousarray(array)
         height, width = array.shape[:2]
         step = array.strides[0]
         return self._t("sensor_msgs/msg/Image")(
-            header=self.header(stamp_ns, frame_id),
+            header=self.header(stamp_ns, frame_id, publisher),
             height=height,
             width=width,
             encoding=encoding,

@@ -164,7 +164,11 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
         _write_static(bag, messages, calibration.tf_published, t0)
         if in_view is not None:  # latched, like tf_static: the mask holds for the whole recording
             mask_image = (in_view.mask * np.uint8(255)).astype(np.uint8)
-            bag.write(TOPICS["robot_mask"], t0, messages.image(t0, FRAMES["optical"], mask_image, "mono8"))
+            bag.write(
+                TOPICS["robot_mask"],
+                t0,
+                messages.image(t0, FRAMES["optical"], mask_image, "mono8", TOPICS["robot_mask"]),
+            )
         small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
         light = _light_direction(config.preset, scene_rng)  # drawn even when given: the later draws stay the same
         if config.colour.sun_direction is not None:
@@ -243,7 +247,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
                 bag.write(
                     TOPICS["affected"],
                     receive_ns + 4_000_000,
-                    messages.image(stamp_ns, FRAMES["optical"], affected, "mono8"),
+                    messages.image(stamp_ns, FRAMES["optical"], affected, "mono8", TOPICS["affected"]),
                 )
             labelled += int(is_labelled)
             if k in preview_at:

@@ -8,6 +8,8 @@ that was timed otherwise.
 
     .venv/bin/python benchmarks/publish_results.py --label default            # after `make run`
     .venv/bin/python benchmarks/publish_results.py --label bench --params params-bench.yaml --command "..."
+    .venv/bin/python benchmarks/publish_results.py --label nuisances --nuisances studies/nuisances/reports \
+        --params studies/nuisances/params.yaml --run-record run.json   # the nuisance study (its own pipeline)
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ PRESETS = ("field", "glasshouse")
 COPIED = ("tables.md", "claims.md", "claims.json", "table1.png", "qualitative.png")
 #: The registration test (croptrail robustness), copied when the run has it.
 ROBUSTNESS = ("registration.md", "registration.json", "registration.png")
+#: The nuisance study (croptrail nuisances, studies/nuisances/dvc.yaml), published on its own with --nuisances.
+NUISANCES = ("nuisances.md", "nuisances.json", "nuisances.png")
 
 
 def _git(*args: str) -> str:
@@ -95,18 +99,26 @@ def main() -> None:
     parser.add_argument("--run-record", type=Path, default=ROOT / "reports" / "run.json")
     parser.add_argument("--wall-time", type=float, default=None, help="seconds (default: from --run-record)")
     parser.add_argument("--note", default=None, help="what else the reader must know (e.g. a re-run of one stage)")
+    parser.add_argument(
+        "--nuisances", type=Path, default=None, help="publish the nuisance study's reports/<preset>/ from here instead"
+    )
     args = parser.parse_args()
     record: dict[str, Any] = json.loads(args.run_record.read_text()) if args.run_record.is_file() else {}
     info = provenance(args.params, args.command, args.wall_time, record, args.note)
     out = ROOT / "docs" / "results" / args.label
-    missing = [p for p in PRESETS if not (args.reports / p / "claims.json").is_file()]
+    if args.nuisances is not None:
+        sources = [(args.nuisances, n) for n in NUISANCES]
+        missing = [] if any((args.nuisances / p / NUISANCES[1]).is_file() for p in PRESETS) else list(PRESETS)
+    else:
+        sources = [(args.reports, n) for n in COPIED] + [(args.robustness, n) for n in ROBUSTNESS]
+        missing = [p for p in PRESETS if not (args.reports / p / "claims.json").is_file()]
     if missing:
         sys.exit(f"no finished evaluate report for {', '.join(missing)} under {args.reports}: run the pipeline first")
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for preset in PRESETS:
-        for folder, name in [(args.reports, n) for n in COPIED] + [(args.robustness, n) for n in ROBUSTNESS]:
+        for folder, name in sources:
             source = folder / preset / name
             if not source.is_file():
                 continue

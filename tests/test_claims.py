@@ -63,8 +63,9 @@ def test_registered_profile_or_not(tmp_path: Path) -> None:
 
 
 def test_the_benchmark_profile_is_the_one_described() -> None:
-    """params-bench.yaml: every section validates, only simulate/sequences/train/evaluate differ from params.yaml,
-    >= 5 seeds for the experiments of claims 1-2 and >= 3 for those of claims 3-4, the paper's 12 experiments."""
+    """params-bench.yaml: every section validates, only simulate/sequences/train/evaluate/robustness differ from
+    params.yaml, >= 5 seeds for the experiments of claims 1-2 and >= 3 for those of claims 3-4, the paper's 12
+    experiments."""
     from pipeline.params import read_params, section_model, stage_config
     from stages.evaluate.config import PAPER_EXPERIMENTS
 
@@ -74,8 +75,10 @@ def test_the_benchmark_profile_is_the_one_described() -> None:
     assert set(bench) == set(default)
     for section in bench:
         stage_config(section, section_model(section), root / "params-bench.yaml")
-    for section in set(bench) - {"simulate", "sequences", "train", "evaluate"}:
+    # robustness differs since the default run was cut to ST-Atte alone for its 30 minutes; the profile tests both
+    for section in set(bench) - {"simulate", "sequences", "train", "evaluate", "robustness"}:
         assert bench[section] == default[section], section
+    assert set(bench["robustness"]["experiments"]) == {"st-atte-random-refined", "st-gru-random-refined"}
     evaluate = stage_config("evaluate", section_model("evaluate"), root / "params-bench.yaml")
     assert sorted(evaluate.experiments + evaluate.ablations) == sorted(PAPER_EXPERIMENTS)
     assert len(bench["train"]["seeds"]) >= 5 and len(evaluate.ablation_seeds or []) >= 3

@@ -167,7 +167,9 @@ def test_nuisances_summary_at_80_columns_and_json(tmp_path: Path, monkeypatch: p
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("COLUMNS", "80")
     result = invoke(["nuisances"])
-    fits(result.stdout, ["glare", "clean→glare", "affected", "+18.5 [+16.4, +20.9]", "n/a", "reports/field/nuisances.md"])
+    fits(
+        result.stdout, ["glare", "clean→glare", "affected", "+18.5 [+16.4, +20.9]", "n/a", "reports/field/nuisances.md"]
+    )
     assert "t-atte-random − unet-random" not in result.stdout  # the table is ST − T; the report has the rest
     data = json.loads(invoke(["nuisances", "--json"]).stdout)
     assert data["command"] == "nuisances" and data["out"] == "reports/field" and data["warnings"] == ["a note"]

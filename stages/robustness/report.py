@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from typing import TYPE_CHECKING, Any
 
 from data_schema.storage.atomic import atomic_directory
@@ -150,12 +151,11 @@ def figure(path: Any, report: dict[str, Any]) -> None:
         bottom.set_ylabel("ST with this Δ - its T model [points]")
         bottom.set_xlabel("registration error of the Δ fed [px at the network input, against the gt Δ]")
     seeds = len(report["seeds"])
-    fig.suptitle(
+    title = (
         f"ST models with Δ swapped at test time; circles: pose sources and pose noise, squares: controls; {seeds} "
         "seed(s), 95 % intervals over seeds and eval recordings"
-        + (" (nothing decidable)" if report["undecidable"] else ""),
-        fontsize=9,
-    )
+    ) + (" (nothing decidable)" if report["undecidable"] else "")
+    fig.suptitle(textwrap.fill(title, 95 * len(experiments)), fontsize=9)  # one panel is narrower than the title
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

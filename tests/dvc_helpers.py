@@ -23,3 +23,12 @@ def run_in(args: list[str], cwd: Path, timeout: int = 900) -> subprocess.Complet
         "GIT_COMMITTER_EMAIL": "ci@example.org",
     }
     return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def init_repo(repo: Path) -> None:
+    """A scratch git + DVC repository of what ``repo`` holds, committed once (DVC wants a git history)."""
+    for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"]):
+        result = run_in(command, repo)
+        assert result.returncode == 0, result.stderr
+    result = run_in(["git", "commit", "-qm", "scratch"], repo)
+    assert result.returncode == 0, result.stderr

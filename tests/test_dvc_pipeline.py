@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from dvc_helpers import BIN, run_in
+from dvc_helpers import BIN, init_repo, run_in
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,14 +47,7 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     shutil.copy(ROOT / "dvc.yaml", repo / "dvc.yaml")
     (repo / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
     (repo / ".gitignore").write_text("/data/\n/reports/\n/metrics/\n/checkpoints/\n")
-    for command in (
-        ["git", "init", "-q"],
-        [str(BIN / "dvc"), "init", "-q"],
-        ["git", "add", "-A"],
-        ["git", "commit", "-qm", "tiny"],
-    ):
-        result = run_in(command, repo)
-        assert result.returncode == 0, result.stderr
+    init_repo(repo)
     first = run_in([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for stage in (
@@ -106,9 +99,7 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
     params["evaluate"]["experiments"] = ["unet-random", "st-gru-random-refined"]
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (repo / ".gitignore").write_text("/bags/\n/reports/\n/metrics/\n/checkpoints/\n/receipts/\n")
-    for command in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"], ["git", "add", "-A"]):
-        assert run_in(command, repo).returncode == 0
-    assert run_in(["git", "commit", "-qm", "tiny"], repo).returncode == 0
+    init_repo(repo)
     first = run_in([str(BIN / "dvc"), "repro"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for stage in ("extract", "refine", "sequences", "register", "train@st-gru-random-refined-0", "evaluate"):

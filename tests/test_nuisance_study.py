@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from dvc_helpers import BIN, run_in
+from dvc_helpers import BIN, init_repo, run_in
 
 from stages.nuisances import NuisancesConfig, NuisancesError
 from stages.nuisances import run as score
@@ -55,14 +55,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
         params[section] = {**params.get(section, {}), **values}
     (folder / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (repo / ".gitignore").write_text("data/\nreports/\ncheckpoints/\n")
-    for command in (
-        ["git", "init", "-q"],
-        [str(BIN / "dvc"), "init", "-q"],
-        ["git", "add", "-A"],
-        ["git", "commit", "-qm", "t"],
-    ):
-        result = run_in(command, repo)
-        assert result.returncode == 0, result.stderr
+    init_repo(repo)
     first = run_in([str(BIN / "dvc"), "repro", "studies/nuisances/dvc.yaml"], repo)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     return folder

@@ -143,17 +143,24 @@ def test_pose_noise_that_leaves_no_valid_shift_is_reported_not_scored_as_zero(
 
     stage = importlib.import_module("stages.robustness.run")  # the package's `run` is the function
 
-    measured = stage._error
+    measured, make_dataset = stage._error, stage._delta_dataset
+    built: list[object] = []  # the error is measured on the pass that scores the dataset built last
 
-    def error(config, meta, dataset, sources):  # noqa: ANN001, ANN202  # the stage's own signature
+    def delta_dataset(*args):  # noqa: ANN002, ANN202  # the stage's own signature
+        built.append(make_dataset(*args))
+        return built[-1]
+
+    def error(config, meta, shifts, sources, references):  # noqa: ANN001, ANN202  # the stage's own signature
+        dataset = built[-1]
         if isinstance(dataset, NoisyPoseRegistration) and dataset.trajectories and _huge(dataset):
             return 500.0, 1.0
-        return measured(config, meta, dataset, sources)
+        return measured(config, meta, shifts, sources, references)
 
     def _huge(dataset: NoisyPoseRegistration) -> bool:
         return any(abs(float(t[:, :2, 3].max())) > 50 for t in dataset.trajectories.values())
 
     monkeypatch.setattr(stage, "_error", error)
+    monkeypatch.setattr(stage, "_delta_dataset", delta_dataset)
     summary = robustness(
         config(setup, pose_noise=[[0.01, 0.5], [200.0, 170.0]], controls=["identity"], out=str(tmp_path / "report"))
     )

@@ -49,13 +49,15 @@ def sample_confusions(
     classes: int,
     batch_size: int,
     device: torch.device,
-    on_batch: Callable[[], None] | None = None,
+    on_batch: Callable[[dict[str, Any]], None] | None = None,
 ) -> np.ndarray:
-    """``[samples, K, K]`` int64 confusion matrices M[gt, pred] (label 255 ignored), one per sample in order."""
+    """``[samples, K, K]`` int64 confusion matrices M[gt, pred] (label 255 ignored), one per sample in order.
+    ``on_batch(batch)`` sees every batch as it passes, so a caller that also needs the inputs (the registration
+    test's Δ) reads the samples once."""
     matrices = []
     for preds, batch in predictions(network, model_name, dataset, batch_size, device):
         for b in range(len(preds)):
             matrices.append(confusion_matrix(preds[b], batch["label"][b], classes).numpy())
         if on_batch is not None:
-            on_batch()
+            on_batch(batch)
     return np.stack(matrices).astype(np.int64) if matrices else np.zeros((0, classes, classes), np.int64)

@@ -105,6 +105,7 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
     noise_base = _noise_base(config, notes)
     evaluations: dict[str, list[Evaluation]] = {}
     errors: dict[str, tuple[float, float]] = {}
+    references: dict[tuple[Any, ...], list[torch.Tensor]] = {}  # the ground truth's Δ per network input, read once
     variants_of: list[tuple[str, str, str]] = []  # (experiment, delta, trained_with)
     task = ctx.progress.task("registration test", total=len(folders))
     try:
@@ -117,8 +118,10 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
                 for delta in deltas:
                     dataset = _delta_dataset(config, meta, delta, trained_with, noise_base)
                     key = f"{name}|Δ={delta}"
-                    if key not in errors:
-                        errors[key] = _error(config, meta, dataset, sources)
+                    shifts: list[torch.Tensor] | None = [] if key not in errors else None
+                    evaluation = _score(network, meta, dataset, targets, key, seed, config, device, shifts)
+                    if shifts is not None:
+                        errors[key] = _error(config, meta, shifts, sources, references)
                         if errors[key][1] > 0.999:  # every pixel without Δ: reported, not scored as 0
                             notes.append(
                                 f"{name} with Δ from {delta}: {100 * errors[key][1]:.1f} % of the pixels have no valid "
@@ -126,9 +129,7 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
                             )
                     if errors[key][1] > 0.999:
                         continue
-                    evaluations.setdefault(key, []).append(
-                        _score(network, meta, dataset, targets, key, seed, config, device)
-                    )
+                    evaluations.setdefault(key, []).append(evaluation)
                     if seed == config.seeds[0]:
                         variants_of.append((name, delta, trained_with))
             else:
@@ -300,21 +301,35 @@ def _score(
     seed: int,
     config: RobustnessConfig,
     device: torch.device,
+    shifts: list[torch.Tensor] | None = None,
 ) -> Evaluation:
+    """The model's evaluation on ``dataset``; with ``shifts`` given, the Δ of every sample it was fed is appended to
+    it on the way (the registration error is measured on the same pass: reading the samples is most of the cost)."""
     classes = list(meta["classes"])
-    matrices = sample_confusions(network, str(meta["model"]), dataset, len(classes), config.batch_size, device)
+
+    def keep(batch: dict[str, Any]) -> None:
+        if shifts is not None:
+            shifts.extend(batch["shift"].unbind(0))
+
+    matrices = sample_confusions(network, str(meta["model"]), dataset, len(classes), config.batch_size, device, keep)
     if len(matrices) != len(targets):
         raise RobustnessError(f"{name} seed {seed}: {len(matrices)} predictions for {len(targets)} samples.")
     return Evaluation.of_trained(name, meta, config.spacing, matrices, list(targets), seed, meta.get("odometry"))
 
 
 def _error(
-    config: RobustnessConfig, meta: dict[str, Any], dataset: Dataset[dict[str, Any]], sources: list[str]
+    config: RobustnessConfig,
+    meta: dict[str, Any],
+    shifts: list[torch.Tensor],
+    sources: list[str],
+    references: dict[tuple[Any, ...], list[torch.Tensor]],
 ) -> tuple[float, float]:
-    """Registration error of the Δ ``dataset`` feeds, against the ground truth's, at the network input."""
+    """Registration error of ``shifts`` (one Δ per sample, at the network input) against the ground truth's. The
+    ground truth's Δ is read once per network input (``references``) and reused for every variant."""
     if REFERENCE not in sources:
         return float("nan"), float("nan")
-    reference = _dataset(config, meta, REFERENCE)
-    n = len(dataset)  # type: ignore[arg-type]  # map-style
-    shifts = [dataset[i]["shift"] for i in range(n)]
-    return shift_error(shifts, [reference[i]["shift"] for i in range(n)])
+    size = (str(meta["model"]), tuple(int(v) for v in meta["size"]), str(rgb_resize_of(meta)))
+    if size not in references:
+        reference = _dataset(config, meta, REFERENCE)
+        references[size] = [reference[i]["shift"] for i in range(len(reference))]  # type: ignore[arg-type]
+    return shift_error(shifts, references[size])

@@ -60,12 +60,13 @@ def edges(root: Path = ROOT) -> set[tuple[str, str]]:
 
 def mermaid(root: Path = ROOT) -> str:
     graph = edges(root)
-    stages = sorted({n for e in graph for n in e if n.startswith("stages.") and n != "stages.runtime"})
+    shared = {"stages.runtime": "runtime", "stages.options": "options: config fields as flags"}
+    stages = sorted({n for e in graph for n in e if n.startswith("stages.") and n not in shared})
     lines = ["```mermaid", "flowchart TD"]
     lines.append("  pipeline[pipeline: CLI, params, composition]")
     lines.append("  subgraph stages [stages: side by side]")
     lines += [f"    {s.replace('.', '_')}[{s.removeprefix('stages.')}]" for s in stages]
-    lines.append("    stages_runtime[runtime]")
+    lines += [f"    {n.replace('.', '_')}[{label}]" for n, label in shared.items() if any(n in e for e in graph)]
     lines.append("  end")
     lines.append("  models_trained[models.trained: load, infer, score]")
     lines.append("  models[models: networks, Δ, losses]")

@@ -8,6 +8,8 @@ into a one-paragraph message on stderr and a non-zero exit code; tracebacks are 
 
 from __future__ import annotations
 
+import functools
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -52,9 +54,26 @@ def build_app(commands: Sequence[Callable[..., Any]] = COMMANDS) -> typer.Typer:
     return app
 
 
-#: The entry point of pyproject's ``croptrail`` script.
-app = build_app()
+def main(argv: Sequence[str] | None = None) -> None:
+    """The entry point of pyproject's ``croptrail`` script: an application with only the command that runs, so that
+    only its stage config is imported (a command's options come from its config: ``pipeline/options.py``); the whole
+    application for ``croptrail --help``, ``--version`` and a name that is no command (typer's own messages)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    chosen = [c for c in COMMANDS if args and c.__name__ == args[0]]
+    build_app(chosen or COMMANDS)(args=args, prog_name="croptrail")
+
+
+@functools.cache
+def _whole_app() -> typer.Typer:
+    return build_app()
+
+
+def __getattr__(name: str) -> Any:
+    """``pipeline.cli.app``: the whole application (tests invoke it), built on first use."""
+    if name == "app":
+        return _whole_app()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":  # python -m pipeline.cli, as the croptrail script
-    app()
+    main()

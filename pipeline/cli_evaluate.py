@@ -7,9 +7,10 @@ from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import ParamsOption, friendly_errors
+from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.params import comma_list, matrix_seeds, stage_config, store_preset
+from pipeline.options import config_options
+from pipeline.params import matrix_seeds, stage_config, store_preset
 from pipeline.summary import Summary
 
 
@@ -18,38 +19,9 @@ def _seeds(value: str | None, params: Path | None) -> list[int] | None:
     return matrix_seeds("evaluate", value, params)
 
 
-@friendly_errors
+@config_options("evaluate")
 def evaluate(
-    preset: Annotated[
-        str | None, typer.Option(metavar="PRESET", help="field (metric wIoU) or glasshouse (metric mIoU).")
-    ] = None,
-    experiments: Annotated[
-        str | None,
-        typer.Option(
-            metavar="A,B",
-            help="Experiments to evaluate, comma-separated <model>-<spacing>[-<odometry>] names (folders under "
-            "--checkpoints).",
-            show_default="params evaluate.experiments; unset: the paper's 12",
-        ),
-    ] = None,
-    checkpoints: Annotated[str | None, typer.Option(metavar="PATH", help="Folder holding the trained folders.")] = None,
-    raw: Annotated[
-        str | None, typer.Option(metavar="PATH", help="Input raw.zarr.", show_default="data/<preset>/raw.zarr")
-    ] = None,
-    sequences: Annotated[
-        str | None,
-        typer.Option(metavar="PATH", help="Input sequences.zarr.", show_default="data/<preset>/sequences.zarr"),
-    ] = None,
-    registration: Annotated[
-        str | None,
-        typer.Option(
-            metavar="PATH",
-            help="Input registration.zarr, for ST models.",
-            show_default="data/<preset>/registration.zarr when neither --raw nor --sequences is given",
-        ),
-    ] = None,
-    out: Annotated[str | None, typer.Option(metavar="PATH", help="Report folder.")] = None,
-    metrics: Annotated[str | None, typer.Option(metavar="PATH", help="DVC metrics JSON.")] = None,
+    overrides: dict[str, Any],
     seeds: Annotated[
         str | None,
         typer.Option(
@@ -58,17 +30,6 @@ def evaluate(
             show_default="params evaluate.seeds, else params train.seeds",
         ),
     ] = None,
-    split: Annotated[str | None, typer.Option(metavar="NAME", help="Split of sequences.zarr to evaluate on.")] = None,
-    in_sample: Annotated[
-        bool | None,
-        typer.Option(
-            "--in-sample/--held-out", help="Allow a split the models were trained or validated on (the titles say so)."
-        ),
-    ] = None,
-    bootstrap: Annotated[int | None, typer.Option(help="Bootstrap resamples of the eval images.")] = None,
-    device: Annotated[str | None, typer.Option(metavar="DEVICE", help="auto, cpu or cuda.")] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Samples per batch.")] = None,
-    panels: Annotated[int | None, typer.Option(help="Eval samples in the qualitative figure.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
@@ -80,21 +41,9 @@ def evaluate(
         stage.EvaluateConfig,
         params,
         {
-            "preset": store_preset("evaluate", preset, params, raw, choose=True),
-            "experiments": comma_list(experiments),
-            "checkpoints": checkpoints,
-            "raw": raw,
-            "sequences": sequences,
-            "registration": registration,
-            "out": out,
-            "metrics": metrics,
-            "split": split,
+            **overrides,
+            "preset": store_preset("evaluate", overrides.get("preset"), params, overrides.get("raw"), choose=True),
             "seeds": _seeds(seeds, params),
-            "in_sample": in_sample,
-            "bootstrap": bootstrap,
-            "device": device,
-            "batch_size": batch_size,
-            "panels": panels,
             # the params file the run used is the one compared with a registered profile (evaluate.profile)
             "params_file": str(params) if params is not None else None,
         },

@@ -11,32 +11,24 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.app import ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
+from pipeline.options import config_options
 from pipeline.params import stage_config
 from pipeline.summary import Summary, SummaryTable, fit_table, jsonable
 
 _TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 
 
-@friendly_errors
+@config_options("extract")
 def extract(
+    overrides: dict[str, Any],
     inputs: Annotated[
         list[str] | None,
         typer.Argument(
             metavar="BAG",
             help="Bags, ROS2 bag folders, .mcap files, folders or globs.",
             show_default="with --preset: data/bags/<preset>",
-        ),
-    ] = None,
-    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output raw.zarr store.")] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            metavar="PRESET",
-            help="Built-in data set, field or glasshouse: reads data/bags/<preset> if no bag is given, "
-            "writes data/<preset>/raw.zarr if no --out.",
-            show_default="none: the bags given",
         ),
     ] = None,
     list_topics: Annotated[
@@ -48,33 +40,6 @@ def extract(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the summary (or with --list-topics the topics) as one JSON object.")
     ] = False,
-    stamps: Annotated[
-        str | None,
-        typer.Option(
-            metavar="NAME",
-            help="Which time stamps to synchronise on: header (the messages' header stamps) or receive (the bag's "
-            "receive times).",
-        ),
-    ] = None,
-    depth_scale: Annotated[
-        float | None, typer.Option(help="16-bit depth units per metre (1000 = mm; TUM 5000).")
-    ] = None,
-    unknown: Annotated[
-        str | None,
-        typer.Option(
-            metavar="NAME",
-            help="Published data sets: SB20's 'unknown' pixels become ignore (255, neither trained nor scored) or "
-            "background (as the authors' code).",
-        ),
-    ] = None,
-    skip_incomplete: Annotated[
-        bool | None,
-        typer.Option(
-            "--skip-incomplete/--no-skip-incomplete",
-            help="Published data sets: go on without image folders lacking depth/ or params.yaml and without COCO "
-            "images that match no file (each is reported).",
-        ),
-    ] = None,
     params: ParamsOption = None,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
@@ -93,15 +58,7 @@ def extract(
         "extract",
         stage.ExtractConfig,
         params,
-        {
-            "inputs": None if list_topics else (inputs or None),
-            "preset": preset,
-            "out": out,
-            "stamps": stamps,
-            "depth_scale": depth_scale,
-            "unknown": unknown,
-            "skip_incomplete": skip_incomplete,
-        },
+        {**overrides, "inputs": None if list_topics else (inputs or None)},
     )
     if list_topics:
         _print_topics(stage.list_topics_of(list(inputs or []), config), as_json)

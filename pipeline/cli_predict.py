@@ -7,73 +7,16 @@ from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import ParamsOption, friendly_errors
-from pipeline.cli_train import parse_size
+from pipeline.app import ParamsOption
 from pipeline.context import stage_context
+from pipeline.options import config_options
 from pipeline.params import param_value, read_params, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 
-@friendly_errors
+@config_options("predict")
 def predict(
-    model: Annotated[
-        str | None,
-        typer.Option(
-            metavar="PATH",
-            help="Trained folder, e.g. checkpoints/field/st-atte-random-refined/seed0.",
-            show_default="with --preset: the pipeline's model",
-        ),
-    ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            metavar="PRESET",
-            help="No --model: the pipeline's checkpoints/<preset>/<predict.experiment>/seed<predict.seed>.",
-        ),
-    ] = None,
-    bag: Annotated[
-        str | None,
-        typer.Option(metavar="PATH", help="Bag (file, ROS2 folder, .mcap, folder of bags): extracted to temporaries."),
-    ] = None,
-    raw: Annotated[str | None, typer.Option(metavar="PATH", help="raw.zarr to predict on (instead of --bag).")] = None,
-    poses: Annotated[
-        str | None, typer.Option(metavar="PATH", help="poses.zarr of --raw (refined / kiss_icp / gt Δ).")
-    ] = None,
-    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output predictions.zarr (required).")] = None,
-    mcap: Annotated[
-        str | None, typer.Option(metavar="PATH", help="Overlay MCAP for Foxglove (label, overlay, camera info).")
-    ] = None,
-    video: Annotated[
-        str | None, typer.Option(metavar="PATH", help="Overlay video (H.264): RGB | prediction | confidence.")
-    ] = None,
-    odometry: Annotated[
-        str | None,
-        typer.Option(
-            metavar="SOURCE", help="Pose source of Δ for ST models: refined, wheel, gt, kiss_icp or none (identity)."
-        ),
-    ] = None,
-    device: Annotated[str | None, typer.Option(metavar="DEVICE", help="auto, cpu or cuda.")] = None,
-    size: Annotated[
-        str | None, typer.Option(metavar="WxH", help="Network input width x height, multiples of 16.")
-    ] = None,
-    threads: Annotated[int | None, typer.Option(help="torch CPU threads.")] = None,
-    sequences: Annotated[
-        str | None,
-        typer.Option(
-            metavar="PATH", help="sequences.zarr: picks the recordings of --split; compared against (--report)."
-        ),
-    ] = None,
-    split: Annotated[
-        str | None, typer.Option(metavar="NAME", help="Predict only the recordings of this split (e.g. eval).")
-    ] = None,
-    registration: Annotated[
-        str | None,
-        typer.Option(metavar="PATH", help="registration.zarr for the sequence-mode comparison of an ST model."),
-    ] = None,
-    report: Annotated[
-        str | None,
-        typer.Option(metavar="PATH", help="Folder for modes.md/json: streaming vs the paper's N-frame sequence mode."),
-    ] = None,
+    overrides: dict[str, Any],
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
 ) -> None:
@@ -86,24 +29,8 @@ def predict(
     from pipeline.predict_bag import predict_on_bag
     from stages import predict as stage
 
-    overrides: dict[str, Any] = {
-        "model": model,
-        "preset": preset,
-        "bag": bag,
-        "raw": raw,
-        "poses": poses,
-        "out": out,
-        "mcap": mcap,
-        "video": video,
-        "odometry": odometry,
-        "device": device,
-        "size": parse_size(size),
-        "threads": threads,
-        "sequences": sequences,
-        "split": split,
-        "registration": registration,
-        "report": report,
-    }
+    overrides = dict(overrides)
+    model, preset, bag, raw = (overrides.get(k) for k in ("model", "preset", "bag", "raw"))
     if model is None and param_value("predict", "model", params) is None and bag is None:
         # the pipeline's model of the store's own preset (extract recorded it in raw.zarr): --raw alone picks it
         overrides["preset"] = store_preset("predict", preset, params, raw) if raw is not None else preset

@@ -6,36 +6,16 @@ from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption, friendly_errors
+from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
-from pipeline.help import ParamsKey
+from pipeline.options import config_options
 from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
 
-@friendly_errors
+@config_options("refine")
 def refine(
-    raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr (croptrail extract).")] = None,
-    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output poses.zarr.")] = None,
-    report: Annotated[
-        str | None, typer.Option(metavar="PATH", help="Report folder: refine.json, TUM files, PNG plots.")
-    ] = None,
-    method: Annotated[
-        str | None,
-        typer.Option(
-            metavar="NAME",
-            help="Camera-motion estimator: hybrid, intensity or point_to_plane (Open3D RGB-D odometry), "
-            "icp_point_to_plane or colored_icp (ICP on depth clouds).",
-        ),
-    ] = None,
-    delta_max: Annotated[int | None, typer.Option(help="Largest frame gap the sequences use (paper: 6).")] = None,
-    downscale: Annotated[int | None, typer.Option(help="Image downscale of the RGB-D odometry stage.")] = None,
-    kiss_icp: Annotated[
-        bool | None,
-        typer.Option(
-            "--kiss-icp/--no-kiss-icp", help="Run the kiss-icp cross-check.", show_default=ParamsKey("kiss_icp.enabled")
-        ),
-    ] = None,
+    overrides: dict[str, Any],
     preset: LayoutPresetOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
     params: ParamsOption = None,
@@ -45,18 +25,8 @@ def refine(
     """Refine the wheel odometry of every recording by RGB-D odometry into poses.zarr, with a report."""
     from stages import refine as stage
 
-    overrides = {
-        "raw": raw,
-        "out": out,
-        "report": report,
-        "method": method,
-        "delta_max": delta_max,
-        "downscale": downscale,
-    }
-    layout = store_preset("refine", preset, params, raw) or DEFAULT_PRESET  # reports under the store's preset
+    layout = store_preset("refine", preset, params, overrides.get("raw")) or DEFAULT_PRESET  # reports: its preset
     config = stage_config("refine", stage.RefineConfig, params, overrides, preset=layout)
-    if kiss_icp is not None:
-        config = config.model_copy(update={"kiss_icp": config.kiss_icp.model_copy(update={"enabled": kiss_icp})})
     with stage_context(scheduler, workers) as ctx:
         summary = stage.run(config, ctx)
     gap = config.delta_max

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import LayoutPresetOption, ParamsOption, friendly_errors
+from pipeline.app import LayoutPresetOption, ParamsOption
 from pipeline.context import stage_context
+from pipeline.options import config_options
 from pipeline.params import DEFAULT_PRESET, ParamsError, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
@@ -44,16 +45,9 @@ def parse_splits(text: str | None) -> dict[str, object] | None:
     return {"by": "recording", "counts": counts}
 
 
-@friendly_errors
+@config_options("sequences")
 def sequences(
-    raw: Annotated[str | None, typer.Option(metavar="PATH", help="Input raw.zarr (croptrail extract).")] = None,
-    out: Annotated[str | None, typer.Option(metavar="PATH", help="Output sequences.zarr.")] = None,
-    length: Annotated[int | None, typer.Option(help="Frames per sample, N (paper: 5).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of the random spacing draws and the split order.")] = None,
-    start: Annotated[
-        str | None,
-        typer.Option(metavar="NAME", help="Samples reaching before frame 0: clamp (to frame 0) or drop (them)."),
-    ] = None,
+    overrides: dict[str, Any],
     splits: Annotated[
         str | None,
         typer.Option(
@@ -73,8 +67,8 @@ def sequences(
         "sequences",
         stage.SequencesConfig,
         params,
-        {"raw": raw, "out": out, "length": length, "seed": seed, "start": start, "splits": parse_splits(splits)},
-        preset=store_preset("sequences", preset, params, raw) or DEFAULT_PRESET,
+        {**overrides, "splits": parse_splits(splits)},
+        preset=store_preset("sequences", preset, params, overrides.get("raw")) or DEFAULT_PRESET,
     )
     with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
         summary = stage.run(config, ctx)

@@ -16,6 +16,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from data_schema.errors import CroptrailError, pydantic_message
+from stages.options import declared_flags
 from stages.runtime import preset_bags, preset_store
 
 DEFAULT_PARAMS = Path("params.yaml")
@@ -123,14 +124,33 @@ def stage_config(
         raise ParamsError(f"{path}: section '{section}' must be a mapping of keys, not {type(values).__name__}.")
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     layout = layout_paths(section, preset) if preset is not None else {}
-    merged = {**layout, **values, **given}
+    merged = _with_nested({**layout, **values}, given)
+    named = {**declared_flags(model), **(flags or {})}
+    cli = {key: named.get(key, "--" + key.replace("_", "-").replace(".", "-")) for key in given}
+    cli.update({key.split(".")[0]: flag for key, flag in list(cli.items()) if "." in key})
+    top_given = {key.split(".")[0]: value for key, value in given.items()}
     try:
         config = model.model_validate(merged)
     except ValidationError as exc:
-        cli = {key: (flags or {}).get(key, "--" + key.replace("_", "-")) for key in given}
-        raise ParamsError(_explain(exc, model, section, path, set(values) - set(given), cli, given)) from None
-    check_store_urls(section, config, {key: (flags or {}).get(key, "--" + key.replace("_", "-")) for key in given})
+        from_file = set(values) - set(top_given)
+        raise ParamsError(_explain(exc, model, section, path, from_file, cli, {**given, **top_given})) from None
+    check_store_urls(section, config, {k: v for k, v in cli.items() if "." not in k})
     return config
+
+
+def _with_nested(values: Mapping[str, Any], given: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with ``given`` on top; a dotted key (``kiss_icp.enabled``, a nested section's field) replaces that
+    one field and keeps the section's others (the params file's, else the config's defaults)."""
+    merged = dict(values)
+    for key, value in given.items():
+        *parents, leaf = key.split(".")
+        node = merged
+        for part in parents:
+            inner = node.get(part)
+            node[part] = dict(inner) if isinstance(inner, Mapping) else {}
+            node = node[part]
+        node[leaf] = value
+    return merged
 
 
 #: The config keys of each stage that name zarr stores, which may be URLs (``data_schema.storage.location``); the key
@@ -262,11 +282,6 @@ def _as_typed(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value)
     return str(value)
-
-
-def comma_list(value: str | None) -> list[str] | None:
-    """``--experiments a,b`` -> ["a", "b"]; not given -> None (the params file's or the config's value)."""
-    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 def matrix_seeds(section: str, value: str | None, params_path: Path | None) -> list[int] | None:

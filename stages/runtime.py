@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor, Future, as_completed
 from dataclasses import dataclass
-from typing import Protocol, TypeVar
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 from data_schema.errors import CroptrailError
 from data_schema.raw import RawStore
@@ -173,6 +173,34 @@ class InputStores:
     raw: str
     sequences: str
     registration: str | None
+
+
+class ReadsModelStores:
+    """What the configs of the stages that read a model's stores (train, evaluate) share: the stores by the one rule
+    of :func:`input_stores`. A mixin of their pydantic configs, which declare the fields themselves."""
+
+    if TYPE_CHECKING:  # the fields of the config it is mixed into (no annotations at run time: pydantic's own)
+        preset: str
+        raw: str | None
+        sequences: str | None
+        registration: str | None
+
+    @property
+    def stores(self) -> InputStores:
+        """raw, sequences and registration paths, defaulted by :func:`input_stores`."""
+        return input_stores(self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration)
+
+    @property
+    def raw_path(self) -> str:
+        return self.stores.raw
+
+    @property
+    def sequences_path(self) -> str:
+        return self.stores.sequences
+
+    @property
+    def registration_path(self) -> str | None:
+        return self.stores.registration
 
 
 def input_stores(

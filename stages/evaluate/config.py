@@ -21,7 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from models.trained import check_seeds
 from models.trained.errors import ExperimentError
 from models.trained.experiments import parse_experiment
-from stages.runtime import InputStores, input_stores
+from stages.options import model_input_options, option
+from stages.runtime import ReadsModelStores
 
 #: The paper's twelve trainings per data set (Tables I-III).
 PAPER_EXPERIMENTS = [
@@ -52,15 +53,23 @@ def _check_names(value: list[str]) -> list[str]:
     return value
 
 
-class EvaluateConfig(BaseModel):
+#: raw, sequences and registration: declared once for train and evaluate (stages.options).
+MODEL_INPUTS = model_input_options()
+
+
+class EvaluateConfig(ReadsModelStores, BaseModel):
     """``croptrail evaluate``: trained folders + raw/sequences/registration -> tables (md, JSON), PNGs, DVC metrics."""
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
-    preset: Literal["field", "glasshouse"] = "field"
-    experiments: list[str] = Field(
-        default_factory=lambda: list(PAPER_EXPERIMENTS),
-        description="trained folders under checkpoints (the dvc train matrix)",
+    preset: Literal["field", "glasshouse"] = option(
+        "field", "field (metric wIoU) or glasshouse (metric mIoU)", metavar="PRESET"
+    )
+    experiments: list[str] = option(
+        list(PAPER_EXPERIMENTS),
+        "experiments to evaluate, comma-separated <model>-<spacing>[-<odometry>] names: the trained folders under "
+        "--checkpoints (the dvc train matrix)",
+        show_default="params evaluate.experiments; unset: the paper's 12",
     )
     ablations: list[str] = Field(
         default_factory=list,
@@ -70,24 +79,28 @@ class EvaluateConfig(BaseModel):
     ablation_seeds: list[int] | None = Field(
         default_factory=lambda: [0], description="seeds of the ablations (null: the seeds of the experiments)"
     )
-    raw: str | None = Field(None, description="default data/<preset>/raw.zarr")
-    sequences: str | None = Field(None, description="default data/<preset>/sequences.zarr")
-    registration: str | None = Field(
-        None, description="default data/<preset>/registration.zarr when neither raw nor sequences is given (ST models)"
+    raw: str | None = MODEL_INPUTS[0]
+    sequences: str | None = MODEL_INPUTS[1]
+    registration: str | None = MODEL_INPUTS[2]
+    checkpoints: str | None = option(
+        None, "folder holding the trained folders (default checkpoints/<preset>)", metavar="PATH"
     )
-    checkpoints: str | None = Field(
-        None, description="folder holding the trained folders (default checkpoints/<preset>)"
-    )
-    out: str | None = Field(None, description="report folder (default reports/evaluate/<preset>)")
-    metrics: str | None = Field(None, description="DVC metrics JSON (default metrics/evaluate/<preset>.json)")
+    out: str | None = option(None, "report folder (default reports/evaluate/<preset>)", metavar="PATH")
+    metrics: str | None = option(None, "DVC metrics JSON (default metrics/evaluate/<preset>.json)", metavar="PATH")
     seeds: list[int] = Field(
         default_factory=lambda: [0],
         description="seeds of every experiment: folders "
         "<checkpoints>/<experiment>/seed<k> (the CLI's default: params train.seeds)",
     )
-    split: str = Field("eval", description="split of sequences.zarr to evaluate on")
-    in_sample: bool = Field(False, description="allow a split the models were trained or validated on (titles say so)")
-    bootstrap: int = Field(1000, ge=10, le=100_000, description="bootstrap resamples of the eval images")
+    split: str = option("eval", "split of sequences.zarr to evaluate on")
+    in_sample: bool = option(
+        False,
+        "allow a split the models were trained or validated on (the titles say so)",
+        flag="--in-sample/--held-out",
+    )
+    bootstrap: int = option(
+        1000, "bootstrap resamples (seeds and blocks of eval images: two-level intervals)", ge=10, le=100_000
+    )
     bootstrap_seed: int = Field(0, ge=0, description="seed of the resampled image index sets (shared by every model)")
     confidence: float = Field(0.95, gt=0, lt=1, description="confidence of the bootstrap intervals")
     spacing: str = Field("random", description="spacing of Tables I and III (trained and tested on it)")
@@ -109,14 +122,14 @@ class EvaluateConfig(BaseModel):
         "says whether params_file equals it",
     )
     params_file: str = Field("params.yaml", description="the params file the run used (compared with profile)")
-    batch_size: int = Field(8, ge=1, le=256)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    batch_size: int = option(8, "samples per batch", ge=1, le=256)
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "auto, cpu or cuda", metavar="DEVICE")
     num_workers: int = Field(0, ge=0, le=64)
     cache: bool = Field(
         True, description="keep decoded eval samples in memory between the models that read the same ones"
     )
     threads: int | None = Field(1, ge=1, description="torch CPU threads (null: torch's choice; see train.threads)")
-    panels: int = Field(3, ge=0, le=12, description="eval samples shown in the qualitative figure (evenly spaced)")
+    panels: int = option(3, "eval samples shown in the qualitative figure (evenly spaced)", ge=0, le=12)
 
     @field_validator("experiments")
     @classmethod
@@ -151,23 +164,6 @@ class EvaluateConfig(BaseModel):
         """(experiment, seed) of every trained folder evaluated."""
         extra = self.seeds if self.ablation_seeds is None else self.ablation_seeds
         return [(n, s) for n in self.experiments for s in self.seeds] + [(n, s) for n in self.ablations for s in extra]
-
-    @property
-    def stores(self) -> InputStores:
-        """raw, sequences and registration paths, defaulted by ``stages.runtime.input_stores`` (as train's)."""
-        return input_stores(self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration)
-
-    @property
-    def raw_path(self) -> str:
-        return self.stores.raw
-
-    @property
-    def sequences_path(self) -> str:
-        return self.stores.sequences
-
-    @property
-    def registration_path(self) -> str | None:
-        return self.stores.registration
 
     @property
     def checkpoints_dir(self) -> Path:

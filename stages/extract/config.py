@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from stages.options import option
+
 #: Class names of the simulator's presets, and the paper's classes of the published data sets they stand for
 #: (field: SB20 as background, crop, weed; glasshouse: BUP20 as background and sweet pepper).
 PRESET_CLASSES = {"field": ["background", "crop", "weed"], "glasshouse": ["background", "fruit"]}
@@ -51,35 +53,41 @@ class ExtractConfig(BaseModel):
         description="bag files, ROS2 bag folders, .mcap files, folders of those, globs (none: the preset's "
         "data/bags/<preset>)",
     )
-    preset: Literal["field", "glasshouse"] | None = Field(
-        None, description="built-in data set: reads data/bags/<preset> when no input is given, writes data/<preset>"
+    preset: Literal["field", "glasshouse"] | None = option(
+        None,
+        "built-in data set, field or glasshouse: reads data/bags/<preset> if no bag is given, writes "
+        "data/<preset>/raw.zarr if no --out",
+        metavar="PRESET",
+        show_default="none: the bags given",
     )
-    out: str | None = Field(None, description="output raw.zarr (default data/<preset>/raw.zarr)")
+    out: str | None = option(None, "output raw.zarr store (default data/<preset>/raw.zarr)", metavar="PATH")
     topics: TopicOverrides = TopicOverrides()
-    stamps: Literal["header", "receive"] = Field("header", description="header stamps, or the bag's receive time")
+    stamps: Literal["header", "receive"] = option(
+        "header",
+        "which time stamps to synchronise on: header (the messages' header stamps) or receive (the bag's receive "
+        "times)",
+    )
     sync_tolerance_ms: float | None = Field(
         None, gt=0, description="color/depth match window (default: half a frame period)"
     )
     odom_gap_s: float = Field(
         0.25, gt=0, description="frames inside a longer odometry gap are dropped, not interpolated"
     )
-    depth_scale: float | None = Field(
-        None, gt=0, description="16-bit depth units per metre (default 1000 = mm; TUM: 5000)"
-    )
+    depth_scale: float | None = option(None, "16-bit depth units per metre (default 1000 = mm; TUM: 5000)", gt=0)
     base_frame: str = Field("base_link", description="robot body frame of the odometry and extrinsics")
     T_base_camera: list[list[float]] | None = Field(None, description="4x4 extrinsics; overrides /tf_static")
     K: list[list[float]] | None = Field(None, description="3x3 intrinsics; used only when the bag has no CameraInfo")
     class_names: list[str] | None = Field(
         None, description="label class names (default: from the simulator's manifest)"
     )
-    unknown: Literal["ignore", "background"] = Field(
+    unknown: Literal["ignore", "background"] = option(
         "ignore",
-        description="published data sets: pixels of the 'unknown' super category (SB20) become ignore (255, "
+        "published data sets: pixels of the 'unknown' super category (SB20) become ignore (255, "
         "neither trained nor scored) or background (as the authors' code paints them)",
     )
-    skip_incomplete: bool = Field(
+    skip_incomplete: bool = option(
         False,
-        description="published data sets: go on without image folders that lack depth/ or params.yaml and without "
+        "published data sets: go on without image folders that lack depth/ or params.yaml and without "
         "COCO images that match no file (each reported); without it they are an error",
     )
     gt_tum: str | None = Field(None, description="ground-truth trajectory (TUM format) when the bag has none")

@@ -17,6 +17,7 @@ from data_schema.raw import AFFECTED_BITS
 from models.trained import check_seeds, seed_folder
 from models.trained.errors import ExperimentError
 from models.trained.experiments import parse_experiment
+from stages.options import option
 
 #: The nuisances a study can name: those of the raw store's affected flags (the simulator's nuisances).
 STUDY_NUISANCES = tuple(AFFECTED_BITS)
@@ -27,23 +28,24 @@ Preset = Literal["field", "glasshouse"]
 class NuisancesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    preset: Preset = "field"
+    preset: Preset = option("field", "field or glasshouse: metric and data set names", metavar="PRESET")
     presets: list[Preset] = Field(
         default_factory=lambda: list[Preset](["field"]),
         description="presets the study's DVC pipeline runs (its matrix); the command scores one, --preset",
     )
-    datasets: list[str] = Field(
-        default_factory=lambda: [CLEAN, *STUDY_NUISANCES],
-        description="the study's data sets: clean (required) and the nuisances tested beside it",
+    datasets: list[str] = option(
+        [CLEAN, *STUDY_NUISANCES],
+        "the study's data sets: clean (required) and the nuisances tested beside it (shadow, robot, blur, exposure, "
+        "glare)",
     )
-    experiments: list[str] = Field(
-        default_factory=lambda: ["unet-random", "t-atte-random", "st-atte-random-refined"],
-        description="the models of every arm: a still-image baseline, a T model and its ST model",
+    experiments: list[str] = option(
+        ["unet-random", "t-atte-random", "st-atte-random-refined"],
+        "experiments of every arm, comma-separated: a still-image baseline, a T model and its ST model",
     )
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], description="training seeds of every arm")
-    data: str = Field("data", description="folder of the <preset>-<variant>/ data sets")
-    checkpoints: str = Field("checkpoints", description="folder of <preset>-<variant>/<experiment>/seed<k>/")
-    out: str | None = Field(None, description="report folder (default reports/<preset>)")
+    data: str = option("data", "folder of the <preset>-<variant>/ data sets", metavar="PATH")
+    checkpoints: str = option("checkpoints", "folder of <preset>-<variant>/<experiment>/seed<k>/", metavar="PATH")
+    out: str | None = option(None, "report folder (default reports/<preset>)", metavar="PATH")
     split: str = Field("eval", description="the held-out split every arm is tested on")
     bootstrap: int = Field(1000, ge=100)
     bootstrap_seed: int = Field(0, ge=0)

@@ -8,6 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from models.trained import seed_folder
+from stages.options import option
 
 #: Pose sources of Δ for ST models; ``none`` runs them with identity Δ (a warning says so).
 Odometry = Literal["refined", "wheel", "gt", "kiss_icp", "rgbd_odom", "none"]
@@ -21,41 +22,64 @@ class PredictConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
-    model: str | None = Field(
-        None, description="trained folder (model.json, best.ckpt), e.g. checkpoints/field/st-atte-random-refined/seed0"
+    model: str | None = option(
+        None,
+        "trained folder (model.json, best.ckpt), e.g. checkpoints/field/st-atte-random-refined/seed0",
+        metavar="PATH",
+        show_default="with --preset: the pipeline's model",
     )
-    preset: str | None = Field(
-        None, description="with no --model: the default pipeline's checkpoints/<preset>/<experiment>/seed<seed>"
+    preset: str | None = option(
+        None,
+        "no --model: the pipeline's checkpoints/<preset>/<predict.experiment>/seed<predict.seed>",
+        metavar="PRESET",
     )
     experiment: str = Field("st-atte-random-refined", description="experiment of the default model (with preset)")
     seed: int = Field(0, ge=0, description="training seed of the default model (with preset)")
-    raw: str | None = Field(None, description="raw.zarr to predict on (or bag)")
-    poses: str | None = Field(None, description="poses.zarr of that raw store (refined / kiss_icp / gt trajectories)")
-    bag: str | None = Field(
-        None, description="a bag, ROS2 bag folder, .mcap or folder of those: extracted (and refined) to temporaries"
-    )
-    out: str | None = Field(None, description="output predictions.zarr")
-    mcap: str | None = Field(None, description="overlay MCAP for Foxglove (label mono8, colour overlay, camera info)")
-    video: str | None = Field(None, description="overlay video (H.264): RGB | prediction | confidence")
-    odometry: Odometry | None = Field(
+    bag: str | None = option(
         None,
-        description="pose source of Δ for ST models (default: the one the model was trained with); none = identity Δ",
+        "a bag, ROS2 bag folder, .mcap or folder of those: extracted (and refined) to temporaries",
+        metavar="PATH",
     )
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    size: tuple[int, int] | None = Field(
-        None, description="network input (width, height) (default: the training size, model.json)"
+    raw: str | None = option(None, "raw.zarr to predict on (instead of --bag)", metavar="PATH")
+    poses: str | None = option(
+        None, "poses.zarr of --raw (refined / kiss_icp / gt trajectories: their Δ)", metavar="PATH"
     )
-    threads: int | None = Field(1, ge=1, description="torch CPU threads (null: torch's choice; see train.threads)")
+    out: str | None = option(None, "output predictions.zarr (required)", metavar="PATH")
+    mcap: str | None = option(
+        None, "overlay MCAP for Foxglove (label mono8, colour overlay, camera info)", metavar="PATH"
+    )
+    video: str | None = option(None, "overlay video (H.264): RGB | prediction | confidence", metavar="PATH")
+    odometry: Odometry | None = option(
+        None,
+        "pose source of Δ for ST models: refined, wheel, gt, kiss_icp, rgbd_odom or none (identity Δ) (default: the "
+        "one the model was trained with)",
+        metavar="SOURCE",
+    )
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "auto, cpu or cuda", metavar="DEVICE")
+    size: tuple[int, int] | None = option(
+        None,
+        "network input width x height, multiples of 16 (default: the training size, model.json)",
+        form="size",
+    )
+    threads: int | None = option(1, "torch CPU threads (null: torch's choice; see train.threads)", ge=1)
     fps: float | None = Field(None, gt=0, description="video frame rate (default: from the camera stamps)")
     checkpoint: str = Field("best.ckpt", description="checkpoint file of the trained folder")
     recordings: list[str] | None = Field(None, description="recordings to predict (default: all of the raw store)")
-    sequences: str | None = Field(
-        None, description="sequences.zarr: with `split`, predict the recordings of that split; with `report`, compare"
+    sequences: str | None = option(
+        None,
+        "sequences.zarr: with --split, predict the recordings of that split; with --report, compared against",
+        metavar="PATH",
     )
-    split: str | None = Field(None, description="predict only the recordings holding samples of this split (eval)")
-    registration: str | None = Field(None, description="registration.zarr of the sequence-mode comparison (ST models)")
-    report: str | None = Field(
-        None, description="folder for modes.{md,json}: streaming vs the paper's N-frame sequence mode on `split`"
+    split: str | None = option(
+        None, "predict only the recordings holding samples of this split (e.g. eval)", metavar="NAME"
+    )
+    registration: str | None = option(
+        None, "registration.zarr for the sequence-mode comparison of an ST model", metavar="PATH"
+    )
+    report: str | None = option(
+        None,
+        "folder for modes.md/json: streaming vs the paper's N-frame sequence mode on --split",
+        metavar="PATH",
     )
     bootstrap: int = Field(1000, ge=100, description="bootstrap resamples of the comparison's images")
     bootstrap_seed: int = 0

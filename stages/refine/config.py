@@ -10,6 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from stages.options import option
+
 #: Per-pair estimators. The first three are Open3D's tensor ``rgbd_odometry_multi_scale`` losses, the
 #: last two Open3D's tensor ICP on clouds made from the depth images.
 Method = Literal["hybrid", "intensity", "point_to_plane", "icp_point_to_plane", "colored_icp"]
@@ -159,7 +161,7 @@ class ImuConfig(_Strict):
 class KissIcpConfig(_Strict):
     """kiss-icp 1.3 cross-check, with the short-range settings RGB-D clouds need (stack-notes.md)."""
 
-    enabled: bool = True
+    enabled: bool = option(True, "run the kiss-icp cross-check", flag="--kiss-icp")
     voxel_size: float = Field(0.03, gt=0, description="m; KISSConfig leaves it None (TypeError)")
     max_range: float = Field(3.5, gt=0, description="m; the LiDAR default 100 m aborts on RGB-D clouds")
     min_range: float = Field(0.1, ge=0, description="m")
@@ -237,18 +239,22 @@ class GraphConfig(_Strict):
 class RefineConfig(_Strict):
     """``croptrail refine``: raw.zarr -> poses.zarr (+ reports/refine)."""
 
-    raw: str = Field("data/raw.zarr", description="input raw store")
-    out: str = Field("data/poses.zarr", description="output poses store")
-    report: str | None = Field("reports/refine", description="report folder (JSON, TUM files, PNGs); null = none")
-    method: Method = Field("hybrid", description="per-pair estimator")
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
+    out: str = option("data/poses.zarr", "output poses.zarr", metavar="PATH")
+    report: str | None = option(
+        "reports/refine", "report folder: refine.json, TUM files, PNG plots; null = none", metavar="PATH"
+    )
+    method: Method = option(
+        "hybrid",
+        "camera-motion estimator: hybrid, intensity or point_to_plane (Open3D RGB-D odometry), icp_point_to_plane or "
+        "colored_icp (ICP on depth clouds)",
+    )
     polish: bool = Field(True, description="refine odometry results by point-to-plane ICP on depth clouds")
-    downscale: int = Field(
+    downscale: int = option(
         4,
+        "image downscale of the RGB-D odometry stage (1 = full resolution); the ICP polish brings back the precision",
         ge=1,
         le=8,
-        description=(
-            "image downscale of the RGB-D odometry (1 = full resolution); the ICP polish brings back the precision"
-        ),
     )
     depth_min: float = Field(0.1, ge=0, description="closer depth is ignored, m")
     depth_trunc: float = Field(3.0, gt=0, description="farther depth is ignored, m (D435i: noisy beyond ~3 m)")
@@ -300,7 +306,7 @@ class RefineConfig(_Strict):
     depth_outlier_trunc: float = Field(0.07, gt=0, description="Open3D odometry: depth association cut-off, m")
     depth_huber_delta: float = Field(0.05, gt=0, description="Open3D odometry: Huber delta of the depth term, m")
     intensity_huber_delta: float = Field(0.1, gt=0, description="Open3D odometry: Huber delta of the intensity term")
-    delta_max: int = Field(6, ge=1, le=30, description="largest frame gap the sequences use (paper: 6)")
+    delta_max: int = option(6, "largest frame gap the sequences use (paper: 6)", ge=1, le=30)
     chunk_frames: int = Field(24, ge=2, description="source frames per parallel job")
     icp: IcpConfig = IcpConfig()
     gate: GateConfig = GateConfig()

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from data_schema.spec import POSE_SOURCES
+from stages.options import option
 
 
 class RegisterConfig(BaseModel):
@@ -14,14 +15,18 @@ class RegisterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
-    raw: str = "data/raw.zarr"
-    poses: str = "data/poses.zarr"
-    sequences: str = "data/sequences.zarr"
-    out: str = "data/registration.zarr"
-    sources: list[str] | None = Field(None, description="pose sources (default: every one the poses store holds)")
-    spacings: list[str] | None = Field(None, description="spacing modes of sequences.zarr (default: all)")
-    device: Literal["cpu", "cuda", "auto"] = Field(
-        "cpu", description="where Δ is computed; auto = cuda when available. Use --workers 1 with cuda"
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
+    poses: str = option("data/poses.zarr", "input poses.zarr (croptrail refine)", metavar="PATH")
+    sequences: str = option("data/sequences.zarr", "input sequences.zarr (croptrail sequences)", metavar="PATH")
+    out: str = option("data/registration.zarr", "output registration.zarr", metavar="PATH")
+    sources: list[str] | None = option(
+        None,
+        "pose sources, comma-separated, of wheel, refined, kiss_icp, rgbd_odom, gt (default: every one the poses "
+        "store holds)",
+    )
+    spacings: list[str] | None = option(None, "spacing modes of sequences.zarr, comma-separated (default: all)")
+    device: Literal["cpu", "cuda", "auto"] = option(
+        "cpu", "where Δ is computed: cpu, cuda or auto (cuda when available). With cuda use --workers 1"
     )
     batch_pairs: int | None = Field(
         None,

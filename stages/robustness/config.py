@@ -16,6 +16,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from models.trained import check_seeds
+from stages.options import option
 from stages.runtime import input_stores
 
 #: The controls of the test: the two of ``models.trained.controls`` and the plane (a flat scene, the poses' motion).
@@ -26,18 +27,21 @@ TEST_CONTROLS: tuple[TestControl, ...] = ("identity", "shuffled", "plane")
 class RobustnessConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    preset: Literal["field", "glasshouse"] = "field"
-    experiments: list[str] = Field(
-        default_factory=lambda: ["st-atte-random-refined"],
-        description="ST experiments tested with the registration swapped",
+    preset: Literal["field", "glasshouse"] = option(
+        "field", "field or glasshouse: metric and default paths", metavar="PRESET"
     )
-    baselines: list[str] = Field(
-        default_factory=lambda: ["t-atte-random", "unet-random"],
-        description="models scored as trained, the flat lines: T models (no Δ) and the still-image baseline",
+    experiments: list[str] = option(
+        ["st-atte-random-refined"], "ST experiments to test with the registration swapped, comma-separated"
+    )
+    baselines: list[str] = option(
+        ["t-atte-random", "unet-random"],
+        "T and still-image experiments, scored as trained and shown as flat lines: T models (no Δ) and the "
+        "still-image baseline",
     )
     seeds: list[int] = Field(default_factory=lambda: [0], description="seeds of every experiment (train.seeds)")
-    sources: list[str] | None = Field(
-        None, description="pose sources of the test-time Δ (default: every one the registration store holds)"
+    sources: list[str] | None = option(
+        None,
+        "pose sources of the test-time Δ, registration.zarr's (default: every one the registration store holds)",
     )
     controls: list[TestControl] = Field(
         default_factory=lambda: list(TEST_CONTROLS),
@@ -53,16 +57,22 @@ class RobustnessConfig(BaseModel):
     )
     noise_source: str = Field("gt", description="the poses the noise is added to (refined where there is no gt)")
     noise_seed: int = Field(0, ge=0, description="seed of the pose noise (the same draws for every model)")
-    poses: str | None = Field(None, description="input poses.zarr, for pose_noise (default data/<preset>/poses.zarr)")
+    poses: str | None = option(
+        None, "input poses.zarr: the Δ from noise-injected poses (default data/<preset>/poses.zarr)", metavar="PATH"
+    )
     spacing: str = "random"
     split: str = "eval"
-    raw: str | None = Field(None, description="input raw.zarr (default data/<preset>/raw.zarr)")
-    sequences: str | None = Field(None, description="input sequences.zarr (default data/<preset>/sequences.zarr)")
-    registration: str | None = Field(
-        None, description="input registration.zarr (default data/<preset>/registration.zarr without --raw, --sequences)"
+    raw: str | None = option(None, "input raw.zarr (default data/<preset>/raw.zarr)", metavar="PATH")
+    sequences: str | None = option(None, "input sequences.zarr (default data/<preset>/sequences.zarr)", metavar="PATH")
+    registration: str | None = option(
+        None,
+        "input registration.zarr (default data/<preset>/registration.zarr without --raw, --sequences)",
+        metavar="PATH",
     )
-    checkpoints: str | None = Field(None, description="folder of the trained folders (default checkpoints/<preset>)")
-    out: str | None = Field(None, description="report folder (default reports/robustness/<preset>)")
+    checkpoints: str | None = option(
+        None, "folder of <experiment>/seed<k> trained folders (default checkpoints/<preset>)", metavar="PATH"
+    )
+    out: str | None = option(None, "report folder (default reports/robustness/<preset>)", metavar="PATH")
     bootstrap: int = Field(1000, ge=100)
     bootstrap_seed: int = 0
     confidence: float = Field(0.95, gt=0, lt=1)

@@ -13,6 +13,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from stages.options import option
+
 #: The default split (params.yaml's): 4 whole eval recordings, 1 for validation, the rest for training.
 DEFAULT_COUNTS: dict[str, int | Literal["rest"]] = {"train": "rest", "val": 1, "eval": 4}
 
@@ -133,16 +135,16 @@ class SplitConfig(_Strict):
 class SequencesConfig(_Strict):
     """``croptrail sequences``: raw.zarr -> sequences.zarr."""
 
-    raw: str = "data/raw.zarr"
-    out: str = "data/sequences.zarr"
-    length: int = Field(5, ge=2, le=1000, description="frames per sample, N (paper: 5); the last one is labelled")
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
+    out: str = option("data/sequences.zarr", "output sequences.zarr", metavar="PATH")
+    length: int = option(5, "frames per sample, N (paper: 5); the last one is labelled", ge=2, le=1000)
     spacings: dict[str, SpacingMode] = Field(
         default_factory=lambda: {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=1)},
         description="spacing modes by name; each becomes one group of sequences.zarr",
     )
-    seed: int = Field(0, ge=0, description="seed of every random draw (spacing gaps, split order)")
-    start: Literal["clamp", "drop"] = Field(
-        "clamp", description="samples reaching before the recording's first frame: clamp indices at 0, or drop them"
+    seed: int = option(0, "seed of every random draw (spacing gaps, split order)", ge=0)
+    start: Literal["clamp", "drop"] = option(
+        "clamp", "samples reaching before the recording's first frame: clamp (indices at 0) or drop (them)"
     )
     splits: SplitConfig = SplitConfig()
 

@@ -11,6 +11,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from stages.options import option
+
 Preset = Literal["field", "glasshouse"]
 BagFormat = Literal["ros1", "mcap", "sqlite3"]
 
@@ -368,16 +370,16 @@ PRESET_DEFAULTS: dict[str, dict[str, float]] = {
 class SimulateConfig(_Strict):
     """``croptrail simulate``: synthetic robot recordings written as real bags."""
 
-    preset: Preset = "field"
-    out: str = Field("data/bags", description="output folder; one bag per recording")
-    format: BagFormat = "ros1"
-    recordings: int = Field(7, ge=1, le=1000)
-    duration: float = Field(12.0, gt=0, description="seconds per recording")
-    width: int = Field(320, description="image width (multiple of 16); 320x240: the default data set's CPU size")
-    height: int = 240
-    fps: float = Field(15.0, description="camera rate, Hz")
-    seed: int = 0
-    speed: float | None = Field(None, description="robot speed m/s (preset default)")
+    preset: Preset = option("field", "scene preset: field (SB20-like) or glasshouse (BUP20-like)", metavar="PRESET")
+    out: str = option("data/bags", "output folder of bags, one per recording", metavar="PATH")
+    format: BagFormat = option("ros1", "bag format: ros1, mcap or sqlite3", metavar="FORMAT")
+    recordings: int = option(7, "number of recordings (bags)", ge=1, le=1000)
+    duration: float = option(12.0, "seconds per recording", gt=0)
+    width: int = option(320, "image width (multiple of 16); 320x240: the default data set's CPU size")
+    height: int = option(240, "image height (multiple of 16)")
+    fps: float = option(15.0, "camera rate in Hz")
+    seed: int = option(0, "seed of every random choice")
+    speed: float | None = option(None, "robot speed in m/s", show_default="per preset: field 0.4, glasshouse 0.2")
     camera_height: float | None = Field(
         None, gt=0, description="camera mount height above the ground, m (preset default)"
     )
@@ -385,7 +387,9 @@ class SimulateConfig(_Strict):
     stamp_jitter_ms: float = Field(1.5, ge=0, description="std of camera stamp jitter")
     drop_probability: float = Field(0.0, ge=0, lt=1, description="chance a camera frame is dropped")
     label_every: int = Field(6, ge=1, description="labels are published on every k-th frame")
-    preview: str | None = Field(None, description="write a contact sheet PNG of a few frames here")
+    preview: str | None = option(
+        None, "write a contact sheet PNG of a few frames here", metavar="PATH", show_default="none"
+    )
     colour: ColourNoise = ColourNoise()
     depth: DepthNoise = DepthNoise()
     sync: SyncError = SyncError()
@@ -394,11 +398,13 @@ class SimulateConfig(_Strict):
     imu: ImuNoise = ImuNoise()
     scene: SceneParams = SceneParams()
     nuisances: Nuisances = Nuisances()
-    variant: Variant | None = Field(
+    variant: Variant | None = option(
         None,
-        description="one nuisance only, for a study's data sets: shadow, robot, blur, exposure or glare keeps that "
-        "nuisance as configured and switches the others off (cast shadows included); clean switches all off; "
-        "not set = every nuisance as configured",
+        "one nuisance only, for a study's data sets: shadow, robot, blur, exposure or glare keeps that nuisance as "
+        "params simulate.nuisances / colour.cast_shadows configure it and switches the others off (cast shadows "
+        "included); clean switches all off; not set = every nuisance as configured",
+        metavar="NUISANCE",
+        show_default="every nuisance as configured",
     )
 
     @model_validator(mode="after")

@@ -15,7 +15,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds, is_registered, seed_folder
-from stages.runtime import InputStores, input_stores
+from stages.options import model_input_options, option
+from stages.runtime import ReadsModelStores
 from stages.train.errors import TrainError
 from stages.train.experiments import Experiment, parse_experiment
 
@@ -40,32 +41,49 @@ DEFAULT_STEPS = 80
 _STEP_RUN_KEYS = ("steps", "val_every_steps", "decay_steps")
 
 
-class TrainConfig(BaseModel):
+#: raw, sequences and registration: declared once for train and evaluate (stages.options).
+MODEL_INPUTS = model_input_options()
+
+
+class TrainConfig(ReadsModelStores, BaseModel):
     """``croptrail train``: raw + sequences (+ registration for ST models) -> a trained model folder."""
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
     # ---- what
-    experiment: str | None = Field(
-        None, description="<model>-<spacing>[-<odometry>] (e.g. st-atte-random-refined): sets model, spacing, odometry"
+    experiment: str | None = option(
+        None,
+        "sets --model, --spacing and --odometry at once: <model>-<spacing>, plus -<odometry> for ST models, e.g. "
+        "st-atte-random-refined, unet-random",
+        show_default="none: --model, --spacing, --odometry",
     )
-    model: ModelName = "st-atte"
-    spacing: str = Field("random", description="spacing mode of sequences.zarr to train on (regular | random)")
-    odometry: PoseSource = Field("refined", description="pose source of Δ (ST models only)")
-    preset: Preset = Field("field", description="data set kind: fusion levels (paper §IV-E) and selection metric")
+    model: ModelName = option("st-atte", "unet, deeplabv3, t-gru, st-gru, t-atte or st-atte")
+    spacing: str = option("random", "spacing mode of sequences.zarr to train on: regular or random")
+    odometry: PoseSource = option(
+        "refined", "pose source of Δ for ST models: wheel, refined, gt, kiss_icp or rgbd_odom", metavar="SOURCE"
+    )
+    preset: Preset = option(
+        "field",
+        "field (SB20-like, wIoU) or glasshouse (BUP20-like, mIoU): fusion levels (paper §IV-E), selection metric, "
+        "default paths",
+        metavar="PRESET",
+    )
     # ---- inputs / output (None: data/<preset>/..., checkpoints/<preset>/<experiment>)
-    raw: str | None = None
-    sequences: str | None = None
-    registration: str | None = Field(None, description="registration.zarr; needed by ST models only")
-    out: str | None = Field(None, description="output folder (default checkpoints/<preset>/<experiment>)")
+    raw: str | None = MODEL_INPUTS[0]
+    sequences: str | None = MODEL_INPUTS[1]
+    registration: str | None = MODEL_INPUTS[2]
+    out: str | None = option(
+        None, "output folder", metavar="PATH", show_default="checkpoints/<preset>/<experiment>/seed<seed>"
+    )
     train_split: str = "train"
     val_split: str = "val"
     # ---- network
-    width: float = Field(0.0625, gt=0, le=4, description="channel width multiplier (1.0 = paper: UNet 64..1024)")
-    size: tuple[int, int] = Field(
+    width: float = option(0.0625, "channel width multiplier (1.0 = paper: UNet 64..1024)", gt=0, le=4)
+    size: tuple[int, int] = option(
         (64, 48),
-        description="network input (width, height), multiples of 16, or a name: sb20 (640x480), bup20 (the paper's "
+        "network input width x height, multiples of 16 (e.g. 640x480), or a name: sb20 (640x480), bup20 (the paper's "
         "BUP20 input, W 416 x H 704, bicubic RGB)",
+        form="size",
     )
     rgb_resize: Literal["area", "bicubic"] = Field(
         "area", description="how RGB frames are resized to the input (labels: nearest); a named size sets its own"
@@ -74,81 +92,93 @@ class TrainConfig(BaseModel):
     gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
     rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
     output_stride: Literal[8, 16] = Field(16, description="DeepLabV3 output stride")
-    class_weights: Literal["data", "published"] = Field(
+    class_weights: Literal["data", "published"] = option(
         "data",
-        description="loss and wIoU weights: data = 1/ln(1.02 + f) of the training labels (paper Eq. 9); published = "
+        "loss and wIoU class weights: data = 1/ln(1.02 + f) of the training labels (paper Eq. 9); published = "
         "the data set's own (BUP20/SB20 yaml, raw.zarr attr published.weights)",
     )
     # ---- optimisation (paper §IV-E)
-    batch_size: int = Field(4, ge=1, le=256)
+    batch_size: int = option(4, "samples per batch (per device)", ge=1, le=256)
     # Training length: optimizer steps (equal budgets across experiments whose data sets differ in size) or epochs.
     # Defaults: DEFAULT_STEPS steps. Epochs given without steps: an epoch run (the step-run defaults do not apply).
     # Both null: DEFAULT_EPOCHS epochs. Both given: the epochs cap the run and must leave room for the steps.
-    steps: int | None = Field(
-        DEFAULT_STEPS, ge=1, le=100_000_000, description="optimizer steps (the budget; epochs then unbounded)"
+    steps: int | None = option(
+        DEFAULT_STEPS,
+        "optimizer steps: the training budget (--epochs alone: an epoch run instead)",
+        ge=1,
+        le=100_000_000,
     )
-    epochs: int | None = Field(
-        None, ge=1, le=100_000, description="epochs (when steps is not given), or a cap on epochs (default: no cap)"
+    epochs: int | None = option(
+        None,
+        "epochs (without --steps: an epoch run), or a cap on the epochs of a step run (default: no cap)",
+        ge=1,
+        le=100_000,
     )
-    lr: float = Field(1e-3, gt=0)
+    lr: float = option(1e-3, "Adam learning rate (paper 1e-3)", gt=0)
     step_size: int = Field(
         10,
         ge=1,
         description="StepLR: epochs between learning-rate decays, converted to steps (epoch runs; paper 100, code 10)",
     )
-    decay_steps: int | None = Field(
+    decay_steps: int | None = option(
         40,
+        "StepLR: optimizer steps between learning-rate decays (null: steps/5 in step runs, step_size epochs in epoch "
+        "runs)",
         ge=1,
-        description="StepLR: optimizer steps between decays (null: steps/5 "
-        "in step runs, step_size epochs in epoch runs)",
     )
     gamma: float = Field(0.8, gt=0, le=1, description="StepLR decay factor")
-    val_every: int = Field(1, ge=1, description="validate every k epochs (epoch runs; paper 5)")
-    val_every_steps: int | None = Field(
-        40, ge=1, description="validate every k optimizer steps (step runs; null: steps/5)"
-    )
-    patience: int = Field(10, ge=1, description="early stopping: validations without a lower validation loss")
+    val_every: int = option(1, "validate every k epochs (epoch runs; paper 5)", ge=1)
+    val_every_steps: int | None = option(40, "validate every k optimizer steps (step budgets; null: steps/5)", ge=1)
+    patience: int = option(10, "early stopping: validations without a lower validation loss", ge=1)
     monitor: Literal["auto", "wiou", "miou"] = Field(
         "auto", description="best-checkpoint metric; auto: field wIoU, glasshouse mIoU"
     )
-    seed: int = Field(0, ge=0, description="seed of this training (initialisation, shuffling)")
+    seed: int = option(0, "seed of this training (initialisation and shuffling)", ge=0)
     seeds: list[int] = Field(
         default_factory=lambda: [0],
         description="the seeds of the experiment matrix (dvc.yaml "
         "trains every experiment once per seed; evaluate aggregates over them)",
     )
     # ---- engine
-    num_workers: int = Field(1, ge=0, le=64, description="DataLoader worker processes (0 = in the training process)")
-    cache: bool = Field(
-        True, description="keep decoded, resized samples in memory after their first read (small data sets)"
+    num_workers: int = option(
+        1,
+        "torch DataLoader worker processes that read and decode samples beside the training process (0 = in it). "
+        "train has no --workers: it runs in one process",
+        flag="--loader-workers",
+        metavar="N",
+        ge=0,
+        le=64,
     )
-    accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
-    devices: int | Literal["auto"] = Field("auto", description="devices per node (GPUs), or auto")
-    strategy: Literal["auto", "ddp", "ddp_spawn", "ddp_find_unused_parameters_true"] = Field(
-        "auto", description="ddp: multi-GPU / multi-node data parallel (BatchNorm synchronised)"
+    cache: bool = option(True, "keep decoded, resized samples in memory after their first read (small data sets)")
+    accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = option(
+        "auto", "Lightning accelerator: auto, cpu, gpu, cuda or mps"
     )
-    num_nodes: int = Field(1, ge=1)
-    precision: Literal["32-true", "16-mixed", "bf16-mixed"] = Field(
+    devices: int | Literal["auto"] = option("auto", "devices per node (GPUs), or auto", form="count_or_auto")
+    strategy: Literal["auto", "ddp", "ddp_spawn", "ddp_find_unused_parameters_true"] = option(
+        "auto",
+        "auto, ddp or ddp_spawn (multi-GPU / multi-node data parallel, BatchNorm synchronised), or "
+        "ddp_find_unused_parameters_true",
+    )
+    num_nodes: int = option(1, "nodes for DDP", ge=1)
+    precision: Literal["32-true", "16-mixed", "bf16-mixed"] = option(
         "32-true",
-        description="Lightning precision: 32-true; bf16-mixed (bfloat16 autocast, CPU or a GPU with bf16); "
-        "16-mixed (float16 autocast, CUDA only)",
+        "Lightning precision: 32-true; bf16-mixed (bfloat16 autocast, CPU or a GPU with bf16); 16-mixed (float16 "
+        "autocast, CUDA only)",
     )
-    channels_last: bool = Field(False, description="the network in channels_last memory format (measured: README)")
-    compile: bool = Field(
-        False, description="torch.compile the network (inductor; eager with one notice where it cannot work)"
-    )
-    threads: int | None = Field(
-        1, ge=1, description="torch CPU threads (null: torch's choice; 1 suits a shared machine, README)"
+    channels_last: bool = option(False, "the network in channels_last memory format (measured: docs/measured.md)")
+    compile: bool = option(False, "torch.compile the network (inductor; eager with one notice where it cannot work)")
+    threads: int | None = option(
+        1, "torch CPU threads (null: torch's choice; 1 suits a shared machine, docs/measured.md)", ge=1
     )
     deterministic: bool = Field(
         False, description="torch deterministic algorithms (slower; CPU runs are reproducible anyway)"
     )
-    resume: bool = Field(False, description="continue from <out>/last.ckpt when it exists")
-    max_train_batches: int | None = Field(
-        None, ge=1, description="batches per training epoch at most, for tiny CI runs (default: all)"
+    resume: bool = option(False, "continue from <out>/last.ckpt when it exists")
+    max_train_batches: int | None = option(
+        None, "at most this many batches per training epoch, for tiny runs (default: all)", ge=1
     )
-    max_val_batches: int | None = Field(
-        None, ge=1, description="batches per validation at most, for tiny CI runs (default: all)"
+    max_val_batches: int | None = option(
+        None, "at most this many validation batches, for tiny runs (default: all)", ge=1
     )
 
     @model_validator(mode="before")
@@ -277,23 +307,6 @@ class TrainConfig(BaseModel):
     @property
     def metric(self) -> str:
         return PRESET_METRIC[self.preset] if self.monitor == "auto" else self.monitor
-
-    @property
-    def stores(self) -> InputStores:
-        """raw, sequences and registration paths, defaulted by ``stages.runtime.input_stores`` (as evaluate's)."""
-        return input_stores(self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration)
-
-    @property
-    def raw_path(self) -> str:
-        return self.stores.raw
-
-    @property
-    def sequences_path(self) -> str:
-        return self.stores.sequences
-
-    @property
-    def registration_path(self) -> str | None:
-        return self.stores.registration
 
     @property
     def out_dir(self) -> Path:

@@ -1,0 +1,237 @@
+"""Command-line options derived from the stage configs: a parameter is declared once, as a config field.
+
+:func:`config_options` gives a command one typer option per field of its stage's config that was declared with
+``stages.options.option`` (nested sections included: ``kiss_icp.enabled`` -> ``--kiss-icp``). From the field it
+takes the flag name (``--<key>``, ``_`` as ``-``, unless the declaration names another), the metavar, the help (the
+field's description: a ``(default ...)`` clause moves to the default column, a ``Literal``'s choices are named if
+the description does not name them all), booleans as ``--x/--no-x`` switches, and how the typed text is parsed
+(comma lists, ``WxH`` sizes, a count or ``auto``). ``--help`` shows the default from ``pipeline/help.py``: the
+params file's value, else the field's.
+
+The command itself keeps only what is the CLI's own (``--json``, ``--params``, ``--workers``, summary rendering) and
+receives the options that were given as ``overrides``: config key (dotted for a nested field) -> parsed value, for
+:func:`pipeline.params.stage_config`. The config module is imported when the application is built, which is why
+``pipeline/cli.py`` builds only the command that is run.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import re
+import types
+import typing
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
+
+import typer
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+
+from pipeline.app import friendly_errors
+from pipeline.help import ParamsKey
+from pipeline.params import ParamsError, section_model
+from stages.options import declared_options, flag_of
+
+F = TypeVar("F", bound=Callable[..., Any])
+#: The parameter of a decorated command that receives the options given.
+OVERRIDES = "overrides"
+#: "(default ...)" in a description: what an unset value means; shown as the default, not in the help text.
+_RULE = re.compile(r"\s*\(default:? [^()]*(?:\([^()]*\)[^()]*)*\)")
+
+
+@dataclass(frozen=True)
+class ConfigOption:
+    """One command-line option derived from one config field."""
+
+    key: str  # config key, dotted for a nested field
+    name: str  # the Python parameter's name (the flag's, ``-`` as ``_``)
+    flag: str
+    kind: type  # what typer parses: bool, int, float or str
+    form: str  # how the parsed value becomes the field's (stages.options.Form)
+    item: type  # list items' type (form "list")
+    typer_option: Any
+
+    def value(self, given: Any) -> Any:
+        """The field's value for what was typed (None: not given)."""
+        if given is None or self.form == "text":
+            return given
+        if self.form == "list":
+            items = [v.strip() for v in str(given).split(",") if v.strip()]
+            try:
+                return [self.item(v) for v in items]
+            except ValueError:
+                raise ParamsError(
+                    f"{self.flag} {given!r}: give comma-separated {self.item.__name__} values, e.g. "
+                    f"{','.join(['1', '2'] if self.item is not str else ['a', 'b'])}."
+                ) from None
+        if self.form == "count_or_auto":
+            if given == "auto":
+                return given
+            try:
+                return int(given)
+            except ValueError:
+                raise ParamsError(f"{self.flag} {given!r}: give a number or 'auto'.") from None
+        if self.form == "size":
+            return parse_size(str(given), self.flag)
+        raise TypeError(f"{self.key}: unknown option form {self.form!r}")  # a croptrail bug: stages.options.Form
+
+
+def parse_size(value: str, flag: str = "--size") -> list[int] | str:
+    """``"128x96"`` -> [128, 96] (width x height); any other word stays a word: a named size (``bup20``, ``sb20``),
+    which the stage config checks against its names."""
+    text = value.strip().lower()
+    if "x" not in text or not text.replace("x", "").isdigit():
+        if text.isalnum() and not text.isdigit():
+            return text
+        raise ParamsError(f"{flag} {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16), or a named size.")
+    try:
+        width, height = (int(v) for v in text.split("x"))
+    except ValueError:
+        raise ParamsError(f"{flag} {value!r}: write WIDTHxHEIGHT, e.g. 128x96 (both multiples of 16).") from None
+    return [width, height]
+
+
+def config_options(section: str) -> Callable[[F], F]:
+    """Decorator: ``command`` gets the options of ``section``'s config and receives them as ``overrides``.
+
+    The derived options come first, in the config's field order, then the command's own parameters. The config is
+    read when typer first asks for the signature (building the application), not at import: importing a command
+    module stays cheap, and ``pipeline/cli.py`` builds only the command that runs. The command is called inside
+    ``friendly_errors`` (a bad value typed is a user error), so it needs no decorator of its own."""
+
+    def decorate(command: F) -> F:
+        return ConfigCommand(section, command)  # type: ignore[return-value]  # called like the command it wraps
+
+    return decorate
+
+
+class ConfigCommand:
+    """A command with its config's options: what typer sees is :attr:`__signature__` and :attr:`__annotations__`
+    (derived on first use), what it calls is the command with the options given collected as ``overrides``."""
+
+    def __init__(self, section: str, command: Callable[..., Any]) -> None:
+        self.section = section
+        self.command = command
+        functools.update_wrapper(self, command, assigned=("__module__", "__name__", "__qualname__", "__doc__"))
+        del self.__dict__["__wrapped__"]  # typer must read this object's signature, not the command's
+
+    @functools.cached_property
+    def options(self) -> list[ConfigOption]:
+        options = list(derived_options(section_model(self.section)))
+        taken = {name for name in inspect.signature(self.command).parameters if name != OVERRIDES}
+        clash = [o.name for o in options if o.name in taken]
+        if clash:  # a croptrail bug: the command declares by hand what its config declares
+            raise TypeError(f"croptrail {self.section}: {', '.join(clash)} declared by the command and by its config")
+        return options
+
+    @functools.cached_property
+    def __signature__(self) -> inspect.Signature:
+        own = [p for name, p in inspect.signature(self.command).parameters.items() if name != OVERRIDES]
+        generated = [
+            inspect.Parameter(o.name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=_annotation(o))
+            for o in self.options
+        ]
+        return inspect.Signature([*generated, *(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own)])
+
+    @functools.cached_property
+    def __annotations__(self) -> dict[str, Any]:  # type: ignore[override]  # typer's get_type_hints reads it
+        own = typing.get_type_hints(self.command, include_extras=True)
+        own.pop(OVERRIDES, None)
+        return {**{o.name: _annotation(o) for o in self.options}, **own}
+
+    def __call__(self, **kwargs: Any) -> Any:
+        return friendly_errors(self._run)(**kwargs)  # a bad value typed is a user error like any other
+
+    def _run(self, **kwargs: Any) -> Any:
+        overrides: dict[str, Any] = {}
+        for option in self.options:
+            if option.name in kwargs:
+                value = option.value(kwargs.pop(option.name))
+                if value is not None:
+                    overrides[option.key] = value
+        return self.command(overrides=overrides, **kwargs)
+
+
+def derived_options(model: type[BaseModel]) -> Iterator[ConfigOption]:
+    """Every field of ``model`` (and of its nested sections) declared with ``stages.options.option``."""
+    for key, field, hints in declared_options(model):
+        yield _option(key, field, hints)
+
+
+def _option(key: str, field: FieldInfo, hints: dict[str, Any]) -> ConfigOption:
+    flag = flag_of(key, hints)
+    name = flag.removeprefix("--").replace("-", "_")
+    kind, form, item, choices = _kind(field.annotation)
+    form = str(hints.get("form") or form)
+    if form in ("size", "count_or_auto"):
+        kind = str
+    help_text = _help(field.description or "", choices)
+    shown: Any = hints.get("show_default") or (ParamsKey(key) if name != key else None)
+    metavar = hints.get("metavar") or _metavar(kind, form, choices)
+    default_shown = shown if shown is not None else True
+    if kind is bool:
+        switch = str(hints.get("flag") or "")
+        names = switch if "/" in switch else f"{flag}/--no-{flag.removeprefix('--')}"
+        info = typer.Option(names, help=help_text, show_default=default_shown)
+    else:
+        info = typer.Option(flag, metavar=metavar, help=help_text, show_default=default_shown)
+    return ConfigOption(key, name, flag, kind, form, item, info)
+
+
+def _annotation(option: ConfigOption) -> Any:
+    return Annotated[option.kind | None, option.typer_option]
+
+
+def _kind(annotation: Any) -> tuple[type, str, type, tuple[Any, ...]]:
+    """(typer's type, form, list item type, Literal choices) of a field's annotation, None removed."""
+    args = [a for a in (get_args(annotation) if _is_union(annotation) else (annotation,)) if a is not type(None)]
+    if len(args) != 1:
+        return str, "text", str, ()  # e.g. int | str: parsed by its form, checked by the config
+    annotation = args[0]
+    origin = get_origin(annotation)
+    if origin is Literal:
+        choices = get_args(annotation)
+        return (int if all(isinstance(c, int) for c in choices) else str), "text", str, choices
+    if origin in (list, tuple):
+        items = [a for a in get_args(annotation) if a is not Ellipsis]
+        item = items[0] if items and items[0] in (int, float, str) else str
+        return str, "list", item, ()
+    if annotation in (bool, int, float):
+        return annotation, "text", str, ()
+    return str, "text", str, ()  # str, Path
+
+
+def _is_union(annotation: Any) -> bool:
+    return get_origin(annotation) in (typing.Union, types.UnionType)
+
+
+def _help(description: str, choices: tuple[Any, ...]) -> str:
+    text = _RULE.sub("", description).strip()
+    if choices and not all(str(c) in text for c in choices):
+        text += f" ({' | '.join(str(c) for c in choices)})"
+    if text and not _is_code(text.split()[0].rstrip(",:;"), choices):
+        text = text[:1].upper() + text[1:]
+    return text if not text or text.endswith((".", "?", "!")) else text + "."
+
+
+#: First words of a help text that are names, not prose: never capitalised.
+_NAMES = ("torch",)
+
+
+def _is_code(word: str, choices: tuple[Any, ...]) -> bool:
+    """Whether the help's first word is a name as typed (``raw.zarr``, ``unet``, ``torch.compile``, ``32-true``)."""
+    return any(c in word for c in "._-0123456789") or word in _NAMES or word in {str(c) for c in choices}
+
+
+def _metavar(kind: type, form: str, choices: tuple[Any, ...]) -> str | None:
+    if form == "list":
+        return "A,B"
+    if form == "size":
+        return "WxH"
+    if form == "count_or_auto":
+        return "N|auto"
+    if kind is str:
+        return "NAME"
+    return None  # int, float: pipeline/help.py shows N and X

@@ -116,14 +116,18 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
     accepted = sum(o.metrics["gate"]["accepted"] for o in summary.recordings)
     wrong = sum(o.metrics["gate"]["wrong_accepts"] for o in summary.recordings)
     wrong_1mm = sum(o.metrics["gate"]["wrong_accepts_by_more_than_1mm"] for o in summary.recordings)
-    edges = sum(len(o.edges) for o in summary.recordings)
-    fallback = sum(int((o.status[(o.edges[:, 1] - o.edges[:, 0]) == 1] != 0).sum()) for o in summary.recordings)
+    edges = sum(len(o.pairs.edges) for o in summary.recordings)
+    fallback = sum(
+        int((o.pairs.status[(o.pairs.edges[:, 1] - o.pairs.edges[:, 0]) == 1] != 0).sum()) for o in summary.recordings
+    )
     pairs = summary.consecutive_pairs
     frames = sum(o.stamp_ns.size for o in summary.recordings)
     kiss = [
-        o.kiss.status if o.kiss.status != "ok" else ("tracking" if o.kiss_tracking.get("tracking") else "not tracking")
+        o.kiss.result.status
+        if o.kiss.result.status != "ok"
+        else ("tracking" if o.kiss.tracking.get("tracking") else "not tracking")
         for o in summary.recordings
-        if o.kiss
+        if o.kiss.result
     ]
     print(
         f"\n[{preset}] {len(summary.recordings)} recordings, {frames} frames, {pairs} consecutive pairs + "
@@ -157,7 +161,7 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
         f"(estimation {summary.timings.get('estimate', 0):.1f} s; load average {load:.1f} before, "
         f"{load_after:.1f} after)"
     )
-    kiss_cpu = sum(o.kiss.cpu_seconds for o in summary.recordings if o.kiss)
+    kiss_cpu = sum(o.kiss.result.cpu_seconds for o in summary.recordings if o.kiss.result)
     print(
         f"  CPU time: main process {cpu_main:.1f} s, workers {cpu_workers - kiss_cpu:.1f} s + kiss-icp "
         f"{kiss_cpu:.1f} s = "

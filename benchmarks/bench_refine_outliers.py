@@ -72,13 +72,13 @@ def main() -> int:
 def _measure(out: RecordingOutput, store: RawStore, config: RefineConfig) -> dict[str, object]:
     E = out.camera.T_base_camera
     gt = out.trajectories.get("gt")
-    status = np.bincount(out.status, minlength=6).tolist()
-    consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
+    status = np.bincount(out.pairs.status, minlength=6).tolist()
+    consecutive = (out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1
     entry: dict[str, object] = {
         "frames": int(len(out.stamp_ns)),
         "status_counts(refined,quality,jump,input,failed,pruned)": status,
-        "consecutive_fallback": int((consecutive & (out.status != 0) & (out.status != 5)).sum()),
-        "fusion": out.fusion_message,
+        "consecutive_fallback": int((consecutive & (out.pairs.status != 0) & (out.pairs.status != 5)).sum()),
+        "fusion": out.fusion.message,
     }
     recording = store.recording(out.name)
     gaps = sorted({1, config.delta_max})

@@ -150,7 +150,9 @@ def _status(out) -> dict:  # noqa: ANN001
     from stages.refine.quality import STATUS_NAMES
 
     return {
-        name: int((out.status == code).sum()) for code, name in enumerate(STATUS_NAMES) if (out.status == code).any()
+        name: int((out.pairs.status == code).sum())
+        for code, name in enumerate(STATUS_NAMES)
+        if (out.pairs.status == code).any()
     }
 
 

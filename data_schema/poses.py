@@ -8,7 +8,7 @@ lazy arrays. The pose sources are :data:`data_schema.spec.POSE_SOURCES`.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from typing import Any
 
@@ -16,8 +16,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.attrs import AttrReader, Matrix, extra_attrs, put
-from data_schema.spec import POSE_SOURCES, WRITER_STAGE
-from data_schema.store import ZArray
+from data_schema.errors import StoreError
+from data_schema.spec import POSE_SOURCES, WRITER_STAGE, spec_for
+from data_schema.store import StoreWriter, ZArray, read
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["poses"]
@@ -156,6 +157,39 @@ def _fusion(value: Mapping[str, Any], r: AttrReader) -> FusionInfo:
         raise r.fail("fusion", f"lacks {exc.args[0]!r}") from None
 
 
+@dataclass(frozen=True)
+class PairQuality:
+    """A recording's ``pair/*`` arrays, field for field (the names are the spec's, after ``pair/``): every frame pair
+    refine estimated, and how its estimate fared. :class:`PosesWriter` writes it, :meth:`PosesRecording.pairs` reads
+    it back; the descriptions and units are the spec's (``data_schema/spec.py``)."""
+
+    source: NDArray[np.int32]
+    target: NDArray[np.int32]
+    fitness: NDArray[np.float32]
+    rmse: NDArray[np.float32]
+    status: NDArray[np.uint8]
+    flags: NDArray[np.uint8]
+    motion: NDArray[np.float64]
+    prior: NDArray[np.float64]
+    photometric: NDArray[np.float32]
+    cost: NDArray[np.float32]
+    prior_cost: NDArray[np.float32]
+    prior_deviation: NDArray[np.float32]
+    prior_deviation_deg: NDArray[np.float32]
+    prior_mahalanobis: NDArray[np.float32]
+    sigma_translation: NDArray[np.float32]
+    sigma_rotation_deg: NDArray[np.float32]
+    weight: NDArray[np.float32]
+
+    @property
+    def edges(self) -> NDArray[np.int32]:
+        """``[pair, 2]`` (i, j) frame indices."""
+        return np.stack([self.source, self.target], axis=1).astype(np.int32, copy=False)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+
 class PosesRecording(GroupView):
     """One recording of a poses store: attributes, trajectories per pose source and per-pair arrays (lazy)."""
 
@@ -180,6 +214,21 @@ class PosesRecording(GroupView):
         """The ``[frame, 4, 4]`` T_odom_base of one pose source (see :attr:`sources` for those present)."""
         return self.array(source)
 
+    def pairs(self) -> PairQuality:
+        """The ``pair/*`` arrays, read whole; an optional array a store written by another tool lacks comes back
+        filled (NaN, or 0 for ``flags``) at the length of ``pair/source``."""
+        count = int(self.array("pair/source").shape[0])
+        values: dict[str, Any] = {}
+        for item in fields(PairQuality):
+            path = f"pair/{item.name}"
+            if self.has(path):
+                values[item.name] = read(self.array(path))
+            else:
+                spec = spec_for("poses").array(path)
+                shape = (count, *(4 for _ in spec.dims[1:]))
+                values[item.name] = np.full(shape, 0 if spec.dtype == "uint8" else np.nan, dtype=spec.dtype)
+        return PairQuality(**values)
+
 
 class PosesStore(StoreView[PosesRecording]):
     """A validated ``poses.zarr``: recordings by name."""
@@ -189,3 +238,31 @@ class PosesStore(StoreView[PosesRecording]):
 
     def recording(self, name: str) -> PosesRecording:
         return self.view(name)
+
+
+class PosesWriter:
+    """Writes ``poses.zarr`` recording groups, the mirror of :class:`PosesRecording`: a stage hands over typed values
+    (:class:`PosesAttrs`, trajectories by pose source, :class:`PairQuality`) and spells no array name."""
+
+    def __init__(self, writer: StoreWriter) -> None:
+        if writer.spec.kind != "poses":
+            raise StoreError(f"a PosesWriter writes poses stores, not {writer.spec.kind}")  # a croptrail bug
+        self.writer = writer
+
+    def recording(
+        self,
+        name: str,
+        attrs: PosesAttrs,
+        stamp_ns: NDArray[np.int64],
+        trajectories: Mapping[str, NDArray[np.float64]],
+        pairs: PairQuality,
+    ) -> None:
+        unknown = [s for s in trajectories if s not in POSE_SOURCES]
+        if unknown:
+            raise StoreError(f"{name}: unknown pose source(s) {unknown}; poses.zarr holds {', '.join(POSE_SOURCES)}")
+        group = self.writer.group(name, attrs=attrs)
+        self.writer.write_array(group, "stamp_ns", stamp_ns)
+        for source, poses in trajectories.items():
+            self.writer.write_array(group, source, poses)
+        for item in fields(PairQuality):
+            self.writer.write_array(group, f"pair/{item.name}", getattr(pairs, item.name))

@@ -17,8 +17,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.attrs import AttrReader, extra_attrs, put
+from data_schema.errors import StoreError
 from data_schema.spec import CONFIDENCE_SCALE, WRITER_STAGE
-from data_schema.store import Store, ZArray, read
+from data_schema.store import Store, StoreWriter, ZArray, read
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["predictions"]
@@ -202,3 +203,25 @@ class PredictionsStore(StoreView[PredictionsRecording]):
 
     def recordings(self) -> list[PredictionsRecording]:
         return [self.view(name) for name in self.names]
+
+
+class PredictionsWriter:
+    """Writes ``predictions.zarr`` recording groups, the mirror of :class:`PredictionsRecording`: :meth:`recording`
+    lays a group out (its stamps, empty ``label`` and ``confidence``), which the stage fills frame block by block."""
+
+    def __init__(self, writer: StoreWriter) -> None:
+        if writer.spec.kind != "predictions":
+            raise StoreError(f"a PredictionsWriter writes predictions stores, not {writer.spec.kind}")  # a bug
+        self.writer = writer
+
+    def recording(self, name: str, stamp_ns: NDArray[np.int64], size: tuple[int, int]) -> tuple[ZArray, ZArray]:
+        """The empty ``(label, confidence)`` arrays of ``len(stamp_ns)`` frames at ``size`` (width, height)."""
+        width, height = size
+        group = self.writer.group(name)
+        self.writer.write_array(group, "stamp_ns", stamp_ns)
+        shape = (len(stamp_ns), height, width)
+        return self.writer.create_array(group, "label", shape), self.writer.create_array(group, "confidence", shape)
+
+    def finish(self, name: str, attrs: PredictionsAttrs) -> None:
+        """The group's attributes, once its frames are written."""
+        self.writer.group(name, attrs=attrs)

@@ -15,11 +15,13 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from data_schema.attrs import AttrReader, Matrix, extra_attrs, put
 from data_schema.camera import Camera
-from data_schema.spec import WRITER_STAGE
-from data_schema.store import ZArray
+from data_schema.errors import StoreError
+from data_schema.spec import UNLABELED, WRITER_STAGE
+from data_schema.store import StoreWriter, ZArray
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["raw"]
@@ -261,6 +263,93 @@ class RawRecording(GroupView):
                 self.optional("imu/linear_acceleration"),
             )
         return Streams(wheel, imu)
+
+
+@dataclass(frozen=True)
+class FrameArrays:
+    """A raw recording's per-frame image arrays, laid out empty by :meth:`RawRecordingWriter.frame_arrays` and
+    filled shard by shard (``affected`` only where the source has nuisance ground truth)."""
+
+    rgb: ZArray
+    depth: ZArray
+    label: ZArray
+    affected: ZArray | None
+
+
+class RawRecordingWriter:
+    """Writes one ``raw.zarr/<recording>`` group, the mirror of :class:`RawRecording`: the stage hands over typed
+    values and spells no array name. Worker processes :meth:`attach` to the store being written, one recording each;
+    :meth:`finish` writes the group's attributes last."""
+
+    def __init__(self, writer: StoreWriter, name: str) -> None:
+        if writer.spec.kind != "raw":
+            raise StoreError(f"a RawRecordingWriter writes raw stores, not {writer.spec.kind}")  # a croptrail bug
+        self.writer, self.name = writer, name
+        self.group = writer.group(name)
+
+    @classmethod
+    def attach(cls, store_path: str, name: str) -> RawRecordingWriter:
+        return cls(StoreWriter.attach(store_path, "raw"), name)
+
+    def frame_arrays(self, frames: int, height: int, width: int, *, affected: bool = False) -> FrameArrays:
+        """Empty ``rgb``, ``depth``, ``label`` (all unlabelled) and, with ``affected``, ``affected`` (all clean)."""
+        w = self.writer
+        return FrameArrays(
+            rgb=w.create_array(self.group, "rgb", (frames, height, width, 3)),
+            depth=w.create_array(self.group, "depth", (frames, height, width)),
+            label=w.create_array(self.group, "label", (frames, height, width), fill_value=UNLABELED),
+            affected=w.create_array(self.group, "affected", (frames, height, width), fill_value=0)
+            if affected
+            else None,
+        )
+
+    def frame_table(
+        self, stamp_ns: NDArray[np.int64], labeled: NDArray[np.bool_], wheel_pose: NDArray[np.float64]
+    ) -> None:
+        """Per frame: its stamp, whether it is labelled, and the wheel odometry interpolated to it."""
+        self.writer.write_array(self.group, "labeled", labeled)
+        self.writer.write_array(self.group, "stamp_ns", stamp_ns)
+        self.writer.write_array(self.group, "wheel_pose", wheel_pose)
+
+    def wheel(
+        self,
+        stamp_ns: NDArray[np.int64],
+        pose: NDArray[np.float64],
+        twist: NDArray[np.float64] | None = None,
+        twist_covariance: NDArray[np.float64] | None = None,
+    ) -> None:
+        """The native-rate wheel odometry (:class:`WheelStream` reads it back)."""
+        self.writer.write_array(self.group, "wheel/stamp_ns", stamp_ns)
+        self.writer.write_array(self.group, "wheel/pose", pose)
+        if twist is not None:
+            self.writer.write_array(self.group, "wheel/twist", twist)
+        if twist_covariance is not None:
+            self.writer.write_array(self.group, "wheel/twist_covariance", twist_covariance)
+
+    def imu(
+        self,
+        stamp_ns: NDArray[np.int64],
+        angular_velocity: NDArray[np.float64],
+        linear_acceleration: NDArray[np.float64] | None = None,
+    ) -> None:
+        """The native-rate IMU (:class:`ImuStream` reads it back)."""
+        self.writer.write_array(self.group, "imu/stamp_ns", stamp_ns)
+        self.writer.write_array(self.group, "imu/angular_velocity", angular_velocity)
+        if linear_acceleration is not None:
+            self.writer.write_array(self.group, "imu/linear_acceleration", linear_acceleration)
+
+    def robot_mask(self, mask: NDArray[np.bool_]) -> None:
+        self.writer.write_array(self.group, "robot_mask", mask)
+
+    def gt_pose(self, poses: NDArray[np.float64]) -> None:
+        self.writer.write_array(self.group, "gt_pose", poses)
+
+    def rgbd_odom_pose(self, poses: NDArray[np.float64]) -> None:
+        self.writer.write_array(self.group, "rgbd_odom_pose", poses)
+
+    def finish(self, attrs: RawAttrs) -> None:
+        """The group's attributes, once its arrays are written."""
+        self.writer.group(self.name, attrs=attrs)
 
 
 class RawStore(StoreView[RawRecording]):

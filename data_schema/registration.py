@@ -31,7 +31,7 @@ from data_schema.attrs import AttrReader, extra_attrs, put
 from data_schema.errors import StoreError
 from data_schema.sequences import SequencesStore, SpacingAttrs
 from data_schema.spec import SHIFT_INVALID, WRITER_STAGE
-from data_schema.store import Store, ZArray, read
+from data_schema.store import Store, StoreWriter, ZArray, array_at, read
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["registration"]
@@ -308,3 +308,66 @@ def check_matches(
             "re-run `croptrail register` after `croptrail sequences`."
         )
     return group
+
+
+class RegistrationWriter:
+    """Writes ``registration.zarr`` groups, the mirror of :class:`RegistrationGroup`: :meth:`lay_out` creates a group's
+    empty ``shift`` and ``target_depth`` (metadata only), :meth:`write_shard` fills whole shards of them (from worker
+    processes: :meth:`attach`), :meth:`finish` writes the per-sample arrays once every shard is in."""
+
+    def __init__(self, writer: StoreWriter) -> None:
+        if writer.spec.kind != "registration":
+            raise StoreError(f"a RegistrationWriter writes registration stores, not {writer.spec.kind}")  # a bug
+        self.writer = writer
+
+    @classmethod
+    def attach(cls, store_path: str) -> RegistrationWriter:
+        """The writer of a store being written, reopened in a worker process."""
+        return cls(StoreWriter.attach(store_path, "registration"))
+
+    def lay_out(
+        self,
+        source: str,
+        spacing: str,
+        attrs: RegistrationAttrs,
+        samples: int,
+        pairs: int,
+        size: tuple[int, int],
+        scale: float,
+        shard_samples: int,
+    ) -> None:
+        """The empty ``shift`` (int16 fixed point at ``scale``, invalid everywhere) and ``target_depth`` (0 mm) of
+        ``samples`` samples of ``pairs`` pairs at ``size`` (width, height), ``shard_samples`` samples per shard."""
+        width, height = size
+        group = self.writer.group(f"{source}/{spacing}", attrs=attrs)
+        shape = (samples, pairs, height, width)
+        shift = self.writer.create_array(
+            group, "shift", (*shape, 2), shard_frames=shard_samples, fill_value=SHIFT_INVALID
+        )
+        write_shift_encoding(shift, scale)
+        self.writer.create_array(group, "target_depth", shape, shard_frames=shard_samples, fill_value=0)
+
+    def write_shard(
+        self, source: str, spacing: str, lo: int, shift: NDArray[np.int16], target_depth: NDArray[np.uint16]
+    ) -> None:
+        """Samples ``lo .. lo + len(shift)`` of a laid-out group, already encoded (:func:`encode_shift`,
+        :func:`encode_depth`)."""
+        prefix = f"{source}/{spacing}"
+        array_at(self.writer.root, f"{prefix}/shift")[lo : lo + len(shift)] = shift
+        array_at(self.writer.root, f"{prefix}/target_depth")[lo : lo + len(target_depth)] = target_depth
+
+    def finish(
+        self,
+        source: str,
+        spacing: str,
+        valid_fraction: NDArray[np.float32],
+        recording: NDArray[np.int32],
+        frames: NDArray[np.int32],
+    ) -> None:
+        """The per-sample arrays of a laid-out group: share of valid pixels per pair, and which sample it is."""
+        group = self.writer.root[f"{source}/{spacing}"]
+        if not isinstance(group, type(self.writer.root)):
+            raise StoreError(f"{source}/{spacing} was not laid out before its samples were written")  # a bug
+        self.writer.write_array(group, "valid_fraction", valid_fraction)
+        self.writer.write_array(group, "recording", recording)
+        self.writer.write_array(group, "frames", frames)

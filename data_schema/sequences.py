@@ -7,14 +7,17 @@ group's as a :class:`SpacingAttrs`; readers open the store with :meth:`Sequences
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from data_schema.attrs import AttrReader, extra_attrs, put
 from data_schema.errors import StoreError
 from data_schema.spec import WRITER_STAGE
-from data_schema.store import Store, ZArray
+from data_schema.store import Store, StoreWriter, ZArray
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["sequences"]
@@ -72,6 +75,36 @@ class SpacingAttrs:
             start_policy=r.string("start_policy", required=False),
             extra=extra_attrs(attrs, cls._KNOWN),
         )
+
+
+@dataclass(frozen=True)
+class SpacingSamples:
+    """The per-sample arrays of one spacing group, field for field (the spec's names): what
+    :class:`SequencesWriter` writes and :class:`SpacingGroup` reads lazily."""
+
+    recording: NDArray[np.int32]  # index into the root's recordings
+    frames: NDArray[np.int32]  # [sample, N] frame indices, oldest first
+    split: NDArray[np.uint8]  # index into the root's splits
+    variant: NDArray[np.int32]  # which draw of its labelled frame
+    clamped: NDArray[np.uint8]  # frames clamped at the recording's start
+
+    def __len__(self) -> int:
+        return len(self.recording)
+
+
+class SequencesWriter:
+    """Writes ``sequences.zarr`` spacing groups, the mirror of :class:`SpacingGroup`: typed values in, no array name
+    spelled by the stage."""
+
+    def __init__(self, writer: StoreWriter) -> None:
+        if writer.spec.kind != "sequences":
+            raise StoreError(f"a SequencesWriter writes sequences stores, not {writer.spec.kind}")  # a croptrail bug
+        self.writer = writer
+
+    def spacing(self, name: str, attrs: SpacingAttrs, samples: SpacingSamples) -> None:
+        group = self.writer.group(name, attrs=attrs)
+        for item in fields(SpacingSamples):
+            self.writer.write_array(group, item.name, getattr(samples, item.name))
 
 
 class SpacingGroup(GroupView):

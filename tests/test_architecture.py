@@ -27,7 +27,7 @@ ALLOWED = {
     "pipeline": {"pipeline", "stages", "models", "data_schema"},
 }
 #: Modules of ``stages`` that are shared by every stage rather than belonging to one.
-SHARED_STAGE_MODULES = {"runtime"}
+SHARED_STAGE_MODULES = {"runtime", "options"}
 
 
 def _sources(*packages: str) -> Iterator[Path]:
@@ -93,6 +93,20 @@ def test_stages_stand_side_by_side() -> None:
             names = module.split(".")
             if names[0] == "stages" and len(names) > 1 and names[1] not in (own, *SHARED_STAGE_MODULES):
                 violations.append(f"{_rel(path)}:{line} imports {module}: compose stages in pipeline/ or dvc.yaml")
+    assert not violations, "\n".join(violations)
+
+
+def test_no_stage_spells_an_array_name_to_write_it() -> None:
+    """Writers mirror the readers (issue 27): stages hand typed values to the per-kind writers of data_schema
+    (RawRecordingWriter, PosesWriter, SequencesWriter, RegistrationWriter, PredictionsWriter), which alone know the
+    array names; a ``write_array`` / ``create_array`` call in a stage is a name spelled outside the contract."""
+    generic = re.compile(r"\.(write_array|create_array)\(")
+    violations = [
+        f"{_rel(path)}:{number}: {line.strip()}"
+        for path in _sources("stages")
+        for number, line in enumerate(path.read_text().splitlines(), start=1)
+        if generic.search(line)
+    ]
     assert not violations, "\n".join(violations)
 
 

@@ -288,10 +288,10 @@ def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     np.testing.assert_allclose(index.odom_poses[:, 3], np.tile([0, 0, 0, 1.0], (3952, 1)))
     assert np.linalg.norm(index.odom_poses[-1, :2, 3] - index.odom_poses[0, :2, 3]) > 1.0  # the robot drove
     imu = index.imu
-    assert imu is not None and imu["stamp_ns"].shape == (11865,)
-    assert imu["angular_velocity"].shape == imu["linear_acceleration"].shape == (11865, 3)
-    assert np.all(np.diff(imu["stamp_ns"]) >= 0)
-    assert np.linalg.norm(imu["linear_acceleration"].mean(axis=0)) == pytest.approx(9.8, abs=0.15)
+    assert imu is not None and imu.stamp_ns.shape == (11865,)
+    assert imu.angular_velocity.shape == imu.linear_acceleration.shape == (11865, 3)
+    assert np.all(np.diff(imu.stamp_ns) >= 0)
+    assert np.linalg.norm(imu.linear_acceleration.mean(axis=0)) == pytest.approx(9.8, abs=0.15)
     assert any("bz2-compressed" in note for note in index.warnings)
 
 

@@ -244,7 +244,7 @@ def test_refine_without_polish_at_full_resolution_runs(stores: dict[str, Path]) 
             raw=str(stores["raw"]), out=str(out), report=None, polish=False, downscale=1, kiss_icp={"enabled": False}
         )
     )
-    assert out.exists() and summary.recordings[0].edges.shape[0] > 0
+    assert out.exists() and summary.recordings[0].pairs.edges.shape[0] > 0
 
 
 @FUZZ

@@ -75,7 +75,7 @@ def refine(tmp_path: Path, raw: Path, **overrides: object):
 
 
 def consecutive(out) -> np.ndarray:
-    return (out.edges[:, 1] - out.edges[:, 0]) == 1
+    return (out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1
 
 
 # ----------------------------------------------------------------------------------------- accuracy
@@ -91,7 +91,7 @@ def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recordi
         imu=gyro_samples(recording["gt"]),
     )
     summary, out = refine(tmp_path, raw)
-    assert (out.status == REFINED).all(), out.warnings
+    assert (out.pairs.status == REFINED).all(), out.warnings
     refined = out.trajectories["refined"]
     np.testing.assert_allclose(refined[0], recording["wheel"][0], atol=1e-12)  # T_odom_base, anchored like the wheel
     for gap in (1, 6):
@@ -100,7 +100,7 @@ def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recordi
         assert t_err.max() <= 1e-3 and r_err.max() <= 0.1, (gap, t_err, r_err)
         assert np.median(t_err) < 0.25 * np.median(wheel_err)
     assert out.metrics["gate"]["wrong_accept_rate"] == 0.0
-    assert not out.flags.any(), "a correct estimate must not contradict the (consistent) gyro"
+    assert not out.pairs.flags.any(), "a correct estimate must not contradict the (consistent) gyro"
     assert summary.pairs_per_second > 0
 
 
@@ -111,7 +111,7 @@ def test_other_methods_recover_the_motion(tmp_path: Path, recording: dict, metho
     )
     _, out = refine(tmp_path, raw, method=method, graph={"fusion": "chain"})
     t_err, r_err = camera_motion_errors(out.trajectories["refined"], recording["gt"], 1)
-    assert (out.status == REFINED).mean() >= 0.8
+    assert (out.pairs.status == REFINED).mean() >= 0.8
     assert np.median(t_err) <= 1e-3 and np.median(r_err) <= 0.1, (method, t_err, r_err)
 
 
@@ -135,7 +135,7 @@ def test_real_frame_moved_by_a_known_transform_is_recovered(tmp_path: Path) -> N
         tmp_path / "raw.zarr", np.stack([rgb, rgb1]), depth_mm, wheel, gt, K_matrix=Kt, T_base_camera=E
     )
     _, out = refine(tmp_path, raw, downscale=4, icp={"block": 4})  # 640x480: the stage's defaults
-    assert out.status[0] == REFINED, out.warnings
+    assert out.pairs.status[0] == REFINED, out.warnings
     est = relative_camera_motion(E, out.trajectories["refined"][0], out.trajectories["refined"][1])
     err = invert(T) @ est
     assert np.linalg.norm(err[:3, 3]) <= 1e-3
@@ -153,10 +153,12 @@ def test_gate_falls_back_on_a_corrupted_pair(tmp_path: Path, recording: dict) ->
     rgb[4] = rng.integers(0, 256, rgb[4].shape, dtype=np.uint8)
     raw = write_raw_store(tmp_path / "raw.zarr", rgb, depth, recording["wheel"], recording["gt"])
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
-    touching = (out.edges[:, 0] == 4) | (out.edges[:, 1] == 4)
-    assert (out.status[touching] != REFINED).all(), out.status
-    assert (out.status[~touching] == REFINED).all()
-    np.testing.assert_allclose(out.motion[touching], out.prior[touching])  # the fallback is the prior itself
+    touching = (out.pairs.edges[:, 0] == 4) | (out.pairs.edges[:, 1] == 4)
+    assert (out.pairs.status[touching] != REFINED).all(), out.pairs.status
+    assert (out.pairs.status[~touching] == REFINED).all()
+    np.testing.assert_allclose(
+        out.pairs.motion[touching], out.pairs.prior[touching]
+    )  # the fallback is the prior itself
     assert out.metrics["gate"]["wrong_accepts"] == 0
 
 
@@ -165,8 +167,8 @@ def test_a_frame_without_valid_depth_falls_back_with_a_warning(tmp_path: Path, r
     depth[3] = 0
     raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], depth, recording["wheel"], recording["gt"])
     _, out = refine(tmp_path, raw)
-    touching = (out.edges[:, 0] == 3) | (out.edges[:, 1] == 3)
-    assert (out.status[touching] == FALLBACK_INPUT).all()
+    touching = (out.pairs.edges[:, 0] == 3) | (out.pairs.edges[:, 1] == 3)
+    assert (out.pairs.status[touching] == FALLBACK_INPUT).all()
     assert any("frame 3 has valid depth on only 0.0 %" in w for w in out.warnings), out.warnings
     assert np.isfinite(out.trajectories["refined"]).all()
 
@@ -176,8 +178,8 @@ def test_a_blank_frame_falls_back_with_a_warning(tmp_path: Path, recording: dict
     rgb[5] = 255  # saturated by glare
     raw = write_raw_store(tmp_path / "raw.zarr", rgb, recording["depth"], recording["wheel"], recording["gt"])
     _, out = refine(tmp_path, raw)
-    touching = (out.edges[:, 0] == 5) | (out.edges[:, 1] == 5)
-    assert (out.status[touching] == FALLBACK_INPUT).all()
+    touching = (out.pairs.edges[:, 0] == 5) | (out.pairs.edges[:, 1] == 5)
+    assert (out.pairs.status[touching] == FALLBACK_INPUT).all()
     assert any("frame 5 is blank or textureless" in w for w in out.warnings), out.warnings
 
 
@@ -189,13 +191,13 @@ def test_a_jump_larger_than_the_prior_allows_is_rejected(tmp_path: Path, scene: 
     wheel = base_trajectory(FRAMES)
     raw = write_raw_store(tmp_path / "raw.zarr", rgb, depth, wheel, gt)
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
-    k = int(np.flatnonzero((out.edges[:, 0] == 3) & (out.edges[:, 1] == 4))[0])
-    assert out.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)
-    if out.status[k] == FALLBACK_JUMP:
+    k = int(np.flatnonzero((out.pairs.edges[:, 0] == 3) & (out.pairs.edges[:, 1] == 4))[0])
+    assert out.pairs.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)
+    if out.pairs.status[k] == FALLBACK_JUMP:
         assert any("further from the prior than its noise model allows" in w and "3->4" in w for w in out.warnings), (
             out.warnings
         )
-    np.testing.assert_allclose(out.motion[k], out.prior[k])
+    np.testing.assert_allclose(out.pairs.motion[k], out.pairs.prior[k])
 
 
 def test_gate_decisions() -> None:
@@ -220,12 +222,12 @@ def test_a_recording_without_wheel_odometry_is_refined_from_identity(tmp_path: P
     raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], recording["depth"], wheel, recording["gt"])
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
     assert any("no wheel odometry" in w for w in out.warnings), out.warnings
-    assert (out.flags & FLAG_NO_WHEEL).all()
+    assert (out.pairs.flags & FLAG_NO_WHEEL).all()
     assert out.prior_kind == "identity"
     refined = out.trajectories["refined"]
     assert np.isfinite(refined).all()
     t_err, _ = camera_motion_errors(refined, recording["gt"], 1)
-    assert np.median(t_err[out.status[consecutive(out)] == REFINED]) <= 1e-3  # 2 cm steps found from identity
+    assert np.median(t_err[out.pairs.status[consecutive(out)] == REFINED]) <= 1e-3  # 2 cm steps found from identity
     store = open_store(tmp_path / "poses.zarr", "poses")
     assert np.isnan(store.group("rec0")["wheel"][:]).all()  # the wheel stays what it was: absent
 
@@ -241,9 +243,9 @@ def test_imu_disagreement_is_flagged(tmp_path: Path, recording: dict) -> None:
         imu=(stamps, rates),
     )
     _, out = refine(tmp_path, raw, imu={"prior": False})
-    assert (out.flags[consecutive(out)] & FLAG_IMU).all()
+    assert (out.pairs.flags[consecutive(out)] & FLAG_IMU).all()
     assert any("away from the gyro" in w for w in out.warnings)
-    assert out.metrics["cross_checks"]["imu"]["flagged_pairs"] == len(out.edges)
+    assert out.metrics["cross_checks"]["imu"]["flagged_pairs"] == len(out.pairs.edges)
 
 
 def test_a_raw_store_that_fails_validation_is_refused_clearly(tmp_path: Path, recording: dict) -> None:
@@ -286,8 +288,8 @@ def test_kiss_icp_abort_is_survived_and_reported(
     )
     report = tmp_path / "report"
     _, out = refine(tmp_path, raw, kiss_icp={"enabled": True}, report=str(report))
-    assert out.kiss is not None and out.kiss.status == "aborted" and out.kiss.frames_done == 1
-    assert "kiss_icp" not in out.trajectories and (out.status == REFINED).all()
+    assert out.kiss.result is not None and out.kiss.result.status == "aborted" and out.kiss.result.frames_done == 1
+    assert "kiss_icp" not in out.trajectories and (out.pairs.status == REFINED).all()
     assert any("kiss-icp aborted (SIGABRT) after 1 frames" in w for w in out.warnings)
     group = open_store(tmp_path / "poses.zarr", "poses").group("rec0")
     assert "kiss_icp" not in group and group.attrs["kiss_icp"]["status"] == "aborted"
@@ -315,8 +317,8 @@ def test_poses_store_report_and_tum_round_trip(tmp_path: Path, recording: dict) 
     assert group.attrs["status_names"] == list(STATUS_NAMES) and group.attrs["kiss_icp"]["status"] == "ok"
     assert store.provenance["extract_run"] == raw_fingerprint(open_store(raw, "raw"))
     np.testing.assert_array_equal(group["refined"][:], out.trajectories["refined"])
-    np.testing.assert_array_equal(group["pair/status"][:], out.status)
-    assert group["pair/source"].shape == group["pair/motion"].shape[:1] == (len(out.edges),)
+    np.testing.assert_array_equal(group["pair/status"][:], out.pairs.status)
+    assert group["pair/source"].shape == group["pair/motion"].shape[:1] == (len(out.pairs.edges),)
     gt_stored = group["gt"][:]
     np.testing.assert_array_equal(gt_stored, recording["gt"])
     metrics = json.loads((report / "refine.json").read_text())
@@ -576,9 +578,12 @@ def test_a_rejected_estimate_gets_a_geometric_second_try(
         tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
     )
     _, out = refine(tmp_path, raw, graph={"fusion": "chain"})
-    k = int(np.flatnonzero((out.edges[:, 0] == 2) & (out.edges[:, 1] == 3))[0])
-    assert out.status[k] == REFINED and out.flags[k] & FLAG_RETRY
+    k = int(np.flatnonzero((out.pairs.edges[:, 0] == 2) & (out.pairs.edges[:, 1] == 3))[0])
+    assert out.pairs.status[k] == REFINED and out.pairs.flags[k] & FLAG_RETRY
     t_err, _ = camera_motion_errors(out.trajectories["refined"], recording["gt"], 1)
     assert t_err[2] <= 1e-3
     _, no_retry = refine(tmp_path, raw, graph={"fusion": "chain"}, gate={"geometric_retry": False})
-    assert no_retry.status[k] in (FALLBACK_JUMP, FALLBACK_QUALITY)  # worse than the prior, or beyond its noise model
+    assert no_retry.pairs.status[k] in (
+        FALLBACK_JUMP,
+        FALLBACK_QUALITY,
+    )  # worse than the prior, or beyond its noise model

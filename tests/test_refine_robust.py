@@ -57,7 +57,7 @@ def test_an_unusable_odometry_covariance_falls_back_to_the_params_model(
     )
     _with_twist_covariance(raw, cov)
     out = _refine(tmp_path, raw)
-    assert out.noise_source == "params"
+    assert out.fusion.wheel_noise == "params"
     assert any("twist covariance is" in w and word in w and "refine.wheel_noise" in w for w in out.warnings), (
         out.warnings
     )
@@ -69,9 +69,9 @@ def test_a_meaningful_odometry_covariance_is_used(tmp_path: Path, recording: dic
     )
     _with_twist_covariance(raw, np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 3e-2]))  # a Husky's diff-drive controller
     out = _refine(tmp_path, raw)
-    assert out.noise_source == "message covariance"
+    assert out.fusion.wheel_noise == "message covariance"
     assert not any("twist covariance" in w for w in out.warnings)
-    assert (out.status[(out.edges[:, 1] - out.edges[:, 0]) == 1] == REFINED).all()
+    assert (out.pairs.status[(out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1] == REFINED).all()
 
 
 def test_a_recording_shorter_than_delta_max_is_refined_with_a_warning(tmp_path: Path, recording: dict) -> None:
@@ -79,7 +79,7 @@ def test_a_recording_shorter_than_delta_max_is_refined_with_a_warning(tmp_path: 
         tmp_path / "raw.zarr", recording["rgb"][:4], recording["depth"][:4], recording["wheel"][:4], recording["gt"][:4]
     )
     out = _refine(tmp_path, raw)
-    assert ((out.edges[:, 1] - out.edges[:, 0]) == 1).all()  # no gap pairs
+    assert ((out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1).all()  # no gap pairs
     assert any("not more than delta_max=6" in w for w in out.warnings), out.warnings
     assert np.isfinite(out.trajectories["refined"]).all()
 
@@ -101,7 +101,7 @@ def test_every_valid_config_runs_with_gap_pairs(tmp_path: Path, recording: dict,
     )
     out = _refine(tmp_path, raw, **{**overrides, "delta_max": 3})
     if (overrides.get("graph") or {}).get("fusion") != "chain":
-        assert ((out.edges[:, 1] - out.edges[:, 0]) == 3).any()
+        assert ((out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 3).any()
     assert np.isfinite(out.trajectories["refined"]).all()
 
 
@@ -226,13 +226,13 @@ def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tm
         tmp_path / "raw.zarr", recording["rgb"], recording["depth"], recording["wheel"], recording["gt"]
     )
     out = _refine(tmp_path, raw, graph={"max_iterations": 1}, report=str(tmp_path / "report"))
-    assert not out.fusion_converged
+    assert not out.fusion.converged
     assert any("did not converge within 1 iterations" in w and "chained estimates were kept" in w for w in out.warnings)
     fusion = json.loads((tmp_path / "report" / "refine.json").read_text())["recordings"]["rec0"]["fusion"]
     assert fusion["converged"] is False and "did not converge" in fusion["message"]
     # the chain of this run's consecutive motions (accepted estimate, else the prior), composed in the base frame
     E = out.camera.T_base_camera
-    steps = {int(i): m for (i, j), m in zip(out.edges, out.motion, strict=True) if j == i + 1}
+    steps = {int(i): m for (i, j), m in zip(out.pairs.edges, out.pairs.motion, strict=True) if j == i + 1}
     chained = [recording["wheel"][0]]
     for k in range(len(steps)):
         chained.append(chained[-1] @ E @ invert(steps[k]) @ invert(E))
@@ -329,10 +329,10 @@ def test_a_frame_without_depth_keeps_the_wheel_height_with_planar_odometry_messa
     raw = write_raw_store(tmp_path / "raw.zarr", recording["rgb"], depth, recording["wheel"], recording["gt"])
     _with_twist_covariance(raw, np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4]))
     out = _refine(tmp_path, raw)
-    assert out.noise_source == "message covariance"
+    assert out.fusion.wheel_noise == "message covariance"
     refined, gt = out.trajectories["refined"], recording["gt"]
-    consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
-    assert set(out.edges[consecutive & (out.status != REFINED), 0]) >= {2, 3}
+    consecutive = (out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1
+    assert set(out.pairs.edges[consecutive & (out.pairs.status != REFINED), 0]) >= {2, 3}
     noise = RefineConfig().wheel_noise  # one wheel step's height sigma (~4 mm): was 13 mm off, 0.4 mm now
     sigma = noise.translation_floor + noise.unobserved_translation_per_m * np.linalg.norm(gt[3, :3, 3] - gt[2, :3, 3])
     assert abs(refined[3, 2, 3] - gt[3, 2, 3]) < sigma, refined[:, 2, 3] - gt[:, 2, 3]

@@ -32,6 +32,15 @@ from stages.extract.tf import TransformTree, transform_to_matrix, unit_quaternio
 IMAGE_ROLES = ("color", "depth", "labels", "affected", "robot_mask")
 
 
+@dataclass(frozen=True)
+class ImuSamples:
+    """The bag's IMU messages in stamp order: gyro (rad/s) and accelerometer (m/s^2), in the IMU frame."""
+
+    stamp_ns: NDArray[np.int64]
+    angular_velocity: NDArray[np.float64]
+    linear_acceleration: NDArray[np.float64]
+
+
 @dataclass
 class ImageStream:
     """Header (or receive) stamps of one image topic, in message order."""
@@ -54,7 +63,7 @@ class BagIndex:
     odom_twist_covariance: NDArray[np.float64] | None  # [n, 6, 6] as published (ROS: all zeros = unknown)
     gt_stamps: NDArray[np.int64] | None
     gt_poses: NDArray[np.float64] | None
-    imu: dict[str, NDArray[Any]] | None
+    imu: ImuSamples | None
     imu_frame: str | None
     odom_frame: str
     warnings: list[str]  # notes for the user (bz2 bag, no IMU, re-sorted stamps): extraction went on
@@ -287,11 +296,11 @@ def _finish(
     if state.imu:
         stamps = np.array([s for s, _, _ in state.imu], dtype=np.int64)
         order = np.argsort(stamps, kind="stable")
-        imu_arrays = {
-            "stamp_ns": stamps[order],
-            "angular_velocity": np.array([g for _, g, _ in state.imu])[order],
-            "linear_acceleration": np.array([a for _, _, a in state.imu])[order],
-        }
+        imu_arrays = ImuSamples(
+            stamp_ns=stamps[order],
+            angular_velocity=np.array([g for _, g, _ in state.imu])[order],
+            linear_acceleration=np.array([a for _, _, a in state.imu])[order],
+        )
     elif "imu" not in roles:
         notes.append(f"{path.name} has no IMU topic: imu/ is left out")
     return BagIndex(

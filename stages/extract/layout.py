@@ -25,9 +25,9 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from data_schema.geometry import interpolate_poses, make_pose
-from data_schema.raw import RawAttrs
+from data_schema.raw import RawAttrs, RawRecordingWriter
 from data_schema.spec import UNLABELED
-from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
+from data_schema.store import DEFAULT_SHARD_FRAMES
 from stages.extract.config import ExtractConfig
 from stages.extract.decode import depth_to_mm, imdecode_checked
 from stages.extract.errors import ExtractError
@@ -316,15 +316,13 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         raise ExtractError(f"{folder}: no image is left ({dropped}).")
     for path in [*(rec.depth / p.name for p in images), *([rec.robot_mask] if rec.robot_mask else [])]:
         inside_root(Path(job.root), path, str(folder))
-    writer = StoreWriter.attach(job.store_path, "raw")
-    group = writer.group(job.name)
+    writer = RawRecordingWriter.attach(job.store_path, job.name)
     first = _read_rgb(images[0])
     h, w = first.shape[:2]
     n = len(images)
     robot = _read_robot_mask(rec.robot_mask, (h, w)) if rec.robot_mask else None
-    rgb = writer.create_array(group, "rgb", (n, h, w, 3))
-    depth = writer.create_array(group, "depth", (n, h, w))
-    label = writer.create_array(group, "label", (n, h, w), fill_value=UNLABELED)
+    arrays = writer.frame_arrays(n, h, w)
+    rgb, depth, label = arrays.rgb, arrays.depth, arrays.label
     # an image listed in the COCO file without polygons is annotated as all background
     labeled = np.array([p.name in job.image_ids or p.name in job.polygons for p in images])
     unknown_value = UNLABELED if config.unknown == "ignore" else 0
@@ -350,13 +348,10 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
                     mask[robot] = UNLABELED
                 maps.append(mask)
             label[lo : lo + len(batch)] = np.stack(maps)
-    writer.write_array(group, "stamp_ns", stamps)
-    writer.write_array(group, "labeled", labeled)
-    writer.write_array(group, "wheel_pose", wheel_at)
-    writer.write_array(group, "wheel/stamp_ns", wheel_stamps)
-    writer.write_array(group, "wheel/pose", wheel_poses)
+    writer.frame_table(stamps, labeled, wheel_at)
+    writer.wheel(wheel_stamps, wheel_poses)
     if robot is not None:
-        writer.write_array(group, "robot_mask", robot)
+        writer.robot_mask(robot)
         warnings.append(
             f"{rec.robot_mask}: {int(robot.sum())} robot pixels per frame; {robot_pixels} labelled pixels of "
             f"{int(labeled.sum())} labelled frames set to ignore (255)"
@@ -371,7 +366,7 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         rgbd_stamps, rgbd_poses = read_csv_poses(rec.rgbd_csv)
         rgbd_at, rgbd_inside = interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")
         warnings += _coverage_notes(rec.rgbd_csv, rgbd_stamps, stamps, rgbd_inside, "left without a pose (NaN)")
-        writer.write_array(group, "rgbd_odom_pose", rgbd_at)
+        writer.rgbd_odom_pose(rgbd_at)
     frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
     period = float(np.median(np.diff(stamps))) if n > 1 else 0.0
     summary = RecordingSummary(
@@ -403,7 +398,7 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         summary=summary.stored(),
         published=job.published or None,
     )
-    writer.group(job.name, attrs=attrs)
+    writer.finish(attrs)
     return summary
 
 

@@ -15,14 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zarr
 from numpy.typing import NDArray
 from rosbags.highlevel import AnyReader
 
 from data_schema.geometry import interpolate_poses
-from data_schema.raw import RawAttrs
+from data_schema.raw import FrameArrays, RawAttrs, RawRecordingWriter
 from data_schema.spec import UNLABELED
-from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter
+from data_schema.store import DEFAULT_SHARD_FRAMES, ZArray
 from stages.extract.bagio import bag_size, deserialize, open_bag, read_messages
 from stages.extract.config import ExtractConfig
 from stages.extract.decode import decode_any, decode_compressed_depth, depth_to_mm
@@ -153,12 +152,11 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
                 f"depth has {len(index.images['depth'].stamps)} messages: the streams do not overlap in time "
                 "(try extract.stamps: receive if header stamps are broken)."
             )
-        writer = StoreWriter.attach(job.store_path, "raw")
-        group = writer.group(job.name)
+        writer = RawRecordingWriter.attach(job.store_path, job.name)
         robot = _robot_mask(reader, index, path, (calib.height, calib.width)) if "robot_mask" in index.roles else None
-        written = _write_frames(reader, index, plan, calib, writer, group, config, path, on_frames, robot)
+        written = _write_frames(reader, index, plan, calib, writer, config, path, on_frames, robot)
         if robot is not None:
-            writer.write_array(group, "robot_mask", robot)
+            writer.robot_mask(robot)
             notes.append(
                 f"{path.name}: robot mask on {index.roles['robot_mask']}: {int(robot.sum())} robot pixels per frame, "
                 f"their labels set to ignore (255) in {written.labelled} labelled frames"
@@ -168,11 +166,11 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
                 f"{written.labelled} labelled frame(s) but no class names: the label ids have no meaning and train "
                 "refuses the store. Set params extract.class_names (e.g. [background, crop, weed]) and extract again"
             )
-        _write_streams(writer, group, index)
+        _write_streams(writer, index)
         gt_frames = None
         if index.gt_stamps is not None and index.gt_poses is not None:
             gt_frames, _ = interpolate_poses(index.gt_stamps, index.gt_poses, plan.stamp_ns, outside="drop")
-            writer.write_array(group, "gt_pose", gt_frames)
+            writer.gt_pose(gt_frames)
         summary = RecordingSummary(
             name=job.name,
             bag=str(path),
@@ -183,11 +181,11 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
             colour_rate_hz=1e9 / period,
             stamp_jitter_ms=float(np.std(np.diff(color.stamps)) / 1e6),
             odometry_coverage=_coverage(color.stamps, index.odom_stamps),
-            imu_samples=0 if index.imu is None else len(index.imu["stamp_ns"]),
+            imu_samples=0 if index.imu is None else len(index.imu.stamp_ns),
             has_ground_truth=gt_frames is not None,
             warnings=notes,
         )
-        writer.group(job.name, attrs=_group_attrs(job, index, calib, written, summary, path))
+        writer.finish(_group_attrs(job, index, calib, written, summary, path))
     return summary
 
 
@@ -211,8 +209,7 @@ def _write_frames(
     index: BagIndex,
     plan: FramePlan,
     calib: Calibration,
-    writer: StoreWriter,
-    group: zarr.Group,
+    writer: RawRecordingWriter,
     config: ExtractConfig,
     path: Path,
     on_frames: Callable[[int], None] | None = None,
@@ -232,7 +229,7 @@ def _write_frames(
             need["affected"].setdefault(int(plan.affected_ordinal[f]), []).append(f)
     role_of = {index.roles[r]: r for r in IMAGE_ROLES if r in index.roles and r != "robot_mask"}
     ordinal = {r: 0 for r in role_of.values()}
-    arrays: dict[str, Any] = {}
+    arrays: FrameArrays | None = None
     pending: dict[int, dict[str, NDArray[Any]]] = {}
     # Writer threads: compressing shard k (zstd releases the GIL) overlaps reading shard k+1, and the
     # colour and depth arrays of a shard compress on separate cores.
@@ -260,13 +257,7 @@ def _write_frames(
                 raise ExtractError(
                     f"{path}: images are {probe_w}x{probe_h} but CameraInfo says {calib.width}x{calib.height}."
                 )
-            arrays = {
-                "rgb": writer.create_array(group, "rgb", (n, probe_h, probe_w, 3)),
-                "depth": writer.create_array(group, "depth", (n, probe_h, probe_w)),
-                "label": writer.create_array(group, "label", (n, probe_h, probe_w), fill_value=UNLABELED),
-            }
-            if plan.affected_ordinal is not None:
-                arrays["affected"] = writer.create_array(group, "affected", (n, probe_h, probe_w), fill_value=0)
+            arrays = writer.frame_arrays(n, probe_h, probe_w, affected=plan.affected_ordinal is not None)
         if image.shape[:2] != (probe_h, probe_w):
             raise ExtractError(
                 f"{path}: {role} message {k} on {conn.topic} is {image.shape[1]}x{image.shape[0]}, but frames are "
@@ -279,6 +270,7 @@ def _write_frames(
             if len(in_flight) >= 2:  # bound memory: at most two shards waiting for the writers
                 _wait(in_flight.pop(0))
             labelled += sum("labels" in f for f in frames_of_shard)
+            assert arrays is not None  # laid out on the first image, before any shard is ready
             in_flight.append(_flush(writes, arrays, frames_of_shard, next_shard * shard, robot))
             next_shard += 1
             if on_frames is not None:
@@ -297,9 +289,7 @@ def _write_frames(
         )
     labeled = np.zeros(n, dtype=bool)
     labeled[plan.label_ordinal >= 0] = True
-    writer.write_array(group, "labeled", labeled)
-    writer.write_array(group, "stamp_ns", plan.stamp_ns)
-    writer.write_array(group, "wheel_pose", plan.wheel_pose)
+    writer.frame_table(plan.stamp_ns, labeled, plan.wheel_pose)
     return FramesWritten(labelled, width=probe_w, height=probe_h)
 
 
@@ -321,7 +311,7 @@ def _take_shard(
 
 def _flush(
     pool: ThreadPoolExecutor,
-    arrays: dict[str, Any],
+    arrays: FrameArrays,
     frames: list[dict[str, NDArray[Any]]],
     lo: int,
     robot: NDArray[np.bool_] | None = None,
@@ -329,23 +319,23 @@ def _flush(
     """Write one whole shard of each array (never a read-modify-write of a shard)."""
     hi = lo + len(frames)
 
-    def put(name: str, data: NDArray[Any]) -> None:
-        arrays[name][lo:hi] = data
+    def put(array: ZArray, data: NDArray[Any]) -> None:
+        array[lo:hi] = data
 
     futures = [
-        pool.submit(put, "rgb", np.stack([f["color"] for f in frames])),
-        pool.submit(put, "depth", np.stack([f["depth"] for f in frames])),
+        pool.submit(put, arrays.rgb, np.stack([f["color"] for f in frames])),
+        pool.submit(put, arrays.depth, np.stack([f["depth"] for f in frames])),
     ]
     if any("labels" in f for f in frames):
         h, w = frames[0]["depth"].shape
         labels = np.stack([f.get("labels", np.full((h, w), UNLABELED, np.uint8)) for f in frames])
         if robot is not None:
             labels[:, robot] = UNLABELED
-        futures.append(pool.submit(put, "label", labels))
-    if "affected" in arrays and any("affected" in f for f in frames):
+        futures.append(pool.submit(put, arrays.label, labels))
+    if arrays.affected is not None and any("affected" in f for f in frames):
         h, w = frames[0]["depth"].shape
         flags = np.stack([f.get("affected", np.zeros((h, w), np.uint8)) for f in frames])
-        futures.append(pool.submit(put, "affected", flags))
+        futures.append(pool.submit(put, arrays.affected, flags))
     return futures
 
 
@@ -388,17 +378,11 @@ def _robot_mask(reader: AnyReader, index: BagIndex, path: Path, size: tuple[int,
     raise ExtractError(f"{path}: the robot mask topic {topic} has no message. Nothing was written.")
 
 
-def _write_streams(writer: StoreWriter, group: zarr.Group, index: BagIndex) -> None:
+def _write_streams(writer: RawRecordingWriter, index: BagIndex) -> None:
     """The native-rate wheel odometry and IMU, untouched (refine fuses them at their own rate)."""
-    writer.write_array(group, "wheel/stamp_ns", index.odom_stamps)
-    writer.write_array(group, "wheel/pose", index.odom_poses)
-    if index.odom_twist is not None:
-        writer.write_array(group, "wheel/twist", index.odom_twist)
-    if index.odom_twist_covariance is not None:
-        writer.write_array(group, "wheel/twist_covariance", index.odom_twist_covariance)
+    writer.wheel(index.odom_stamps, index.odom_poses, index.odom_twist, index.odom_twist_covariance)
     if index.imu is not None:
-        for name, values in index.imu.items():
-            writer.write_array(group, f"imu/{name}", values)
+        writer.imu(index.imu.stamp_ns, index.imu.angular_velocity, index.imu.linear_acceleration)
 
 
 def _group_attrs(

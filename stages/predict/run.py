@@ -27,12 +27,12 @@ from torch import nn
 
 from data_schema.dataset import RgbResize
 from data_schema.poses import PosesStore
-from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs
+from data_schema.predictions import PredictedModel, PredictionsAttrs, PredictionsRootAttrs, PredictionsWriter
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, require_same_extract_run
 from data_schema.raw import RawRecording, RawStore
 from data_schema.sequences import SequencesStore
 from data_schema.storage.location import normalize
-from data_schema.store import DEFAULT_SHARD_FRAMES, StoreWriter, ZArray, create_store, read
+from data_schema.store import DEFAULT_SHARD_FRAMES, ZArray, create_store, read
 from models.trained import check_classes, check_input_size, is_registered, load_trained, rgb_resize_of
 from stages.predict.compare import ModeComparison, compare_modes, write_comparison
 from stages.predict.config import PredictConfig
@@ -155,7 +155,7 @@ def run(config: PredictConfig, ctx: StageContext | None = None) -> PredictSummar
         for recording in recordings:
             results.append(
                 _predict_recording(
-                    writer,
+                    PredictionsWriter(writer),
                     network,
                     model_name,
                     recording,
@@ -482,7 +482,7 @@ class _Buffer:
 
 
 def _predict_recording(
-    writer: StoreWriter,
+    writer: PredictionsWriter,
     network: nn.Module,
     model_name: str,
     recording: RawRecording,
@@ -498,15 +498,8 @@ def _predict_recording(
     width, height = size
     n = recording.frames
     stamps = read(recording.stamp_ns)
-    group = writer.group(recording.name)
-    writer.write_array(group, "stamp_ns", stamps)
-    buffer = _Buffer(
-        writer.create_array(group, "label", (n, height, width)),
-        writer.create_array(group, "confidence", (n, height, width)),
-        n,
-        height,
-        width,
-    )
+    label, confidence = writer.recording(recording.name, stamps, (width, height))
+    buffer = _Buffer(label, confidence, n, height, width)
 
     def sink(frame: int, label: NDArray[np.uint8], confidence: NDArray[np.uint8], rgb: NDArray[np.uint8]) -> None:
         buffer.put(frame, label, confidence)
@@ -523,9 +516,9 @@ def _predict_recording(
     finally:
         task.close()
     buffer.flush()
-    writer.group(
+    writer.finish(
         recording.name,
-        attrs=PredictionsAttrs(
+        PredictionsAttrs(
             class_names=classes,
             image_size=[width, height],
             frames=n,

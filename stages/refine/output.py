@@ -1,5 +1,11 @@
-"""What refine found for one recording, as one record: run.py fills it, the poses store and the report read it (a
-module of its own, so that the report does not import the run that writes it)."""
+"""What refine found for one recording, as a few typed records: run.py fills them, the poses store and the report read
+them (a module of its own, so that the report does not import the run that writes it).
+
+The per-pair arrays are the contract's own record, :class:`data_schema.poses.PairQuality`, which
+:class:`data_schema.poses.PosesWriter` writes as they are; the fusion outcome is the contract's
+:class:`data_schema.poses.FusionInfo`; kiss-icp's run is :class:`stages.refine.kiss.KissResult` with its tracking
+verdict beside it. What stays here is what the report alone reads (the estimates before the gate, probes, timing).
+"""
 
 from __future__ import annotations
 
@@ -10,47 +16,38 @@ import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
+from data_schema.poses import FusionInfo, PairQuality
 from stages.refine.kiss import KissResult
+
+
+@dataclass(frozen=True)
+class KissCrossCheck:
+    """The kiss-icp cross-check of one recording: its run (None: it did not run) and whether it tracks the motion
+    (``tracking``, ``reason`` and the medians it was judged by)."""
+
+    result: KissResult | None
+    tracking: dict[str, Any]
 
 
 @dataclass
 class RecordingOutput:
-    """Everything refine found for one recording: what goes into poses.zarr and the report."""
+    """Everything refine found for one recording: what goes into poses.zarr (camera, stamps, trajectories, pairs,
+    fusion, cross-check, warnings) and what the report measures from (estimates, probes, depth, timing, metrics)."""
 
     name: str
     camera: Camera
     stamp_ns: NDArray[np.int64]
     trajectories: dict[str, NDArray[np.float64]]
-    edges: NDArray[np.int32]
-    status: NDArray[np.uint8]
-    flags: NDArray[np.uint8]
-    motion: NDArray[np.float64]
-    estimate: NDArray[np.float64]
-    prior: NDArray[np.float64]
-    fitness: NDArray[np.float32]
-    rmse: NDArray[np.float32]
-    photometric: NDArray[np.float32]
-    cost: NDArray[np.float32]
-    prior_cost: NDArray[np.float32]
-    deviation_t: NDArray[np.float32]
-    deviation_r: NDArray[np.float32]
+    pairs: PairQuality
+    fusion: FusionInfo
+    kiss: KissCrossCheck
+    prior_kind: str
+    estimate: NDArray[np.float64]  # [pair, 4, 4] T_cj_ci the estimator returned, before the gate (NaN: none)
     probes: dict[int, NDArray[np.float32]]
     depth_median: float
-    prior_kind: str
-    kiss: KissResult | None
     seconds: float
     warnings: list[str]
     metrics: dict[str, Any] = field(default_factory=dict)
-    fusion_converged: bool = True
-    fusion_message: str = ""
-    mahalanobis: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # from the prior
-    sigma_translation: NDArray[np.float32] = field(
-        default_factory=lambda: np.zeros(0, np.float32)
-    )  # of the estimate, m
-    sigma_rotation_deg: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
-    weight: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))  # robust weight in the graph
-    noise_source: str = "params"
-    kiss_tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
     def reference(self) -> str:

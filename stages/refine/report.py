@@ -69,7 +69,7 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
         sources[name] = entry
     return {
         "frames": int(out.stamp_ns.size),
-        "pairs": int(len(out.edges)),
+        "pairs": int(len(out.pairs.edges)),
         "reference": ref_name,
         "prior": out.prior_kind,
         "median_depth_m": _float(out.depth_median),
@@ -78,9 +78,9 @@ def measure(out: RecordingOutput, config: RefineConfig) -> dict[str, Any]:
         "cross_checks": _cross_checks(out),
         "fusion": {
             "method": config.graph.fusion,
-            "converged": out.fusion_converged,
-            "message": out.fusion_message,
-            "wheel_noise": out.noise_source,
+            "converged": out.fusion.converged,
+            "message": out.fusion.message,
+            "wheel_noise": out.fusion.wheel_noise,
         },
         "seconds_estimating": out.seconds,
         "warnings": out.warnings,
@@ -148,31 +148,31 @@ def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
     prior's, over all accepted estimates. ``wrong_reject_rate``: rejected estimates (with an estimate)
     that were in fact better than the prior, over those rejections.
     """
-    gaps = out.edges[:, 1] - out.edges[:, 0]
+    gaps = out.pairs.edges[:, 1] - out.pairs.edges[:, 0]
     result: dict[str, Any] = {}
     for label, mask in (("consecutive", gaps == 1), ("gap", gaps > 1)):
-        counts = {name: int(((out.status == code) & mask).sum()) for code, name in enumerate(STATUS_NAMES)}
+        counts = {name: int(((out.pairs.status == code) & mask).sum()) for code, name in enumerate(STATUS_NAMES)}
         total = int(mask.sum())
         result[label] = {
             "pairs": total,
             "status": counts,
             "accept_rate": _float(counts["refined"] / total) if total else None,
-            "accepted_on_geometric_retry": int((((out.flags & FLAG_RETRY) > 0) & mask).sum()),
+            "accepted_on_geometric_retry": int((((out.pairs.flags & FLAG_RETRY) > 0) & mask).sum()),
         }
     gt = out.trajectories.get("gt")
-    if gt is None or not len(out.edges):
+    if gt is None or not len(out.pairs.edges):
         result["wrong_accept_rate"] = None
         return result
     E = out.camera.T_base_camera
-    i, j = out.edges[:, 0], out.edges[:, 1]
+    i, j = out.pairs.edges[:, 0], out.pairs.edges[:, 1]
     truth = invert(E) @ invert(gt[j]) @ gt[i] @ E
     ok = np.isfinite(truth).all(axis=(1, 2))
     has_est = np.isfinite(out.estimate).all(axis=(1, 2)) & ok
-    err_est = np.full(len(out.edges), np.nan)
-    err_prior = np.full(len(out.edges), np.nan)
+    err_est = np.full(len(out.pairs.edges), np.nan)
+    err_prior = np.full(len(out.pairs.edges), np.nan)
     err_est[has_est] = np.linalg.norm((invert(truth[has_est]) @ out.estimate[has_est])[:, :3, 3], axis=1)
-    err_prior[ok] = np.linalg.norm((invert(truth[ok]) @ out.prior[ok])[:, :3, 3], axis=1)
-    accepted = ((out.status == REFINED) | (out.status == PRUNED)) & has_est
+    err_prior[ok] = np.linalg.norm((invert(truth[ok]) @ out.pairs.prior[ok])[:, :3, 3], axis=1)
+    accepted = ((out.pairs.status == REFINED) | (out.pairs.status == PRUNED)) & has_est
     rejected = ~accepted & has_est
     wrong = accepted & (err_est > err_prior)
     missed = rejected & (err_est < err_prior)
@@ -192,26 +192,22 @@ def gate_statistics(out: RecordingOutput) -> dict[str, Any]:
 
 
 def _cross_checks(out: RecordingOutput) -> dict[str, Any]:
-    consecutive = (out.edges[:, 1] - out.edges[:, 0]) == 1
+    consecutive = (out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1
+    run = out.kiss.result
     kiss: dict[str, Any] = (
         {"status": "disabled", "message": "kiss-icp cross-check disabled"}
-        if out.kiss is None
-        else {
-            "status": out.kiss.status,
-            "message": out.kiss.message,
-            "frames": out.kiss.frames_done,
-            "seconds": out.kiss.seconds,
-        }
+        if run is None
+        else {"status": run.status, "message": run.message, "frames": run.frames_done, "seconds": run.seconds}
     )
-    kiss.update(out.kiss_tracking)
+    kiss.update(out.kiss.tracking)
     if "kiss_icp" in out.trajectories:
-        flagged = np.flatnonzero((out.flags & FLAG_KISS).astype(bool) & consecutive)
+        flagged = np.flatnonzero((out.pairs.flags & FLAG_KISS).astype(bool) & consecutive)
         kiss["disagreeing_consecutive_pairs"] = int(len(flagged))
-        kiss["disagreeing_frames"] = [int(out.edges[k, 0]) for k in flagged[:50]]
-    flagged = np.flatnonzero((out.flags & FLAG_IMU).astype(bool))
+        kiss["disagreeing_frames"] = [int(out.pairs.edges[k, 0]) for k in flagged[:50]]
+    flagged = np.flatnonzero((out.pairs.flags & FLAG_IMU).astype(bool))
     imu = {
         "flagged_pairs": int(len(flagged)),
-        "flagged": [[int(out.edges[k, 0]), int(out.edges[k, 1])] for k in flagged[:50]],
+        "flagged": [[int(out.pairs.edges[k, 0]), int(out.pairs.edges[k, 1])] for k in flagged[:50]],
     }
     return {"kiss_icp": kiss, "imu": imu}
 
@@ -393,10 +389,12 @@ def trajectories_figure(out: RecordingOutput) -> Any:
             )
     refined = out.trajectories["refined"]
     fallback = np.flatnonzero(
-        (out.status != REFINED) & ((out.edges[:, 1] - out.edges[:, 0]) == 1) & (out.status != PRUNED)
+        (out.pairs.status != REFINED)
+        & ((out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == 1)
+        & (out.pairs.status != PRUNED)
     )
     if len(fallback):
-        p = refined[out.edges[fallback, 0], :2, 3]
+        p = refined[out.pairs.edges[fallback, 0], :2, 3]
         ax.plot(p[:, 0], p[:, 1], "x", color="red", ms=6, label=f"fallback ({len(fallback)} pairs)")
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
@@ -483,8 +481,8 @@ def pair_errors_figure(out: RecordingOutput, config: RefineConfig) -> Any:
             if not np.isfinite(t_err).any():
                 continue
             ax.plot(np.arange(len(t_err)), 1000 * np.maximum(t_err, 1e-6), "-", color=COLOURS[name], lw=1.2, label=name)
-        mask = (out.edges[:, 1] - out.edges[:, 0]) == gap
-        bad = out.edges[mask & (out.status != REFINED) & (out.status != PRUNED), 0]
+        mask = (out.pairs.edges[:, 1] - out.pairs.edges[:, 0]) == gap
+        bad = out.pairs.edges[mask & (out.pairs.status != REFINED) & (out.pairs.status != PRUNED), 0]
         for first, last in _runs(bad):
             ax.axvspan(first - 0.5, last + 0.5, facecolor=FALLBACK_FACE, edgecolor="tab:red", hatch="///", lw=0)
         handles, labels = ax.get_legend_handles_labels()

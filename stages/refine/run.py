@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from data_schema.camera import Camera
 from data_schema.errors import StoreError
 from data_schema.geometry import invert, nearest_rigid
-from data_schema.poses import FusionInfo, KissIcpInfo, PosesAttrs
+from data_schema.poses import FusionInfo, KissIcpInfo, PairQuality, PosesAttrs, PosesWriter
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
 from data_schema.raw import RawStore
 from data_schema.spec import FLAG_NAMES, STATUS_NAMES
@@ -41,7 +41,7 @@ from stages.refine.noise import (
     wheel_covariance,
     with_planar_motion,
 )
-from stages.refine.output import RecordingOutput
+from stages.refine.output import KissCrossCheck, RecordingOutput
 from stages.refine.pairs import ChunkJob, ChunkResult, estimate_chunk
 from stages.refine.quality import (
     FALLBACK_INPUT,
@@ -514,38 +514,39 @@ def _assemble(
         warnings.append(f"kiss-icp is not tracking: {kiss_tracking['reason']}; no pair is flagged from it")
     sigma_t = np.sqrt(np.einsum("nii->ni", covariance)[:, 3:].sum(axis=1)).astype(np.float32)
     sigma_r = np.degrees(np.sqrt(np.einsum("nii->ni", covariance)[:, :3].sum(axis=1))).astype(np.float32)
+    pairs = PairQuality(
+        source=plan.edges[:, 0].astype(np.int32),
+        target=plan.edges[:, 1].astype(np.int32),
+        fitness=cols["fitness"],
+        rmse=cols["rmse"],
+        status=status,
+        flags=flags,
+        motion=motion,
+        prior=plan.priors,
+        photometric=cols["photometric"],
+        cost=cols["cost"],
+        prior_cost=cols["prior_cost"],
+        prior_deviation=cols["deviation_t"],
+        prior_deviation_deg=cols["deviation_r"],
+        prior_mahalanobis=cols["mahalanobis"],
+        sigma_translation=sigma_t,
+        sigma_rotation_deg=sigma_r,
+        weight=weights.astype(np.float32),
+    )
     return RecordingOutput(
         name=rec.name,
         camera=rec.camera,
         stamp_ns=rec.stamp_ns,
         trajectories=trajectories,
-        edges=plan.edges,
-        status=status,
-        flags=flags,
-        motion=motion,
+        pairs=pairs,
+        fusion=FusionInfo(config.graph.fusion, fusion.converged, fusion.message, plan.noise_source),
+        kiss=KissCrossCheck(kiss, kiss_tracking),
+        prior_kind=plan.prior_kind,
         estimate=estimate,
-        prior=plan.priors,
-        fitness=cols["fitness"],
-        rmse=cols["rmse"],
-        photometric=cols["photometric"],
-        cost=cols["cost"],
-        prior_cost=cols["prior_cost"],
-        deviation_t=cols["deviation_t"],
-        deviation_r=cols["deviation_r"],
         probes=probes,
         depth_median=float(np.median(medians)) if medians else float("nan"),
-        prior_kind=plan.prior_kind,
-        kiss=kiss,
         seconds=seconds,
         warnings=warnings,
-        fusion_converged=fusion.converged,
-        fusion_message=fusion.message,
-        mahalanobis=cols["mahalanobis"],
-        sigma_translation=sigma_t,
-        sigma_rotation_deg=sigma_r,
-        weight=weights.astype(np.float32),
-        noise_source=plan.noise_source,
-        kiss_tracking=kiss_tracking,
     )
 
 
@@ -696,7 +697,9 @@ def _write_poses(config: RefineConfig, raw: RawStore, outputs: list[RecordingOut
     }
     try:
         with create_store(config.out, "poses", provenance=provenance) as writer:
+            poses = PosesWriter(writer)
             for out in outputs:
+                kiss = out.kiss.result
                 attrs = PosesAttrs(
                     T_base_camera=out.camera.T_base_camera.tolist(),
                     K=out.camera.K.tolist(),
@@ -707,30 +710,13 @@ def _write_poses(config: RefineConfig, raw: RawStore, outputs: list[RecordingOut
                     status_names=list(STATUS_NAMES),
                     flag_names={str(k): v for k, v in FLAG_NAMES.items()},
                     kiss_icp=None
-                    if out.kiss is None
-                    else KissIcpInfo(out.kiss.status, out.kiss.message, out.kiss.frames_done, out.kiss_tracking),
+                    if kiss is None
+                    else KissIcpInfo(kiss.status, kiss.message, kiss.frames_done, out.kiss.tracking),
                     reference=out.reference,
                     warnings=out.warnings,
-                    fusion=FusionInfo(config.graph.fusion, out.fusion_converged, out.fusion_message, out.noise_source),
+                    fusion=out.fusion,
                 )
-                group = writer.group(out.name, attrs=attrs)
-                writer.write_array(group, "stamp_ns", out.stamp_ns)
-                for source, poses in out.trajectories.items():
-                    writer.write_array(group, source, poses)
-                writer.write_array(group, "pair/source", out.edges[:, 0])
-                writer.write_array(group, "pair/target", out.edges[:, 1])
-                writer.write_array(group, "pair/status", out.status)
-                writer.write_array(group, "pair/flags", out.flags)
-                writer.write_array(group, "pair/motion", out.motion)
-                writer.write_array(group, "pair/prior", out.prior)
-                for name in ("fitness", "rmse", "photometric", "cost", "prior_cost"):
-                    writer.write_array(group, f"pair/{name}", getattr(out, name))
-                writer.write_array(group, "pair/prior_deviation", out.deviation_t)
-                writer.write_array(group, "pair/prior_deviation_deg", out.deviation_r)
-                writer.write_array(group, "pair/prior_mahalanobis", out.mahalanobis)
-                writer.write_array(group, "pair/sigma_translation", out.sigma_translation)
-                writer.write_array(group, "pair/sigma_rotation_deg", out.sigma_rotation_deg)
-                writer.write_array(group, "pair/weight", out.weight)
+                poses.recording(out.name, attrs, out.stamp_ns, out.trajectories, out.pairs)
     except StoreError:
         raise
     except OSError as exc:

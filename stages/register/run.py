@@ -11,10 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import zarr
 
-from data_schema.registration import RegistrationAttrs, RegistrationRootAttrs, write_shift_encoding
-from data_schema.spec import SHIFT_INVALID
+from data_schema.registration import RegistrationAttrs, RegistrationRootAttrs, RegistrationWriter
 from data_schema.store import StoreWriter, create_store
 from stages.register.config import RegisterConfig
 from stages.register.errors import RegisterError
@@ -93,26 +91,15 @@ def _lay_out(writer: StoreWriter, plan: Plan, config: RegisterConfig) -> None:
     for source in plan.sources:
         for spacing in plan.spacings:
             n = len(plan.samples[spacing][1])
-            group = writer.group(
-                f"{source}/{spacing}",
-                attrs=RegistrationAttrs.for_samples(
-                    source, spacing, (plan.width, plan.height), plan.spacing_attrs[spacing]
-                ),
-            )
-            shift = writer.create_array(
-                group,
-                "shift",
-                (n, pairs, plan.height, plan.width, 2),
-                shard_frames=config.shard_samples,
-                fill_value=SHIFT_INVALID,
-            )
-            write_shift_encoding(shift, plan.scale)
-            writer.create_array(
-                group,
-                "target_depth",
-                (n, pairs, plan.height, plan.width),
-                shard_frames=config.shard_samples,
-                fill_value=0,
+            RegistrationWriter(writer).lay_out(
+                source,
+                spacing,
+                RegistrationAttrs.for_samples(source, spacing, (plan.width, plan.height), plan.spacing_attrs[spacing]),
+                samples=n,
+                pairs=pairs,
+                size=(plan.width, plan.height),
+                scale=plan.scale,
+                shard_samples=config.shard_samples,
             )
 
 
@@ -156,10 +143,6 @@ def _write_small_arrays(writer: StoreWriter, plan: Plan, results: list[ShardResu
             for r in results:
                 if (r.source, r.spacing) == (source, spacing):
                     valid[r.lo : r.hi] = r.valid_fraction
-            group = writer.root[f"{source}/{spacing}"]
-            assert isinstance(group, zarr.Group)  # laid out by _lay_out
-            writer.write_array(group, "valid_fraction", valid)
-            writer.write_array(group, "recording", recording)
-            writer.write_array(group, "frames", frames)
+            RegistrationWriter(writer).finish(source, spacing, valid, recording, frames)
             fractions[f"{source}/{spacing}"] = float(valid.mean()) if valid.size else 0.0
     return fractions

@@ -17,8 +17,9 @@ import torch
 from numpy.typing import NDArray
 
 from data_schema.camera import Camera
+from data_schema.registration import RegistrationWriter
 from data_schema.spec import SHIFT_INVALID
-from data_schema.store import StoreWriter, ZArray, array_at, open_group_read, read
+from data_schema.store import ZArray, array_at, open_group_read, read
 from models.registration import STATIC_TOLERANCE, compute_shift, relative_camera_motion
 from stages.register.errors import RegisterError
 
@@ -90,10 +91,7 @@ def register_shard(job: ShardJob) -> ShardResult:
                 torch.from_numpy(shift[row, p]).copy_(q[k])  # strided -> interleaved in one pass
                 torch.from_numpy(depth[row, p]).copy_(mm[k])
                 valid[row, p] = float(fraction[k])
-    writer = StoreWriter.attach(job.store_path, "registration")
-    prefix = f"{job.source}/{job.spacing}"
-    array_at(writer.root, f"{prefix}/shift")[job.lo : job.hi] = shift
-    array_at(writer.root, f"{prefix}/target_depth")[job.lo : job.hi] = depth
+    RegistrationWriter.attach(job.store_path).write_shard(job.source, job.spacing, job.lo, shift, depth)
     pairs_done = n * (length - 1)
     return ShardResult(
         job.source, job.spacing, job.lo, job.hi, valid, pairs_done, static, time.perf_counter() - started

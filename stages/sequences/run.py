@@ -8,14 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from data_schema.provenance import EXTRACT_RUN_KEY, provenance_inputs, raw_fingerprint
 from data_schema.raw import RawStore
-from data_schema.sequences import SequencesRootAttrs, SpacingAttrs
+from data_schema.sequences import SequencesRootAttrs, SequencesWriter, SpacingAttrs, SpacingSamples
 from data_schema.store import create_store, read
 from stages.runtime import StageContext
 from stages.sequences.config import SequencesConfig, SplitConfig
@@ -58,7 +57,7 @@ def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSu
     frame_split = _assign_splits(config.splits, recordings, config.seed, config.raw)
     _check_labelled(config.splits, split_names, recordings, frame_split, config.raw)
     task = ctx.progress.task(f"sequences for {len(recordings)} recording(s)", total=len(config.spacings))
-    groups: dict[str, dict[str, NDArray[Any]]] = {}
+    groups: dict[str, SpacingSamples] = {}
     at_start: dict[str, int] = {}
     for spacing, mode in config.spacings.items():
         parts = []
@@ -88,7 +87,7 @@ def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSu
         task.advance()
     task.close()
 
-    total = {s: len(g["frames"]) for s, g in groups.items()}
+    total = {s: len(g.frames) for s, g in groups.items()}
     if not any(total.values()):
         raise SequencesError(
             f"{config.raw}: no sample could be drawn — no recording has a labelled frame"
@@ -104,19 +103,15 @@ def run(config: SequencesConfig, ctx: StageContext | None = None) -> SequencesSu
     root_attrs = SequencesRootAttrs(recordings=[r.name for r in recordings], splits=split_names)
     with create_store(config.out, "sequences", provenance=provenance, root_attrs=root_attrs.to_attrs()) as writer:
         for spacing, mode in config.spacings.items():
-            group = writer.group(
-                spacing,
-                attrs=SpacingAttrs(
-                    delta_max=mode.delta_max,
-                    seed=config.seed,
-                    length=config.length,
-                    variants=mode.variants,
-                    start_policy=config.start,
-                ),
+            attrs = SpacingAttrs(
+                delta_max=mode.delta_max,
+                seed=config.seed,
+                length=config.length,
+                variants=mode.variants,
+                start_policy=config.start,
             )
-            for name, data in groups[spacing].items():
-                writer.write_array(group, name, data)
-    samples = {s: {name: int((g["split"] == k).sum()) for k, name in enumerate(split_names)} for s, g in groups.items()}
+            SequencesWriter(writer).spacing(spacing, attrs, groups[spacing])
+    samples = {s: {name: int((g.split == k).sum()) for k, name in enumerate(split_names)} for s, g in groups.items()}
     by_split: dict[str, list[str]] = {name: [] for name in split_names}
     for rec in recordings:
         for k in sorted(set(frame_split[rec.index].values())):
@@ -164,17 +159,15 @@ def _subset(draw: Draw, keep: NDArray[np.bool_]) -> Draw:
     return Draw(draw.frames[keep], draw.target[keep], draw.variant[keep], draw.clamped[keep])
 
 
-def _concat(parts: list[tuple[int, Draw, NDArray[np.int64]]], length: int) -> dict[str, NDArray[Any]]:
+def _concat(parts: list[tuple[int, Draw, NDArray[np.int64]]], length: int) -> SpacingSamples:
     frames = [d.frames for _, d, _ in parts] or [np.zeros((0, length), np.int32)]
-    return {
-        "recording": np.concatenate(
-            [np.full(len(d.target), r, np.int32) for r, d, _ in parts] or [np.zeros(0, np.int32)]
-        ),
-        "frames": np.concatenate(frames).astype(np.int32),
-        "split": np.concatenate([s.astype(np.uint8) for _, _, s in parts] or [np.zeros(0, np.uint8)]),
-        "variant": np.concatenate([d.variant for _, d, _ in parts] or [np.zeros(0, np.int32)]).astype(np.int32),
-        "clamped": np.concatenate([d.clamped for _, d, _ in parts] or [np.zeros(0, np.uint8)]).astype(np.uint8),
-    }
+    return SpacingSamples(
+        recording=np.concatenate([np.full(len(d.target), r, np.int32) for r, d, _ in parts] or [np.zeros(0, np.int32)]),
+        frames=np.concatenate(frames).astype(np.int32),
+        split=np.concatenate([s.astype(np.uint8) for _, _, s in parts] or [np.zeros(0, np.uint8)]),
+        variant=np.concatenate([d.variant for _, d, _ in parts] or [np.zeros(0, np.int32)]).astype(np.int32),
+        clamped=np.concatenate([d.clamped for _, d, _ in parts] or [np.zeros(0, np.uint8)]).astype(np.uint8),
+    )
 
 
 # ------------------------------------------------------------------------------------------- splits

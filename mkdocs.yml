@@ -8,6 +8,7 @@ strict: true
 nav:
   - Home: index.md
   - The pipeline: pipeline.md
+  - Command options: options.md
   - When registration helps: registration.md
   - The data contract: data-contract.md
   - Scaling out: scaling.md

@@ -117,3 +117,17 @@ def test_a_bad_flag_value_names_the_flag(tmp_path: Any, monkeypatch: pytest.Monk
     result = CliRunner().invoke(app, ["train", "--loader-workers", "-3", "--raw", str(tmp_path / "none.zarr")])
     assert result.exit_code == 2
     assert "--loader-workers" in result.output
+
+
+def test_the_options_reference_is_the_current_one() -> None:
+    """docs/options.md's tables are generated from the same declarations as --help; a changed field fails here."""
+    from pathlib import Path
+
+    from pipeline.options import REFERENCE_MARKERS, reference_markdown
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "options.md").read_text()
+    start, end = REFERENCE_MARKERS
+    shown = text[text.index(start) + len(start) : text.index(end)].strip()
+    assert shown == reference_markdown().strip(), "docs/options.md is stale: python -m pipeline.options --update it"
+    assert "| `--loader-workers` | `train.num_workers` | `1` |" in shown  # a renamed flag, with its config default
+    assert "| `--kiss-icp/--no-kiss-icp` | `refine.kiss_icp.enabled` | `true` |" in shown  # a nested key

@@ -55,7 +55,7 @@ class ExtractConfig(BaseModel):
     )
     preset: Literal["field", "glasshouse"] | None = option(
         None,
-        "built-in data set, field or glasshouse: reads data/bags/<preset> if no bag is given, writes "
+        "the built-in data set, field or glasshouse: reads data/bags/<preset> if no bag is given, writes "
         "data/<preset>/raw.zarr if no --out",
         metavar="PRESET",
         show_default="none: the bags given",

@@ -126,3 +126,4 @@ SchedulerOption = Annotated[
         show_default="none: the local pool",
     ),
 ]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")]

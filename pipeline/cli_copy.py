@@ -9,7 +9,7 @@ import typer
 
 from data_schema.storage.location import check_access, is_remote
 from data_schema.store import copy_store, size_on_disk
-from pipeline.app import friendly_errors
+from pipeline.app import JsonOption, friendly_errors
 from pipeline.summary import Summary
 
 
@@ -17,7 +17,7 @@ from pipeline.summary import Summary
 def copy(
     source: Annotated[str, typer.Argument(metavar="SOURCE", help="A croptrail store: a path or URL.")],
     dest: Annotated[str, typer.Argument(metavar="DEST", help="Where the copy goes: a path or URL.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
+    as_json: JsonOption = False,
 ) -> None:
     """Copy a store (e.g. publish data/field/raw.zarr to s3://...): validated, written all or nothing, committed.
 

@@ -2,36 +2,18 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import matrix_seeds, stage_config, store_preset
+from pipeline.options import Common, config_options
+from pipeline.params import stage_config, store_preset
 from pipeline.summary import Summary
 
 
-def _seeds(value: str | None, params: Path | None) -> list[int] | None:
-    """``--seeds 0,1,2``; not given: params evaluate.seeds, else params train.seeds (the DVC matrix's)."""
-    return matrix_seeds("evaluate", value, params)
-
-
-@config_options("evaluate")
+@config_options("evaluate", common=("seeds",))
 def evaluate(
     overrides: dict[str, Any],
-    seeds: Annotated[
-        str | None,
-        typer.Option(
-            metavar="A,B",
-            help="Seeds of every experiment, comma-separated.",
-            show_default="params evaluate.seeds, else params train.seeds",
-        ),
-    ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
+    common: Common,
 ) -> None:
     """Evaluate trained models on the eval split: Tables I-III (markdown, JSON, DVC metrics), per-class IoU, PNG panels."""  # noqa: E501 -- the --help line; typer keeps a wrapped docstring's line break
     from stages import evaluate as stage
@@ -39,18 +21,20 @@ def evaluate(
     config = stage_config(
         "evaluate",
         stage.EvaluateConfig,
-        params,
+        common.params,
         {
             **overrides,
-            "preset": store_preset("evaluate", overrides.get("preset"), params, overrides.get("raw"), choose=True),
-            "seeds": _seeds(seeds, params),
+            "preset": store_preset(
+                "evaluate", overrides.get("preset"), common.params, overrides.get("raw"), choose=True
+            ),
+            "seeds": common.seeds,
             # the params file the run used is the one compared with a registered profile (evaluate.profile)
-            "params_file": str(params) if params is not None else None,
+            "params_file": str(common.params) if common.params is not None else None,
         },
     )
     with stage_context(workers=1) as ctx:  # inline: torch runs in this process
         summary = stage.run(config, ctx)
-    evaluate_summary(summary).emit(as_json)
+    evaluate_summary(summary).emit(common.as_json)
 
 
 def evaluate_summary(summary: Any) -> Summary:

@@ -11,18 +11,18 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
+from pipeline.options import Common, config_options
 from pipeline.params import stage_config
 from pipeline.summary import Summary, SummaryTable, fit_table, jsonable
 
 _TOPIC_COLUMNS = ("topic", "type", "messages", "rate [Hz]", "role")
 
 
-@config_options("extract")
+@config_options("extract", common=("workers", "scheduler"))
 def extract(
     overrides: dict[str, Any],
+    common: Common,
     inputs: Annotated[
         list[str] | None,
         typer.Argument(
@@ -40,9 +40,6 @@ def extract(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the summary (or with --list-topics the topics) as one JSON object.")
     ] = False,
-    params: ParamsOption = None,
-    workers: WorkersOption = None,
-    scheduler: SchedulerOption = None,
 ) -> None:
     """Extract time-synchronised RGB-D frames, odometry, IMU, calibration and labels from bags into raw.zarr.
 
@@ -57,13 +54,13 @@ def extract(
     config = stage_config(
         "extract",
         stage.ExtractConfig,
-        params,
+        common.params,
         {**overrides, "inputs": None if list_topics else (inputs or None)},
     )
     if list_topics:
         _print_topics(stage.list_topics_of(list(inputs or []), config), as_json)
         return
-    with stage_context(scheduler, workers) as ctx:
+    with stage_context(common.scheduler, common.workers) as ctx:
         result = stage.run(config, ctx)
     extract_summary(result).emit(as_json)
 

@@ -2,33 +2,25 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import matrix_seeds, stage_config
+from pipeline.options import Common, config_options
+from pipeline.params import stage_config
 from pipeline.summary import Summary, points
 
 
-@config_options("nuisances")
+@config_options("nuisances", common=("seeds",))
 def nuisances(
     overrides: dict[str, Any],
-    seeds: Annotated[
-        str | None,
-        typer.Option(metavar="0,1,2", help="Training seeds of every arm.", show_default="params nuisances.seeds"),
-    ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
+    common: Common,
 ) -> None:
     """Score models trained clean and on each nuisance's data on that nuisance's eval recordings: all labelled pixels
     and the pixels the nuisance changed, with seed-inclusive intervals (studies/nuisances/dvc.yaml runs it)."""
     from stages import nuisances as stage
 
-    given = {**overrides, "seeds": matrix_seeds("nuisances", seeds, params)}
-    config = stage_config("nuisances", stage.NuisancesConfig, params, given)
+    given = {**overrides, "seeds": common.seeds}
+    config = stage_config("nuisances", stage.NuisancesConfig, common.params, given)
     with stage_context(workers=1) as ctx:
         summary = stage.run(config, ctx)
     shown = Summary({"command": "nuisances", "out": summary.out, "metric": summary.metric})
@@ -45,4 +37,4 @@ def nuisances(
     for label, est in summary.clean_differences:
         shown.line(f"clean frames: {label} {points(est)}")
     shown.warnings.extend(summary.warnings)
-    shown.emit(as_json)
+    shown.emit(common.as_json)

@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import os
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
+from pipeline.options import Common, config_options
 from pipeline.params import param_value, read_params, stage_config, store_preset
 from pipeline.summary import Summary, jsonable
 
@@ -17,8 +14,7 @@ from pipeline.summary import Summary, jsonable
 @config_options("predict")
 def predict(
     overrides: dict[str, Any],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
+    common: Common,
 ) -> None:
     """Run a trained model over recordings frame by frame (state carried) into predictions.zarr, MCAP and video."""
     # One small frame at a time: with more than one torch thread, OpenMP threads that spin-wait between the many
@@ -31,18 +27,18 @@ def predict(
 
     overrides = dict(overrides)
     model, preset, bag, raw = (overrides.get(k) for k in ("model", "preset", "bag", "raw"))
-    if model is None and param_value("predict", "model", params) is None and bag is None:
+    if model is None and param_value("predict", "model", common.params) is None and bag is None:
         # the pipeline's model of the store's own preset (extract recorded it in raw.zarr): --raw alone picks it
-        overrides["preset"] = store_preset("predict", preset, params, raw) if raw is not None else preset
-    values, _ = read_params(params)
+        overrides["preset"] = store_preset("predict", preset, common.params, raw) if raw is not None else preset
+    values, _ = read_params(common.params)
     section = values.get("predict") or {}
     for name in ("extract", "refine"):  # a bag is extracted and refined with the pipeline's own parameters
         if bag is not None and name not in section and values.get(name):
             overrides[name] = dict(values[name])
-    config = stage_config("predict", stage.PredictConfig, params, overrides)
+    config = stage_config("predict", stage.PredictConfig, common.params, overrides)
     with stage_context(workers=None if bag is not None else 1) as ctx:  # the model runs in this process
         summary = predict_on_bag(config, ctx)
-    predict_summary(summary, config.report).emit(as_json)
+    predict_summary(summary, config.report).emit(common.as_json)
 
 
 def predict_summary(summary: Any, report: str | None = None) -> Summary:

@@ -2,32 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
+from pipeline.options import Common, config_options
+from pipeline.params import layout_config
 from pipeline.summary import Summary, jsonable
 
 
-@config_options("refine")
-def refine(
-    overrides: dict[str, Any],
-    preset: LayoutPresetOption = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
-    workers: WorkersOption = None,
-    scheduler: SchedulerOption = None,
-) -> None:
+@config_options("refine", common=("preset", "workers", "scheduler"))
+def refine(overrides: dict[str, Any], common: Common) -> None:
     """Refine the wheel odometry of every recording by RGB-D odometry into poses.zarr, with a report."""
     from stages import refine as stage
 
-    layout = store_preset("refine", preset, params, overrides.get("raw")) or DEFAULT_PRESET  # reports: its preset
-    config = stage_config("refine", stage.RefineConfig, params, overrides, preset=layout)
-    with stage_context(scheduler, workers) as ctx:
+    config = layout_config("refine", stage.RefineConfig, common.params, overrides, common.preset)
+    with stage_context(common.scheduler, common.workers) as ctx:
         summary = stage.run(config, ctx)
     gap = config.delta_max
     shown = Summary(
@@ -65,7 +54,7 @@ def refine(
     if summary.report:
         shown.line(f"report: {summary.report}/refine.json (TUM files in tum/, plots in plots/)")
     shown.warnings.extend(f"{rec.name}: {note}" for rec in summary.recordings for note in rec.warnings)
-    shown.emit(as_json)
+    shown.emit(common.as_json)
 
 
 def _rpe(metrics: dict[str, Any], source: str, gap: int) -> str:

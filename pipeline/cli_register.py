@@ -2,32 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import LayoutPresetOption, ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import DEFAULT_PRESET, stage_config, store_preset
+from pipeline.options import Common, config_options
+from pipeline.params import layout_config
 from pipeline.summary import Summary, jsonable
 
 
-@config_options("register")
-def register(
-    overrides: dict[str, Any],
-    preset: LayoutPresetOption = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
-    workers: WorkersOption = None,
-    scheduler: SchedulerOption = None,
-) -> None:
+@config_options("register", common=("preset", "workers", "scheduler"))
+def register(overrides: dict[str, Any], common: Common) -> None:
     """Compute and cache the registration (Δ, z_j) of every consecutive frame pair of every sample, per pose source."""
     from stages import register as stage
 
-    layout = store_preset("register", preset, params, overrides.get("raw")) or DEFAULT_PRESET
-    config = stage_config("register", stage.RegisterConfig, params, overrides, preset=layout)
-    with stage_context(scheduler, workers) as ctx:
+    config = layout_config("register", stage.RegisterConfig, common.params, overrides, common.preset)
+    with stage_context(common.scheduler, common.workers) as ctx:
         summary = stage.run(config, ctx)
     shown = Summary({"command": "register", **jsonable(summary), "pairs_per_second": summary.pairs_per_second})
     rows = []
@@ -43,4 +32,4 @@ def register(
     if summary.static_pairs:
         shown.line(f"  {summary.static_pairs} static pair(s) (no camera motion: identity registration)")
     shown.warnings.extend(summary.warnings)
-    shown.emit(as_json)
+    shown.emit(common.as_json)

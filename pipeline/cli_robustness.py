@@ -2,38 +2,28 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import matrix_seeds, stage_config, store_preset
+from pipeline.options import Common, config_options
+from pipeline.params import stage_config, store_preset
 from pipeline.summary import Summary, points
 
 
-@config_options("robustness")
+@config_options("robustness", common=("seeds",))
 def robustness(
     overrides: dict[str, Any],
-    seeds: Annotated[
-        str | None,
-        typer.Option(
-            metavar="0,1,2", help="Seeds of every experiment.", show_default="params robustness.seeds, else train.seeds"
-        ),
-    ] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
+    common: Common,
 ) -> None:
     """Score trained ST models with Δ from every pose source, Δ = identity and Δ shuffled, beside T and UNet."""
     from stages import robustness as stage
 
     given = {
         **overrides,
-        "preset": store_preset("robustness", overrides.get("preset"), params, overrides.get("raw")),
-        "seeds": matrix_seeds("robustness", seeds, params),
+        "preset": store_preset("robustness", overrides.get("preset"), common.params, overrides.get("raw")),
+        "seeds": common.seeds,
     }
-    config = stage_config("robustness", stage.RobustnessConfig, params, given)
+    config = stage_config("robustness", stage.RobustnessConfig, common.params, given)
     with stage_context(workers=1) as ctx:
         summary = stage.run(config, ctx)
     shown = Summary({"command": "robustness", "out": summary.out, "metric": summary.metric})
@@ -61,4 +51,4 @@ def robustness(
         if v.estimate is not None
     ]
     shown.warnings.extend(summary.warnings)
-    shown.emit(as_json)
+    shown.emit(common.as_json)

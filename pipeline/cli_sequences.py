@@ -6,10 +6,9 @@ from typing import Annotated, Any
 
 import typer
 
-from pipeline.app import LayoutPresetOption, ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
-from pipeline.params import DEFAULT_PRESET, ParamsError, stage_config, store_preset
+from pipeline.options import Common, config_options
+from pipeline.params import ParamsError, layout_config
 from pipeline.summary import Summary, jsonable
 
 #: The split names the later stages read: train and val (croptrail train), eval (croptrail evaluate).
@@ -45,9 +44,10 @@ def parse_splits(text: str | None) -> dict[str, object] | None:
     return {"by": "recording", "counts": counts}
 
 
-@config_options("sequences")
+@config_options("sequences", common=("preset",))
 def sequences(
     overrides: dict[str, Any],
+    common: Common,
     splits: Annotated[
         str | None,
         typer.Option(
@@ -56,20 +56,12 @@ def sequences(
             show_default="params sequences.splits",
         ),
     ] = None,
-    preset: LayoutPresetOption = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
 ) -> None:
     """Draw sample sequences (regular and random spacing) ending on every labelled frame, with splits."""
     from stages import sequences as stage
 
-    config = stage_config(
-        "sequences",
-        stage.SequencesConfig,
-        params,
-        {**overrides, "splits": parse_splits(splits)},
-        preset=store_preset("sequences", preset, params, overrides.get("raw")) or DEFAULT_PRESET,
-    )
+    given = {**overrides, "splits": parse_splits(splits)}
+    config = layout_config("sequences", stage.SequencesConfig, common.params, given, common.preset)
     with stage_context(workers=1) as ctx:  # inline: sequences has no parallel work
         summary = stage.run(config, ctx)
     names = list(next(iter(summary.samples.values())))
@@ -85,4 +77,4 @@ def sequences(
     for name, recordings in summary.split_of_recording.items():
         shown.line(f"  {name}: {', '.join(recordings) or '-'}")
     shown.warnings.extend(summary.warnings)
-    shown.emit(as_json)
+    shown.emit(common.as_json)

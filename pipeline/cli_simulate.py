@@ -3,32 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-import typer
-
-from pipeline.app import ParamsOption, SchedulerOption, WorkersOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
+from pipeline.options import Common, config_options
 from pipeline.params import DEFAULT_PRESET, param_value, stage_config
 from pipeline.summary import Summary, jsonable
 
 
-@config_options("simulate")
+@config_options("simulate", common=("workers", "scheduler"))
 def simulate(
     overrides: dict[str, Any],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
-    workers: WorkersOption = None,
-    scheduler: SchedulerOption = None,
+    common: Common,
 ) -> None:
     """Write synthetic RGB-D robot recordings (with odometry, IMU, labels, ground truth) as real bags."""
     from stages import simulate as stage
     from stages.simulate.config import NUISANCES
 
-    preset = param_value("simulate", "preset", params, overrides.get("preset")) or DEFAULT_PRESET
-    config = stage_config("simulate", stage.SimulateConfig, params, overrides, preset=preset)
-    with stage_context(scheduler, workers) as ctx:
+    preset = param_value("simulate", "preset", common.params, overrides.get("preset")) or DEFAULT_PRESET
+    config = stage_config("simulate", stage.SimulateConfig, common.params, overrides, preset=preset)
+    with stage_context(common.scheduler, common.workers) as ctx:
         summary = stage.run(config, ctx)
     shown = Summary({"command": "simulate", "preset": config.preset, **jsonable(summary)})
     shown.table(
@@ -51,4 +45,4 @@ def simulate(
         shown.line("frames with nuisances: " + ", ".join(f"{k} {v}" for k, v in touched.items() if v))
     if summary.preview:
         shown.line(f"preview: {summary.preview}")
-    shown.emit(as_json)
+    shown.emit(common.as_json)

@@ -9,9 +9,8 @@ from pydantic import ValidationError
 from rich.markup import escape
 
 from data_schema.errors import pydantic_message
-from pipeline.app import ParamsOption
 from pipeline.context import stage_context
-from pipeline.options import config_options
+from pipeline.options import Common, config_options
 from pipeline.params import ParamsError, stage_config, store_preset
 from pipeline.progress import stderr_console
 from pipeline.summary import Summary, jsonable
@@ -51,20 +50,19 @@ def _loader_workers(value: int | None, deprecated: int | None) -> int | None:
 @config_options("train")
 def train(
     overrides: dict[str, Any],
+    common: Common,
     deprecated_num_workers: Annotated[
         int | None, typer.Option("--num-workers", hidden=True, help="Old name of --loader-workers.")
     ] = None,
     progress_bar: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the rich progress bar.")] = True,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")] = False,
-    params: ParamsOption = None,
 ) -> None:
     """Train UNet, DeepLabV3, T-GRU, ST-GRU, T-Atte or ST-Atte on raw + sequences (+ registration) stores."""
     from stages import train as stage
 
     given = dict(overrides)
-    given["preset"] = store_preset("train", given.get("preset"), params, given.get("raw"), choose=True)
+    given["preset"] = store_preset("train", given.get("preset"), common.params, given.get("raw"), choose=True)
     given["num_workers"] = _loader_workers(given.get("num_workers"), deprecated_num_workers)
-    config = stage_config("train", stage.TrainConfig, params, given)
+    config = stage_config("train", stage.TrainConfig, common.params, given)
     # a length given on the command line replaces the params file's other one (--epochs 3 over train.steps: 3 epochs)
     epochs, steps = given.get("epochs"), given.get("steps")
     if epochs is not None and steps is None and config.steps is not None:
@@ -78,7 +76,7 @@ def train(
     with stage_context(workers=1, progress=ConsoleLog(), progress_bar=progress_bar) as ctx:  # Lightning runs here
         summary = stage.run(config, ctx)
     if _first_process():  # under DDP every process returns here; one summary is enough
-        train_summary(summary, config.seed).emit(as_json)
+        train_summary(summary, config.seed).emit(common.as_json)
 
 
 def _first_process() -> bool:

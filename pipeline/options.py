@@ -23,20 +23,69 @@ import types
 import typing
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
 
 import typer
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from pipeline.app import friendly_errors
+from pipeline.app import (
+    JsonOption,
+    LayoutPresetOption,
+    ParamsOption,
+    SchedulerOption,
+    WorkersOption,
+    friendly_errors,
+)
 from pipeline.help import ParamsKey
-from pipeline.params import ParamsError, section_model
+from pipeline.params import ParamsError, matrix_seeds, section_model
 from stages.options import declared_options, flag_of
 
 F = TypeVar("F", bound=Callable[..., Any])
 #: The parameter of a decorated command that receives the options given.
 OVERRIDES = "overrides"
+#: The parameter that receives the options every stage command shares (:class:`Common`).
+COMMON = "common"
+
+
+@dataclass(frozen=True)
+class Common:
+    """The options stage commands share, declared once here (``pipeline.app``'s aliases): ``--json`` and
+    ``--params`` on every one, ``--preset`` (the layout's), ``--workers`` and ``--scheduler`` where asked for."""
+
+    as_json: bool = False
+    params: Path | None = None
+    preset: str | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+    seeds: list[int] | None = None  # --seeds, else params <stage>.seeds, else params train.seeds (None: the config's)
+
+
+def _seeds_option(section: str) -> Any:
+    return Annotated[
+        str | None,
+        typer.Option(
+            "--seeds",
+            metavar="0,1,2",
+            help="Seeds of every experiment, comma-separated.",
+            show_default=f"params {section}.seeds, else params train.seeds",
+        ),
+    ]
+
+
+#: Common's options: name -> (annotation for a section, default), in the order --help shows them (after the
+#: stage's own).
+_COMMON_OPTIONS: dict[str, tuple[Callable[[str], Any], Any]] = {
+    "seeds": (_seeds_option, None),
+    "preset": (lambda _: LayoutPresetOption, None),
+    "as_json": (lambda _: JsonOption, False),
+    "params": (lambda _: ParamsOption, None),
+    "workers": (lambda _: WorkersOption, None),
+    "scheduler": (lambda _: SchedulerOption, None),
+}
+#: Common options every command gets (the others on request: ``config_options(..., common=(...))``).
+_ALWAYS = ("as_json", "params")
 #: "(default ...)" in a description: what an unset value means; shown as the default, not in the help text.
 _RULE = re.compile(r"\s*\(default:? [^()]*(?:\([^()]*\)[^()]*)*\)")
 
@@ -94,16 +143,23 @@ def parse_size(value: str, flag: str = "--size") -> list[int] | str:
     return [width, height]
 
 
-def config_options(section: str) -> Callable[[F], F]:
-    """Decorator: ``command`` gets the options of ``section``'s config and receives them as ``overrides``.
+def config_options(section: str, common: tuple[str, ...] = ()) -> Callable[[F], F]:
+    """Decorator: ``command`` gets the options of ``section``'s config and receives them as ``overrides``, and the
+    shared options (``--json``, ``--params``, plus those ``common`` names of ``seeds``, ``preset``, ``workers``,
+    ``scheduler``)
+    as ``common``, a :class:`Common`; a command that declares one of those names itself keeps its own.
 
     The derived options come first, in the config's field order, then the command's own parameters. The config is
     read when typer first asks for the signature (building the application), not at import: importing a command
     module stays cheap, and ``pipeline/cli.py`` builds only the command that runs. The command is called inside
     ``friendly_errors`` (a bad value typed is a user error), so it needs no decorator of its own."""
 
+    unknown = [c for c in common if c not in _COMMON_OPTIONS]
+    if unknown:
+        raise TypeError(f"unknown common option(s) {unknown}; there are {', '.join(_COMMON_OPTIONS)}")  # a bug
+
     def decorate(command: F) -> F:
-        return ConfigCommand(section, command)  # type: ignore[return-value]  # called like the command it wraps
+        return ConfigCommand(section, command, (*_ALWAYS, *common))  # type: ignore[return-value]  # same call
 
     return decorate
 
@@ -112,16 +168,20 @@ class ConfigCommand:
     """A command with its config's options: what typer sees is :attr:`__signature__` and :attr:`__annotations__`
     (derived on first use), what it calls is the command with the options given collected as ``overrides``."""
 
-    def __init__(self, section: str, command: Callable[..., Any]) -> None:
+    def __init__(self, section: str, command: Callable[..., Any], common: tuple[str, ...] = _ALWAYS) -> None:
         self.section = section
         self.command = command
+        own = inspect.signature(command).parameters
+        #: the common options this command gets from Common (the ones it does not declare itself)
+        self.common = [c for c in _COMMON_OPTIONS if c in common and c not in own] if COMMON in own else []
         functools.update_wrapper(self, command, assigned=("__module__", "__name__", "__qualname__", "__doc__"))
         del self.__dict__["__wrapped__"]  # typer must read this object's signature, not the command's
 
     @functools.cached_property
     def options(self) -> list[ConfigOption]:
         options = list(derived_options(section_model(self.section)))
-        taken = {name for name in inspect.signature(self.command).parameters if name != OVERRIDES}
+        taken = {name for name in inspect.signature(self.command).parameters if name not in (OVERRIDES, COMMON)}
+        taken |= set(self.common)
         clash = [o.name for o in options if o.name in taken]
         if clash:  # a croptrail bug: the command declares by hand what its config declares
             raise TypeError(f"croptrail {self.section}: {', '.join(clash)} declared by the command and by its config")
@@ -129,18 +189,30 @@ class ConfigCommand:
 
     @functools.cached_property
     def __signature__(self) -> inspect.Signature:
-        own = [p for name, p in inspect.signature(self.command).parameters.items() if name != OVERRIDES]
+        skip = (OVERRIDES, COMMON)
+        own = [p for name, p in inspect.signature(self.command).parameters.items() if name not in skip]
         generated = [
             inspect.Parameter(o.name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=_annotation(o))
             for o in self.options
         ]
-        return inspect.Signature([*generated, *(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own)])
+        shared = [
+            inspect.Parameter(
+                n, inspect.Parameter.KEYWORD_ONLY, default=_COMMON_OPTIONS[n][1], annotation=_COMMON_OPTIONS[n][0]
+            )
+            for n in self.common
+        ]
+        return inspect.Signature([*generated, *(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own), *shared])
 
     @functools.cached_property
     def __annotations__(self) -> dict[str, Any]:  # type: ignore[override]  # typer's get_type_hints reads it
         own = typing.get_type_hints(self.command, include_extras=True)
         own.pop(OVERRIDES, None)
-        return {**{o.name: _annotation(o) for o in self.options}, **own}
+        own.pop(COMMON, None)
+        shared = {n: self._common_type(n) for n in self.common}
+        return {**{o.name: _annotation(o) for o in self.options}, **own, **shared}
+
+    def _common_type(self, name: str) -> Any:
+        return _COMMON_OPTIONS[name][0](self.section)
 
     def __call__(self, **kwargs: Any) -> Any:
         return friendly_errors(self._run)(**kwargs)  # a bad value typed is a user error like any other
@@ -152,6 +224,11 @@ class ConfigCommand:
                 value = option.value(kwargs.pop(option.name))
                 if value is not None:
                     overrides[option.key] = value
+        if self.common:
+            given = {n: kwargs.pop(n) for n in self.common if n in kwargs}
+            if "seeds" in self.common:  # the DVC matrix's seeds unless this stage's section names its own
+                given["seeds"] = matrix_seeds(self.section, given.get("seeds"), given.get("params"))
+            kwargs[COMMON] = Common(**given)
         return self.command(overrides=overrides, **kwargs)
 
 
@@ -286,8 +363,6 @@ def _cell(text: str) -> str:
 
 
 def update_reference(path: str) -> None:
-    from pathlib import Path
-
     file = Path(path)
     text = file.read_text()
     start, end = REFERENCE_MARKERS

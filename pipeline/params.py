@@ -346,3 +346,13 @@ def store_preset(
             + ". Nothing was written."
         )
     return setup.preset
+
+
+def layout_config(
+    section: str, model: type[C], params_path: Path | None, overrides: Mapping[str, Any], preset: str | None
+) -> C:
+    """The config of a stage whose default paths follow the data layout (refine, register, sequences): the preset
+    is ``--preset``, else the one the raw store records, else :data:`DEFAULT_PRESET` (so its reports and stores go
+    under the store's own preset), then :func:`stage_config`."""
+    layout = store_preset(section, preset, params_path, overrides.get("raw")) or DEFAULT_PRESET
+    return stage_config(section, model, params_path, overrides, preset=layout)

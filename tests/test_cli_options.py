@@ -19,9 +19,6 @@ from stages.options import option
 OWN_SYNTAX = {
     ("extract", "inputs"): "the bags are the command's argument",
     ("sequences", "splits"): "--splits train=rest,val=1 builds the whole splits section",
-    ("evaluate", "seeds"): "falls back to params train.seeds (the DVC matrix's)",
-    ("robustness", "seeds"): "falls back to params train.seeds",
-    ("nuisances", "seeds"): "falls back to params train.seeds",
 }
 
 
@@ -40,7 +37,7 @@ def test_no_command_declares_a_config_key_by_hand(command: ConfigCommand) -> Non
     import inspect
 
     keys = set(section_model(command.section).model_fields)
-    own = set(inspect.signature(command.command).parameters) - {"overrides"}
+    own = set(inspect.signature(command.command).parameters) - {"overrides", "common"}
     by_hand = {name for name in own & keys if (command.section, name) not in OWN_SYNTAX}
     assert not by_hand, f"croptrail {command.section} declares {sorted(by_hand)} by hand: use stages.options.option"
 
@@ -131,3 +128,29 @@ def test_the_options_reference_is_the_current_one() -> None:
     assert shown == reference_markdown().strip(), "docs/options.md is stale: python -m pipeline.options --update it"
     assert "| `--loader-workers` | `train.num_workers` | `1` |" in shown  # a renamed flag, with its config default
     assert "| `--kiss-icp/--no-kiss-icp` | `refine.kiss_icp.enabled` | `true` |" in shown  # a nested key
+
+
+def test_the_shared_options_are_declared_once_and_reach_the_command(
+    tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--json, --params (every stage command), --seeds with its fallback to params train.seeds, --workers: one
+    declaration each (pipeline/options.py), handed to the command as ``common``."""
+    import inspect
+
+    for command in _config_commands():
+        own = inspect.signature(command.command).parameters
+        assert "params" not in own and ("as_json" not in own or command.section == "extract"), command.section
+        shown = inspect.signature(command).parameters
+        assert "params" in shown and "as_json" in shown, command.section
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "params.yaml").write_text("train:\n  seeds: [3, 4]\n")
+    seen: dict[str, Any] = {}
+
+    def fake(overrides: dict[str, Any], common: Any) -> None:
+        seen["common"] = common
+
+    command = ConfigCommand("robustness", fake, ("as_json", "params", "seeds"))
+    command(params=None, as_json=True, seeds=None)
+    assert seen["common"].seeds == [3, 4] and seen["common"].as_json is True  # the DVC matrix's seeds
+    command(params=None, as_json=False, seeds="7")
+    assert seen["common"].seeds == [7]

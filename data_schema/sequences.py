@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from data_schema.attrs import AttrReader, extra_attrs, put
 from data_schema.errors import StoreError
 from data_schema.spec import WRITER_STAGE
-from data_schema.store import Store, StoreWriter, ZArray
+from data_schema.store import Store, StoreWriter, ZArray, read
 from data_schema.views import GroupView, StoreView
 
 _STAGE = WRITER_STAGE["sequences"]
@@ -170,3 +170,12 @@ class SequencesStore(StoreView[SpacingGroup]):
 
     def spacing(self, name: str) -> SpacingGroup:
         return self.view(name)
+
+    def targets(self, spacing: str, split: str) -> list[tuple[str, int]]:
+        """(recording, labelled frame) of every sample of ``split`` in the ``spacing`` group, in sample order: the
+        images a model trained or scored on that split predicts (a StoreError names the splits there are)."""
+        code = self.split_index(split)
+        group = self.spacing(spacing)
+        index = np.flatnonzero(read(group.split) == code)
+        frames, recording = read(group.frames), read(group.recording)
+        return [(self.recordings[int(recording[i])], int(frames[i, -1])) for i in index]

@@ -71,3 +71,24 @@ def test_a_writer_refuses_a_store_of_another_kind(tmp_path: Path) -> None:
             {"wheel": np.tile(np.eye(4), (2, 1, 1)), "refined": np.tile(np.eye(4), (2, 1, 1))},
             _pairs(1, np.random.default_rng(2)),
         )
+
+
+def test_sequences_writer_round_trips_and_targets_name_each_samples_labelled_frame(tmp_path: Path) -> None:
+    from data_schema.sequences import SequencesRootAttrs, SequencesStore, SpacingAttrs, SpacingSamples
+
+    samples = SpacingSamples(
+        recording=np.array([0, 0, 1, 1], np.int32),
+        frames=np.array([[0, 1, 2], [4, 5, 6], [0, 1, 2], [7, 8, 9]], np.int32),
+        split=np.array([0, 1, 1, 0], np.uint8),
+        variant=np.zeros(4, np.int32),
+        clamped=np.zeros(4, np.uint8),
+    )
+    root = SequencesRootAttrs(recordings=["a", "b"], splits=["train", "eval"])
+    with create_store(tmp_path / "sequences.zarr", "sequences", root_attrs=root.to_attrs()) as writer:
+        SequencesWriter(writer).spacing("regular", SpacingAttrs(delta_max=1, seed=0, length=3), samples)
+    store = SequencesStore.open(str(tmp_path / "sequences.zarr"))
+    np.testing.assert_array_equal(store.spacing("regular").frames[...], samples.frames)
+    assert store.targets("regular", "eval") == [("a", 6), ("b", 2)]
+    assert store.targets("regular", "train") == [("a", 2), ("b", 9)]
+    with pytest.raises(StoreError, match="has no split 'val'"):
+        store.targets("regular", "val")

@@ -138,7 +138,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         torch.set_num_threads(config.threads)
 
     datasets: dict[tuple[Any, ...], Dataset[dict[str, Any]]] = {}
-    targets = {s: _targets(sequences, s, config.split) for s in {s for _, s in units_todo}}
+    targets = {s: sequences.targets(s, config.split) for s in {s for _, s in units_todo}}
     panel_spacing = config.spacing
     panels = _panel_positions(config, sequences, panel_spacing)
     panel_seed = config.seeds[0]
@@ -344,16 +344,6 @@ def _check_labelled(sequences: SequencesStore, spacing: str, split: str) -> None
             "sequences` "
             "and the stages after it. Nothing was written."
         )
-
-
-def _targets(sequences: SequencesStore, spacing: str, split: str) -> list[tuple[str, int]]:
-    """(recording, labelled frame) of every sample of the split, in the dataset's order."""
-    group = sequences.spacing(spacing)
-    index = np.flatnonzero(read(group.split) == sequences.split_index(split))
-    names = sequences.recordings
-    frames = read(group.frames)
-    recs = read(group.recording)
-    return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
 
 
 def _dataset(

@@ -277,14 +277,11 @@ def _split_recordings(stores: Stores, spacing: str, split: str) -> set[str]:
 
 
 def _eval_images(stores: Stores, spacing: str, split: str) -> list[tuple[str, int]]:
-    group = stores.sequences.spacing(spacing)
     if split not in stores.sequences.splits:
         raise NuisancesError(
             f"{stores.paths['sequences']} has no split {split!r}; it has {', '.join(stores.sequences.splits)}."
         )
-    index = np.flatnonzero(read(group.split) == stores.sequences.split_index(split))
-    names, frames, recs = stores.sequences.recordings, read(group.frames), read(group.recording)
-    return sorted({(names[int(recs[i])], int(frames[i, -1])) for i in index})
+    return sorted(set(stores.sequences.targets(spacing, split)))
 
 
 def _common_eval_images(config: NuisancesConfig, stores: dict[str, Stores]) -> list[tuple[str, int]]:

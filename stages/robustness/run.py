@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch.utils.data import Dataset
 
@@ -25,7 +24,6 @@ from data_schema.provenance import require_same_extract_run
 from data_schema.raw import RawStore
 from data_schema.registration import RegistrationStore, check_matches
 from data_schema.sequences import SequencesStore
-from data_schema.store import read
 from models.trained import (
     MODEL_JSON,
     check_classes,
@@ -100,7 +98,7 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
         raise RobustnessError(f"{sequences.path} has no split {config.split!r}; it has {', '.join(sequences.splits)}.")
     sources = _sources(config, registration, sequences)
     folders = _folders(config, raw, sequences)
-    targets = _targets(sequences, config.spacing, config.split)
+    targets = sequences.targets(config.spacing, config.split)
 
     noise_base = _noise_base(config, notes)
     evaluations: dict[str, list[Evaluation]] = {}
@@ -275,13 +273,6 @@ def _folders(
             "folders trained on them. Nothing was written."
         )
     return folders
-
-
-def _targets(sequences: SequencesStore, spacing: str, split: str) -> list[tuple[str, int]]:
-    group = sequences.spacing(spacing)
-    index = np.flatnonzero(read(group.split) == sequences.split_index(split))
-    names, frames, recs = sequences.recordings, read(group.frames), read(group.recording)
-    return [(names[int(recs[i])], int(frames[i, -1])) for i in index]
 
 
 def _dataset(config: RobustnessConfig, meta: dict[str, Any], source: str | None) -> Dataset[dict[str, Any]]:

@@ -8,10 +8,13 @@ the description does not name them all), booleans as ``--x/--no-x`` switches, an
 (comma lists, ``WxH`` sizes, a count or ``auto``). ``--help`` shows the default from ``pipeline/help.py``: the
 params file's value, else the field's.
 
-The command itself keeps only what is the CLI's own (``--json``, ``--params``, ``--workers``, summary rendering) and
-receives the options that were given as ``overrides``: config key (dotted for a nested field) -> parsed value, for
+The options every stage command shares (``--json``, ``--params``, and on request ``--seeds``, the layout's
+``--preset``, ``--workers``, ``--scheduler``) are declared once here and reach the command as one :class:`Common`.
+The command itself keeps only what is its own (a syntax of its own, the summary rendering) and receives the options
+that were given as ``overrides``: config key (dotted for a nested field) -> parsed value, for
 :func:`pipeline.params.stage_config`. The config module is imported when the application is built, which is why
-``pipeline/cli.py`` builds only the command that is run.
+``pipeline/cli.py`` builds only the command that is run. :func:`reference_markdown` writes docs/options.md from the
+same declarations.
 """
 
 from __future__ import annotations
@@ -52,7 +55,8 @@ COMMON = "common"
 @dataclass(frozen=True)
 class Common:
     """The options stage commands share, declared once here (``pipeline.app``'s aliases): ``--json`` and
-    ``--params`` on every one, ``--preset`` (the layout's), ``--workers`` and ``--scheduler`` where asked for."""
+    ``--params`` on every one; ``--seeds``, ``--preset`` (the layout's), ``--workers`` and ``--scheduler`` where
+    asked for."""
 
     as_json: bool = False
     params: Path | None = None

@@ -145,8 +145,7 @@ def _recording(n: int = 40, offset: float = 0.03) -> Any:
         name="rec0",
         trajectories={"wheel": wheel, "refined": refined, "gt": gt},
         reference="gt",
-        edges=edges,
-        status=status,
+        pairs=SimpleNamespace(edges=edges, status=status),  # RecordingOutput.pairs (data_schema.poses.PairQuality)
         camera=camera,
     )
 

@@ -25,6 +25,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+import zarr
 from numpy.typing import NDArray
 
 from data_schema.attrs import AttrReader, extra_attrs, put
@@ -366,7 +367,7 @@ class RegistrationWriter:
     ) -> None:
         """The per-sample arrays of a laid-out group: share of valid pixels per pair, and which sample it is."""
         group = self.writer.root[f"{source}/{spacing}"]
-        if not isinstance(group, type(self.writer.root)):
+        if not isinstance(group, zarr.Group):
             raise StoreError(f"{source}/{spacing} was not laid out before its samples were written")  # a bug
         self.writer.write_array(group, "valid_fraction", valid_fraction)
         self.writer.write_array(group, "recording", recording)

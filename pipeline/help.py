@@ -73,8 +73,9 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
-def params_default(command: str | None, key: str | None) -> ParamsDefault | None:
-    """The config field default of key ``key`` (dotted: nested) of section ``command``; None if there is none."""
+def params_default(command: str | None, key: str | None, *, read_file: bool = True) -> ParamsDefault | None:
+    """The config field default of key ``key`` (dotted: nested) of section ``command``, or ./params.yaml's value for
+    it (``read_file``: what ``--help`` shows; docs/options.md shows the tool's own); None if there is none."""
     from pydantic import BaseModel
 
     from pipeline.params import LAYOUT, SECTIONS, layout_paths, section_model
@@ -96,7 +97,7 @@ def params_default(command: str | None, key: str | None) -> ParamsDefault | None
         return None  # a whole section: not a value to show
     rule = _RULE.search(description)
     source = None
-    found, from_file = _from_params_file(command, key)
+    found, from_file = _from_params_file(command, key) if read_file else (False, None)
     if found:  # ./params.yaml sets it: that is the default this command runs with here
         value, source = from_file, "./params.yaml"
     return ParamsDefault(f"{command}.{key}", value, rule.group(1).strip() if rule else None, source)
@@ -119,6 +120,11 @@ def _from_params_file(command: str, key: str) -> tuple[bool, Any]:
 
 #: "(default data/<preset>/raw.zarr)", "(default: all)" in a config field's description
 _RULE = re.compile(r"\(default:? ([^()]*(?:\([^()]*\)[^()]*)*)\)")
+
+
+def without_default_rule(description: str) -> str:
+    """A field's description without its ``(default ...)`` clause, which ``--help`` shows as the default instead."""
+    return re.sub(r"\s*" + _RULE.pattern, "", description).strip()
 
 
 def _is_flag(param: TyperOption) -> bool:

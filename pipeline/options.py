@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-import re
 import types
 import typing
 from collections.abc import Callable, Iterator
@@ -41,7 +40,7 @@ from pipeline.app import (
     WorkersOption,
     friendly_errors,
 )
-from pipeline.help import ParamsKey
+from pipeline.help import ParamsKey, format_value, params_default, without_default_rule
 from pipeline.params import ParamsError, matrix_seeds, section_model
 from stages.options import declared_options, flag_of
 
@@ -90,8 +89,6 @@ _COMMON_OPTIONS: dict[str, tuple[Callable[[str], Any], Any]] = {
 }
 #: Common options every command gets (the others on request: ``config_options(..., common=(...))``).
 _ALWAYS = ("as_json", "params")
-#: "(default ...)" in a description: what an unset value means; shown as the default, not in the help text.
-_RULE = re.compile(r"\s*\(default:? [^()]*(?:\([^()]*\)[^()]*)*\)")
 
 
 @dataclass(frozen=True)
@@ -291,7 +288,7 @@ def _is_union(annotation: Any) -> bool:
 
 
 def _help(description: str, choices: tuple[Any, ...]) -> str:
-    text = _RULE.sub("", description).strip()
+    text = without_default_rule(description)  # the "(default ...)" clause is shown as the default
     if choices and not all(str(c) in text for c in choices):
         text += f" ({' | '.join(str(c) for c in choices)})"
     if text and not _is_code(text.split()[0].rstrip(",:;"), choices):
@@ -333,8 +330,7 @@ def reference_markdown(sections: list[str] | None = None) -> str:
     """One table per stage command of the options its config declares: flag, params key, the config's default and
     the help, from the same declarations ``--help`` reads (params.yaml's values are not shown: they are a project's,
     not the tool's)."""
-    from pipeline.help import format_value
-    from pipeline.params import LAYOUT, SECTIONS, layout_paths
+    from pipeline.params import SECTIONS
 
     out = []
     for section in sections or list(SECTIONS):
@@ -342,16 +338,13 @@ def reference_markdown(sections: list[str] | None = None) -> str:
         rows = []
         for key, field, hints in declared_options(model):
             option = _option(key, field, hints)
-            default = field.get_default(call_default_factory=True)
-            rule = _RULE.search(field.description or "")
+            default = params_default(section, key, read_file=False)  # the rule --help follows, without params.yaml
             if hints.get("show_default"):
                 shown = str(hints["show_default"])
-            elif key in LAYOUT.get(section, {}):
-                shown = layout_paths(section, "<preset>")[key]
-            elif default is None and rule:
-                shown = rule.group(0).strip()[1:-1].removeprefix("default").lstrip(": ")
+            elif default is not None and default.value is None and default.rule:
+                shown = default.rule
             else:
-                shown = f"`{format_value(default)}`"
+                shown = f"`{format_value(None if default is None else default.value)}`"
             what = _cell(option.typer_option.help)
             rows.append(f"| `{option.names}` | `{section}.{key}` | {_cell(shown)} | {what} |")
         header = ["| flag | params key | default | what |", "|---|---|---|---|"]

@@ -16,15 +16,19 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from models.trained import check_seeds
-from stages.options import option
-from stages.runtime import input_stores
+from stages.options import model_input_options, option
+from stages.runtime import ReadsModelStores, preset_store
 
 #: The controls of the test: the two of ``models.trained.controls`` and the plane (a flat scene, the poses' motion).
 TestControl = Literal["identity", "shuffled", "plane"]
 TEST_CONTROLS: tuple[TestControl, ...] = ("identity", "shuffled", "plane")
 
 
-class RobustnessConfig(BaseModel):
+#: raw, sequences and registration: the rule of train and evaluate (stages.options, stages.runtime.input_stores).
+MODEL_INPUTS = model_input_options()
+
+
+class RobustnessConfig(ReadsModelStores, BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     preset: Literal["field", "glasshouse"] = option(
@@ -62,13 +66,9 @@ class RobustnessConfig(BaseModel):
     )
     spacing: str = "random"
     split: str = "eval"
-    raw: str | None = option(None, "input raw.zarr (default data/<preset>/raw.zarr)", metavar="PATH")
-    sequences: str | None = option(None, "input sequences.zarr (default data/<preset>/sequences.zarr)", metavar="PATH")
-    registration: str | None = option(
-        None,
-        "input registration.zarr (default data/<preset>/registration.zarr without --raw, --sequences)",
-        metavar="PATH",
-    )
+    raw: str | None = MODEL_INPUTS[0]
+    sequences: str | None = MODEL_INPUTS[1]
+    registration: str | None = MODEL_INPUTS[2]
     checkpoints: str | None = option(
         None, "folder of <experiment>/seed<k> trained folders (default checkpoints/<preset>)", metavar="PATH"
     )
@@ -113,26 +113,11 @@ class RobustnessConfig(BaseModel):
         return value
 
     @property
-    def raw_path(self) -> str:
-        return input_stores(self.preset, raw=self.raw, sequences=self.sequences).raw
-
-    @property
-    def sequences_path(self) -> str:
-        return input_stores(self.preset, raw=self.raw, sequences=self.sequences).sequences
-
-    @property
-    def registration_path(self) -> str | None:
-        """As train's rule: the preset's only when neither raw nor sequences is given (else --registration)."""
-        return input_stores(
-            self.preset, raw=self.raw, sequences=self.sequences, registration=self.registration
-        ).registration
-
-    @property
     def poses_path(self) -> str | None:
         """--poses, else the preset's when neither raw nor sequences is given (a layout of one's own names it)."""
         if self.poses is not None:
             return self.poses
-        return None if self.raw or self.sequences else f"data/{self.preset}/poses.zarr"
+        return None if self.raw or self.sequences else preset_store(self.preset, "poses")
 
     @property
     def checkpoints_dir(self) -> Path:

@@ -1,10 +1,12 @@
-"""Simulated field frames against real sunny SB20 frames, measured one stated way (issue 26).
+"""Simulated field frames against real sunny SB20 frames, measured one stated way.
 
-Simulates field recordings with colour.cast_shadows 0 (the diffuse default) and 1 (the sunny variant), takes
-frames spread over each, measures them with ``stages.simulate.colour_stats.frame_colour`` (the method of
-reference-notes.md: CIE L*, plant = excess green > 20, shadow = soil darker than 0.6 x its median L*) and prints
-each statistic beside the real frames' figures; writes docs/sim_vs_real_colour.png (example frames and the
-statistics against the real ranges).
+Simulates field recordings with the default preset (SB20's growth stage, grey soil, sun with cast shadows, the
+robot's wheel in view) and, for comparison, the diffuse variant (colour.cast_shadows 0, no wheel); takes frames
+spread over each, measures them with ``stages.simulate.colour_stats.frame_colour`` (the method of
+reference-notes.md: CIE L*, plant = excess green > 20, shadow = soil darker than 0.6 x its median L*, lit soil =
+the rest of the soil) and prints each statistic beside the real frames' figures and the range the default preset
+is held to (``ACCEPTED``), with the share of default frames inside it; writes docs/sim_vs_real_colour.png (example
+frames and the statistics against the real ranges).
 
     .venv/bin/python benchmarks/bench_sim_colour.py [--recordings 8] [--out docs/sim_vs_real_colour.png]
 """
@@ -23,14 +25,17 @@ from pipeline.executor import default_workers
 from stages.runtime import NullProgress
 from stages.simulate import SimulateConfig
 from stages.simulate import run as simulate
-from stages.simulate.colour_stats import REAL_SB20, FrameColour, frame_colour
+from stages.simulate.colour_stats import ACCEPTED, REAL_SB20, FrameColour, frame_colour
 from stages.simulate.recording import TOPICS
 
-VARIANTS = {"default (cast_shadows 0)": 0.0, "sunny (cast_shadows 1)": 1.0}
+VARIANTS: dict[str, dict] = {
+    "default (sun, wheel)": {},
+    "diffuse (no sun, no wheel)": {"colour": {"cast_shadows": 0.0}, "nuisances": {"robot": {"enabled": False}}},
+}
 PERCENT = {"plant_cover", "shadow_share", "saturated"}
 
 
-def frames_of(strength: float, recordings: int, per_recording: int, seed: int) -> list[np.ndarray]:
+def frames_of(overrides: dict, recordings: int, per_recording: int, seed: int) -> list[np.ndarray]:
     with tempfile.TemporaryDirectory() as tmp:
         config = SimulateConfig.model_validate(
             {
@@ -39,7 +44,7 @@ def frames_of(strength: float, recordings: int, per_recording: int, seed: int) -
                 "recordings": recordings,
                 "duration": 1.0,
                 "seed": seed,
-                "colour": {"cast_shadows": strength},
+                **overrides,
             }
         )
         with stage_context(workers=default_workers(), progress=NullProgress()) as ctx:
@@ -75,7 +80,8 @@ def picture(path: Path, examples: dict[str, list[np.ndarray]], results: dict[str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = ["plant_cover", "shadow_share", "soil_L_median", "shadow_L_median", "soil_R", "soil_G", "soil_B"]
+    keys = ["plant_cover", "shadow_share", "lit_soil_L_median", "lit_soil_R_minus_B", "shadow_L_median", "soil_R",
+            "soil_B"]  # fmt: skip
     fig = plt.figure(figsize=(14, 8.5))
     outer = fig.add_gridspec(2, 1, height_ratios=[1.2, 1])
     shown = [(name, image) for name, images in examples.items() for image in images[:2]]
@@ -121,21 +127,40 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs/sim_vs_real_colour.png"))
     args = parser.parse_args()
-    examples, results = {}, {}
-    for name, strength in VARIANTS.items():
-        images = frames_of(strength, args.recordings, args.frames, args.seed)
+    examples, results, default_stats = {}, {}, []
+    for name, overrides in VARIANTS.items():
+        images = frames_of(overrides, args.recordings, args.frames, args.seed)
         examples[name] = images[:: max(1, args.frames)][:2]
-        results[name] = summarise([frame_colour(image) for image in images])
+        stats = [frame_colour(image) for image in images]
+        default_stats = default_stats or stats
+        results[name] = summarise(stats)
         print(f"{name}: {len(images)} frames of {args.recordings} recordings (seed {args.seed})")
-    header = f"{'statistic':<16} {'real SB20':>14} " + " ".join(f"{n:>32}" for n in results)
-    print(header)
+    header = f"{'statistic':<20} {'real SB20':>14} {'accepted':>14} " + " ".join(f"{n:>30}" for n in results)
+    print(header + f" {'default frames in range':>24}")
     for key, (lo, hi) in REAL_SB20.items():
         real = fmt(key, lo) if lo == hi else f"{fmt(key, lo)}-{fmt(key, hi)}"
+        accepted = f"{fmt(key, ACCEPTED[key][0])}-{fmt(key, ACCEPTED[key][1])}" if key in ACCEPTED else ""
         cells = []
         for summary in results.values():
             mean, vmin, vmax = summary[key]
             cells.append(f"{fmt(key, mean)} [{fmt(key, vmin)}, {fmt(key, vmax)}]")
-        print(f"{key:<16} {real:>14} " + " ".join(f"{c:>32}" for c in cells))
+        inside = ""
+        if key in ACCEPTED:
+            values = np.array([getattr(s, key) for s in default_stats])
+            inside = f"{int(((values >= ACCEPTED[key][0]) & (values <= ACCEPTED[key][1])).sum())}/{len(values)}"
+        print(f"{key:<20} {real:>14} {accepted:>14} " + " ".join(f"{c:>30}" for c in cells) + f" {inside:>24}")
+    outside = [
+        (k, s)
+        for k, s in enumerate(default_stats)
+        if any(not (ACCEPTED[key][0] <= getattr(s, key) <= ACCEPTED[key][1]) for key in ACCEPTED)
+    ]
+    for k, s in outside:
+        keys = [key for key in ACCEPTED if not (ACCEPTED[key][0] <= getattr(s, key) <= ACCEPTED[key][1])]
+        print(
+            f"default frame {k} (recording {k // args.frames}) outside on {', '.join(keys)}: "
+            + ", ".join(f"{key} {fmt(key, getattr(s, key))}" for key in keys)
+            + f"; saturated {fmt('saturated', s.saturated)}"
+        )
     picture(args.out, examples, results)
     print(f"wrote {args.out}")
 

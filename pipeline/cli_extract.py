@@ -101,6 +101,13 @@ def extract_summary(result: Any) -> Summary:
             f"replaced the raw store at {old.path} ({len(old.recordings)} recording(s)); "
             + (f"not in the new store: {', '.join(old.dropped)}" if old.dropped else "every old recording is in it")
         )
+    masked = [s for s in result if s.robot_pixels]
+    if masked:
+        pixels = sorted({s.robot_pixels for s in masked})
+        summary.line(
+            f"robot mask in {len(masked)} recording(s) ({'/'.join(map(str, pixels))} px per frame): their labels are "
+            "set to ignore (255), as the published layout's robot_mask.png"
+        )
     if setup.preset is not None:
         summary.line(f"setup: {setup.preset} (from the {setup.source})")
     else:

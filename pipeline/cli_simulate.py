@@ -43,6 +43,12 @@ def simulate(
     touched = {k: sum((r.nuisance_frames or {}).get(k, 0) for r in summary.recordings) for k in NUISANCES}
     if any(touched.values()):
         shown.line("frames with nuisances: " + ", ".join(f"{k} {v}" for k, v in touched.items() if v))
+    shares = [r.class_shares for r in summary.recordings if r.class_shares]
+    if shares:
+        mean = {k: sum(s[k] for s in shares) / len(shares) for k in shares[0]}
+        shown.line(
+            "class balance of the labelled frames: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mean.items() if v)
+        )
     if summary.preview:
         shown.line(f"preview: {summary.preview}")
     shown.emit(common.as_json)

@@ -137,10 +137,12 @@ def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     assert labeled.sum() == 2 and labeled[0] and labeled[10]
     np.testing.assert_array_equal(g["labeled"][:], labeled)
     stored = g["label"][:]
+    robot = g["robot_mask"][:].astype(bool)  # the field preset's wheel: not annotated, as robot_mask.png says
+    assert robot.any() and not robot.all()
     for k, s in enumerate(stamps):
         if labeled[k]:
-            np.testing.assert_array_equal(stored[k], label_at[s])
-            assert stored[k].max() < 255
+            np.testing.assert_array_equal(stored[k], np.where(robot, 255, label_at[s]))
+            assert stored[k][~robot].max() < 255
         else:
             assert (stored[k] == 255).all()
 
@@ -166,7 +168,19 @@ def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     assert g.attrs["class_names"] == ["background", "crop", "weed"]  # from the simulator's manifest
     assert g.attrs["depth_units"] == "mm"
     assert g.attrs["topics"] == {
-        r: TOPICS[r] for r in ("color", "depth", "labels", "camera_info", "odom", "ground_truth", "imu", "tf_static")
+        r: TOPICS[r]
+        for r in (
+            "color",
+            "depth",
+            "labels",
+            "camera_info",
+            "odom",
+            "ground_truth",
+            "imu",
+            "tf_static",
+            "robot_mask",  # the field preset's wheel in view
+            "affected",  # the nuisance flags published with it and the cast shadows
+        )
     }
 
     # native-rate odometry untouched, and SE(3)-interpolated at every camera stamp

@@ -62,6 +62,9 @@ def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, f
         TOPICS["odom"]: "nav_msgs/msg/Odometry",
         TOPICS["imu"]: "sensor_msgs/msg/Imu",
         TOPICS["ground_truth"]: "nav_msgs/msg/Odometry",
+        # the field preset's defaults: SB20's wheel in view (its mask, latched) and the nuisances' affected flags
+        TOPICS["robot_mask"]: "sensor_msgs/msg/Image",
+        TOPICS["affected"]: "sensor_msgs/msg/Image",
     }
     frames = int(TINY["duration"] * TINY["fps"])
     assert counts[TOPICS["color"]] == counts[TOPICS["depth"]] == counts[TOPICS["camera_info"]] == frames
@@ -69,6 +72,7 @@ def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, f
     assert counts[TOPICS["odom"]] == counts[TOPICS["ground_truth"]] == 51  # 50 Hz over [0, 1] s
     assert counts[TOPICS["imu"]] == 200
     assert counts[TOPICS["tf_static"]] == 1
+    assert counts[TOPICS["robot_mask"]] == 1 and counts[TOPICS["affected"]] == frames
     msgs = _messages(bag)
     colour = msgs[TOPICS["color"]]
     stamps = np.array([_stamp(m) for _, m in colour])
@@ -129,6 +133,9 @@ def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path)
     gt_poses = np.stack([_pose(m) for _, m in msgs[TOPICS["ground_truth"]]])
     centroids = scene.vertices[scene.triangles].mean(axis=1)
     plant = np.flatnonzero(scene.triangle_class > 0)
+    mask_msg = msgs[TOPICS["robot_mask"]][0][1]  # the wheel hides the scene there: background by contract
+    robot = mask_msg.data.reshape(mask_msg.height, mask_msg.width) > 0
+    assert 0 < robot.mean() < 0.2
     same = total = checked = agree = depth_ok = 0
     for (_, label_msg), (_, depth_msg) in zip(msgs[TOPICS["labels"]][::3], msgs[TOPICS["depth"]][::3], strict=True):
         labels = label_msg.data.reshape(label_msg.height, label_msg.width)
@@ -136,15 +143,16 @@ def test_ground_truth_in_the_bag_reproduces_its_labels_and_depth(tmp_path: Path)
         T_world_base, _ = interpolate_poses(gt_stamps, gt_poses, [_stamp(label_msg)])
         T_world_camera = T_world_base[0] @ T_base_camera
         again = render(scene, T_world_camera, K, info.width, info.height)
-        same += int((again.label == labels).sum())
-        total += labels.size
+        assert (labels[robot] == 0).all()
+        same += int((again.label == labels)[~robot].sum())
+        total += int((~robot).sum())
         # plant points: project, keep those whose pixel-centre ray hits the same plant (thin blades can
         # fall between pixel centres), and compare class and depth at that pixel
         uv, z = project(transform_points(invert(T_world_camera), centroids[plant]), K)
         u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
         inside = np.flatnonzero((z > 0) & (u >= 0) & (u < info.width) & (v >= 0) & (v < info.height))
         uu, vv = u[inside].astype(int), v[inside].astype(int)
-        hit_plant = again.instance[vv, uu] == scene.triangle_instance[plant][inside]
+        hit_plant = (again.instance[vv, uu] == scene.triangle_instance[plant][inside]) & ~robot[vv, uu]
         uu, vv, zz, tri = uu[hit_plant], vv[hit_plant], z[inside][hit_plant], plant[inside][hit_plant]
         checked += len(tri)
         agree += int((labels[vv, uu] == scene.triangle_class[tri]).sum())

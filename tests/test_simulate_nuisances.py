@@ -67,7 +67,9 @@ def _simulate(tmp_path: Path, variant: str | None, name: str, **extra: object) -
         ({"nuisances": {"blur": {"min_px": 20, "max_px": 5}}}, "must not exceed"),
         ({"nuisances": {"exposure": {"min_stops": 3, "max_stops": 1}}}, "must not exceed"),
         ({"nuisances": {"glare": {"min_coverage": 0.4, "max_coverage": 0.2}}}, "must not exceed"),
-        ({"nuisances": {"robot": {"corner": "top_left"}}}, "bottom_left"),
+        ({"nuisances": {"robot": {"side": "top"}}}, "'right' or 'left'"),
+        ({"nuisances": {"robot": {"reach": 0.6}}}, "less than or equal to 0.4"),
+        ({"nuisances": {"robot": {"reach": 0.0}}}, "greater than 0"),
         ({"colour": {"sun_direction": [0, 0, 0]}}, "not a direction"),
         ({"colour": {"sun_direction": [1, 0, -0.5]}}, "below the horizon"),
         ({"variant": "rain"}, "clean"),
@@ -159,7 +161,10 @@ def test_shadow_flags_the_darkened_pixels_and_the_robot_mask_is_published(tmp_pa
     robot = _images(_simulate(tmp_path, "robot", "robot"))
     (mask,) = robot[TOPICS["robot_mask"]]
     wheel = mask > 0
-    assert 0.02 < wheel.mean() < 0.3 and wheel[-1, -1] and not wheel[0, 0]  # bottom-right corner
+    # SB20's wheel: at the right edge, in the lower half, a few per cent of the frame
+    assert 0.01 < wheel.mean() < 0.15 and wheel[:, -1].any() and not wheel[:, 0].any()
+    rows = np.flatnonzero(wheel.any(axis=1))
+    assert rows.mean() > wheel.shape[0] / 2
     for flags in robot[TOPICS["affected"]]:
         assert np.array_equal(flags > 0, wheel)
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stages.simulate.config import ColourNoise, DepthNoise, SceneParams
+from stages.simulate.config import ColourNoise, DepthNoise, FieldParams, SceneParams
 from stages.simulate.motion import intrinsics
 from stages.simulate.render import RenderedFrame, look_at, render, reproject_depth, shade
 from stages.simulate.scene import CLASS_NAMES, Scene, build_scene
@@ -27,12 +27,12 @@ QUIET_COLOUR = ColourNoise(vignetting=0.0, read_noise=0.0, shot_noise=0.0, glare
 
 @pytest.fixture(scope="module")
 def field_scene() -> Scene:
-    return build_scene("field", SceneParams(), 2.0, np.random.default_rng(7))
+    return build_scene("field", SceneParams(), FieldParams(), 2.0, np.random.default_rng(7))
 
 
 @pytest.fixture(scope="module")
 def glasshouse_scene() -> Scene:
-    return build_scene("glasshouse", SceneParams(), 2.0, np.random.default_rng(7))
+    return build_scene("glasshouse", SceneParams(), FieldParams(), 2.0, np.random.default_rng(7))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -42,8 +42,8 @@ def glasshouse_scene() -> Scene:
 
 @pytest.mark.parametrize("preset", ["field", "glasshouse"])
 def test_scene_is_deterministic_given_the_seed(preset: str) -> None:
-    a, b = (build_scene(preset, SceneParams(), 1.5, np.random.default_rng(3)) for _ in range(2))
-    c = build_scene(preset, SceneParams(), 1.5, np.random.default_rng(4))
+    a, b = (build_scene(preset, SceneParams(), FieldParams(), 1.5, np.random.default_rng(3)) for _ in range(2))
+    c = build_scene(preset, SceneParams(), FieldParams(), 1.5, np.random.default_rng(4))
     for name in ("vertices", "triangles", "triangle_class", "triangle_albedo", "triangle_instance", "triangle_gloss"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
@@ -66,8 +66,8 @@ def test_scene_contains_every_class_with_valid_arrays(preset: str, request: pyte
 def test_field_layout_follows_the_world_frame(field_scene: Scene) -> None:
     crop = field_scene.vertices[field_scene.triangles[field_scene.triangle_class == 1, 0]]
     # rows along x at multiples of the row spacing, within the soil strip, on the ground
-    offsets = crop[:, 1] / SceneParams().row_spacing
-    assert np.abs(offsets - np.round(offsets)).max() * SceneParams().row_spacing < 0.25
+    offsets = crop[:, 1] / FieldParams().row_spacing
+    assert np.abs(offsets - np.round(offsets)).max() * FieldParams().row_spacing < 0.25
     assert crop[:, 0].min() > -1.2 and crop[:, 0].max() < 3.2  # plants cover x in [-1, length + 1]
     assert crop[:, 2].max() < 0.3
 
@@ -81,13 +81,13 @@ def test_scene_pickles_without_its_raycaster(glasshouse_scene: Scene) -> None:
 
 def test_long_scene_stays_within_the_triangle_budget() -> None:
     for preset in ("field", "glasshouse"):
-        scene = build_scene(preset, SceneParams(), 10.0, np.random.default_rng(0))
+        scene = build_scene(preset, SceneParams(), FieldParams(), 10.0, np.random.default_rng(0))
         assert scene.num_triangles < 1_500_000, preset
 
 
 def test_unknown_preset_is_rejected() -> None:
     with pytest.raises(ValueError, match="preset"):
-        build_scene("orchard", SceneParams(), 2.0, np.random.default_rng(0))
+        build_scene("orchard", SceneParams(), FieldParams(), 2.0, np.random.default_rng(0))
 
 
 # ----------------------------------------------------------------------------------------------

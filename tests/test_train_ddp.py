@@ -98,10 +98,12 @@ def test_two_cpu_processes_train_reload_and_validate_as_one_process(stores: dict
             matrix += confusion_matrix(logits.argmax(1), batch["label"], k)
     assert int(matrix.sum()) > 0
     best = meta["best"]["metrics"]
-    # the confusion matrices are integer sums, so the metrics agree exactly; the logged values are float32
+    # the confusion matrices are integer sums, so the metrics agree exactly; the logged values are float32, and a
+    # weighted sum taken in another order may round to the neighbouring float32 (one ulp: ~2e-9 at 0.025)
     f32 = lambda v: float(torch.tensor(float(v), dtype=torch.float32))  # noqa: E731 - a one-line cast
     assert best["val/miou"] == f32(mean_iou(matrix))
-    assert best["val/wiou"] == f32(weighted_iou(matrix, torch.tensor(loaded["class_weights"])))
+    wiou = f32(weighted_iou(matrix, torch.tensor(loaded["class_weights"])))
+    assert best["val/wiou"] == pytest.approx(wiou, rel=2.0**-23, abs=0)
     for name, iou in zip(loaded["classes"], iou_per_class(matrix).tolist(), strict=True):
         assert best[f"val/iou/{name}"] == pytest.approx(f32(iou), abs=0, nan_ok=True)
 

@@ -53,6 +53,7 @@ class RecordingSummary:
     imu_samples: int
     has_ground_truth: bool
     warnings: list[str] = field(default_factory=list)  # notes for the user: extraction went on regardless
+    robot_pixels: int = 0  # pixels of the robot mask (their labels are set to ignore), 0 without one
 
     def stored(self) -> dict[str, Any]:
         """The summary as a group stores it (``RawAttrs.summary``): all but the name and source, which it has."""
@@ -157,10 +158,6 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
         written = _write_frames(reader, index, plan, calib, writer, config, path, on_frames, robot)
         if robot is not None:
             writer.robot_mask(robot)
-            notes.append(
-                f"{path.name}: robot mask on {index.roles['robot_mask']}: {int(robot.sum())} robot pixels per frame, "
-                f"their labels set to ignore (255) in {written.labelled} labelled frames"
-            )
         if written.labelled and not job.class_names:
             notes.append(
                 f"{written.labelled} labelled frame(s) but no class names: the label ids have no meaning and train "
@@ -184,6 +181,7 @@ def extract_recording(job: ExtractJob, on_frames: Callable[[int], None] | None =
             imu_samples=0 if index.imu is None else len(index.imu.stamp_ns),
             has_ground_truth=gt_frames is not None,
             warnings=notes,
+            robot_pixels=0 if robot is None else int(robot.sum()),
         )
         writer.finish(_group_attrs(job, index, calib, written, summary, path))
     return summary

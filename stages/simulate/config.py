@@ -36,6 +36,13 @@ class ColourNoise(_Strict):
     vignetting: float = Field(0.25, ge=0, le=1, description="brightness loss at the image corners (cos^4-like)")
     read_noise: float = Field(1.5, ge=0, description="read noise std, in 8-bit digital numbers")
     shot_noise: float = Field(0.6, ge=0, description="shot noise std at full scale is sqrt(shot_noise*255) DN")
+    chroma_denoise_px: float = Field(
+        2.0,
+        ge=0,
+        le=20,
+        description="std of the ISP's chroma smoothing, px at 640 wide (scaled with width; 0 = none): colour noise "
+        "is smoothed, luma grain kept, as a camera's noise reduction does",
+    )
     exposure_time_ms: float = Field(8.0, ge=0, description="exposure time: motion blur = speed x exposure")
     glare_probability: float = Field(0.03, ge=0, le=1, description="chance per frame of a sun/lamp glare blob")
     jpeg: bool = Field(False, description="publish /camera/color/image_raw/compressed (jpeg) instead of raw rgb8")
@@ -44,7 +51,7 @@ class ColourNoise(_Strict):
         0.0,
         ge=0,
         le=1,
-        description="mechanism check (issue 12), off by default: chance that a LABELLED frame (every "
+        description="mechanism check, off by default: chance that a LABELLED frame (every "
         "label_every-th) gets large saturated glare patches over soil and plants alike, while its label image "
         "keeps the true class underneath. Only labelled frames are ever affected, so a temporal model can recover "
         "the class from the frames before. Contract: a patch pixel is exactly (255, 255, 255) in the published raw "
@@ -67,19 +74,52 @@ class ColourNoise(_Strict):
     )
 
     cast_shadows: float = Field(
-        0.0,
+        1.0,
         ge=0,
         le=1,
-        description="sun strength of hard cast shadows (issue 26): 0 = off (the diffuse daylight of earlier "
-        "versions: sky light 0.35, sun 0.65, no shadow rays), 1 = the sunny variant matched to real SB20 frames "
-        "(sky light 0.065: shadowed soil ~0.2x the lit soil's L*). Each pixel's sun ray is traced through the scene "
-        "(plants shade soil and each other) and the robot's body, so the shadow moves with the robot",
+        description="sun strength of hard cast shadows: 0 = off (diffuse daylight: sky light 0.35, sun 0.65, no "
+        "shadow rays), 1 = sunny, matched to real SB20 frames (sky light 0.065: shadowed soil ~0.2x the lit soil's "
+        "L*). Each pixel's sun ray is traced through the scene (plants shade soil and each other), the robot's body "
+        "and its wheel, so the shadow moves with the robot. Per preset when not given: field 1 (SB20 was recorded "
+        "in sun), glasshouse 0 (BUP20's diffuse light)",
     )
     sun_direction: tuple[float, float, float] | None = Field(
         None,
         description="direction towards the sun in the world frame (x along the rows, z up), any length; "
-        "null = drawn per recording (field: 35-65 deg elevation, any azimuth)",
+        "null = drawn per recording (field: sun_elevation_deg and sun_azimuth_deg)",
     )
+    sun_elevation_deg: tuple[float, float] = Field(
+        (45.0, 60.0),
+        description="field sun elevation range, drawn uniformly per recording (SB20: mid-May mornings near Bonn, "
+        "~45-58 deg)",
+    )
+    sun_azimuth_deg: tuple[float, float] = Field(
+        (265.0, 325.0),
+        description="field sun azimuth range relative to the driving direction (0 = ahead, 90 = the robot's left, "
+        "270 = its right), drawn uniformly per recording; mirrored when the wheel is on the left. The default puts "
+        "the sun on the wheel's side, a little behind: the wheel's and the body's shadows reach into the frame as "
+        "in SB20's sunny session (15-19 % of the soil there; this range gives ~11-36 %, mean ~22 %, by the shadow "
+        "geometry alone)",
+    )
+
+    @field_validator("sun_elevation_deg", "sun_azimuth_deg", mode="before")
+    @classmethod
+    def _range_list(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value  # YAML gives lists
+
+    @field_validator("sun_elevation_deg")
+    @classmethod
+    def _elevations(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not (5.0 <= value[0] <= value[1] <= 90.0):
+            raise ValueError(f"colour.sun_elevation_deg {list(value)} must be [low, high] with 5 <= low <= high <= 90")
+        return value
+
+    @field_validator("sun_azimuth_deg")
+    @classmethod
+    def _azimuths(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not (value[0] <= value[1] <= value[0] + 360.0):
+            raise ValueError(f"colour.sun_azimuth_deg {list(value)} must be [low, high] with low <= high <= low + 360")
+        return value
 
     @field_validator("sun_direction", mode="before")
     @classmethod
@@ -155,17 +195,28 @@ class ExposureJump(_Strict):
 
 
 class RobotParts(_Strict):
-    """A wheel of the robot in a bottom corner of the view, static in the image (the camera is rigidly mounted),
-    published as the robot mask (``/camera/robot_mask``); extract sets its label pixels to ignore, as the published
-    layout's ``robot_mask.png`` does."""
+    """The robot's wheel in view, as in SB20 frames: the inner sidewall of a tyre standing on the soil beside the
+    nadir camera, at the image's right (or left) edge in its lower half, static in the image (the camera is rigidly
+    mounted) and casting its shadow in sun. Published as the robot mask (``/camera/robot_mask``); extract sets its
+    label pixels to ignore, as the published layout's ``robot_mask.png`` does."""
 
-    enabled: bool = Field(False, description="put a wheel in view")
-    corner: Literal["bottom_left", "bottom_right"] = Field("bottom_right", description="where the wheel shows")
-    size: float = Field(0.22, gt=0, le=0.5, description="visible wheel radius as a fraction of the image width")
+    enabled: bool = Field(
+        True, description="put a wheel in view; per preset when not given: field on (SB20), glasshouse off (BUP20)"
+    )
+    side: Literal["right", "left"] = Field("right", description="the image edge the wheel shows at (SB20: right)")
+    reach: float = Field(
+        0.08,
+        gt=0,
+        le=0.4,
+        description="how far the tyre reaches into the image where it touches the soil, as a fraction of the image "
+        "width (the wall's contact point); more would hide the crop row under the camera",
+    )
+    radius_m: float = Field(0.3, gt=0.05, le=0.8, description="tyre radius, m (a field robot's ~0.6 m wheel)")
+    width_m: float = Field(0.15, gt=0.01, le=0.6, description="tyre width, m: the shadow's thickness")
 
 
 class Nuisances(_Strict):
-    """Field nuisances beyond the camera's own noise (issue 26), each with a per-pixel "affected" mask published on
+    """Field nuisances beyond the camera's own noise, each with a per-pixel "affected" mask published on
     ``/ground_truth/affected`` (bit flags, :data:`data_schema.raw.AFFECTED_BITS`) on every frame whenever one is on,
     so scoring needs no colour tricks. Cast shadows are ``colour.cast_shadows``. Each nuisance draws from its own
     random stream: switching one on changes nothing else in the recording (a clean and a corrupted data set of the
@@ -349,15 +400,47 @@ class ImuNoise(_Strict):
 
 
 class SceneParams(_Strict):
-    """What grows in front of the camera."""
+    """What grows in front of the glasshouse camera (the field's growth stage is :class:`FieldParams`)."""
 
-    weed_density: float = Field(12.0, ge=0, description="weeds per square metre (field)")
-    row_spacing: float = Field(0.5, gt=0, description="distance between crop rows, m (field)")
-    plant_spacing: float = Field(0.2, gt=0, description="distance between crop plants in a row, m (field)")
-    growth_stage: float = Field(0.6, ge=0, le=1, description="0 = seedlings, 1 = canopy closing (field)")
     fruit_per_plant: float = Field(3.0, ge=0, description="mean fruit per pepper plant (glasshouse)")
     clutter: float = Field(1.0, ge=0, description="relative amount of fruit-like clutter: tape, clips (glasshouse)")
 
+
+class FieldParams(_Strict):
+    """The field's growth stage: how much of the ground is plant, and how big the plants are.
+
+    SB20 was recorded early in the season: small beet rosettes in rows and smaller weeds on bare soil, 3-8 % of a
+    frame plant (reference-notes.md). The simulator derives the crop spacing in the row and the weed density from
+    the cover, the sizes and the measured top-view fill of its plants (``field.py``), so that the cover is the
+    parameter a user reasons about; ``croptrail simulate`` reports the class balance it rendered.
+    """
+
+    cover: float = Field(
+        0.04,
+        gt=0,
+        lt=1,
+        description="share of the ground covered by plants seen from above, crop and weeds, as the labels count it "
+        "(0.04: ~6 % of a frame by excess green, which also counts leaf-edge pixels; SB20 frames 2.6-7.7 % by that "
+        "measure)",
+    )
+    weed_share: float = Field(0.3, ge=0, lt=1, description="share of the plant cover that is weeds")
+    crop_radius_m: float = Field(
+        0.045, gt=0, description="reach of a beet rosette's outer leaves, m (SB20: rosettes 5-12 cm across)"
+    )
+    weed_radius_m: float = Field(
+        0.025, gt=0, description="reach of a weed's leaves or blades, m (smaller than the crop)"
+    )
+    row_spacing: float = Field(0.5, gt=0, description="distance between crop rows, m (sugar beet: 45-50 cm)")
+    reddish_weeds: float = Field(
+        0.25, ge=0, le=1, description="share of broadleaf weeds with reddish leaves (amaranth-like; SB20 shows some)"
+    )
+
+
+#: Sun and wheel per preset, applied where the params leave them out (SimulateConfig._preset_defaults).
+PRESET_NUISANCES: dict[str, dict[str, float | bool]] = {
+    "field": {"cast_shadows": 1.0, "robot": True},  # SB20: sunny sessions, a wheel at the right edge
+    "glasshouse": {"cast_shadows": 0.0, "robot": False},  # BUP20: diffuse glasshouse light, no robot in view
+}
 
 PRESET_DEFAULTS: dict[str, dict[str, float]] = {
     # SB20-like: field robot on soil at 0.4 m/s; wheels slip on loose soil.
@@ -397,6 +480,7 @@ class SimulateConfig(_Strict):
     odometry: OdometryNoise = OdometryNoise()
     imu: ImuNoise = ImuNoise()
     scene: SceneParams = SceneParams()
+    field: FieldParams = FieldParams()
     nuisances: Nuisances = Nuisances()
     variant: Variant | None = option(
         None,
@@ -406,6 +490,25 @@ class SimulateConfig(_Strict):
         metavar="NUISANCE",
         show_default="every nuisance as configured",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset_defaults(cls, data: Any) -> Any:
+        """Fill the keys that default per preset (SB20 in sun with its wheel in view, BUP20 in diffuse glasshouse
+        light without one) where the params leave them out."""
+        if not isinstance(data, dict) or data.get("preset", "field") not in PRESET_NUISANCES:
+            return data
+        defaults = PRESET_NUISANCES[data.get("preset", "field")]
+        data = dict(data)
+        colour = data.get("colour", {})
+        if isinstance(colour, dict) and colour.get("cast_shadows") is None:
+            data["colour"] = {**colour, "cast_shadows": defaults["cast_shadows"]}
+        nuisances = data.get("nuisances", {})
+        if isinstance(nuisances, dict):
+            robot = nuisances.get("robot", {})
+            if isinstance(robot, dict) and robot.get("enabled") is None:
+                data["nuisances"] = {**nuisances, "robot": {**robot, "enabled": defaults["robot"]}}
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> SimulateConfig:
@@ -421,7 +524,25 @@ class SimulateConfig(_Strict):
                 )
         if self.depth.min_range >= self.depth.max_range:
             raise ValueError("depth.min_range must be below depth.max_range")
+        if self.preset == "field":
+            self._check_plants_fit()
         return self
+
+    def ground_footprint_m(self) -> tuple[float, float]:
+        """Width and height of the ground a nadir camera sees, m (flat ground at the camera height)."""
+        half_width = self.preset_value("camera_height") * np.tan(np.radians(self.horizontal_fov_deg) / 2)
+        return 2 * half_width, 2 * half_width * self.height / self.width
+
+    def _check_plants_fit(self) -> None:
+        _, short_side = self.ground_footprint_m()
+        for key in ("crop_radius_m", "weed_radius_m"):
+            radius = getattr(self.field, key)
+            if 2 * radius >= short_side:
+                raise ValueError(
+                    f"field.{key} {radius} m: a plant {2 * radius:.2f} m across cannot fit the image, whose short side "
+                    f"sees {short_side:.2f} m of ground (camera height {self.preset_value('camera_height')} m, "
+                    f"{self.horizontal_fov_deg} deg HFOV); give a radius below {short_side / 2:.2f} m"
+                )
 
     def effective(self) -> SimulateConfig:
         """This config with ``variant`` applied: the nuisances it switches off set to off (the labelled-glare

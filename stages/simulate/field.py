@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from stages.simulate.config import SceneParams
+from stages.simulate.config import FieldParams
 from stages.simulate.primitives import (
     Z_UP,
     Part,
@@ -39,6 +39,19 @@ _BEET = [[0.06, 0.18, 0.035], [0.075, 0.21, 0.04], [0.055, 0.16, 0.035], [0.09, 
 _GRASS = [[0.12, 0.25, 0.05], [0.16, 0.28, 0.07], [0.085, 0.21, 0.04], [0.14, 0.23, 0.08]]
 _BROADLEAF = [[0.08, 0.22, 0.05], [0.11, 0.22, 0.09], [0.07, 0.19, 0.035], [0.13, 0.26, 0.05], [0.09, 0.24, 0.045]]
 _CLOVER = [[0.055, 0.17, 0.045], [0.07, 0.2, 0.05], [0.09, 0.22, 0.06]]
+_REDDISH = [[0.16, 0.09, 0.07], [0.2, 0.12, 0.08], [0.14, 0.1, 0.06]]  # amaranth-like red leaves
+#: Grey SB20 soil (reference-notes: lit soil mean RGB ~(121, 118, 118), R - B ~6): near-neutral, faintly warm.
+_SOIL_ALBEDO = np.array([0.188, 0.182, 0.176])
+
+#: Top-view share of a plant's reach disc (pi r^2) that its leaves cover (the rosettes' leaves rise at 30-75 deg and
+#: leave gaps; weeds are sparser): what turns FieldParams.cover into a crop spacing and a weed density. Checked on
+#: the rendered labels: 2 default recordings (cover 0.04, weed share 0.3) label 2.9 % crop and 1.35 % weed of the
+#: pixels outside the robot mask (targets 2.8 and 1.2).
+_CROP_FILL = 0.55
+_WEED_FILL = 0.35
+#: Nominal reach of a weed of size 1, m (grass blades, broadleaf leaves and clover stalks reach ~4-5 cm).
+_WEED_REACH = 0.045
+_EMERGED = 0.94  # share of sown beet positions with a plant
 
 
 @dataclass
@@ -54,7 +67,19 @@ class _Heightfield:
         return z.reshape(np.shape(x))
 
 
-def field_parts(params: SceneParams, length_m: float, rng: np.random.Generator) -> list[Part]:
+def crop_spacing_m(params: FieldParams) -> float:
+    """The in-row distance between beets that gives the crop its share of the cover (pi r^2 fill per plant)."""
+    crop_cover = params.cover * (1.0 - params.weed_share)
+    per_plant = _CROP_FILL * np.pi * params.crop_radius_m**2 * _EMERGED
+    return float(per_plant / (params.row_spacing * crop_cover))
+
+
+def weed_density_per_m2(params: FieldParams) -> float:
+    """Weeds per square metre that give the weeds their share of the cover."""
+    return float(params.cover * params.weed_share / (_WEED_FILL * np.pi * params.weed_radius_m**2))
+
+
+def field_parts(params: FieldParams, length_m: float, rng: np.random.Generator) -> list[Part]:
     soil, hf = _soil(params, length_m, rng)
     parts = [soil, _stones(length_m, hf, rng), _residue(length_m, hf, rng)]
     crops, next_id = _sugar_beets(params, length_m, hf, rng)
@@ -63,7 +88,7 @@ def field_parts(params: SceneParams, length_m: float, rng: np.random.Generator) 
     return parts
 
 
-def _soil(params: SceneParams, length_m: float, rng: np.random.Generator) -> tuple[Part, _Heightfield]:
+def _soil(params: FieldParams, length_m: float, rng: np.random.Generator) -> tuple[Part, _Heightfield]:
     """Soil as a height field: broad undulation, crumbs, clods and faint drill ridges along the rows.
 
     Albedo carries moisture patches (darker, below the depth sensor's dark threshold in places), a
@@ -99,10 +124,10 @@ def _soil(params: SceneParams, length_m: float, rng: np.random.Generator) -> tup
     wet = 1.0 / (1.0 + np.exp(-4.0 * (smooth_noise(shape, 0.25 / cell, rng) - 1.1)))
     tri_b = bright.ravel()[faces].mean(1)
     tri_wet = wet.ravel()[faces].mean(1)
-    # one soil colour per recording: brightness varies more than hue (soils are brown, not pink)
-    base = np.array([0.21, 0.165, 0.11]) * np.exp(0.1 * rng.standard_normal() + 0.02 * rng.standard_normal(3))
+    # one soil colour per recording: brightness varies more than hue (SB20's soil is grey, faintly warm)
+    base = _SOIL_ALBEDO * np.exp(0.03 * rng.standard_normal() + 0.015 * rng.standard_normal(3))
     colour = base * np.exp(tri_b + 0.1 * rng.standard_normal(len(faces)))[:, None]
-    colour = colour * (1.0 - 0.55 * tri_wet[:, None] * np.array([1.0, 1.05, 1.1]))
+    colour = colour * (1.0 - 0.2 * tri_wet[:, None])  # damp patches, faint: SB20's sunny soil is dry
     speck = rng.random(len(faces)) < 0.006
     colour[speck] = rng.uniform(0.18, 0.32, (speck.sum(), 1)) * np.array([1.0, 0.95, 0.85])
     verts = np.stack([X, Y, height], -1)
@@ -165,21 +190,22 @@ def _residue(length_m: float, hf: _Heightfield, rng: np.random.Generator) -> Par
 
 
 def _sugar_beets(
-    params: SceneParams, length_m: float, hf: _Heightfield, rng: np.random.Generator
+    params: FieldParams, length_m: float, hf: _Heightfield, rng: np.random.Generator
 ) -> tuple[list[Part], int]:
-    """Sugar-beet rosettes in rows along x: 6-12 leaves each, older leaves longer, flatter, droopier."""
+    """Sugar-beet rosettes in rows along x: 6-12 leaves each, older leaves longer, flatter, droopier; spaced in the
+    row so that the crop covers its share of ``params.cover``."""
     k_max = int(np.floor((_SOIL_Y - 0.1) / params.row_spacing))
     rows = params.row_spacing * np.arange(-k_max, k_max + 1)
-    xs = np.arange(-1.0 + 0.1, length_m + 1.0 - 0.1, params.plant_spacing)
-    px = (xs[None] + 0.1 * params.plant_spacing * rng.standard_normal((len(rows), len(xs)))).ravel()
+    spacing = crop_spacing_m(params)
+    xs = np.arange(-1.0 + 0.1, length_m + 1.0 - 0.1, spacing)
+    px = (xs[None] + 0.1 * spacing * rng.standard_normal((len(rows), len(xs)))).ravel()
     py = (rows[:, None] + 0.008 * rng.standard_normal((len(rows), len(xs)))).ravel()
-    keep = rng.random(len(px)) > 0.06  # a few seeds did not emerge
+    keep = rng.random(len(px)) < _EMERGED  # a few seeds did not emerge
     px, py = px[keep], py[keep]
     n_plants = len(px)
     if n_plants == 0:
         return [], 0
-    growth = np.clip(params.growth_stage + 0.08 * rng.standard_normal(n_plants), 0.0, 1.0)
-    size = (0.03 + 0.12 * growth) * np.exp(0.12 * rng.standard_normal(n_plants))
+    size = params.crop_radius_m * np.exp(0.12 * rng.standard_normal(n_plants))
     n_leaves = rng.integers(6, 13, n_plants)
     plant, rank = per_plant(n_leaves)
     young = rank / np.repeat(n_leaves - 1, n_leaves)  # 0 = oldest (outer) .. 1 = youngest (inner)
@@ -224,27 +250,32 @@ def _keep_above_soil(sh: Sheets, hf: _Heightfield, clearance: float = 0.002) -> 
 
 
 def _weeds(
-    params: SceneParams, length_m: float, hf: _Heightfield, rng: np.random.Generator, first_id: int
+    params: FieldParams, length_m: float, hf: _Heightfield, rng: np.random.Generator, first_id: int
 ) -> list[Part]:
-    """Weeds of three growth forms at ``weed_density`` per m^2, uniformly placed (also inside rows).
+    """Weeds of three growth forms, as many per m^2 as their share of the cover needs, uniformly placed (also inside
+    rows), smaller than the crop.
 
-    Sizes and greens overlap the crop's on purpose: in SB20 weeds are told apart by shape and
-    position, not by colour.
+    Greens overlap the crop's on purpose: in SB20 weeds are told apart by shape and position, not by colour (and a
+    few broadleaf weeds are reddish).
     """
     area = (length_m + 2.0) * 2 * _SOIL_Y
-    count = rng.poisson(params.weed_density * area)
+    count = rng.poisson(weed_density_per_m2(params) * area)
     if count == 0:
         return []
     xy = _uniform_xy(count, length_m, rng, margin=0.02)
     ground = np.column_stack([xy, hf(xy[:, 0], xy[:, 1]) + 0.003])
     species = rng.choice(3, count, p=[0.35, 0.4, 0.25])
     ids = first_id + np.arange(count)
-    size = np.exp(0.35 * rng.standard_normal(count)) * (0.6 + 0.6 * params.growth_stage)
+    size = np.exp(0.35 * rng.standard_normal(count)) * (params.weed_radius_m / _WEED_REACH)
+    reddish = rng.random(count) < params.reddish_weeds
+    grass, broadleaf, clover = (species == kind for kind in range(3))
     parts: list[Part] = []
-    for kind, fn in enumerate((_grass, _broadleaf, _clover)):
-        sel = species == kind
-        if sel.any():
-            parts += fn(ground[sel], size[sel], ids[sel], hf, rng)
+    if grass.any():
+        parts += _grass(ground[grass], size[grass], ids[grass], hf, rng)
+    if broadleaf.any():
+        parts += _broadleaf(ground[broadleaf], size[broadleaf], ids[broadleaf], hf, rng, reddish[broadleaf])
+    if clover.any():
+        parts += _clover(ground[clover], size[clover], ids[clover], hf, rng)
     return parts
 
 
@@ -276,7 +307,12 @@ def _grass(
 
 
 def _broadleaf(
-    ground: np.ndarray, size: np.ndarray, ids: np.ndarray, hf: _Heightfield, rng: np.random.Generator
+    ground: np.ndarray,
+    size: np.ndarray,
+    ids: np.ndarray,
+    hf: _Heightfield,
+    rng: np.random.Generator,
+    reddish: np.ndarray,
 ) -> list[Part]:
     """Broadleaf rosette weeds (chenopodium/amaranth-like): few ovate to diamond leaves, low."""
     counts = rng.integers(4, 11, len(ground))
@@ -301,7 +337,9 @@ def _broadleaf(
         n_across=5,
     )
     _keep_above_soil(sh, hf)
-    colour = jitter(pick(_BROADLEAF, len(ground), rng, 0.12)[plant], rng, 0.05)
+    plant_colour = pick(_BROADLEAF, len(ground), rng, 0.12)
+    plant_colour[reddish] = pick(_REDDISH, int(reddish.sum()), rng, 0.12)
+    colour = jitter(plant_colour[plant], rng, 0.05)
     alb = leaf_texture(colour, sh, rng, midrib=1.1)
     return [sheet_part(sh, 2, alb, ids[plant], 0.1)]
 

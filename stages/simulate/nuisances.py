@@ -15,8 +15,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from data_schema.geometry import make_pose
 from data_schema.raw import AFFECTED_BITS
-from stages.simulate.config import Nuisances
+from stages.simulate.config import Nuisances, RobotParts
 from stages.simulate.sensors import _line_kernel, saturated_glare
 
 #: Blurred label share below which a pixel counts as smeared across a class boundary.
@@ -85,32 +86,75 @@ def glare(
     return out, np.asarray(mask, bool)
 
 
+#: Image row (fraction of the height, 0 = top = the robot's front) where the wheel touches the soil: SB20 shows it in
+#: the lower half of the frame.
+WHEEL_ROW = 0.72
+_TYRE, _HUB, _DUST = np.array([0.045, 0.042, 0.04]), np.array([0.30, 0.30, 0.32]), np.array([0.20, 0.19, 0.18])
+
+
 @dataclass(frozen=True)
 class Wheel:
-    """The robot's wheel in view: a static disc in a bottom corner, tyre and hub, close to the camera."""
+    """The robot's wheel as the camera sees it (static in the image) and as the sun sees it (a cylinder in
+    base_link that casts a shadow on the soil and moves with the robot)."""
 
     mask: NDArray[np.bool_]
     radiance: NDArray[np.float32]  # [H, W, 3] linear radiance where mask
     depth_m: NDArray[np.float32]  # [H, W] range where mask
+    T_base_wheel: NDArray[np.float64]  # centre of the tyre, its axle along the local y axis
+    radius_m: float
+    half_width_m: float
 
 
-def wheel(width: int, height: int, corner: str, size: float) -> Wheel:
-    """A tyre (dark rubber with tread, dusty) around a grey hub, its centre below the image corner so a quarter to
-    a third of it shows, at 0.35-0.45 m (inside the depth sensor's range, as a real wheel is)."""
-    radius = size * width
-    cx = width - 0.25 * radius if corner == "bottom_right" else 0.25 * radius
-    cy = height - 0.1 * radius
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    r = np.hypot(xx - cx, yy - cy)
-    mask = r <= radius
-    theta = np.arctan2(yy - cy, xx - cx)
-    tread = 0.8 + 0.2 * (np.cos(theta * 48.0) > 0)
-    tyre = np.stack([0.05 * tread, 0.045 * tread, 0.04 * tread], -1)
-    dust = np.clip((r / max(radius, 1.0) - 0.75) * 2.0, 0.0, 0.5)[..., None] * np.array([0.20, 0.15, 0.10])
-    hub = (r < 0.55 * radius)[..., None] * np.array([0.30, 0.30, 0.32])
-    radiance = np.where((r < 0.55 * radius)[..., None], hub, tyre + dust).astype(np.float32)
-    depth = (0.35 + 0.1 * np.clip(r / max(radius, 1.0), 0.0, 1.0)).astype(np.float32)
-    return Wheel(mask, np.where(mask[..., None], radiance, 0).astype(np.float32), np.where(mask, depth, 0))
+def wheel(
+    K: NDArray[np.float64],
+    T_base_camera: NDArray[np.float64],
+    width: int,
+    height: int,
+    robot: RobotParts,
+    towards_sun_base: NDArray[np.float64],
+    light: tuple[float, float],
+) -> Wheel:
+    """A tyre standing on the soil (z = 0 in base_link) beside the nadir camera, placed so that its inner sidewall
+    touches the soil at ``robot.reach`` of the image width from the chosen edge, at :data:`WHEEL_ROW`. The camera
+    sees the sidewall (a disc in a vertical plane along the driving direction) obliquely: a dark lens at the image
+    edge, widening away from the contact point, as the wheel in SB20 frames. ``light`` is the (ambient, direct)
+    strength the scene is shaded with, so the rubber is lit as the soil beside it."""
+    R_bc, c = T_base_camera[:3, :3], T_base_camera[:3, 3]
+    K_inv = np.linalg.inv(K)
+    u = (1.0 - robot.reach) * (width - 1) if robot.side == "right" else robot.reach * (width - 1)
+    ray = R_bc @ (K_inv @ np.array([u, WHEEL_ROW * (height - 1), 1.0]))
+    if ray[2] >= 0:
+        raise ValueError("the robot's wheel needs a camera that looks down at the soil (the field preset's mount)")
+    contact = c + (-c[2] / ray[2]) * ray
+    inward = float(np.sign(c[1] - contact[1]) or 1.0)  # +y for a wheel on the robot's right
+    radius, half = robot.radius_m, robot.width_m / 2
+    centre = np.array([contact[0], contact[1] - inward * half, radius])
+
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
+    rays_cam = (K_inv @ pixels).T  # z = 1: a ray parameter is the pixel's depth
+    rays = rays_cam @ R_bc.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(np.abs(rays[:, 1]) > 1e-12, (contact[1] - c[1]) / rays[:, 1], -1.0)
+    wall = c + depth[:, None] * rays  # where each ray meets the sidewall's plane
+    r = np.hypot(wall[:, 0] - centre[0], wall[:, 2] - radius) / radius
+    mask = (depth > 0) & (r <= 1.0) & (wall[:, 2] >= 0)
+
+    ribs = 0.85 + 0.15 * (np.cos(np.arctan2(wall[:, 2] - radius, wall[:, 0] - centre[0]) * 60.0) > 0)
+    tyre = _TYRE * ribs[:, None] + np.clip((r - 0.8) * 2.5, 0.0, 0.5)[:, None] * _DUST
+    albedo = np.where((r < 0.55)[:, None], _HUB, tyre)
+    sun = np.asarray(towards_sun_base, np.float64) / np.linalg.norm(towards_sun_base)
+    ambient, direct = light
+    radiance = albedo * (ambient + direct * max(0.0, inward * sun[1]))
+    shape = (height, width)
+    return Wheel(
+        mask=mask.reshape(shape),
+        radiance=np.where(mask[:, None], radiance, 0.0).reshape(*shape, 3).astype(np.float32),
+        depth_m=np.where(mask, depth, 0.0).reshape(shape).astype(np.float32),
+        T_base_wheel=make_pose(np.eye(3), centre),
+        radius_m=radius,
+        half_width_m=half,
+    )
 
 
 def affected_mask(

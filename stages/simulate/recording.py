@@ -32,8 +32,8 @@ from stages.simulate.motion import (
     simulate_imu,
     simulate_wheel_odometry,
 )
-from stages.simulate.render import Occluder, cast_shadow, render, reproject_depth, shade
-from stages.simulate.scene import Scene, build_scene
+from stages.simulate.render import CylinderOccluder, Occluder, cast_shadow, render, reproject_depth, shade
+from stages.simulate.scene import CLASS_NAMES, Scene, build_scene
 from stages.simulate.sensors import (
     ColourState,
     advance_colour_state,
@@ -95,6 +95,8 @@ class RecordingResult:
     nuisance_frames: dict[str, int] | None = None
     #: what the bag does not say: the true K and T_base_camera and the time offsets (JSON-ready lists)
     truth: dict[str, Any] | None = None
+    #: share of the labelled frames' pixels per class name, and under the robot mask ("robot")
+    class_shares: dict[str, float] | None = None
 
 
 def recording_name(config: SimulateConfig, index: int) -> str:
@@ -113,7 +115,9 @@ def _random_streams(config: SimulateConfig, index: int) -> list[np.random.Genera
 def recording_scene(config: SimulateConfig, index: int) -> Scene:
     """The scene of one recording, exactly as the simulator builds it (tests re-project into it)."""
     scene_rng = _random_streams(config, index)[1]
-    return build_scene(config.preset, config.scene, config.preset_value("speed") * config.duration + 0.5, scene_rng)
+    return build_scene(
+        config.preset, config.scene, config.field, config.preset_value("speed") * config.duration + 0.5, scene_rng
+    )
 
 
 def recording_ground_truth(config: SimulateConfig, index: int) -> GroundTruth:
@@ -137,7 +141,7 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
     imu = simulate_imu(gt, config, config.duration, motion_rng)
     stamps = camera_stamps(config, config.duration, timing_rng)
-    scene = build_scene(config.preset, config.scene, speed * config.duration + 0.5, scene_rng)
+    scene = build_scene(config.preset, config.scene, config.field, speed * config.duration + 0.5, scene_rng)
     K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
     tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
     calibration = perturbed_calibration(K, tf, config.calibration, config.width, calibration_rng)
@@ -156,8 +160,17 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
     preview: list[dict[str, NDArray[Any]]] = []
     labelled = glare_frames = 0
     plan = nuisances.schedule(config.nuisances, len(stamps), config.width, schedule_rng)
+    light = _light_direction(config, scene_rng)  # drawn even when given: the later draws stay the same
+    if config.colour.sun_direction is not None:
+        light = np.asarray(config.colour.sun_direction, np.float64) / np.linalg.norm(config.colour.sun_direction)
     robot = config.nuisances.robot
-    in_view = nuisances.wheel(config.width, config.height, robot.corner, robot.size) if robot.enabled else None
+    in_view = None
+    if robot.enabled:
+        sun_base = gt.pose(np.array([0.0]))[0][:3, :3].T @ light
+        in_view = nuisances.wheel(
+            K, tf["T_base_camera"], config.width, config.height, robot, sun_base, _light_levels(config)
+        )
+    label_counts = np.zeros(len(CLASS_NAMES[config.preset]) + 1, np.int64)  # the classes, then the robot
     touched = dict.fromkeys(("shadow", "robot", "blur", "exposure", "glare"), 0)
     with BagWriter(path, config.format, messages) as bag:
         _add_topics(bag, config)
@@ -170,10 +183,9 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
                 messages.image(t0, FRAMES["optical"], mask_image, "mono8", TOPICS["robot_mask"]),
             )
         small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
-        light = _light_direction(config.preset, scene_rng)  # drawn even when given: the later draws stay the same
-        if config.colour.sun_direction is not None:
-            light = np.asarray(config.colour.sun_direction, np.float64) / np.linalg.norm(config.colour.sun_direction)
         colour_state = ColourState.initial(config.colour, sensor_rng)
+        if config.preset == "field":  # auto-exposure has settled on the day's light
+            colour_state = replace(colour_state, exposure=colour_state.exposure + _sun_exposure(config, light))
         previous_t = 0.0
         for k, t in enumerate(stamps):  # t: the colour frame's true capture time on the robot's clock
             stamp_ns = t0 + int(round(t * 1e9)) + camera_offset_ns
@@ -186,7 +198,9 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
             previous_t = t
             blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
-            radiance, shadow = _sunlit(scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job)
+            radiance, shadow = _sunlit(
+                scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job, in_view
+            )
             label = frame.label
             if in_view is not None:  # the wheel hides the scene; an annotator would call it background
                 radiance = np.where(in_view.mask[..., None], in_view.radiance, radiance)
@@ -212,14 +226,14 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
                 glare_mask,
                 label.shape,
             )
-            for name, hit in (
+            for nuisance, hit in (
                 ("shadow", shadow is not None and bool(shadow.any())),
                 ("robot", in_view is not None),
                 ("blur", now.blurred),
                 ("exposure", now.exposure_log != 0.0),
                 ("glare", now.glare),
             ):
-                touched[name] += int(hit)
+                touched[nuisance] += int(hit)
             depth_view, albedo_view = frame.depth, frame.albedo
             if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
                 T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
@@ -250,6 +264,11 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
                     messages.image(stamp_ns, FRAMES["optical"], affected, "mono8", TOPICS["affected"]),
                 )
             labelled += int(is_labelled)
+            if is_labelled:
+                label_counts[: len(label_counts) - 1] += np.bincount(
+                    label[~in_view.mask] if in_view is not None else label.ravel(), minlength=len(label_counts) - 1
+                )[: len(label_counts) - 1]
+                label_counts[-1] += 0 if in_view is None else int(in_view.mask.sum())
             if k in preview_at:
                 preview.append(
                     {
@@ -285,6 +304,13 @@ def simulate_recording(job: RecordingJob) -> RecordingResult:
             "colour_depth_offset_s": depth_offset_s,
             "camera_odom_offset_s": camera_offset_ns * 1e-9,
         },
+        class_shares=dict(
+            zip(
+                [*CLASS_NAMES[config.preset], "robot"],
+                (label_counts / max(1, label_counts.sum())).tolist(),
+                strict=True,
+            )
+        ),
     )
 
 
@@ -419,6 +445,12 @@ AMBIENT = (0.35, 0.065)
 DIRECT = (0.65, 1.08)
 
 
+def _light_levels(config: SimulateConfig) -> tuple[float, float]:
+    """(ambient, direct) light at the configured sun strength."""
+    strength = config.colour.cast_shadows
+    return AMBIENT[0] + strength * (AMBIENT[1] - AMBIENT[0]), DIRECT[0] + strength * (DIRECT[1] - DIRECT[0])
+
+
 def _sunlit(
     scene: Scene,
     frame: Any,
@@ -429,26 +461,43 @@ def _sunlit(
     config: SimulateConfig,
     rng: np.random.Generator,
     job: RecordingJob,
+    wheel: nuisances.Wheel | None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_] | None]:
     """Shaded radiance and the cast-shadow mask (None without cast shadows); with colour.cast_shadows > 0, hard
-    shadows of the plants and the robot body (which moves with the robot, so its shadow lies still in the image over
-    new ground each frame) under a stronger sun."""
-    strength = config.colour.cast_shadows
-    if strength <= 0:
+    shadows of the plants, the robot body and its wheel (which move with the robot, so their shadows lie still in
+    the image over new ground each frame) under a stronger sun."""
+    if config.colour.cast_shadows <= 0:
         return np.asarray(shade(frame, light, rng=rng), np.float32), None
     centre, half = ROBOT_BODY[config.preset]
-    body = Occluder(compose(T_world_base, make_pose(np.eye(3), centre)), half)
-    shadow = cast_shadow(scene, frame, K, T_world_camera, light, (body,), nthreads=job.render_threads)
-    ambient = AMBIENT[0] + strength * (AMBIENT[1] - AMBIENT[0])
-    direct = DIRECT[0] + strength * (DIRECT[1] - DIRECT[0])
+    occluders: list[Occluder | CylinderOccluder] = [Occluder(compose(T_world_base, make_pose(np.eye(3), centre)), half)]
+    if wheel is not None:
+        occluders.append(
+            CylinderOccluder(compose(T_world_base, wheel.T_base_wheel), wheel.radius_m, wheel.half_width_m)
+        )
+    shadow = cast_shadow(scene, frame, K, T_world_camera, light, tuple(occluders), nthreads=job.render_threads)
+    ambient, direct = _light_levels(config)
     radiance = np.asarray(shade(frame, light, ambient, rng, diffuse=direct, shadow=shadow), np.float32)
     return radiance, np.asarray(shadow, bool)
 
 
-def _light_direction(preset: str, rng: np.random.Generator) -> NDArray[np.float64]:
-    """Unit vector towards the light: the sun at 35-65 deg elevation in the field, roof lamps in the glasshouse."""
-    if preset == "field":
-        elevation, azimuth = np.radians(rng.uniform(35, 65)), rng.uniform(0, 2 * np.pi)
+def _sun_exposure(config: SimulateConfig, light: NDArray[np.float64]) -> float:
+    """Log exposure offset that auto-exposure settles on for the sun's elevation: flat lit ground as bright as under
+    the middle of colour.sun_elevation_deg, so a lower sun makes a longer exposure rather than darker soil (the
+    camera's AE loop in a real session; its slow wander stays ColourState's random walk)."""
+    ambient, direct = _light_levels(config)
+    middle = np.radians(np.mean(config.colour.sun_elevation_deg))
+    return float(np.log((ambient + direct * np.sin(middle)) / (ambient + direct * max(float(light[2]), 0.05))))
+
+
+def _light_direction(config: SimulateConfig, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Unit vector towards the light: in the field the sun within colour.sun_elevation_deg / sun_azimuth_deg (the
+    azimuth mirrored when the wheel is on the left, so that the sun stays on its side), roof lamps in the
+    glasshouse."""
+    if config.preset == "field":
+        elevation = np.radians(rng.uniform(*config.colour.sun_elevation_deg))
+        azimuth = np.radians(rng.uniform(*config.colour.sun_azimuth_deg))
+        if config.nuisances.robot.side == "left":
+            azimuth = -azimuth
     else:
         elevation, azimuth = np.radians(rng.uniform(60, 80)), rng.uniform(0, 2 * np.pi)
     return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])

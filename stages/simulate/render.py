@@ -228,6 +228,42 @@ class Occluder:
     T_world_box: np.ndarray
     half_extents: tuple[float, float, float]
 
+    def blocks(self, points: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Which rays ``points + s direction`` (s > 0) cross the box."""
+        return _ray_hits_box(points, direction, self)
+
+
+@dataclass(frozen=True)
+class CylinderOccluder:
+    """A cylinder that casts shadows but is not ray-cast for the camera (the robot's wheel: the camera sees it
+    through :func:`stages.simulate.nuisances.wheel`): its axis is the local y axis of ``T_world_cylinder``."""
+
+    T_world_cylinder: np.ndarray
+    radius: float
+    half_length: float
+
+    def blocks(self, points: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Which rays ``points + s direction`` (s > 0) cross the cylinder: the intersection of the ray's interval
+        inside the infinite cylinder (a quadratic in s) with its interval between the two end caps (a slab)."""
+        R, t = self.T_world_cylinder[:3, :3], self.T_world_cylinder[:3, 3]
+        o = (points.astype(np.float64) - t) @ R
+        d = R.T @ np.asarray(direction, np.float64)
+        a = d[0] ** 2 + d[2] ** 2
+        if a < 1e-12:  # along the axis: inside the disc or never
+            inside = o[:, 0] ** 2 + o[:, 2] ** 2 <= self.radius**2
+            return np.asarray(inside & ((o[:, 1] - self.half_length) * d[1] < 0))
+        b = 2 * (o[:, 0] * d[0] + o[:, 2] * d[2])
+        c = o[:, 0] ** 2 + o[:, 2] ** 2 - self.radius**2
+        disc = b * b - 4 * a * c
+        root = np.sqrt(np.maximum(disc, 0.0))
+        s_in, s_out = (-b - root) / (2 * a), (-b + root) / (2 * a)
+        if abs(d[1]) > 1e-12:
+            c1, c2 = (-self.half_length - o[:, 1]) / d[1], (self.half_length - o[:, 1]) / d[1]
+            s_in, s_out = np.maximum(s_in, np.minimum(c1, c2)), np.minimum(s_out, np.maximum(c1, c2))
+        else:
+            s_out = np.where(np.abs(o[:, 1]) <= self.half_length, s_out, -np.inf)
+        return np.asarray((disc >= 0) & (s_out >= np.maximum(s_in, 0.0)) & (s_out > 0))
+
 
 def cast_shadow(
     scene: Scene,
@@ -235,13 +271,13 @@ def cast_shadow(
     K: np.ndarray,
     T_world_camera: np.ndarray,
     towards_sun: np.ndarray,
-    occluders: tuple[Occluder, ...] = (),
+    occluders: tuple[Occluder | CylinderOccluder, ...] = (),
     nthreads: int = 0,
 ) -> np.ndarray:
     """[H, W] bool: the pixel's surface point cannot see the sun (a plant, the ground or an occluder is in the way).
 
     One secondary Embree ray per hit pixel, from the point (lifted 2 mm towards the sun, so a surface does not
-    shadow itself) along ``towards_sun``; occluders are tested analytically (slab test). Pixels that hit nothing
+    shadow itself) along ``towards_sun``; occluders are tested analytically (``blocks``). Pixels that hit nothing
     are never shadowed.
     """
     import open3d as o3d
@@ -262,7 +298,7 @@ def cast_shadow(
         ].numpy()
     )
     for box in occluders:
-        blocked |= _ray_hits_box(points, sun, box)
+        blocked |= box.blocks(points, sun)
     shadow = np.zeros(height * width, bool)
     shadow[hit] = blocked
     return shadow.reshape(height, width)

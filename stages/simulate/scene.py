@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 
-from stages.simulate.config import SceneParams
+from stages.simulate.config import FieldParams, SceneParams
 from stages.simulate.field import field_parts
 from stages.simulate.glasshouse import glasshouse_parts
 from stages.simulate.primitives import Part
@@ -117,7 +117,9 @@ class Scene:
         self.__dict__.update(state)
 
 
-def build_scene(preset: str, params: SceneParams, length_m: float, rng: np.random.Generator) -> Scene:
+def build_scene(
+    preset: str, params: SceneParams, field_params: FieldParams, length_m: float, rng: np.random.Generator
+) -> Scene:
     """Build the scene of one recording; the same rng state always gives the same arrays.
 
     The scene covers one metre beyond either end of the drive so that the camera's footprint never
@@ -127,7 +129,7 @@ def build_scene(preset: str, params: SceneParams, length_m: float, rng: np.rando
         raise ValueError(f"unknown scene preset {preset!r}; choose one of {sorted(CLASS_NAMES)}")
     if not length_m > 0:
         raise ValueError(f"length_m must be positive, got {length_m}")
-    parts = field_parts(params, length_m, rng) if preset == "field" else glasshouse_parts(params, length_m, rng)
+    parts = field_parts(field_params, length_m, rng) if preset == "field" else glasshouse_parts(params, length_m, rng)
     return _assemble(parts, CLASS_NAMES[preset], preset)
 
 

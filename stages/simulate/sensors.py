@@ -87,7 +87,21 @@ def colour_sensor(
     x = _add_sensor_noise(x, cfg, rng)
     raw = np.clip(x * np.float32(_ADC_LEVELS - 1) + np.float32(0.5), 0, _ADC_LEVELS - 1).astype(np.uint16)
     published: np.ndarray = np.take(_tone_lut(), raw)
-    return published
+    return chroma_denoise(published, cfg.chroma_denoise_px * w / 640.0)
+
+
+def chroma_denoise(rgb: np.ndarray, sigma_px: float) -> np.ndarray:
+    """The camera ISP's chroma noise reduction: the colour difference channels (YCrCb's Cr, Cb) low-passed, the
+    luma kept. Demosaicing already shares colour between neighbouring pixels, and every consumer camera then smooths
+    chroma further, so real frames show luma grain but little colour speckle; without this step independent
+    per-channel noise turns a tenth of dark soil pixels "green" by excess green (2G - R - B > 20)."""
+    if sigma_px <= 0:
+        return rgb
+    ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
+    for channel in (1, 2):
+        ycc[..., channel] = cv2.GaussianBlur(ycc[..., channel], (0, 0), sigma_px)
+    out: np.ndarray = cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
+    return out
 
 
 def motion_blur(image: np.ndarray, blur_px: tuple[float, float]) -> np.ndarray:

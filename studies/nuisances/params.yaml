@@ -1,4 +1,4 @@
-# Parameters of the field-nuisance study (issue 26; studies/nuisances/dvc.yaml). Every command of the study runs in
+# Parameters of the field-nuisance study (studies/nuisances/dvc.yaml). Every command of the study runs in
 # this folder and reads this file; sections not given here take croptrail's defaults (= the repository's
 # params.yaml). Fixed before the study was first run (2026-12-24); not changed after looking at its results.
 
@@ -20,7 +20,8 @@ simulate:
     glare: {probability: 0.3, min_coverage: 0.15, max_coverage: 0.30}  # ~30 % of frames, any frame
     blur: {probability: 0.1, frames: 3, min_px: 10.0, max_px: 30.0}     # bursts of 3 frames: ~25 % of frames
     exposure: {probability: 0.1, frames: 4, min_stops: 1.0, max_stops: 2.0}  # jumps of 4 frames: ~30 % of frames
-    robot: {enabled: true, corner: bottom_right, size: 0.22}          # a wheel in view on every frame
+    robot: {enabled: true}      # SB20's wheel at the right edge on every frame (its published run drew the earlier
+                                # model: a disc in the bottom-right corner, on the earlier growth stage)
 
 extract:
   stamps: header

@@ -60,7 +60,8 @@ def provenance(
     params: Path, command: str, wall_time_s: float | None, run_record: dict[str, Any], note: str | None = None
 ) -> dict[str, Any]:
     dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
-    shown = params.resolve().relative_to(ROOT) if params.resolve().is_relative_to(ROOT) else params
+    # inside this checkout: relative to it; a run's own clone elsewhere: the file's name (its sha256 says which)
+    shown = params.resolve().relative_to(ROOT) if params.resolve().is_relative_to(ROOT) else Path(params.name)
     return {
         "commit": run_record.get("commit") or _git("rev-parse", "HEAD"),
         "published_at_commit": _git("rev-parse", "HEAD"),

@@ -22,6 +22,7 @@ import numpy as np
 
 from data_schema.errors import StoreError
 from data_schema.spec import WRITER_STAGE
+from data_schema.storage.location import portable
 from data_schema.store import Store, array_at, read
 
 #: Key of the fingerprint inside a derived store's ``attrs["croptrail"]``.
@@ -70,7 +71,9 @@ def require_same_extract_run(raw: Store, *derived: Store) -> str:
 
 def provenance_inputs(**stores: Store) -> dict[str, Any]:
     """``{"<role>": {"path", "kind", "extract_run"}}`` for a derived store's provenance."""
-    return {role: {"path": s.path, "kind": s.kind, EXTRACT_RUN_KEY: extract_run(s)} for role, s in stores.items()}
+    return {
+        role: {"path": portable(s.path), "kind": s.kind, EXTRACT_RUN_KEY: extract_run(s)} for role, s in stores.items()
+    }
 
 
 def sequences_fingerprint(sequences: Store) -> str:

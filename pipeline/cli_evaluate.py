@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from data_schema.storage.location import portable
 from pipeline.context import stage_context
 from pipeline.options import Common, config_options
 from pipeline.params import stage_config, store_preset
@@ -29,7 +30,7 @@ def evaluate(
             ),
             "seeds": common.seeds,
             # the params file the run used is the one compared with a registered profile (evaluate.profile)
-            "params_file": str(common.params) if common.params is not None else None,
+            "params_file": portable(common.params) if common.params is not None else None,
         },
     )
     with stage_context(workers=1) as ctx:  # inline: torch runs in this process

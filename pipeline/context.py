@@ -8,6 +8,7 @@ display on stderr. Each ``pipeline/cli_<stage>.py`` then only turns options into
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 
@@ -31,6 +32,8 @@ def stage_context(
     ``workers=1`` runs inline in this process, which stages without parallel work use.
     """
     count = local_workers(scheduler, workers)
+    if workers is not None and not scheduler and count < workers:
+        print(f"--workers {workers}: this machine has {count} cores; using {count} worker processes.", file=sys.stderr)
     display: AbstractContextManager[Progress] = RichProgress() if progress is None else nullcontext(progress)
-    with make_executor(scheduler, workers) as executor, display as shown:
+    with make_executor(scheduler, count or workers) as executor, display as shown:
         yield StageContext(executor, shown, workers=count, device=device, progress_bar=progress_bar)

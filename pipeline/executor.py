@@ -41,10 +41,13 @@ def local_workers(scheduler: str | None = None, workers: int | None = None) -> i
     """How many of :func:`make_executor`'s tasks run at once on this machine: 0 when a dask cluster runs them."""
     if scheduler:
         return 0
-    n = workers or default_workers()
-    if n < 1:
-        raise ExecutorError(f"workers must be at least 1, got {n}.")
-    return n
+    if workers is not None and workers < 1:
+        raise ExecutorError(
+            f"--workers {workers}: give at least 1 worker process, or leave --workers out to use all "
+            f"{default_workers()} cores of this machine. Nothing was run."
+        )
+    # More processes than cores only time-share them; the outputs do not depend on the count, so it is clamped.
+    return min(workers, default_workers()) if workers is not None else default_workers()
 
 
 @contextmanager

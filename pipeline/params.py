@@ -65,7 +65,60 @@ def read_params(path: Path | None) -> tuple[dict[str, Any], Path]:
             f"{path}: unknown section(s) {', '.join(unknown)}{guesses}; known sections are "
             f"{', '.join(SECTIONS) or 'none'}."
         )
+    check_trained_by_the_matrix(data, path)
     return dict(data), path
+
+
+def _default(section: str, key: str) -> Any:
+    return section_model(section).model_fields[key].get_default(call_default_factory=True)
+
+
+def _section(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    value = data.get(name)
+    return value if isinstance(value, Mapping) else {}
+
+
+def _listed(section: Mapping[str, Any], key: str, default: Any) -> list[Any]:
+    value = section.get(key, default)
+    return list(value) if isinstance(value, list | tuple) else []  # a wrong type is the section's own error
+
+
+def check_trained_by_the_matrix(data: Mapping[str, Any], path: Path) -> None:
+    """Refuse a params file whose robustness or predict section names a model the experiment matrix does not train,
+    before any stage runs: the matrix is ``evaluate.experiments`` x ``train.seeds`` and ``evaluate.ablations`` x
+    ``evaluate.ablation_seeds`` (what dvc.yaml's train stages iterate over). Only the sections the file has are
+    checked (a stage's own file for one command need not describe the pipeline)."""
+    if not any(isinstance(data.get(section), Mapping) for section in ("robustness", "predict")):
+        return
+    evaluate = _section(data, "evaluate")
+    train = _section(data, "train")
+    seeds = _listed(train, "seeds", _default("train", "seeds"))
+    trained = {(e, s) for e in _listed(evaluate, "experiments", _default("evaluate", "experiments")) for s in seeds}
+    ablation_seeds = _listed(evaluate, "ablation_seeds", _default("evaluate", "ablation_seeds"))
+    trained |= {
+        (e, s) for e in _listed(evaluate, "ablations", _default("evaluate", "ablations")) for s in ablation_seeds
+    }
+    problems = []
+    robustness = data.get("robustness")
+    if isinstance(robustness, Mapping):
+        for key in ("experiments", "baselines"):
+            for experiment in _listed(robustness, key, _default("robustness", key)):
+                missing = [s for s in seeds if (experiment, s) not in trained]
+                if missing:
+                    problems.append(f"robustness.{key} names {experiment!r} (seeds {missing}: train.seeds)")
+    predict = data.get("predict")
+    if isinstance(predict, Mapping):
+        experiment = predict.get("experiment", _default("predict", "experiment"))
+        seed = predict.get("seed", _default("predict", "seed"))
+        if (experiment, seed) not in trained:
+            problems.append(f"predict.experiment {experiment!r} with predict.seed {seed}")
+    if problems:
+        raise ParamsError(
+            f"{path}: {'; '.join(problems)}, which the experiment matrix does not train (evaluate.experiments x "
+            "train.seeds, evaluate.ablations x evaluate.ablation_seeds): add them to evaluate.experiments (or "
+            "evaluate.ablations with those seeds) or remove them, so that dvc repro does not train the matrix only "
+            "to fail at its last stages."
+        )
 
 
 #: The default layout of the built-in data, per section: path key -> where it lies for a preset. ``store`` names

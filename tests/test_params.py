@@ -285,3 +285,90 @@ def test_no_pydantic_prefix_in_any_message():
         "ctx": {"expected": "'a', 'b' or 'c'"},
     }
     assert pydantic_message(literal) == "'d' is not one of a, b, c"
+
+
+# ------------------------------------------------------------------ later stages name only what the matrix trains
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("profile", ["params.yaml", "params-bench.yaml", "params-paper.yaml"])
+def test_the_shipped_profiles_train_what_their_later_stages_name(profile: str) -> None:
+    read_params(REPO / profile)  # raises when robustness or predict names an untrained model
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        # robustness' baseline dropped from the matrix: found before the first stage, not after the matrix trained
+        (
+            "evaluate: {experiments: [unet-random, st-atte-random-refined]}\n"
+            "robustness: {experiments: [st-atte-random-refined], baselines: [t-atte-random]}\n",
+            "robustness.baselines names 't-atte-random'",
+        ),
+        (
+            "evaluate: {experiments: [unet-random]}\nrobustness: {baselines: [unet-random]}\n",
+            "robustness.experiments names 'st-atte-random-refined'",  # the section's default, not in the matrix
+        ),
+        (
+            "evaluate: {experiments: [unet-random]}\npredict: {experiment: st-gru-random-refined}\n",
+            "predict.experiment 'st-gru-random-refined' with predict.seed 0",
+        ),
+        (
+            "train: {seeds: [0, 1]}\nevaluate: {experiments: [unet-random], ablations: [t-gru-random], "
+            "ablation_seeds: [0]}\nrobustness: {experiments: [], baselines: [t-gru-random]}\n",
+            "'t-gru-random' (seeds [1]: train.seeds)",  # an ablation trained with fewer seeds than robustness scores
+        ),
+    ],
+)
+def test_a_params_file_naming_untrained_models_is_refused_naming_the_keys(
+    tmp_path: Path, text: str, named: str
+) -> None:
+    with pytest.raises(ParamsError, match="which the experiment matrix does not train") as caught:
+        read_params(write(tmp_path / "params.yaml", text))
+    assert named in str(caught.value)
+
+
+def test_a_file_without_robustness_or_predict_sections_is_not_checked(tmp_path: Path) -> None:
+    data, _ = read_params(write(tmp_path / "params.yaml", "evaluate: {experiments: [unet-random]}\n"))
+    assert data["evaluate"]["experiments"] == ["unet-random"]
+
+
+def test_an_inconsistent_params_file_stops_the_first_stage_and_writes_nothing(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    params_file = write(
+        tmp_path / "params.yaml",
+        "evaluate: {experiments: [unet-random]}\npredict: {experiment: st-atte-random-refined, seed: 0}\n",
+    )
+    out = tmp_path / "bags"
+    result = CliRunner().invoke(app, ["simulate", "--params", str(params_file), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "predict.experiment 'st-atte-random-refined'" in result.output and not out.exists()
+
+
+def test_committed_docs_hold_no_absolute_path_of_the_machine_that_made_them() -> None:
+    import re
+
+    machine_path = re.compile(r"(?<![\w.~-])/(work|tmp|root|home|Users|mnt|opt|var/folders|private)/[\w.-]")
+    found = [
+        f"{path.relative_to(REPO)}:{number}"
+        for path in sorted((REPO / "docs").rglob("*"))
+        if path.suffix in {".md", ".json", ".yaml", ".txt", ".csv"}
+        for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1)
+        if machine_path.search(line)
+    ]
+    assert not found, f"absolute machine paths in docs/: {found[:10]}"
+
+
+def test_provenance_paths_inside_the_project_are_relative(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from data_schema.storage.location import portable
+
+    monkeypatch.chdir(tmp_path)
+    assert portable(str(tmp_path / "data" / "raw.zarr")) == "data/raw.zarr"
+    assert portable("data/raw.zarr") == "data/raw.zarr"
+    assert portable("s3://bucket/raw.zarr") == "s3://bucket/raw.zarr"
+    assert portable(f"file://{tmp_path}/raw.zarr") == "raw.zarr"
+    assert portable("/elsewhere/raw.zarr") == "/elsewhere/raw.zarr"  # outside the project: as given

@@ -372,13 +372,13 @@ def test_info_verify_checks_a_remote_store_against_its_commit_record(s3_bucket: 
     assert done.returncode == 2 and "differ from its commit record" in done.stderr, done.stdout + done.stderr
 
 
-def test_ctrl_c_during_a_remote_write_removes_its_prefix_and_says_so(
-    s3_bucket: str, simulated_bag, tmp_path: Path
-) -> None:
+def _interrupt_a_remote_extract(s3_bucket: str, bag: Path, tmp_path: Path, delay_s: float) -> None:
+    """Ctrl-C (SIGINT to the process group) ``delay_s`` after extract's writer marker appeared beside an existing
+    remote store: exit 130 with one ``interrupted`` line, nothing left beside the store, and the store either as it
+    was or (the signal came during the commit, which finishes first) the complete new one."""
     url = f"{s3_bucket}/raw.zarr"
     write_raw(url)
     before = _content(url)
-    bag = simulated_bag("ros1")
     parent, _, _ = url.rpartition("/")
     fs, parent_path = _fs(parent)
     proc = subprocess.Popen(
@@ -390,21 +390,40 @@ def test_ctrl_c_during_a_remote_write_removes_its_prefix_and_says_so(
         text=True,
         start_new_session=True,
     )
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120  # a loaded machine starts Python slowly; what is asserted does not change
     while not any(".writer.json" in p for p in fs.ls(parent_path, detail=False, refresh=True)):
         assert proc.poll() is None and time.monotonic() < deadline, "extract never began its write"
         time.sleep(0.01)
+    time.sleep(delay_s)
+    if proc.poll() is not None:  # finished before the signal: a complete new store, nothing beside it
+        assert proc.returncode == 0 and _siblings(url) == [] and read_commit(url) is not None
+        return
     os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     lines = [line for line in err.splitlines() if line.startswith("interrupted")]
     assert len(lines) == 1, err
-    assert _siblings(url) == []
+    assert _siblings(url) == [], (delay_s, err)
     if f"kept {url} as it was" in lines[0]:
         assert _content(url) == before
     else:  # the signal came during the commit, which finishes first (held): the new store, complete
         assert "no output was being written" in lines[0], err
-        assert _content(url) != before
+        assert _content(url) != before and read_commit(url) is not None
+
+
+def test_ctrl_c_during_a_remote_write_removes_its_prefix_and_says_so(
+    s3_bucket: str, simulated_bag, tmp_path: Path
+) -> None:
+    _interrupt_a_remote_extract(s3_bucket, simulated_bag("ros1"), tmp_path, 0.0)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.02, 0.1, 0.3, 0.7, 1.5, 3.0])
+def test_interrupts_at_many_moments_of_a_remote_write_leave_nothing_behind(
+    s3_bucket: str, simulated_bag, tmp_path: Path, delay_s: float
+) -> None:
+    """The drill: the moment right after the marker (where a signal used to leave the marker behind, without its
+    prefix), during the groups' writes, and during or after the commit."""
+    _interrupt_a_remote_extract(s3_bucket, simulated_bag("ros1"), tmp_path, delay_s)
 
 
 def test_croptrail_copy_publishes_a_local_store_and_fetches_it_back(s3_bucket: str, tmp_path: Path) -> None:

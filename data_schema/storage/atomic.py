@@ -464,7 +464,11 @@ def _new_temporary(dest: Path, *, directory: bool) -> Path:
     _ACTIVE.add(tmp)
     _marker(tmp).write_text(Writer.this_process().to_json())  # before the temporary: it is never unmarked
     if directory:
-        tmp.mkdir()
+        try:
+            tmp.mkdir()
+        except OSError:
+            _marker(tmp).unlink(missing_ok=True)
+            raise
     return tmp
 
 
@@ -525,8 +529,9 @@ def _write(
     try:
         if recover(dest, stale_lock=held.previous is not None) and refuse is not None:
             refuse(dest)  # a restored .old- is an output like any other
-        tmp = _new_temporary(dest, directory=directory)
         try:
+            with signals_deferred():  # the marker and its temporary exist together or not at all when a signal comes
+                tmp = _new_temporary(dest, directory=directory)
             yield tmp
             with signals_deferred():
                 commit(tmp, dest)
@@ -535,8 +540,9 @@ def _write(
                 _ACTIVE.discard(tmp)
         except OSError as exc:
             if exc.errno in _NO_SPACE:
-                with signals_deferred():
-                    _discard(tmp)
+                if tmp is not None:
+                    with signals_deferred():
+                        _discard(tmp)
                 raise _disk_full(dest, tmp, exc) from exc
             raise
         except Exception:

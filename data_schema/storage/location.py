@@ -66,6 +66,20 @@ def normalize(where: str | os.PathLike[str]) -> str:
     return text.rstrip("/") if scheme else text
 
 
+def portable(where: str | os.PathLike[str]) -> str:
+    """``where`` as provenance records it: a URL as given; a local path inside the working directory (the project
+    root, where DVC runs every stage) relative to it, so that a record made on one machine names no folder of
+    that machine; any other path as given."""
+    text = os.fspath(where)
+    if scheme_of(text) not in (None, "file"):
+        return text
+    path = os.path.abspath(normalize(text))
+    root = os.getcwd()
+    if os.path.commonpath([path, root]) == root:
+        return os.path.relpath(path, root)
+    return text
+
+
 def join(where: str, *parts: str) -> str:
     """``where`` / parts, for paths and URLs alike."""
     return (

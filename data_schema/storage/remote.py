@@ -173,13 +173,17 @@ def atomic_prefix(url: str, *, refuse: Callable[[str], None] | None = None) -> I
     tmp = f"{parent}/.{name}.tmp-{uuid.uuid4().hex[:8]}"
     _, tmp_path = filesystem(tmp)
     writer = Writer.this_process()
+    marked = committed = interrupted = False
     try:
-        fs.pipe_file(tmp_path + MARKER_SUFFIX, writer.to_json().encode())
-    except Exception as exc:
-        raise access_error(url, exc, "writing the writer marker") from None
-    _ACTIVE.add(tmp_path)
-    committed = interrupted = False
-    try:
+        # A signal during the marker's PUT is held until it is known whether the object exists: the clean-up below
+        # then removes it. (Let through, it would leave a marker without a temporary prefix.)
+        with signals_deferred():
+            try:
+                fs.pipe_file(tmp_path + MARKER_SUFFIX, writer.to_json().encode())
+            except Exception as exc:
+                raise access_error(url, exc, "writing the writer marker") from None
+            marked = True
+            _ACTIVE.add(tmp_path)
         yield tmp
         with signals_deferred():
             commit(tmp, url, writer)
@@ -190,7 +194,7 @@ def atomic_prefix(url: str, *, refuse: Callable[[str], None] | None = None) -> I
         interrupted = True
         raise
     finally:
-        if not committed:
+        if marked and not committed:
             with signals_deferred():
                 _discard(fs, tmp_path)
                 _ABANDONED[tmp_path] = fs

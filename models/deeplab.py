@@ -13,7 +13,13 @@ head (~39.6 M parameters). Architecture, with ``w`` the width multiplier:
   helps training from scratch.
 - **ASPP** (256w channels): a 1x1 branch, three 3x3 atrous branches with rates (6, 12, 18) at output
   stride 16 or (12, 24, 36) at 8, and an image-pooling branch (global average -> 1x1 conv -> ReLU, no BN:
-  BN on a 1x1 map fails for batch 1); concat -> 1x1 conv -> BN -> ReLU -> dropout (0.1).
+  BN on a 1x1 map fails for batch 1); concat -> 1x1 conv -> BN -> ReLU -> dropout (0.1). torchvision's
+  ``deeplabv3_resnet50`` runs at output stride 8, the default here.
+- **Rates scaled to small maps** (a deviation, only at CPU sizes): a 3x3 branch whose rate reaches past the
+  feature map reads nothing but padding off its centre tap and degenerates into a 1x1 conv. Where the map's
+  short side is not larger than the largest rate, :func:`aspp_rates` scales the rates down so the largest is
+  one less than that side (64x48 at stride 8: an 8x6 map, rates (2, 3, 5)); at 640x480 (80x60) the standard
+  rates hold. The trainer records the rates and the deviation in model.json.
 - **Head**: conv3x3 -> BN -> ReLU -> conv1x1 to K logits, bilinear upsampling to the input size.
 
 Fusion level for recurrent wrappers: ``"aspp"``, the ASPP output (256w channels at H/output_stride).
@@ -32,6 +38,26 @@ BLOCKS = (3, 4, 6, 3)
 ATROUS_RATES = {16: (6, 12, 18), 8: (12, 24, 36)}
 #: The stages after the ResNet (:mod:`models.base`).
 STAGES = ("aspp", LOGITS)
+
+
+def aspp_rates(output_stride: int, height: int, width: int) -> tuple[int, ...]:
+    """The ASPP rates for a ``width x height`` input: the standard ones of ``output_stride``, or, where the feature
+    map's short side is not larger than the largest of them, those scaled so that the largest is one less than it
+    (at least 1 each, kept distinct where the map allows)."""
+    if output_stride not in ATROUS_RATES:
+        raise ModelError(f"DeepLabV3 output_stride must be 8 or 16, got {output_stride}")
+    standard = ATROUS_RATES[output_stride]
+    side = min(height, width) // output_stride
+    if side > max(standard):
+        return standard
+    reach = max(1, side - 1)
+    scaled_rates: list[int] = []
+    for rate in standard:
+        value = max(1, round(rate * reach / max(standard)))
+        if scaled_rates and value <= scaled_rates[-1] and scaled_rates[-1] < reach:
+            value = scaled_rates[-1] + 1
+        scaled_rates.append(min(value, reach))
+    return tuple(scaled_rates)
 
 
 def conv_bn_relu(in_channels: int, out_channels: int, kernel: int, dilation: int = 1) -> nn.Sequential:
@@ -130,7 +156,13 @@ class DeepLabV3(nn.Module):
     """DeepLabV3-ResNet-50 (see the module docstring); fusion level ``"aspp"``."""
 
     def __init__(
-        self, num_classes: int, width: float = 1.0, output_stride: int = 16, dropout: float = 0.1, in_channels: int = 3
+        self,
+        num_classes: int,
+        width: float = 1.0,
+        output_stride: int = 8,
+        dropout: float = 0.1,
+        in_channels: int = 3,
+        atrous_rates: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
         if output_stride not in ATROUS_RATES:
@@ -142,7 +174,10 @@ class DeepLabV3(nn.Module):
         self.output_stride = output_stride
         self.backbone = ResNet50(width, output_stride, in_channels)
         channels = scaled(256, width)
-        self.aspp = ASPP(self.backbone.out_channels, channels, ATROUS_RATES[output_stride], dropout)
+        self.atrous_rates = tuple(atrous_rates) if atrous_rates is not None else ATROUS_RATES[output_stride]
+        if len(self.atrous_rates) != 3 or min(self.atrous_rates) < 1:
+            raise ModelError(f"DeepLabV3 takes three atrous rates >= 1, got {list(self.atrous_rates)}")
+        self.aspp = ASPP(self.backbone.out_channels, channels, self.atrous_rates, dropout)
         self.head = nn.Sequential(conv_bn_relu(channels, channels, 3), nn.Conv2d(channels, num_classes, 1))
         self.level_channels = {"aspp": channels}
         self.level_strides = {"aspp": output_stride}

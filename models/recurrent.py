@@ -371,11 +371,13 @@ class RecurrentSegmenter(nn.Module):
         return logits
 
 
-def _backbone(name: str, num_classes: int, width: float, output_stride: int) -> UNet | DeepLabV3:
+def _backbone(
+    name: str, num_classes: int, width: float, output_stride: int, atrous_rates: tuple[int, ...] | None
+) -> UNet | DeepLabV3:
     if name == "unet":
         return UNet(num_classes, width=width)
     if name == "deeplabv3":
-        return DeepLabV3(num_classes, width=width, output_stride=output_stride)
+        return DeepLabV3(num_classes, width=width, output_stride=output_stride, atrous_rates=atrous_rates)
     raise ModelError(f"unknown backbone {name!r}: choose 'unet' or 'deeplabv3'")
 
 
@@ -387,7 +389,8 @@ def build_model(
     *,
     levels: Iterable[str] | None = None,
     backbone: str = "unet",
-    output_stride: int = 16,
+    output_stride: int = 8,
+    atrous_rates: tuple[int, ...] | None = None,
     eta: int = ETA,
     gate: Literal["sigmoid", "tanh"] = "sigmoid",
     warp: Warp | None = None,
@@ -408,9 +411,9 @@ def build_model(
         raise ModelError(f"unknown preset {preset!r}: choose 'field' (SB20-like) or 'glasshouse' (BUP20-like)")
     spec = MODEL_NAMES[key]
     if spec is None:
-        return _backbone(key, num_classes, width, output_stride)
+        return _backbone(key, num_classes, width, output_stride, atrous_rates)
     fusion, registered = spec
-    base = _backbone(backbone, num_classes, width, output_stride)
+    base = _backbone(backbone, num_classes, width, output_stride, atrous_rates)
     if levels is None:
         levels = DEFAULT_LEVELS[(fusion, preset)] if backbone == "unet" else ("aspp",)
     return RecurrentSegmenter(

@@ -30,7 +30,8 @@ def build_network(hparams: Mapping[str, Any]) -> nn.Module:
         levels=None if hparams.get("levels") is None else tuple(hparams["levels"]),
         gate=hparams.get("gate", "sigmoid"),
         rounding=hparams.get("rounding", "round"),
-        output_stride=int(hparams.get("output_stride", 16)),
+        output_stride=int(hparams.get("output_stride", 16)),  # trainings before stride 8 was the default
+        atrous_rates=None if hparams.get("atrous_rates") is None else tuple(int(r) for r in hparams["atrous_rates"]),
     )
 
 

@@ -127,6 +127,10 @@ class Evaluation:
     width: float = float("nan")
     size: tuple[int, int] | None = None
     budget: dict[str, Any] = field(default_factory=dict)
+    #: the training's convergence verdict (model.json ``convergence``; None: trained before the rule existed)
+    converged: bool | None = None
+    #: how the network departs from the paper's (model.json ``deviations``)
+    deviations: list[str] = field(default_factory=list)
 
     @classmethod
     def of_trained(
@@ -156,6 +160,10 @@ class Evaluation:
             width=float(meta.get("width", float("nan"))),
             size=(int(meta["size"][0]), int(meta["size"][1])) if meta.get("size") else None,
             budget=dict(meta.get("budget") or {}),
+            converged=None
+            if not isinstance(meta.get("convergence"), Mapping)
+            else bool(meta["convergence"]["converged"]),
+            deviations=[str(d) for d in meta.get("deviations") or []],
         )
 
     @property
@@ -235,6 +243,23 @@ class Unit:
     @property
     def seeds(self) -> list[int]:
         return [ev.seed for ev in self.evaluations]
+
+    @property
+    def unconverged_seeds(self) -> list[int]:
+        """Seeds whose training did not converge by the rule (models.trained.convergence), or has no verdict."""
+        return [ev.seed for ev in self.evaluations if ev.converged is not True]
+
+    @property
+    def convergence_text(self) -> str:
+        """ "yes" when every seed converged, else which did not (or have no verdict)."""
+        missing = [ev.seed for ev in self.evaluations if ev.converged is None]
+        rising = [ev.seed for ev in self.evaluations if ev.converged is False]
+        if not missing and not rising:
+            return "yes"
+        parts = ([f"no (seed {', '.join(map(str, rising))})"] if rising else []) + (
+            [f"unknown (seed {', '.join(map(str, missing))})"] if missing else []
+        )
+        return "; ".join(parts)
 
     def score(self, metric: str) -> float:
         """Mean over seeds of the data-set-level score."""

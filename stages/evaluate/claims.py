@@ -26,7 +26,8 @@ blocks, paired), and its verdict follows a rule fixed here, before any result is
 - *the best*: ST-Atte minus the best other model of Table I, a gain.
 
 No verdict but "inconclusive" is given when the data cannot decide (fewer than 3 seeds, 2 eval recordings or 30
-labelled images); a claim whose experiments are missing keeps its row, naming the experiments and how to train them.
+labelled images) or when a training it rests on did not converge (``models.trained.convergence``); a claim whose
+experiments are missing keeps its row, naming the experiments and how to train them.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from models.trained import DISPLAY
-from models.trained.scoring import Estimate
+from models.trained.convergence import RULE as CONVERGENCE_RULE
+from models.trained.scoring import Estimate, Unit
 from stages.evaluate.tables import (
     METRIC_LABEL,
     PAPER,
@@ -61,6 +63,19 @@ class Effect:
     estimate: Estimate | None
     missing: list[str] = field(default_factory=list)
     threshold: float = 0.0
+    #: the table cells the effect is computed from (their trainings' convergence decides whether it can be decided)
+    cells: tuple[Unit, ...] = field(default=(), compare=False, repr=False)
+
+    @property
+    def unconverged(self) -> list[str]:
+        """``experiment (seed ...)`` of each cell with a training that did not converge or has no verdict."""
+        out: list[str] = []
+        for unit in self.cells:
+            seeds = unit.unconverged_seeds
+            text = f"{unit.name} (seed {', '.join(map(str, seeds))})"
+            if seeds and text not in out:
+                out.append(text)
+        return out
 
     @property
     def rule(self) -> str:
@@ -78,7 +93,7 @@ class Effect:
         est = self.estimate
         if est is None:
             return MISSING
-        if not est.decidable or math.isnan(est.lo):
+        if self.unconverged or not est.decidable or math.isnan(est.lo):
             return INCONCLUSIVE
         lo, hi, t = 100 * est.lo, 100 * est.hi, self.threshold
         yes, no = {
@@ -100,6 +115,7 @@ class Effect:
             "ours": None if self.estimate is None else self.estimate.to_json(),
             "verdict": self.verdict,
             "missing": self.missing,
+            "unconverged": self.unconverged,
         }
 
 
@@ -119,7 +135,12 @@ def _paper3(preset: str, model: str) -> float:
 
 
 def effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
-    """Every effect of the four claims on this preset, measured from ``tables`` (percentage points)."""
+    """Every effect of the four claims on this preset, measured from ``tables`` (percentage points); an effect with
+    a training that did not converge gets no verdict but inconclusive (it describes early training)."""
+    return _effects(tables, margin)
+
+
+def _effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
     preset, t1, t2, t3 = tables.preset, tables.table1, tables.table2, tables.table3
     boot = tables.bootstrap
     sp, reg, odo, abl = tables.spacing, tables.regular, tables.odometry, tables.ablation_odometry
@@ -137,14 +158,19 @@ def effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
         missing = need1(t, "unet")
         est = None if missing else boot.difference(t1[t], t1["unet"])
         kind = "gain" if field_like else "no_gain"
-        out.append(Effect(1, f"{DISPLAY[t]} − UNet", kind, _paper1(preset, t, "unet"), est, missing, margin))
+        cells: tuple[Unit, ...] = () if missing else (t1[t], t1["unet"])
+        out.append(Effect(1, f"{DISPLAY[t]} − UNet", kind, _paper1(preset, t, "unet"), est, missing, margin, cells))
     # claim 2: ST vs T, and ST-Atte the best model
     for st, t in TWINS.items():
         missing = need1(st, t)
         est = None if missing else boot.difference(t1[st], t1[t])
         kind = "mixed" if field_like else "gain"
         threshold = 2 * margin if field_like else 0.0
-        out.append(Effect(2, f"{DISPLAY[st]} − {DISPLAY[t]}", kind, _paper1(preset, st, t), est, missing, threshold))
+        cells = () if missing else (t1[st], t1[t])
+        effect = Effect(
+            2, f"{DISPLAY[st]} − {DISPLAY[t]}", kind, _paper1(preset, st, t), est, missing, threshold, cells
+        )
+        out.append(effect)
     missing = need1(*TABLE1_MODELS)
     best_est, best_what, best_paper = (
         None,
@@ -158,16 +184,24 @@ def effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
         best_what = f"ST-Atte − {DISPLAY[rival]} (the best other model here)"
         paper_rival = max(others, key=lambda m: PAPER["table1"][preset][m])
         best_paper = _paper1(preset, "st-atte", paper_rival)
-    out.append(Effect(2, best_what, "gain", best_paper, best_est, missing))
+    out.append(
+        Effect(2, best_what, "gain", best_paper, best_est, missing, cells=tuple(t1.values()) if not missing else ())
+    )
     # claim 3: frame-rate mismatch (trained regular, tested random minus tested regular)
     for t in ("t-gru", "t-atte"):
         missing = need2(t)
         est = None if missing else boot.difference(t2[t][1], t2[t][0])
-        out.append(Effect(3, f"{DISPLAY[t]}: {sp} − {reg} test", "loss", _paper2(preset, t), est, missing, margin))
+        cells = () if missing else tuple(t2[t])
+        out.append(
+            Effect(3, f"{DISPLAY[t]}: {sp} − {reg} test", "loss", _paper2(preset, t), est, missing, margin, cells)
+        )
     for st in TWINS:
         missing = need2(st)
         est = None if missing else boot.difference(t2[st][1], t2[st][0])
-        out.append(Effect(3, f"{DISPLAY[st]}: {sp} − {reg} test", "at_most", _paper2(preset, st), est, missing, 1.0))
+        cells = () if missing else tuple(t2[st])
+        out.append(
+            Effect(3, f"{DISPLAY[st]}: {sp} − {reg} test", "at_most", _paper2(preset, st), est, missing, 1.0, cells)
+        )
     for st, t in TWINS.items():
         missing = need2(st, t)
         est = None
@@ -181,12 +215,16 @@ def effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
                 }
             )
         paper = _paper2(preset, st) - _paper2(preset, t)
-        out.append(Effect(3, f"{DISPLAY[st]} loss − {DISPLAY[t]} loss", "gain", paper, est, missing))
+        cells = () if missing else (*t2[st], *t2[t])
+        out.append(Effect(3, f"{DISPLAY[st]} loss − {DISPLAY[t]} loss", "gain", paper, est, missing, cells=cells))
     # claim 4: better odometry
     for st in TWINS:
         missing = [] if st in t3 else tables.missing("table3").get(st, [])
         est = None if missing else boot.difference(t3[st][1], t3[st][0])
-        out.append(Effect(4, f"{DISPLAY[st]}: {odo} − {abl} odometry", "gain", _paper3(preset, st), est, missing))
+        cells = () if missing else tuple(t3[st])
+        out.append(
+            Effect(4, f"{DISPLAY[st]}: {odo} − {abl} odometry", "gain", _paper3(preset, st), est, missing, cells=cells)
+        )
     return out
 
 
@@ -256,8 +294,17 @@ def markdown(tables: Tables, found: list[Effect], provenance: Provenance, train_
         verdict = e.verdict
         if verdict == MISSING:
             verdict = f"missing: {', '.join(e.missing)}"
+        elif e.unconverged:
+            verdict = f"{verdict}: not converged: {', '.join(e.unconverged)}"
         paper_v = "–" if e.paper is None else f"{e.paper:+.1f}"
         lines.append(f"| {e.claim} | {e.what} | {paper_v} | {_fmt(e.estimate)} | {e.rule} | {verdict} |")
+    unconverged = sorted({u for e in found for u in e.unconverged})
+    if unconverged:
+        lines += [
+            "",
+            f"**Trainings that did not converge** ({CONVERGENCE_RULE}): {', '.join(unconverged)}. No claim is decided "
+            "from them: their effects are inconclusive whatever their intervals say.",
+        ]
     missing = sorted({m for e in found for m in e.missing})
     lines += ["", "Claims:", ""] + [f"{k}. {v}" for k, v in CLAIM_TEXT.items()]
     if missing:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import textwrap
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -249,3 +250,75 @@ def table1_figure(tables: Tables) -> Any:
     fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=6.5, style="italic")
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     return fig
+
+
+@dataclass(frozen=True)
+class TrainingCurve:
+    """One training's curves: training loss and the monitored validation metric against optimizer steps."""
+
+    seed: int
+    loss: tuple[list[float], list[float]]
+    metric: tuple[list[float], list[float]]
+    converged: bool | None
+
+
+def _band(curves: list[tuple[list[float], list[float]]], points: int = 60) -> tuple[np.ndarray, ...] | None:
+    """Seed mean and min-max band on a common step grid (the steps every seed reached)."""
+    usable = [(np.asarray(x, float), np.asarray(y, float)) for x, y in curves if len(x) >= 2]
+    if not usable:
+        return None
+    lo, hi = max(x.min() for x, _ in usable), min(x.max() for x, _ in usable)
+    if hi <= lo:
+        return None
+    grid = np.linspace(lo, hi, points)
+    values = np.stack([np.interp(grid, x, y) for x, y in usable])
+    return grid, values.mean(0), values.min(0), values.max(0)
+
+
+def learning_curves(path: Path, preset: str, metric: str, curves: dict[str, list[TrainingCurve]]) -> None:
+    """``learning_curves.png``: per experiment, the validation metric (left axis, %) and the training loss (right
+    axis) against step, the seed mean as a line and the seeds' range as a band; the title says whether every seed
+    converged by the rule (models.trained.convergence)."""
+    if not curves:
+        return
+    plt = _plt()
+    names = list(curves)
+    cols = min(4, len(names))
+    rows = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False, layout="constrained")
+    label = METRIC_LABEL[metric].split()[0]
+    for ax in axes.ravel()[len(names) :]:
+        ax.axis("off")
+    for ax, name in zip(axes.ravel(), names, strict=False):
+        runs = curves[name]
+        val = _band([c.metric for c in runs])
+        loss = _band([c.loss for c in runs])
+        if val is not None:
+            grid, mean, low, high = val
+            ax.fill_between(grid, 100 * low, 100 * high, color="tab:blue", alpha=0.25, lw=0)
+            ax.plot(grid, 100 * mean, color="tab:blue", label=f"validation {label}")
+        ax.set_ylabel(f"validation {label} [%]", color="tab:blue", fontsize=8)
+        twin = ax.twinx()
+        if loss is not None:
+            grid, mean, low, high = loss
+            twin.fill_between(grid, low, high, color="tab:orange", alpha=0.2, lw=0)
+            twin.plot(grid, mean, color="tab:orange", label="training loss")
+        twin.set_ylabel("training loss", color="tab:orange", fontsize=8)
+        verdicts = [c.converged for c in runs]
+        state = (
+            "converged"
+            if all(v is True for v in verdicts)
+            else f"NOT converged ({sum(v is not True for v in verdicts)}/{len(verdicts)} seeds)"
+        )
+        ax.set_title(f"{name} ({len(runs)} seed{'s' if len(runs) != 1 else ''}): {state}", fontsize=9)
+        ax.set_xlabel("optimizer step", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+        twin.tick_params(labelsize=7)
+    fig.suptitle(
+        f"Learning curves, {preset} preset: seed mean (line) and range (band); validation {label} left, training loss "
+        "right",
+        fontsize=11,
+    )
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

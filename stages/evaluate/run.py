@@ -44,6 +44,7 @@ from models.trained import (
     rgb_resize_of,
     seed_folder,
 )
+from models.trained.curves import DVCLIVE, read_series
 from models.trained.errors import ScoringError
 from models.trained.inference import batches, predictions
 from models.trained.provenance import trained_elsewhere
@@ -51,7 +52,7 @@ from models.trained.scoring import METRIC, Evaluation, SeedBlockBootstrap, Unit
 from stages.evaluate import claims
 from stages.evaluate.config import EvaluateConfig
 from stages.evaluate.errors import EvaluateError
-from stages.evaluate.figures import qualitative, table1_bars
+from stages.evaluate.figures import TrainingCurve, learning_curves, qualitative, table1_bars
 from stages.evaluate.profile import compare_profile
 from stages.evaluate.tables import TABLE1_MODELS, Tables, markdown, select
 from stages.runtime import Progress, StageContext, check_store_preset
@@ -62,6 +63,7 @@ CLAIMS_JSON = "claims.json"
 RESULTS = "results.json"
 PER_IMAGE = "per_image.npz"
 QUALITATIVE = "qualitative.png"
+LEARNING_CURVES = "learning_curves.png"
 BARS = "table1.png"
 
 
@@ -194,7 +196,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
                 f"{config.spacing} spacing (ST models with {config.odometry} odometry)"
             )
     try:
-        _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes)
+        _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes, _curves(folders, metric))
     except ScoringError as exc:
         raise EvaluateError(f"{exc} Nothing was written.") from None
     return EvaluateSummary(
@@ -431,6 +433,23 @@ def _evaluate(
     return ev, [kept[p] for p in keep]
 
 
+def _curves(folders: list[_Folder], metric: str) -> dict[str, list[TrainingCurve]]:
+    """Each experiment's training curves per seed, from its dvclive TSVs and model.json's convergence verdict."""
+    out: dict[str, list[TrainingCurve]] = {}
+    for folder in folders:
+        series = read_series(folder.path / DVCLIVE)
+        verdict = folder.meta.get("convergence")
+        out.setdefault(folder.name, []).append(
+            TrainingCurve(
+                seed=folder.seed,
+                loss=series.get("train/loss", ([], [])),
+                metric=series.get(f"val/{metric}", ([], [])),
+                converged=bool(verdict["converged"]) if isinstance(verdict, dict) else None,
+            )
+        )
+    return out
+
+
 def _write(
     config: EvaluateConfig,
     tables: Tables,
@@ -440,6 +459,7 @@ def _write(
     panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]],
     panel_preds: dict[str, list[np.ndarray]],
     notes: list[str],
+    curves: dict[str, list[TrainingCurve]],
 ) -> None:
     metric = tables.metric
     found = claims.effects(tables, config.claim_margin)
@@ -496,6 +516,7 @@ def _write(
         }
         (tmp / RESULTS).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
         table1_bars(tmp / BARS, tables)
+        learning_curves(tmp / LEARNING_CURVES, config.preset, metric, curves)
         first = {m: next(ev for ev in u.evaluations if ev.seed == u.seeds[0]) for m, u in tables.table1.items()}
         columns = [
             (m, panel_preds[u.key], [first[m].per_image(metric)[p] for p in panels])

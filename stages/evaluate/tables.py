@@ -23,6 +23,7 @@ from functools import cached_property
 from typing import Any
 
 from models.trained import DISPLAY, is_registered
+from models.trained.convergence import RULE as CONVERGENCE_RULE
 from models.trained.scoring import Estimate, Evaluation, SeedBlockBootstrap, Unit
 
 #: Row order of the paper's tables.
@@ -312,8 +313,8 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     if note:
         lines += [f"**Ours vs the paper {paper}**: {note}.", ""]
     lines += [
-        f"| Model | {label} | sd seeds | seeds | Δ_BL | paper {paper} | paper Δ_BL |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        f"| Model | {label} | sd seeds | seeds | converged | Δ_BL | paper {paper} | paper Δ_BL |",
+        "|---|---:|---:|---:|---|---:|---:|---:|",
     ]
     base = tables.table1.get("unet")
     paper1 = PAPER["table1"][preset]
@@ -322,11 +323,11 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
         delta = "-" if base is None or model == "unet" else fmt_diff(tables.diff(unit, base))
         pdelta = "-" if model == "unet" else _delta(paper1[model] - paper1["unet"])
         lines.append(
-            f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {delta} | "
+            f"| {DISPLAY[model]} | {fmt_cell(est)} | {fmt_sd(est)} | {est.seeds} | {unit.convergence_text} | {delta} | "
             f"{_fmt(paper1[model])} | {pdelta} |"
         )
     for model, names in tables.missing("table1").items():
-        lines.append(f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | | {_fmt(paper1[model])} | |")
+        lines.append(f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | | | {_fmt(paper1[model])} | |")
 
     lines += [
         "",
@@ -387,20 +388,29 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
         "",
         "## Per-class IoU of every experiment (mean over seeds)",
         "",
-        "| Experiment | trained on | tested on | odometry | seeds | images | steps | "
+        "| Experiment | trained on | tested on | odometry | seeds | images | steps | converged | "
         + " | ".join(f"IoU {c}" for c in classes)
         + " | mIoU | wIoU |",
-        "|---|---|---|---|---:|---:|---:|" + "---:|" * (len(classes) + 2),
+        "|---|---|---|---|---:|---:|---:|---|" + "---:|" * (len(classes) + 2),
     ]
     for unit in units.values():
         steps = sorted({ev.steps for ev in unit.evaluations})
         lines.append(
             f"| {unit.name} | {unit.train_spacing} | {unit.test_spacing} | {unit.odometry or '-'} | "
             f"{','.join(str(s) for s in unit.seeds)} | {len(set(unit.evaluations[0].images))} | "
-            f"{'/'.join(str(s) for s in steps)} | "
+            f"{'/'.join(str(s) for s in steps)} | {unit.convergence_text} | "
             + " | ".join(_fmt(100 * v) for v in unit.iou)
             + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |"
         )
+    unconverged = [u.name for u in units.values() if u.unconverged_seeds]
+    if unconverged:
+        notes = [
+            f"Not converged by the rule ({CONVERGENCE_RULE}): {', '.join(sorted(set(unconverged)))}. Their scores "
+            "describe a model still learning; claims.md decides nothing from them.",
+            *notes,
+        ]
+    deviations = sorted({d for u in units.values() for ev in u.evaluations for d in ev.deviations})
+    notes = [*notes, *(f"Deviation from the paper's network: {d}." for d in deviations)]
     if notes:
         lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines) + "\n"

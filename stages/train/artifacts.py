@@ -18,9 +18,9 @@ from typing import Any
 
 from data_schema.storage.atomic import atomic_write_text
 from models.trained import BEST, LAST, MODEL_JSON
+from models.trained.curves import DVCLIVE
 from stages.train.errors import TrainError
 
-DVCLIVE = "dvclive"
 #: Everything a training writes in its folder; anything else there makes a fresh run refuse the folder.
 OWN = {MODEL_JSON, BEST, LAST, DVCLIVE}
 

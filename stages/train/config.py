@@ -91,7 +91,12 @@ class TrainConfig(ReadsModelStores, BaseModel):
     levels: list[str] | None = Field(None, description="fusion levels (default per preset, reference-notes.md)")
     gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
     rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
-    output_stride: Literal[8, 16] = Field(16, description="DeepLabV3 output stride")
+    output_stride: Literal[8, 16] = Field(
+        8,
+        description="DeepLabV3 output stride (8: torchvision's deeplabv3_resnet50; 16: the lighter variant). Where "
+        "the feature map is smaller than the largest ASPP rate the rates are scaled to it (models.deeplab.aspp_rates; "
+        "recorded in model.json as a deviation)",
+    )
     class_weights: Literal["data", "published"] = option(
         "data",
         "loss and wIoU class weights: data = 1/ln(1.02 + f) of the training labels (paper Eq. 9); published = "

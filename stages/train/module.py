@@ -42,7 +42,8 @@ class SegmentationTask(L.LightningModule):
         levels: list[str] | None = None,
         gate: str = "sigmoid",
         rounding: str = "round",
-        output_stride: int = 16,
+        output_stride: int = 8,
+        atrous_rates: list[int] | None = None,
         config: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()

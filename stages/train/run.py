@@ -23,7 +23,9 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProg
 from data_schema.storage.atomic import output_lock
 from data_schema.store import software_version
 from models.base import count_parameters
+from models.deeplab import ATROUS_RATES, aspp_rates
 from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
+from models.trained.convergence import assess
 from stages.runtime import NullProgress, Progress, StageContext
 from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
@@ -139,6 +141,7 @@ def _fit(
             gate=config.gate,
             rounding=config.rounding,
             output_stride=config.output_stride,
+            atrous_rates=list(aspp_rates(config.output_stride, config.size[1], config.size[0])),
             config=config.model_dump(mode="json"),
         )
         check_input_size(task.model, config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
@@ -357,6 +360,7 @@ def _meta(
     config: TrainConfig, inputs: TrainingInputs, task: SegmentationTask, summary: TrainSummary, history: History
 ) -> dict[str, Any]:
     hparams = {k: v for k, v in dict(task.hparams).items() if k != "config"}
+    verdict = assess(history.entries, summary.monitor)
     return {
         "format": FORMAT,
         "name": config.exp.name,
@@ -387,6 +391,8 @@ def _meta(
             "gamma": config.gamma,
         },
         "stopped_early": summary.stopped_early,
+        "convergence": verdict.as_dict(),
+        "deviations": deviations(config),
         "history": history.entries,
         "samples": summary.samples,
         "parameters": summary.parameters,
@@ -398,6 +404,21 @@ def _meta(
         "software": software_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     }
+
+
+def deviations(config: TrainConfig) -> list[str]:
+    """How this training's network departs from the paper's (named in model.json and evaluate's tables)."""
+    notes = []
+    if config.model == "deeplabv3":
+        rates = aspp_rates(config.output_stride, config.size[1], config.size[0])
+        standard = ATROUS_RATES[config.output_stride]
+        if rates != standard:
+            side = min(config.size) // config.output_stride
+            notes.append(
+                f"DeepLabV3 ASPP rates {list(rates)} instead of {list(standard)}: at {config.size[0]}x{config.size[1]} "
+                f"and output stride {config.output_stride} the feature map's short side is {side}"
+            )
+    return notes
 
 
 def _check_resume(last: Path, config: TrainConfig, inputs: TrainingInputs) -> None:

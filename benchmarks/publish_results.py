@@ -27,7 +27,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("field", "glasshouse")
-COPIED = ("tables.md", "claims.md", "claims.json", "table1.png", "qualitative.png")
+COPIED = ("tables.md", "claims.md", "claims.json", "table1.png", "qualitative.png", "learning_curves.png")
 #: The registration test (croptrail robustness), copied when the run has it.
 ROBUSTNESS = ("registration.md", "registration.json", "registration.png")
 #: The nuisance study (croptrail nuisances, studies/nuisances/dvc.yaml), published on its own with --nuisances.

@@ -104,3 +104,32 @@ def test_dvc_trains_ablations_like_the_matrix() -> None:
     bench = yaml.safe_load((root / "params-bench.yaml").read_text())
     default = yaml.safe_load((root / "params.yaml").read_text())
     assert set(bench["train"]) == set(default["train"]), "params-bench.yaml must set every train key DVC tracks"
+
+
+def _unit(name: str, converged: list[bool | None]) -> object:
+    import numpy as np
+
+    from models.trained.scoring import Evaluation, Unit
+
+    matrices = np.tile(np.array([[5, 1], [1, 5]], np.int64), (2, 1, 1))
+    return Unit(
+        [
+            Evaluation(name, "unet", "random", "random", None, ["bg", "fruit"], [1.0, 1.0], matrices,
+                       [("r", 0), ("r", 1)], seed=k, converged=c)  # fmt: skip
+            for k, c in enumerate(converged)
+        ]
+    )
+
+
+def test_an_effect_resting_on_an_unconverged_training_is_inconclusive_and_names_it() -> None:
+    from stages.evaluate.claims import Effect
+
+    converged = (_unit("t-gru-random", [True, True, True]), _unit("unet-random", [True, True, True]))
+    decided = Effect(1, "T-GRU − UNet", "gain", 2.9, _est(0.5, 3.0), cells=converged)  # type: ignore[arg-type]
+    assert decided.verdict == REPRODUCED and decided.unconverged == []
+    mixed = (_unit("t-gru-random", [True, False, None]), _unit("unet-random", [True, True, True]))
+    held = Effect(1, "T-GRU − UNet", "gain", 2.9, _est(0.5, 3.0), cells=mixed)  # type: ignore[arg-type]
+    assert held.verdict == INCONCLUSIVE
+    assert held.unconverged == ["t-gru-random (seed 1, 2)"]
+    assert mixed[0].convergence_text == "no (seed 1); unknown (seed 2)"  # type: ignore[attr-defined]
+    assert converged[0].convergence_text == "yes"  # type: ignore[attr-defined]

@@ -290,3 +290,28 @@ def test_qualitative_texts_fit_inside_the_figure(tmp_path: Path, models: int) ->
         extent = t.get_window_extent(renderer)
         assert extent.x0 >= box.x0 - 1 and extent.x1 <= box.x1 + 1, (t.get_text()[:40], extent, box)
         assert extent.y0 >= box.y0 - 1 and extent.y1 <= box.y1 + 1, (t.get_text()[:40], extent, box)
+
+
+def test_learning_curves_draw_the_seed_mean_and_band_per_experiment(tmp_path: Path) -> None:
+    import numpy as np
+    from PIL import Image
+
+    from stages.evaluate.figures import TrainingCurve, learning_curves
+
+    steps = list(np.arange(100, 1300, 100, dtype=float))
+
+    def curve(seed: int, rate: float, converged: bool) -> TrainingCurve:
+        metric = [0.6 * (1 - np.exp(-s / rate)) + 0.01 * seed for s in steps]
+        loss = [1.5 * np.exp(-s / rate) + 0.2 for s in steps]
+        return TrainingCurve(seed, (steps, loss), (steps, metric), converged)
+
+    curves = {
+        "unet-random": [curve(k, 200.0, True) for k in range(3)],
+        "st-atte-random-refined": [curve(k, 2000.0, k != 1) for k in range(3)],
+    }
+    path = tmp_path / "learning_curves.png"
+    learning_curves(path, "glasshouse", "miou", curves)
+    image = np.asarray(Image.open(path).convert("L"), dtype=float)
+    assert image.shape[0] > 150 and image.shape[1] > 300 and image.std() > 10  # drawn, not blank
+    learning_curves(tmp_path / "none.png", "glasshouse", "miou", {})
+    assert not (tmp_path / "none.png").exists()

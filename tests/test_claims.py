@@ -114,8 +114,19 @@ def _unit(name: str, converged: list[bool | None]) -> object:
     matrices = np.tile(np.array([[5, 1], [1, 5]], np.int64), (2, 1, 1))
     return Unit(
         [
-            Evaluation(name, "unet", "random", "random", None, ["bg", "fruit"], [1.0, 1.0], matrices,
-                       [("r", 0), ("r", 1)], seed=k, converged=c)  # fmt: skip
+            Evaluation(
+                name,
+                "unet",
+                "random",
+                "random",
+                None,
+                ["bg", "fruit"],
+                [1.0, 1.0],
+                matrices,
+                [("r", 0), ("r", 1)],
+                seed=k,
+                converged=c,
+            )  # fmt: skip
             for k, c in enumerate(converged)
         ]
     )

@@ -137,10 +137,6 @@ def _paper3(preset: str, model: str) -> float:
 def effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
     """Every effect of the four claims on this preset, measured from ``tables`` (percentage points); an effect with
     a training that did not converge gets no verdict but inconclusive (it describes early training)."""
-    return _effects(tables, margin)
-
-
-def _effects(tables: Tables, margin: float = 1.0) -> list[Effect]:
     preset, t1, t2, t3 = tables.preset, tables.table1, tables.table2, tables.table3
     boot = tables.bootstrap
     sp, reg, odo, abl = tables.spacing, tables.regular, tables.odometry, tables.ablation_odometry

@@ -1,10 +1,12 @@
-"""The ceiling of DeepLabV3's head at a network input size: the best IoU any network whose logits live on the
-H/stride x W/stride map (bilinearly upsampled to the input, as models.deeplab does) can reach.
+"""The resolution limit of DeepLabV3's head at a network input size: what a network whose logits live on the
+H/stride x W/stride map (bilinearly upsampled to the input, as models.deeplab does) can reach when nothing else
+holds it back.
 
 For every labelled frame of a raw store (labels resized to the network input by nearest neighbour, as training
 does; ignored pixels left out) free per-image logits on the coarse map are fitted to the labels themselves by Adam
-on the cross-entropy, then scored: per-class IoU of the argmax over all frames. What a trained network scores can
-only fall below this. Printed for output strides 16 and 8, side by side.
+on the training's loss (cross-entropy weighted by 1/ln(1.02 + f), paper Eq. 9), then scored: per-class IoU of the
+argmax over all frames. It is an estimate of the head's limit, not a strict bound on IoU (the loss is not the IoU):
+a trained network may land a point or two either side of it. Printed for output strides 16 and 8, side by side.
 
     .venv/bin/python benchmarks/bench_deeplab_ceiling.py data/glasshouse/raw.zarr [--size 64x48] [--steps 300]
 """
@@ -39,6 +41,8 @@ def labels_of(raw: str, width: int, height: int) -> tuple[torch.Tensor, list[str
 
 def ceiling(labels: torch.Tensor, classes: int, stride: int, steps: int) -> tuple[list[float], float]:
     n, height, width = labels.shape
+    counts = torch.bincount(labels[labels != UNLABELED], minlength=classes).double()
+    weights = (1.0 / torch.log(1.02 + counts / counts.sum())).float()
     logits = torch.zeros(n, classes, height // stride, width // stride, requires_grad=True)
     optimiser = torch.optim.Adam([logits], lr=0.5)
     target = labels.clone()
@@ -46,7 +50,7 @@ def ceiling(labels: torch.Tensor, classes: int, stride: int, steps: int) -> tupl
     for _ in range(steps):
         optimiser.zero_grad()
         up = F.interpolate(logits, size=(height, width), mode="bilinear", align_corners=False)
-        loss = F.cross_entropy(up, target, ignore_index=-100)
+        loss = F.cross_entropy(up, target, weight=weights, ignore_index=-100)
         loss.backward()
         optimiser.step()
     with torch.no_grad():

@@ -104,9 +104,9 @@ def extract_summary(result: Any) -> Summary:
     masked = [s for s in result if s.robot_pixels]
     if masked:
         pixels = sorted({s.robot_pixels for s in masked})
-        summary.line(
-            f"robot mask in {len(masked)} recording(s) ({'/'.join(map(str, pixels))} px per frame): their labels are "
-            "set to ignore (255), as the published layout's robot_mask.png"
+        summary.line(  # short: a summary line is not wrapped (tests/test_cli_width.py)
+            f"robot mask in {len(masked)} recording(s), {'/'.join(map(str, pixels))} px per frame: labels under it "
+            "ignored"
         )
     if setup.preset is not None:
         summary.line(f"setup: {setup.preset} (from the {setup.source})")

@@ -46,9 +46,7 @@ def simulate(
     shares = [r.class_shares for r in summary.recordings if r.class_shares]
     if shares:
         mean = {k: sum(s[k] for s in shares) / len(shares) for k in shares[0]}
-        shown.line(
-            "class balance of the labelled frames: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mean.items() if v)
-        )
+        shown.line("labelled pixels: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mean.items() if v))
     if summary.preview:
         shown.line(f"preview: {summary.preview}")
     shown.emit(common.as_json)

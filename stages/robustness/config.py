@@ -54,10 +54,10 @@ class RobustnessConfig(ReadsModelStores, BaseModel):
     )
     shuffle_seed: int = Field(0, ge=0, description="seed of the derangement that gives each sample another's Δ")
     pose_noise: list[tuple[float, float]] = Field(
-        default_factory=lambda: [(0.005, 0.25), (0.01, 0.5), (0.02, 1.0), (0.04, 2.0)],
+        default_factory=lambda: [(0.01, 0.5), (0.04, 2.0)],
         description="noise levels [translation sigma m, yaw sigma deg] per frame pose, each a test-time Δ computed "
-        "from noise_source's poses plus that noise ([] = none); spans the wheel and refine errors of "
-        "benchmarks/bench_refine*.py",
+        "from noise_source's poses plus that noise ([] = none); the two by default span the wheel and refine errors "
+        "of benchmarks/bench_refine*.py (the benchmark profile adds 5 mm / 0.25 deg and 2 cm / 1 deg)",
     )
     noise_source: str = Field("gt", description="the poses the noise is added to (refined where there is no gt)")
     noise_seed: int = Field(0, ge=0, description="seed of the pose noise (the same draws for every model)")

@@ -305,19 +305,27 @@ def cast_shadow(
 
 
 def _ray_hits_box(points: np.ndarray, direction: np.ndarray, box: Occluder) -> np.ndarray:
-    """Slab test of rays ``points + s direction`` (s > 0) against an oriented box."""
+    """Slab test of rays ``points + s direction`` (s > 0) against an oriented box. Every ray shares the direction
+    (the sun's), so each axis is one pair of 1-D operations whose entry and exit sides are known from its sign."""
     R, t = box.T_world_box[:3, :3], box.T_world_box[:3, 3]
     origin = (points.astype(np.float64) - t) @ R  # into the box frame
-    d = R.T @ direction.astype(np.float64)
+    d = R.T @ np.asarray(direction, np.float64)
     half = np.asarray(box.half_extents, np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(np.abs(d) > 1e-12, 1.0 / d, np.inf)
-        t1, t2 = (-half - origin) * inv, (half - origin) * inv
-    # an axis the ray runs parallel to: inside the slab (any s) or never
-    parallel = np.abs(d) <= 1e-12
-    inside = np.abs(origin) <= half
-    t_near = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(axis=1)
-    t_far = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2)).min(axis=1)
+    n = len(origin)
+    t_near = np.full(n, -np.inf)
+    t_far = np.full(n, np.inf)
+    for axis in range(3):
+        o = origin[:, axis]
+        if abs(d[axis]) <= 1e-12:  # parallel to this slab: inside it for any s, or never
+            outside = np.abs(o) > half[axis]
+            t_near[outside] = np.inf
+            t_far[outside] = -np.inf
+            continue
+        inv = 1.0 / d[axis]
+        low, high = (-half[axis] - o) * inv, (half[axis] - o) * inv
+        enter, leave = (low, high) if inv > 0 else (high, low)
+        np.maximum(t_near, enter, out=t_near)
+        np.minimum(t_far, leave, out=t_far)
     return np.asarray((t_far >= np.maximum(t_near, 0.0)) & (t_far > 0))
 
 

@@ -141,7 +141,7 @@ robustness:
   experiments: [st-atte-random-refined]   # the bench profile tests ST-GRU too; here one model keeps make run short
   baselines: [t-atte-random, unet-random]
   controls: [identity, shuffled, plane]  # plane: the poses' motion over a flat scene at the median depth (no parallax)
-  pose_noise: [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # [m, deg] per frame pose, added to gt (else refined)
+  pose_noise: [[0.01, 0.5], [0.04, 2.0]]  # [m, deg] per frame pose, added to gt (else refined); the bench profile has 4 levels
   bootstrap: 1000                 # resamples of the two-level (seeds x eval recordings) intervals
 
 predict:

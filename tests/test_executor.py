@@ -130,8 +130,9 @@ def test_process_pool_error_reaches_the_caller_unchanged():
 
 
 def test_invalid_worker_count():
-    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"), make_executor(workers=-2):
-        pass
+    for bad in (-2, 0):
+        with pytest.raises(ExecutorError, match=f"--workers {bad}: give at least 1"), make_executor(workers=bad):
+            pass
 
 
 def test_default_workers_is_positive():
@@ -139,10 +140,21 @@ def test_default_workers_is_positive():
 
 
 def test_local_workers_is_what_the_executor_runs_at_once_here():
-    assert local_workers(None, 3) == 3 and local_workers(None, None) == default_workers()
+    assert local_workers(None, 1) == 1 and local_workers(None, None) == default_workers()
+    # more than the machine has: clamped (the outputs do not depend on the count); stage_context says so
+    assert local_workers(None, default_workers() + 5) == default_workers()
     assert local_workers("tcp://elsewhere:8786", 3) == 0  # a cluster's cores are not this machine's
-    with pytest.raises(ExecutorError, match="workers must be at least 1, got -2"):
+    with pytest.raises(ExecutorError, match="--workers -2: give at least 1"):
         local_workers(None, -2)
+
+
+def test_a_worker_count_above_the_cores_is_clamped_with_a_notice(capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.context import stage_context
+
+    many = default_workers() + 3
+    with stage_context(workers=many) as ctx:
+        assert ctx.workers == default_workers()
+    assert f"--workers {many}: this machine has {default_workers()} cores" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------- dask

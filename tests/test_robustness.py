@@ -46,7 +46,8 @@ def config(setup: dict[str, Path], **kwargs: object) -> RobustnessConfig:
 
 
 def test_every_source_and_control_is_scored_with_its_registration_error(setup: dict[str, Path]) -> None:
-    summary = robustness(config(setup))
+    levels = [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # the bench profile's four (the default has two)
+    summary = robustness(config(setup, pose_noise=levels))
     deltas = {v.delta: v for v in summary.variants}
     noise = [f"noise {c} cm {d} deg" for c, d in (("0.5", "0.25"), ("1", "0.5"), ("2", "1"), ("4", "2"))]
     assert set(deltas) == {"gt", "refined", "wheel", "identity", "shuffled", "plane", *noise}

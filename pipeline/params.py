@@ -78,8 +78,14 @@ def _section(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
     return value if isinstance(value, Mapping) else {}
 
 
-def _listed(section: Mapping[str, Any], key: str, default: Any) -> list[Any]:
-    value = section.get(key, default)
+def _value(data: Mapping[str, Any], section: str, key: str) -> Any:
+    """``section.key`` of the params file, else the config's default (its stage config imported only then)."""
+    values = _section(data, section)
+    return values[key] if key in values else _default(section, key)
+
+
+def _listed(data: Mapping[str, Any], section: str, key: str) -> list[Any]:
+    value = _value(data, section, key)
     return list(value) if isinstance(value, list | tuple) else []  # a wrong type is the section's own error
 
 
@@ -90,26 +96,20 @@ def check_trained_by_the_matrix(data: Mapping[str, Any], path: Path) -> None:
     checked (a stage's own file for one command need not describe the pipeline)."""
     if not any(isinstance(data.get(section), Mapping) for section in ("robustness", "predict")):
         return
-    evaluate = _section(data, "evaluate")
-    train = _section(data, "train")
-    seeds = _listed(train, "seeds", _default("train", "seeds"))
-    trained = {(e, s) for e in _listed(evaluate, "experiments", _default("evaluate", "experiments")) for s in seeds}
-    ablation_seeds = _listed(evaluate, "ablation_seeds", _default("evaluate", "ablation_seeds"))
+    seeds = _listed(data, "train", "seeds")
+    trained = {(e, s) for e in _listed(data, "evaluate", "experiments") for s in seeds}
     trained |= {
-        (e, s) for e in _listed(evaluate, "ablations", _default("evaluate", "ablations")) for s in ablation_seeds
+        (e, s) for e in _listed(data, "evaluate", "ablations") for s in _listed(data, "evaluate", "ablation_seeds")
     }
     problems = []
-    robustness = data.get("robustness")
-    if isinstance(robustness, Mapping):
+    if isinstance(data.get("robustness"), Mapping):
         for key in ("experiments", "baselines"):
-            for experiment in _listed(robustness, key, _default("robustness", key)):
+            for experiment in _listed(data, "robustness", key):
                 missing = [s for s in seeds if (experiment, s) not in trained]
                 if missing:
                     problems.append(f"robustness.{key} names {experiment!r} (seeds {missing}: train.seeds)")
-    predict = data.get("predict")
-    if isinstance(predict, Mapping):
-        experiment = predict.get("experiment", _default("predict", "experiment"))
-        seed = predict.get("seed", _default("predict", "seed"))
+    if isinstance(data.get("predict"), Mapping):
+        experiment, seed = _value(data, "predict", "experiment"), _value(data, "predict", "seed")
         if (experiment, seed) not in trained:
             problems.append(f"predict.experiment {experiment!r} with predict.seed {seed}")
     if problems:

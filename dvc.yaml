@@ -186,7 +186,7 @@ stages:
             cache: false
   robustness:
     # The ST models of the matrix with Δ swapped at test time (croptrail robustness): every pose source of the
-    # registration store and the identity / shuffled controls, against the T and UNet models (issue 26).
+    # registration store and the identity / shuffled controls, against the T and UNet models.
     foreach: [field, glasshouse]
     do:
       cmd: croptrail robustness --preset ${item}

@@ -1,7 +1,7 @@
 """Extraction speed: RGB-D frames/s from an uncompressed 640x480 ROS1 bag, beside the bare rosbags rate.
 
 Both figures are measured in this one run on the same bag (written by the simulator first), so their
-ratio is meaningful on any machine. Target (issue 4): >= 60 frames/s for `croptrail extract`.
+ratio is meaningful on any machine. Target: >= 60 frames/s for `croptrail extract`.
 
     .venv/bin/python benchmarks/bench_extract.py [--seconds 10]
 """

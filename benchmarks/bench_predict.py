@@ -24,7 +24,7 @@ twice, side by side: PASSIVE (what predict uses) and ACTIVE (OpenMP's spinning),
     .venv/bin/python benchmarks/bench_predict.py [--frames 30] [--no-paper] [--paper-one-thread]
     OMP_WAIT_POLICY=ACTIVE .venv/bin/python benchmarks/bench_predict.py    # one policy only
 
-Target (issue 14): streaming ST-Atte at the default CPU size >= 15 frames/s on both cores, registration included.
+Target: streaming ST-Atte at the default CPU size >= 15 frames/s on both cores, registration included.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Benchmark of ``croptrail refine`` on the simulator's default presets (issue 5's targets).
+"""Benchmark of ``croptrail refine`` on the simulator's default presets, against its targets.
 
     .venv/bin/python benchmarks/bench_refine.py [--recordings 4 --duration 12] [--workers 2] [--work DIR]
 
@@ -145,7 +145,7 @@ def _bench(work: Path, preset: str, raw: Path, args: argparse.Namespace) -> dict
         if rpe1.size:
             print(f"  RPE1 {source:>8}: median {1000 * np.median(rpe1):7.3f} mm")
     ratio = np.median(pooled["refined"]) / np.median(pooled["wheel"])
-    target = 0.3 if preset == "field" else 1.0  # issue 11: <= 0.3 x wheel on field with the realistic nuisances
+    target = 0.3 if preset == "field" else 1.0  # <= 0.3 x wheel on field with the realistic nuisances
     print(f"  refined / wheel = {ratio:.4f}  (target <= {target}: {'met' if ratio <= target else 'MISSED'})")
     print(
         f"  registration error over {gap} frames: median {px:.3f} px reprojection (refined vs gt), "

@@ -1,4 +1,4 @@
-"""Benchmark of ``croptrail refine`` on real RGB-D frames (issue 11's targets).
+"""Benchmark of ``croptrail refine`` on real RGB-D frames, against its targets.
 
     .venv/bin/python benchmarks/bench_refine_real.py [--workers 2] [--work DIR] [--config JSON] [--quick]
 

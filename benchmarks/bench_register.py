@@ -3,7 +3,7 @@
 Everything is measured in this one run on simulated 640x480 field frames (simulator -> extract ->
 sequences -> poses from the recording's own wheel / ground-truth poses), so the figures are
 comparable with each other on any machine. Timings are the median of several repeats (best in
-brackets); on a shared machine, compare within one run only. Target (issue 6): Δ >= 100 pairs/s at
+brackets); on a shared machine, compare within one run only. Target: Δ >= 100 pairs/s at
 640x480 on the CPU.
 
     .venv/bin/python benchmarks/bench_register.py [--seconds 4] [--repeats 7]

@@ -1,4 +1,4 @@
-"""Cost against size (issue 15 item 5): time per recording and peak memory per process as the data set grows,
+"""Cost against size: time per recording and peak memory per process as the data set grows,
 with the stores on local disk and on an S3 server (moto's, HTTP on localhost), side by side in one run.
 
 For each size (default 1, 8 and 32 short recordings of small frames) the simulator writes the bags once; then

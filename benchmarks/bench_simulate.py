@@ -1,6 +1,6 @@
 """Simulator speed: field frames/s at 640x480 including rendering, sensor models and ROS1 bag writing.
 
-Uses both cores the way `croptrail simulate` does (one recording per worker process). Target (issue 3):
+Uses both cores the way `croptrail simulate` does (one recording per worker process). Target:
 >= 10 frames/s.
 
     .venv/bin/python benchmarks/bench_simulate.py [--seconds 6] [--preset field]

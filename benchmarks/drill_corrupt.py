@@ -1,4 +1,4 @@
-"""Corruption drill (issue 16, item 3): random damage to a store's files, counted as found by ``info --verify``.
+"""Corruption drill: random damage to a store's files, counted as found by ``info --verify``.
 
 Each of ``--n`` corruptions overwrites 1-16 random bytes (each byte changed) of one random data file of a tiny
 raw store (a shard or an unsharded chunk file; never ``zarr.json``, which store validation guards): in a shard

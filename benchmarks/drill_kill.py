@@ -1,4 +1,4 @@
-"""kill -9 drill (issue 16 item 5): random kill points of extract, refine, register and train over a tiny simulated
+"""kill -9 drill: random kill points of extract, refine, register and train over a tiny simulated
 data set; after each kill the previous output must be intact and the next run must succeed and leave nothing behind.
 
 Per stage: one reference run writes the output (its files' digest, metadata aside, is "before") and times its write

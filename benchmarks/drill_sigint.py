@@ -1,4 +1,4 @@
-"""Ctrl-C drill (issue 17 item 8): SIGINT to the whole process group (as a terminal's Ctrl-C) at random moments of
+"""Ctrl-C drill: SIGINT to the whole process group (as a terminal's Ctrl-C) at random moments of
 ``croptrail extract``'s write phase over an existing raw.zarr, then count what is left beside it.
 
 Each try starts extract, waits for its output lock (the write has begun), sleeps a uniform random part of the

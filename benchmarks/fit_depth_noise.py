@@ -1,6 +1,6 @@
 """Fit the simulator's depth-noise figures to real RGB-D frames and print real and simulated side by side.
 
-Same estimator for both (issue 11, section 4): the depth image is cut into 15x15 px patches; a plane
+Same estimator for both: the depth image is cut into 15x15 px patches; a plane
 z = a + b u + c v is fitted to each patch whose pixels are all valid; patches that are not flat
 (residual std above 2 % of the range, or a depth spread above 10 %) are dropped. From the residuals:
 

@@ -1,4 +1,4 @@
-"""docs/nuisances.png: one frame of each field nuisance (issue 26) beside its affected mask (magenta), as the study's
+"""docs/nuisances.png: one frame of each field nuisance beside its affected mask (magenta), as the study's
 params configure them (studies/nuisances/params.yaml), so a reader can see what the nuisance study scores.
 
     .venv/bin/python benchmarks/nuisance_sheet.py [--out docs/nuisances.png]

@@ -1,4 +1,4 @@
-"""``croptrail predict --bag``: three stages composed here, not inside predict (issue 27): extract the bag to a
+"""``croptrail predict --bag``: three stages composed here, not inside predict: extract the bag to a
 temporary raw store, refine that when Δ needs the refined (or kiss-icp) trajectory, run predict on the temporaries,
 and remove them afterwards, also on error. The predict stage itself reads stores only."""
 

@@ -83,7 +83,7 @@ def test_no_stage_imports_another_stages_module() -> None:
 
 
 def test_stages_stand_side_by_side() -> None:
-    """No stage uses another at all (issue 27): composing stages is the CLI's (pipeline/) and DVC's job, so each can
+    """No stage uses another at all: composing stages is the CLI's (pipeline/) and DVC's job, so each can
     be read, tested and replaced on its own. Shared code lives below them (stages.runtime, models, data_schema)."""
     violations = []
     for path in _sources("stages"):
@@ -97,7 +97,7 @@ def test_stages_stand_side_by_side() -> None:
 
 
 def test_no_stage_spells_an_array_name_to_write_it() -> None:
-    """Writers mirror the readers (issue 27): stages hand typed values to the per-kind writers of data_schema
+    """Writers mirror the readers: stages hand typed values to the per-kind writers of data_schema
     (RawRecordingWriter, PosesWriter, SequencesWriter, RegistrationWriter, PredictionsWriter), which alone know the
     array names; a ``write_array`` / ``create_array`` call in a stage is a name spelled outside the contract."""
     generic = re.compile(r"\.(write_array|create_array)\(")

@@ -1,5 +1,5 @@
 """data_schema.storage.atomic: the one all-or-nothing replace of stores, bag folders and report folders, its writer
-markers, the output lock and the recovery of what killed runs left (issue 16 items 1-2)."""
+markers, the output lock and the recovery of what killed runs left."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def test_atomic_write_text_replaces_a_file_and_leaves_no_temporary(tmp_path: Pat
 
 
 # ------------------------------------------------------------------------------------------------------
-# issue 16 items 1-2: writer markers, the output lock, recovery of abandoned temporaries
+# writer markers, the output lock, recovery of abandoned temporaries
 # ------------------------------------------------------------------------------------------------------
 
 

@@ -1,4 +1,4 @@
-"""A croptrail bug surfaces as a bug (issue 16, item 6): the traceback, a request to report it, and exit code 1;
+"""A croptrail bug surfaces as a bug: the traceback, a request to report it, and exit code 1;
 croptrail's own errors stay one paragraph with exit code 2 and no traceback."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Errors that name what the user typed (issue 17, item 6): the flag and its value, the part of an experiment name
+"""Errors that name what the user typed: the flag and its value, the part of an experiment name
 that is wrong, no validation-library prefix, and nothing written; extract's output says "color" as its key does."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``croptrail <command> --help`` at 80 columns (issue 17, item 4): no type noise on flags, nothing cut, every
+"""``croptrail <command> --help`` at 80 columns: no type noise on flags, nothing cut, every
 default shown, the two worker flags told apart."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def test_params_defaults_come_from_the_stage_config(tmp_path: Path, monkeypatch:
 
 def test_help_shows_the_effective_default_of_the_params_file_here(helps: dict[str, str]) -> None:
     """In the repository, ./params.yaml sets train.size [64, 48] and train.num_workers 1: --help shows those, and
-    says where they come from (issue 25 item 3); keys it does not set keep the config's default."""
+    says where they come from; keys it does not set keep the config's default."""
     flat = {name: " ".join(text.replace("│", " ").split()) for name, text in helps.items()}
     assert "[default: params train.size = [64, 48] (from ./params.yaml)]" in flat["train"]
     assert "[default: params train.num_workers = 1 (from ./params.yaml)]" in flat["train"]
@@ -85,7 +85,7 @@ def test_help_shows_the_effective_default_of_the_params_file_here(helps: dict[st
 
 def test_switches_take_one_narrow_name_column(helps: dict[str, str]) -> None:
     """--x and --no-x share one cell (``--[no-]x``): one long switch no longer widens the name column of every row
-    to ~45 of 80 characters (issue 25 item 6), so the help column holds a whole path."""
+    to ~45 of 80 characters, so the help column holds a whole path."""
     train = helps["train"]
     assert "--[no-]channels-last" in train and "--no-channels-last" not in train
     experiment = next(line for line in train.splitlines() if "--experiment" in line)
@@ -97,7 +97,7 @@ def test_switches_take_one_narrow_name_column(helps: dict[str, str]) -> None:
 
 @pytest.mark.parametrize("name", NAMES)
 def test_no_default_reads_as_a_bare_null(name: str, helps: dict[str, str]) -> None:
-    """An unset key says what unset means (``unset: all``, ``not set``), never ``= null`` (issue 25 item 6)."""
+    """An unset key says what unset means (``unset: all``, ``not set``), never ``= null``."""
     flat = " ".join(helps[name].replace("│", " ").split())
     assert "= null" not in flat
 

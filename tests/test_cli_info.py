@@ -187,7 +187,7 @@ def test_installed_command(make_store, tmp_path):
 
 
 def test_info_of_many_recordings_is_one_block_per_array(runner, tmp_path):
-    """Issue 25 item 8: arrays are listed once across recordings (sizes as ranges), each recording once; the
+    """Arrays are listed once across recordings (sizes as ranges), each recording once; the
     per-recording tables with --recordings."""
     names = ("rec_a", "rec_b", "rec_c", "rec_d")
     path = write_raw(tmp_path / "raw.zarr", recordings=names, frames=12)

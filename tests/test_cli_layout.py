@@ -1,4 +1,4 @@
-"""Issue 17 items 2-4: one default layout (data/<preset>/...), and problems caught at the stage that causes them."""
+"""One default layout (data/<preset>/...), and problems caught at the stage that causes them."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Command-line options derived from the stage configs (issue 27): a parameter is declared once, as a config field
+"""Command-line options derived from the stage configs: a parameter is declared once, as a config field
 (``stages.options.option``), and its flag, help, default, parsing and error name follow from that declaration."""
 
 from __future__ import annotations

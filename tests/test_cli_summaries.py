@@ -1,4 +1,4 @@
-"""Issue 17 items 1 and 7 for train, evaluate, predict and the nuisance study: the summary on stdout, fitting 80
+"""train, evaluate, predict and the nuisance study: the summary on stdout, fitting 80
 columns with whole names and values, and ``--json`` giving one JSON object on stdout (progress and notices on stderr).
 
 Tiny: the stores of ``train_helpers`` (3 recordings of 1 s), a width-1/16 UNet at 64x48 trained for 2 batches.

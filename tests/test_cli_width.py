@@ -1,4 +1,4 @@
-"""Issue 17 item 1: summaries fit 80 columns (piped output) without cutting a name or breaking a value mid-word."""
+"""Summaries fit 80 columns (piped output) without cutting a name or breaking a value mid-word."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One set of defaults: the values params.yaml documents are the code's own (issue 25).
+"""One set of defaults: the values params.yaml documents are the code's own.
 
 A user outside the repository (no params.yaml) gets the same pipeline as `dvc repro` inside it; a key whose
 params.yaml value drifts from its config default fails here with both values named.

@@ -543,7 +543,7 @@ def test_cli_list_topics(cli, simulated_bag, monkeypatch):
 
 
 def test_cli_list_topics_is_a_flag_over_every_bag_never_cut_at_80_columns(cli, simulated_bag, monkeypatch):
-    """`extract BAG BAG --list-topics` (issue 17): the flag takes no value, every bag gets its table, full topic and
+    """`extract BAG BAG --list-topics`: the flag takes no value, every bag gets its table, full topic and
     type names at an 80-column terminal, and --json gives the same as one object on stdout."""
     monkeypatch.setenv("COLUMNS", "80")
     first, second = simulated_bag("ros1"), simulated_bag("mcap")
@@ -553,7 +553,7 @@ def test_cli_list_topics_is_a_flag_over_every_bag_never_cut_at_80_columns(cli, s
     for topic in (TOPICS["odom"], TOPICS["camera_info"], TOPICS["depth"]):  # whole, once per bag's table
         assert len(re.findall(rf"(?<!\S){re.escape(topic)}(?!\S)", result.stdout)) == 2, topic
     assert re.search(r"(?<!\S)nav_msgs/msg/Odometry(?!\S)", result.stdout) and "…" not in result.stdout
-    assert max(len(line) for line in result.stdout.splitlines()) <= 80  # fitted like every summary (issue 25)
+    assert max(len(line) for line in result.stdout.splitlines()) <= 80  # fitted like every summary
     as_json = cli.invoke(app, ["extract", str(first), "--list-topics", "--json"])
     assert as_json.exit_code == 0, as_json.output
     (listed,) = json.loads(as_json.stdout).values()
@@ -600,7 +600,7 @@ def test_cli_bad_bag_is_one_paragraph_exit_2(cli, tmp_path):
 @needs_real
 def test_cli_list_topics_of_a_real_bag_fits_and_says_it_is_unusable(cli, monkeypatch):
     """A real Husky bag (odometry, IMU, GPS; no camera): --list-topics fits 80 columns and says extract cannot use
-    it, naming the missing roles and the params keys to set (issue 25 item 2)."""
+    it, naming the missing roles and the params keys to set."""
     monkeypatch.setenv("COLUMNS", "80")
     bag = REAL / "robot_localization" / "test1.bag"
     result = cli.invoke(app, ["extract", "--list-topics", str(bag)])

@@ -119,7 +119,7 @@ def test_bag_with_no_image_topics(simulated_bag, tmp_path):
         TOPICS["odom"],
         "extract.topics.color",
         "no depth image topic",
-        "extract.topics.depth",  # both missing: both named at once (issue 25 item 7)
+        "extract.topics.depth",  # both missing: both named at once
     )
 
 

@@ -1,4 +1,4 @@
-"""Fault drills, tiny (issue 16 item 5, issue 17 item 8): kill -9 during extract, Ctrl-C during extract, a full disk,
+"""Fault drills, tiny: kill -9 during extract, Ctrl-C during extract, a full disk,
 train's output lock (a second run refused, a killed run's lock taken over) and kill -9 during train, then --resume.
 
 The full drills (20 kill points per stage, 20 SIGINTs) are ``benchmarks/drill_kill.py`` and
@@ -30,7 +30,7 @@ from models.trained import LAST
 from stages.train import run as train
 
 #: the installed entry point, as a user runs it (under `python -m pipeline.cli` the exit status after Ctrl-C is
-#: sometimes -2 instead of 130, not understood yet: see the report of issue 17 item 8)
+#: sometimes -2 instead of 130, not understood yet)
 CROPTRAIL = [str(Path(sys.executable).with_name("croptrail"))]
 
 

@@ -1,4 +1,4 @@
-"""The report pictures explain themselves (issue 17, item 10): each plotting function returns its matplotlib Figure,
+"""The report pictures explain themselves: each plotting function returns its matplotlib Figure,
 whose texts, legend labels and axis limits are checked here before it is saved as a PNG."""
 
 from __future__ import annotations
@@ -267,7 +267,7 @@ def test_curves_name_the_experiment_and_mark_the_best_checkpoint(tmp_path: Path)
 
 @pytest.mark.parametrize("models", [1, 3, 6])
 def test_qualitative_texts_fit_inside_the_figure(tmp_path: Path, models: int) -> None:
-    """No caption or title is cut: every text's extent lies within the figure (issue 25 item 9)."""
+    """No caption or title is cut: every text's extent lies within the figure."""
     from stages.evaluate.figures import qualitative
 
     rng = np.random.default_rng(0)

@@ -237,7 +237,7 @@ def test_non_finite_numbers_are_refused_by_name() -> None:
 
 
 def test_refine_without_polish_at_full_resolution_runs(stores: dict[str, Path]) -> None:
-    """Issue 16: ``polish: false`` with ``downscale: 1`` is a valid config and must run."""
+    """``polish: false`` with ``downscale: 1`` is a valid config and must run."""
     out = stores["base"] / "no-polish.zarr"
     summary = refine(
         RefineConfig(

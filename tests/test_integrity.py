@@ -1,4 +1,4 @@
-"""Checksummed chunks (issue 16, item 3): crc32c in every array, ``croptrail info --verify``, corrupted chunks
+"""Checksummed chunks: crc32c in every array, ``croptrail info --verify``, corrupted chunks
 named by the readers stages use, and a small version of ``benchmarks/drill_corrupt.py``."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The nuisance study (issue 26) as a DVC pipeline of the ordinary stages, end to end at a tiny size, and the
+"""The nuisance study as a DVC pipeline of the ordinary stages, end to end at a tiny size, and the
 refusals of its scoring stage (`croptrail nuisances`): foreign trained folders, data sets that do not pair, missing
 data sets."""
 

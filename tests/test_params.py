@@ -205,7 +205,7 @@ def test_simulate_cross_field_check_is_explained(sections, SimulateConfig):
     assert "Value error" not in str(info.value)
 
 
-# -------------------------------------------------------------------------- issue 17: errors that name what was typed
+# -------------------------------------------------------------------------- errors that name what was typed
 
 
 class Nested(BaseModel):

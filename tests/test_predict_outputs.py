@@ -195,7 +195,7 @@ def test_video_is_h264_with_every_frame(tmp_path: Path) -> None:
 
 
 def test_video_legend_swatches_and_confidence_scale(tmp_path: Path) -> None:
-    """Issue 25 item 9: each class is a swatch of its exact colour on a darkened box (no colour-on-colour text), and
+    """Each class is a swatch of its exact colour on a darkened box (no colour-on-colour text), and
     the confidence panel carries a viridis bar from 1.0 (top) to 0 (bottom)."""
     from stages.predict.overlay import confidence_rgb
 

@@ -1,4 +1,4 @@
-"""SB20 and BUP20 as downloaded (issue 22): the authors' nesting, the real yaml's quirks, the paper's classes,
+"""SB20 and BUP20 as downloaded: the authors' nesting, the real yaml's quirks, the paper's classes,
 every bad input a clear error with nothing written, and the whole chain extract -> evaluate on them."""
 
 from __future__ import annotations

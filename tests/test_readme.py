@@ -19,7 +19,7 @@ def test_first_lines_give_the_two_commands() -> None:
 
 
 def test_ci_runs_the_check_then_the_readme_test_command_and_nothing_else() -> None:
-    """CI = lint and types (``make check``, issue 13), then exactly the README's test command."""
+    """CI = lint and types (``make check``), then exactly the README's test command."""
     commands = [
         line
         for line in (ROOT / ".ci" / "run").read_text().splitlines()
@@ -128,7 +128,7 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
 
 
 def test_readme_own_bags_chain_runs_as_written(tmp_path, monkeypatch) -> None:
-    """The "Your own bags" commands, run line by line as written (issue 25 item 10) on tiny simulated glasshouse
+    """The "Your own bags" commands, run line by line as written on tiny simulated glasshouse
     bags in ``my_bags/``, with a tiny ./params.yaml in the working folder (as a user's own params would be)."""
     import shlex
 

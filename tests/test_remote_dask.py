@@ -1,4 +1,4 @@
-"""Per-recording work on a dask cluster with every store on S3 (issue 15 item 4): ``croptrail extract``, ``refine``
+"""Per-recording work on a dask cluster with every store on S3: ``croptrail extract``, ``refine``
 and ``register`` with ``--scheduler`` on a cluster of separate worker processes, the stores on the moto S3 server.
 The workers write their recordings' groups into the store's temporary prefix by URL; the command commits the one
 merged store. The results equal a local run's."""

@@ -1,4 +1,4 @@
-"""Stores at URLs (issue 15 items 1 and 2): written and read on a real S3 protocol server (moto, HTTP on localhost)
+"""Stores at URLs: written and read on a real S3 protocol server (moto, HTTP on localhost)
 and on ``memory://``; the commit protocol of ``data_schema.storage.remote``; the bad inputs of the issue."""
 
 from __future__ import annotations

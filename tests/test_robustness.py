@@ -1,4 +1,4 @@
-"""``croptrail robustness`` (issue 26): trained ST models scored with Δ swapped at test time, and the controls."""
+"""``croptrail robustness``: trained ST models scored with Δ swapped at test time, and the controls."""
 
 from __future__ import annotations
 

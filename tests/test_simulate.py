@@ -260,7 +260,7 @@ def _glare_run(tmp_path: Path, name: str, glare: float, seed: int = 0) -> tuple[
 
 
 def test_labelled_glare_saturates_only_labelled_frames_and_keeps_their_labels(tmp_path: Path) -> None:
-    """Mechanism check (issue 12): patches exactly R == G == B == 255 on labelled frames only, covering the
+    """Mechanism check: patches exactly R == G == B == 255 on labelled frames only, covering the
     configured fraction, over plants too; labels, depth and every other frame as without glare."""
     clean, clean_info = _glare_run(tmp_path, "clean", 0.0)
     glare, glare_info = _glare_run(tmp_path, "glare", 1.0)

@@ -1,4 +1,4 @@
-"""Field nuisances on random frames (issue 26): each writes exactly the pixels it changed into the bag's affected
+"""Field nuisances on random frames: each writes exactly the pixels it changed into the bag's affected
 mask, switching one on changes nothing else, and extract carries the mask and the robot mask into raw.zarr."""
 
 from __future__ import annotations

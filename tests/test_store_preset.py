@@ -1,4 +1,4 @@
-"""The raw store carries its setup (issue 25 item 1): extract records the preset, and train, evaluate, refine,
+"""The raw store carries its setup: extract records the preset, and train, evaluate, refine,
 sequences and register given a glasshouse store by path use the glasshouse setup without being told; a --preset
 that contradicts the store is refused, naming both, before anything is written."""
 

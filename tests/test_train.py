@@ -79,7 +79,7 @@ def test_the_config_names_the_pose_sources_of_the_contract() -> None:
         ("resnet-random", "does not start with a model name"),
         ("unet-random-wheel", "takes no odometry"),
         ("st-atte-", "needs a spacing"),
-        # issue 17: the diagnosis names the part that is wrong
+        # the diagnosis names the part that is wrong
         ("st-atte-random-refind", r"the odometry 'refind' is unknown \(did you mean 'refined', st-atte-random-refined"),
         ("st-atte", r"names a model but no spacing mode: write st-atte-<spacing>-<odometry>, e.g. st-atte-random-ref"),
         ("t-gru", r"no spacing mode: write t-gru-<spacing>, e.g. t-gru-random$"),

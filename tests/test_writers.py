@@ -1,4 +1,4 @@
-"""The per-kind writers of data_schema (issue 27): stages hand over typed values, the writers alone know the array
+"""The per-kind writers of data_schema: stages hand over typed values, the writers alone know the array
 names, and what they write reads back through the typed readers unchanged."""
 
 from __future__ import annotations

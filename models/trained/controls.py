@@ -1,4 +1,4 @@
-"""Test-time controls of the registration an ST model is fed (issue 26): what is left of its gain when Δ is wrong.
+"""Test-time controls of the registration an ST model is fed: what is left of its gain when Δ is wrong.
 
 - ``identity``: every valid shift set to 0 (the right validity, no motion): the model fuses unaligned features;
 - ``shuffled``: Δ and z_j of another sample (a fixed, seeded derangement): the same statistics, the wrong geometry.

@@ -1,4 +1,4 @@
-"""``croptrail nuisances``: the field-nuisance study's scores (issue 26). Models trained on clean data and on each
+"""``croptrail nuisances``: the field-nuisance study's scores. Models trained on clean data and on each
 nuisance's data are tested on that nuisance's eval recordings (the same scenes as the clean ones), on all labelled
 pixels and on the pixels the nuisance changed, with the two-level intervals of the scoring core. Its data sets and
 trainings are the ordinary stages, run by ``studies/nuisances/dvc.yaml``."""

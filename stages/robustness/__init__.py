@@ -1,4 +1,4 @@
-"""``croptrail robustness``: trained ST models tested with the registration swapped (issue 26): Δ from each pose
+"""``croptrail robustness``: trained ST models tested with the registration swapped: Δ from each pose
 source, Δ = identity and Δ shuffled between samples, against the T and still-image models of the same matrix."""
 
 from stages.robustness.config import RobustnessConfig

@@ -1,4 +1,4 @@
-"""Field nuisances on random frames (issue 26) and the per-pixel mask of what each one changed.
+"""Field nuisances on random frames and the per-pixel mask of what each one changed.
 
 Real sunny field recordings show more than sensor noise: cast shadows (``render.cast_shadow``), a wheel of the robot
 in a corner, frames smeared by a vibration spike, auto-exposure jumps and glare. Each nuisance here is drawn from its

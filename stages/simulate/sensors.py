@@ -300,7 +300,7 @@ def _edge_shadow(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Mechanism check: saturated glare on labelled frames (issue 12)
+# Mechanism check: saturated glare on labelled frames
 # ----------------------------------------------------------------------------------------------
 
 SATURATED = 255  #: the value all three channels of a glare-patch pixel have

@@ -1,4 +1,4 @@
-# The field-nuisance study (issue 26) as an ordinary DVC pipeline of croptrail's own stages: per nuisance a data set
+# The field-nuisance study as an ordinary DVC pipeline of croptrail's own stages: per nuisance a data set
 # simulated from the same seed as the clean one (only the nuisance differs), extracted, refined, sequenced and
 # registered; UNet, T-Atte and ST-Atte trained on the clean data set and on each nuisance's, nuisances.seeds seeds
 # each; `croptrail nuisances` scores every arm. Commands run here (wdir), so they read this folder's params.yaml.

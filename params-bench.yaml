@@ -1,15 +1,23 @@
-# The benchmark profile (issue 23): sized to decide the paper's claims on these 2 CPU cores in at most ~2 hours
-# (an estimate from benchmarks/bench_train.py's step times: see README "Results"). Its budget,
-# seeds and experiment list are FIXED HERE BEFORE IT IS RUN and are not changed after looking at results; evaluate
-# compares the params file of a run with this file (evaluate.profile) and claims.md says "not the registered profile"
-# when they differ. Run it with
-#   cp params-bench.yaml params.yaml && dvc repro        (or: dvc exp run with every key of this file)
-# DVC caches every finished training, so a run that is cut short resumes where it stopped.
+# The benchmark profile: sized to decide the paper's claims on these 2 CPU cores, every training to convergence by
+# the rule of models/trained/convergence.py. Its budget, data, seeds and experiment list are FIXED HERE BEFORE IT IS
+# RUN and are not changed after looking at results; evaluate compares the params file of a run with this file
+# (evaluate.profile) and claims.md says "not the registered profile" when they differ. Run it with
+#   cp params-bench.yaml params.yaml && .venv/bin/python benchmarks/run_profile.py --jobs 2
+# (two one-thread trainings side by side: 2.0x the steps per second of one two-thread training, measured here
+# before the run: 120 ST-Atte steps took 57.9 s for two trainings side by side, 58.1 s for one with 2 threads).
+# DVC caches every finished training, so a run that is cut short resumes where it stopped (run_profile.py again).
 # Differs from params.yaml in simulate (more, smaller recordings), sequences.splits, train (input size, budget,
 # seeds) and evaluate (ablations with their own seeds, profile); every other section is params.yaml's.
-# One change, made before any result of it was looked at (2026-12-23): the first version trained at 128x96 for 360
-# steps; its data stages and first trainings showed that it would need ~3.5 h here (80 recurrent trainings at
-# ~0.4 s a step), so the network input went to 96x64 and the budget to 180 steps (1.5x the default run's).
+#
+# How the budget was chosen (2026-12-25, before the run; data stages of this file, seed 0, one schedule probed to
+# 720 steps with a validation every 40, read as every shorter budget): under StepLR x0.8 every 60 steps, glasshouse
+# UNet, T-GRU and ST-Atte and field UNet first count as converged at 720 steps (gains over the last third +0.8,
+# +0.6, +0.9, +0.1 points), field ST-Atte not yet (+1.1), DeepLabV3 from 240 on both presets. A faster decay (every
+# 48 steps, or every 40 over 480 steps) plateaued lower and was still rising at its end. 720 steps is also the
+# largest budget whose ~96 trainings fit ~3 h on these cores (~0.27 s a recurrent step side by side), so some
+# trainings may still be judged unconverged: the tables and claims name them.
+# Earlier versions: 128x96 for 360 steps (would have needed ~3.5 h), then 96x64 for 180 steps (published at
+# 797bf40; far from converged, on the earlier field preset).
 
 simulate:
   # More training data rendered small: per preset 22 recordings of 10 s at 256x192 and 15 fps (12 train, 2 val,
@@ -85,21 +93,21 @@ register:
   shard_samples: 8        # samples per shard file and per parallel job
 
 train:
-  # CPU-sized default, equal budgets: every experiment trains for the same number of optimizer steps (the
-  # learning-rate schedule counts steps too), 2 seeds each (dvc.yaml's matrix: experiment x seed x preset).
+  # Equal budgets: every experiment trains for the same number of optimizer steps (the learning-rate schedule
+  # counts steps too); 5 seeds for Table I, evaluate.ablation_seeds for Tables II/III (dvc.yaml's matrices).
   # Timings: see README "Measured figures". Step times: benchmarks/bench_train.py. The paper's: params-paper.yaml.
   # model, spacing, odometry and preset come from each DVC matrix item (--experiment, --seed, --preset).
   width: 0.0625           # channel multiplier 1/16 (UNet 4..64 channels, 0.14 M parameters); 1.0 = paper (34.5 M)
   size: [96, 64]          # network input W x H, multiples of 16 (3:2; 64x48 and 128x96 keep the camera's 4:3); paper 640x480
   batch_size: 4           # paper: 6 (4 for the GRU models)
-  steps: 180              # optimizer steps per training (~2.4 epochs of the ~300 training samples at batch 4)
+  steps: 720              # optimizer steps per training (9.6 epochs of the 300 training samples at batch 4)
   epochs: null            # or: a number of epochs (then leave steps null; both set: epochs cap the steps)
   lr: 0.001               # Adam (paper)
   step_size: 10           # StepLR period in epochs (epoch runs only: converted to steps)
-  decay_steps: 60         # StepLR: x gamma every 60 steps
+  decay_steps: 60         # StepLR: x gamma every 60 steps (x0.07 by the end)
   gamma: 0.8
   val_every: 1            # epochs between validations (epoch runs only)
-  val_every_steps: 60     # steps between validations (step runs)
+  val_every_steps: 40     # steps between validations (18 per training: the convergence rule reads them)
   patience: 10            # early stopping: validations without a lower validation loss
   monitor: auto           # best checkpoint by wIoU (field) / mIoU (glasshouse), as the paper
   seeds: [0, 1, 2, 3, 4]  # 5 seeds for the experiments of claims 1 and 2 (Table I)

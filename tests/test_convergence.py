@@ -35,6 +35,13 @@ def test_a_falling_curve_counts_as_converged_the_best_checkpoint_is_scored() -> 
     assert assess(_history(overfit), "val/miou").converged
 
 
+def test_an_early_lucky_validation_does_not_hide_a_curve_still_rising() -> None:
+    # measured shape (glasshouse UNet, validation every 40 steps): 64 at the first validation, then 41 climbing to 61
+    lucky = [0.64] + [0.41 + 0.2 * (k / 16) for k in range(17)]
+    verdict = assess(_history(lucky, every=40), "val/miou")
+    assert not verdict.converged and "still rising" in verdict.reason
+
+
 def test_too_few_validations_are_not_judged_converged() -> None:
     assert not assess(_history([0.5, 0.5, 0.5]), "val/miou").converged
     late_only = [{"step": s, "metrics": {"val/miou": 0.5}} for s in (100, 200, 300, 1000)]

@@ -3,7 +3,9 @@ its validation curve was still rising.
 
 The rule: the monitored validation metric (higher is better: wIoU / mIoU in 0-1) gained less than
 :data:`MAX_FINAL_GAIN` over the last third of the run: the best value among the validations after two thirds of the
-steps run exceeds the best before by less than that. A run needs :data:`MIN_VALIDATIONS` validations, at least two
+steps run exceeds the best of the middle third by less than that. The middle third, not everything before: an early
+lucky validation (a glasshouse UNet scored 64 mIoU at step 40, fell to 41 and was still climbing past 60 at step 720)
+would otherwise hide a curve that is still rising. A run needs :data:`MIN_VALIDATIONS` validations, at least two
 of them in its last third, to be judged at all (fewer cannot tell a plateau from noise); a falling curve counts as
 converged (the best checkpoint, kept by the trainer, is the one scored). Early stopping is judged by the same rule on
 the steps that ran. Every training records the verdict and the curve it read in model.json (``convergence``);
@@ -24,7 +26,8 @@ MIN_VALIDATIONS = 4
 MIN_FINAL_VALIDATIONS = 2
 RULE = (
     f"converged: the monitored validation metric gained < {100 * MAX_FINAL_GAIN:.0f} point over the last third of "
-    f"the steps run (best after 2/3 minus best before; >= {MIN_VALIDATIONS} validations, >= {MIN_FINAL_VALIDATIONS} "
+    f"the steps run (best after 2/3 minus best between 1/3 and 2/3; >= {MIN_VALIDATIONS} validations, "
+    f">= {MIN_FINAL_VALIDATIONS} "
     "in the last third)"
 )
 
@@ -36,7 +39,7 @@ class Convergence:
     converged: bool
     reason: str
     monitor: str
-    final_gain: float | None  # best in the last third minus best before (None: not judged)
+    final_gain: float | None  # best in the last third minus best in the middle third (None: not judged)
     steps: list[int]
     values: list[float]
     rule: str = RULE
@@ -57,13 +60,14 @@ def assess(history: Iterable[Mapping[str, Any]], monitor: str) -> Convergence:
         return Convergence(
             False, f"{len(points)} validation(s): too few to tell a plateau", monitor, None, steps, values
         )
-    split = steps[-1] * 2 / 3
-    before = [v for s, v in points if s <= split]
+    first_third, split = steps[-1] / 3, steps[-1] * 2 / 3
+    before = [v for s, v in points if first_third < s <= split]
     after = [v for s, v in points if s > split]
     if len(after) < MIN_FINAL_VALIDATIONS or not before:
         return Convergence(
             False,
-            f"{len(after)} validation(s) in the last third of the run: too few to tell a plateau",
+            f"{len(after)} validation(s) in the last third of the run, {len(before)} in the middle third: too few to "
+            "tell a plateau",
             monitor,
             None,
             steps,

@@ -18,6 +18,7 @@ import typer
 from rich.markup import escape
 
 from data_schema import CroptrailError
+from data_schema.storage.atomic import committed_outputs, forget_committed
 from data_schema.store import software_version
 from pipeline.help import install_help_format
 from pipeline.progress import stderr_console
@@ -30,18 +31,30 @@ EXIT_BUG = 1
 BUG_REPORTS = "the croptrail maintainers"
 
 
+def what_was_written() -> str:
+    """The last sentence of every error: every output is committed whole or not at all
+    (``data_schema.storage.atomic.committed_outputs``), so what the failed command changed is exactly what it
+    committed before the error."""
+    done = committed_outputs()
+    if not done:
+        return "Nothing was written."
+    return f"Written before the error (complete): {', '.join(dict.fromkeys(done))}."
+
+
 def friendly_errors(command: F) -> F:
     """Turn croptrail's own errors into a clean message and exit code 2; any other exception is a bug: its
     traceback, a request to report it, and exit code 1."""
 
     @functools.wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        forget_committed()
         try:
             with guarded():  # Ctrl-C / SIGTERM: temporaries removed, one line, exit 130 / 143 (pipeline/signals.py)
                 return command(*args, **kwargs)
         except CroptrailError as exc:
             # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
-            stderr_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+            message = f"{str(exc).rstrip()} {what_was_written()}"
+            stderr_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_USER_ERROR) from None
         except (
             typer.Exit,

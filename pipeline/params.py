@@ -396,7 +396,7 @@ def store_preset(
             "of the field UNet, wIoU) nor glasshouse (BUP20-like: mIoU). Choose one: --preset field or --preset "
             "glasshouse"
             + (", or give train.levels and train.monitor (wiou|miou) in a params file" if command == "train" else "")
-            + ". Nothing was written."
+            + "."
         )
     return setup.preset
 

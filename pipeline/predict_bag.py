@@ -82,7 +82,5 @@ def _stage_config(model: type[Any], section: str, values: dict[str, Any]) -> Any
         config: BaseModel = model.model_validate(values)
     except ValidationError as exc:
         problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {pydantic_message(e)}" for e in exc.errors())
-        raise PredictError(
-            f"predict's {section} parameters do not validate: {problems}. Nothing was written."
-        ) from None
+        raise PredictError(f"predict's {section} parameters do not validate: {problems}.") from None
     return config

@@ -235,5 +235,5 @@ def check_store_preset(preset: str, raw: RawStore, what: str) -> None:
         raise PresetMismatchError(
             f"{what} was asked for the {preset!r} setup, but {raw.path} holds {setup.preset!r} data (extract recorded "
             f"it from the {setup.source}). Run it with --preset {setup.preset} (the CLI takes the store's preset when "
-            f"--preset is left out), or give it a {preset} store. Nothing was written."
+            f"--preset is left out), or give it a {preset} store."
         )

@@ -55,3 +55,32 @@ def test_a_typer_exit_inside_a_command_is_its_exit_code_not_a_bug(
     exit_code, output = _sequences(tmp_path, monkeypatch, typer.Exit(code))  # typer's Exit is not click's
     assert exit_code == code, output
     assert "this is a bug" not in output and "Traceback" not in output
+
+
+def test_an_error_before_any_commit_says_once_that_nothing_was_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    code, output = _sequences(tmp_path, monkeypatch, SequencesError("raw.zarr holds no recording; run extract."))
+    assert code == 2, output
+    text = " ".join(output.split())
+    assert text.count("Nothing was written.") == 1 and "run extract. Nothing was written." in text
+
+
+def test_an_error_after_a_committed_output_names_what_was_written_instead(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from data_schema.storage.atomic import atomic_write_text
+
+    def writes_then_fails(config: object, ctx: object = None) -> None:
+        atomic_write_text(tmp_path / "first.json", "{}")  # committed whole
+        raise SequencesError("the second output cannot be made.")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(stages.sequences, "run", writes_then_fails)
+    for _ in range(2):  # each command counts its own commits: the second run names the file once, not twice
+        result = CliRunner().invoke(app, ["sequences", "--raw", "raw.zarr", "--out", "s.zarr"], env={"COLUMNS": "400"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2, result.output
+    assert "Nothing was written" not in text
+    assert f"Written before the error (complete): {tmp_path / 'first.json'}." in text
+    assert text.count("first.json") == 1

@@ -450,7 +450,7 @@ def test_eval_split_without_labelled_frames(setup, tmp_path) -> None:
             }
         ),
     )
-    with pytest.raises(EvaluateError, match=r"split 'eval' of .*holds no labelled frame.*splits.*Nothing was written"):
+    with pytest.raises(EvaluateError, match=r"split 'eval' of .*holds no labelled frame.*splits"):
         run(
             config(
                 setup,

@@ -111,7 +111,7 @@ def test_a_folder_trained_on_other_data_than_its_arm_declares_is_refused_naming_
         score(_config(data, checkpoints, out))
     message = str(caught.value)
     assert str(clean_arm) in message and str(data / "field-clean" / "raw.zarr") in message
-    assert "Nothing was written" in message and not out.exists()
+    assert not out.exists()
 
 
 def test_data_sets_whose_eval_images_differ_are_refused(study: Path, tmp_path: Path) -> None:

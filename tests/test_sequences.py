@@ -175,7 +175,7 @@ def test_eval_split_without_labelled_frames_is_an_error(tmp_path):
     with pytest.raises(
         SequencesError,
         match=r"split 'eval' of .* has no labelled frame \(recordings without labels: .*"
-        r"Give it recordings with labels.*Nothing was written",
+        r"Give it recordings with labels",
     ):
         run(raw, tmp_path / "s.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
     no_store_left(tmp_path / "s.zarr")

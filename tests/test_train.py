@@ -297,7 +297,7 @@ def test_steps_and_epochs_that_conflict(stores: dict[str, Path], tmp_path: Path)
     with pytest.raises(
         TrainError,
         match=r"train.steps=10 and train.epochs=2 conflict.*3 batch\(es\) per epoch.*"
-        r"set epochs to null.*Nothing was written",
+        r"set epochs to null",
     ):
         run(
             tiny_config(

@@ -160,5 +160,5 @@ def test_more_processes_than_samples_is_refused_before_launching(
     message = str(caught.value)
     assert "DDP with 4 processes" in message
     assert "'train' split" in message and "'val' split" in message and "has 3" in message
-    assert "--devices" in message and "Nothing was written" in message
+    assert "--devices" in message
     assert not out.exists()

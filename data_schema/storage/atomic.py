@@ -329,6 +329,30 @@ def record_aborted(write: AbortedWrite) -> None:
     _ABORTED.append(write)
 
 
+#: Outputs committed in this process since :func:`forget_committed` (the CLI's "what was written" on an error).
+_COMMITTED: list[str] = []
+
+
+def record_committed(dest: Path | str) -> None:
+    """Note an output that was committed (``data_schema.storage.remote`` records its stores here too)."""
+    _COMMITTED.append(str(dest))
+
+
+def forget_committed() -> None:
+    """Start a new count of committed outputs (the CLI calls it as each command starts)."""
+    _COMMITTED.clear()
+
+
+def committed_outputs() -> list[str]:
+    """The outputs committed since :func:`forget_committed`: on an error, the only ones the command changed.
+
+    This is where croptrail's "nothing was written" guarantee lives: every output goes through :func:`_write` (or
+    ``remote.atomic_prefix``), which either commits it whole or removes its temporary, so a command that fails with
+    this list empty left every output as it was, and its error says so once (``pipeline.app.friendly_errors``).
+    """
+    return list(_COMMITTED)
+
+
 #: Further sweeps :func:`sweep_abandoned` runs (``data_schema.storage.remote`` removes its failed prefixes again).
 _SWEEPERS: list[Callable[[], None]] = []
 
@@ -536,6 +560,7 @@ def _write(
             with signals_deferred():
                 commit(tmp, dest)
                 committed = True  # a signal held during the commit arrives on leaving this block: X is the new one
+                record_committed(dest)
                 _marker(tmp).unlink(missing_ok=True)
                 _ACTIVE.discard(tmp)
         except OSError as exc:

@@ -56,6 +56,7 @@ from data_schema.storage.atomic import (
     Writer,
     human_size,
     record_aborted,
+    record_committed,
     register_sweeper,
     signals_deferred,
 )
@@ -188,6 +189,7 @@ def atomic_prefix(url: str, *, refuse: Callable[[str], None] | None = None) -> I
         with signals_deferred():
             commit(tmp, url, writer)
             committed = True
+            record_committed(url)
     except Exception:
         raise
     except BaseException:  # Ctrl-C, SIGTERM: recorded for the CLI's one-line notice

@@ -35,13 +35,13 @@ def check_seeds(value: list[int], where: str) -> list[int]:
     if not value:
         raise ValueError(
             f"{where} is empty: every experiment is trained once per seed, so at least one seed is needed "
-            "(e.g. [0, 1, 2]); nothing was written"
+            "(e.g. [0, 1, 2])"
         )
     duplicates = sorted({v for v in value if value.count(v) > 1})
     if duplicates:
         raise ValueError(
             f"{where} lists seed(s) {duplicates} more than once ({value}): each seed names one training folder "
-            "(seed<k>) and one member of the mean over seeds; list each seed once. Nothing was written"
+            "(seed<k>) and one member of the mean over seeds; list each seed once"
         )
     negative = [v for v in value if v < 0]
     if negative:

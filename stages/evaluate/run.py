@@ -198,7 +198,7 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
     try:
         _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes, _curves(folders, metric))
     except ScoringError as exc:
-        raise EvaluateError(f"{exc} Nothing was written.") from None
+        raise EvaluateError(str(exc)) from None
     return EvaluateSummary(
         out=str(config.out_dir),
         metrics=str(config.metrics_path),
@@ -264,7 +264,7 @@ def _folders(config: EvaluateConfig) -> list[_Folder]:
             f"no trained folder for {len(missing)} of the {len(wanted)} trainings evaluate lists ({names}"
             f"{' ...' if len(missing) > 6 else ''}): the experiments and seeds of params evaluate / train.seeds "
             f"(folders <checkpoints>/<experiment>/seed<k>) were not all trained. Train them with `dvc repro`, or:\n  "
-            f"{shown}\nor remove them from evaluate.experiments / the seeds. Nothing was written."
+            f"{shown}\nor remove them from evaluate.experiments / the seeds."
         )
     return [_folder(config, n, s) for n, s in wanted]
 
@@ -325,7 +325,7 @@ def _check_split(folders: list[_Folder], config: EvaluateConfig) -> None:
             f"{' ...' if len(seen) > 4 else ''}): its scores would be in-sample, not held out. Evaluate on the "
             "held-out "
             "split (--split eval), or pass --in-sample (params evaluate.in_sample: true) to evaluate on it anyway; the "
-            "tables' titles then say so. Nothing was written."
+            "tables' titles then say so."
         )
 
 
@@ -344,7 +344,7 @@ def _check_labelled(sequences: SequencesStore, spacing: str, split: str) -> None
             "counts: "
             "{train: rest, val: 1, eval: 4}; params simulate.recordings for more data) and re-run `croptrail "
             "sequences` "
-            "and the stages after it. Nothing was written."
+            "and the stages after it."
         )
 
 

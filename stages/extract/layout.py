@@ -108,13 +108,13 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
             raise ExtractError(
                 f"{root}: {len(incomplete)} image folder(s) cannot be imported: {described}. Each recording needs "
                 "depth/ (frames of the images' names) and params.yaml in its image folder or the folder above. Add "
-                f"the missing files, or pass {skip} to import the other recordings without them. Nothing was written."
+                f"the missing files, or pass {skip} to import the other recordings without them."
             )
         notes.append(f"skipped {len(incomplete)} incomplete image folder(s) ({skip}): {described}")
     if not folders:
         raise ExtractError(
             f"{root} looks like a published data set but holds no recording: no folder of time-stamped images with "
-            "depth/ and params.yaml beside or above it. Nothing was written."
+            "depth/ and params.yaml beside or above it."
         )
     files: dict[PurePosixPath, tuple[int, Path]] = {}
     for k, folder in enumerate(folders):
@@ -134,7 +134,7 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
         if hit in claimed:
             raise ExtractError(
                 f"{coco_file}: images {claimed[hit]} and {entry.id} both name {folders[hit[0]].images / hit[1]}; each "
-                "file may carry one annotation. Remove one of the entries. Nothing was written."
+                "file may carry one annotation. Remove one of the entries."
             )
         claimed[hit] = entry.id
         matched[entry.id] = hit
@@ -143,7 +143,7 @@ def layout_jobs(root: Path, config: ExtractConfig, store_path: str) -> tuple[lis
         if not config.skip_incomplete:
             raise ExtractError(
                 f"{what} (by their 'path' after {root.name!r}, or 'file_name'): {first_three(unmatched)}. Check that "
-                f"the data set is complete under {root}, or pass {skip} to import without them. Nothing was written."
+                f"the data set is complete under {root}, or pass {skip} to import without them."
             )
         notes.append(f"{what}, imported without them ({skip}): {first_three(unmatched)}")
     jobs = []
@@ -187,7 +187,7 @@ def _match(
             raise ExtractError(
                 f"{where} ({candidate}) is claimed by {len(holders)} recordings: "
                 f"{first_three(str(folders[k].relative) for k in holders)}. Give the COCO image its 'path' (after "
-                f"{root.name!r}) or a file_name relative to the root, so that it names one file. Nothing was written."
+                f"{root.name!r}) or a file_name relative to the root, so that it names one file."
             )
         if holders:
             return holders[0], candidate.name
@@ -249,7 +249,7 @@ def read_recording_params(path: Path) -> tuple[NDArray[np.float64], NDArray[np.f
         t = np.asarray(params["extrinsics"], dtype=np.float64).reshape(-1)
     except (KeyError, TypeError, ValueError) as exc:
         missing = f"has no {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__} {exc}"
-        raise ExtractError(f"{path}: {missing}. {fix} Nothing was written.") from None
+        raise ExtractError(f"{path}: {missing}. {fix}") from None
     K = check_intrinsics(K, f"{path}: intrinsics", fix)
     if t.size != 16:
         raise ExtractError(f"{path}: extrinsics holds {t.size} values, 16 (4x4) expected. {fix}")
@@ -284,7 +284,7 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     if rec.wheel_csv is None:
         raise ExtractError(
             f"{folder} has no wheel odometry ({' or '.join(WHEEL_CSVS)} in it or the folder above); every recording "
-            "needs one. Nothing was written."
+            "needs one."
         )
     wheel_csv = rec.wheel_csv
     images = rec.image_files()
@@ -422,7 +422,7 @@ def _read_robot_mask(path: Path, size: tuple[int, int]) -> NDArray[np.bool_]:
     if mask.shape != size:
         raise ExtractError(
             f"{path} is {mask.shape[1]}x{mask.shape[0]}, the images are {size[1]}x{size[0]}: the robot mask must "
-            "have the images' size (non-zero = robot). Fix or remove it. Nothing was written."
+            "have the images' size (non-zero = robot). Fix or remove it."
         )
     return np.asarray(mask > 0)
 
@@ -453,7 +453,7 @@ def _read_depth(path: Path, size: tuple[int, int], config: ExtractConfig) -> NDA
         raise ExtractError(
             f"{path} is {depth.shape[1]}x{depth.shape[0]} but its color image is {size[1]}x{size[0]}: "
             "depth must be aligned to color (the same size, pixel for pixel). Re-export the depth frames aligned to "
-            "the color camera, or remove the recording. Nothing was written."
+            "the color camera, or remove the recording."
         )
     return depth_to_mm(depth, "16UC1", config.depth_scale)
 

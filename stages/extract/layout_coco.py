@@ -178,7 +178,7 @@ def _classes(
             raise ExtractError(
                 f"{coco_path}: category {category.name!r} (super category {sup!r}) is not in {source} {names}. "
                 "Set params extract.class_names to the classes to train (e.g. [background, crop, weed] for SB20), "
-                "or use --preset field (SB20) / --preset glasshouse (BUP20). Nothing was written."
+                "or use --preset field (SB20) / --preset glasshouse (BUP20)."
             )
     return names, category_class
 
@@ -205,7 +205,7 @@ def _image_sets(sets: Any, path: Path) -> dict[str, set[int]]:
         if bad:
             raise ExtractError(
                 f"{path}: image set {name!r} holds {bad[0]!r} ({type(bad[0]).__name__}); image sets list COCO image "
-                "ids (integers, the 'id' of the COCO file's images). Fix that entry; nothing was written."
+                "ids (integers, the 'id' of the COCO file's images). Fix that entry."
             )
         out[str(name)] = set(ids)
     return out

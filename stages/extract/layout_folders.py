@@ -138,7 +138,7 @@ def coco_candidates(root: Path, file_name: str, path: str | None, where: str) ->
     the root or to the image's recording folder."""
     refuse = (
         f"{where} points outside the data set's root {root} ({{what}}); croptrail reads only files inside it. Fix "
-        "the COCO entry (paths are relative to the root after the data set's name). Nothing was written."
+        "the COCO entry (paths are relative to the root after the data set's name)."
     )
     out: list[PurePosixPath] = []
     if path:
@@ -169,7 +169,7 @@ def inside_root(root: Path, file: Path, where: str) -> None:
     if not file.resolve().is_relative_to(root.resolve()):
         raise ExtractError(
             f"{where}: {file} is a symlink to {file.resolve()}, outside the data set's root {root}; croptrail reads "
-            "only files inside it. Copy the file into the data set, or remove the entry. Nothing was written."
+            "only files inside it. Copy the file into the data set, or remove the entry."
         )
 
 

@@ -370,10 +370,10 @@ def _robot_mask(reader: AnyReader, index: BagIndex, path: Path, size: tuple[int,
                 f"{path}: the robot mask on {topic} is {image.shape[1]}x{image.shape[0]}"
                 f"{'' if image.ndim == 2 else ' with channels'} {image.dtype}, the images are {size[1]}x{size[0]}: it "
                 "must be one mono8 image of the images' size (non-zero = robot). Name another topic as "
-                "extract.topics.robot_mask, or leave it out. Nothing was written."
+                "extract.topics.robot_mask, or leave it out."
             )
         return np.asarray(image > 0)
-    raise ExtractError(f"{path}: the robot mask topic {topic} has no message. Nothing was written.")
+    raise ExtractError(f"{path}: the robot mask topic {topic} has no message.")
 
 
 def _write_streams(writer: RawRecordingWriter, index: BagIndex) -> None:

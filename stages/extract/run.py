@@ -143,7 +143,7 @@ def _inputs(config: ExtractConfig) -> list[str]:
     raise ExtractError(
         "no bags given: pass bag files, ROS2 bag folders, .mcap files or folders of them (e.g. croptrail extract "
         f"{preset_bags('field')} --out {preset_store('field', 'raw')}), or --preset field to read "
-        f"{preset_bags('field')}/ (params extract.inputs). Nothing was written."
+        f"{preset_bags('field')}/ (params extract.inputs)."
     )
 
 
@@ -173,7 +173,7 @@ def _one_class_list(sources: dict[Path, _Source], config: ExtractConfig) -> list
             f"the bags given hold different data sets, which one raw store cannot mix ({described}). Extract each "
             "preset into its own store (e.g. croptrail extract data/bags/field --out data/field/raw.zarr)"
             + ("" if config.class_names else ", or set params extract.class_names if they really share one list")
-            + ". Nothing was written."
+            + "."
         )
     return next(iter(known.values())).class_names if known else config.class_names
 
@@ -195,7 +195,7 @@ def _output(config: ExtractConfig, sources: dict[Path, _Source]) -> str:
     if preset is None:
         raise ExtractError(
             "no output given: pass --out PATH (a new raw.zarr), or --preset field|glasshouse to write "
-            f"{preset_store('<preset>', 'raw')} (params extract.out). Nothing was written."
+            f"{preset_store('<preset>', 'raw')} (params extract.out)."
         )
     return preset_store(preset, "raw")
 

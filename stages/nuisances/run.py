@@ -248,7 +248,7 @@ def _open(config: NuisancesConfig, variant: str) -> Stores:
         raise NuisancesError(
             f"the {variant} data set of the {config.preset} study is incomplete: {', '.join(missing)} missing. Build "
             "it with the study's pipeline (`dvc repro studies/nuisances/dvc.yaml`, or `croptrail simulate --variant "
-            f"{variant}` then extract, refine, sequences and register into {folder}). Nothing was written."
+            f"{variant}` then extract, refine, sequences and register into {folder})."
         )
     try:
         raw = RawStore.open(paths["raw"])
@@ -256,13 +256,13 @@ def _open(config: NuisancesConfig, variant: str) -> Stores:
         registration = RegistrationStore.open(paths["registration"])
         require_same_extract_run(raw.store, sequences.store, registration.store)
     except StoreError as exc:
-        raise NuisancesError(f"{exc} Nothing was written.") from None
+        raise NuisancesError(str(exc)) from None
     check_store_preset(config.preset, raw, "the nuisance study")
     if variant != CLEAN and not any(r.affected is not None for r in raw.recordings()):
         raise NuisancesError(
             f"{paths['raw']} has no per-pixel 'affected' flags, so the pixels under the {variant} nuisance are "
             f"unknown: simulate it with `croptrail simulate --variant {variant}` (the simulator publishes "
-            "/ground_truth/affected whenever a nuisance is on) and extract it again. Nothing was written."
+            "/ground_truth/affected whenever a nuisance is on) and extract it again."
         )
     return Stores(variant, raw, sequences, registration, paths)
 
@@ -296,7 +296,7 @@ def _common_eval_images(config: NuisancesConfig, stores: dict[str, Stores]) -> l
                     f"{stores[CLEAN].paths['sequences']} ({s} spacing): the study compares the same frames with and "
                     f"without the {variant} nuisance, so every data set must be simulated with the same seed, "
                     "recordings and duration, and split the same way (sequences.seed, sequences.splits). Rebuild "
-                    "them from one params file. Nothing was written."
+                    "them from one params file."
                 )
     return sorted({im for images in reference.values() for im in images})
 
@@ -314,7 +314,7 @@ def _folders(
             f"no trained folder at {', '.join(str(p) for p in missing[:6])}{' ...' if len(missing) > 6 else ''} "
             f"({len(missing)} of {len(trained)}): every arm reads <checkpoints>/<preset>-<variant>/<experiment>/"
             "seed<k>/. Train them with the study's pipeline (`dvc repro studies/nuisances/dvc.yaml`), or drop them "
-            "from nuisances.experiments / seeds / variants. Nothing was written."
+            "from nuisances.experiments / seeds / variants."
         )
     bad: list[str] = []
     metas: dict[tuple[str, str, int], dict[str, Any]] = {}

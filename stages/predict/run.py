@@ -248,13 +248,13 @@ def check_request(config: PredictConfig) -> tuple[Path, str]:
         raise PredictError(
             "no model given: pass --model <trained folder> (a `croptrail train` output holding model.json and "
             "best.ckpt, e.g. checkpoints/field/st-atte-random-refined/seed0), or --preset for the default "
-            "pipeline's predict.experiment / predict.seed. Nothing was written."
+            "pipeline's predict.experiment / predict.seed."
         )
     if (config.raw is None) == (config.bag is None):
         raise PredictError(
             "give the recordings to predict on either as --raw raw.zarr [--poses poses.zarr] or as --bag PATH"
             + (", not both" if config.raw is not None else "")
-            + ". Nothing was written."
+            + "."
         )
     if config.bag is not None and config.poses is not None:
         raise PredictError(
@@ -262,10 +262,10 @@ def check_request(config: PredictConfig) -> tuple[Path, str]:
             "of its own. Drop --poses, or extract and refine the bag yourself and pass --raw and --poses."
         )
     if config.out is None:
-        raise PredictError("no output given: pass --out predictions.zarr. Nothing was written.")
+        raise PredictError("no output given: pass --out predictions.zarr.")
     for flag, path in (("--mcap", config.mcap), ("--video", config.video)):
         if path is not None and Path(path).is_dir():
-            raise PredictError(f"{flag} {path} is a directory; name the file to write. Nothing was written.")
+            raise PredictError(f"{flag} {path} is a directory; name the file to write.")
     if config.mcap is not None and config.mcap == config.video:
         raise PredictError(f"--mcap and --video both name {config.mcap}; give each its own file.")
     return Path(config.model_folder), normalize(config.out)
@@ -325,7 +325,7 @@ def _check_recordings(
             f"{folder} was trained on {trained_on!r} data (model.json preset), but {raw.path} holds {holds!r} data "
             f"(extract recorded it from the {raw.setup.source}): its fusion levels, classes and metric are the "
             f"{trained_on} setup's. Predict with a model trained on {holds} data (e.g. "
-            f"checkpoints/{holds}/<experiment>/seed0), or on a {trained_on} store. Nothing was written."
+            f"checkpoints/{holds}/<experiment>/seed0), or on a {trained_on} store."
         )
     for recording in recordings:
         where = f"{raw.path}/{recording.name}"
@@ -339,13 +339,13 @@ def _check_recordings(
             raise PredictError(
                 f"{where} has {camera.width}x{camera.height} images, smaller than the network input {width}x{height}: "
                 "the model would see upsampled images unlike any it was trained on. Pass a smaller --size "
-                f"(multiples of 16, at most {camera.width // 16 * 16}x{camera.height // 16 * 16}). Nothing was written."
+                f"(multiples of 16, at most {camera.width // 16 * 16}x{camera.height // 16 * 16})."
             )
         units = recording.attrs.depth_units or "mm"
         if source is not None and units != "mm":
             raise PredictError(
                 f"{where}: depth_units is {units!r}; the registration reads uint16 millimetres (re-extract the "
-                "recording). Nothing was written."
+                "recording)."
             )
     return notes
 
@@ -393,13 +393,13 @@ def _trajectory(
             f"trajectory, which recording {name!r} lacks ({held}; {raw_path} holds wheel"
             f"{', gt' if recording.gt_pose is not None else ''}). Pass --poses poses.zarr (the output of `croptrail "
             f"refine` on {raw_path}), choose an available source with --odometry, or run with identity Δ behind "
-            "--odometry none (the model then sees no motion). Nothing was written."
+            "--odometry none (the model then sees no motion)."
         )
     trajectory = np.asarray(trajectory, dtype=np.float64)
     if len(trajectory) > 1 and not np.isfinite(trajectory).all(axis=(1, 2)).any():
         raise PredictError(
             f"the {source!r} trajectory of recording {name!r} has no finite pose, so no Δ can be computed. Choose "
-            "another pose source with --odometry, or --odometry none for identity Δ. Nothing was written."
+            "another pose source with --odometry, or --odometry none for identity Δ."
         )
     return trajectory
 

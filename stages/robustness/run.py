@@ -87,7 +87,7 @@ def run(config: RobustnessConfig, ctx: StageContext | None = None) -> Robustness
     if config.registration_path is None:
         raise RobustnessError(
             f"{config.raw_path} / {config.sequences_path} were named without their registration: pass --registration "
-            "(the output of `croptrail register` for these stores). Nothing was written."
+            "(the output of `croptrail register` for these stores)."
         )
     raw = RawStore.open(config.raw_path)
     check_store_preset(config.preset, raw, "the registration test")
@@ -192,7 +192,7 @@ def _noise_base(config: RobustnessConfig, notes: list[str]) -> str | None:
         return "refined"
     raise RobustnessError(
         f"{config.poses_path} holds neither {config.noise_source!r} nor 'refined' poses (it has {', '.join(held)}): "
-        "set robustness.noise_source to one of those. Nothing was written."
+        "set robustness.noise_source to one of those."
     )
 
 
@@ -227,13 +227,13 @@ def _sources(config: RobustnessConfig, registration: RegistrationStore, sequence
         raise RobustnessError(
             f"{registration.path} holds no {config.spacing} registration for pose source(s) {', '.join(missing)} "
             f"(it has {', '.join(held) or 'none'}): choose among those (robustness.sources), or re-run `croptrail "
-            "register` with them. Nothing was written."
+            "register` with them."
         )
     for source in wanted:
         try:
             check_matches(registration, sequences, source, config.spacing)
         except StoreError as exc:
-            raise RobustnessError(f"{exc} Nothing was written.") from None
+            raise RobustnessError(str(exc)) from None
     return list(wanted)
 
 
@@ -248,8 +248,7 @@ def _folders(
             f"no trained folder at {', '.join(str(p) for p in missing[:6])}{' ...' if len(missing) > 6 else ''} "
             f"({len(missing)} of {len(wanted)}): the test reads <checkpoints>/<experiment>/seed<k>/ for every "
             "experiment, baseline and seed. Train them (`dvc repro`, or `croptrail train --experiment NAME --seed K "
-            "--out <checkpoints>/NAME/seedK`), or drop them from robustness.experiments / baselines / seeds. "
-            "Nothing was written."
+            "--out <checkpoints>/NAME/seedK`), or drop them from robustness.experiments / baselines / seeds."
         )
     folders = {}
     bad = []
@@ -270,7 +269,7 @@ def _folders(
             + "; ".join(bad[:6])
             + ". A model is tested only on the stores it was trained on (its eval recordings were held out of its "
             "training), for its own preset and spacing. Re-train it on these stores, or point --checkpoints at the "
-            "folders trained on them. Nothing was written."
+            "folders trained on them."
         )
     return folders
 

@@ -207,7 +207,7 @@ def _check_empty(cfg: SplitConfig, counts: list[int], n: int, where: str) -> Non
             f"split(s) {', '.join(repr(e) for e in empty)} would hold no recording: {where} holds {n} recording(s) "
             f"and params sequences.splits.{key} {{{asked}}} leave none for them. Record or simulate more recordings "
             "(params simulate.recordings), set sequences.splits.counts to numbers that fit (e.g. {train: rest, val: 1, "
-            "eval: 1}), or give a split 0 to leave it empty on purpose. Nothing was written."
+            "eval: 1}), or give a split 0 to leave it empty on purpose."
         )
 
 
@@ -225,7 +225,6 @@ def _fixed_counts(wanted: Mapping[str, int | str], recordings: list[_Recording],
                 if fixed > n
                 else "Give one split the rest (e.g. train: rest), or list counts that add up to the recordings."
             )
-            + " Nothing was written."
         )
     return [n - fixed if v == "rest" else int(v) for v in wanted.values()]
 
@@ -246,7 +245,7 @@ def _check_labelled(
                 f"split {name!r} of {where} has no labelled frame"
                 + (f" (recordings without labels: {', '.join(unlabelled)})" if unlabelled else "")
                 + ": it would hold no sample, so nothing could be trained or evaluated on it. Give it recordings "
-                "with labels (params sequences.splits), or check the label topic of the bags. Nothing was written."
+                "with labels (params sequences.splits), or check the label topic of the bags."
             )
 
 

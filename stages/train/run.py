@@ -262,7 +262,7 @@ def check_processes(config: TrainConfig, inputs: TrainingInputs, world: int) -> 
             f"{config.strategy}) needs at least {world} samples per split, but "
             + ", ".join(f"the {s!r} split of {inputs.sequences}/{config.spacing} has {n}" for s, n in small.items())
             + ": every process needs its own share. Use fewer devices (--devices, --num-nodes), train without DDP "
-            "(--strategy auto), or give the split more recordings (params sequences.splits). Nothing was written."
+            "(--strategy auto), or give the split more recordings (params sequences.splits)."
         )
 
 

@@ -78,13 +78,14 @@ def params_default(command: str | None, key: str | None, *, read_file: bool = Tr
     it (``read_file``: what ``--help`` shows; docs/options.md shows the tool's own); None if there is none."""
     from pydantic import BaseModel
 
-    from pipeline.params import LAYOUT, SECTIONS, layout_paths, section_model
+    from pipeline.params import SECTIONS, layout_paths, section_model
 
     if command is None or key is None or command not in SECTIONS:
         return None
-    if key in LAYOUT.get(command, {}):  # a path of the default layout: its rule, e.g. data/<preset>/raw.zarr
-        return ParamsDefault(f"{command}.{key}", None, layout_paths(command, "<preset>")[key])
     model: Any = section_model(command)
+    layout = layout_paths(model, "<preset>")
+    if key in layout:  # a path of the default layout: its rule, e.g. data/<preset>/raw.zarr
+        return ParamsDefault(f"{command}.{key}", None, layout[key])
     value: Any = None
     description = ""
     for part in key.split("."):

@@ -16,8 +16,8 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from data_schema.errors import CroptrailError, pydantic_message
-from stages.options import declared_flags
-from stages.runtime import preset_bags, preset_store
+from stages.options import declared_flags, layout_rules, store_keys
+from stages.runtime import layout_path, preset_store
 
 DEFAULT_PARAMS = Path("params.yaml")
 
@@ -121,31 +121,15 @@ def check_trained_by_the_matrix(data: Mapping[str, Any], path: Path) -> None:
         )
 
 
-#: The default layout of the built-in data, per section: path key -> where it lies for a preset. ``store`` names
-#: are ``data/<preset>/<store>.zarr`` (:func:`stages.runtime.preset_store`), the same rule train and evaluate use;
-#: dvc.yaml passes every path explicitly, so these defaults never change the pipeline.
-LAYOUT: dict[str, dict[str, str]] = {
-    "simulate": {"out": "bags"},
-    "refine": {"raw": "raw", "out": "poses", "report": "reports/refine"},
-    "sequences": {"raw": "raw", "out": "sequences"},
-    "register": {"raw": "raw", "poses": "poses", "sequences": "sequences", "out": "registration"},
-}
-
 #: The preset a command's default layout uses when neither ``--preset`` nor the params file names one.
 DEFAULT_PRESET = "field"
 
 
-def layout_paths(section: str, preset: str) -> dict[str, str]:
-    """The default paths of ``section`` for ``preset``, e.g. refine: raw ``data/field/raw.zarr``."""
-    paths = {}
-    for key, where in LAYOUT.get(section, {}).items():
-        if where == "bags":
-            paths[key] = preset_bags(preset)
-        elif "/" in where:  # a report folder: one per preset
-            paths[key] = f"{where}/{preset}"
-        else:
-            paths[key] = preset_store(preset, where)
-    return paths
+def layout_paths(model: type[BaseModel], preset: str) -> dict[str, str]:
+    """The default paths of a stage config for ``preset``, from its fields' ``layout`` declarations
+    (``stages.options.facts``), e.g. refine: raw ``data/field/raw.zarr``. dvc.yaml passes every path explicitly, so
+    these defaults never change the pipeline."""
+    return {key: layout_path(rule, preset) for key, rule in layout_rules(model).items()}
 
 
 def param_value(section: str, key: str, params_path: Path | None, flag: Any = None) -> Any:
@@ -165,7 +149,7 @@ def stage_config(
     preset: str | None = None,
     flags: Mapping[str, str] | None = None,
 ) -> C:
-    """The config of one stage: defaults <- the preset's layout (:data:`LAYOUT`, with ``preset``) <- params file
+    """The config of one stage: defaults <- the preset's layout (:func:`layout_paths`, with ``preset``) <- params file
     section <- flags that were given (not None).
 
     ``overrides`` are keyed by config key; an error in one of them names the flag the user typed: ``--<key>``
@@ -176,7 +160,7 @@ def stage_config(
     if not isinstance(values, Mapping):
         raise ParamsError(f"{path}: section '{section}' must be a mapping of keys, not {type(values).__name__}.")
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
-    layout = layout_paths(section, preset) if preset is not None else {}
+    layout = layout_paths(model, preset) if preset is not None else {}
     merged = _with_nested({**layout, **values}, given)
     named = {**declared_flags(model), **(flags or {})}
     cli = {key: named.get(key, "--" + key.replace("_", "-").replace(".", "-")) for key in given}
@@ -206,27 +190,13 @@ def _with_nested(values: Mapping[str, Any], given: Mapping[str, Any]) -> dict[st
     return merged
 
 
-#: The config keys of each stage that name zarr stores, which may be URLs (``data_schema.storage.location``); the key
-#: ``out`` is written, the others read. Every other path (bags, checkpoint folders, reports, MCAP, video) is local.
-STORE_KEYS: dict[str, tuple[str, ...]] = {
-    "extract": ("out",),
-    "refine": ("raw", "out"),
-    "sequences": ("raw", "out"),
-    "register": ("raw", "poses", "sequences", "out"),
-    "train": ("raw", "sequences", "registration"),
-    "evaluate": ("raw", "sequences", "registration"),
-    "predict": ("raw", "poses", "sequences", "registration", "out"),  # its MCAP, video and report are local
-    "robustness": ("raw", "sequences", "registration"),
-}
-
-
 def check_store_urls(section: str, config: BaseModel, flags: Mapping[str, str] | None = None) -> None:
     """Refuse a URL where a stage needs a local path, and check every store URL's endpoint, credentials and bucket
     before any work (``data_schema.storage.location.check_access``): the error names the URL and what to set."""
     from data_schema.errors import StoreError
     from data_schema.storage.location import check_access, is_remote
 
-    allowed = STORE_KEYS.get(section, ())
+    allowed = store_keys(type(config))  # declared on the fields: stages.options.facts(store=...)
     urls: list[tuple[str, str, str]] = []  # (key, flag, url)
     for key, value in config.model_dump().items():
         for item in value if isinstance(value, list) else [value]:

@@ -25,6 +25,44 @@ from pydantic.fields import FieldInfo
 Form = Literal["text", "list", "size", "count_or_auto"]
 
 _KEY = "croptrail_cli"
+#: What the pipeline must know about a field beyond its value, declared on it (:func:`facts`).
+_FACTS = "croptrail_facts"
+#: A zarr store a stage reads or writes: such a key may hold a URL (``data_schema.storage.location``).
+StoreRole = Literal["read", "write"]
+
+
+def facts(*, store: StoreRole | None = None, layout: str | None = None, resume: bool = False) -> dict[str, Any]:
+    """``json_schema_extra`` that declares a field's facts, for a plain pydantic ``Field`` (:func:`option` takes the
+    same keywords).
+
+    ``store``: the key names a zarr store the stage reads or writes (a URL is allowed there and only there).
+    ``layout``: where the default layout keeps it for a preset (:func:`stages.runtime.layout_path`'s rule: a store
+    name such as ``raw``, ``bags``, or a report folder such as ``reports/refine``). ``resume``: the key defines the
+    network or its data, so a resumed training must not change it.
+    """
+    declared = {"store": store, "layout": layout, "resume": resume}
+    return {_FACTS: {k: v for k, v in declared.items() if v}}
+
+
+def field_facts(field: FieldInfo) -> dict[str, Any]:
+    extra = field.json_schema_extra
+    found = extra.get(_FACTS) if isinstance(extra, dict) else None
+    return dict(found) if isinstance(found, dict) else {}
+
+
+def store_keys(model: type[BaseModel]) -> tuple[str, ...]:
+    """The keys of ``model`` that name zarr stores (may be URLs); ``out`` among them is written."""
+    return tuple(k for k, f in model.model_fields.items() if field_facts(f).get("store"))
+
+
+def layout_rules(model: type[BaseModel]) -> dict[str, str]:
+    """Key -> default-layout rule of every field of ``model`` that the default layout places per preset."""
+    return {k: str(r) for k, f in model.model_fields.items() if (r := field_facts(f).get("layout"))}
+
+
+def resume_keys(model: type[BaseModel]) -> tuple[str, ...]:
+    """The keys a resumed training must keep (they define the network or its data)."""
+    return tuple(k for k, f in model.model_fields.items() if field_facts(f).get("resume"))
 
 
 def option(
@@ -35,6 +73,9 @@ def option(
     metavar: str | None = None,
     form: Form | None = None,
     show_default: str | None = None,
+    store: StoreRole | None = None,
+    layout: str | None = None,
+    resume: bool = False,
     **constraints: Any,
 ) -> Any:
     """A config field that is also a command-line option of its stage.
@@ -44,11 +85,11 @@ def option(
     (``--loader-workers`` for ``num_workers``; ``--kiss-icp`` for ``kiss_icp.enabled``; a switch's two names,
     ``--in-sample/--held-out``), ``metavar`` the value's placeholder (``PATH``, ``WxH``), ``form`` how the typed text
     is parsed, ``show_default`` a default rule that is no params value (``checkpoints/<preset>/<experiment>/
-    seed<seed>``). ``constraints`` are pydantic's (``ge``, ``le``, ...)."""
+    seed<seed>``). ``store``, ``layout`` and ``resume`` are the field's :func:`facts`. ``constraints`` are
+    pydantic's (``ge``, ``le``, ...)."""
     hints = {"flag": flag, "metavar": metavar, "form": form, "show_default": show_default}
-    return Field(
-        default, description=description, json_schema_extra={_KEY: {k: v for k, v in hints.items() if v}}, **constraints
-    )
+    extra = {_KEY: {k: v for k, v in hints.items() if v}, **facts(store=store, layout=layout, resume=resume)}
+    return Field(default, description=description, json_schema_extra=extra, **constraints)
 
 
 def cli_hints(field: FieldInfo) -> dict[str, Any] | None:
@@ -87,13 +128,22 @@ def declared_flags(model: type[BaseModel]) -> dict[str, str]:
 def model_input_options() -> tuple[Any, Any, Any]:
     """The raw, sequences and registration options of the stages that read a model's stores (train, evaluate), by
     the one rule of ``stages.runtime.input_stores``: ``raw_field, sequences_field, registration_field``."""
+    from stages.runtime import layout_path
+
     return (
-        option(None, "input raw.zarr", metavar="PATH", show_default="data/<preset>/raw.zarr"),
-        option(None, "input sequences.zarr", metavar="PATH", show_default="data/<preset>/sequences.zarr"),
+        option(None, "input raw.zarr", metavar="PATH", show_default=layout_path("raw", "<preset>"), store="read"),
+        option(
+            None,
+            "input sequences.zarr",
+            metavar="PATH",
+            show_default=layout_path("sequences", "<preset>"),
+            store="read",
+        ),
         option(
             None,
             "input registration.zarr, for ST models",
             metavar="PATH",
-            show_default="data/<preset>/registration.zarr when neither --raw nor --sequences is given",
+            show_default=f"{layout_path('registration', '<preset>')} when neither --raw nor --sequences is given",
+            store="read",
         ),
     )

@@ -166,6 +166,17 @@ def preset_store(preset: str, store: str) -> str:
     return f"{DATA_ROOT}/{preset}/{store}.zarr"
 
 
+def layout_path(rule: str, preset: str) -> str:
+    """Where the default layout puts a field declared with ``layout=rule`` (``stages.options.facts``) for ``preset``:
+    ``bags`` -> :func:`preset_bags`, a report folder (``reports/refine``) -> one per preset, a store name -> :func:`
+    preset_store`. The one home of the default paths: configs, ``--help`` and docs/options.md all read it here."""
+    if rule == "bags":
+        return preset_bags(preset)
+    if "/" in rule:
+        return f"{rule}/{preset}"
+    return preset_store(preset, rule)
+
+
 @dataclass(frozen=True)
 class InputStores:
     """The stores a model reads: raw frames, sample sequences and (for ST models) their registration."""

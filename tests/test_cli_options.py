@@ -154,3 +154,37 @@ def test_the_shared_options_are_declared_once_and_reach_the_command(
     assert seen["common"].seeds == [3, 4] and seen["common"].as_json is True  # the DVC matrix's seeds
     command(params=None, as_json=False, seeds="7")
     assert seen["common"].seeds == [7]
+
+
+def test_facts_about_a_field_are_declared_on_it_and_read_back() -> None:
+    """Store inputs, default-layout paths and resume-critical keys come from the fields' own declarations."""
+    from pydantic import BaseModel, Field
+
+    from stages.options import facts, layout_rules, option, resume_keys, store_keys
+    from stages.runtime import layout_path
+
+    class Toy(BaseModel):
+        raw: str = option("data/raw.zarr", "input", store="read", layout="raw")
+        out: str = option("data/x.zarr", "output", store="write", layout="registration")
+        report: str = option("reports/x", "report folder", layout="reports/x")
+        video: str | None = option(None, "a local file")
+        width: float = Field(1.0, json_schema_extra=facts(resume=True))
+
+    assert store_keys(Toy) == ("raw", "out")
+    assert layout_rules(Toy) == {"raw": "raw", "out": "registration", "report": "reports/x"}
+    assert resume_keys(Toy) == ("width",)
+    assert [layout_path(r, "field") for r in layout_rules(Toy).values()] == [
+        "data/field/raw.zarr",
+        "data/field/registration.zarr",
+        "reports/x/field",
+    ]
+
+
+def test_the_stages_declare_their_stores_and_resume_keys() -> None:
+    from pipeline.params import section_model
+    from stages.options import resume_keys, store_keys
+
+    assert store_keys(section_model("register")) == ("raw", "poses", "sequences", "out")
+    assert "video" not in store_keys(section_model("predict")) and "out" in store_keys(section_model("predict"))
+    keys = resume_keys(section_model("train"))
+    assert {"model", "size", "width", "output_stride"} <= set(keys) and "lr" not in keys

@@ -60,7 +60,9 @@ class ExtractConfig(BaseModel):
         metavar="PRESET",
         show_default="none: the bags given",
     )
-    out: str | None = option(None, "output raw.zarr store (default data/<preset>/raw.zarr)", metavar="PATH")
+    out: str | None = option(
+        None, "output raw.zarr store (default data/<preset>/raw.zarr)", metavar="PATH", store="write"
+    )
     topics: TopicOverrides = TopicOverrides()
     stamps: Literal["header", "receive"] = option(
         "header",

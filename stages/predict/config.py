@@ -40,11 +40,11 @@ class PredictConfig(BaseModel):
         "a bag, ROS2 bag folder, .mcap or folder of those: extracted (and refined) to temporaries",
         metavar="PATH",
     )
-    raw: str | None = option(None, "raw.zarr to predict on (instead of --bag)", metavar="PATH")
+    raw: str | None = option(None, "raw.zarr to predict on (instead of --bag)", metavar="PATH", store="read")
     poses: str | None = option(
-        None, "poses.zarr of --raw (refined / kiss_icp / gt trajectories: their Δ)", metavar="PATH"
+        None, "poses.zarr of --raw (refined / kiss_icp / gt trajectories: their Δ)", metavar="PATH", store="read"
     )
-    out: str | None = option(None, "output predictions.zarr (required)", metavar="PATH")
+    out: str | None = option(None, "output predictions.zarr (required)", metavar="PATH", store="write")
     mcap: str | None = option(
         None, "overlay MCAP for Foxglove (label mono8, colour overlay, camera info)", metavar="PATH"
     )
@@ -69,12 +69,13 @@ class PredictConfig(BaseModel):
         None,
         "sequences.zarr: with --split, predict the recordings of that split; with --report, compared against",
         metavar="PATH",
+        store="read",
     )
     split: str | None = option(
         None, "predict only the recordings holding samples of this split (e.g. eval)", metavar="NAME"
     )
     registration: str | None = option(
-        None, "registration.zarr for the sequence-mode comparison of an ST model", metavar="PATH"
+        None, "registration.zarr for the sequence-mode comparison of an ST model", metavar="PATH", store="read"
     )
     report: str | None = option(
         None,

@@ -239,10 +239,13 @@ class GraphConfig(_Strict):
 class RefineConfig(_Strict):
     """``croptrail refine``: raw.zarr -> poses.zarr (+ reports/refine)."""
 
-    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
-    out: str = option("data/poses.zarr", "output poses.zarr", metavar="PATH")
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH", store="read", layout="raw")
+    out: str = option("data/poses.zarr", "output poses.zarr", metavar="PATH", store="write", layout="poses")
     report: str | None = option(
-        "reports/refine", "report folder: refine.json, TUM files, PNG plots; null = none", metavar="PATH"
+        "reports/refine",
+        "report folder: refine.json, TUM files, PNG plots; null = none",
+        metavar="PATH",
+        layout="reports/refine",
     )
     method: Method = option(
         "hybrid",

@@ -15,10 +15,20 @@ class RegisterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
-    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
-    poses: str = option("data/poses.zarr", "input poses.zarr (croptrail refine)", metavar="PATH")
-    sequences: str = option("data/sequences.zarr", "input sequences.zarr (croptrail sequences)", metavar="PATH")
-    out: str = option("data/registration.zarr", "output registration.zarr", metavar="PATH")
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH", store="read", layout="raw")
+    poses: str = option(
+        "data/poses.zarr", "input poses.zarr (croptrail refine)", metavar="PATH", store="read", layout="poses"
+    )
+    sequences: str = option(
+        "data/sequences.zarr",
+        "input sequences.zarr (croptrail sequences)",
+        metavar="PATH",
+        store="read",
+        layout="sequences",
+    )
+    out: str = option(
+        "data/registration.zarr", "output registration.zarr", metavar="PATH", store="write", layout="registration"
+    )
     sources: list[str] | None = option(
         None,
         "pose sources, comma-separated, of wheel, refined, kiss_icp, rgbd_odom, gt (default: every one the poses "

@@ -135,8 +135,8 @@ class SplitConfig(_Strict):
 class SequencesConfig(_Strict):
     """``croptrail sequences``: raw.zarr -> sequences.zarr."""
 
-    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH")
-    out: str = option("data/sequences.zarr", "output sequences.zarr", metavar="PATH")
+    raw: str = option("data/raw.zarr", "input raw.zarr (croptrail extract)", metavar="PATH", store="read", layout="raw")
+    out: str = option("data/sequences.zarr", "output sequences.zarr", metavar="PATH", store="write", layout="sequences")
     length: int = option(5, "frames per sample, N (paper: 5); the last one is labelled", ge=2, le=1000)
     spacings: dict[str, SpacingMode] = Field(
         default_factory=lambda: {"regular": SpacingMode(delta_max=1), "random": SpacingMode(delta_max=6, variants=1)},

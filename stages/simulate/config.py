@@ -454,7 +454,7 @@ class SimulateConfig(_Strict):
     """``croptrail simulate``: synthetic robot recordings written as real bags."""
 
     preset: Preset = option("field", "scene preset: field (SB20-like) or glasshouse (BUP20-like)", metavar="PRESET")
-    out: str = option("data/bags", "output folder of bags, one per recording", metavar="PATH")
+    out: str = option("data/bags", "output folder of bags, one per recording", metavar="PATH", layout="bags")
     format: BagFormat = option("ros1", "bag format: ros1, mcap or sqlite3", metavar="FORMAT")
     recordings: int = option(7, "number of recordings (bags)", ge=1, le=1000)
     duration: float = option(12.0, "seconds per recording", gt=0)

@@ -15,7 +15,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from models.trained import check_seeds, is_registered, seed_folder
-from stages.options import model_input_options, option
+from stages.options import facts, model_input_options, option
 from stages.runtime import ReadsModelStores
 from stages.train.errors import TrainError
 from stages.train.experiments import Experiment, parse_experiment
@@ -57,16 +57,20 @@ class TrainConfig(ReadsModelStores, BaseModel):
         "st-atte-random-refined, unet-random",
         show_default="none: --model, --spacing, --odometry",
     )
-    model: ModelName = option("st-atte", "unet, deeplabv3, t-gru, st-gru, t-atte or st-atte")
-    spacing: str = option("random", "spacing mode of sequences.zarr to train on: regular or random")
+    model: ModelName = option("st-atte", "unet, deeplabv3, t-gru, st-gru, t-atte or st-atte", resume=True)
+    spacing: str = option("random", "spacing mode of sequences.zarr to train on: regular or random", resume=True)
     odometry: PoseSource = option(
-        "refined", "pose source of Δ for ST models: wheel, refined, gt, kiss_icp or rgbd_odom", metavar="SOURCE"
+        "refined",
+        "pose source of Δ for ST models: wheel, refined, gt, kiss_icp or rgbd_odom",
+        metavar="SOURCE",
+        resume=True,
     )
     preset: Preset = option(
         "field",
         "field (SB20-like, wIoU) or glasshouse (BUP20-like, mIoU): fusion levels (paper §IV-E), selection metric, "
         "default paths",
         metavar="PRESET",
+        resume=True,
     )
     # ---- inputs / output (None: data/<preset>/..., checkpoints/<preset>/<experiment>)
     raw: str | None = MODEL_INPUTS[0]
@@ -75,27 +79,35 @@ class TrainConfig(ReadsModelStores, BaseModel):
     out: str | None = option(
         None, "output folder", metavar="PATH", show_default="checkpoints/<preset>/<experiment>/seed<seed>"
     )
-    train_split: str = "train"
-    val_split: str = "val"
+    train_split: str = Field("train", json_schema_extra=facts(resume=True))
+    val_split: str = Field("val", json_schema_extra=facts(resume=True))
     # ---- network
-    width: float = option(0.0625, "channel width multiplier (1.0 = paper: UNet 64..1024)", gt=0, le=4)
+    width: float = option(0.0625, "channel width multiplier (1.0 = paper: UNet 64..1024)", gt=0, le=4, resume=True)
     size: tuple[int, int] = option(
         (64, 48),
         "network input width x height, multiples of 16 (e.g. 640x480), or a name: sb20 (640x480), bup20 (the paper's "
         "BUP20 input, W 416 x H 704, bicubic RGB)",
         form="size",
+        resume=True,
     )
     rgb_resize: Literal["area", "bicubic"] = Field(
         "area", description="how RGB frames are resized to the input (labels: nearest); a named size sets its own"
     )
-    levels: list[str] | None = Field(None, description="fusion levels (default per preset, reference-notes.md)")
-    gate: Literal["sigmoid", "tanh"] = Field("sigmoid", description="SSMA gate: paper sigmoid | authors' tanh")
-    rounding: Literal["round", "trunc"] = Field("round", description="warp destination cell: round | authors' trunc")
+    levels: list[str] | None = Field(
+        None, description="fusion levels (default per preset, reference-notes.md)", json_schema_extra=facts(resume=True)
+    )
+    gate: Literal["sigmoid", "tanh"] = Field(
+        "sigmoid", description="SSMA gate: paper sigmoid | authors' tanh", json_schema_extra=facts(resume=True)
+    )
+    rounding: Literal["round", "trunc"] = Field(
+        "round", description="warp destination cell: round | authors' trunc", json_schema_extra=facts(resume=True)
+    )
     output_stride: Literal[8, 16] = Field(
         8,
         description="DeepLabV3 output stride (8: torchvision's deeplabv3_resnet50; 16: the lighter variant). Where "
         "the feature map is smaller than the largest ASPP rate the rates are scaled to it (models.deeplab.aspp_rates; "
         "recorded in model.json as a deviation)",
+        json_schema_extra=facts(resume=True),
     )
     class_weights: Literal["data", "published"] = option(
         "data",

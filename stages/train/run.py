@@ -26,6 +26,7 @@ from models.base import count_parameters
 from models.deeplab import ATROUS_RATES, aspp_rates
 from models.trained import BEST, FORMAT, LAST, MODEL_JSON, check_input_size
 from models.trained.convergence import assess
+from stages.options import resume_keys
 from stages.runtime import NullProgress, Progress, StageContext
 from stages.train.artifacts import DVCLIVE, prepare_out_dir, write_json
 from stages.train.config import TrainConfig
@@ -35,21 +36,9 @@ from stages.train.errors import TrainError
 from stages.train.module import History, SegmentationTask
 from stages.train.speed import apply_speed_options, check_precision
 
-#: Config keys that must not change when a run is resumed (they define the network or its data).
-RESUME_KEYS = (
-    "model",
-    "spacing",
-    "odometry",
-    "preset",
-    "width",
-    "size",
-    "levels",
-    "gate",
-    "rounding",
-    "output_stride",
-    "train_split",
-    "val_split",
-)
+#: Config keys that must not change when a run is resumed (declared on TrainConfig's fields: they define the
+#: network or its data).
+RESUME_KEYS = resume_keys(TrainConfig)
 
 
 @dataclass

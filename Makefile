@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.croptrail-installed
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: install run test check docs format bench clean-venv
+.PHONY: install run test test-fast check docs format bench clean-venv
 
 install: $(STAMP)
 
@@ -34,6 +34,10 @@ run: install
 
 test: install
 	$(BIN)/python -m pytest
+
+# The edit loop: everything but the slow, drill, remote and real tests (pyproject.toml's markers), in ~2 minutes
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow and not drill and not remote and not real"
 
 # Lint (ruff) and types (mypy; strict on data_schema and models): CI runs this before the tests.
 check: install

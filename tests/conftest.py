@@ -333,3 +333,13 @@ def registration_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 from s3_server import s3_bucket, s3_server  # noqa: E402,F401  (fixtures: a moto S3 server and a fresh bucket)
+
+#: Fixtures that build a pipeline or train models (10-100 s each on the 2-core machine): every test that uses one is
+#: `slow` (pyproject.toml's markers), so that `make test-fast` never pays for them.
+SLOW_FIXTURES = frozenset({"setup", "study", "evaluated", "streamed", "trained", "registered", "glass", "tiny"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -43,6 +43,7 @@ def helps() -> dict[str, str]:
     return {name: _help(name) for name in NAMES}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_help_at_80_columns_has_no_type_noise_no_cut_word_and_every_default(name: str, helps: dict[str, str]) -> None:
     text = helps[name]

@@ -166,6 +166,7 @@ def test_error_message_keeps_square_brackets(runner, tmp_path):
 # ----------------------------------------------------------------------------- the installed command
 
 
+@pytest.mark.slow
 def test_installed_command(make_store, tmp_path):
     assert CROPTRAIL.exists(), f"croptrail is not installed next to {sys.executable}"
     env = {**os.environ, "COLUMNS": "100", "NO_COLOR": "1"}

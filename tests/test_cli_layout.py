@@ -44,6 +44,7 @@ def test_extract_without_input_names_the_expected_input_and_writes_nothing(in_tm
     assert list(in_tmp.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_default_extract_then_the_default_stores_of_every_later_stage(in_tmp, simulated_bag):
     """extract --preset field reads data/bags/field and writes the store train --preset field reads by default."""
     copy_bags(simulated_bag, in_tmp / "data/bags/field")
@@ -80,6 +81,7 @@ def test_bags_of_two_presets_are_refused_naming_bags_and_classes(in_tmp, simulat
     assert wrong.exit_code == 2 and "simulated with preset glasshouse" in wrong.stderr
 
 
+@pytest.mark.slow
 def test_labels_without_class_names_warn_and_replacing_a_store_names_what_is_lost(in_tmp, simulated_bag):
     plain = copy_bags(simulated_bag, in_tmp / "plain", names=("a.bag", "b.bag"), manifest=False)
     result = CliRunner().invoke(app, ["extract", str(plain), "--out", "raw.zarr", "--workers", "2"])
@@ -105,6 +107,7 @@ train: {size: [64, 48], width: 0.0625, steps: 2, val_every_steps: 2, decay_steps
 """
 
 
+@pytest.mark.slow
 def test_a_default_extract_then_a_default_train_preset_field(in_tmp):
     """The issue's target: simulate, extract --preset field, then refine, sequences, register and train --preset field
     with their defaults (tiny params) find each other's stores; the trained folder is where evaluate looks."""

@@ -71,6 +71,7 @@ def trained(stores: dict[str, Path]) -> tuple[Path, dict[str, Any]]:
     return folder, json.loads(result.stdout)
 
 
+@pytest.mark.slow
 def test_train_json_is_one_object_on_stdout(trained: tuple[Path, dict[str, Any]]) -> None:
     folder, data = trained
     assert data["command"] == "train" and data["experiment"] == "unet-random" and data["seed"] == 0
@@ -79,6 +80,7 @@ def test_train_json_is_one_object_on_stdout(trained: tuple[Path, dict[str, Any]]
     assert data["warnings"] == []
 
 
+@pytest.mark.slow
 def test_train_summary_at_80_columns(stores: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("COLUMNS", "80")
@@ -115,6 +117,7 @@ def evaluate_args(stores: dict[str, Path], folder: Path, out: str) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 def test_evaluate_summary_at_80_columns_and_json(stores, trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     folder, _ = trained
     monkeypatch.chdir(tmp_path)
@@ -130,6 +133,7 @@ def test_evaluate_summary_at_80_columns_and_json(stores, trained, tmp_path: Path
     assert any("lacks" in w for w in data["warnings"])  # Table I has UNet only: the stage's note is kept
 
 
+@pytest.mark.slow
 def test_predict_summary_at_80_columns_and_json(stores, trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     folder, _ = trained
     monkeypatch.chdir(tmp_path)

@@ -59,6 +59,7 @@ def test_summary_json_is_one_object_on_stdout(capsys):
     assert "careful" in err
 
 
+@pytest.mark.slow
 def test_cli_summaries_at_80_columns_on_stdout(simulated_bag, tmp_path, monkeypatch):
     """extract and info, piped at COLUMNS=80: full recording names, whole values, the summary on stdout."""
     monkeypatch.setenv("COLUMNS", "80")

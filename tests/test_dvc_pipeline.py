@@ -40,6 +40,7 @@ def _tiny_params() -> dict:
     return params
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for a DVC repository")
 def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) -> None:
     repo = tmp_path / "project"
@@ -83,6 +84,7 @@ def test_tiny_dvc_pipeline_runs_and_a_second_repro_does_nothing(tmp_path: Path) 
     assert "up to date" in status.stdout.lower(), status.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for a DVC repository")
 def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path) -> None:
     """examples/object-storage/dvc.yaml on the moto S3 server: every store at a URL, receipts tracked by DVC."""
@@ -122,6 +124,7 @@ def test_tiny_dvc_pipeline_with_every_store_on_s3(s3_bucket: str, tmp_path: Path
     assert "Running stage" not in second.stdout, second.stdout
 
 
+@pytest.mark.slow
 def test_dvc_in_this_repository_sees_only_the_projects_pipeline() -> None:
     """`make run` is `dvc repro` here: DVC collects every dvc.yaml of the tree, so examples/ must be ignored
     (.dvcignore), or its object-storage pipeline, whose params live elsewhere, stops every repro."""

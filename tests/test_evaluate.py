@@ -112,6 +112,7 @@ def hand_confusion(setup: dict[str, Path], name: str, spacing: str, seed: int = 
     return matrix
 
 
+@pytest.mark.slow
 def test_metrics_match_a_hand_computed_confusion_matrix(setup, evaluated) -> None:
     results = json.loads((setup["base"] / "report" / "results.json").read_text())
     per_image = np.load(setup["base"] / "report" / "per_image.npz")
@@ -233,6 +234,7 @@ def test_params_experiments_match_the_dvc_train_matrix() -> None:
     )
 
 
+@pytest.mark.slow
 def test_cli_evaluate(setup, tmp_path) -> None:
     result = CliRunner().invoke(
         app,
@@ -323,6 +325,7 @@ def test_paper_params_validate_and_copy_the_other_sections() -> None:
 
 
 # ------------------------------------------------------------------------------------- seeds and intervals
+@pytest.mark.slow
 def test_seeds_are_averaged_and_intervals_are_paired_bootstraps(setup, seeded) -> None:
     tables = seeded.tables
     unit = tables.table1["st-atte"]
@@ -380,6 +383,7 @@ def test_marks_only_differences_whose_interval_excludes_zero() -> None:
 
 
 # --------------------------------------------------------------------------------------------- guards
+@pytest.mark.slow
 def test_training_split_needs_the_in_sample_flag_and_the_titles_say_so(setup, tmp_path) -> None:
     with pytest.raises(
         EvaluateError, match=r"split 'train' is one the models were trained or validated on.*--in-sample"

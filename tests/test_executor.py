@@ -111,6 +111,7 @@ def test_empty_work_list():
 # -------------------------------------------------------------------------------------- process pool
 
 
+@pytest.mark.slow
 def test_two_workers_use_a_process_pool_in_order():
     progress = RecordingProgress()
     with make_executor(workers=2) as executor:
@@ -212,6 +213,7 @@ def test_malformed_scheduler_address_is_a_clear_error():
         pass
 
 
+@pytest.mark.slow
 def test_pool_workers_end_soon_after_a_kill_9_of_the_main_process(tmp_path) -> None:
     """A forkserver worker's parent is the forkserver, not the command: without ``exit_with`` the workers (and the
     forkserver) of a ``kill -9``-ed command idled forever."""

@@ -106,6 +106,7 @@ def the_group(path: Path) -> zarr.Group:
 # ------------------------------------------------------------------------- simulated bags, all formats
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_simulated_bag_extracts_exactly(fmt, simulated_bag, extracted_sim):
     bag = simulated_bag(fmt)
@@ -237,6 +238,7 @@ def test_all_three_formats_give_the_same_data(extracted_sim):
             np.testing.assert_array_equal(groups[fmt][name][:], groups["ros1"][name][:], err_msg=f"{name} of {fmt}")
 
 
+@pytest.mark.slow
 def test_jpeg_variant_within_codec_tolerance(extracted_sim):
     raw_out, _ = extracted_sim("ros1")
     jpeg_out, (summary,) = extracted_sim("ros1", jpeg=True)
@@ -261,6 +263,7 @@ def test_jpeg_variant_within_codec_tolerance(extracted_sim):
     np.testing.assert_allclose(a.reshape(-1, 3).mean(0), b.reshape(-1, 3).mean(0), atol=1.5)
 
 
+@pytest.mark.slow
 def test_several_bags_become_several_recordings(simulated_bag, tmp_path):
     """One raw.zarr group per bag, named after it, in one store, whatever mixture of formats is given."""
     out = tmp_path / "raw.zarr"
@@ -278,6 +281,7 @@ def test_several_bags_become_several_recordings(simulated_bag, tmp_path):
 # ------------------------------------------------------------------------------------ real recordings
 
 
+@pytest.mark.slow
 @needs_real
 def test_husky_bag_is_refused_by_the_stage_but_its_streams_read(tmp_path):
     bag = REAL / "robot_localization" / "test1.bag"
@@ -361,6 +365,7 @@ def test_ros2_sqlite3_bag_odometry_from_tf():
     assert plain.odom_stamps.shape == (0,)
 
 
+@pytest.mark.slow
 @needs_real
 def test_ros2_mcap_bag_odometry_and_static_tree():
     bag = REAL / "ros2" / "nav2_turtlebot.mcap"

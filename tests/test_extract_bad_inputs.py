@@ -280,6 +280,7 @@ def copy_to_ros2(source: Path, dst: Path, plugin: StoragePlugin) -> Path:
     return dst
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("style", ["humble", "jazzy", "iron", "rosbags"])
 def test_sqlite3_bag_with_a_custom_type(simulated_bag, tmp_path, style):
     """What ``ros2 bag record`` writes for a type whose package it cannot find.
@@ -375,6 +376,7 @@ def test_output_that_is_not_a_store(simulated_bag, tmp_path):
     assert (out / "thesis.tex").read_text() == "precious"
 
 
+@pytest.mark.slow
 def test_failed_run_keeps_the_previous_store(simulated_bag, tmp_path):
     out = tmp_path / "raw.zarr"
     run_extract(simulated_bag("ros1"), out)

@@ -507,6 +507,7 @@ def test_decode_any_dispatches_on_type_and_format() -> None:
 # ---------------------------------------------------------------------------------------------- real frame
 
 
+@pytest.mark.real
 @pytest.mark.skipif(not TUM_DEPTH.exists(), reason=f"real TUM depth frame not present at {TUM_DEPTH}")
 def test_real_tum_depth_frame() -> None:
     raw = cv2.imread(str(TUM_DEPTH), cv2.IMREAD_UNCHANGED)

@@ -29,6 +29,8 @@ from data_schema.storage.atomic import lock_path
 from models.trained import LAST
 from stages.train import run as train
 
+pytestmark = pytest.mark.drill
+
 #: the installed entry point, as a user runs it (under `python -m pipeline.cli` the exit status after Ctrl-C is
 #: sometimes -2 instead of 130, not understood yet)
 CROPTRAIL = [str(Path(sys.executable).with_name("croptrail"))]

@@ -265,6 +265,7 @@ def test_curves_name_the_experiment_and_mark_the_best_checkpoint(tmp_path: Path)
     assert not (tmp_path / "empty").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("models", [1, 3, 6])
 def test_qualitative_texts_fit_inside_the_figure(tmp_path: Path, models: int) -> None:
     """No caption or title is cut: every text's extent lies within the figure."""

@@ -214,6 +214,7 @@ def test_strategies_cover_every_field_and_respect_the_bounds() -> None:
     assert all(1 <= bounded.example() <= 8 for _ in range(20))
 
 
+@pytest.mark.slow
 @FUZZ
 @given(params=config_strategy(RefineConfig, REFINE_CAPS, skip=REFINE_PATHS), report=st.booleans())
 def test_refine_over_valid_params_never_gives_a_traceback(stores: dict[str, Path], params: dict, report: bool) -> None:
@@ -247,6 +248,7 @@ def test_refine_without_polish_at_full_resolution_runs(stores: dict[str, Path]) 
     assert out.exists() and summary.recordings[0].pairs.edges.shape[0] > 0
 
 
+@pytest.mark.slow
 @FUZZ
 @given(params=config_strategy(RegisterConfig, REGISTER_CAPS, skip=REGISTER_PATHS))
 def test_register_over_valid_params_never_gives_a_traceback(stores: dict[str, Path], params: dict) -> None:

@@ -559,6 +559,7 @@ FAMILIES: tuple[Family, ...] = (
 # -------------------------------------------------------------------------------------------------- tests
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.name)
 def test_fuzzed_inputs_decode_or_give_a_croptrail_error(family: Family) -> None:
     seen: dict[str, int] = {"ok": 0, "refused": 0}
@@ -618,6 +619,7 @@ def test_a_published_layout_with_a_corrupt_file_is_refused_and_leaves_no_store(t
     assert summary.frames == 3 and summary.labelled == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
 def test_damaged_bags_are_refused_as_damaged_or_extracted(
     fmt: str, simulated_bag: Callable[..., Path], tmp_path: Path

@@ -169,6 +169,7 @@ def test_only_the_checksum_error_is_translated():
     assert not is_checksum_error(ValueError("some other problem"))
 
 
+@pytest.mark.slow
 def test_the_drill_finds_every_corruption(tmp_path):
     spec = importlib.util.spec_from_file_location("drill_corrupt", ROOT / "benchmarks" / "drill_corrupt.py")
     assert spec is not None and spec.loader is not None

@@ -197,6 +197,7 @@ def test_streaming_st_without_registration_is_a_clear_error() -> None:
 
 
 # --------------------------------------------------------------------------------------------- training
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
 def test_one_batch_overfits(name: str) -> None:
     model = make_model(name).train()
@@ -356,6 +357,7 @@ def test_return_all_of_a_still_model_is_a_clear_error() -> None:
     assert logits.shape == (B, N, K, H, W)
 
 
+@pytest.mark.slow
 def test_training_with_batchnorm_over_all_frames_still_converges() -> None:
     """Training mode: the batched stages' BatchNorm takes its statistics over B*N frames; the loss still falls."""
     torch.manual_seed(0)

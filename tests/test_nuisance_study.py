@@ -61,6 +61,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_the_study_runs_as_dvc_stages_and_a_second_repro_does_nothing(study: Path) -> None:
     repo = study.parents[1]
     again = run_in([str(BIN / "dvc"), "repro", "studies/nuisances/dvc.yaml"], repo)

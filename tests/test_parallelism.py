@@ -63,11 +63,13 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_extract_and_sequences_write_the_same_bytes_with_one_or_two_workers(tiny: Path) -> None:
     for store in ("raw.zarr", "sequences.zarr"):
         assert differences(str(tiny / "w1" / store), str(tiny / "w2" / store), set()) == [], store
 
 
+@pytest.mark.slow
 def test_register_writes_the_same_bytes_with_one_or_two_workers_from_the_same_poses(tiny: Path) -> None:
     for workers in (1, 2):
         run = tiny / f"reg{workers}"

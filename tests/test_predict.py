@@ -78,6 +78,7 @@ def streamed(setup: dict[str, Path]):
 
 
 # ------------------------------------------------------------------------------------------------ streaming
+@pytest.mark.slow
 def test_streaming_writes_a_valid_store_with_the_raw_stamps(setup, streamed) -> None:
     out, summary = streamed
     raw = RawStore.open(setup["raw"])
@@ -161,6 +162,7 @@ def test_still_models_stream_too_and_odometry_is_not_used(setup, tmp_path) -> No
     assert pred.attrs.pose_source is None and pred.attrs.invalid_pairs is None
 
 
+@pytest.mark.slow
 def test_mcap_and_video_beside_the_store(setup, tmp_path) -> None:
     """The MCAP holds every frame's label map with the source stamps (mcap reader and AnyReader); the video one frame
     per source frame; both written whole."""
@@ -192,6 +194,7 @@ def test_mcap_and_video_beside_the_store(setup, tmp_path) -> None:
 
 
 # ----------------------------------------------------------------------------------- sequence mode = evaluate
+@pytest.mark.slow
 def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> None:
     evaluate_run = importlib.import_module("stages.evaluate.run")  # the package exports its run function as run
 
@@ -244,6 +247,7 @@ def test_sequence_mode_equals_evaluate_exactly(setup, tmp_path, monkeypatch) -> 
 
 
 # ----------------------------------------------------------------------------------------------------- bags
+@pytest.mark.slow
 def test_a_bag_is_extracted_to_temporaries_that_are_removed(setup, tmp_path) -> None:
     out = tmp_path / "p.zarr"
     summary = predict_on_bag(config(setup, out, raw=None, poses=None, bag=str(setup["bags"]), odometry="wheel"))
@@ -256,6 +260,7 @@ def test_a_bag_is_extracted_to_temporaries_that_are_removed(setup, tmp_path) -> 
     assert store.store.provenance["inputs"]["bag"]["path"] == str(setup["bags"])
 
 
+@pytest.mark.slow
 def test_a_failure_after_extract_removes_the_temporaries(setup, tmp_path, monkeypatch) -> None:
     composer = importlib.import_module("pipeline.predict_bag")
 
@@ -268,6 +273,7 @@ def test_a_failure_after_extract_removes_the_temporaries(setup, tmp_path, monkey
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_failure_while_streaming_leaves_nothing(setup, tmp_path, monkeypatch) -> None:
     predict_run = importlib.import_module("stages.predict.run")
 
@@ -325,6 +331,7 @@ def test_a_recording_the_model_cannot_take(setup, tmp_path) -> None:
     assert list(tmp_path.iterdir()) == [other]
 
 
+@pytest.mark.slow
 def test_an_st_model_without_a_usable_pose_source(setup, tmp_path) -> None:
     with pytest.raises(PredictError, match=r"'refined' trajectory.*--poses poses.zarr.*--odometry none"):
         run(config(setup, tmp_path / "p.zarr", poses=None))
@@ -357,6 +364,7 @@ def test_inputs_must_be_raw_or_bag(setup, tmp_path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ CLI
+@pytest.mark.slow
 def test_cli_predict(setup, tmp_path) -> None:
     args = ["predict", "--model", folder(setup), "--raw", str(setup["raw"]), "--poses", str(setup["poses"])]
     result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "p.zarr"), "--device", "cpu"])
@@ -370,6 +378,7 @@ def test_cli_predict(setup, tmp_path) -> None:
 
 
 # ------------------------------------------------------------------------------- streaming vs sequence mode
+@pytest.mark.slow
 def test_streaming_against_sequence_mode_on_the_eval_split(setup, tmp_path) -> None:
     """--split eval predicts only the eval recordings; --report scores both modes on the same labelled frames: the
     sequence-mode score is evaluate's, the streaming one is recomputed here from the store, with paired intervals."""
@@ -448,6 +457,7 @@ def test_split_selection_and_report_need_their_stores(setup, tmp_path) -> None:
     assert not (tmp_path / "c.zarr").exists() and not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_predict_reads_and_writes_stores_on_s3(setup, streamed, s3_bucket: str) -> None:
     """raw and poses published to the S3 server (copy_store), predictions.zarr written there: the same predictions."""
     from data_schema.store import copy_store, open_store

@@ -89,6 +89,7 @@ def test_the_folder_above_the_data_set_stands_for_it(tmp_path: Path) -> None:
     assert [s.name for s in summaries] == SB20_NAMES
 
 
+@pytest.mark.slow
 def test_unknown_as_background_and_explicit_class_names_win(tmp_path: Path) -> None:
     sb20 = build_sb20(tmp_path / "data")
     [summary, *_] = _run(sb20.root, tmp_path / "a.zarr", preset="field", unknown="background")
@@ -254,6 +255,7 @@ def test_skip_incomplete_goes_on_without_them_and_says_so(tmp_path: Path) -> Non
 # ------------------------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_sb20_as_downloaded_end_to_end(tmp_path: Path) -> None:
     """extract --preset field -> refine -> sequences -> register (rgbd_odom and wheel) -> train (the yaml's
     weights) -> evaluate, at a tiny size."""

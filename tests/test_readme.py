@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from data_schema.docs import all_specs_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,6 +81,7 @@ def test_no_link_in_the_readme_or_the_docs_leads_nowhere() -> None:
     assert not broken, "\n".join(broken)
 
 
+@pytest.mark.slow
 def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_path, capsys) -> None:
     """The data contract page's xarray and torch snippets, run as written, with the paths pointed at tiny stores."""
     from reg_helpers import write_poses_from_raw
@@ -127,6 +130,7 @@ def test_readme_reuse_examples_run_against_real_stores(registration_sim, tmp_pat
     assert printed[4].startswith("(15, 3) 14 14 field_0000_000 5 ("), printed[4]
 
 
+@pytest.mark.slow
 def test_readme_own_bags_chain_runs_as_written(tmp_path, monkeypatch) -> None:
     """The "Your own bags" commands, run line by line as written on tiny simulated glasshouse
     bags in ``my_bags/``, with a tiny ./params.yaml in the working folder (as a user's own params would be)."""

@@ -81,6 +81,7 @@ def consecutive(out) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- accuracy
 
 
+@pytest.mark.slow
 def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recording: dict) -> None:
     raw = write_raw_store(
         tmp_path / "raw.zarr",
@@ -104,6 +105,7 @@ def test_known_motion_is_recovered_from_a_slipping_wheel(tmp_path: Path, recordi
     assert summary.pairs_per_second > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["point_to_plane", "icp_point_to_plane", "colored_icp"])
 def test_other_methods_recover_the_motion(tmp_path: Path, recording: dict, method: str) -> None:
     raw = write_raw_store(
@@ -115,6 +117,7 @@ def test_other_methods_recover_the_motion(tmp_path: Path, recording: dict, metho
     assert np.median(t_err) <= 1e-3 and np.median(r_err) <= 0.1, (method, t_err, r_err)
 
 
+@pytest.mark.real
 def test_real_frame_moved_by_a_known_transform_is_recovered(tmp_path: Path) -> None:
     """A real TUM RGB-D frame, re-rendered from its own depth after a known camera motion (z-buffered splat)."""
     folder = REAL / "tum_single_frame"
@@ -276,6 +279,7 @@ def test_broken_calibration_is_refused(tmp_path: Path, recording: dict) -> None:
 # ----------------------------------------------------------------------------------- kiss-icp guard
 
 
+@pytest.mark.slow
 def test_kiss_icp_abort_is_survived_and_reported(
     tmp_path: Path, recording: dict, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -300,6 +304,7 @@ def test_kiss_icp_abort_is_survived_and_reported(
 # -------------------------------------------------------------------------------- store, report, TUM
 
 
+@pytest.mark.slow
 def test_poses_store_report_and_tum_round_trip(tmp_path: Path, recording: dict) -> None:
     raw = write_raw_store(
         tmp_path / "raw.zarr",
@@ -350,6 +355,7 @@ def test_report_refuses_to_replace_a_foreign_folder(tmp_path: Path, recording: d
     assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
 
 
+@pytest.mark.slow
 def test_cli_refine(tmp_path: Path, recording: dict) -> None:
     from pipeline.cli import app
 
@@ -549,6 +555,7 @@ def _splat(rgb: np.ndarray, depth: np.ndarray, K_: np.ndarray, T: np.ndarray) ->
     return out_c, out_d
 
 
+@pytest.mark.slow
 def test_a_rejected_estimate_gets_a_geometric_second_try(
     tmp_path: Path, recording: dict, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -84,6 +84,7 @@ def test_a_recording_shorter_than_delta_max_is_refined_with_a_warning(tmp_path: 
     assert np.isfinite(out.trajectories["refined"]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -219,6 +220,7 @@ def test_alignment_residual_prefers_the_true_motion_on_real_frames() -> None:
     assert 0.5 < best.overlap <= 1.0
 
 
+@pytest.mark.slow
 def test_a_factor_graph_that_does_not_converge_is_reported_and_the_chain_kept(tmp_path: Path, recording: dict) -> None:
     import json
 

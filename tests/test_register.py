@@ -79,6 +79,7 @@ def frames_of(raw: Path) -> dict[str, np.ndarray]:
 # ---------------------------------------------------------------------------------- layout, round trip
 
 
+@pytest.mark.slow
 def test_store_layout_mirrors_the_sequences(inputs, registered):
     out, summary = registered
     store = open_store(out, kind="registration")
@@ -163,6 +164,7 @@ def test_fixed_point_error_bound_and_why_not_float16():
     np.testing.assert_array_equal(decode_depth(np.array([0, 1, 65535], np.uint16)), np.float32([0, 0.001, 65.535]))
 
 
+@pytest.mark.slow
 def test_parallel_workers_write_the_same_store(inputs, registered, tmp_path):
     out, _ = registered
     cfg = config(inputs, tmp_path / "par.zarr", sources=["gt"], spacings=["random"], shard_samples=2)

@@ -15,6 +15,8 @@ import pytest
 
 from data_schema.store import open_store
 
+pytestmark = pytest.mark.remote
+
 BIN = Path(sys.executable).parent
 
 

@@ -25,6 +25,9 @@ from data_schema.storage.location import normalize
 from data_schema.storage.remote import COMMIT_ATTR, read_commit, recover, verify_commit
 from data_schema.store import open_store
 
+#: Every test here runs an S3 server (moto, loopback HTTP) or needs one.
+pytestmark = pytest.mark.remote
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
@@ -400,6 +403,10 @@ def _interrupt_a_remote_extract(s3_bucket: str, bag: Path, tmp_path: Path, delay
         return
     os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group
     _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:  # the signal came as the finished command was exiting: its store is complete
+        assert not any(line.startswith("interrupted") for line in err.splitlines()), err
+        assert _siblings(url) == [] and read_commit(url) is not None and _content(url) != before, (delay_s, err)
+        return
     assert proc.returncode == 130, err
     lines = [line for line in err.splitlines() if line.startswith("interrupted")]
     assert len(lines) == 1, err

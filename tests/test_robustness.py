@@ -45,6 +45,7 @@ def config(setup: dict[str, Path], **kwargs: object) -> RobustnessConfig:
     return RobustnessConfig.model_validate({**values, **kwargs})
 
 
+@pytest.mark.slow
 def test_every_source_and_control_is_scored_with_its_registration_error(setup: dict[str, Path]) -> None:
     levels = [[0.005, 0.25], [0.01, 0.5], [0.02, 1.0], [0.04, 2.0]]  # the bench profile's four (the default has two)
     summary = robustness(config(setup, pose_noise=levels))
@@ -69,6 +70,7 @@ def test_every_source_and_control_is_scored_with_its_registration_error(setup: d
     assert (out / "registration.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_the_controls_replace_the_shift_as_they_say(setup: dict[str, Path]) -> None:
     from data_schema.dataset import SequenceSource
     from models.trained import network_dataset
@@ -114,6 +116,7 @@ def test_derangement_moves_every_sample(n: int, seed: int) -> None:
     assert np.array_equal(order, derangement(n, seed))
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_refused_and_nothing_is_written(setup: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "report"
     with pytest.raises(RobustnessError, match=r"no .*registration for pose source\(s\) kiss_icp"):
@@ -131,6 +134,7 @@ def test_bad_inputs_are_refused_and_nothing_is_written(setup: dict[str, Path], t
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_pose_noise_that_leaves_no_valid_shift_is_reported_not_scored_as_zero(
     setup: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -64,6 +64,7 @@ def _draw(rng: np.random.Generator, w: dict[str, float], seeds: int, blocks: int
     return units
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seeds", "blocks"), [(5, 4), (3, 8), (8, 6)])
 def test_two_level_interval_covers_the_truth(world: dict[str, float], seeds: int, blocks: int) -> None:
     rng = np.random.default_rng(1234 + seeds * 10 + blocks)

@@ -48,6 +48,7 @@ def group(out: Path, spacing: str) -> dict[str, np.ndarray]:
 # ---------------------------------------------------------------------------------------- sampling
 
 
+@pytest.mark.slow
 def test_regular_spacing_is_consecutive_frames_ending_on_each_labelled_frame(raw40, tmp_path):
     run(raw40, tmp_path / "s.zarr")
     g = group(tmp_path / "s.zarr", "regular")
@@ -60,6 +61,7 @@ def test_regular_spacing_is_consecutive_frames_ending_on_each_labelled_frame(raw
     assert (g["variant"] == 0).all()
 
 
+@pytest.mark.slow
 def test_random_spacing_follows_eq8(raw40, tmp_path):
     run(raw40, tmp_path / "s.zarr", start="drop")
     g = group(tmp_path / "s.zarr", "random")
@@ -82,6 +84,7 @@ def test_gaps_are_uniform_over_1_to_delta_max():
     assert chi2 < 20.5, counts  # chi-square, 5 degrees of freedom, p ~ 0.001
 
 
+@pytest.mark.slow
 def test_start_policy_clamp_repeats_frame_zero(raw40, tmp_path):
     run(raw40, tmp_path / "s.zarr", start="clamp")
     g = group(tmp_path / "s.zarr", "random")
@@ -95,6 +98,7 @@ def test_start_policy_clamp_repeats_frame_zero(raw40, tmp_path):
     assert len(g["frames"]) == 4 * 20 * 3
 
 
+@pytest.mark.slow
 def test_start_policy_drop_keeps_full_histories_only(raw40, tmp_path):
     summary = run(raw40, tmp_path / "s.zarr", start="drop")
     g = group(tmp_path / "s.zarr", "regular")
@@ -106,6 +110,7 @@ def test_start_policy_drop_keeps_full_histories_only(raw40, tmp_path):
     assert open_store(tmp_path / "s.zarr").group("random").attrs["start_policy"] == "drop"
 
 
+@pytest.mark.slow
 def test_seeded_reproducible_and_stable(raw40, tmp_path):
     run(raw40, tmp_path / "a.zarr")
     run(raw40, tmp_path / "b.zarr")
@@ -144,6 +149,7 @@ def test_split_by_recording_never_mixes_a_recording(raw40, tmp_path):
     assert summary.samples["regular"] == {"train": 40, "val": 20, "eval": 20}
 
 
+@pytest.mark.slow
 def test_split_by_recording_counts(raw40, tmp_path):
     summary = run(raw40, tmp_path / "s.zarr", splits=SplitConfig(counts={"train": "rest", "val": 1, "eval": 2}))
     assert {k: len(v) for k, v in summary.split_of_recording.items()} == {"train": 1, "val": 1, "eval": 2}
@@ -187,6 +193,7 @@ def sequences_order() -> list[str]:
     return order_recordings(list(RECS), 0)
 
 
+@pytest.mark.slow
 def test_split_by_list(raw40, tmp_path):
     stamp_c10 = int(zarr.open_group(str(raw40), mode="r")["rec_c"]["stamp_ns"][10])
     lists = {"train": ["rec_a", "rec_b"], "val": ["rec_c#0", "rec_c#2", f"rec_c@{stamp_c10}"], "eval": ["rec_d"]}

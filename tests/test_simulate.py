@@ -47,6 +47,7 @@ def _stamp(msg: object) -> int:
     return s.sec * 1_000_000_000 + s.nanosec
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["ros1", "mcap", "sqlite3"])
 def test_bags_have_the_configured_topics_types_rates_and_counts(simulated_bag, fmt: str) -> None:
     bag = simulated_bag(fmt)
@@ -259,6 +260,7 @@ def _glare_run(tmp_path: Path, name: str, glare: float, seed: int = 0) -> tuple[
     return _messages(Path(summary.recordings[0].path)), {"glare_frames": summary.recordings[0].glare_frames}
 
 
+@pytest.mark.slow
 def test_labelled_glare_saturates_only_labelled_frames_and_keeps_their_labels(tmp_path: Path) -> None:
     """Mechanism check: patches exactly R == G == B == 255 on labelled frames only, covering the
     configured fraction, over plants too; labels, depth and every other frame as without glare."""
@@ -344,6 +346,7 @@ def test_wheel_odometry_drift_matches_the_configured_scale_error_and_slip() -> N
     assert 1.02 < travelled / distance_gt < 1.0 + 0.3 * 1.5 * fraction + 0.01
 
 
+@pytest.mark.slow
 def test_same_seed_same_bags_and_other_seed_differs(tmp_path: Path) -> None:
     def payloads(seed: int, name: str) -> list[bytes]:
         summary = run(SimulateConfig(out=str(tmp_path / name), seed=seed, **TINY))
@@ -385,6 +388,7 @@ def test_refuses_to_overwrite_a_folder_that_is_not_a_simulation(tmp_path: Path) 
     assert (out / "thesis.tex").read_text() == "precious"
 
 
+@pytest.mark.slow
 def test_cli_writes_bags_manifest_and_a_preview(tmp_path: Path) -> None:
     out, preview = tmp_path / "bags", tmp_path / "preview.png"
     result = CliRunner().invoke(
@@ -417,6 +421,7 @@ def test_cli_writes_bags_manifest_and_a_preview(tmp_path: Path) -> None:
     assert "glasshouse_0000_001" in result.output
 
 
+@pytest.mark.slow
 def test_the_sunny_variant_changes_the_colour_images_only(tmp_path: Path) -> None:
     """colour.cast_shadows 1 darkens shaded soil (more dark pixels), and leaves depth, labels and odometry as they
     were: the nuisance is a lighting change, drawn from no stream the rest of the recording uses."""

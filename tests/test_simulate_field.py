@@ -48,6 +48,7 @@ def _colour_frames(bag: Path) -> list[np.ndarray]:
     return images
 
 
+@pytest.mark.slow
 def test_a_default_field_recording_measures_like_sb20(default_field_recording: tuple[Path, dict[str, float]]) -> None:
     """Cover 2-10 %, shadow share >= 10 %, lit-soil L* 48-62, |R - B| <= 15, frame by frame (the old preset: 34 %
     cover, 0.9 % shadow, R - B 32 would fail every one of them). Frames the camera model's glare blob hit
@@ -76,6 +77,7 @@ def test_simulate_reports_a_class_balance_near_the_configured_cover(
     assert 0.01 < shares["robot"] < 0.15
 
 
+@pytest.mark.slow
 def test_the_default_field_bag_carries_a_robot_mask_and_extract_stores_it(
     default_field_recording: tuple[Path, dict[str, float]], tmp_path: Path
 ) -> None:

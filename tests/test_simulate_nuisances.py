@@ -124,6 +124,7 @@ def test_smeared_marks_exactly_the_pixels_whose_streak_crosses_a_class_boundary(
     assert (flags & AFFECTED_BITS["exposure"]).all() and ((flags & AFFECTED_BITS["blur"]) > 0).sum() == mask.sum()
 
 
+@pytest.mark.slow
 def test_each_nuisance_changes_only_its_frames_and_says_where(tmp_path: Path) -> None:
     """The clean and the corrupted data set of one seed are the same recording but for the nuisance: depth, labels
     and odometry are identical, and every colour frame the nuisance did not touch is bit-identical too."""
@@ -149,6 +150,7 @@ def test_each_nuisance_changes_only_its_frames_and_says_where(tmp_path: Path) ->
         assert touched > 0, variant
 
 
+@pytest.mark.slow
 def test_shadow_flags_the_darkened_pixels_and_the_robot_mask_is_published(tmp_path: Path) -> None:
     shadow = _images(_simulate(tmp_path, "shadow", "shadow"))
     clean = _images(_simulate(tmp_path, "clean", "clean"))
@@ -169,6 +171,7 @@ def test_shadow_flags_the_darkened_pixels_and_the_robot_mask_is_published(tmp_pa
         assert np.array_equal(flags > 0, wheel)
 
 
+@pytest.mark.slow
 def test_extract_carries_the_affected_flags_and_the_robot_mask_into_raw(tmp_path: Path) -> None:
     bags = tmp_path / "bags"
     params = tmp_path / "params.yaml"

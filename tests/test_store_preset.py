@@ -26,11 +26,13 @@ def invoke(*args: str) -> object:
     return CliRunner().invoke(app, list(args))
 
 
+@pytest.mark.slow
 def test_extract_records_the_preset(glass: dict[str, Path]) -> None:
     setup = RawStore.open(glass["raw"]).setup
     assert (setup.preset, setup.source) == ("glasshouse", "simulator manifest")
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_take_the_stores_preset(glass: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "ckpt" / "unet-random" / "seed0"
     args = ["--raw", str(glass["raw"]), "--sequences", str(glass["sequences"])]
@@ -75,6 +77,7 @@ def test_sequences_puts_its_default_output_under_the_stores_preset(
     assert wrong.exit_code == 2 and "holds 'glasshouse' data" in " ".join(wrong.output.split())
 
 
+@pytest.mark.slow
 def test_refine_reports_under_the_stores_preset(
     glass: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -85,6 +88,7 @@ def test_refine_reports_under_the_stores_preset(
     assert not (tmp_path / "reports" / "refine" / "field").exists()
 
 
+@pytest.mark.slow
 def test_predict_takes_the_stores_preset_and_refuses_a_model_of_the_other(
     glass: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

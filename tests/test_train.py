@@ -93,6 +93,7 @@ def test_bad_experiment_names(name: str, message: str) -> None:
 
 
 # -------------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
 def test_training_writes_checkpoints_model_json_and_dvclive(trained: tuple[Path, object]) -> None:
     out, summary = trained
     for name in ("best.ckpt", "last.ckpt", "model.json", "dvclive/metrics.json", "dvclive/plots/images/curves.png"):
@@ -154,6 +155,7 @@ def test_still_and_temporal_models_read_no_registration(stores: dict[str, Path],
         assert "shift" not in item and item["frames"].shape[0] == frames
 
 
+@pytest.mark.slow
 def test_resume_continues_from_last_checkpoint(stores: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "unet"
     first = run(tiny_config(stores, out, "unet-random", epochs=1))
@@ -167,6 +169,7 @@ def test_resume_continues_from_last_checkpoint(stores: dict[str, Path], tmp_path
         run(tiny_config(stores, out, "unet-random", epochs=3, resume=True, width=1 / 8))
 
 
+@pytest.mark.slow
 def test_one_training_validates_each_store_once(stores: dict[str, Path], tmp_path: Path) -> None:
     """raw, sequences and registration are each opened and validated once in the training process (num_workers=0):
     not per split, per label count, in setup() and again when the dataset first reads."""
@@ -264,6 +267,7 @@ def test_bad_parameters_are_params_errors(overrides: dict[str, object], message:
 
 
 # ------------------------------------------------------------------------------------------ step budgets
+@pytest.mark.slow
 def test_step_budget_runs_exactly_that_many_steps_with_a_per_step_schedule(
     stores: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -292,6 +296,7 @@ def test_epoch_runs_convert_step_size_to_steps(stores: dict[str, Path], tmp_path
     assert TrainConfig.model_validate({"steps": None}).epochs == 8  # steps unset, no epochs: the default epochs
 
 
+@pytest.mark.slow
 def test_steps_and_epochs_that_conflict(stores: dict[str, Path], tmp_path: Path) -> None:
     # 6 training samples (random spacing, 2 variants) at batch 2 = 3 batches per epoch: 2 epochs end after 6 steps
     with pytest.raises(
@@ -317,6 +322,7 @@ def test_default_output_folder_holds_the_seed(stores: dict[str, Path]) -> None:
 
 
 # --------------------------------------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_cli_train_and_its_errors(stores: dict[str, Path], tmp_path: Path) -> None:
     runner = CliRunner()
     args = [

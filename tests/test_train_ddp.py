@@ -25,6 +25,9 @@ from models.trained import forward, load_trained
 from stages.train import TrainError, run
 from stages.train.data import SequenceDataModule, ShardSampler, check_inputs, make_dataset, rank_seed
 
+#: DDP spawns processes per test (gloo on the CPU).
+pytestmark = pytest.mark.slow
+
 EXPERIMENT = "st-atte-regular-refined"  # regular spacing: 3 samples per split, uneven over 2 processes
 
 gloo = pytest.mark.skipif(
@@ -42,6 +45,7 @@ def _croptrail() -> str:
     return str(Path(sys.executable).with_name("croptrail"))
 
 
+@pytest.mark.slow
 @gloo
 def test_two_cpu_processes_train_reload_and_validate_as_one_process(stores: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "ddp"
@@ -108,6 +112,7 @@ def test_two_cpu_processes_train_reload_and_validate_as_one_process(stores: dict
         assert best[f"val/iou/{name}"] == pytest.approx(f32(iou), abs=0, nan_ok=True)
 
 
+@pytest.mark.slow
 def test_each_rank_reads_its_own_disjoint_shuffled_share(stores: dict[str, Path], tmp_path: Path) -> None:
     """The data module's loaders under a 2-process trainer: the train shares are disjoint, shuffled per epoch
     and the same on a rerun; the validation shares cover every sample exactly once, without padding."""

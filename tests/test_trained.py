@@ -176,6 +176,7 @@ def test_cached_dataset_reads_each_item_once() -> None:
 
 
 # ------------------------------------------------------------------------------------------------ layering
+@pytest.mark.slow
 def test_the_api_imports_neither_stages_nor_pipeline_nor_lightning() -> None:
     code = (
         "import sys, models.trained; "

@@ -10,12 +10,13 @@
 # seeds) and evaluate (ablations with their own seeds, profile); every other section is params.yaml's.
 #
 # How the budget was chosen (2026-12-25, before the run; data stages of this file, seed 0, one schedule probed to
-# 720 steps with a validation every 40, read as every shorter budget): under StepLR x0.8 every 60 steps, glasshouse
-# UNet, T-GRU and ST-Atte and field UNet first count as converged at 720 steps (gains over the last third +0.8,
-# +0.6, +0.9, +0.1 points), field ST-Atte not yet (+1.1), DeepLabV3 from 240 on both presets. A faster decay (every
-# 48 steps, or every 40 over 480 steps) plateaued lower and was still rising at its end. 720 steps is also the
-# largest budget whose ~96 trainings fit ~3 h on these cores (~0.27 s a recurrent step side by side), so some
-# trainings may still be judged unconverged: the tables and claims name them.
+# 720 steps with a validation every 40, read as every shorter budget: benchmarks/probe_convergence.py): under StepLR
+# x0.8 every 60 steps, at 720 steps glasshouse UNet, T-GRU and ST-Atte and field UNet count as converged (gains
+# over the last third +0.8, +0.6, +0.9, +0.1 points; glasshouse UNet and T-GRU for the first time, ST-Atte and field
+# UNet from 560), DeepLabV3 on both presets too, field ST-Atte not yet (+1.1). A faster decay (every 48 steps, or
+# every 40 over 480 steps) plateaued lower and was still rising at its end. 720 steps is also about the largest
+# budget whose 96 trainings fit ~3 h on these cores (~0.27 s a recurrent step side by side), so some trainings may
+# still be judged unconverged: the tables and claims name them.
 # Earlier versions: 128x96 for 360 steps (would have needed ~3.5 h), then 96x64 for 180 steps (published at
 # 797bf40; far from converged, on the earlier field preset).
 

@@ -427,126 +427,197 @@ def _threads_per_job(ctx: StageContext) -> int:
 # ------------------------------------------------------------------------------------------- assemble
 
 
+_PAIR_COLUMNS = ("fitness", "rmse", "photometric", "cost", "prior_cost", "deviation_t", "deviation_r", "mahalanobis")
+
+
+@dataclass
+class MergedPairs:
+    """The chunks' per-pair estimates of one recording, in the plan's edge order."""
+
+    status: NDArray[np.uint8]
+    estimate: NDArray[np.float64]
+    columns: dict[str, NDArray[np.float32]]
+    covariance: NDArray[np.float64]
+    retried: NDArray[np.bool_]
+    problems: dict[int, str]
+    failures: dict[tuple[int, int], str]
+    probes: dict[int, NDArray[np.float32]]
+    depth_medians: list[float]
+    seconds: float
+
+
 def _assemble(
     rec: RecordingInput, plan: Plan, chunks: list[ChunkResult], kiss: KissResult | None, config: RefineConfig
 ) -> RecordingOutput:
-    n_edges = len(plan.edges)
-    index = {(int(i), int(j)): k for k, (i, j) in enumerate(plan.edges)}
-    status = np.zeros(n_edges, np.uint8)
-    estimate = np.full((n_edges, 4, 4), np.nan)
-    cols = {
-        name: np.full(n_edges, np.nan, np.float32)
-        for name in (
-            "fitness",
-            "rmse",
-            "photometric",
-            "cost",
-            "prior_cost",
-            "deviation_t",
-            "deviation_r",
-            "mahalanobis",
-        )
-    }
-    covariance = np.full((n_edges, 6, 6), np.nan)
-    retried = np.zeros(n_edges, bool)
-    problems: dict[int, str] = {}
-    failures: dict[tuple[int, int], str] = {}
-    probes: dict[int, NDArray[np.float32]] = {}
-    medians: list[float] = []
-    seconds = 0.0
-    for chunk in chunks:
-        rows = np.array([index[(int(i), int(j))] for i, j in chunk.edges], dtype=np.intp)
-        status[rows] = chunk.status
-        estimate[rows] = chunk.estimate
-        for name in cols:
-            cols[name][rows] = getattr(chunk, name)
-        retried[rows] = chunk.retried
-        covariance[rows] = chunk.covariance
-        problems.update(chunk.problems)
-        failures.update({(int(chunk.edges[e, 0]), int(chunk.edges[e, 1])): msg for e, msg in chunk.failures.items()})
-        probes.update(chunk.probes)
-        medians += [m for m in chunk.depth_median.values() if np.isfinite(m)]
-        seconds += chunk.seconds
-    accepted = status == REFINED
-    E = rec.camera.T_base_camera
-    origin = rec.wheel[0] if rec.n and np.isfinite(rec.wheel[0]).all() else np.eye(4)
-    fusion = _fuse(rec, plan, estimate, covariance, accepted, config)
-    refined = fusion.poses
-    weights = fusion.weights
-    status[accepted & np.isfinite(weights) & (weights < config.graph.downweighted)] = PRUNED
-    motion = np.where(accepted[:, None, None], estimate, plan.priors)
-    if rec.n == 1 and np.isfinite(rec.wheel[0]).all():
-        refined = rec.wheel.copy()
-    trajectories = {"wheel": rec.wheel, "refined": refined}
-    if kiss is not None and kiss.status == "ok" and kiss.poses is not None and len(kiss.poses) == rec.n:
-        trajectories["kiss_icp"] = origin @ E @ kiss.poses @ invert(E)
-    if rec.rgbd_odom is not None:
-        trajectories["rgbd_odom"] = rec.rgbd_odom
-    if rec.gt is not None:
-        trajectories["gt"] = rec.gt
-    flags = np.zeros(n_edges, np.uint8)
-    flags[~plan.has_prior] |= FLAG_NO_WHEEL
-    flags[retried] |= FLAG_RETRY
-    final = np.zeros((0, 4, 4))
-    if n_edges:
-        final = invert(E) @ invert(refined[plan.edges[:, 1]]) @ refined[plan.edges[:, 0]] @ E
-    if plan.gyro_rotation is not None:
-        for k in range(n_edges):
-            if np.isfinite(plan.gyro_rotation[k]).all():
-                T = np.eye(4)
-                T[:3, :3] = plan.gyro_rotation[k]
-                if deviation(final[k], T)[1] > config.imu.max_disagreement_deg:
-                    flags[k] |= FLAG_IMU
-    kiss_tracking: dict[str, Any] = {"tracking": False, "reason": "kiss-icp did not run or produced no trajectory"}
-    if "kiss_icp" in trajectories:
-        kt = trajectories["kiss_icp"]
-        kiss_motion = invert(E) @ invert(kt[plan.edges[:, 1]]) @ kt[plan.edges[:, 0]] @ E
-        kiss_tracking = _kiss_tracking(kiss_motion, final, plan.edges, config)
-        if kiss_tracking["tracking"]:
-            for k in range(n_edges):
-                dt, dr = deviation(kiss_motion[k], final[k])
-                if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
-                    flags[k] |= FLAG_KISS
-    warnings = rec.warnings + _warnings(plan, status, flags, problems, failures, cols, kiss, config)
+    """One recording's output from its chunks: merge, fuse, flag, report."""
+    merged = _merge_chunks(plan, chunks)  # the chunks' estimates, in edge order
+    accepted = merged.status == REFINED
+    fusion = _fuse(rec, plan, merged.estimate, merged.covariance, accepted, config)  # wheel + gyro + RGB-D factors
+    status = merged.status.copy()
+    status[accepted & np.isfinite(fusion.weights) & (fusion.weights < config.graph.downweighted)] = PRUNED
+    refined = rec.wheel.copy() if rec.n == 1 and np.isfinite(rec.wheel[0]).all() else fusion.poses
+    trajectories = _trajectories(rec, refined, kiss)
+    final = _pair_motions(refined, plan.edges, rec.camera.T_base_camera)  # what the fused poses say of each pair
+    flags = _source_flags(plan, merged.retried) | _imu_flags(plan, final, config)
+    kiss_flags, kiss_tracking = _kiss_flags(trajectories, final, plan.edges, rec.camera.T_base_camera, config)
+    flags |= kiss_flags
+    warnings = rec.warnings + _warnings(
+        plan, status, flags, merged.problems, merged.failures, merged.columns, kiss, config
+    )
     if not fusion.converged:
         warnings.append(fusion.message)
     if "kiss_icp" in trajectories and not kiss_tracking["tracking"]:
         warnings.append(f"kiss-icp is not tracking: {kiss_tracking['reason']}; no pair is flagged from it")
-    sigma_t = np.sqrt(np.einsum("nii->ni", covariance)[:, 3:].sum(axis=1)).astype(np.float32)
-    sigma_r = np.degrees(np.sqrt(np.einsum("nii->ni", covariance)[:, :3].sum(axis=1))).astype(np.float32)
-    pairs = PairQuality(
-        source=plan.edges[:, 0].astype(np.int32),
-        target=plan.edges[:, 1].astype(np.int32),
-        fitness=cols["fitness"],
-        rmse=cols["rmse"],
-        status=status,
-        flags=flags,
-        motion=motion,
-        prior=plan.priors,
-        photometric=cols["photometric"],
-        cost=cols["cost"],
-        prior_cost=cols["prior_cost"],
-        prior_deviation=cols["deviation_t"],
-        prior_deviation_deg=cols["deviation_r"],
-        prior_mahalanobis=cols["mahalanobis"],
-        sigma_translation=sigma_t,
-        sigma_rotation_deg=sigma_r,
-        weight=weights.astype(np.float32),
-    )
+    motion = np.where(accepted[:, None, None], merged.estimate, plan.priors)
     return RecordingOutput(
         name=rec.name,
         camera=rec.camera,
         stamp_ns=rec.stamp_ns,
         trajectories=trajectories,
-        pairs=pairs,
+        pairs=_pair_quality(plan, merged, status=status, flags=flags, motion=motion, weights=fusion.weights),
         fusion=FusionInfo(config.graph.fusion, fusion.converged, fusion.message, plan.noise_source),
         kiss=KissCrossCheck(kiss, kiss_tracking),
         prior_kind=plan.prior_kind,
-        estimate=estimate,
-        probes=probes,
-        depth_median=float(np.median(medians)) if medians else float("nan"),
-        seconds=seconds,
+        estimate=merged.estimate,
+        probes=merged.probes,
+        depth_median=float(np.median(merged.depth_medians)) if merged.depth_medians else float("nan"),
+        seconds=merged.seconds,
         warnings=warnings,
+    )
+
+
+def _merge_chunks(plan: Plan, chunks: list[ChunkResult]) -> MergedPairs:
+    """Scatter each chunk's rows into the plan's edge order (chunks hold any subset of the edges)."""
+    n_edges = len(plan.edges)
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(plan.edges)}
+    merged = MergedPairs(
+        status=np.zeros(n_edges, np.uint8),
+        estimate=np.full((n_edges, 4, 4), np.nan),
+        columns={name: np.full(n_edges, np.nan, np.float32) for name in _PAIR_COLUMNS},
+        covariance=np.full((n_edges, 6, 6), np.nan),
+        retried=np.zeros(n_edges, bool),
+        problems={},
+        failures={},
+        probes={},
+        depth_medians=[],
+        seconds=0.0,
+    )
+    for chunk in chunks:
+        rows = np.array([index[(int(i), int(j))] for i, j in chunk.edges], dtype=np.intp)
+        merged.status[rows] = chunk.status
+        merged.estimate[rows] = chunk.estimate
+        for name in _PAIR_COLUMNS:
+            merged.columns[name][rows] = getattr(chunk, name)
+        merged.retried[rows] = chunk.retried
+        merged.covariance[rows] = chunk.covariance
+        merged.problems.update(chunk.problems)
+        merged.failures.update(
+            {(int(chunk.edges[e, 0]), int(chunk.edges[e, 1])): msg for e, msg in chunk.failures.items()}
+        )
+        merged.probes.update(chunk.probes)
+        merged.depth_medians += [m for m in chunk.depth_median.values() if np.isfinite(m)]
+        merged.seconds += chunk.seconds
+    return merged
+
+
+def _trajectories(
+    rec: RecordingInput, refined: NDArray[np.float64], kiss: KissResult | None
+) -> dict[str, NDArray[np.float64]]:
+    """Every trajectory of the recording in the base frame: wheel, refined, and kiss-icp, RGB-D odometry and ground
+    truth where there are (kiss-icp's camera poses are moved to the base frame at the wheel's first pose)."""
+    E = rec.camera.T_base_camera
+    trajectories = {"wheel": rec.wheel, "refined": refined}
+    if kiss is not None and kiss.status == "ok" and kiss.poses is not None and len(kiss.poses) == rec.n:
+        origin = rec.wheel[0] if rec.n and np.isfinite(rec.wheel[0]).all() else np.eye(4)
+        trajectories["kiss_icp"] = origin @ E @ kiss.poses @ invert(E)
+    if rec.rgbd_odom is not None:
+        trajectories["rgbd_odom"] = rec.rgbd_odom
+    if rec.gt is not None:
+        trajectories["gt"] = rec.gt
+    return trajectories
+
+
+def _pair_motions(poses: NDArray[np.float64], edges: NDArray[np.int32], E: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``T_ci_cj`` (camera j in camera i) of each edge (i, j) by a base-frame trajectory."""
+    if not len(edges):
+        return np.zeros((0, 4, 4))
+    motions: NDArray[np.float64] = invert(E) @ invert(poses[edges[:, 1]]) @ poses[edges[:, 0]] @ E
+    return motions
+
+
+def _source_flags(plan: Plan, retried: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    flags = np.zeros(len(plan.edges), np.uint8)
+    flags[~plan.has_prior] |= FLAG_NO_WHEEL
+    flags[retried] |= FLAG_RETRY
+    return flags
+
+
+def _imu_flags(plan: Plan, final: NDArray[np.float64], config: RefineConfig) -> NDArray[np.uint8]:
+    """FLAG_IMU where the fused rotation of a pair disagrees with the integrated gyro by more than allowed."""
+    flags = np.zeros(len(plan.edges), np.uint8)
+    if plan.gyro_rotation is None:
+        return flags
+    for k in range(len(plan.edges)):
+        if np.isfinite(plan.gyro_rotation[k]).all():
+            T = np.eye(4)
+            T[:3, :3] = plan.gyro_rotation[k]
+            if deviation(final[k], T)[1] > config.imu.max_disagreement_deg:
+                flags[k] |= FLAG_IMU
+    return flags
+
+
+def _kiss_flags(
+    trajectories: dict[str, NDArray[np.float64]],
+    final: NDArray[np.float64],
+    edges: NDArray[np.int32],
+    E: NDArray[np.float64],
+    config: RefineConfig,
+) -> tuple[NDArray[np.uint8], dict[str, Any]]:
+    """FLAG_KISS where kiss-icp, when it tracks at all, disagrees with the fused motion of a pair; and the verdict on
+    whether it tracks."""
+    flags = np.zeros(len(edges), np.uint8)
+    if "kiss_icp" not in trajectories:
+        return flags, {"tracking": False, "reason": "kiss-icp did not run or produced no trajectory"}
+    kiss_motion = _pair_motions(trajectories["kiss_icp"], edges, E)
+    tracking = _kiss_tracking(kiss_motion, final, edges, config)
+    if tracking["tracking"]:
+        for k in range(len(edges)):
+            dt, dr = deviation(kiss_motion[k], final[k])
+            if dt > config.kiss_icp.disagreement or dr > config.kiss_icp.disagreement_deg:
+                flags[k] |= FLAG_KISS
+    return flags, tracking
+
+
+def _pair_quality(
+    plan: Plan,
+    merged: MergedPairs,
+    *,
+    status: NDArray[np.uint8],
+    flags: NDArray[np.uint8],
+    motion: NDArray[np.float64],
+    weights: NDArray[np.float64],
+) -> PairQuality:
+    """The poses store's per-pair record: what was estimated, how it was judged, and its uncertainty."""
+    variances = np.einsum("nii->ni", merged.covariance)
+    columns = merged.columns
+    return PairQuality(
+        source=plan.edges[:, 0].astype(np.int32),
+        target=plan.edges[:, 1].astype(np.int32),
+        fitness=columns["fitness"],
+        rmse=columns["rmse"],
+        status=status,
+        flags=flags,
+        motion=motion,
+        prior=plan.priors,
+        photometric=columns["photometric"],
+        cost=columns["cost"],
+        prior_cost=columns["prior_cost"],
+        prior_deviation=columns["deviation_t"],
+        prior_deviation_deg=columns["deviation_r"],
+        prior_mahalanobis=columns["mahalanobis"],
+        sigma_translation=np.sqrt(variances[:, 3:].sum(axis=1)).astype(np.float32),
+        sigma_rotation_deg=np.degrees(np.sqrt(variances[:, :3].sum(axis=1))).astype(np.float32),
+        weight=weights.astype(np.float32),
     )
 
 

@@ -271,6 +271,22 @@ def training_note(evaluations: list[Evaluation], preset: str) -> str:
 
 
 def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
+    """The tables page: what a cell means, Tables I-III beside the paper's, ST minus T, per-class IoU, notes."""
+    intro, note = _intro(tables, units)
+    lines = [
+        *intro,
+        *_table1(tables, note),
+        *_st_minus_t(tables),
+        *_table2(tables),
+        *_table3(tables),
+        *_per_class(units),
+        *_notes(units, notes),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _intro(tables: Tables, units: dict[str, Unit]) -> tuple[list[str], str]:
+    """Title, what a cell is, whether any claim can be decided, and the training note (returned for Table I)."""
     m, preset = tables.metric, tables.preset
     label, paper = METRIC_LABEL[m], PAPER_DATASET[preset]
     name = label.split()[0]
@@ -305,8 +321,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     note = training_note(first_table, preset) if first_table else ""
     if every and training_note(every, preset) != note:
         lines += [f"**Ours vs the paper {paper}** (every experiment): {training_note(every, preset)}.", ""]
+    return lines, note
 
-    lines += [
+
+def _table1(tables: Tables, note: str) -> list[str]:
+    preset, label, paper = tables.preset, METRIC_LABEL[tables.metric], PAPER_DATASET[tables.preset]
+    lines = [
         f"## Table I: trained and tested on {tables.spacing} spacing",
         "",
     ]
@@ -329,7 +349,11 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     for model, names in tables.missing("table1").items():
         lines.append(f"| {DISPLAY[model]} | not trained: {', '.join(names)} | | | | | {_fmt(paper1[model])} | |")
 
-    lines += [
+    return lines
+
+
+def _st_minus_t(tables: Tables) -> list[str]:
+    lines = [
         "",
         "## ST minus T (the registration's contribution), paired by image",
         "",
@@ -341,7 +365,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
     if not tables.st_minus_t:
         lines.append("| (no ST model with its T twin in the matrix) | | | |")
 
-    lines += [
+    return lines
+
+
+def _table2(tables: Tables) -> list[str]:
+    preset = tables.preset
+    lines = [
         "",
         f"## Table II: trained on {tables.regular} spacing, tested on {tables.regular} and {tables.spacing}",
         "",
@@ -361,7 +390,12 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             f"{_delta(p_rnd - p_reg)} |"
         )
 
-    lines += [
+    return lines
+
+
+def _table3(tables: Tables) -> list[str]:
+    preset = tables.preset
+    lines = [
         "",
         f"## Table III: ST models with {tables.ablation_odometry} vs {tables.odometry} odometry "
         f"({tables.spacing} spacing)",
@@ -382,6 +416,11 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             f"{_delta(p_r - p_w)} |"
         )
 
+    return lines
+
+
+def _per_class(units: dict[str, Unit]) -> list[str]:
+    lines: list[str] = []
     first = next(iter(units.values()), None)
     classes = first.classes if first is not None else []
     lines += [
@@ -402,6 +441,10 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
             + " | ".join(_fmt(100 * v) for v in unit.iou)
             + f" | {_fmt(100 * unit.miou)} | {_fmt(100 * unit.wiou)} |"
         )
+    return lines
+
+
+def _notes(units: dict[str, Unit], notes: list[str]) -> list[str]:
     unconverged = [u.name for u in units.values() if u.unconverged_seeds]
     if unconverged:
         notes = [
@@ -411,6 +454,4 @@ def markdown(tables: Tables, units: dict[str, Unit], notes: list[str]) -> str:
         ]
     deviations = sorted({d for u in units.values() for ev in u.evaluations for d in ev.deviations})
     notes = [*notes, *(f"Deviation from the paper's network: {d}." for d in deviations)]
-    if notes:
-        lines += ["", "## Notes", "", *(f"- {n}" for n in notes)]
-    return "\n".join(lines) + "\n"
+    return ["", "## Notes", "", *(f"- {n}" for n in notes)] if notes else []

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -131,183 +131,305 @@ def recording_calibration(config: SimulateConfig, index: int) -> Calibration:
     return perturbed_calibration(K, tf, config.calibration, config.width, _random_streams(config, index)[4])
 
 
-def simulate_recording(job: RecordingJob) -> RecordingResult:
-    config = job.config.effective()
-    streams = _random_streams(config, job.index)
-    motion_rng, scene_rng, sensor_rng, timing_rng, calibration_rng, glare_rng = streams[:6]
-    schedule_rng, patch_rng = streams[6:]
-    speed = config.preset_value("speed")
-    gt = GroundTruth.draw(config.preset, speed, motion_rng)
-    wheel = simulate_wheel_odometry(gt, config, config.duration, motion_rng)
-    imu = simulate_imu(gt, config, config.duration, motion_rng)
-    stamps = camera_stamps(config, config.duration, timing_rng)
-    scene = build_scene(config.preset, config.scene, config.field, speed * config.duration + 0.5, scene_rng)
-    K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
-    tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
-    calibration = perturbed_calibration(K, tf, config.calibration, config.width, calibration_rng)
-    t0 = EPOCH_NS + job.index * 3_600 * 1_000_000_000
-    # The camera's clock runs late by the camera-odometry offset (ground truth is published on it too).
-    camera_offset_ns = int(round(config.sync.camera_odom_offset_ms * 1e6))
-    depth_offset_s = config.sync.colour_depth_offset_ms * 1e-3
-    glare_coverage = (config.colour.labelled_glare_min_coverage, config.colour.labelled_glare_max_coverage)
+@dataclass(frozen=True)
+class _Streams:
+    """The recording's independent random streams (:func:`_random_streams`), by what draws from them."""
 
+    motion: np.random.Generator
+    scene: np.random.Generator
+    sensor: np.random.Generator
+    timing: np.random.Generator
+    calibration: np.random.Generator
+    glare: np.random.Generator
+    schedule: np.random.Generator
+    patch: np.random.Generator
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """Everything drawn before the first frame: motion, sensors' timing, scene, calibration, nuisances, light."""
+
+    config: SimulateConfig
+    rng: _Streams
+    gt: GroundTruth
+    wheel: WheelOdometry
+    imu: ImuSamples
+    stamps: NDArray[np.float64]
+    scene: Scene
+    K: NDArray[np.float64]
+    tf: dict[str, NDArray[np.float64]]
+    calibration: Calibration
+    t0: int
+    camera_offset_ns: int  # the camera's clock runs late by the camera-odometry offset (ground truth is on it too)
+    depth_offset_s: float
+    plan: list[nuisances.FrameNuisances]
+    light: NDArray[np.float64]
+    in_view: nuisances.Wheel | None
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """One simulated camera frame as written to the bag, with what the nuisances did to it."""
+
+    rgb: NDArray[np.uint8]
+    depth_mm: NDArray[np.uint16]
+    label: NDArray[np.uint8]
+    affected: NDArray[np.uint8]
+    labelled: bool
+    hits: dict[str, bool]  # which nuisances touched it
+
+
+#: The nuisances whose frames a recording counts (RecordingResult.nuisance_frames).
+NUISANCE_NAMES = ("shadow", "robot", "blur", "exposure", "glare")
+
+
+@dataclass
+class _Tally:
+    """What the recording's summary counts over its frames."""
+
+    classes: int
+    labelled: int = 0
+    glare_frames: int = 0
+    touched: dict[str, int] = field(default_factory=lambda: dict.fromkeys(NUISANCE_NAMES, 0))
+    label_counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    preview: list[dict[str, NDArray[Any]]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.label_counts = np.zeros(self.classes + 1, np.int64)  # the classes, then the robot
+
+    def add(self, frame: _Frame, k: int, in_view: nuisances.Wheel | None, keep_preview: bool) -> None:
+        for nuisance, hit in frame.hits.items():
+            self.touched[nuisance] += int(hit)
+        self.labelled += int(frame.labelled)
+        if frame.labelled:
+            seen = frame.label[~in_view.mask] if in_view is not None else frame.label.ravel()
+            self.label_counts[: self.classes] += np.bincount(seen, minlength=self.classes)[: self.classes]
+            self.label_counts[-1] += 0 if in_view is None else int(in_view.mask.sum())
+        if keep_preview:
+            self.preview.append(
+                {
+                    "rgb": frame.rgb,
+                    "depth": frame.depth_mm,
+                    "label": frame.label,
+                    "affected": frame.affected,
+                    "frame": np.array(k),
+                    "labelled": np.array(frame.labelled),
+                }
+            )
+
+
+def simulate_recording(job: RecordingJob) -> RecordingResult:
+    """One recording: draw its world, then render, corrupt and write each frame between the small messages that
+    were received before it, in receive-time order."""
+    setup = _prepare(job)
+    config = setup.config
     name = recording_name(config, job.index)
     path = bag_path(Path(job.out_dir), name, config.format)
     messages = RosMessages(config.format)
     preview_at = (
-        set(np.linspace(0, len(stamps) - 1, job.keep_preview_frames).astype(int)) if job.keep_preview_frames else set()
+        set(np.linspace(0, len(setup.stamps) - 1, job.keep_preview_frames).astype(int))
+        if job.keep_preview_frames
+        else set()
     )
-    preview: list[dict[str, NDArray[Any]]] = []
-    labelled = glare_frames = 0
-    plan = nuisances.schedule(config.nuisances, len(stamps), config.width, schedule_rng)
-    light = _light_direction(config, scene_rng)  # drawn even when given: the later draws stay the same
-    if config.colour.sun_direction is not None:
-        light = np.asarray(config.colour.sun_direction, np.float64) / np.linalg.norm(config.colour.sun_direction)
-    robot = config.nuisances.robot
-    in_view = None
-    if robot.enabled:
-        sun_base = gt.pose(np.array([0.0]))[0][:3, :3].T @ light
-        in_view = nuisances.wheel(
-            K, tf["T_base_camera"], config.width, config.height, robot, sun_base, _light_levels(config)
-        )
-    label_counts = np.zeros(len(CLASS_NAMES[config.preset]) + 1, np.int64)  # the classes, then the robot
-    touched = dict.fromkeys(("shadow", "robot", "blur", "exposure", "glare"), 0)
+    tally = _Tally(classes=len(CLASS_NAMES[config.preset]))
     with BagWriter(path, config.format, messages) as bag:
-        _add_topics(bag, config)
-        _write_static(bag, messages, calibration.tf_published, t0)
-        if in_view is not None:  # latched, like tf_static: the mask holds for the whole recording
-            mask_image = (in_view.mask * np.uint8(255)).astype(np.uint8)
-            bag.write(
-                TOPICS["robot_mask"],
-                t0,
-                messages.image(t0, FRAMES["optical"], mask_image, "mono8", TOPICS["robot_mask"]),
-            )
-        small = _small_messages(messages, gt, wheel, imu, config, t0, tf["T_base_imu"], camera_offset_ns)
-        colour_state = ColourState.initial(config.colour, sensor_rng)
-        if config.preset == "field":  # auto-exposure has settled on the day's light
-            colour_state = replace(colour_state, exposure=colour_state.exposure + _sun_exposure(config, light))
+        _write_header(bag, messages, setup)
+        small = _small_messages(
+            messages, setup.gt, setup.wheel, setup.imu, config, setup.t0, setup.tf["T_base_imu"], setup.camera_offset_ns
+        )
+        colour_state = _settled_colour_state(setup)
         previous_t = 0.0
-        for k, t in enumerate(stamps):  # t: the colour frame's true capture time on the robot's clock
-            stamp_ns = t0 + int(round(t * 1e9)) + camera_offset_ns
+        for k, t in enumerate(setup.stamps):  # t: the colour frame's true capture time on the robot's clock
+            stamp_ns = setup.t0 + int(round(t * 1e9)) + setup.camera_offset_ns
             receive_ns = stamp_ns + LATENCY_NS["image"]
             for topic, rx, msg in _pop_until(small, receive_ns):
                 bag.write(topic, rx, msg)
-            T_world_base = gt.pose(np.array([t]))[0]
-            T_world_camera = compose(T_world_base, tf["T_base_camera"])
-            frame = render(scene, T_world_camera, K, config.width, config.height, nthreads=job.render_threads)
-            colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, sensor_rng)
+            colour_state = advance_colour_state(colour_state, config.colour, t - previous_t, setup.rng.sensor)
             previous_t = t
-            blur = _blur_vector(gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
-            radiance, shadow = _sunlit(
-                scene, frame, K, T_world_camera, T_world_base, light, config, sensor_rng, job, in_view
-            )
-            label = frame.label
-            if in_view is not None:  # the wheel hides the scene; an annotator would call it background
-                radiance = np.where(in_view.mask[..., None], in_view.radiance, radiance)
-                label = np.where(in_view.mask, np.uint8(0), label).astype(np.uint8)
-                frame = replace(
-                    frame,
-                    depth=np.where(in_view.mask, in_view.depth_m, frame.depth).astype(np.float32),
-                    albedo=np.where(in_view.mask[..., None], in_view.radiance, frame.albedo).astype(np.float32),
-                )
-            now = plan[k]
-            if now.blurred:
-                blur = (blur[0] + now.blur_px[0], blur[1] + now.blur_px[1])
-            exposed = replace(colour_state, exposure=colour_state.exposure + now.exposure_log)
-            rgb = colour_sensor(radiance, exposed, config.colour, blur, sensor_rng)
-            glare_mask = None
-            if now.glare:
-                rgb, glare_mask = nuisances.glare(rgb, label, config.nuisances, patch_rng)
-            affected = nuisances.affected_mask(
-                None if shadow is None else shadow & ~in_view.mask if in_view is not None else shadow,
-                None if in_view is None else in_view.mask,
-                nuisances.smeared(label, blur) if now.blurred else None,
-                now.exposure_log != 0.0,
-                glare_mask,
-                label.shape,
-            )
-            for nuisance, hit in (
-                ("shadow", shadow is not None and bool(shadow.any())),
-                ("robot", in_view is not None),
-                ("blur", now.blurred),
-                ("exposure", now.exposure_log != 0.0),
-                ("glare", now.glare),
-            ):
-                touched[nuisance] += int(hit)
-            depth_view, albedo_view = frame.depth, frame.albedo
-            if depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
-                T_world_depth = compose(gt.pose(np.array([t + depth_offset_s]))[0], tf["T_base_camera"])
-                depth_view, albedo_view = reproject_depth(
-                    frame.depth, frame.albedo, K, compose(invert(T_world_depth), T_world_camera)
-                )
-            depth_mm = depth_sensor(depth_view, albedo_view, config.depth, sensor_rng)
-            is_labelled = k % config.label_every == 0
-            if is_labelled and glare_rng.random() < config.colour.labelled_glare:
-                rgb, _ = saturated_glare(rgb, label, glare_coverage, glare_rng)
-                glare_frames += 1
-            _write_frame(
-                bag,
-                messages,
-                config,
-                calibration.K_published,
-                stamp_ns,
-                receive_ns,
-                rgb,
-                depth_mm,
-                label if is_labelled else None,
-                sensor_rng,
-            )
-            if config.any_nuisance:  # the ground truth of what the nuisances changed, on every frame
-                bag.write(
-                    TOPICS["affected"],
-                    receive_ns + 4_000_000,
-                    messages.image(stamp_ns, FRAMES["optical"], affected, "mono8", TOPICS["affected"]),
-                )
-            labelled += int(is_labelled)
-            if is_labelled:
-                label_counts[: len(label_counts) - 1] += np.bincount(
-                    label[~in_view.mask] if in_view is not None else label.ravel(), minlength=len(label_counts) - 1
-                )[: len(label_counts) - 1]
-                label_counts[-1] += 0 if in_view is None else int(in_view.mask.sum())
-            if k in preview_at:
-                preview.append(
-                    {
-                        "rgb": rgb,
-                        "depth": depth_mm,
-                        "label": label,
-                        "affected": affected,
-                        "frame": np.array(k),
-                        "labelled": np.array(is_labelled),
-                    }
-                )
+            frame = _simulate_frame(setup, job, k, float(t), colour_state)
+            if frame.labelled and setup.rng.glare.random() < config.colour.labelled_glare:
+                rgb, _ = saturated_glare(frame.rgb, frame.label, _labelled_glare_coverage(config), setup.rng.glare)
+                frame = replace(frame, rgb=rgb)
+                tally.glare_frames += 1
+            _write_camera_frame(bag, messages, setup, frame, stamp_ns, receive_ns)
+            tally.add(frame, k, setup.in_view, k in preview_at)
         for topic, rx, msg in _pop_until(small, None):
             bag.write(topic, rx, msg)
+    return _result(setup, name, path, tally)
 
+
+def _prepare(job: RecordingJob) -> _Setup:
+    """Draw everything a recording needs before its first frame, each from its own stream, in a fixed order."""
+    config = job.config.effective()
+    rng = _Streams(*_random_streams(config, job.index))
+    speed = config.preset_value("speed")
+    gt = GroundTruth.draw(config.preset, speed, rng.motion)
+    wheel = simulate_wheel_odometry(gt, config, config.duration, rng.motion)
+    imu = simulate_imu(gt, config, config.duration, rng.motion)
+    stamps = camera_stamps(config, config.duration, rng.timing)
+    scene = build_scene(config.preset, config.scene, config.field, speed * config.duration + 0.5, rng.scene)
+    K = intrinsics(config.width, config.height, config.horizontal_fov_deg)
+    tf = camera_extrinsics(config.preset, config.preset_value("camera_height"))
+    calibration = perturbed_calibration(K, tf, config.calibration, config.width, rng.calibration)
+    plan = nuisances.schedule(config.nuisances, len(stamps), config.width, rng.schedule)
+    light = _light_direction(config, rng.scene)  # drawn even when given: the later draws stay the same
+    if config.colour.sun_direction is not None:
+        light = np.asarray(config.colour.sun_direction, np.float64) / np.linalg.norm(config.colour.sun_direction)
+    in_view = None
+    if config.nuisances.robot.enabled:
+        sun_base = gt.pose(np.array([0.0]))[0][:3, :3].T @ light
+        in_view = nuisances.wheel(
+            K, tf["T_base_camera"], config.width, config.height, config.nuisances.robot, sun_base, _light_levels(config)
+        )
+    return _Setup(
+        config=config,
+        rng=rng,
+        gt=gt,
+        wheel=wheel,
+        imu=imu,
+        stamps=stamps,
+        scene=scene,
+        K=K,
+        tf=tf,
+        calibration=calibration,
+        t0=EPOCH_NS + job.index * 3_600 * 1_000_000_000,
+        camera_offset_ns=int(round(config.sync.camera_odom_offset_ms * 1e6)),
+        depth_offset_s=config.sync.colour_depth_offset_ms * 1e-3,
+        plan=plan,
+        light=light,
+        in_view=in_view,
+    )
+
+
+def _labelled_glare_coverage(config: SimulateConfig) -> tuple[float, float]:
+    return (config.colour.labelled_glare_min_coverage, config.colour.labelled_glare_max_coverage)
+
+
+def _write_header(bag: BagWriter, messages: RosMessages, setup: _Setup) -> None:
+    """Topics, the static transforms and, with the robot in view, its latched mask (it holds for the recording)."""
+    _add_topics(bag, setup.config)
+    _write_static(bag, messages, setup.calibration.tf_published, setup.t0)
+    if setup.in_view is not None:
+        mask_image = (setup.in_view.mask * np.uint8(255)).astype(np.uint8)
+        bag.write(
+            TOPICS["robot_mask"],
+            setup.t0,
+            messages.image(setup.t0, FRAMES["optical"], mask_image, "mono8", TOPICS["robot_mask"]),
+        )
+
+
+def _settled_colour_state(setup: _Setup) -> ColourState:
+    """The camera's colour pipeline at the first frame; in the field, auto-exposure has settled on the day's light."""
+    state = ColourState.initial(setup.config.colour, setup.rng.sensor)
+    if setup.config.preset == "field":
+        state = replace(state, exposure=state.exposure + _sun_exposure(setup.config, setup.light))
+    return state
+
+
+def _simulate_frame(setup: _Setup, job: RecordingJob, k: int, t: float, colour_state: ColourState) -> _Frame:
+    """Render frame ``k`` at capture time ``t``, light it, put the robot in view, apply this frame's nuisances and
+    the colour and depth sensors, and mark what the nuisances changed."""
+    config, tf, K, in_view = setup.config, setup.tf, setup.K, setup.in_view
+    T_world_base = setup.gt.pose(np.array([t]))[0]
+    T_world_camera = compose(T_world_base, tf["T_base_camera"])
+    frame = render(setup.scene, T_world_camera, K, config.width, config.height, nthreads=job.render_threads)
+    blur = _blur_vector(setup.gt, tf["T_base_camera"], K, t, config.colour.exposure_time_ms * 1e-3, frame.depth)
+    radiance, shadow = _sunlit(
+        setup.scene, frame, K, T_world_camera, T_world_base, setup.light, config, setup.rng.sensor, job, in_view
+    )
+    label = frame.label
+    if in_view is not None:  # the wheel hides the scene; an annotator would call it background
+        radiance = np.where(in_view.mask[..., None], in_view.radiance, radiance)
+        label = np.where(in_view.mask, np.uint8(0), label).astype(np.uint8)
+        frame = replace(
+            frame,
+            depth=np.where(in_view.mask, in_view.depth_m, frame.depth).astype(np.float32),
+            albedo=np.where(in_view.mask[..., None], in_view.radiance, frame.albedo).astype(np.float32),
+        )
+    now = setup.plan[k]
+    if now.blurred:
+        blur = (blur[0] + now.blur_px[0], blur[1] + now.blur_px[1])
+    exposed = replace(colour_state, exposure=colour_state.exposure + now.exposure_log)
+    rgb = colour_sensor(radiance, exposed, config.colour, blur, setup.rng.sensor)
+    glare_mask = None
+    if now.glare:
+        rgb, glare_mask = nuisances.glare(rgb, label, config.nuisances, setup.rng.patch)
+    affected = nuisances.affected_mask(
+        None if shadow is None else shadow & ~in_view.mask if in_view is not None else shadow,
+        None if in_view is None else in_view.mask,
+        nuisances.smeared(label, blur) if now.blurred else None,
+        now.exposure_log != 0.0,
+        glare_mask,
+        label.shape,
+    )
+    depth_view, albedo_view = frame.depth, frame.albedo
+    if setup.depth_offset_s != 0.0:  # the depth imagers exposed a few ms off the colour imager
+        T_world_depth = compose(setup.gt.pose(np.array([t + setup.depth_offset_s]))[0], tf["T_base_camera"])
+        depth_view, albedo_view = reproject_depth(
+            frame.depth, frame.albedo, K, compose(invert(T_world_depth), T_world_camera)
+        )
+    depth_mm = depth_sensor(depth_view, albedo_view, config.depth, setup.rng.sensor)
+    hits = {
+        "shadow": shadow is not None and bool(shadow.any()),
+        "robot": in_view is not None,
+        "blur": now.blurred,
+        "exposure": now.exposure_log != 0.0,
+        "glare": now.glare,
+    }
+    return _Frame(rgb, depth_mm, label, affected, k % config.label_every == 0, hits)
+
+
+def _write_camera_frame(
+    bag: BagWriter, messages: RosMessages, setup: _Setup, frame: _Frame, stamp_ns: int, receive_ns: int
+) -> None:
+    """The frame's colour, depth, camera info and (labelled) label; with nuisances on, the affected mask too."""
+    _write_frame(
+        bag,
+        messages,
+        setup.config,
+        setup.calibration.K_published,
+        stamp_ns,
+        receive_ns,
+        frame.rgb,
+        frame.depth_mm,
+        frame.label if frame.labelled else None,
+        setup.rng.sensor,
+    )
+    if setup.config.any_nuisance:  # the ground truth of what the nuisances changed, on every frame
+        bag.write(
+            TOPICS["affected"],
+            receive_ns + 4_000_000,
+            messages.image(stamp_ns, FRAMES["optical"], frame.affected, "mono8", TOPICS["affected"]),
+        )
+
+
+def _result(setup: _Setup, name: str, path: Path, tally: _Tally) -> RecordingResult:
+    config, gt, wheel, calibration = setup.config, setup.gt, setup.wheel, setup.calibration
     true_end = compose(invert(gt.pose(np.array([0.0]))[0]), gt.pose(np.array([wheel.t[-1]]))[0])
     drift = float(np.linalg.norm(wheel.pose[-1][:3, 3] - true_end[:3, 3]))
     return RecordingResult(
         name=name,
         path=str(path),
-        frames=len(stamps),
-        labelled=labelled,
+        frames=len(setup.stamps),
+        labelled=tally.labelled,
         duration_s=config.duration,
         slip_fraction=float(wheel.slipping.mean()),
         wheel_drift_m=drift,
-        preview=preview,
-        glare_frames=glare_frames,
-        nuisance_frames=touched,
+        preview=tally.preview,
+        glare_frames=tally.glare_frames,
+        nuisance_frames=tally.touched,
         truth={
             "K": calibration.K.tolist(),
             "T_base_camera": calibration.tf["T_base_camera"].tolist(),
             "K_published": calibration.K_published.tolist(),
             "T_base_camera_published": calibration.tf_published["T_base_camera"].tolist(),
-            "colour_depth_offset_s": depth_offset_s,
-            "camera_odom_offset_s": camera_offset_ns * 1e-9,
+            "colour_depth_offset_s": setup.depth_offset_s,
+            "camera_odom_offset_s": setup.camera_offset_ns * 1e-9,
         },
         class_shares=dict(
             zip(
                 [*CLASS_NAMES[config.preset], "robot"],
-                (label_counts / max(1, label_counts.sum())).tolist(),
+                (tally.label_counts / max(1, tally.label_counts.sum())).tolist(),
                 strict=True,
             )
         ),

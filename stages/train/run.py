@@ -82,12 +82,33 @@ def run(config: TrainConfig, ctx: StageContext | None = None) -> TrainSummary:
     # The first process holds --out's lock (.NAME.lock beside it) from preparing the folder to model.json: a
     # second run on the same folder gets OutputLockedError naming this one; a killed run's lock is taken over.
     with output_lock(config.out_dir) if first else contextlib.nullcontext():
-        return _fit(config, inputs, world, batches, first, progress, progress_bar, started)
+        return _fit(
+            config,
+            inputs,
+            world=world,
+            batches=batches,
+            first=first,
+            progress=progress,
+            progress_bar=progress_bar,
+            started=started,
+        )
+
+
+@dataclass
+class _Fitting:
+    """The Lightning objects of one training and what the summary reads from them."""
+
+    trainer: L.Trainer
+    history: History
+    early: EarlyStopping
+    logger: Any
+    monitor: str
 
 
 def _fit(
     config: TrainConfig,
     inputs: TrainingInputs,
+    *,
     world: int,
     batches: int,
     first: bool,
@@ -97,110 +118,24 @@ def _fit(
 ) -> TrainSummary:
     """:func:`run` after the checks: prepare ``--out``, fit, write model.json and the curves."""
     out = config.out_dir
-    if first:
-        resume_from = prepare_out_dir(out, config.resume)
-    else:
-        resume_from = out / LAST if config.resume and (out / LAST).exists() else None
-    if resume_from is not None and first:
-        _check_resume(resume_from, config, inputs)
-        (out / MODEL_JSON).unlink(missing_ok=True)  # "finished" again only when the resumed run finishes
-        progress.log(f"resuming from {resume_from}")
-    elif config.resume:
-        progress.log(f"nothing to resume in {out} (no {LAST}): starting a fresh run")
+    resume_from = _resume_point(config, inputs, first=first, progress=progress)
     if config.threads:
         torch.set_num_threads(config.threads)
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")
-
     with _quiet_lightning():
         L.seed_everything(config.seed, workers=True, verbose=False)
-        task = SegmentationTask(
-            model_name=config.model,
-            num_classes=inputs.num_classes,
-            preset=config.preset,
-            width=config.width,
-            class_names=inputs.class_names,
-            class_weights=inputs.weights,
-            class_frequencies=inputs.frequencies,
-            lr=config.lr,
-            step_size=config.step_size,
-            gamma=config.gamma,
-            decay_steps=config.schedule_steps(batches),
-            levels=config.levels,
-            gate=config.gate,
-            rounding=config.rounding,
-            output_stride=config.output_stride,
-            atrous_rates=list(aspp_rates(config.output_stride, config.size[1], config.size[0])),
-            config=config.model_dump(mode="json"),
-        )
+        task = _task(config, inputs, batches)
         check_input_size(task.model, config.size[1], config.size[0])  # ModelError (which sizes work) before any batch
         apply_speed_options(task.model, config.channels_last, config.compile, progress.log)
         parameters = count_parameters(task.model)
-        budget = (
-            f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)"
-            if config.steps
-            else f"{config.epochs} epochs of {batches} batches"
-        )
-        progress.log(
-            f"training {config.exp.name} seed {config.seed} ({parameters / 1e6:.2f} M parameters) for {budget} on "
-            f"{inputs.samples[config.train_split]} samples, validating on {inputs.samples[config.val_split]}; classes "
-            f"{inputs.class_names}, weights {[round(w, 3) for w in inputs.weights]}"
-        )
-        history = History()
-        monitor = f"val/{config.metric}"
-        checkpoint = ModelCheckpoint(
-            dirpath=out,
-            filename=Path(BEST).stem,
-            monitor=monitor,
-            mode="max",
-            save_top_k=1,
-            save_last=True,
-            auto_insert_metric_name=False,
-            enable_version_counter=False,
-        )
-        early = EarlyStopping(monitor="val/loss", mode="min", patience=config.patience, check_on_train_epoch_end=False)
-        callbacks: list[Any] = [history, checkpoint, early]
-        if progress_bar:
-            callbacks.append(RichProgressBar(leave=True, console_kwargs={"stderr": True}))
-        from dvclive.lightning import DVCLiveLogger  # imported late: it pulls in dvc's machinery
-
-        logger: Any = (
-            DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resume_from is not None)) if first else False
-        )
-        if config.steps is not None:  # a step budget: validation every k steps, across epoch boundaries
-            length: dict[str, Any] = {
-                "max_steps": config.steps,
-                "max_epochs": config.epochs or -1,
-                "check_val_every_n_epoch": None,
-                "val_check_interval": config.validation_steps,
-            }
-        else:
-            length = {"max_epochs": config.epochs, "check_val_every_n_epoch": config.val_every}
-        trainer = L.Trainer(
-            default_root_dir=str(out),
-            accelerator=config.accelerator,
-            devices=config.devices,
-            strategy=config.strategy,
-            num_nodes=config.num_nodes,
-            precision=config.precision,
-            sync_batchnorm=world > 1 and _on_gpu(config),  # SyncBatchNorm runs on GPUs only
-            use_distributed_sampler=False,  # SequenceDataModule shards the splits itself (no padded validation)
-            num_sanity_val_steps=0,
-            logger=logger,
-            callbacks=callbacks,
-            **length,
-            limit_train_batches=config.max_train_batches or 1.0,
-            limit_val_batches=config.max_val_batches or 1.0,
-            deterministic=config.deterministic,
-            enable_progress_bar=progress_bar,
-            enable_model_summary=False,
-            log_every_n_steps=1,
-        )
-        trainer.fit(task, datamodule=SequenceDataModule(config, inputs), ckpt_path=resume_from)
+        _announce(config, inputs, batches=batches, parameters=parameters, progress=progress)
+        fitting = _trainer(config, world=world, first=first, resumed=resume_from is not None, progress_bar=progress_bar)
+        fitting.trainer.fit(task, datamodule=SequenceDataModule(config, inputs), ckpt_path=resume_from)
+    trainer, history, early, monitor = fitting.trainer, fitting.history, fitting.early, fitting.monitor
     position = (int(trainer.current_epoch), int(trainer.global_step))
     if config.strategy == "ddp_spawn" and first and (out / LAST).exists():
         position = _recover_spawned(out / LAST, history, early)
-
     if not trainer.is_global_zero:
         return _summary(config, inputs, history, position, resume_from, parameters, started, monitor, early)
     if not (out / BEST).exists():
@@ -213,14 +148,123 @@ def _fit(
             )
         )
     summary = _summary(config, inputs, history, position, resume_from, parameters, started, monitor, early)
-    _finish_dvclive(logger, summary)
-    note = _curves_note(config, batches)
-    plot_curves(out / DVCLIVE, config.exp.name, config.seed, monitor, history.best(monitor), note)
+    _finish_dvclive(fitting.logger, summary)
+    plot_curves(
+        out / DVCLIVE, config.exp.name, config.seed, monitor, history.best(monitor), _curves_note(config, batches)
+    )
     meta = _meta(config, inputs, task, summary, history)
     if world > 1:
         meta["distributed"] = _distributed(config, inputs, world)
     write_json(out / MODEL_JSON, meta)
     return summary
+
+
+def _resume_point(config: TrainConfig, inputs: TrainingInputs, *, first: bool, progress: Progress) -> Path | None:
+    """The checkpoint to resume from, if any; the first process prepares ``--out`` (and checks the resume)."""
+    out = config.out_dir
+    if first:
+        resume_from = prepare_out_dir(out, config.resume)
+    else:
+        resume_from = out / LAST if config.resume and (out / LAST).exists() else None
+    if resume_from is not None and first:
+        _check_resume(resume_from, config, inputs)
+        (out / MODEL_JSON).unlink(missing_ok=True)  # "finished" again only when the resumed run finishes
+        progress.log(f"resuming from {resume_from}")
+    elif config.resume:
+        progress.log(f"nothing to resume in {out} (no {LAST}): starting a fresh run")
+    return resume_from
+
+
+def _task(config: TrainConfig, inputs: TrainingInputs, batches: int) -> SegmentationTask:
+    """The network, its loss and its optimiser's schedule."""
+    return SegmentationTask(
+        model_name=config.model,
+        num_classes=inputs.num_classes,
+        preset=config.preset,
+        width=config.width,
+        class_names=inputs.class_names,
+        class_weights=inputs.weights,
+        class_frequencies=inputs.frequencies,
+        lr=config.lr,
+        step_size=config.step_size,
+        gamma=config.gamma,
+        decay_steps=config.schedule_steps(batches),
+        levels=config.levels,
+        gate=config.gate,
+        rounding=config.rounding,
+        output_stride=config.output_stride,
+        atrous_rates=list(aspp_rates(config.output_stride, config.size[1], config.size[0])),
+        config=config.model_dump(mode="json"),
+    )
+
+
+def _announce(
+    config: TrainConfig, inputs: TrainingInputs, *, batches: int, parameters: int, progress: Progress
+) -> None:
+    budget = (
+        f"{config.steps} steps ({config.steps / batches:.1f} epochs of {batches} batches)"
+        if config.steps
+        else f"{config.epochs} epochs of {batches} batches"
+    )
+    progress.log(
+        f"training {config.exp.name} seed {config.seed} ({parameters / 1e6:.2f} M parameters) for {budget} on "
+        f"{inputs.samples[config.train_split]} samples, validating on {inputs.samples[config.val_split]}; classes "
+        f"{inputs.class_names}, weights {[round(w, 3) for w in inputs.weights]}"
+    )
+
+
+def _trainer(config: TrainConfig, *, world: int, first: bool, resumed: bool, progress_bar: bool) -> _Fitting:
+    """Lightning's trainer with the best/last checkpoints, early stopping, the history and (first process) dvclive."""
+    out = config.out_dir
+    history = History()
+    monitor = f"val/{config.metric}"
+    checkpoint = ModelCheckpoint(
+        dirpath=out,
+        filename=Path(BEST).stem,
+        monitor=monitor,
+        mode="max",
+        save_top_k=1,
+        save_last=True,
+        auto_insert_metric_name=False,
+        enable_version_counter=False,
+    )
+    early = EarlyStopping(monitor="val/loss", mode="min", patience=config.patience, check_on_train_epoch_end=False)
+    callbacks: list[Any] = [history, checkpoint, early]
+    if progress_bar:
+        callbacks.append(RichProgressBar(leave=True, console_kwargs={"stderr": True}))
+    from dvclive.lightning import DVCLiveLogger  # imported late: it pulls in dvc's machinery
+
+    logger: Any = DVCLiveLogger(experiment=_file_live(out / DVCLIVE, resume=resumed)) if first else False
+    if config.steps is not None:  # a step budget: validation every k steps, across epoch boundaries
+        length: dict[str, Any] = {
+            "max_steps": config.steps,
+            "max_epochs": config.epochs or -1,
+            "check_val_every_n_epoch": None,
+            "val_check_interval": config.validation_steps,
+        }
+    else:
+        length = {"max_epochs": config.epochs, "check_val_every_n_epoch": config.val_every}
+    trainer = L.Trainer(
+        default_root_dir=str(out),
+        accelerator=config.accelerator,
+        devices=config.devices,
+        strategy=config.strategy,
+        num_nodes=config.num_nodes,
+        precision=config.precision,
+        sync_batchnorm=world > 1 and _on_gpu(config),  # SyncBatchNorm runs on GPUs only
+        use_distributed_sampler=False,  # SequenceDataModule shards the splits itself (no padded validation)
+        num_sanity_val_steps=0,
+        logger=logger,
+        callbacks=callbacks,
+        **length,
+        limit_train_batches=config.max_train_batches or 1.0,
+        limit_val_batches=config.max_val_batches or 1.0,
+        deterministic=config.deterministic,
+        enable_progress_bar=progress_bar,
+        enable_model_summary=False,
+        log_every_n_steps=1,
+    )
+    return _Fitting(trainer, history, early, logger, monitor)
 
 
 def batches_per_epoch(config: TrainConfig, train_samples: int, processes: int = 1) -> int:

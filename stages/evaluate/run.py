@@ -91,22 +91,65 @@ class _Folder:
         return str(self.meta["model"])
 
 
+@dataclass
+class _Scored:
+    """Every evaluation of the run, and what the qualitative panel keeps of them."""
+
+    evaluations: dict[str, Evaluation]
+    panels: Any
+    panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]]
+    panel_preds: dict[str, list[np.ndarray]]
+
+
 def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSummary:
     """Evaluate every folder of ``config.experiments`` x ``config.seeds``; the executor is unused (torch runs here)."""
     ctx = ctx or StageContext.inline()
-    progress = ctx.progress
     started = time.perf_counter()
-    notes: list[str] = []
     metric = METRIC[config.preset]
     device = _device(ctx.device if config.device == "auto" else config.device)
-
     raw = RawStore.open(config.raw_path)
     check_store_preset(config.preset, raw, "the evaluation")
     sequences = SequencesStore.open(config.sequences_path)
     folders = _folders(config)
-    needs_registration = any(f.meta["uses_registration"] for f in folders)
+    _check_registration(config, folders, raw, sequences)  # one extract run's stores, with Δ where a model needs it
+    todo = _units_todo(config, folders)  # (folder, test spacing): each on its own, Table II's also on the other
+    _check_before_scoring(config, folders, raw, sequences, todo)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    scored = _score(config, todo, sequences, device, ctx.progress)
+    notes: list[str] = []
+    tables, units = _tables(config, scored.evaluations, metric, notes)
+    try:
+        _write(
+            config,
+            tables,
+            scored.evaluations,
+            units,
+            scored.panels,
+            scored.panel_inputs,
+            scored.panel_preds,
+            notes,
+            _curves(folders, metric),
+        )
+    except ScoringError as exc:
+        raise EvaluateError(str(exc)) from None
+    return EvaluateSummary(
+        out=str(config.out_dir),
+        metrics=str(config.metrics_path),
+        metric=metric,
+        evaluations=scored.evaluations,
+        units=units,
+        tables=tables,
+        seconds=time.perf_counter() - started,
+        warnings=notes,
+    )
+
+
+def _check_registration(
+    config: EvaluateConfig, folders: list[_Folder], raw: RawStore, sequences: SequencesStore
+) -> None:
     stores = [sequences.store]
-    if needs_registration:
+    if any(f.meta["uses_registration"] for f in folders):
         if config.registration_path is None:
             raise EvaluateError(
                 "the spatial-temporal models among the experiments need the cached registration (Δ) of the stores "
@@ -116,16 +159,32 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
             )
         stores.append(RegistrationStore.open(config.registration_path).store)
     require_same_extract_run(raw.store, *stores)
-    splits = sequences.splits
-    if config.split not in splits:
-        raise EvaluateError(f"{sequences.path} has no split {config.split!r}; its splits are {', '.join(splits)}.")
-    units_todo = [(f, str(f.meta["spacing"])) for f in folders]
-    units_todo += [
+
+
+def _units_todo(config: EvaluateConfig, folders: list[_Folder]) -> list[tuple[_Folder, str]]:
+    """Every folder on its own spacing; the temporal models trained on regular spacing also on the tables' spacing
+    (Table II)."""
+    todo = [(f, str(f.meta["spacing"])) for f in folders]
+    todo += [
         (f, config.spacing)
         for f in folders
         if f.meta["spacing"] == config.regular and not is_still(f.model) and config.regular != config.spacing
     ]
-    for spacing in sorted({s for _, s in units_todo}):
+    return todo
+
+
+def _check_before_scoring(
+    config: EvaluateConfig,
+    folders: list[_Folder],
+    raw: RawStore,
+    sequences: SequencesStore,
+    todo: list[tuple[_Folder, str]],
+) -> None:
+    """Every refusal before the first model runs: the split, the spacing modes, the folders and their stores."""
+    splits = sequences.splits
+    if config.split not in splits:
+        raise EvaluateError(f"{sequences.path} has no split {config.split!r}; its splits are {', '.join(splits)}.")
+    for spacing in sorted({s for _, s in todo}):
         if spacing not in sequences:
             raise EvaluateError(
                 f"{sequences.path} has no spacing mode {spacing!r} (it has {', '.join(sorted(sequences.spacings))}); "
@@ -136,27 +195,38 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         _check_folder(f, config, raw)
     _check_stores(folders, raw, sequences)
     _check_split(folders, config)
-    if config.threads:
-        torch.set_num_threads(config.threads)
 
+
+def _score(
+    config: EvaluateConfig,
+    todo: list[tuple[_Folder, str]],
+    sequences: SequencesStore,
+    device: Any,
+    progress: Progress,
+) -> _Scored:
+    """Run every (folder, spacing) over the split, keeping the panel frames of the first seed's Table I models."""
     datasets: dict[tuple[Any, ...], Dataset[dict[str, Any]]] = {}
-    targets = {s: sequences.targets(s, config.split) for s in {s for _, s in units_todo}}
-    panel_spacing = config.spacing
-    panels = _panel_positions(config, sequences, panel_spacing)
+    targets = {s: sequences.targets(s, config.split) for s in {s for _, s in todo}}
+    scored = _Scored({}, _panel_positions(config, sequences, config.spacing), {}, {})
     panel_seed = config.seeds[0]
-    panel_preds: dict[str, list[np.ndarray]] = {}
-    panel_inputs: dict[int, tuple[np.ndarray, np.ndarray, str]] = {}
-    evaluations: dict[str, Evaluation] = {}
-    for folder, spacing in units_todo:
+    for folder, spacing in todo:
         dataset = _dataset(datasets, config, folder, spacing)
-        keep = (
-            panels if spacing == panel_spacing and folder.model in TABLE1_MODELS and folder.seed == panel_seed else []
+        on_panel = spacing == config.spacing and folder.model in TABLE1_MODELS and folder.seed == panel_seed
+        keep = scored.panels if on_panel else []
+        ev, preds = _evaluate(
+            folder, spacing, dataset, targets[spacing], config, device, keep, scored.panel_inputs, progress
         )
-        ev, preds = _evaluate(folder, spacing, dataset, targets[spacing], config, device, keep, panel_inputs, progress)
-        evaluations[ev.key] = ev
+        scored.evaluations[ev.key] = ev
         if keep:
-            panel_preds[ev.unit_key] = preds
+            scored.panel_preds[ev.unit_key] = preds
+    return scored
 
+
+def _tables(
+    config: EvaluateConfig, evaluations: dict[str, Evaluation], metric: str, notes: list[str]
+) -> tuple[Tables, dict[str, Unit]]:
+    """Group the evaluations into units (an experiment over its seeds), the bootstrap over them, and the tables;
+    ``notes`` gets what a reader must know about them."""
     grouped: dict[str, list[Evaluation]] = {}
     for ev in evaluations.values():
         grouped.setdefault(ev.unit_key, []).append(ev)
@@ -188,27 +258,13 @@ def run(config: EvaluateConfig, ctx: StageContext | None = None) -> EvaluateSumm
         split=config.split,
         in_sample=config.in_sample,
     )
-    for label, table, wanted in (("Table I", tables.table1, TABLE1_MODELS),):
-        missing = [m for m in wanted if m not in table]
-        if missing:
-            notes.append(
-                f"{label} lacks {', '.join(missing)}: no listed experiment is such a model trained on "
-                f"{config.spacing} spacing (ST models with {config.odometry} odometry)"
-            )
-    try:
-        _write(config, tables, evaluations, units, panels, panel_inputs, panel_preds, notes, _curves(folders, metric))
-    except ScoringError as exc:
-        raise EvaluateError(str(exc)) from None
-    return EvaluateSummary(
-        out=str(config.out_dir),
-        metrics=str(config.metrics_path),
-        metric=metric,
-        evaluations=evaluations,
-        units=units,
-        tables=tables,
-        seconds=time.perf_counter() - started,
-        warnings=notes,
-    )
+    missing = [m for m in TABLE1_MODELS if m not in tables.table1]
+    if missing:
+        notes.append(
+            f"Table I lacks {', '.join(missing)}: no listed experiment is such a model trained on "
+            f"{config.spacing} spacing (ST models with {config.odometry} odometry)"
+        )
+    return tables, units
 
 
 def _seed_notes(units: dict[str, Unit]) -> list[str]:

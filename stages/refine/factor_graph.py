@@ -107,6 +107,67 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
     whitened = np.full(e_count, np.nan)
     if n < 2:
         return GraphResult(start, start, True, "fewer than two frames: nothing to fuse", weights, whitened, 0, 0.0, 0.0)
+    graph, values = _build_graph(data, config, start)  # wheel, gyro and RGB-D factors over the chained start
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.max_iterations)
+    initial_error = float(graph.error(values))
+    try:
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        result = optimizer.optimize()
+        iterations = int(optimizer.iterations())
+        final_error = float(graph.error(result))
+        poses = np.stack([result.atPose3(k).matrix() for k in range(n)])
+    except RuntimeError as exc:  # an indeterminant system: GTSAM raises from C++
+        return GraphResult(
+            start,
+            start,
+            False,
+            f"the factor graph could not be solved ({str(exc).splitlines()[0]}); the chained estimates were kept",
+            weights,
+            whitened,
+            0,
+            initial_error,
+            float("nan"),
+        )
+    problem = _solver_problem(poses, initial_error, final_error, iterations, config)
+    if problem is not None:
+        return GraphResult(
+            start,
+            start,
+            False,
+            f"the factor graph {problem}; the chained estimates were kept",
+            weights,
+            whitened,
+            iterations,
+            initial_error,
+            final_error,
+        )
+    for e in np.flatnonzero(data.use):
+        i, j = int(data.edges[e, 0]), int(data.edges[e, 1])
+        residual = invert(data.measured[e]) @ invert(poses[i]) @ poses[j]
+        whitened[e] = mahalanobis(np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(residual))), data.measured_cov[e])
+        weights[e] = _weight(whitened[e], config)
+    return GraphResult(
+        poses,
+        start,
+        True,
+        f"converged in {iterations} iterations (error {initial_error:.4g} -> {final_error:.4g})",
+        weights,
+        whitened,
+        iterations,
+        initial_error,
+        final_error,
+    )
+
+
+def _build_graph(
+    data: GraphInput, config: GraphConfig, start: NDArray[np.float64]
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The factor graph: an anchor on frame 0, wheel odometry between consecutive frames (a weak tie where a gap
+    has neither wheel nor estimate), the gyro's rotation, and the robust RGB-D estimates over their pairs."""
+    import gtsam
+
+    n = data.n_frames
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for k in range(n):
@@ -143,27 +204,13 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
         if robust is not None:
             noise = gtsam.noiseModel.Robust.Create(robust, noise)
         graph.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(data.measured[e]), noise))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    initial_error = float(graph.error(values))
-    try:
-        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        result = optimizer.optimize()
-        iterations = int(optimizer.iterations())
-        final_error = float(graph.error(result))
-        poses = np.stack([result.atPose3(k).matrix() for k in range(n)])
-    except RuntimeError as exc:  # an indeterminant system: GTSAM raises from C++
-        return GraphResult(
-            start,
-            start,
-            False,
-            f"the factor graph could not be solved ({str(exc).splitlines()[0]}); the chained estimates were kept",
-            weights,
-            whitened,
-            0,
-            initial_error,
-            float("nan"),
-        )
+    return graph, values
+
+
+def _solver_problem(
+    poses: NDArray[np.float64], initial_error: float, final_error: float, iterations: int, config: GraphConfig
+) -> str | None:
+    """Why the solution cannot be kept (then the chained estimates are), or None."""
     problem = None
     if not np.isfinite(poses).all() or not np.isfinite(final_error):
         problem = "produced non-finite poses"
@@ -171,34 +218,7 @@ def optimise(data: GraphInput, config: GraphConfig) -> GraphResult:
         problem = f"increased the error ({initial_error:.4g} -> {final_error:.4g})"
     elif iterations >= config.max_iterations:
         problem = f"did not converge within {config.max_iterations} iterations"
-    if problem is not None:
-        return GraphResult(
-            start,
-            start,
-            False,
-            f"the factor graph {problem}; the chained estimates were kept",
-            weights,
-            whitened,
-            iterations,
-            initial_error,
-            final_error,
-        )
-    for e in np.flatnonzero(data.use):
-        i, j = int(data.edges[e, 0]), int(data.edges[e, 1])
-        residual = invert(data.measured[e]) @ invert(poses[i]) @ poses[j]
-        whitened[e] = mahalanobis(np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(residual))), data.measured_cov[e])
-        weights[e] = _weight(whitened[e], config)
-    return GraphResult(
-        poses,
-        start,
-        True,
-        f"converged in {iterations} iterations (error {initial_error:.4g} -> {final_error:.4g})",
-        weights,
-        whitened,
-        iterations,
-        initial_error,
-        final_error,
-    )
+    return problem
 
 
 def _finite_poses(poses: NDArray[np.float64]) -> NDArray[np.bool_]:

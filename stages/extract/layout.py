@@ -287,16 +287,8 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
             "needs one."
         )
     wheel_csv = rec.wheel_csv
-    images = rec.image_files()
-    if len(images) < 2:
-        raise ExtractError(f"{folder} holds {len(images)} images; need at least 2.")
-    stamps = np.array([stamp_from_stem(p.stem) for p in images], dtype=np.int64)
-    order = np.argsort(stamps, kind="stable")
-    images, stamps = [images[i] for i in order], stamps[order]
-    same = np.flatnonzero(np.diff(stamps) == 0)
-    if same.size:
-        first, second = images[same[0]].name, images[same[0] + 1].name
-        raise ExtractError(f"{folder}: images {first} and {second} have the same time stamp; rename or remove one.")
+    images, stamps = _images_in_time_order(folder, rec.image_files())
+    colour_messages = len(images)
     warnings = [*job.notes, "published layout: no IMU stream"]
     wheel_stamps, wheel_poses = read_csv_poses(wheel_csv)
     wheel_at, inside = interpolate_poses(wheel_stamps, wheel_poses, stamps, outside="drop")
@@ -326,55 +318,37 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
     # an image listed in the COCO file without polygons is annotated as all background
     labeled = np.array([p.name in job.image_ids or p.name in job.polygons for p in images])
     unknown_value = UNLABELED if config.unknown == "ignore" else 0
-    unknown_pixels = unknown_images = robot_pixels = 0
+    tally = _LabelTally()
     for lo in range(0, n, DEFAULT_SHARD_FRAMES):
         batch = images[lo : lo + DEFAULT_SHARD_FRAMES]
         rgb[lo : lo + len(batch)] = np.stack([_read_rgb(p, (h, w)) for p in batch])
         depth[lo : lo + len(batch)] = np.stack([_read_depth(rec.depth / p.name, (h, w), config) for p in batch])
         if labeled[lo : lo + len(batch)].any():
-            maps = []
-            for k, p in enumerate(batch):
-                if not labeled[lo + k]:
-                    maps.append(np.full((h, w), UNLABELED, np.uint8))
-                    continue
-                mask = _rasterise(job.polygons.get(p.name, []), (h, w))
-                unknown = mask == UNKNOWN
-                if unknown.any():
-                    unknown_pixels += int(unknown.sum())
-                    unknown_images += 1
-                    mask[unknown] = unknown_value
-                if robot is not None:
-                    robot_pixels += int((robot & (mask != UNLABELED)).sum())
-                    mask[robot] = UNLABELED
-                maps.append(mask)
-            label[lo : lo + len(batch)] = np.stack(maps)
+            label[lo : lo + len(batch)] = np.stack(
+                [
+                    _label_map(job.polygons.get(p.name, []), (h, w), unknown_value, robot, tally)
+                    if labeled[lo + k]
+                    else np.full((h, w), UNLABELED, np.uint8)
+                    for k, p in enumerate(batch)
+                ]
+            )
     writer.frame_table(stamps, labeled, wheel_at)
     writer.wheel(wheel_stamps, wheel_poses)
     if robot is not None:
         writer.robot_mask(robot)
-        warnings.append(
-            f"{rec.robot_mask}: {int(robot.sum())} robot pixels per frame; {robot_pixels} labelled pixels of "
-            f"{int(labeled.sum())} labelled frames set to ignore (255)"
-        )
-    if job.unknown_categories and labeled.any():
-        choice = "ignore (255)" if config.unknown == "ignore" else "background (0, as the authors' code)"
-        warnings.append(
-            f"'unknown' ({', '.join(job.unknown_categories)}): {unknown_pixels} pixels in {unknown_images} of "
-            f"{int(labeled.sum())} labelled images set to {choice} (extract.unknown: {config.unknown})"
-        )
+    warnings += _label_notes(job, robot, tally, labeled)
     if rec.rgbd_csv is not None:
         rgbd_stamps, rgbd_poses = read_csv_poses(rec.rgbd_csv)
         rgbd_at, rgbd_inside = interpolate_poses(rgbd_stamps, rgbd_poses, stamps, outside="drop")
         warnings += _coverage_notes(rec.rgbd_csv, rgbd_stamps, stamps, rgbd_inside, "left without a pose (NaN)")
         writer.rgbd_odom_pose(rgbd_at)
-    frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
     period = float(np.median(np.diff(stamps))) if n > 1 else 0.0
     summary = RecordingSummary(
         name=job.name,
         bag=str(folder),
         frames=n,
         labelled=int(labeled.sum()),
-        colour_messages=len(order),
+        colour_messages=colour_messages,
         dropped=dropped,
         colour_rate_hz=1e9 / period if period else 0.0,
         stamp_jitter_ms=float(np.std(np.diff(stamps)) / 1e6) if n > 2 else 0.0,
@@ -383,10 +357,37 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         has_ground_truth=False,
         warnings=warnings,
     )
-    attrs = RawAttrs(
+    frame_of_id = {job.image_ids[p.name]: f for f, p in enumerate(images) if p.name in job.image_ids}
+    attrs = _layout_attrs(
+        job,
+        K=K,
+        T_base_camera=T_base_camera,
+        size=(w, h),
+        wheel_csv=wheel_csv,
+        frame_of_id=frame_of_id,
+        summary=summary,
+    )
+    writer.finish(attrs)
+    return summary
+
+
+def _layout_attrs(
+    job: LayoutJob,
+    *,
+    K: NDArray[np.float64],
+    T_base_camera: NDArray[np.float64],
+    size: tuple[int, int],
+    wheel_csv: Path,
+    frame_of_id: dict[Any, int],
+    summary: RecordingSummary,
+) -> RawAttrs:
+    """The raw store's attributes of one imported recording: calibration, classes, the data set's image sets mapped
+    to frame indices, where each stream came from."""
+    rec = job.folder
+    return RawAttrs(
         K=K.tolist(),
         distortion=[0.0] * 5,
-        image_size=[w, h],
+        image_size=list(size),
         T_base_camera=T_base_camera.tolist(),
         records_T_base_imu=False,  # the published layout has no IMU
         class_names=job.class_names,
@@ -394,12 +395,70 @@ def import_layout_recording(job: LayoutJob) -> RecordingSummary:
         topics={"color": str(rec.relative), "depth": "depth/", "odom": wheel_csv.name},
         image_sets={s: sorted(frame_of_id[i] for i in ids if i in frame_of_id) for s, ids in job.image_sets.items()},
         depth_units="mm",
-        source={"folder": str(folder)},
+        source={"folder": str(rec.images)},
         summary=summary.stored(),
         published=job.published or None,
     )
-    writer.finish(attrs)
-    return summary
+
+
+def _label_notes(
+    job: LayoutJob, robot: NDArray[np.bool_] | None, tally: _LabelTally, labeled: NDArray[np.bool_]
+) -> list[str]:
+    """What the labels' import changed: robot pixels set to ignore, 'unknown' pixels mapped."""
+    config, notes = job.config, []
+    if robot is not None:
+        notes.append(
+            f"{job.folder.robot_mask}: {int(robot.sum())} robot pixels per frame; {tally.robot_pixels} labelled "
+            f"pixels of {int(labeled.sum())} labelled frames set to ignore (255)"
+        )
+    if job.unknown_categories and labeled.any():
+        choice = "ignore (255)" if config.unknown == "ignore" else "background (0, as the authors' code)"
+        notes.append(
+            f"'unknown' ({', '.join(job.unknown_categories)}): {tally.unknown_pixels} pixels in "
+            f"{tally.unknown_images} of {int(labeled.sum())} labelled images set to {choice} "
+            f"(extract.unknown: {config.unknown})"
+        )
+    return notes
+
+
+def _images_in_time_order(folder: Path, images: list[Path]) -> tuple[list[Path], NDArray[np.int64]]:
+    """The images sorted by the stamp in their names (two with one stamp are refused: which comes first?)."""
+    if len(images) < 2:
+        raise ExtractError(f"{folder} holds {len(images)} images; need at least 2.")
+    stamps = np.array([stamp_from_stem(p.stem) for p in images], dtype=np.int64)
+    order = np.argsort(stamps, kind="stable")
+    images, stamps = [images[i] for i in order], stamps[order]
+    same = np.flatnonzero(np.diff(stamps) == 0)
+    if same.size:
+        first, second = images[same[0]].name, images[same[0] + 1].name
+        raise ExtractError(f"{folder}: images {first} and {second} have the same time stamp; rename or remove one.")
+    return images, stamps
+
+
+@dataclass
+class _LabelTally:
+    """What the labels' import changed, for the recording's warnings."""
+
+    unknown_pixels: int = 0
+    unknown_images: int = 0
+    robot_pixels: int = 0
+
+
+def _label_map(
+    polygons: Polygons, shape: tuple[int, int], unknown_value: int, robot: NDArray[np.bool_] | None, tally: _LabelTally
+) -> NDArray[np.uint8]:
+    """One labelled image's class map: its polygons rasterised, 'unknown' set to ``unknown_value``, the robot's
+    pixels to ignore."""
+    mask = _rasterise(polygons, shape)
+    unknown = mask == UNKNOWN
+    if unknown.any():
+        tally.unknown_pixels += int(unknown.sum())
+        tally.unknown_images += 1
+        mask[unknown] = unknown_value
+    if robot is not None:
+        tally.robot_pixels += int((robot & (mask != UNLABELED)).sum())
+        mask[robot] = UNLABELED
+    return mask
 
 
 def _coverage_notes(

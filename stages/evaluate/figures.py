@@ -136,6 +136,34 @@ def table1_bars(path: Path, tables: Tables) -> None:
     _plt().close(fig)
 
 
+def _table1_legend(tables: Tables, model: str) -> str:
+    """A model's legend entry: its cell, its change against the baseline UNet (``*``: decided), the paper's figure."""
+    est = tables.cell(tables.table1[model])
+    label = f"{DISPLAY[model]}: {100 * est.mean:.1f} ± {100 * est.half:.1f}"
+    base = tables.table1.get("unet")
+    if base is not None and model != "unet":
+        d = tables.diff(tables.table1[model], base)
+        label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.marked else ''})"
+    return label + f"; paper {PAPER['table1'][tables.preset][model]:.1f}"
+
+
+def _table1_title(tables: Tables) -> str:
+    """What the figure shows, over how many seeds and images, and whether any claim can be decided from it."""
+    name, paper_name = METRIC_LABEL[tables.metric].split()[0], PAPER_DATASET[tables.preset]
+    seeds = max(tables.cell(u).seeds for u in tables.table1.values())
+    title = (
+        f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
+        f"{name} ± 95 % interval over seeds and {tables.bootstrap.recordings} {tables.split!r} recordings "
+        f"({len(tables.bootstrap.images)} images); dashed: the paper's {paper_name} {name}"
+    )
+    reason = tables.bootstrap.undecidable_reason(seeds)
+    if reason:
+        title += f"\nno claim can be decided: {reason}"
+    if tables.in_sample:
+        title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
+    return title
+
+
 def table1_figure(tables: Tables) -> Any:
     """Per-class IoU, mIoU and wIoU of the Table I models as grouped bars (means over seeds), each bar with its value;
     the preset's metric with its 95 % bootstrap interval as error bars and the paper's figure of each model marked
@@ -154,20 +182,14 @@ def table1_figure(tables: Tables) -> Any:
     fig, ax = plt.subplots(figsize=(max(7.0, 1.3 + 1.1 * len(groups) * max(1, len(models)) / 4), 5.4))
     width = 0.8 / len(models)
     x = np.arange(len(groups))
-    base = units.get("unet")
     name = METRIC_LABEL[tables.metric].split()[0]
     paper_name = PAPER_DATASET[tables.preset]
     paper = PAPER["table1"][tables.preset]
     rotate = len(models) > 3
     for k, model in enumerate(models):
         est = tables.cell(units[model])
-        label = f"{DISPLAY[model]}: {100 * est.mean:.1f} ± {100 * est.half:.1f}"
-        if base is not None and model != "unet":
-            d = tables.diff(units[model], base)
-            label += f" (Δ_BL {100 * d.mean:+.1f} ± {100 * d.half:.1f}{'*' if d.marked else ''})"
-        label += f"; paper {paper[model]:.1f}"
         offsets = x + (k - (len(models) - 1) / 2) * width
-        bars = ax.bar(offsets, np.nan_to_num(values[k]), width, label=label)
+        bars = ax.bar(offsets, np.nan_to_num(values[k]), width, label=_table1_legend(tables, model))
         top = values[k].copy()
         if not (math.isnan(est.lo) or math.isnan(est.hi)):
             ax.errorbar(
@@ -223,18 +245,7 @@ def table1_figure(tables: Tables) -> Any:
     ax.set_xticks(x, [f"IoU {g}" if g in classes else g for g in groups], fontsize=8)
     ax.set_ylabel("%")
     ax.set_ylim(0, 100)
-    seeds = max(tables.cell(u).seeds for u in units.values())
-    title = (
-        f"Table I ({tables.preset}, trained and tested on {tables.spacing} spacing)\nmean of {seeds} seed(s), "
-        f"{name} ± 95 % interval over seeds and {tables.bootstrap.recordings} {tables.split!r} recordings "
-        f"({len(tables.bootstrap.images)} images); dashed: the paper's {paper_name} {name}"
-    )
-    reason = tables.bootstrap.undecidable_reason(seeds)
-    if reason:
-        title += f"\nno claim can be decided: {reason}"
-    if tables.in_sample:
-        title = f"IN-SAMPLE: the {tables.split!r} split the models were trained/validated on\n" + title
-    ax.set_title(title, fontsize=8)
+    ax.set_title(_table1_title(tables), fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(
         fontsize=6,

@@ -8,6 +8,7 @@ Nothing registers itself at import.
 from __future__ import annotations
 
 import functools
+import os
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -35,10 +36,11 @@ def what_was_written() -> str:
     """The last sentence of every error: every output is committed whole or not at all
     (``data_schema.storage.atomic.committed_outputs``), so what the failed command changed is exactly what it
     committed before the error."""
-    done = committed_outputs()
+    # a committed temporary that was removed since (predict --bag's extracted stores) is no output of the command
+    done = [p for p in dict.fromkeys(committed_outputs()) if "://" in p or os.path.lexists(p)]
     if not done:
         return "Nothing was written."
-    return f"Written before the error (complete): {', '.join(dict.fromkeys(done))}."
+    return f"Written before the error (complete): {', '.join(done)}."
 
 
 def friendly_errors(command: F) -> F:
@@ -53,7 +55,8 @@ def friendly_errors(command: F) -> F:
                 return command(*args, **kwargs)
         except CroptrailError as exc:
             # escape(): paths and messages may hold '[...]', which rich would take as markup (or choke on)
-            message = f"{str(exc).rstrip()} {what_was_written()}"
+            text = str(exc).rstrip()
+            message = f"{text}{'' if text.endswith(('.', '!', '?')) else '.'} {what_was_written()}"
             stderr_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_USER_ERROR) from None
         except (

@@ -84,3 +84,22 @@ def test_an_error_after_a_committed_output_names_what_was_written_instead(
     assert "Nothing was written" not in text
     assert f"Written before the error (complete): {tmp_path / 'first.json'}." in text
     assert text.count("first.json") == 1
+
+
+def test_a_committed_temporary_removed_before_the_error_is_not_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stage that extracts into a temporary store and removes it (predict --bag) wrote nothing of its own."""
+    from data_schema.storage.atomic import atomic_write_text
+
+    def writes_a_temporary_then_fails(config: object, ctx: object = None) -> None:
+        temporary = tmp_path / "scratch.json"
+        atomic_write_text(temporary, "{}")
+        temporary.unlink()
+        raise SequencesError("the model cannot read this store (params predict.size)")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(stages.sequences, "run", writes_a_temporary_then_fails)
+    result = CliRunner().invoke(app, ["sequences", "--raw", "raw.zarr", "--out", "s.zarr"], env={"COLUMNS": "400"})
+    text = " ".join(result.output.split())
+    assert "(params predict.size). Nothing was written." in text and "scratch.json" not in text

@@ -403,7 +403,9 @@ def _interrupt_a_remote_extract(s3_bucket: str, bag: Path, tmp_path: Path, delay
         return
     os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group
     _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:  # the signal came as the finished command was exiting: its store is complete
+    # The signal came as the finished command was exiting, after its Ctrl-C handling ended: Python then exits 0, or
+    # dies of the SIGINT (-2) on its way out. Either way the command had committed: its store is complete.
+    if proc.returncode in (0, -signal.SIGINT):
         assert not any(line.startswith("interrupted") for line in err.splitlines()), err
         assert _siblings(url) == [] and read_commit(url) is not None and _content(url) != before, (delay_s, err)
         return

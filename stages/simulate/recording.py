@@ -191,11 +191,11 @@ class _Tally:
     labelled: int = 0
     glare_frames: int = 0
     touched: dict[str, int] = field(default_factory=lambda: dict.fromkeys(NUISANCE_NAMES, 0))
-    label_counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     preview: list[dict[str, NDArray[Any]]] = field(default_factory=list)
+    label_counts: NDArray[np.int64] = field(init=False)  # the classes, then the robot
 
     def __post_init__(self) -> None:
-        self.label_counts = np.zeros(self.classes + 1, np.int64)  # the classes, then the robot
+        self.label_counts = np.zeros(self.classes + 1, np.int64)
 
     def add(self, frame: _Frame, k: int, in_view: nuisances.Wheel | None, keep_preview: bool) -> None:
         for nuisance, hit in frame.hits.items():
